@@ -1,0 +1,457 @@
+"""Controllers built by the engine: the general :class:`LinearizingController` and the paper's
+:class:`HierarchicalController` for the quadrotor with a suspended load.
+
+Evaluation of u = k(t, x), layer by layer (a static state feedback, no derivative of an input
+and no numerical differentiation anywhere):
+
+1. the reference jet (x_d, y_d, z_d, psi_d and derivatives) at t, analytically;
+2. layer 1: xi1 = (h1, h1'), beta1, b1 from generated code; v1 = F1 xi1; the jet of v1 from
+   eq. (13), v1^(i) = F1 (A1 + B1 F1)^i xi1; u1 = (v1 - b1) / beta1 (eq. 9);
+3. layer 2: xi2, xi3, xi4, beta2 (3x3) and b2 from generated code with the jets of the
+   reference and of v1 as arguments; v = F xi; [M1, M2, M3] solves beta2 M = v - b2 (eq. 14)
+   numerically.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import symengine as se
+
+from .codegen import GeneratedFunction, generate_python
+from .errors import InvalidInputError, SingularStateError
+from .gains import closed_loop_matrix, resolve_gain
+from .linearization import Layer, Linearization, linearize
+from .model import QuadLoad
+from .params import QuadLoadParams
+from .references import FLAT_OUTPUT_NAMES, Reference
+from .state import validate_state, yaw_of_quat
+from .symbolic import parse_signal, signal
+
+__all__ = ["Diagnostics", "LinearizingController", "HierarchicalController", "quad_load_layers"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """Everything the controller computed at (t, x).
+
+    For a batch of N states every array gains a leading axis N.
+
+    Attributes
+    ----------
+    t : float or numpy.ndarray
+    u : numpy.ndarray, shape (m,)
+        The input (for the quad-load: [f, M1, M2, M3] in N, N m).
+    xi : tuple of numpy.ndarray
+        Brunovsky state of each output, (h, h', ..., h^(r-1)); for the quad-load shapes
+        (2,), (6,), (6,), (2,).
+    v : numpy.ndarray
+        Virtual inputs v_i = F_i xi_i.
+    betas : tuple of numpy.ndarray
+        Decoupling matrix of each layer.
+    dets : tuple of float or numpy.ndarray
+        Their determinants.
+    """
+
+    t: object
+    u: np.ndarray
+    xi: tuple
+    v: np.ndarray
+    betas: tuple
+    dets: tuple
+
+    @property
+    def beta1(self):
+        """beta1 = L_g01 h1' (eq. 9), the layer-1 decoupling scalar, 1/kg."""
+        return self.betas[0][..., 0, 0]
+
+    @property
+    def beta2(self):
+        """The layer-2 decoupling matrix (eq. 12), shape (3, 3)."""
+        return self.betas[1]
+
+    @property
+    def det_beta2(self):
+        """det(beta2)."""
+        return self.dets[1]
+
+    @property
+    def h(self) -> np.ndarray:
+        """The virtual outputs h_i (first entries of xi_i)."""
+        return np.stack([x[..., 0] for x in self.xi], axis=-1)
+
+
+@dataclass(frozen=True)
+class _LayerPlan:
+    fn: GeneratedFunction
+    sources: tuple          # per signal argument: ("ref", column, k) or ("v", j, k)
+    degrees: tuple
+    m: int
+    input_indices: tuple
+    first_output: int       # global index of the layer's first output
+    monitor: str            # "beta1" or "det_beta2" ...
+
+
+def _layer_monitor_name(index: int, m: int) -> str:
+    return f"beta{index + 1}" if m == 1 else f"det_beta{index + 1}"
+
+
+class LinearizingController:
+    """The static state feedback realized by a :class:`~hierlin.linearization.Linearization`.
+
+    Parameters
+    ----------
+    linearization : Linearization
+        The engine's output.
+    reference : Reference
+        Supplies the signals ``x_d, y_d, z_d, psi_d`` (columns of ``reference.derivatives``).
+    gains : sequence, optional
+        One entry per output, in order: None (LQR, Q = I, R = 1), :class:`~hierlin.gains.LQR`,
+        :class:`~hierlin.gains.Poles` or an explicit row of length r_i.
+    state_validator : callable, optional
+        ``(x, name) -> array`` that checks a state; default: a shape/finite check only.
+    periodic_outputs : dict, optional
+        ``{output index: period}``; h is wrapped into (-period/2, period/2] (yaw: 2 pi).
+    singular_tol : float
+        The state is declared singular when ``|det beta| / prod_i ‖beta_i‖`` (a scale-free
+        measure in [0, 1]; for a scalar, beta = 0 exactly) falls below this (default 1e-12).
+    """
+
+    def __init__(self, linearization: Linearization, reference: Reference, gains=None, *,
+                 state_validator=None, periodic_outputs=None, singular_tol: float = 1e-12):
+        if not isinstance(linearization, Linearization):
+            raise InvalidInputError(f"linearization must be a Linearization; got {type(linearization).__name__}")
+        if not isinstance(reference, Reference):
+            raise InvalidInputError(
+                f"reference must be a hierlin Reference (implement derivatives(t, order)); got "
+                f"{type(reference).__name__}"
+            )
+        if not (isinstance(singular_tol, (int, float)) and 0 <= singular_tol < 1):
+            raise InvalidInputError(f"singular_tol must be in [0, 1); got {singular_tol!r}")
+        self.linearization = linearization
+        self.reference = reference
+        self.singular_tol = float(singular_tol)
+        self._validator = state_validator
+        self._n_states = len(linearization.system.states)
+        self._n_inputs = len(linearization.system.inputs)
+        degrees = [r for layer in linearization.layers for r in layer.relative_degrees]
+        n_out = len(degrees)
+        if gains is None:
+            gains = [None] * n_out
+        gains = list(gains)
+        if len(gains) != n_out:
+            raise InvalidInputError(f"gains must have one entry per output ({n_out}); got {len(gains)}")
+        names = [n for layer in linearization.layers for n in layer.output_names]
+        self._F = tuple(resolve_gain(g, r, f"gains[{i}] ({names[i]})")
+                        for i, (g, r) in enumerate(zip(gains, degrees)))
+        self._periodic = dict(periodic_outputs or {})
+        self.output_names = tuple(names)
+        self.relative_degrees = linearization.relative_degrees
+        # Reference orders asked for by the expressions, and eq. (13) matrices for the v jets.
+        orders = linearization.signal_orders
+        vnames = [v for layer in linearization.layers for v in layer.virtual_inputs]
+        self._ref_order = max([orders.get(n, -1) for n in FLAT_OUTPUT_NAMES] + [0])
+        reference.check_order(self._ref_order)
+        self._vjet = []
+        for F, vname in zip(self._F, vnames):
+            K = orders.get(vname, -1)
+            M = closed_loop_matrix(F)
+            rows, P = [], np.eye(F.size)
+            for _ in range(K + 1):
+                rows.append(F @ P)
+                P = M @ P
+            self._vjet.append(np.array(rows).reshape(K + 1, F.size))
+        self._plans = self._build_plans(vnames)
+
+    # ------------------------------------------------------------------ construction
+    def _build_plans(self, vnames):
+        lin = self.linearization
+        plans, j0 = [], 0
+        for li, layer in enumerate(lin.layers):
+            exprs = [e for chain in layer.xi for e in chain]
+            exprs += [e for row in layer.beta for e in row]
+            exprs += list(layer.b)
+            sigs = sorted({s for e in exprs for s in se.sympify(e).free_symbols if parse_signal(s)},
+                          key=lambda s: parse_signal(s))
+            sources = []
+            for s in sigs:
+                name, k = parse_signal(s)
+                if name in FLAT_OUTPUT_NAMES:
+                    sources.append(("ref", FLAT_OUTPUT_NAMES.index(name), k))
+                elif name in vnames[:j0]:
+                    sources.append(("v", vnames.index(name), k))
+                else:
+                    raise InvalidInputError(
+                        f"signal {name!r} in {layer.name} is neither a reference column "
+                        f"{FLAT_OUTPUT_NAMES} nor the virtual input of an earlier layer"
+                    )
+            fn = generate_python(exprs, list(lin.system.states) + sigs, name=f"layer{li + 1}")
+            m = len(layer.input_indices)
+            plans.append(_LayerPlan(fn=fn, sources=tuple(sources), degrees=layer.relative_degrees,
+                                    m=m, input_indices=layer.input_indices, first_output=j0,
+                                    monitor=_layer_monitor_name(li, m)))
+            j0 += len(layer.relative_degrees)
+        return tuple(plans)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def gains(self) -> tuple:
+        """The gain rows F_i (copies), one per output."""
+        return tuple(F.copy() for F in self._F)
+
+    @property
+    def dimension(self) -> int:
+        """Linearized dimension (sum of relative degrees)."""
+        return self.linearization.dimension
+
+    @property
+    def closed_loop(self) -> tuple:
+        """A_i + B_i F_i for each chain."""
+        return tuple(closed_loop_matrix(F) for F in self._F)
+
+    @property
+    def n_operations(self) -> int:
+        """Arithmetic operations of one evaluation of the generated code (after CSE)."""
+        return sum(p.fn.n_operations for p in self._plans)
+
+    @property
+    def reference_order(self) -> int:
+        """Highest reference derivative the law uses."""
+        return self._ref_order
+
+    # ------------------------------------------------------------------ evaluation
+    def _check(self, t, x):
+        if self._validator is not None:
+            x = self._validator(x, "x")
+        else:
+            x = np.asarray(x, dtype=float)
+            if x.ndim not in (1, 2) or x.shape[-1] != self._n_states or not np.all(np.isfinite(x)):
+                raise InvalidInputError(
+                    f"x must be a finite array of shape ({self._n_states},) or (N, {self._n_states}); "
+                    f"got shape {x.shape}"
+                )
+        try:
+            t_arr = np.asarray(t, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"t must be a real number or an array of times; got {t!r}") from exc
+        if not np.all(np.isfinite(t_arr)):
+            raise InvalidInputError(f"t must be finite; got {t!r}")
+        if x.ndim == 1 and t_arr.ndim != 0:
+            raise InvalidInputError(f"t must be a scalar for a single state; got shape {t_arr.shape}")
+        if x.ndim == 2 and t_arr.ndim != 0 and t_arr.shape != (x.shape[0],):
+            raise InvalidInputError(
+                f"t must be a scalar or have shape ({x.shape[0]},) for a batch of {x.shape[0]} states; "
+                f"got shape {t_arr.shape}"
+            )
+        return t_arr, x
+
+    def __call__(self, t, x) -> np.ndarray:
+        """u = k(t, x).
+
+        Parameters
+        ----------
+        t : float or array_like, shape (N,)
+            Time in s (a scalar for a batch means one time for all states).
+        x : array_like, shape (n,) or (N, n)
+            State(s); for the quad-load [q, Omega_B, x_L, v_L, p, omega], n = 19.
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,) or (N, m)
+
+        Raises
+        ------
+        InvalidInputError
+            Bad shape, NaN/Inf, off-manifold state.
+        SingularStateError
+            The input transformation is singular at x.
+        """
+        return self.diagnostics(t, x).u
+
+    def diagnostics(self, t, x) -> Diagnostics:
+        """The input together with xi, v, the decoupling matrices and their determinants."""
+        t_arr, x = self._check(t, x)
+        d = self._evaluate(t_arr, x)
+        self._raise_if_singular(d, x)
+        return d
+
+    def evaluate_unchecked(self, t: float, x: np.ndarray) -> Diagnostics:
+        """The fast path: no validation and no singularity check (for a loop that validated
+        its state already, such as the simulator, which watches the determinants itself)."""
+        return self._evaluate(np.asarray(t, dtype=float), x)
+
+    def _raise_if_singular(self, d: Diagnostics, x):
+        for plan, beta, det in zip(self._plans, d.betas, d.dets):
+            det = np.asarray(det)
+            rows = np.prod(np.linalg.norm(beta, axis=-1), axis=-1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(rows > 0, np.abs(det) / np.where(rows > 0, rows, 1.0), 0.0)
+            bad = ~np.isfinite(det) | (ratio <= self.singular_tol)
+            if np.any(bad):
+                k = int(np.argmax(np.atleast_1d(bad)))
+                val = float(np.atleast_1d(det)[k])
+                tk = float(np.atleast_1d(np.broadcast_to(d.t, np.shape(det)))[k]) if np.ndim(det) else float(d.t)
+                where = "" if np.ndim(det) == 0 else f" (row {k})"
+                raise SingularStateError(
+                    f"the input transformation is singular at t = {tk:.6g}{where}: "
+                    f"{plan.monitor} = {val:.3e}; the state {np.atleast_2d(x)[k].tolist()} is at a "
+                    "singular configuration of the linearization (see hierlin.singularity for "
+                    "which physical condition)",
+                    which=plan.monitor, value=val, t=tk)
+        if not np.all(np.isfinite(d.u)):
+            raise SingularStateError(
+                f"the control is not finite at t = {d.t}: a denominator of the linearizing "
+                "transformation vanishes at this state", which="nonfinite", value=0.0, t=float(np.ravel(d.t)[0]))
+
+    def _evaluate(self, t: np.ndarray, x: np.ndarray) -> Diagnostics:
+        if x.ndim == 1:
+            return self._evaluate_one(float(t), x)
+        with np.errstate(all="ignore"):
+            return self._evaluate_batch(t, x)
+
+    def _evaluate_one(self, t: float, x: np.ndarray) -> Diagnostics:
+        comps = x.tolist()
+        ref = self.reference.derivatives(t, self._ref_order).tolist()
+        vjets: list = [None] * len(self._F)
+        u = np.zeros(self._n_inputs)
+        xis, vs, betas, dets = [], [], [], []
+        for plan in self._plans:
+            sig = [ref[k][c] if kind == "ref" else vjets[c][k] for kind, c, k in plan.sources]
+            try:
+                out = plan.fn.scalar(*comps, *sig)
+            except (ZeroDivisionError, OverflowError, ValueError) as exc:
+                raise SingularStateError(
+                    f"the input transformation is not defined at t = {t:.6g}, x = {comps}: "
+                    f"{exc} (a denominator such as p3 or (p, R e3) vanishes)",
+                    which=plan.monitor, value=0.0, t=t) from None
+            pos, xi_layer = 0, []
+            for j, r in enumerate(plan.degrees):
+                xi = np.array(out[pos:pos + r], dtype=float)
+                period = self._periodic.get(plan.first_output + j)
+                if period is not None:
+                    xi[0] = xi[0] - period * math.floor(xi[0] / period + 0.5)
+                xi_layer.append(xi)
+                pos += r
+            m = plan.m
+            beta = np.array(out[pos:pos + m * m], dtype=float).reshape(m, m)
+            b = np.array(out[pos + m * m:pos + m * m + m], dtype=float)
+            v = np.array([self._F[plan.first_output + j] @ xi for j, xi in enumerate(xi_layer)])
+            for j, xi in enumerate(xi_layer):
+                vjets[plan.first_output + j] = (self._vjet[plan.first_output + j] @ xi).tolist()
+            if m == 1:
+                det = beta[0, 0]
+                sol = (v - b) / det if det != 0 else np.full(1, np.inf)
+            else:
+                det = float(np.linalg.det(beta))
+                try:
+                    sol = np.linalg.solve(beta, v - b)
+                except np.linalg.LinAlgError:
+                    sol = np.full(m, np.inf)
+            u[list(plan.input_indices)] = sol
+            xis.extend(xi_layer)
+            vs.extend(v.tolist())
+            betas.append(beta)
+            dets.append(float(det))
+        return Diagnostics(t=t, u=u, xi=tuple(xis), v=np.array(vs), betas=tuple(betas), dets=tuple(dets))
+
+    def _evaluate_batch(self, t: np.ndarray, x: np.ndarray) -> Diagnostics:
+        N = x.shape[0]
+        comps = list(x.T)
+        tb = np.broadcast_to(t, (N,))
+        ref = self.reference.derivatives(tb, self._ref_order)  # (N, K+1, 4)
+        vjets: list = [None] * len(self._F)
+        u = np.zeros((N, self._n_inputs))
+        xis, vs, betas, dets = [], [], [], []
+        for plan in self._plans:
+            sig = [ref[:, k, c] if kind == "ref" else vjets[c][:, k] for kind, c, k in plan.sources]
+            out = [np.broadcast_to(np.asarray(o, dtype=float), (N,)) for o in plan.fn.vector(*comps, *sig)]
+            pos, xi_layer = 0, []
+            for j, r in enumerate(plan.degrees):
+                xi = np.stack(out[pos:pos + r], axis=-1)
+                period = self._periodic.get(plan.first_output + j)
+                if period is not None:
+                    xi[:, 0] = xi[:, 0] - period * np.floor(xi[:, 0] / period + 0.5)
+                xi_layer.append(xi)
+                pos += r
+            m = plan.m
+            beta = np.stack(out[pos:pos + m * m], axis=-1).reshape(N, m, m)
+            b = np.stack(out[pos + m * m:pos + m * m + m], axis=-1)
+            v = np.stack([xi @ self._F[plan.first_output + j] for j, xi in enumerate(xi_layer)], axis=-1)
+            for j, xi in enumerate(xi_layer):
+                vjets[plan.first_output + j] = xi @ self._vjet[plan.first_output + j].T
+            det = np.linalg.det(beta)
+            regular = np.isfinite(det) & (det != 0)
+            sol = np.full((N, m), np.inf)
+            if np.any(regular):
+                sol[regular] = np.linalg.solve(beta[regular], (v - b)[regular][..., None])[..., 0]
+            u[:, list(plan.input_indices)] = sol
+            xis.extend(xi_layer)
+            vs.append(v)
+            betas.append(beta)
+            dets.append(det)
+        return Diagnostics(t=tb.copy(), u=u, xi=tuple(xis), v=np.concatenate(vs, axis=-1),
+                           betas=tuple(betas), dets=tuple(dets))
+
+
+def quad_load_layers(states) -> tuple:
+    """The paper's layers (§3.2) over the 19 state symbols.
+
+    Layer 1: h1 = x_Lz - z_d with the thrust f. Layer 2: h2 = x_Lx - x_d, h3 = x_Ly - y_d,
+    h4 = psi - psi_d with M1, M2, M3.
+    """
+    q = states[0:4]
+    psi = yaw_of_quat(q, atan2=se.atan2)
+    layer1 = Layer(outputs=(states[9] - signal("z_d"),), inputs=("f",), name="layer 1",
+                   output_names=("h1",), virtual_inputs=("v1",))
+    layer2 = Layer(outputs=(states[7] - signal("x_d"), states[8] - signal("y_d"), psi - signal("psi_d")),
+                   inputs=("M1", "M2", "M3"), name="layer 2", output_names=("h2", "h3", "h4"),
+                   virtual_inputs=("v2", "v3", "v4"))
+    return layer1, layer2
+
+
+@functools.lru_cache(maxsize=16)
+def _quad_load_linearization(params: QuadLoadParams) -> Linearization:
+    system = QuadLoad(params).symbolic()
+    return linearize(system, quad_load_layers(system.states))
+
+
+class HierarchicalController(LinearizingController):
+    """The paper's controller (eqs. 9, 10, 13, 14) for :class:`~hierlin.model.QuadLoad`.
+
+    Parameters
+    ----------
+    model : QuadLoad
+    reference : Reference
+        E.g. :class:`~hierlin.references.Saddle`.
+    gains : sequence of 4, optional
+        Gains of the chains h1 (r = 2), h2, h3 (r = 6), h4 (r = 2); each None (LQR with Q = I,
+        R = 1, the paper's choice), ``LQR(Q, R)``, ``Poles([...])`` or an explicit row.
+    singular_tol : float
+        See :class:`LinearizingController`.
+
+    Examples
+    --------
+    >>> import hierlin as hl
+    >>> ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(period=7.0))
+    >>> ctrl.relative_degrees, ctrl.dimension
+    (((2,), (6, 6, 2)), 16)
+    """
+
+    def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
+                 singular_tol: float = 1e-12):
+        if not isinstance(model, QuadLoad):
+            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        self.model = model
+        super().__init__(_quad_load_linearization(model.params), reference, gains,
+                         state_validator=validate_state, periodic_outputs={3: _TWO_PI},
+                         singular_tol=singular_tol)
+
+    def __repr__(self):
+        return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "
+                f"gains={[F.round(4).tolist() for F in self._F]})")

@@ -1,0 +1,77 @@
+"""The package's exception classes.
+
+Every error raised on purpose by hierlin is an instance of :class:`HierlinError`, so that a
+caller can catch everything the package refuses with one ``except`` clause, and each message
+names the argument, the value that was refused and what to do instead.
+
+Hierarchy::
+
+    HierlinError
+    ├── InvalidInputError (also a ValueError)  bad shape, dtype, NaN/Inf, off-manifold state,
+    │                                          nonpositive parameter, short reference, ...
+    ├── LinearizationError                     the engine cannot linearize the given layers
+    ├── SingularStateError                     beta1 or det(beta2) vanishes at the state
+    └── SimulationError                        a run did not complete (raised with throw=True)
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "HierlinError",
+    "InvalidInputError",
+    "LinearizationError",
+    "SingularStateError",
+    "SimulationError",
+]
+
+
+class HierlinError(Exception):
+    """Base class of every exception hierlin raises on purpose."""
+
+
+class InvalidInputError(HierlinError, ValueError):
+    """An argument has the wrong shape, type or value; the message names it and the fix."""
+
+
+class LinearizationError(HierlinError):
+    """The hierarchical-linearization engine cannot build the requested layers.
+
+    Raised, for instance, when a virtual output has no finite relative degree with respect to
+    its layer's inputs, or when a later layer's input enters an earlier layer's chain (the
+    layers are then not directionally decoupled).
+    """
+
+
+class SingularStateError(HierlinError):
+    """The input transformation is singular at the given state.
+
+    Attributes
+    ----------
+    which : str
+        ``"beta1"`` (layer-1 decoupling scalar, eq. 9) or ``"det_beta2"`` (layer-2 decoupling
+        matrix, eq. 14).
+    value : float
+        The value of beta1 or det(beta2) that was found too small.
+    t : float
+        The time of the evaluation.
+    """
+
+    def __init__(self, message: str, *, which: str, value: float, t: float):
+        super().__init__(message)
+        self.which = which
+        self.value = value
+        self.t = t
+
+
+class SimulationError(HierlinError):
+    """A simulation ended with a status other than completed (raised when ``throw=True``).
+
+    Attributes
+    ----------
+    result : SimulationResult
+        The partial result up to the point where the run stopped.
+    """
+
+    def __init__(self, message: str, *, result=None):
+        super().__init__(message)
+        self.result = result

@@ -1,0 +1,338 @@
+"""Closed-loop simulation with a status, never a silent NaN.
+
+:func:`simulate` integrates ``xdot = f0(x) + g(x) k(t, x)`` with SciPy's DOP853 (default
+rtol 1e-10, atol 1e-12), stepping the solver itself so that a run that cannot go on keeps what
+it computed: the singularity monitors (beta1, det beta2, and the cable tension where the model
+has one) are located by root finding on the solver's dense output between steps, like
+``solve_ivp`` events, and the run ends there with a :class:`Status` that names the reason.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.integrate
+import scipy.linalg
+import scipy.optimize
+
+from .errors import InvalidInputError, SimulationError, SingularStateError
+
+__all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
+
+
+class Status(enum.Enum):
+    """How a run ended."""
+
+    COMPLETED = "completed"
+    SINGULAR_BETA1 = "singular beta1"
+    SINGULAR_DECOUPLING = "singular decoupling matrix"
+    SLACK_CABLE = "slack cable"
+    NORM_DRIFT = "norm drift"
+    SOLVER_FAILURE = "solver failure"
+    NONFINITE_CONTROL = "non-finite control"
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """A closed-loop run and how it was made.
+
+    Attributes
+    ----------
+    t : numpy.ndarray, shape (K,)
+        Sample times in s (``t_eval`` clipped to where the run ended).
+    x : numpy.ndarray, shape (K, n)
+        States.
+    u : numpy.ndarray, shape (K, m)
+        Inputs k(t, x).
+    h : numpy.ndarray, shape (K, n_outputs)
+        Virtual outputs h_i.
+    xi : tuple of numpy.ndarray
+        Linearized states xi_i, each (K, r_i).
+    linear : tuple of numpy.ndarray
+        Linear responses exp((A_i + B_i F_i) t) xi_i(0), each (K, r_i).
+    deviation : numpy.ndarray, shape (K, n_outputs)
+        h_i(t) - L_i(t) (first entries of ``xi`` minus ``linear``).
+    dets : numpy.ndarray, shape (K, n_layers)
+        Determinant of each layer's decoupling matrix (beta1, det beta2).
+    tension : numpy.ndarray or None
+        Cable tension in N, where the model defines one.
+    status : Status
+    message : str
+        A sentence saying how the run ended.
+    t_final : float
+        Time at which the integration stopped.
+    x_final : numpy.ndarray
+        State at ``t_final``.
+    settings : dict
+        Solver, tolerances, parameters, gains, reference and package version.
+    n_steps, n_rhs : int
+        Accepted steps and right-hand-side evaluations.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    h: np.ndarray
+    xi: tuple
+    linear: tuple
+    deviation: np.ndarray
+    dets: np.ndarray
+    tension: object
+    status: Status
+    message: str
+    t_final: float
+    x_final: np.ndarray
+    settings: dict = field(default_factory=dict)
+    n_steps: int = 0
+    n_rhs: int = 0
+
+    @property
+    def beta1(self) -> np.ndarray:
+        """beta1 along the run."""
+        return self.dets[:, 0]
+
+    @property
+    def det_beta2(self) -> np.ndarray:
+        """det(beta2) along the run."""
+        return self.dets[:, 1]
+
+    @property
+    def max_deviation(self) -> np.ndarray:
+        """max_t |h_i(t) - L_i(t)| for each output."""
+        return np.max(np.abs(self.deviation), axis=0)
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.COMPLETED
+
+
+def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """exp(M t) xi0 for each time in t; returns (len(t), r)."""
+    t = np.asarray(t, dtype=float)
+    E = scipy.linalg.expm(t[:, None, None] * closed_loop[None])
+    return E @ np.asarray(xi0, dtype=float)
+
+
+def _version():
+    from . import __version__
+
+    return __version__
+
+
+def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.01,
+             method: str = "DOP853", rtol: float = 1e-10, atol: float = 1e-12,
+             max_step: float = np.inf, norm_tol: float = 1e-6, throw: bool = False,
+             progress: bool = False) -> SimulationResult:
+    """Simulate the closed loop of ``model`` with ``controller`` from ``x0`` on [0, t_end].
+
+    Parameters
+    ----------
+    model : QuadLoad or another plant
+        Needs ``dynamics_unchecked(x, u)`` and ``validate_state(x, name)``.
+    controller : LinearizingController
+    x0 : array_like, shape (n,)
+        Initial state (validated).
+    t_end : float
+        Final time in s.
+    t_eval : array_like, optional
+        Sample times (default: 0, dt, 2 dt, ..., t_end).
+    dt : float
+        Sample spacing when t_eval is not given (default 0.01 s).
+    method : str
+        A SciPy ``OdeSolver``: "DOP853" (default), "RK45", "Radau", ...
+    rtol, atol : float
+        Solver tolerances (defaults 1e-10, 1e-12).
+    max_step : float
+        Largest solver step in s.
+    norm_tol : float
+        The run ends with ``Status.NORM_DRIFT`` when |‖q‖ - 1| or |‖p‖ - 1| exceeds this.
+    throw : bool
+        Raise :class:`~hierlin.errors.SimulationError` (carrying the partial result) when the
+        run does not complete, instead of returning it with its status.
+    progress : bool
+        Show a progress bar (tqdm, when installed and on a terminal).
+
+    Returns
+    -------
+    SimulationResult
+    """
+    x0 = model.validate_state(x0, "x0")
+    if x0.ndim != 1:
+        raise InvalidInputError(f"x0 must be a single state of shape ({model.state_dim},); got {x0.shape}")
+    x0 = np.array(x0, dtype=float)
+    for name, val in (("t_end", t_end), ("dt", dt), ("rtol", rtol), ("atol", atol), ("norm_tol", norm_tol)):
+        if isinstance(val, bool) or not isinstance(val, (int, float, np.floating, np.integer)) or not np.isfinite(val) or val <= 0:
+            raise InvalidInputError(f"{name} must be a positive finite number; got {name} = {val!r}")
+    solvers = {"DOP853": scipy.integrate.DOP853, "RK45": scipy.integrate.RK45,
+               "RK23": scipy.integrate.RK23, "Radau": scipy.integrate.Radau,
+               "BDF": scipy.integrate.BDF, "LSODA": scipy.integrate.LSODA}
+    if method not in solvers:
+        raise InvalidInputError(f"method must be one of {sorted(solvers)}; got {method!r}")
+    t_end = float(t_end)
+    if t_eval is None:
+        n = int(np.floor(t_end / dt + 1e-9)) + 1
+        t_eval = np.linspace(0.0, (n - 1) * dt, n)
+        if t_eval[-1] < t_end - 1e-12:
+            t_eval = np.append(t_eval, t_end)
+    else:
+        t_eval = np.asarray(t_eval, dtype=float)
+        if t_eval.ndim != 1 or t_eval.size == 0 or np.any(np.diff(t_eval) < 0) \
+                or t_eval[0] < 0 or t_eval[-1] > t_end + 1e-12 or not np.all(np.isfinite(t_eval)):
+            raise InvalidInputError("t_eval must be a nonempty increasing array of times in [0, t_end]")
+
+    has_tension = hasattr(model, "tension")
+    n_rhs = [0]
+    cache = {}
+
+    def control(t, x):
+        key = (t, x.tobytes())
+        d = cache.get(key)
+        if d is None:
+            d = controller.evaluate_unchecked(t, x)
+            cache.clear()
+            cache[key] = d
+        return d
+
+    def rhs(t, x):
+        n_rhs[0] += 1
+        d = control(t, x)
+        if not np.all(np.isfinite(d.u)):
+            raise _Stop(Status.NONFINITE_CONTROL, t, x, "the control became non-finite")
+        return model.dynamics_unchecked(x, d.u)
+
+    monitor_names = [p.monitor for p in controller._plans]
+
+    def monitors(t, x):
+        d = control(t, x)
+        vals = [float(np.real(v)) for v in d.dets]
+        if has_tension:
+            vals.append(float(model.tension(x, d.u)))
+        return np.array(vals)
+
+    solver = solvers[method](rhs, 0.0, x0, t_end, rtol=rtol, atol=atol, max_step=max_step)
+    seg_t, seg_sol = [0.0], []
+    status, message = Status.COMPLETED, f"completed the run to t = {t_end:g} s"
+    t_stop, x_stop = t_end, None
+    g_prev = monitors(0.0, x0)
+    bar = _progress_bar(progress, t_end)
+    n_steps = 0
+    try:
+        for k, gk in enumerate(g_prev):
+            if gk == 0 or (k >= len(monitor_names) and gk <= 0) or not np.isfinite(gk):
+                st, what = _event_status(k, monitor_names, has_tension)
+                raise _Stop(st, 0.0, x0, f"{what} = {gk:.3e} <= 0 at the initial state")
+        while solver.status == "running":
+            t_old = solver.t
+            try:
+                solver.step()
+            except SingularStateError as exc:
+                raise _Stop(Status.SINGULAR_DECOUPLING if exc.which != "beta1" else Status.SINGULAR_BETA1,
+                            solver.t, solver.y, str(exc)) from None
+            if solver.status == "failed":
+                raise _Stop(Status.SOLVER_FAILURE, solver.t, solver.y, f"the solver failed: {solver.message}")
+            n_steps += 1
+            sol = solver.dense_output()
+            g_new = monitors(solver.t, solver.y)
+            crossed = [k for k in range(len(g_new)) if np.sign(g_new[k]) != np.sign(g_prev[k]) or g_new[k] == 0]
+            if crossed:
+                roots = []
+                for k in crossed:
+                    fk = lambda s, k=k: monitors(s, sol(s))[k]
+                    roots.append((scipy.optimize.brentq(fk, t_old, solver.t, xtol=1e-12, rtol=4e-16), k))
+                root, k = min(roots)
+                seg_t.append(root)
+                seg_sol.append(sol)
+                st, what = _event_status(k, monitor_names, has_tension)
+                raise _Stop(st, root, sol(root), f"{what} crossed zero at t = {root:.6f} s")
+            y = solver.y
+            drift = max(abs(np.linalg.norm(y[0:4]) - 1.0),
+                        abs(np.linalg.norm(y[13:16]) - 1.0) if y.size >= 16 else 0.0)
+            if drift > norm_tol:
+                seg_t.append(solver.t)
+                seg_sol.append(sol)
+                raise _Stop(Status.NORM_DRIFT, solver.t, y,
+                            f"the unit-norm constraints drifted by {drift:.2e} > norm_tol = {norm_tol:.1e}")
+            seg_t.append(solver.t)
+            seg_sol.append(sol)
+            g_prev = g_new
+            if bar is not None:
+                bar.update(solver.t - t_old)
+    except _Stop as stop:
+        status, t_stop, x_stop = stop.status, stop.t, np.array(stop.x, dtype=float)
+        message = f"{stop.status.value}: {stop.message}"
+    finally:
+        if bar is not None:
+            bar.close()
+    if x_stop is None:
+        x_stop = np.array(solver.y, dtype=float)
+        t_stop = float(solver.t)
+
+    ts = t_eval[t_eval <= t_stop + 1e-12]
+    X = _sample(ts, seg_t, seg_sol, x0)
+    d = controller.evaluate_unchecked(ts, X) if len(ts) else None
+    xi = tuple(np.array(a) for a in d.xi)
+    linear = tuple(linear_response(M, a[0], ts) for M, a in zip(controller.closed_loop, xi))
+    h = np.stack([a[:, 0] for a in xi], axis=-1)
+    Lh = np.stack([a[:, 0] for a in linear], axis=-1)
+    dev = h - Lh
+    for j, period in controller._periodic.items():
+        dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
+    tension = model.tension(X, d.u) if has_tension else None
+    settings = {
+        "method": method, "rtol": rtol, "atol": atol, "max_step": max_step, "dt": dt,
+        "norm_tol": norm_tol, "t_end": t_end,
+        "params": model.params.as_dict() if hasattr(model.params, "as_dict") else repr(model.params),
+        "gains": [F.tolist() for F in controller.gains],
+        "reference": repr(controller.reference),
+        "controller": type(controller).__name__,
+        "hierlin_version": _version(),
+    }
+    result = SimulationResult(
+        t=ts, x=X, u=d.u, h=h, xi=xi, linear=linear, deviation=dev,
+        dets=np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1),
+        tension=tension, status=status, message=message, t_final=float(t_stop), x_final=x_stop,
+        settings=settings, n_steps=n_steps, n_rhs=n_rhs[0])
+    if throw and status is not Status.COMPLETED:
+        raise SimulationError(message, result=result)
+    return result
+
+
+class _Stop(Exception):
+    def __init__(self, status, t, x, message):
+        super().__init__(message)
+        self.status, self.t, self.x, self.message = status, float(t), x, message
+
+
+def _event_status(k, monitor_names, has_tension):
+    if k < len(monitor_names):
+        name = monitor_names[k]
+        return (Status.SINGULAR_BETA1 if k == 0 else Status.SINGULAR_DECOUPLING), name
+    return Status.SLACK_CABLE, "the cable tension"
+
+
+def _sample(ts, seg_t, seg_sol, x0):
+    X = np.empty((len(ts), x0.size))
+    if not seg_sol:
+        X[:] = x0
+        return X
+    edges = np.asarray(seg_t)
+    idx = np.clip(np.searchsorted(edges, ts, side="right") - 1, 0, len(seg_sol) - 1)
+    for i in np.unique(idx):
+        sel = idx == i
+        X[sel] = np.asarray(seg_sol[i](ts[sel])).T
+    X[ts == 0.0] = x0
+    return X
+
+
+def _progress_bar(enabled, total):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        return None
+    import sys
+
+    return tqdm(total=total, unit="s (sim)", disable=not sys.stderr.isatty(), leave=False)
