@@ -286,6 +286,19 @@ class LinearizingController:
         its state already, such as the simulator, which watches the determinants itself)."""
         return self._evaluate(np.asarray(t, dtype=float), x)
 
+    def monitor_names(self) -> tuple:
+        """Names of the singularity monitors that :meth:`monitors` returns, in order.
+
+        Each monitor is a scalar that is nonzero at regular states and changes sign (crosses
+        zero) where the linearization becomes singular; the simulator locates its zeros.
+        Here: the decoupling determinant of each layer ("beta1", "det_beta2", ...).
+        """
+        return tuple(p.monitor for p in self._plans)
+
+    def monitors(self, t, x, d: Diagnostics) -> list:
+        """Values of the monitors of :meth:`monitor_names` at (t, x) from diagnostics d."""
+        return [float(np.real(v)) for v in d.dets]
+
     def _raise_if_singular(self, d: Diagnostics, x):
         for plan, beta, det in zip(self._plans, d.betas, d.dets):
             det = np.asarray(det)
@@ -346,7 +359,11 @@ class LinearizingController:
                 vjets[plan.first_output + j] = (self._vjet[plan.first_output + j] @ xi).tolist()
             if m == 1:
                 det = beta[0, 0]
-                sol = (v - b) / det if det != 0 else np.full(1, np.inf)
+                if det == 0 or not math.isfinite(det):
+                    raise SingularStateError(
+                        f"{plan.monitor} = {det} at t = {t:.6g}, x = {comps}: the input "
+                        "transformation is singular", which=plan.monitor, value=float(det), t=t)
+                sol = (v - b) / det
             else:
                 det = float(np.linalg.det(beta))
                 try:
@@ -451,6 +468,21 @@ class HierarchicalController(LinearizingController):
         super().__init__(_quad_load_linearization(model.params), reference, gains,
                          state_validator=validate_state, periodic_outputs={3: _TWO_PI},
                          singular_tol=singular_tol)
+
+    def monitor_names(self) -> tuple:
+        """("beta1", "det_beta2", "R33", "N1"): the decoupling determinants and the two
+        conditions of §3.3 that det(beta2) does not show by a sign change: R(3,3) = 0 (thrust in
+        the horizontal plane; the Z-Y-X yaw output is singular there too, so det beta2 need not
+        vanish) and N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2,
+        and on the closed loop the tension is m_L N1 / |p3|)."""
+        return super().monitor_names() + ("R33", "N1")
+
+    def monitors(self, t, x, d: Diagnostics) -> list:
+        vals = super().monitors(t, x, d)
+        q1, q2 = float(x[1]), float(x[2])
+        zdd = float(self.reference.derivatives(float(t), 2)[2, 2])
+        g = self.model.params.g
+        return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + g + zdd]
 
     def __repr__(self):
         return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "

@@ -49,7 +49,25 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def control_affine_fields(x, params: QuadLoadParams):
+def model_constants(params: QuadLoadParams, exact: bool = False):
+    """(m_B, m_L, l, g, J, J^-1) as floats and arrays, or, with ``exact``, as SymEngine
+    rationals equal to the float parameters bit for bit (so that symbolic cancellations in the
+    engine are exact, not subject to rounding)."""
+    if not exact:
+        J = params.J
+        return params.m_B, params.m_L, params.l, params.g, J, np.linalg.inv(J)
+    import symengine as se
+    from fractions import Fraction
+
+    def rat(v):
+        fr = Fraction(float(v))
+        return se.Rational(fr.numerator, fr.denominator)
+
+    J = se.DenseMatrix([[rat(v) for v in row] for row in params.J_B])
+    return rat(params.m_B), rat(params.m_L), rat(params.l), rat(params.g), J, J.inv()
+
+
+def control_affine_fields(x, params: QuadLoadParams, exact: bool = False):
     """The drift f0 and the four input fields g01..g04 of the model, component by component.
 
     Parameters
@@ -58,6 +76,8 @@ def control_affine_fields(x, params: QuadLoadParams):
         Floats, NumPy arrays of a common shape, or symbols, in the state layout
         [q, Omega_B, x_L, v_L, p, omega].
     params : QuadLoadParams
+    exact : bool
+        Use exact rational constants (for symbols); see :func:`model_constants`.
 
     Returns
     -------
@@ -66,10 +86,8 @@ def control_affine_fields(x, params: QuadLoadParams):
         Components that vanish identically are the integer 0.
     """
     q0, q1, q2, q3, W1, W2, W3, _, _, _, vx, vy, vz, p1, p2, p3, w1, w2, w3 = x
-    m_B, m_L, l, g = params.m_B, params.m_L, params.l, params.g
+    m_B, m_L, l, g, J, Jinv = model_constants(params, exact)
     m = m_B + m_L
-    J = params.J
-    Jinv = np.linalg.inv(J)
     R = quat_to_rot(q0, q1, q2, q3)
     Re3 = [R[0][2], R[1][2], R[2][2]]
     p = [p1, p2, p3]
@@ -77,10 +95,10 @@ def control_affine_fields(x, params: QuadLoadParams):
     w = [w1, w2, w3]
 
     qdot = [
-        0.5 * (-q1 * W1 - q2 * W2 - q3 * W3),
-        0.5 * (q0 * W1 - q3 * W2 + q2 * W3),
-        0.5 * (q3 * W1 + q0 * W2 - q1 * W3),
-        0.5 * (-q2 * W1 + q1 * W2 + q0 * W3),
+        (-q1 * W1 - q2 * W2 - q3 * W3) / 2,
+        (q0 * W1 - q3 * W2 + q2 * W3) / 2,
+        (q3 * W1 + q0 * W2 - q1 * W3) / 2,
+        (-q2 * W1 + q1 * W2 + q0 * W3) / 2,
     ]
     JW = [J[i, 0] * W1 + J[i, 1] * W2 + J[i, 2] * W3 for i in range(3)]
     gyro = _cross(W, JW)
@@ -94,8 +112,7 @@ def control_affine_fields(x, params: QuadLoadParams):
     pxRe3 = _cross(p, Re3)
     g_thrust = [0] * 10 + [pRe3 * p1 / m, pRe3 * p2 / m, pRe3 * p3 / m] + [0] * 3 + [
         -pxRe3[0] / (m_B * l), -pxRe3[1] / (m_B * l), -pxRe3[2] / (m_B * l)]
-    g_moments = [[0] * 4 + [float(Jinv[0, k]), float(Jinv[1, k]), float(Jinv[2, k])] + [0] * 12
-                 for k in range(3)]
+    g_moments = [[0] * 4 + [Jinv[0, k], Jinv[1, k], Jinv[2, k]] + [0] * 12 for k in range(3)]
     return f0, [g_thrust] + g_moments
 
 
@@ -207,5 +224,5 @@ class QuadLoad:
 
         return ControlAffineSystem.from_fields(
             "quad_load", STATE_NAMES, INPUT_NAMES,
-            lambda xs: control_affine_fields(xs, self.params),
+            lambda xs: control_affine_fields(xs, self.params, exact=True),
         )

@@ -123,7 +123,8 @@ def _version():
 
 def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.01,
              method: str = "DOP853", rtol: float = 1e-10, atol: float = 1e-12,
-             max_step: float = np.inf, norm_tol: float = 1e-6, throw: bool = False,
+             max_step: float = np.inf, norm_tol: float = 1e-6, singular_margin: float = 1e-6,
+             throw: bool = False,
              progress: bool = False) -> SimulationResult:
     """Simulate the closed loop of ``model`` with ``controller`` from ``x0`` on [0, t_end].
 
@@ -148,6 +149,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         Largest solver step in s.
     norm_tol : float
         The run ends with ``Status.NORM_DRIFT`` when |‖q‖ - 1| or |‖p‖ - 1| exceeds this.
+    singular_margin : float
+        The run also ends, with the status of that monitor, when a singularity monitor (beta1,
+        det beta2, R(3,3), N1, the tension) falls below ``singular_margin`` times its initial
+        magnitude without changing sign: some conditions are approached asymptotically (at
+        R(3,3) -> 0 the yaw output's derivatives blow up), and the solver would otherwise crawl
+        there with ever smaller steps. 0 disables it.
     throw : bool
         Raise :class:`~hierlin.errors.SimulationError` (carrying the partial result) when the
         run does not complete, instead of returning it with its status.
@@ -162,6 +169,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     if x0.ndim != 1:
         raise InvalidInputError(f"x0 must be a single state of shape ({model.state_dim},); got {x0.shape}")
     x0 = np.array(x0, dtype=float)
+    if not (isinstance(singular_margin, (int, float)) and 0 <= singular_margin < 1):
+        raise InvalidInputError(f"singular_margin must be in [0, 1); got {singular_margin!r}")
     for name, val in (("t_end", t_end), ("dt", dt), ("rtol", rtol), ("atol", atol), ("norm_tol", norm_tol)):
         if isinstance(val, bool) or not isinstance(val, (int, float, np.floating, np.integer)) or not np.isfinite(val) or val <= 0:
             raise InvalidInputError(f"{name} must be a positive finite number; got {name} = {val!r}")
@@ -202,11 +211,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
             raise _Stop(Status.NONFINITE_CONTROL, t, x, "the control became non-finite")
         return model.dynamics_unchecked(x, d.u)
 
-    monitor_names = [p.monitor for p in controller._plans]
+    monitor_names = list(controller.monitor_names())
 
     def monitors(t, x):
         d = control(t, x)
-        vals = [float(np.real(v)) for v in d.dets]
+        vals = controller.monitors(t, x, d)
         if has_tension:
             vals.append(float(model.tension(x, d.u)))
         return np.array(vals)
@@ -216,6 +225,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     status, message = Status.COMPLETED, f"completed the run to t = {t_end:g} s"
     t_stop, x_stop = t_end, None
     g_prev = monitors(0.0, x0)
+    g_start = g_prev.copy()
     bar = _progress_bar(progress, t_end)
     n_steps = 0
     try:
@@ -226,12 +236,13 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         while solver.status == "running":
             t_old = solver.t
             try:
-                solver.step()
+                step_message = solver.step()
             except SingularStateError as exc:
                 raise _Stop(Status.SINGULAR_DECOUPLING if exc.which != "beta1" else Status.SINGULAR_BETA1,
                             solver.t, solver.y, str(exc)) from None
             if solver.status == "failed":
-                raise _Stop(Status.SOLVER_FAILURE, solver.t, solver.y, f"the solver failed: {solver.message}")
+                raise _diagnose_failure(solver, step_message, monitors(solver.t, solver.y), g_start,
+                                        monitor_names, has_tension)
             n_steps += 1
             sol = solver.dense_output()
             g_new = monitors(solver.t, solver.y)
@@ -241,11 +252,22 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 for k in crossed:
                     fk = lambda s, k=k: monitors(s, sol(s))[k]
                     roots.append((scipy.optimize.brentq(fk, t_old, solver.t, xtol=1e-12, rtol=4e-16), k))
-                root, k = min(roots)
+                root, k = min(roots)  # earliest; ties go to the first monitor listed
                 seg_t.append(root)
                 seg_sol.append(sol)
                 st, what = _event_status(k, monitor_names, has_tension)
                 raise _Stop(st, root, sol(root), f"{what} crossed zero at t = {root:.6f} s")
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.abs(g_new) / np.abs(g_start)
+            if np.any(ratio < singular_margin):
+                k = int(np.argmin(ratio))
+                seg_t.append(solver.t)
+                seg_sol.append(sol)
+                st, what = _event_status(k, monitor_names, has_tension)
+                raise _Stop(st, solver.t, solver.y,
+                            f"{what} fell to {g_new[k]:.3e} at t = {solver.t:.6f} s, below "
+                            f"singular_margin = {singular_margin:.0e} times its initial value "
+                            f"{g_start[k]:.3e}: the state is at the singular condition")
             y = solver.y
             drift = max(abs(np.linalg.norm(y[0:4]) - 1.0),
                         abs(np.linalg.norm(y[13:16]) - 1.0) if y.size >= 16 else 0.0)
@@ -282,7 +304,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     tension = model.tension(X, d.u) if has_tension else None
     settings = {
         "method": method, "rtol": rtol, "atol": atol, "max_step": max_step, "dt": dt,
-        "norm_tol": norm_tol, "t_end": t_end,
+        "norm_tol": norm_tol, "singular_margin": singular_margin, "t_end": t_end,
         "params": model.params.as_dict() if hasattr(model.params, "as_dict") else repr(model.params),
         "gains": [F.tolist() for F in controller.gains],
         "reference": repr(controller.reference),
@@ -305,10 +327,37 @@ class _Stop(Exception):
         self.status, self.t, self.x, self.message = status, float(t), x, message
 
 
+def _diagnose_failure(solver, step_message, g_end, g_start, monitor_names, has_tension):
+    """A solver whose step collapsed next to a singular condition names that condition: the
+    monitor that shrank most, if it fell below 1e-6 of its initial magnitude (an asymptotic
+    approach, such as R(3,3) -> 0 where the yaw output's derivatives blow up, shows no sign
+    change for the event search to find)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.abs(g_end) / np.abs(g_start)
+    k = int(np.nanargmin(ratio)) if np.any(np.isfinite(ratio)) else -1
+    if k >= 0 and ratio[k] < 1e-6:
+        st, what = _event_status(k, monitor_names, has_tension)
+        return _Stop(st, solver.t, solver.y,
+                     f"{what} approached zero ({g_end[k]:.3e}) at t = {solver.t:.6f} s, where the "
+                     f"solver's step collapsed ({step_message})")
+    return _Stop(Status.SOLVER_FAILURE, solver.t, solver.y,
+                 f"the solver failed at t = {solver.t:.6f} s: {step_message}")
+
+
+_MONITOR_TEXT = {
+    "beta1": (Status.SINGULAR_BETA1, "beta1 (p3 = 0 or (p, R e3) = 0: the load level with the "
+                                     "drone or in its rotor plane)"),
+    "det_beta2": (Status.SINGULAR_DECOUPLING, "det beta2"),
+    "R33": (Status.SINGULAR_DECOUPLING, "R(3,3) (the thrust lies in the horizontal plane)"),
+    "N1": (Status.SINGULAR_DECOUPLING, "N1 = x_Lz'' + g (the load in free fall; the cable goes slack)"),
+}
+
+
 def _event_status(k, monitor_names, has_tension):
     if k < len(monitor_names):
         name = monitor_names[k]
-        return (Status.SINGULAR_BETA1 if k == 0 else Status.SINGULAR_DECOUPLING), name
+        default = (Status.SINGULAR_BETA1 if k == 0 else Status.SINGULAR_DECOUPLING, name)
+        return _MONITOR_TEXT.get(name, default)
     return Status.SLACK_CABLE, "the cable tension"
 
 

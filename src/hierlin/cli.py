@@ -1,0 +1,103 @@
+"""Command line: ``hierlin simulate`` (the paper's closed loop) and ``hierlin reproduce``
+(the whole of the paper's §4, figures included)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import HierlinError
+
+__all__ = ["main"]
+
+
+def _write_json_atomic(path: Path, data: dict, force: bool) -> None:
+    if path.exists() and not force:
+        raise HierlinError(f"{path} exists; pass --force to overwrite it")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+def _cmd_simulate(args) -> int:
+    import hierlin as hl
+
+    t0 = time.perf_counter()
+    model = hl.QuadLoad()
+    ref = hl.Saddle(period=args.period)
+    ctrl = hl.HierarchicalController(model, ref)
+    t_build = time.perf_counter() - t0
+    t_end = args.t_end if args.t_end is not None else 3 * args.period
+    res = hl.simulate(model, ctrl, hl.paper_initial_state(), t_end=t_end, progress=True)
+    t_total = time.perf_counter() - t0
+    x = res.x
+    summary = {
+        "period": args.period, "t_end": t_end, "status": res.status.value, "message": res.message,
+        "t_final": res.t_final,
+        "relative_degrees": [list(r) for r in ctrl.relative_degrees], "dimension": ctrl.dimension,
+        "gains": [F.tolist() for F in ctrl.gains],
+        "xi0": [a[0].tolist() for a in res.xi],
+        "max_abs_h_minus_L": res.max_deviation.tolist(),
+        "max_norm_drift_q": float(np.abs(np.linalg.norm(x[:, 0:4], axis=1) - 1).max()),
+        "max_norm_drift_p": float(np.abs(np.linalg.norm(x[:, 13:16], axis=1) - 1).max()),
+        "max_abs_p_dot_omega": float(np.abs(np.sum(x[:, 13:16] * x[:, 16:19], axis=1)).max()),
+        "min_beta1": float(res.beta1.min()), "min_det_beta2": float(res.det_beta2.min()),
+        "min_tension": float(res.tension.min()),
+        "settings": res.settings, "wall_time_s": t_total, "build_time_s": t_build,
+    }
+    print(f"hierlin simulate: saddle T = {args.period:g} s from eq. (18), t in [0, {t_end:g}] s")
+    print(f"  status            {res.status.value} ({res.message})")
+    print(f"  relative degrees  {ctrl.relative_degrees}, linearized dimension {ctrl.dimension}")
+    for name, F in zip(("F1", "F2", "F3", "F4"), ctrl.gains):
+        print(f"  {name:<17} {np.round(F, 3).tolist()}")
+    for i, a in enumerate(res.xi):
+        print(f"  xi{i + 1}(0)            {np.round(a[0], 3).tolist()}")
+    print("  max |h_i - L_i|   " + ", ".join(f"{v:.2e}" for v in res.max_deviation))
+    print(f"  norm drift q, p   {summary['max_norm_drift_q']:.1e}, {summary['max_norm_drift_p']:.1e}; "
+          f"max |(p, omega)| {summary['max_abs_p_dot_omega']:.1e}")
+    print(f"  min beta1 {summary['min_beta1']:.4g}, min det beta2 {summary['min_det_beta2']:.4g}, "
+          f"min tension {summary['min_tension']:.4g} N")
+    print(f"  wall time         {t_total:.2f} s (controller build {t_build:.2f} s)")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json_atomic(out / "simulate.json", summary, args.force)
+        print(f"  wrote             {out / 'simulate.json'}")
+    return 0 if res.ok else 1
+
+
+def _cmd_reproduce(args) -> int:
+    from .reproduce import reproduce
+
+    summary = reproduce(Path(args.out), force=args.force, progress=True)
+    return 0 if summary["run"]["status"] == "completed" else 1
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("simulate", help="simulate the paper's closed loop and print its key numbers")
+    p.add_argument("--period", type=float, default=7.0, help="saddle period T in s (default 7)")
+    p.add_argument("--t-end", type=float, default=None, help="final time in s (default 3 T)")
+    p.add_argument("--out", default=None, help="folder for simulate.json")
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
+    p.set_defaults(func=_cmd_simulate)
+    r = sub.add_parser("reproduce", help="reproduce the paper's §4: figures 2-7 and summary.json")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--force", action="store_true", help="overwrite existing files")
+    r.set_defaults(func=_cmd_reproduce)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except HierlinError as exc:
+        print(f"hierlin: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,138 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import hierlin as hl
+from conftest import random_states
+
+
+def hat(w):
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+
+def newton_euler(x, u, P):
+    """Independent derivation: Newton's law for the drone and the load separately, with the
+    tension T an unknown and the constraints x_B = x_L - l p, |p| = 1, (p, omega) = 0.
+
+    Unknowns a_L (3), omegadot (3), T: m_L a_L = -T p - m_L g e3,
+    m_B (a_L - l pddot) = f R e3 + T p - m_B g e3 with pddot = omegadot x p + omega x (omega x p),
+    (p, omegadot) = 0.  Solved as a 7x7 linear system."""
+    q, W, v, p, w = x[0:4], x[4:7], x[10:13], x[13:16], x[16:19]
+    R = np.array(hl.quat_to_rot(*q))
+    f, M = u[0], u[1:]
+    e3 = np.array([0, 0, 1.0])
+    A = np.zeros((7, 7))
+    rhs = np.zeros(7)
+    A[0:3, 0:3] = P.m_L * np.eye(3)
+    A[0:3, 6] = p
+    rhs[0:3] = -P.m_L * P.g * e3
+    # m_B a_L - m_B l (omegadot x p) - T p = f R e3 - m_B g e3 + m_B l omega x (omega x p)
+    A[3:6, 0:3] = P.m_B * np.eye(3)
+    A[3:6, 3:6] = P.m_B * P.l * hat(p)  # -(wd x p) = p x wd
+    A[3:6, 6] = -p
+    rhs[3:6] = f * R @ e3 - P.m_B * P.g * e3 + P.m_B * P.l * np.cross(w, np.cross(w, p))
+    A[6, 3:6] = p
+    sol = np.linalg.solve(A, rhs)
+    a_L, wdot, T = sol[0:3], sol[3:6], sol[6]
+    J = P.J
+    Wdot = np.linalg.solve(J, M - np.cross(W, J @ W))
+    # quaternion kinematics q' = 1/2 q (x) (0, W), Hamilton product written out
+    q0, qv = q[0], q[1:]
+    qdot = 0.5 * np.concatenate([[-qv @ W], q0 * W + np.cross(qv, W)])
+    return np.concatenate([qdot, Wdot, v, a_L, np.cross(w, p), wdot]), T
+
+
+def test_dynamics_agree_with_newton_euler(model):
+    rng = np.random.default_rng(1)
+    X = random_states(rng, 50)
+    U = np.column_stack([rng.uniform(1, 5, 50), 0.01 * rng.normal(size=(50, 3))])
+    for x, u in zip(X, U):
+        xdot_ref, T_ref = newton_euler(x, u, model.params)
+        np.testing.assert_allclose(model.dynamics(x, u), xdot_ref, rtol=1e-12, atol=1e-12)
+        assert abs(model.tension(x, u) - T_ref) < 1e-12
+
+
+def test_rotation_kinematics_rdot_equals_r_hat_omega(model):
+    # dR/dt along q' (central difference, step 1e-6: error ~1e-12) equals R hat(Omega) (eq. 5).
+    rng = np.random.default_rng(2)
+    for x in random_states(rng, 20):
+        q = x[0:4]
+        qdot = model.dynamics(x, [2.0, 0, 0, 0])[0:4]
+        eps = 1e-6
+        Rp = np.array(hl.quat_to_rot(*(q + eps * qdot)))
+        Rm = np.array(hl.quat_to_rot(*(q - eps * qdot)))
+        R = np.array(hl.quat_to_rot(*q))
+        np.testing.assert_allclose((Rp - Rm) / (2 * eps), R @ hat(x[4:7]), atol=1e-8)
+
+
+def test_hover_is_an_equilibrium(model):
+    x = hl.hover_state([1.0, -2.0, 3.0], yaw=0.7)
+    u = [model.params.m_total * model.params.g, 0, 0, 0]
+    assert np.abs(model.dynamics(x, u)).max() < 1e-14
+    assert model.tension(x, u) == pytest.approx(model.params.m_L * model.params.g, rel=1e-14)
+
+
+def test_batched_equals_looped(model):
+    rng = np.random.default_rng(3)
+    X = random_states(rng, 30)
+    U = rng.normal(size=(30, 4)) + [3, 0, 0, 0]
+    batched = model.dynamics(X, U)
+    looped = np.array([model.dynamics(x, u) for x, u in zip(X, U)])
+    np.testing.assert_allclose(batched, looped, rtol=1e-14, atol=1e-14)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), f=st.floats(0, 20), M=st.lists(st.floats(-1, 1), min_size=3, max_size=3))
+def test_constraints_preserved_to_first_order(seed, f, M):
+    model = hl.QuadLoad()
+    x = random_states(np.random.default_rng(seed), 1, spread=1.0)[0]
+    xd = model.dynamics(x, [f, *M])
+    scale = 1 + np.abs(xd).max()
+    assert abs(x[0:4] @ xd[0:4]) < 1e-13 * scale            # q . q' = 0
+    assert abs(x[13:16] @ xd[13:16]) < 1e-13 * scale        # p . p' = 0
+    # d/dt (p, omega) = p' . omega + p . omega' = 0
+    assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) < 1e-13 * scale
+
+
+def test_inputs_are_not_modified(model):
+    rng = np.random.default_rng(4)
+    X = random_states(rng, 5)
+    U = rng.normal(size=(5, 4))
+    X0, U0 = X.copy(), U.copy()
+    model.dynamics(X, U)
+    model.tension(X, U)
+    assert np.array_equal(X, X0) and np.array_equal(U, U0)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"m_B": 0.0}, "m_B must be positive"),
+    ({"m_L": -1.0}, "m_L must be positive"),
+    ({"l": float("nan")}, "l must be positive and finite"),
+    ({"J_B": (1e-3, 1e-3, -1e-3)}, "positive definite"),
+    ({"J_B": ((1, 2, 0), (0, 1, 0), (0, 0, 1))}, "symmetric"),
+    ({"J_B": (1, 2)}, "3x3"),
+])
+def test_bad_parameters(kwargs, match):
+    with pytest.raises(hl.InvalidInputError, match=match):
+        hl.QuadLoadParams(**kwargs)
+
+
+def test_params_defaults_are_table2():
+    P = hl.QuadLoadParams()
+    assert (P.m_B, P.m_L, P.l, P.g) == (0.2, 0.1, 1.0, 9.81)
+    np.testing.assert_array_equal(P.J, np.diag([2e-3, 2e-3, 4e-3]))
+
+
+@pytest.mark.parametrize("x, u, match", [
+    (np.zeros(18), np.zeros(4), "shape"),
+    (hl.paper_initial_state(), np.zeros(3), "shape"),
+    (np.where(np.arange(19) == 7, np.nan, hl.paper_initial_state()), np.zeros(4), "NaN"),
+    (hl.paper_initial_state() * np.r_[1.01, np.ones(18)], np.zeros(4), "q"),
+    (hl.paper_initial_state() * np.r_[np.ones(15), 1.001, np.ones(3)], np.zeros(4), "p"),
+    (hl.paper_initial_state() + np.r_[np.zeros(18), 0.1], np.zeros(4), "orthogonal"),
+    (hl.paper_initial_state(), [np.inf, 0, 0, 0], "NaN or Inf"),
+    (np.array(["a"] * 19), np.zeros(4), "real numbers"),
+])
+def test_bad_states_raise(model, x, u, match):
+    with pytest.raises(hl.InvalidInputError, match=match):
+        model.dynamics(x, u)
