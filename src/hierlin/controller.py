@@ -167,7 +167,7 @@ class LinearizingController:
                 rows.append(F @ P)
                 P = M @ P
             self._vjet.append(np.array(rows).reshape(K + 1, F.size))
-        self._plans = self._build_plans(vnames)
+        self._plans = _compiled_plans(linearization, vnames, self._build_plans)
 
     # ------------------------------------------------------------------ construction
     def _build_plans(self, vnames):
@@ -414,6 +414,19 @@ class LinearizingController:
             dets.append(det)
         return Diagnostics(t=tb.copy(), u=u, xi=tuple(xis), v=np.concatenate(vs, axis=-1),
                            betas=tuple(betas), dets=tuple(dets))
+
+
+_PLAN_CACHE: dict = {}
+
+
+def _compiled_plans(lin, vnames, build):
+    """Generated code depends on the linearization only (gains enter numerically): compile it
+    once per Linearization object in this process."""
+    hit = _PLAN_CACHE.get(id(lin))
+    if hit is None or hit[0] is not lin:
+        hit = (lin, build(vnames))
+        _PLAN_CACHE[id(lin)] = hit
+    return hit[1]
 
 
 def quad_load_layers(states) -> tuple:

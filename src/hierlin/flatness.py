@@ -169,10 +169,6 @@ def _cross(a, b):
     return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
-def _norm(a):
-    return _dot(a, a).sqrt()
-
-
 def _check_nonzero(value: np.ndarray, scale, what: str, fix: str, t=None):
     bad = ~(np.abs(value) > SINGULAR_EPS * scale)
     if np.any(bad):
@@ -249,24 +245,30 @@ def flat_to_state(x_L_derivs, psi_derivs, params: QuadLoadParams | None = None, 
     xL = [Jet.from_derivatives(XL[..., :, i]) for i in range(3)]          # order 6
     acc = [c.derivative().derivative() for c in xL]                        # order 4
     A = [acc[0], acc[1], acc[2] + g]
-    nA = _norm(A)
-    _check_nonzero(nA.value(), g, "‖x_L'' + g e3‖ (free fall: the cable would be slack)",
+    A2 = _dot(A, A)
+    _check_nonzero(np.sqrt(A2.value()), g, "‖x_L'' + g e3‖ (free fall: the cable would be slack)",
                    "the reference asks the load to fall freely; slow it down", t)
+    nA = A2.sqrt()
     p = [-(a / nA) for a in A]                                             # order 4
     xB = [xL[i].truncate(4) - l * p[i] for i in range(3)]                  # order 4
     aB = [c.derivative().derivative() for c in xB]                         # order 2
     F = [m_B * aB[i] + m_L * A[i].truncate(2) for i in range(3)]
     F[2] = F[2] + m_B * g
-    f = _norm(F)
-    _check_nonzero(f.value(), (m_B + m_L) * g, "the thrust f", "the attitude is undefined at zero thrust", t)
+    F2 = _dot(F, F)
+    _check_nonzero(np.sqrt(F2.value()), (m_B + m_L) * g, "the thrust f",
+                   "the attitude is undefined at zero thrust", t)
+    f = F2.sqrt()
     b3 = [c / f for c in F]                                                # order 2
     psi = Jet.from_derivatives(PS)
     cpsi, spsi = psi.cos_sin()
     n = [-spsi, cpsi, 0.0 * cpsi]
     nb = _cross(n, b3)
-    nn = _norm(nb)
     _check_nonzero(b3[2].value(), 1.0, "R(3,3) (the thrust lies in the horizontal plane)",
                    "the Z-Y-X yaw is undefined there", t)
+    nb2 = _dot(nb, nb)
+    _check_nonzero(np.sqrt(nb2.value()), 1.0, "‖n × R e3‖ (the thrust axis is horizontal, "
+                   "perpendicular to the yaw heading)", "the Z-Y-X yaw is undefined there", t)
+    nn = nb2.sqrt()
     b1 = [c / nn for c in nb]
     b2 = _cross(b3, b1)
     R = [b1, b2, b3]  # columns

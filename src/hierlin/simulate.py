@@ -303,7 +303,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
     tension = model.tension(X, d.u) if has_tension else None
     settings = {
-        "method": method, "rtol": rtol, "atol": atol, "max_step": max_step, "dt": dt,
+        "method": method, "rtol": rtol, "atol": atol,
+        "max_step": None if np.isinf(max_step) else float(max_step), "dt": dt,
         "norm_tol": norm_tol, "singular_margin": singular_margin, "t_end": t_end,
         "params": model.params.as_dict() if hasattr(model.params, "as_dict") else repr(model.params),
         "gains": [F.tolist() for F in controller.gains],

@@ -1,0 +1,56 @@
+import json
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.cli import main
+from hierlin.reproduce import OUTPUT_FILES
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    assert main(["reproduce", "--out", str(out)]) == 0
+    return out
+
+
+def test_every_file_is_written(reproduced):
+    for name in OUTPUT_FILES:
+        assert (reproduced / name).stat().st_size > 0, name
+    with np.load(reproduced / "fig7.npz") as data:
+        assert data["h"].shape == (2101, 4)
+
+
+def test_summary_holds_the_papers_values(reproduced):
+    s = json.loads((reproduced / "summary.json").read_text())
+    np.testing.assert_allclose(s["gains"]["F1"], [-1, -1.7], atol=0.05)
+    np.testing.assert_allclose(s["gains"]["F2"], [-1, -4.4, -9.1, -11.4, -9.1, -4.4], atol=0.05)
+    np.testing.assert_allclose(s["xi0"]["xi1"], [-4, 0], atol=0.05)
+    np.testing.assert_allclose(s["xi0"]["xi2"], [-3, 0, 2.4, 0, -1.9, 0], atol=0.05)
+    np.testing.assert_allclose(s["xi0"]["xi3"], [0, -2.7, 0, 2.2, 0, -1.7], atol=0.05)
+    assert max(s["max_abs_h_minus_L"].values()) <= 1e-8
+    assert max(s["norm_drift"].values()) <= 1e-9
+    assert s["min_beta1"] > 0 and s["min_det_beta2"] > 0
+    assert s["max_abs_x_sim_minus_x_analytic"] <= 1e-7
+    assert s["max_abs_u_sim_minus_u_analytic"] <= 1e-7
+    sweep = {r["T"]: r for r in s["sweep"]}
+    assert not sweep[5.0]["regular"] and all(sweep[T]["regular"] for T in (6.0, 6.5, 7.0))
+    assert s["free_fall_bound_T_star_s"] == pytest.approx(5.674, abs=1e-3)
+    assert s["free_fall_bound_T_star_s"] < s["critical_period_s"] < 6.0
+    assert s["critical_condition"] == "R33"
+    assert s["run"]["settings"]["rtol"] == 1e-10
+    assert s["hierlin_version"] == hl.__version__
+
+
+def test_existing_files_need_force(reproduced, capsys):
+    assert main(["reproduce", "--out", str(reproduced)]) == 2
+    assert "--force" in capsys.readouterr().err
+
+
+def test_cli_simulate(tmp_path, capsys):
+    assert main(["simulate", "--period", "7", "--t-end", "2", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "relative degrees  ((2,), (6, 6, 2))" in out
+    s = json.loads((tmp_path / "simulate.json").read_text())
+    assert s["status"] == "completed" and s["t_end"] == 2.0
