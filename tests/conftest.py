@@ -31,3 +31,12 @@ def random_states(rng, n, spread=0.3):
     x = np.concatenate([q, spread * rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
                         rng.normal(size=(n, 3)), p, w], axis=1)
     return x
+
+
+def pytest_configure(config):
+    """Compiled kernels of the test session go to a fresh cache (never the user's)."""
+    import os
+    import tempfile
+
+    if "HIERLIN_CACHE_DIR" not in os.environ:
+        os.environ["HIERLIN_CACHE_DIR"] = tempfile.mkdtemp(prefix="hierlin-test-cache-")

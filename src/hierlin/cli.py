@@ -1,5 +1,5 @@
-"""Command line: ``hierlin simulate`` (the paper's closed loop) and ``hierlin reproduce``
-(the whole of the paper's §4, figures included)."""
+"""Command line: ``hierlin reproduce`` (the whole of the paper's §4, figures included),
+``hierlin simulate`` (the paper's closed loop) and ``hierlin codegen`` (C99 of the controller)."""
 
 from __future__ import annotations
 
@@ -78,6 +78,22 @@ def _cmd_reproduce(args) -> int:
     return 0 if summary["run"]["status"] == "completed" else 1
 
 
+def _cmd_codegen(args) -> int:
+    import hierlin as hl
+    from .ccodegen import export_c99
+
+    out = Path(args.out)
+    for name in ("hierlin.c", "hierlin.h"):
+        if (out / name).exists() and not args.force:
+            raise HierlinError(f"{out / name} exists; pass --force to overwrite it")
+    ref = hl.Saddle(period=args.period) if args.hover is None else hl.Hover(position=tuple(args.hover))
+    ctrl = hl.HierarchicalController(hl.QuadLoad(), ref, backend="python")
+    c_path, h_path = export_c99(ctrl, out)
+    print(f"wrote {c_path} and {h_path}: int hierlin_control(double t, const double x[19], "
+          f"double u[4], double diag[2]) for {ref!r}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -91,6 +107,13 @@ def main(argv=None) -> int:
     r.add_argument("--out", required=True, help="output folder")
     r.add_argument("--force", action="store_true", help="overwrite existing files")
     r.set_defaults(func=_cmd_reproduce)
+    c = sub.add_parser("codegen", help="write dependency-free C99 of the controller (hierlin.c, hierlin.h)")
+    c.add_argument("--out", required=True, help="output folder")
+    c.add_argument("--period", type=float, default=7.0, help="saddle period T in s (default 7)")
+    c.add_argument("--hover", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="a hover reference at this load position instead of the saddle")
+    c.add_argument("--force", action="store_true", help="overwrite existing files")
+    c.set_defaults(func=_cmd_codegen)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 import symengine as se
 
-__all__ = ["GeneratedFunction", "generate_python"]
+__all__ = ["GeneratedFunction", "generate_python", "compile_python"]
 
 _MATH_NS = {"sqrt": math.sqrt, "atan2": math.atan2, "sin": math.sin, "cos": math.cos,
             "tan": math.tan, "exp": math.exp, "log": math.log, "Abs": abs, "pi": math.pi,
@@ -92,10 +92,18 @@ def generate_python(exprs: Sequence, args: Sequence, name: str = "generated") ->
         lines.append(f"    {sym} = {e}")
     lines.append("    return (" + ", ".join(str(e) for e in reduced) + ("," if len(reduced) == 1 else "") + ")")
     source = "\n".join(lines) + "\n"
+    n_ops = _count_ops([e for _, e in replacements] + list(reduced))
+    return compile_python(source, name, arg_names, len(exprs), n_ops)
+
+
+def compile_python(source: str, name: str, arg_names: Sequence, n_outputs: int,
+                   n_operations: int) -> GeneratedFunction:
+    """Compile generated source (from :func:`generate_python`, possibly read back from the
+    on-disk cache) into a :class:`GeneratedFunction`."""
     code = compile(source, f"<hierlin-generated {name}>", "exec")
     ns_s, ns_v = dict(_MATH_NS), dict(_NUMPY_NS)
     exec(code, ns_s)
     exec(code, ns_v)
-    n_ops = _count_ops([e for _, e in replacements] + list(reduced))
-    return GeneratedFunction(name=name, arg_names=arg_names, n_outputs=len(exprs), source=source,
-                             n_operations=n_ops, _scalar=ns_s[name], _vector=ns_v[name])
+    return GeneratedFunction(name=name, arg_names=tuple(arg_names), n_outputs=n_outputs,
+                             source=source, n_operations=n_operations,
+                             _scalar=ns_s[name], _vector=ns_v[name])

@@ -15,21 +15,25 @@ and no numerical differentiation anywhere):
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import math
+import os
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 import symengine as se
 
-from .codegen import GeneratedFunction, generate_python
-from .errors import InvalidInputError, SingularStateError
+from .codegen import GeneratedFunction, compile_python, generate_python
+from .errors import HierlinError, InvalidInputError, SingularStateError
 from .gains import closed_loop_matrix, resolve_gain
 from .linearization import Layer, Linearization, linearize
 from .model import QuadLoad
 from .params import QuadLoadParams
 from .references import FLAT_OUTPUT_NAMES, Reference
-from .state import validate_state, yaw_of_quat
+from .state import MANIFOLD_TOL, validate_state, yaw_of_quat
 from .symbolic import parse_signal, signal
 
 __all__ = ["Diagnostics", "LinearizingController", "HierarchicalController", "quad_load_layers"]
@@ -88,6 +92,16 @@ class Diagnostics:
 
 
 @dataclass(frozen=True)
+class _FastDiagnostics:
+    """What the compiled kernel returns: t, u, the determinants and v."""
+
+    t: float
+    u: np.ndarray
+    dets: tuple
+    v: np.ndarray
+
+
+@dataclass(frozen=True)
 class _LayerPlan:
     fn: GeneratedFunction
     sources: tuple          # per signal argument: ("ref", column, k) or ("v", j, k)
@@ -123,10 +137,15 @@ class LinearizingController:
         measure in [0, 1]; for a scalar, beta = 0 exactly) falls below this (default 1e-12).
     """
 
-    def __init__(self, linearization: Linearization, reference: Reference, gains=None, *,
-                 state_validator=None, periodic_outputs=None, singular_tol: float = 1e-12):
-        if not isinstance(linearization, Linearization):
+    def __init__(self, linearization: Linearization | None, reference: Reference, gains=None, *,
+                 state_validator=None, periodic_outputs=None, singular_tol: float = 1e-12,
+                 backend: str = "auto", state_checks: dict | None = None,
+                 _law: dict | None = None, _module=None, _cache_key: str | None = None,
+                 _lin_factory=None):
+        if linearization is not None and not isinstance(linearization, Linearization):
             raise InvalidInputError(f"linearization must be a Linearization; got {type(linearization).__name__}")
+        if linearization is None and _law is None:
+            raise InvalidInputError("linearization is required")
         if not isinstance(reference, Reference):
             raise InvalidInputError(
                 f"reference must be a hierlin Reference (implement derivatives(t, order)); got "
@@ -134,28 +153,33 @@ class LinearizingController:
             )
         if not (isinstance(singular_tol, (int, float)) and 0 <= singular_tol < 1):
             raise InvalidInputError(f"singular_tol must be in [0, 1); got {singular_tol!r}")
-        self.linearization = linearization
+        if backend not in ("auto", "compiled", "python"):
+            raise InvalidInputError(f"backend must be 'auto', 'compiled' or 'python'; got {backend!r}")
+        self._lin = linearization
+        self._lin_factory = _lin_factory
         self.reference = reference
         self.singular_tol = float(singular_tol)
         self._validator = state_validator
-        self._n_states = len(linearization.system.states)
-        self._n_inputs = len(linearization.system.inputs)
-        degrees = [r for layer in linearization.layers for r in layer.relative_degrees]
+        law = _law if _law is not None else _law_data(linearization)
+        self._law = law
+        self._n_states = law["n_states"]
+        self._n_inputs = law["n_inputs"]
+        degrees = [r for layer in law["layers"] for r in layer["degrees"]]
         n_out = len(degrees)
         if gains is None:
             gains = [None] * n_out
         gains = list(gains)
         if len(gains) != n_out:
             raise InvalidInputError(f"gains must have one entry per output ({n_out}); got {len(gains)}")
-        names = [n for layer in linearization.layers for n in layer.output_names]
+        names = [n for layer in law["layers"] for n in layer["output_names"]]
         self._F = tuple(resolve_gain(g, r, f"gains[{i}] ({names[i]})")
                         for i, (g, r) in enumerate(zip(gains, degrees)))
         self._periodic = dict(periodic_outputs or {})
         self.output_names = tuple(names)
-        self.relative_degrees = linearization.relative_degrees
+        self.relative_degrees = tuple(tuple(layer["degrees"]) for layer in law["layers"])
         # Reference orders asked for by the expressions, and eq. (13) matrices for the v jets.
-        orders = linearization.signal_orders
-        vnames = [v for layer in linearization.layers for v in layer.virtual_inputs]
+        orders = law["signal_orders"]
+        vnames = [v for layer in law["layers"] for v in layer["virtual_inputs"]]
         self._ref_order = max([orders.get(n, -1) for n in FLAT_OUTPUT_NAMES] + [0])
         reference.check_order(self._ref_order)
         self._vjet = []
@@ -167,37 +191,79 @@ class LinearizingController:
                 rows.append(F @ P)
                 P = M @ P
             self._vjet.append(np.array(rows).reshape(K + 1, F.size))
-        self._plans = _compiled_plans(linearization, vnames, self._build_plans)
+        self._plans = _plans_from_law(law)
+        self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
+        self.backend = "python"
+        self._kernel = None
+        if backend != "python":
+            try:
+                module = _module if _module is not None else self._build_kernel(_cache_key)
+                self._attach_kernel(module)
+            except HierlinError as exc:
+                if backend == "compiled":
+                    raise
+                _warn_once(f"hierlin: using the Python backend ({exc})")
 
     # ------------------------------------------------------------------ construction
-    def _build_plans(self, vnames):
-        lin = self.linearization
-        plans, j0 = [], 0
-        for li, layer in enumerate(lin.layers):
-            exprs = [e for chain in layer.xi for e in chain]
-            exprs += [e for row in layer.beta for e in row]
-            exprs += list(layer.b)
-            sigs = sorted({s for e in exprs for s in se.sympify(e).free_symbols if parse_signal(s)},
-                          key=lambda s: parse_signal(s))
-            sources = []
-            for s in sigs:
-                name, k = parse_signal(s)
-                if name in FLAT_OUTPUT_NAMES:
-                    sources.append(("ref", FLAT_OUTPUT_NAMES.index(name), k))
-                elif name in vnames[:j0]:
-                    sources.append(("v", vnames.index(name), k))
-                else:
-                    raise InvalidInputError(
-                        f"signal {name!r} in {layer.name} is neither a reference column "
-                        f"{FLAT_OUTPUT_NAMES} nor the virtual input of an earlier layer"
-                    )
-            fn = generate_python(exprs, list(lin.system.states) + sigs, name=f"layer{li + 1}")
-            m = len(layer.input_indices)
-            plans.append(_LayerPlan(fn=fn, sources=tuple(sources), degrees=layer.relative_degrees,
-                                    m=m, input_indices=layer.input_indices, first_output=j0,
-                                    monitor=_layer_monitor_name(li, m)))
-            j0 += len(layer.relative_degrees)
-        return tuple(plans)
+    @property
+    def linearization(self) -> Linearization:
+        """The engine's output (derived on first access when the controller came from the
+        on-disk cache)."""
+        if self._lin is None:
+            self._lin = self._lin_factory()
+        return self._lin
+
+    def _kernel_cache_key(self, given):
+        from .compiled import cache_key
+
+        if given is not None:
+            return given
+        blob = json.dumps(self._law, sort_keys=True)
+        return cache_key({"law": hashlib.sha256(blob.encode()).hexdigest(), "periodic": self._periodic,
+                          "version": _version()})
+
+    def _build_kernel(self, key):
+        from .ccodegen import kernel_spec
+        from .compiled import build_extension, extension_source
+
+        key = self._kernel_cache_key(key)
+
+        def make_source(modname):
+            lin = self.linearization
+            spec = kernel_spec(lin, self._law, self._periodic,
+                               tuple(int(v.shape[0]) - 1 for v in self._vjet), self._ref_order)
+            return extension_source(spec, lin.system, modname)
+
+        module, _ = build_extension(key, make_source, extra_meta={"law": self._law})
+        return module
+
+    def _packed_gains(self):
+        """(P, F) flattened: eq. (13) matrices of every output and the gain rows."""
+        P = np.concatenate([v.ravel() for v in self._vjet]) if self._vjet else np.zeros(0)
+        F = np.concatenate(self._F)
+        return P, F
+
+    def _attach_kernel(self, module):
+        from .compiled import reference_kind
+
+        kind, rp = reference_kind(self.reference)
+        checks = self._state_checks
+        head = [float(kind), *rp.tolist(), float(checks["tol"]), float(len(checks["unit"]))]
+        for a, n in checks["unit"]:
+            head += [float(a), float(n)]
+        head.append(float(len(checks["ortho"])))
+        for a, b in checks["ortho"]:
+            head += [float(a), float(b)]
+        P, F = self._packed_gains()
+        offP = len(head) + 2
+        head += [float(offP), float(offP + P.size)]
+        self._ctx = np.concatenate([np.array(head), P, F])
+        self._ref_kind = kind
+        self._kernel = module
+        self.backend = "compiled"
+        self._n_layers = len(self._plans)
+        self._scratch = np.empty(self._n_layers)  # determinants of the fast paths (discarded)
+        self._nthreads = max(1, min(os.cpu_count() or 1, 8))
 
     # ------------------------------------------------------------------ properties
     @property
@@ -208,7 +274,7 @@ class LinearizingController:
     @property
     def dimension(self) -> int:
         """Linearized dimension (sum of relative degrees)."""
-        return self.linearization.dimension
+        return int(self._law["dimension"])
 
     @property
     def closed_loop(self) -> tuple:
@@ -272,7 +338,69 @@ class LinearizingController:
         SingularStateError
             The input transformation is singular at x.
         """
+        kernel = self._kernel
+        if kernel is not None and type(x) is np.ndarray and x.dtype == np.float64 \
+                and x.shape[-1] == self._n_states and x.flags.c_contiguous:
+            if x.ndim == 1 and isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t):
+                u = np.empty(self._n_inputs)
+                rc = kernel.control(float(t), x, u, self._scratch, self._ctx, 1,
+                                    None if self._ref_kind else self._ref_jet(t))
+                if rc == 0:
+                    return u
+            elif x.ndim == 2:
+                U = self._batch_compiled(t, x, check=True)
+                if U is not None:
+                    return U
+        # the general path (and the one that explains a refusal of the compiled path)
         return self.diagnostics(t, x).u
+
+    def control_unchecked(self, t: float, x: np.ndarray) -> np.ndarray:
+        """u = k(t, x) without validating x: the fast path for a loop that validated its state
+        already (x a C-contiguous float64 array of shape (n,), t a float). A singular state
+        still raises :class:`SingularStateError`."""
+        kernel = self._kernel
+        if kernel is not None:
+            u = np.empty(self._n_inputs)
+            rc = kernel.control(t, x, u, self._scratch, self._ctx, 0,
+                                None if self._ref_kind else self._ref_jet(t))
+            if rc == 0:
+                return u
+        d = self._evaluate(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
+        self._raise_if_singular(d, x)
+        return d.u
+
+    def _ref_jet(self, t):
+        return np.ascontiguousarray(self.reference.derivatives(t, self._ref_order), dtype=float)
+
+    def _batch_compiled(self, t, x, *, check: bool):
+        try:
+            tb = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
+        except (TypeError, ValueError):
+            return None
+        N = x.shape[0]
+        if tb.size not in (1, N) or not np.all(np.isfinite(tb)):
+            return None
+        U = np.empty((N, self._n_inputs))
+        D = np.empty((N, self._n_layers))
+        ref = None
+        if not self._ref_kind:
+            ref = self._ref_jet(np.broadcast_to(tb, (N,)))
+        rc, row = self._kernel.control_batch(tb, x, U, D, self._ctx, int(check), self._nthreads, ref)
+        return U if rc == 0 else None
+
+    def _evaluate_fast(self, t: float, x: np.ndarray):
+        """u, dets and v at (t, x) from the compiled kernel (no validation), for the simulator;
+        falls back to the generated Python where the kernel refuses."""
+        kernel = self._kernel
+        if kernel is not None:
+            u = np.empty(self._n_inputs)
+            dets = np.empty(self._n_layers)
+            v = np.empty(len(self._F))
+            rc = kernel.control(t, x, u, dets, self._ctx, 0,
+                                None if self._ref_kind else self._ref_jet(t), v)
+            if rc == 0:
+                return _FastDiagnostics(t=t, u=u, dets=tuple(dets.tolist()), v=v)
+        return self._evaluate(np.asarray(t, dtype=float), x)
 
     def diagnostics(self, t, x) -> Diagnostics:
         """The input together with xi, v, the decoupling matrices and their determinants."""
@@ -416,17 +544,87 @@ class LinearizingController:
                            betas=tuple(betas), dets=tuple(dets))
 
 
-_PLAN_CACHE: dict = {}
+_LAW_CACHE: dict = {}
+_WARNED: set = set()
 
 
-def _compiled_plans(lin, vnames, build):
-    """Generated code depends on the linearization only (gains enter numerically): compile it
-    once per Linearization object in this process."""
-    hit = _PLAN_CACHE.get(id(lin))
-    if hit is None or hit[0] is not lin:
-        hit = (lin, build(vnames))
-        _PLAN_CACHE[id(lin)] = hit
-    return hit[1]
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _law_data(lin: Linearization) -> dict:
+    """The numeric side of a linearization as plain data (JSON-serializable): per layer the
+    generated Python source, its arguments and where each signal argument comes from. The
+    generated code depends on the linearization only (gains enter numerically), so it is made
+    once per Linearization object in a process, and stored in the on-disk cache."""
+    hit = _LAW_CACHE.get(id(lin))
+    if hit is not None and hit[0] is lin:
+        return hit[1]
+    vnames = [v for layer in lin.layers for v in layer.virtual_inputs]
+    layers, j0 = [], 0
+    for li, layer in enumerate(lin.layers):
+        exprs = [e for chain in layer.xi for e in chain]
+        exprs += [e for row in layer.beta for e in row]
+        exprs += list(layer.b)
+        sigs = sorted({s for e in exprs for s in se.sympify(e).free_symbols if parse_signal(s)},
+                      key=lambda s: parse_signal(s))
+        sources = []
+        for s in sigs:
+            name, k = parse_signal(s)
+            if name in FLAT_OUTPUT_NAMES:
+                sources.append(["ref", FLAT_OUTPUT_NAMES.index(name), k])
+            elif name in vnames[:j0]:
+                sources.append(["v", vnames.index(name), k])
+            else:
+                raise InvalidInputError(
+                    f"signal {name!r} in {layer.name} is neither a reference column "
+                    f"{FLAT_OUTPUT_NAMES} nor the virtual input of an earlier layer"
+                )
+        fn = generate_python(exprs, list(lin.system.states) + sigs, name=f"layer{li + 1}")
+        m = len(layer.input_indices)
+        layers.append({"name": layer.name, "inputs": list(layer.inputs),
+                       "input_indices": list(layer.input_indices),
+                       "output_names": list(layer.output_names),
+                       "virtual_inputs": list(layer.virtual_inputs),
+                       "degrees": list(layer.relative_degrees), "m": m, "first": j0,
+                       "monitor": _layer_monitor_name(li, m), "fn_name": fn.name,
+                       "arg_names": list(fn.arg_names), "n_outputs": fn.n_outputs,
+                       "n_operations": fn.n_operations, "source": fn.source, "sources": sources})
+        j0 += len(layer.relative_degrees)
+    law = {"n_states": len(lin.system.states), "n_inputs": len(lin.system.inputs),
+           "state_names": [str(s) for s in lin.system.states], "input_names": list(lin.system.inputs),
+           "signal_orders": dict(lin.signal_orders), "dimension": lin.dimension, "layers": layers}
+    _LAW_CACHE[id(lin)] = (lin, law)
+    return law
+
+
+_PLANS_CACHE: dict = {}
+
+
+def _plans_from_law(law: dict) -> tuple:
+    key = id(law)
+    hit = _PLANS_CACHE.get(key)
+    if hit is not None and hit[0] is law:
+        return hit[1]
+    plans = []
+    for layer in law["layers"]:
+        fn = compile_python(layer["source"], layer["fn_name"], layer["arg_names"], layer["n_outputs"],
+                            layer["n_operations"])
+        plans.append(_LayerPlan(fn=fn, sources=tuple(tuple(s) for s in layer["sources"]),
+                                degrees=tuple(layer["degrees"]), m=layer["m"],
+                                input_indices=tuple(layer["input_indices"]),
+                                first_output=layer["first"], monitor=layer["monitor"]))
+    plans = tuple(plans)
+    _PLANS_CACHE[key] = (law, plans)
+    return plans
 
 
 def quad_load_layers(states) -> tuple:
@@ -451,6 +649,13 @@ def _quad_load_linearization(params: QuadLoadParams) -> Linearization:
     return linearize(system, quad_load_layers(system.states))
 
 
+#: Bump when the engine, the paper's layers or the generated code change in a way the package
+#: version does not show (the version is in the cache key too).
+ENGINE_REVISION = 2
+
+_QL_LAW: dict = {}
+
+
 class HierarchicalController(LinearizingController):
     """The paper's controller (eqs. 9, 10, 13, 14) for :class:`~hierlin.model.QuadLoad`.
 
@@ -464,6 +669,10 @@ class HierarchicalController(LinearizingController):
         R = 1, the paper's choice), ``LQR(Q, R)``, ``Poles([...])`` or an explicit row.
     singular_tol : float
         See :class:`LinearizingController`.
+    backend : {"auto", "compiled", "python"}
+        "compiled": generated C built with the system compiler (cached on disk, see
+        :mod:`hierlin.compiled`); "python": generated Python only; "auto" (default): compiled
+        when a C compiler is available, else Python with a warning.
 
     Examples
     --------
@@ -474,13 +683,29 @@ class HierarchicalController(LinearizingController):
     """
 
     def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
-                 singular_tol: float = 1e-12):
+                 singular_tol: float = 1e-12, backend: str = "auto"):
         if not isinstance(model, QuadLoad):
             raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
         self.model = model
-        super().__init__(_quad_load_linearization(model.params), reference, gains,
-                         state_validator=validate_state, periodic_outputs={3: _TWO_PI},
-                         singular_tol=singular_tol)
+        params = model.params
+        checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": MANIFOLD_TOL}
+        common = dict(state_validator=validate_state, periodic_outputs={3: _TWO_PI},
+                      singular_tol=singular_tol, state_checks=checks,
+                      _lin_factory=lambda: _quad_load_linearization(params))
+        key = None
+        module = law = None
+        if backend != "python":
+            from .compiled import cache_key, lookup
+
+            key = cache_key({"system": "quad_load", "layers": "paper", "params": params.as_dict(),
+                             "version": _version(), "revision": ENGINE_REVISION})
+            hit = lookup(key)
+            if hit is not None:
+                module, meta = hit
+                law = _QL_LAW.setdefault(key, meta["law"])
+        lin = None if law is not None else _quad_load_linearization(params)
+        super().__init__(lin, reference, gains, backend=backend, _law=law, _module=module,
+                         _cache_key=key, **common)
 
     def monitor_names(self) -> tuple:
         """("beta1", "det_beta2", "R33", "N1"): the decoupling determinants and the two
@@ -499,4 +724,4 @@ class HierarchicalController(LinearizingController):
 
     def __repr__(self):
         return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "
-                f"gains={[F.round(4).tolist() for F in self._F]})")
+                f"gains={[F.round(4).tolist() for F in self._F]}, backend={self.backend!r})")

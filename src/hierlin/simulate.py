@@ -124,7 +124,7 @@ def _version():
 def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.01,
              method: str = "DOP853", rtol: float = 1e-10, atol: float = 1e-12,
              max_step: float = np.inf, norm_tol: float = 1e-6, singular_margin: float = 1e-6,
-             throw: bool = False,
+             integrator: str = "python", throw: bool = False,
              progress: bool = False) -> SimulationResult:
     """Simulate the closed loop of ``model`` with ``controller`` from ``x0`` on [0, t_end].
 
@@ -155,6 +155,14 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         magnitude without changing sign: some conditions are approached asymptotically (at
         R(3,3) -> 0 the yaw output's derivatives blow up), and the solver would otherwise crawl
         there with ever smaller steps. 0 disables it.
+    integrator : {"python", "compiled"}
+        "python" (default): SciPy's solver stepped from Python, the controller compiled when
+        its backend is, singularities located by root finding between steps. "compiled": the
+        whole closed loop (model, controller, DOP853 with SciPy's coefficients and step-size
+        control) runs in the compiled extension, about 50x faster; results are the solver's
+        accepted steps (``t_eval`` and ``dt`` are ignored), and a singular monitor stops the run
+        at the first step past it (the event is located to one step, not by root finding).
+        Needs a controller with the compiled backend and the plant it was built for.
     throw : bool
         Raise :class:`~hierlin.errors.SimulationError` (carrying the partial result) when the
         run does not complete, instead of returning it with its status.
@@ -191,7 +199,14 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 or t_eval[0] < 0 or t_eval[-1] > t_end + 1e-12 or not np.all(np.isfinite(t_eval)):
             raise InvalidInputError("t_eval must be a nonempty increasing array of times in [0, t_end]")
 
+    if integrator not in ("python", "compiled"):
+        raise InvalidInputError(f"integrator must be 'python' or 'compiled'; got {integrator!r}")
+    if integrator == "compiled":
+        return _simulate_compiled(model, controller, x0, t_end, rtol=rtol, atol=atol,
+                                  max_step=max_step, singular_margin=singular_margin, throw=throw,
+                                  norm_tol=norm_tol)
     has_tension = hasattr(model, "tension")
+    fast = getattr(controller, "_evaluate_fast", controller.evaluate_unchecked)
     n_rhs = [0]
     cache = {}
 
@@ -199,7 +214,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         key = (t, x.tobytes())
         d = cache.get(key)
         if d is None:
-            d = controller.evaluate_unchecked(t, x)
+            d = fast(t, x)
             cache.clear()
             cache[key] = d
         return d
@@ -293,7 +308,20 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
 
     ts = t_eval[t_eval <= t_stop + 1e-12]
     X = _sample(ts, seg_t, seg_sol, x0)
-    d = controller.evaluate_unchecked(ts, X) if len(ts) else None
+    settings = {
+        "method": method, "rtol": rtol, "atol": atol,
+        "max_step": None if np.isinf(max_step) else float(max_step), "dt": dt,
+        "norm_tol": norm_tol, "singular_margin": singular_margin, "t_end": t_end,
+        "integrator": "python", "controller_backend": getattr(controller, "backend", "python"),
+    }
+    return _result(model, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps,
+                   n_rhs[0], throw)
+
+
+def _result(model, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps, n_rhs,
+            throw):
+    has_tension = hasattr(model, "tension")
+    d = controller.evaluate_unchecked(ts, X)
     xi = tuple(np.array(a) for a in d.xi)
     linear = tuple(linear_response(M, a[0], ts) for M, a in zip(controller.closed_loop, xi))
     h = np.stack([a[:, 0] for a in xi], axis=-1)
@@ -302,24 +330,87 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     for j, period in controller._periodic.items():
         dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
     tension = model.tension(X, d.u) if has_tension else None
-    settings = {
-        "method": method, "rtol": rtol, "atol": atol,
-        "max_step": None if np.isinf(max_step) else float(max_step), "dt": dt,
-        "norm_tol": norm_tol, "singular_margin": singular_margin, "t_end": t_end,
+    settings = dict(settings)
+    settings.update({
         "params": model.params.as_dict() if hasattr(model.params, "as_dict") else repr(model.params),
         "gains": [F.tolist() for F in controller.gains],
         "reference": repr(controller.reference),
         "controller": type(controller).__name__,
         "hierlin_version": _version(),
-    }
+    })
     result = SimulationResult(
         t=ts, x=X, u=d.u, h=h, xi=xi, linear=linear, deviation=dev,
         dets=np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1),
         tension=tension, status=status, message=message, t_final=float(t_stop), x_final=x_stop,
-        settings=settings, n_steps=n_steps, n_rhs=n_rhs[0])
+        settings=settings, n_steps=n_steps, n_rhs=n_rhs)
     if throw and status is not Status.COMPLETED:
         raise SimulationError(message, result=result)
     return result
+
+
+_C_STATUS = {0: Status.COMPLETED, 90: Status.SOLVER_FAILURE, 91: Status.SOLVER_FAILURE}
+
+
+def _simulate_compiled(model, controller, x0, t_end, *, rtol, atol, max_step, singular_margin,
+                       throw, norm_tol):
+    kernel = getattr(controller, "_kernel", None)
+    if kernel is None:
+        raise InvalidInputError("integrator='compiled' needs a controller with backend='compiled' "
+                                "(a C compiler); use integrator='python'")
+    plant = getattr(controller, "model", None)
+    if plant is None or type(plant) is not type(model) or plant.params != model.params:
+        raise InvalidInputError("integrator='compiled' simulates the controller's own model; the plant "
+                                "differs (model mismatch): use integrator='python'")
+    ctx = controller._ctx
+    f0 = model.dynamics_unchecked(x0, controller.control_unchecked(0.0, x0))
+    scale = atol + rtol * np.abs(x0)
+    d0, d1 = np.sqrt(np.mean((x0 / scale) ** 2)), np.sqrt(np.mean((f0 / scale) ** 2))
+    h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
+    h0 = float(min(h0, max_step, t_end))
+    x1 = x0 + h0 * f0
+    f1 = model.dynamics_unchecked(x1, controller.control_unchecked(h0, x1))
+    d2 = np.sqrt(np.mean(((f1 - f0) / scale) ** 2)) / h0
+    h1 = max(1e-6, h0 * 1e-3) if max(d1, d2) <= 1e-15 else (0.01 / max(d1, d2)) ** (1 / 8)
+    h = float(min(100 * h0, h1, max_step, t_end))
+    cap = 200000
+    T = np.empty(cap)
+    X = np.empty((cap, x0.size))
+    code, n_saved, n_steps, n_rhs, t_stop = kernel.simulate(
+        x0, float(t_end), float(rtol), float(atol), float(min(max_step, 1e300)), h, ctx, T, X, cap,
+        float(singular_margin))
+    names = list(controller.monitor_names())
+    if code in _C_STATUS:
+        status = _C_STATUS[code]
+        message = (f"completed the run to t = {t_end:g} s" if code == 0 else
+                   f"the solver's step collapsed at t = {t_stop:.6f} s" if code == 90 else
+                   "the output buffer of the compiled integrator is full")
+    elif 1 <= code < 50 or 50 <= code < 90:
+        layer = code - 1 if code < 50 else code - 50
+        status = Status.SINGULAR_BETA1 if layer == 0 else Status.SINGULAR_DECOUPLING
+        message = (f"{names[layer]} vanished, changed sign or fell below singular_margin at "
+                   f"t = {t_stop:.6f} s (located to one solver step)")
+    else:
+        status = Status.NONFINITE_CONTROL
+        message = f"the control became non-finite at t = {t_stop:.6f} s"
+    message = f"{status.value}: {message}" if code else message
+    ts, Xs = T[:n_saved].copy(), X[:n_saved].copy()
+    if code == 90:  # name the condition the step collapsed at, as the Python path does
+        mon = lambda t, x: np.array(controller.monitors(t, x, controller._evaluate_fast(t, x)))
+        stop = _diagnose_failure(_SolverState(t_stop, Xs[-1]), "step size collapsed",
+                                 mon(t_stop, Xs[-1]), mon(0.0, x0), names, False)
+        status, message = stop.status, f"{stop.status.value}: {stop.message}"
+    settings = {"method": "DOP853", "rtol": rtol, "atol": atol,
+                "max_step": None if np.isinf(max_step) else float(max_step), "dt": None,
+                "norm_tol": norm_tol, "singular_margin": singular_margin, "t_end": t_end,
+                "integrator": "compiled", "controller_backend": "compiled"}
+    return _result(model, controller, ts, Xs, status, message, t_stop, Xs[-1].copy(), settings,
+                   n_steps, n_rhs, throw)
+
+
+@dataclass(frozen=True)
+class _SolverState:
+    t: float
+    y: np.ndarray
 
 
 class _Stop(Exception):

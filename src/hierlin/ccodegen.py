@@ -1,0 +1,293 @@
+"""C99 code generation for the linearizing controllers.
+
+The engine's expressions (per layer: xi chains, decoupling matrix, drift terms) go through
+SymEngine's common-subexpression elimination and are printed as straight-line C, split into
+chunks of a few hundred statements (one function each: the compiler's register allocator is
+quadratic in the size of a function, and chunks cut the build from ~5 s to ~1.5 s at the same
+speed). Around them: the argument assembly (state, reference jet, jets of earlier virtual
+inputs), eq. (13) for those jets, v = F xi, and the numeric solve of beta u = v - b by Gaussian
+elimination with partial pivoting (never a symbolic inverse).
+
+The same kernel serves the Python extension (:mod:`hierlin.compiled`) and the dependency-free
+export of ``hierlin codegen`` (:func:`export_c99`): no allocation, no globals, only <math.h>.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+import symengine as se
+
+from .symbolic import parse_signal
+
+__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "reference_c_source", "export_c99"]
+
+_TEMP = re.compile(r"\bx(\d+)\b")
+CHUNK = 150
+
+
+@dataclass(frozen=True)
+class KernelSpec:
+    """Everything the C kernel needs to know about a controller (gains excluded)."""
+
+    n_states: int
+    n_inputs: int
+    ref_order: int
+    layers: tuple   # per layer: dict(exprs=..., args=..., sources=..., degrees=..., m=..., inputs=..., first=...)
+    n_outputs: int
+    vjet_orders: tuple  # per output: highest v-jet order used (-1: none)
+    periodic: dict
+    degrees: tuple      # per output
+
+    @property
+    def n_xi(self) -> int:
+        return int(sum(self.degrees))
+
+
+def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: int) -> KernelSpec:
+    """Collect the kernel's inputs: the engine's expressions (``lin``) and the numeric plan
+    (``law``, see ``hierlin.controller._law_data``)."""
+    layers = []
+    for entry, layer in zip(law["layers"], lin.layers):
+        exprs = [e for chain in layer.xi for e in chain]
+        exprs += [e for row in layer.beta for e in row]
+        exprs += list(layer.b)
+        layers.append(dict(exprs=exprs, args=tuple(entry["arg_names"]),
+                           sources=tuple(tuple(s) for s in entry["sources"]),
+                           degrees=tuple(entry["degrees"]), m=entry["m"],
+                           inputs=tuple(entry["input_indices"]), first=entry["first"]))
+    degrees = tuple(r for entry in law["layers"] for r in entry["degrees"])
+    return KernelSpec(n_states=law["n_states"], n_inputs=law["n_inputs"], ref_order=ref_order,
+                      layers=tuple(layers), n_outputs=len(degrees), vjet_orders=tuple(vjet_orders),
+                      periodic=dict(periodic), degrees=degrees)
+
+
+def _c(expr) -> str:
+    return _TEMP.sub(r"w[\1]", se.ccode(expr))
+
+
+def _layer_functions(li: int, layer: dict, n_states: int) -> str:
+    replacements, reduced = se.cse(layer["exprs"])
+    args = layer["args"]
+    unpack = "\n".join(f"    const double {a} = a[{i}];" for i, a in enumerate(args))
+    used = lambda text: [line for a, line in zip(args, unpack.split("\n")) if re.search(rf"\b{a}\b", text)]
+    chunks = []
+    for k in range(0, len(replacements), CHUNK):
+        stmts = "\n".join(f"    w[{str(s)[1:]}] = {_c(e)};" for s, e in replacements[k:k + CHUNK])
+        chunks.append((f"hl_l{li}_c{k // CHUNK}", stmts))
+    out = []
+    for name, stmts in chunks:
+        out.append(f"static void {name}(const double *restrict a, double *restrict w)\n{{\n"
+                   + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
+    outs = "\n".join(f"    out[{i}] = {_c(e)};" for i, e in enumerate(reduced))
+    nw = max(1, len(replacements))
+    body = (f"static void hl_layer{li}(const double *restrict a, double *restrict out)\n{{\n"
+            f"    double w[{nw}];\n    (void)w;\n"
+            + "".join(f"    {name}(a, w);\n" for name, _ in chunks)
+            + "\n".join(used(outs)) + "\n" + outs + "\n}\n")
+    return "\n".join(out) + "\n" + body, len(reduced)
+
+
+def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
+    """C source of ``static int {prefix}_kernel(x, ref, P, F, u, dets, xi, v)``.
+
+    Arguments: ``x[n]`` the state; ``ref[(K+1)*4]`` the reference jet, row k = k-th derivative
+    of (x_d, y_d, z_d, psi_d); ``P`` the eq. (13) matrices of every output, concatenated,
+    ``P_j[k][i]`` = (F_j (A_j + B_j F_j)^k)[i]; ``F`` the gain rows, concatenated. Outputs:
+    ``u[m]``, ``dets[L]`` (one determinant per layer), and, when not NULL, ``xi[sum r]`` and
+    ``v[n_outputs]``. Returns 0, or l + 1 when layer l's decoupling matrix is singular (zero or
+    non-finite determinant), or 100 + l when layer l produced a non-finite value.
+    """
+    parts = []
+    n_out_layer = []
+    for li, layer in enumerate(spec.layers):
+        src, n_out = _layer_functions(li, layer, spec.n_states)
+        parts.append(src)
+        n_out_layer.append(n_out)
+    deg = spec.degrees
+    xi_off = np.concatenate([[0], np.cumsum(deg)]).astype(int)
+    p_off = [0]
+    for r, K in zip(deg, spec.vjet_orders):
+        p_off.append(p_off[-1] + (K + 1) * r)
+    vj_off = [0]
+    for K in spec.vjet_orders:
+        vj_off.append(vj_off[-1] + K + 1)
+    L = len(spec.layers)
+    max_args = max(len(layer["args"]) for layer in spec.layers)
+    max_out = max(n_out_layer)
+    lines = [f"static int {prefix}_kernel(const double *restrict x, const double *restrict ref,",
+             "        const double *restrict P, const double *restrict F, double *restrict u,",
+             "        double *restrict dets, double *restrict xi_out, double *restrict v_out)",
+             "{",
+             f"    double a[{max_args}], out[{max_out}], xi[{spec.n_xi}], v[{spec.n_outputs}];",
+             f"    double vj[{max(1, vj_off[-1])}];",
+             "    int i, j, k;",
+             "    (void)vj;"]
+    for li, layer in enumerate(spec.layers):
+        m = layer["m"]
+        lines.append(f"    /* {['layer', 'layer'][0]} {li + 1}: assemble arguments */")
+        lines.append(f"    for (i = 0; i < {spec.n_states}; i++) a[i] = x[i];")
+        for s_i, (kind, c, k) in enumerate(layer["sources"]):
+            pos = spec.n_states + s_i
+            if kind == "ref":
+                lines.append(f"    a[{pos}] = ref[{k * 4 + c}];")
+            else:
+                lines.append(f"    a[{pos}] = vj[{vj_off[c] + k}];")
+        lines.append(f"    hl_layer{li}(a, out);")
+        lines.append(f"    for (i = 0; i < {n_out_layer[li]}; i++) if (!isfinite(out[i])) return {100 + li};")
+        pos = 0
+        for j, r in enumerate(layer["degrees"]):
+            g = layer["first"] + j
+            lines.append(f"    for (i = 0; i < {r}; i++) xi[{xi_off[g]} + i] = out[{pos} + i];")
+            period = spec.periodic.get(g)
+            if period is not None:
+                lines.append(f"    xi[{xi_off[g]}] -= {period!r} * floor(xi[{xi_off[g]}] / {period!r} + 0.5);")
+            lines.append(f"    v[{g}] = 0.0; for (i = 0; i < {r}; i++) v[{g}] += F[{xi_off[g]} + i] * xi[{xi_off[g]} + i];")
+            K = spec.vjet_orders[g]
+            if K >= 0:
+                lines.append(f"    for (k = 0; k <= {K}; k++) {{ vj[{vj_off[g]} + k] = 0.0; "
+                             f"for (i = 0; i < {r}; i++) vj[{vj_off[g]} + k] += P[{p_off[g]} + k * {r} + i] * xi[{xi_off[g]} + i]; }}")
+            pos += r
+        bpos, rpos = pos, pos + m * m
+        if m == 1:
+            lines.append(f"    dets[{li}] = out[{bpos}];")
+            lines.append(f"    if (dets[{li}] == 0.0) return {li + 1};")
+            lines.append(f"    u[{layer['inputs'][0]}] = (v[{layer['first']}] - out[{rpos}]) / out[{bpos}];")
+        else:
+            lines.append("    {")
+            lines.append(f"        double M[{m}][{m + 1}], det = 1.0, piv, f;")
+            lines.append(f"        int p;")
+            lines.append(f"        for (i = 0; i < {m}; i++) {{ for (j = 0; j < {m}; j++) M[i][j] = out[{bpos} + i * {m} + j]; "
+                         f"M[i][{m}] = v[{layer['first']} + i] - out[{rpos} + i]; }}")
+            lines.append(f"        for (k = 0; k < {m}; k++) {{")
+            lines.append(f"            p = k; for (i = k + 1; i < {m}; i++) if (fabs(M[i][k]) > fabs(M[p][k])) p = i;")
+            lines.append(f"            if (p != k) {{ for (j = 0; j <= {m}; j++) {{ f = M[k][j]; M[k][j] = M[p][j]; M[p][j] = f; }} det = -det; }}")
+            lines.append("            piv = M[k][k]; det *= piv;")
+            lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; return {li + 1}; }}")
+            lines.append(f"            for (i = k + 1; i < {m}; i++) {{ f = M[i][k] / piv; for (j = k; j <= {m}; j++) M[i][j] -= f * M[k][j]; }}")
+            lines.append("        }")
+            lines.append(f"        dets[{li}] = det;")
+            lines.append(f"        if (!isfinite(det)) return {li + 1};")
+            lines.append(f"        for (i = {m} - 1; i >= 0; i--) {{ f = M[i][{m}]; for (j = i + 1; j < {m}; j++) f -= M[i][j] * M[j][{m}]; M[i][{m}] = f / M[i][i]; }}")
+            for j, inp in enumerate(layer["inputs"]):
+                lines.append(f"        u[{inp}] = M[{j}][{m}];")
+            lines.append("    }")
+    lines.append(f"    if (xi_out) for (i = 0; i < {spec.n_xi}; i++) xi_out[i] = xi[i];")
+    lines.append(f"    if (v_out) for (i = 0; i < {spec.n_outputs}; i++) v_out[i] = v[i];")
+    lines.append(f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) return {100 + L};")
+    lines.append("    return 0;")
+    lines.append("}")
+    return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
+
+
+def reference_c_source(prefix: str = "hl") -> str:
+    """C of the references the compiled paths evaluate themselves.
+
+    ``{prefix}_reference(kind, params, t, K, ref)`` writes ref[k*4 + c] for k = 0..K:
+    kind 1 = Saddle (period, radius, amplitude, offset), kind 2 = Hover (x, y, z, yaw).
+    """
+    return f"""
+static void {prefix}_reference(int kind, const double *rp, double t, int K, double *ref)
+{{
+    int k;
+    for (k = 0; k <= K; k++) {{ ref[4 * k] = ref[4 * k + 1] = ref[4 * k + 2] = ref[4 * k + 3] = 0.0; }}
+    if (kind == 1) {{
+        /* d^k/dt^k A cos(w t + phi) = A w^k cos(w t + phi + k pi/2): one cos and one sin per
+           frequency, the phase shifts cycle through (c, -s, -c, s) */
+        const double pi = 3.14159265358979323846;
+        const double w = 2.0 * pi / rp[0], r = rp[1], amp = rp[2], off = rp[3];
+        const double c1 = cos(w * t), s1 = sin(w * t), c2 = cos(2.0 * w * t), s2 = sin(2.0 * w * t);
+        const double cx[4] = {{c1, -s1, -c1, s1}}, cy[4] = {{s1, c1, -s1, -c1}}, cz[4] = {{c2, -s2, -c2, s2}};
+        double wk = 1.0, w2k = 1.0;
+        for (k = 0; k <= K; k++) {{
+            ref[4 * k + 0] = r * wk * cx[k & 3];
+            ref[4 * k + 1] = r * wk * cy[k & 3];
+            ref[4 * k + 2] = amp * w2k * cz[k & 3];
+            wk *= w; w2k *= 2.0 * w;
+        }}
+        ref[2] += off;
+    }} else if (kind == 2) {{
+        ref[0] = rp[0]; ref[1] = rp[1]; ref[2] = rp[2]; ref[3] = rp[3];
+    }}
+}}
+"""
+
+
+def _c_array(name: str, values) -> str:
+    vals = ", ".join(repr(float(v)) for v in np.ravel(values)) or "0.0"
+    return f"    static const double {name}[{max(1, np.size(values))}] = {{{vals}}};"
+
+
+def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
+    """Write ``{name}.c`` and ``{name}.h``: dependency-free C99 with
+
+    ``int hierlin_control(double t, const double x[19], double u[4], double diag[2])``
+
+    returning 0 at a regular state and nonzero at a singular one (diag = beta1, det beta2), with
+    the gains and the reference (Saddle or Hover, its parameters baked in) generated in. No
+    allocation, no mutable globals, only <math.h>.
+    """
+    from pathlib import Path
+
+    from .compiled import reference_kind
+
+    kind, rp = reference_kind(controller.reference)
+    if kind == 0:
+        from .errors import InvalidInputError
+
+        raise InvalidInputError(
+            f"the C99 export generates the reference in; {type(controller.reference).__name__} has no "
+            "C form (supported: Saddle, Hover)")
+    spec = kernel_spec(controller.linearization, controller._law, controller._periodic,
+                       tuple(int(v.shape[0]) - 1 for v in controller._vjet), controller.reference_order)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    P, F = controller._packed_gains()
+    n, m, L = spec.n_states, spec.n_inputs, len(spec.layers)
+    header = f"""/* {name}.h — generated by hierlin {_version()}: hierarchical-linearization controller
+ * for the quadrotor with a cable-suspended load (Saddle/Hover reference and gains baked in).
+ *
+ * State x[19]: q (scalar first, body->world) [0:4], Omega_B (body) [4:7], x_L [7:10], v_L [10:13],
+ * p (unit, drone->load) [13:16], omega (cable, (p, omega) = 0) [16:19]; SI units.
+ * Input u[4] = f [N], M1, M2, M3 [N m] (body frame).
+ */
+#ifndef {name.upper()}_H
+#define {name.upper()}_H
+#ifdef __cplusplus
+extern "C" {{
+#endif
+/* Returns 0 at a regular state; 1 when beta1 = 0, 2 when det(beta2) = 0 or is not finite,
+ * 100 + l when a denominator of layer l vanishes, {100 + L} when u is not finite.
+ * diag[0] = beta1, diag[1] = det(beta2). No allocation, no globals, reentrant. */
+int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}]);
+#ifdef __cplusplus
+}}
+#endif
+#endif
+"""
+    body = f"""/* {name}.c — generated by hierlin {_version()}; C99, depends on <math.h> only. */
+#include <math.h>
+#include "{name}.h"
+{reference_c_source(name)}
+{kernel_source(spec, prefix=name)}
+int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}])
+{{
+{_c_array("P", P)}
+{_c_array("F", F)}
+{_c_array("RP", rp)}
+    double ref[{(spec.ref_order + 1) * 4}];
+    {name}_reference({kind}, RP, t, {spec.ref_order}, ref);
+    return {name}_kernel(x, ref, P, F, u, diag, 0, 0);
+}}
+"""
+    (folder / f"{name}.h").write_text(header)
+    (folder / f"{name}.c").write_text(body)
+    return folder / f"{name}.c", folder / f"{name}.h"
+
+
+def _version():
+    from . import __version__
+
+    return __version__

@@ -1,0 +1,199 @@
+"""The compiled backend: same numbers as the generated Python, the on-disk cache, the C99
+export and the compiled closed loop."""
+import ctypes
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.analytic import analytic_solution
+from hierlin.compiled import cache_dir, compiler
+from conftest import random_states
+
+
+@pytest.fixture(scope="module")
+def pair(model):
+    ref = hl.Saddle(7.0)
+    return (hl.HierarchicalController(model, ref, backend="compiled"),
+            hl.HierarchicalController(model, ref, backend="python"))
+
+
+def states_near_trajectory(ctrl, n, seed):
+    """Analytic closed-loop states from eq. (18), perturbed and put back on the manifold."""
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(0, 14, n)
+    x = analytic_solution(ctrl, hl.paper_initial_state(), np.sort(t)).x
+    x = x + 0.05 * rng.normal(size=x.shape)
+    x[:, 0:4] /= np.linalg.norm(x[:, 0:4], axis=1, keepdims=True)
+    x[:, 13:16] /= np.linalg.norm(x[:, 13:16], axis=1, keepdims=True)
+    p, w = x[:, 13:16], x[:, 16:19]
+    x[:, 16:19] = w - np.sum(w * p, axis=1, keepdims=True) * p
+    return np.sort(t), x
+
+
+def test_backend_is_compiled(pair):
+    assert pair[0].backend == "compiled" and pair[1].backend == "python"
+
+
+def test_compiled_equals_symbolic_path(pair):
+    """1e-12 relative (in the norm of u) at 1000 states near the trajectory."""
+    c, p = pair
+    t, X = states_near_trajectory(p, 1000, 21)
+    Up = np.array([p(ti, xi) for ti, xi in zip(t, X)])
+    Uc = np.array([c(ti, xi) for ti, xi in zip(t, X)])
+    Ub = c(t, X)
+    scale = np.linalg.norm(Up, axis=1)
+    assert np.max(np.linalg.norm(Uc - Up, axis=1) / scale) <= 1e-12
+    assert np.max(np.linalg.norm(Ub - Up, axis=1) / scale) <= 1e-12
+    np.testing.assert_array_equal(Ub, Uc)  # batched equals looped, bit for bit
+    u_fast = np.array([c.control_unchecked(float(ti), xi) for ti, xi in zip(t, X)])
+    np.testing.assert_array_equal(u_fast, Uc)
+
+
+def test_compiled_validation_and_singularity(pair):
+    c, _ = pair
+    x = hl.paper_initial_state()
+    bad = x.copy()
+    bad[0] = 1.01
+    with pytest.raises(hl.InvalidInputError, match="unit norm"):
+        c(0.0, bad)
+    with pytest.raises(hl.InvalidInputError, match="unit norm"):
+        c(0.0, np.stack([x, bad]))
+    nan = x.copy()
+    nan[8] = np.nan
+    with pytest.raises(hl.InvalidInputError, match="NaN"):
+        c(0.0, nan)
+    sing = x.copy()
+    sing[13:16] = [1.0, 0.0, 0.0]
+    with pytest.raises(hl.SingularStateError):
+        c(0.0, sing)
+    with pytest.raises(hl.SingularStateError):
+        c.control_unchecked(0.0, sing)
+
+
+def test_user_reference_through_compiled_path(model):
+    class Shifted(hl.Reference):
+        def derivatives(self, t, order):
+            D = hl.Saddle(7.0).derivatives(t, order)
+            D[..., 0, 0] += 0.5
+            return D
+
+    c = hl.HierarchicalController(model, Shifted(), backend="compiled")
+    p = hl.HierarchicalController(model, Shifted(), backend="python")
+    t, X = states_near_trajectory(p, 50, 3)
+    np.testing.assert_allclose(c(t, X), p(t, X), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(c(1.0, X[0]), p(1.0, X[0]), rtol=1e-11, atol=1e-12)
+
+
+def _run(code, env):
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cache_hit_in_a_new_process_needs_no_compiler(pair, tmp_path):
+    env = dict(os.environ, CC=str(tmp_path / "no-such-compiler"))
+    out = _run("""
+        import hierlin as hl
+        c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0))
+        print(c.backend, c(0.0, hl.paper_initial_state()).tolist())
+    """, env)
+    assert out.returncode == 0, out.stderr
+    backend, u = out.stdout.split(" ", 1)
+    assert backend == "compiled"
+    np.testing.assert_allclose(json.loads(u), pair[1](0.0, hl.paper_initial_state()), rtol=1e-13)
+
+
+def test_corrupt_cache_entry_is_rebuilt(tmp_path):
+    env = dict(os.environ, HIERLIN_CACHE_DIR=str(tmp_path / "cache"))
+    code = """
+        import warnings, hierlin as hl
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0))
+        print(c.backend, any("corrupt" in str(x.message) for x in w), c(0.0, hl.paper_initial_state())[0])
+    """
+    first = _run(code, env)
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.split()[:2] == ["compiled", "False"]
+    sos = list((tmp_path / "cache").rglob("*.so"))
+    assert len(sos) == 1
+    sos[0].write_bytes(b"not an ELF file")
+    second = _run(code, env)
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.split()[:2] == ["compiled", "True"]
+    assert float(second.stdout.split()[2]) == pytest.approx(float(first.stdout.split()[2]), rel=1e-15)
+
+
+def test_concurrent_builds(tmp_path):
+    env = dict(os.environ, HIERLIN_CACHE_DIR=str(tmp_path / "cache"))
+    code = """
+        import hierlin as hl
+        c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0))
+        print(c.backend, repr(float(c(0.3, hl.paper_initial_state())[1])))
+    """
+    procs = [subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    assert outs[0][0] == outs[1][0] and outs[0][0].startswith("compiled")
+    entries = [p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]
+    assert len(entries) == 1
+
+
+def test_c99_export_matches_python(pair, tmp_path):
+    """hierlin codegen: compile the exported C with the system compiler (strict C99, warnings as
+    errors) and compare with Python at 1000 random states near the trajectory, 1e-12."""
+    from hierlin.cli import main
+
+    assert main(["codegen", "--out", str(tmp_path)]) == 0
+    so = tmp_path / "libhierlin.so"
+    cmd = [compiler(), "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-O2", "-fPIC",
+           "-shared", str(tmp_path / "hierlin.c"), "-o", str(so), "-lm"]
+    subprocess.run(cmd, check=True, capture_output=True)
+    lib = ctypes.CDLL(str(so))
+    f = lib.hierlin_control
+    f.restype = ctypes.c_int
+    dp = ctypes.POINTER(ctypes.c_double)
+    f.argtypes = [ctypes.c_double, dp, dp, dp]
+    _, p = pair
+    t, X = states_near_trajectory(p, 1000, 5)
+    u = np.zeros(4)
+    diag = np.zeros(2)
+    for ti, xi in zip(t, X):
+        xi = np.ascontiguousarray(xi)
+        rc = f(ti, xi.ctypes.data_as(dp), u.ctypes.data_as(dp), diag.ctypes.data_as(dp))
+        assert rc == 0
+        d = p.diagnostics(ti, xi)
+        assert np.linalg.norm(u - d.u) <= 1e-12 * np.linalg.norm(d.u)
+        assert diag[0] == pytest.approx(d.beta1, rel=1e-12)
+        assert diag[1] == pytest.approx(d.det_beta2, rel=1e-10)
+    sing = hl.paper_initial_state()
+    sing[13:16] = [1.0, 0.0, 0.0]
+    assert f(0.0, sing.ctypes.data_as(dp), u.ctypes.data_as(dp), diag.ctypes.data_as(dp)) != 0
+    src = (tmp_path / "hierlin.c").read_text()
+    assert "malloc" not in src and "#include <math.h>" in src
+
+
+def test_compiled_closed_loop(model, pair, paper_run):
+    c, _ = pair
+    res = hl.simulate(model, c, hl.paper_initial_state(), t_end=21.0, integrator="compiled")
+    assert res.status is hl.Status.COMPLETED and res.settings["integrator"] == "compiled"
+    assert np.all(res.max_deviation <= 1e-9)
+    # the same DOP853 as SciPy's: the same number of accepted steps
+    assert res.n_steps == paper_run.n_steps
+    a = analytic_solution(c, hl.paper_initial_state(), res.t)
+    assert np.abs(a.x - res.x).max() <= 1e-7
+
+
+def test_compiled_closed_loop_names_R33(model):
+    c = hl.HierarchicalController(model, hl.Saddle(6.0), backend="compiled")
+    res = hl.simulate(model, c, hl.paper_initial_state(), t_end=18.0, integrator="compiled")
+    assert res.status is hl.Status.SINGULAR_DECOUPLING and "R(3,3)" in res.message
+    with pytest.raises(hl.InvalidInputError, match="model mismatch"):
+        hl.simulate(hl.QuadLoad(hl.QuadLoadParams(m_L=0.12)), c, hl.paper_initial_state(),
+                    t_end=1.0, integrator="compiled")
