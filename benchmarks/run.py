@@ -1,59 +1,137 @@
-"""Speed of hierlin's paths, measured in one run on this machine (medians).
+"""Speed of hierlin's paths against the naive SymPy path, measured in one run (medians).
 
-    python benchmarks/run.py            # prints a table
+    python benchmarks/run.py           # prints a Markdown table (about 2 minutes)
 
-Not a test: tests check correctness only.
+Benchmarks are not tests: the tests check correctness only.
 """
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 import timeit
+from pathlib import Path
 
 import numpy as np
+import scipy.integrate
 
 import hierlin as hl
 
+sys.path.insert(0, str(Path(__file__).parent))
+import naive_sympy  # noqa: E402
 
-def median_time(fn, number, repeat=7):
+
+def med(fn, number, repeat=7):
     return float(np.median(timeit.repeat(fn, number=number, repeat=repeat)) / number)
 
 
+def child(code, env):
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True,
+                         text=True, check=True)
+    return out.stdout.strip()
+
+
+def closed_loop_scipy(model, u_of, x0, t_end=21.0):
+    t0 = time.perf_counter()
+    sol = scipy.integrate.solve_ivp(lambda t, x: model.dynamics_unchecked(x, u_of(t, x)), (0, t_end), x0,
+                                    method="DOP853", rtol=1e-10, atol=1e-12)
+    return t_end / (time.perf_counter() - t0), sol
+
+
 def main():
-    rows = []
-    t0 = time.perf_counter()
     model = hl.QuadLoad()
-    ctrl = hl.HierarchicalController(model, hl.Saddle(7.0))
-    build = time.perf_counter() - t0
+    ref = hl.Saddle(7.0)
     x = hl.paper_initial_state()
-    single = median_time(lambda: ctrl(0.3, x), 200)
-    unchecked = median_time(lambda: ctrl.evaluate_unchecked(0.3, x), 200)
-    X = np.tile(x, (10000, 1))
-    batch = median_time(lambda: ctrl(0.3, X), 1, repeat=5)
+    N = 10000
+    X = np.ascontiguousarray(np.tile(x, (N, 1)) + 0.0)
+    T = np.linspace(0, 7, N)
+    rows = []
+
+    # --- naive: SymPy Lie derivatives + cse + lambdify
     t0 = time.perf_counter()
-    res = hl.simulate(model, ctrl, x, t_end=21.0)
-    sim = time.perf_counter() - t0
-    rows.append(("SymEngine + CSE, generated Python (math / NumPy)", build, single, unchecked,
-                 1e4 / batch, 21.0 / sim, float(res.max_deviation.max())))
+    naive = naive_sympy.NaiveController(ref)
+    b_naive = time.perf_counter() - t0
+    one_naive = med(lambda: naive(0.3, x), 50)
+    batch_naive = N / med(lambda: naive(T, X), 1, repeat=3)
+    cl_naive, _ = closed_loop_scipy(model, naive, x)
+    rows.append(["naive: SymPy Lie derivatives + cse + lambdify (NumPy)", b_naive, one_naive, None,
+                 batch_naive, cl_naive, None])
+
+    # --- hierlin, generated Python
+    t0 = time.perf_counter()
+    py = hl.HierarchicalController(model, ref, backend="python")
+    b_py = time.perf_counter() - t0
+    res_py = hl.simulate(model, py, x, t_end=21.0)
+    t0 = time.perf_counter()
+    hl.simulate(model, py, x, t_end=21.0)
+    cl_py = 21.0 / (time.perf_counter() - t0)
+    rows.append(["hierlin, SymEngine + CSE, generated Python (backend='python'), simulate()", b_py,
+                 med(lambda: py(0.3, x), 200), med(lambda: py.evaluate_unchecked(0.3, x), 200),
+                 N / med(lambda: py(T, X), 1, repeat=3), cl_py, float(res_py.max_deviation.max())])
+
+    # --- hierlin, compiled: build in new processes (empty cache, then cached)
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, HIERLIN_CACHE_DIR=cache)
+        code = """
+            import time
+            t0 = time.perf_counter(); import hierlin as hl; t1 = time.perf_counter()
+            c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
+            print(t1 - t0, time.perf_counter() - t1)
+        """
+        imp1, b_first = map(float, child(code, env).split())
+        imp2, b_cached = map(float, child(code, env).split())
+    c = hl.HierarchicalController(model, ref, backend="compiled")
+    one_c = med(lambda: c(0.3, x), 20000)
+    fast_c = med(lambda: c.control_unchecked(0.3, x), 20000)
+    batch_c = N / med(lambda: c(T, X), 5)
+    kernel = c._kernel
+    Tb, Xb = np.empty(200000), np.empty((200000, 19))
+    cl_kernel = 21.0 / med(lambda: kernel.simulate(x, 21.0, 1e-10, 1e-12, 1e300, 1e-3, c._ctx, Tb, Xb,
+                                                   200000, 1e-6), 1, repeat=7)
+    res_c = hl.simulate(model, c, x, t_end=21.0, integrator="compiled")
+    cl_full = 21.0 / med(lambda: hl.simulate(model, c, x, t_end=21.0, integrator="compiled"), 1, repeat=5)
+    t0 = time.perf_counter()
+    res_pc = hl.simulate(model, c, x, t_end=21.0)
+    cl_pyloop = 21.0 / (time.perf_counter() - t0)
+    rows.append(["hierlin compiled (backend='compiled'): ctrl(t, x) / control_unchecked, "
+                 "closed loop = compiled DOP853 kernel", b_first, one_c, fast_c, batch_c, cl_kernel,
+                 float(res_c.max_deviation.max())])
+    rows.append(["  same, simulate(integrator='compiled') incl. outputs, xi, L_i", None, None, None, None,
+                 cl_full, float(res_c.max_deviation.max())])
+    rows.append(["  same, simulate() (SciPy stepping, events by root finding)", None, None, None, None,
+                 cl_pyloop, float(res_pc.max_deviation.max())])
+
+    base = rows[0]
+    fmt = lambda v, f: "—" if v is None else f.format(v)
+    ratio = lambda v, b, inverse: "" if v is None or b is None else f" ({(b / v) if inverse else (v / b):.3g}x)"
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}, "
+          f"CPython {platform.python_version()}, numpy {np.__version__}")
+    print(f"one evaluation: {c.n_operations} operations after CSE (SymEngine count_ops)")
+    print(f"compiled build: first {b_first:.2f} s (empty cache, new process), cached {b_cached:.3f} s "
+          f"(new process; import hierlin {imp2:.2f} s not included)")
+    print()
+    print("| method | build [s] | one call [µs] | unchecked call [µs] | batch N=1e4 [states/s] "
+          "| closed loop T=7, 21 s [sim s / wall s] | max abs(h - L) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, b, one, fast, thr, cl, dev in rows:
+        print(f"| {name} | {fmt(b, '{:.2f}')}{ratio(b, base[1], True)} "
+              f"| {fmt(None if one is None else one * 1e6, '{:.1f}')}{ratio(one, base[2], True)} "
+              f"| {fmt(None if fast is None else fast * 1e6, '{:.1f}')}{ratio(fast, base[2], True)} "
+              f"| {fmt(thr, '{:.3g}')}{ratio(thr, base[4], False)} "
+              f"| {fmt(cl, '{:.3g}')}{ratio(cl, base[5], False)} | {fmt(dev, '{:.1e}')} |")
+    print()
+    print("ratios are speed-ups against the naive row, measured in this run")
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "hierlin.cli", "reproduce", "--out", d], check=True,
                        capture_output=True)
-        repro = time.perf_counter() - t0
-    print(f"machine: {platform.processor() or platform.machine()}, {platform.python_implementation()} "
-          f"{platform.python_version()}, numpy {np.__version__}")
-    print(f"flops of one evaluation (SymEngine count_ops after CSE): {ctrl.n_operations}")
-    print()
-    print("| method | build [s] | ctrl(t, x) [µs] | unchecked [µs] | batch (N=1e4) [states/s] | closed loop [sim s / wall s] | max abs(h - L) |")
-    print("|---|---|---|---|---|---|---|")
-    for name, b, s, u, thr, cl, dev in rows:
-        print(f"| {name} | {b:.2f} | {s * 1e6:.0f} | {u * 1e6:.0f} | {thr:.3g} | {cl:.2f} | {dev:.1e} |")
-    print()
-    print(f"`hierlin reproduce --out DIR` (whole command, new process): {repro:.1f} s wall")
+        print(f"`hierlin reproduce --out DIR` (new process, warm kernel cache): "
+              f"{time.perf_counter() - t0:.1f} s wall")
 
 
 if __name__ == "__main__":
