@@ -48,7 +48,7 @@ def _cmd_simulate(args) -> int:
         "max_abs_p_dot_omega": float(np.abs(np.sum(x[:, 13:16] * x[:, 16:19], axis=1)).max()),
         "min_beta1": float(res.beta1.min()), "min_det_beta2": float(res.det_beta2.min()),
         "min_tension": float(res.tension.min()),
-        "settings": res.settings, "wall_time_s": t_total, "build_time_s": t_build,
+        "settings": res.settings,
     }
     print(f"hierlin simulate: saddle T = {args.period:g} s from eq. (18), t in [0, {t_end:g}] s")
     print(f"  status            {res.status.value} ({res.message})")

@@ -292,9 +292,11 @@ class LinearizingController:
         return self._ref_order
 
     # ------------------------------------------------------------------ evaluation
-    def _check(self, t, x):
+    def _check(self, t, x, normalize: bool = False):
+        if normalize and self._validator is not validate_state:
+            raise InvalidInputError("normalize=True is supported for the quad-load state layout only")
         if self._validator is not None:
-            x = self._validator(x, "x")
+            x = self._validator(x, "x", normalize=True) if normalize else self._validator(x, "x")
         else:
             x = np.asarray(x, dtype=float)
             if x.ndim not in (1, 2) or x.shape[-1] != self._n_states or not np.all(np.isfinite(x)):
@@ -317,7 +319,7 @@ class LinearizingController:
             )
         return t_arr, x
 
-    def __call__(self, t, x) -> np.ndarray:
+    def __call__(self, t, x, *, normalize: bool = False) -> np.ndarray:
         """u = k(t, x).
 
         Parameters
@@ -326,6 +328,10 @@ class LinearizingController:
             Time in s (a scalar for a batch means one time for all states).
         x : array_like, shape (n,) or (N, n)
             State(s); for the quad-load [q, Omega_B, x_L, v_L, p, omega], n = 19.
+
+        normalize : bool
+            Project a state that is near the manifold (‖q‖, ‖p‖ within 0.1 of 1, (p, omega)
+            small) onto it instead of refusing it (default False: refuse beyond 1e-9).
 
         Returns
         -------
@@ -338,6 +344,8 @@ class LinearizingController:
         SingularStateError
             The input transformation is singular at x.
         """
+        if normalize:
+            return self.diagnostics(t, x, normalize=True).u
         kernel = self._kernel
         if kernel is not None and type(x) is np.ndarray and x.dtype == np.float64 \
                 and x.shape[-1] == self._n_states and x.flags.c_contiguous:
@@ -402,9 +410,11 @@ class LinearizingController:
                 return _FastDiagnostics(t=t, u=u, dets=tuple(dets.tolist()), v=v)
         return self._evaluate(np.asarray(t, dtype=float), x)
 
-    def diagnostics(self, t, x) -> Diagnostics:
-        """The input together with xi, v, the decoupling matrices and their determinants."""
-        t_arr, x = self._check(t, x)
+    def diagnostics(self, t, x, *, normalize: bool = False) -> Diagnostics:
+        """The input together with xi, v, the decoupling matrices and their determinants.
+
+        Parameters are those of :meth:`__call__`."""
+        t_arr, x = self._check(t, x, normalize=normalize)
         d = self._evaluate(t_arr, x)
         self._raise_if_singular(d, x)
         return d
@@ -427,6 +437,21 @@ class LinearizingController:
         """Values of the monitors of :meth:`monitor_names` at (t, x) from diagnostics d."""
         return [float(np.real(v)) for v in d.dets]
 
+    def singular_condition(self, t, x):
+        """(name, sentence) of the physical condition met at a singular state, or (None, "")
+        when the controller does not know its system's conditions (the generic case)."""
+        return None, ""
+
+    def _singular_error(self, message, *, which, value, t, x):
+        try:
+            cond, text = self.singular_condition(t, np.asarray(x, dtype=float))
+        except Exception:  # the diagnosis must never mask the original error
+            cond, text = None, ""
+        if text:
+            message = f"{message}; {text}"
+        return SingularStateError(message, which=which, value=value, t=t, condition=cond,
+                                  state=np.array(x, dtype=float))
+
     def _raise_if_singular(self, d: Diagnostics, x):
         for plan, beta, det in zip(self._plans, d.betas, d.dets):
             det = np.asarray(det)
@@ -439,16 +464,18 @@ class LinearizingController:
                 val = float(np.atleast_1d(det)[k])
                 tk = float(np.atleast_1d(np.broadcast_to(d.t, np.shape(det)))[k]) if np.ndim(det) else float(d.t)
                 where = "" if np.ndim(det) == 0 else f" (row {k})"
-                raise SingularStateError(
+                xk = np.atleast_2d(x)[k]
+                raise self._singular_error(
                     f"the input transformation is singular at t = {tk:.6g}{where}: "
-                    f"{plan.monitor} = {val:.3e}; the state {np.atleast_2d(x)[k].tolist()} is at a "
-                    "singular configuration of the linearization (see hierlin.singularity for "
-                    "which physical condition)",
-                    which=plan.monitor, value=val, t=tk)
+                    f"{plan.monitor} = {val:.3e} at the state {xk.tolist()}",
+                    which=plan.monitor, value=val, t=tk, x=xk)
         if not np.all(np.isfinite(d.u)):
-            raise SingularStateError(
-                f"the control is not finite at t = {d.t}: a denominator of the linearizing "
-                "transformation vanishes at this state", which="nonfinite", value=0.0, t=float(np.ravel(d.t)[0]))
+            k = int(np.argmax(~np.all(np.isfinite(np.atleast_2d(d.u)), axis=-1)))
+            tk = float(np.ravel(d.t)[k if np.ndim(d.t) else 0])
+            raise self._singular_error(
+                f"the control is not finite at t = {tk:.6g}: a denominator of the linearizing "
+                "transformation vanishes at this state", which="nonfinite", value=0.0, t=tk,
+                x=np.atleast_2d(x)[k])
 
     def _evaluate(self, t: np.ndarray, x: np.ndarray) -> Diagnostics:
         if x.ndim == 1:
@@ -467,10 +494,9 @@ class LinearizingController:
             try:
                 out = plan.fn.scalar(*comps, *sig)
             except (ZeroDivisionError, OverflowError, ValueError) as exc:
-                raise SingularStateError(
+                raise self._singular_error(
                     f"the input transformation is not defined at t = {t:.6g}, x = {comps}: "
-                    f"{exc} (a denominator such as p3 or (p, R e3) vanishes)",
-                    which=plan.monitor, value=0.0, t=t) from None
+                    f"{exc} (a denominator vanishes)", which=plan.monitor, value=0.0, t=t, x=x) from None
             pos, xi_layer = 0, []
             for j, r in enumerate(plan.degrees):
                 xi = np.array(out[pos:pos + r], dtype=float)
@@ -488,9 +514,9 @@ class LinearizingController:
             if m == 1:
                 det = beta[0, 0]
                 if det == 0 or not math.isfinite(det):
-                    raise SingularStateError(
+                    raise self._singular_error(
                         f"{plan.monitor} = {det} at t = {t:.6g}, x = {comps}: the input "
-                        "transformation is singular", which=plan.monitor, value=float(det), t=t)
+                        "transformation is singular", which=plan.monitor, value=float(det), t=t, x=x)
                 sol = (v - b) / det
             else:
                 det = float(np.linalg.det(beta))
@@ -714,6 +740,20 @@ class HierarchicalController(LinearizingController):
         vanish) and N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2,
         and on the closed loop the tension is m_L N1 / |p3|)."""
         return super().monitor_names() + ("R33", "N1")
+
+    def singular_condition(self, t, x):
+        """The condition of §3.3 nearest to zero at (t, x): N1 = x_Lz'' + g (relative to g),
+        p3, R(3,3) or (p, R e3)."""
+        from .singularity import CONDITION_TEXT, physical_conditions
+
+        P = self.model.params
+        ref = self.reference.derivatives(float(t), 2)
+        xi1 = np.array([x[9] - ref[0, 2], x[12] - ref[1, 2]])
+        N1 = float(self._F[0] @ xi1) + P.g + float(ref[2, 2])
+        cond = physical_conditions(x, N1)
+        scaled = {k: abs(float(v)) / (P.g if k == "N1" else 1.0) for k, v in cond.items()}
+        name = min(scaled, key=scaled.get)
+        return name, f"{CONDITION_TEXT[name]} ({name} = {float(cond[name]):.3e})"
 
     def monitors(self, t, x, d: Diagnostics) -> list:
         vals = super().monitors(t, x, d)

@@ -54,13 +54,20 @@ class SingularStateError(HierlinError):
         The value of beta1 or det(beta2) that was found too small.
     t : float
         The time of the evaluation.
+    condition : str or None
+        The physical condition of §3.3 that is met ("N1", "p3", "R33", "pRe3"), where known.
+    state : numpy.ndarray or None
+        A copy of the state.
     """
 
-    def __init__(self, message: str, *, which: str, value: float, t: float):
+    def __init__(self, message: str, *, which: str, value: float, t: float,
+                 condition: str | None = None, state=None):
         super().__init__(message)
         self.which = which
         self.value = value
         self.t = t
+        self.condition = condition
+        self.state = state
 
 
 class SimulationError(HierlinError):

@@ -16,7 +16,7 @@ from .errors import HierlinError
 __all__ = ["reproduce", "OUTPUT_FILES"]
 
 FIGURES = tuple(f"fig{k}" for k in range(2, 8))
-OUTPUT_FILES = tuple(f"{f}.png" for f in FIGURES) + tuple(f"{f}.npz" for f in FIGURES) + ("summary.json",)
+OUTPUT_FILES = tuple(f"{f}.png" for f in FIGURES) + tuple(f"{f}.npz" for f in FIGURES) + ("summary.json", "timing.json")
 SWEEP_PERIODS = tuple(np.round(np.arange(5.0, 7.0 + 1e-9, 0.05), 4))
 FIG4_PERIODS = (5.0, 5.5, 6.0, 6.5, 7.0)
 FIG5_PERIODS = (5.0, 6.0, 7.0)
@@ -163,8 +163,7 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     summary = {
         "paper": "Feedback Control for a Drone with a Suspended Load via Hierarchical Linearization, §4",
         "hierlin_version": hl.__version__,
-        "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                    "cpus": os.cpu_count()},
+        "python": platform.python_version(),
         "params": P.as_dict(),
         "reference": {"type": "Saddle", "period": period, "radius": ref.radius,
                       "amplitude": ref.amplitude, "offset": ref.offset},
@@ -194,11 +193,14 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
         "critical_period_tolerance_s": 1e-3,
         "free_fall_bound_T_star_s": T_star,
         "files": list(OUTPUT_FILES),
-        "wall_time_s": time.perf_counter() - t_start,
     }
+    # everything but timing.json is byte-identical between runs with the same inputs
     _save_json(out / "summary.json", summary)
+    wall = time.perf_counter() - t_start
+    _save_json(out / "timing.json", {"wall_time_s": wall, "platform": platform.platform(),
+                                     "cpus": os.cpu_count(), "python": platform.python_version()})
     if progress:
-        print(f"wrote {len(OUTPUT_FILES)} files to {out} in {summary['wall_time_s']:.1f} s", file=sys.stderr)
+        print(f"wrote {len(OUTPUT_FILES)} files to {out} in {wall:.1f} s", file=sys.stderr)
         print(f"  max |h_i - L_i|            {', '.join(f'{v:.2e}' for v in res.max_deviation)}")
         print(f"  max |x_sim - x_analytic|   {dx.max():.2e}   max |u_sim - u_analytic| {du.max():.2e}")
         print(f"  min beta1 {summary['min_beta1']:.4g}, min det beta2 {summary['min_det_beta2']:.4g}")

@@ -267,7 +267,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 for k in crossed:
                     fk = lambda s, k=k: monitors(s, sol(s))[k]
                     roots.append((scipy.optimize.brentq(fk, t_old, solver.t, xtol=1e-12, rtol=4e-16), k))
-                root, k = min(roots)  # earliest; ties go to the first monitor listed
+                root, k = min(roots)  # the earliest
+                if has_tension:  # a slack cable ends the model's validity: it wins a tie
+                    slack = [r for r in roots if r[1] == len(g_new) - 1 and r[0] - root <= 1e-9]
+                    if slack:
+                        root, k = slack[0]
                 seg_t.append(root)
                 seg_sol.append(sol)
                 st, what = _event_status(k, monitor_names, has_tension)

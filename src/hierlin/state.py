@@ -36,6 +36,7 @@ __all__ = [
     "rot_to_quat",
     "yaw_of_quat",
     "validate_state",
+    "normalize_state",
     "validate_input",
 ]
 
@@ -192,12 +193,32 @@ def _as_float_array(value, name: str) -> np.ndarray:
     return arr.astype(float, copy=False)
 
 
-def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL) -> np.ndarray:
+#: With ``normalize=True``, how far from the manifold a state may be and still be projected
+#: onto it (|‖q‖ - 1|, |‖p‖ - 1| and |(p, omega)| / (1 + ‖omega‖)); beyond it is an error.
+NORMALIZE_TOL = 0.1
+
+
+def normalize_state(x) -> np.ndarray:
+    """A new state with q and p scaled to unit norm and omega's component along p removed."""
+    x = np.array(x, dtype=float)
+    x[..., 0:4] /= np.linalg.norm(x[..., 0:4], axis=-1, keepdims=True)
+    x[..., 13:16] /= np.linalg.norm(x[..., 13:16], axis=-1, keepdims=True)
+    p, w = x[..., 13:16], x[..., 16:19]
+    x[..., 16:19] = w - np.sum(p * w, axis=-1, keepdims=True) * p
+    return x
+
+
+def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
+                   normalize: bool = False) -> np.ndarray:
     """Check a state (19,) or batch (N, 19) and return it as a float64 array (never a view
     that the caller could see changed; the input is not modified).
 
     Checks: shape, finite entries, | ‖q‖ - 1 | <= tol, | ‖p‖ - 1 | <= tol and
-    |(p, omega)| <= tol (1 + ‖omega‖).
+    |(p, omega)| <= tol (1 + ‖omega‖), tol = 1e-9 by default.
+
+    With ``normalize=True`` (for states from an estimator: slightly non-unit quaternions), a
+    state within :data:`NORMALIZE_TOL` (0.1) of the manifold is projected onto it (a new array,
+    see :func:`normalize_state`) instead of refused; nothing is ever renormalized silently.
 
     Raises
     ------
@@ -212,6 +233,9 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL) -> np.ndarr
         )
     batch = np.atleast_2d(arr)
     bad = ~np.all(np.isfinite(batch), axis=1)
+    if normalize and not bad.any():
+        checked = validate_state(arr, name, tol=NORMALIZE_TOL) if tol < NORMALIZE_TOL else arr
+        return normalize_state(checked)
     if bad.any():
         k = int(np.argmax(bad))
         raise InvalidInputError(
@@ -219,9 +243,9 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL) -> np.ndarr
         )
     checks = (
         ("q", np.abs(np.linalg.norm(batch[:, 0:4], axis=1) - 1.0),
-         "the quaternion q = x[0:4] must have unit norm; normalize it"),
+         "the quaternion q = x[0:4] must have unit norm; normalize it (or pass normalize=True)"),
         ("p", np.abs(np.linalg.norm(batch[:, 13:16], axis=1) - 1.0),
-         "the cable direction p = x[13:16] must have unit norm; normalize it"),
+         "the cable direction p = x[13:16] must have unit norm; normalize it (or pass normalize=True)"),
         ("(p, omega)", np.abs(np.einsum("ij,ij->i", batch[:, 13:16], batch[:, 16:19]))
          / (1.0 + np.linalg.norm(batch[:, 16:19], axis=1)),
          "the cable angular velocity omega = x[16:19] must be orthogonal to p; "
