@@ -433,6 +433,11 @@ class LinearizingController:
         """
         return tuple(p.monitor for p in self._plans)
 
+    def monitor_signs(self):
+        """The sign each monitor has at regular states, or None when unknown (then only a zero
+        crossing is singular)."""
+        return None
+
     def monitors(self, t, x, d: Diagnostics) -> list:
         """Values of the monitors of :meth:`monitor_names` at (t, x) from diagnostics d."""
         return [float(np.real(v)) for v in d.dets]
@@ -740,6 +745,10 @@ class HierarchicalController(LinearizingController):
         vanish) and N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2,
         and on the closed loop the tension is m_L N1 / |p3|)."""
         return super().monitor_names() + ("R33", "N1")
+
+    def monitor_signs(self):
+        """All four monitors are positive at hover and on regular trajectories."""
+        return (1, 1, 1, 1)
 
     def singular_condition(self, t, x):
         """The condition of §3.3 nearest to zero at (t, x): N1 = x_Lz'' + g (relative to g),

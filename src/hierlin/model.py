@@ -206,8 +206,10 @@ class QuadLoad:
 
         The model is valid while T > 0 (a taut cable); T = m_L g at hover.
         """
-        x = self.validate_state(x)
-        u = validate_input(u)
+        return self.tension_unchecked(self.validate_state(x), validate_input(u))
+
+    def tension_unchecked(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`tension` without validation (for integrators)."""
         P = self.params
         q = np.moveaxis(x[..., 0:4], -1, 0)
         R = quat_to_rot(*q)

@@ -232,7 +232,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         d = control(t, x)
         vals = controller.monitors(t, x, d)
         if has_tension:
-            vals.append(float(model.tension(x, d.u)))
+            vals.append(float(model.tension_unchecked(x, d.u)))
         return np.array(vals)
 
     solver = solvers[method](rhs, 0.0, x0, t_end, rtol=rtol, atol=atol, max_step=max_step)
@@ -244,10 +244,15 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     bar = _progress_bar(progress, t_end)
     n_steps = 0
     try:
-        for k, gk in enumerate(g_prev):
-            if gk == 0 or (k >= len(monitor_names) and gk <= 0) or not np.isfinite(gk):
-                st, what = _event_status(k, monitor_names, has_tension)
-                raise _Stop(st, 0.0, x0, f"{what} = {gk:.3e} <= 0 at the initial state")
+        signs = list(controller.monitor_signs() or [0] * len(monitor_names)) + ([1] if has_tension else [])
+        wrong = [k for k, gk in enumerate(g_prev)
+                 if gk == 0 or not np.isfinite(gk) or (signs[k] != 0 and np.sign(gk) != signs[k])]
+        if wrong:
+            st, what = _event_status(wrong[0], monitor_names, has_tension)
+            listed = ", ".join(f"{_event_status(k, monitor_names, has_tension)[1]} = {g_prev[k]:.3e}"
+                               for k in wrong)
+            raise _Stop(st, 0.0, x0, "the initial state is singular or on the singular side of "
+                        f"a condition (regular states have the hover signs): {listed}")
         while solver.status == "running":
             t_old = solver.t
             try:
@@ -266,7 +271,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 roots = []
                 for k in crossed:
                     fk = lambda s, k=k: monitors(s, sol(s))[k]
-                    roots.append((scipy.optimize.brentq(fk, t_old, solver.t, xtol=1e-12, rtol=4e-16), k))
+                    roots.append((scipy.optimize.brentq(fk, t_old, solver.t, xtol=1e-12, rtol=1e-15), k))
                 root, k = min(roots)  # the earliest
                 if has_tension:  # a slack cable ends the model's validity: it wins a tie
                     slack = [r for r in roots if r[1] == len(g_new) - 1 and r[0] - root <= 1e-9]
@@ -333,7 +338,7 @@ def _result(model, controller, ts, X, status, message, t_stop, x_stop, settings,
     dev = h - Lh
     for j, period in controller._periodic.items():
         dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
-    tension = model.tension(X, d.u) if has_tension else None
+    tension = model.tension_unchecked(X, d.u) if has_tension else None
     settings = dict(settings)
     settings.update({
         "params": model.params.as_dict() if hasattr(model.params, "as_dict") else repr(model.params),

@@ -241,6 +241,11 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
         raise InvalidInputError(
             f"{name} contains NaN or Inf (row {k}: {batch[k].tolist()}); pass finite values"
         )
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries give inf: refused below
+        return _check_manifold(arr, batch, name, tol)
+
+
+def _check_manifold(arr, batch, name, tol):
     checks = (
         ("q", np.abs(np.linalg.norm(batch[:, 0:4], axis=1) - 1.0),
          "the quaternion q = x[0:4] must have unit norm; normalize it (or pass normalize=True)"),
@@ -252,6 +257,7 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
          "remove its component along p"),
     )
     for label, err, fix in checks:
+        err = np.where(np.isfinite(err), err, np.inf)
         if np.any(err > tol):
             k = int(np.argmax(err))
             what = f"|‖{label}‖ - 1|" if label in ("q", "p") else f"|{label}|"
