@@ -18,6 +18,8 @@ from .gains import LQR, Poles, brunovsky, lqr_gain, pole_gain
 from .references import Hover, Reference, Saddle
 from .controller import Diagnostics, HierarchicalController, LinearizingController
 from .simulate import SimulationResult, Status, simulate
+from .trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints
+from .certify import Certificate, certify
 
 __version__ = "0.1.0"
 
@@ -32,5 +34,6 @@ __all__ = [
     "Hover", "Reference", "Saddle",
     "Diagnostics", "HierarchicalController", "LinearizingController",
     "SimulationResult", "Status", "simulate",
+    "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify",
     "__version__",
 ]

@@ -94,6 +94,37 @@ def _cmd_codegen(args) -> int:
     return 0
 
 
+def _cmd_certify(args) -> int:
+    import hierlin as hl
+    from .certify import certify
+    from .trajectories import Circle, FigureEight, load_waypoints
+
+    name = args.reference
+    if name == "saddle":
+        ref = hl.Saddle(period=args.period or 7.0)
+    elif name == "circle":
+        ref = Circle(period=args.period or 8.0, radius=args.radius or 2.0)
+    elif name in ("figure8", "figure-eight"):
+        ref = FigureEight(period=args.period or 10.0, size=args.radius or 2.0)
+    else:
+        ref = load_waypoints(name, total_time=args.total_time)
+    x0 = {"paper": hl.paper_initial_state(), "none": None}.get(args.x0)
+    if args.x0 == "start":
+        from .flatness import flat_to_state
+
+        D = ref.derivatives(np.array([0.0]), 6)
+        x0 = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3]).x[0]
+        x0[7:10] += np.array(args.offset)
+    cert = certify(ref, x0=x0, search=not args.no_search)
+    print(cert.describe())
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _write_json_atomic(out, cert.as_dict(), args.force)
+        print(f"wrote {out}")
+    return 0 if cert.regular else 1
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -114,6 +145,19 @@ def main(argv=None) -> int:
                    help="a hover reference at this load position instead of the saddle")
     c.add_argument("--force", action="store_true", help="overwrite existing files")
     c.set_defaults(func=_cmd_codegen)
+    k = sub.add_parser("certify", help="pre-flight certificate of regularity for a reference")
+    k.add_argument("reference", help="saddle, circle, figure8, or a waypoint file (.csv or .toml)")
+    k.add_argument("--period", type=float, default=None, help="period in s (periodic references)")
+    k.add_argument("--radius", type=float, default=None, help="radius / size in m (circle, figure8)")
+    k.add_argument("--total-time", type=float, default=None, help="duration in s (waypoints)")
+    k.add_argument("--x0", choices=("start", "paper", "none"), default="start",
+                   help="transient from the reference's start (+ --offset), eq. (18), or none")
+    k.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("DX", "DY", "DZ"),
+                   help="initial load offset from the reference in m (with --x0 start)")
+    k.add_argument("--no-search", action="store_true", help="skip the fastest-period search")
+    k.add_argument("--json", default=None, help="write the certificate to this JSON file")
+    k.add_argument("--force", action="store_true", help="overwrite an existing JSON file")
+    k.set_defaults(func=_cmd_certify)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -112,6 +112,10 @@ class Saddle(Reference):
         if self.period <= 0:
             raise InvalidInputError(f"period must be positive (in s); got period = {self.period!r}")
 
+    def with_period(self, period: float) -> "Saddle":
+        """The same saddle with another period."""
+        return Saddle(period, self.radius, self.amplitude, self.offset)
+
     def derivatives(self, t, order: int) -> np.ndarray:
         t = _check_time(t)
         order = _check_order(order)

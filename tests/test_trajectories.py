@@ -1,0 +1,160 @@
+import math
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.certify import certify, trajectory_metrics
+from hierlin.flatness import flat_to_state
+from hierlin.singularity import critical_period
+from hierlin.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints, min_derivative_spline
+
+WP = [[0, 0, 0], [2, 1, 1], [4, 0, 0.5], [5, -1, 0]]
+REFS = [Circle(period=6.0, radius=1.5, center=(1, 2), height=3), FigureEight(period=9.0, climb=0.5),
+        Step(start=(0, 0, 0), end=(1, 2, 0.5), t0=0.5, duration=2.0), Waypoints(WP, total_time=8.0),
+        hl.Saddle(6.5)]
+
+
+@pytest.mark.parametrize("ref", REFS, ids=lambda r: type(r).__name__)
+def test_derivatives_against_finite_differences(ref):
+    """Central differences of derivative k-1 (h = 1e-5 s: truncation ~ h^2 |x^(k+2)|, rounding
+    ~ 1e-16 |x^(k-1)| / h) agree with derivative k to 1e-6 relative, k = 1..7."""
+    t = np.linspace(0.05, 7.9, 23)
+    h = 1e-5
+    D = ref.derivatives(t, 7)
+    Dp, Dm = ref.derivatives(t + h, 7), ref.derivatives(t - h, 7)
+    for k in range(1, 8):
+        fd = (Dp[:, k - 1] - Dm[:, k - 1]) / (2 * h)
+        scale = 1 + np.abs(D[:, k]).max()
+        assert np.abs(fd - D[:, k]).max() <= 1e-6 * scale * max(1, np.abs(D[:, k - 1]).max()), (k, ref)
+
+
+def test_closed_forms():
+    c = Circle(period=5.0, radius=2.0, center=(1.0, -1.0), height=2.0)
+    t = np.linspace(0, 5, 11)
+    D = c.derivatives(t, 2)
+    np.testing.assert_allclose((D[:, 0, 0] - 1) ** 2 + (D[:, 0, 1] + 1) ** 2, 4.0)
+    w = 2 * np.pi / 5
+    np.testing.assert_allclose(np.hypot(D[:, 2, 0], D[:, 2, 1]), 2 * w**2)  # centripetal
+    f = FigureEight(period=4.0, size=2.0)
+    D = f.derivatives(t, 1)
+    np.testing.assert_allclose(D[:, 0, 1], np.sin(np.pi * t), atol=1e-12)  # (a/2) sin(2 w t)
+    x, y = D[:, 0, 0], D[:, 0, 1]
+    np.testing.assert_allclose(y**2, x**2 * (1 - (x / 2) ** 2), atol=1e-12)  # Gerono
+
+
+def test_single_segment_is_the_order_6_smoothstep():
+    """S_6(x) = x^7 sum_n C(6+n, n) C(13, 6-n) (-x)^n: the unique degree-13 polynomial with
+    S(0) = 0, S(1) = 1 and derivatives 1..6 zero at both ends."""
+    c = min_derivative_spline([0.0, 1.0], [0.0, 1.0], r=7)[0]
+    ref = np.zeros(14)
+    for n in range(7):
+        ref[7 + n] = math.comb(6 + n, n) * math.comb(13, 6 - n) * (-1) ** n
+    np.testing.assert_allclose(c, ref, atol=1e-7 * np.abs(ref).max())
+
+
+def test_waypoints_pass_through_and_are_C6():
+    w = Waypoints(WP, total_time=10.0)
+    D = w.derivatives(np.array(w.times), 6)
+    np.testing.assert_allclose(D[:, 0, :3], WP, atol=1e-10)
+    for tk in w.times:
+        a, b = w.derivatives(np.array([tk - 1e-9, tk + 1e-9]), 6)
+        assert np.abs(a - b).max() < 1e-5 * (1 + np.abs(a).max())
+    np.testing.assert_allclose(w.derivatives(np.array([0.0, 10.0, 12.0]), 6)[:, 1:], 0, atol=1e-9)
+    assert w.smoothness() == 6
+
+
+def test_min_derivative_spline_minimizes():
+    """Adding any admissible perturbation (a C^(2r-2) piecewise polynomial with the same knots
+    vanishing at the knots with rest-to-rest ends) does not lower the r-th derivative energy."""
+    times, vals, r = np.array([0.0, 1.0, 2.5, 3.0]), np.array([0.0, 1.0, -1.0, 0.5]), 4
+    c = min_derivative_spline(times, vals, r)
+
+    def energy(coeffs):
+        total = 0.0
+        tau = np.linspace(0, 1, 2001)
+        for i, ci in enumerate(coeffs):
+            h = times[i + 1] - times[i]
+            d = np.polynomial.polynomial.polyder(ci, r)
+            total += np.trapezoid(np.polynomial.polynomial.polyval(tau, d) ** 2, tau) / h ** (2 * r - 1)
+        return total
+
+    E = energy(c)
+    for extra in (1, 2):  # rest to rest to higher order: admissible, so not better
+        assert energy(min_derivative_spline(times, vals, r + extra)) >= E - 1e-9
+    rng = np.random.default_rng(0)
+    # eps tau^r (1 - tau)^r on one segment: vanishes to order r - 1 at both of its ends
+    b = np.polynomial.polynomial.polymul(np.polynomial.polynomial.polypow([0, 1], r),
+                                         np.polynomial.polynomial.polypow([1, -1], r))
+    for seg in range(3):
+        for eps in rng.normal(size=3):
+            pert = [np.polynomial.polynomial.polyadd(ci, eps * b if i == seg else 0 * b) for i, ci in enumerate(c)]
+            assert energy(pert) >= E - 1e-9
+
+
+def test_load_waypoints(tmp_path):
+    (tmp_path / "w.csv").write_text("x,y,z,t\n0,0,0,0\n1,0,0,2\n1,1,0.5,5\n")
+    w = load_waypoints(tmp_path / "w.csv")
+    assert w.times == (0.0, 2.0, 5.0)
+    (tmp_path / "w.toml").write_text("points = [[0, 0, 0], [1, 0, 0], [1, 1, 0.5]]\ntotal_time = 6.0\n")
+    w2 = load_waypoints(tmp_path / "w.toml")
+    assert w2.total_time == 6.0 and len(w2.points) == 3
+    (tmp_path / "bad.csv").write_text("x,y\n0,0\n1,1\n")
+    with pytest.raises(hl.InvalidInputError, match="header"):
+        load_waypoints(tmp_path / "bad.csv")
+
+
+def test_certificate_reproduces_the_papers_sweep():
+    for T, ok in ((5.0, False), (6.0, True), (6.5, True), (7.0, True)):
+        assert certify(hl.Saddle(T), search=False).regular is ok
+    cert = certify(hl.Saddle(7.0))
+    T_c, cond = critical_period(lo=5.0, hi=7.0)
+    assert cert.fastest["value"] == pytest.approx(T_c, abs=2e-3) and cert.fastest["condition"] == cond
+
+
+def _metrics_from_run(model, ctrl, res):
+    a_Lz = model.dynamics(res.x, res.u)[:, 12]
+    return trajectory_metrics(res.t, res.x, res.u, res.tension, a_Lz + model.params.g)
+
+
+def test_certificate_agrees_with_simulation(model):
+    """Margins along the analytic transient equal those recorded by the simulation (1e-6)."""
+    x0 = hl.paper_initial_state()
+    cert = certify(hl.Saddle(7.0), x0=x0, t_end=21.0, n_samples=2101, search=False)
+    ctrl = hl.HierarchicalController(model, hl.Saddle(7.0))
+    res = hl.simulate(model, ctrl, x0, t_end=21.0, t_eval=np.linspace(0, 21, 2101))
+    m = _metrics_from_run(model, ctrl, res)
+    for key in ("min_N1", "max_p3", "min_R33", "max_pRe3", "min_tension", "max_thrust",
+                "max_tilt_deg", "max_swing_deg"):
+        assert m[key] == pytest.approx(cert.transient[key], abs=1e-6), key
+    np.testing.assert_allclose(m["max_abs_moment"], cert.transient["max_abs_moment"], atol=1e-6)
+
+
+def test_waypoint_flight_is_flown_as_certified(model):
+    w = Waypoints(WP, total_time=8.0)
+    D = w.derivatives(np.array([0.0]), 6)
+    x0 = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3]).x[0]
+    x0[7:10] += [0.2, -0.1, 0.1]
+    cert = certify(w, x0=x0, t_end=13.0, n_samples=1301)
+    assert cert.regular and cert.fastest["kind"] == "total_time"
+    ctrl = hl.HierarchicalController(model, w)
+    res = hl.simulate(model, ctrl, x0, t_end=13.0, t_eval=np.linspace(0, 13, 1301))
+    assert res.status is hl.Status.COMPLETED and np.all(res.max_deviation <= 1e-8)
+    m = _metrics_from_run(model, ctrl, res)
+    for key in ("min_N1", "max_p3", "min_R33", "max_pRe3", "min_tension"):
+        assert m[key] == pytest.approx(cert.transient[key], abs=1e-6), key
+    # faster than the fastest regular total time: certified singular, and the flight stops
+    fast = w.with_total_time(0.9 * cert.fastest["value"])
+    assert not certify(fast, search=False).regular
+    D = fast.derivatives(np.array([0.0]), 6)
+    x0f = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3]).x[0]
+    resf = hl.simulate(model, hl.HierarchicalController(model, fast), x0f, t_end=fast.total_time + 2)
+    assert resf.status is not hl.Status.COMPLETED
+
+
+def test_cli_certify(tmp_path, capsys):
+    from hierlin.cli import main
+
+    assert main(["certify", "saddle", "--period", "7", "--x0", "paper", "--json", str(tmp_path / "c.json")]) == 0
+    assert "REGULAR" in capsys.readouterr().out
+    assert main(["certify", "saddle", "--period", "5", "--no-search"]) == 1
