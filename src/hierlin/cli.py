@@ -125,6 +125,13 @@ def _cmd_certify(args) -> int:
     return 0 if cert.regular else 1
 
 
+def _cmd_compare(args) -> int:
+    from .compare import compare
+
+    compare(Path(args.out), rate=args.rate, quick=args.quick, force=args.force, progress=True)
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -158,6 +165,12 @@ def main(argv=None) -> int:
     k.add_argument("--json", default=None, help="write the certificate to this JSON file")
     k.add_argument("--force", action="store_true", help="overwrite an existing JSON file")
     k.set_defaults(func=_cmd_certify)
+    m = sub.add_parser("compare", help="controllers side by side under sample-and-hold (table + figure)")
+    m.add_argument("--out", required=True, help="output folder")
+    m.add_argument("--rate", type=float, default=500.0, help="control rate in Hz (default 500)")
+    m.add_argument("--quick", action="store_true", help="half-length runs and two rates (for tests)")
+    m.add_argument("--force", action="store_true", help="overwrite existing files")
+    m.set_defaults(func=_cmd_compare)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -201,6 +201,25 @@ class QuadLoad:
                for i in range(STATE_DIM)]
         return _stack(out, x.shape[:-1])
 
+    def force_terms(self, x: np.ndarray, F_L, F_B) -> np.ndarray:
+        """Change of xdot caused by external forces F_L on the load and F_B on the drone (N,
+        world frame), for single states (19,).
+
+        From Newton for both bodies with the tension T an unknown (taut cable):
+        T = m_L (m_B l |p'|^2 - (p, f R e3 + F_B)) / m + m_B (p, F_L) / m, so
+        v_L' = (F_L - T p) / m_L - g e3 and omega' = p × (F_L / m_L - (f R e3 + F_B) / m_B) / l.
+        The terms below are what F_L, F_B add to eqs. (2) and (4).
+        """
+        P = self.params
+        p = x[13:16]
+        F_L = np.asarray(F_L, dtype=float)  # (a diverging run may overflow here; it is stopped)
+        F_B = np.asarray(F_B, dtype=float)
+        dT = (-P.m_L * (p @ F_B) + P.m_B * (p @ F_L)) / P.m_total
+        out = np.zeros(STATE_DIM)
+        out[10:13] = F_L / P.m_L - dT * p / P.m_L
+        out[16:19] = np.cross(p, F_L / P.m_L - F_B / P.m_B) / P.l
+        return out
+
     def tension(self, x, u) -> np.ndarray:
         """Cable tension in N: T = m_L (m_B l (p', p') - (p, f R e3)) / (m_B + m_L).
 

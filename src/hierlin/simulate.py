@@ -19,7 +19,7 @@ import scipy.optimize
 
 from .errors import InvalidInputError, SimulationError, SingularStateError
 
-__all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
+__all__ = ["Status", "SimulationResult", "simulate", "linear_response", "paper_outputs"]
 
 
 class Status(enum.Enum):
@@ -99,9 +99,16 @@ class SimulationResult:
         return self.dets[:, 1]
 
     @property
-    def max_deviation(self) -> np.ndarray:
-        """max_t |h_i(t) - L_i(t)| for each output."""
-        return np.max(np.abs(self.deviation), axis=0)
+    def max_deviation(self):
+        """max_t |h_i(t) - L_i(t)| for each output (None for a controller without linearized
+        coordinates)."""
+        return None if self.deviation is None else np.max(np.abs(self.deviation), axis=0)
+
+    def tracking_error(self, t_from: float = 0.0) -> np.ndarray:
+        """‖x_L - x_d‖ in m at the samples with t >= t_from."""
+        sel = self.t >= t_from
+        h = self.h[sel]
+        return np.linalg.norm(h[:, 0:3], axis=1)
 
     @property
     def ok(self) -> bool:
@@ -124,8 +131,9 @@ def _version():
 def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.01,
              method: str = "DOP853", rtol: float = 1e-10, atol: float = 1e-12,
              max_step: float = np.inf, norm_tol: float = 1e-6, singular_margin: float = 1e-6,
-             integrator: str = "python", throw: bool = False,
-             progress: bool = False) -> SimulationResult:
+             integrator: str = "python", control_rate: float | None = None, delay: float = 0.0,
+             limits=None, noise=None, disturbance=None, max_substep: float = 1e-3,
+             throw: bool = False, progress: bool = False) -> SimulationResult:
     """Simulate the closed loop of ``model`` with ``controller`` from ``x0`` on [0, t_end].
 
     Parameters
@@ -163,6 +171,20 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         accepted steps (``t_eval`` and ``dt`` are ignored), and a singular monitor stops the run
         at the first step past it (the event is located to one step, not by root finding).
         Needs a controller with the compiled backend and the plant it was built for.
+    control_rate : float, optional
+        Sample-and-hold control at this rate in Hz (default: continuous control). With it, or
+        with any of the next options, the run goes through
+        :func:`hierlin.conditions.simulate_sampled` (RK4 substeps of at most ``max_substep``
+        between control instants; samples at the control instants).
+    delay : float
+        Measurement delay in s (rounded to whole control periods).
+    limits : ActuatorLimits, optional
+    noise : MeasurementNoise, optional
+    disturbance : Disturbance, optional
+        See :mod:`hierlin.conditions`. Model mismatch: pass a ``model`` whose parameters differ
+        from the controller's.
+    max_substep : float
+        Largest RK4 substep in s under sample-and-hold (default 1 ms).
     throw : bool
         Raise :class:`~hierlin.errors.SimulationError` (carrying the partial result) when the
         run does not complete, instead of returning it with its status.
@@ -199,6 +221,15 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 or t_eval[0] < 0 or t_eval[-1] > t_end + 1e-12 or not np.all(np.isfinite(t_eval)):
             raise InvalidInputError("t_eval must be a nonempty increasing array of times in [0, t_end]")
 
+    if control_rate is not None or delay or limits is not None or noise is not None or disturbance is not None:
+        from .conditions import simulate_sampled
+
+        base = {"method": "RK4", "rtol": None, "atol": None, "max_step": max_substep, "dt": None,
+                "norm_tol": norm_tol, "singular_margin": None, "t_end": float(t_end)}
+        return simulate_sampled(model, controller, x0, float(t_end), control_rate=control_rate,
+                                delay=float(delay), limits=limits, noise=noise,
+                                disturbance=disturbance, max_substep=float(max_substep),
+                                norm_tol=norm_tol, throw=throw, base_settings=base)
     if integrator not in ("python", "compiled"):
         raise InvalidInputError(f"integrator must be 'python' or 'compiled'; got {integrator!r}")
     if integrator == "compiled":
@@ -327,29 +358,47 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                    n_rhs[0], throw)
 
 
+def paper_outputs(t, x, reference) -> np.ndarray:
+    """h = (x_Lz - z_d, x_Lx - x_d, x_Ly - y_d, psi - psi_d) (psi wrapped), shape (K, 4)."""
+    from .state import yaw_of_quat
+
+    r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
+    h = np.stack([x[:, 9] - r[:, 2], x[:, 7] - r[:, 0], x[:, 8] - r[:, 1],
+                  yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
+    h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
+    return h
+
+
 def _result(model, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps, n_rhs,
-            throw):
+            throw, u_applied=None):
     has_tension = hasattr(model, "tension")
-    d = controller.evaluate_unchecked(ts, X)
-    xi = tuple(np.array(a) for a in d.xi)
-    linear = tuple(linear_response(M, a[0], ts) for M, a in zip(controller.closed_loop, xi))
-    h = np.stack([a[:, 0] for a in xi], axis=-1)
-    Lh = np.stack([a[:, 0] for a in linear], axis=-1)
-    dev = h - Lh
-    for j, period in controller._periodic.items():
-        dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
-    tension = model.tension_unchecked(X, d.u) if has_tension else None
+    if hasattr(controller, "closed_loop") and hasattr(controller, "evaluate_unchecked"):
+        d = controller.evaluate_unchecked(ts, X)
+        xi = tuple(np.array(a) for a in d.xi)
+        linear = tuple(linear_response(M, a[0], ts) for M, a in zip(controller.closed_loop, xi))
+        h = np.stack([a[:, 0] for a in xi], axis=-1)
+        Lh = np.stack([a[:, 0] for a in linear], axis=-1)
+        dev = h - Lh
+        for j, period in controller._periodic.items():
+            dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
+        dets = np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1)
+        u = d.u if u_applied is None else u_applied
+    else:  # a baseline: no linearized coordinates
+        u = u_applied if u_applied is not None else np.array([controller(t, x) for t, x in zip(ts, X)])
+        xi, linear, dev = (), (), None
+        h = paper_outputs(ts, X, controller.reference)
+        dets = np.zeros((len(ts), 0))
+    tension = model.tension_unchecked(X, u) if has_tension else None
     settings = dict(settings)
     settings.update({
         "params": model.params.as_dict() if hasattr(model.params, "as_dict") else repr(model.params),
-        "gains": [F.tolist() for F in controller.gains],
+        "gains": [np.asarray(F).tolist() for F in getattr(controller, "gains", ())],
         "reference": repr(controller.reference),
         "controller": type(controller).__name__,
         "hierlin_version": _version(),
     })
     result = SimulationResult(
-        t=ts, x=X, u=d.u, h=h, xi=xi, linear=linear, deviation=dev,
-        dets=np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1),
+        t=ts, x=X, u=u, h=h, xi=xi, linear=linear, deviation=dev, dets=dets,
         tension=tension, status=status, message=message, t_final=float(t_stop), x_final=x_stop,
         settings=settings, n_steps=n_steps, n_rhs=n_rhs)
     if throw and status is not Status.COMPLETED:
