@@ -135,6 +135,12 @@ class LinearizingController:
     singular_tol : float
         The state is declared singular when ``|det beta| / prod_i ‖beta_i‖`` (a scale-free
         measure in [0, 1]; for a scalar, beta = 0 exactly) falls below this (default 1e-12).
+    backend : {"auto", "compiled", "python"}
+        Compiled C kernel (cached on disk) or generated Python; "auto" compiles when a C
+        compiler is available.
+    state_checks : dict, optional
+        What the compiled kernel checks itself: ``{"unit": [(start, length), ...],
+        "ortho": [(a, b), ...], "tol": float}`` (unit-norm blocks and orthogonal 3-vectors).
     """
 
     def __init__(self, linearization: Linearization | None, reference: Reference, gains=None, *,

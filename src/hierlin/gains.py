@@ -91,7 +91,13 @@ class LQR:
 
 @dataclass(frozen=True)
 class Poles:
-    """Gain design by pole placement for one chain."""
+    """Gain design by pole placement for one chain.
+
+    Parameters
+    ----------
+    poles : sequence of complex
+        The eigenvalues of A + B F (as many as the chain's length; complex ones in pairs).
+    """
 
     poles: tuple
 

@@ -126,6 +126,11 @@ def quat_to_rot(q0, q1, q2, q3):
 
     Works component-wise on floats, arrays or symbols and returns a 3x3 nested list, so the
     same formula serves the numeric dynamics and the symbolic engine.
+
+    Parameters
+    ----------
+    q0, q1, q2, q3 : float, array or symbol
+        The quaternion components, scalar first.
     """
     return [
         [1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)],
@@ -148,9 +153,18 @@ def yaw_of_quat(q, atan2=np.arctan2):
 
 
 def rot_to_quat(R) -> np.ndarray:
-    """Unit quaternion (scalar first, q0 >= 0) of rotation matrices, shape (..., 3, 3).
+    """Unit quaternion (scalar first, q0 >= 0) of rotation matrices.
 
     Uses the numerically stable branch choice of Shepperd's method.
+
+    Parameters
+    ----------
+    R : array_like, shape (..., 3, 3)
+        Rotation matrices (body to world).
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., 4)
     """
     R = np.asarray(R, dtype=float)
     if R.shape[-2:] != (3, 3):
@@ -215,6 +229,16 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
 
     Checks: shape, finite entries, | ‖q‖ - 1 | <= tol, | ‖p‖ - 1 | <= tol and
     |(p, omega)| <= tol (1 + ‖omega‖), tol = 1e-9 by default.
+
+    Parameters
+    ----------
+    x : array_like, (19,) or (N, 19)
+    name : str
+        The argument's name, used in error messages.
+    tol : float
+        Manifold tolerance (default 1e-9).
+    normalize : bool
+        See below.
 
     With ``normalize=True`` (for states from an estimator: slightly non-unit quaternions), a
     state within :data:`NORMALIZE_TOL` (0.1) of the manifold is projected onto it (a new array,

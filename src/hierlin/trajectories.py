@@ -328,7 +328,17 @@ class Step(Reference):
 
 def load_waypoints(path, *, total_time: float | None = None, r: int = 7) -> Waypoints:
     """Waypoints from a CSV (columns x, y, z[, psi][, t], header optional) or a TOML file
-    (``points = [[x, y, z], ...]``, optional ``times``, ``total_time``, ``r``)."""
+    (``points = [[x, y, z], ...]``, optional ``times``, ``total_time``, ``r``).
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``.csv`` or ``.toml`` file.
+    total_time : float, optional
+        Duration when the file gives no times.
+    r : int
+        Minimized derivative (default 7, C^6).
+    """
     path = Path(path)
     if not path.exists():
         raise InvalidInputError(f"waypoint file {path} does not exist")
