@@ -27,6 +27,15 @@ def _write_json_atomic(path: Path, data: dict, force: bool) -> None:
 def _cmd_simulate(args) -> int:
     import hierlin as hl
 
+    if args.scenario is not None:
+        from .scenario import run_scenario
+
+        if args.out is None:
+            raise HierlinError("a scenario run needs --out DIR")
+        res = run_scenario(args.scenario, args.out, csv=True if args.csv else None, force=args.force)
+        print(f"hierlin simulate {args.scenario}: {res.status.value} ({res.message}); wrote {args.out}")
+        return 0 if res.ok else 1
+
     t0 = time.perf_counter()
     model = hl.QuadLoad()
     ref = hl.Saddle(period=args.period)
@@ -132,10 +141,23 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _cmd_animate(args) -> int:
+    from .animate import animate_result_dir
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise HierlinError(f"{out} exists; pass --force to overwrite it")
+    animate_result_dir(args.result, out, frames=args.frames, progress=True)
+    print(f"wrote {out}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("simulate", help="simulate the paper's closed loop and print its key numbers")
+    p = sub.add_parser("simulate", help="simulate the paper's closed loop (or a scenario file) and print its key numbers")
+    p.add_argument("scenario", nargs="?", default=None, help="a TOML scenario file (see hierlin.scenario)")
+    p.add_argument("--csv", action="store_true", help="also write result.csv (scenario runs)")
     p.add_argument("--period", type=float, default=7.0, help="saddle period T in s (default 7)")
     p.add_argument("--t-end", type=float, default=None, help="final time in s (default 3 T)")
     p.add_argument("--out", default=None, help="folder for simulate.json")
@@ -171,6 +193,12 @@ def main(argv=None) -> int:
     m.add_argument("--quick", action="store_true", help="half-length runs and two rates (for tests)")
     m.add_argument("--force", action="store_true", help="overwrite existing files")
     m.set_defaults(func=_cmd_compare)
+    a = sub.add_parser("animate", help="3-D animation (GIF) of a result folder from hierlin simulate SCENARIO")
+    a.add_argument("result", help="folder with result.npz and result.json")
+    a.add_argument("--out", required=True, help="output .gif")
+    a.add_argument("--frames", type=int, default=120, help="number of frames (default 120)")
+    a.add_argument("--force", action="store_true", help="overwrite an existing file")
+    a.set_defaults(func=_cmd_animate)
     args = parser.parse_args(argv)
     try:
         return args.func(args)
