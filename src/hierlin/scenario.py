@@ -14,7 +14,8 @@ Schema (every table but ``[reference]`` and ``[run]`` is optional)::
     [controller]   kind = "hierarchical" | "sampled-data" | "hover-lqr" | "hover-lqr-ff",
                    gains = "lqr" or 4 rows (hierarchical kinds), backend = "auto" | ...
     [initial]      state = "paper" | "reference" | "hover" | 19 numbers; offset = 3 numbers
-    [plant]        kind = "ode"; control_rate (Hz), delay (s); [plant.vehicle] for mismatch
+    [plant]        kind = "ode" | "mujoco"; control_rate (Hz), delay (s), timestep (s, MuJoCo);
+                   [plant.vehicle] for mismatch
     [solver]       method, rtol, atol, max_step
     [run]          t_end (s, required), dt (s)
     [output]       csv = true | false
@@ -48,7 +49,7 @@ _SCHEMA = {
                   "points": list, "times": list, "total_time": _NUM, "r": int},
     "controller": {"kind": str, "gains": (str, list), "backend": str},
     "initial": {"state": (str, list), "offset": list},
-    "plant": {"kind": str, "control_rate": _NUM, "delay": _NUM, "vehicle": dict},
+    "plant": {"kind": str, "control_rate": _NUM, "delay": _NUM, "vehicle": dict, "timestep": _NUM},
     "solver": {"method": str, "rtol": _NUM, "atol": _NUM, "max_step": _NUM},
     "run": {"t_end": _NUM, "dt": _NUM},
     "output": {"csv": bool},
@@ -63,7 +64,7 @@ _REFERENCE_KEYS = {
 }
 _CHOICES = {("controller", "kind"): ("hierarchical", "sampled-data", "hover-lqr", "hover-lqr-ff"),
             ("controller", "backend"): ("auto", "compiled", "python"),
-            ("plant", "kind"): ("ode",),
+            ("plant", "kind"): ("ode", "mujoco"),
             ("solver", "method"): ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA"),
             ("reference", "kind"): tuple(_REFERENCE_KEYS)}
 
@@ -148,9 +149,11 @@ class Scenario:
         for key in ("method", "rtol", "atol", "max_step"):
             if key in d.get("solver", {}):
                 kw[key] = d["solver"][key]
-        for key in ("control_rate", "delay"):
+        for key in ("control_rate", "delay", "timestep"):
             if key in d.get("plant", {}):
                 kw[key] = float(d["plant"][key])
+        if d.get("plant", {}).get("kind", "ode") == "mujoco":
+            kw["plant"] = "mujoco"
         return hl.QuadLoad(plant_params), ctrl, x0, kw
 
 

@@ -133,6 +133,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
              max_step: float = np.inf, norm_tol: float = 1e-6, singular_margin: float = 1e-6,
              integrator: str = "python", control_rate: float | None = None, delay: float = 0.0,
              limits=None, noise=None, disturbance=None, max_substep: float = 1e-3,
+             plant: str = "ode", timestep: float = 1e-3,
              throw: bool = False, progress: bool = False) -> SimulationResult:
     """Simulate the closed loop of ``model`` with ``controller`` from ``x0`` on [0, t_end].
 
@@ -185,6 +186,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         from the controller's.
     max_substep : float
         Largest RK4 substep in s under sample-and-hold (default 1 ms).
+    plant : {"ode", "mujoco"}
+        "mujoco" flies the vehicle in MuJoCo (:mod:`hierlin.mujoco_plant`, optional extra) with
+        sample-and-hold at ``control_rate``; MuJoCo's RK4 step is ``timestep``.
+    timestep : float
+        MuJoCo's step in s (default 1 ms; the control period must be a multiple).
     throw : bool
         Raise :class:`~hierlin.errors.SimulationError` (carrying the partial result) when the
         run does not complete, instead of returning it with its status.
@@ -221,6 +227,17 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 or t_eval[0] < 0 or t_eval[-1] > t_end + 1e-12 or not np.all(np.isfinite(t_eval)):
             raise InvalidInputError("t_eval must be a nonempty increasing array of times in [0, t_end]")
 
+    if plant not in ("ode", "mujoco"):
+        raise InvalidInputError(f"plant must be 'ode' or 'mujoco'; got {plant!r}")
+    if plant == "mujoco":
+        from .mujoco_plant import simulate_mujoco
+
+        x0 = model.validate_state(x0, "x0")
+        base = {"method": "MuJoCo RK4", "rtol": None, "atol": None, "max_step": timestep, "dt": None,
+                "norm_tol": norm_tol, "singular_margin": None, "t_end": float(t_end)}
+        return simulate_mujoco(model, controller, np.array(x0, dtype=float), float(t_end),
+                               control_rate=control_rate, timestep=float(timestep),
+                               norm_tol=norm_tol, throw=throw, base_settings=base)
     if control_rate is not None or delay or limits is not None or noise is not None or disturbance is not None:
         from .conditions import simulate_sampled
 
