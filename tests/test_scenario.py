@@ -72,3 +72,44 @@ def test_animate_writes_a_gif(tmp_path):
     with Image.open(tmp_path / "a.gif") as im:
         assert im.n_frames == 8
     assert main(["animate", str(tmp_path / "r"), "--out", str(tmp_path / "a.gif")]) == 2  # no --force
+
+
+def _chromium():
+    import os
+    import shutil
+
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        if os.environ.get("HIERLIN_REQUIRE_BROWSER"):
+            pytest.fail("HIERLIN_REQUIRE_BROWSER is set but no chromium is installed")
+        pytest.skip("no headless chromium here (CI installs Debian's chromium and requires it)")
+    return path
+
+
+def test_html_page_in_a_headless_browser(tmp_path):
+    """The interactive page loads in Debian's chromium without script errors and draws the
+    scene (a WebGL canvas in the DOM, a screenshot that is not blank)."""
+    import subprocess
+
+    from PIL import Image
+
+    browser = _chromium()
+    path = tmp_path / "s.toml"
+    path.write_text('[reference]\nkind = "circle"\nperiod = 4.0\nradius = 1.0\n[initial]\nstate = "reference"\n'
+                    '[run]\nt_end = 2.0\n')
+    assert main(["simulate", str(path), "--out", str(tmp_path / "r")]) == 0
+    page = tmp_path / "run.html"
+    assert main(["animate", str(tmp_path / "r"), "--out", str(page), "--frames", "10"]) == 0
+    flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={tmp_path / 'profile'}", "--enable-unsafe-swiftshader",
+             "--window-size=1000,800", "--virtual-time-budget=8000", "--enable-logging=stderr", "--v=0"]
+    dom = subprocess.run(flags + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    assert "js-plotly-plot" in dom.stdout and "gl-container" in dom.stdout
+    assert "Uncaught" not in dom.stderr
+    shot = tmp_path / "shot.png"
+    subprocess.run(flags + [f"--screenshot={shot}", page.as_uri()], capture_output=True, timeout=120, check=True)
+    with Image.open(shot) as im:
+        colors = im.convert("RGB").getcolors(maxcolors=1 << 20)
+    assert colors is not None and len(colors) > 50

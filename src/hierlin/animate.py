@@ -1,7 +1,8 @@
 """3-D animation of a run (matplotlib, headless): the drone (body axes and a rotor cross), the
 cable, the load, the reference curve and the load's trail, saved as a GIF.
 
-``hierlin animate RESULT_DIR --out run.gif`` animates the ``result.npz`` / ``result.json`` that
+``hierlin animate RESULT_DIR --out run.gif`` (or ``run.html``: a self-contained interactive
+plotly page) animates the ``result.npz`` / ``result.json`` that
 ``hierlin simulate SCENARIO --out RESULT_DIR`` wrote.
 """
 
@@ -16,7 +17,7 @@ import numpy as np
 from .errors import HierlinError
 from .state import quat_to_rot
 
-__all__ = ["animate", "animate_result_dir"]
+__all__ = ["animate", "animate_html", "animate_result_dir"]
 
 
 def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 20,
@@ -128,5 +129,71 @@ def animate_result_dir(result_dir, out, *, frames: int = 120, progress: bool = F
     _, ctrl, _, _ = Scenario(meta["scenario_file"], meta["scenario"]).build()
     ref_xyz = ctrl.reference.derivatives(np.linspace(t[0], t[-1], 600), 0)[:, 0, 0:3]
     l = meta["settings"]["params"]["l"]
-    return animate(t, x, l, out, reference_xyz=ref_xyz, frames=frames, progress=progress,
-                   title=f"{Path(meta['scenario_file']).name}: {meta['status']}")
+    title = f"{Path(meta['scenario_file']).name}: {meta['status']}"
+    if Path(out).suffix.lower() == ".html":
+        return animate_html(t, x, l, out, reference_xyz=ref_xyz, frames=frames, title=title)
+    return animate(t, x, l, out, reference_xyz=ref_xyz, frames=frames, progress=progress, title=title)
+
+
+def animate_html(t, x, l, out, *, reference_xyz=None, frames: int = 120, title: str = "") -> Path:
+    """Write a self-contained interactive HTML page (plotly, optional extra ``hierlin[viz]``)
+    of the trajectory: drone, cable, load, the reference and the load's trail, with a
+    play button and a time slider.
+
+    Parameters are those of :func:`animate` (``out`` ends in ``.html``).
+    """
+    try:
+        import plotly.graph_objects as go
+    except ImportError as exc:  # pragma: no cover - the extra is installed in CI
+        raise HierlinError("the HTML animation needs the optional extra: pip install 'hierlin[viz]'") from exc
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    out = Path(out)
+    if out.suffix.lower() != ".html":
+        raise HierlinError(f"out must end in .html; got {out}")
+    idx = np.unique(np.linspace(0, len(t) - 1, min(frames, len(t))).astype(int))
+    x_L = x[:, 7:10]
+    x_B = x_L - l * x[:, 13:16]
+
+    def scene(i):
+        R = np.array(quat_to_rot(*x[i, 0:4]))
+        c = x_B[i]
+        arms = []
+        for s in (1, -1):
+            d = R[:, 0] + s * R[:, 1]
+            d = 0.25 * d / np.linalg.norm(d)
+            arms += [c - d, c + d, [None] * 3]
+        arms = np.array(arms, dtype=object)
+        return [
+            go.Scatter3d(x=x_L[: i + 1, 0], y=x_L[: i + 1, 1], z=x_L[: i + 1, 2], mode="lines",
+                         line=dict(color="orange", width=4), name="load trail"),
+            go.Scatter3d(x=[c[0], x_L[i, 0]], y=[c[1], x_L[i, 1]], z=[c[2], x_L[i, 2]], mode="lines",
+                         line=dict(color="black", width=3), name="cable"),
+            go.Scatter3d(x=[x_L[i, 0]], y=[x_L[i, 1]], z=[x_L[i, 2]], mode="markers",
+                         marker=dict(size=6, color="orange"), name="load"),
+            go.Scatter3d(x=arms[:, 0], y=arms[:, 1], z=arms[:, 2], mode="lines",
+                         line=dict(color="royalblue", width=8), name="drone"),
+        ]
+
+    data = scene(idx[0])
+    if reference_xyz is not None:
+        r = np.asarray(reference_xyz)
+        data.append(go.Scatter3d(x=r[:, 0], y=r[:, 1], z=r[:, 2], mode="lines",
+                                 line=dict(color="gray", width=2, dash="dash"), name="load reference"))
+    frames_ = [go.Frame(data=scene(i), name=f"{t[i]:.2f}", traces=[0, 1, 2, 3]) for i in idx]
+    pts = np.vstack([x_L, x_B])
+    lo, hi = pts.min(axis=0) - 0.5, pts.max(axis=0) + 0.5
+    fig = go.Figure(data=data, frames=frames_)
+    fig.update_layout(
+        title=title or "hierlin run",
+        scene=dict(xaxis=dict(range=[lo[0], hi[0]], title="x [m]"), yaxis=dict(range=[lo[1], hi[1]], title="y [m]"),
+                   zaxis=dict(range=[lo[2], hi[2]], title="z [m]"), aspectmode="data"),
+        updatemenus=[dict(type="buttons", buttons=[
+            dict(label="play", method="animate", args=[None, dict(frame=dict(duration=50, redraw=True), fromcurrent=True)]),
+            dict(label="pause", method="animate", args=[[None], dict(mode="immediate")])])],
+        sliders=[dict(steps=[dict(method="animate", label=f.name, args=[[f.name], dict(mode="immediate")])
+                             for f in frames_], currentvalue=dict(prefix="t = ", suffix=" s"))])
+    tmp = out.with_name(out.stem + ".tmp.html")
+    fig.write_html(tmp, include_plotlyjs=True, full_html=True, auto_play=False)
+    os.replace(tmp, out)
+    return out

@@ -195,7 +195,7 @@ def main(argv=None) -> int:
     m.set_defaults(func=_cmd_compare)
     a = sub.add_parser("animate", help="3-D animation (GIF) of a result folder from hierlin simulate SCENARIO")
     a.add_argument("result", help="folder with result.npz and result.json")
-    a.add_argument("--out", required=True, help="output .gif")
+    a.add_argument("--out", required=True, help="output .gif, or .html for an interactive page")
     a.add_argument("--frames", type=int, default=120, help="number of frames (default 120)")
     a.add_argument("--force", action="store_true", help="overwrite an existing file")
     a.set_defaults(func=_cmd_animate)
