@@ -129,3 +129,20 @@ def test_compare_quick(tmp_path):
     assert rows[("saddle T=7 from eq. (18)", "hierarchical sampled-data")]["outcome"] == "completed"
     r100 = [r for r in s["rates"] if r["rate_hz"] == 100][0]
     assert r100["sampled_data_max_dev_from_ideal_m"] < r100["held_max_dev_from_ideal_m"] / 10
+
+
+def test_geometric_controller(model):
+    """Sreenath-Lee-Kumar: on the reference its input equals the flatness map's (the feed-
+    forward is exact there), and it tracks the T = 7 saddle from eq. (18) at 500 Hz with a max
+    error over the last period below 5 mm (measured 1.8 mm)."""
+    from hierlin.baselines import GeometricController
+
+    ref = hl.Saddle(7.0)
+    g = GeometricController(model, ref)
+    t = np.array([0.0, 1.3, 4.1])
+    D = ref.derivatives(t, 6)
+    fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3])
+    for ti, xi, ui in zip(t, fs.x, fs.u):
+        np.testing.assert_allclose(g(ti, xi), ui, atol=1e-10)
+    res = hl.simulate(model, g, hl.paper_initial_state(), t_end=21.0, control_rate=500)
+    assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 5e-3

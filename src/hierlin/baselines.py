@@ -20,7 +20,7 @@ from .model import QuadLoad
 from .references import Reference
 from .state import quat_to_rot, validate_state
 
-__all__ = ["HoverLQR", "SampledDataController"]
+__all__ = ["HoverLQR", "SampledDataController", "GeometricController"]
 
 
 def _quat_mul(a, b):
@@ -211,3 +211,108 @@ class SampledDataController:
 
     def __repr__(self):
         return f"SampledDataController({self.controller!r}, rate={self.rate:g})"
+
+
+def _vee(S):
+    return np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def _hat(w):
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+
+class GeometricController:
+    """The geometric controller of Sreenath, Lee and Kumar ("Geometric control and
+    differential flatness of a quadrotor UAV with a cable-suspended load", CDC 2013; the
+    paper's refs. [6, 7]): load position on R^3 -> cable attitude on S^2 -> quadrotor attitude
+    on SO(3), with feed-forward from the flatness map of the reference.
+
+    With e_x = x_L - x_d, e_v = v_L - v_d (load position loop),
+    ``A = -k_x e_x - k_v e_v + (m_B + m_L)(a_d + g e3) + m_B l (p', p') p`` and the commanded cable
+    direction ``p_c = -A / ‖A‖``. On S^2, ``e_p = p × (p × p_c)``,
+    ``e_p' = p' - (p_c × p_c') × p``, and the force the drone must apply is
+    ``F = (A, p) p - F_pd - F_ff`` with ``F_pd = -k_q e_p - k_w e_p'`` and
+    ``F_ff = m_B l (p, p_c × p_c') (p × p') + m_B l (p_c × p_c'') × p``. Thrust
+    ``f = (F, R e3)``; the commanded attitude has ``b3 = F / ‖F‖`` and the reference yaw (Z-Y-X,
+    as in :mod:`hierlin.flatness`). On SO(3) (Lee, Leok and McClamroch 2010):
+    ``e_R = 1/2 vee(R_c^T R - R^T R_c)``, ``e_W = Omega - R^T R_c Omega_c`` and
+    ``M = -k_R e_R - k_W e_W + Omega × J Omega - J (hat(Omega) R^T R_c Omega_c - R^T R_c Omega_c')``.
+
+    The derivatives of the commanded quantities (p_c', p_c'', Omega_c, Omega_c') are taken from
+    the reference's flatness map (the feed-forward), not by differentiating the controller.
+
+    Parameters
+    ----------
+    model : QuadLoad
+    reference : Reference
+    k_x, k_v, k_q, k_w, k_R, k_W : float, optional
+        Gains; the defaults give natural frequencies of about 2, 6 and 25 rad/s for the load,
+        cable and attitude loops (damping 0.9) on the vehicle's masses and inertia.
+    """
+
+    def __init__(self, model: QuadLoad, reference: Reference, *, k_x=None, k_v=None, k_q=None,
+                 k_w=None, k_R=None, k_W=None):
+        if not isinstance(model, QuadLoad):
+            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        if not isinstance(reference, Reference):
+            raise InvalidInputError(f"reference must be a hierlin Reference; got {type(reference).__name__}")
+        self.model, self.reference = model, reference
+        P = model.params
+        m, mBl = P.m_total, P.m_B * P.l
+        J = np.diag(P.J)
+        z = 0.9
+        self.k_x = 4.0 * m if k_x is None else float(k_x)
+        self.k_v = 2 * z * 2.0 * m if k_v is None else float(k_v)
+        self.k_q = 36.0 * mBl if k_q is None else float(k_q)
+        self.k_w = 2 * z * 6.0 * mBl if k_w is None else float(k_w)
+        self.k_R = 625.0 * J if k_R is None else np.broadcast_to(np.asarray(k_R, dtype=float), (3,))
+        self.k_W = 2 * z * 25.0 * J if k_W is None else np.broadcast_to(np.asarray(k_W, dtype=float), (3,))
+        self.gains = (np.array([self.k_x, self.k_v]), np.array([self.k_q, self.k_w]),
+                      np.concatenate([self.k_R, self.k_W]))
+
+    def control_unchecked(self, t, x):
+        from .flatness import flat_to_state
+
+        P = self.model.params
+        D = self.reference.derivatives(np.array([float(t)]), 6)
+        fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], P)
+        xr = fs.x[0]
+        R = np.array(quat_to_rot(*x[0:4]))
+        W, xL, vL, p, w = x[4:7], x[7:10], x[10:13], x[13:16], x[16:19]
+        pdot = np.cross(w, p)
+        e3 = np.array([0, 0, 1.0])
+        # load position on R^3
+        A = (-self.k_x * (xL - D[0, 0, 0:3]) - self.k_v * (vL - D[0, 1, 0:3])
+             + P.m_total * (D[0, 2, 0:3] + P.g * e3) + P.m_B * P.l * (pdot @ pdot) * p)
+        p_c = -A / np.linalg.norm(A)
+        pc_d, pc_dd = fs.p_derivs[0, 1], fs.p_derivs[0, 2]  # feed-forward from the flatness map
+        # cable attitude on S^2
+        e_p = np.cross(p, np.cross(p, p_c))
+        e_pd = pdot - np.cross(np.cross(p_c, pc_d), p)
+        F_pd = -self.k_q * e_p - self.k_w * e_pd
+        F_ff = (P.m_B * P.l * (p @ np.cross(p_c, pc_d)) * np.cross(p, pdot)
+                + P.m_B * P.l * np.cross(np.cross(p_c, pc_dd), p))
+        F = (A @ p) * p - F_pd - F_ff
+        f = float(F @ R[:, 2])
+        # quadrotor attitude on SO(3)
+        b3 = F / np.linalg.norm(F)
+        psi = D[0, 0, 3]
+        n = np.array([-np.sin(psi), np.cos(psi), 0.0])
+        b1 = np.cross(n, b3)
+        b1 /= np.linalg.norm(b1)
+        R_c = np.column_stack([b1, np.cross(b3, b1), b3])
+        W_c, Wd_c = xr[4:7], fs.Omega_dot[0]
+        J = P.J
+        e_R = 0.5 * _vee(R_c.T @ R - R.T @ R_c)
+        RtRc = R.T @ R_c
+        e_W = W - RtRc @ W_c
+        M = (-self.k_R * e_R - self.k_W * e_W + np.cross(W, J @ W)
+             - J @ (_hat(W) @ RtRc @ W_c - RtRc @ Wd_c))
+        return np.concatenate([[f], M])
+
+    def __call__(self, t, x):
+        """u = [f, M] at (t, x)."""
+        return self.control_unchecked(float(t), validate_state(x))
+
+    def __repr__(self):
+        return f"GeometricController(model={self.model!r}, reference={self.reference!r})"

@@ -1,8 +1,9 @@
 """``hierlin compare``: controllers side by side on the same scenarios, under sample-and-hold.
 
 Controllers: the paper's hierarchical law (held), its sampled-data variant
-(:class:`~hierlin.baselines.SampledDataController`), and the hover LQR with and without the
-flatness feed-forward (:class:`~hierlin.baselines.HoverLQR`). Scenarios: the paper's saddle at
+(:class:`~hierlin.baselines.SampledDataController`), the geometric controller of Sreenath,
+Lee and Kumar (:class:`~hierlin.baselines.GeometricController`), and the hover LQR with and
+without the flatness feed-forward (:class:`~hierlin.baselines.HoverLQR`). Scenarios: the paper's saddle at
 T = 7 from eq. (18); a 2 m step in position from hover; a faster saddle (T = 6.2 s, above the
 critical 5.947 s) started on its reference with a 0.2 m offset. Metrics after a settling time:
 RMS and max load tracking error, max swing angle, peak thrust, control effort
@@ -89,7 +90,7 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
     ``rates.png`` and ``compare.json`` into ``out``."""
     import hierlin as hl
     from .analytic import analytic_solution
-    from .baselines import HoverLQR, SampledDataController
+    from .baselines import GeometricController, HoverLQR, SampledDataController
     from .errors import HierlinError
     from .reproduce import _save_fig, _save_json
     from .simulate import _progress_bar
@@ -105,6 +106,7 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
     makers = {
         "hierarchical (held)": lambda ref: hl.HierarchicalController(model, ref),
         "hierarchical sampled-data": lambda ref: SampledDataController(hl.HierarchicalController(model, ref), rate),
+        "geometric (Sreenath-Lee-Kumar)": lambda ref: GeometricController(model, ref),
         "hover LQR + flatness feed-forward": lambda ref: HoverLQR(model, ref, feedforward=True),
         "hover LQR": lambda ref: HoverLQR(model, ref),
     }

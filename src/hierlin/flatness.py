@@ -198,6 +198,10 @@ class FlatState:
         Attitude.
     N1 : numpy.ndarray, (...)
         x_Lz'' + g, the free-fall condition of §3.3.
+    p_derivs : numpy.ndarray, (..., 3, 3)
+        p, p', p'' (rows).
+    Omega_dot : numpy.ndarray, (..., 3)
+        Omega_B', rad/s^2.
     """
 
     x: np.ndarray
@@ -206,6 +210,8 @@ class FlatState:
     x_B: np.ndarray
     R: np.ndarray
     N1: np.ndarray
+    p_derivs: np.ndarray = None
+    Omega_dot: np.ndarray = None
 
 
 def flat_to_state(x_L_derivs, psi_derivs, params: QuadLoadParams | None = None, *, t=None) -> FlatState:
@@ -284,8 +290,9 @@ def flat_to_state(x_L_derivs, psi_derivs, params: QuadLoadParams | None = None, 
     pd = np.stack([c.derivative().value() for c in p], axis=-1)
     x = np.concatenate([q, Wv, XL[..., 0, :], XL[..., 1, :], pv, np.cross(pv, pd)], axis=-1)
     u = np.concatenate([f.value()[..., None], M], axis=-1)
+    pdd = np.stack([c.derivative().derivative().value() for c in p], axis=-1)
     return FlatState(x=x, u=u, tension=m_L * nA.value(), x_B=np.stack([c.value() for c in xB], axis=-1),
-                     R=Rm, N1=A[2].value())
+                     R=Rm, N1=A[2].value(), p_derivs=np.stack([pv, pd, pdd], axis=-2), Omega_dot=Wd)
 
 
 def state_to_flat(x, params: QuadLoadParams | None = None):
