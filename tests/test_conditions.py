@@ -146,3 +146,13 @@ def test_geometric_controller(model):
         np.testing.assert_allclose(g(ti, xi), ui, atol=1e-10)
     res = hl.simulate(model, g, hl.paper_initial_state(), t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 5e-3
+
+
+def test_robustness_study_quick():
+    from hierlin.compare import robustness
+
+    r = robustness(("geometric",), quick=True, workers=2)
+    row = r["table"]["geometric"]
+    assert set(row) == {"rate_hz", "m_L_factor", "l_factor", "swing_rad", "offset_m", "velocity_mps"}
+    assert row["rate_hz"] == 25  # the geometric law tracks even at 25 Hz on this grid
+    assert len(r["runs"]) == 12

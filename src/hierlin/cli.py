@@ -152,6 +152,32 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+def _cmd_montecarlo(args) -> int:
+    import csv
+
+    from .montecarlo import MonteCarloSpec, monte_carlo
+
+    spec = MonteCarloSpec(controller=args.controller, period=args.period, t_end=args.t_end,
+                          rate=args.rate, settle=args.t_end / 2)
+    rows = monte_carlo(spec, args.n, seed=args.seed, executor=args.executor,
+                       scheduler=args.scheduler, progress=True)
+    out = Path(args.out)
+    if (out / "montecarlo.csv").exists() and not args.force:
+        raise HierlinError(f"{out / 'montecarlo.csv'} exists; pass --force to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+    keys = list(rows[0].keys())
+    with open(out / "montecarlo.csv.tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    (out / "montecarlo.csv.tmp").replace(out / "montecarlo.csv")
+    ok = [r for r in rows if r["status"] == "completed"]
+    errs = np.array([r["max_error_m"] for r in ok]) if ok else np.array([np.nan])
+    print(f"{len(ok)}/{len(rows)} completed; max load error after settling: median {np.median(errs):.4g} m, "
+          f"90th percentile {np.percentile(errs, 90):.4g} m; wrote {out / 'montecarlo.csv'}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -199,6 +225,19 @@ def main(argv=None) -> int:
     a.add_argument("--frames", type=int, default=120, help="number of frames (default 120)")
     a.add_argument("--force", action="store_true", help="overwrite an existing file")
     a.set_defaults(func=_cmd_animate)
+    mc = sub.add_parser("montecarlo", help="Monte Carlo over initial states, mismatch, noise, disturbances")
+    mc.add_argument("--n", type=int, default=32, help="number of samples")
+    mc.add_argument("--controller", default="sampled-data",
+                    choices=("hierarchical", "sampled-data", "geometric", "hover-lqr-ff", "hover-lqr"))
+    mc.add_argument("--period", type=float, default=7.0)
+    mc.add_argument("--t-end", type=float, default=14.0)
+    mc.add_argument("--rate", type=float, default=200.0)
+    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--executor", choices=("local", "serial", "dask"), default="local")
+    mc.add_argument("--scheduler", default=None, help="Dask scheduler address (with --executor dask)")
+    mc.add_argument("--out", required=True)
+    mc.add_argument("--force", action="store_true")
+    mc.set_defaults(func=_cmd_montecarlo)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -192,9 +192,107 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
     fig.suptitle("Sample-and-hold on the paper's saddle (T = 7, from eq. 18)")
     fig.tight_layout()
     _save_fig(fig, out / "rates.png")
+    rob = robustness(("hierarchical", "sampled-data", "geometric", "hover-lqr-ff", "hover-lqr"),
+                     quick=quick, progress=progress)
+    md += ["", "## Robustness (T = 7 saddle started on the reference, 200 Hz unless varied)", "",
+           f"Largest value on the grid up to which every run still tracks (completes with a max error "
+           f"after one period below {rob['tolerance_m']} m); for the rate, the smallest. Grids: "
+           + "; ".join(f"{k} {v}" for k, v in rob["grids"].items()) + ".", "",
+           "| controller | min rate [Hz] | m_L × | l × | swing [rad] | offset [m] | velocity [m/s] |",
+           "|---|---|---|---|---|---|---|"]
+    for c, r in rob["table"].items():
+        md.append(f"| {c} | {_fmt(r['rate_hz'], '{:g}')} | {_fmt(r['m_L_factor'], '{:g}')} | "
+                  f"{_fmt(r['l_factor'], '{:g}')} | {_fmt(r['swing_rad'], '{:g}')} | "
+                  f"{_fmt(r['offset_m'], '{:g}')} | {_fmt(r['velocity_mps'], '{:g}')} |")
+    (out / "compare.md.tmp").write_text("\n".join(md) + "\n")
+    os.replace(out / "compare.md.tmp", out / "compare.md")
     summary = {"rate_hz": rate, "rows": rows, "rates": rate_rows, "ideal_continuous_max_error_m": ideal_err,
-               "quick": quick, "hierlin_version": hl.__version__}
+               "robustness": rob, "quick": quick, "hierlin_version": hl.__version__}
     _save_json(out / "compare.json", summary)
     if progress:
         print("\n".join(md))
     return summary
+
+
+# ---------------------------------------------------------------------------- robustness study
+ROBUSTNESS_GRIDS = {
+    "rate_hz": (25, 50, 100, 200, 500, 1000),
+    "m_L_factor": (1.1, 1.25, 1.5, 2.0, 3.0),
+    "l_factor": (1.05, 1.1, 1.25, 1.5),
+    "swing_rad": (0.2, 0.5, 0.8, 1.2),
+    "offset_m": (0.5, 1.0, 2.0, 4.0),
+    "velocity_mps": (0.5, 1.0, 2.0, 4.0),
+}
+ROBUST_TOL = 0.1  # m: "still tracks" = completes with max error after settling below this
+
+
+def _robust_run(args):
+    """One run of the robustness study (plain data in, plain data out, for a process pool)."""
+    import hierlin as hl
+    from .montecarlo import _make_controller
+
+    ctrl_kind, what, value, t_end, settle = args
+    P = hl.QuadLoadParams()
+    model = hl.QuadLoad(P)
+    ref = hl.Saddle(7.0)
+    rate = 200.0
+    plant_params = P
+    x0 = _on_reference(ref, np.zeros(3))
+    if what == "rate_hz":
+        rate = float(value)
+    elif what == "m_L_factor":
+        plant_params = hl.QuadLoadParams(m_L=P.m_L * value)
+    elif what == "l_factor":
+        plant_params = hl.QuadLoadParams(l=P.l * value)
+    elif what == "swing_rad":
+        p = np.array([np.sin(value), 0.0, -np.cos(value)])
+        x0[13:16] = p
+        x0[16:19] -= (x0[16:19] @ p) * p
+    elif what == "offset_m":
+        x0[7:10] += np.array([value, 0.0, 0.0])
+    elif what == "velocity_mps":
+        x0[10:13] += np.array([0.0, value, 0.0])
+    try:
+        ctrl = _make_controller(ctrl_kind, model, ref, rate)
+        res = hl.simulate(hl.QuadLoad(plant_params), ctrl, x0, t_end=t_end, control_rate=rate)
+    except hl.HierlinError as exc:
+        return ctrl_kind, what, value, False, str(exc)[:80]
+    ok = res.ok and res.tracking_error(settle).max() < ROBUST_TOL
+    return ctrl_kind, what, value, bool(ok), res.status.value
+
+
+def robustness(controllers, *, quick: bool = False, workers: int | None = None, progress: bool = False) -> dict:
+    """For each controller on the T = 7 saddle started on the reference (200 Hz): the minimum
+    control rate, the largest load-mass and cable-length mismatch, and the largest initial swing,
+    position offset and velocity (a region-of-attraction estimate along those directions) at
+    which it still tracks (completes, max error after settling < 0.1 m), over coarse grids."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .simulate import _progress_bar
+
+    grids = ROBUSTNESS_GRIDS if not quick else {k: v[:2] for k, v in ROBUSTNESS_GRIDS.items()}
+    t_end, settle = (14.0, 7.0) if not quick else (4.0, 2.0)
+    jobs = [(c, w, v, t_end, settle) for c in controllers for w, vals in grids.items() for v in vals]
+    bar = _progress_bar(progress, len(jobs))
+    results = []
+    with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
+        for r in pool.map(_robust_run, jobs):
+            results.append(r)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    table = {}
+    for c in controllers:
+        row = {}
+        for w, vals in grids.items():
+            oks = {v: ok for cc, ww, v, ok, _ in results if cc == c and ww == w}
+            if w == "rate_hz":
+                good = [v for v in vals if all(oks[u] for u in vals if u >= v)]
+                row[w] = min(good) if good else None
+            else:
+                good = [v for v in vals if all(oks[u] for u in vals if u <= v)]
+                row[w] = max(good) if good else None
+        table[c] = row
+    return {"grids": {k: list(v) for k, v in grids.items()}, "table": table,
+            "runs": [list(r) for r in results], "tolerance_m": ROBUST_TOL}

@@ -130,6 +130,20 @@ class Disturbance:
         return F_L, F_B
 
 
+def _hold_interval(rhs, x, u, t, h, n_sub):
+    """RK4 over one control period with the input held; (x, finite?)."""
+    for j in range(n_sub):
+        tj = t + j * h
+        k1 = rhs(tj, x, u)
+        k2 = rhs(tj + h / 2, x + h / 2 * k1, u)
+        k3 = rhs(tj + h / 2, x + h / 2 * k2, u)
+        k4 = rhs(tj + h, x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if not np.all(np.isfinite(x)):
+            return x, False
+    return x, True
+
+
 def simulate_sampled(model, controller, x0, t_end, *, control_rate, delay, limits, noise,
                      disturbance, max_substep, norm_tol, throw, base_settings):
     """The sample-and-hold loop (see the module docstring); called by :func:`hierlin.simulate`."""
@@ -179,17 +193,8 @@ def simulate_sampled(model, controller, x0, t_end, *, control_rate, delay, limit
         if limits is not None:
             u = limits.apply(u)
         us.append(u)
-        ok = True
-        for j in range(n_sub):
-            tj = t + j * h
-            k1 = rhs(tj, x, u)
-            k2 = rhs(tj + h / 2, x + h / 2 * k1, u)
-            k3 = rhs(tj + h / 2, x + h / 2 * k2, u)
-            k4 = rhs(tj + h, x + h * k3, u)
-            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            if not np.all(np.isfinite(x)):
-                ok = False
-                break
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging run is stopped below
+            x, ok = _hold_interval(rhs, x, u, t, h, n_sub)
         t_next = min((k + 1) * dt, t_end)
         if not ok:
             status, message, t_stop = Status.SOLVER_FAILURE, f"the state became non-finite near t = {t_next:.4f} s", t
