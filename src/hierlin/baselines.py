@@ -131,10 +131,9 @@ class HoverLQR:
 
     def control_unchecked(self, t, x):
         if self.feedforward:
-            from .flatness import flat_to_state
+            from .flatness import flat_reference
 
-            D = self.reference.derivatives(np.array([float(t)]), 6)
-            fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], self.model.params)
+            fs = flat_reference(self.reference, float(t), self.model.params)
             xr, ur = fs.x[0], fs.u[0]
             qr_inv = np.array([xr[0], -xr[1], -xr[2], -xr[3]])
             delta = np.concatenate([_quat_log(_quat_mul(qr_inv, x[0:4])), x[4:7] - xr[4:7],
@@ -271,11 +270,11 @@ class GeometricController:
                       np.concatenate([self.k_R, self.k_W]))
 
     def control_unchecked(self, t, x):
-        from .flatness import flat_to_state
+        from .flatness import flat_reference
 
         P = self.model.params
         D = self.reference.derivatives(np.array([float(t)]), 6)
-        fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], P)
+        fs = flat_reference(self.reference, float(t), P)
         xr = fs.x[0]
         R = np.array(quat_to_rot(*x[0:4]))
         W, xL, vL, p, w = x[4:7], x[7:10], x[10:13], x[13:16], x[16:19]

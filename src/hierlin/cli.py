@@ -119,11 +119,9 @@ def _cmd_certify(args) -> int:
         ref = load_waypoints(name, total_time=args.total_time)
     x0 = {"paper": hl.paper_initial_state(), "none": None}.get(args.x0)
     if args.x0 == "start":
-        from .flatness import flat_to_state
+        from .flatness import reference_state
 
-        D = ref.derivatives(np.array([0.0]), 6)
-        x0 = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3]).x[0]
-        x0[7:10] += np.array(args.offset)
+        x0 = reference_state(ref, 0.0, offset=args.offset)
     cert = certify(ref, x0=x0, search=not args.no_search)
     print(cert.describe())
     if args.json:

@@ -38,12 +38,9 @@ class Scenario:
 
 
 def _on_reference(ref, offset):
-    from .flatness import flat_to_state
+    from .flatness import reference_state
 
-    D = ref.derivatives(np.array([0.0]), 6)
-    x0 = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3]).x[0]
-    x0[7:10] += offset
-    return x0
+    return reference_state(ref, 0.0, offset=offset)
 
 
 def SCENARIOS(quick: bool = False):

@@ -130,6 +130,21 @@ class Disturbance:
         return F_L, F_B
 
 
+def held_control(fast, t, x):
+    """(u, None) from the controller at a control instant, or (None, (status, message)) when it
+    refuses (singular state) or returns a non-finite input — shared by the sampled plants."""
+    from .simulate import Status
+
+    try:
+        u = fast(t, x)
+    except SingularStateError as exc:
+        status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
+        return None, (status, f"{status.value}: {exc}")
+    if not np.all(np.isfinite(u)):
+        return None, (Status.NONFINITE_CONTROL, f"the control became non-finite at t = {t:.4f} s")
+    return u, None
+
+
 def _hold_interval(rhs, x, u, t, h, n_sub):
     """RK4 over one control period with the input held; (x, finite?)."""
     for j in range(n_sub):
@@ -181,14 +196,9 @@ def simulate_sampled(model, controller, x0, t_end, *, control_rate, delay, limit
         xm = xs[max(0, k - delay_steps)] if delay_steps else x
         if std is not None:
             xm = normalize_state(xm + std * rng.normal(size=19))
-        try:
-            u = fast(t, xm)
-        except SingularStateError as exc:
-            status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
-            message, t_stop = f"{status.value}: {exc}", t
-            break
-        if not np.all(np.isfinite(u)):
-            status, message, t_stop = Status.NONFINITE_CONTROL, "non-finite control", t
+        u, failure = held_control(fast, t, xm)
+        if failure is not None:
+            (status, message), t_stop = failure, t
             break
         if limits is not None:
             u = limits.apply(u)

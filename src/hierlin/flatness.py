@@ -36,7 +36,7 @@ from .errors import InvalidInputError, SingularStateError
 from .params import QuadLoadParams
 from .state import rot_to_quat
 
-__all__ = ["Jet", "FlatState", "flat_to_state", "state_to_flat"]
+__all__ = ["Jet", "FlatState", "flat_to_state", "flat_reference", "reference_state", "state_to_flat"]
 
 #: Relative size below which a norm is treated as zero by the flatness map.
 SINGULAR_EPS = 1e-9
@@ -293,6 +293,33 @@ def flat_to_state(x_L_derivs, psi_derivs, params: QuadLoadParams | None = None, 
     pdd = np.stack([c.derivative().derivative().value() for c in p], axis=-1)
     return FlatState(x=x, u=u, tension=m_L * nA.value(), x_B=np.stack([c.value() for c in xB], axis=-1),
                      R=Rm, N1=A[2].value(), p_derivs=np.stack([pv, pd, pdd], axis=-2), Omega_dot=Wd)
+
+
+def flat_reference(reference, t, params: QuadLoadParams | None = None) -> FlatState:
+    """The flatness map of a reference at times t (the closed loop started on it, xi = 0).
+
+    Parameters
+    ----------
+    reference : Reference
+    t : float or array_like, (K,)
+    params : QuadLoadParams, optional
+
+    Returns
+    -------
+    FlatState
+        With a leading sample axis of length K (1 for a scalar t).
+    """
+    tt = np.atleast_1d(np.asarray(t, dtype=float))
+    D = reference.derivatives(tt, 6)
+    return flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params, t=tt)
+
+
+def reference_state(reference, t: float = 0.0, params: QuadLoadParams | None = None,
+                    offset=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The state (19,) on the reference at time t, with the load moved by ``offset`` (m)."""
+    x = flat_reference(reference, t, params).x[0].copy()
+    x[7:10] += np.asarray(offset, dtype=float)
+    return x
 
 
 def state_to_flat(x, params: QuadLoadParams | None = None):

@@ -103,7 +103,7 @@ def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
     """Run sample i (a plain function of plain data, for any executor)."""
     import hierlin as hl
     from .conditions import Disturbance, MeasurementNoise
-    from .flatness import flat_to_state
+    from .flatness import reference_state
 
     spec = MonteCarloSpec(**spec_dict)
     child = np.random.SeedSequence(entropy).spawn(i + 1)[i]
@@ -113,8 +113,7 @@ def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
     plant = hl.QuadLoad(hl.QuadLoadParams(m_B=P.m_B, m_L=P.m_L * s["m_L_factor"], J_B=P.J_B,
                                           l=P.l * s["l_factor"], g=P.g))
     ref = hl.Saddle(spec.period)
-    D = ref.derivatives(np.array([0.0]), 6)
-    x0 = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], P).x[0]
+    x0 = reference_state(ref, 0.0, P)
     a = np.array([*s["swing_axis"], 0.0])
     a = a / (np.linalg.norm(a) or 1.0)
     p = x0[13:16]

@@ -165,16 +165,14 @@ def simulate_mujoco(model, controller, x0, t_end, *, control_rate, timestep, nor
     ts, xs, us = [0.0], [plant.state()], []
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s in MuJoCo", t_end
     K = int(np.ceil(t_end / dt - 1e-9))
-    from .errors import SingularStateError
+    from .conditions import held_control
 
     for k in range(K):
         t = k * dt
         x = xs[-1]
-        try:
-            u = fast(t, x)
-        except SingularStateError as exc:
-            status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
-            message, t_stop = f"{status.value}: {exc}", t
+        u, failure = held_control(fast, t, x)
+        if failure is not None:
+            (status, message), t_stop = failure, t
             break
         us.append(u)
         if not plant.step(u, n):

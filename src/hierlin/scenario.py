@@ -80,7 +80,7 @@ class Scenario:
         """(plant model, controller, x0, simulate keyword arguments)."""
         import hierlin as hl
         from .baselines import HoverLQR, SampledDataController
-        from .flatness import flat_to_state
+        from .flatness import reference_state
         from .trajectories import Circle, FigureEight, Step, Waypoints
 
         d = self.data
@@ -132,8 +132,7 @@ class Scenario:
         elif state == "hover":
             x0 = hl.hover_state(ref(0.0)[0:3], yaw=float(ref(0.0)[3]))
         elif state == "reference":
-            D = ref.derivatives(np.array([0.0]), 6)
-            x0 = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params).x[0]
+            x0 = reference_state(ref, 0.0, params)
         else:
             raise ScenarioError(f"{self.path}: initial.state must be \"paper\", \"reference\", \"hover\" "
                                 f"or 19 numbers; got {state!r}")
