@@ -20,6 +20,16 @@ from .state import quat_to_rot
 __all__ = ["animate", "animate_html", "animate_result_dir"]
 
 
+def _prepare(t, x, l, frames):
+    """(t, x, frame indices, load positions x_L, drone positions x_B = x_L - l p)."""
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    idx = np.unique(np.linspace(0, len(t) - 1, min(frames, len(t))).astype(int))
+    x_L = x[:, 7:10]
+    x_B = x_L - l * x[:, 13:16]
+    return t, x, idx, x_L, x_B
+
+
 def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 20,
             arm: float = 0.25, title: str = "", progress: bool = False) -> Path:
     """Write a GIF of the trajectory ``x`` (K, 19) sampled at ``t``.
@@ -50,14 +60,10 @@ def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 2
 
     from .simulate import _progress_bar
 
-    t = np.asarray(t, dtype=float)
-    x = np.asarray(x, dtype=float)
     out = Path(out)
     if out.suffix.lower() != ".gif":
         raise HierlinError(f"out must end in .gif; got {out}")
-    idx = np.unique(np.linspace(0, len(t) - 1, min(frames, len(t))).astype(int))
-    x_L = x[:, 7:10]
-    x_B = x_L - l * x[:, 13:16]
+    t, x, idx, x_L, x_B = _prepare(t, x, l, frames)
     pts = np.vstack([x_L, x_B] + ([np.asarray(reference_xyz)] if reference_xyz is not None else []))
     lo, hi = pts.min(axis=0) - 0.5, pts.max(axis=0) + 0.5
     fig = plt.figure(figsize=(6.4, 5.6))
@@ -146,14 +152,10 @@ def animate_html(t, x, l, out, *, reference_xyz=None, frames: int = 120, title: 
         import plotly.graph_objects as go
     except ImportError as exc:  # pragma: no cover - the extra is installed in CI
         raise HierlinError("the HTML animation needs the optional extra: pip install 'hierlin[viz]'") from exc
-    t = np.asarray(t, dtype=float)
-    x = np.asarray(x, dtype=float)
     out = Path(out)
     if out.suffix.lower() != ".html":
         raise HierlinError(f"out must end in .html; got {out}")
-    idx = np.unique(np.linspace(0, len(t) - 1, min(frames, len(t))).astype(int))
-    x_L = x[:, 7:10]
-    x_B = x_L - l * x[:, 13:16]
+    t, x, idx, x_L, x_B = _prepare(t, x, l, frames)
 
     def scene(i):
         R = np.array(quat_to_rot(*x[i, 0:4]))

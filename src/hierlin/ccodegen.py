@@ -68,7 +68,7 @@ def _c(expr) -> str:
     return _TEMP.sub(r"w[\1]", se.ccode(expr))
 
 
-def _layer_functions(li: int, layer: dict, n_states: int) -> str:
+def _layer_functions(li: int, layer: dict) -> tuple:
     replacements, reduced = se.cse(layer["exprs"])
     args = layer["args"]
     unpack = "\n".join(f"    const double {a} = a[{i}];" for i, a in enumerate(args))
@@ -103,7 +103,7 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     parts = []
     n_out_layer = []
     for li, layer in enumerate(spec.layers):
-        src, n_out = _layer_functions(li, layer, spec.n_states)
+        src, n_out = _layer_functions(li, layer)
         parts.append(src)
         n_out_layer.append(n_out)
     deg = spec.degrees
@@ -127,7 +127,7 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
              "    (void)vj;"]
     for li, layer in enumerate(spec.layers):
         m = layer["m"]
-        lines.append(f"    /* {['layer', 'layer'][0]} {li + 1}: assemble arguments */")
+        lines.append(f"    /* layer {li + 1}: assemble arguments */")
         lines.append(f"    for (i = 0; i < {spec.n_states}; i++) a[i] = x[i];")
         for s_i, (kind, c, k) in enumerate(layer["sources"]):
             pos = spec.n_states + s_i

@@ -35,7 +35,7 @@ import numpy as np
 
 from .errors import HierlinError
 
-__all__ = ["cache_dir", "reference_kind", "CompiledKernel", "build_extension", "compiler_available"]
+__all__ = ["cache_dir", "reference_kind", "build_extension", "compiler_available", "lookup"]
 
 CFLAGS = ["-O2", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-fopenmp", "-std=c99",
           "-Wno-unused-variable", "-Wno-unused-function"]
@@ -493,14 +493,3 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
     if hit is None:
         raise HierlinError(f"cache entry {entry} could not be loaded after building it")
     return hit
-
-
-class CompiledKernel:
-    """The compiled control law of one controller (gains and reference parameters passed in)."""
-
-    def __init__(self, module, spec_info: dict, ctx: np.ndarray, ref_kind: int):
-        self.module = module
-        self.info = spec_info
-        self.ctx = ctx
-        self.ref_kind = ref_kind
-        self.n_layers = spec_info["n_layers"]

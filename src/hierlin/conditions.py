@@ -145,6 +145,14 @@ def held_control(fast, t, x):
     return u, None
 
 
+def held_inputs(us, n_samples: int) -> np.ndarray:
+    """The input applied at each sample of a sample-and-hold run (the last one repeated at the
+    final sample; zeros when the run stopped before its first input)."""
+    if not us:
+        return np.zeros((n_samples, 4))
+    return np.array(us + [us[-1]])[:n_samples]
+
+
 def _hold_interval(rhs, x, u, t, h, n_sub):
     """RK4 over one control period with the input held; (x, finite?)."""
     for j in range(n_sub):
@@ -232,6 +240,6 @@ def simulate_sampled(model, controller, x0, t_end, *, control_rate, delay, limit
                      "limits": None if limits is None else repr(limits),
                      "noise": None if noise is None else repr(noise),
                      "disturbance": None if disturbance is None else repr(disturbance)})
-    U_applied = np.array(us + [us[-1]] if us else [np.zeros(4)] * len(T))[: len(T)]
+    U_applied = held_inputs(us, len(T))
     return _result(model, controller, T, X, status, message, t_stop, X[-1].copy(), settings,
                    len(T) - 1, 4 * n_sub * (len(T) - 1), throw, u_applied=U_applied)

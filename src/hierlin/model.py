@@ -49,6 +49,22 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def rigid_body_drift(q0, q1, q2, q3, W, J, Jinv):
+    """Drift of the attitude: q' = 1/2 q ⊗ (0, W) (eq. 5) and W' = -J^-1 (W × J W) (eq. 6 with
+    M = 0), component by component (floats, arrays or symbols)."""
+    W1, W2, W3 = W
+    qdot = [
+        (-q1 * W1 - q2 * W2 - q3 * W3) / 2,
+        (q0 * W1 - q3 * W2 + q2 * W3) / 2,
+        (q3 * W1 + q0 * W2 - q1 * W3) / 2,
+        (-q2 * W1 + q1 * W2 + q0 * W3) / 2,
+    ]
+    JW = [J[i, 0] * W1 + J[i, 1] * W2 + J[i, 2] * W3 for i in range(3)]
+    gyro = _cross(W, JW)
+    Wdot = [-(Jinv[i, 0] * gyro[0] + Jinv[i, 1] * gyro[1] + Jinv[i, 2] * gyro[2]) for i in range(3)]
+    return qdot, Wdot
+
+
 def model_constants(params: QuadLoadParams, exact: bool = False):
     """(m_B, m_L, l, g, J, J^-1) as floats and arrays, or, with ``exact``, as SymEngine
     rationals equal to the float parameters bit for bit (so that symbolic cancellations in the
@@ -94,15 +110,7 @@ def control_affine_fields(x, params: QuadLoadParams, exact: bool = False):
     W = [W1, W2, W3]
     w = [w1, w2, w3]
 
-    qdot = [
-        (-q1 * W1 - q2 * W2 - q3 * W3) / 2,
-        (q0 * W1 - q3 * W2 + q2 * W3) / 2,
-        (q3 * W1 + q0 * W2 - q1 * W3) / 2,
-        (-q2 * W1 + q1 * W2 + q0 * W3) / 2,
-    ]
-    JW = [J[i, 0] * W1 + J[i, 1] * W2 + J[i, 2] * W3 for i in range(3)]
-    gyro = _cross(W, JW)
-    Wdot = [-(Jinv[i, 0] * gyro[0] + Jinv[i, 1] * gyro[1] + Jinv[i, 2] * gyro[2]) for i in range(3)]
+    qdot, Wdot = rigid_body_drift(q0, q1, q2, q3, W, J, Jinv)
     pdot = _cross(w, p)
     centripetal = m_B * l * _dot(pdot, pdot) / m
     vdot = [-centripetal * p1, -centripetal * p2, -centripetal * p3 - g]

@@ -165,7 +165,7 @@ def simulate_mujoco(model, controller, x0, t_end, *, control_rate, timestep, nor
     ts, xs, us = [0.0], [plant.state()], []
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s in MuJoCo", t_end
     K = int(np.ceil(t_end / dt - 1e-9))
-    from .conditions import held_control
+    from .conditions import held_control, held_inputs
 
     for k in range(K):
         t = k * dt
@@ -192,6 +192,6 @@ def simulate_mujoco(model, controller, x0, t_end, *, control_rate, timestep, nor
     settings = dict(base_settings)
     settings.update({"integrator": "MuJoCo RK4", "plant": "mujoco", "timestep": timestep,
                      "control_rate_hz": float(control_rate), "mujoco_version": plant.mujoco.__version__})
-    U = np.array(us + [us[-1]] if us else [np.zeros(4)])[: len(T)]
+    U = held_inputs(us, len(T))
     return _result(model, controller, T, X, status, message, t_stop, X[-1].copy(), settings,
                    len(T) - 1, n * (len(T) - 1), throw, u_applied=U)

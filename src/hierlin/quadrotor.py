@@ -24,7 +24,7 @@ import symengine as se
 from .controller import LinearizingController
 from .errors import InvalidInputError
 from .linearization import Layer, linearize
-from .model import model_constants
+from .model import model_constants, rigid_body_drift
 from .params import QuadLoadParams
 from .state import quat_to_rot, validate_input, yaw_of_quat, _as_float_array, MANIFOLD_TOL
 from .symbolic import ControlAffineSystem, signal
@@ -41,12 +41,7 @@ def quadrotor_fields(x, params: QuadLoadParams, exact: bool = False):
     q0, q1, q2, q3, W1, W2, W3, _, _, _, vx, vy, vz = x
     m_B, _, _, g, J, Jinv = model_constants(params, exact)
     R = quat_to_rot(q0, q1, q2, q3)
-    W = [W1, W2, W3]
-    JW = [J[i, 0] * W1 + J[i, 1] * W2 + J[i, 2] * W3 for i in range(3)]
-    gyro = [W[1] * JW[2] - W[2] * JW[1], W[2] * JW[0] - W[0] * JW[2], W[0] * JW[1] - W[1] * JW[0]]
-    qdot = [(-q1 * W1 - q2 * W2 - q3 * W3) / 2, (q0 * W1 - q3 * W2 + q2 * W3) / 2,
-            (q3 * W1 + q0 * W2 - q1 * W3) / 2, (-q2 * W1 + q1 * W2 + q0 * W3) / 2]
-    Wdot = [-(Jinv[i, 0] * gyro[0] + Jinv[i, 1] * gyro[1] + Jinv[i, 2] * gyro[2]) for i in range(3)]
+    qdot, Wdot = rigid_body_drift(q0, q1, q2, q3, [W1, W2, W3], J, Jinv)
     f0 = qdot + Wdot + [vx, vy, vz] + [0, 0, -g]
     g_thrust = [0] * 10 + [R[0][2] / m_B, R[1][2] / m_B, R[2][2] / m_B]
     g_moments = [[0] * 4 + [Jinv[0, k], Jinv[1, k], Jinv[2, k]] + [0] * 6 for k in range(3)]
