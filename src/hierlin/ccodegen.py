@@ -1,7 +1,11 @@
 """C99 code generation for the linearizing controllers.
 
-The engine's expressions (per layer: xi chains, decoupling matrix, drift terms) go through
-SymEngine's common-subexpression elimination and are printed as straight-line C, split into
+Per layer the kernel needs the xi chains, the decoupling matrix and the drift terms. Chains and
+drift terms come from Taylor-mode arithmetic on the layer's drift (:mod:`hierlin.taylor`: the
+same numbers as the engine's nested Lie derivatives, at a fraction of the operations) wherever
+the output and the drift use only arithmetic and square roots; the rest (the decoupling matrix,
+outputs such as the yaw angle with atan2) are the engine's expressions. Both go through
+common-subexpression elimination and are printed as straight-line C, split into
 chunks of a few hundred statements (one function each: the compiler's register allocator is
 quadratic in the size of a function, and chunks cut the build from ~5 s to ~1.5 s at the same
 speed). Around them: the argument assembly (state, reference jet, jets of earlier virtual
@@ -21,11 +25,15 @@ import numpy as np
 import symengine as se
 
 from .symbolic import parse_signal
+from .taylor import TaylorUnsupported, taylor_program
 
-__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "reference_c_source", "export_c99"]
+__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "reference_c_source", "export_c99",
+           "KERNEL_REVISION"]
 
 _TEMP = re.compile(r"\bx(\d+)\b")
 CHUNK = 150
+#: Bump when the generated kernel changes for the same expressions (part of every cache key).
+KERNEL_REVISION = 3
 
 
 @dataclass(frozen=True)
@@ -35,7 +43,8 @@ class KernelSpec:
     n_states: int
     n_inputs: int
     ref_order: int
-    layers: tuple   # per layer: dict(exprs=..., args=..., sources=..., degrees=..., m=..., inputs=..., first=...)
+    layers: tuple   # per layer: dict(exprs=..., args=..., sources=..., degrees=..., m=..., inputs=..., first=...,
+                    #                 taylor=TaylorProgram or None, taylor_out={out index: text})
     n_outputs: int
     vjet_orders: tuple  # per output: highest v-jet order used (-1: none)
     periodic: dict
@@ -44,6 +53,61 @@ class KernelSpec:
     @property
     def n_xi(self) -> int:
         return int(sum(self.degrees))
+
+    @property
+    def n_operations(self) -> int:
+        """Arithmetic operations of one evaluation of the generated layer code (Taylor
+        statements plus the symbolic part after CSE; the small numeric solve not counted)."""
+        total = 0
+        for layer in self.layers:
+            total += layer["taylor"].n_operations if layer["taylor"] is not None else 0
+            rest = [e for i, e in enumerate(layer["exprs"]) if i not in layer["taylor_out"]]
+            if rest:
+                repl, red = se.cse(rest)
+                total += int(sum(se.count_ops(e) for _, e in repl) + sum(se.count_ops(e) for e in red))
+        return total
+
+
+def _taylor_outputs(layer, system, args) -> tuple:
+    """The layer's chains and drift terms by Taylor mode, for the outputs it supports:
+    (program or None, {index in the layer's output vector: text})."""
+    if not layer.drift or not taylor_enabled():
+        return None, {}
+    available: dict = {}
+    for a in args:
+        parsed = parse_signal(a)
+        if parsed:
+            available[parsed[0]] = max(available.get(parsed[0], -1), parsed[1])
+    chosen = []
+    for j, (chain, r) in enumerate(zip(layer.xi, layer.relative_degrees)):
+        try:
+            prog = taylor_program(layer.drift, system.states, [chain[0]], [r], available)
+        except TaylorUnsupported:
+            continue
+        if set(prog.arg_names) <= set(args):
+            chosen.append(j)
+    if not chosen:
+        return None, {}
+    prog = taylor_program(layer.drift, system.states, [layer.xi[j][0] for j in chosen],
+                          [layer.relative_degrees[j] for j in chosen], available)
+    degrees = layer.relative_degrees
+    m = len(degrees)
+    xi_off = np.concatenate([[0], np.cumsum(degrees)]).astype(int)
+    b_off = int(xi_off[-1]) + m * m
+    mapping = {}
+    for j, chain in zip(chosen, prog.outputs):
+        for k in range(degrees[j]):
+            mapping[int(xi_off[j]) + k] = chain[k]
+        mapping[b_off + j] = chain[degrees[j]]
+    return prog, mapping
+
+
+def taylor_enabled() -> bool:
+    """Taylor-mode chains in the compiled kernels (default); ``HIERLIN_TAYLOR=0`` keeps the
+    engine's symbolic chains (for comparisons)."""
+    import os
+
+    return os.environ.get("HIERLIN_TAYLOR", "1") != "0"
 
 
 def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: int) -> KernelSpec:
@@ -54,10 +118,13 @@ def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: i
         exprs = [e for chain in layer.xi for e in chain]
         exprs += [e for row in layer.beta for e in row]
         exprs += list(layer.b)
-        layers.append(dict(exprs=exprs, args=tuple(entry["arg_names"]),
+        args = tuple(entry["arg_names"])
+        prog, mapping = _taylor_outputs(layer, lin.system, args)
+        layers.append(dict(exprs=exprs, args=args,
                            sources=tuple(tuple(s) for s in entry["sources"]),
                            degrees=tuple(entry["degrees"]), m=entry["m"],
-                           inputs=tuple(entry["input_indices"]), first=entry["first"]))
+                           inputs=tuple(entry["input_indices"]), first=entry["first"],
+                           taylor=prog, taylor_out=mapping))
     degrees = tuple(r for entry in law["layers"] for r in entry["degrees"])
     return KernelSpec(n_states=law["n_states"], n_inputs=law["n_inputs"], ref_order=ref_order,
                       layers=tuple(layers), n_outputs=len(degrees), vjet_orders=tuple(vjet_orders),
@@ -69,25 +136,36 @@ def _c(expr) -> str:
 
 
 def _layer_functions(li: int, layer: dict) -> tuple:
-    replacements, reduced = se.cse(layer["exprs"])
+    taylor_out = layer["taylor_out"]
+    n_out = len(layer["exprs"])
+    sym_index = [i for i in range(n_out) if i not in taylor_out]
+    replacements, reduced = se.cse([layer["exprs"][i] for i in sym_index]) if sym_index else ([], [])
     args = layer["args"]
     unpack = "\n".join(f"    const double {a} = a[{i}];" for i, a in enumerate(args))
     used = lambda text: [line for a, line in zip(args, unpack.split("\n")) if re.search(rf"\b{a}\b", text)]
     chunks = []
     for k in range(0, len(replacements), CHUNK):
         stmts = "\n".join(f"    w[{str(s)[1:]}] = {_c(e)};" for s, e in replacements[k:k + CHUNK])
-        chunks.append((f"hl_l{li}_c{k // CHUNK}", stmts))
+        chunks.append((f"hl_l{li}_c{k // CHUNK}", "w", stmts))
+    prog = layer["taylor"]
+    if prog is not None:
+        for k in range(0, len(prog.statements), 2 * CHUNK):
+            stmts = "\n".join(f"    tw[{i}] = {rhs};" for i, rhs in prog.statements[k:k + 2 * CHUNK])
+            chunks.append((f"hl_l{li}_t{k // (2 * CHUNK)}", "tw", stmts))
     out = []
-    for name, stmts in chunks:
-        out.append(f"static void {name}(const double *restrict a, double *restrict w)\n{{\n"
+    for name, arr, stmts in chunks:
+        out.append(f"static void {name}(const double *restrict a, double *restrict {arr})\n{{\n"
                    + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
-    outs = "\n".join(f"    out[{i}] = {_c(e)};" for i, e in enumerate(reduced))
+    by_index = dict(zip(sym_index, (_c(e) for e in reduced)))
+    by_index.update(taylor_out)
+    outs = "\n".join(f"    out[{i}] = {by_index[i]};" for i in range(n_out))
     nw = max(1, len(replacements))
+    ntw = max(1, prog.n_temps if prog is not None else 0)
     body = (f"static void hl_layer{li}(const double *restrict a, double *restrict out)\n{{\n"
-            f"    double w[{nw}];\n    (void)w;\n"
-            + "".join(f"    {name}(a, w);\n" for name, _ in chunks)
+            f"    double w[{nw}], tw[{ntw}];\n    (void)w; (void)tw;\n"
+            + "".join(f"    {name}(a, {arr});\n" for name, arr, _ in chunks)
             + "\n".join(used(outs)) + "\n" + outs + "\n}\n")
-    return "\n".join(out) + "\n" + body, len(reduced)
+    return "\n".join(out) + "\n" + body, n_out
 
 
 def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:

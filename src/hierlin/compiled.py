@@ -389,10 +389,26 @@ def extension_source(spec, system, modname: str) -> str:
     return src
 
 
+def _cpu_flags() -> str:
+    """The CPU's instruction-set flags (the kernels are built with -march=native, so a cache
+    shared between machines, e.g. a home directory on a cluster, must not hand one CPU's
+    kernel to another)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("flags", "Features")):
+                    return hashlib.sha256(line.encode()).hexdigest()[:16]
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def cache_key(parts: dict) -> str:
+    from .ccodegen import KERNEL_REVISION, taylor_enabled
+
     full = dict(parts)
     full.update(python=sys.version, platform=platform.platform(), machine=platform.machine(),
-                cflags=CFLAGS)
+                cflags=CFLAGS, cpu=_cpu_flags(), kernel=KERNEL_REVISION, taylor=taylor_enabled())
     return hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()[:24]
 
 

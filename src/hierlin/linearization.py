@@ -104,6 +104,11 @@ class LinearizedLayer:
         ``b[j] = Lbar^(r_j) h_j`` along the layer's drift, so ``h_j^(r_j) = b_j + beta_j u``.
     zero_checks : int
         How many Lie derivatives along input fields were proved identically zero.
+    drift : tuple of Expr
+        The drift f_k the chains were differentiated along (eq. 11: the system's drift with
+        the earlier layers autonomized, their virtual inputs as signals), one entry per state.
+        Every Lie derivative above is a derivative of the outputs along this field, which is
+        what the Taylor-mode kernels (:mod:`hierlin.taylor`) use instead of the expressions.
     """
 
     name: str
@@ -116,6 +121,7 @@ class LinearizedLayer:
     beta: tuple
     b: tuple
     zero_checks: int
+    drift: tuple = ()
 
     @property
     def dimension(self) -> int:
@@ -271,6 +277,7 @@ def linearize(system: ControlAffineSystem, layers: Sequence[Layer], *,
             beta=tuple(betas),
             b=tuple(bs),
             zero_checks=zero_checks,
+            drift=tuple(drift),
         )
         beta_m = se.DenseMatrix(betas)
         if len(idx) > 1 and not _generically_regular(beta_m):
