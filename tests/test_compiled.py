@@ -76,6 +76,35 @@ def test_compiled_validation_and_singularity(pair):
         c.control_unchecked(0.0, sing)
 
 
+@pytest.mark.parametrize("n", [1, 7, 8, 9, 37])
+def test_batch_lanes_padding_and_failures(pair, n):
+    """The batch kernel runs 8 states per call (hierlin.ccodegen.LANES): any N, rows that fail
+    (a singular state, an off-manifold one) do not disturb the other lanes of their block, and
+    the first failing row is the one reported."""
+    from hierlin.ccodegen import LANES
+
+    assert LANES == 8
+    c, _ = pair
+    t, X = states_near_trajectory(c, n, 5 + n)
+    X = np.ascontiguousarray(X)
+    U1 = np.array([c(ti, xi) for ti, xi in zip(t, X)])
+    np.testing.assert_array_equal(c(t, X), U1)
+    if n < 8:
+        return
+    Xs = X.copy()
+    Xs[3, 13:16] = [1.0, 0.0, 0.0]      # cable horizontal: beta1 = 0
+    Xs[3, 16:19] = [0.0, 0.3, 0.0]
+    Xs[n - 1, 0] += 0.5                  # not a unit quaternion
+    U = np.full((n, 4), np.nan)
+    D = np.empty((n, 2))
+    rc, row = c._kernel.control_batch(np.ascontiguousarray(t), Xs, U, D, c._ctx, 1, 2, None)
+    assert (rc, row) == (1, 3)
+    ok = [i for i in range(n) if i not in (3, n - 1)]
+    np.testing.assert_array_equal(U[ok], U1[ok])
+    with pytest.raises(hl.SingularStateError, match="beta1"):
+        c(t[: n - 1], Xs[: n - 1])
+
+
 def test_user_reference_through_compiled_path(model):
     class Shifted(hl.Reference):
         def derivatives(self, t, order):

@@ -27,11 +27,15 @@ import symengine as se
 from .symbolic import parse_signal
 from .taylor import TaylorUnsupported, taylor_program
 
-__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "reference_c_source", "export_c99",
-           "KERNEL_REVISION"]
+__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
+           "export_c99", "KERNEL_REVISION", "LANES"]
 
-_TEMP = re.compile(r"\bx(\d+)\b")
+_TEMP = re.compile(r"x(\d+)")
+_CALL = re.compile(r"\b(sqrt|pow|atan2|sin|cos|tan|exp|log|fabs)\(")
 CHUNK = 150
+#: States per call of the batch kernel (GCC vector type of 8 doubles: one AVX-512 register,
+#: two AVX2 registers, four SSE2 registers, whatever the CPU has).
+LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
 KERNEL_REVISION = 3
 
@@ -131,41 +135,100 @@ def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: i
                       periodic=dict(periodic), degrees=degrees)
 
 
+_FUNCS = {"atan2": "atan2", "sin": "sin", "cos": "cos", "tan": "tan", "log": "log", "Abs": "fabs"}
+
+
 def _c(expr) -> str:
-    return _TEMP.sub(r"w[\1]", se.ccode(expr))
+    """C text of a SymEngine expression: CSE temporaries ``x12`` become ``w[12]``, numbers are
+    printed to 17 significant digits (SymEngine's own printer rounds rationals to 15), integer
+    powers are products, and the only calls are sqrt, pow, atan2, sin, cos, tan, exp, log,
+    fabs (so the same text also compiles for the vector type of the batch kernel)."""
+    e = expr
+    if isinstance(e, se.Symbol):
+        name = str(e)
+        m = _TEMP.fullmatch(name)
+        return f"w[{m.group(1)}]" if m else name
+    if e.is_Number:
+        v = float(e)
+        return f"({v!r})" if v < 0 else repr(v)
+    if e == se.pi:
+        return repr(np.pi)
+    if e == se.E:
+        return repr(np.e)
+    if isinstance(e, se.Add):
+        return "(" + " + ".join(_c(a) for a in e.args) + ")"
+    if isinstance(e, se.Mul):
+        num, den = [], []
+        for a in e.args:
+            if isinstance(a, se.Pow) and a.args[1].is_Number and float(a.args[1]) < 0:
+                den.append(_c(se.Pow(a.args[0], -a.args[1])))
+            else:
+                num.append(_c(a))
+        top = "*".join(num) if num else "1.0"
+        return f"({top}/({'*'.join(den)}))" if den else f"({top})"
+    if isinstance(e, se.Pow):
+        base, ex = e.args
+        if base == se.E:
+            return f"exp({_c(ex)})"
+        if ex.is_Number:
+            alpha = float(ex)
+            b = _c(base)
+            if alpha == int(alpha) and 1 <= alpha <= 8:
+                return "(" + "*".join([b] * int(alpha)) + ")"
+            if alpha == int(alpha) and -8 <= alpha <= -1:
+                return "(1.0/(" + "*".join([b] * int(-alpha)) + "))"
+            if alpha == 0.5:
+                return f"sqrt({b})"
+            if alpha == -0.5:
+                return f"(1.0/sqrt({b}))"
+        return f"pow({_c(base)}, {_c(ex)})"
+    fname = _FUNCS.get(type(e).__name__)
+    if fname is not None:
+        return f"{fname}(" + ", ".join(_c(a) for a in e.args) + ")"
+    raise NotImplementedError(f"no C form for {type(e).__name__} ({e})")
 
 
-def _layer_functions(li: int, layer: dict) -> tuple:
+def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
+    """C of ``hl_layer{li}(a, out)``: the layer's outputs [xi chains, beta, b] from its
+    arguments. ``vector=True``: the same statements over the GCC vector type ``hv`` (one lane
+    per state, :data:`LANES` lanes), the functions called lane by lane (``hv_sqrt``, ...)."""
     taylor_out = layer["taylor_out"]
     n_out = len(layer["exprs"])
     sym_index = [i for i in range(n_out) if i not in taylor_out]
     replacements, reduced = se.cse([layer["exprs"][i] for i in sym_index]) if sym_index else ([], [])
     args = layer["args"]
-    unpack = "\n".join(f"    const double {a} = a[{i}];" for i, a in enumerate(args))
+    T, sfx = ("hv", "_v") if vector else ("double", "")
+    fix = _vector_calls if vector else (lambda text: text)
+    unpack = "\n".join(f"    const {T} {a} = a[{i}];" for i, a in enumerate(args))
     used = lambda text: [line for a, line in zip(args, unpack.split("\n")) if re.search(rf"\b{a}\b", text)]
     chunks = []
     for k in range(0, len(replacements), CHUNK):
-        stmts = "\n".join(f"    w[{str(s)[1:]}] = {_c(e)};" for s, e in replacements[k:k + CHUNK])
-        chunks.append((f"hl_l{li}_c{k // CHUNK}", "w", stmts))
+        stmts = "\n".join(f"    w[{str(s)[1:]}] = {fix(_c(e))};" for s, e in replacements[k:k + CHUNK])
+        chunks.append((f"hl_l{li}_c{k // CHUNK}{sfx}", "w", stmts))
     prog = layer["taylor"]
     if prog is not None:
         for k in range(0, len(prog.statements), 2 * CHUNK):
-            stmts = "\n".join(f"    tw[{i}] = {rhs};" for i, rhs in prog.statements[k:k + 2 * CHUNK])
-            chunks.append((f"hl_l{li}_t{k // (2 * CHUNK)}", "tw", stmts))
+            stmts = "\n".join(f"    tw[{i}] = {fix(rhs)};" for i, rhs in prog.statements[k:k + 2 * CHUNK])
+            chunks.append((f"hl_l{li}_t{k // (2 * CHUNK)}{sfx}", "tw", stmts))
     out = []
     for name, arr, stmts in chunks:
-        out.append(f"static void {name}(const double *restrict a, double *restrict {arr})\n{{\n"
+        out.append(f"static void {name}(const {T} *restrict a, {T} *restrict {arr})\n{{\n"
                    + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
-    by_index = dict(zip(sym_index, (_c(e) for e in reduced)))
+    by_index = dict(zip(sym_index, (fix(_c(e)) for e in reduced)))
     by_index.update(taylor_out)
-    outs = "\n".join(f"    out[{i}] = {by_index[i]};" for i in range(n_out))
+    zero = "hv_zero" if vector else "0.0"
+    outs = "\n".join(f"    out[{i}] = {by_index[i] if by_index[i] != '0.0' else zero};" for i in range(n_out))
     nw = max(1, len(replacements))
     ntw = max(1, prog.n_temps if prog is not None else 0)
-    body = (f"static void hl_layer{li}(const double *restrict a, double *restrict out)\n{{\n"
-            f"    double w[{nw}], tw[{ntw}];\n    (void)w; (void)tw;\n"
+    body = (f"static void hl_layer{li}{sfx}(const {T} *restrict a, {T} *restrict out)\n{{\n"
+            f"    {T} w[{nw}], tw[{ntw}];\n    (void)w; (void)tw;\n"
             + "".join(f"    {name}(a, {arr});\n" for name, arr, _ in chunks)
             + "\n".join(used(outs)) + "\n" + outs + "\n}\n")
     return "\n".join(out) + "\n" + body, n_out
+
+
+def _vector_calls(text: str) -> str:
+    return _CALL.sub(lambda m: f"hv_{m.group(1)}(", text)
 
 
 def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
@@ -178,12 +241,42 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     ``v[n_outputs]``. Returns 0, or l + 1 when layer l's decoupling matrix is singular (zero or
     non-finite determinant), or 100 + l when layer l produced a non-finite value.
     """
-    parts = []
-    n_out_layer = []
+    parts, n_out_layer = [], []
     for li, layer in enumerate(spec.layers):
         src, n_out = _layer_functions(li, layer)
         parts.append(src)
         n_out_layer.append(n_out)
+    g = _glue(spec, n_out_layer)
+    lines = [f"static int {prefix}_kernel(const double *restrict x, const double *restrict ref,",
+             "        const double *restrict P, const double *restrict F, double *restrict u,",
+             "        double *restrict dets, double *restrict xi_out, double *restrict v_out)",
+             "{",
+             f"    double a[{g['max_args']}], out[{g['max_out']}], xi[{spec.n_xi}], v[{spec.n_outputs}];",
+             f"    double vj[{g['n_vj']}];",
+             "    int i, j, k;",
+             "    (void)vj;"]
+    fail = lambda text: _FAIL.sub(r"return \1;", text)
+    for li in range(len(spec.layers)):
+        lines += [fail(t) for t in g["assemble"][li]]
+        lines.append(f"    hl_layer{li}(a, out);")
+        lines += [fail(t) for t in g["consume"][li]]
+    lines.append(f"    if (xi_out) for (i = 0; i < {spec.n_xi}; i++) xi_out[i] = xi[i];")
+    lines.append(f"    if (v_out) for (i = 0; i < {spec.n_outputs}; i++) v_out[i] = v[i];")
+    lines += [fail(t) for t in g["tail"]]
+    lines.append("    return 0;")
+    lines.append("}")
+    return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
+
+
+_FAIL = re.compile(r"FAIL\(([^()]*)\)")
+
+
+def _glue(spec: KernelSpec, n_out_layer) -> dict:
+    """The kernel's numeric glue around the layer functions, per layer: the argument assembly
+    (state, reference jet, jets of earlier virtual inputs by eq. 13) and what consumes the
+    outputs (xi, v = F xi, the v jets, the solve of beta u = v - b by Gaussian elimination with
+    partial pivoting). Failures are written ``FAIL(code)``: a return in the one-state kernel, the
+    end of the lane in the batch kernel."""
     deg = spec.degrees
     xi_off = np.concatenate([[0], np.cumsum(deg)]).astype(int)
     p_off = [0]
@@ -193,28 +286,19 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     for K in spec.vjet_orders:
         vj_off.append(vj_off[-1] + K + 1)
     L = len(spec.layers)
-    max_args = max(len(layer["args"]) for layer in spec.layers)
-    max_out = max(n_out_layer)
-    lines = [f"static int {prefix}_kernel(const double *restrict x, const double *restrict ref,",
-             "        const double *restrict P, const double *restrict F, double *restrict u,",
-             "        double *restrict dets, double *restrict xi_out, double *restrict v_out)",
-             "{",
-             f"    double a[{max_args}], out[{max_out}], xi[{spec.n_xi}], v[{spec.n_outputs}];",
-             f"    double vj[{max(1, vj_off[-1])}];",
-             "    int i, j, k;",
-             "    (void)vj;"]
+    assemble, consume = [], []
     for li, layer in enumerate(spec.layers):
         m = layer["m"]
-        lines.append(f"    /* layer {li + 1}: assemble arguments */")
-        lines.append(f"    for (i = 0; i < {spec.n_states}; i++) a[i] = x[i];")
+        lines = [f"    /* layer {li + 1}: assemble arguments */",
+                 f"    for (i = 0; i < {spec.n_states}; i++) a[i] = x[i];"]
         for s_i, (kind, c, k) in enumerate(layer["sources"]):
             pos = spec.n_states + s_i
             if kind == "ref":
                 lines.append(f"    a[{pos}] = ref[{k * 4 + c}];")
             else:
                 lines.append(f"    a[{pos}] = vj[{vj_off[c] + k}];")
-        lines.append(f"    hl_layer{li}(a, out);")
-        lines.append(f"    for (i = 0; i < {n_out_layer[li]}; i++) if (!isfinite(out[i])) return {100 + li};")
+        assemble.append(lines)
+        lines = [f"    for (i = 0; i < {n_out_layer[li]}; i++) if (!isfinite(out[i])) FAIL({100 + li});"]
         pos = 0
         for j, r in enumerate(layer["degrees"]):
             g = layer["first"] + j
@@ -231,7 +315,7 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
         bpos, rpos = pos, pos + m * m
         if m == 1:
             lines.append(f"    dets[{li}] = out[{bpos}];")
-            lines.append(f"    if (dets[{li}] == 0.0) return {li + 1};")
+            lines.append(f"    if (dets[{li}] == 0.0) FAIL({li + 1});")
             lines.append(f"    u[{layer['inputs'][0]}] = (v[{layer['first']}] - out[{rpos}]) / out[{bpos}];")
         else:
             lines.append("    {")
@@ -243,19 +327,79 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
             lines.append(f"            p = k; for (i = k + 1; i < {m}; i++) if (fabs(M[i][k]) > fabs(M[p][k])) p = i;")
             lines.append(f"            if (p != k) {{ for (j = 0; j <= {m}; j++) {{ f = M[k][j]; M[k][j] = M[p][j]; M[p][j] = f; }} det = -det; }}")
             lines.append("            piv = M[k][k]; det *= piv;")
-            lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; return {li + 1}; }}")
+            lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; FAIL({li + 1}); }}")
             lines.append(f"            for (i = k + 1; i < {m}; i++) {{ f = M[i][k] / piv; for (j = k; j <= {m}; j++) M[i][j] -= f * M[k][j]; }}")
             lines.append("        }")
             lines.append(f"        dets[{li}] = det;")
-            lines.append(f"        if (!isfinite(det)) return {li + 1};")
+            lines.append(f"        if (!isfinite(det)) FAIL({li + 1});")
             lines.append(f"        for (i = {m} - 1; i >= 0; i--) {{ f = M[i][{m}]; for (j = i + 1; j < {m}; j++) f -= M[i][j] * M[j][{m}]; M[i][{m}] = f / M[i][i]; }}")
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = M[{j}][{m}];")
             lines.append("    }")
-    lines.append(f"    if (xi_out) for (i = 0; i < {spec.n_xi}; i++) xi_out[i] = xi[i];")
-    lines.append(f"    if (v_out) for (i = 0; i < {spec.n_outputs}; i++) v_out[i] = v[i];")
-    lines.append(f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) return {100 + L};")
-    lines.append("    return 0;")
+        consume.append(lines)
+    tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({100 + L});"]
+    return dict(assemble=assemble, consume=consume, tail=tail, n_vj=max(1, vj_off[-1]),
+                max_args=max(len(layer["args"]) for layer in spec.layers), max_out=max(n_out_layer))
+
+
+_VECTOR_PRELUDE = """
+typedef double hv __attribute__((vector_size(8 * @LANES@)));
+static const hv hv_zero = {0};
+#define HV_MAP1(name, fn) static inline hv name(hv a) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l]); return r; }
+#define HV_MAP2(name, fn) static inline hv name(hv a, hv b) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l], b[l]); return r; }
+HV_MAP1(hv_sqrt, sqrt) HV_MAP1(hv_sin, sin) HV_MAP1(hv_cos, cos) HV_MAP1(hv_tan, tan)
+HV_MAP1(hv_exp, exp) HV_MAP1(hv_log, log) HV_MAP1(hv_fabs, fabs)
+HV_MAP2(hv_atan2, atan2) HV_MAP2(hv_pow, pow)
+"""
+
+
+def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
+    """C (GCC vector extensions, for the Python extension only) of
+
+    ``static void {prefix}_kernel_lanes(xs, refs, P, F, us, dets, rc)``: the kernel of
+    :func:`kernel_source` for :data:`LANES` states at once, ``xs[l]``, ``refs[l]``, ``us[l]``,
+    ``dets[l]`` pointing at lane l's state, reference jet and outputs. The layer functions run
+    over the vector type (the bulk of the arithmetic, the same operations in the same order as
+    the one-state kernel, so the same bits); the glue and the solve run lane by lane. ``rc[l]``
+    comes in as 0 (or a failure code: the lane is skipped) and leaves as the lane's status.
+    Needs the layer functions of :func:`kernel_source` (``hl_layer{li}``) for nothing: it has
+    its own (``hl_layer{li}_v``)."""
+    parts, n_out_layer = [_VECTOR_PRELUDE.replace("@LANES@", str(LANES))], []
+    for li, layer in enumerate(spec.layers):
+        src, n_out = _layer_functions(li, layer, vector=True)
+        parts.append(src)
+        n_out_layer.append(n_out)
+    g = _glue(spec, n_out_layer)
+    W = LANES
+    lines = [f"static void {prefix}_kernel_lanes(const double *const *xs, const double *const *refs,",
+             "        const double *restrict P, const double *restrict F, double *const *us,",
+             "        double *const *dets_l, int *rc)",
+             "{",
+             f"    hv av[{g['max_args']}], outv[{g['max_out']}];",
+             f"    double a[{g['max_args']}], out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
+             f"    double VJ[{W}][{g['n_vj']}];",
+             "    int i, j, k, l;"]
+    for li, layer in enumerate(spec.layers):
+        nargs, nout = len(layer["args"]), n_out_layer[li]
+        lane_vars = ("        const double *x = xs[l], *ref = refs[l]; double *xi = XI[l], *v = V[l], "
+                     "*vj = VJ[l], *u = us[l], *dets = dets_l[l];")
+        lines.append(f"    for (l = 0; l < {W}; l++) {{")
+        lines.append(lane_vars)
+        lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
+        lines.append(f"        if (rc[l]) {{ for (i = 0; i < {nargs}; i++) av[i][l] = 1.0; continue; }}")
+        lines += ["    " + t for t in g["assemble"][li]]
+        lines.append(f"        for (i = 0; i < {nargs}; i++) av[i][l] = a[i];")
+        lines.append("    }")
+        lines.append(f"    hl_layer{li}_v(av, outv);")
+        lines.append(f"    for (l = 0; l < {W}; l++) {{")
+        lines.append(lane_vars)
+        lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
+        lines.append("        if (rc[l]) continue;")
+        lines.append(f"        for (i = 0; i < {nout}; i++) out[i] = outv[i][l];")
+        body = g["consume"][li] + (g["tail"] if li == len(spec.layers) - 1 else [])
+        lines += ["    " + _FAIL.sub(rf"{{ rc[l] = \1; goto lane_end_{li}; }}", t) for t in body]
+        lines.append(f"        lane_end_{li}: ;")
+        lines.append("    }")
     lines.append("}")
     return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
 

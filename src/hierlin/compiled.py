@@ -89,8 +89,11 @@ _GLUE = r"""
 #define NL @NL@
 #define KREF @KREF@
 #define NOUT @NOUT@
+#define LANES @LANES@
 
 @KERNEL@
+
+@BATCHKERNEL@
 
 @REFERENCE@
 
@@ -209,14 +212,30 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         const double *T = (const double *)bt.buf, *X = (const double *)bx.buf;
         const double *R = have_ref ? (const double *)br.buf : NULL;
         double *U = (double *)bu.buf, *D = (double *)bd.buf;
+        Py_ssize_t nblocks = (N + LANES - 1) / LANES, blk;
         Py_BEGIN_ALLOW_THREADS
         #pragma omp parallel for schedule(static) num_threads(nthreads) if(N > 64)
-        for (i = 0; i < N; i++) {
-            int rc = control_one(nt == 1 ? T[0] : T[i], X + i * NX, R ? R + i * 4 * (KREF + 1) : NULL,
-                                 &s, U + i * NU, D + i * NL, check, NULL, NULL);
-            if (rc) {
-                #pragma omp critical
-                { if (first_row < 0 || i < first_row) { first_row = i; first_rc = rc; } }
+        for (blk = 0; blk < nblocks; blk++) {
+            const double *xs[LANES], *refs[LANES];
+            double *us[LANES], *ds[LANES];
+            double refbuf[LANES][4 * (KREF + 1)], ujunk[LANES][NU], djunk[LANES][NL];
+            int rc[LANES], l;
+            Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES;
+            for (l = 0; l < LANES; l++) {
+                Py_ssize_t i = i0 + (l < nl ? l : nl - 1);  /* padding lanes repeat the last state */
+                xs[l] = X + i * NX;
+                if (R) refs[l] = R + i * 4 * (KREF + 1);
+                else { hl_reference(s.kind, s.rp, nt == 1 ? T[0] : T[i], KREF, refbuf[l]); refs[l] = refbuf[l]; }
+                us[l] = l < nl ? U + i * NU : ujunk[l];
+                ds[l] = l < nl ? D + i * NL : djunk[l];
+                rc[l] = (check && l < nl) ? check_state(xs[l], &s) : 0;
+            }
+            hl_kernel_lanes(xs, refs, s.P, s.F, us, ds, rc);
+            for (l = 0; l < nl; l++) {
+                if (rc[l]) {
+                    #pragma omp critical
+                    { if (first_row < 0 || i0 + l < first_row) { first_row = i0 + l; first_rc = rc[l]; } }
+                }
             }
         }
         Py_END_ALLOW_THREADS
@@ -377,12 +396,13 @@ def dynamics_c_source(system, n_inputs: int) -> str:
 
 
 def extension_source(spec, system, modname: str) -> str:
-    from .ccodegen import kernel_source, reference_c_source
+    from .ccodegen import LANES, batch_kernel_source, kernel_source, reference_c_source
 
     src = _GLUE
     for key, val in (("@NX@", str(spec.n_states)), ("@NU@", str(spec.n_inputs)),
                      ("@NL@", str(len(spec.layers))), ("@KREF@", str(spec.ref_order)), ("@NOUT@", str(spec.n_outputs)),
-                     ("@KERNEL@", kernel_source(spec)), ("@REFERENCE@", reference_c_source()),
+                     ("@KERNEL@", kernel_source(spec)), ("@BATCHKERNEL@", batch_kernel_source(spec)),
+                     ("@LANES@", str(LANES)), ("@REFERENCE@", reference_c_source()),
                      ("@DYNAMICS@", dynamics_c_source(system, spec.n_inputs)),
                      ("@DOPCOEF@", _dop_coefficients()), ("@MODNAME@", modname)):
         src = src.replace(key, val)

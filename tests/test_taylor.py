@@ -1,0 +1,132 @@
+"""Taylor-mode chains (hierlin.taylor) against closed forms and against the engine's nested Lie
+derivatives, which are an independent derivation of the same numbers."""
+import math
+
+import numpy as np
+import pytest
+import symengine as se
+from hypothesis import given, settings, strategies as st
+
+import hierlin as hl
+from hierlin.controller import _quad_load_linearization
+from hierlin.codegen import generate_python
+from hierlin.symbolic import ControlAffineSystem, lie_derivative_bar, signal
+from hierlin.taylor import TaylorUnsupported, taylor_program
+from conftest import random_states
+
+x, y = se.symbols("x y")
+
+
+def run(prog, **vals):
+    return np.array(prog.python_function()(*[vals[a] for a in prog.arg_names]))
+
+
+@pytest.mark.parametrize("x0", [0.3, -1.7, 2.5])
+def test_riccati_closed_form(x0):
+    """x' = x^2: x(t) = x0 / (1 - x0 t), so x^(k)(0) = k! x0^(k+1)."""
+    prog = taylor_program([x**2], [x], [x], [8])
+    expect = [math.factorial(k) * x0 ** (k + 1) for k in range(9)]
+    np.testing.assert_allclose(run(prog, x=x0), expect, rtol=1e-14)
+
+
+@pytest.mark.parametrize("alpha", [-1, -2, 0.5, -0.5, 1.5, 3])
+def test_powers_and_quotients_closed_form(alpha):
+    """h = x^alpha (and 1/(1+x) as a quotient) along x' = 1: falling factorials."""
+    x0 = 1.7
+    prog = taylor_program([se.Integer(1)], [x], [x ** se.sympify(alpha) if alpha != 0.5 else se.sqrt(x),
+                                                 se.Integer(2) / (1 + x)], [6, 6])
+    out = run(prog, x=x0).reshape(2, 7)
+    fall = [math.prod(alpha - j for j in range(k)) * x0 ** (alpha - k) for k in range(7)]
+    quot = [2.0 * (-1) ** k * math.factorial(k) / (1 + x0) ** (k + 1) for k in range(7)]
+    np.testing.assert_allclose(out[0], fall, rtol=1e-13)
+    np.testing.assert_allclose(out[1], quot, rtol=1e-13)
+
+
+def test_signals_are_their_jets():
+    """h = s * x along x' = 0: h^(k) = s^(k) x; a signal symbol s__d2 starts at s''."""
+    s0, s2 = signal("s", 0), signal("s", 2)
+    prog = taylor_program([se.Integer(0)], [x], [s0 * x, s2 + x], [4, 3])
+    jet = {f"s__d{k}": float(k + 1) ** 2 for k in range(6)}
+    out = run(prog, x=0.5, **jet)
+    np.testing.assert_allclose(out[:5], [0.5 * jet[f"s__d{k}"] for k in range(5)], rtol=1e-15)
+    np.testing.assert_allclose(out[5:], [jet["s__d2"] + 0.5] + [jet[f"s__d{k}"] for k in (3, 4, 5)], rtol=1e-15)
+
+
+def test_only_needed_jets_are_arguments():
+    """x' = s: x(3) = s'', so the third derivative needs the jet up to s'' and no further."""
+    prog = taylor_program([signal("s", 0)], [x], [x], [3], available={"s": 2})
+    assert set(prog.arg_names) == {"x", "s__d0", "s__d1", "s__d2"}
+    np.testing.assert_allclose(run(prog, x=1.0, s__d0=2.0, s__d1=3.0, s__d2=5.0), [1, 2, 3, 5])
+    with pytest.raises(TaylorUnsupported, match="order 3"):
+        taylor_program([signal("s", 0)], [x], [x], [4], available={"s": 2})
+
+
+def test_unsupported_functions_are_refused():
+    with pytest.raises(TaylorUnsupported, match="atan2|ATan2|Function"):
+        taylor_program([se.Integer(1)], [x], [se.atan2(x, 1 + x)], [2])
+
+
+# random rational expressions in x, y and a signal, drift random too; compared with lie_derivative_bar
+_leaf = st.sampled_from([x, y, signal("s", 0), se.Integer(2), se.Rational(-3, 7)])
+
+
+def _combine(children):
+    return st.one_of(
+        st.tuples(children, children).map(lambda ab: ab[0] + ab[1]),
+        st.tuples(children, children).map(lambda ab: ab[0] * ab[1]),
+        st.tuples(children, children).map(lambda ab: ab[0] / (se.Integer(3) + ab[1] ** 2)),
+        children.map(lambda a: se.sqrt(se.Integer(2) + a ** 2)),
+        children.map(lambda a: a ** 3),
+    )
+
+
+_expr = st.recursive(_leaf, _combine, max_leaves=6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(h=_expr, fx=_expr, fy=_expr, order=st.integers(1, 4),
+       point=st.tuples(*[st.floats(-1.5, 1.5) for _ in range(2 + 6)]))
+def test_matches_nested_lie_derivatives(h, fx, fy, order, point):
+    system = ControlAffineSystem.from_fields("t", ["x", "y"], [], lambda xs: ([fx, fy], []))
+    chain = [se.sympify(h)]
+    for _ in range(order):
+        chain.append(lie_derivative_bar(chain[-1], [fx, fy], system))
+    prog = taylor_program([fx, fy], [x, y], [h], [order])
+    vals = {"x": point[0], "y": point[1]}
+    vals.update({f"s__d{k}": point[2 + k] for k in range(6)})
+    sub = {se.Symbol(k): v for k, v in vals.items()}
+    expect = np.array([float(se.sympify(e).subs(sub)) for e in chain])
+    got = run(prog, **vals)
+    np.testing.assert_allclose(got, expect, rtol=1e-9, atol=1e-9 * (1 + np.abs(expect).max()))
+
+
+@pytest.fixture(scope="module")
+def lin():
+    return _quad_load_linearization(hl.QuadLoad().params)
+
+
+@pytest.mark.parametrize("layer_index", [0, 1])
+def test_quad_load_chains_match_the_engine(lin, layer_index):
+    """Every Taylor-supported output of both layers: xi and b equal the engine's expressions to
+    1e-12 relative at 20 random states and random jets (the yaw output, atan2, is refused and
+    stays symbolic)."""
+    layer = lin.layers[layer_index]
+    states = lin.system.states
+    supported = [j for j in range(len(layer.xi)) if "atan2" not in str(layer.xi[j][0])]
+    assert supported == ([0] if layer_index == 0 else [0, 1])
+    prog = taylor_program(layer.drift, states, [layer.xi[j][0] for j in supported],
+                          [layer.relative_degrees[j] for j in supported], available=lin.signal_orders)
+    exprs = [e for j in supported for e in (*layer.xi[j], layer.b[j])]
+    fn = prog.python_function()
+    sym = generate_python(exprs, list(states) + sorted(
+        {s for e in exprs for s in e.free_symbols if s not in states}, key=str))
+    rng = np.random.default_rng(7 + layer_index)
+    X = random_states(rng, 20)
+    for xs in X:
+        vals = {str(s): v for s, v in zip(states, xs)}
+        vals.update({a: rng.uniform(-2, 2) for a in set(prog.arg_names) | set(sym.arg_names) if a not in vals})
+        got = np.array(fn(*[vals[a] for a in prog.arg_names]))
+        expect = np.array(sym.scalar(*[vals[a] for a in sym.arg_names]))
+        assert np.max(np.abs(got - expect) / (1 + np.abs(expect))) < 1e-12
+    # and the program is a fraction of the symbolic chains
+    assert prog.n_operations < 0.2 * sym.n_operations or layer_index == 0
