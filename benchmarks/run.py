@@ -26,6 +26,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 import naive_sympy  # noqa: E402
 
 
+# Batches run on all cores (OpenMP). OpenBLAS worker threads keep spinning for a fraction of a
+# second after a BLAS call (here: the LQR design of a new controller); on a 2-core machine they
+# halve the batch throughput measured in that window, so the batch numbers are taken after a
+# one-second pause. The README says so.
+
+
 def med(fn, number, repeat=7):
     return float(np.median(timeit.repeat(fn, number=number, repeat=repeat)) / number)
 
@@ -85,9 +91,25 @@ def main():
         """
         imp1, b_first = map(float, child(code, env).split())
         imp2, b_cached = map(float, child(code, env).split())
+        # the same compiled kernel with the engine's symbolic chains instead of Taylor mode
+        code_sym = """
+            import time, timeit, numpy as np
+            import hierlin as hl
+            t0 = time.perf_counter()
+            c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
+            b = time.perf_counter() - t0
+            x = hl.paper_initial_state(); N = 10000
+            X = np.ascontiguousarray(np.tile(x, (N, 1))); T = np.linspace(0, 7, N)
+            med = lambda f, n: float(np.median(timeit.repeat(f, number=n, repeat=7)) / n)
+            one, fast = med(lambda: c(0.3, x), 20000), med(lambda: c.control_unchecked(0.3, x), 20000)
+            time.sleep(1.0)
+            print(b, one, fast, N / med(lambda: c(T, X), 5), c.kernel_operations)
+        """
+        b_sym, one_sym, fast_sym, batch_sym, ops_sym = map(float, child(code_sym, dict(env, HIERLIN_TAYLOR="0")).split())
     c = hl.HierarchicalController(model, ref, backend="compiled")
     one_c = med(lambda: c(0.3, x), 20000)
     fast_c = med(lambda: c.control_unchecked(0.3, x), 20000)
+    time.sleep(1.0)  # let the BLAS threads of the LQR design go to sleep (see the note above med)
     batch_c = N / med(lambda: c(T, X), 5)
     kernel = c._kernel
     Tb, Xb = np.empty(200000), np.empty((200000, 19))
@@ -99,8 +121,10 @@ def main():
     res_pc = hl.simulate(model, c, x, t_end=21.0)
     cl_pyloop = 21.0 / (time.perf_counter() - t0)
     rows.append(["hierlin compiled (backend='compiled'): ctrl(t, x) / control_unchecked, "
-                 "closed loop = compiled DOP853 kernel", b_first, one_c, fast_c, batch_c, cl_kernel,
+                 f"closed loop = compiled DOP853 kernel; {c.kernel_operations} ops", b_first, one_c, fast_c, batch_c, cl_kernel,
                  float(res_c.max_deviation.max())])
+    rows.append([f"  same kernel with the engine's symbolic chains (HIERLIN_TAYLOR=0), {int(ops_sym)} ops",
+                 b_sym, one_sym, fast_sym, batch_sym, None, None])
     rows.append(["  same, simulate(integrator='compiled') incl. outputs, xi, L_i", None, None, None, None,
                  cl_full, float(res_c.max_deviation.max())])
     rows.append(["  same, simulate() (SciPy stepping, events by root finding)", None, None, None, None,
@@ -111,7 +135,8 @@ def main():
     ratio = lambda v, b, inverse: "" if v is None or b is None else f" ({(b / v) if inverse else (v / b):.3g}x)"
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}, "
           f"CPython {platform.python_version()}, numpy {np.__version__}")
-    print(f"one evaluation: {c.n_operations} operations after CSE (SymEngine count_ops)")
+    print(f"one evaluation: compiled kernel {c.kernel_operations} operations (Taylor-mode chains + CSE), "
+          f"engine's expressions {c.n_operations} after CSE (SymEngine count_ops)")
     print(f"compiled build: first {b_first:.2f} s (empty cache, new process), cached {b_cached:.3f} s "
           f"(new process; import hierlin {imp2:.2f} s not included)")
     print()

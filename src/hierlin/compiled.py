@@ -356,7 +356,12 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "@MODNAME@", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit_@MODNAME@(void) { return PyModule_Create(&moddef); }
+PyMODINIT_FUNC PyInit_@MODNAME@(void)
+{
+    PyObject *m = PyModule_Create(&moddef);
+    if (m && PyModule_AddIntConstant(m, "N_OPERATIONS", @NOPS@) < 0) { Py_DECREF(m); return NULL; }
+    return m;
+}
 """
 
 
@@ -402,7 +407,7 @@ def extension_source(spec, system, modname: str) -> str:
     for key, val in (("@NX@", str(spec.n_states)), ("@NU@", str(spec.n_inputs)),
                      ("@NL@", str(len(spec.layers))), ("@KREF@", str(spec.ref_order)), ("@NOUT@", str(spec.n_outputs)),
                      ("@KERNEL@", kernel_source(spec)), ("@BATCHKERNEL@", batch_kernel_source(spec)),
-                     ("@LANES@", str(LANES)), ("@REFERENCE@", reference_c_source()),
+                     ("@LANES@", str(LANES)), ("@NOPS@", str(spec.n_operations)), ("@REFERENCE@", reference_c_source()),
                      ("@DYNAMICS@", dynamics_c_source(system, spec.n_inputs)),
                      ("@DOPCOEF@", _dop_coefficients()), ("@MODNAME@", modname)):
         src = src.replace(key, val)

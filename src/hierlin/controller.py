@@ -289,8 +289,15 @@ class LinearizingController:
 
     @property
     def n_operations(self) -> int:
-        """Arithmetic operations of one evaluation of the generated code (after CSE)."""
+        """Arithmetic operations of one evaluation of the generated Python (the engine's
+        expressions after CSE)."""
         return sum(p.fn.n_operations for p in self._plans)
+
+    @property
+    def kernel_operations(self) -> int | None:
+        """Arithmetic operations of one evaluation of the compiled kernel (Taylor-mode chains,
+        see :mod:`hierlin.taylor`, plus the rest after CSE); None on the Python backend."""
+        return None if self._kernel is None else int(getattr(self._kernel, "N_OPERATIONS", -1))
 
     @property
     def reference_order(self) -> int:
