@@ -94,3 +94,24 @@ def test_bare_quadrotor_by_the_same_engine():
     assert res.status is hl.Status.COMPLETED
     assert np.all(res.max_deviation <= 1e-8), res.max_deviation
     assert np.abs(res.h[-1]).max() < 0.05  # converged to the saddle
+
+
+def test_bare_quadrotor_compiled_equals_python():
+    """The general engine's compiled kernel (Taylor-mode chains, constant drift terms such as
+    gravity folded) for a second system: 1e-12 relative in u against the generated Python of
+    the symbolic chains, one state and batched."""
+    model = Quadrotor()
+    c = quadrotor_controller(model, hl.Saddle(7.0), backend="compiled")
+    p = quadrotor_controller(model, hl.Saddle(7.0), backend="python")
+    assert c.backend == "compiled" and c.kernel_operations < p.n_operations
+    rng = np.random.default_rng(3)
+    X = np.zeros((50, 13))
+    X[:, 0:4] = rng.normal(size=(50, 4)) * [3, 1, 1, 1]
+    X[:, 0:4] /= np.linalg.norm(X[:, 0:4], axis=1, keepdims=True)
+    X[:, 4:] = rng.normal(size=(50, 9))
+    t = rng.uniform(0, 7, 50)
+    Up = np.array([p(ti, xi) for ti, xi in zip(t, X)])
+    Uc = np.array([c(ti, xi) for ti, xi in zip(t, X)])
+    scale = np.linalg.norm(Up, axis=1)
+    assert np.max(np.linalg.norm(Uc - Up, axis=1) / scale) < 1e-12
+    np.testing.assert_array_equal(c(t, X), Uc)

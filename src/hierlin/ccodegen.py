@@ -214,10 +214,9 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     for name, arr, stmts in chunks:
         out.append(f"static void {name}(const {T} *restrict a, {T} *restrict {arr})\n{{\n"
                    + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
-    by_index = dict(zip(sym_index, (fix(_c(e)) for e in reduced)))
+    by_index = {i: _c(e) for i, e in zip(sym_index, reduced)}
     by_index.update(taylor_out)
-    zero = "hv_zero" if vector else "0.0"
-    outs = "\n".join(f"    out[{i}] = {by_index[i] if by_index[i] != '0.0' else zero};" for i in range(n_out))
+    outs = "\n".join(f"    out[{i}] = {fix(by_index[i])};" for i in range(n_out))
     nw = max(1, len(replacements))
     ntw = max(1, prog.n_temps if prog is not None else 0)
     body = (f"static void hl_layer{li}{sfx}(const {T} *restrict a, {T} *restrict out)\n{{\n"
@@ -227,7 +226,14 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     return "\n".join(out) + "\n" + body, n_out
 
 
+_IDENT = re.compile(r"\b[A-Za-z_]\w*")
+
+
 def _vector_calls(text: str) -> str:
+    """The vector form of a right-hand side: calls lane by lane; a constant (no variable in
+    it) broadcast to all lanes."""
+    if all(_CALL.match(name + "(") for name in _IDENT.findall(text)):
+        return f"(hv_zero + ({text}))"
     return _CALL.sub(lambda m: f"hv_{m.group(1)}(", text)
 
 

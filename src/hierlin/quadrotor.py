@@ -98,9 +98,12 @@ def quadrotor_layers(states) -> tuple:
     )
 
 
-def quadrotor_controller(model: Quadrotor, reference, gains=None) -> LinearizingController:
-    """The hierarchical-linearization controller of the bare quadrotor, built by the engine."""
+def quadrotor_controller(model: Quadrotor, reference, gains=None, *,
+                         backend: str = "auto") -> LinearizingController:
+    """The hierarchical-linearization controller of the bare quadrotor, built by the engine
+    (``backend`` as for :class:`~hierlin.controller.LinearizingController`)."""
     system = model.symbolic()
     lin = linearize(system, quadrotor_layers(system.states))
     return LinearizingController(lin, reference, gains, state_validator=model.validate_state,
-                                 periodic_outputs={3: 2 * math.pi})
+                                 periodic_outputs={3: 2 * math.pi}, backend=backend,
+                                 state_checks={"unit": [(0, 4)], "ortho": [], "tol": MANIFOLD_TOL})

@@ -30,6 +30,7 @@ The program is text in the arithmetic subset common to C and Python (``+ - * /``
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -209,12 +210,21 @@ def _lit(c: float) -> str:
     return f"({c!r})" if c < 0 else repr(c)
 
 
+_IDENT = re.compile(r"\b[A-Za-z_]\w*")
+_FOLD_NS = {"sqrt": math.sqrt, "pow": math.pow, "__builtins__": {}}
+
+
 class _Emitter:
     def __init__(self):
         self.statements: list = []
         self.ops = 0
 
-    def emit(self, rhs: str, ops: int) -> str:
+    def emit(self, rhs: str, ops: int):
+        """A new temporary for ``rhs``; a right-hand side of literals only is folded into a
+        literal (None when it is zero)."""
+        if all(name in ("sqrt", "pow") for name in _IDENT.findall(rhs)):
+            value = float(eval(rhs, _FOLD_NS))
+            return None if value == 0.0 else _lit(value)
         self.statements.append((len(self.statements), rhs))
         self.ops += ops
         return f"tw[{len(self.statements) - 1}]"
@@ -407,7 +417,8 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
             elif k <= 1:
                 chain.append(v)
             else:
-                chain.append(em.emit(f"{v}*{_lit(float(math.factorial(k)))}", 1))
+                scaled = em.emit(f"{v}*{_lit(float(math.factorial(k)))}", 1)
+                chain.append("0.0" if scaled is None else scaled)
         out_text.append(tuple(chain))
     return TaylorProgram(statements=tuple(em.statements), n_temps=len(em.statements),
                          outputs=tuple(out_text), arg_names=tuple(args), n_operations=em.ops)
