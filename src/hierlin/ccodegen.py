@@ -325,7 +325,7 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
             lines.append(f"    u[{layer['inputs'][0]}] = (v[{layer['first']}] - out[{rpos}]) / out[{bpos}];")
         else:
             lines.append("    {")
-            lines.append(f"        double M[{m}][{m + 1}], det = 1.0, piv, f;")
+            lines.append(f"        double M[{m}][{m + 1}], rpiv[{m}], det = 1.0, piv, f;")
             lines.append(f"        int p;")
             lines.append(f"        for (i = 0; i < {m}; i++) {{ for (j = 0; j < {m}; j++) M[i][j] = out[{bpos} + i * {m} + j]; "
                          f"M[i][{m}] = v[{layer['first']} + i] - out[{rpos} + i]; }}")
@@ -334,11 +334,12 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
             lines.append(f"            if (p != k) {{ for (j = 0; j <= {m}; j++) {{ f = M[k][j]; M[k][j] = M[p][j]; M[p][j] = f; }} det = -det; }}")
             lines.append("            piv = M[k][k]; det *= piv;")
             lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; FAIL({li + 1}); }}")
-            lines.append(f"            for (i = k + 1; i < {m}; i++) {{ f = M[i][k] / piv; for (j = k; j <= {m}; j++) M[i][j] -= f * M[k][j]; }}")
+            lines.append("            rpiv[k] = 1.0 / piv;  /* one division per pivot: divisions are the slow, serial part */")
+            lines.append(f"            for (i = k + 1; i < {m}; i++) {{ f = M[i][k] * rpiv[k]; for (j = k; j <= {m}; j++) M[i][j] -= f * M[k][j]; }}")
             lines.append("        }")
             lines.append(f"        dets[{li}] = det;")
             lines.append(f"        if (!isfinite(det)) FAIL({li + 1});")
-            lines.append(f"        for (i = {m} - 1; i >= 0; i--) {{ f = M[i][{m}]; for (j = i + 1; j < {m}; j++) f -= M[i][j] * M[j][{m}]; M[i][{m}] = f / M[i][i]; }}")
+            lines.append(f"        for (i = {m} - 1; i >= 0; i--) {{ f = M[i][{m}]; for (j = i + 1; j < {m}; j++) f -= M[i][j] * M[j][{m}]; M[i][{m}] = f * rpiv[i]; }}")
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = M[{j}][{m}];")
             lines.append("    }")
@@ -426,7 +427,8 @@ static void {prefix}_reference(int kind, const double *rp, double t, int K, doub
            frequency, the phase shifts cycle through (c, -s, -c, s) */
         const double pi = 3.14159265358979323846;
         const double w = 2.0 * pi / rp[0], r = rp[1], amp = rp[2], off = rp[3];
-        const double c1 = cos(w * t), s1 = sin(w * t), c2 = cos(2.0 * w * t), s2 = sin(2.0 * w * t);
+        /* one sine and one cosine: the double frequency by the double-angle formulas */
+        const double c1 = cos(w * t), s1 = sin(w * t), c2 = (c1 - s1) * (c1 + s1), s2 = 2.0 * s1 * c1;
         const double cx[4] = {{c1, -s1, -c1, s1}}, cy[4] = {{s1, c1, -s1, -c1}}, cz[4] = {{c2, -s2, -c2, s2}};
         double wk = 1.0, w2k = 1.0;
         for (k = 0; k <= K; k++) {{

@@ -116,12 +116,15 @@ static void parse_ctx(const double *c, ctx_t *s)
 static int check_state(const double *x, const ctx_t *s)
 {
     int i, k;
-    for (i = 0; i < NX; i++) if (!isfinite(x[i])) return -1;
+    double acc = 0.0;
+    for (i = 0; i < NX; i++) acc += 0.0 * x[i];   /* NaN iff some entry is NaN or infinite */
+    if (acc != 0.0) return -1;
     for (k = 0; k < s->nunit; k++) {
         int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
         double q = 0.0;
         for (i = 0; i < n; i++) q += x[a + i] * x[a + i];
-        if (fabs(sqrt(q) - 1.0) > s->tol) return -(10 + k);
+        /* | sqrt(q) - 1 | <= tol without the square root */
+        if (!(q >= (1.0 - s->tol) * (1.0 - s->tol) && q <= (1.0 + s->tol) * (1.0 + s->tol))) return -(10 + k);
     }
     for (k = 0; k < s->northo; k++) {
         int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
