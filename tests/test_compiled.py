@@ -226,3 +226,17 @@ def test_compiled_closed_loop_names_R33(model):
     with pytest.raises(hl.InvalidInputError, match="model mismatch"):
         hl.simulate(hl.QuadLoad(hl.QuadLoadParams(m_L=0.12)), c, hl.paper_initial_state(),
                     t_end=1.0, integrator="compiled")
+
+
+def test_taylor_kernel_equals_symbolic_kernel(pair, monkeypatch):
+    """Two compiled kernels, one from Taylor-mode chains (the default) and one from the engine's
+    symbolic chains (HIERLIN_TAYLOR=0, a different cache entry): 1e-12 relative in u, and the
+    Taylor kernel has a fraction of the operations."""
+    c = pair[0]
+    monkeypatch.setenv("HIERLIN_TAYLOR", "0")
+    s = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
+    assert s.backend == "compiled"
+    assert c.kernel_operations < 0.25 * s.kernel_operations
+    t, X = states_near_trajectory(c, 300, 77)
+    Uc, Us = c(t, X), s(t, X)
+    assert np.max(np.linalg.norm(Uc - Us, axis=1) / np.linalg.norm(Us, axis=1)) <= 1e-12
