@@ -240,3 +240,39 @@ def test_taylor_kernel_equals_symbolic_kernel(pair, monkeypatch):
     t, X = states_near_trajectory(c, 300, 77)
     Uc, Us = c(t, X), s(t, X)
     assert np.max(np.linalg.norm(Uc - Us, axis=1) / np.linalg.norm(Us, axis=1)) <= 1e-12
+
+
+def test_trajectory_values_from_the_batch_kernel(pair):
+    """u, xi and the determinants along a trajectory (what simulate() stores) from the compiled
+    batch kernel equal the generated Python's to 1e-12 relative."""
+    c, p = pair
+    t, X = states_near_trajectory(c, 200, 9)
+    uc, xic, dc = c.trajectory_values(t, X)
+    up, xip, dp = p.trajectory_values(t, X)
+    assert [a.shape for a in xic] == [(200, 2), (200, 6), (200, 6), (200, 2)]
+    for a, b in zip((uc, *xic, *dc), (up, *xip, *dp)):
+        assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max())
+
+
+def test_batches_in_a_forked_child(tmp_path):
+    """libgomp is not fork-safe: a child forked after the parent ran a parallel batch (a process
+    pool does this) must still compute its batches (serially) instead of hanging."""
+    script = textwrap.dedent("""
+        import os
+        import numpy as np
+        import hierlin as hl
+        c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
+        x = hl.paper_initial_state()
+        X = np.ascontiguousarray(np.tile(x, (1000, 1)))
+        T = np.linspace(0, 7, 1000)
+        U = c(T, X)
+        pid = os.fork()
+        if pid == 0:
+            print("child", np.array_equal(c(T, X), U), flush=True)
+            os._exit(0)
+        os.waitpid(pid, 0)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ))
+    assert out.returncode == 0, out.stderr
+    assert "child True" in out.stdout

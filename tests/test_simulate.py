@@ -81,3 +81,23 @@ def test_bad_simulation_arguments(model, ctrl7):
         hl.simulate(model, ctrl7, np.tile(x0, (2, 1)), t_end=1.0)
     with pytest.raises(hl.InvalidInputError, match="t_eval"):
         hl.simulate(model, ctrl7, x0, t_end=1.0, t_eval=[0.5, 0.2])
+
+
+@pytest.mark.parametrize("poles", [None, [-1.0, -1.0], [-0.5, -0.5, -2.0, -2.0, -3.0, -3.0],
+                                   [-0.3, -0.9, -1.2, -2.0, -2.5, -4.0]])
+def test_linear_response_equals_expm(poles):
+    """L_i(t) = exp(M t) xi0 by the eigendecomposition (well-conditioned V) or expm (repeated
+    poles): equal to scipy.linalg.expm at every time to 1e-12 relative."""
+    import scipy.linalg
+
+    from hierlin.gains import closed_loop_matrix, lqr_gain, pole_gain
+    from hierlin.simulate import linear_response
+
+    F = lqr_gain(6) if poles is None else pole_gain(poles)
+    M = closed_loop_matrix(F)
+    rng = np.random.default_rng(len(poles or []))
+    xi0 = rng.normal(size=M.shape[0]) * 3
+    t = np.sort(rng.uniform(0, 30, 200))
+    expect = scipy.linalg.expm(t[:, None, None] * M[None]) @ xi0
+    got = linear_response(M, xi0, t)
+    assert np.max(np.abs(got - expect)) <= 1e-12 * np.abs(xi0).max()

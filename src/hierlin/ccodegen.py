@@ -37,7 +37,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 3
+KERNEL_REVISION = 5
 
 
 @dataclass(frozen=True)
@@ -365,7 +365,8 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
 
     ``static void {prefix}_kernel_lanes(xs, refs, P, F, us, dets, rc)``: the kernel of
     :func:`kernel_source` for :data:`LANES` states at once, ``xs[l]``, ``refs[l]``, ``us[l]``,
-    ``dets[l]`` pointing at lane l's state, reference jet and outputs. The layer functions run
+    ``dets[l]`` pointing at lane l's state, reference jet and outputs (``xis[l]``, when ``xis``
+    is not NULL, receives the lane's xi). The layer functions run
     over the vector type (the bulk of the arithmetic, the same operations in the same order as
     the one-state kernel, so the same bits); the glue and the solve run lane by lane. ``rc[l]``
     comes in as 0 (or a failure code: the lane is skipped) and leaves as the lane's status.
@@ -380,7 +381,7 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     W = LANES
     lines = [f"static void {prefix}_kernel_lanes(const double *const *xs, const double *const *refs,",
              "        const double *restrict P, const double *restrict F, double *const *us,",
-             "        double *const *dets_l, int *rc)",
+             "        double *const *dets_l, int *rc, double *const *xis)",
              "{",
              f"    hv av[{g['max_args']}], outv[{g['max_out']}];",
              f"    double a[{g['max_args']}], out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
@@ -405,6 +406,8 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
         lines.append(f"        for (i = 0; i < {nout}; i++) out[i] = outv[i][l];")
         body = g["consume"][li] + (g["tail"] if li == len(spec.layers) - 1 else [])
         lines += ["    " + _FAIL.sub(rf"{{ rc[l] = \1; goto lane_end_{li}; }}", t) for t in body]
+        if li == len(spec.layers) - 1:
+            lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xi[i];")
         lines.append(f"        lane_end_{li}: ;")
         lines.append("    }")
     lines.append("}")

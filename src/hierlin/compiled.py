@@ -80,6 +80,7 @@ _GLUE = r"""
 #include <Python.h>
 #include <math.h>
 #include <string.h>
+#include <unistd.h>
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -90,6 +91,7 @@ _GLUE = r"""
 #define KREF @KREF@
 #define NOUT @NOUT@
 #define LANES @LANES@
+#define NXI @NXI@
 
 @KERNEL@
 
@@ -188,13 +190,44 @@ static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t na
     return PyLong_FromLong(rc);
 }
 
-/* control_batch(t, X, U, D, ctx, check, nthreads[, REF]) -> (status, row) of the first failure */
+/* The process whose OpenMP threads run the batches. libgomp is not fork-safe: in a child forked
+   after the parent ran a parallel region (a process pool, for instance) a parallel region hangs,
+   so a forked child runs its batches serially (its parallelism is the pool's). */
+static long omp_owner = 0;
+
+/* One block of LANES states of a batch: returns the status of its first failing row (and the
+   row), 0 when all succeed. Padding lanes repeat the block's last state. */
+static int batch_block(Py_ssize_t blk, Py_ssize_t N, Py_ssize_t nt, const double *T, const double *X,
+                       const double *R, double *U, double *D, double *XIO, const ctx_t *s, int check,
+                       Py_ssize_t *row)
+{
+    const double *xs[LANES], *refs[LANES];
+    double *us[LANES], *ds[LANES], *xis[LANES];
+    double refbuf[LANES][4 * (KREF + 1)], ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
+    int rc[LANES], l;
+    Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES;
+    for (l = 0; l < LANES; l++) {
+        Py_ssize_t i = i0 + (l < nl ? l : nl - 1);
+        xs[l] = X + i * NX;
+        if (R) refs[l] = R + i * 4 * (KREF + 1);
+        else { hl_reference(s->kind, s->rp, nt == 1 ? T[0] : T[i], KREF, refbuf[l]); refs[l] = refbuf[l]; }
+        us[l] = l < nl ? U + i * NU : ujunk[l];
+        ds[l] = l < nl ? D + i * NL : djunk[l];
+        xis[l] = (XIO && l < nl) ? XIO + i * NXI : xijunk[l];
+        rc[l] = (check && l < nl) ? check_state(xs[l], s) : 0;
+    }
+    hl_kernel_lanes(xs, refs, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
+    for (l = 0; l < nl; l++) if (rc[l]) { *row = i0 + l; return rc[l]; }
+    return 0;
+}
+
+/* control_batch(t, X, U, D, ctx, check, nthreads[, REF[, XI]]) -> (status, row) of the first failure */
 static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer bt, bx, bu, bd, bc, br;
+    Py_buffer bt, bx, bu, bd, bc, br, bxi;
     ctx_t s;
     Py_ssize_t N, nt, i;
-    int check, nthreads, have_ref = 0, first_rc = 0;
+    int check, nthreads, have_ref = 0, have_xi = 0, first_rc = 0;
     Py_ssize_t first_row = -1;
     if (nargs < 7) { PyErr_SetString(PyExc_TypeError, "control_batch: 7 or 8 arguments"); return NULL; }
     if (getbuf(args[0], &bt, 0, 1, "t")) return NULL;
@@ -210,41 +243,46 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         if (getbuf(args[7], &br, 0, N * 4 * (KREF + 1), "REF")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); return NULL; }
         have_ref = 1;
     }
+    if (nargs > 8 && args[8] != Py_None) {
+        if (getbuf(args[8], &bxi, 1, N * NXI, "XI")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); if (have_ref) PyBuffer_Release(&br); return NULL; }
+        have_xi = 1;
+    }
     parse_ctx((const double *)bc.buf, &s);
     {
         const double *T = (const double *)bt.buf, *X = (const double *)bx.buf;
         const double *R = have_ref ? (const double *)br.buf : NULL;
         double *U = (double *)bu.buf, *D = (double *)bd.buf;
+        double *XIO = have_xi ? (double *)bxi.buf : NULL;
         Py_ssize_t nblocks = (N + LANES - 1) / LANES, blk;
+        int parallel = nthreads > 1 && N > 64;
+        if (parallel) {
+            long me = (long)getpid();
+            if (!omp_owner) omp_owner = me;
+            else if (omp_owner != me) parallel = 0;
+        }
         Py_BEGIN_ALLOW_THREADS
-        #pragma omp parallel for schedule(static) num_threads(nthreads) if(N > 64)
-        for (blk = 0; blk < nblocks; blk++) {
-            const double *xs[LANES], *refs[LANES];
-            double *us[LANES], *ds[LANES];
-            double refbuf[LANES][4 * (KREF + 1)], ujunk[LANES][NU], djunk[LANES][NL];
-            int rc[LANES], l;
-            Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES;
-            for (l = 0; l < LANES; l++) {
-                Py_ssize_t i = i0 + (l < nl ? l : nl - 1);  /* padding lanes repeat the last state */
-                xs[l] = X + i * NX;
-                if (R) refs[l] = R + i * 4 * (KREF + 1);
-                else { hl_reference(s.kind, s.rp, nt == 1 ? T[0] : T[i], KREF, refbuf[l]); refs[l] = refbuf[l]; }
-                us[l] = l < nl ? U + i * NU : ujunk[l];
-                ds[l] = l < nl ? D + i * NL : djunk[l];
-                rc[l] = (check && l < nl) ? check_state(xs[l], &s) : 0;
-            }
-            hl_kernel_lanes(xs, refs, s.P, s.F, us, ds, rc);
-            for (l = 0; l < nl; l++) {
-                if (rc[l]) {
+        if (parallel) {
+            #pragma omp parallel for schedule(static) num_threads(nthreads)
+            for (blk = 0; blk < nblocks; blk++) {
+                Py_ssize_t r = -1;
+                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                if (c) {
                     #pragma omp critical
-                    { if (first_row < 0 || i0 + l < first_row) { first_row = i0 + l; first_rc = rc[l]; } }
+                    { if (first_row < 0 || r < first_row) { first_row = r; first_rc = c; } }
                 }
+            }
+        } else {
+            for (blk = 0; blk < nblocks; blk++) {
+                Py_ssize_t r = -1;
+                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                if (c && (first_row < 0 || r < first_row)) { first_row = r; first_rc = c; }
             }
         }
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
     if (have_ref) PyBuffer_Release(&br);
+    if (have_xi) PyBuffer_Release(&bxi);
     return Py_BuildValue("(in)", first_rc, first_row);
 }
 
@@ -410,7 +448,8 @@ def extension_source(spec, system, modname: str) -> str:
     for key, val in (("@NX@", str(spec.n_states)), ("@NU@", str(spec.n_inputs)),
                      ("@NL@", str(len(spec.layers))), ("@KREF@", str(spec.ref_order)), ("@NOUT@", str(spec.n_outputs)),
                      ("@KERNEL@", kernel_source(spec)), ("@BATCHKERNEL@", batch_kernel_source(spec)),
-                     ("@LANES@", str(LANES)), ("@NOPS@", str(spec.n_operations)), ("@REFERENCE@", reference_c_source()),
+                     ("@LANES@", str(LANES)), ("@NOPS@", str(spec.n_operations)),
+                     ("@NXI@", str(spec.n_xi)), ("@REFERENCE@", reference_c_source()),
                      ("@DYNAMICS@", dynamics_c_source(system, spec.n_inputs)),
                      ("@DOPCOEF@", _dop_coefficients()), ("@MODNAME@", modname)):
         src = src.replace(key, val)

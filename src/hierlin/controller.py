@@ -393,7 +393,10 @@ class LinearizingController:
     def _ref_jet(self, t):
         return np.ascontiguousarray(self.reference.derivatives(t, self._ref_order), dtype=float)
 
-    def _batch_compiled(self, t, x, *, check: bool):
+    def _batch_compiled(self, t, x, *, check: bool, full: bool = False):
+        """U for a batch from the compiled kernel, or None where it refuses (the general path
+        then explains why). ``full=True``: (U, D, XI) with the determinants and the xi of
+        every state."""
         try:
             tb = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
         except (TypeError, ValueError):
@@ -403,11 +406,28 @@ class LinearizingController:
             return None
         U = np.empty((N, self._n_inputs))
         D = np.empty((N, self._n_layers))
+        XI = np.empty((N, self.dimension)) if full else None
         ref = None
         if not self._ref_kind:
             ref = self._ref_jet(np.broadcast_to(tb, (N,)))
-        rc, row = self._kernel.control_batch(tb, x, U, D, self._ctx, int(check), self._nthreads, ref)
-        return U if rc == 0 else None
+        rc, row = self._kernel.control_batch(tb, x, U, D, self._ctx, int(check), self._nthreads, ref, XI)
+        if rc != 0:
+            return None
+        return (U, D, XI) if full else U
+
+    def trajectory_values(self, t: np.ndarray, x: np.ndarray) -> tuple:
+        """(u, xi, dets) along a computed trajectory (no validation): u (N, m), xi a tuple of
+        (N, r_i) arrays, dets a tuple of (N,) arrays — from the compiled batch kernel where it
+        accepts every state, else from the generated code."""
+        x = np.ascontiguousarray(x, dtype=float)
+        if self._kernel is not None and x.ndim == 2:
+            got = self._batch_compiled(t, x, check=False, full=True)
+            if got is not None:
+                U, D, XI = got
+                cuts = np.cumsum([r for degs in self.relative_degrees for r in degs])[:-1]
+                return U, tuple(np.split(XI, cuts, axis=1)), tuple(D.T.copy())
+        d = self._evaluate(np.asarray(t, dtype=float), x)
+        return d.u, tuple(np.asarray(a) for a in d.xi), tuple(np.asarray(v, dtype=float) for v in d.dets)
 
     def _evaluate_fast(self, t: float, x: np.ndarray):
         """u, dets and v at (t, x) from the compiled kernel (no validation), for the simulator;

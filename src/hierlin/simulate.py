@@ -116,10 +116,21 @@ class SimulationResult:
 
 
 def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """exp(M t) xi0 for each time in t; returns (len(t), r)."""
+    """exp(M t) xi0 for each time in t; returns (len(t), r).
+
+    By the eigendecomposition M = V diag(w) V^-1 when V is well conditioned (cond <= 1e3: the
+    error is then below ~1e-13 |xi0|, checked against scipy.linalg.expm in the tests), else by
+    scipy.linalg.expm at every time (repeated poles, e.g. Poles([-1, -1])).
+    """
     t = np.asarray(t, dtype=float)
-    E = scipy.linalg.expm(t[:, None, None] * closed_loop[None])
-    return E @ np.asarray(xi0, dtype=float)
+    M = np.asarray(closed_loop, dtype=float)
+    xi0 = np.asarray(xi0, dtype=float)
+    w, V = np.linalg.eig(M)
+    if np.linalg.cond(V) <= 1e3:
+        c = np.linalg.solve(V, xi0.astype(complex))
+        return ((np.exp(np.outer(t, w)) * c) @ V.T).real
+    E = scipy.linalg.expm(t[:, None, None] * M[None])
+    return E @ xi0
 
 
 def _version():
@@ -389,17 +400,16 @@ def paper_outputs(t, x, reference) -> np.ndarray:
 def _result(model, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps, n_rhs,
             throw, u_applied=None):
     has_tension = hasattr(model, "tension")
-    if hasattr(controller, "closed_loop") and hasattr(controller, "evaluate_unchecked"):
-        d = controller.evaluate_unchecked(ts, X)
-        xi = tuple(np.array(a) for a in d.xi)
+    if hasattr(controller, "closed_loop") and hasattr(controller, "trajectory_values"):
+        u_ctrl, xi, dets_t = controller.trajectory_values(ts, X)
         linear = tuple(linear_response(M, a[0], ts) for M, a in zip(controller.closed_loop, xi))
         h = np.stack([a[:, 0] for a in xi], axis=-1)
         Lh = np.stack([a[:, 0] for a in linear], axis=-1)
         dev = h - Lh
         for j, period in controller._periodic.items():
             dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
-        dets = np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1)
-        u = d.u if u_applied is None else u_applied
+        dets = np.stack(dets_t, axis=-1)
+        u = u_ctrl if u_applied is None else u_applied
     else:  # a baseline: no linearized coordinates
         u = u_applied if u_applied is not None else np.array([controller(t, x) for t, x in zip(ts, X)])
         xi, linear, dev = (), (), None
