@@ -37,7 +37,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 5
+KERNEL_REVISION = 6
 
 
 @dataclass(frozen=True)
@@ -265,7 +265,7 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     for li in range(len(spec.layers)):
         lines += [fail(t) for t in g["assemble"][li]]
         lines.append(f"    hl_layer{li}(a, out);")
-        lines += [fail(t) for t in g["consume"][li]]
+        lines += [fail(t) for t in g["consume"][li] + g["solve"][li]]
     lines.append(f"    if (xi_out) for (i = 0; i < {spec.n_xi}; i++) xi_out[i] = xi[i];")
     lines.append(f"    if (v_out) for (i = 0; i < {spec.n_outputs}; i++) v_out[i] = v[i];")
     lines += [fail(t) for t in g["tail"]]
@@ -292,7 +292,7 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
     for K in spec.vjet_orders:
         vj_off.append(vj_off[-1] + K + 1)
     L = len(spec.layers)
-    assemble, consume = [], []
+    assemble, consume, solve, solve_at = [], [], [], []
     for li, layer in enumerate(spec.layers):
         m = layer["m"]
         lines = [f"    /* layer {li + 1}: assemble arguments */",
@@ -319,6 +319,9 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
                              f"for (i = 0; i < {r}; i++) vj[{vj_off[g]} + k] += P[{p_off[g]} + k * {r} + i] * xi[{xi_off[g]} + i]; }}")
             pos += r
         bpos, rpos = pos, pos + m * m
+        consume.append(lines)
+        lines = []
+        solve_at.append((bpos, rpos))
         if m == 1:
             lines.append(f"    dets[{li}] = out[{bpos}];")
             lines.append(f"    if (dets[{li}] == 0.0) FAIL({li + 1});")
@@ -343,21 +346,63 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = M[{j}][{m}];")
             lines.append("    }")
-        consume.append(lines)
+        solve.append(lines)
     tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({100 + L});"]
-    return dict(assemble=assemble, consume=consume, tail=tail, n_vj=max(1, vj_off[-1]),
+    return dict(assemble=assemble, consume=consume, solve=solve, solve_at=solve_at, tail=tail,
+                n_vj=max(1, vj_off[-1]),
                 max_args=max(len(layer["args"]) for layer in spec.layers), max_out=max(n_out_layer))
 
 
 _VECTOR_PRELUDE = """
 typedef double hv __attribute__((vector_size(8 * @LANES@)));
+typedef long long hvi __attribute__((vector_size(8 * @LANES@)));
 static const hv hv_zero = {0};
+static inline hv hv_sel(hvi m, hv a, hv b) { return (hv)(((hvi)a & m) | ((hvi)b & ~m)); }
+static inline hvi hv_seli(hvi m, hvi a, hvi b) { return (a & m) | (b & ~m); }
+static inline hv hv_abs(hv a) { return (hv)((hvi)a & 0x7fffffffffffffffLL); }
 #define HV_MAP1(name, fn) static inline hv name(hv a) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l]); return r; }
 #define HV_MAP2(name, fn) static inline hv name(hv a, hv b) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l], b[l]); return r; }
 HV_MAP1(hv_sqrt, sqrt) HV_MAP1(hv_sin, sin) HV_MAP1(hv_cos, cos) HV_MAP1(hv_tan, tan)
 HV_MAP1(hv_exp, exp) HV_MAP1(hv_log, log) HV_MAP1(hv_fabs, fabs)
 HV_MAP2(hv_atan2, atan2) HV_MAP2(hv_pow, pow)
 """
+
+
+def _vector_solve(m: int, bpos: int, rpos: int) -> list:
+    """Gaussian elimination with partial pivoting over the lanes: beta = outv[bpos..], b =
+    outv[rpos..], v = vv. Pivot choice and row swaps by masks (the same first-largest rule as
+    the one-state kernel), then exactly its arithmetic: the same bits lane by lane. Leaves the
+    solution in MV[j][m], the determinant in det and a zero-pivot flag in zp."""
+    L = ["    {  /* the lanes' solve; closed after the loop that reads it */",
+         f"    hv MV[{m}][{m + 1}], rp[{m}], piv, f, best, cand, tmp, det = hv_zero + 1.0;",
+         "    hvi idx, gt, isr, zp = {0};"]
+    for i in range(m):
+        for j in range(m):
+            L.append(f"    MV[{i}][{j}] = outv[{bpos + i * m + j}];")
+        L.append(f"    MV[{i}][{m}] = vv[{i}] - outv[{rpos + i}];")
+    for k in range(m):
+        L.append(f"    idx = (hvi){{0}} + {k}; best = hv_abs(MV[{k}][{k}]);")
+        for i in range(k + 1, m):
+            L.append(f"    cand = hv_abs(MV[{i}][{k}]); gt = cand > best; "
+                     f"idx = hv_seli(gt, (hvi){{0}} + {i}, idx); best = hv_sel(gt, cand, best);")
+        for i in range(k + 1, m):
+            L.append(f"    isr = idx == {i};")
+            for j in range(m + 1):
+                L.append(f"    tmp = MV[{k}][{j}]; MV[{k}][{j}] = hv_sel(isr, MV[{i}][{j}], tmp); "
+                         f"MV[{i}][{j}] = hv_sel(isr, tmp, MV[{i}][{j}]);")
+        if k + 1 < m:
+            L.append(f"    det = hv_sel(idx != {k}, -det, det);")
+        L.append(f"    piv = MV[{k}][{k}]; det = det * piv; zp |= piv == 0.0; rp[{k}] = 1.0 / piv;")
+        for i in range(k + 1, m):
+            L.append(f"    f = MV[{i}][{k}] * rp[{k}];")
+            for j in range(k, m + 1):
+                L.append(f"    MV[{i}][{j}] = MV[{i}][{j}] - f * MV[{k}][{j}];")
+    for i in range(m - 1, -1, -1):
+        L.append(f"    f = MV[{i}][{m}];")
+        for j in range(i + 1, m):
+            L.append(f"    f = f - MV[{i}][{j}] * MV[{j}][{m}];")
+        L.append(f"    MV[{i}][{m}] = f * rp[{i}];")
+    return L
 
 
 def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
@@ -383,7 +428,7 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
              "        const double *restrict P, const double *restrict F, double *const *us,",
              "        double *const *dets_l, int *rc, double *const *xis)",
              "{",
-             f"    hv av[{g['max_args']}], outv[{g['max_out']}];",
+             f"    hv av[{g['max_args']}], outv[{g['max_out']}], vv[{max(layer['m'] for layer in spec.layers)}], nf;",
              f"    double a[{g['max_args']}], out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
              f"    double VJ[{W}][{g['n_vj']}];",
              "    int i, j, k, l;"]
@@ -399,17 +444,45 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
         lines.append(f"        for (i = 0; i < {nargs}; i++) av[i][l] = a[i];")
         lines.append("    }")
         lines.append(f"    hl_layer{li}_v(av, outv);")
+        # all outputs finite, for every lane at once: 0 * y is 0 for finite y and NaN otherwise
+        lines.append(f"    nf = hv_zero; for (i = 0; i < {nout}; i++) nf += 0.0 * outv[i];")
         lines.append(f"    for (l = 0; l < {W}; l++) {{")
         lines.append(lane_vars)
         lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
         lines.append("        if (rc[l]) continue;")
+        lines.append(f"        if (nf[l] != 0.0) {{ rc[l] = {100 + li}; continue; }}")
         lines.append(f"        for (i = 0; i < {nout}; i++) out[i] = outv[i][l];")
-        body = g["consume"][li] + (g["tail"] if li == len(spec.layers) - 1 else [])
-        lines += ["    " + _FAIL.sub(rf"{{ rc[l] = \1; goto lane_end_{li}; }}", t) for t in body]
-        if li == len(spec.layers) - 1:
+        last = li == len(spec.layers) - 1
+        m = layer["m"]
+        lane_fail = lambda t: "    " + _FAIL.sub(rf"{{ rc[l] = \1; goto lane_end_{li}; }}", t)
+        assert "isfinite(out[i])" in g["consume"][li][0]  # done above for all lanes at once
+        body = g["consume"][li][1:]
+        if m == 1:
+            body = body + g["solve"][li]
+        lines += [lane_fail(t) for t in body]
+        if m > 1:
+            first = layer["first"]
+            lines.append(f"        for (i = 0; i < {m}; i++) vv[i][l] = v[{first} + i];")
+            lines.append(f"        lane_end_{li}: ;")
+            lines.append("    }")
+            bpos, rpos = g["solve_at"][li]
+            lines += _vector_solve(m, bpos, rpos)
+            lines.append(f"    for (l = 0; l < {W}; l++) {{")
+            lines.append(lane_vars)
+            lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
+            lines.append("        if (rc[l]) continue;")
+            lines.append(f"        if (zp[l]) {{ dets[{li}] = 0.0; rc[l] = {li + 1}; continue; }}")
+            lines.append(f"        dets[{li}] = det[l];")
+            lines.append(f"        if (!isfinite(det[l])) {{ rc[l] = {li + 1}; continue; }}")
+            for j, inp in enumerate(layer["inputs"]):
+                lines.append(f"        u[{inp}] = MV[{j}][{m}][l];")
+            lines += [lane_fail(t).replace(f"goto lane_end_{li}", f"goto fin_end_{li}") for t in (g["tail"] if last else [])]
+        if last:
             lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xi[i];")
-        lines.append(f"        lane_end_{li}: ;")
+        lines.append(f"        {'lane_end' if m == 1 else 'fin_end'}_{li}: ;")
         lines.append("    }")
+        if m > 1:
+            lines.append("    }")
     lines.append("}")
     return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
 

@@ -132,7 +132,7 @@ static int check_state(const double *x, const ctx_t *s)
         int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
         double d = x[a] * x[b] + x[a + 1] * x[b + 1] + x[a + 2] * x[b + 2];
         double nb = sqrt(x[b] * x[b] + x[b + 1] * x[b + 1] + x[b + 2] * x[b + 2]);
-        if (fabs(d) / (1.0 + nb) > s->tol) return -(20 + k);
+        if (fabs(d) > s->tol * (1.0 + nb)) return -(20 + k);
     }
     return 0;
 }
@@ -564,11 +564,16 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
         (tmpdir / "meta.json").write_text(json.dumps(meta))
         staged = root / f".{key}.ready.{os.getpid()}"
         os.replace(tmpdir, staged)
+        # Another process may have finished first: a valid entry is never replaced (a process
+        # may be loading it); lookup() removes an invalid one, so the rename below only meets
+        # an entry that appeared in between, and then that one is used.
+        hit = lookup(key)
+        if hit is not None:
+            shutil.rmtree(staged, ignore_errors=True)
+            return hit
         try:
-            if entry.exists():
-                shutil.rmtree(entry, ignore_errors=True)
             os.replace(staged, entry)
-        except OSError:  # another process won the race: use its entry if valid, else ours
+        except OSError:
             shutil.rmtree(staged, ignore_errors=True)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
