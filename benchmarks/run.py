@@ -111,6 +111,10 @@ def main():
     fast_c = med(lambda: c.control_unchecked(0.3, x), 20000)
     time.sleep(1.0)  # let the BLAS threads of the LQR design go to sleep (see the note above med)
     batch_c = N / med(lambda: c(T, X), 5)
+    threads = c._nthreads
+    c._nthreads = 1
+    batch_1 = N / med(lambda: c(T, X), 5)
+    c._nthreads = threads
     kernel = c._kernel
     Tb, Xb = np.empty(200000), np.empty((200000, 19))
     cl_kernel = 21.0 / med(lambda: kernel.simulate(x, 21.0, 1e-10, 1e-12, 1e300, 1e-3, c._ctx, Tb, Xb,
@@ -151,6 +155,7 @@ def main():
               f"| {fmt(cl, '{:.3g}')}{ratio(cl, base[5], False)} | {fmt(dev, '{:.1e}')} |")
     print()
     print("ratios are speed-ups against the naive row, measured in this run")
+    print(f"compiled batch on one core: {batch_1:.3g} states/s (the table: {threads} threads, {batch_c:.3g})")
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "hierlin.cli", "reproduce", "--out", d], check=True,
