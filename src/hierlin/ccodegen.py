@@ -37,7 +37,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 6
+KERNEL_REVISION = 7
 
 
 @dataclass(frozen=True)
@@ -348,7 +348,7 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
             lines.append("    }")
         solve.append(lines)
     tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({100 + L});"]
-    return dict(assemble=assemble, consume=consume, solve=solve, solve_at=solve_at, tail=tail,
+    return dict(assemble=assemble, consume=consume, solve=solve, solve_at=solve_at, tail=tail, vj_off=vj_off,
                 n_vj=max(1, vj_off[-1]),
                 max_args=max(len(layer["args"]) for layer in spec.layers), max_out=max(n_out_layer))
 
@@ -413,7 +413,9 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     ``dets[l]`` pointing at lane l's state, reference jet and outputs (``xis[l]``, when ``xis``
     is not NULL, receives the lane's xi). The layer functions run
     over the vector type (the bulk of the arithmetic, the same operations in the same order as
-    the one-state kernel, so the same bits); the glue and the solve run lane by lane. ``rc[l]``
+    the one-state kernel, so the same bits), and so do the argument assembly, the finiteness
+    check and the pivoted solve of the layers with several inputs; the rest of the glue runs lane
+    by lane. ``rc[l]``
     comes in as 0 (or a failure code: the lane is skipped) and leaves as the lane's status.
     Needs the layer functions of :func:`kernel_source` (``hl_layer{li}``) for nothing: it has
     its own (``hl_layer{li}_v``)."""
@@ -429,20 +431,22 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
              "        double *const *dets_l, int *rc, double *const *xis)",
              "{",
              f"    hv av[{g['max_args']}], outv[{g['max_out']}], vv[{max(layer['m'] for layer in spec.layers)}], nf;",
-             f"    double a[{g['max_args']}], out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
-             f"    double VJ[{W}][{g['n_vj']}];",
+             f"    double out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
+             f"    double VJ[{W}][{g['n_vj']}] = {{{{0}}}};",
              "    int i, j, k, l;"]
     for li, layer in enumerate(spec.layers):
         nargs, nout = len(layer["args"]), n_out_layer[li]
         lane_vars = ("        const double *x = xs[l], *ref = refs[l]; double *xi = XI[l], *v = V[l], "
                      "*vj = VJ[l], *u = us[l], *dets = dets_l[l];")
-        lines.append(f"    for (l = 0; l < {W}; l++) {{")
-        lines.append(lane_vars)
-        lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
-        lines.append(f"        if (rc[l]) {{ for (i = 0; i < {nargs}; i++) av[i][l] = 1.0; continue; }}")
-        lines += ["    " + t for t in g["assemble"][li]]
-        lines.append(f"        for (i = 0; i < {nargs}; i++) av[i][l] = a[i];")
-        lines.append("    }")
+        # arguments: each vector built from its 8 lanes at once (writing lanes one by one into
+        # memory and reading the vector back stalls on store forwarding); lanes that failed
+        # compute on their own data too, their results are discarded
+        lanes = lambda expr: "(hv){" + ", ".join(expr.format(l=l) for l in range(W)) + "}"
+        for i in range(spec.n_states):
+            lines.append(f"    av[{i}] = {lanes('xs[{l}][' + str(i) + ']')};")
+        for s_i, (kind, c, k) in enumerate(layer["sources"]):
+            src = f"refs[{{l}}][{k * 4 + c}]" if kind == "ref" else f"VJ[{{l}}][{g['vj_off'][c] + k}]"
+            lines.append(f"    av[{spec.n_states + s_i}] = {lanes(src)};")
         lines.append(f"    hl_layer{li}_v(av, outv);")
         # all outputs finite, for every lane at once: 0 * y is 0 for finite y and NaN otherwise
         lines.append(f"    nf = hv_zero; for (i = 0; i < {nout}; i++) nf += 0.0 * outv[i];")
