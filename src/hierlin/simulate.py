@@ -13,9 +13,7 @@ import enum
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.integrate
 import scipy.linalg
-import scipy.optimize
 
 from .errors import InvalidInputError, SimulationError, SingularStateError
 
@@ -221,6 +219,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     for name, val in (("t_end", t_end), ("dt", dt), ("rtol", rtol), ("atol", atol), ("norm_tol", norm_tol)):
         if isinstance(val, bool) or not isinstance(val, (int, float, np.floating, np.integer)) or not np.isfinite(val) or val <= 0:
             raise InvalidInputError(f"{name} must be a positive finite number; got {name} = {val!r}")
+    import scipy.integrate  # here, not at import time: it is a third of `import hierlin`
+
     solvers = {"DOP853": scipy.integrate.DOP853, "RK45": scipy.integrate.RK45,
                "RK23": scipy.integrate.RK23, "Radau": scipy.integrate.Radau,
                "BDF": scipy.integrate.BDF, "LSODA": scipy.integrate.LSODA}
@@ -294,6 +294,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
             vals.append(float(model.tension_unchecked(x, d.u)))
         return np.array(vals)
 
+    from scipy.optimize import brentq
+
     solver = solvers[method](rhs, 0.0, x0, t_end, rtol=rtol, atol=atol, max_step=max_step)
     seg_t, seg_sol = [0.0], []
     status, message = Status.COMPLETED, f"completed the run to t = {t_end:g} s"
@@ -330,7 +332,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 roots = []
                 for k in crossed:
                     fk = lambda s, k=k: monitors(s, sol(s))[k]
-                    roots.append((scipy.optimize.brentq(fk, t_old, solver.t, xtol=1e-12, rtol=1e-15), k))
+                    roots.append((brentq(fk, t_old, solver.t, xtol=1e-12, rtol=1e-15), k))
                 root, k = min(roots)  # the earliest
                 if has_tension:  # a slack cable ends the model's validity: it wins a tie
                     slack = [r for r in roots if r[1] == len(g_new) - 1 and r[0] - root <= 1e-9]
