@@ -19,9 +19,9 @@ instead: with ``x(t) = sum_k x_[k] t^k`` the recurrences
 give ``h^(k) = k! h_[k]`` exactly (no truncation: only the coefficients up to r are formed and
 each is a finite sum). :func:`taylor_program` writes those recurrences as straight-line
 arithmetic, keeping only the coefficients the outputs need (a demand analysis over the
-state-to-drift cycle) and dropping the ones known to be zero; for the quad-load it is about
-four times fewer operations than the symbolic chains, and it is an independent derivation of
-the same numbers (the tests compare the two to 1e-12).
+state-to-drift cycle) and dropping the ones known to be zero; for the quad-load's two
+sixth-order chains it is 1,063 operations against 14,850 for the symbolic chains after CSE, and
+it is an independent derivation of the same numbers (the tests compare the two to 1e-12).
 
 The program is text in the arithmetic subset common to C and Python (``+ - * /``, ``sqrt``,
 ``pow``, float literals), over the argument names and temporaries ``tw[i]``.
