@@ -42,6 +42,30 @@ def test_powers_and_quotients_closed_form(alpha):
     np.testing.assert_allclose(out[1], quot, rtol=1e-13)
 
 
+@pytest.mark.parametrize("x0", [0.0, 0.7, -2.1])
+def test_sin_cos_exp_closed_form(x0):
+    """Along x' = 1: sin(x)^(k) = sin(x + k pi/2), cos likewise, exp(2x)^(k) = 2^k exp(2x)."""
+    prog = taylor_program([se.Integer(1)], [x], [se.sin(x), se.cos(x), se.exp(2 * x)], [7, 7, 7])
+    out = run(prog, x=x0).reshape(3, 8)
+    k = np.arange(8)
+    np.testing.assert_allclose(out[0], np.sin(x0 + k * np.pi / 2), rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(out[1], np.cos(x0 + k * np.pi / 2), rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(out[2], 2.0 ** k * np.exp(2 * x0), rtol=1e-13)
+
+
+def test_pendulum_with_a_trigonometric_drift():
+    """theta'' = -sin(theta): the Taylor derivatives of theta match nested Lie derivatives."""
+    th, om = se.symbols("th om")
+    system = ControlAffineSystem.from_fields("p", ["th", "om"], [], lambda xs: ([xs[1], -se.sin(xs[0])], []))
+    chain = [th]
+    for _ in range(6):
+        chain.append(lie_derivative_bar(chain[-1], system.drift, system))
+    prog = taylor_program(system.drift, system.states, [th], [6])
+    vals = {"th": 0.9, "om": -0.4}
+    expect = [float(e.subs({th: 0.9, om: -0.4})) for e in chain]
+    np.testing.assert_allclose(run(prog, **vals), expect, rtol=1e-13)
+
+
 def test_signals_are_their_jets():
     """h = s * x along x' = 0: h^(k) = s^(k) x; a signal symbol s__d2 starts at s''."""
     s0, s2 = signal("s", 0), signal("s", 2)
@@ -62,8 +86,10 @@ def test_only_needed_jets_are_arguments():
 
 
 def test_unsupported_functions_are_refused():
-    with pytest.raises(TaylorUnsupported, match="atan2|ATan2|Function"):
+    with pytest.raises(TaylorUnsupported, match="atan2"):
         taylor_program([se.Integer(1)], [x], [se.atan2(x, 1 + x)], [2])
+    with pytest.raises(TaylorUnsupported, match="tan"):
+        taylor_program([se.tan(x)], [x], [x], [2])
 
 
 # random rational expressions in x, y and a signal, drift random too; compared with lie_derivative_bar
@@ -77,13 +103,14 @@ def _combine(children):
         st.tuples(children, children).map(lambda ab: ab[0] / (se.Integer(3) + ab[1] ** 2)),
         children.map(lambda a: se.sqrt(se.Integer(2) + a ** 2)),
         children.map(lambda a: a ** 3),
+        children.map(lambda a: se.sin(a) + se.cos(2 * a)),
     )
 
 
 _expr = st.recursive(_leaf, _combine, max_leaves=6)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(h=_expr, fx=_expr, fy=_expr, order=st.integers(1, 4),
        point=st.tuples(*[st.floats(-1.5, 1.5) for _ in range(2 + 6)]))
 def test_matches_nested_lie_derivatives(h, fx, fy, order, point):
@@ -130,3 +157,27 @@ def test_quad_load_chains_match_the_engine(lin, layer_index):
         assert np.max(np.abs(got - expect) / (1 + np.abs(expect))) < 1e-12
     # and the program is a fraction of the symbolic chains
     assert prog.n_operations < 0.2 * sym.n_operations or layer_index == 0
+
+
+def test_compiled_kernel_of_a_trigonometric_system():
+    """A pendulum-like system with two inputs, theta'' = -sin(theta) + cos(phi) u1, phi'' = u2,
+    outputs theta - x_d and phi - y_d through the engine: the compiled kernel (Taylor mode with
+    sin and cos, vector lanes) equals the generated Python of the symbolic chains to 1e-12."""
+    def fields(xs):
+        th, om, ph, w = xs
+        return [om, -se.sin(th), w, 0], [[0, se.cos(ph), 0, 0], [0, 0, 0, 1]]
+
+    system = ControlAffineSystem.from_fields("pend", ["th", "om", "ph", "w"], ["u1", "u2"], fields)
+    layer = hl.Layer((system.states[0] - signal("x_d"), system.states[2] - signal("y_d")), ("u1", "u2"))
+    lin = hl.linearize(system, [layer])
+    ref = hl.Saddle(7.0)
+    c = hl.LinearizingController(lin, ref, backend="compiled")
+    p = hl.LinearizingController(lin, ref, backend="python")
+    assert c.backend == "compiled"
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-1.2, 1.2, (21, 4))
+    t = rng.uniform(0, 7, 21)
+    Up = np.array([p(ti, xi) for ti, xi in zip(t, X)])
+    Uc = c(t, X)
+    assert np.max(np.abs(Uc - Up) / (1 + np.abs(Up))) < 1e-12
+    np.testing.assert_array_equal(Uc, np.array([c(ti, xi) for ti, xi in zip(t, X)]))

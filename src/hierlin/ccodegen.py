@@ -3,8 +3,8 @@
 Per layer the kernel needs the xi chains, the decoupling matrix and the drift terms. Chains and
 drift terms come from Taylor-mode arithmetic on the layer's drift (:mod:`hierlin.taylor`: the
 same numbers as the engine's nested Lie derivatives, at a fraction of the operations) wherever
-the output and the drift use only arithmetic and square roots; the rest (the decoupling matrix,
-outputs such as the yaw angle with atan2) are the engine's expressions. Both go through
+the output and the drift use only arithmetic, powers, sin, cos and exp; the rest (the
+decoupling matrix, outputs such as the yaw angle with atan2) are the engine's expressions. Both go through
 common-subexpression elimination and are printed as straight-line C, split into
 chunks of a few hundred statements (one function each: the compiler's register allocator is
 quadratic in the size of a function, and chunks cut the build from ~5 s to ~1.5 s at the same
@@ -37,7 +37,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 7
+KERNEL_REVISION = 8
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ which is what ``Lbar`` means), so they can be computed by Taylor arithmetic on t
 instead: with ``x(t) = sum_k x_[k] t^k`` the recurrences
 
 * ``x_[k+1] = f_[k] / (k + 1)`` (the ODE),
+* sin and cos as a pair, exp (``y' = z a'`` recurrences),
 * ``(a b)_[k] = sum_j a_[j] b_[k-j]``, ``(a / b)_[k] = (a_[k] - sum_{j>=1} b_[j] (a/b)_[k-j]) / b_[0]``,
   ``sqrt``, powers (Griewank & Walther, *Evaluating Derivatives*, ch. 13),
 * a signal ``s__dm`` has ``s_[k] = s^(m+k) / k!`` (its jet, from the reference or eq. 13),
@@ -24,7 +25,8 @@ sixth-order chains it is 1,063 operations against 14,850 for the symbolic chains
 it is an independent derivation of the same numbers (the tests compare the two to 1e-12).
 
 The program is text in the arithmetic subset common to C and Python (``+ - * /``, ``sqrt``,
-``pow``, float literals), over the argument names and temporaries ``tw[i]``.
+``pow``, ``sin``, ``cos``, ``exp``, float literals), over the argument names and temporaries
+``tw[i]``.
 """
 
 from __future__ import annotations
@@ -43,8 +45,8 @@ __all__ = ["TaylorProgram", "TaylorUnsupported", "taylor_program"]
 
 
 class TaylorUnsupported(LinearizationError):
-    """The drift or an output uses a function Taylor mode does not implement here (atan2,
-    trigonometric functions, ...); the caller keeps the symbolic expressions."""
+    """The drift or an output uses a function Taylor mode does not implement here (atan2, tan,
+    log, Abs, ...); the caller keeps the symbolic expressions."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,7 @@ class TaylorProgram:
     ----------
     statements : tuple of (int, str)
         ``tw[i] = rhs`` in order; ``rhs`` uses argument names, ``tw[j]`` (j < i), float literals,
-        ``+ - * /``, ``sqrt`` and ``pow``.
+        ``+ - * /``, ``sqrt``, ``pow``, ``sin``, ``cos`` and ``exp``.
     n_temps : int
         Size of the ``tw`` array.
     outputs : tuple of tuple of str
@@ -84,7 +86,7 @@ class TaylorProgram:
 
     def python_function(self, name: str = "taylor"):
         """The program compiled as Python (math functions), for checks and tests."""
-        ns = {"sqrt": math.sqrt, "pow": math.pow}
+        ns = {"sqrt": math.sqrt, "pow": math.pow, "sin": math.sin, "cos": math.cos, "exp": math.exp}
         exec(compile(self.python_source(name), f"<hierlin-taylor {name}>", "exec"), ns)
         return ns[name]
 
@@ -177,6 +179,14 @@ class _Graph:
             else:
                 node = self.product(num)
             return node if c == 1.0 else self._add(("scale", c, node))
+        fname = type(e).__name__
+        if fname in ("sin", "cos"):
+            a = self.convert(e.args[0])
+            self._add(("sin", a))
+            self._add(("cos", a))   # each one's recurrence needs the other
+            return self.memo[(fname, a)]
+        if isinstance(e, se.Pow) and e.args[0] == se.E:
+            return self._add(("exp", self.convert(e.args[1])))
         if isinstance(e, se.Pow):
             base, ex = e.args
             if not ex.is_Number:
@@ -201,9 +211,12 @@ def _operands(node) -> tuple:
         return (node[1], node[2])
     if kind == "scale":
         return (node[2],)
-    if kind in ("sq", "sqrt", "pow"):
+    if kind in ("sq", "sqrt", "pow", "sin", "cos", "exp"):
         return (node[1],)
     return ()
+
+
+_PARTNER = {"sin": "cos", "cos": "sin"}
 
 
 def _lit(c: float) -> str:
@@ -211,7 +224,8 @@ def _lit(c: float) -> str:
 
 
 _IDENT = re.compile(r"\b[A-Za-z_]\w*")
-_FOLD_NS = {"sqrt": math.sqrt, "pow": math.pow, "__builtins__": {}}
+_FOLD_NS = {"sqrt": math.sqrt, "pow": math.pow, "sin": math.sin, "cos": math.cos, "exp": math.exp,
+            "__builtins__": {}}
 
 
 class _Emitter:
@@ -222,7 +236,7 @@ class _Emitter:
     def emit(self, rhs: str, ops: int):
         """A new temporary for ``rhs``; a right-hand side of literals only is folded into a
         literal (None when it is zero)."""
-        if all(name in ("sqrt", "pow") for name in _IDENT.findall(rhs)):
+        if all(name in _FOLD_NS for name in _IDENT.findall(rhs)):
             value = float(eval(rhs, _FOLD_NS))
             return None if value == 0.0 else _lit(value)
         self.statements.append((len(self.statements), rhs))
@@ -284,6 +298,8 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
         deps = [(j, d) for j in _operands(kind)]
         if kind[0] == "state" and d >= 1:
             deps.append((drift_nodes[kind[1]], d - 1))
+        if kind[0] in _PARTNER and d >= 1:
+            deps.append((g.memo[(_PARTNER[kind[0]], kind[1])], d - 1))
         for j, dj in deps:
             if dj > demand[j]:
                 demand[j] = dj
@@ -387,6 +403,18 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
                     else:
                         num = f"(-({text}))" if ak is None else f"({ak} - ({text}))"
                         val = em.emit(f"{num}*{aux[i]}", ops + 1 + (ak is not None))
+            elif tag in ("sin", "cos", "exp"):
+                # s' = c a', c' = -s a', e' = e a':  y_k = (+-1/k) sum_{j=1..k} j a_j z_{k-j}
+                a = kind[1]
+                if k == 0:
+                    a0 = c(a, 0)
+                    val = em.emit(f"{tag}({a0 if a0 is not None else '0.0'})", 1)
+                else:
+                    z = i if tag == "exp" else g.memo[(_PARTNER[tag], a)]
+                    sign = -1.0 if tag == "cos" else 1.0
+                    pairs = [f"{_lit(sign * j / k)}*{c(a, j)}*{c(z, k - j)}" for j in range(1, k + 1)
+                             if c(a, j) is not None and c(z, k - j) is not None]
+                    val = None if not pairs else em.emit(" + ".join(pairs), 3 * len(pairs) - 1)
             elif tag == "pow":
                 a, alpha = kind[1], kind[2]
                 if k == 0:
