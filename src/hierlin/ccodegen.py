@@ -47,8 +47,9 @@ class KernelSpec:
     n_states: int
     n_inputs: int
     ref_order: int
-    layers: tuple   # per layer: dict(exprs=..., args=..., sources=..., degrees=..., m=..., inputs=..., first=...,
-                    #                 taylor=TaylorProgram or None, taylor_out={out index: text})
+    layers: tuple   # per layer: dict(n_out=..., args=..., sources=..., degrees=..., m=..., inputs=..., first=...,
+                    #                 taylor=TaylorProgram or None, taylor_out={out index: text},
+                    #                 cse=(indices of the symbolic outputs, replacements, reduced))
     n_outputs: int
     vjet_orders: tuple  # per output: highest v-jet order used (-1: none)
     periodic: dict
@@ -65,10 +66,8 @@ class KernelSpec:
         total = 0
         for layer in self.layers:
             total += layer["taylor"].n_operations if layer["taylor"] is not None else 0
-            rest = [e for i, e in enumerate(layer["exprs"]) if i not in layer["taylor_out"]]
-            if rest:
-                repl, red = se.cse(rest)
-                total += int(sum(se.count_ops(e) for _, e in repl) + sum(se.count_ops(e) for e in red))
+            _, repl, red = layer["cse"]
+            total += int(sum(se.count_ops(e) for _, e in repl) + sum(se.count_ops(e) for e in red))
         return total
 
 
@@ -124,7 +123,10 @@ def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: i
         exprs += list(layer.b)
         args = tuple(entry["arg_names"])
         prog, mapping = _taylor_outputs(layer, lin.system, args)
-        layers.append(dict(exprs=exprs, args=args,
+        # CSE once for the one-state kernel, the batch kernel and the operation count
+        sym_index = [i for i in range(len(exprs)) if i not in mapping]
+        replacements, reduced = se.cse([exprs[i] for i in sym_index]) if sym_index else ([], [])
+        layers.append(dict(n_out=len(exprs), args=args, cse=(sym_index, replacements, reduced),
                            sources=tuple(tuple(s) for s in entry["sources"]),
                            degrees=tuple(entry["degrees"]), m=entry["m"],
                            inputs=tuple(entry["input_indices"]), first=entry["first"],
@@ -193,9 +195,8 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     arguments. ``vector=True``: the same statements over the GCC vector type ``hv`` (one lane
     per state, :data:`LANES` lanes), the functions called lane by lane (``hv_sqrt``, ...)."""
     taylor_out = layer["taylor_out"]
-    n_out = len(layer["exprs"])
-    sym_index = [i for i in range(n_out) if i not in taylor_out]
-    replacements, reduced = se.cse([layer["exprs"][i] for i in sym_index]) if sym_index else ([], [])
+    n_out = layer["n_out"]
+    sym_index, replacements, reduced = layer["cse"]
     args = layer["args"]
     T, sfx = ("hv", "_v") if vector else ("double", "")
     fix = _vector_calls if vector else (lambda text: text)
@@ -223,7 +224,7 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
             f"    {T} w[{nw}], tw[{ntw}];\n    (void)w; (void)tw;\n"
             + "".join(f"    {name}(a, {arr});\n" for name, arr, _ in chunks)
             + "\n".join(used(outs)) + "\n" + outs + "\n}\n")
-    return "\n".join(out) + "\n" + body, n_out
+    return "\n".join(out) + "\n" + body
 
 
 _IDENT = re.compile(r"\b[A-Za-z_]\w*")
@@ -247,12 +248,8 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     ``v[n_outputs]``. Returns 0, or l + 1 when layer l's decoupling matrix is singular (zero or
     non-finite determinant), or 100 + l when layer l produced a non-finite value.
     """
-    parts, n_out_layer = [], []
-    for li, layer in enumerate(spec.layers):
-        src, n_out = _layer_functions(li, layer)
-        parts.append(src)
-        n_out_layer.append(n_out)
-    g = _glue(spec, n_out_layer)
+    parts = [_layer_functions(li, layer) for li, layer in enumerate(spec.layers)]
+    g = _glue(spec)
     lines = [f"static int {prefix}_kernel(const double *restrict x, const double *restrict ref,",
              "        const double *restrict P, const double *restrict F, double *restrict u,",
              "        double *restrict dets, double *restrict xi_out, double *restrict v_out)",
@@ -277,7 +274,7 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
 _FAIL = re.compile(r"FAIL\(([^()]*)\)")
 
 
-def _glue(spec: KernelSpec, n_out_layer) -> dict:
+def _glue(spec: KernelSpec) -> dict:
     """The kernel's numeric glue around the layer functions, per layer: the argument assembly
     (state, reference jet, jets of earlier virtual inputs by eq. 13) and what consumes the
     outputs (xi, v = F xi, the v jets, the solve of beta u = v - b by Gaussian elimination with
@@ -292,7 +289,7 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
     for K in spec.vjet_orders:
         vj_off.append(vj_off[-1] + K + 1)
     L = len(spec.layers)
-    assemble, consume, solve, solve_at = [], [], [], []
+    assemble, consume, solve = [], [], []
     for li, layer in enumerate(spec.layers):
         m = layer["m"]
         lines = [f"    /* layer {li + 1}: assemble arguments */",
@@ -304,7 +301,7 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
             else:
                 lines.append(f"    a[{pos}] = vj[{vj_off[c] + k}];")
         assemble.append(lines)
-        lines = [f"    for (i = 0; i < {n_out_layer[li]}; i++) if (!isfinite(out[i])) FAIL({100 + li});"]
+        lines = [f"    for (i = 0; i < {layer['n_out']}; i++) if (!isfinite(out[i])) FAIL({100 + li});"]
         pos = 0
         for j, r in enumerate(layer["degrees"]):
             g = layer["first"] + j
@@ -321,7 +318,6 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
         bpos, rpos = pos, pos + m * m
         consume.append(lines)
         lines = []
-        solve_at.append((bpos, rpos))
         if m == 1:
             lines.append(f"    dets[{li}] = out[{bpos}];")
             lines.append(f"    if (dets[{li}] == 0.0) FAIL({li + 1});")
@@ -348,9 +344,9 @@ def _glue(spec: KernelSpec, n_out_layer) -> dict:
             lines.append("    }")
         solve.append(lines)
     tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({100 + L});"]
-    return dict(assemble=assemble, consume=consume, solve=solve, solve_at=solve_at, tail=tail, vj_off=vj_off,
-                n_vj=max(1, vj_off[-1]),
-                max_args=max(len(layer["args"]) for layer in spec.layers), max_out=max(n_out_layer))
+    return dict(assemble=assemble, consume=consume, solve=solve, tail=tail, vj_off=vj_off,
+                n_vj=max(1, vj_off[-1]), max_args=max(len(layer["args"]) for layer in spec.layers),
+                max_out=max(layer["n_out"] for layer in spec.layers))
 
 
 _VECTOR_PRELUDE = """
@@ -408,24 +404,20 @@ def _vector_solve(m: int, bpos: int, rpos: int) -> list:
 def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     """C (GCC vector extensions, for the Python extension only) of
 
-    ``static void {prefix}_kernel_lanes(xs, refs, P, F, us, dets, rc)``: the kernel of
+    ``static void {prefix}_kernel_lanes(xs, refs, P, F, us, dets, rc, xis)``: the kernel of
     :func:`kernel_source` for :data:`LANES` states at once, ``xs[l]``, ``refs[l]``, ``us[l]``,
     ``dets[l]`` pointing at lane l's state, reference jet and outputs (``xis[l]``, when ``xis``
-    is not NULL, receives the lane's xi). The layer functions run
-    over the vector type (the bulk of the arithmetic, the same operations in the same order as
-    the one-state kernel, so the same bits), and so do the argument assembly, the finiteness
-    check and the pivoted solve of the layers with several inputs; the rest of the glue runs lane
-    by lane. ``rc[l]``
-    comes in as 0 (or a failure code: the lane is skipped) and leaves as the lane's status.
-    Needs the layer functions of :func:`kernel_source` (``hl_layer{li}``) for nothing: it has
-    its own (``hl_layer{li}_v``)."""
-    parts, n_out_layer = [_VECTOR_PRELUDE.replace("@LANES@", str(LANES))], []
-    for li, layer in enumerate(spec.layers):
-        src, n_out = _layer_functions(li, layer, vector=True)
-        parts.append(src)
-        n_out_layer.append(n_out)
-    g = _glue(spec, n_out_layer)
+    is not NULL, receives the lane's xi). ``rc[l]`` comes in as 0 (or a failure code: the lane
+    is skipped) and leaves as the lane's status.
+
+    The layer functions (their own, ``hl_layer{li}_v``), the argument assembly, the finiteness
+    check and the pivoted solve of the layers with several inputs run over the vector type, with
+    the same operations in the same order as the one-state kernel, so the same bits; the rest
+    of the glue runs lane by lane."""
     W = LANES
+    parts = [_VECTOR_PRELUDE.replace("@LANES@", str(W))]
+    parts += [_layer_functions(li, layer, vector=True) for li, layer in enumerate(spec.layers)]
+    g = _glue(spec)
     lines = [f"static void {prefix}_kernel_lanes(const double *const *xs, const double *const *refs,",
              "        const double *restrict P, const double *restrict F, double *const *us,",
              "        double *const *dets_l, int *rc, double *const *xis)",
@@ -434,14 +426,19 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
              f"    double out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
              f"    double VJ[{W}][{g['n_vj']}] = {{{{0}}}};",
              "    int i, j, k, l;"]
+    # a loop over the lanes that still run, with lane l's pointers under the kernel's names
+    lane_loop = [f"    for (l = 0; l < {W}; l++) {{",
+                 "        const double *x = xs[l], *ref = refs[l]; double *xi = XI[l], *v = V[l], "
+                 "*vj = VJ[l], *u = us[l], *dets = dets_l[l];",
+                 "        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;",
+                 "        if (rc[l]) continue;"]
+    # an argument vector built from its lanes at once (writing lanes one by one into memory and
+    # reading the vector back stalls on store forwarding); failed lanes compute on their own
+    # data too, their results are discarded
+    lanes = lambda src: "(hv){" + ", ".join(src.format(l=l) for l in range(W)) + "}"
+    lane_fail = lambda t, label: "    " + _FAIL.sub(rf"{{ rc[l] = \1; goto {label}; }}", t)
     for li, layer in enumerate(spec.layers):
-        nargs, nout = len(layer["args"]), n_out_layer[li]
-        lane_vars = ("        const double *x = xs[l], *ref = refs[l]; double *xi = XI[l], *v = V[l], "
-                     "*vj = VJ[l], *u = us[l], *dets = dets_l[l];")
-        # arguments: each vector built from its 8 lanes at once (writing lanes one by one into
-        # memory and reading the vector back stalls on store forwarding); lanes that failed
-        # compute on their own data too, their results are discarded
-        lanes = lambda expr: "(hv){" + ", ".join(expr.format(l=l) for l in range(W)) + "}"
+        m, last, label = layer["m"], li == len(spec.layers) - 1, f"lane_end_{li}"
         for i in range(spec.n_states):
             lines.append(f"    av[{i}] = {lanes('xs[{l}][' + str(i) + ']')};")
         for s_i, (kind, c, k) in enumerate(layer["sources"]):
@@ -449,44 +446,35 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
             lines.append(f"    av[{spec.n_states + s_i}] = {lanes(src)};")
         lines.append(f"    hl_layer{li}_v(av, outv);")
         # all outputs finite, for every lane at once: 0 * y is 0 for finite y and NaN otherwise
-        lines.append(f"    nf = hv_zero; for (i = 0; i < {nout}; i++) nf += 0.0 * outv[i];")
-        lines.append(f"    for (l = 0; l < {W}; l++) {{")
-        lines.append(lane_vars)
-        lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
-        lines.append("        if (rc[l]) continue;")
+        lines.append(f"    nf = hv_zero; for (i = 0; i < {layer['n_out']}; i++) nf += 0.0 * outv[i];")
+        lines += lane_loop
         lines.append(f"        if (nf[l] != 0.0) {{ rc[l] = {100 + li}; continue; }}")
-        lines.append(f"        for (i = 0; i < {nout}; i++) out[i] = outv[i][l];")
-        last = li == len(spec.layers) - 1
-        m = layer["m"]
-        lane_fail = lambda t: "    " + _FAIL.sub(rf"{{ rc[l] = \1; goto lane_end_{li}; }}", t)
+        lines.append(f"        for (i = 0; i < {layer['n_out']}; i++) out[i] = outv[i][l];")
         assert "isfinite(out[i])" in g["consume"][li][0]  # done above for all lanes at once
-        body = g["consume"][li][1:]
+        lines += [lane_fail(t, label) for t in g["consume"][li][1:]]
         if m == 1:
-            body = body + g["solve"][li]
-        lines += [lane_fail(t) for t in body]
-        if m > 1:
-            first = layer["first"]
-            lines.append(f"        for (i = 0; i < {m}; i++) vv[i][l] = v[{first} + i];")
-            lines.append(f"        lane_end_{li}: ;")
+            lines += [lane_fail(t, label) for t in g["solve"][li]]
+        else:
+            bpos = sum(layer["degrees"])
+            lines.append(f"        for (i = 0; i < {m}; i++) vv[i][l] = v[{layer['first']} + i];")
+            lines.append(f"        {label}: ;")
             lines.append("    }")
-            bpos, rpos = g["solve_at"][li]
-            lines += _vector_solve(m, bpos, rpos)
-            lines.append(f"    for (l = 0; l < {W}; l++) {{")
-            lines.append(lane_vars)
-            lines.append("        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;")
-            lines.append("        if (rc[l]) continue;")
+            lines += _vector_solve(m, bpos, bpos + m * m)
+            label = f"fin_end_{li}"
+            lines += lane_loop
             lines.append(f"        if (zp[l]) {{ dets[{li}] = 0.0; rc[l] = {li + 1}; continue; }}")
             lines.append(f"        dets[{li}] = det[l];")
             lines.append(f"        if (!isfinite(det[l])) {{ rc[l] = {li + 1}; continue; }}")
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = MV[{j}][{m}][l];")
-            lines += [lane_fail(t).replace(f"goto lane_end_{li}", f"goto fin_end_{li}") for t in (g["tail"] if last else [])]
+        if last and m > 1:
+            lines += [lane_fail(t, label) for t in g["tail"]]
         if last:
             lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xi[i];")
-        lines.append(f"        {'lane_end' if m == 1 else 'fin_end'}_{li}: ;")
+        lines.append(f"        {label}: ;")
         lines.append("    }")
         if m > 1:
-            lines.append("    }")
+            lines.append("    }  /* the lanes' solve */")
     lines.append("}")
     return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
 

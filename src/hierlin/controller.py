@@ -417,7 +417,7 @@ class LinearizingController:
 
     def trajectory_values(self, t: np.ndarray, x: np.ndarray) -> tuple:
         """(u, xi, dets) along a computed trajectory (no validation): u (N, m), xi a tuple of
-        (N, r_i) arrays, dets a tuple of (N,) arrays — from the compiled batch kernel where it
+        (N, r_i) arrays, dets (N, number of layers) — from the compiled batch kernel where it
         accepts every state, else from the generated code."""
         x = np.ascontiguousarray(x, dtype=float)
         if self._kernel is not None and x.ndim == 2:
@@ -425,9 +425,9 @@ class LinearizingController:
             if got is not None:
                 U, D, XI = got
                 cuts = np.cumsum([r for degs in self.relative_degrees for r in degs])[:-1]
-                return U, tuple(np.split(XI, cuts, axis=1)), tuple(D.T.copy())
+                return U, tuple(np.split(XI, cuts, axis=1)), D
         d = self._evaluate(np.asarray(t, dtype=float), x)
-        return d.u, tuple(np.asarray(a) for a in d.xi), tuple(np.asarray(v, dtype=float) for v in d.dets)
+        return d.u, tuple(np.asarray(a) for a in d.xi), np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1)
 
     def _evaluate_fast(self, t: float, x: np.ndarray):
         """u, dets and v at (t, x) from the compiled kernel (no validation), for the simulator;

@@ -403,14 +403,13 @@ def _result(model, controller, ts, X, status, message, t_stop, x_stop, settings,
             throw, u_applied=None):
     has_tension = hasattr(model, "tension")
     if hasattr(controller, "closed_loop") and hasattr(controller, "trajectory_values"):
-        u_ctrl, xi, dets_t = controller.trajectory_values(ts, X)
+        u_ctrl, xi, dets = controller.trajectory_values(ts, X)
         linear = tuple(linear_response(M, a[0], ts) for M, a in zip(controller.closed_loop, xi))
         h = np.stack([a[:, 0] for a in xi], axis=-1)
         Lh = np.stack([a[:, 0] for a in linear], axis=-1)
         dev = h - Lh
         for j, period in controller._periodic.items():
             dev[:, j] = dev[:, j] - period * np.floor(dev[:, j] / period + 0.5)
-        dets = np.stack(dets_t, axis=-1)
         u = u_ctrl if u_applied is None else u_applied
     else:  # a baseline: no linearized coordinates
         u = u_applied if u_applied is not None else np.array([controller(t, x) for t, x in zip(ts, X)])

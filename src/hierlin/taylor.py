@@ -243,6 +243,14 @@ class _Emitter:
         self.ops += ops
         return f"tw[{len(self.statements) - 1}]"
 
+    def residual(self, ak, text, ops: int, recip: str):
+        """(ak - text) * recip, the step of the quotient and square-root recurrences (ak or
+        text None: zero; ``ops`` counts text)."""
+        if text is None:
+            return None if ak is None else self.emit(f"{ak}*{recip}", 1)
+        num = f"(-({text}))" if ak is None else f"({ak} - ({text}))"
+        return self.emit(f"{num}*{recip}", ops + 1 + (ak is not None))
+
 
 def _sum_products(pairs) -> tuple:
     """Text and operation count of sum(a*b for a, b in pairs) with None factors dropped."""
@@ -327,6 +335,12 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
     def c(i, k):
         return coef[i].get(k)
 
+    def leading(j, what):
+        """The order-0 coefficient of node j, which a recurrence divides by."""
+        if c(j, 0) is None:
+            raise TaylorUnsupported(f"{what} is identically zero")
+        return c(j, 0)
+
     for k in range(K + 1):
         for i, kind in enumerate(g.nodes):
             if demand[i] < k:
@@ -372,37 +386,21 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
                 if parts:
                     val = em.emit(" + ".join(parts), nops + len(parts) - 1)
             elif tag == "div":
+                # c_k = (a_k - sum_{j=1..k} b_j c_{k-j}) / b_0
                 a, b = kind[1], kind[2]
                 if k == 0:
-                    b0 = c(b, 0)
-                    if b0 is None:
-                        raise TaylorUnsupported("a denominator is identically zero")
-                    aux[i] = em.emit(f"1.0/{b0}", 1)
+                    aux[i] = em.emit(f"1.0/{leading(b, 'a denominator')}", 1)
                 text, ops = _sum_products((c(b, j), c(i, k - j)) for j in range(1, k + 1))
-                ak = c(a, k)
-                if text is None:
-                    val = None if ak is None else em.emit(f"{ak}*{aux[i]}", 1)
-                else:
-                    num = f"(-({text}))" if ak is None else f"({ak} - ({text}))"
-                    val = em.emit(f"{num}*{aux[i]}", ops + 1 + (ak is not None))
+                val = em.residual(c(a, k), text, ops, aux[i])
             elif tag == "sqrt":
+                # c_0 = sqrt(a_0), c_k = (a_k - sum_{j=1..k-1} c_j c_{k-j}) / (2 c_0)
                 a = kind[1]
                 if k == 0:
-                    a0 = c(a, 0)
-                    if a0 is None:
-                        raise TaylorUnsupported("sqrt of an identically zero series")
-                    val = em.emit(f"sqrt({a0})", 1)
+                    val = em.emit(f"sqrt({leading(a, 'the argument of sqrt')})", 1)
                     aux[i] = em.emit(f"0.5/{val}", 1)
                 else:
                     text, ops = _sum_products((c(i, j), c(i, k - j)) for j in range(1, k))
-                    ak = c(a, k)
-                    if text is None and ak is None:
-                        val = None
-                    elif text is None:
-                        val = em.emit(f"{ak}*{aux[i]}", 1)
-                    else:
-                        num = f"(-({text}))" if ak is None else f"({ak} - ({text}))"
-                        val = em.emit(f"{num}*{aux[i]}", ops + 1 + (ak is not None))
+                    val = em.residual(c(a, k), text, ops, aux[i])
             elif tag in ("sin", "cos", "exp"):
                 # s' = c a', c' = -s a', e' = e a':  y_k = (+-1/k) sum_{j=1..k} j a_j z_{k-j}
                 a = kind[1]
@@ -418,9 +416,7 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
             elif tag == "pow":
                 a, alpha = kind[1], kind[2]
                 if k == 0:
-                    a0 = c(a, 0)
-                    if a0 is None:
-                        raise TaylorUnsupported("power of an identically zero series")
+                    a0 = leading(a, "the base of a power")
                     val = em.emit(f"pow({a0}, {alpha!r})", 1)
                     aux[i] = em.emit(f"1.0/{a0}", 1)
                 else:
