@@ -276,3 +276,24 @@ def test_batches_in_a_forked_child(tmp_path):
                          env=dict(os.environ))
     assert out.returncode == 0, out.stderr
     assert "child True" in out.stdout
+
+
+def test_batch_kernel_checks_u_for_a_one_input_last_layer():
+    """The batch kernel refuses a non-finite u like the one-state kernel does, also when the last
+    layer has a single input (a one-layer, one-input system: x'' = u). Its state is called x, a
+    name the generated C uses itself: user symbols are prefixed there."""
+    import symengine as se
+    from hierlin.ccodegen import batch_kernel_source, kernel_spec
+    from hierlin.symbolic import ControlAffineSystem, signal
+
+    system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
+    lin = hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])
+    c = hl.LinearizingController(lin, hl.Saddle(7.0), backend="python")
+    spec = kernel_spec(lin, c._law, c._periodic, tuple(int(v.shape[0]) - 1 for v in c._vjet), c._ref_order)
+    src = batch_kernel_source(spec)
+    assert "if (!isfinite(u[i])) { rc[l] = 101; goto lane_end_0; }" in src
+    cc = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
+    X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
+    assert cc.backend == "compiled"
+    np.testing.assert_allclose(cc(np.zeros(3), X), np.array([c(0.0, x) for x in X]), rtol=1e-12)
+    np.testing.assert_array_equal(cc(np.zeros(3), X), np.array([cc(0.0, x) for x in X]))

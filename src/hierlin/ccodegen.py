@@ -37,7 +37,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 8
+KERNEL_REVISION = 10
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ def _taylor_outputs(layer, system, args) -> tuple:
     chosen = []
     for j, (chain, r) in enumerate(zip(layer.xi, layer.relative_degrees)):
         try:
-            prog = taylor_program(layer.drift, system.states, [chain[0]], [r], available)
+            prog = taylor_program(layer.drift, system.states, [chain[0]], [r], available, SYMBOL_PREFIX)
         except TaylorUnsupported:
             continue
         if set(prog.arg_names) <= set(args):
@@ -92,7 +92,7 @@ def _taylor_outputs(layer, system, args) -> tuple:
     if not chosen:
         return None, {}
     prog = taylor_program(layer.drift, system.states, [layer.xi[j][0] for j in chosen],
-                          [layer.relative_degrees[j] for j in chosen], available)
+                          [layer.relative_degrees[j] for j in chosen], available, SYMBOL_PREFIX)
     degrees = layer.relative_degrees
     m = len(degrees)
     xi_off = np.concatenate([[0], np.cumsum(degrees)]).astype(int)
@@ -140,8 +140,14 @@ def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: i
 _FUNCS = {"atan2": "atan2", "sin": "sin", "cos": "cos", "tan": "tan", "log": "log", "Abs": "fabs"}
 
 
+#: User symbols (states, inputs, signal jets) in generated C carry this prefix, so that no name
+#: (a state called x, u, a, w, out, ...) can meet the generated code's own identifiers.
+SYMBOL_PREFIX = "s_"
+
+
 def _c(expr) -> str:
-    """C text of a SymEngine expression: CSE temporaries ``x12`` become ``w[12]``, numbers are
+    """C text of a SymEngine expression: CSE temporaries ``x12`` become ``w[12]``, other
+    symbols get :data:`SYMBOL_PREFIX`, numbers are
     printed to 17 significant digits (SymEngine's own printer rounds rationals to 15), integer
     powers are products, and the only calls are sqrt, pow, atan2, sin, cos, tan, exp, log,
     fabs (so the same text also compiles for the vector type of the batch kernel)."""
@@ -149,7 +155,7 @@ def _c(expr) -> str:
     if isinstance(e, se.Symbol):
         name = str(e)
         m = _TEMP.fullmatch(name)
-        return f"w[{m.group(1)}]" if m else name
+        return f"w[{m.group(1)}]" if m else SYMBOL_PREFIX + name
     if e.is_Number:
         v = float(e)
         return f"({v!r})" if v < 0 else repr(v)
@@ -200,8 +206,9 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     args = layer["args"]
     T, sfx = ("hv", "_v") if vector else ("double", "")
     fix = _vector_calls if vector else (lambda text: text)
-    unpack = "\n".join(f"    const {T} {a} = a[{i}];" for i, a in enumerate(args))
-    used = lambda text: [line for a, line in zip(args, unpack.split("\n")) if re.search(rf"\b{a}\b", text)]
+    names = [SYMBOL_PREFIX + a for a in args]
+    unpack = [f"    const {T} {n} = a[{i}];" for i, n in enumerate(names)]
+    used = lambda text: [line for n, line in zip(names, unpack) if re.search(rf"\b{n}\b", text)]
     chunks = []
     for k in range(0, len(replacements), CHUNK):
         stmts = "\n".join(f"    w[{str(s)[1:]}] = {fix(_c(e))};" for s, e in replacements[k:k + CHUNK])
@@ -467,9 +474,8 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
             lines.append(f"        if (!isfinite(det[l])) {{ rc[l] = {li + 1}; continue; }}")
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = MV[{j}][{m}][l];")
-        if last and m > 1:
-            lines += [lane_fail(t, label) for t in g["tail"]]
         if last:
+            lines += [lane_fail(t, label) for t in g["tail"]]
             lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xi[i];")
         lines.append(f"        {label}: ;")
         lines.append("    }")

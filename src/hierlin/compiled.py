@@ -418,25 +418,22 @@ def _dop_coefficients() -> str:
 
 
 def dynamics_c_source(system, n_inputs: int) -> str:
-    """C of ``hl_dynamics(x, u, xdot)`` = f0(x) + sum_i g_i(x) u_i from the symbolic system."""
-    import re
-
+    """C of ``hl_dynamics(x, u, xdot)`` = f0(x) + sum_i g_i(x) u_i from the symbolic system
+    (printed like the kernel, :func:`hierlin.ccodegen._c`)."""
     import symengine as se
+
+    from .ccodegen import SYMBOL_PREFIX, _c
 
     us = [se.Symbol(f"u_in{i}") for i in range(n_inputs)]
     exprs = [d + sum((g[k] * us[i] for i, g in enumerate(system.fields) if g[k] != 0), se.Integer(0))
              for k, d in enumerate(system.drift)]
     rep, red = se.cse(exprs)
-    c = lambda e: re.sub(r"\bx(\d+)\b", r"w\1", se.ccode(e))
-    lines = ["static void hl_dynamics(const double *restrict x, const double *restrict u, double *restrict xdot)", "{"]
-    for i, s in enumerate(system.states):
-        lines.append(f"    const double {s} = x[{i}];")
-    for i, s in enumerate(us):
-        lines.append(f"    const double {s} = u[{i}];")
-    for s, e in rep:
-        lines.append(f"    const double w{str(s)[1:]} = {c(e)};")
-    for i, e in enumerate(red):
-        lines.append(f"    xdot[{i}] = {c(e)};")
+    lines = ["static void hl_dynamics(const double *restrict x, const double *restrict u, double *restrict xdot)", "{",
+             f"    double w[{max(1, len(rep))}];", "    (void)w;"]
+    lines += [f"    const double {SYMBOL_PREFIX}{s} = x[{i}];" for i, s in enumerate(system.states)]
+    lines += [f"    const double {SYMBOL_PREFIX}{s} = u[{i}];" for i, s in enumerate(us)]
+    lines += [f"    w[{str(s)[1:]}] = {_c(e)};" for s, e in rep]
+    lines += [f"    xdot[{i}] = {_c(e)};" for i, e in enumerate(red)]
     lines.append("}")
     return "\n".join(lines) + "\n"
 

@@ -64,9 +64,11 @@ class TaylorProgram:
         ``outputs[j][k]`` is the text (an argument name, ``tw[i]``, or a literal) of the k-th
         time derivative of output j, k = 0..r_j.
     arg_names : tuple of str
-        The arguments the statements read (states and signal jets).
+        The arguments the statements read (states and signal jets), without the prefix.
     n_operations : int
         Arithmetic operations (+, -, *, /, sqrt, pow) in the statements.
+    prefix : str
+        See :func:`taylor_program`.
     """
 
     statements: tuple
@@ -74,10 +76,11 @@ class TaylorProgram:
     outputs: tuple
     arg_names: tuple
     n_operations: int
+    prefix: str = ""
 
     def python_source(self, name: str = "taylor") -> str:
         """Python function ``name(*arg_names) -> tuple`` (outputs flattened, chains in order)."""
-        lines = [f"def {name}({', '.join(self.arg_names)}):",
+        lines = [f"def {name}({', '.join(self.prefix + a for a in self.arg_names)}):",
                  f"    tw = [0.0] * {max(1, self.n_temps)}"]
         lines += [f"    tw[{i}] = {rhs}" for i, rhs in self.statements]
         flat = [v for chain in self.outputs for v in chain]
@@ -261,7 +264,7 @@ def _sum_products(pairs) -> tuple:
 
 
 def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders: Sequence[int],
-                   available: dict | None = None) -> TaylorProgram:
+                   available: dict | None = None, prefix: str = "") -> TaylorProgram:
     """Straight-line Taylor-mode code for the derivatives of ``outputs`` along ``drift``.
 
     Parameters
@@ -276,6 +279,9 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
     available : dict, optional
         Highest jet order of each signal the caller can supply; a program needing more raises
         :class:`TaylorUnsupported`.
+    prefix : str
+        Prepended to every argument name in the statements (a code generator's namespace for
+        user symbols: a state called ``x`` or ``tw`` must not meet its own identifiers).
 
     Returns
     -------
@@ -351,13 +357,13 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
                 val = _lit(kind[1]) if k == 0 and kind[1] != 0.0 else None
             elif tag == "state":
                 if k == 0:
-                    val = str(states[kind[1]])
-                    args[val] = None
+                    args[str(states[kind[1]])] = None
+                    val = prefix + str(states[kind[1]])
                 else:
                     prev = c(drift_nodes[kind[1]], k - 1)
                     val = None if prev is None else (prev if k == 1 else em.emit(f"{prev}*{_lit(1.0 / k)}", 1))
             elif tag == "signal":
-                name = str(signal(kind[1], kind[2] + k))
+                name = prefix + str(signal(kind[1], kind[2] + k))
                 val = name if k == 0 else em.emit(f"{name}*{_lit(1.0 / math.factorial(k))}", 1)
             elif tag == "add":
                 terms = [c(j, k) for j in kind[1]]
@@ -445,4 +451,5 @@ def taylor_program(drift: Sequence, states: Sequence, outputs: Sequence, orders:
                 chain.append("0.0" if scaled is None else scaled)
         out_text.append(tuple(chain))
     return TaylorProgram(statements=tuple(em.statements), n_temps=len(em.statements),
-                         outputs=tuple(out_text), arg_names=tuple(args), n_operations=em.ops)
+                         outputs=tuple(out_text), arg_names=tuple(args), n_operations=em.ops,
+                         prefix=prefix)
