@@ -9,7 +9,7 @@ import numpy as np
 import sympy as sp
 
 import hierlin as hl
-from hierlin.model import STATE_NAMES, control_affine_fields
+from hierlin.quadload.model import STATE_NAMES, control_affine_fields
 
 
 def build(params=None):

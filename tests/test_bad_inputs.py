@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.analytic import analytic_solution
-from hierlin.flatness import flat_to_state
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.quadload.flatness import flat_to_state
 
 X0 = hl.paper_initial_state()
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.analytic import analytic_solution
-from hierlin.compiled import cache_dir, compiler
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.codegen.build import cache_dir, compiler
 from conftest import random_states
 
 
@@ -78,10 +78,10 @@ def test_compiled_validation_and_singularity(pair):
 
 @pytest.mark.parametrize("n", [1, 7, 8, 9, 37])
 def test_batch_lanes_padding_and_failures(pair, n):
-    """The batch kernel runs 8 states per call (hierlin.ccodegen.LANES): any N, rows that fail
+    """The batch kernel runs 8 states per call (hierlin.codegen.c_kernel.LANES): any N, rows that fail
     (a singular state, an off-manifold one) do not disturb the other lanes of their block, and
     the first failing row is the one reported."""
-    from hierlin.ccodegen import LANES
+    from hierlin.codegen.c_kernel import LANES
 
     assert LANES == 8
     c, _ = pair
@@ -283,8 +283,8 @@ def test_batch_kernel_checks_u_for_a_one_input_last_layer():
     layer has a single input (a one-layer, one-input system: x'' = u). Its state is called x, a
     name the generated C uses itself: user symbols are prefixed there."""
     import symengine as se
-    from hierlin.ccodegen import batch_kernel_source, kernel_spec
-    from hierlin.symbolic import ControlAffineSystem, signal
+    from hierlin.codegen.c_kernel import batch_kernel_source, kernel_spec
+    from hierlin.engine.symbolic import ControlAffineSystem, signal
 
     system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
     lin = hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])

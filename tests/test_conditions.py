@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.analytic import analytic_solution
-from hierlin.baselines import HoverLQR, SampledDataController
-from hierlin.conditions import ActuatorLimits, Disturbance, MeasurementNoise
-from hierlin.flatness import flat_to_state
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.control.baselines import HoverLQR, SampledDataController
+from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
+from hierlin.quadload.flatness import flat_to_state
 from conftest import random_states
 
 
@@ -120,7 +120,7 @@ def test_limits_noise_disturbance_and_mismatch(model, ctrl7):
 
 
 def test_compare_quick(tmp_path):
-    from hierlin.compare import compare
+    from hierlin.studies.compare import compare
 
     s = compare(tmp_path, quick=True)
     for name in ("compare.md", "compare.csv", "rates.csv", "rates.png", "compare.json"):
@@ -135,7 +135,7 @@ def test_geometric_controller(model):
     """Sreenath-Lee-Kumar: on the reference its input equals the flatness map's (the feed-
     forward is exact there), and it tracks the T = 7 saddle from eq. (18) at 500 Hz with a max
     error over the last period below 5 mm (measured 1.8 mm)."""
-    from hierlin.baselines import GeometricController
+    from hierlin.control.baselines import GeometricController
 
     ref = hl.Saddle(7.0)
     g = GeometricController(model, ref)
@@ -149,7 +149,7 @@ def test_geometric_controller(model):
 
 
 def test_robustness_study_quick():
-    from hierlin.compare import robustness
+    from hierlin.studies.compare import robustness
 
     r = robustness(("geometric",), quick=True, workers=2)
     row = r["table"]["geometric"]

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.analytic import analytic_solution
-from hierlin.flatness import Jet, flat_to_state
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.quadload.flatness import Jet, flat_to_state
 
 
 def test_jet_arithmetic_against_closed_forms():

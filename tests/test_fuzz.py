@@ -4,8 +4,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
 import hierlin as hl
-from hierlin.analytic import output_jets
-from hierlin.flatness import flat_to_state
+from hierlin.quadload.analytic import output_jets
+from hierlin.quadload.flatness import flat_to_state
 
 FUZZ = dict(deadline=None, derandomize=True, database=None,
             suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.gains import closed_loop_matrix
+from hierlin.engine.gains import closed_loop_matrix
 
 
 def test_double_integrator_lqr_closed_form():

@@ -4,10 +4,10 @@ import pytest
 import symengine as se
 
 import hierlin as hl
-from hierlin.controller import quad_load_layers
-from hierlin.model import model_constants
-from hierlin.quadrotor import Quadrotor, quadrotor_controller
-from hierlin.symbolic import lie_derivative, lie_derivative_bar
+from hierlin.control.linearizing import quad_load_layers
+from hierlin.quadload.model import model_constants
+from hierlin.vehicles.quadrotor import Quadrotor, quadrotor_controller
+from hierlin.engine.symbolic import lie_derivative, lie_derivative_bar
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hierlin.montecarlo import MonteCarloSpec, monte_carlo
+from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
 
 SPEC = MonteCarloSpec(controller="sampled-data", t_end=2.0, rate=100.0, settle=1.0,
                       noise_position=0.002, force=0.005)

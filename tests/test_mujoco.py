@@ -4,8 +4,8 @@ import pytest
 import scipy.integrate
 
 import hierlin as hl
-from hierlin.baselines import SampledDataController
-from hierlin.mujoco_plant import MujocoPlant
+from hierlin.control.baselines import SampledDataController
+from hierlin.sim.mujoco import MujocoPlant
 from conftest import random_states
 
 

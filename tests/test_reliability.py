@@ -6,9 +6,9 @@ import pytest
 
 import hierlin as hl
 from hierlin import singularity as S
-from hierlin.analytic import analytic_solution, output_jets
-from hierlin.flatness import flat_to_state
-from hierlin.simulate import linear_response
+from hierlin.quadload.analytic import analytic_solution, output_jets
+from hierlin.quadload.flatness import flat_to_state
+from hierlin.sim.api import linear_response
 
 
 def ro(a):

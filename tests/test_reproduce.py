@@ -5,7 +5,7 @@ import pytest
 
 import hierlin as hl
 from hierlin.cli import main
-from hierlin.reproduce import OUTPUT_FILES
+from hierlin.studies.reproduce import OUTPUT_FILES
 
 
 @pytest.fixture(scope="module")

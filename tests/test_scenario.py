@@ -6,7 +6,7 @@ import pytest
 
 import hierlin as hl
 from hierlin.cli import main
-from hierlin.scenario import ScenarioError, load_scenario, run_scenario
+from hierlin.studies.scenario import ScenarioError, load_scenario, run_scenario
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.toml"))
 

@@ -90,8 +90,8 @@ def test_linear_response_equals_expm(poles):
     poles): equal to scipy.linalg.expm at every time to 1e-12 relative."""
     import scipy.linalg
 
-    from hierlin.gains import closed_loop_matrix, lqr_gain, pole_gain
-    from hierlin.simulate import linear_response
+    from hierlin.engine.gains import closed_loop_matrix, lqr_gain, pole_gain
+    from hierlin.sim.api import linear_response
 
     F = lqr_gain(6) if poles is None else pole_gain(poles)
     M = closed_loop_matrix(F)

@@ -122,7 +122,7 @@ def test_critical_period_is_set_by_R33():
 def test_reference_analysis_agrees_with_a_simulation_started_on_it(model):
     """T = 5.9 is predicted singular (R33) at t ~ 0.31 s: the closed loop started on the
     reference stops there; T = 6 is predicted regular and completes."""
-    from hierlin.flatness import flat_to_state
+    from hierlin.quadload.flatness import flat_to_state
 
     for T, ok in ((5.9, False), (6.0, True)):
         ref = hl.Saddle(T)

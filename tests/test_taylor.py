@@ -1,4 +1,4 @@
-"""Taylor-mode chains (hierlin.taylor) against closed forms and against the engine's nested Lie
+"""Taylor-mode chains (hierlin.codegen.taylor) against closed forms and against the engine's nested Lie
 derivatives, which are an independent derivation of the same numbers."""
 import math
 
@@ -8,10 +8,10 @@ import symengine as se
 from hypothesis import given, settings, strategies as st
 
 import hierlin as hl
-from hierlin.controller import _quad_load_linearization
-from hierlin.codegen import generate_python
-from hierlin.symbolic import ControlAffineSystem, lie_derivative_bar, signal
-from hierlin.taylor import TaylorUnsupported, taylor_program
+from hierlin.control.linearizing import _quad_load_linearization
+from hierlin.codegen.python import generate_python
+from hierlin.engine.symbolic import ControlAffineSystem, lie_derivative_bar, signal
+from hierlin.codegen.taylor import TaylorUnsupported, taylor_program
 from conftest import random_states
 
 x, y = se.symbols("x y")

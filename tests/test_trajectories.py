@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.certify import certify, trajectory_metrics
-from hierlin.flatness import flat_to_state
-from hierlin.singularity import critical_period
-from hierlin.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints, min_derivative_spline
+from hierlin.studies.certify import certify, trajectory_metrics
+from hierlin.quadload.flatness import flat_to_state
+from hierlin.quadload.singularity import critical_period
+from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints, min_derivative_spline
 
 WP = [[0, 0, 0], [2, 1, 1], [4, 0, 0.5], [5, -1, 0]]
 REFS = [Circle(period=6.0, radius=1.5, center=(1, 2), height=3), FigureEight(period=9.0, climb=0.5),

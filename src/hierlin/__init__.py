@@ -6,22 +6,22 @@ v_L (3, world), p (3, unit, drone -> load), omega (3, world, (p, omega) = 0)]``;
 input u = [f, M1, M2, M3].
 """
 
-from .errors import (HierlinError, InvalidInputError, LinearizationError, SimulationError,
+from hierlin.errors import (HierlinError, InvalidInputError, LinearizationError, SimulationError,
                      SingularStateError)
-from .params import QuadLoadParams
-from .state import (SLICES, StateView, hover_state, paper_initial_state, quat_to_rot,
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.state import (SLICES, StateView, hover_state, paper_initial_state, quat_to_rot,
                     rot_to_quat, validate_state, yaw_of_quat)
-from .model import QuadLoad
-from .symbolic import ControlAffineSystem, signal
-from .linearization import Layer, Linearization, LinearizedLayer, linearize
-from .gains import LQR, Poles, brunovsky, lqr_gain, pole_gain
-from .references import Hover, Reference, Saddle
-from .controller import Diagnostics, HierarchicalController, LinearizingController
-from .simulate import SimulationResult, Status, simulate
-from .trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints
-from .certify import Certificate, certify
+from hierlin.quadload.model import QuadLoad
+from hierlin.engine.symbolic import ControlAffineSystem, signal
+from hierlin.engine.linearization import Layer, Linearization, LinearizedLayer, linearize
+from hierlin.engine.gains import LQR, Poles, brunovsky, lqr_gain, pole_gain
+from hierlin.references.base import Hover, Reference, Saddle
+from hierlin.control.linearizing import Diagnostics, HierarchicalController, LinearizingController
+from hierlin.sim.api import SimulationResult, Status, simulate
+from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints
+from hierlin.studies.certify import Certificate, certify
 
-__version__ = "0.1.0"
+from hierlin._version import __version__
 
 __all__ = [
     "HierlinError", "InvalidInputError", "LinearizationError", "SimulationError",

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import HierlinError
+from hierlin.errors import HierlinError
 
 __all__ = ["main"]
 
@@ -28,7 +28,7 @@ def _cmd_simulate(args) -> int:
     import hierlin as hl
 
     if args.scenario is not None:
-        from .scenario import run_scenario
+        from hierlin.studies.scenario import run_scenario
 
         if args.out is None:
             raise HierlinError("a scenario run needs --out DIR")
@@ -81,7 +81,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .reproduce import reproduce
+    from hierlin.studies.reproduce import reproduce
 
     summary = reproduce(Path(args.out), force=args.force, progress=True)
     return 0 if summary["run"]["status"] == "completed" else 1
@@ -89,7 +89,7 @@ def _cmd_reproduce(args) -> int:
 
 def _cmd_codegen(args) -> int:
     import hierlin as hl
-    from .ccodegen import export_c99
+    from hierlin.codegen.c_kernel import export_c99
 
     out = Path(args.out)
     for name in ("hierlin.c", "hierlin.h"):
@@ -105,8 +105,8 @@ def _cmd_codegen(args) -> int:
 
 def _cmd_certify(args) -> int:
     import hierlin as hl
-    from .certify import certify
-    from .trajectories import Circle, FigureEight, load_waypoints
+    from hierlin.studies.certify import certify
+    from hierlin.references.trajectories import Circle, FigureEight, load_waypoints
 
     name = args.reference
     if name == "saddle":
@@ -119,7 +119,7 @@ def _cmd_certify(args) -> int:
         ref = load_waypoints(name, total_time=args.total_time)
     x0 = {"paper": hl.paper_initial_state(), "none": None}.get(args.x0)
     if args.x0 == "start":
-        from .flatness import reference_state
+        from hierlin.quadload.flatness import reference_state
 
         x0 = reference_state(ref, 0.0, offset=args.offset)
     cert = certify(ref, x0=x0, search=not args.no_search)
@@ -133,14 +133,14 @@ def _cmd_certify(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import compare
+    from hierlin.studies.compare import compare
 
     compare(Path(args.out), rate=args.rate, quick=args.quick, force=args.force, progress=True)
     return 0
 
 
 def _cmd_animate(args) -> int:
-    from .animate import animate_result_dir
+    from hierlin.studies.animate import animate_result_dir
 
     out = Path(args.out)
     if out.exists() and not args.force:
@@ -153,7 +153,7 @@ def _cmd_animate(args) -> int:
 def _cmd_montecarlo(args) -> int:
     import csv
 
-    from .montecarlo import MonteCarloSpec, monte_carlo
+    from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
 
     spec = MonteCarloSpec(controller=args.controller, period=args.period, t_end=args.t_end,
                           rate=args.rate, settle=args.t_end / 2)
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate the paper's closed loop (or a scenario file) and print its key numbers")
-    p.add_argument("scenario", nargs="?", default=None, help="a TOML scenario file (see hierlin.scenario)")
+    p.add_argument("scenario", nargs="?", default=None, help="a TOML scenario file (see hierlin.studies.scenario)")
     p.add_argument("--csv", action="store_true", help="also write result.csv (scenario runs)")
     p.add_argument("--period", type=float, default=7.0, help="saddle period T in s (default 7)")
     p.add_argument("--t-end", type=float, default=None, help="final time in s (default 3 T)")

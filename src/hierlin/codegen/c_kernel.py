@@ -1,0 +1,597 @@
+"""C99 code generation for the linearizing controllers.
+
+Per layer the kernel needs the xi chains, the decoupling matrix and the drift terms. Chains and
+drift terms come from Taylor-mode arithmetic on the layer's drift (:mod:`hierlin.codegen.taylor`: the
+same numbers as the engine's nested Lie derivatives, at a fraction of the operations) wherever
+the output and the drift use only arithmetic, powers, sin, cos and exp; the rest (the
+decoupling matrix, outputs such as the yaw angle with atan2) are the engine's expressions. Both go through
+common-subexpression elimination and are printed as straight-line C, split into
+chunks of a few hundred statements (one function each: the compiler's register allocator is
+quadratic in the size of a function, and chunks cut the build from ~5 s to ~1.5 s at the same
+speed). Around them: the argument assembly (state, reference jet, jets of earlier virtual
+inputs), eq. (13) for those jets, v = F xi, and the numeric solve of beta u = v - b by Gaussian
+elimination with partial pivoting (never a symbolic inverse).
+
+The same kernel serves the Python extension (:mod:`hierlin.codegen.build`) and the dependency-free
+export of ``hierlin codegen`` (:func:`export_c99`): no allocation, no globals, only <math.h>.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+import symengine as se
+
+from hierlin.engine.symbolic import parse_signal
+from hierlin.codegen.taylor import TaylorUnsupported, taylor_program
+
+__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
+           "export_c99", "KERNEL_REVISION", "LANES"]
+
+_TEMP = re.compile(r"x(\d+)")
+_CALL = re.compile(r"\b(sqrt|pow|atan2|sin|cos|tan|exp|log|fabs)\(")
+CHUNK = 150
+#: States per call of the batch kernel (GCC vector type of 8 doubles: one AVX-512 register,
+#: two AVX2 registers, four SSE2 registers, whatever the CPU has).
+LANES = 8
+#: Bump when the generated kernel changes for the same expressions (part of every cache key).
+KERNEL_REVISION = 10
+
+
+@dataclass(frozen=True)
+class KernelSpec:
+    """Everything the C kernel needs to know about a controller (gains excluded)."""
+
+    n_states: int
+    n_inputs: int
+    ref_order: int
+    layers: tuple   # per layer: dict(n_out=..., args=..., sources=..., degrees=..., m=..., inputs=..., first=...,
+                    #                 taylor=TaylorProgram or None, taylor_out={out index: text},
+                    #                 cse=(indices of the symbolic outputs, replacements, reduced))
+    n_outputs: int
+    vjet_orders: tuple  # per output: highest v-jet order used (-1: none)
+    periodic: dict
+    degrees: tuple      # per output
+
+    @property
+    def n_xi(self) -> int:
+        return int(sum(self.degrees))
+
+    @property
+    def n_operations(self) -> int:
+        """Arithmetic operations of one evaluation of the generated layer code (Taylor
+        statements plus the symbolic part after CSE; the small numeric solve not counted)."""
+        total = 0
+        for layer in self.layers:
+            total += layer["taylor"].n_operations if layer["taylor"] is not None else 0
+            _, repl, red = layer["cse"]
+            total += int(sum(se.count_ops(e) for _, e in repl) + sum(se.count_ops(e) for e in red))
+        return total
+
+
+def _taylor_outputs(layer, system, args) -> tuple:
+    """The layer's chains and drift terms by Taylor mode, for the outputs it supports:
+    (program or None, {index in the layer's output vector: text})."""
+    if not layer.drift or not taylor_enabled():
+        return None, {}
+    available: dict = {}
+    for a in args:
+        parsed = parse_signal(a)
+        if parsed:
+            available[parsed[0]] = max(available.get(parsed[0], -1), parsed[1])
+    chosen = []
+    for j, (chain, r) in enumerate(zip(layer.xi, layer.relative_degrees)):
+        try:
+            prog = taylor_program(layer.drift, system.states, [chain[0]], [r], available, SYMBOL_PREFIX)
+        except TaylorUnsupported:
+            continue
+        if set(prog.arg_names) <= set(args):
+            chosen.append(j)
+    if not chosen:
+        return None, {}
+    prog = taylor_program(layer.drift, system.states, [layer.xi[j][0] for j in chosen],
+                          [layer.relative_degrees[j] for j in chosen], available, SYMBOL_PREFIX)
+    degrees = layer.relative_degrees
+    m = len(degrees)
+    xi_off = np.concatenate([[0], np.cumsum(degrees)]).astype(int)
+    b_off = int(xi_off[-1]) + m * m
+    mapping = {}
+    for j, chain in zip(chosen, prog.outputs):
+        for k in range(degrees[j]):
+            mapping[int(xi_off[j]) + k] = chain[k]
+        mapping[b_off + j] = chain[degrees[j]]
+    return prog, mapping
+
+
+def taylor_enabled() -> bool:
+    """Taylor-mode chains in the compiled kernels (default); ``HIERLIN_TAYLOR=0`` keeps the
+    engine's symbolic chains (for comparisons)."""
+    import os
+
+    return os.environ.get("HIERLIN_TAYLOR", "1") != "0"
+
+
+def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: int) -> KernelSpec:
+    """Collect the kernel's inputs: the engine's expressions (``lin``) and the numeric plan
+    (``law``, see ``hierlin.control.linearizing._law_data``)."""
+    layers = []
+    for entry, layer in zip(law["layers"], lin.layers):
+        exprs = [e for chain in layer.xi for e in chain]
+        exprs += [e for row in layer.beta for e in row]
+        exprs += list(layer.b)
+        args = tuple(entry["arg_names"])
+        prog, mapping = _taylor_outputs(layer, lin.system, args)
+        # CSE once for the one-state kernel, the batch kernel and the operation count
+        sym_index = [i for i in range(len(exprs)) if i not in mapping]
+        replacements, reduced = se.cse([exprs[i] for i in sym_index]) if sym_index else ([], [])
+        layers.append(dict(n_out=len(exprs), args=args, cse=(sym_index, replacements, reduced),
+                           sources=tuple(tuple(s) for s in entry["sources"]),
+                           degrees=tuple(entry["degrees"]), m=entry["m"],
+                           inputs=tuple(entry["input_indices"]), first=entry["first"],
+                           taylor=prog, taylor_out=mapping))
+    degrees = tuple(r for entry in law["layers"] for r in entry["degrees"])
+    return KernelSpec(n_states=law["n_states"], n_inputs=law["n_inputs"], ref_order=ref_order,
+                      layers=tuple(layers), n_outputs=len(degrees), vjet_orders=tuple(vjet_orders),
+                      periodic=dict(periodic), degrees=degrees)
+
+
+_FUNCS = {"atan2": "atan2", "sin": "sin", "cos": "cos", "tan": "tan", "log": "log", "Abs": "fabs"}
+
+
+#: User symbols (states, inputs, signal jets) in generated C carry this prefix, so that no name
+#: (a state called x, u, a, w, out, ...) can meet the generated code's own identifiers.
+SYMBOL_PREFIX = "s_"
+
+
+def _c(expr) -> str:
+    """C text of a SymEngine expression: CSE temporaries ``x12`` become ``w[12]``, other
+    symbols get :data:`SYMBOL_PREFIX`, numbers are
+    printed to 17 significant digits (SymEngine's own printer rounds rationals to 15), integer
+    powers are products, and the only calls are sqrt, pow, atan2, sin, cos, tan, exp, log,
+    fabs (so the same text also compiles for the vector type of the batch kernel)."""
+    e = expr
+    if isinstance(e, se.Symbol):
+        name = str(e)
+        m = _TEMP.fullmatch(name)
+        return f"w[{m.group(1)}]" if m else SYMBOL_PREFIX + name
+    if e.is_Number:
+        v = float(e)
+        return f"({v!r})" if v < 0 else repr(v)
+    if e == se.pi:
+        return repr(np.pi)
+    if e == se.E:
+        return repr(np.e)
+    if isinstance(e, se.Add):
+        return "(" + " + ".join(_c(a) for a in e.args) + ")"
+    if isinstance(e, se.Mul):
+        num, den = [], []
+        for a in e.args:
+            if isinstance(a, se.Pow) and a.args[1].is_Number and float(a.args[1]) < 0:
+                den.append(_c(se.Pow(a.args[0], -a.args[1])))
+            else:
+                num.append(_c(a))
+        top = "*".join(num) if num else "1.0"
+        return f"({top}/({'*'.join(den)}))" if den else f"({top})"
+    if isinstance(e, se.Pow):
+        base, ex = e.args
+        if base == se.E:
+            return f"exp({_c(ex)})"
+        if ex.is_Number:
+            alpha = float(ex)
+            b = _c(base)
+            if alpha == int(alpha) and 1 <= alpha <= 8:
+                return "(" + "*".join([b] * int(alpha)) + ")"
+            if alpha == int(alpha) and -8 <= alpha <= -1:
+                return "(1.0/(" + "*".join([b] * int(-alpha)) + "))"
+            if alpha == 0.5:
+                return f"sqrt({b})"
+            if alpha == -0.5:
+                return f"(1.0/sqrt({b}))"
+        return f"pow({_c(base)}, {_c(ex)})"
+    fname = _FUNCS.get(type(e).__name__)
+    if fname is not None:
+        return f"{fname}(" + ", ".join(_c(a) for a in e.args) + ")"
+    raise NotImplementedError(f"no C form for {type(e).__name__} ({e})")
+
+
+def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
+    """C of ``hl_layer{li}(a, out)``: the layer's outputs [xi chains, beta, b] from its
+    arguments. ``vector=True``: the same statements over the GCC vector type ``hv`` (one lane
+    per state, :data:`LANES` lanes), the functions called lane by lane (``hv_sqrt``, ...)."""
+    taylor_out = layer["taylor_out"]
+    n_out = layer["n_out"]
+    sym_index, replacements, reduced = layer["cse"]
+    args = layer["args"]
+    T, sfx = ("hv", "_v") if vector else ("double", "")
+    fix = _vector_calls if vector else (lambda text: text)
+    names = [SYMBOL_PREFIX + a for a in args]
+    unpack = [f"    const {T} {n} = a[{i}];" for i, n in enumerate(names)]
+    used = lambda text: [line for n, line in zip(names, unpack) if re.search(rf"\b{n}\b", text)]
+    chunks = []
+    for k in range(0, len(replacements), CHUNK):
+        stmts = "\n".join(f"    w[{str(s)[1:]}] = {fix(_c(e))};" for s, e in replacements[k:k + CHUNK])
+        chunks.append((f"hl_l{li}_c{k // CHUNK}{sfx}", "w", stmts))
+    prog = layer["taylor"]
+    if prog is not None:
+        for k in range(0, len(prog.statements), 2 * CHUNK):
+            stmts = "\n".join(f"    tw[{i}] = {fix(rhs)};" for i, rhs in prog.statements[k:k + 2 * CHUNK])
+            chunks.append((f"hl_l{li}_t{k // (2 * CHUNK)}{sfx}", "tw", stmts))
+    out = []
+    for name, arr, stmts in chunks:
+        out.append(f"static void {name}(const {T} *restrict a, {T} *restrict {arr})\n{{\n"
+                   + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
+    by_index = {i: _c(e) for i, e in zip(sym_index, reduced)}
+    by_index.update(taylor_out)
+    outs = "\n".join(f"    out[{i}] = {fix(by_index[i])};" for i in range(n_out))
+    nw = max(1, len(replacements))
+    ntw = max(1, prog.n_temps if prog is not None else 0)
+    body = (f"static void hl_layer{li}{sfx}(const {T} *restrict a, {T} *restrict out)\n{{\n"
+            f"    {T} w[{nw}], tw[{ntw}];\n    (void)w; (void)tw;\n"
+            + "".join(f"    {name}(a, {arr});\n" for name, arr, _ in chunks)
+            + "\n".join(used(outs)) + "\n" + outs + "\n}\n")
+    return "\n".join(out) + "\n" + body
+
+
+_IDENT = re.compile(r"\b[A-Za-z_]\w*")
+
+
+def _vector_calls(text: str) -> str:
+    """The vector form of a right-hand side: calls lane by lane; a constant (no variable in
+    it) broadcast to all lanes."""
+    if all(_CALL.match(name + "(") for name in _IDENT.findall(text)):
+        return f"(hv_zero + ({text}))"
+    return _CALL.sub(lambda m: f"hv_{m.group(1)}(", text)
+
+
+def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
+    """C source of ``static int {prefix}_kernel(x, ref, P, F, u, dets, xi, v)``.
+
+    Arguments: ``x[n]`` the state; ``ref[(K+1)*4]`` the reference jet, row k = k-th derivative
+    of (x_d, y_d, z_d, psi_d); ``P`` the eq. (13) matrices of every output, concatenated,
+    ``P_j[k][i]`` = (F_j (A_j + B_j F_j)^k)[i]; ``F`` the gain rows, concatenated. Outputs:
+    ``u[m]``, ``dets[L]`` (one determinant per layer), and, when not NULL, ``xi[sum r]`` and
+    ``v[n_outputs]``. Returns 0, or l + 1 when layer l's decoupling matrix is singular (zero or
+    non-finite determinant), or 100 + l when layer l produced a non-finite value.
+    """
+    parts = [_layer_functions(li, layer) for li, layer in enumerate(spec.layers)]
+    g = _glue(spec)
+    lines = [f"static int {prefix}_kernel(const double *restrict x, const double *restrict ref,",
+             "        const double *restrict P, const double *restrict F, double *restrict u,",
+             "        double *restrict dets, double *restrict xi_out, double *restrict v_out)",
+             "{",
+             f"    double a[{g['max_args']}], out[{g['max_out']}], xi[{spec.n_xi}], v[{spec.n_outputs}];",
+             f"    double vj[{g['n_vj']}];",
+             "    int i, j, k;",
+             "    (void)vj;"]
+    fail = lambda text: _FAIL.sub(r"return \1;", text)
+    for li in range(len(spec.layers)):
+        lines += [fail(t) for t in g["assemble"][li]]
+        lines.append(f"    hl_layer{li}(a, out);")
+        lines += [fail(t) for t in g["consume"][li] + g["solve"][li]]
+    lines.append(f"    if (xi_out) for (i = 0; i < {spec.n_xi}; i++) xi_out[i] = xi[i];")
+    lines.append(f"    if (v_out) for (i = 0; i < {spec.n_outputs}; i++) v_out[i] = v[i];")
+    lines += [fail(t) for t in g["tail"]]
+    lines.append("    return 0;")
+    lines.append("}")
+    return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
+
+
+_FAIL = re.compile(r"FAIL\(([^()]*)\)")
+
+
+def _glue(spec: KernelSpec) -> dict:
+    """The kernel's numeric glue around the layer functions, per layer: the argument assembly
+    (state, reference jet, jets of earlier virtual inputs by eq. 13) and what consumes the
+    outputs (xi, v = F xi, the v jets, the solve of beta u = v - b by Gaussian elimination with
+    partial pivoting). Failures are written ``FAIL(code)``: a return in the one-state kernel, the
+    end of the lane in the batch kernel."""
+    deg = spec.degrees
+    xi_off = np.concatenate([[0], np.cumsum(deg)]).astype(int)
+    p_off = [0]
+    for r, K in zip(deg, spec.vjet_orders):
+        p_off.append(p_off[-1] + (K + 1) * r)
+    vj_off = [0]
+    for K in spec.vjet_orders:
+        vj_off.append(vj_off[-1] + K + 1)
+    L = len(spec.layers)
+    assemble, consume, solve = [], [], []
+    for li, layer in enumerate(spec.layers):
+        m = layer["m"]
+        lines = [f"    /* layer {li + 1}: assemble arguments */",
+                 f"    for (i = 0; i < {spec.n_states}; i++) a[i] = x[i];"]
+        for s_i, (kind, c, k) in enumerate(layer["sources"]):
+            pos = spec.n_states + s_i
+            if kind == "ref":
+                lines.append(f"    a[{pos}] = ref[{k * 4 + c}];")
+            else:
+                lines.append(f"    a[{pos}] = vj[{vj_off[c] + k}];")
+        assemble.append(lines)
+        lines = [f"    for (i = 0; i < {layer['n_out']}; i++) if (!isfinite(out[i])) FAIL({100 + li});"]
+        pos = 0
+        for j, r in enumerate(layer["degrees"]):
+            g = layer["first"] + j
+            lines.append(f"    for (i = 0; i < {r}; i++) xi[{xi_off[g]} + i] = out[{pos} + i];")
+            period = spec.periodic.get(g)
+            if period is not None:
+                lines.append(f"    xi[{xi_off[g]}] -= {period!r} * floor(xi[{xi_off[g]}] / {period!r} + 0.5);")
+            lines.append(f"    v[{g}] = 0.0; for (i = 0; i < {r}; i++) v[{g}] += F[{xi_off[g]} + i] * xi[{xi_off[g]} + i];")
+            K = spec.vjet_orders[g]
+            if K >= 0:
+                lines.append(f"    for (k = 0; k <= {K}; k++) {{ vj[{vj_off[g]} + k] = 0.0; "
+                             f"for (i = 0; i < {r}; i++) vj[{vj_off[g]} + k] += P[{p_off[g]} + k * {r} + i] * xi[{xi_off[g]} + i]; }}")
+            pos += r
+        bpos, rpos = pos, pos + m * m
+        consume.append(lines)
+        lines = []
+        if m == 1:
+            lines.append(f"    dets[{li}] = out[{bpos}];")
+            lines.append(f"    if (dets[{li}] == 0.0) FAIL({li + 1});")
+            lines.append(f"    u[{layer['inputs'][0]}] = (v[{layer['first']}] - out[{rpos}]) / out[{bpos}];")
+        else:
+            lines.append("    {")
+            lines.append(f"        double M[{m}][{m + 1}], rpiv[{m}], det = 1.0, piv, f;")
+            lines.append(f"        int p;")
+            lines.append(f"        for (i = 0; i < {m}; i++) {{ for (j = 0; j < {m}; j++) M[i][j] = out[{bpos} + i * {m} + j]; "
+                         f"M[i][{m}] = v[{layer['first']} + i] - out[{rpos} + i]; }}")
+            lines.append(f"        for (k = 0; k < {m}; k++) {{")
+            lines.append(f"            p = k; for (i = k + 1; i < {m}; i++) if (fabs(M[i][k]) > fabs(M[p][k])) p = i;")
+            lines.append(f"            if (p != k) {{ for (j = 0; j <= {m}; j++) {{ f = M[k][j]; M[k][j] = M[p][j]; M[p][j] = f; }} det = -det; }}")
+            lines.append("            piv = M[k][k]; det *= piv;")
+            lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; FAIL({li + 1}); }}")
+            lines.append("            rpiv[k] = 1.0 / piv;  /* one division per pivot: divisions are the slow, serial part */")
+            lines.append(f"            for (i = k + 1; i < {m}; i++) {{ f = M[i][k] * rpiv[k]; for (j = k; j <= {m}; j++) M[i][j] -= f * M[k][j]; }}")
+            lines.append("        }")
+            lines.append(f"        dets[{li}] = det;")
+            lines.append(f"        if (!isfinite(det)) FAIL({li + 1});")
+            lines.append(f"        for (i = {m} - 1; i >= 0; i--) {{ f = M[i][{m}]; for (j = i + 1; j < {m}; j++) f -= M[i][j] * M[j][{m}]; M[i][{m}] = f * rpiv[i]; }}")
+            for j, inp in enumerate(layer["inputs"]):
+                lines.append(f"        u[{inp}] = M[{j}][{m}];")
+            lines.append("    }")
+        solve.append(lines)
+    tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({100 + L});"]
+    return dict(assemble=assemble, consume=consume, solve=solve, tail=tail, vj_off=vj_off,
+                n_vj=max(1, vj_off[-1]), max_args=max(len(layer["args"]) for layer in spec.layers),
+                max_out=max(layer["n_out"] for layer in spec.layers))
+
+
+_VECTOR_PRELUDE = """
+typedef double hv __attribute__((vector_size(8 * @LANES@)));
+typedef long long hvi __attribute__((vector_size(8 * @LANES@)));
+static const hv hv_zero = {0};
+static inline hv hv_sel(hvi m, hv a, hv b) { return (hv)(((hvi)a & m) | ((hvi)b & ~m)); }
+static inline hvi hv_seli(hvi m, hvi a, hvi b) { return (a & m) | (b & ~m); }
+static inline hv hv_abs(hv a) { return (hv)((hvi)a & 0x7fffffffffffffffLL); }
+#define HV_MAP1(name, fn) static inline hv name(hv a) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l]); return r; }
+#define HV_MAP2(name, fn) static inline hv name(hv a, hv b) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l], b[l]); return r; }
+HV_MAP1(hv_sqrt, sqrt) HV_MAP1(hv_sin, sin) HV_MAP1(hv_cos, cos) HV_MAP1(hv_tan, tan)
+HV_MAP1(hv_exp, exp) HV_MAP1(hv_log, log) HV_MAP1(hv_fabs, fabs)
+HV_MAP2(hv_atan2, atan2) HV_MAP2(hv_pow, pow)
+"""
+
+
+def _vector_solve(m: int, bpos: int, rpos: int) -> list:
+    """Gaussian elimination with partial pivoting over the lanes: beta = outv[bpos..], b =
+    outv[rpos..], v = vv. Pivot choice and row swaps by masks (the same first-largest rule as
+    the one-state kernel), then exactly its arithmetic: the same bits lane by lane. Leaves the
+    solution in MV[j][m], the determinant in det and a zero-pivot flag in zp."""
+    L = ["    {  /* the lanes' solve; closed after the loop that reads it */",
+         f"    hv MV[{m}][{m + 1}], rp[{m}], piv, f, best, cand, tmp, det = hv_zero + 1.0;",
+         "    hvi idx, gt, isr, zp = {0};"]
+    for i in range(m):
+        for j in range(m):
+            L.append(f"    MV[{i}][{j}] = outv[{bpos + i * m + j}];")
+        L.append(f"    MV[{i}][{m}] = vv[{i}] - outv[{rpos + i}];")
+    for k in range(m):
+        L.append(f"    idx = (hvi){{0}} + {k}; best = hv_abs(MV[{k}][{k}]);")
+        for i in range(k + 1, m):
+            L.append(f"    cand = hv_abs(MV[{i}][{k}]); gt = cand > best; "
+                     f"idx = hv_seli(gt, (hvi){{0}} + {i}, idx); best = hv_sel(gt, cand, best);")
+        for i in range(k + 1, m):
+            L.append(f"    isr = idx == {i};")
+            for j in range(m + 1):
+                L.append(f"    tmp = MV[{k}][{j}]; MV[{k}][{j}] = hv_sel(isr, MV[{i}][{j}], tmp); "
+                         f"MV[{i}][{j}] = hv_sel(isr, tmp, MV[{i}][{j}]);")
+        if k + 1 < m:
+            L.append(f"    det = hv_sel(idx != {k}, -det, det);")
+        L.append(f"    piv = MV[{k}][{k}]; det = det * piv; zp |= piv == 0.0; rp[{k}] = 1.0 / piv;")
+        for i in range(k + 1, m):
+            L.append(f"    f = MV[{i}][{k}] * rp[{k}];")
+            for j in range(k, m + 1):
+                L.append(f"    MV[{i}][{j}] = MV[{i}][{j}] - f * MV[{k}][{j}];")
+    for i in range(m - 1, -1, -1):
+        L.append(f"    f = MV[{i}][{m}];")
+        for j in range(i + 1, m):
+            L.append(f"    f = f - MV[{i}][{j}] * MV[{j}][{m}];")
+        L.append(f"    MV[{i}][{m}] = f * rp[{i}];")
+    return L
+
+
+def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
+    """C (GCC vector extensions, for the Python extension only) of
+
+    ``static void {prefix}_kernel_lanes(xs, refs, P, F, us, dets, rc, xis)``: the kernel of
+    :func:`kernel_source` for :data:`LANES` states at once, ``xs[l]``, ``refs[l]``, ``us[l]``,
+    ``dets[l]`` pointing at lane l's state, reference jet and outputs (``xis[l]``, when ``xis``
+    is not NULL, receives the lane's xi). ``rc[l]`` comes in as 0 (or a failure code: the lane
+    is skipped) and leaves as the lane's status.
+
+    The layer functions (their own, ``hl_layer{li}_v``), the argument assembly, the finiteness
+    check and the pivoted solve of the layers with several inputs run over the vector type, with
+    the same operations in the same order as the one-state kernel, so the same bits; the rest
+    of the glue runs lane by lane."""
+    W = LANES
+    parts = [_VECTOR_PRELUDE.replace("@LANES@", str(W))]
+    parts += [_layer_functions(li, layer, vector=True) for li, layer in enumerate(spec.layers)]
+    g = _glue(spec)
+    lines = [f"static void {prefix}_kernel_lanes(const double *const *xs, const double *const *refs,",
+             "        const double *restrict P, const double *restrict F, double *const *us,",
+             "        double *const *dets_l, int *rc, double *const *xis)",
+             "{",
+             f"    hv av[{g['max_args']}], outv[{g['max_out']}], vv[{max(layer['m'] for layer in spec.layers)}], nf;",
+             f"    double out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
+             f"    double VJ[{W}][{g['n_vj']}] = {{{{0}}}};",
+             "    int i, j, k, l;"]
+    # a loop over the lanes that still run, with lane l's pointers under the kernel's names
+    lane_loop = [f"    for (l = 0; l < {W}; l++) {{",
+                 "        const double *x = xs[l], *ref = refs[l]; double *xi = XI[l], *v = V[l], "
+                 "*vj = VJ[l], *u = us[l], *dets = dets_l[l];",
+                 "        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;",
+                 "        if (rc[l]) continue;"]
+    # an argument vector built from its lanes at once (writing lanes one by one into memory and
+    # reading the vector back stalls on store forwarding); failed lanes compute on their own
+    # data too, their results are discarded
+    lanes = lambda src: "(hv){" + ", ".join(src.format(l=l) for l in range(W)) + "}"
+    lane_fail = lambda t, label: "    " + _FAIL.sub(rf"{{ rc[l] = \1; goto {label}; }}", t)
+    for li, layer in enumerate(spec.layers):
+        m, last, label = layer["m"], li == len(spec.layers) - 1, f"lane_end_{li}"
+        for i in range(spec.n_states):
+            lines.append(f"    av[{i}] = {lanes('xs[{l}][' + str(i) + ']')};")
+        for s_i, (kind, c, k) in enumerate(layer["sources"]):
+            src = f"refs[{{l}}][{k * 4 + c}]" if kind == "ref" else f"VJ[{{l}}][{g['vj_off'][c] + k}]"
+            lines.append(f"    av[{spec.n_states + s_i}] = {lanes(src)};")
+        lines.append(f"    hl_layer{li}_v(av, outv);")
+        # all outputs finite, for every lane at once: 0 * y is 0 for finite y and NaN otherwise
+        lines.append(f"    nf = hv_zero; for (i = 0; i < {layer['n_out']}; i++) nf += 0.0 * outv[i];")
+        lines += lane_loop
+        lines.append(f"        if (nf[l] != 0.0) {{ rc[l] = {100 + li}; continue; }}")
+        lines.append(f"        for (i = 0; i < {layer['n_out']}; i++) out[i] = outv[i][l];")
+        assert "isfinite(out[i])" in g["consume"][li][0]  # done above for all lanes at once
+        lines += [lane_fail(t, label) for t in g["consume"][li][1:]]
+        if m == 1:
+            lines += [lane_fail(t, label) for t in g["solve"][li]]
+        else:
+            bpos = sum(layer["degrees"])
+            lines.append(f"        for (i = 0; i < {m}; i++) vv[i][l] = v[{layer['first']} + i];")
+            lines.append(f"        {label}: ;")
+            lines.append("    }")
+            lines += _vector_solve(m, bpos, bpos + m * m)
+            label = f"fin_end_{li}"
+            lines += lane_loop
+            lines.append(f"        if (zp[l]) {{ dets[{li}] = 0.0; rc[l] = {li + 1}; continue; }}")
+            lines.append(f"        dets[{li}] = det[l];")
+            lines.append(f"        if (!isfinite(det[l])) {{ rc[l] = {li + 1}; continue; }}")
+            for j, inp in enumerate(layer["inputs"]):
+                lines.append(f"        u[{inp}] = MV[{j}][{m}][l];")
+        if last:
+            lines += [lane_fail(t, label) for t in g["tail"]]
+            lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xi[i];")
+        lines.append(f"        {label}: ;")
+        lines.append("    }")
+        if m > 1:
+            lines.append("    }  /* the lanes' solve */")
+    lines.append("}")
+    return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
+
+
+def reference_c_source(prefix: str = "hl") -> str:
+    """C of the references the compiled paths evaluate themselves.
+
+    ``{prefix}_reference(kind, params, t, K, ref)`` writes ref[k*4 + c] for k = 0..K:
+    kind 1 = Saddle (period, radius, amplitude, offset), kind 2 = Hover (x, y, z, yaw).
+    """
+    return f"""
+static void {prefix}_reference(int kind, const double *rp, double t, int K, double *ref)
+{{
+    int k;
+    for (k = 0; k <= K; k++) {{ ref[4 * k] = ref[4 * k + 1] = ref[4 * k + 2] = ref[4 * k + 3] = 0.0; }}
+    if (kind == 1) {{
+        /* d^k/dt^k A cos(w t + phi) = A w^k cos(w t + phi + k pi/2): one cos and one sin per
+           frequency, the phase shifts cycle through (c, -s, -c, s) */
+        const double pi = 3.14159265358979323846;
+        const double w = 2.0 * pi / rp[0], r = rp[1], amp = rp[2], off = rp[3];
+        /* one sine and one cosine: the double frequency by the double-angle formulas */
+        const double c1 = cos(w * t), s1 = sin(w * t), c2 = (c1 - s1) * (c1 + s1), s2 = 2.0 * s1 * c1;
+        const double cx[4] = {{c1, -s1, -c1, s1}}, cy[4] = {{s1, c1, -s1, -c1}}, cz[4] = {{c2, -s2, -c2, s2}};
+        double wk = 1.0, w2k = 1.0;
+        for (k = 0; k <= K; k++) {{
+            ref[4 * k + 0] = r * wk * cx[k & 3];
+            ref[4 * k + 1] = r * wk * cy[k & 3];
+            ref[4 * k + 2] = amp * w2k * cz[k & 3];
+            wk *= w; w2k *= 2.0 * w;
+        }}
+        ref[2] += off;
+    }} else if (kind == 2) {{
+        ref[0] = rp[0]; ref[1] = rp[1]; ref[2] = rp[2]; ref[3] = rp[3];
+    }}
+}}
+"""
+
+
+def _c_array(name: str, values) -> str:
+    vals = ", ".join(repr(float(v)) for v in np.ravel(values)) or "0.0"
+    return f"    static const double {name}[{max(1, np.size(values))}] = {{{vals}}};"
+
+
+def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
+    """Write ``{name}.c`` and ``{name}.h``: dependency-free C99 with
+
+    ``int hierlin_control(double t, const double x[19], double u[4], double diag[2])``
+
+    returning 0 at a regular state and nonzero at a singular one (diag = beta1, det beta2), with
+    the gains and the reference (Saddle or Hover, its parameters baked in) generated in. No
+    allocation, no mutable globals, only <math.h>.
+    """
+    from pathlib import Path
+
+    from hierlin.codegen.build import reference_kind
+
+    kind, rp = reference_kind(controller.reference)
+    if kind == 0:
+        from hierlin.errors import InvalidInputError
+
+        raise InvalidInputError(
+            f"the C99 export generates the reference in; {type(controller.reference).__name__} has no "
+            "C form (supported: Saddle, Hover)")
+    spec = kernel_spec(controller.linearization, controller._law, controller._periodic,
+                       tuple(int(v.shape[0]) - 1 for v in controller._vjet), controller.reference_order)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    P, F = controller._packed_gains()
+    n, m, L = spec.n_states, spec.n_inputs, len(spec.layers)
+    header = f"""/* {name}.h — generated by hierlin {_version()}: hierarchical-linearization controller
+ * for the quadrotor with a cable-suspended load (Saddle/Hover reference and gains baked in).
+ *
+ * State x[19]: q (scalar first, body->world) [0:4], Omega_B (body) [4:7], x_L [7:10], v_L [10:13],
+ * p (unit, drone->load) [13:16], omega (cable, (p, omega) = 0) [16:19]; SI units.
+ * Input u[4] = f [N], M1, M2, M3 [N m] (body frame).
+ */
+#ifndef {name.upper()}_H
+#define {name.upper()}_H
+#ifdef __cplusplus
+extern "C" {{
+#endif
+/* Returns 0 at a regular state; 1 when beta1 = 0, 2 when det(beta2) = 0 or is not finite,
+ * 100 + l when a denominator of layer l vanishes, {100 + L} when u is not finite.
+ * diag[0] = beta1, diag[1] = det(beta2). No allocation, no globals, reentrant. */
+int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}]);
+#ifdef __cplusplus
+}}
+#endif
+#endif
+"""
+    body = f"""/* {name}.c — generated by hierlin {_version()}; C99, depends on <math.h> only. */
+#include <math.h>
+#include "{name}.h"
+{reference_c_source(name)}
+{kernel_source(spec, prefix=name)}
+int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}])
+{{
+{_c_array("P", P)}
+{_c_array("F", F)}
+{_c_array("RP", rp)}
+    double ref[{(spec.ref_order + 1) * 4}];
+    {name}_reference({kind}, RP, t, {spec.ref_order}, ref);
+    return {name}_kernel(x, ref, P, F, u, diag, 0, 0);
+}}
+"""
+    (folder / f"{name}.h").write_text(header)
+    (folder / f"{name}.c").write_text(body)
+    return folder / f"{name}.c", folder / f"{name}.h"
+
+
+def _version():
+    from hierlin._version import __version__
+
+    return __version__

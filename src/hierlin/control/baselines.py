@@ -1,0 +1,317 @@
+"""Controllers to compare with, on the same interface as the hierarchical controller
+(``ctrl(t, x) -> u``, ``ctrl.control_unchecked(t, x)``, ``ctrl.reference``), usable with every
+option of :func:`hierlin.sim.api`.
+
+* :class:`HoverLQR` — the linearization of eqs. (1)-(7) at hover with an LQR on 16 minimal
+  coordinates, tracking the reference's position and velocity: the simple baseline.
+* :class:`SampledDataController` — the hierarchical law made aware of the sample-and-hold: the
+  held input is the average (Simpson) of the continuous law along the closed-loop trajectory
+  that the model predicts over the coming control period (RK4), so that the hold's first-order
+  lag (an effective delay of half a period) cancels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from hierlin.errors import InvalidInputError
+from hierlin.quadload.model import QuadLoad
+from hierlin.references.base import Reference
+from hierlin.quadload.state import quat_to_rot, validate_state
+
+__all__ = ["HoverLQR", "SampledDataController", "GeometricController"]
+
+
+def _quat_mul(a, b):
+    a0, av = a[0], a[1:]
+    b0, bv = b[0], b[1:]
+    return np.concatenate([[a0 * b0 - av @ bv], a0 * bv + b0 * av + np.cross(av, bv)])
+
+
+def _quat_exp(theta):
+    ang = np.linalg.norm(theta)
+    if ang < 1e-12:
+        return np.concatenate([[1.0], 0.5 * theta])
+    return np.concatenate([[np.cos(ang / 2)], np.sin(ang / 2) * theta / ang])
+
+
+def _quat_log(q):
+    q = q if q[0] >= 0 else -q
+    v = q[1:]
+    s = np.linalg.norm(v)
+    if s < 1e-12:
+        return 2 * v
+    return 2 * np.arctan2(s, q[0]) * v / s
+
+
+class HoverLQR:
+    """LQR on the linearization at hover, tracking a reference's position and velocity.
+
+    Coordinates (16): attitude error theta (rotation vector, body), Omega_B, x_L - x_d,
+    v_L - v_d, (p1, p2), (omega1, omega2). The linearization is computed by central differences
+    of the model through this chart (step 1e-6).
+
+    Parameters
+    ----------
+    model : QuadLoad
+        The model the controller believes in.
+    reference : Reference
+    Q : array_like (16,) or (16, 16), optional
+        State weight (default: 10 on position, 1 elsewhere).
+    R : array_like (4,) or (4, 4), optional
+        Input weight (default: 1 on thrust, 100 on the moments).
+    feedforward : bool
+        False (default): regulate x_L - x_d, v_L - v_d around hover with the thrust
+        feed-forward m z_d'' (the plain baseline). True: feed-forward state and input from the
+        flatness map of the reference, u = u_ref(t) - K delta(x, x_ref(t)).
+    """
+
+    def __init__(self, model: QuadLoad, reference: Reference, Q=None, R=None, *,
+                 feedforward: bool = False):
+        if not isinstance(model, QuadLoad):
+            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        if not isinstance(reference, Reference):
+            raise InvalidInputError(f"reference must be a hierlin Reference; got {type(reference).__name__}")
+        self.model = model
+        self.reference = reference
+        self.feedforward = bool(feedforward)
+        P = model.params
+        self.u_hover = np.array([P.m_total * P.g, 0.0, 0.0, 0.0])
+        if Q is None:
+            Q = np.ones(16)
+            Q[6:9] = 10.0
+        Q = np.diag(Q) if np.ndim(Q) == 1 else np.asarray(Q, dtype=float)
+        if R is None:
+            R = np.array([1.0, 100.0, 100.0, 100.0])
+        R = np.diag(R) if np.ndim(R) == 1 else np.asarray(R, dtype=float)
+        A, B = self.linearization()
+        S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        self.K = np.linalg.solve(R, B.T @ S)
+        self.A, self.B = A, B
+        self.gains = (self.K.copy(),)
+
+    @staticmethod
+    def _chart(delta, psi=0.0):
+        q = _quat_mul(np.array([np.cos(psi / 2), 0, 0, np.sin(psi / 2)]), _quat_exp(delta[0:3]))
+        p12 = delta[12:14]
+        p = np.array([p12[0], p12[1], -np.sqrt(max(1e-12, 1 - p12 @ p12))])
+        w12 = delta[14:16]
+        w3 = -(p[0] * w12[0] + p[1] * w12[1]) / p[2]
+        return np.concatenate([q, delta[3:6], delta[6:9], delta[9:12], p, [w12[0], w12[1], w3]])
+
+    @staticmethod
+    def _coords(x, psi=0.0):
+        qy = np.array([np.cos(psi / 2), 0, 0, -np.sin(psi / 2)])
+        return np.concatenate([_quat_log(_quat_mul(qy, x[0:4])), x[4:7], x[7:10], x[10:13],
+                               x[13:15], x[16:18]])
+
+    def linearization(self):
+        """(A, B) of the 16 hover coordinates, by central differences (step 1e-6)."""
+        eps = 1e-6
+        m = self.model
+
+        def ddt(delta, u):
+            x = self._chart(delta)
+            xd = m.dynamics_unchecked(x, u)
+            return (self._coords(x + eps * xd) - self._coords(x - eps * xd)) / (2 * eps)
+
+        A = np.zeros((16, 16))
+        B = np.zeros((16, 4))
+        z = np.zeros(16)
+        for i in range(16):
+            d = np.zeros(16)
+            d[i] = eps
+            A[:, i] = (ddt(z + d, self.u_hover) - ddt(z - d, self.u_hover)) / (2 * eps)
+        for i in range(4):
+            du = np.zeros(4)
+            du[i] = eps
+            B[:, i] = (ddt(z, self.u_hover + du) - ddt(z, self.u_hover - du)) / (2 * eps)
+        return A, B
+
+    def control_unchecked(self, t, x):
+        if self.feedforward:
+            from hierlin.quadload.flatness import flat_reference
+
+            fs = flat_reference(self.reference, float(t), self.model.params)
+            xr, ur = fs.x[0], fs.u[0]
+            qr_inv = np.array([xr[0], -xr[1], -xr[2], -xr[3]])
+            delta = np.concatenate([_quat_log(_quat_mul(qr_inv, x[0:4])), x[4:7] - xr[4:7],
+                                    x[7:10] - xr[7:10], x[10:13] - xr[10:13],
+                                    x[13:15] - xr[13:15], x[16:18] - xr[16:18]])
+            return ur - self.K @ delta
+        r = self.reference.derivatives(float(t), 2)
+        psi = r[0, 3]
+        delta = self._coords(x, psi)
+        delta[6:9] -= r[0, 0:3]
+        delta[9:12] -= r[1, 0:3]
+        u = self.u_hover - self.K @ delta
+        u[0] += self.model.params.m_total * r[2, 2]  # vertical feed-forward
+        return u
+
+    def __call__(self, t, x):
+        """u = u_hover - K delta(x - x_d(t)) (+ m z_d'' on the thrust)."""
+        x = validate_state(x)
+        if x.ndim == 2:
+            tt = np.broadcast_to(np.asarray(t, dtype=float), (x.shape[0],))
+            return np.array([self.control_unchecked(ti, xi) for ti, xi in zip(tt, x)])
+        return self.control_unchecked(t, x)
+
+    def __repr__(self):
+        return f"HoverLQR(model={self.model!r}, reference={self.reference!r})"
+
+
+class SampledDataController:
+    """The hierarchical law for sample-and-hold at ``rate`` Hz: the held input is the Simpson
+    average of the continuous law along the model-predicted closed loop over the next period.
+
+    Parameters
+    ----------
+    controller : HierarchicalController
+    rate : float
+        Control rate in Hz (use the same in ``simulate(..., control_rate=rate)``).
+    substeps : int
+        RK4 steps of the prediction over one period (even; default 4).
+    """
+
+    def __init__(self, controller, rate: float, substeps: int = 4):
+        if not (np.isfinite(rate) and rate > 0):
+            raise InvalidInputError(f"rate must be a positive number of Hz; got {rate!r}")
+        if substeps < 2 or substeps % 2:
+            raise InvalidInputError(f"substeps must be an even integer >= 2; got {substeps!r}")
+        self.controller = controller
+        self.model = controller.model
+        self.reference = controller.reference
+        self.rate = float(rate)
+        self.substeps = int(substeps)
+        self.gains = controller.gains
+        n = self.substeps
+        w = np.ones(n + 1)
+        w[1:-1:2], w[2:-1:2] = 4.0, 2.0
+        self._w = w / (3.0 * n)
+
+    def control_unchecked(self, t, x):
+        c, m = self.controller, self.model
+        h = 1.0 / self.rate / self.substeps
+        f = lambda tt, xx: m.dynamics_unchecked(xx, c.control_unchecked(tt, xx))
+        us = [c.control_unchecked(t, x)]
+        for j in range(self.substeps):
+            tj = t + j * h
+            k1 = m.dynamics_unchecked(x, us[-1])
+            k2 = f(tj + h / 2, x + h / 2 * k1)
+            k3 = f(tj + h / 2, x + h / 2 * k2)
+            k4 = f(tj + h, x + h * k3)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            us.append(c.control_unchecked(tj + h, x))
+        return self._w @ np.array(us)
+
+    def __call__(self, t, x):
+        return self.control_unchecked(float(t), validate_state(x))
+
+    def __repr__(self):
+        return f"SampledDataController({self.controller!r}, rate={self.rate:g})"
+
+
+def _vee(S):
+    return np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def _hat(w):
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+
+class GeometricController:
+    """The geometric controller of Sreenath, Lee and Kumar ("Geometric control and
+    differential flatness of a quadrotor UAV with a cable-suspended load", CDC 2013; the
+    paper's refs. [6, 7]): load position on R^3 -> cable attitude on S^2 -> quadrotor attitude
+    on SO(3), with feed-forward from the flatness map of the reference.
+
+    With e_x = x_L - x_d, e_v = v_L - v_d (load position loop),
+    ``A = -k_x e_x - k_v e_v + (m_B + m_L)(a_d + g e3) + m_B l (p', p') p`` and the commanded cable
+    direction ``p_c = -A / ‖A‖``. On S^2, ``e_p = p × (p × p_c)``,
+    ``e_p' = p' - (p_c × p_c') × p``, and the force the drone must apply is
+    ``F = (A, p) p - F_pd - F_ff`` with ``F_pd = -k_q e_p - k_w e_p'`` and
+    ``F_ff = m_B l (p, p_c × p_c') (p × p') + m_B l (p_c × p_c'') × p``. Thrust
+    ``f = (F, R e3)``; the commanded attitude has ``b3 = F / ‖F‖`` and the reference yaw (Z-Y-X,
+    as in :mod:`hierlin.quadload.flatness`). On SO(3) (Lee, Leok and McClamroch 2010):
+    ``e_R = 1/2 vee(R_c^T R - R^T R_c)``, ``e_W = Omega - R^T R_c Omega_c`` and
+    ``M = -k_R e_R - k_W e_W + Omega × J Omega - J (hat(Omega) R^T R_c Omega_c - R^T R_c Omega_c')``.
+
+    The derivatives of the commanded quantities (p_c', p_c'', Omega_c, Omega_c') are taken from
+    the reference's flatness map (the feed-forward), not by differentiating the controller.
+
+    Parameters
+    ----------
+    model : QuadLoad
+    reference : Reference
+    k_x, k_v, k_q, k_w, k_R, k_W : float, optional
+        Gains; the defaults give natural frequencies of about 2, 6 and 25 rad/s for the load,
+        cable and attitude loops (damping 0.9) on the vehicle's masses and inertia.
+    """
+
+    def __init__(self, model: QuadLoad, reference: Reference, *, k_x=None, k_v=None, k_q=None,
+                 k_w=None, k_R=None, k_W=None):
+        if not isinstance(model, QuadLoad):
+            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        if not isinstance(reference, Reference):
+            raise InvalidInputError(f"reference must be a hierlin Reference; got {type(reference).__name__}")
+        self.model, self.reference = model, reference
+        P = model.params
+        m, mBl = P.m_total, P.m_B * P.l
+        J = np.diag(P.J)
+        z = 0.9
+        self.k_x = 4.0 * m if k_x is None else float(k_x)
+        self.k_v = 2 * z * 2.0 * m if k_v is None else float(k_v)
+        self.k_q = 36.0 * mBl if k_q is None else float(k_q)
+        self.k_w = 2 * z * 6.0 * mBl if k_w is None else float(k_w)
+        self.k_R = 625.0 * J if k_R is None else np.broadcast_to(np.asarray(k_R, dtype=float), (3,))
+        self.k_W = 2 * z * 25.0 * J if k_W is None else np.broadcast_to(np.asarray(k_W, dtype=float), (3,))
+        self.gains = (np.array([self.k_x, self.k_v]), np.array([self.k_q, self.k_w]),
+                      np.concatenate([self.k_R, self.k_W]))
+
+    def control_unchecked(self, t, x):
+        from hierlin.quadload.flatness import flat_reference
+
+        P = self.model.params
+        D = self.reference.derivatives(np.array([float(t)]), 6)
+        fs = flat_reference(self.reference, float(t), P)
+        xr = fs.x[0]
+        R = np.array(quat_to_rot(*x[0:4]))
+        W, xL, vL, p, w = x[4:7], x[7:10], x[10:13], x[13:16], x[16:19]
+        pdot = np.cross(w, p)
+        e3 = np.array([0, 0, 1.0])
+        # load position on R^3
+        A = (-self.k_x * (xL - D[0, 0, 0:3]) - self.k_v * (vL - D[0, 1, 0:3])
+             + P.m_total * (D[0, 2, 0:3] + P.g * e3) + P.m_B * P.l * (pdot @ pdot) * p)
+        p_c = -A / np.linalg.norm(A)
+        pc_d, pc_dd = fs.p_derivs[0, 1], fs.p_derivs[0, 2]  # feed-forward from the flatness map
+        # cable attitude on S^2
+        e_p = np.cross(p, np.cross(p, p_c))
+        e_pd = pdot - np.cross(np.cross(p_c, pc_d), p)
+        F_pd = -self.k_q * e_p - self.k_w * e_pd
+        F_ff = (P.m_B * P.l * (p @ np.cross(p_c, pc_d)) * np.cross(p, pdot)
+                + P.m_B * P.l * np.cross(np.cross(p_c, pc_dd), p))
+        F = (A @ p) * p - F_pd - F_ff
+        f = float(F @ R[:, 2])
+        # quadrotor attitude on SO(3)
+        b3 = F / np.linalg.norm(F)
+        psi = D[0, 0, 3]
+        n = np.array([-np.sin(psi), np.cos(psi), 0.0])
+        b1 = np.cross(n, b3)
+        b1 /= np.linalg.norm(b1)
+        R_c = np.column_stack([b1, np.cross(b3, b1), b3])
+        W_c, Wd_c = xr[4:7], fs.Omega_dot[0]
+        J = P.J
+        e_R = 0.5 * _vee(R_c.T @ R - R.T @ R_c)
+        RtRc = R.T @ R_c
+        e_W = W - RtRc @ W_c
+        M = (-self.k_R * e_R - self.k_W * e_W + np.cross(W, J @ W)
+             - J @ (_hat(W) @ RtRc @ W_c - RtRc @ Wd_c))
+        return np.concatenate([[f], M])
+
+    def __call__(self, t, x):
+        """u = [f, M] at (t, x)."""
+        return self.control_unchecked(float(t), validate_state(x))
+
+    def __repr__(self):
+        return f"GeometricController(model={self.model!r}, reference={self.reference!r})"

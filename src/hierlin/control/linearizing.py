@@ -1,0 +1,809 @@
+"""Controllers built by the engine: the general :class:`LinearizingController` and the paper's
+:class:`HierarchicalController` for the quadrotor with a suspended load.
+
+Evaluation of u = k(t, x), layer by layer (a static state feedback, no derivative of an input
+and no numerical differentiation anywhere):
+
+1. the reference jet (x_d, y_d, z_d, psi_d and derivatives) at t, analytically;
+2. layer 1: xi1 = (h1, h1'), beta1, b1 from generated code; v1 = F1 xi1; the jet of v1 from
+   eq. (13), v1^(i) = F1 (A1 + B1 F1)^i xi1; u1 = (v1 - b1) / beta1 (eq. 9);
+3. layer 2: xi2, xi3, xi4, beta2 (3x3) and b2 from generated code with the jets of the
+   reference and of v1 as arguments; v = F xi; [M1, M2, M3] solves beta2 M = v - b2 (eq. 14)
+   numerically.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import symengine as se
+
+from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
+from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
+from hierlin.engine.gains import closed_loop_matrix, resolve_gain
+from hierlin.engine.linearization import Layer, Linearization, linearize
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference
+from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
+from hierlin.engine.symbolic import parse_signal, signal
+
+__all__ = ["Diagnostics", "LinearizingController", "HierarchicalController", "quad_load_layers"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """Everything the controller computed at (t, x).
+
+    For a batch of N states every array gains a leading axis N.
+
+    Attributes
+    ----------
+    t : float or numpy.ndarray
+    u : numpy.ndarray, shape (m,)
+        The input (for the quad-load: [f, M1, M2, M3] in N, N m).
+    xi : tuple of numpy.ndarray
+        Brunovsky state of each output, (h, h', ..., h^(r-1)); for the quad-load shapes
+        (2,), (6,), (6,), (2,).
+    v : numpy.ndarray
+        Virtual inputs v_i = F_i xi_i.
+    betas : tuple of numpy.ndarray
+        Decoupling matrix of each layer.
+    dets : tuple of float or numpy.ndarray
+        Their determinants.
+    """
+
+    t: object
+    u: np.ndarray
+    xi: tuple
+    v: np.ndarray
+    betas: tuple
+    dets: tuple
+
+    @property
+    def beta1(self):
+        """beta1 = L_g01 h1' (eq. 9), the layer-1 decoupling scalar, 1/kg."""
+        return self.betas[0][..., 0, 0]
+
+    @property
+    def beta2(self):
+        """The layer-2 decoupling matrix (eq. 12), shape (3, 3)."""
+        return self.betas[1]
+
+    @property
+    def det_beta2(self):
+        """det(beta2)."""
+        return self.dets[1]
+
+    @property
+    def h(self) -> np.ndarray:
+        """The virtual outputs h_i (first entries of xi_i)."""
+        return np.stack([x[..., 0] for x in self.xi], axis=-1)
+
+
+@dataclass(frozen=True)
+class _FastDiagnostics:
+    """What the compiled kernel returns: t, u, the determinants and v."""
+
+    t: float
+    u: np.ndarray
+    dets: tuple
+    v: np.ndarray
+
+
+@dataclass(frozen=True)
+class _LayerPlan:
+    fn: GeneratedFunction
+    sources: tuple          # per signal argument: ("ref", column, k) or ("v", j, k)
+    degrees: tuple
+    m: int
+    input_indices: tuple
+    first_output: int       # global index of the layer's first output
+    monitor: str            # "beta1" or "det_beta2" ...
+
+
+def _layer_monitor_name(index: int, m: int) -> str:
+    return f"beta{index + 1}" if m == 1 else f"det_beta{index + 1}"
+
+
+class LinearizingController:
+    """The static state feedback realized by a :class:`~hierlin.engine.linearization.Linearization`.
+
+    Parameters
+    ----------
+    linearization : Linearization
+        The engine's output.
+    reference : Reference
+        Supplies the signals ``x_d, y_d, z_d, psi_d`` (columns of ``reference.derivatives``).
+    gains : sequence, optional
+        One entry per output, in order: None (LQR, Q = I, R = 1), :class:`~hierlin.engine.gains.LQR`,
+        :class:`~hierlin.engine.gains.Poles` or an explicit row of length r_i.
+    state_validator : callable, optional
+        ``(x, name) -> array`` that checks a state; default: a shape/finite check only.
+    periodic_outputs : dict, optional
+        ``{output index: period}``; h is wrapped into (-period/2, period/2] (yaw: 2 pi).
+    singular_tol : float
+        The state is declared singular when ``|det beta| / prod_i ‖beta_i‖`` (a scale-free
+        measure in [0, 1]; for a scalar, beta = 0 exactly) falls below this (default 1e-12).
+    backend : {"auto", "compiled", "python"}
+        Compiled C kernel (cached on disk) or generated Python; "auto" compiles when a C
+        compiler is available.
+    state_checks : dict, optional
+        What the compiled kernel checks itself: ``{"unit": [(start, length), ...],
+        "ortho": [(a, b), ...], "tol": float}`` (unit-norm blocks and orthogonal 3-vectors).
+    """
+
+    def __init__(self, linearization: Linearization | None, reference: Reference, gains=None, *,
+                 state_validator=None, periodic_outputs=None, singular_tol: float = 1e-12,
+                 backend: str = "auto", state_checks: dict | None = None,
+                 _law: dict | None = None, _module=None, _cache_key: str | None = None,
+                 _lin_factory=None):
+        if linearization is not None and not isinstance(linearization, Linearization):
+            raise InvalidInputError(f"linearization must be a Linearization; got {type(linearization).__name__}")
+        if linearization is None and _law is None:
+            raise InvalidInputError("linearization is required")
+        if not isinstance(reference, Reference):
+            raise InvalidInputError(
+                f"reference must be a hierlin Reference (implement derivatives(t, order)); got "
+                f"{type(reference).__name__}"
+            )
+        if not (isinstance(singular_tol, (int, float)) and 0 <= singular_tol < 1):
+            raise InvalidInputError(f"singular_tol must be in [0, 1); got {singular_tol!r}")
+        if backend not in ("auto", "compiled", "python"):
+            raise InvalidInputError(f"backend must be 'auto', 'compiled' or 'python'; got {backend!r}")
+        self._lin = linearization
+        self._lin_factory = _lin_factory
+        self.reference = reference
+        self.singular_tol = float(singular_tol)
+        self._validator = state_validator
+        law = _law if _law is not None else _law_data(linearization)
+        self._law = law
+        self._n_states = law["n_states"]
+        self._n_inputs = law["n_inputs"]
+        degrees = [r for layer in law["layers"] for r in layer["degrees"]]
+        n_out = len(degrees)
+        if gains is None:
+            gains = [None] * n_out
+        gains = list(gains)
+        if len(gains) != n_out:
+            raise InvalidInputError(f"gains must have one entry per output ({n_out}); got {len(gains)}")
+        names = [n for layer in law["layers"] for n in layer["output_names"]]
+        self._F = tuple(resolve_gain(g, r, f"gains[{i}] ({names[i]})")
+                        for i, (g, r) in enumerate(zip(gains, degrees)))
+        self._periodic = dict(periodic_outputs or {})
+        self.output_names = tuple(names)
+        self.relative_degrees = tuple(tuple(layer["degrees"]) for layer in law["layers"])
+        # Reference orders asked for by the expressions, and eq. (13) matrices for the v jets.
+        orders = law["signal_orders"]
+        vnames = [v for layer in law["layers"] for v in layer["virtual_inputs"]]
+        self._ref_order = max([orders.get(n, -1) for n in FLAT_OUTPUT_NAMES] + [0])
+        reference.check_order(self._ref_order)
+        self._vjet = []
+        for F, vname in zip(self._F, vnames):
+            K = orders.get(vname, -1)
+            M = closed_loop_matrix(F)
+            rows, P = [], np.eye(F.size)
+            for _ in range(K + 1):
+                rows.append(F @ P)
+                P = M @ P
+            self._vjet.append(np.array(rows).reshape(K + 1, F.size))
+        self._plans = _plans_from_law(law)
+        self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
+        self.backend = "python"
+        self._kernel = None
+        if backend != "python":
+            try:
+                module = _module if _module is not None else self._build_kernel(_cache_key)
+                self._attach_kernel(module)
+            except HierlinError as exc:
+                if backend == "compiled":
+                    raise
+                _warn_once(f"hierlin: using the Python backend ({exc})")
+
+    # ------------------------------------------------------------------ construction
+    @property
+    def linearization(self) -> Linearization:
+        """The engine's output (derived on first access when the controller came from the
+        on-disk cache)."""
+        if self._lin is None:
+            self._lin = self._lin_factory()
+        return self._lin
+
+    def _kernel_cache_key(self, given):
+        from hierlin.codegen.build import cache_key
+
+        if given is not None:
+            return given
+        blob = json.dumps(self._law, sort_keys=True)
+        return cache_key({"law": hashlib.sha256(blob.encode()).hexdigest(), "periodic": self._periodic,
+                          "version": _version()})
+
+    def _build_kernel(self, key):
+        from hierlin.codegen.c_kernel import kernel_spec
+        from hierlin.codegen.build import build_extension, extension_source
+
+        key = self._kernel_cache_key(key)
+
+        def make_source(modname):
+            lin = self.linearization
+            spec = kernel_spec(lin, self._law, self._periodic,
+                               tuple(int(v.shape[0]) - 1 for v in self._vjet), self._ref_order)
+            return extension_source(spec, lin.system, modname)
+
+        module, _ = build_extension(key, make_source, extra_meta={"law": self._law})
+        return module
+
+    def _packed_gains(self):
+        """(P, F) flattened: eq. (13) matrices of every output and the gain rows."""
+        P = np.concatenate([v.ravel() for v in self._vjet]) if self._vjet else np.zeros(0)
+        F = np.concatenate(self._F)
+        return P, F
+
+    def _attach_kernel(self, module):
+        from hierlin.codegen.build import reference_kind
+
+        kind, rp = reference_kind(self.reference)
+        checks = self._state_checks
+        head = [float(kind), *rp.tolist(), float(checks["tol"]), float(len(checks["unit"]))]
+        for a, n in checks["unit"]:
+            head += [float(a), float(n)]
+        head.append(float(len(checks["ortho"])))
+        for a, b in checks["ortho"]:
+            head += [float(a), float(b)]
+        P, F = self._packed_gains()
+        offP = len(head) + 2
+        head += [float(offP), float(offP + P.size)]
+        self._ctx = np.concatenate([np.array(head), P, F])
+        self._ref_kind = kind
+        self._kernel = module
+        self.backend = "compiled"
+        self._n_layers = len(self._plans)
+        self._scratch = np.empty(self._n_layers)  # determinants of the fast paths (discarded)
+        self._nthreads = max(1, min(os.cpu_count() or 1, 8))
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def gains(self) -> tuple:
+        """The gain rows F_i (copies), one per output."""
+        return tuple(F.copy() for F in self._F)
+
+    @property
+    def dimension(self) -> int:
+        """Linearized dimension (sum of relative degrees)."""
+        return int(self._law["dimension"])
+
+    @property
+    def closed_loop(self) -> tuple:
+        """A_i + B_i F_i for each chain."""
+        return tuple(closed_loop_matrix(F) for F in self._F)
+
+    @property
+    def n_operations(self) -> int:
+        """Arithmetic operations of one evaluation of the generated Python (the engine's
+        expressions after CSE)."""
+        return sum(p.fn.n_operations for p in self._plans)
+
+    @property
+    def kernel_operations(self) -> int | None:
+        """Arithmetic operations of one evaluation of the compiled kernel (Taylor-mode chains,
+        see :mod:`hierlin.codegen.taylor`, plus the rest after CSE); None on the Python backend."""
+        return None if self._kernel is None else int(getattr(self._kernel, "N_OPERATIONS", -1))
+
+    @property
+    def reference_order(self) -> int:
+        """Highest reference derivative the law uses."""
+        return self._ref_order
+
+    # ------------------------------------------------------------------ evaluation
+    def _check(self, t, x, normalize: bool = False):
+        if normalize and self._validator is not validate_state:
+            raise InvalidInputError("normalize=True is supported for the quad-load state layout only")
+        if self._validator is not None:
+            x = self._validator(x, "x", normalize=True) if normalize else self._validator(x, "x")
+        else:
+            x = np.asarray(x, dtype=float)
+            if x.ndim not in (1, 2) or x.shape[-1] != self._n_states or not np.all(np.isfinite(x)):
+                raise InvalidInputError(
+                    f"x must be a finite array of shape ({self._n_states},) or (N, {self._n_states}); "
+                    f"got shape {x.shape}"
+                )
+        try:
+            t_arr = np.asarray(t, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"t must be a real number or an array of times; got {t!r}") from exc
+        if not np.all(np.isfinite(t_arr)):
+            raise InvalidInputError(f"t must be finite; got {t!r}")
+        if x.ndim == 1 and t_arr.ndim != 0:
+            raise InvalidInputError(f"t must be a scalar for a single state; got shape {t_arr.shape}")
+        if x.ndim == 2 and t_arr.ndim != 0 and t_arr.shape != (x.shape[0],):
+            raise InvalidInputError(
+                f"t must be a scalar or have shape ({x.shape[0]},) for a batch of {x.shape[0]} states; "
+                f"got shape {t_arr.shape}"
+            )
+        return t_arr, x
+
+    def __call__(self, t, x, *, normalize: bool = False) -> np.ndarray:
+        """u = k(t, x).
+
+        Parameters
+        ----------
+        t : float or array_like, shape (N,)
+            Time in s (a scalar for a batch means one time for all states).
+        x : array_like, shape (n,) or (N, n)
+            State(s); for the quad-load [q, Omega_B, x_L, v_L, p, omega], n = 19.
+
+        normalize : bool
+            Project a state that is near the manifold (‖q‖, ‖p‖ within 0.1 of 1, (p, omega)
+            small) onto it instead of refusing it (default False: refuse beyond 1e-9).
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,) or (N, m)
+
+        Raises
+        ------
+        InvalidInputError
+            Bad shape, NaN/Inf, off-manifold state.
+        SingularStateError
+            The input transformation is singular at x.
+        """
+        if normalize:
+            return self.diagnostics(t, x, normalize=True).u
+        kernel = self._kernel
+        if kernel is not None and type(x) is np.ndarray and x.dtype == np.float64 \
+                and x.shape[-1] == self._n_states and x.flags.c_contiguous:
+            if x.ndim == 1 and isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t):
+                u = np.empty(self._n_inputs)
+                rc = kernel.control(float(t), x, u, self._scratch, self._ctx, 1,
+                                    None if self._ref_kind else self._ref_jet(t))
+                if rc == 0:
+                    return u
+            elif x.ndim == 2:
+                U = self._batch_compiled(t, x, check=True)
+                if U is not None:
+                    return U
+        # the general path (and the one that explains a refusal of the compiled path)
+        return self.diagnostics(t, x).u
+
+    def control_unchecked(self, t: float, x: np.ndarray) -> np.ndarray:
+        """u = k(t, x) without validating x: the fast path for a loop that validated its state
+        already (x a C-contiguous float64 array of shape (n,), t a float). A singular state
+        still raises :class:`SingularStateError`."""
+        kernel = self._kernel
+        if kernel is not None:
+            u = np.empty(self._n_inputs)
+            rc = kernel.control(t, x, u, self._scratch, self._ctx, 0,
+                                None if self._ref_kind else self._ref_jet(t))
+            if rc == 0:
+                return u
+        d = self._evaluate(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
+        self._raise_if_singular(d, x)
+        return d.u
+
+    def _ref_jet(self, t):
+        return np.ascontiguousarray(self.reference.derivatives(t, self._ref_order), dtype=float)
+
+    def _batch_compiled(self, t, x, *, check: bool, full: bool = False):
+        """U for a batch from the compiled kernel, or None where it refuses (the general path
+        then explains why). ``full=True``: (U, D, XI) with the determinants and the xi of
+        every state."""
+        try:
+            tb = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
+        except (TypeError, ValueError):
+            return None
+        N = x.shape[0]
+        if tb.size not in (1, N) or not np.all(np.isfinite(tb)):
+            return None
+        U = np.empty((N, self._n_inputs))
+        D = np.empty((N, self._n_layers))
+        XI = np.empty((N, self.dimension)) if full else None
+        ref = None
+        if not self._ref_kind:
+            ref = self._ref_jet(np.broadcast_to(tb, (N,)))
+        rc, row = self._kernel.control_batch(tb, x, U, D, self._ctx, int(check), self._nthreads, ref, XI)
+        if rc != 0:
+            return None
+        return (U, D, XI) if full else U
+
+    def trajectory_values(self, t: np.ndarray, x: np.ndarray) -> tuple:
+        """(u, xi, dets) along a computed trajectory (no validation): u (N, m), xi a tuple of
+        (N, r_i) arrays, dets (N, number of layers) — from the compiled batch kernel where it
+        accepts every state, else from the generated code."""
+        x = np.ascontiguousarray(x, dtype=float)
+        if self._kernel is not None and x.ndim == 2:
+            got = self._batch_compiled(t, x, check=False, full=True)
+            if got is not None:
+                U, D, XI = got
+                cuts = np.cumsum([r for degs in self.relative_degrees for r in degs])[:-1]
+                return U, tuple(np.split(XI, cuts, axis=1)), D
+        d = self._evaluate(np.asarray(t, dtype=float), x)
+        return d.u, tuple(np.asarray(a) for a in d.xi), np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1)
+
+    def _evaluate_fast(self, t: float, x: np.ndarray):
+        """u, dets and v at (t, x) from the compiled kernel (no validation), for the simulator;
+        falls back to the generated Python where the kernel refuses."""
+        kernel = self._kernel
+        if kernel is not None:
+            u = np.empty(self._n_inputs)
+            dets = np.empty(self._n_layers)
+            v = np.empty(len(self._F))
+            rc = kernel.control(t, x, u, dets, self._ctx, 0,
+                                None if self._ref_kind else self._ref_jet(t), v)
+            if rc == 0:
+                return _FastDiagnostics(t=t, u=u, dets=tuple(dets.tolist()), v=v)
+        return self._evaluate(np.asarray(t, dtype=float), x)
+
+    def diagnostics(self, t, x, *, normalize: bool = False) -> Diagnostics:
+        """The input together with xi, v, the decoupling matrices and their determinants.
+
+        Parameters are those of :meth:`__call__`."""
+        t_arr, x = self._check(t, x, normalize=normalize)
+        d = self._evaluate(t_arr, x)
+        self._raise_if_singular(d, x)
+        return d
+
+    def evaluate_unchecked(self, t: float, x: np.ndarray) -> Diagnostics:
+        """The fast path: no validation and no singularity check (for a loop that validated
+        its state already, such as the simulator, which watches the determinants itself)."""
+        return self._evaluate(np.asarray(t, dtype=float), x)
+
+    def monitor_names(self) -> tuple:
+        """Names of the singularity monitors that :meth:`monitors` returns, in order.
+
+        Each monitor is a scalar that is nonzero at regular states and changes sign (crosses
+        zero) where the linearization becomes singular; the simulator locates its zeros.
+        Here: the decoupling determinant of each layer ("beta1", "det_beta2", ...).
+        """
+        return tuple(p.monitor for p in self._plans)
+
+    def monitor_signs(self):
+        """The sign each monitor has at regular states, or None when unknown (then only a zero
+        crossing is singular)."""
+        return None
+
+    def monitors(self, t, x, d: Diagnostics) -> list:
+        """Values of the monitors of :meth:`monitor_names` at (t, x) from diagnostics d."""
+        return [float(np.real(v)) for v in d.dets]
+
+    def singular_condition(self, t, x):
+        """(name, sentence) of the physical condition met at a singular state, or (None, "")
+        when the controller does not know its system's conditions (the generic case)."""
+        return None, ""
+
+    def _singular_error(self, message, *, which, value, t, x):
+        try:
+            cond, text = self.singular_condition(t, np.asarray(x, dtype=float))
+        except Exception:  # the diagnosis must never mask the original error
+            cond, text = None, ""
+        if text:
+            message = f"{message}; {text}"
+        return SingularStateError(message, which=which, value=value, t=t, condition=cond,
+                                  state=np.array(x, dtype=float))
+
+    def _raise_if_singular(self, d: Diagnostics, x):
+        for plan, beta, det in zip(self._plans, d.betas, d.dets):
+            det = np.asarray(det)
+            rows = np.prod(np.linalg.norm(beta, axis=-1), axis=-1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(rows > 0, np.abs(det) / np.where(rows > 0, rows, 1.0), 0.0)
+            bad = ~np.isfinite(det) | (ratio <= self.singular_tol)
+            if np.any(bad):
+                k = int(np.argmax(np.atleast_1d(bad)))
+                val = float(np.atleast_1d(det)[k])
+                tk = float(np.atleast_1d(np.broadcast_to(d.t, np.shape(det)))[k]) if np.ndim(det) else float(d.t)
+                where = "" if np.ndim(det) == 0 else f" (row {k})"
+                xk = np.atleast_2d(x)[k]
+                raise self._singular_error(
+                    f"the input transformation is singular at t = {tk:.6g}{where}: "
+                    f"{plan.monitor} = {val:.3e} at the state {xk.tolist()}",
+                    which=plan.monitor, value=val, t=tk, x=xk)
+        if not np.all(np.isfinite(d.u)):
+            k = int(np.argmax(~np.all(np.isfinite(np.atleast_2d(d.u)), axis=-1)))
+            tk = float(np.ravel(d.t)[k if np.ndim(d.t) else 0])
+            raise self._singular_error(
+                f"the control is not finite at t = {tk:.6g}: a denominator of the linearizing "
+                "transformation vanishes at this state", which="nonfinite", value=0.0, t=tk,
+                x=np.atleast_2d(x)[k])
+
+    def _evaluate(self, t: np.ndarray, x: np.ndarray) -> Diagnostics:
+        if x.ndim == 1:
+            return self._evaluate_one(float(t), x)
+        with np.errstate(all="ignore"):
+            return self._evaluate_batch(t, x)
+
+    def _evaluate_one(self, t: float, x: np.ndarray) -> Diagnostics:
+        comps = x.tolist()
+        ref = self.reference.derivatives(t, self._ref_order).tolist()
+        vjets: list = [None] * len(self._F)
+        u = np.zeros(self._n_inputs)
+        xis, vs, betas, dets = [], [], [], []
+        for plan in self._plans:
+            sig = [ref[k][c] if kind == "ref" else vjets[c][k] for kind, c, k in plan.sources]
+            try:
+                out = plan.fn.scalar(*comps, *sig)
+            except (ZeroDivisionError, OverflowError, ValueError) as exc:
+                raise self._singular_error(
+                    f"the input transformation is not defined at t = {t:.6g}, x = {comps}: "
+                    f"{exc} (a denominator vanishes)", which=plan.monitor, value=0.0, t=t, x=x) from None
+            pos, xi_layer = 0, []
+            for j, r in enumerate(plan.degrees):
+                xi = np.array(out[pos:pos + r], dtype=float)
+                period = self._periodic.get(plan.first_output + j)
+                if period is not None:
+                    xi[0] = xi[0] - period * math.floor(xi[0] / period + 0.5)
+                xi_layer.append(xi)
+                pos += r
+            m = plan.m
+            beta = np.array(out[pos:pos + m * m], dtype=float).reshape(m, m)
+            b = np.array(out[pos + m * m:pos + m * m + m], dtype=float)
+            v = np.array([self._F[plan.first_output + j] @ xi for j, xi in enumerate(xi_layer)])
+            for j, xi in enumerate(xi_layer):
+                vjets[plan.first_output + j] = (self._vjet[plan.first_output + j] @ xi).tolist()
+            if m == 1:
+                det = beta[0, 0]
+                if det == 0 or not math.isfinite(det):
+                    raise self._singular_error(
+                        f"{plan.monitor} = {det} at t = {t:.6g}, x = {comps}: the input "
+                        "transformation is singular", which=plan.monitor, value=float(det), t=t, x=x)
+                sol = (v - b) / det
+            else:
+                det = float(np.linalg.det(beta))
+                try:
+                    sol = np.linalg.solve(beta, v - b)
+                except np.linalg.LinAlgError:
+                    sol = np.full(m, np.inf)
+            u[list(plan.input_indices)] = sol
+            xis.extend(xi_layer)
+            vs.extend(v.tolist())
+            betas.append(beta)
+            dets.append(float(det))
+        return Diagnostics(t=t, u=u, xi=tuple(xis), v=np.array(vs), betas=tuple(betas), dets=tuple(dets))
+
+    def _evaluate_batch(self, t: np.ndarray, x: np.ndarray) -> Diagnostics:
+        N = x.shape[0]
+        comps = list(x.T)
+        tb = np.broadcast_to(t, (N,))
+        ref = self.reference.derivatives(tb, self._ref_order)  # (N, K+1, 4)
+        vjets: list = [None] * len(self._F)
+        u = np.zeros((N, self._n_inputs))
+        xis, vs, betas, dets = [], [], [], []
+        for plan in self._plans:
+            sig = [ref[:, k, c] if kind == "ref" else vjets[c][:, k] for kind, c, k in plan.sources]
+            out = [np.broadcast_to(np.asarray(o, dtype=float), (N,)) for o in plan.fn.vector(*comps, *sig)]
+            pos, xi_layer = 0, []
+            for j, r in enumerate(plan.degrees):
+                xi = np.stack(out[pos:pos + r], axis=-1)
+                period = self._periodic.get(plan.first_output + j)
+                if period is not None:
+                    xi[:, 0] = xi[:, 0] - period * np.floor(xi[:, 0] / period + 0.5)
+                xi_layer.append(xi)
+                pos += r
+            m = plan.m
+            beta = np.stack(out[pos:pos + m * m], axis=-1).reshape(N, m, m)
+            b = np.stack(out[pos + m * m:pos + m * m + m], axis=-1)
+            v = np.stack([xi @ self._F[plan.first_output + j] for j, xi in enumerate(xi_layer)], axis=-1)
+            for j, xi in enumerate(xi_layer):
+                vjets[plan.first_output + j] = xi @ self._vjet[plan.first_output + j].T
+            det = np.linalg.det(beta)
+            regular = np.isfinite(det) & (det != 0)
+            sol = np.full((N, m), np.inf)
+            if np.any(regular):
+                sol[regular] = np.linalg.solve(beta[regular], (v - b)[regular][..., None])[..., 0]
+            u[:, list(plan.input_indices)] = sol
+            xis.extend(xi_layer)
+            vs.append(v)
+            betas.append(beta)
+            dets.append(det)
+        return Diagnostics(t=tb.copy(), u=u, xi=tuple(xis), v=np.concatenate(vs, axis=-1),
+                           betas=tuple(betas), dets=tuple(dets))
+
+
+_LAW_CACHE: dict = {}
+_WARNED: set = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def _version() -> str:
+    from hierlin._version import __version__
+
+    return __version__
+
+
+def _law_data(lin: Linearization) -> dict:
+    """The numeric side of a linearization as plain data (JSON-serializable): per layer the
+    generated Python source, its arguments and where each signal argument comes from. The
+    generated code depends on the linearization only (gains enter numerically), so it is made
+    once per Linearization object in a process, and stored in the on-disk cache."""
+    hit = _LAW_CACHE.get(id(lin))
+    if hit is not None and hit[0] is lin:
+        return hit[1]
+    vnames = [v for layer in lin.layers for v in layer.virtual_inputs]
+    layers, j0 = [], 0
+    for li, layer in enumerate(lin.layers):
+        exprs = [e for chain in layer.xi for e in chain]
+        exprs += [e for row in layer.beta for e in row]
+        exprs += list(layer.b)
+        sigs = sorted({s for e in exprs for s in se.sympify(e).free_symbols if parse_signal(s)},
+                      key=lambda s: parse_signal(s))
+        sources = []
+        for s in sigs:
+            name, k = parse_signal(s)
+            if name in FLAT_OUTPUT_NAMES:
+                sources.append(["ref", FLAT_OUTPUT_NAMES.index(name), k])
+            elif name in vnames[:j0]:
+                sources.append(["v", vnames.index(name), k])
+            else:
+                raise InvalidInputError(
+                    f"signal {name!r} in {layer.name} is neither a reference column "
+                    f"{FLAT_OUTPUT_NAMES} nor the virtual input of an earlier layer"
+                )
+        fn = generate_python(exprs, list(lin.system.states) + sigs, name=f"layer{li + 1}")
+        m = len(layer.input_indices)
+        layers.append({"name": layer.name, "inputs": list(layer.inputs),
+                       "input_indices": list(layer.input_indices),
+                       "output_names": list(layer.output_names),
+                       "virtual_inputs": list(layer.virtual_inputs),
+                       "degrees": list(layer.relative_degrees), "m": m, "first": j0,
+                       "monitor": _layer_monitor_name(li, m), "fn_name": fn.name,
+                       "arg_names": list(fn.arg_names), "n_outputs": fn.n_outputs,
+                       "n_operations": fn.n_operations, "source": fn.source, "sources": sources})
+        j0 += len(layer.relative_degrees)
+    law = {"n_states": len(lin.system.states), "n_inputs": len(lin.system.inputs),
+           "state_names": [str(s) for s in lin.system.states], "input_names": list(lin.system.inputs),
+           "signal_orders": dict(lin.signal_orders), "dimension": lin.dimension, "layers": layers}
+    _LAW_CACHE[id(lin)] = (lin, law)
+    return law
+
+
+_PLANS_CACHE: dict = {}
+
+
+def _plans_from_law(law: dict) -> tuple:
+    key = id(law)
+    hit = _PLANS_CACHE.get(key)
+    if hit is not None and hit[0] is law:
+        return hit[1]
+    plans = []
+    for layer in law["layers"]:
+        fn = compile_python(layer["source"], layer["fn_name"], layer["arg_names"], layer["n_outputs"],
+                            layer["n_operations"])
+        plans.append(_LayerPlan(fn=fn, sources=tuple(tuple(s) for s in layer["sources"]),
+                                degrees=tuple(layer["degrees"]), m=layer["m"],
+                                input_indices=tuple(layer["input_indices"]),
+                                first_output=layer["first"], monitor=layer["monitor"]))
+    plans = tuple(plans)
+    _PLANS_CACHE[key] = (law, plans)
+    return plans
+
+
+def quad_load_layers(states) -> tuple:
+    """The paper's layers (§3.2) over the 19 state symbols.
+
+    Layer 1: h1 = x_Lz - z_d with the thrust f. Layer 2: h2 = x_Lx - x_d, h3 = x_Ly - y_d,
+    h4 = psi - psi_d with M1, M2, M3.
+    """
+    q = states[0:4]
+    psi = yaw_of_quat(q, atan2=se.atan2)
+    layer1 = Layer(outputs=(states[9] - signal("z_d"),), inputs=("f",), name="layer 1",
+                   output_names=("h1",), virtual_inputs=("v1",))
+    layer2 = Layer(outputs=(states[7] - signal("x_d"), states[8] - signal("y_d"), psi - signal("psi_d")),
+                   inputs=("M1", "M2", "M3"), name="layer 2", output_names=("h2", "h3", "h4"),
+                   virtual_inputs=("v2", "v3", "v4"))
+    return layer1, layer2
+
+
+@functools.lru_cache(maxsize=16)
+def _quad_load_linearization(params: QuadLoadParams) -> Linearization:
+    system = QuadLoad(params).symbolic()
+    return linearize(system, quad_load_layers(system.states))
+
+
+#: Bump when the engine, the paper's layers or the generated code change in a way the package
+#: version does not show (the version is in the cache key too).
+ENGINE_REVISION = 2
+
+_QL_LAW: dict = {}
+
+
+class HierarchicalController(LinearizingController):
+    """The paper's controller (eqs. 9, 10, 13, 14) for :class:`~hierlin.quadload.model.QuadLoad`.
+
+    Parameters
+    ----------
+    model : QuadLoad
+    reference : Reference
+        E.g. :class:`~hierlin.references.base.Saddle`.
+    gains : sequence of 4, optional
+        Gains of the chains h1 (r = 2), h2, h3 (r = 6), h4 (r = 2); each None (LQR with Q = I,
+        R = 1, the paper's choice), ``LQR(Q, R)``, ``Poles([...])`` or an explicit row.
+    singular_tol : float
+        See :class:`LinearizingController`.
+    backend : {"auto", "compiled", "python"}
+        "compiled": generated C built with the system compiler (cached on disk, see
+        :mod:`hierlin.codegen.build`); "python": generated Python only; "auto" (default): compiled
+        when a C compiler is available, else Python with a warning.
+
+    Examples
+    --------
+    >>> import hierlin as hl
+    >>> ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(period=7.0))
+    >>> ctrl.relative_degrees, ctrl.dimension
+    (((2,), (6, 6, 2)), 16)
+    """
+
+    def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
+                 singular_tol: float = 1e-12, backend: str = "auto"):
+        if not isinstance(model, QuadLoad):
+            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        self.model = model
+        params = model.params
+        checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": MANIFOLD_TOL}
+        common = dict(state_validator=validate_state, periodic_outputs={3: _TWO_PI},
+                      singular_tol=singular_tol, state_checks=checks,
+                      _lin_factory=lambda: _quad_load_linearization(params))
+        key = None
+        module = law = None
+        if backend != "python":
+            from hierlin.codegen.build import cache_key, lookup
+
+            key = cache_key({"system": "quad_load", "layers": "paper", "params": params.as_dict(),
+                             "version": _version(), "revision": ENGINE_REVISION})
+            hit = lookup(key)
+            if hit is not None:
+                module, meta = hit
+                law = _QL_LAW.setdefault(key, meta["law"])
+        lin = None if law is not None else _quad_load_linearization(params)
+        super().__init__(lin, reference, gains, backend=backend, _law=law, _module=module,
+                         _cache_key=key, **common)
+
+    def monitor_names(self) -> tuple:
+        """("beta1", "det_beta2", "R33", "N1"): the decoupling determinants and the two
+        conditions of §3.3 that det(beta2) does not show by a sign change: R(3,3) = 0 (thrust in
+        the horizontal plane; the Z-Y-X yaw output is singular there too, so det beta2 need not
+        vanish) and N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2,
+        and on the closed loop the tension is m_L N1 / |p3|)."""
+        return super().monitor_names() + ("R33", "N1")
+
+    def monitor_signs(self):
+        """All four monitors are positive at hover and on regular trajectories."""
+        return (1, 1, 1, 1)
+
+    def singular_condition(self, t, x):
+        """The condition of §3.3 nearest to zero at (t, x): N1 = x_Lz'' + g (relative to g),
+        p3, R(3,3) or (p, R e3)."""
+        from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
+
+        P = self.model.params
+        ref = self.reference.derivatives(float(t), 2)
+        xi1 = np.array([x[9] - ref[0, 2], x[12] - ref[1, 2]])
+        N1 = float(self._F[0] @ xi1) + P.g + float(ref[2, 2])
+        cond = physical_conditions(x, N1)
+        scaled = {k: abs(float(v)) / (P.g if k == "N1" else 1.0) for k, v in cond.items()}
+        name = min(scaled, key=scaled.get)
+        return name, f"{CONDITION_TEXT[name]} ({name} = {float(cond[name]):.3e})"
+
+    def monitors(self, t, x, d: Diagnostics) -> list:
+        vals = super().monitors(t, x, d)
+        q1, q2 = float(x[1]), float(x[2])
+        zdd = float(self.reference.derivatives(float(t), 2)[2, 2])
+        g = self.model.params.g
+        return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + g + zdd]
+
+    def __repr__(self):
+        return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "
+                f"gains={[F.round(4).tolist() for F in self._F]}, backend={self.backend!r})")

@@ -1,0 +1,1 @@
+"""hierlin.references.base."""

@@ -1,0 +1,197 @@
+"""A MuJoCo plant (optional extra ``hierlin[mujoco]``): the quadrotor as a free rigid body, the
+load as a point mass on a massless rigid cable.
+
+The cable is a **ball joint at the drone's centre of mass** carrying the load body at distance
+l: a rigid, massless link that only transmits force along itself is exactly Sreenath's taut
+cable (eqs. 1-7), and putting the pivot at the centre of mass means the drone's rotation does
+not move the load, as in the model. (A tendon or a distance equality would also keep the
+length, but only as a soft constraint; the joint keeps it exactly, at the price of not
+representing a slack cable — the simulator stops at zero tension, like the ODE plant.) The load
+has a tiny isotropic inertia (1e-9 kg m^2): its spin about the cable carries no energy and is
+discarded in the conversion. Thrust acts along the body z axis and the moments about the body
+axes, through a site at the centre of mass. MuJoCo's RK4 integrator is used.
+
+Conversions: :meth:`MujocoPlant.to_mujoco` (19-dim state -> qpos, qvel) and
+:meth:`MujocoPlant.from_mujoco` (-> 19-dim state), inverse of each other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hierlin.errors import HierlinError, InvalidInputError
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.state import quat_to_rot, rot_to_quat, validate_state
+
+__all__ = ["MujocoPlant", "mjcf"]
+
+
+def mjcf(params: QuadLoadParams, timestep: float = 1e-3) -> str:
+    """The MJCF text of the vehicle."""
+    J = [[float(v) for v in row] for row in params.J_B]
+    return f"""
+<mujoco model="hierlin-quad-load">
+  <compiler angle="radian"/>
+  <option timestep="{timestep!r}" integrator="RK4" gravity="0 0 {-params.g!r}">
+    <flag contact="disable"/>
+  </option>
+  <worldbody>
+    <body name="drone" pos="0 0 {params.l!r}">
+      <freejoint name="drone"/>
+      <inertial pos="0 0 0" mass="{params.m_B!r}" fullinertia="{J[0][0]!r} {J[1][1]!r} {J[2][2]!r} {J[0][1]!r} {J[0][2]!r} {J[1][2]!r}"/>
+      <site name="rotor" pos="0 0 0"/>
+      <geom type="box" size="0.15 0.15 0.02" contype="0" conaffinity="0" mass="0"/>
+      <body name="load" pos="0 0 {-params.l!r}">
+        <joint name="cable" type="ball" pos="0 0 {params.l!r}" damping="0"/>
+        <inertial pos="0 0 0" mass="{params.m_L!r}" diaginertia="1e-9 1e-9 1e-9"/>
+        <geom type="sphere" size="0.05" contype="0" conaffinity="0" mass="0"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="f" site="rotor" gear="0 0 1 0 0 0" ctrllimited="false"/>
+    <motor name="M1" site="rotor" gear="0 0 0 1 0 0" ctrllimited="false"/>
+    <motor name="M2" site="rotor" gear="0 0 0 0 1 0" ctrllimited="false"/>
+    <motor name="M3" site="rotor" gear="0 0 0 0 0 1" ctrllimited="false"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _rot_from_to(a, b):
+    """A rotation matrix taking unit vector a to unit vector b (the shortest one)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-12:  # opposite: rotate by pi about any axis orthogonal to a
+        axis = np.cross(a, [1.0, 0, 0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+class MujocoPlant:
+    """The vehicle in MuJoCo.
+
+    Parameters
+    ----------
+    params : QuadLoadParams, optional
+    timestep : float
+        MuJoCo's step in s (RK4; default 1 ms).
+    """
+
+    def __init__(self, params: QuadLoadParams | None = None, timestep: float = 1e-3):
+        try:
+            import mujoco
+        except ImportError as exc:  # pragma: no cover - the extra is installed in CI
+            raise HierlinError("the MuJoCo plant needs the optional extra: pip install 'hierlin[mujoco]'") from exc
+        self.mujoco = mujoco
+        self.params = params or QuadLoadParams()
+        if not (np.isfinite(timestep) and timestep > 0):
+            raise InvalidInputError(f"timestep must be a positive number of s; got {timestep!r}")
+        self.model = mujoco.MjModel.from_xml_string(mjcf(self.params, timestep))
+        self.data = mujoco.MjData(self.model)
+
+    # ------------------------------------------------------------------ conversions
+    def to_mujoco(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """(qpos, qvel) of a 19-dim state: drone free joint [x_B, q], [v_B (world), Omega_B
+        (body)], and the cable ball joint (quaternion relative to the drone, angular velocity
+        relative to the drone in the load frame, chosen without spin about the cable)."""
+        x = validate_state(x)
+        P = self.params
+        q, W, xL, vL, p, w = x[0:4], x[4:7], x[7:10], x[10:13], x[13:16], x[16:19]
+        R = np.array(quat_to_rot(*q))
+        R_load = _rot_from_to(np.array([0, 0, -1.0]), p)       # world frame of the load body
+        R_ball = R.T @ R_load
+        q_ball = rot_to_quat(R_ball)
+        pdot = np.cross(w, p)
+        w_rel_local = R_load.T @ (w - R @ W)
+        qpos = np.concatenate([xL - P.l * p, q, q_ball])
+        qvel = np.concatenate([vL - P.l * pdot, W, w_rel_local])
+        return qpos, qvel
+
+    def from_mujoco(self, qpos, qvel) -> np.ndarray:
+        """The 19-dim state of (qpos, qvel); the load's spin about the cable is discarded."""
+        P = self.params
+        xB, q, q_ball = qpos[0:3], qpos[3:7] / np.linalg.norm(qpos[3:7]), qpos[7:11] / np.linalg.norm(qpos[7:11])
+        vB, W, w_rel_local = qvel[0:3], qvel[3:6], qvel[6:9]
+        R = np.array(quat_to_rot(*q))
+        R_load = R @ np.array(quat_to_rot(*q_ball))
+        p = R_load @ np.array([0, 0, -1.0])
+        w_abs = R @ W + R_load @ w_rel_local
+        w = w_abs - (w_abs @ p) * p
+        pdot = np.cross(w, p)
+        x = np.concatenate([q, W, xB + P.l * p, vB + P.l * pdot, p, w])
+        return x
+
+    # ------------------------------------------------------------------ running
+    def reset(self, x) -> None:
+        qpos, qvel = self.to_mujoco(x)
+        self.mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        self.mujoco.mj_forward(self.model, self.data)
+
+    def state(self) -> np.ndarray:
+        return self.from_mujoco(self.data.qpos.copy(), self.data.qvel.copy())
+
+    def step(self, u, n: int) -> bool:
+        """Hold u for n MuJoCo steps; False when MuJoCo diverged (non-finite state or a
+        simulation warning), which MuJoCo would otherwise hide by resetting its data."""
+        self.data.ctrl[:] = u
+        warn_before = int(self.data.warning[self.mujoco.mjtWarning.mjWARN_BADQACC].number)
+        for _ in range(n):
+            self.mujoco.mj_step(self.model, self.data)
+        bad = int(self.data.warning[self.mujoco.mjtWarning.mjWARN_BADQACC].number) > warn_before
+        return not bad and bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
+
+
+def simulate_mujoco(model, controller, x0, t_end, *, control_rate, timestep, norm_tol, throw,
+                    base_settings):
+    """Sample-and-hold flight in MuJoCo; the result type of :func:`hierlin.sim.api`."""
+    from hierlin.sim.api import Status, _result
+
+    if control_rate is None or not (np.isfinite(control_rate) and control_rate > 0):
+        raise InvalidInputError(f"plant='mujoco' needs control_rate in Hz; got {control_rate!r}")
+    plant = MujocoPlant(model.params, timestep)
+    dt = 1.0 / control_rate
+    n = max(1, int(round(dt / timestep)))
+    if abs(n * timestep - dt) > 1e-9 * dt:
+        raise InvalidInputError(f"the control period {dt:g} s must be a multiple of timestep {timestep:g} s")
+    plant.reset(x0)
+    fast = getattr(controller, "control_unchecked", None) or (lambda t, x: controller(t, x))
+    ts, xs, us = [0.0], [plant.state()], []
+    status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s in MuJoCo", t_end
+    K = int(np.ceil(t_end / dt - 1e-9))
+    from hierlin.sim.conditions import held_control, held_inputs
+
+    for k in range(K):
+        t = k * dt
+        x = xs[-1]
+        u, failure = held_control(fast, t, x)
+        if failure is not None:
+            (status, message), t_stop = failure, t
+            break
+        us.append(u)
+        if not plant.step(u, n):
+            status, message, t_stop = Status.SOLVER_FAILURE, f"MuJoCo diverged near t = {t + dt:.4f} s", t
+            break
+        xn = plant.state()
+        ts.append((k + 1) * dt)
+        xs.append(xn)
+        if float(model.tension_unchecked(xn, u)) <= 0:
+            status, message, t_stop = Status.SLACK_CABLE, f"slack cable at t = {(k + 1) * dt:.4f} s", (k + 1) * dt
+            break
+        drift = abs(np.linalg.norm(xn[0:4]) - 1)
+        if drift > norm_tol:
+            status, message, t_stop = Status.NORM_DRIFT, f"norm drift {drift:.2e}", (k + 1) * dt
+            break
+    T, X = np.array(ts), np.array(xs)
+    settings = dict(base_settings)
+    settings.update({"integrator": "MuJoCo RK4", "plant": "mujoco", "timestep": timestep,
+                     "control_rate_hz": float(control_rate), "mujoco_version": plant.mujoco.__version__})
+    U = held_inputs(us, len(T))
+    return _result(model, controller, T, X, status, message, t_stop, X[-1].copy(), settings,
+                   len(T) - 1, n * (len(T) - 1), throw, u_applied=U)

@@ -1,0 +1,201 @@
+"""3-D animation of a run (matplotlib, headless): the drone (body axes and a rotor cross), the
+cable, the load, the reference curve and the load's trail, saved as a GIF.
+
+``hierlin animate RESULT_DIR --out run.gif`` (or ``run.html``: a self-contained interactive
+plotly page) animates the ``result.npz`` / ``result.json`` that
+``hierlin simulate SCENARIO --out RESULT_DIR`` wrote.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from hierlin.errors import HierlinError
+from hierlin.quadload.state import quat_to_rot
+
+__all__ = ["animate", "animate_html", "animate_result_dir"]
+
+
+def _prepare(t, x, l, frames):
+    """(t, x, frame indices, load positions x_L, drone positions x_B = x_L - l p)."""
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    idx = np.unique(np.linspace(0, len(t) - 1, min(frames, len(t))).astype(int))
+    x_L = x[:, 7:10]
+    x_B = x_L - l * x[:, 13:16]
+    return t, x, idx, x_L, x_B
+
+
+def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 20,
+            arm: float = 0.25, title: str = "", progress: bool = False) -> Path:
+    """Write a GIF of the trajectory ``x`` (K, 19) sampled at ``t``.
+
+    Parameters
+    ----------
+    t : array_like, (K,)
+    x : array_like, (K, 19)
+    l : float
+        Cable length in m (the drone is drawn at x_L - l p).
+    out : path
+        Output ``.gif``.
+    reference_xyz : array_like (M, 3), optional
+        The load reference curve.
+    frames, fps : int
+        Number of frames (subsampled evenly) and frames per second.
+    arm : float
+        Drawn rotor-arm length in m.
+    title : str
+    progress : bool
+        Show a progress bar.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    from hierlin.sim.api import _progress_bar
+
+    out = Path(out)
+    if out.suffix.lower() != ".gif":
+        raise HierlinError(f"out must end in .gif; got {out}")
+    t, x, idx, x_L, x_B = _prepare(t, x, l, frames)
+    pts = np.vstack([x_L, x_B] + ([np.asarray(reference_xyz)] if reference_xyz is not None else []))
+    lo, hi = pts.min(axis=0) - 0.5, pts.max(axis=0) + 0.5
+    fig = plt.figure(figsize=(6.4, 5.6))
+    ax = fig.add_subplot(projection="3d")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    if reference_xyz is not None:
+        ax.plot(*np.asarray(reference_xyz).T, "--", color="gray", lw=1, label="load reference")
+    trail, = ax.plot([], [], [], color="C1", lw=1.5, label="load trail")
+    cable, = ax.plot([], [], [], color="k", lw=1, label="cable")
+    load, = ax.plot([], [], [], "o", color="C1", ms=7, label="load")
+    arms = [ax.plot([], [], [], color="C0", lw=2.5)[0] for _ in range(2)]
+    axes_lines = [ax.plot([], [], [], color=c, lw=1)[0] for c in ("r", "g", "b")]
+    stamp = ax.text2D(0.02, 0.95, "", transform=ax.transAxes)
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_title(title or "hierlin run")
+    bar = _progress_bar(progress, len(idx))
+
+    def draw(k):
+        i = idx[k]
+        R = np.array(quat_to_rot(*x[i, 0:4]))
+        c = x_B[i]
+        for j, arm_line in enumerate(arms):
+            d = R[:, 0] + (1 if j == 0 else -1) * R[:, 1]
+            d = arm * d / np.linalg.norm(d)
+            seg = np.array([c - d, c + d])
+            arm_line.set_data(seg[:, 0], seg[:, 1])
+            arm_line.set_3d_properties(seg[:, 2])
+        for j, line in enumerate(axes_lines):
+            seg = np.array([c, c + 0.4 * arm * 2 * R[:, j]])
+            line.set_data(seg[:, 0], seg[:, 1])
+            line.set_3d_properties(seg[:, 2])
+        seg = np.array([c, x_L[i]])
+        cable.set_data(seg[:, 0], seg[:, 1])
+        cable.set_3d_properties(seg[:, 2])
+        load.set_data([x_L[i, 0]], [x_L[i, 1]])
+        load.set_3d_properties([x_L[i, 2]])
+        trail.set_data(x_L[: i + 1, 0], x_L[: i + 1, 1])
+        trail.set_3d_properties(x_L[: i + 1, 2])
+        stamp.set_text(f"t = {t[i]:.2f} s")
+        if bar is not None:
+            bar.update(1)
+        return [trail, cable, load, stamp, *arms, *axes_lines]
+
+    anim = FuncAnimation(fig, draw, frames=len(idx), blit=False)
+    tmp = out.with_name(out.stem + ".tmp.gif")
+    anim.save(tmp, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    os.replace(tmp, out)
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def animate_result_dir(result_dir, out, *, frames: int = 120, progress: bool = False) -> Path:
+    """Animate the result folder written by ``hierlin simulate SCENARIO --out DIR``."""
+    from hierlin.studies.scenario import Scenario
+
+    d = Path(result_dir)
+    if not (d / "result.npz").exists() or not (d / "result.json").exists():
+        raise HierlinError(f"{d} holds no result.npz / result.json (write one with hierlin simulate SCENARIO --out DIR)")
+    meta = json.loads((d / "result.json").read_text())
+    with np.load(d / "result.npz") as data:
+        t, x = data["t"], data["x"]
+    _, ctrl, _, _ = Scenario(meta["scenario_file"], meta["scenario"]).build()
+    ref_xyz = ctrl.reference.derivatives(np.linspace(t[0], t[-1], 600), 0)[:, 0, 0:3]
+    l = meta["settings"]["params"]["l"]
+    title = f"{Path(meta['scenario_file']).name}: {meta['status']}"
+    if Path(out).suffix.lower() == ".html":
+        return animate_html(t, x, l, out, reference_xyz=ref_xyz, frames=frames, title=title)
+    return animate(t, x, l, out, reference_xyz=ref_xyz, frames=frames, progress=progress, title=title)
+
+
+def animate_html(t, x, l, out, *, reference_xyz=None, frames: int = 120, title: str = "") -> Path:
+    """Write a self-contained interactive HTML page (plotly, optional extra ``hierlin[viz]``)
+    of the trajectory: drone, cable, load, the reference and the load's trail, with a
+    play button and a time slider.
+
+    Parameters are those of :func:`animate` (``out`` ends in ``.html``).
+    """
+    try:
+        import plotly.graph_objects as go
+    except ImportError as exc:  # pragma: no cover - the extra is installed in CI
+        raise HierlinError("the HTML animation needs the optional extra: pip install 'hierlin[viz]'") from exc
+    out = Path(out)
+    if out.suffix.lower() != ".html":
+        raise HierlinError(f"out must end in .html; got {out}")
+    t, x, idx, x_L, x_B = _prepare(t, x, l, frames)
+
+    def scene(i):
+        R = np.array(quat_to_rot(*x[i, 0:4]))
+        c = x_B[i]
+        arms = []
+        for s in (1, -1):
+            d = R[:, 0] + s * R[:, 1]
+            d = 0.25 * d / np.linalg.norm(d)
+            arms += [c - d, c + d, [None] * 3]
+        arms = np.array(arms, dtype=object)
+        return [
+            go.Scatter3d(x=x_L[: i + 1, 0], y=x_L[: i + 1, 1], z=x_L[: i + 1, 2], mode="lines",
+                         line=dict(color="orange", width=4), name="load trail"),
+            go.Scatter3d(x=[c[0], x_L[i, 0]], y=[c[1], x_L[i, 1]], z=[c[2], x_L[i, 2]], mode="lines",
+                         line=dict(color="black", width=3), name="cable"),
+            go.Scatter3d(x=[x_L[i, 0]], y=[x_L[i, 1]], z=[x_L[i, 2]], mode="markers",
+                         marker=dict(size=6, color="orange"), name="load"),
+            go.Scatter3d(x=arms[:, 0], y=arms[:, 1], z=arms[:, 2], mode="lines",
+                         line=dict(color="royalblue", width=8), name="drone"),
+        ]
+
+    data = scene(idx[0])
+    if reference_xyz is not None:
+        r = np.asarray(reference_xyz)
+        data.append(go.Scatter3d(x=r[:, 0], y=r[:, 1], z=r[:, 2], mode="lines",
+                                 line=dict(color="gray", width=2, dash="dash"), name="load reference"))
+    frames_ = [go.Frame(data=scene(i), name=f"{t[i]:.2f}", traces=[0, 1, 2, 3]) for i in idx]
+    pts = np.vstack([x_L, x_B])
+    lo, hi = pts.min(axis=0) - 0.5, pts.max(axis=0) + 0.5
+    fig = go.Figure(data=data, frames=frames_)
+    fig.update_layout(
+        title=title or "hierlin run",
+        scene=dict(xaxis=dict(range=[lo[0], hi[0]], title="x [m]"), yaxis=dict(range=[lo[1], hi[1]], title="y [m]"),
+                   zaxis=dict(range=[lo[2], hi[2]], title="z [m]"), aspectmode="data"),
+        updatemenus=[dict(type="buttons", buttons=[
+            dict(label="play", method="animate", args=[None, dict(frame=dict(duration=50, redraw=True), fromcurrent=True)]),
+            dict(label="pause", method="animate", args=[[None], dict(mode="immediate")])])],
+        sliders=[dict(steps=[dict(method="animate", label=f.name, args=[[f.name], dict(mode="immediate")])
+                             for f in frames_], currentvalue=dict(prefix="t = ", suffix=" s"))])
+    tmp = out.with_name(out.stem + ".tmp.html")
+    fig.write_html(tmp, include_plotlyjs=True, full_html=True, auto_play=False)
+    os.replace(tmp, out)
+    return out

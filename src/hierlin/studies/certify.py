@@ -1,0 +1,237 @@
+"""A pre-flight certificate of regularity (paper §4: the analytic solution lets one check a
+trajectory for singularities before flying it), for any reference.
+
+:func:`certify` computes, without simulating, along the reference (the closed loop started on
+it) and along the analytic closed-loop transient from a given initial state: the margins of
+the four singular conditions (min N1, max p3, min R(3,3), max (p, R e3)), the minimum cable
+tension, the peak thrust and moments, the largest tilt (angle of R e3 from vertical) and swing
+(angle of p from -e3), and whether the flight is regular, with the first time and condition
+that fails. For a periodic reference it finds the fastest regular period, for a waypoint
+reference the shortest regular total time (bisection on the reference's regularity).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hierlin.errors import InvalidInputError, SingularStateError
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.singularity import CONDITION_TEXT, HOVER_SIGN, physical_conditions
+
+__all__ = ["Certificate", "certify", "trajectory_metrics", "fastest_regular"]
+
+
+def trajectory_metrics(t, x, u, tension, N1) -> dict:
+    """Margins and peaks along a trajectory (arrays over samples).
+
+    Returns
+    -------
+    dict
+        min_N1 [m/s^2], max_p3, min_R33, max_pRe3, min_tension [N], max_thrust [N],
+        max_abs_moment [N m] (3), max_tilt_deg, max_swing_deg, regular, first_failure
+        ((t, condition) or None).
+    """
+    t = np.asarray(t, dtype=float)
+    c = physical_conditions(x, N1)
+    first = None
+    for name in ("N1", "p3", "R33", "pRe3"):
+        bad = c[name] * HOVER_SIGN[name] <= 0
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            if first is None or t[k] < first[0]:
+                first = (float(t[k]), name)
+    tension = np.asarray(tension, dtype=float)
+    if np.any(tension <= 0):
+        k = int(np.argmax(tension <= 0))
+        if first is None or t[k] < first[0]:
+            first = (float(t[k]), "tension")
+    return {
+        "min_N1": float(c["N1"].min()), "max_p3": float(c["p3"].max()),
+        "min_R33": float(c["R33"].min()), "max_pRe3": float(c["pRe3"].max()),
+        "min_tension": float(tension.min()), "max_thrust": float(np.max(u[:, 0])),
+        "max_abs_moment": np.max(np.abs(u[:, 1:4]), axis=0).tolist(),
+        "max_tilt_deg": float(np.degrees(np.arccos(np.clip(c["R33"], -1, 1))).max()),
+        "max_swing_deg": float(np.degrees(np.arccos(np.clip(-x[:, 15], -1, 1))).max()),
+        "regular": first is None, "first_failure": first,
+    }
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The outcome of :func:`certify`.
+
+    Attributes
+    ----------
+    regular : bool
+        True when the reference and (if given) the transient are regular.
+    first_failure : tuple or None
+        (segment "reference" or "transient", time [s], condition).
+    reference : dict
+        :func:`trajectory_metrics` along the reference.
+    transient : dict or None
+        The same along the analytic transient from ``x0``.
+    fastest : dict or None
+        {"kind": "period" or "total_time", "value": s, "condition": met just below}.
+    settings : dict
+        How it was made (reference, horizon, samples, parameters, gains).
+    """
+
+    regular: bool
+    first_failure: tuple | None
+    reference: dict
+    transient: dict | None
+    fastest: dict | None
+    settings: dict = field(default_factory=dict)
+
+    def describe(self) -> str:
+        lines = [f"certificate for {self.settings.get('reference')}: "
+                 + ("REGULAR" if self.regular else "SINGULAR")]
+        if self.first_failure:
+            where, t, cond = self.first_failure
+            text = CONDITION_TEXT.get(cond, "the cable tension reaches zero (slack)")
+            lines.append(f"  first failure: {where} at t = {t:.4f} s: {text}")
+        for name, m in (("reference", self.reference), ("transient", self.transient)):
+            if m is None:
+                continue
+            lines.append(f"  {name}: min N1 {m['min_N1']:.4g} m/s^2, max p3 {m['max_p3']:.4g}, "
+                         f"min R(3,3) {m['min_R33']:.4g}, max (p, Re3) {m['max_pRe3']:.4g}, "
+                         f"min tension {m['min_tension']:.4g} N")
+            lines.append(f"  {' ' * len(name)}  peak thrust {m['max_thrust']:.4g} N, peak |M| "
+                         f"{np.round(m['max_abs_moment'], 5).tolist()} N m, tilt {m['max_tilt_deg']:.1f} deg, "
+                         f"swing {m['max_swing_deg']:.1f} deg")
+        if self.fastest:
+            lines.append(f"  fastest regular {self.fastest['kind'].replace('_', ' ')}: {self.fastest['value']:.4f} s "
+                         f"(below it: {self.fastest['condition']})")
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict:
+        return {"regular": self.regular, "first_failure": self.first_failure,
+                "reference": self.reference, "transient": self.transient,
+                "fastest": self.fastest, "settings": self.settings}
+
+
+def _horizon(reference) -> float:
+    if hasattr(reference, "period"):
+        return float(reference.period)
+    if hasattr(reference, "total_time"):
+        return float(reference.total_time) + 2.0
+    raise InvalidInputError("t_end is required for a reference with neither a period nor a total_time")
+
+
+def _reference_metrics(reference, params, t):
+    from hierlin.quadload.flatness import flat_to_state
+
+    D = reference.derivatives(t, 6)
+    try:
+        fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params, t=t)
+    except SingularStateError as exc:
+        return None, (exc.t, "N1" if "free fall" in str(exc) else "R33" if "R(3,3)" in str(exc) else "thrust")
+    return trajectory_metrics(t, fs.x, fs.u, fs.tension, fs.N1), None
+
+
+def _regular_reference(reference, params, n_samples) -> tuple[bool, str | None]:
+    t = np.linspace(0.0, _horizon(reference), n_samples)
+    m, fail = _reference_metrics(reference, params, t)
+    if m is None:
+        return False, fail[1]
+    return m["regular"], None if m["first_failure"] is None else m["first_failure"][1]
+
+
+def fastest_regular(make, start: float, params=None, *, tol: float = 1e-3, n_samples: int = 2001,
+                    floor: float = 1e-2):
+    """Smallest s (period or total time) for which ``make(s)`` is regular along the reference,
+    by bisection to ``tol``; ``start`` is a first guess. Returns (s, condition met below s)."""
+    s_hi = float(start)
+    ok, cond = _regular_reference(make(s_hi), params, n_samples)
+    tries = 0
+    while not ok:
+        s_hi *= 2
+        tries += 1
+        if tries > 12:
+            raise InvalidInputError("no regular time scale found up to 4096 times the given one")
+        ok, cond = _regular_reference(make(s_hi), params, n_samples)
+    s_lo = s_hi / 2
+    ok_lo, cond_lo = _regular_reference(make(s_lo), params, n_samples)
+    while ok_lo:
+        s_hi, s_lo = s_lo, s_lo / 2
+        if s_lo < floor:
+            return s_hi, None
+        ok_lo, cond_lo = _regular_reference(make(s_lo), params, n_samples)
+    cond = cond_lo
+    while s_hi - s_lo > tol:
+        mid = 0.5 * (s_lo + s_hi)
+        ok, c = _regular_reference(make(mid), params, n_samples)
+        if ok:
+            s_hi = mid
+        else:
+            s_lo, cond = mid, c
+    return s_hi, cond
+
+
+def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=None,
+            t_end: float | None = None, n_samples: int = 4001, search: bool = True,
+            tol: float = 1e-3) -> Certificate:
+    """Certify a reference (and the transient from ``x0``) before flight.
+
+    Parameters
+    ----------
+    reference : Reference
+    params : QuadLoadParams, optional
+    x0 : array_like, (19,), optional
+        Initial state of the transient (e.g. :func:`~hierlin.quadload.state.paper_initial_state`).
+    gains : optional
+        Gains of the controller (see :class:`~hierlin.control.linearizing.HierarchicalController`).
+    t_end : float, optional
+        Horizon in s (default: one period, or the total time plus 2 s; the transient: 3 periods
+        or the total time plus 5 s).
+    n_samples : int
+        Samples over the horizon.
+    search : bool
+        Find the fastest regular period / total time.
+    tol : float
+        Bisection tolerance in s.
+    """
+    from hierlin.quadload.analytic import analytic_solution
+    from hierlin.control.linearizing import HierarchicalController
+    from hierlin.quadload.model import QuadLoad
+
+    params = params or QuadLoadParams()
+    T_ref = t_end if t_end is not None else _horizon(reference)
+    t = np.linspace(0.0, T_ref, n_samples)
+    ref_m, ref_fail = _reference_metrics(reference, params, t)
+    first = None
+    if ref_m is None:
+        first = ("reference", float(ref_fail[0]), ref_fail[1])
+        ref_m = {"regular": False, "first_failure": (float(ref_fail[0]), ref_fail[1])}
+    elif ref_m["first_failure"] is not None:
+        first = ("reference", *ref_m["first_failure"])
+    trans = None
+    if x0 is not None:
+        if t_end is None:
+            T_tr = 3 * reference.period if hasattr(reference, "period") else _horizon(reference) + 3.0
+        else:
+            T_tr = t_end
+        tt = np.linspace(0.0, T_tr, n_samples)
+        ctrl = HierarchicalController(QuadLoad(params), reference, gains)
+        try:
+            a = analytic_solution(ctrl, x0, tt)
+            trans = trajectory_metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1)
+        except SingularStateError as exc:
+            trans = {"regular": False, "first_failure": (float(exc.t), exc.condition or exc.which)}
+        if first is None and trans["first_failure"] is not None:
+            first = ("transient", *trans["first_failure"])
+    fastest = None
+    if search:
+        if hasattr(reference, "with_period"):
+            s, cond = fastest_regular(reference.with_period, reference.period, params, tol=tol)
+            fastest = {"kind": "period", "value": s, "condition": cond}
+        elif hasattr(reference, "with_total_time"):
+            s, cond = fastest_regular(reference.with_total_time, reference.total_time, params, tol=tol)
+            fastest = {"kind": "total_time", "value": s, "condition": cond}
+    settings = {"reference": repr(reference), "t_end_reference": T_ref, "n_samples": n_samples,
+                "params": params.as_dict(), "x0": None if x0 is None else np.asarray(x0).tolist(),
+                "tol": tol}
+    return Certificate(regular=first is None, first_failure=first, reference=ref_m,
+                       transient=trans, fastest=fastest, settings=settings)

@@ -1,0 +1,295 @@
+"""``hierlin compare``: controllers side by side on the same scenarios, under sample-and-hold.
+
+Controllers: the paper's hierarchical law (held), its sampled-data variant
+(:class:`~hierlin.control.baselines.SampledDataController`), the geometric controller of Sreenath,
+Lee and Kumar (:class:`~hierlin.control.baselines.GeometricController`), and the hover LQR with and
+without the flatness feed-forward (:class:`~hierlin.control.baselines.HoverLQR`). Scenarios: the paper's saddle at
+T = 7 from eq. (18); a 2 m step in position from hover; a faster saddle (T = 6.2 s, above the
+critical 5.947 s) started on its reference with a 0.2 m offset. Metrics after a settling time:
+RMS and max load tracking error, max swing angle, peak thrust, control effort
+(integral of ‖u - u_hover‖², with moments in N m and thrust in N), the time after which the
+error stays below 5 cm, and the outcome. A second table: the load error of the held law and
+of the sampled-data law at 50-1000 Hz, against the reference and against the ideal
+(continuous) closed loop.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["compare", "SCENARIOS"]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    reference: object
+    x0: np.ndarray
+    t_end: float
+    settle: float
+
+
+def _on_reference(ref, offset):
+    from hierlin.quadload.flatness import reference_state
+
+    return reference_state(ref, 0.0, offset=offset)
+
+
+def SCENARIOS(quick: bool = False):
+    import hierlin as hl
+    from hierlin.references.trajectories import Step
+
+    k = 0.5 if quick else 1.0
+    return (
+        Scenario("saddle T=7 from eq. (18)", hl.Saddle(7.0), hl.paper_initial_state(), 21.0 * k, 14.0 * k),
+        Scenario("step 2 m", Step(start=(0, 0, 0), end=(2.0, 0, 0), t0=0.5, duration=2.0),
+                 hl.paper_initial_state(), 10.0 * k, 6.0 * k),
+        Scenario("saddle T=6.2 on reference + 0.2 m", hl.Saddle(6.2),
+                 _on_reference(hl.Saddle(6.2), np.array([0.2, 0.0, 0.0])), 12.4 * k, 6.2 * k),
+    )
+
+
+def _metrics(res, scen, model):
+    P = model.params
+    e = res.tracking_error(0.0)
+    sel = res.t >= scen.settle
+    ok = res.status.value == "completed"
+    du = res.u - np.array([P.m_total * P.g, 0, 0, 0])
+    dt = np.diff(res.t)
+    effort = float(np.sum(np.sum(du[:-1] ** 2, axis=1) * dt))
+    above = np.nonzero(e > 0.05)[0]
+    t_conv = 0.0 if above.size == 0 else (float(res.t[above[-1] + 1]) if above[-1] + 1 < len(res.t) else None)
+    swing = np.degrees(np.arccos(np.clip(-res.x[:, 15], -1, 1)))
+    return {
+        "outcome": res.status.value, "t_final": float(res.t_final),
+        "rms_error_m": float(np.sqrt(np.mean(e[sel] ** 2))) if ok and sel.any() else None,
+        "max_error_m": float(e[sel].max()) if ok and sel.any() else None,
+        "max_swing_deg": float(swing.max()), "peak_thrust_N": float(res.u[:, 0].max()),
+        "effort": effort, "time_to_5cm_s": t_conv if ok else None,
+    }
+
+
+def _fmt(v, f="{:.4g}"):
+    return "—" if v is None else f.format(v)
+
+
+def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool = False,
+            progress: bool = False) -> dict:
+    """Run the comparison and write ``compare.md``, ``compare.csv``, ``rates.csv``,
+    ``rates.png`` and ``compare.json`` into ``out``."""
+    import hierlin as hl
+    from hierlin.quadload.analytic import analytic_solution
+    from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
+    from hierlin.errors import HierlinError
+    from hierlin.studies.reproduce import _save_fig, _save_json
+    from hierlin.sim.api import _progress_bar
+
+    out = Path(out)
+    names = ("compare.md", "compare.csv", "rates.csv", "rates.png", "compare.json")
+    existing = [n for n in names if (out / n).exists()]
+    if existing and not force:
+        raise HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    model = hl.QuadLoad()
+    scenarios = SCENARIOS(quick)
+    makers = {
+        "hierarchical (held)": lambda ref: hl.HierarchicalController(model, ref),
+        "hierarchical sampled-data": lambda ref: SampledDataController(hl.HierarchicalController(model, ref), rate),
+        "geometric (Sreenath-Lee-Kumar)": lambda ref: GeometricController(model, ref),
+        "hover LQR + flatness feed-forward": lambda ref: HoverLQR(model, ref, feedforward=True),
+        "hover LQR": lambda ref: HoverLQR(model, ref),
+    }
+    rates = (50, 100, 200, 500, 1000) if not quick else (100, 500)
+    bar = _progress_bar(progress, len(scenarios) * len(makers) + 2 * len(rates))
+    rows = []
+    for scen in scenarios:
+        for cname, make in makers.items():
+            ctrl = make(scen.reference)
+            res = hl.simulate(model, ctrl, scen.x0, t_end=scen.t_end, control_rate=rate)
+            rows.append({"scenario": scen.name, "controller": cname, **_metrics(res, scen, model)})
+            if bar is not None:
+                bar.update(1)
+    rate_rows = []
+    base = hl.HierarchicalController(model, hl.Saddle(7.0))
+    x0 = hl.paper_initial_state()
+    t_end, settle = (21.0, 14.0) if not quick else (10.5, 7.0)
+    for r_hz in rates:
+        row = {"rate_hz": r_hz}
+        for label, ctrl in (("held", base), ("sampled_data", SampledDataController(base, r_hz))):
+            res = hl.simulate(model, ctrl, x0, t_end=t_end, control_rate=r_hz)
+            ideal = analytic_solution(base, x0, res.t)
+            sel = res.t >= settle
+            row[f"{label}_max_error_m"] = float(res.tracking_error(settle).max())
+            row[f"{label}_max_dev_from_ideal_m"] = float(
+                np.linalg.norm(res.x[sel, 7:10] - ideal.x[sel, 7:10], axis=1).max())
+            if bar is not None:
+                bar.update(1)
+        rate_rows.append(row)
+    ideal_run = hl.simulate(model, base, x0, t_end=t_end)
+    ideal_err = float(ideal_run.tracking_error(settle).max())
+    if bar is not None:
+        bar.close()
+
+    keys = list(rows[0].keys())
+    with open(out / "compare.csv.tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(out / "compare.csv.tmp", out / "compare.csv")
+    with open(out / "rates.csv.tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rate_rows[0].keys()))
+        w.writeheader()
+        w.writerows(rate_rows)
+    os.replace(out / "rates.csv.tmp", out / "rates.csv")
+    md = [f"# Controllers compared (generated by `hierlin compare --out DIR`; control rate {rate:g} Hz)", "",
+          "| scenario | controller | outcome | RMS error [m] | max error [m] | max swing [deg] | "
+          "peak thrust [N] | effort | error < 5 cm after [s] |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['scenario']} | {r['controller']} | {r['outcome']} (t = {r['t_final']:.3g} s) | "
+                  f"{_fmt(r['rms_error_m'])} | {_fmt(r['max_error_m'])} | {r['max_swing_deg']:.1f} | "
+                  f"{r['peak_thrust_N']:.3g} | {r['effort']:.3g} | {_fmt(r['time_to_5cm_s'], '{:.2f}')} |")
+    md += ["", "Errors after the settling time (the last period of a saddle, t >= 6 s for the step).", "",
+           f"## Sample-and-hold: the paper's saddle, T = 7, from eq. (18), last period (t >= {settle:g} s)", "",
+           f"The ideal continuous law itself has a max load error of {ideal_err:.4f} m over that period "
+           "(the transient from eq. (18) has not died out: slowest pole -0.434). "
+           "'dev' is the distance to that ideal closed loop.", "",
+           "| rate [Hz] | held: max error [m] | held: dev [m] | sampled-data: max error [m] | sampled-data: dev [m] |",
+           "|---|---|---|---|---|"]
+    for r in rate_rows:
+        md.append(f"| {r['rate_hz']} | {r['held_max_error_m']:.4f} | {r['held_max_dev_from_ideal_m']:.2e} | "
+                  f"{r['sampled_data_max_error_m']:.4f} | {r['sampled_data_max_dev_from_ideal_m']:.2e} |")
+    (out / "compare.md.tmp").write_text("\n".join(md) + "\n")
+    os.replace(out / "compare.md.tmp", out / "compare.md")
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    R = np.array([r["rate_hz"] for r in rate_rows])
+    for label, style in (("held", "o-"), ("sampled_data", "s-")):
+        axes[0].loglog(R, [r[f"{label}_max_error_m"] for r in rate_rows], style, label=label.replace("_", "-"))
+        axes[1].loglog(R, [r[f"{label}_max_dev_from_ideal_m"] for r in rate_rows], style, label=label.replace("_", "-"))
+    axes[0].axhline(ideal_err, color="gray", ls=":", label="ideal continuous law")
+    axes[0].set_ylabel("max load tracking error, last period [m]")
+    axes[1].set_ylabel("max distance to the ideal closed loop [m]")
+    for ax in axes:
+        ax.set_xlabel("control rate [Hz]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle("Sample-and-hold on the paper's saddle (T = 7, from eq. 18)")
+    fig.tight_layout()
+    _save_fig(fig, out / "rates.png")
+    rob = robustness(("hierarchical", "sampled-data", "geometric", "hover-lqr-ff", "hover-lqr"),
+                     quick=quick, progress=progress)
+    md += ["", "## Robustness (T = 7 saddle started on the reference, 200 Hz unless varied)", "",
+           f"Largest value on the grid up to which every run still tracks (completes with a max error "
+           f"after one period below {rob['tolerance_m']} m); for the rate, the smallest. Grids: "
+           + "; ".join(f"{k} {v}" for k, v in rob["grids"].items()) + ".", "",
+           "| controller | min rate [Hz] | m_L × | l × | swing [rad] | offset [m] | velocity [m/s] |",
+           "|---|---|---|---|---|---|---|"]
+    for c, r in rob["table"].items():
+        md.append(f"| {c} | {_fmt(r['rate_hz'], '{:g}')} | {_fmt(r['m_L_factor'], '{:g}')} | "
+                  f"{_fmt(r['l_factor'], '{:g}')} | {_fmt(r['swing_rad'], '{:g}')} | "
+                  f"{_fmt(r['offset_m'], '{:g}')} | {_fmt(r['velocity_mps'], '{:g}')} |")
+    (out / "compare.md.tmp").write_text("\n".join(md) + "\n")
+    os.replace(out / "compare.md.tmp", out / "compare.md")
+    summary = {"rate_hz": rate, "rows": rows, "rates": rate_rows, "ideal_continuous_max_error_m": ideal_err,
+               "robustness": rob, "quick": quick, "hierlin_version": hl.__version__}
+    _save_json(out / "compare.json", summary)
+    if progress:
+        print("\n".join(md))
+    return summary
+
+
+# ---------------------------------------------------------------------------- robustness study
+ROBUSTNESS_GRIDS = {
+    "rate_hz": (25, 50, 100, 200, 500, 1000),
+    "m_L_factor": (1.1, 1.25, 1.5, 2.0, 3.0),
+    "l_factor": (1.05, 1.1, 1.25, 1.5),
+    "swing_rad": (0.2, 0.5, 0.8, 1.2),
+    "offset_m": (0.5, 1.0, 2.0, 4.0),
+    "velocity_mps": (0.5, 1.0, 2.0, 4.0),
+}
+ROBUST_TOL = 0.1  # m: "still tracks" = completes with max error after settling below this
+
+
+def _robust_run(args):
+    """One run of the robustness study (plain data in, plain data out, for a process pool)."""
+    import hierlin as hl
+    from hierlin.studies.montecarlo import _make_controller
+
+    ctrl_kind, what, value, t_end, settle = args
+    P = hl.QuadLoadParams()
+    model = hl.QuadLoad(P)
+    ref = hl.Saddle(7.0)
+    rate = 200.0
+    plant_params = P
+    x0 = _on_reference(ref, np.zeros(3))
+    if what == "rate_hz":
+        rate = float(value)
+    elif what == "m_L_factor":
+        plant_params = hl.QuadLoadParams(m_L=P.m_L * value)
+    elif what == "l_factor":
+        plant_params = hl.QuadLoadParams(l=P.l * value)
+    elif what == "swing_rad":
+        p = np.array([np.sin(value), 0.0, -np.cos(value)])
+        x0[13:16] = p
+        x0[16:19] -= (x0[16:19] @ p) * p
+    elif what == "offset_m":
+        x0[7:10] += np.array([value, 0.0, 0.0])
+    elif what == "velocity_mps":
+        x0[10:13] += np.array([0.0, value, 0.0])
+    try:
+        ctrl = _make_controller(ctrl_kind, model, ref, rate)
+        res = hl.simulate(hl.QuadLoad(plant_params), ctrl, x0, t_end=t_end, control_rate=rate)
+    except hl.HierlinError as exc:
+        return ctrl_kind, what, value, False, str(exc)[:80]
+    ok = res.ok and res.tracking_error(settle).max() < ROBUST_TOL
+    return ctrl_kind, what, value, bool(ok), res.status.value
+
+
+def robustness(controllers, *, quick: bool = False, workers: int | None = None, progress: bool = False) -> dict:
+    """For each controller on the T = 7 saddle started on the reference (200 Hz): the minimum
+    control rate, the largest load-mass and cable-length mismatch, and the largest initial swing,
+    position offset and velocity (a region-of-attraction estimate along those directions) at
+    which it still tracks (completes, max error after settling < 0.1 m), over coarse grids."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hierlin.sim.api import _progress_bar
+
+    grids = ROBUSTNESS_GRIDS if not quick else {k: v[:2] for k, v in ROBUSTNESS_GRIDS.items()}
+    t_end, settle = (14.0, 7.0) if not quick else (4.0, 2.0)
+    jobs = [(c, w, v, t_end, settle) for c in controllers for w, vals in grids.items() for v in vals]
+    bar = _progress_bar(progress, len(jobs))
+    results = []
+    with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
+        for r in pool.map(_robust_run, jobs):
+            results.append(r)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    table = {}
+    for c in controllers:
+        row = {}
+        for w, vals in grids.items():
+            oks = {v: ok for cc, ww, v, ok, _ in results if cc == c and ww == w}
+            if w == "rate_hz":
+                good = [v for v in vals if all(oks[u] for u in vals if u >= v)]
+                row[w] = min(good) if good else None
+            else:
+                good = [v for v in vals if all(oks[u] for u in vals if u <= v)]
+                row[w] = max(good) if good else None
+        table[c] = row
+    return {"grids": {k: list(v) for k, v in grids.items()}, "table": table,
+            "runs": [list(r) for r in results], "tolerance_m": ROBUST_TOL}

@@ -1,0 +1,210 @@
+"""``hierlin reproduce``: the paper's §4 end to end — figures 2-7, their data, summary.json."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hierlin.errors import HierlinError
+
+__all__ = ["reproduce", "OUTPUT_FILES"]
+
+FIGURES = tuple(f"fig{k}" for k in range(2, 8))
+OUTPUT_FILES = tuple(f"{f}.png" for f in FIGURES) + tuple(f"{f}.npz" for f in FIGURES) + ("summary.json", "timing.json")
+SWEEP_PERIODS = tuple(np.round(np.arange(5.0, 7.0 + 1e-9, 0.05), 4))
+FIG4_PERIODS = (5.0, 5.5, 6.0, 6.5, 7.0)
+FIG5_PERIODS = (5.0, 6.0, 7.0)
+
+
+class _Stage:
+    """Progress on the terminal: one line per stage with its wall time (stderr)."""
+
+    def __init__(self, enabled: bool, total: int):
+        self.enabled, self.total, self.k, self.t0 = enabled, total, 0, time.perf_counter()
+
+    def __call__(self, text: str):
+        self.k += 1
+        if self.enabled:
+            print(f"[{self.k}/{self.total} {time.perf_counter() - self.t0:6.1f} s] {text}", file=sys.stderr, flush=True)
+
+
+def _save_fig(fig, path: Path):
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _save_npz(path: Path, **arrays):
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _save_json(path: Path, data):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def _align_quaternion_sign(x):
+    x = np.array(x, dtype=float)
+    s = np.where(x[:, 0] < 0, -1.0, 1.0)
+    x[:, 0:4] *= s[:, None]
+    return x
+
+
+def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: bool = False) -> dict:
+    """Run the paper's §4 and write figures 2-7, their data and summary.json into ``out``.
+
+    Parameters
+    ----------
+    out : path
+        Output folder (created if needed).
+    period : float
+        Saddle period of the main run (the paper: 7 s).
+    force : bool
+        Overwrite files that exist already.
+    progress : bool
+        Print one line per stage on stderr.
+
+    Returns
+    -------
+    dict
+        The content of summary.json.
+    """
+    import hierlin as hl
+    from hierlin.studies import plots as plots
+    from hierlin.quadload.analytic import analytic_solution
+    from hierlin.quadload.flatness import flat_to_state
+    from hierlin.quadload.singularity import check_reference, critical_period, free_fall_period, period_sweep
+
+    out = Path(out)
+    existing = [f for f in OUTPUT_FILES if (out / f).exists()]
+    if existing and not force:
+        raise HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    stage = _Stage(progress, 8)
+    t_start = time.perf_counter()
+
+    stage("building the controller (SymEngine Lie derivatives, generated code)")
+    model = hl.QuadLoad()
+    P = model.params
+    ref = hl.Saddle(period=period)
+    ctrl = hl.HierarchicalController(model, ref)
+    x0 = hl.paper_initial_state()
+
+    stage(f"simulating three periods (DOP853, rtol 1e-10, atol 1e-12), T = {period:g} s")
+    res = hl.simulate(model, ctrl, x0, t_end=3 * period, progress=progress)
+    if not res.ok:
+        raise HierlinError(f"the paper's run did not complete: {res.message}")
+
+    stage("analytic closed-loop solution (linear responses + flatness map)")
+    an = analytic_solution(ctrl, x0, res.t)
+    dx = np.abs(_align_quaternion_sign(res.x) - _align_quaternion_sign(an.x))
+    du = np.abs(res.u - an.u)
+    d_an = ctrl.evaluate_unchecked(an.t, an.x)
+    beta1_an, det_an = np.asarray(d_an.dets[0]), np.asarray(d_an.dets[1])
+    x_ref = ref(res.t)[:, 0:3]
+
+    stage("figures 2 and 3")
+    _save_fig(plots.fig2_load_position(an.t, an.x[:, 7:10], x_ref, period), out / "fig2.png")
+    _save_npz(out / "fig2.npz", t=an.t, x_L_analytic=an.x[:, 7:10], x_L_reference=x_ref)
+    _save_fig(plots.fig3_monitors(an.t, beta1_an, det_an, res.t, res.beta1, res.det_beta2, period), out / "fig3.png")
+    _save_npz(out / "fig3.npz", t=an.t, beta1_analytic=beta1_an, det_beta2_analytic=det_an,
+              beta1_simulation=res.beta1, det_beta2_simulation=res.det_beta2)
+
+    stage(f"period sweep over T = {SWEEP_PERIODS[0]:g} ... {SWEEP_PERIODS[-1]:g} s and bisection")
+    sweep = period_sweep(SWEEP_PERIODS, P, progress=progress)
+    T_crit, crit_cond = critical_period(P, lo=5.0, hi=7.0, tol=1e-3)
+    T_star = free_fall_period(ref.amplitude, P.g)
+    curves = []
+    for T in FIG4_PERIODS:
+        r_T = hl.Saddle(period=T)
+        rep = check_reference(r_T, P, n_samples=1001, controller=hl.HierarchicalController(model, r_T))
+        curves.append((T, rep.t / T, rep.beta1, rep.det_beta2, rep))
+    _save_fig(plots.fig4_period_sweep([c[:4] for c in curves], sweep, T_star, T_crit, crit_cond), out / "fig4.png")
+    _save_npz(out / "fig4.npz", periods=np.array(FIG4_PERIODS), t_over_T=curves[0][1],
+              beta1=np.array([c[2] for c in curves]), det_beta2=np.array([c[3] for c in curves]),
+              sweep_T=np.array([r["T"] for r in sweep]), sweep_regular=np.array([r["regular"] for r in sweep]),
+              **{f"sweep_{k}": np.array([r["margins"][k] for r in sweep])
+                 for k in ("min_N1", "max_p3", "min_R33", "max_pRe3")})
+
+    stage("figure 5: load reference and drone trajectories")
+    trajs = []
+    for T in FIG5_PERIODS:
+        r_T = hl.Saddle(period=T)
+        tt = np.linspace(0, T, 801)
+        D = r_T.derivatives(tt, 6)
+        fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], P, t=tt)
+        trajs.append((T, D[:, 0, 0:3], fs.x_B))
+    _save_fig(plots.fig5_trajectories_3d(trajs), out / "fig5.png")
+    _save_npz(out / "fig5.npz", periods=np.array(FIG5_PERIODS), **{f"x_L_T{T:g}": a for T, a, _ in trajs},
+              **{f"x_B_T{T:g}": b for T, _, b in trajs})
+
+    stage("figures 6 and 7")
+    sel = res.t >= 2 * period - 1e-9
+    _save_fig(plots.fig6_state_period(res.t[sel], res.x[sel], period), out / "fig6.png")
+    _save_npz(out / "fig6.npz", t=res.t[sel], x=res.x[sel])
+    L = np.stack([a[:, 0] for a in res.linear], axis=-1)
+    _save_fig(plots.fig7_outputs(res.t, res.h, L, res.deviation), out / "fig7.png")
+    _save_npz(out / "fig7.npz", t=res.t, h=res.h, L=L, deviation=res.deviation)
+
+    stage("summary.json")
+    x = res.x
+    summary = {
+        "paper": "Feedback Control for a Drone with a Suspended Load via Hierarchical Linearization, §4",
+        "hierlin_version": hl.__version__,
+        "python": platform.python_version(),
+        "params": P.as_dict(),
+        "reference": {"type": "Saddle", "period": period, "radius": ref.radius,
+                      "amplitude": ref.amplitude, "offset": ref.offset},
+        "relative_degrees": [list(r) for r in ctrl.relative_degrees],
+        "linearized_dimension": ctrl.dimension,
+        "gains": {f"F{i + 1}": F.tolist() for i, F in enumerate(ctrl.gains)},
+        "xi0": {f"xi{i + 1}": a.tolist() for i, a in enumerate(an.xi0)},
+        "run": {"status": res.status.value, "message": res.message, "t_end": res.t_final,
+                "settings": res.settings, "n_steps": res.n_steps, "n_rhs": res.n_rhs},
+        "max_abs_h_minus_L": {f"h{i + 1}": float(v) for i, v in enumerate(res.max_deviation)},
+        "norm_drift": {
+            "max_abs_norm_q_minus_1": float(np.abs(np.linalg.norm(x[:, 0:4], axis=1) - 1).max()),
+            "max_abs_norm_p_minus_1": float(np.abs(np.linalg.norm(x[:, 13:16], axis=1) - 1).max()),
+            "max_abs_p_dot_omega": float(np.abs(np.sum(x[:, 13:16] * x[:, 16:19], axis=1)).max()),
+        },
+        "min_beta1": float(res.beta1.min()), "min_det_beta2": float(res.det_beta2.min()),
+        "min_tension_N": float(res.tension.min()),
+        "max_abs_x_sim_minus_x_analytic": float(dx.max()),
+        "max_abs_x_sim_minus_x_analytic_per_component": dx.max(axis=0).tolist(),
+        "max_abs_u_sim_minus_u_analytic": float(du.max()),
+        "sweep": [{"T": r["T"], "regular": bool(r["regular"]), "condition": r["condition"],
+                   "t_first": r["t_first"], "margins": r["margins"]} for r in sweep],
+        "fig4_periods": [{"T": c[0], "regular": c[4].regular, "condition": c[4].condition,
+                          "t_first": None if c[4].first_failure is None else c[4].first_failure[0]}
+                         for c in curves],
+        "critical_period_s": T_crit, "critical_condition": crit_cond,
+        "critical_period_tolerance_s": 1e-3,
+        "free_fall_bound_T_star_s": T_star,
+        "files": list(OUTPUT_FILES),
+    }
+    # everything but timing.json is byte-identical between runs with the same inputs
+    _save_json(out / "summary.json", summary)
+    wall = time.perf_counter() - t_start
+    _save_json(out / "timing.json", {"wall_time_s": wall, "platform": platform.platform(),
+                                     "cpus": os.cpu_count(), "python": platform.python_version()})
+    if progress:
+        print(f"wrote {len(OUTPUT_FILES)} files to {out} in {wall:.1f} s", file=sys.stderr)
+        print(f"  max |h_i - L_i|            {', '.join(f'{v:.2e}' for v in res.max_deviation)}")
+        print(f"  max |x_sim - x_analytic|   {dx.max():.2e}   max |u_sim - u_analytic| {du.max():.2e}")
+        print(f"  min beta1 {summary['min_beta1']:.4g}, min det beta2 {summary['min_det_beta2']:.4g}")
+        print(f"  free-fall bound T* = {T_star:.4f} s; critical period {T_crit:.4f} s, set by {crit_cond}")
+        print("  sweep: " + ", ".join(f"T={r['T']:g}:{'ok' if r['regular'] else r['condition']}"
+                                      for r in sweep if abs(r['T'] * 2 - round(r['T'] * 2)) < 1e-9))
+    return summary
