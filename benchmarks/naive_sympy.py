@@ -62,7 +62,7 @@ class NaiveController:
         self.ref = reference
         self.f1, self.f2 = build()
         self.F = [hl.lqr_gain(2), hl.lqr_gain(6), hl.lqr_gain(6), hl.lqr_gain(2)]
-        M1 = hl.gains.closed_loop_matrix(self.F[0])
+        M1 = hl.engine.gains.closed_loop_matrix(self.F[0])
         self.P1 = np.array([self.F[0] @ np.linalg.matrix_power(M1, k) for k in range(9)])
 
     def __call__(self, t, x):

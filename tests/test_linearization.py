@@ -4,7 +4,7 @@ import pytest
 import symengine as se
 
 import hierlin as hl
-from hierlin.control.linearizing import quad_load_layers
+from hierlin.control.hierarchical import quad_load_layers
 from hierlin.quadload.model import model_constants
 from hierlin.vehicles.quadrotor import Quadrotor, quadrotor_controller
 from hierlin.engine.symbolic import lie_derivative, lie_derivative_bar

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin import singularity as S
+from hierlin.quadload import singularity as S
 from hierlin.quadload.analytic import analytic_solution, output_jets
 from hierlin.quadload.flatness import flat_to_state
 from hierlin.sim.api import linear_response
@@ -83,7 +83,7 @@ def test_no_public_function_writes_to_its_inputs(model, ctrl7, tmp_path):
     py = hl.HierarchicalController(model, hl.Saddle(7.0), backend="python")
     calls = [
         lambda: model.dynamics(x, u), lambda: model.dynamics(X, U), lambda: model.tension(X, U),
-        lambda: model.fields(X), lambda: hl.validate_state(X), lambda: hl.state.normalize_state(X),
+        lambda: model.fields(X), lambda: hl.validate_state(X), lambda: hl.quadload.state.normalize_state(X),
         lambda: hl.rot_to_quat(ro(np.eye(3))), lambda: hl.yaw_of_quat(ro(x[0:4])),
         lambda: hl.StateView(X).p, lambda: hl.hover_state(ro([1, 2, 3])),
         lambda: ctrl7(0.0, x), lambda: ctrl7(t, X), lambda: ctrl7.diagnostics(t, X),

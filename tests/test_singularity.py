@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin import singularity as S
+from hierlin.quadload import singularity as S
 from conftest import random_states
 
 

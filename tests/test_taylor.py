@@ -8,7 +8,7 @@ import symengine as se
 from hypothesis import given, settings, strategies as st
 
 import hierlin as hl
-from hierlin.control.linearizing import _quad_load_linearization
+from hierlin.control.hierarchical import _quad_load_linearization
 from hierlin.codegen.python import generate_python
 from hierlin.engine.symbolic import ControlAffineSystem, lie_derivative_bar, signal
 from hierlin.codegen.taylor import TaylorUnsupported, taylor_program

@@ -16,7 +16,9 @@ from hierlin.engine.symbolic import ControlAffineSystem, signal
 from hierlin.engine.linearization import Layer, Linearization, LinearizedLayer, linearize
 from hierlin.engine.gains import LQR, Poles, brunovsky, lqr_gain, pole_gain
 from hierlin.references.base import Hover, Reference, Saddle
-from hierlin.control.linearizing import Diagnostics, HierarchicalController, LinearizingController
+from hierlin.control.linearizing import Diagnostics, LinearizingController
+from hierlin.control.hierarchical import HierarchicalController
+from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
 from hierlin.sim.api import SimulationResult, Status, simulate
 from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints
 from hierlin.studies.certify import Certificate, certify
@@ -33,6 +35,7 @@ __all__ = [
     "LQR", "Poles", "brunovsky", "lqr_gain", "pole_gain",
     "Hover", "Reference", "Saddle",
     "Diagnostics", "HierarchicalController", "LinearizingController",
+    "SampledDataController", "GeometricController", "HoverLQR",
     "SimulationResult", "Status", "simulate",
     "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify",
     "__version__",

@@ -4,32 +4,40 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from hierlin._util import write_csv_atomic, write_json_atomic
+from hierlin.codegen.c_kernel import export_c99
+from hierlin.control.hierarchical import HierarchicalController
 from hierlin.errors import HierlinError
+from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.state import paper_initial_state
+from hierlin.references.trajectories import load_waypoints
+from hierlin.sim.api import simulate
+from hierlin.studies.animate import animate_result_dir
+from hierlin.studies.certify import certify
+from hierlin.studies.compare import compare
+from hierlin.studies.factories import CONTROLLER_KINDS, REFERENCE_KINDS, make_reference
+from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
+from hierlin.studies.reproduce import reproduce
+from hierlin.studies.scenario import run_scenario
 
 __all__ = ["main"]
 
 
-def _write_json_atomic(path: Path, data: dict, force: bool) -> None:
+def _write_json(path: Path, data: dict, force: bool) -> None:
     if path.exists() and not force:
         raise HierlinError(f"{path} exists; pass --force to overwrite it")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    write_json_atomic(path, data)
 
 
 def _cmd_simulate(args) -> int:
-    import hierlin as hl
-
     if args.scenario is not None:
-        from hierlin.studies.scenario import run_scenario
-
         if args.out is None:
             raise HierlinError("a scenario run needs --out DIR")
         res = run_scenario(args.scenario, args.out, csv=True if args.csv else None, force=args.force)
@@ -37,12 +45,12 @@ def _cmd_simulate(args) -> int:
         return 0 if res.ok else 1
 
     t0 = time.perf_counter()
-    model = hl.QuadLoad()
-    ref = hl.Saddle(period=args.period)
-    ctrl = hl.HierarchicalController(model, ref)
+    model = QuadLoad()
+    ref = make_reference("saddle", period=args.period)
+    ctrl = HierarchicalController(model, ref)
     t_build = time.perf_counter() - t0
     t_end = args.t_end if args.t_end is not None else 3 * args.period
-    res = hl.simulate(model, ctrl, hl.paper_initial_state(), t_end=t_end, progress=True)
+    res = simulate(model, ctrl, paper_initial_state(), t_end=t_end, progress=True)
     t_total = time.perf_counter() - t0
     x = res.x
     summary = {
@@ -75,73 +83,65 @@ def _cmd_simulate(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        _write_json_atomic(out / "simulate.json", summary, args.force)
+        _write_json(out / "simulate.json", summary, args.force)
         print(f"  wrote             {out / 'simulate.json'}")
     return 0 if res.ok else 1
 
 
 def _cmd_reproduce(args) -> int:
-    from hierlin.studies.reproduce import reproduce
-
     summary = reproduce(Path(args.out), force=args.force, progress=True)
     return 0 if summary["run"]["status"] == "completed" else 1
 
 
 def _cmd_codegen(args) -> int:
-    import hierlin as hl
-    from hierlin.codegen.c_kernel import export_c99
-
     out = Path(args.out)
     for name in ("hierlin.c", "hierlin.h"):
         if (out / name).exists() and not args.force:
             raise HierlinError(f"{out / name} exists; pass --force to overwrite it")
-    ref = hl.Saddle(period=args.period) if args.hover is None else hl.Hover(position=tuple(args.hover))
-    ctrl = hl.HierarchicalController(hl.QuadLoad(), ref, backend="python")
+    ref = (make_reference("saddle", period=args.period) if args.hover is None
+           else make_reference("hover", position=args.hover))
+    ctrl = HierarchicalController(QuadLoad(), ref, backend="python")
     c_path, h_path = export_c99(ctrl, out)
     print(f"wrote {c_path} and {h_path}: int hierlin_control(double t, const double x[19], "
           f"double u[4], double diag[2]) for {ref!r}")
     return 0
 
 
+def _certify_reference(args):
+    """A named reference (the factories' table; --period and --radius, which is the size of a
+    figure-eight) or waypoints from a file."""
+    kind = "figure8" if args.reference == "figure-eight" else args.reference
+    if kind not in REFERENCE_KINDS or kind == "waypoints":
+        return load_waypoints(args.reference, total_time=args.total_time)
+    params = {}
+    if args.period is not None:
+        params["period"] = args.period
+    if args.radius is not None:
+        params["size" if kind == "figure8" else "radius"] = args.radius
+    return make_reference(kind, **params)
+
+
 def _cmd_certify(args) -> int:
-    import hierlin as hl
-    from hierlin.studies.certify import certify
-    from hierlin.references.trajectories import Circle, FigureEight, load_waypoints
-
-    name = args.reference
-    if name == "saddle":
-        ref = hl.Saddle(period=args.period or 7.0)
-    elif name == "circle":
-        ref = Circle(period=args.period or 8.0, radius=args.radius or 2.0)
-    elif name in ("figure8", "figure-eight"):
-        ref = FigureEight(period=args.period or 10.0, size=args.radius or 2.0)
-    else:
-        ref = load_waypoints(name, total_time=args.total_time)
-    x0 = {"paper": hl.paper_initial_state(), "none": None}.get(args.x0)
+    ref = _certify_reference(args)
+    x0 = {"paper": paper_initial_state(), "none": None}.get(args.x0)
     if args.x0 == "start":
-        from hierlin.quadload.flatness import reference_state
-
         x0 = reference_state(ref, 0.0, offset=args.offset)
     cert = certify(ref, x0=x0, search=not args.no_search)
     print(cert.describe())
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
-        _write_json_atomic(out, cert.as_dict(), args.force)
+        _write_json(out, cert.as_dict(), args.force)
         print(f"wrote {out}")
     return 0 if cert.regular else 1
 
 
 def _cmd_compare(args) -> int:
-    from hierlin.studies.compare import compare
-
     compare(Path(args.out), rate=args.rate, quick=args.quick, force=args.force, progress=True)
     return 0
 
 
 def _cmd_animate(args) -> int:
-    from hierlin.studies.animate import animate_result_dir
-
     out = Path(args.out)
     if out.exists() and not args.force:
         raise HierlinError(f"{out} exists; pass --force to overwrite it")
@@ -151,10 +151,6 @@ def _cmd_animate(args) -> int:
 
 
 def _cmd_montecarlo(args) -> int:
-    import csv
-
-    from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
-
     spec = MonteCarloSpec(controller=args.controller, period=args.period, t_end=args.t_end,
                           rate=args.rate, settle=args.t_end / 2)
     rows = monte_carlo(spec, args.n, seed=args.seed, executor=args.executor,
@@ -163,12 +159,7 @@ def _cmd_montecarlo(args) -> int:
     if (out / "montecarlo.csv").exists() and not args.force:
         raise HierlinError(f"{out / 'montecarlo.csv'} exists; pass --force to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
-    keys = list(rows[0].keys())
-    with open(out / "montecarlo.csv.tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    (out / "montecarlo.csv.tmp").replace(out / "montecarlo.csv")
+    write_csv_atomic(out / "montecarlo.csv", rows)
     ok = [r for r in rows if r["status"] == "completed"]
     errs = np.array([r["max_error_m"] for r in ok]) if ok else np.array([np.nan])
     print(f"{len(ok)}/{len(rows)} completed; max load error after settling: median {np.median(errs):.4g} m, "
@@ -201,7 +192,7 @@ def main(argv=None) -> int:
     k = sub.add_parser("certify", help="pre-flight certificate of regularity for a reference")
     k.add_argument("reference", help="saddle, circle, figure8, or a waypoint file (.csv or .toml)")
     k.add_argument("--period", type=float, default=None, help="period in s (periodic references)")
-    k.add_argument("--radius", type=float, default=None, help="radius / size in m (circle, figure8)")
+    k.add_argument("--radius", type=float, default=None, help="radius in m (saddle, circle) or size (figure8)")
     k.add_argument("--total-time", type=float, default=None, help="duration in s (waypoints)")
     k.add_argument("--x0", choices=("start", "paper", "none"), default="start",
                    help="transient from the reference's start (+ --offset), eq. (18), or none")
@@ -226,7 +217,7 @@ def main(argv=None) -> int:
     mc = sub.add_parser("montecarlo", help="Monte Carlo over initial states, mismatch, noise, disturbances")
     mc.add_argument("--n", type=int, default=32, help="number of samples")
     mc.add_argument("--controller", default="sampled-data",
-                    choices=("hierarchical", "sampled-data", "geometric", "hover-lqr-ff", "hover-lqr"))
+                    choices=CONTROLLER_KINDS)
     mc.add_argument("--period", type=float, default=7.0)
     mc.add_argument("--t-end", type=float, default=14.0)
     mc.add_argument("--rate", type=float, default=200.0)

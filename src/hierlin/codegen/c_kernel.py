@@ -18,17 +18,25 @@ export of ``hierlin codegen`` (:func:`export_c99`): no allocation, no globals, o
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import symengine as se
 
-from hierlin.engine.symbolic import parse_signal
+from hierlin._version import __version__
+from hierlin.codegen.abi import MAX_LAYERS, KernelStatus
 from hierlin.codegen.taylor import TaylorUnsupported, taylor_program
+from hierlin.engine.symbolic import parse_signal
+from hierlin.errors import InvalidInputError
+from hierlin.references.c_form import ReferenceKind
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
-           "export_c99", "KERNEL_REVISION", "LANES"]
+           "reference_template", "dynamics_c_source", "c_expression", "export_c99", "taylor_enabled",
+           "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
 _TEMP = re.compile(r"x(\d+)")
 _CALL = re.compile(r"\b(sqrt|pow|atan2|sin|cos|tan|exp|log|fabs)\(")
@@ -37,7 +45,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 10
+KERNEL_REVISION = 11
 
 
 @dataclass(frozen=True)
@@ -108,14 +116,15 @@ def _taylor_outputs(layer, system, args) -> tuple:
 def taylor_enabled() -> bool:
     """Taylor-mode chains in the compiled kernels (default); ``HIERLIN_TAYLOR=0`` keeps the
     engine's symbolic chains (for comparisons)."""
-    import os
-
     return os.environ.get("HIERLIN_TAYLOR", "1") != "0"
 
 
 def kernel_spec(lin, law: dict, periodic: dict, vjet_orders: tuple, ref_order: int) -> KernelSpec:
     """Collect the kernel's inputs: the engine's expressions (``lin``) and the numeric plan
     (``law``, see ``hierlin.control.linearizing._law_data``)."""
+    if len(law["layers"]) > MAX_LAYERS:
+        raise InvalidInputError(f"the compiled kernel supports at most {MAX_LAYERS} layers (its status codes "
+                                f"carry the layer index); got {len(law['layers'])}")
     layers = []
     for entry, layer in zip(law["layers"], lin.layers):
         exprs = [e for chain in layer.xi for e in chain]
@@ -145,7 +154,7 @@ _FUNCS = {"atan2": "atan2", "sin": "sin", "cos": "cos", "tan": "tan", "log": "lo
 SYMBOL_PREFIX = "s_"
 
 
-def _c(expr) -> str:
+def c_expression(expr) -> str:
     """C text of a SymEngine expression: CSE temporaries ``x12`` become ``w[12]``, other
     symbols get :data:`SYMBOL_PREFIX`, numbers are
     printed to 17 significant digits (SymEngine's own printer rounds rationals to 15), integer
@@ -164,23 +173,23 @@ def _c(expr) -> str:
     if e == se.E:
         return repr(np.e)
     if isinstance(e, se.Add):
-        return "(" + " + ".join(_c(a) for a in e.args) + ")"
+        return "(" + " + ".join(c_expression(a) for a in e.args) + ")"
     if isinstance(e, se.Mul):
         num, den = [], []
         for a in e.args:
             if isinstance(a, se.Pow) and a.args[1].is_Number and float(a.args[1]) < 0:
-                den.append(_c(se.Pow(a.args[0], -a.args[1])))
+                den.append(c_expression(se.Pow(a.args[0], -a.args[1])))
             else:
-                num.append(_c(a))
+                num.append(c_expression(a))
         top = "*".join(num) if num else "1.0"
         return f"({top}/({'*'.join(den)}))" if den else f"({top})"
     if isinstance(e, se.Pow):
         base, ex = e.args
         if base == se.E:
-            return f"exp({_c(ex)})"
+            return f"exp({c_expression(ex)})"
         if ex.is_Number:
             alpha = float(ex)
-            b = _c(base)
+            b = c_expression(base)
             if alpha == int(alpha) and 1 <= alpha <= 8:
                 return "(" + "*".join([b] * int(alpha)) + ")"
             if alpha == int(alpha) and -8 <= alpha <= -1:
@@ -189,10 +198,10 @@ def _c(expr) -> str:
                 return f"sqrt({b})"
             if alpha == -0.5:
                 return f"(1.0/sqrt({b}))"
-        return f"pow({_c(base)}, {_c(ex)})"
+        return f"pow({c_expression(base)}, {c_expression(ex)})"
     fname = _FUNCS.get(type(e).__name__)
     if fname is not None:
-        return f"{fname}(" + ", ".join(_c(a) for a in e.args) + ")"
+        return f"{fname}(" + ", ".join(c_expression(a) for a in e.args) + ")"
     raise NotImplementedError(f"no C form for {type(e).__name__} ({e})")
 
 
@@ -211,7 +220,7 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     used = lambda text: [line for n, line in zip(names, unpack) if re.search(rf"\b{n}\b", text)]
     chunks = []
     for k in range(0, len(replacements), CHUNK):
-        stmts = "\n".join(f"    w[{str(s)[1:]}] = {fix(_c(e))};" for s, e in replacements[k:k + CHUNK])
+        stmts = "\n".join(f"    w[{str(s)[1:]}] = {fix(c_expression(e))};" for s, e in replacements[k:k + CHUNK])
         chunks.append((f"hl_l{li}_c{k // CHUNK}{sfx}", "w", stmts))
     prog = layer["taylor"]
     if prog is not None:
@@ -222,7 +231,7 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     for name, arr, stmts in chunks:
         out.append(f"static void {name}(const {T} *restrict a, {T} *restrict {arr})\n{{\n"
                    + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
-    by_index = {i: _c(e) for i, e in zip(sym_index, reduced)}
+    by_index = {i: c_expression(e) for i, e in zip(sym_index, reduced)}
     by_index.update(taylor_out)
     outs = "\n".join(f"    out[{i}] = {fix(by_index[i])};" for i in range(n_out))
     nw = max(1, len(replacements))
@@ -252,8 +261,10 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     of (x_d, y_d, z_d, psi_d); ``P`` the eq. (13) matrices of every output, concatenated,
     ``P_j[k][i]`` = (F_j (A_j + B_j F_j)^k)[i]; ``F`` the gain rows, concatenated. Outputs:
     ``u[m]``, ``dets[L]`` (one determinant per layer), and, when not NULL, ``xi[sum r]`` and
-    ``v[n_outputs]``. Returns 0, or l + 1 when layer l's decoupling matrix is singular (zero or
-    non-finite determinant), or 100 + l when layer l produced a non-finite value.
+    ``v[n_outputs]``. Returns a :class:`~hierlin.codegen.abi.KernelStatus` code: 0, or
+    SINGULAR_LAYER + l (l + 1) when layer l's decoupling matrix is singular (zero or non-finite
+    determinant), or NONFINITE_LAYER + l (100 + l) when layer l produced a non-finite value
+    (l = number of layers: u).
     """
     parts = [_layer_functions(li, layer) for li, layer in enumerate(spec.layers)]
     g = _glue(spec)
@@ -279,6 +290,7 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
 
 
 _FAIL = re.compile(r"FAIL\(([^()]*)\)")
+SINGULAR_LAYER, NONFINITE_LAYER = KernelStatus.SINGULAR_LAYER, KernelStatus.NONFINITE_LAYER
 
 
 def _glue(spec: KernelSpec) -> dict:
@@ -308,7 +320,7 @@ def _glue(spec: KernelSpec) -> dict:
             else:
                 lines.append(f"    a[{pos}] = vj[{vj_off[c] + k}];")
         assemble.append(lines)
-        lines = [f"    for (i = 0; i < {layer['n_out']}; i++) if (!isfinite(out[i])) FAIL({100 + li});"]
+        lines = [f"    for (i = 0; i < {layer['n_out']}; i++) if (!isfinite(out[i])) FAIL({NONFINITE_LAYER.code(li)});"]
         pos = 0
         for j, r in enumerate(layer["degrees"]):
             g = layer["first"] + j
@@ -327,7 +339,7 @@ def _glue(spec: KernelSpec) -> dict:
         lines = []
         if m == 1:
             lines.append(f"    dets[{li}] = out[{bpos}];")
-            lines.append(f"    if (dets[{li}] == 0.0) FAIL({li + 1});")
+            lines.append(f"    if (dets[{li}] == 0.0) FAIL({SINGULAR_LAYER.code(li)});")
             lines.append(f"    u[{layer['inputs'][0]}] = (v[{layer['first']}] - out[{rpos}]) / out[{bpos}];")
         else:
             lines.append("    {")
@@ -339,18 +351,18 @@ def _glue(spec: KernelSpec) -> dict:
             lines.append(f"            p = k; for (i = k + 1; i < {m}; i++) if (fabs(M[i][k]) > fabs(M[p][k])) p = i;")
             lines.append(f"            if (p != k) {{ for (j = 0; j <= {m}; j++) {{ f = M[k][j]; M[k][j] = M[p][j]; M[p][j] = f; }} det = -det; }}")
             lines.append("            piv = M[k][k]; det *= piv;")
-            lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; FAIL({li + 1}); }}")
+            lines.append(f"            if (piv == 0.0) {{ dets[{li}] = 0.0; FAIL({SINGULAR_LAYER.code(li)}); }}")
             lines.append("            rpiv[k] = 1.0 / piv;  /* one division per pivot: divisions are the slow, serial part */")
             lines.append(f"            for (i = k + 1; i < {m}; i++) {{ f = M[i][k] * rpiv[k]; for (j = k; j <= {m}; j++) M[i][j] -= f * M[k][j]; }}")
             lines.append("        }")
             lines.append(f"        dets[{li}] = det;")
-            lines.append(f"        if (!isfinite(det)) FAIL({li + 1});")
+            lines.append(f"        if (!isfinite(det)) FAIL({SINGULAR_LAYER.code(li)});")
             lines.append(f"        for (i = {m} - 1; i >= 0; i--) {{ f = M[i][{m}]; for (j = i + 1; j < {m}; j++) f -= M[i][j] * M[j][{m}]; M[i][{m}] = f * rpiv[i]; }}")
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = M[{j}][{m}];")
             lines.append("    }")
         solve.append(lines)
-    tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({100 + L});"]
+    tail = [f"    for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) FAIL({NONFINITE_LAYER.code(L)});"]
     return dict(assemble=assemble, consume=consume, solve=solve, tail=tail, vj_off=vj_off,
                 n_vj=max(1, vj_off[-1]), max_args=max(len(layer["args"]) for layer in spec.layers),
                 max_out=max(layer["n_out"] for layer in spec.layers))
@@ -455,7 +467,7 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
         # all outputs finite, for every lane at once: 0 * y is 0 for finite y and NaN otherwise
         lines.append(f"    nf = hv_zero; for (i = 0; i < {layer['n_out']}; i++) nf += 0.0 * outv[i];")
         lines += lane_loop
-        lines.append(f"        if (nf[l] != 0.0) {{ rc[l] = {100 + li}; continue; }}")
+        lines.append(f"        if (nf[l] != 0.0) {{ rc[l] = {NONFINITE_LAYER.code(li)}; continue; }}")
         lines.append(f"        for (i = 0; i < {layer['n_out']}; i++) out[i] = outv[i][l];")
         assert "isfinite(out[i])" in g["consume"][li][0]  # done above for all lanes at once
         lines += [lane_fail(t, label) for t in g["consume"][li][1:]]
@@ -469,9 +481,9 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
             lines += _vector_solve(m, bpos, bpos + m * m)
             label = f"fin_end_{li}"
             lines += lane_loop
-            lines.append(f"        if (zp[l]) {{ dets[{li}] = 0.0; rc[l] = {li + 1}; continue; }}")
+            lines.append(f"        if (zp[l]) {{ dets[{li}] = 0.0; rc[l] = {SINGULAR_LAYER.code(li)}; continue; }}")
             lines.append(f"        dets[{li}] = det[l];")
-            lines.append(f"        if (!isfinite(det[l])) {{ rc[l] = {li + 1}; continue; }}")
+            lines.append(f"        if (!isfinite(det[l])) {{ rc[l] = {SINGULAR_LAYER.code(li)}; continue; }}")
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = MV[{j}][{m}][l];")
         if last:
@@ -485,38 +497,59 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     return "\n".join(parts) + "\n" + "\n".join(lines) + "\n"
 
 
-def reference_c_source(prefix: str = "hl") -> str:
-    """C of the references the compiled paths evaluate themselves.
+def reference_template() -> str:
+    """``reference.c`` (package data): the C of the references' C forms, with its @NAME@
+    placeholders."""
+    return resources.files("hierlin.codegen").joinpath("reference.c").read_text(encoding="utf-8")
 
-    ``{prefix}_reference(kind, params, t, K, ref)`` writes ref[k*4 + c] for k = 0..K:
-    kind 1 = Saddle (period, radius, amplitude, offset), kind 2 = Hover (x, y, z, yaw).
+
+def reference_c_source(prefix: str = "hl") -> str:
+    """C of ``static void {prefix}_reference(kind, rp, t, K, ref)``: the jet of a reference from
+    its C form (:mod:`hierlin.references.c_form`), ref[4 k + c] = k-th derivative of column c,
+    k = 0..K.
+
+    Parameters
+    ----------
+    prefix : str
+        Name prefix of the C function.
+
+    Returns
+    -------
+    str
     """
-    return f"""
-static void {prefix}_reference(int kind, const double *rp, double t, int K, double *ref)
-{{
-    int k;
-    for (k = 0; k <= K; k++) {{ ref[4 * k] = ref[4 * k + 1] = ref[4 * k + 2] = ref[4 * k + 3] = 0.0; }}
-    if (kind == 1) {{
-        /* d^k/dt^k A cos(w t + phi) = A w^k cos(w t + phi + k pi/2): one cos and one sin per
-           frequency, the phase shifts cycle through (c, -s, -c, s) */
-        const double pi = 3.14159265358979323846;
-        const double w = 2.0 * pi / rp[0], r = rp[1], amp = rp[2], off = rp[3];
-        /* one sine and one cosine: the double frequency by the double-angle formulas */
-        const double c1 = cos(w * t), s1 = sin(w * t), c2 = (c1 - s1) * (c1 + s1), s2 = 2.0 * s1 * c1;
-        const double cx[4] = {{c1, -s1, -c1, s1}}, cy[4] = {{s1, c1, -s1, -c1}}, cz[4] = {{c2, -s2, -c2, s2}};
-        double wk = 1.0, w2k = 1.0;
-        for (k = 0; k <= K; k++) {{
-            ref[4 * k + 0] = r * wk * cx[k & 3];
-            ref[4 * k + 1] = r * wk * cy[k & 3];
-            ref[4 * k + 2] = amp * w2k * cz[k & 3];
-            wk *= w; w2k *= 2.0 * w;
-        }}
-        ref[2] += off;
-    }} else if (kind == 2) {{
-        ref[0] = rp[0]; ref[1] = rp[1]; ref[2] = rp[2]; ref[3] = rp[3];
-    }}
-}}
-"""
+    src = reference_template().replace("@PREFIX@", prefix)
+    for kind in ReferenceKind:
+        src = src.replace(f"@KIND_{kind.name}@", str(int(kind)))
+    return src
+
+
+def dynamics_c_source(system, n_inputs: int) -> str:
+    """C of ``hl_dynamics(x, u, xdot)`` = f0(x) + sum_i g_i(x) u_i from the symbolic system,
+    printed like the kernel (:func:`c_expression`).
+
+    Parameters
+    ----------
+    system : ControlAffineSystem
+        Its drift f0 and input fields g_i.
+    n_inputs : int
+        Number of inputs.
+
+    Returns
+    -------
+    str
+    """
+    us = [se.Symbol(f"u_in{i}") for i in range(n_inputs)]
+    exprs = [d + sum((g[k] * us[i] for i, g in enumerate(system.fields) if g[k] != 0), se.Integer(0))
+             for k, d in enumerate(system.drift)]
+    rep, red = se.cse(exprs)
+    lines = ["static void hl_dynamics(const double *restrict x, const double *restrict u, double *restrict xdot)", "{",
+             f"    double w[{max(1, len(rep))}];", "    (void)w;"]
+    lines += [f"    const double {SYMBOL_PREFIX}{s} = x[{i}];" for i, s in enumerate(system.states)]
+    lines += [f"    const double {SYMBOL_PREFIX}{s} = u[{i}];" for i, s in enumerate(us)]
+    lines += [f"    w[{str(s)[1:]}] = {c_expression(e)};" for s, e in rep]
+    lines += [f"    xdot[{i}] = {c_expression(e)};" for i, e in enumerate(red)]
+    lines.append("}")
+    return "\n".join(lines) + "\n"
 
 
 def _c_array(name: str, values) -> str:
@@ -527,31 +560,43 @@ def _c_array(name: str, values) -> str:
 def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     """Write ``{name}.c`` and ``{name}.h``: dependency-free C99 with
 
-    ``int hierlin_control(double t, const double x[19], double u[4], double diag[2])``
+    ``int {name}_control(double t, const double x[19], double u[4], double diag[2])``
 
     returning 0 at a regular state and nonzero at a singular one (diag = beta1, det beta2), with
-    the gains and the reference (Saddle or Hover, its parameters baked in) generated in. No
-    allocation, no mutable globals, only <math.h>.
+    the gains and the reference (any reference with a C form, its parameter vector baked in)
+    generated in. No allocation, no mutable globals, only <math.h>.
+
+    Parameters
+    ----------
+    controller : HierarchicalController
+        The controller to export; its reference must have a C form
+        (:meth:`~hierlin.references.base.Reference.c_form`).
+    folder : str or Path
+        Where the two files are written (created if missing).
+    name : str
+        Base name of the files and prefix of the C functions.
+
+    Returns
+    -------
+    (Path, Path)
+        The ``.c`` and ``.h`` files.
     """
-    from pathlib import Path
-
-    from hierlin.codegen.build import reference_kind
-
-    kind, rp = reference_kind(controller.reference)
-    if kind == 0:
-        from hierlin.errors import InvalidInputError
-
+    form = controller.reference.c_form()
+    if form is None:
         raise InvalidInputError(
             f"the C99 export generates the reference in; {type(controller.reference).__name__} has no "
-            "C form (supported: Saddle, Hover)")
+            "C form (Reference.c_form() returns None; the shipped references Saddle, Hover, Circle, "
+            "FigureEight, Step and Waypoints have one)")
+    kind, rp = form
     spec = kernel_spec(controller.linearization, controller._law, controller._periodic,
                        tuple(int(v.shape[0]) - 1 for v in controller._vjet), controller.reference_order)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     P, F = controller._packed_gains()
     n, m, L = spec.n_states, spec.n_inputs, len(spec.layers)
-    header = f"""/* {name}.h — generated by hierlin {_version()}: hierarchical-linearization controller
- * for the quadrotor with a cable-suspended load (Saddle/Hover reference and gains baked in).
+    ref_name = type(controller.reference).__name__
+    header = f"""/* {name}.h — generated by hierlin {__version__}: hierarchical-linearization controller
+ * for the quadrotor with a cable-suspended load (reference {ref_name} and gains baked in).
  *
  * State x[19]: q (scalar first, body->world) [0:4], Omega_B (body) [4:7], x_L [7:10], v_L [10:13],
  * p (unit, drone->load) [13:16], omega (cable, (p, omega) = 0) [16:19]; SI units.
@@ -563,7 +608,7 @@ def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
 extern "C" {{
 #endif
 /* Returns 0 at a regular state; 1 when beta1 = 0, 2 when det(beta2) = 0 or is not finite,
- * 100 + l when a denominator of layer l vanishes, {100 + L} when u is not finite.
+ * 100 + l when a denominator of layer l vanishes, {NONFINITE_LAYER.code(L)} when u is not finite.
  * diag[0] = beta1, diag[1] = det(beta2). No allocation, no globals, reentrant. */
 int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}]);
 #ifdef __cplusplus
@@ -571,7 +616,8 @@ int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}
 #endif
 #endif
 """
-    body = f"""/* {name}.c — generated by hierlin {_version()}; C99, depends on <math.h> only. */
+    body = f"""/* {name}.c — generated by hierlin {__version__}; C99, depends on <math.h> only.
+ * Reference: {ref_name} (C form of kind {int(kind)}, {np.size(rp)} parameters). */
 #include <math.h>
 #include "{name}.h"
 {reference_c_source(name)}
@@ -582,16 +628,10 @@ int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}
 {_c_array("F", F)}
 {_c_array("RP", rp)}
     double ref[{(spec.ref_order + 1) * 4}];
-    {name}_reference({kind}, RP, t, {spec.ref_order}, ref);
+    {name}_reference({int(kind)}, RP, t, {spec.ref_order}, ref);
     return {name}_kernel(x, ref, P, F, u, diag, 0, 0);
 }}
 """
     (folder / f"{name}.h").write_text(header)
     (folder / f"{name}.c").write_text(body)
     return folder / f"{name}.c", folder / f"{name}.h"
-
-
-def _version():
-    from hierlin._version import __version__
-
-    return __version__

@@ -1,6 +1,6 @@
 """Controllers to compare with, on the same interface as the hierarchical controller
 (``ctrl(t, x) -> u``, ``ctrl.control_unchecked(t, x)``, ``ctrl.reference``), usable with every
-option of :func:`hierlin.sim.api`.
+option of :func:`hierlin.simulate`.
 
 * :class:`HoverLQR` — the linearization of eqs. (1)-(7) at hover with an LQR on 16 minimal
   coordinates, tracking the reference's position and velocity: the simple baseline.

@@ -27,7 +27,9 @@ import numpy as np
 import symengine as se
 
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
+from hierlin.constraints import MonitorSpec
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
+from hierlin.status import Status
 from hierlin.engine.gains import closed_loop_matrix, resolve_gain
 from hierlin.engine.linearization import Layer, Linearization, linearize
 from hierlin.quadload.model import QuadLoad
@@ -36,7 +38,7 @@ from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference
 from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
 from hierlin.engine.symbolic import parse_signal, signal
 
-__all__ = ["Diagnostics", "LinearizingController", "HierarchicalController", "quad_load_layers"]
+__all__ = ["Diagnostics", "LinearizingController"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -198,6 +200,7 @@ class LinearizingController:
                 P = M @ P
             self._vjet.append(np.array(rows).reshape(K + 1, F.size))
         self._plans = _plans_from_law(law)
+        self._layer_names = tuple(layer.get("name", f"layer {i + 1}") for i, layer in enumerate(law["layers"]))
         self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
         self.backend = "python"
         self._kernel = None
@@ -250,21 +253,12 @@ class LinearizingController:
         return P, F
 
     def _attach_kernel(self, module):
-        from hierlin.codegen.build import reference_kind
+        from hierlin.codegen.abi import pack_ctx
 
-        kind, rp = reference_kind(self.reference)
-        checks = self._state_checks
-        head = [float(kind), *rp.tolist(), float(checks["tol"]), float(len(checks["unit"]))]
-        for a, n in checks["unit"]:
-            head += [float(a), float(n)]
-        head.append(float(len(checks["ortho"])))
-        for a, b in checks["ortho"]:
-            head += [float(a), float(b)]
-        P, F = self._packed_gains()
-        offP = len(head) + 2
-        head += [float(offP), float(offP + P.size)]
-        self._ctx = np.concatenate([np.array(head), P, F])
-        self._ref_kind = kind
+        # the reference's C form (None: kind 0, its jet is passed in from Python on every call)
+        form = self.reference.c_form()
+        self._ctx = pack_ctx(form, self._state_checks, *self._packed_gains())
+        self._ref_kind = 0 if form is None else int(form[0])
         self._kernel = module
         self.backend = "compiled"
         self._n_layers = len(self._plans)
@@ -457,23 +451,51 @@ class LinearizingController:
         its state already, such as the simulator, which watches the determinants itself)."""
         return self._evaluate(np.asarray(t, dtype=float), x)
 
-    def monitor_names(self) -> tuple:
-        """Names of the singularity monitors that :meth:`monitors` returns, in order.
+    def monitor_specs(self) -> tuple:
+        """The singularity monitors (:class:`~hierlin.constraints.MonitorSpec`): the decoupling
+        determinant of each layer ("beta1", "det_beta2", ...), whose zero ends a run; the sign
+        at regular states is not known for a general system (0: only a zero crossing is
+        singular)."""
+        return tuple(MonitorSpec(p.monitor, Status.SINGULAR_BETA1 if i == 0 else Status.SINGULAR_DECOUPLING,
+                                 f"the decoupling matrix of {name} is singular", sign=0)
+                     for i, (p, name) in enumerate(zip(self._plans, self._layer_names)))
 
-        Each monitor is a scalar that is nonzero at regular states and changes sign (crosses
-        zero) where the linearization becomes singular; the simulator locates its zeros.
-        Here: the decoupling determinant of each layer ("beta1", "det_beta2", ...).
-        """
-        return tuple(p.monitor for p in self._plans)
+    def monitor_names(self) -> tuple:
+        """Names of the monitors of :meth:`monitor_specs`, in order."""
+        return tuple(s.name for s in self.monitor_specs())
 
     def monitor_signs(self):
-        """The sign each monitor has at regular states, or None when unknown (then only a zero
-        crossing is singular)."""
-        return None
+        """The sign of each monitor at regular states (0: unknown)."""
+        return tuple(s.sign for s in self.monitor_specs())
 
-    def monitors(self, t, x, d: Diagnostics) -> list:
-        """Values of the monitors of :meth:`monitor_names` at (t, x) from diagnostics d."""
+    def monitor_values(self, t, x, d) -> list:
+        """Values of the monitors of :meth:`monitor_specs` at (t, x) from the diagnostics d of
+        the same point (:meth:`evaluate_fast`)."""
         return [float(np.real(v)) for v in d.dets]
+
+    monitors = monitor_values
+
+    def monitor_values_batch(self, t, X) -> np.ndarray:
+        """The monitors along samples (K, n_monitors), from the batch kernel where it runs."""
+        _, _, dets = self.trajectory_values(np.asarray(t, dtype=float), X)
+        return np.asarray(dets, dtype=float).reshape(len(X), -1)
+
+    @property
+    def periodic_outputs(self) -> dict:
+        """``{output index: period}`` of the outputs wrapped into (-period/2, period/2]."""
+        return dict(self._periodic)
+
+    def reset(self) -> None:
+        """Nothing to reset: the law is a static state feedback (the Controller contract)."""
+
+    def kernel_handle(self):
+        """(compiled module, ctx) for the compiled closed loop, or None on the Python backend."""
+        return None if self._kernel is None else (self._kernel, self._ctx)
+
+    def evaluate_fast(self, t: float, x: np.ndarray):
+        """u, dets and v at (t, x), for a simulation loop (no validation; the compiled kernel
+        where it accepts the state, else the generated Python)."""
+        return self._evaluate_fast(t, x)
 
     def singular_condition(self, t, x):
         """(name, sentence) of the physical condition met at a singular state, or (None, "")
@@ -689,121 +711,3 @@ def _plans_from_law(law: dict) -> tuple:
     plans = tuple(plans)
     _PLANS_CACHE[key] = (law, plans)
     return plans
-
-
-def quad_load_layers(states) -> tuple:
-    """The paper's layers (§3.2) over the 19 state symbols.
-
-    Layer 1: h1 = x_Lz - z_d with the thrust f. Layer 2: h2 = x_Lx - x_d, h3 = x_Ly - y_d,
-    h4 = psi - psi_d with M1, M2, M3.
-    """
-    q = states[0:4]
-    psi = yaw_of_quat(q, atan2=se.atan2)
-    layer1 = Layer(outputs=(states[9] - signal("z_d"),), inputs=("f",), name="layer 1",
-                   output_names=("h1",), virtual_inputs=("v1",))
-    layer2 = Layer(outputs=(states[7] - signal("x_d"), states[8] - signal("y_d"), psi - signal("psi_d")),
-                   inputs=("M1", "M2", "M3"), name="layer 2", output_names=("h2", "h3", "h4"),
-                   virtual_inputs=("v2", "v3", "v4"))
-    return layer1, layer2
-
-
-@functools.lru_cache(maxsize=16)
-def _quad_load_linearization(params: QuadLoadParams) -> Linearization:
-    system = QuadLoad(params).symbolic()
-    return linearize(system, quad_load_layers(system.states))
-
-
-#: Bump when the engine, the paper's layers or the generated code change in a way the package
-#: version does not show (the version is in the cache key too).
-ENGINE_REVISION = 2
-
-_QL_LAW: dict = {}
-
-
-class HierarchicalController(LinearizingController):
-    """The paper's controller (eqs. 9, 10, 13, 14) for :class:`~hierlin.quadload.model.QuadLoad`.
-
-    Parameters
-    ----------
-    model : QuadLoad
-    reference : Reference
-        E.g. :class:`~hierlin.references.base.Saddle`.
-    gains : sequence of 4, optional
-        Gains of the chains h1 (r = 2), h2, h3 (r = 6), h4 (r = 2); each None (LQR with Q = I,
-        R = 1, the paper's choice), ``LQR(Q, R)``, ``Poles([...])`` or an explicit row.
-    singular_tol : float
-        See :class:`LinearizingController`.
-    backend : {"auto", "compiled", "python"}
-        "compiled": generated C built with the system compiler (cached on disk, see
-        :mod:`hierlin.codegen.build`); "python": generated Python only; "auto" (default): compiled
-        when a C compiler is available, else Python with a warning.
-
-    Examples
-    --------
-    >>> import hierlin as hl
-    >>> ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(period=7.0))
-    >>> ctrl.relative_degrees, ctrl.dimension
-    (((2,), (6, 6, 2)), 16)
-    """
-
-    def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
-                 singular_tol: float = 1e-12, backend: str = "auto"):
-        if not isinstance(model, QuadLoad):
-            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
-        self.model = model
-        params = model.params
-        checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": MANIFOLD_TOL}
-        common = dict(state_validator=validate_state, periodic_outputs={3: _TWO_PI},
-                      singular_tol=singular_tol, state_checks=checks,
-                      _lin_factory=lambda: _quad_load_linearization(params))
-        key = None
-        module = law = None
-        if backend != "python":
-            from hierlin.codegen.build import cache_key, lookup
-
-            key = cache_key({"system": "quad_load", "layers": "paper", "params": params.as_dict(),
-                             "version": _version(), "revision": ENGINE_REVISION})
-            hit = lookup(key)
-            if hit is not None:
-                module, meta = hit
-                law = _QL_LAW.setdefault(key, meta["law"])
-        lin = None if law is not None else _quad_load_linearization(params)
-        super().__init__(lin, reference, gains, backend=backend, _law=law, _module=module,
-                         _cache_key=key, **common)
-
-    def monitor_names(self) -> tuple:
-        """("beta1", "det_beta2", "R33", "N1"): the decoupling determinants and the two
-        conditions of §3.3 that det(beta2) does not show by a sign change: R(3,3) = 0 (thrust in
-        the horizontal plane; the Z-Y-X yaw output is singular there too, so det beta2 need not
-        vanish) and N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2,
-        and on the closed loop the tension is m_L N1 / |p3|)."""
-        return super().monitor_names() + ("R33", "N1")
-
-    def monitor_signs(self):
-        """All four monitors are positive at hover and on regular trajectories."""
-        return (1, 1, 1, 1)
-
-    def singular_condition(self, t, x):
-        """The condition of §3.3 nearest to zero at (t, x): N1 = x_Lz'' + g (relative to g),
-        p3, R(3,3) or (p, R e3)."""
-        from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
-
-        P = self.model.params
-        ref = self.reference.derivatives(float(t), 2)
-        xi1 = np.array([x[9] - ref[0, 2], x[12] - ref[1, 2]])
-        N1 = float(self._F[0] @ xi1) + P.g + float(ref[2, 2])
-        cond = physical_conditions(x, N1)
-        scaled = {k: abs(float(v)) / (P.g if k == "N1" else 1.0) for k, v in cond.items()}
-        name = min(scaled, key=scaled.get)
-        return name, f"{CONDITION_TEXT[name]} ({name} = {float(cond[name]):.3e})"
-
-    def monitors(self, t, x, d: Diagnostics) -> list:
-        vals = super().monitors(t, x, d)
-        q1, q2 = float(x[1]), float(x[2])
-        zdd = float(self.reference.derivatives(float(t), 2)[2, 2])
-        g = self.model.params.g
-        return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + g + zdd]
-
-    def __repr__(self):
-        return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "
-                f"gains={[F.round(4).tolist() for F in self._F]}, backend={self.backend!r})")

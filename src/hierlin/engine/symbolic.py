@@ -18,6 +18,8 @@ from typing import Callable, Sequence
 
 import symengine as se
 
+from hierlin.constraints import Orthogonal, UnitNorm
+
 __all__ = [
     "ControlAffineSystem",
     "signal",
@@ -64,6 +66,10 @@ class ControlAffineSystem:
         f(x), one expression per state.
     fields : tuple of tuple of Expr
         g_i(x) for each input i.
+    constraints : tuple
+        The manifold the state lives on, as :class:`~hierlin.constraints.UnitNorm` and
+        :class:`~hierlin.constraints.Orthogonal` (default: none). Simulations report
+        ``NORM_DRIFT`` on these and on no others; the compiled kernel checks them.
     """
 
     name: str
@@ -71,6 +77,7 @@ class ControlAffineSystem:
     inputs: tuple
     drift: tuple
     fields: tuple
+    constraints: tuple = ()
 
     def __post_init__(self):
         n = len(self.states)
@@ -78,13 +85,21 @@ class ControlAffineSystem:
             raise ValueError("drift and every input field must have one entry per state")
         if len(self.fields) != len(self.inputs):
             raise ValueError("one input field per input name is required")
+        cons = tuple(self.constraints)
+        for c in cons:
+            if not isinstance(c, (UnitNorm, Orthogonal)):
+                raise ValueError(f"constraints must be UnitNorm or Orthogonal objects; got {c!r}")
+            last = c.start + c.length if isinstance(c, UnitNorm) else max(c.a, c.b) + 3
+            if last > n:
+                raise ValueError(f"constraint {c!r} reaches past the {n} states")
+        object.__setattr__(self, "constraints", cons)
         for s in self.states:
             if parse_signal(s) is not None:
                 raise ValueError(f"state symbol {s} looks like a signal symbol (name__dk)")
 
     @classmethod
     def from_fields(cls, name: str, state_names: Sequence[str], input_names: Sequence[str],
-                    fields_fn: Callable):
+                    fields_fn: Callable, constraints: Sequence = ()):
         """Build from a function ``xs -> (f0 components, [g_i components])`` written with plain
         arithmetic (the same function that evaluates the numeric dynamics)."""
         states = tuple(se.Symbol(s) for s in state_names)
@@ -95,6 +110,7 @@ class ControlAffineSystem:
             inputs=tuple(input_names),
             drift=tuple(se.sympify(e) for e in f0),
             fields=tuple(tuple(se.sympify(e) for e in gi) for gi in g),
+            constraints=tuple(constraints),
         )
 
     @property

@@ -25,8 +25,11 @@ from __future__ import annotations
 import numpy as np
 
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.state import INPUT_DIM, STATE_DIM, quat_to_rot, validate_input, validate_state
+from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm
 from hierlin.errors import InvalidInputError
+from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, quat_to_rot, validate_input,
+                                    validate_state, yaw_of_quat)
+from hierlin.status import Status
 
 __all__ = ["QuadLoad", "control_affine_fields", "STATE_NAMES", "INPUT_NAMES"]
 
@@ -246,6 +249,44 @@ class QuadLoad:
         f = u[..., 0]
         return P.m_L * (P.m_B * P.l * np.sum(pdot * pdot, axis=-1)
                         - f * np.sum(p * Re3, axis=-1)) / P.m_total
+
+    # ------------------------------------------------------------------ the Plant contract
+    _CONSTRAINTS = (UnitNorm(0, 4, "q"), UnitNorm(13, 3, "p"), Orthogonal(13, 16, "(p, omega)"))
+    _MONITORS = (MonitorSpec("tension", Status.SLACK_CABLE,
+                             "the cable tension (the cable goes slack)", sign=1, priority=1),)
+
+    def project(self, x) -> np.ndarray:
+        """The nearest state on the manifold: q and p scaled to unit norm, omega's component
+        along p removed (a new array)."""
+        return normalize_state(x)
+
+    def constraints(self) -> tuple:
+        """‖q‖ = 1, ‖p‖ = 1, (p, omega) = 0."""
+        return self._CONSTRAINTS
+
+    def monitor_specs(self) -> tuple:
+        """The cable tension, positive while the cable is taut (the model's validity)."""
+        return self._MONITORS
+
+    def monitor_values(self, t, x: np.ndarray, u: np.ndarray, forces=None) -> np.ndarray:
+        """[tension] at a state (1,) or a batch (K, 1); ``forces`` = (F_L, F_B) external forces
+        (N, world; (3,) or (K, 3)) change it by (m_B (p, F_L) - m_L (p, F_B)) / (m_B + m_L)."""
+        T = np.asarray(self.tension_unchecked(x, u), dtype=float)
+        if forces is not None:
+            P = self.params
+            p = x[..., 13:16]
+            F_L, F_B = (np.asarray(F, dtype=float) for F in forces)
+            T = T + (-P.m_L * np.sum(p * F_B, axis=-1) + P.m_B * np.sum(p * F_L, axis=-1)) / P.m_total
+        return T[..., None]
+
+    def tracking_outputs(self, t, x: np.ndarray, reference) -> np.ndarray:
+        """h = (x_Lz - z_d, x_Lx - x_d, x_Ly - y_d, psi - psi_d) (psi wrapped), shape (K, 4): the
+        paper's outputs, for controllers without linearized coordinates."""
+        r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
+        h = np.stack([x[:, 9] - r[:, 2], x[:, 7] - r[:, 0], x[:, 8] - r[:, 1],
+                      yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
+        h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
+        return h
 
     def symbolic(self):
         """The model as a :class:`hierlin.engine.symbolic.ControlAffineSystem` of SymEngine expressions."""

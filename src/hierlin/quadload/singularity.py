@@ -19,7 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from hierlin._util import progress_bar
 from hierlin.errors import InvalidInputError
+from hierlin.quadload.analytic import analytic_solution
 from hierlin.quadload.flatness import flat_to_state
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.references.base import Saddle
@@ -146,8 +148,6 @@ def check_reference(reference, params: QuadLoadParams | None = None, *, t=None,
 
 def check_transient(controller, x0, t) -> SingularityReport:
     """Conditions along the analytic closed-loop solution from x0 (no simulation)."""
-    from hierlin.quadload.analytic import analytic_solution
-
     a = analytic_solution(controller, x0, np.asarray(t, dtype=float))
     return _report(a.t, a.x, a.flat.N1, a.flat.tension, controller)
 
@@ -167,11 +167,9 @@ def period_sweep(periods, params: QuadLoadParams | None = None, *, n_samples: in
     list of dict
         ``{"T", "regular", "condition", "t_first", "margins"}`` per period.
     """
-    from hierlin.sim.api import _progress_bar
-
     out = []
     periods = list(periods)
-    bar = _progress_bar(progress, len(periods))
+    bar = progress_bar(progress, len(periods), unit="period")
     for T in periods:
         rep = check_reference(Saddle(period=float(T), **(saddle_kwargs or {})), params, n_samples=n_samples)
         out.append({"T": float(T), "regular": rep.regular, "condition": rep.condition,

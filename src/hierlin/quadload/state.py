@@ -38,6 +38,7 @@ __all__ = [
     "validate_state",
     "normalize_state",
     "validate_input",
+    "as_float_array",
 ]
 
 STATE_DIM = 19
@@ -192,7 +193,21 @@ def rot_to_quat(R) -> np.ndarray:
     return out.reshape(R.shape[:-2] + (4,))
 
 
-def _as_float_array(value, name: str) -> np.ndarray:
+def as_float_array(value, name: str) -> np.ndarray:
+    """``value`` as a float64 array, or an :class:`~hierlin.errors.InvalidInputError` naming it.
+
+    Parameters
+    ----------
+    value : array_like
+        Real numbers (floats or integers, any shape); booleans, objects and strings are refused.
+    name : str
+        The argument's name, for the message.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 (the input itself when it is already a float64 array).
+    """
     try:
         arr = np.asarray(value)
     except Exception as exc:  # pragma: no cover - numpy raises many types here
@@ -249,7 +264,7 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
     InvalidInputError
         Naming the argument, the offending value (and row for a batch) and the fix.
     """
-    arr = _as_float_array(x, name)
+    arr = as_float_array(x, name)
     if arr.ndim not in (1, 2) or arr.shape[-1] != STATE_DIM:
         raise InvalidInputError(
             f"{name} must have shape (19,) or (N, 19) with the layout [q, Omega_B, x_L, v_L, p, "
@@ -294,7 +309,7 @@ def _check_manifold(arr, batch, name, tol):
 
 def validate_input(u, name: str = "u") -> np.ndarray:
     """Check an input u = [f, M1, M2, M3] of shape (4,) or (N, 4); finite float64."""
-    arr = _as_float_array(u, name)
+    arr = as_float_array(u, name)
     if arr.ndim not in (1, 2) or arr.shape[-1] != INPUT_DIM:
         raise InvalidInputError(
             f"{name} must have shape (4,) or (N, 4) with the layout [f, M1, M2, M3]; "

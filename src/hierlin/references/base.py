@@ -6,6 +6,11 @@ The protocol is small (see :class:`Reference`): a subclass implements
 ``[..., k, :]`` is the k-th time derivative of ``(x_d, y_d, z_d, psi_d)`` in m and rad. It may
 set ``max_order`` to the highest order it can supply; the controller checks that before it is
 used, since the x, y chains need order 6 and z's enters through eq. (9) up to order 6 too.
+
+A reference may also have a C form (:meth:`Reference.c_form`, :mod:`hierlin.references.c_form`):
+a kind and a parameter vector from which the compiled kernels evaluate the same jet in C. One
+without (the default for a user's subclass) still works with the compiled controller, its jet
+passed in from Python, but not in the compiled closed loop.
 """
 
 from __future__ import annotations
@@ -16,21 +21,25 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.errors import InvalidInputError
+from hierlin.references.c_form import ReferenceKind
 
-__all__ = ["Reference", "Saddle", "Hover", "FLAT_OUTPUT_NAMES"]
+__all__ = ["Reference", "Saddle", "Hover", "FLAT_OUTPUT_NAMES", "validate_time", "validate_order",
+           "cos_derivatives"]
 
 #: Column order of a reference's flat outputs.
 FLAT_OUTPUT_NAMES = ("x_d", "y_d", "z_d", "psi_d")
 
 
-def _check_time(t) -> np.ndarray:
+def validate_time(t) -> np.ndarray:
+    """``t`` as a float array, refused (InvalidInputError) unless finite."""
     arr = np.asarray(t, dtype=float)
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(f"t must be finite; got {t!r}")
     return arr
 
 
-def _check_order(order) -> int:
+def validate_order(order) -> int:
+    """``order`` as an int, refused (InvalidInputError) unless a nonnegative integer."""
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
         raise InvalidInputError(f"order must be a nonnegative integer; got {order!r}")
     return int(order)
@@ -40,10 +49,34 @@ class Reference(ABC):
     """Base class of references (flat outputs x_d, y_d, z_d in m and psi_d in rad).
 
     Subclasses implement :meth:`derivatives`; ``max_order`` (None: unlimited) states the highest
-    derivative they supply.
+    derivative they supply; :meth:`c_form` (optional) lets the compiled kernels evaluate them
+    in C.
     """
 
     max_order: int | None = None
+
+    def __init_subclass__(cls, **kwargs):
+        # A C form belongs to the derivatives it was written for: a subclass that brings its own
+        # derivatives (a Saddle with a twist, say) and no C form of its own gets none, instead
+        # of silently inheriting its parent's.
+        super().__init_subclass__(**kwargs)
+        if "derivatives" in cls.__dict__ and "c_form" not in cls.__dict__:
+            cls.c_form = Reference.c_form
+
+    def c_form(self) -> tuple[int, np.ndarray] | None:
+        """The reference as the compiled kernels evaluate it in C, or None (the default) when
+        it has none.
+
+        Returns
+        -------
+        (int, numpy.ndarray) or None
+            ``(kind, rp)``: a :class:`~hierlin.references.c_form.ReferenceKind` and its
+            parameter vector (layouts in :mod:`hierlin.references.c_form`), from which C
+            computes the same jet as :meth:`derivatives`. None: the jet is computed in Python
+            and passed to the kernel, and ``simulate(..., integrator="compiled")`` refuses the
+            reference.
+        """
+        return None
 
     @abstractmethod
     def derivatives(self, t, order: int) -> np.ndarray:
@@ -74,7 +107,7 @@ class Reference(ABC):
             )
 
 
-def _cos_derivatives(t: np.ndarray, amplitude: float, rate: float, phase: float,
+def cos_derivatives(t: np.ndarray, amplitude: float, rate: float, phase: float,
                      order: int) -> np.ndarray:
     """d^k/dt^k A cos(rate t + phase) = A rate^k cos(rate t + phase + k pi/2), k = 0..order."""
     k = np.arange(order + 1)
@@ -116,14 +149,18 @@ class Saddle(Reference):
         """The same saddle with another period."""
         return Saddle(period, self.radius, self.amplitude, self.offset)
 
+    def c_form(self) -> tuple[int, np.ndarray]:
+        """``(ReferenceKind.SADDLE, [period, radius, amplitude, offset])``."""
+        return int(ReferenceKind.SADDLE), np.array([self.period, self.radius, self.amplitude, self.offset])
+
     def derivatives(self, t, order: int) -> np.ndarray:
-        t = _check_time(t)
-        order = _check_order(order)
+        t = validate_time(t)
+        order = validate_order(order)
         w = 2 * np.pi / self.period
         out = np.zeros(t.shape + (order + 1, 4))
-        out[..., 0] = _cos_derivatives(t, self.radius, w, 0.0, order)
-        out[..., 1] = _cos_derivatives(t, self.radius, w, -np.pi / 2, order)
-        out[..., 2] = _cos_derivatives(t, self.amplitude, 2 * w, 0.0, order)
+        out[..., 0] = cos_derivatives(t, self.radius, w, 0.0, order)
+        out[..., 1] = cos_derivatives(t, self.radius, w, -np.pi / 2, order)
+        out[..., 2] = cos_derivatives(t, self.amplitude, 2 * w, 0.0, order)
         out[..., 0, 2] += self.offset
         return out
 
@@ -152,9 +189,13 @@ class Hover(Reference):
         object.__setattr__(self, "position", tuple(float(v) for v in pos))
         object.__setattr__(self, "yaw", float(self.yaw))
 
+    def c_form(self) -> tuple[int, np.ndarray]:
+        """``(ReferenceKind.HOVER, [x, y, z, yaw])``."""
+        return int(ReferenceKind.HOVER), np.array([*self.position, self.yaw])
+
     def derivatives(self, t, order: int) -> np.ndarray:
-        t = _check_time(t)
-        order = _check_order(order)
+        t = validate_time(t)
+        order = validate_order(order)
         out = np.zeros(t.shape + (order + 1, 4))
         out[..., 0, :3] = self.position
         out[..., 0, 3] = self.yaw

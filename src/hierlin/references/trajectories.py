@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from hierlin.errors import InvalidInputError
-from hierlin.references.base import Reference, _check_order, _check_time, _cos_derivatives
+from hierlin.references.base import Reference, cos_derivatives, validate_order, validate_time
+from hierlin.references.c_form import piecewise_polynomial_c_form, sinusoids_c_form
 
 __all__ = ["Circle", "FigureEight", "Step", "Waypoints", "min_derivative_spline", "load_waypoints"]
 
@@ -77,12 +78,20 @@ class Circle(Reference):
         object.__setattr__(self, "height", _finite("height", self.height))
         object.__setattr__(self, "yaw", _finite("yaw", self.yaw))
 
+    def c_form(self) -> tuple[int, np.ndarray]:
+        """Sum of sinusoids (:func:`~hierlin.references.c_form.sinusoids_c_form`): x = c_x +
+        r cos(w t), y = c_y + r cos(w t - pi/2), z and psi constant."""
+        w = 2 * np.pi / self.period
+        return sinusoids_c_form([(self.center[0], [(self.radius, w, 0.0)]),
+                                 (self.center[1], [(self.radius, w, -np.pi / 2)]),
+                                 (self.height, []), (self.yaw, [])])
+
     def derivatives(self, t, order: int) -> np.ndarray:
-        t, order = _check_time(t), _check_order(order)
+        t, order = validate_time(t), validate_order(order)
         w = 2 * np.pi / self.period
         out = np.zeros(t.shape + (order + 1, 4))
-        out[..., 0] = _cos_derivatives(t, self.radius, w, 0.0, order)
-        out[..., 1] = _cos_derivatives(t, self.radius, w, -np.pi / 2, order)
+        out[..., 0] = cos_derivatives(t, self.radius, w, 0.0, order)
+        out[..., 1] = cos_derivatives(t, self.radius, w, -np.pi / 2, order)
         out[..., 0, 0] += self.center[0]
         out[..., 0, 1] += self.center[1]
         out[..., 0, 2] = self.height
@@ -124,13 +133,22 @@ class FigureEight(Reference):
         for name in ("height", "climb", "yaw"):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
 
+    def c_form(self) -> tuple[int, np.ndarray]:
+        """Sum of sinusoids (:func:`~hierlin.references.c_form.sinusoids_c_form`), each sine
+        written sin(a) = cos(a - pi/2) as in :meth:`derivatives`."""
+        w = 2 * np.pi / self.period
+        return sinusoids_c_form([(0.0, [(self.size, w, -np.pi / 2)]),
+                                 (0.0, [(self.size / 2, 2 * w, -np.pi / 2)]),
+                                 (self.height, [(self.climb, w, -np.pi / 2)]),
+                                 (self.yaw, [])])
+
     def derivatives(self, t, order: int) -> np.ndarray:
-        t, order = _check_time(t), _check_order(order)
+        t, order = validate_time(t), validate_order(order)
         w = 2 * np.pi / self.period
         out = np.zeros(t.shape + (order + 1, 4))
-        out[..., 0] = _cos_derivatives(t, self.size, w, -np.pi / 2, order)
-        out[..., 1] = _cos_derivatives(t, self.size / 2, 2 * w, -np.pi / 2, order)
-        out[..., 2] = _cos_derivatives(t, self.climb, w, -np.pi / 2, order)
+        out[..., 0] = cos_derivatives(t, self.size, w, -np.pi / 2, order)
+        out[..., 1] = cos_derivatives(t, self.size / 2, 2 * w, -np.pi / 2, order)
+        out[..., 2] = cos_derivatives(t, self.climb, w, -np.pi / 2, order)
         out[..., 0, 2] += self.height
         out[..., 0, 3] = self.yaw
         return out
@@ -273,8 +291,13 @@ class Waypoints(Reference):
         """Order up to which the reference is continuous everywhere (C^k): min(2r - 2, r - 1)."""
         return min(2 * self.r - 2, self.r - 1)
 
+    def c_form(self) -> tuple[int, np.ndarray]:
+        """Piecewise polynomial (:func:`~hierlin.references.c_form.piecewise_polynomial_c_form`):
+        the knot times and each column's coefficients, as :meth:`derivatives` evaluates them."""
+        return piecewise_polynomial_c_form(self.times, self._coeffs)
+
     def derivatives(self, t, order: int) -> np.ndarray:
-        t, order = _check_time(t), _check_order(order)
+        t, order = validate_time(t), validate_order(order)
         times = np.asarray(self.times)
         out = np.zeros(t.shape + (order + 1, 4))
         for k in range(4):
@@ -309,6 +332,8 @@ class Step(Reference):
     t0: float = 1.0
     duration: float = 3.0
     yaw: float = 0.0
+    # the one-segment Waypoints over [0, duration] (built once, in __post_init__)
+    _path: "Waypoints" = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         for name in ("start", "end"):
@@ -319,11 +344,17 @@ class Step(Reference):
         object.__setattr__(self, "duration", _positive("duration", self.duration))
         object.__setattr__(self, "t0", _finite("t0", self.t0))
         object.__setattr__(self, "yaw", _finite("yaw", self.yaw))
+        object.__setattr__(self, "_path", Waypoints((self.start + (self.yaw,), self.end + (self.yaw,)),
+                                                    (0.0, self.duration)))
+
+    def c_form(self) -> tuple[int, np.ndarray]:
+        """The one-segment :class:`Waypoints` polynomial shifted by t0
+        (:func:`~hierlin.references.c_form.piecewise_polynomial_c_form`)."""
+        return piecewise_polynomial_c_form(self._path.times, self._path._coeffs, shift=self.t0)
 
     def derivatives(self, t, order: int) -> np.ndarray:
-        t = _check_time(t)
-        w = Waypoints((self.start + (self.yaw,), self.end + (self.yaw,)), (0.0, self.duration))
-        return w.derivatives(t - self.t0, order)
+        t = validate_time(t)
+        return self._path.derivatives(t - self.t0, order)
 
 
 def load_waypoints(path, *, total_time: float | None = None, r: int = 7) -> Waypoints:

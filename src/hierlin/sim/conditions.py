@@ -1,13 +1,11 @@
-"""Realistic flight conditions for :func:`hierlin.sim.api`: sample-and-hold control at a rate,
-measurement delay, actuator limits, seeded measurement noise, external forces on the load and
-the drone (constant, gust, seeded random). Model mismatch needs no option: pass a plant whose
-parameters differ from the controller's.
+"""Options of the simulation loops, as data: the ODE solver (:class:`Solver`), sample-and-hold
+control (:class:`SampleAndHold`: rate, delay, actuator limits, seeded measurement noise,
+external forces on the load and the drone: constant, gust, seeded random), the MuJoCo plant
+(:class:`MujocoOptions`). Model mismatch needs no option: pass a plant whose parameters differ
+from the controller's.
 
-With any of these, the run is integrated interval by interval between control instants with
-classical RK4 substeps (at most ``max_substep`` = 1 ms; the held input is constant on each
-interval, so the integrator sees a smooth right-hand side), the controller is evaluated at the
-control instants on the *measured* state, and the monitors are checked at every instant
-(located to one control period).
+With a :class:`SampleAndHold`, the run is integrated interval by interval between control
+instants with classical RK4 substeps (:mod:`hierlin.sim.sampled`).
 """
 
 from __future__ import annotations
@@ -18,7 +16,17 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError, SingularStateError
 
-__all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance"]
+__all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
+           "MujocoOptions"]
+
+
+def _positive(name, v, *, allow_inf=False):
+    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.floating, np.integer)) \
+        and (np.isfinite(v) or (allow_inf and v == np.inf)) and v > 0
+    if not ok:
+        raise InvalidInputError(f"{name} must be a positive {'number' if allow_inf else 'finite number'}; "
+                                f"got {name} = {v!r}")
+    return float(v)
 
 
 @dataclass(frozen=True)
@@ -31,6 +39,8 @@ class ActuatorLimits:
 
     def __post_init__(self):
         M = np.broadcast_to(np.asarray(self.M_max, dtype=float), (3,))
+        if np.isnan(self.f_max) or np.isnan(self.f_min) or np.any(np.isnan(M)):
+            raise InvalidInputError(f"limits must not be NaN (use inf for no limit); got {self!r}")
         if not (self.f_max > self.f_min >= 0) or np.any(M <= 0):
             raise InvalidInputError(f"limits need f_max > f_min >= 0 and M_max > 0; got {self!r}")
         object.__setattr__(self, "M_max", tuple(M.tolist()))
@@ -71,6 +81,17 @@ class MeasurementNoise:
     cable: float = 0.0
     cable_rate: float = 0.0
     seed: int = 0
+
+    def std_for(self, plant) -> np.ndarray:
+        """The per-state standard deviations for ``plant``: the blocks above for the quad-load
+        layout (``plant.state_names`` of :class:`~hierlin.quadload.model.QuadLoad`)."""
+        from hierlin.quadload.model import STATE_NAMES
+
+        if tuple(getattr(plant, "state_names", ())) != STATE_NAMES:
+            raise InvalidInputError(
+                f"MeasurementNoise is defined on the quad-load state blocks; {type(plant).__name__} has "
+                "another state layout (add the noise in your own controller wrapper)")
+        return self.std()
 
     def std(self) -> np.ndarray:
         s = np.zeros(19)
@@ -130,116 +151,84 @@ class Disturbance:
         return F_L, F_B
 
 
-def held_control(fast, t, x):
-    """(u, None) from the controller at a control instant, or (None, (status, message)) when it
-    refuses (singular state) or returns a non-finite input — shared by the sampled plants."""
-    from hierlin.sim.api import Status
+@dataclass(frozen=True)
+class Solver:
+    """The ODE loops' solver: a SciPy ``OdeSolver`` name and its tolerances.
 
-    try:
-        u = fast(t, x)
-    except SingularStateError as exc:
-        status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
-        return None, (status, f"{status.value}: {exc}")
-    if not np.all(np.isfinite(u)):
-        return None, (Status.NONFINITE_CONTROL, f"the control became non-finite at t = {t:.4f} s")
-    return u, None
+    Parameters
+    ----------
+    method : str
+        "DOP853" (default), "RK45", "RK23", "Radau", "BDF", "LSODA".
+    rtol, atol : float
+        Tolerances (defaults 1e-10, 1e-12).
+    max_step : float
+        Largest step in s (default inf).
+    """
 
+    method: str = "DOP853"
+    rtol: float = 1e-10
+    atol: float = 1e-12
+    max_step: float = np.inf
 
-def held_inputs(us, n_samples: int) -> np.ndarray:
-    """The input applied at each sample of a sample-and-hold run (the last one repeated at the
-    final sample; zeros when the run stopped before its first input)."""
-    if not us:
-        return np.zeros((n_samples, 4))
-    return np.array(us + [us[-1]])[:n_samples]
-
-
-def _hold_interval(rhs, x, u, t, h, n_sub):
-    """RK4 over one control period with the input held; (x, finite?)."""
-    for j in range(n_sub):
-        tj = t + j * h
-        k1 = rhs(tj, x, u)
-        k2 = rhs(tj + h / 2, x + h / 2 * k1, u)
-        k3 = rhs(tj + h / 2, x + h / 2 * k2, u)
-        k4 = rhs(tj + h, x + h * k3, u)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        if not np.all(np.isfinite(x)):
-            return x, False
-    return x, True
+    def __post_init__(self):
+        methods = ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA")
+        if self.method not in methods:
+            raise InvalidInputError(f"method must be one of {sorted(methods)}; got {self.method!r}")
+        object.__setattr__(self, "rtol", _positive("rtol", self.rtol))
+        object.__setattr__(self, "atol", _positive("atol", self.atol))
+        object.__setattr__(self, "max_step", _positive("max_step", self.max_step, allow_inf=True))
 
 
-def simulate_sampled(model, controller, x0, t_end, *, control_rate, delay, limits, noise,
-                     disturbance, max_substep, norm_tol, throw, base_settings):
-    """The sample-and-hold loop (see the module docstring); called by :func:`hierlin.sim.api`."""
-    from hierlin.sim.api import Status, _result
-    from hierlin.quadload.state import normalize_state
+@dataclass(frozen=True)
+class SampleAndHold:
+    """Sample-and-hold control and the realistic conditions that come with it.
 
-    if control_rate is None or not (np.isfinite(control_rate) and control_rate > 0):
-        raise InvalidInputError(f"control_rate must be a positive number of Hz with these conditions; "
-                                f"got {control_rate!r}")
-    if not (np.isfinite(delay) and delay >= 0):
-        raise InvalidInputError(f"delay must be a nonnegative number of s; got {delay!r}")
-    dt = 1.0 / float(control_rate)
-    n_sub = max(1, int(np.ceil(dt / max_substep - 1e-9)))
-    h = dt / n_sub
-    n_int = int(np.ceil(t_end / dt - 1e-9))
-    std = noise.std() if noise is not None else None
-    rng = np.random.default_rng(noise.seed) if noise is not None else None
-    dist = disturbance
-    fast = getattr(controller, "control_unchecked", None) or (lambda t, x: controller(t, x))
+    Parameters
+    ----------
+    control_rate : float
+        Hz; the input is held over 1 / control_rate s.
+    delay : float
+        Measurement delay in s (rounded to whole control periods).
+    limits : ActuatorLimits, optional
+    noise : MeasurementNoise, optional
+    disturbance : Disturbance, optional
+    max_substep : float
+        Largest RK4 substep in s (default 1 ms).
+    """
 
-    def rhs(t, x, u):
-        xd = model.dynamics_unchecked(x, u)
-        if dist is not None:
-            F_L, F_B = dist.forces(t)
-            xd = xd + model.force_terms(x, F_L, F_B)
-        return xd
+    control_rate: float
+    delay: float = 0.0
+    limits: ActuatorLimits | None = None
+    noise: MeasurementNoise | None = None
+    disturbance: Disturbance | None = None
+    max_substep: float = 1e-3
 
-    ts, xs, us = [0.0], [x0.copy()], []
-    x = x0.copy()
-    status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s", t_end
-    d_start = None
-    delay_steps = int(round(delay / dt))
-    for k in range(n_int):
-        t = k * dt
-        xm = xs[max(0, k - delay_steps)] if delay_steps else x
-        if std is not None:
-            xm = normalize_state(xm + std * rng.normal(size=19))
-        u, failure = held_control(fast, t, xm)
-        if failure is not None:
-            (status, message), t_stop = failure, t
-            break
-        if limits is not None:
-            u = limits.apply(u)
-        us.append(u)
-        with np.errstate(over="ignore", invalid="ignore"):  # a diverging run is stopped below
-            x, ok = _hold_interval(rhs, x, u, t, h, n_sub)
-        t_next = min((k + 1) * dt, t_end)
-        if not ok:
-            status, message, t_stop = Status.SOLVER_FAILURE, f"the state became non-finite near t = {t_next:.4f} s", t
-            break
-        ts.append((k + 1) * dt)
-        xs.append(x.copy())
-        tension = float(model.tension_unchecked(x, u))
-        if dist is not None:
-            F_L, F_B = dist.forces(t_next)
-            p = x[13:16]
-            P = model.params
-            tension += (-P.m_L * (p @ F_B) + P.m_B * (p @ F_L)) / P.m_total
-        drift = max(abs(np.linalg.norm(x[0:4]) - 1), abs(np.linalg.norm(x[13:16]) - 1))
-        if tension <= 0:
-            status, message, t_stop = Status.SLACK_CABLE, f"slack cable: the tension reached {tension:.3e} N at t = {t_next:.4f} s (located to one control period)", t_next
-            break
-        if drift > norm_tol:
-            status, message, t_stop = Status.NORM_DRIFT, f"norm drift: the unit-norm constraints drifted by {drift:.2e}", t_next
-            break
-    T = np.array(ts)
-    X = np.array(xs)
-    settings = dict(base_settings)
-    settings.update({"integrator": "sample-and-hold RK4", "control_rate_hz": float(control_rate),
-                     "substep": h, "delay": delay,
-                     "limits": None if limits is None else repr(limits),
-                     "noise": None if noise is None else repr(noise),
-                     "disturbance": None if disturbance is None else repr(disturbance)})
-    U_applied = held_inputs(us, len(T))
-    return _result(model, controller, T, X, status, message, t_stop, X[-1].copy(), settings,
-                   len(T) - 1, 4 * n_sub * (len(T) - 1), throw, u_applied=U_applied)
+    def __post_init__(self):
+        object.__setattr__(self, "control_rate", _positive("control_rate", self.control_rate))
+        d = self.delay
+        if isinstance(d, bool) or not isinstance(d, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(d) or d < 0:
+            raise InvalidInputError(f"delay must be a nonnegative number of s; got delay = {d!r}")
+        object.__setattr__(self, "delay", float(d))
+        object.__setattr__(self, "max_substep", _positive("max_substep", self.max_substep))
+        for name, cls in (("limits", ActuatorLimits), ("noise", MeasurementNoise),
+                          ("disturbance", Disturbance)):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, cls):
+                raise InvalidInputError(f"{name} must be a {cls.__name__} or None; got {v!r}")
+
+
+@dataclass(frozen=True)
+class MujocoOptions:
+    """The MuJoCo plant (:mod:`hierlin.sim.mujoco`): its RK4 step.
+
+    Parameters
+    ----------
+    timestep : float
+        MuJoCo's step in s (default 1 ms; the control period must be a multiple).
+    """
+
+    timestep: float = 1e-3
+
+    def __post_init__(self):
+        object.__setattr__(self, "timestep", _positive("timestep", self.timestep))

@@ -19,7 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from hierlin._util import progress_bar
 from hierlin.errors import HierlinError, InvalidInputError
+from hierlin.sim.events import Stop, Watch
+from hierlin.sim.sampled import held_control, held_inputs
+from hierlin.status import Status
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import quat_to_rot, rot_to_quat, validate_state
 
@@ -148,50 +152,74 @@ class MujocoPlant:
         return not bad and bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
 
 
-def simulate_mujoco(model, controller, x0, t_end, *, control_rate, timestep, norm_tol, throw,
-                    base_settings):
-    """Sample-and-hold flight in MuJoCo; the result type of :func:`hierlin.sim.api`."""
-    from hierlin.sim.api import Status, _result
+def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol, singular_margin,
+               progress=False):
+    """Sample-and-hold flight in MuJoCo; statuses from the shared
+    :class:`~hierlin.sim.events.Watch` at every control instant (the ODE ``plant`` declares
+    the monitors and constraints; MuJoCo integrates).
 
+    Returns
+    -------
+    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, mujoco_version)
+    """
     if control_rate is None or not (np.isfinite(control_rate) and control_rate > 0):
         raise InvalidInputError(f"plant='mujoco' needs control_rate in Hz; got {control_rate!r}")
-    plant = MujocoPlant(model.params, timestep)
+    if not hasattr(plant, "params") or not isinstance(plant.params, QuadLoadParams):
+        raise InvalidInputError(f"plant='mujoco' flies the quad-load; got a {type(plant).__name__}")
+    mj = MujocoPlant(plant.params, timestep)
     dt = 1.0 / control_rate
     n = max(1, int(round(dt / timestep)))
     if abs(n * timestep - dt) > 1e-9 * dt:
         raise InvalidInputError(f"the control period {dt:g} s must be a multiple of timestep {timestep:g} s")
-    plant.reset(x0)
-    fast = getattr(controller, "control_unchecked", None) or (lambda t, x: controller(t, x))
-    ts, xs, us = [0.0], [plant.state()], []
+    mj.reset(x0)
+    watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol)
+    fast = getattr(controller, "evaluate_fast", None)
+
+    def monitors(t, x, u):
+        d = fast(t, x) if watch.controller_specs else None
+        return watch.values(t, x, u, d)
+
+    if hasattr(controller, "reset"):
+        controller.reset()
+    ts, xs, us = [0.0], [mj.state()], []
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s in MuJoCo", t_end
     K = int(np.ceil(t_end / dt - 1e-9))
-    from hierlin.sim.conditions import held_control, held_inputs
-
-    for k in range(K):
-        t = k * dt
-        x = xs[-1]
-        u, failure = held_control(fast, t, x)
-        if failure is not None:
-            (status, message), t_stop = failure, t
-            break
-        us.append(u)
-        if not plant.step(u, n):
-            status, message, t_stop = Status.SOLVER_FAILURE, f"MuJoCo diverged near t = {t + dt:.4f} s", t
-            break
-        xn = plant.state()
-        ts.append((k + 1) * dt)
-        xs.append(xn)
-        if float(model.tension_unchecked(xn, u)) <= 0:
-            status, message, t_stop = Status.SLACK_CABLE, f"slack cable at t = {(k + 1) * dt:.4f} s", (k + 1) * dt
-            break
-        drift = abs(np.linalg.norm(xn[0:4]) - 1)
-        if drift > norm_tol:
-            status, message, t_stop = Status.NORM_DRIFT, f"norm drift {drift:.2e}", (k + 1) * dt
-            break
+    g_prev = None
+    bar = progress_bar(progress, t_end)
+    try:
+        for k in range(K):
+            t = k * dt
+            x = xs[-1]
+            u, stop = held_control(controller, t, x)
+            if stop is not None:
+                raise stop
+            if g_prev is None:
+                g_prev = monitors(t, x, u)
+                stop = watch.check_start(t, x, g_prev)
+                if stop is not None:
+                    raise stop
+            us.append(u)
+            # the last period is cut at t_end: MuJoCo steps of the same size, fewer of them
+            n_k = n if (k + 1) * dt <= t_end + 1e-12 else max(1, int(round((t_end - t) / timestep)))
+            if not mj.step(u, n_k):
+                raise Stop(Status.SOLVER_FAILURE, t, x, f"MuJoCo diverged near t = {t + dt:.4f} s")
+            t_next = min(t + n_k * timestep, t_end)
+            xn = mj.state()
+            ts.append(t_next)
+            xs.append(xn)
+            g_new = monitors(t_next, xn, u)
+            stop = watch.check_step(t, t_next, g_prev, g_new, xn, where="control period")
+            if stop is not None:
+                raise stop
+            g_prev = g_new
+            if bar is not None:
+                bar.update(t_next - t)
+    except Stop as stop:
+        status, t_stop = stop.status, stop.t
+        message = f"{stop.status.value}: {stop.message}"
+    finally:
+        if bar is not None:
+            bar.close()
     T, X = np.array(ts), np.array(xs)
-    settings = dict(base_settings)
-    settings.update({"integrator": "MuJoCo RK4", "plant": "mujoco", "timestep": timestep,
-                     "control_rate_hz": float(control_rate), "mujoco_version": plant.mujoco.__version__})
-    U = held_inputs(us, len(T))
-    return _result(model, controller, T, X, status, message, t_stop, X[-1].copy(), settings,
-                   len(T) - 1, n * (len(T) - 1), throw, u_applied=U)
+    U = held_inputs(us, len(T), 4)
+    return T, X, U, status, message, float(t_stop), len(T) - 1, n * (len(T) - 1), mj.mujoco.__version__

@@ -9,13 +9,14 @@ plotly page) animates the ``result.npz`` / ``result.json`` that
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
+from hierlin._util import atomic_write, progress_bar
 from hierlin.errors import HierlinError
 from hierlin.quadload.state import quat_to_rot
+from hierlin.studies.scenario import Scenario
 
 __all__ = ["animate", "animate_html", "animate_result_dir"]
 
@@ -56,9 +57,7 @@ def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 2
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    from hierlin.sim.api import _progress_bar
+    from PIL import Image
 
     out = Path(out)
     if out.suffix.lower() != ".gif":
@@ -84,7 +83,7 @@ def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 2
     stamp = ax.text2D(0.02, 0.95, "", transform=ax.transAxes)
     ax.legend(loc="upper right", fontsize=7)
     ax.set_title(title or "hierlin run")
-    bar = _progress_bar(progress, len(idx))
+    bar = progress_bar(progress, len(idx), unit="frame")
 
     def draw(k):
         i = idx[k]
@@ -112,20 +111,24 @@ def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 2
             bar.update(1)
         return [trail, cable, load, stamp, *arms, *axes_lines]
 
-    anim = FuncAnimation(fig, draw, frames=len(idx), blit=False)
-    tmp = out.with_name(out.stem + ".tmp.gif")
-    anim.save(tmp, writer=PillowWriter(fps=fps))
-    plt.close(fig)
-    os.replace(tmp, out)
-    if bar is not None:
-        bar.close()
+    images = []
+    try:
+        for k in range(len(idx)):
+            draw(k)
+            fig.canvas.draw()
+            images.append(Image.fromarray(np.array(fig.canvas.buffer_rgba())))  # a copy of the frame
+    finally:
+        plt.close(fig)
+        if bar is not None:
+            bar.close()
+    # what matplotlib's PillowWriter does, written into the atomic writer's file
+    atomic_write(out, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:],
+                                               duration=int(1000 / fps), loop=0))
     return out
 
 
 def animate_result_dir(result_dir, out, *, frames: int = 120, progress: bool = False) -> Path:
     """Animate the result folder written by ``hierlin simulate SCENARIO --out DIR``."""
-    from hierlin.studies.scenario import Scenario
-
     d = Path(result_dir)
     if not (d / "result.npz").exists() or not (d / "result.json").exists():
         raise HierlinError(f"{d} holds no result.npz / result.json (write one with hierlin simulate SCENARIO --out DIR)")
@@ -195,7 +198,6 @@ def animate_html(t, x, l, out, *, reference_xyz=None, frames: int = 120, title: 
             dict(label="pause", method="animate", args=[[None], dict(mode="immediate")])])],
         sliders=[dict(steps=[dict(method="animate", label=f.name, args=[[f.name], dict(mode="immediate")])
                              for f in frames_], currentvalue=dict(prefix="t = ", suffix=" s"))])
-    tmp = out.with_name(out.stem + ".tmp.html")
-    fig.write_html(tmp, include_plotlyjs=True, full_html=True, auto_play=False)
-    os.replace(tmp, out)
+    atomic_write(out, lambda f: fig.write_html(f, include_plotlyjs=True, full_html=True, auto_play=False),
+                 text=True)
     return out

@@ -194,7 +194,7 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
         Bisection tolerance in s.
     """
     from hierlin.quadload.analytic import analytic_solution
-    from hierlin.control.linearizing import HierarchicalController
+    from hierlin.control.hierarchical import HierarchicalController
     from hierlin.quadload.model import QuadLoad
 
     params = params or QuadLoadParams()

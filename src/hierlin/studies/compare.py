@@ -15,17 +15,34 @@ of the sampled-data law at 50-1000 Hz, against the reference and against the ide
 
 from __future__ import annotations
 
-import csv
-import json
 import os
-import sys
-import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hierlin._util import (progress_bar, save_figure_atomic, write_csv_atomic, write_json_atomic,
+                           write_text_atomic)
+from hierlin._version import __version__
+from hierlin.control.baselines import SampledDataController
+from hierlin.errors import HierlinError
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.state import paper_initial_state
+from hierlin.references.base import Saddle
+from hierlin.references.trajectories import Step
+from hierlin.sim.api import simulate
+from hierlin.studies.factories import CONTROLLER_KINDS, make_controller
+
 __all__ = ["compare", "SCENARIOS"]
+
+#: How the comparison's tables name each controller kind (:mod:`hierlin.studies.factories`).
+LABELS = {"hierarchical": "hierarchical (held)", "sampled-data": "hierarchical sampled-data",
+          "geometric": "geometric (Sreenath-Lee-Kumar)",
+          "hover-lqr-ff": "hover LQR + flatness feed-forward", "hover-lqr": "hover LQR"}
 
 
 @dataclass(frozen=True)
@@ -38,22 +55,17 @@ class Scenario:
 
 
 def _on_reference(ref, offset):
-    from hierlin.quadload.flatness import reference_state
-
     return reference_state(ref, 0.0, offset=offset)
 
 
 def SCENARIOS(quick: bool = False):
-    import hierlin as hl
-    from hierlin.references.trajectories import Step
-
     k = 0.5 if quick else 1.0
     return (
-        Scenario("saddle T=7 from eq. (18)", hl.Saddle(7.0), hl.paper_initial_state(), 21.0 * k, 14.0 * k),
+        Scenario("saddle T=7 from eq. (18)", Saddle(7.0), paper_initial_state(), 21.0 * k, 14.0 * k),
         Scenario("step 2 m", Step(start=(0, 0, 0), end=(2.0, 0, 0), t0=0.5, duration=2.0),
-                 hl.paper_initial_state(), 10.0 * k, 6.0 * k),
-        Scenario("saddle T=6.2 on reference + 0.2 m", hl.Saddle(6.2),
-                 _on_reference(hl.Saddle(6.2), np.array([0.2, 0.0, 0.0])), 12.4 * k, 6.2 * k),
+                 paper_initial_state(), 10.0 * k, 6.0 * k),
+        Scenario("saddle T=6.2 on reference + 0.2 m", Saddle(6.2),
+                 _on_reference(Saddle(6.2), np.array([0.2, 0.0, 0.0])), 12.4 * k, 6.2 * k),
     )
 
 
@@ -84,47 +96,38 @@ def _fmt(v, f="{:.4g}"):
 def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool = False,
             progress: bool = False) -> dict:
     """Run the comparison and write ``compare.md``, ``compare.csv``, ``rates.csv``,
-    ``rates.png`` and ``compare.json`` into ``out``."""
-    import hierlin as hl
-    from hierlin.quadload.analytic import analytic_solution
-    from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
-    from hierlin.errors import HierlinError
-    from hierlin.studies.reproduce import _save_fig, _save_json
-    from hierlin.sim.api import _progress_bar
-
+    ``rates.png`` and ``compare.json`` into ``out``. The controllers are every kind of
+    :data:`hierlin.studies.factories.CONTROLLER_KINDS`, built by
+    :func:`~hierlin.studies.factories.make_controller`."""
     out = Path(out)
     names = ("compare.md", "compare.csv", "rates.csv", "rates.png", "compare.json")
     existing = [n for n in names if (out / n).exists()]
     if existing and not force:
         raise HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
     out.mkdir(parents=True, exist_ok=True)
-    model = hl.QuadLoad()
+    model = QuadLoad()
     scenarios = SCENARIOS(quick)
-    makers = {
-        "hierarchical (held)": lambda ref: hl.HierarchicalController(model, ref),
-        "hierarchical sampled-data": lambda ref: SampledDataController(hl.HierarchicalController(model, ref), rate),
-        "geometric (Sreenath-Lee-Kumar)": lambda ref: GeometricController(model, ref),
-        "hover LQR + flatness feed-forward": lambda ref: HoverLQR(model, ref, feedforward=True),
-        "hover LQR": lambda ref: HoverLQR(model, ref),
-    }
     rates = (50, 100, 200, 500, 1000) if not quick else (100, 500)
-    bar = _progress_bar(progress, len(scenarios) * len(makers) + 2 * len(rates))
+    bar = progress_bar(progress, len(scenarios) * len(CONTROLLER_KINDS) + 2 * len(rates), unit="run")
     rows = []
     for scen in scenarios:
-        for cname, make in makers.items():
-            ctrl = make(scen.reference)
-            res = hl.simulate(model, ctrl, scen.x0, t_end=scen.t_end, control_rate=rate)
-            rows.append({"scenario": scen.name, "controller": cname, **_metrics(res, scen, model)})
+        for kind in CONTROLLER_KINDS:
+            ctrl = make_controller(kind, model, scen.reference, rate=rate)
+            res = simulate(model, ctrl, scen.x0, t_end=scen.t_end, control_rate=rate)
+            rows.append({"scenario": scen.name, "controller": LABELS.get(kind, kind),
+                         **_metrics(res, scen, model)})
             if bar is not None:
                 bar.update(1)
     rate_rows = []
-    base = hl.HierarchicalController(model, hl.Saddle(7.0))
-    x0 = hl.paper_initial_state()
+    base = make_controller("hierarchical", model, Saddle(7.0))
+    x0 = paper_initial_state()
     t_end, settle = (21.0, 14.0) if not quick else (10.5, 7.0)
     for r_hz in rates:
         row = {"rate_hz": r_hz}
+        # the sampled-data law wraps the one base law (the same as make_controller("sampled-data",
+        # ..., rate=r_hz), without building the hierarchical law once per rate)
         for label, ctrl in (("held", base), ("sampled_data", SampledDataController(base, r_hz))):
-            res = hl.simulate(model, ctrl, x0, t_end=t_end, control_rate=r_hz)
+            res = simulate(model, ctrl, x0, t_end=t_end, control_rate=r_hz)
             ideal = analytic_solution(base, x0, res.t)
             sel = res.t >= settle
             row[f"{label}_max_error_m"] = float(res.tracking_error(settle).max())
@@ -133,22 +136,13 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
             if bar is not None:
                 bar.update(1)
         rate_rows.append(row)
-    ideal_run = hl.simulate(model, base, x0, t_end=t_end)
+    ideal_run = simulate(model, base, x0, t_end=t_end)
     ideal_err = float(ideal_run.tracking_error(settle).max())
     if bar is not None:
         bar.close()
 
-    keys = list(rows[0].keys())
-    with open(out / "compare.csv.tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(out / "compare.csv.tmp", out / "compare.csv")
-    with open(out / "rates.csv.tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rate_rows[0].keys()))
-        w.writeheader()
-        w.writerows(rate_rows)
-    os.replace(out / "rates.csv.tmp", out / "rates.csv")
+    write_csv_atomic(out / "compare.csv", rows)
+    write_csv_atomic(out / "rates.csv", rate_rows)
     md = [f"# Controllers compared (generated by `hierlin compare --out DIR`; control rate {rate:g} Hz)", "",
           "| scenario | controller | outcome | RMS error [m] | max error [m] | max swing [deg] | "
           "peak thrust [N] | effort | error < 5 cm after [s] |", "|---|---|---|---|---|---|---|---|---|"]
@@ -166,8 +160,7 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
     for r in rate_rows:
         md.append(f"| {r['rate_hz']} | {r['held_max_error_m']:.4f} | {r['held_max_dev_from_ideal_m']:.2e} | "
                   f"{r['sampled_data_max_error_m']:.4f} | {r['sampled_data_max_dev_from_ideal_m']:.2e} |")
-    (out / "compare.md.tmp").write_text("\n".join(md) + "\n")
-    os.replace(out / "compare.md.tmp", out / "compare.md")
+    write_text_atomic(out / "compare.md", "\n".join(md) + "\n")
 
     import matplotlib
 
@@ -188,9 +181,8 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
         ax.legend()
     fig.suptitle("Sample-and-hold on the paper's saddle (T = 7, from eq. 18)")
     fig.tight_layout()
-    _save_fig(fig, out / "rates.png")
-    rob = robustness(("hierarchical", "sampled-data", "geometric", "hover-lqr-ff", "hover-lqr"),
-                     quick=quick, progress=progress)
+    save_figure_atomic(out / "rates.png", fig, dpi=110)
+    rob = robustness(CONTROLLER_KINDS, quick=quick, progress=progress)
     md += ["", "## Robustness (T = 7 saddle started on the reference, 200 Hz unless varied)", "",
            f"Largest value on the grid up to which every run still tracks (completes with a max error "
            f"after one period below {rob['tolerance_m']} m); for the rate, the smallest. Grids: "
@@ -201,11 +193,10 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
         md.append(f"| {c} | {_fmt(r['rate_hz'], '{:g}')} | {_fmt(r['m_L_factor'], '{:g}')} | "
                   f"{_fmt(r['l_factor'], '{:g}')} | {_fmt(r['swing_rad'], '{:g}')} | "
                   f"{_fmt(r['offset_m'], '{:g}')} | {_fmt(r['velocity_mps'], '{:g}')} |")
-    (out / "compare.md.tmp").write_text("\n".join(md) + "\n")
-    os.replace(out / "compare.md.tmp", out / "compare.md")
+    write_text_atomic(out / "compare.md", "\n".join(md) + "\n")
     summary = {"rate_hz": rate, "rows": rows, "rates": rate_rows, "ideal_continuous_max_error_m": ideal_err,
-               "robustness": rob, "quick": quick, "hierlin_version": hl.__version__}
-    _save_json(out / "compare.json", summary)
+               "robustness": rob, "quick": quick, "hierlin_version": __version__}
+    write_json_atomic(out / "compare.json", summary, allow_nan=False)
     if progress:
         print("\n".join(md))
     return summary
@@ -225,22 +216,19 @@ ROBUST_TOL = 0.1  # m: "still tracks" = completes with max error after settling 
 
 def _robust_run(args):
     """One run of the robustness study (plain data in, plain data out, for a process pool)."""
-    import hierlin as hl
-    from hierlin.studies.montecarlo import _make_controller
-
     ctrl_kind, what, value, t_end, settle = args
-    P = hl.QuadLoadParams()
-    model = hl.QuadLoad(P)
-    ref = hl.Saddle(7.0)
+    P = QuadLoadParams()
+    model = QuadLoad(P)
+    ref = Saddle(7.0)
     rate = 200.0
     plant_params = P
     x0 = _on_reference(ref, np.zeros(3))
     if what == "rate_hz":
         rate = float(value)
     elif what == "m_L_factor":
-        plant_params = hl.QuadLoadParams(m_L=P.m_L * value)
+        plant_params = QuadLoadParams(m_L=P.m_L * value)
     elif what == "l_factor":
-        plant_params = hl.QuadLoadParams(l=P.l * value)
+        plant_params = QuadLoadParams(l=P.l * value)
     elif what == "swing_rad":
         p = np.array([np.sin(value), 0.0, -np.cos(value)])
         x0[13:16] = p
@@ -250,9 +238,9 @@ def _robust_run(args):
     elif what == "velocity_mps":
         x0[10:13] += np.array([0.0, value, 0.0])
     try:
-        ctrl = _make_controller(ctrl_kind, model, ref, rate)
-        res = hl.simulate(hl.QuadLoad(plant_params), ctrl, x0, t_end=t_end, control_rate=rate)
-    except hl.HierlinError as exc:
+        ctrl = make_controller(ctrl_kind, model, ref, rate=rate)
+        res = simulate(QuadLoad(plant_params), ctrl, x0, t_end=t_end, control_rate=rate)
+    except HierlinError as exc:
         return ctrl_kind, what, value, False, str(exc)[:80]
     ok = res.ok and res.tracking_error(settle).max() < ROBUST_TOL
     return ctrl_kind, what, value, bool(ok), res.status.value
@@ -263,14 +251,10 @@ def robustness(controllers, *, quick: bool = False, workers: int | None = None, 
     control rate, the largest load-mass and cable-length mismatch, and the largest initial swing,
     position offset and velocity (a region-of-attraction estimate along those directions) at
     which it still tracks (completes, max error after settling < 0.1 m), over coarse grids."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    from hierlin.sim.api import _progress_bar
-
     grids = ROBUSTNESS_GRIDS if not quick else {k: v[:2] for k, v in ROBUSTNESS_GRIDS.items()}
     t_end, settle = (14.0, 7.0) if not quick else (4.0, 2.0)
     jobs = [(c, w, v, t_end, settle) for c in controllers for w, vals in grids.items() for v in vals]
-    bar = _progress_bar(progress, len(jobs))
+    bar = progress_bar(progress, len(jobs), unit="run")
     results = []
     with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
         for r in pool.map(_robust_run, jobs):

@@ -11,16 +11,25 @@ an address such as ``tcp://host:8786`` or a ``distributed.Client``).
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from hierlin._util import progress_bar
 from hierlin.errors import InvalidInputError
+from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.references.base import Saddle
+from hierlin.sim.api import simulate
+from hierlin.sim.conditions import Disturbance, MeasurementNoise
+from hierlin.studies.factories import CONTROLLER_KINDS, controller_kind, make_controller
 
 __all__ = ["MonteCarloSpec", "draw_sample", "run_sample", "monte_carlo", "CONTROLLERS"]
 
-CONTROLLERS = ("hierarchical", "sampled-data", "geometric", "hover-lqr-ff", "hover-lqr")
+#: The controller names (:data:`hierlin.studies.factories.CONTROLLER_KINDS`).
+CONTROLLERS = CONTROLLER_KINDS
 
 
 @dataclass(frozen=True)
@@ -30,7 +39,7 @@ class MonteCarloSpec:
     Parameters
     ----------
     controller : str
-        One of :data:`CONTROLLERS`.
+        One of :data:`CONTROLLERS` (:mod:`hierlin.studies.factories`).
     period : float
         Saddle period in s; the run starts on the reference (plus the drawn offsets).
     t_end : float
@@ -68,8 +77,11 @@ class MonteCarloSpec:
     settle: float = 7.0
 
     def __post_init__(self):
-        if self.controller not in CONTROLLERS:
-            raise InvalidInputError(f"controller must be one of {CONTROLLERS}; got {self.controller!r}")
+        try:
+            controller_kind(self.controller)
+        except InvalidInputError:
+            raise InvalidInputError(f"controller must be one of {list(CONTROLLER_KINDS)}; "
+                                    f"got controller = {self.controller!r}") from None
         for name in ("period", "t_end", "rate"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
@@ -86,33 +98,16 @@ def draw_sample(spec: MonteCarloSpec, child: np.random.SeedSequence) -> dict:
             "noise_seed": int(rng.integers(2**31)), "force_seed": int(rng.integers(2**31))}
 
 
-def _make_controller(kind, model, ref, rate):
-    import hierlin as hl
-    from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
-
-    if kind == "hierarchical":
-        return hl.HierarchicalController(model, ref)
-    if kind == "sampled-data":
-        return SampledDataController(hl.HierarchicalController(model, ref), rate)
-    if kind == "geometric":
-        return GeometricController(model, ref)
-    return HoverLQR(model, ref, feedforward=kind == "hover-lqr-ff")
-
-
 def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
     """Run sample i (a plain function of plain data, for any executor)."""
-    import hierlin as hl
-    from hierlin.sim.conditions import Disturbance, MeasurementNoise
-    from hierlin.quadload.flatness import reference_state
-
     spec = MonteCarloSpec(**spec_dict)
     child = np.random.SeedSequence(entropy).spawn(i + 1)[i]
     s = draw_sample(spec, child)
-    P = hl.QuadLoadParams()
-    model = hl.QuadLoad(P)
-    plant = hl.QuadLoad(hl.QuadLoadParams(m_B=P.m_B, m_L=P.m_L * s["m_L_factor"], J_B=P.J_B,
-                                          l=P.l * s["l_factor"], g=P.g))
-    ref = hl.Saddle(spec.period)
+    P = QuadLoadParams()
+    model = QuadLoad(P)
+    plant = QuadLoad(QuadLoadParams(m_B=P.m_B, m_L=P.m_L * s["m_L_factor"], J_B=P.J_B,
+                                    l=P.l * s["l_factor"], g=P.g))
+    ref = Saddle(spec.period)
     x0 = reference_state(ref, 0.0, P)
     a = np.array([*s["swing_axis"], 0.0])
     a = a / (np.linalg.norm(a) or 1.0)
@@ -123,12 +118,12 @@ def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
     x0[16:19] -= (x0[16:19] @ x0[13:16]) * x0[13:16]
     x0[7:10] += s["d_position"]
     x0[10:13] += s["d_velocity"]
-    ctrl = _make_controller(spec.controller, model, ref, spec.rate)
+    ctrl = make_controller(spec.controller, model, ref, rate=spec.rate)
     noise = None
     if spec.noise_position or spec.noise_attitude:
         noise = MeasurementNoise(position=spec.noise_position, attitude=spec.noise_attitude, seed=s["noise_seed"])
     dist = Disturbance(random_load=spec.force, seed=s["force_seed"]) if spec.force else None
-    res = hl.simulate(plant, ctrl, x0, t_end=spec.t_end, control_rate=spec.rate, noise=noise, disturbance=dist)
+    res = simulate(plant, ctrl, x0, t_end=spec.t_end, control_rate=spec.rate, noise=noise, disturbance=dist)
     e = res.tracking_error(spec.settle)
     ok = res.ok and e.size > 0
     return {"i": i, **s, "status": res.status.value, "t_final": float(res.t_final),
@@ -155,12 +150,10 @@ def monte_carlo(spec: MonteCarloSpec, n: int, *, seed: int = 0, executor: str = 
     progress : bool
         Progress bar (tqdm).
     """
-    from hierlin.sim.api import _progress_bar
-
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise InvalidInputError(f"n must be a positive integer; got {n!r}")
     spec_d = asdict(spec)
-    bar = _progress_bar(progress, n)
+    bar = progress_bar(progress, n, unit="sample")
     out = [None] * n
 
     def done(k, r):
@@ -174,20 +167,18 @@ def monte_carlo(spec: MonteCarloSpec, n: int, *, seed: int = 0, executor: str = 
     elif executor == "local":
         with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
             futs = {pool.submit(run_sample, spec_d, k, seed): k for k in range(n)}
-            from concurrent.futures import as_completed
-
             for f in as_completed(futs):
                 done(futs[f], f.result())
     elif executor == "dask":
         try:
-            from distributed import Client, as_completed
+            from distributed import Client, as_completed as dask_as_completed
         except ImportError as exc:
             raise InvalidInputError("executor='dask' needs the optional extra: pip install 'hierlin[dask]'") from exc
         client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
         try:
             futs = client.map(run_sample, [spec_d] * n, list(range(n)), [seed] * n, pure=False)
             index = {f.key: k for k, f in enumerate(futs)}
-            for f in as_completed(futs):
+            for f in dask_as_completed(futs):
                 done(index[f.key], f.result())
         finally:
             if not isinstance(scheduler, Client):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
@@ -11,7 +10,18 @@ from pathlib import Path
 
 import numpy as np
 
+from hierlin._util import save_figure_atomic, save_npz_atomic, write_json_atomic
+from hierlin._version import __version__
+from hierlin.control.hierarchical import HierarchicalController
 from hierlin.errors import HierlinError
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.quadload.flatness import flat_to_state
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.singularity import check_reference, critical_period, free_fall_period, period_sweep
+from hierlin.quadload.state import paper_initial_state
+from hierlin.references.base import Saddle
+from hierlin.sim.api import simulate
+from hierlin.studies import plots
 
 __all__ = ["reproduce", "OUTPUT_FILES"]
 
@@ -35,24 +45,11 @@ class _Stage:
 
 
 def _save_fig(fig, path: Path):
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def _save_npz(path: Path, **arrays):
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    save_figure_atomic(path, fig, dpi=110)
 
 
 def _save_json(path: Path, data):
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, data, allow_nan=False)  # strict JSON: no NaN, no infinity
 
 
 def _align_quaternion_sign(x):
@@ -81,12 +78,6 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     dict
         The content of summary.json.
     """
-    import hierlin as hl
-    from hierlin.studies import plots as plots
-    from hierlin.quadload.analytic import analytic_solution
-    from hierlin.quadload.flatness import flat_to_state
-    from hierlin.quadload.singularity import check_reference, critical_period, free_fall_period, period_sweep
-
     out = Path(out)
     existing = [f for f in OUTPUT_FILES if (out / f).exists()]
     if existing and not force:
@@ -96,14 +87,14 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     t_start = time.perf_counter()
 
     stage("building the controller (SymEngine Lie derivatives, generated code)")
-    model = hl.QuadLoad()
+    model = QuadLoad()
     P = model.params
-    ref = hl.Saddle(period=period)
-    ctrl = hl.HierarchicalController(model, ref)
-    x0 = hl.paper_initial_state()
+    ref = Saddle(period=period)
+    ctrl = HierarchicalController(model, ref)
+    x0 = paper_initial_state()
 
     stage(f"simulating three periods (DOP853, rtol 1e-10, atol 1e-12), T = {period:g} s")
-    res = hl.simulate(model, ctrl, x0, t_end=3 * period, progress=progress)
+    res = simulate(model, ctrl, x0, t_end=3 * period, progress=progress)
     if not res.ok:
         raise HierlinError(f"the paper's run did not complete: {res.message}")
 
@@ -117,9 +108,9 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
 
     stage("figures 2 and 3")
     _save_fig(plots.fig2_load_position(an.t, an.x[:, 7:10], x_ref, period), out / "fig2.png")
-    _save_npz(out / "fig2.npz", t=an.t, x_L_analytic=an.x[:, 7:10], x_L_reference=x_ref)
+    save_npz_atomic(out / "fig2.npz", t=an.t, x_L_analytic=an.x[:, 7:10], x_L_reference=x_ref)
     _save_fig(plots.fig3_monitors(an.t, beta1_an, det_an, res.t, res.beta1, res.det_beta2, period), out / "fig3.png")
-    _save_npz(out / "fig3.npz", t=an.t, beta1_analytic=beta1_an, det_beta2_analytic=det_an,
+    save_npz_atomic(out / "fig3.npz", t=an.t, beta1_analytic=beta1_an, det_beta2_analytic=det_an,
               beta1_simulation=res.beta1, det_beta2_simulation=res.det_beta2)
 
     stage(f"period sweep over T = {SWEEP_PERIODS[0]:g} ... {SWEEP_PERIODS[-1]:g} s and bisection")
@@ -128,11 +119,11 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     T_star = free_fall_period(ref.amplitude, P.g)
     curves = []
     for T in FIG4_PERIODS:
-        r_T = hl.Saddle(period=T)
-        rep = check_reference(r_T, P, n_samples=1001, controller=hl.HierarchicalController(model, r_T))
+        r_T = Saddle(period=T)
+        rep = check_reference(r_T, P, n_samples=1001, controller=HierarchicalController(model, r_T))
         curves.append((T, rep.t / T, rep.beta1, rep.det_beta2, rep))
     _save_fig(plots.fig4_period_sweep([c[:4] for c in curves], sweep, T_star, T_crit, crit_cond), out / "fig4.png")
-    _save_npz(out / "fig4.npz", periods=np.array(FIG4_PERIODS), t_over_T=curves[0][1],
+    save_npz_atomic(out / "fig4.npz", periods=np.array(FIG4_PERIODS), t_over_T=curves[0][1],
               beta1=np.array([c[2] for c in curves]), det_beta2=np.array([c[3] for c in curves]),
               sweep_T=np.array([r["T"] for r in sweep]), sweep_regular=np.array([r["regular"] for r in sweep]),
               **{f"sweep_{k}": np.array([r["margins"][k] for r in sweep])
@@ -141,28 +132,28 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     stage("figure 5: load reference and drone trajectories")
     trajs = []
     for T in FIG5_PERIODS:
-        r_T = hl.Saddle(period=T)
+        r_T = Saddle(period=T)
         tt = np.linspace(0, T, 801)
         D = r_T.derivatives(tt, 6)
         fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], P, t=tt)
         trajs.append((T, D[:, 0, 0:3], fs.x_B))
     _save_fig(plots.fig5_trajectories_3d(trajs), out / "fig5.png")
-    _save_npz(out / "fig5.npz", periods=np.array(FIG5_PERIODS), **{f"x_L_T{T:g}": a for T, a, _ in trajs},
+    save_npz_atomic(out / "fig5.npz", periods=np.array(FIG5_PERIODS), **{f"x_L_T{T:g}": a for T, a, _ in trajs},
               **{f"x_B_T{T:g}": b for T, _, b in trajs})
 
     stage("figures 6 and 7")
     sel = res.t >= 2 * period - 1e-9
     _save_fig(plots.fig6_state_period(res.t[sel], res.x[sel], period), out / "fig6.png")
-    _save_npz(out / "fig6.npz", t=res.t[sel], x=res.x[sel])
+    save_npz_atomic(out / "fig6.npz", t=res.t[sel], x=res.x[sel])
     L = np.stack([a[:, 0] for a in res.linear], axis=-1)
     _save_fig(plots.fig7_outputs(res.t, res.h, L, res.deviation), out / "fig7.png")
-    _save_npz(out / "fig7.npz", t=res.t, h=res.h, L=L, deviation=res.deviation)
+    save_npz_atomic(out / "fig7.npz", t=res.t, h=res.h, L=L, deviation=res.deviation)
 
     stage("summary.json")
     x = res.x
     summary = {
         "paper": "Feedback Control for a Drone with a Suspended Load via Hierarchical Linearization, §4",
-        "hierlin_version": hl.__version__,
+        "hierlin_version": __version__,
         "python": platform.python_version(),
         "params": P.as_dict(),
         "reference": {"type": "Saddle", "period": period, "radius": ref.radius,

@@ -11,11 +11,16 @@ Schema (every table but ``[reference]`` and ``[run]`` is optional)::
     [vehicle]      m_B, m_L, l, g (numbers), J_B (3 numbers or 3x3)
     [reference]    kind = "saddle" | "circle" | "figure8" | "hover" | "step" | "waypoints",
                    and the keyword arguments of that class (see hierlin.references.trajectories)
-    [controller]   kind = "hierarchical" | "sampled-data" | "hover-lqr" | "hover-lqr-ff",
-                   gains = "lqr" or 4 rows (hierarchical kinds), backend = "auto" | ...
+    [controller]   kind = "hierarchical" | "sampled-data" | "geometric" | "hover-lqr-ff" |
+                   "hover-lqr", gains = "lqr" or 4 rows and backend = "auto" | ... (the
+                   hierarchical kinds only)
     [initial]      state = "paper" | "reference" | "hover" | 19 numbers; offset = 3 numbers
     [plant]        kind = "ode" | "mujoco"; control_rate (Hz), delay (s), timestep (s, MuJoCo);
                    [plant.vehicle] for mismatch
+
+The names of the reference and controller kinds are those of :mod:`hierlin.studies.factories`.
+Without ``plant.control_rate`` the run is in continuous time; a file that needs a rate without
+one (controller kind "sampled-data", the MuJoCo plant, a delay) is refused when it is parsed.
     [solver]       method, rtol, atol, max_step
     [run]          t_end (s, required), dt (s)
     [output]       csv = true | false
@@ -23,15 +28,21 @@ Schema (every table but ``[reference]`` and ``[run]`` is optional)::
 
 from __future__ import annotations
 
-import json
-import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from hierlin.errors import InvalidInputError
+from hierlin._util import atomic_write, save_npz_atomic, write_json_atomic
+from hierlin.errors import HierlinError, InvalidInputError
+from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.state import hover_state, paper_initial_state, validate_state
+from hierlin.sim.api import simulate
+from hierlin.studies.factories import (CONTROLLER_KINDS, REFERENCE_KINDS, controller_kind,
+                                       make_controller, make_reference, reference_parameters)
 
 __all__ = ["ScenarioError", "Scenario", "load_scenario", "run_scenario"]
 
@@ -54,19 +65,11 @@ _SCHEMA = {
     "run": {"t_end": _NUM, "dt": _NUM},
     "output": {"csv": bool},
 }
-_REFERENCE_KEYS = {
-    "saddle": {"period", "radius", "amplitude", "offset"},
-    "circle": {"period", "radius", "center", "height", "yaw"},
-    "figure8": {"period", "size", "height", "climb", "yaw"},
-    "hover": {"position", "yaw"},
-    "step": {"start", "end", "t0", "duration", "yaw"},
-    "waypoints": {"points", "times", "total_time", "r"},
-}
-_CHOICES = {("controller", "kind"): ("hierarchical", "sampled-data", "hover-lqr", "hover-lqr-ff"),
+_CHOICES = {("controller", "kind"): CONTROLLER_KINDS,
             ("controller", "backend"): ("auto", "compiled", "python"),
             ("plant", "kind"): ("ode", "mujoco"),
             ("solver", "method"): ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA"),
-            ("reference", "kind"): tuple(_REFERENCE_KEYS)}
+            ("reference", "kind"): REFERENCE_KINDS}
 
 
 @dataclass(frozen=True)
@@ -78,59 +81,41 @@ class Scenario:
 
     def build(self):
         """(plant model, controller, x0, simulate keyword arguments)."""
-        import hierlin as hl
-        from hierlin.control.baselines import HoverLQR, SampledDataController
-        from hierlin.quadload.flatness import reference_state
-        from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints
-
         d = self.data
         try:
-            params = hl.QuadLoadParams(**d.get("vehicle", {}))
-            plant_params = hl.QuadLoadParams(**{**d.get("vehicle", {}), **d.get("plant", {}).get("vehicle", {})})
+            params = QuadLoadParams(**d.get("vehicle", {}))
+            plant_params = QuadLoadParams(**{**d.get("vehicle", {}), **d.get("plant", {}).get("vehicle", {})})
         except InvalidInputError as exc:
             raise ScenarioError(f"{self.path}: [vehicle]: {exc}") from None
         ref_d = dict(d["reference"])
         kind = ref_d.pop("kind")
-        cls = {"saddle": hl.Saddle, "circle": Circle, "figure8": FigureEight, "hover": hl.Hover,
-               "step": Step, "waypoints": Waypoints}[kind]
-        for key in ("center", "position", "start", "end", "points", "times"):
-            if key in ref_d:
-                ref_d[key] = tuple(map(tuple, ref_d[key])) if key == "points" else tuple(ref_d[key])
         try:
-            ref = cls(**ref_d)
-        except (InvalidInputError, TypeError) as exc:
+            ref = make_reference(kind, **ref_d)
+        except InvalidInputError as exc:
             raise ScenarioError(f"{self.path}: [reference] ({kind}): {exc}") from None
-        model = hl.QuadLoad(params)
-        c = d.get("controller", {})
-        ckind = c.get("kind", "hierarchical")
-        gains = c.get("gains", "lqr")
-        if isinstance(gains, str):
-            if gains != "lqr":
-                raise ScenarioError(f"{self.path}: controller.gains must be \"lqr\" or 4 rows of numbers; got {gains!r}")
-            gains = None
+        model = QuadLoad(params)
+        c = dict(d.get("controller", {}))
+        ckind = c.pop("kind", "hierarchical")
+        if c.get("gains") == "lqr":
+            del c["gains"]  # the class's default: LQR with Q = I, R = 1
+        elif isinstance(c.get("gains"), str):
+            raise ScenarioError(f"{self.path}: controller.gains must be \"lqr\" or 4 rows of numbers; got {c['gains']!r}")
         rate = d.get("plant", {}).get("control_rate")
-        if ckind in ("hierarchical", "sampled-data"):
-            try:
-                ctrl = hl.HierarchicalController(model, ref, gains, backend=c.get("backend", "auto"))
-            except InvalidInputError as exc:
-                raise ScenarioError(f"{self.path}: [controller]: {exc}") from None
-            if ckind == "sampled-data":
-                if rate is None:
-                    raise ScenarioError(f"{self.path}: controller.kind = \"sampled-data\" needs plant.control_rate")
-                ctrl = SampledDataController(ctrl, rate)
-        else:
-            ctrl = HoverLQR(model, ref, feedforward=ckind == "hover-lqr-ff")
+        try:
+            ctrl = make_controller(ckind, model, ref, rate=None if rate is None else float(rate), **c)
+        except InvalidInputError as exc:
+            raise ScenarioError(f"{self.path}: [controller]: {exc}") from None
         ini = d.get("initial", {})
         state = ini.get("state", "paper")
         if isinstance(state, list):
             try:
-                x0 = hl.validate_state(np.array(state, dtype=float), "initial.state")
+                x0 = validate_state(np.array(state, dtype=float), "initial.state")
             except (InvalidInputError, ValueError) as exc:
                 raise ScenarioError(f"{self.path}: initial.state: {exc}") from None
         elif state == "paper":
-            x0 = hl.paper_initial_state()
+            x0 = paper_initial_state()
         elif state == "hover":
-            x0 = hl.hover_state(ref(0.0)[0:3], yaw=float(ref(0.0)[3]))
+            x0 = hover_state(ref(0.0)[0:3], yaw=float(ref(0.0)[3]))
         elif state == "reference":
             x0 = reference_state(ref, 0.0, params)
         else:
@@ -153,7 +138,7 @@ class Scenario:
                 kw[key] = float(d["plant"][key])
         if d.get("plant", {}).get("kind", "ode") == "mujoco":
             kw["plant"] = "mujoco"
-        return hl.QuadLoad(plant_params), ctrl, x0, kw
+        return QuadLoad(plant_params), ctrl, x0, kw
 
 
 def _check_type(path, table, key, value, expected):
@@ -191,10 +176,11 @@ def load_scenario(path) -> Scenario:
         if key not in data.get(table, {}):
             raise ScenarioError(f"{path}: missing {table}.{key} (required)")
     kind = data["reference"]["kind"]
-    extra = set(data["reference"]) - {"kind"} - _REFERENCE_KEYS[kind]
+    extra = set(data["reference"]) - {"kind"} - set(reference_parameters(kind))
     if extra:
-        raise ScenarioError(f"{path}: [reference] kind = {kind!r} takes {sorted(_REFERENCE_KEYS[kind])}; "
+        raise ScenarioError(f"{path}: [reference] kind = {kind!r} takes {sorted(reference_parameters(kind))}; "
                             f"got also {sorted(extra)}")
+    _check_controller_and_rate(path, data)
     for key, value in data.get("plant", {}).get("vehicle", {}).items():
         if key not in _SCHEMA["vehicle"]:
             raise ScenarioError(f"{path}: unknown key {key!r} in [plant.vehicle]")
@@ -202,11 +188,32 @@ def load_scenario(path) -> Scenario:
     return Scenario(path=str(path), data=data)
 
 
+def _check_controller_and_rate(path, data):
+    """The controller's options and the runs that need a control rate, before anything is built:
+    a controller kind built for a rate (``"sampled-data"``), the MuJoCo plant and a delay need
+    ``plant.control_rate``."""
+    c = data.get("controller", {})
+    spec = controller_kind(c.get("kind", "hierarchical"))
+    extra = sorted(k for k in ("gains", "backend") if k in c and k not in spec.options)
+    if extra:
+        raise ScenarioError(f"{path}: [controller] kind = {spec.name!r} takes no {' or '.join(extra)}")
+    plant = data.get("plant", {})
+    if "control_rate" in plant:
+        return
+    why = []
+    if spec.needs_rate:
+        why.append(f"controller.kind = {spec.name!r} is built for a control rate")
+    if plant.get("kind") == "mujoco":
+        why.append('plant.kind = "mujoco" runs under sample-and-hold')
+    if plant.get("delay"):
+        why.append("plant.delay is counted in control periods")
+    if why:
+        raise ScenarioError(f"{path}: missing plant.control_rate (Hz): {'; '.join(why)}")
+
+
 def run_scenario(path, out, *, csv: bool | None = None, force: bool = False):
     """Run a scenario file and write ``result.npz``, ``result.json`` (and ``result.csv``) into
     ``out``. Returns the SimulationResult."""
-    import hierlin as hl
-
     sc = load_scenario(path)
     model, ctrl, x0, kw = sc.build()
     out = Path(out)
@@ -214,20 +221,17 @@ def run_scenario(path, out, *, csv: bool | None = None, force: bool = False):
     names = ["result.npz", "result.json"] + (["result.csv"] if write_csv else [])
     existing = [n for n in names if (out / n).exists()]
     if existing and not force:
-        raise hl.HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
-    res = hl.simulate(model, ctrl, x0, **kw)
+        raise HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
+    res = simulate(model, ctrl, x0, **kw)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "result.tmp.npz"
-    np.savez(tmp, t=res.t, x=res.x, u=res.u, h=res.h, tension=res.tension, dets=res.dets)
-    os.replace(tmp, out / "result.npz")
+    save_npz_atomic(out / "result.npz", t=res.t, x=res.x, u=res.u, h=res.h, tension=res.tension, dets=res.dets)
     meta = {"scenario": sc.data, "scenario_file": sc.path, "status": res.status.value,
             "message": res.message, "t_final": res.t_final, "settings": res.settings,
             "max_abs_h_minus_L": None if res.max_deviation is None else res.max_deviation.tolist()}
-    (out / "result.json.tmp").write_text(json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n")
-    os.replace(out / "result.json.tmp", out / "result.json")
+    write_json_atomic(out / "result.json", meta, default=str)
     if write_csv:
         header = ["t"] + [f"x{i}" for i in range(19)] + ["f", "M1", "M2", "M3", "h1", "h2", "h3", "h4", "tension"]
         table = np.column_stack([res.t, res.x, res.u, res.h, res.tension])
-        np.savetxt(out / "result.csv.tmp", table, delimiter=",", header=",".join(header), comments="")
-        os.replace(out / "result.csv.tmp", out / "result.csv")
+        atomic_write(out / "result.csv", lambda f: np.savetxt(f, table, delimiter=",", header=",".join(header),
+                                                              comments=""), text=True)
     return res

@@ -26,7 +26,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.engine.linearization import Layer, linearize
 from hierlin.quadload.model import model_constants, rigid_body_drift
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.state import quat_to_rot, validate_input, yaw_of_quat, _as_float_array, MANIFOLD_TOL
+from hierlin.quadload.state import MANIFOLD_TOL, as_float_array, quat_to_rot, validate_input, yaw_of_quat
 from hierlin.engine.symbolic import ControlAffineSystem, signal
 
 __all__ = ["Quadrotor", "quadrotor_layers", "quadrotor_controller"]
@@ -60,7 +60,7 @@ class Quadrotor:
 
     def validate_state(self, x, name: str = "x", *, tol: float = MANIFOLD_TOL) -> np.ndarray:
         """Shape (13,) or (N, 13), finite, | ‖q‖ - 1 | <= tol."""
-        arr = _as_float_array(x, name)
+        arr = as_float_array(x, name)
         if arr.ndim not in (1, 2) or arr.shape[-1] != 13:
             raise InvalidInputError(f"{name} must have shape (13,) or (N, 13) [q, Omega_B, x_B, v_B]; got {arr.shape}")
         if not np.all(np.isfinite(arr)):

@@ -1,0 +1,239 @@
+"""The interface between Python and the compiled kernels, in one place: the layout of the
+``ctx`` vector that every call of the extension receives, and the status codes its functions
+return.
+
+``ctx`` (float64, C-contiguous; integers stored as exact doubles)::
+
+    [kind, n_rp, rp[0..n_rp), tol, n_unit, (start, length) * n_unit, n_ortho, (a, b) * n_ortho,
+     offP, offF, P..., F...]
+
+- ``kind``, ``rp``: the reference's C form (:mod:`hierlin.references.c_form`); kind 0 with
+  ``n_rp = 0`` for a reference without one (its jet must then be passed in).
+- ``tol``, the unit-norm blocks (``x[start:start + length]`` of norm 1 within tol) and the
+  orthogonal 3-vector pairs (``|(x[a:a+3], x[b:b+3])| <= tol (1 + |x[b:b+3]|)``): the state
+  checks the kernel makes itself (``check = 1``).
+- ``offP``, ``offF``: the indices in ``ctx`` where the eq. (13) matrices P and the gain rows F
+  start (see :func:`hierlin.codegen.c_kernel.kernel_source` for their layout).
+
+:func:`pack_ctx` writes it, :func:`unpack_ctx` reads it back, and :func:`c_source` is the C
+that reads it (``parse_ctx``) together with the status codes as C constants, so that both sides
+of the interface are generated from this module.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+
+from hierlin.errors import InvalidInputError
+from hierlin.references.c_form import ReferenceKind
+
+__all__ = ["KernelStatus", "pack_ctx", "unpack_ctx", "c_source", "MAX_LAYERS", "MAX_STATE_CHECKS"]
+
+#: Layers a kernel may have: l + 1 (singular) must stay below 50 and 50 + l below 90.
+MAX_LAYERS = 40
+#: Unit-norm blocks, and orthogonal pairs, the kernel may check: -(10 + k) above -20, -(20 + k) above -30.
+MAX_STATE_CHECKS = 10
+
+
+class KernelStatus(enum.IntEnum):
+    """Status codes of the compiled kernels (``control``, ``control_batch``, ``simulate``).
+
+    A family member is the code of index 0 of its family; :meth:`decode` splits a code into
+    (member, index) and :meth:`code` builds one.
+
+    ==================== ============ =====================================================
+    member               code         meaning
+    ==================== ============ =====================================================
+    OK                   0            success (``simulate``: the run reached t_end)
+    SINGULAR_LAYER       1 + l        layer l's decoupling matrix is singular (zero or
+                                      non-finite determinant)
+    DETERMINANT_MONITOR  50 + l       ``simulate``: layer l's determinant changed sign or
+                                      fell below margin times its initial value
+    STEP_COLLAPSED       90           ``simulate``: the step size collapsed
+    BUFFER_FULL          91           ``simulate``: the output buffer is full
+    NONFINITE_LAYER      100 + l      layer l produced a non-finite value; l = number of
+                                      layers: the input u is not finite
+    NONFINITE_STATE      -1           the state holds NaN or Inf (``check = 1``)
+    NO_REFERENCE         -2           kind 0 (no C form) and no reference jet passed in
+    UNIT_NORM            -(10 + k)    unit-norm block k is off the unit sphere
+    ORTHOGONALITY        -(20 + k)    orthogonal pair k is not orthogonal
+    ==================== ============ =====================================================
+    """
+
+    OK = 0
+    SINGULAR_LAYER = 1
+    DETERMINANT_MONITOR = 50
+    STEP_COLLAPSED = 90
+    BUFFER_FULL = 91
+    NONFINITE_LAYER = 100
+    NONFINITE_STATE = -1
+    NO_REFERENCE = -2
+    UNIT_NORM = -10
+    ORTHOGONALITY = -20
+
+    @property
+    def indexed(self) -> bool:
+        """Whether the member is a family (its codes carry a layer or check index)."""
+        return self in _FAMILIES
+
+    def code(self, index: int | None = None) -> int:
+        """The integer code of this member with ``index`` (a layer or check index; only for a
+        family, see :attr:`indexed`).
+
+        Parameters
+        ----------
+        index : int, optional
+            Layer index l or check index k, from 0.
+
+        Returns
+        -------
+        int
+        """
+        if not self.indexed:
+            if index is not None:
+                raise InvalidInputError(f"{self.name} carries no index; got index = {index!r}")
+            return int(self)
+        lo, hi = _FAMILIES[self]
+        if index is None or not 0 <= index < hi - lo:
+            raise InvalidInputError(f"{self.name} needs an index in [0, {hi - lo}); got {index!r}")
+        return int(self) + index if self > 0 else int(self) - index
+
+    @classmethod
+    def decode(cls, code: int) -> tuple["KernelStatus", int | None]:
+        """(member, index) of a code the kernel returned; index is None for a member that is
+        not a family.
+
+        Parameters
+        ----------
+        code : int
+            What the kernel returned.
+
+        Returns
+        -------
+        (KernelStatus, int or None)
+        """
+        code = int(code)
+        for member, (lo, hi) in _FAMILIES.items():
+            if lo <= abs(code) < hi and (code > 0) == (member > 0):
+                return member, abs(code) - lo
+        try:
+            return cls(code), None
+        except ValueError:
+            raise InvalidInputError(f"{code} is not a status code of the compiled kernels") from None
+
+
+# family -> [lo, hi) of |code|
+_FAMILIES = {KernelStatus.SINGULAR_LAYER: (1, 50), KernelStatus.DETERMINANT_MONITOR: (50, 90),
+             KernelStatus.NONFINITE_LAYER: (100, 100 + MAX_LAYERS + 1),
+             KernelStatus.UNIT_NORM: (10, 10 + MAX_STATE_CHECKS),
+             KernelStatus.ORTHOGONALITY: (20, 20 + MAX_STATE_CHECKS)}
+
+
+def pack_ctx(c_form, state_checks: dict, P, F) -> np.ndarray:
+    """The ``ctx`` vector (layout in the module docstring).
+
+    Parameters
+    ----------
+    c_form : (int, array_like) or None
+        The reference's :meth:`~hierlin.references.base.Reference.c_form`; None: kind 0.
+    state_checks : dict
+        ``{"unit": [(start, length), ...], "ortho": [(a, b), ...], "tol": float}``.
+    P, F : array_like
+        The eq. (13) matrices and the gain rows, flattened.
+
+    Returns
+    -------
+    numpy.ndarray
+    """
+    if c_form is None:
+        kind, rp = int(ReferenceKind.JET_FROM_PYTHON), np.zeros(0)
+    else:
+        kind, rp = c_form
+        rp = np.asarray(rp, dtype=float).ravel()
+        if kind not in {int(k) for k in ReferenceKind} or kind == ReferenceKind.JET_FROM_PYTHON:
+            raise InvalidInputError(f"unknown reference kind {kind!r} in a C form")
+        if not np.all(np.isfinite(rp)):
+            raise InvalidInputError("a reference's C form must hold finite parameters")
+    unit = [tuple(int(v) for v in pair) for pair in state_checks.get("unit", ())]
+    ortho = [tuple(int(v) for v in pair) for pair in state_checks.get("ortho", ())]
+    if len(unit) > MAX_STATE_CHECKS or len(ortho) > MAX_STATE_CHECKS:
+        raise InvalidInputError(f"the compiled kernel checks at most {MAX_STATE_CHECKS} unit-norm blocks "
+                                f"and {MAX_STATE_CHECKS} orthogonal pairs; got {len(unit)} and {len(ortho)}")
+    head = [float(kind), float(rp.size), *rp.tolist(), float(state_checks.get("tol", 0.0)), float(len(unit))]
+    for pair in unit:
+        head += [float(v) for v in pair]
+    head.append(float(len(ortho)))
+    for pair in ortho:
+        head += [float(v) for v in pair]
+    P = np.asarray(P, dtype=float).ravel()
+    F = np.asarray(F, dtype=float).ravel()
+    offP = len(head) + 2
+    head += [float(offP), float(offP + P.size)]
+    return np.concatenate([np.array(head), P, F])
+
+
+def unpack_ctx(ctx) -> dict:
+    """The fields of a ``ctx`` vector (for tests and debugging): kind, rp, tol, unit, ortho,
+    P, F.
+
+    Parameters
+    ----------
+    ctx : array_like
+        As written by :func:`pack_ctx`.
+
+    Returns
+    -------
+    dict
+    """
+    c = np.asarray(ctx, dtype=float)
+    o = 0
+    kind, n_rp = int(c[0]), int(c[1])
+    o = 2
+    rp = c[o:o + n_rp]
+    o += n_rp
+    tol = float(c[o])
+    n_unit = int(c[o + 1])
+    o += 2
+    unit = [tuple(int(v) for v in c[o + 2 * k:o + 2 * k + 2]) for k in range(n_unit)]
+    o += 2 * n_unit
+    n_ortho = int(c[o])
+    o += 1
+    ortho = [tuple(int(v) for v in c[o + 2 * k:o + 2 * k + 2]) for k in range(n_ortho)]
+    o += 2 * n_ortho
+    offP, offF = int(c[o]), int(c[o + 1])
+    return dict(kind=kind, rp=rp.copy(), tol=tol, unit=unit, ortho=ortho, P=c[offP:offF].copy(),
+                F=c[offF:].copy())
+
+
+def c_source() -> str:
+    """C of the status codes (``HL_STATUS_<member>``), ``HL_REF_JET_FROM_PYTHON`` and
+    ``ctx_t`` / ``parse_ctx(ctx, n, &s)`` (0, or -1 when the n doubles do not hold a valid ctx)."""
+    defines = "\n".join(f"#define HL_STATUS_{m.name} ({int(m)})" for m in KernelStatus)
+    return f"""/* generated by hierlin/codegen/abi.py: the status codes and the ctx layout */
+{defines}
+#define HL_REF_JET_FROM_PYTHON {int(ReferenceKind.JET_FROM_PYTHON)}
+
+/* ctx: [kind, n_rp, rp..., tol, n_unit, (start, len)*, n_ortho, (a, b)*, offP, offF, P..., F...] */
+typedef struct {{ int kind; const double *rp; double tol; int nunit; const double *unit;
+                 int northo; const double *ortho; const double *P; const double *F; }} ctx_t;
+
+static int parse_ctx(const double *c, Py_ssize_t n, ctx_t *s)
+{{
+    Py_ssize_t o = 0, nrp;
+    if (n < 6) return -1;
+    s->kind = (int)c[o++]; nrp = (Py_ssize_t)c[o++];
+    if (nrp < 0 || o + nrp + 2 > n) return -1;
+    s->rp = c + o; o += nrp; s->tol = c[o++];
+    s->nunit = (int)c[o++];
+    if (s->nunit < 0 || s->nunit > {MAX_STATE_CHECKS} || o + 2 * s->nunit + 1 > n) return -1;
+    s->unit = c + o; o += 2 * s->nunit;
+    s->northo = (int)c[o++];
+    if (s->northo < 0 || s->northo > {MAX_STATE_CHECKS} || o + 2 * s->northo + 2 > n) return -1;
+    s->ortho = c + o; o += 2 * s->northo;
+    if (c[o] < (double)(o + 2) || c[o] > c[o + 1] || c[o + 1] > (double)n) return -1;
+    s->P = c + (Py_ssize_t)c[o]; s->F = c + (Py_ssize_t)c[o + 1];
+    return 0;
+}}
+"""

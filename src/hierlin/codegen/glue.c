@@ -1,0 +1,348 @@
+/* The CPython extension around a controller kernel (hierlin/codegen/build.py fills in the
+   placeholders): control, control_batch and the DOP853 closed loop simulate. The ctx layout
+   and the status codes come from hierlin/codegen/abi.py (the ABI placeholder below). */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+#include <unistd.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+#define NX @NX@
+#define NU @NU@
+#define NL @NL@
+#define KREF @KREF@
+#define NOUT @NOUT@
+#define LANES @LANES@
+#define NXI @NXI@
+
+@KERNEL@
+
+@BATCHKERNEL@
+
+@REFERENCE@
+
+@DYNAMICS@
+
+@ABI@
+
+static PyObject *bad_ctx(void)
+{
+    PyErr_SetString(PyExc_ValueError, "ctx does not hold a valid context (hierlin.codegen.abi.pack_ctx)");
+    return NULL;
+}
+
+static int check_state(const double *x, const ctx_t *s)
+{
+    int i, k;
+    double acc = 0.0;
+    for (i = 0; i < NX; i++) acc += 0.0 * x[i];   /* NaN iff some entry is NaN or infinite */
+    if (acc != 0.0) return HL_STATUS_NONFINITE_STATE;
+    for (k = 0; k < s->nunit; k++) {
+        int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
+        double q = 0.0;
+        for (i = 0; i < n; i++) q += x[a + i] * x[a + i];
+        /* | sqrt(q) - 1 | <= tol without the square root */
+        if (!(q >= (1.0 - s->tol) * (1.0 - s->tol) && q <= (1.0 + s->tol) * (1.0 + s->tol))) return HL_STATUS_UNIT_NORM - k;
+    }
+    for (k = 0; k < s->northo; k++) {
+        int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
+        double d = x[a] * x[b] + x[a + 1] * x[b + 1] + x[a + 2] * x[b + 2];
+        double nb = sqrt(x[b] * x[b] + x[b + 1] * x[b + 1] + x[b + 2] * x[b + 2]);
+        if (fabs(d) > s->tol * (1.0 + nb)) return HL_STATUS_ORTHOGONALITY - k;
+    }
+    return 0;
+}
+
+static int control_one(double t, const double *x, const double *refin, const ctx_t *s,
+                       double *u, double *dets, int check, double *xi, double *v)
+{
+    double ref[4 * (KREF + 1)];
+    if (check) { int c = check_state(x, s); if (c) return c; }
+    if (refin) memcpy(ref, refin, sizeof ref);
+    else if (s->kind == HL_REF_JET_FROM_PYTHON) return HL_STATUS_NO_REFERENCE;
+    else hl_reference(s->kind, s->rp, t, KREF, ref);
+    return hl_kernel(x, ref, s->P, s->F, u, dets, xi, v);
+}
+
+static int getbuf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const char *name)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return -1;
+    if (b->itemsize != 8 || !b->format || strcmp(b->format, "d") != 0 || b->len < n * 8) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer of at least %zd items", name, n);
+        PyBuffer_Release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status */
+static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer bx, bu, bd, bc, br, bv;
+    ctx_t s;
+    double t;
+    int check, rc, have_ref = 0, have_v = 0;
+    if (nargs < 6) { PyErr_SetString(PyExc_TypeError, "control: 6 or 7 arguments"); return NULL; }
+    t = PyFloat_AsDouble(args[0]);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    check = (int)PyLong_AsLong(args[5]);
+    if (getbuf(args[1], &bx, 0, NX, "x")) return NULL;
+    if (getbuf(args[2], &bu, 1, NU, "u")) { PyBuffer_Release(&bx); return NULL; }
+    if (getbuf(args[3], &bd, 1, NL, "dets")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL; }
+    if (getbuf(args[4], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL; }
+    if (nargs > 6 && args[6] != Py_None) {
+        if (getbuf(args[6], &br, 0, 4 * (KREF + 1), "ref")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); return NULL; }
+        have_ref = 1;
+    }
+    if (nargs > 7 && args[7] != Py_None) {
+        if (getbuf(args[7], &bv, 1, NOUT, "v")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); if (have_ref) PyBuffer_Release(&br); return NULL; }
+        have_v = 1;
+    }
+    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
+        PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
+        if (have_ref) PyBuffer_Release(&br);
+        if (have_v) PyBuffer_Release(&bv);
+        return bad_ctx();
+    }
+    rc = control_one(t, (const double *)bx.buf, have_ref ? (const double *)br.buf : NULL, &s,
+                     (double *)bu.buf, (double *)bd.buf, check, NULL, have_v ? (double *)bv.buf : NULL);
+    PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
+    if (have_ref) PyBuffer_Release(&br);
+    if (have_v) PyBuffer_Release(&bv);
+    return PyLong_FromLong(rc);
+}
+
+/* The process whose OpenMP threads run the batches. libgomp is not fork-safe: in a child forked
+   after the parent ran a parallel region (a process pool, for instance) a parallel region hangs,
+   so a forked child runs its batches serially (its parallelism is the pool's). */
+static long omp_owner = 0;
+
+/* One block of LANES states of a batch: returns the status of its first failing row (and the
+   row), 0 when all succeed. Padding lanes repeat the block's last state. */
+static int batch_block(Py_ssize_t blk, Py_ssize_t N, Py_ssize_t nt, const double *T, const double *X,
+                       const double *R, double *U, double *D, double *XIO, const ctx_t *s, int check,
+                       Py_ssize_t *row)
+{
+    const double *xs[LANES], *refs[LANES];
+    double *us[LANES], *ds[LANES], *xis[LANES];
+    double refbuf[LANES][4 * (KREF + 1)], ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
+    int rc[LANES], l;
+    Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES;
+    for (l = 0; l < LANES; l++) {
+        Py_ssize_t i = i0 + (l < nl ? l : nl - 1);
+        xs[l] = X + i * NX;
+        if (R) refs[l] = R + i * 4 * (KREF + 1);
+        else { hl_reference(s->kind, s->rp, nt == 1 ? T[0] : T[i], KREF, refbuf[l]); refs[l] = refbuf[l]; }
+        us[l] = l < nl ? U + i * NU : ujunk[l];
+        ds[l] = l < nl ? D + i * NL : djunk[l];
+        xis[l] = (XIO && l < nl) ? XIO + i * NXI : xijunk[l];
+        rc[l] = (check && l < nl) ? check_state(xs[l], s) : 0;
+        if (!R && s->kind == HL_REF_JET_FROM_PYTHON && !rc[l]) rc[l] = HL_STATUS_NO_REFERENCE;
+    }
+    hl_kernel_lanes(xs, refs, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
+    for (l = 0; l < nl; l++) if (rc[l]) { *row = i0 + l; return rc[l]; }
+    return 0;
+}
+
+/* control_batch(t, X, U, D, ctx, check, nthreads[, REF[, XI]]) -> (status, row) of the first failure */
+static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer bt, bx, bu, bd, bc, br, bxi;
+    ctx_t s;
+    Py_ssize_t N, nt, i;
+    int check, nthreads, have_ref = 0, have_xi = 0, first_rc = 0;
+    Py_ssize_t first_row = -1;
+    if (nargs < 7) { PyErr_SetString(PyExc_TypeError, "control_batch: 7 or 8 arguments"); return NULL; }
+    if (getbuf(args[0], &bt, 0, 1, "t")) return NULL;
+    if (getbuf(args[1], &bx, 0, NX, "X")) { PyBuffer_Release(&bt); return NULL; }
+    N = bx.len / (8 * NX);
+    nt = bt.len / 8;
+    if (getbuf(args[2], &bu, 1, N * NU, "U")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); return NULL; }
+    if (getbuf(args[3], &bd, 1, N * NL, "D")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL; }
+    if (getbuf(args[4], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL; }
+    check = (int)PyLong_AsLong(args[5]);
+    nthreads = (int)PyLong_AsLong(args[6]);
+    if (nargs > 7 && args[7] != Py_None) {
+        if (getbuf(args[7], &br, 0, N * 4 * (KREF + 1), "REF")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); return NULL; }
+        have_ref = 1;
+    }
+    if (nargs > 8 && args[8] != Py_None) {
+        if (getbuf(args[8], &bxi, 1, N * NXI, "XI")) { PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); if (have_ref) PyBuffer_Release(&br); return NULL; }
+        have_xi = 1;
+    }
+    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
+        PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
+        if (have_ref) PyBuffer_Release(&br);
+        if (have_xi) PyBuffer_Release(&bxi);
+        return bad_ctx();
+    }
+    {
+        const double *T = (const double *)bt.buf, *X = (const double *)bx.buf;
+        const double *R = have_ref ? (const double *)br.buf : NULL;
+        double *U = (double *)bu.buf, *D = (double *)bd.buf;
+        double *XIO = have_xi ? (double *)bxi.buf : NULL;
+        Py_ssize_t nblocks = (N + LANES - 1) / LANES, blk;
+        int parallel = nthreads > 1 && N > 64;
+        if (parallel) {
+            long me = (long)getpid();
+            if (!omp_owner) omp_owner = me;
+            else if (omp_owner != me) parallel = 0;
+        }
+        Py_BEGIN_ALLOW_THREADS
+        if (parallel) {
+            #pragma omp parallel for schedule(static) num_threads(nthreads)
+            for (blk = 0; blk < nblocks; blk++) {
+                Py_ssize_t r = -1;
+                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                if (c) {
+                    #pragma omp critical
+                    { if (first_row < 0 || r < first_row) { first_row = r; first_rc = c; } }
+                }
+            }
+        } else {
+            for (blk = 0; blk < nblocks; blk++) {
+                Py_ssize_t r = -1;
+                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                if (c && (first_row < 0 || r < first_row)) { first_row = r; first_rc = c; }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&bt); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
+    if (have_ref) PyBuffer_Release(&br);
+    if (have_xi) PyBuffer_Release(&bxi);
+    return Py_BuildValue("(in)", first_rc, first_row);
+}
+
+/* ---------------- closed loop: DOP853 (Hairer's coefficients, as in SciPy) ---------------- */
+@DOPCOEF@
+
+static int closed_rhs(double t, const double *x, const ctx_t *s, double *xdot, double *u, double *dets)
+{
+    int rc = control_one(t, x, NULL, s, u, dets, 0, NULL, NULL);
+    if (rc) return rc;
+    hl_dynamics(x, u, xdot);
+    return 0;
+}
+
+static double scaled_sq(const double *e, const double *y0, const double *y1, double rtol, double atol)
+{
+    double acc = 0.0; int i;
+    for (i = 0; i < NX; i++) {
+        double sc = atol + rtol * fmax(fabs(y0[i]), fabs(y1[i]));
+        acc += (e[i] / sc) * (e[i] / sc);
+    }
+    return acc;
+}
+
+/* simulate(x0, t_end, rtol, atol, max_step, h0, ctx, T_out, X_out, cap, margin) ->
+   (status, n_saved, n_steps, n_rhs, t_stop)
+   status (hierlin.codegen.abi.KernelStatus): OK completed; SINGULAR_LAYER + l layer l singular
+   (kernel); DETERMINANT_MONITOR + l det of layer l changed sign or fell below margin times its
+   initial value; STEP_COLLAPSED; BUFFER_FULL; NONFINITE_LAYER + l non-finite.
+   A ctx of kind 0 (a reference without a C form) raises ValueError: the loop cannot call
+   Python for the jet, and must not track zeros. */
+static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer bx0, bc, bt, bX;
+    ctx_t s;
+    double t_end, rtol, atol, max_step, h, margin, t = 0.0;
+    int rejected = 0;
+    Py_ssize_t cap, nsaved = 0;
+    long nsteps = 0, nrhs = 0;
+    int status = HL_STATUS_OK, i, j, k, rc;
+    double y[NX], ynew[NX], K[16][NX], tmp[NX], err3[NX], err5[NX], u[NU], d0[NL], dcur[NL];
+    if (nargs != 11) { PyErr_SetString(PyExc_TypeError, "simulate: 11 arguments"); return NULL; }
+    if (getbuf(args[0], &bx0, 0, NX, "x0")) return NULL;
+    t_end = PyFloat_AsDouble(args[1]); rtol = PyFloat_AsDouble(args[2]); atol = PyFloat_AsDouble(args[3]);
+    max_step = PyFloat_AsDouble(args[4]); h = PyFloat_AsDouble(args[5]);
+    if (getbuf(args[6], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx0); return NULL; }
+    cap = PyLong_AsSsize_t(args[9]);
+    margin = PyFloat_AsDouble(args[10]);
+    if (getbuf(args[7], &bt, 1, cap, "T_out")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); return NULL; }
+    if (getbuf(args[8], &bX, 1, cap * NX, "X_out")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); return NULL; }
+    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
+        PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX);
+        return bad_ctx();
+    }
+    if (s.kind == HL_REF_JET_FROM_PYTHON) {
+        PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX);
+        PyErr_SetString(PyExc_ValueError, "simulate: the reference has no C form (kind 0); the compiled "
+                        "closed loop cannot evaluate it (Reference.c_form() is None)");
+        return NULL;
+    }
+    memcpy(y, bx0.buf, sizeof y);
+    {
+        double *TO = (double *)bt.buf, *XO = (double *)bX.buf;
+        Py_BEGIN_ALLOW_THREADS
+        rc = closed_rhs(t, y, &s, K[0], u, d0); nrhs++;
+        if (rc) status = rc;
+        TO[0] = t; memcpy(XO, y, sizeof y); nsaved = 1;
+        while (!status && t < t_end) {
+            double hh = fmin(h, t_end - t), errn, err5n, err3n, denom, fac;
+            int fail = 0;
+            if (hh < 10.0 * 2.220446049250313e-16 * fmax(1.0, fabs(t))) { status = HL_STATUS_STEP_COLLAPSED; break; }
+            for (k = 1; k < 12 && !fail; k++) {
+                for (i = 0; i < NX; i++) { double acc = 0.0; for (j = 0; j < k; j++) acc += DOP_A[k][j] * K[j][i]; tmp[i] = y[i] + hh * acc; }
+                rc = closed_rhs(t + DOP_C[k] * hh, tmp, &s, K[k], u, dcur); nrhs++;
+                if (rc) fail = rc;
+            }
+            if (!fail) {
+                for (i = 0; i < NX; i++) { double acc = 0.0; for (j = 0; j < 12; j++) acc += DOP_B[j] * K[j][i]; ynew[i] = y[i] + hh * acc; }
+                rc = closed_rhs(t + hh, ynew, &s, K[12], u, dcur); nrhs++;
+                if (rc) fail = rc;
+            }
+            if (fail) { h = 0.5 * hh; if (h < 1e-12 * t_end) { status = fail; } continue; }
+            for (i = 0; i < NX; i++) {
+                double a3 = 0.0, a5 = 0.0;
+                for (j = 0; j < 13; j++) { a3 += DOP_E3[j] * K[j][i]; a5 += DOP_E5[j] * K[j][i]; }
+                err3[i] = a3; err5[i] = a5;
+            }
+            /* SciPy's DOP853 error norm: |h| ‖e5‖² / sqrt((‖e5‖² + 0.01 ‖e3‖²) n) */
+            err5n = scaled_sq(err5, y, ynew, rtol, atol);
+            err3n = scaled_sq(err3, y, ynew, rtol, atol);
+            denom = err5n + 0.01 * err3n;
+            errn = (err5n == 0.0 && err3n == 0.0) ? 0.0 : fabs(hh) * err5n / sqrt(denom * NX);
+            if (errn < 1.0) {
+                fac = errn == 0.0 ? 10.0 : fmin(10.0, 0.9 * pow(errn, -1.0 / 8.0));
+                if (rejected) fac = fmin(1.0, fac);
+                rejected = 0;
+                /* monitors: sign change or fall below margin of each layer determinant */
+                for (k = 0; k < NL; k++) {
+                    if (dcur[k] * d0[k] <= 0.0 || fabs(dcur[k]) < margin * fabs(d0[k])) { status = HL_STATUS_DETERMINANT_MONITOR + k; }
+                }
+                t += hh; memcpy(y, ynew, sizeof y); memcpy(K[0], K[12], sizeof K[0]);
+                nsteps++;
+                if (nsaved < cap) { TO[nsaved] = t; memcpy(XO + nsaved * NX, y, sizeof y); nsaved++; }
+                else { status = HL_STATUS_BUFFER_FULL; }
+                h = fmin(hh * fac, max_step);
+            } else {
+                h = hh * fmax(0.2, 0.9 * pow(errn, -1.0 / 8.0));
+                rejected = 1;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX);
+    return Py_BuildValue("(inlld)", status, nsaved, nsteps, nrhs, t);
+}
+
+static PyMethodDef methods[] = {
+    {"control", (PyCFunction)(void (*)(void))py_control, METH_FASTCALL, "u = k(t, x)"},
+    {"control_batch", (PyCFunction)(void (*)(void))py_control_batch, METH_FASTCALL, "batched u = k(t, x)"},
+    {"simulate", (PyCFunction)(void (*)(void))py_simulate, METH_FASTCALL, "DOP853 closed loop"},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "@MODNAME@", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit_@MODNAME@(void)
+{
+    PyObject *m = PyModule_Create(&moddef);
+    if (m && PyModule_AddIntConstant(m, "N_OPERATIONS", @NOPS@) < 0) { Py_DECREF(m); return NULL; }
+    return m;
+}

@@ -1,0 +1,168 @@
+"""The paper's controller: :class:`HierarchicalController` for the quadrotor with a suspended
+load (paper §3.2: layer 1 the load altitude with the thrust, layer 2 the horizontal load
+position and the yaw with the three moments), built by the engine and realized by
+:class:`~hierlin.control.linearizing.LinearizingController`.
+
+State x in R^19 = [q (4, scalar first), Omega_B (3, body), x_L (3), v_L (3), p (3, unit),
+omega (3, (p, omega) = 0)]; input u = [f, M1, M2, M3].
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Sequence
+
+import numpy as np
+import symengine as se
+
+from hierlin._version import __version__
+from hierlin.codegen.build import cache_key, lookup
+from hierlin.constraints import MonitorSpec
+from hierlin.engine.linearization import Layer, Linearization, linearize
+from hierlin.engine.symbolic import signal
+from hierlin.errors import InvalidInputError
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
+from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
+from hierlin.references.base import Reference
+from hierlin.status import Status
+from hierlin.control.linearizing import Diagnostics, LinearizingController
+
+__all__ = ["HierarchicalController", "quad_load_layers"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+def quad_load_layers(states) -> tuple:
+    """The paper's layers (§3.2) over the 19 state symbols.
+
+    Layer 1: h1 = x_Lz - z_d with the thrust f. Layer 2: h2 = x_Lx - x_d, h3 = x_Ly - y_d,
+    h4 = psi - psi_d with M1, M2, M3.
+    """
+    q = states[0:4]
+    psi = yaw_of_quat(q, atan2=se.atan2)
+    layer1 = Layer(outputs=(states[9] - signal("z_d"),), inputs=("f",), name="layer 1",
+                   output_names=("h1",), virtual_inputs=("v1",))
+    layer2 = Layer(outputs=(states[7] - signal("x_d"), states[8] - signal("y_d"), psi - signal("psi_d")),
+                   inputs=("M1", "M2", "M3"), name="layer 2", output_names=("h2", "h3", "h4"),
+                   virtual_inputs=("v2", "v3", "v4"))
+    return layer1, layer2
+
+
+@functools.lru_cache(maxsize=16)
+def _quad_load_linearization(params: QuadLoadParams) -> Linearization:
+    system = QuadLoad(params).symbolic()
+    return linearize(system, quad_load_layers(system.states))
+
+
+#: Bump when the engine, the paper's layers or the generated code change in a way the package
+#: version does not show (the version is in the cache key too).
+ENGINE_REVISION = 2
+
+_QL_LAW: dict = {}
+
+
+class HierarchicalController(LinearizingController):
+    """The paper's controller (eqs. 9, 10, 13, 14) for :class:`~hierlin.quadload.model.QuadLoad`.
+
+    Parameters
+    ----------
+    model : QuadLoad
+    reference : Reference
+        E.g. :class:`~hierlin.references.base.Saddle`.
+    gains : sequence of 4, optional
+        Gains of the chains h1 (r = 2), h2, h3 (r = 6), h4 (r = 2); each None (LQR with Q = I,
+        R = 1, the paper's choice), ``LQR(Q, R)``, ``Poles([...])`` or an explicit row.
+    singular_tol : float
+        See :class:`LinearizingController`.
+    backend : {"auto", "compiled", "python"}
+        "compiled": generated C built with the system compiler (cached on disk, see
+        :mod:`hierlin.codegen.build`); "python": generated Python only; "auto" (default): compiled
+        when a C compiler is available, else Python with a warning.
+
+    Examples
+    --------
+    >>> import hierlin as hl
+    >>> ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(period=7.0))
+    >>> ctrl.relative_degrees, ctrl.dimension
+    (((2,), (6, 6, 2)), 16)
+    """
+
+    def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
+                 singular_tol: float = 1e-12, backend: str = "auto"):
+        if not isinstance(model, QuadLoad):
+            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        self.model = model
+        params = model.params
+        checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": MANIFOLD_TOL}
+        common = dict(state_validator=validate_state, periodic_outputs={3: _TWO_PI},
+                      singular_tol=singular_tol, state_checks=checks,
+                      _lin_factory=lambda: _quad_load_linearization(params))
+        key = None
+        module = law = None
+        if backend != "python":
+            key = cache_key({"system": "quad_load", "layers": "paper", "params": params.as_dict(),
+                             "version": __version__, "revision": ENGINE_REVISION})
+            hit = lookup(key)
+            if hit is not None:
+                module, meta = hit
+                law = _QL_LAW.setdefault(key, meta["law"])
+        lin = None if law is not None else _quad_load_linearization(params)
+        super().__init__(lin, reference, gains, backend=backend, _law=law, _module=module,
+                         _cache_key=key, **common)
+
+    def singular_condition(self, t, x):
+        """The condition of §3.3 nearest to zero at (t, x): N1 = x_Lz'' + g (relative to g),
+        p3, R(3,3) or (p, R e3)."""
+        P = self.model.params
+        ref = self.reference.derivatives(float(t), 2)
+        xi1 = np.array([x[9] - ref[0, 2], x[12] - ref[1, 2]])
+        N1 = float(self._F[0] @ xi1) + P.g + float(ref[2, 2])
+        cond = physical_conditions(x, N1)
+        scaled = {k: abs(float(v)) / (P.g if k == "N1" else 1.0) for k, v in cond.items()}
+        name = min(scaled, key=scaled.get)
+        return name, f"{CONDITION_TEXT[name]} ({name} = {float(cond[name]):.3e})"
+
+    _SPECS = (
+        MonitorSpec("beta1", Status.SINGULAR_BETA1,
+                    "p3 = 0 or (p, R e3) = 0: the load level with the drone or in its rotor plane", sign=1),
+        MonitorSpec("det_beta2", Status.SINGULAR_DECOUPLING, "", sign=1, symbol="det beta2"),
+        MonitorSpec("R33", Status.SINGULAR_DECOUPLING, "the thrust lies in the horizontal plane",
+                    sign=1, symbol="R(3,3)"),
+        MonitorSpec("N1", Status.SINGULAR_DECOUPLING,
+                    "N1 = x_Lz'' + g: the load in free fall; the cable goes slack", sign=1),
+    )
+
+    def monitor_specs(self) -> tuple:
+        """("beta1", "det_beta2", "R33", "N1"), all positive at hover and on regular
+        trajectories: the decoupling determinants and the two conditions of §3.3 that det(beta2)
+        does not show by a sign change: R(3,3) = 0 (thrust in the horizontal plane; the Z-Y-X
+        yaw output is singular there too, so det beta2 need not vanish) and
+        N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2, and on the
+        closed loop the tension is m_L N1 / |p3|)."""
+        return self._SPECS
+
+    def monitor_values(self, t, x, d: Diagnostics) -> list:
+        """[beta1, det beta2, R(3,3), N1] at (t, x) from the diagnostics d of the same point."""
+        vals = super().monitor_values(t, x, d)
+        q1, q2 = float(x[1]), float(x[2])
+        zdd = float(self.reference.derivatives(float(t), 2)[2, 2])
+        g = self.model.params.g
+        return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + g + zdd]
+
+    monitors = monitor_values
+
+    def monitor_values_batch(self, t, X) -> np.ndarray:
+        """[beta1, det beta2, R(3,3), N1] along samples, (K, 4)."""
+        t = np.asarray(t, dtype=float)
+        _, xi, dets = self.trajectory_values(t, X)
+        zdd = self.reference.derivatives(t, 2)[:, 2, 2]
+        R33 = 1.0 - 2.0 * (X[:, 1] ** 2 + X[:, 2] ** 2)
+        N1 = xi[0] @ self._F[0] + self.model.params.g + zdd
+        return np.column_stack([np.asarray(dets, dtype=float), R33, N1])
+
+    def __repr__(self):
+        return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "
+                f"gains={[F.round(4).tolist() for F in self._F]}, backend={self.backend!r})")

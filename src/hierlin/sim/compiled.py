@@ -1,0 +1,122 @@
+"""The compiled loop: model, controller and DOP853 (SciPy's coefficients and step-size control)
+in the controller's C extension, about 100x faster than the SciPy loop.
+
+It reports the same statuses as the SciPy loop, by the same mechanism: after the C integration
+the shared :class:`~hierlin.sim.events.Watch` checks every accepted step (the controller's and
+the plant's monitors, computed in one batch, and the plant's constraints). Where a step meets
+an event, or where the C loop stopped early (a singular state, a collapsed step, a full
+buffer), the run is handed to the SciPy loop (:func:`hierlin.sim.ode.run_ode`) from the last
+accepted step before it, which locates the event on its dense output exactly as a SciPy run
+does. Requirements, checked up front: a controller with a compiled kernel, a reference with a C
+form (every shipped one), and the plant the controller was built for.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hierlin.errors import InvalidInputError
+from hierlin.sim.events import Watch
+from hierlin.sim.ode import run_ode, sample_segments
+from hierlin.status import Status
+
+__all__ = ["run_compiled", "compiled_unavailable"]
+
+#: What the C loop's codes mean (see hierlin.codegen.abi).
+_CAPACITY = 200_000
+
+
+def compiled_unavailable(plant, controller) -> str | None:
+    """Why the compiled loop cannot fly this (plant, controller), or None when it can."""
+    handle = getattr(controller, "kernel_handle", None)
+    if handle is None or handle() is None:
+        return (f"integrator='compiled' needs a controller with a compiled kernel (backend='compiled' and a C "
+                f"compiler); {type(controller).__name__} has none: use integrator='python'")
+    ref = controller.reference
+    c_form = getattr(ref, "c_form", None)
+    if c_form is None or c_form() is None:
+        return (f"integrator='compiled' evaluates the reference in C; {type(ref).__name__} has no C form "
+                "(implement c_form(), see docs/contracts.md): use integrator='python'")
+    model = getattr(controller, "model", None)
+    if model is not None:
+        if type(plant) is not type(model) or getattr(plant, "params", None) != getattr(model, "params", None):
+            return ("integrator='compiled' simulates the controller's own model; the plant differs (model "
+                    "mismatch): use integrator='python'")
+        return None
+    system = getattr(plant, "system", None)
+    if system is None or system != controller.linearization.system:
+        return ("integrator='compiled' simulates the controller's own system (the dynamics compiled into its "
+                f"kernel); the plant {type(plant).__name__} is not that system: use integrator='python'")
+    return None
+
+
+def _initial_step(plant, controller, x0, t_end, rtol, atol, max_step):
+    """SciPy's initial step selection (Hairer's), order 8."""
+    f0 = plant.dynamics_unchecked(x0, controller.control_unchecked(0.0, x0))
+    scale = atol + rtol * np.abs(x0)
+    d0, d1 = np.sqrt(np.mean((x0 / scale) ** 2)), np.sqrt(np.mean((f0 / scale) ** 2))
+    h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
+    h0 = float(min(h0, max_step, t_end))
+    x1 = x0 + h0 * f0
+    f1 = plant.dynamics_unchecked(x1, controller.control_unchecked(h0, x1))
+    d2 = np.sqrt(np.mean(((f1 - f0) / scale) ** 2)) / h0
+    h1 = max(1e-6, h0 * 1e-3) if max(d1, d2) <= 1e-15 else (0.01 / max(d1, d2)) ** (1 / 8)
+    return float(min(100 * h0, h1, max_step, t_end))
+
+
+def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_tol, progress=False):
+    """Run the loop (see the module docstring).
+
+    Returns
+    -------
+    (T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff_t)
+    """
+    why = compiled_unavailable(plant, controller)
+    if why:
+        raise InvalidInputError(why)
+    kernel, ctx = controller.kernel_handle()
+    watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol)
+    ode_args = dict(method="DOP853", rtol=solver.rtol, atol=solver.atol, max_step=solver.max_step,
+                    singular_margin=singular_margin, norm_tol=norm_tol)
+    # the start: the same checks as the SciPy loop (it decides when it refuses)
+    try:
+        d0 = controller.evaluate_fast(0.0, x0)
+        ok = bool(np.all(np.isfinite(d0.u)))
+        g0 = watch.values(0.0, x0, d0.u, d0) if ok else None
+        ok = ok and watch.check_start(0.0, x0, g0) is None
+    except Exception:  # noqa: BLE001 - the SciPy loop gives the precise refusal
+        ok = False
+    if not ok:
+        return _handoff(plant, controller, np.array([0.0]), x0[None, :], 0, t_end, ode_args, None, 0, 0)
+    h = _initial_step(plant, controller, x0, t_end, solver.rtol, solver.atol, solver.max_step)
+    cap = int(min(_CAPACITY, max(1000, 50 * t_end / max(h, 1e-9))))
+    T = np.empty(cap)
+    X = np.empty((cap, x0.size))
+    code, n_saved, n_steps, n_rhs, t_stop = kernel.simulate(
+        x0, float(t_end), float(solver.rtol), float(solver.atol), float(min(solver.max_step, 1e300)), h, ctx,
+        T, X, cap, float(singular_margin))
+    T, X = T[:n_saved].copy(), X[:n_saved].copy()
+    # every accepted step through the shared mechanism, in one batch
+    U, _, _ = controller.trajectory_values(T, X)
+    G = watch.values_batch(T, X, U)
+    watch.g_start = G[0].copy()
+    for k in range(1, n_saved):
+        if watch.check_step(T[k - 1], T[k], G[k - 1], G[k], X[k]) is not None:
+            return _handoff(plant, controller, T, X, k - 1, t_end, ode_args, G[0], n_steps, n_rhs)
+    if code != 0 or T[-1] < t_end:
+        return _handoff(plant, controller, T, X, n_saved - 1, t_end, ode_args, G[0], n_steps, n_rhs)
+    return (T, X, Status.COMPLETED, f"completed the run to t = {t_end:g} s", float(T[-1]), X[-1].copy(),
+            int(n_steps), int(n_rhs), None)
+
+
+def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rhs):
+    """The SciPy loop from the accepted step j on (it locates the event precisely)."""
+    seg_t, seg_sol, status, message, t_stop, x_stop, m_steps, m_rhs = run_ode(
+        plant, controller, X[j], float(T[j]), t_end, g_start=g_start, **ode_args)
+    tail_t = np.asarray(seg_t[1:], dtype=float)
+    tail_x = sample_segments(tail_t, seg_t, seg_sol, X[j]) if len(tail_t) else np.zeros((0, X.shape[1]))
+    if len(tail_t) and status is not Status.COMPLETED:
+        tail_x[-1] = x_stop
+    Ts = np.concatenate([T[:j + 1], tail_t])
+    Xs = np.concatenate([X[:j + 1], tail_x])
+    return Ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j])

@@ -1,0 +1,177 @@
+"""The one mechanism that ends runs: monitors -> statuses, for every loop.
+
+A :class:`Watch` collects the monitors a plant and a controller declare
+(:class:`~hierlin.constraints.MonitorSpec`) and the plant's manifold constraints, and decides,
+the same way for the SciPy, sample-and-hold, MuJoCo and compiled loops:
+
+* at the start: a monitor that is zero, non-finite or of the wrong sign refuses the initial
+  state (:meth:`Watch.check_start`);
+* after each step: a monitor that changed sign (located by root finding on the step's dense
+  output where the loop has one, else at the step's end, said so in the message), fell below
+  ``singular_margin`` times its initial magnitude, or a constraint that drifted past
+  ``norm_tol`` (:meth:`Watch.check_step`).
+
+A loop raises the returned :class:`Stop`; its ``status``, ``t``, ``x`` and ``message`` become the
+result's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from hierlin.constraints import MonitorSpec, constraint_drift
+from hierlin.status import Status
+
+__all__ = ["Stop", "Watch"]
+
+
+class Stop(Exception):
+    """How and where a run ends (raised inside a loop, caught by it)."""
+
+    def __init__(self, status: Status, t, x, message: str):
+        super().__init__(message)
+        self.status, self.t, self.x, self.message = status, float(t), np.array(x, dtype=float), message
+
+
+def _specs(obj) -> tuple:
+    if obj is None or not hasattr(obj, "monitor_specs"):
+        return ()
+    specs = tuple(obj.monitor_specs())
+    for s in specs:
+        if not isinstance(s, MonitorSpec):
+            raise TypeError(f"{type(obj).__name__}.monitor_specs() must return MonitorSpec objects; got {s!r}")
+    return specs
+
+
+@dataclass
+class Watch:
+    """Monitors and constraints of a (plant, controller) pair.
+
+    Parameters
+    ----------
+    plant : Plant
+    controller : Controller
+    singular_margin : float
+        A monitor below this fraction of its initial magnitude ends the run (0 disables).
+    norm_tol : float
+        Largest constraint violation (``plant.constraints()``).
+    forces : callable, optional
+        ``t -> extra`` passed to the plant's monitors (external forces change the tension).
+    """
+
+    plant: object
+    controller: object
+    singular_margin: float = 1e-6
+    norm_tol: float = 1e-6
+    plant_monitor: object = None  # (t, x, u) -> values; default plant.monitor_values
+
+    def __post_init__(self):
+        self.controller_specs = _specs(self.controller)
+        self.plant_specs = _specs(self.plant)
+        self.specs = self.controller_specs + self.plant_specs
+        self.names = tuple(s.name for s in self.specs)
+        self.constraints = tuple(self.plant.constraints()) if hasattr(self.plant, "constraints") else ()
+        if self.plant_monitor is None and self.plant_specs:
+            self.plant_monitor = self.plant.monitor_values
+        self.g_start = None
+
+    # ------------------------------------------------------------------ values
+    def values(self, t: float, x: np.ndarray, u: np.ndarray, d=None) -> np.ndarray:
+        """All monitors at one state (controller's first, then the plant's)."""
+        out = []
+        if self.controller_specs:
+            out.extend(self.controller.monitor_values(t, x, d))
+        if self.plant_specs:
+            out.extend(np.ravel(self.plant_monitor(t, x, u)).tolist())
+        return np.array(out, dtype=float)
+
+    def values_batch(self, T: np.ndarray, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """All monitors along samples, (K, n_monitors)."""
+        cols = []
+        with np.errstate(all="ignore"):
+            if self.controller_specs:
+                cols.append(np.asarray(self.controller.monitor_values_batch(T, X), dtype=float))
+            if self.plant_specs:
+                cols.append(np.asarray(self.plant_monitor(T, X, U), dtype=float).reshape(len(T), -1))
+        return np.concatenate(cols, axis=1) if cols else np.zeros((len(T), 0))
+
+    # ------------------------------------------------------------------ decisions
+    def check_start(self, t: float, x: np.ndarray, g: np.ndarray):
+        """A Stop when the initial state is singular or on the singular side of a monitor."""
+        self.g_start = np.array(g, dtype=float)
+        wrong = [k for k, (gk, s) in enumerate(zip(g, self.specs))
+                 if gk == 0 or not np.isfinite(gk) or (s.sign != 0 and np.sign(gk) != s.sign)]
+        if wrong:
+            listed = ", ".join(f"{self.specs[k].label} = {g[k]:.3e}" for k in wrong)
+            k = max(wrong, key=lambda k: self.specs[k].priority)
+            return Stop(self.specs[k].status, t, x,
+                        "the initial state is singular or on the singular side of a condition "
+                        f"(regular states have the hover signs): {listed}")
+        drift, which = constraint_drift(self.constraints, x)
+        if drift > self.norm_tol:
+            return Stop(Status.NORM_DRIFT, t, x, f"the initial state violates the constraint {which} "
+                        f"by {drift:.2e} > norm_tol = {self.norm_tol:.1e}")
+        return None
+
+    def check_step(self, t_old: float, t_new: float, g_old: np.ndarray, g_new: np.ndarray,
+                   x_new: np.ndarray, locate=None, where: str = "step"):
+        """A Stop when the step [t_old, t_new] met a monitor's zero, the margin or a drift.
+
+        ``locate``: ``s -> (x(s), monitor values at s)`` on the step's dense output; without it
+        an event is reported at ``t_new`` ("located to one {where}")."""
+        crossed = [k for k in range(len(g_new))
+                   if not np.isfinite(g_new[k]) or g_new[k] == 0 or np.sign(g_new[k]) != np.sign(g_old[k])]
+        if crossed:
+            if locate is not None:
+                roots = []
+                for k in crossed:
+                    fk = lambda s, k=k: locate(s)[1][k]
+                    try:
+                        r = brentq(fk, t_old, t_new, xtol=1e-12, rtol=1e-15) if np.isfinite(g_new[k]) else t_new
+                    except ValueError:  # not bracketed (non-finite inside): the step's end
+                        r = t_new
+                    roots.append((r, k))
+                root = min(r for r, _ in roots)
+                tied = [(r, k) for r, k in roots if r - root <= 1e-9]
+                root, k = max(tied, key=lambda rk: (self.specs[rk[1]].priority, -rk[0]))
+                x_root = locate(root)[0]
+                return Stop(self.specs[k].status, root, x_root,
+                            f"{self.specs[k].label} crossed zero at t = {root:.6f} s")
+            k = max(crossed, key=lambda k: self.specs[k].priority)
+            return Stop(self.specs[k].status, t_new, x_new,
+                        f"{self.specs[k].label} reached {g_new[k]:.3e} at t = {t_new:.6f} s "
+                        f"(located to one {where})")
+        if self.singular_margin and len(g_new):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.abs(g_new) / np.abs(self.g_start)
+            if np.any(ratio < self.singular_margin):
+                k = int(np.argmin(ratio))
+                return Stop(self.specs[k].status, t_new, x_new,
+                            f"{self.specs[k].label} fell to {g_new[k]:.3e} at t = {t_new:.6f} s, below "
+                            f"singular_margin = {self.singular_margin:.0e} times its initial value "
+                            f"{self.g_start[k]:.3e}: the state is at the singular condition")
+        drift, which = constraint_drift(self.constraints, x_new)
+        if drift > self.norm_tol:
+            return Stop(Status.NORM_DRIFT, t_new, x_new,
+                        f"the constraint {which} drifted by {drift:.2e} > norm_tol = {self.norm_tol:.1e} "
+                        f"at t = {t_new:.6f} s")
+        return None
+
+    def diagnose_failure(self, t: float, x: np.ndarray, g_end: np.ndarray, why: str) -> Stop:
+        """A solver whose step collapsed next to a singular condition names that condition: the
+        monitor that shrank most, if it fell below 1e-6 of its initial magnitude (an asymptotic
+        approach, such as R(3,3) -> 0 where the yaw output's derivatives blow up, shows no sign
+        change for the event search to find)."""
+        if len(g_end) and self.g_start is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.abs(g_end) / np.abs(self.g_start)
+            if np.any(np.isfinite(ratio)):
+                k = int(np.nanargmin(ratio))
+                if ratio[k] < 1e-6:
+                    return Stop(self.specs[k].status, t, x,
+                                f"{self.specs[k].label} approached zero ({g_end[k]:.3e}) at t = {t:.6f} s, "
+                                f"where the solver's step collapsed ({why})")
+        return Stop(Status.SOLVER_FAILURE, t, x, f"the solver failed at t = {t:.6f} s: {why}")

@@ -1,0 +1,158 @@
+"""The sample-and-hold loop: the controller evaluated at control instants on the *measured*
+state (delay, seeded noise), its input limited and held over the control period, the plant
+integrated between instants by classical RK4 substeps (at most ``max_substep``; the held input
+makes the right-hand side smooth there), external forces added; statuses from the shared
+:class:`~hierlin.sim.events.Watch` at every instant (located to one control period). The last
+period is cut at ``t_end``: a run never goes past it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hierlin.errors import InvalidInputError, SingularStateError
+from hierlin.sim.events import Stop, Watch
+from hierlin.status import Status
+from hierlin._util import progress_bar
+
+__all__ = ["run_sampled", "held_control", "held_inputs"]
+
+
+def held_control(controller, t, x):
+    """(u, None) from the controller at a control instant, or (None, Stop) when it refuses
+    (singular state) or returns a non-finite input — shared by the sampled loops."""
+    try:
+        u = np.asarray(controller.control_unchecked(t, np.ascontiguousarray(x)), dtype=float)
+    except SingularStateError as exc:
+        status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
+        return None, Stop(status, t, x, str(exc))
+    if not np.all(np.isfinite(u)):
+        return None, Stop(Status.NONFINITE_CONTROL, t, x, f"the control became non-finite at t = {t:.4f} s")
+    return u, None
+
+
+def held_inputs(us, n_samples: int, m: int) -> np.ndarray:
+    """The input applied at each sample of a sample-and-hold run (the last one repeated at the
+    final sample; zeros when the run stopped before its first input)."""
+    if not us:
+        return np.zeros((n_samples, m))
+    return np.array(us + [us[-1]])[:n_samples]
+
+
+def _hold_interval(rhs, x, u, t, h, n_sub):
+    """RK4 over one control period with the input held; (x, finite?)."""
+    for j in range(n_sub):
+        tj = t + j * h
+        k1 = rhs(tj, x, u)
+        k2 = rhs(tj + h / 2, x + h / 2 * k1, u)
+        k3 = rhs(tj + h / 2, x + h / 2 * k2, u)
+        k4 = rhs(tj + h, x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if not np.all(np.isfinite(x)):
+            return x, False
+    return x, True
+
+
+def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_margin, progress=False):
+    """Run the loop (see the module docstring).
+
+    Returns
+    -------
+    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)
+    """
+    dt = 1.0 / sampling.control_rate
+    delay_steps = int(round(sampling.delay / dt))
+    noise, dist, limits = sampling.noise, sampling.disturbance, sampling.limits
+    std = noise.std_for(plant) if noise is not None else None
+    rng = np.random.default_rng(noise.seed) if noise is not None else None
+    if dist is not None and not hasattr(plant, "force_terms"):
+        raise InvalidInputError(f"disturbance needs a plant with force_terms(x, F_L, F_B); "
+                                f"{type(plant).__name__} has none")
+    if std is not None and not hasattr(plant, "project"):
+        raise InvalidInputError(f"noise needs a plant with project(x); {type(plant).__name__} has none")
+
+    def rhs(t, x, u):
+        xd = plant.dynamics_unchecked(x, u)
+        if dist is not None:
+            F_L, F_B = dist.forces(t)
+            xd = xd + plant.force_terms(x, F_L, F_B)
+        return xd
+
+    plant_monitor = None
+    if dist is not None and hasattr(plant, "monitor_specs") and plant.monitor_specs():
+        plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=_forces_at(dist, t))
+    watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
+                  plant_monitor=plant_monitor)
+    fast = getattr(controller, "evaluate_fast", None)
+
+    def monitors(t, x, u):
+        d = None
+        if watch.controller_specs:
+            try:
+                d = fast(t, x)
+            except SingularStateError:
+                return np.full(len(watch.specs), np.nan)
+        return watch.values(t, x, u, d)
+
+    if hasattr(controller, "reset"):
+        controller.reset()
+    n_int = int(np.ceil(t_end / dt - 1e-9))
+    ts, xs, us = [0.0], [np.array(x0, dtype=float)], []
+    x = xs[0].copy()
+    status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s", t_end
+    n_rhs, h_used = 0, min(dt, sampling.max_substep)
+    g_prev = None
+    bar = progress_bar(progress, t_end)
+    try:
+        for k in range(n_int):
+            t = k * dt
+            t_next = min((k + 1) * dt, t_end)
+            xm = xs[max(0, k - delay_steps)] if delay_steps else x
+            if std is not None:
+                xm = plant.project(xm + std * rng.normal(size=std.size))
+            u, stop = held_control(controller, t, xm)
+            if stop is not None:
+                raise stop
+            if limits is not None:
+                u = limits.apply(u)
+            if g_prev is None:
+                g_prev = monitors(t, x, u)
+                stop = watch.check_start(t, x, g_prev)
+                if stop is not None:
+                    raise stop
+            us.append(u)
+            span = t_next - t
+            n_sub = max(1, int(np.ceil(span / sampling.max_substep - 1e-9)))
+            h = span / n_sub
+            h_used = h if k == 0 else h_used
+            with np.errstate(over="ignore", invalid="ignore"):  # a diverging run is stopped below
+                x, ok = _hold_interval(rhs, x, u, t, h, n_sub)
+            n_rhs += 4 * n_sub
+            if not ok:
+                raise Stop(Status.SOLVER_FAILURE, t, xs[-1], f"the state became non-finite near t = {t_next:.4f} s")
+            ts.append(t_next)
+            xs.append(x.copy())
+            g_new = monitors(t_next, x, u)
+            stop = watch.check_step(t, t_next, g_prev, g_new, x, where="control period")
+            if stop is not None:
+                raise stop
+            g_prev = g_new
+            if bar is not None:
+                bar.update(span)
+    except Stop as stop:
+        status, t_stop = stop.status, stop.t
+        message = f"{stop.status.value}: {stop.message}"
+    finally:
+        if bar is not None:
+            bar.close()
+    T, X = np.array(ts), np.array(xs)
+    m = len(us[0]) if us else int(getattr(plant, "input_dim", 0))
+    return T, X, held_inputs(us, len(T), m), status, message, float(t_stop), len(T) - 1, n_rhs, h_used
+
+
+def _forces_at(dist, t):
+    t = np.asarray(t, dtype=float)
+    if t.ndim == 0:
+        return dist.forces(float(t))
+    pairs = [dist.forces(float(s)) for s in t]
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])

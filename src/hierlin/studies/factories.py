@@ -1,0 +1,262 @@
+"""The one table from names to controllers and references.
+
+The command line (:mod:`hierlin.cli`), scenario files (:mod:`hierlin.studies.scenario`), the
+comparison (:mod:`hierlin.studies.compare`) and the Monte Carlo study
+(:mod:`hierlin.studies.montecarlo`) build their controllers and references here and nowhere
+else, so a name means the same thing everywhere and a new kind is added in one place.
+
+Controller kinds (:data:`CONTROLLER_KINDS`)
+    ``"hierarchical"``   the paper's law, :class:`~hierlin.control.hierarchical.HierarchicalController`
+    ``"sampled-data"``   the same law made aware of sample-and-hold at ``rate`` Hz,
+                         :class:`~hierlin.control.baselines.SampledDataController` (needs ``rate``)
+    ``"geometric"``      Sreenath-Lee-Kumar, :class:`~hierlin.control.baselines.GeometricController`
+    ``"hover-lqr-ff"``   LQR at hover with the flatness feed-forward,
+                         :class:`~hierlin.control.baselines.HoverLQR` ``(feedforward=True)``
+    ``"hover-lqr"``      LQR at hover, :class:`~hierlin.control.baselines.HoverLQR`
+
+Reference kinds (:data:`REFERENCE_KINDS`): ``"saddle"``, ``"hover"`` (:mod:`hierlin.references.base`),
+``"circle"``, ``"figure8"``, ``"step"``, ``"waypoints"`` (:mod:`hierlin.references.trajectories`);
+their parameters are the keyword arguments of the classes (:func:`reference_parameters`).
+
+Every function checks its arguments before it builds anything and refuses a bad one with an
+:class:`~hierlin.errors.InvalidInputError` that names the argument, the value given and the
+valid choices.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Callable
+
+from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
+from hierlin.control.hierarchical import HierarchicalController
+from hierlin.errors import InvalidInputError
+from hierlin.references.base import Hover, Saddle
+from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints
+
+__all__ = ["ControllerKind", "CONTROLLER_KINDS", "REFERENCE_KINDS", "controller_kind",
+           "make_controller", "make_reference", "reference_parameters"]
+
+
+def _keywords(fn, *fixed) -> tuple:
+    """The keyword options of ``fn``: its parameters but the positional ones given by the
+    factory (``fixed``) and private ones."""
+    return tuple(name for name in inspect.signature(fn).parameters
+                 if name not in fixed and not name.startswith("_"))
+
+
+@dataclass(frozen=True)
+class ControllerKind:
+    """What a controller name stands for.
+
+    Parameters
+    ----------
+    name : str
+        The name used by the command line, scenario files, the comparison and Monte Carlo.
+    cls : type
+        The class :func:`make_controller` returns.
+    needs_rate : bool
+        The law is built for a control rate: :func:`make_controller` needs ``rate`` (Hz), and a
+        run should hold its input at that rate (``simulate(..., control_rate=rate)``). The
+        other kinds run in continuous time or at any rate.
+    options : tuple of str
+        Keyword options :func:`make_controller` passes on to the class.
+    build : callable
+        ``build(model, reference, rate, options) -> controller``.
+    """
+
+    name: str
+    cls: type
+    needs_rate: bool
+    options: tuple
+    build: Callable
+
+
+def _build_sampled_data(model, reference, rate, options):
+    sd = {k: options.pop(k) for k in _keywords(SampledDataController, "controller", "rate") if k in options}
+    return SampledDataController(HierarchicalController(model, reference, **options), rate, **sd)
+
+
+_HC_OPTIONS = _keywords(HierarchicalController, "model", "reference")
+_CONTROLLERS = {k.name: k for k in (
+    ControllerKind("hierarchical", HierarchicalController, needs_rate=False,
+                   options=_HC_OPTIONS,
+                   build=lambda model, ref, rate, opts: HierarchicalController(model, ref, **opts)),
+    ControllerKind("sampled-data", SampledDataController, needs_rate=True,
+                   options=_HC_OPTIONS + _keywords(SampledDataController, "controller", "rate"),
+                   build=_build_sampled_data),
+    ControllerKind("geometric", GeometricController, needs_rate=False,
+                   options=_keywords(GeometricController, "model", "reference"),
+                   build=lambda model, ref, rate, opts: GeometricController(model, ref, **opts)),
+    ControllerKind("hover-lqr-ff", HoverLQR, needs_rate=False,
+                   options=_keywords(HoverLQR, "model", "reference", "feedforward"),
+                   build=lambda model, ref, rate, opts: HoverLQR(model, ref, feedforward=True, **opts)),
+    ControllerKind("hover-lqr", HoverLQR, needs_rate=False,
+                   options=_keywords(HoverLQR, "model", "reference", "feedforward"),
+                   build=lambda model, ref, rate, opts: HoverLQR(model, ref, feedforward=False, **opts)),
+)}
+
+#: The controller names, in the order the comparison tables list them.
+CONTROLLER_KINDS = tuple(_CONTROLLERS)
+
+_REFERENCES = {"saddle": Saddle, "circle": Circle, "figure8": FigureEight, "hover": Hover,
+               "step": Step, "waypoints": Waypoints}
+
+#: The reference names.
+REFERENCE_KINDS = tuple(_REFERENCES)
+
+
+def controller_kind(kind) -> ControllerKind:
+    """The table entry of a controller name.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`CONTROLLER_KINDS`.
+
+    Returns
+    -------
+    ControllerKind
+
+    Raises
+    ------
+    InvalidInputError
+        For any other value (the message lists the valid names).
+    """
+    if not isinstance(kind, str) or kind not in _CONTROLLERS:
+        raise InvalidInputError(f"controller kind must be one of {list(CONTROLLER_KINDS)}; got kind = {kind!r}")
+    return _CONTROLLERS[kind]
+
+
+def _check_rate(rate):
+    if rate is None:
+        return None
+    if isinstance(rate, bool) or not isinstance(rate, numbers.Real) or not (math.isfinite(rate) and rate > 0):
+        raise InvalidInputError(f"rate must be a positive number of Hz; got rate = {rate!r}")
+    return float(rate)
+
+
+def make_controller(kind, model, reference, *, rate=None, **options):
+    """Build the controller called ``kind`` for ``model`` tracking ``reference``.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`CONTROLLER_KINDS` (see the module docstring).
+    model : QuadLoad
+        The model the controller is designed for.
+    reference : Reference
+        What it tracks.
+    rate : float, optional
+        Control rate in Hz. Required by the kinds with ``needs_rate`` (``"sampled-data"``:
+        pass the ``control_rate`` you simulate with); the other kinds do not use it.
+    **options
+        Keyword options of the class (:attr:`ControllerKind.options`), e.g. ``gains`` and
+        ``backend`` of the hierarchical kinds, ``Q``, ``R`` of the hover LQRs, ``k_x`` ... of the
+        geometric controller.
+
+    Returns
+    -------
+    object
+        An instance of :attr:`ControllerKind.cls`.
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown kind, a missing or non-positive rate, or an option the kind does not take
+        (checked before anything is built).
+
+    Examples
+    --------
+    >>> import hierlin as hl
+    >>> from hierlin.studies.factories import make_controller
+    >>> ctrl = make_controller("sampled-data", hl.QuadLoad(), hl.Saddle(7.0), rate=200.0)
+    >>> type(ctrl).__name__, ctrl.rate
+    ('SampledDataController', 200.0)
+    """
+    spec = controller_kind(kind)
+    rate = _check_rate(rate)
+    if spec.needs_rate and rate is None:
+        without = [k for k, s in _CONTROLLERS.items() if not s.needs_rate]
+        raise InvalidInputError(f"controller kind {kind!r} needs rate (the control rate in Hz); got rate = None. "
+                                f"Kinds that need no rate: {without}")
+    unknown = sorted(set(options) - set(spec.options))
+    if unknown:
+        raise InvalidInputError(f"controller kind {kind!r} takes the options {list(spec.options)}; "
+                                f"got also {unknown}")
+    return spec.build(model, reference, rate, dict(options))
+
+
+def reference_parameters(kind) -> tuple:
+    """The parameter names of a reference kind (the keyword arguments of its class).
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`REFERENCE_KINDS`.
+
+    Returns
+    -------
+    tuple of str
+    """
+    return tuple(name for name, _ in _reference_signature(kind))
+
+
+def _reference_signature(kind):
+    if not isinstance(kind, str) or kind not in _REFERENCES:
+        raise InvalidInputError(f"reference kind must be one of {list(REFERENCE_KINDS)}; got kind = {kind!r}")
+    return [(name, p) for name, p in inspect.signature(_REFERENCES[kind]).parameters.items()
+            if not name.startswith("_")]
+
+
+def _as_tuples(value):
+    """Lists (from TOML or JSON) as tuples, nested lists as tuples of tuples."""
+    if isinstance(value, (list, tuple)):
+        return tuple(_as_tuples(v) for v in value)
+    return value
+
+
+def make_reference(kind, **params):
+    """Build the reference called ``kind``.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`REFERENCE_KINDS`.
+    **params
+        Keyword arguments of its class (:func:`reference_parameters`); lists are passed as
+        tuples (``center=[0, 1]``, ``points=[[0, 0, 0], [1, 0, 0]]``).
+
+    Returns
+    -------
+    Reference
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown kind, a parameter the kind does not take, a missing required one, or a
+        value its class refuses.
+
+    Examples
+    --------
+    >>> from hierlin.studies.factories import make_reference
+    >>> make_reference("circle", period=8.0, radius=1.5).radius
+    1.5
+    """
+    sig = _reference_signature(kind)
+    names = [name for name, _ in sig]
+    unknown = sorted(set(params) - set(names))
+    if unknown:
+        raise InvalidInputError(f"reference kind {kind!r} takes {names}; got also {unknown}")
+    missing = [name for name, p in sig if p.default is inspect.Parameter.empty and name not in params]
+    if missing:
+        raise InvalidInputError(f"reference kind {kind!r} needs {missing}")
+    try:
+        return _REFERENCES[kind](**{k: _as_tuples(v) for k, v in params.items()})
+    except InvalidInputError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"reference kind {kind!r}: {exc}") from None
