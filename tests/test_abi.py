@@ -96,5 +96,6 @@ def test_kernel_reports_the_documented_codes(model):
     sing[13:16] = [1.0, 0.0, 0.0]
     sing[16:19] = 0.0
     assert status(sing) == (KernelStatus.SINGULAR_LAYER, 0)
-    with pytest.raises(ValueError, match="valid context"):
-        c._kernel.control(0.0, x, u, d, c._ctx[:5], 0, None)
+    for short in (c._ctx[:5], c._ctx[:-1]):   # a header alone; one gain entry missing
+        with pytest.raises(ValueError, match="valid context"):
+            c._kernel.control(0.0, x, u, d, np.ascontiguousarray(short), 0, None)

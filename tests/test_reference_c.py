@@ -7,12 +7,14 @@ Tolerances. The sinusoid kinds (Saddle, Circle, FigureEight) evaluate d^k/dt^k A
 as A w^k (+-cos or +-sin)(w t + phi) where Python evaluates A w^k cos(w t + phi + k pi/2): the
 two differ by the rounding of the argument, about eps |w t| relative to A w^k (w^k also by a
 few ulps, powers against products), so at |t| <= 40 s below 1e-13 of the column's scale
-(measured: 8e-15); 1e-12 is asserted. The piecewise polynomials (Step, Waypoints) are summed
-term by term in Python and by Horner's rule in C; either carries a rounding error of a few eps
-times the polynomial's absolute magnitude A_k(t) = sum_j |c_j| j!/(j-k)! |tau|^(j-k) / h^k (both
-measured against exact rational evaluation: <= 7e-16 A_k), which for a rest-to-rest polynomial of
-degree 13 is up to 5e5 times the column's largest value (its terms cancel): so 1e-12 A_k(t) is
-asserted, and outside the knots the derivatives >= 1 are exactly zero in both.
+(measured: 8e-15); 1e-12 is asserted. The piecewise polynomials (Step, Waypoints) are evaluated
+by Horner's rule with the same operations in the same order in Python and in C (measured: equal
+bit for bit), but an evaluator need not be: what is asserted is the rounding error any
+evaluation of these coefficients carries, a few eps times the polynomial's absolute magnitude
+A_k(t) = sum_j |c_j| j!/(j-k)! |tau|^(j-k) / h^k (both measured against exact rational
+evaluation: <= 7e-16 A_k), which for a rest-to-rest polynomial of degree 13 is up to 5e5 times
+the column's largest value (its terms cancel): |C - Python| <= 1e-12 A_k(t); outside the knots
+the derivatives >= 1 are exactly zero in both.
 """
 import ctypes
 import math

@@ -101,11 +101,12 @@ def extension_source(spec, system, modname: str) -> str:
     str
     """
     src = glue_template()
+    n_p = sum((k + 1) * r for r, k in zip(spec.degrees, spec.vjet_orders))  # entries of P (eq. 13)
     for key, val in (("@ABI@", abi.c_source()), ("@NX@", str(spec.n_states)), ("@NU@", str(spec.n_inputs)),
                      ("@NL@", str(len(spec.layers))), ("@KREF@", str(spec.ref_order)), ("@NOUT@", str(spec.n_outputs)),
                      ("@KERNEL@", kernel_source(spec)), ("@BATCHKERNEL@", batch_kernel_source(spec)),
                      ("@LANES@", str(LANES)), ("@NOPS@", str(spec.n_operations)),
-                     ("@NXI@", str(spec.n_xi)), ("@REFERENCE@", reference_c_source()),
+                     ("@NXI@", str(spec.n_xi)), ("@NP@", str(n_p)), ("@REFERENCE@", reference_c_source()),
                      ("@DYNAMICS@", dynamics_c_source(system, spec.n_inputs)),
                      ("@DOPCOEF@", _dop_coefficients()), ("@MODNAME@", modname)):
         src = src.replace(key, val)

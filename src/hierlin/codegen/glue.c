@@ -17,6 +17,7 @@
 #define NOUT @NOUT@
 #define LANES @LANES@
 #define NXI @NXI@
+#define NP @NP@
 
 @KERNEL@
 

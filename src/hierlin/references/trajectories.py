@@ -217,19 +217,29 @@ def min_derivative_spline(times, values, r: int = 7) -> np.ndarray:
 
 
 def _eval_pieces(coeffs, times, t, order):
-    """Derivatives 0..order of the piecewise polynomial; held constant outside [t0, tn]."""
-    n, nc = coeffs.shape
-    D = _poly_derivative_matrix(nc - 1, order)
+    """Derivatives 0..order of piecewise polynomials; held constant outside [t0, tn].
+
+    ``coeffs`` (m, n, nc): m polynomials on the same knots; returns ``t.shape + (order + 1, m)``.
+    Each derivative by Horner's rule on the coefficients j!/(j-k)! c_j, divided by h^k: the
+    operations of the C form's evaluation (``hierlin/codegen/reference.c``) in the same order,
+    so that both give the same numbers."""
+    m, n, nc = coeffs.shape
     tc = np.clip(t, times[0], times[-1])
     i = np.clip(np.searchsorted(times, tc, side="right") - 1, 0, n - 1)
-    h = times[i + 1] - times[i]
-    tau = (tc - times[i]) / h
-    out = np.zeros(t.shape + (order + 1,))
-    c = coeffs[i]                                  # (..., nc)
-    for k in range(order + 1):
-        exps = np.arange(nc) - k
-        terms = c * D[k] * np.where(exps >= 0, tau[..., None] ** np.maximum(exps, 0), 0.0)
-        out[..., k] = terms.sum(axis=-1) / h ** k
+    h = (times[i + 1] - times[i])[..., None]
+    tau = ((tc - times[i]) / h[..., 0])[..., None]
+    c = np.moveaxis(coeffs[:, i, :], 0, -2)        # (..., m, nc)
+    out = np.zeros(t.shape + (order + 1, m))
+    hk = np.ones_like(h)
+    for k in range(min(order, nc - 1) + 1):
+        perm = float(math.perm(nc - 1, k))          # j! / (j - k)!, exact in double
+        acc = np.zeros(t.shape + (m,))
+        for j in range(nc - 1, k - 1, -1):
+            acc = acc * tau + c[..., j] * perm
+            if j > k:
+                perm = perm * (j - k) / j
+        out[..., k, :] = acc / hk
+        hk = hk * h
     outside = (t < times[0]) | (t > times[-1])
     out[outside, 1:] = 0.0
     return out
@@ -299,10 +309,7 @@ class Waypoints(Reference):
     def derivatives(self, t, order: int) -> np.ndarray:
         t, order = validate_time(t), validate_order(order)
         times = np.asarray(self.times)
-        out = np.zeros(t.shape + (order + 1, 4))
-        for k in range(4):
-            out[..., k] = _eval_pieces(self._coeffs[k], times, t, order)
-        return out
+        return _eval_pieces(np.stack(self._coeffs), times, t, order)
 
     def with_total_time(self, total_time: float) -> "Waypoints":
         """The same path with all knot times scaled to a new duration."""
