@@ -102,7 +102,7 @@ def controller(lin: hl.Linearization, backend: str) -> hl.LinearizingController:
 
 
 # --- the exported C, compiled and called from a small main()
-C_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-Wno-unused-parameter")
+C_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror")
 C_MAIN = r"""#include <stdio.h>
 #include "planar.h"
 int main(void)

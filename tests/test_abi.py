@@ -54,7 +54,7 @@ def test_status_decode_and_code(code, member, index):
 
 
 def test_status_refusals():
-    for bad in (92, 99, -3, -9, -30, 100 + MAX_LAYERS + 1):
+    for bad in (93, 99, -3, -9, -30, 100 + MAX_LAYERS + 1):
         with pytest.raises(hl.InvalidInputError, match="not a status code"):
             KernelStatus.decode(bad)
     with pytest.raises(hl.InvalidInputError):

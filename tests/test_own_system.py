@@ -252,9 +252,6 @@ def test_declared_constraint_is_checked(unit_pitch):
     assert 0 < tight.t_final < 3.0
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: LinearizingController ignores "
-                   "linearization.system.constraints (state_validator and state_checks must be "
-                   "passed by hand), so ctrl(t, x) accepts a state off the declared manifold")
 def test_controller_refuses_state_off_declared_manifold(unit_pitch):
     system, lin, ctrl, x0 = unit_pitch
     off = x0.copy()
@@ -283,14 +280,9 @@ def test_singular_start_stops_at_t0(system, ctrls, loop):
     assert res.dets[0, 0] == 0.0
 
 
-_ODE_BUG = pytest.mark.xfail(strict=True, reason=(
-    "package bug: the SciPy and compiled loops take u from evaluate_fast, which returns "
-    "u = inf at an exactly singular 2x2 beta (LinAlgError caught), and report NONFINITE_CONTROL "
-    "before the monitors are read; the sample-and-hold loop reports SINGULAR_DECOUPLING"))
 
 
-@pytest.mark.parametrize("loop", [pytest.param(k, marks=_ODE_BUG) if k != "sample-and-hold" else k
-                                  for k in LOOPS])
+@pytest.mark.parametrize("loop", list(LOOPS))
 def test_singular_start_status_names_the_singularity(system, ctrls, loop):
     backend, options = LOOPS[loop]
     res = hl.simulate(system, ctrls[backend], _x_singular(), ex.T_END, **options)
@@ -329,9 +321,6 @@ def test_c99_matches_the_controller(ctrls, scipy_runs, exported):
     assert rc == 1 and diag[0] == 0.0  # singular: refused, with det beta = 0
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: the one-layer kernel never reads its P "
-                   "argument (no virtual-input jets), so -Wextra -Werror fails on "
-                   "'unused parameter P'")
 def test_c99_compiles_with_strict_warnings(exported):
     folder, c, _ = exported
     cc = shutil.which("gcc") or shutil.which("cc")
@@ -340,8 +329,6 @@ def test_c99_compiles_with_strict_warnings(exported):
     assert out.returncode == 0, out.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: export_c99's header text is the quad-load's "
-                   "(x[19], u[4], beta1/det(beta2)) whatever the system")
 def test_c99_header_describes_this_system(exported):
     text = exported[2].read_text()
     assert "x[19]" not in text and "cable" not in text and "det(beta2)" not in text

@@ -251,19 +251,21 @@ static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t n
 {
     Py_buffer bx0, bc, bt, bX;
     ctx_t s;
-    double t_end, rtol, atol, max_step, h, margin, t = 0.0;
+    double t_end, rtol, atol, max_step, h, margin, crawl_h = 0.0, t = 0.0;
     int rejected = 0;
+    long crawl = 0;
     Py_ssize_t cap, nsaved = 0;
     long nsteps = 0, nrhs = 0;
     int status = HL_STATUS_OK, i, j, k, rc;
     double y[NX], ynew[NX], K[16][NX], tmp[NX], err3[NX], err5[NX], u[NU], d0[NL], dcur[NL];
-    if (nargs != 11) { PyErr_SetString(PyExc_TypeError, "simulate: 11 arguments"); return NULL; }
+    if (nargs != 11 && nargs != 12) { PyErr_SetString(PyExc_TypeError, "simulate: 11 or 12 arguments"); return NULL; }
     if (getbuf(args[0], &bx0, 0, NX, "x0")) return NULL;
     t_end = PyFloat_AsDouble(args[1]); rtol = PyFloat_AsDouble(args[2]); atol = PyFloat_AsDouble(args[3]);
     max_step = PyFloat_AsDouble(args[4]); h = PyFloat_AsDouble(args[5]);
     if (getbuf(args[6], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx0); return NULL; }
     cap = PyLong_AsSsize_t(args[9]);
     margin = PyFloat_AsDouble(args[10]);
+    if (nargs == 12) crawl_h = PyFloat_AsDouble(args[11]);
     if (getbuf(args[7], &bt, 1, cap, "T_out")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); return NULL; }
     if (getbuf(args[8], &bX, 1, cap * NX, "X_out")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); return NULL; }
     if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
@@ -318,6 +320,9 @@ static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t n
                 }
                 t += hh; memcpy(y, ynew, sizeof y); memcpy(K[0], K[12], sizeof K[0]);
                 nsteps++;
+                /* a crawl: CRAWL_STEPS accepted steps in a row shorter than crawl_h */
+                crawl = hh < crawl_h ? crawl + 1 : 0;
+                if (crawl >= HL_CRAWL_STEPS && !status) status = HL_STATUS_STEP_CRAWL;
                 if (nsaved < cap) { TO[nsaved] = t; memcpy(XO + nsaved * NX, y, sizeof y); nsaved++; }
                 else { status = HL_STATUS_BUFFER_FULL; }
                 h = fmin(hh * fac, max_step);

@@ -19,6 +19,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.references.base import Reference
 from hierlin.quadload.state import quat_to_rot, validate_state
+from hierlin.quadload.flatness import flat_reference
 
 __all__ = ["HoverLQR", "SampledDataController", "GeometricController"]
 
@@ -131,8 +132,6 @@ class HoverLQR:
 
     def control_unchecked(self, t, x):
         if self.feedforward:
-            from hierlin.quadload.flatness import flat_reference
-
             fs = flat_reference(self.reference, float(t), self.model.params)
             xr, ur = fs.x[0], fs.u[0]
             qr_inv = np.array([xr[0], -xr[1], -xr[2], -xr[3]])
@@ -270,8 +269,6 @@ class GeometricController:
                       np.concatenate([self.k_R, self.k_W]))
 
     def control_unchecked(self, t, x):
-        from hierlin.quadload.flatness import flat_reference
-
         P = self.model.params
         D = self.reference.derivatives(np.array([float(t)]), 6)
         fs = flat_reference(self.reference, float(t), P)

@@ -14,34 +14,31 @@ and no numerical differentiation anywhere):
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import math
 import os
 import warnings
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import symengine as se
 
+from hierlin._version import __version__
+from hierlin.codegen.abi import pack_ctx
+from hierlin.codegen.build import build_extension, cache_key, extension_source
+from hierlin.codegen.c_kernel import kernel_spec
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
-from hierlin.constraints import MonitorSpec
-from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
-from hierlin.status import Status
+from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, check_constraints
 from hierlin.engine.gains import closed_loop_matrix, resolve_gain
-from hierlin.engine.linearization import Layer, Linearization, linearize
-from hierlin.quadload.model import QuadLoad
-from hierlin.quadload.params import QuadLoadParams
+from hierlin.engine.linearization import Linearization
+from hierlin.engine.symbolic import parse_signal
+from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
+from hierlin.quadload.state import MANIFOLD_TOL, validate_state
 from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference
-from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
-from hierlin.engine.symbolic import parse_signal, signal
+from hierlin.status import Status
 
 __all__ = ["Diagnostics", "LinearizingController"]
-
-_TWO_PI = 2.0 * math.pi
-
 
 @dataclass(frozen=True)
 class Diagnostics:
@@ -201,6 +198,13 @@ class LinearizingController:
             self._vjet.append(np.array(rows).reshape(K + 1, F.size))
         self._plans = _plans_from_law(law)
         self._layer_names = tuple(layer.get("name", f"layer {i + 1}") for i, layer in enumerate(law["layers"]))
+        # the constraints the system declares (the quad-load passes its own checks and validator)
+        system = getattr(linearization, "system", None)
+        self._constraints = tuple(getattr(system, "constraints", ()))
+        if state_checks is None and self._constraints:
+            state_checks = {"unit": [(c.start, c.length) for c in self._constraints if isinstance(c, UnitNorm)],
+                            "ortho": [(c.a, c.b) for c in self._constraints if isinstance(c, Orthogonal)],
+                            "tol": MANIFOLD_TOL}
         self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
         self.backend = "python"
         self._kernel = None
@@ -223,8 +227,6 @@ class LinearizingController:
         return self._lin
 
     def _kernel_cache_key(self, given):
-        from hierlin.codegen.build import cache_key
-
         if given is not None:
             return given
         blob = json.dumps(self._law, sort_keys=True)
@@ -232,9 +234,6 @@ class LinearizingController:
                           "version": _version()})
 
     def _build_kernel(self, key):
-        from hierlin.codegen.c_kernel import kernel_spec
-        from hierlin.codegen.build import build_extension, extension_source
-
         key = self._kernel_cache_key(key)
 
         def make_source(modname):
@@ -253,8 +252,6 @@ class LinearizingController:
         return P, F
 
     def _attach_kernel(self, module):
-        from hierlin.codegen.abi import pack_ctx
-
         # the reference's C form (None: kind 0, its jet is passed in from Python on every call)
         form = self.reference.c_form()
         self._ctx = pack_ctx(form, self._state_checks, *self._packed_gains())
@@ -311,6 +308,7 @@ class LinearizingController:
                     f"x must be a finite array of shape ({self._n_states},) or (N, {self._n_states}); "
                     f"got shape {x.shape}"
                 )
+            check_constraints(self._constraints, x, "x", MANIFOLD_TOL)
         try:
             t_arr = np.asarray(t, dtype=float)
         except (TypeError, ValueError) as exc:
@@ -456,7 +454,7 @@ class LinearizingController:
         determinant of each layer ("beta1", "det_beta2", ...), whose zero ends a run; the sign
         at regular states is not known for a general system (0: only a zero crossing is
         singular)."""
-        return tuple(MonitorSpec(p.monitor, Status.SINGULAR_BETA1 if i == 0 else Status.SINGULAR_DECOUPLING,
+        return tuple(MonitorSpec(p.monitor, Status.SINGULAR_BETA1 if p.monitor == "beta1" else Status.SINGULAR_DECOUPLING,
                                  f"the decoupling matrix of {name} is singular", sign=0)
                      for i, (p, name) in enumerate(zip(self._plans, self._layer_names)))
 
@@ -641,8 +639,6 @@ def _warn_once(message: str) -> None:
 
 
 def _version() -> str:
-    from hierlin._version import __version__
-
     return __version__
 
 

@@ -35,6 +35,7 @@ import numpy as np
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import rot_to_quat
+from hierlin.quadload.state import validate_state, yaw_of_quat
 
 __all__ = ["Jet", "FlatState", "flat_to_state", "flat_reference", "reference_state", "state_to_flat"]
 
@@ -329,7 +330,5 @@ def state_to_flat(x, params: QuadLoadParams | None = None):
     derivatives, so they are not functions of the state alone; for the closed loop they follow
     from the controller (see :mod:`hierlin.quadload.analytic`).
     """
-    from hierlin.quadload.state import validate_state, yaw_of_quat
-
     x = validate_state(x)
     return x[..., 7:10].copy(), x[..., 10:13].copy(), yaw_of_quat(x[..., 0:4])

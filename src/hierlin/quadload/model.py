@@ -30,6 +30,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, quat_to_rot, validate_input,
                                     validate_state, yaw_of_quat)
 from hierlin.status import Status
+from hierlin.engine.symbolic import ControlAffineSystem
 
 __all__ = ["QuadLoad", "control_affine_fields", "STATE_NAMES", "INPUT_NAMES"]
 
@@ -290,8 +291,6 @@ class QuadLoad:
 
     def symbolic(self):
         """The model as a :class:`hierlin.engine.symbolic.ControlAffineSystem` of SymEngine expressions."""
-        from hierlin.engine.symbolic import ControlAffineSystem
-
         return ControlAffineSystem.from_fields(
             "quad_load", STATE_NAMES, INPUT_NAMES,
             lambda xs: control_affine_fields(xs, self.params, exact=True),

@@ -54,6 +54,14 @@ class Reference(ABC):
     """
 
     max_order: int | None = None
+    #: The signal columns of :meth:`derivatives`, in order (the controller's signals x_d, ...).
+    output_names: tuple = FLAT_OUTPUT_NAMES
+
+    def smoothness(self) -> int | None:
+        """The highest derivative that is continuous everywhere (None: C-infinity, as for the
+        sinusoids and constants); a controller whose law needs order r tracks exactly only
+        where r <= smoothness."""
+        return self.max_order
 
     def __init_subclass__(cls, **kwargs):
         # A C form belongs to the derivatives it was written for: a subclass that brings its own

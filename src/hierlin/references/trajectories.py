@@ -354,6 +354,10 @@ class Step(Reference):
         object.__setattr__(self, "_path", Waypoints((self.start + (self.yaw,), self.end + (self.yaw,)),
                                                     (0.0, self.duration)))
 
+    def smoothness(self) -> int:
+        """C^6: the degree-13 blend has continuous derivatives up to order 6 at both ends."""
+        return self._path.smoothness()
+
     def c_form(self) -> tuple[int, np.ndarray]:
         """The one-segment :class:`Waypoints` polynomial shifted by t0
         (:func:`~hierlin.references.c_form.piecewise_polynomial_c_form`)."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hierlin.codegen.abi import CRAWL_FRACTION, CRAWL_STEPS
 from hierlin.errors import InvalidInputError
 from hierlin.sim.events import Watch
 from hierlin.sim.ode import run_ode, sample_segments
@@ -44,6 +45,8 @@ def compiled_unavailable(plant, controller) -> str | None:
                     "mismatch): use integrator='python'")
         return None
     system = getattr(plant, "system", None)
+    if system is None and hasattr(plant, "symbolic"):
+        system = plant.symbolic()
     if system is None or system != controller.linearization.system:
         return ("integrator='compiled' simulates the controller's own system (the dynamics compiled into its "
                 f"kernel); the plant {type(plant).__name__} is not that system: use integrator='python'")
@@ -94,7 +97,7 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
     X = np.empty((cap, x0.size))
     code, n_saved, n_steps, n_rhs, t_stop = kernel.simulate(
         x0, float(t_end), float(solver.rtol), float(solver.atol), float(min(solver.max_step, 1e300)), h, ctx,
-        T, X, cap, float(singular_margin))
+        T, X, cap, float(singular_margin), CRAWL_FRACTION * t_end)
     T, X = T[:n_saved].copy(), X[:n_saved].copy()
     # every accepted step through the shared mechanism, in one batch
     U, _, _ = controller.trajectory_values(T, X)
@@ -103,6 +106,10 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
     for k in range(1, n_saved):
         if watch.check_step(T[k - 1], T[k], G[k - 1], G[k], X[k]) is not None:
             return _handoff(plant, controller, T, X, k - 1, t_end, ode_args, G[0], n_steps, n_rhs)
+    short = np.diff(T) < CRAWL_FRACTION * t_end
+    if short.size >= CRAWL_STEPS and short[-CRAWL_STEPS:].all():  # the C loop stopped a crawl
+        j = len(short) - int(np.argmin(short[::-1])) if not short.all() else 0
+        return _handoff(plant, controller, T, X, j, t_end, ode_args, G[0], n_steps, n_rhs)
     if code != 0 or T[-1] < t_end:
         return _handoff(plant, controller, T, X, n_saved - 1, t_end, ode_args, G[0], n_steps, n_rhs)
     return (T, X, Status.COMPLETED, f"completed the run to t = {t_end:g} s", float(T[-1]), X[-1].copy(),

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hierlin.errors import InvalidInputError, SingularStateError
+from hierlin.errors import InvalidInputError
+from hierlin.quadload.model import STATE_NAMES
 
 __all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
            "MujocoOptions"]
@@ -85,8 +86,6 @@ class MeasurementNoise:
     def std_for(self, plant) -> np.ndarray:
         """The per-state standard deviations for ``plant``: the blocks above for the quad-load
         layout (``plant.state_names`` of :class:`~hierlin.quadload.model.QuadLoad`)."""
-        from hierlin.quadload.model import STATE_NAMES
-
         if tuple(getattr(plant, "state_names", ())) != STATE_NAMES:
             raise InvalidInputError(
                 f"MeasurementNoise is defined on the quad-load state blocks; {type(plant).__name__} has "

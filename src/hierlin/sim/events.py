@@ -106,7 +106,9 @@ class Watch:
                  if gk == 0 or not np.isfinite(gk) or (s.sign != 0 and np.sign(gk) != s.sign)]
         if wrong:
             listed = ", ".join(f"{self.specs[k].label} = {g[k]:.3e}" for k in wrong)
-            k = max(wrong, key=lambda k: self.specs[k].priority)
+            # a monitor with a value on the wrong side names the condition; non-finite ones
+            # (a tension computed from an infinite input) are its consequences
+            k = ([k for k in wrong if np.isfinite(g[k])] or wrong)[0]
             return Stop(self.specs[k].status, t, x,
                         "the initial state is singular or on the singular side of a condition "
                         f"(regular states have the hover signs): {listed}")

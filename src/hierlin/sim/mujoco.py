@@ -185,7 +185,7 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s in MuJoCo", t_end
     K = int(np.ceil(t_end / dt - 1e-9))
     g_prev = None
-    bar = progress_bar(progress, t_end)
+    bar = progress_bar(progress, t_end, unit="s (sim)")
     try:
         for k in range(K):
             t = k * dt

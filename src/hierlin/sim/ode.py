@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.integrate
 
+from hierlin.codegen.abi import CRAWL_FRACTION, CRAWL_STEPS
 from hierlin.errors import SingularStateError
 from hierlin.sim.events import Stop, Watch
 from hierlin.status import Status
@@ -57,7 +58,9 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
             atol=1e-12, max_step=np.inf, singular_margin=1e-6, norm_tol=1e-6, progress=False,
             g_start=None):
     """Integrate the closed loop from (t0, x0) to t_end (``g_start``: the monitors' initial
-    values for the margin test, when the run continues another from t0 > 0).
+    values for the margin test, when the run continues another from t0 > 0). A run whose
+    accepted steps stay shorter than ``CRAWL_FRACTION * t_end`` for ``CRAWL_STEPS`` steps in a
+    row ends as a solver failure (diagnosed): a stiff transient that would take hours.
 
     Returns
     -------
@@ -85,7 +88,7 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
     status, message = Status.COMPLETED, f"completed the run to t = {t_end:g} s"
     t_stop, x_stop = t_end, None
     n_steps = 0
-    bar = progress_bar(progress, t_end - t0)
+    bar = progress_bar(progress, t_end - t0, unit="s (sim)")
     solver = None
     try:
         u0, _ = ev(t0, x0)
@@ -93,15 +96,16 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
             exc = ev.refusal
             st = Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
             raise Stop(st, t0, x0, f"the controller refuses the initial state: {exc}")
-        if not np.all(np.isfinite(u0)):
-            raise Stop(Status.NONFINITE_CONTROL, t0, x0, "the control is not finite at the initial state")
         g_prev = monitors(t0, x0)
         stop = watch.check_start(t0, x0, g_prev)
         if stop is not None:
             raise stop
+        if not np.all(np.isfinite(u0)):
+            raise Stop(Status.NONFINITE_CONTROL, t0, x0, "the control is not finite at the initial state")
         if g_start is not None:
             watch.g_start = np.array(g_start, dtype=float)
         solver = SOLVERS[method](rhs, t0, x0, t_end, rtol=rtol, atol=atol, max_step=max_step)
+        crawl_h, crawl = CRAWL_FRACTION * t_end, 0
         while solver.status == "running":
             t_old = solver.t
             with np.errstate(all="ignore"):
@@ -112,6 +116,13 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
                     why = f"{why}; the controller refused a trial point: {ev.refusal}"
                 raise watch.diagnose_failure(solver.t, solver.y, monitors(solver.t, solver.y), why)
             n_steps += 1
+            crawl = crawl + 1 if solver.t - t_old < crawl_h else 0
+            if crawl >= CRAWL_STEPS:
+                u_now = ev(solver.t, solver.y)[0]
+                raise watch.diagnose_failure(
+                    solver.t, solver.y, monitors(solver.t, solver.y),
+                    f"{CRAWL_STEPS} steps in a row shorter than {crawl_h:.1e} s: the closed loop is too stiff "
+                    f"to integrate here (|u| = {np.max(np.abs(u_now)) if u_now is not None else np.inf:.3g})")
             sol = solver.dense_output()
             x_new = solver.y
             g_new = monitors(solver.t, x_new)

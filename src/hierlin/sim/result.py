@@ -104,7 +104,9 @@ def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> 
 
     By the eigendecomposition M = V diag(w) V^-1 when V is well conditioned (cond <= 1e3: the
     error is then below ~1e-13 |xi0|, checked against scipy.linalg.expm in the tests), else by
-    scipy.linalg.expm at every time (repeated poles, e.g. Poles([-1, -1])).
+    scipy.linalg.expm (repeated or close poles, e.g. Poles([-1, -1])): stepping from sample to
+    sample with one exponential per distinct spacing when the times have few distinct spacings
+    (a grid; K steps add ~K 1e-16 relative), at every time otherwise.
     """
     t = np.asarray(t, dtype=float)
     M = np.asarray(closed_loop, dtype=float)
@@ -113,6 +115,15 @@ def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> 
     if np.linalg.cond(V) <= 1e3:
         c = np.linalg.solve(V, xi0.astype(complex))
         return ((np.exp(np.outer(t, w)) * c) @ V.T).real
+    if t.size > 1:
+        steps, which = np.unique(np.diff(t), return_inverse=True)
+        if steps.size <= 64:
+            E = [scipy.linalg.expm(h * M) for h in steps]
+            out = np.empty((t.size, xi0.size))
+            out[0] = scipy.linalg.expm(t[0] * M) @ xi0
+            for k, j in enumerate(which):
+                out[k + 1] = E[j] @ out[k]
+            return out
     E = scipy.linalg.expm(t[:, None, None] * M[None])
     return E @ xi0
 

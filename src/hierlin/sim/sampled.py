@@ -68,6 +68,9 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     if dist is not None and not hasattr(plant, "force_terms"):
         raise InvalidInputError(f"disturbance needs a plant with force_terms(x, F_L, F_B); "
                                 f"{type(plant).__name__} has none")
+    if limits is not None and getattr(plant, "input_dim", 4) != 4:
+        raise InvalidInputError(f"ActuatorLimits bound u = [f, M1, M2, M3]; {type(plant).__name__} has "
+                                f"{plant.input_dim} inputs (limit them in a controller wrapper)")
     if std is not None and not hasattr(plant, "project"):
         raise InvalidInputError(f"noise needs a plant with project(x); {type(plant).__name__} has none")
 
@@ -102,7 +105,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s", t_end
     n_rhs, h_used = 0, min(dt, sampling.max_substep)
     g_prev = None
-    bar = progress_bar(progress, t_end)
+    bar = progress_bar(progress, t_end, unit="s (sim)")
     try:
         for k in range(n_int):
             t = k * dt

@@ -19,6 +19,10 @@ import numpy as np
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.singularity import CONDITION_TEXT, HOVER_SIGN, physical_conditions
+from hierlin.quadload.flatness import flat_to_state
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.control.hierarchical import HierarchicalController
+from hierlin.quadload.model import QuadLoad
 
 __all__ = ["Certificate", "certify", "trajectory_metrics", "fastest_regular"]
 
@@ -121,8 +125,6 @@ def _horizon(reference) -> float:
 
 
 def _reference_metrics(reference, params, t):
-    from hierlin.quadload.flatness import flat_to_state
-
     D = reference.derivatives(t, 6)
     try:
         fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params, t=t)
@@ -193,10 +195,6 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
     tol : float
         Bisection tolerance in s.
     """
-    from hierlin.quadload.analytic import analytic_solution
-    from hierlin.control.hierarchical import HierarchicalController
-    from hierlin.quadload.model import QuadLoad
-
     params = params or QuadLoadParams()
     T_ref = t_end if t_end is not None else _horizon(reference)
     t = np.linspace(0.0, T_ref, n_samples)

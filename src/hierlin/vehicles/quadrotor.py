@@ -23,6 +23,7 @@ import symengine as se
 
 from hierlin.control.linearizing import LinearizingController
 from hierlin.errors import InvalidInputError
+from hierlin.constraints import UnitNorm
 from hierlin.engine.linearization import Layer, linearize
 from hierlin.quadload.model import model_constants, rigid_body_drift
 from hierlin.quadload.params import QuadLoadParams
@@ -54,6 +55,9 @@ class Quadrotor:
 
     state_dim = 13
     input_dim = 4
+    state_names = STATE_NAMES
+    input_names = ("f", "M1", "M2", "M3")
+    _CONSTRAINTS = (UnitNorm(0, 4, "q"),)
 
     def __init__(self, params: QuadLoadParams | None = None):
         self.params = params or QuadLoadParams()
@@ -83,9 +87,35 @@ class Quadrotor:
         out = [f0[i] + sum(g[k][i] * u[:, k] for k in range(4)) for i in range(13)]
         return np.stack([np.broadcast_to(np.asarray(c, float), (x.shape[0],)) for c in out], axis=-1)
 
+    def project(self, x) -> np.ndarray:
+        """q scaled to unit norm (a new array)."""
+        x = np.array(x, dtype=float)
+        x[..., 0:4] /= np.linalg.norm(x[..., 0:4], axis=-1, keepdims=True)
+        return x
+
+    def constraints(self) -> tuple:
+        """‖q‖ = 1."""
+        return self._CONSTRAINTS
+
+    def monitor_specs(self) -> tuple:
+        """None of its own (no cable)."""
+        return ()
+
+    def monitor_values(self, t, x, u) -> np.ndarray:
+        return np.zeros(np.shape(x)[:-1] + (0,))
+
+    def tracking_outputs(self, t, x, reference) -> np.ndarray:
+        """(z_B - z_d, x_B - x_d, y_B - y_d, psi - psi_d) (psi wrapped), shape (K, 4)."""
+        r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
+        h = np.stack([x[:, 9] - r[:, 2], x[:, 7] - r[:, 0], x[:, 8] - r[:, 1],
+                      yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
+        h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
+        return h
+
     def symbolic(self) -> ControlAffineSystem:
         return ControlAffineSystem.from_fields("quadrotor", STATE_NAMES, ("f", "M1", "M2", "M3"),
-                                               lambda xs: quadrotor_fields(xs, self.params, exact=True))
+                                               lambda xs: quadrotor_fields(xs, self.params, exact=True),
+                                               constraints=self._CONSTRAINTS)
 
 
 def quadrotor_layers(states) -> tuple:

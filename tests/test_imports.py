@@ -1,0 +1,128 @@
+"""The package's import graph goes one way: no cycles (deferred imports included), no module
+takes another module's private names, and the package's own modules are imported at the top of
+a module (only heavy optional dependencies are imported late)."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parents[1] / "src" / "hierlin"
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PKG.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _modules():
+    return {_module_name(p): p for p in PKG.rglob("*.py")}
+
+
+MODULES = _modules()
+
+
+def _resolve(mod: str, node: ast.ImportFrom) -> str:
+    if node.level == 0:
+        return node.module or ""
+    base = mod.split(".")
+    if not MODULES[mod].name == "__init__.py":
+        base = base[:-1]
+    base = base[:len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _imports(mod: str):
+    """(target module, imported names, line, at top level?) of every hierlin import."""
+    tree = ast.parse(MODULES[mod].read_text())
+    top = set(map(id, tree.body))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            target = _resolve(mod, node)
+            if target.split(".")[0] != "hierlin":
+                continue
+            names = [a.name for a in node.names]
+            # "from hierlin.pkg import mod" imports a module
+            subs = [f"{target}.{n}" for n in names if f"{target}.{n}" in MODULES]
+            for t in subs or [target]:
+                out.append((t, [] if subs else names, node.lineno, id(node) in top))
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "hierlin":
+                    out.append((a.name, [], node.lineno, id(node) in top))
+    return out
+
+
+def _graph():
+    g = {}
+    for mod in MODULES:
+        g[mod] = {t for t, _, _, _ in _imports(mod) if t in MODULES and t != mod}
+    return g
+
+
+def test_no_import_cycles():
+    g = _graph()
+    # the package __init__ re-exports; its submodules must never import it back
+    for mod, targets in g.items():
+        if mod != "hierlin":
+            assert "hierlin" not in targets, f"{mod} imports the package root (a cycle through __init__)"
+    color, stack, cycles = {}, [], []
+
+    def visit(m):
+        color[m] = 1
+        stack.append(m)
+        for t in g[m]:
+            if t == "hierlin":
+                continue
+            if color.get(t) == 1:
+                cycles.append(stack[stack.index(t):] + [t])
+            elif t not in color:
+                visit(t)
+        stack.pop()
+        color[m] = 2
+
+    for m in g:
+        if m not in color:
+            visit(m)
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_no_private_names_across_modules():
+    bad = []
+    for mod in MODULES:
+        for target, names, line, _ in _imports(mod):
+            for n in names:
+                if n.startswith("_") and not n.startswith("__"):
+                    bad.append(f"{MODULES[mod].relative_to(PKG)}:{line} takes {target}.{n}")
+    assert not bad, "\n".join(bad)
+
+
+def test_own_modules_are_imported_at_the_top():
+    late = []
+    for mod in MODULES:
+        for target, _, line, at_top in _imports(mod):
+            if not at_top:
+                late.append(f"{MODULES[mod].relative_to(PKG)}:{line} imports {target} inside a function")
+    assert not late, "\n".join(late)
+
+
+def test_the_checker_sees_a_cycle_and_a_private_import(tmp_path, monkeypatch):
+    """The checks above can fail: a planted cycle and a planted private import are found."""
+    pkg = tmp_path / "hierlin"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from hierlin.b import _hidden\n")
+    (pkg / "b.py").write_text("def f():\n    from hierlin import a\n")
+    mods = {"hierlin": pkg / "__init__.py", "hierlin.a": pkg / "a.py", "hierlin.b": pkg / "b.py"}
+    monkeypatch.setattr(__import__(__name__), "MODULES", mods)
+    monkeypatch.setattr(__import__(__name__), "PKG", pkg)
+    with pytest.raises(AssertionError, match="cycle"):
+        test_no_import_cycles()
+    with pytest.raises(AssertionError, match="_hidden"):
+        test_no_private_names_across_modules()
+    with pytest.raises(AssertionError, match="inside a function"):
+        test_own_modules_are_imported_at_the_top()

@@ -1,0 +1,218 @@
+"""One simulation core: the compiled and the SciPy loops agree on every reference kind and on
+fuzzed states, trial steps never end a run, no loop passes t_end, every baseline runs in every
+loop (or is refused with a clear error where a loop cannot take it)."""
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.quadload.flatness import reference_state
+
+MODEL = hl.QuadLoad()
+P = MODEL.params
+
+REFERENCES = {
+    "saddle": hl.Saddle(7.0),
+    "hover": hl.Hover(position=(0.5, -0.3, 1.0), yaw=0.2),
+    "circle": hl.Circle(period=8.0, radius=2.0, center=(0.3, -0.2), height=0.5, yaw=0.1),
+    "figure8": hl.FigureEight(period=10.0, size=2.0, height=0.5, climb=0.3),
+    "step": hl.Step(start=(0.0, 0.0, 0.0), end=(3.0, 0.0, 1.0), t0=1.0, duration=3.0),
+    "waypoints": hl.Waypoints([[0, 0, 0], [1, 0.5, 0.5], [2, 0, 1], [3, -0.5, 0.5]], times=[0, 2, 4, 6]),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(REFERENCES))
+def flight(request):
+    ref = REFERENCES[request.param]
+    ctrl = hl.HierarchicalController(MODEL, ref, backend="compiled")
+    x0 = reference_state(ref, 0.0, P, offset=(0.2, -0.1, 0.1))
+    return request.param, ref, ctrl, x0
+
+
+def test_compiled_loop_tracks_every_reference_kind_like_the_scipy_loop(flight):
+    """The C reference is the reference (never zeros): same status, final states equal to 1e-8
+    (both DOP853 at rtol 1e-10, atol 1e-12 over a few seconds: ~1e-10 differences)."""
+    name, ref, ctrl, x0 = flight
+    t_end = 6.0
+    a = hl.simulate(MODEL, ctrl, x0, t_end)
+    b = hl.simulate(MODEL, ctrl, x0, t_end, integrator="compiled")
+    assert a.status is b.status is hl.Status.COMPLETED, (a.message, b.message)
+    assert b.t_final == t_end and b.t[-1] == t_end
+    np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=1e-8)
+    assert np.max(b.max_deviation) < 1e-8
+    # the kernel's reference is the Python one: h2 = x_L1 - x_d, h3 = x_L2 - y_d, h1 = x_L3 - z_d
+    r = ref(b.t)
+    np.testing.assert_allclose(b.h[:, [1, 2, 0]], b.x[:, 7:10] - r[:, :3], rtol=0, atol=1e-9)
+
+
+def _fuzzed_states(n, seed):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        q = rng.normal(size=4) * [1, 0.3, 0.3, 0.3]
+        q /= np.linalg.norm(q)
+        p = rng.normal(size=3) + [0, 0, -1.5]
+        p /= np.linalg.norm(p)
+        w = rng.normal(size=3) * 0.8
+        w -= (w @ p) * p
+        out.append(np.concatenate([q, rng.normal(size=3) * 0.5, rng.normal(size=3), rng.normal(size=3) * 0.8, p, w]))
+    return out
+
+
+def test_equal_statuses_on_forty_fuzzed_states_in_both_loops():
+    """Random states (some on the singular side, some with a slack cable at t = 0): the
+    compiled loop decides exactly as the SciPy loop, by the same mechanism."""
+    ref = hl.Saddle(7.0)
+    ctrl = hl.HierarchicalController(MODEL, ref, backend="compiled")
+    statuses = []
+    for x0 in _fuzzed_states(40, 7):
+        a = hl.simulate(MODEL, ctrl, x0, 1.0)
+        b = hl.simulate(MODEL, ctrl, x0, 1.0, integrator="compiled")
+        assert a.status is b.status, (a.message, b.message)
+        assert abs(a.t_final - b.t_final) < 1e-6, (a.message, b.message)
+        if a.status is not hl.Status.COMPLETED:
+            assert np.all(np.isfinite(b.x_final))
+        else:
+            np.testing.assert_allclose(b.x_final, a.x_final, atol=1e-7)
+        statuses.append(a.status)
+    # the fuzz reaches both branches
+    assert hl.Status.COMPLETED in statuses and len(set(statuses)) >= 2
+
+
+def test_load_above_the_drone_is_refused_by_both_loops():
+    x0 = hl.hover_state([0, 0, 0])
+    x0[13:16] = [0, 0, 1.0]
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover(), backend="compiled")
+    for integrator in ("python", "compiled"):
+        res = hl.simulate(MODEL, ctrl, x0, 1.0, integrator=integrator)
+        assert res.status is not hl.Status.COMPLETED and res.t_final == 0.0, res.message
+
+
+def test_a_singular_trial_step_does_not_end_the_run():
+    """The SciPy solver's trial point can be singular where the trajectory is not: the step is
+    rejected and retried, never reported (was SINGULAR_DECOUPLING at 0.805 s citing t = 3.306)."""
+    ref = hl.Step((0, 0, 0), (3, 0, 1), t0=1, duration=3)
+    ctrl = hl.HierarchicalController(MODEL, ref)
+    x0 = reference_state(ref, 0.0, P)
+    res = hl.simulate(MODEL, ctrl, x0, 6.0)
+    assert res.status is hl.Status.COMPLETED, res.message
+    assert np.max(res.max_deviation) < 1e-8
+
+
+@pytest.mark.parametrize("kw", [
+    {},
+    {"integrator": "compiled"},
+    {"control_rate": 1.0},
+    {"control_rate": 3.0},
+    {"control_rate": 1e-3},
+    {"control_rate": 1e-6},
+    {"control_rate": 100.0, "delay": 0.02},
+])
+def test_no_loop_goes_past_t_end(kw):
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover((0, 0, 0.1)), backend="compiled")
+    t_end = 1.5
+    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), t_end, **kw)
+    assert res.ok, res.message
+    assert res.t_final == t_end and res.t[-1] == t_end
+    assert np.all(res.t <= t_end)
+    np.testing.assert_array_equal(res.x_final, res.x[-1])
+
+
+def test_sample_and_hold_final_period_is_cut_at_t_end():
+    """t_end = 1.5 at 1 Hz: two periods, the second 0.5 s long; equal to a 2 Hz run at the
+    instants they share is not expected, but the state at 1.5 s equals integrating the held
+    input of t = 1 for 0.5 s (checked against the SciPy loop with that input held)."""
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover((0, 0, 0.1)))
+    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.5, control_rate=1.0)
+    assert res.t.tolist() == [0.0, 1.0, 1.5]
+    from scipy.integrate import solve_ivp
+
+    x1 = res.x[1]
+    u1 = ctrl(1.0, x1)
+    sol = solve_ivp(lambda t, x: MODEL.dynamics_unchecked(x, u1), (1.0, 1.5), x1, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(res.x_final, sol.y[:, -1], atol=1e-9)
+
+
+BASELINES = {
+    "hover-lqr": lambda ref: hl.HoverLQR(MODEL, ref),
+    "hover-lqr-ff": lambda ref: hl.HoverLQR(MODEL, ref, feedforward=True),
+    "geometric": lambda ref: hl.GeometricController(MODEL, ref),
+    "sampled-data": lambda ref: hl.SampledDataController(hl.HierarchicalController(MODEL, ref), 100.0),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BASELINES))
+def test_each_baseline_in_every_loop(kind):
+    ref = hl.Hover((0.3, 0.0, 0.2))
+    ctrl = BASELINES[kind](ref)
+    x0 = hl.hover_state([0, 0, 0])
+    cont = hl.simulate(MODEL, ctrl, x0, 2.0, max_step=0.01)
+    assert cont.ok, cont.message
+    assert cont.h.shape == (len(cont.t), 4) and np.all(np.isfinite(cont.h))
+    held = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=100.0)
+    assert held.ok, held.message
+    e0 = np.linalg.norm(x0[7:10] - [0.3, 0, 0.2])
+    for res in (cont, held):  # each moves the load toward the target (the laws differ in speed)
+        assert np.linalg.norm(res.x_final[7:10] - [0.3, 0, 0.2]) < 0.9 * e0
+    # the held run at 100 Hz is close to the continuous one (a first-order hold error)
+    assert np.linalg.norm(held.x_final[7:10] - cont.x_final[7:10]) < 0.05
+    with pytest.raises(hl.InvalidInputError, match="compiled kernel"):
+        hl.simulate(MODEL, ctrl, x0, 2.0, integrator="compiled")
+
+
+@pytest.mark.parametrize("kind", sorted(BASELINES))
+def test_each_baseline_in_mujoco(kind):
+    pytest.importorskip("mujoco")
+    ref = hl.Hover((0.3, 0.0, 0.2))
+    ctrl = BASELINES[kind](ref)
+    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.0, control_rate=100.0, plant="mujoco")
+    assert res.ok, res.message
+    assert res.t_final == 1.0
+
+
+def test_a_slack_cable_is_found_by_every_loop():
+    """A push up on the load at hover: every loop ends with SLACK_CABLE from the same monitor."""
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover())
+    x0 = hl.hover_state([0, 0, 0])
+    x0[10:13] = [0, 0, 6.0]  # thrown up: the load outruns the cable's pull
+    a = hl.simulate(MODEL, ctrl, x0, 2.0)
+    b = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="compiled")
+    c = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=500.0)
+    assert a.status is b.status is c.status, (a.message, b.message, c.message)
+    assert a.status is not hl.Status.COMPLETED
+    assert abs(a.t_final - b.t_final) < 1e-9
+    assert abs(c.t_final - a.t_final) <= 1 / 500 + 1e-12
+
+
+def test_options_objects_and_shorthand_are_one_thing():
+    from hierlin.sim.conditions import SampleAndHold, Solver
+
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover((0, 0, 0.1)))
+    x0 = hl.hover_state([0, 0, 0])
+    a = hl.simulate(MODEL, ctrl, x0, 0.5, solver=Solver(rtol=1e-8, atol=1e-10))
+    b = hl.simulate(MODEL, ctrl, x0, 0.5, rtol=1e-8, atol=1e-10)
+    np.testing.assert_array_equal(a.x, b.x)
+    c = hl.simulate(MODEL, ctrl, x0, 0.5, sampling=SampleAndHold(50.0))
+    d = hl.simulate(MODEL, ctrl, x0, 0.5, control_rate=50.0)
+    np.testing.assert_array_equal(c.x, d.x)
+    with pytest.raises(hl.InvalidInputError, match="not both"):
+        hl.simulate(MODEL, ctrl, x0, 0.5, solver=Solver(), rtol=1e-8)
+    with pytest.raises(hl.InvalidInputError, match="need control_rate"):
+        hl.simulate(MODEL, ctrl, x0, 0.5, max_substep=1e-3)
+    with pytest.raises(hl.InvalidInputError, match="max_substep"):
+        hl.simulate(MODEL, ctrl, x0, 0.5, control_rate=10, max_substep=0)
+    with pytest.raises(hl.InvalidInputError, match="max_step"):
+        hl.simulate(MODEL, ctrl, x0, 0.5, max_step=float("nan"))
+    with pytest.raises(hl.InvalidInputError, match="samples"):
+        hl.simulate(MODEL, ctrl, x0, 1e12)
+
+
+def test_a_plant_that_breaks_the_contract_is_refused_by_name():
+    class NoPlant:
+        state_dim = 19
+
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover())
+    with pytest.raises(hl.InvalidInputError, match="dynamics_unchecked"):
+        hl.simulate(NoPlant(), ctrl, hl.hover_state([0, 0, 0]), 1.0)
+    with pytest.raises(hl.InvalidInputError, match="control_unchecked"):
+        hl.simulate(MODEL, object(), hl.hover_state([0, 0, 0]), 1.0)
