@@ -111,13 +111,13 @@ def main():
     fast_c = med(lambda: c.control_unchecked(0.3, x), 20000)
     time.sleep(1.0)  # let the BLAS threads of the LQR design go to sleep (see the note above med)
     batch_c = N / med(lambda: c(T, X), 5)
-    threads = c._nthreads
-    c._nthreads = 1
+    threads = c.nthreads
+    c.nthreads = 1
     batch_1 = N / med(lambda: c(T, X), 5)
-    c._nthreads = threads
-    kernel = c._kernel
+    c.nthreads = threads
+    kernel = c.kernel_handle()[0]
     Tb, Xb = np.empty(200000), np.empty((200000, 19))
-    cl_kernel = 21.0 / med(lambda: kernel.simulate(x, 21.0, 1e-10, 1e-12, 1e300, 1e-3, c._ctx, Tb, Xb,
+    cl_kernel = 21.0 / med(lambda: kernel.simulate(x, 21.0, 1e-10, 1e-12, 1e300, 1e-3, c.kernel_handle()[1], Tb, Xb,
                                                    200000, 1e-6), 1, repeat=7)
     res_c = hl.simulate(model, c, x, t_end=21.0, integrator="compiled")
     cl_full = 21.0 / med(lambda: hl.simulate(model, c, x, t_end=21.0, integrator="compiled"), 1, repeat=5)

@@ -77,7 +77,7 @@ def test_kernel_reports_the_documented_codes(model):
     u, d = np.empty(4), np.empty(2)
 
     def status(state):
-        return KernelStatus.decode(c._kernel.control(0.0, state, u, d, c._ctx, 1, None))
+        return KernelStatus.decode(c.kernel_handle()[0].control(0.0, state, u, d, c.kernel_handle()[1], 1, None))
 
     assert status(x) == (KernelStatus.OK, None)
     bad = x.copy()
@@ -96,6 +96,6 @@ def test_kernel_reports_the_documented_codes(model):
     sing[13:16] = [1.0, 0.0, 0.0]
     sing[16:19] = 0.0
     assert status(sing) == (KernelStatus.SINGULAR_LAYER, 0)
-    for short in (c._ctx[:5], c._ctx[:-1]):   # a header alone; one gain entry missing
+    for short in (c.kernel_handle()[1][:5], c.kernel_handle()[1][:-1]):   # a header alone; one gain entry missing
         with pytest.raises(ValueError, match="valid context"):
-            c._kernel.control(0.0, x, u, d, np.ascontiguousarray(short), 0, None)
+            c.kernel_handle()[0].control(0.0, x, u, d, np.ascontiguousarray(short), 0, None)

@@ -97,7 +97,7 @@ def test_batch_lanes_padding_and_failures(pair, n):
     Xs[n - 1, 0] += 0.5                  # not a unit quaternion
     U = np.full((n, 4), np.nan)
     D = np.empty((n, 2))
-    rc, row = c._kernel.control_batch(np.ascontiguousarray(t), Xs, U, D, c._ctx, 1, 2, None)
+    rc, row = c.kernel_handle()[0].control_batch(np.ascontiguousarray(t), Xs, U, D, c.kernel_handle()[1], 1, 2, None)
     assert (rc, row) == (1, 3)
     ok = [i for i in range(n) if i not in (3, n - 1)]
     np.testing.assert_array_equal(U[ok], U1[ok])

@@ -156,13 +156,13 @@ def test_compiled_controller_evaluates_the_jet_in_c(model, states, name):
     jet from Python: the same status and u to 1e-12 relative; the batch kernel likewise."""
     ref = REFS[name]
     c = hl.HierarchicalController(model, ref, backend="compiled")
-    assert c.backend == "compiled" and c._ref_kind == KINDS[name]
+    assert c.backend == "compiled" and int(c.reference.c_form()[0]) == KINDS[name]
     X, T = states
     u1, u2, d = np.empty(4), np.empty(4), np.empty(2)
     regular = 0
     for t, x in zip(T, X):
-        rc1 = c._kernel.control(float(t), x, u1, d, c._ctx, 0, None)
-        rc2 = c._kernel.control(float(t), x, u2, d, c._ctx, 0, c._ref_jet(float(t)))
+        rc1 = c.kernel_handle()[0].control(float(t), x, u1, d, c.kernel_handle()[1], 0, None)
+        rc2 = c.kernel_handle()[0].control(float(t), x, u2, d, c.kernel_handle()[1], 0, np.ascontiguousarray(c.reference.derivatives(float(t), c.reference_order)))
         assert rc1 == rc2
         if rc1 == KernelStatus.OK:
             regular += 1
@@ -170,10 +170,10 @@ def test_compiled_controller_evaluates_the_jet_in_c(model, states, name):
     assert regular >= 150
     U1, U2 = np.empty((200, 4)), np.empty((200, 4))
     D = np.empty((200, 2))
-    rc1 = c._kernel.control_batch(T, X, U1, D, c._ctx, 0, 1, None)
-    rc2 = c._kernel.control_batch(T, X, U2, D, c._ctx, 0, 1, c._ref_jet(T))
+    rc1 = c.kernel_handle()[0].control_batch(T, X, U1, D, c.kernel_handle()[1], 0, 1, None)
+    rc2 = c.kernel_handle()[0].control_batch(T, X, U2, D, c.kernel_handle()[1], 0, 1, np.ascontiguousarray(c.reference.derivatives(T, c.reference_order)))
     assert rc1 == rc2
-    ok = np.array([c._kernel.control(float(t), x, u1, d, c._ctx, 0, None) == 0 for t, x in zip(T, X)])
+    ok = np.array([c.kernel_handle()[0].control(float(t), x, u1, d, c.kernel_handle()[1], 0, None) == 0 for t, x in zip(T, X)])
     assert np.all(np.linalg.norm(U1[ok] - U2[ok], axis=1) <= 1e-12 * np.linalg.norm(U2[ok], axis=1))
 
 
@@ -243,12 +243,12 @@ def test_compiled_closed_loop_refuses_kind_0(model):
             return hl.Circle().derivatives(t, order)
 
     c = hl.HierarchicalController(model, Mine(), backend="compiled")
-    assert c.reference.c_form() is None and c._ref_kind == 0
+    assert c.reference.c_form() is None and c.kernel_handle()[1][0] == 0  # ctx[0]: the kind
     x0 = hl.hover_state(np.array([2.0, 0.0, 0.0]))
     T, X = np.empty(10), np.empty((10, 19))
     with pytest.raises(ValueError, match="no C form"):
-        c._kernel.simulate(x0, 1.0, 1e-8, 1e-10, 1e300, 1e-3, c._ctx, T, X, 10, 1e-6)
+        c.kernel_handle()[0].simulate(x0, 1.0, 1e-8, 1e-10, 1e300, 1e-3, c.kernel_handle()[1], T, X, 10, 1e-6)
     u, d = np.empty(4), np.empty(2)
-    assert c._kernel.control(0.0, x0, u, d, c._ctx, 0, None) == KernelStatus.NO_REFERENCE
+    assert c.kernel_handle()[0].control(0.0, x0, u, d, c.kernel_handle()[1], 0, None) == KernelStatus.NO_REFERENCE
     np.testing.assert_allclose(c(0.3, x0), hl.HierarchicalController(model, hl.Circle(), backend="python")(0.3, x0),
                                rtol=1e-12)

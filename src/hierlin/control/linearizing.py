@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import warnings
 from dataclasses import dataclass
 
@@ -25,10 +24,10 @@ import numpy as np
 import symengine as se
 
 from hierlin._version import __version__
-from hierlin.codegen.abi import pack_ctx
 from hierlin.codegen.build import build_extension, cache_key, extension_source
 from hierlin.codegen.c_kernel import kernel_spec
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
+from hierlin.control.kernel import KernelEvaluator, PythonEvaluator
 from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, check_constraints
 from hierlin.engine.gains import closed_loop_matrix, resolve_gain
 from hierlin.engine.linearization import Linearization
@@ -88,16 +87,6 @@ class Diagnostics:
     def h(self) -> np.ndarray:
         """The virtual outputs h_i (first entries of xi_i)."""
         return np.stack([x[..., 0] for x in self.xi], axis=-1)
-
-
-@dataclass(frozen=True)
-class _FastDiagnostics:
-    """What the compiled kernel returns: t, u, the determinants and v."""
-
-    t: float
-    u: np.ndarray
-    dets: tuple
-    v: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -206,8 +195,7 @@ class LinearizingController:
                             "ortho": [(c.a, c.b) for c in self._constraints if isinstance(c, Orthogonal)],
                             "tol": MANIFOLD_TOL}
         self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
-        self.backend = "python"
-        self._kernel = None
+        self._ev = PythonEvaluator()
         if backend != "python":
             try:
                 module = _module if _module is not None else self._build_kernel(_cache_key)
@@ -252,15 +240,28 @@ class LinearizingController:
         return P, F
 
     def _attach_kernel(self, module):
-        # the reference's C form (None: kind 0, its jet is passed in from Python on every call)
-        form = self.reference.c_form()
-        self._ctx = pack_ctx(form, self._state_checks, *self._packed_gains())
-        self._ref_kind = 0 if form is None else int(form[0])
-        self._kernel = module
-        self.backend = "compiled"
-        self._n_layers = len(self._plans)
-        self._scratch = np.empty(self._n_layers)  # determinants of the fast paths (discarded)
-        self._nthreads = max(1, min(os.cpu_count() or 1, 8))
+        self._ev = KernelEvaluator(module, self.reference, self._state_checks, *self._packed_gains(),
+                                   n_inputs=self._n_inputs, n_layers=len(self._plans),
+                                   n_outputs=len(self._F), dimension=self.dimension,
+                                   ref_order=self._ref_order)
+
+    @property
+    def backend(self) -> str:
+        """"compiled" (the C kernel answers the fast paths) or "python"."""
+        return self._ev.backend
+
+    @property
+    def nthreads(self) -> int | None:
+        """Threads of a compiled batch (None on the Python backend); may be set."""
+        return getattr(self._ev, "nthreads", None)
+
+    @nthreads.setter
+    def nthreads(self, n: int) -> None:
+        if self._ev.backend != "compiled":
+            raise InvalidInputError("nthreads applies to the compiled backend only")
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise InvalidInputError(f"nthreads must be a positive integer; got {n!r}")
+        self._ev.nthreads = int(n)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -288,7 +289,7 @@ class LinearizingController:
     def kernel_operations(self) -> int | None:
         """Arithmetic operations of one evaluation of the compiled kernel (Taylor-mode chains,
         see :mod:`hierlin.codegen.taylor`, plus the rest after CSE); None on the Python backend."""
-        return None if self._kernel is None else int(getattr(self._kernel, "N_OPERATIONS", -1))
+        return self._ev.operations
 
     @property
     def reference_order(self) -> int:
@@ -351,19 +352,9 @@ class LinearizingController:
         """
         if normalize:
             return self.diagnostics(t, x, normalize=True).u
-        kernel = self._kernel
-        if kernel is not None and type(x) is np.ndarray and x.dtype == np.float64 \
-                and x.shape[-1] == self._n_states and x.flags.c_contiguous:
-            if x.ndim == 1 and isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t):
-                u = np.empty(self._n_inputs)
-                rc = kernel.control(float(t), x, u, self._scratch, self._ctx, 1,
-                                    None if self._ref_kind else self._ref_jet(t))
-                if rc == 0:
-                    return u
-            elif x.ndim == 2:
-                U = self._batch_compiled(t, x, check=True)
-                if U is not None:
-                    return U
+        u = self._ev.call(t, x) if type(x) is np.ndarray and x.shape[-1:] == (self._n_states,) else None
+        if u is not None:
+            return u
         # the general path (and the one that explains a refusal of the compiled path)
         return self.diagnostics(t, x).u
 
@@ -371,69 +362,31 @@ class LinearizingController:
         """u = k(t, x) without validating x: the fast path for a loop that validated its state
         already (x a C-contiguous float64 array of shape (n,), t a float). A singular state
         still raises :class:`SingularStateError`."""
-        kernel = self._kernel
-        if kernel is not None:
-            u = np.empty(self._n_inputs)
-            rc = kernel.control(t, x, u, self._scratch, self._ctx, 0,
-                                None if self._ref_kind else self._ref_jet(t))
-            if rc == 0:
-                return u
+        u = self._ev.unchecked(t, x)
+        if u is not None:
+            return u
         d = self._evaluate(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
         self._raise_if_singular(d, x)
         return d.u
-
-    def _ref_jet(self, t):
-        return np.ascontiguousarray(self.reference.derivatives(t, self._ref_order), dtype=float)
-
-    def _batch_compiled(self, t, x, *, check: bool, full: bool = False):
-        """U for a batch from the compiled kernel, or None where it refuses (the general path
-        then explains why). ``full=True``: (U, D, XI) with the determinants and the xi of
-        every state."""
-        try:
-            tb = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
-        except (TypeError, ValueError):
-            return None
-        N = x.shape[0]
-        if tb.size not in (1, N) or not np.all(np.isfinite(tb)):
-            return None
-        U = np.empty((N, self._n_inputs))
-        D = np.empty((N, self._n_layers))
-        XI = np.empty((N, self.dimension)) if full else None
-        ref = None
-        if not self._ref_kind:
-            ref = self._ref_jet(np.broadcast_to(tb, (N,)))
-        rc, row = self._kernel.control_batch(tb, x, U, D, self._ctx, int(check), self._nthreads, ref, XI)
-        if rc != 0:
-            return None
-        return (U, D, XI) if full else U
 
     def trajectory_values(self, t: np.ndarray, x: np.ndarray) -> tuple:
         """(u, xi, dets) along a computed trajectory (no validation): u (N, m), xi a tuple of
         (N, r_i) arrays, dets (N, number of layers) — from the compiled batch kernel where it
         accepts every state, else from the generated code."""
         x = np.ascontiguousarray(x, dtype=float)
-        if self._kernel is not None and x.ndim == 2:
-            got = self._batch_compiled(t, x, check=False, full=True)
-            if got is not None:
-                U, D, XI = got
-                cuts = np.cumsum([r for degs in self.relative_degrees for r in degs])[:-1]
-                return U, tuple(np.split(XI, cuts, axis=1)), D
+        got = self._ev.batch(t, x, check=False, full=True) if x.ndim == 2 else None
+        if got is not None:
+            U, D, XI = got
+            cuts = np.cumsum([r for degs in self.relative_degrees for r in degs])[:-1]
+            return U, tuple(np.split(XI, cuts, axis=1)), D
         d = self._evaluate(np.asarray(t, dtype=float), x)
         return d.u, tuple(np.asarray(a) for a in d.xi), np.stack([np.asarray(v, dtype=float) for v in d.dets], axis=-1)
 
     def _evaluate_fast(self, t: float, x: np.ndarray):
         """u, dets and v at (t, x) from the compiled kernel (no validation), for the simulator;
         falls back to the generated Python where the kernel refuses."""
-        kernel = self._kernel
-        if kernel is not None:
-            u = np.empty(self._n_inputs)
-            dets = np.empty(self._n_layers)
-            v = np.empty(len(self._F))
-            rc = kernel.control(t, x, u, dets, self._ctx, 0,
-                                None if self._ref_kind else self._ref_jet(t), v)
-            if rc == 0:
-                return _FastDiagnostics(t=t, u=u, dets=tuple(dets.tolist()), v=v)
-        return self._evaluate(np.asarray(t, dtype=float), x)
+        d = self._ev.fast(t, x)
+        return d if d is not None else self._evaluate(np.asarray(t, dtype=float), x)
 
     def diagnostics(self, t, x, *, normalize: bool = False) -> Diagnostics:
         """The input together with xi, v, the decoupling matrices and their determinants.
@@ -488,7 +441,7 @@ class LinearizingController:
 
     def kernel_handle(self):
         """(compiled module, ctx) for the compiled closed loop, or None on the Python backend."""
-        return None if self._kernel is None else (self._kernel, self._ctx)
+        return self._ev.handle()
 
     def evaluate_fast(self, t: float, x: np.ndarray):
         """u, dets and v at (t, x), for a simulation loop (no validation; the compiled kernel
