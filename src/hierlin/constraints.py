@@ -137,8 +137,18 @@ def constraint_drift(constraints, x: np.ndarray) -> tuple[float, str]:
     return worst, which
 
 
+#: The largest magnitude of a state entry (SI units) that validation and the compiled kernels
+#: accept: beyond it squares overflow (omega = 1e200 made the orthogonality ratio 0 and passed)
+#: and no vehicle is there.
+STATE_MAX = 1e12
+
+
 def check_constraints(constraints, x: np.ndarray, name: str, tol: float) -> None:
-    """Raise InvalidInputError when x (n,) or (N, n) violates a constraint by more than tol."""
+    """Raise InvalidInputError when x (n,) or (N, n) violates a constraint by more than tol or
+    has an entry beyond :data:`STATE_MAX` (whose squares overflow)."""
+    if np.any(np.abs(x) > STATE_MAX):
+        raise InvalidInputError(f"{name} has an entry of magnitude {np.max(np.abs(x)):.3e} > {STATE_MAX:.0e} "
+                                "(SI units): not a state of a vehicle; pass physical values")
     for c in constraints:
         with np.errstate(over="ignore", invalid="ignore"):
             v = np.asarray(c.violation(x))

@@ -26,6 +26,7 @@ import enum
 
 import numpy as np
 
+from hierlin.constraints import STATE_MAX
 from hierlin.errors import InvalidInputError
 from hierlin.references.c_form import ReferenceKind
 
@@ -225,6 +226,7 @@ def c_source() -> str:
 {defines}
 #define HL_REF_JET_FROM_PYTHON {int(ReferenceKind.JET_FROM_PYTHON)}
 #define HL_CRAWL_STEPS {CRAWL_STEPS}
+#define HL_STATE_MAX {STATE_MAX!r}
 
 /* ctx: [kind, n_rp, rp..., tol, n_unit, (start, len)*, n_ortho, (a, b)*, offP, offF, P..., F...] */
 typedef struct {{ int kind; const double *rp; double tol; int nunit; const double *unit;

@@ -41,6 +41,8 @@ static int check_state(const double *x, const ctx_t *s)
     double acc = 0.0;
     for (i = 0; i < NX; i++) acc += 0.0 * x[i];   /* NaN iff some entry is NaN or infinite */
     if (acc != 0.0) return HL_STATUS_NONFINITE_STATE;
+    /* entries beyond HL_STATE_MAX are not states of a vehicle; their squares overflow */
+    for (i = 0; i < NX; i++) if (fabs(x[i]) > HL_STATE_MAX) return HL_STATUS_NONFINITE_STATE;
     for (k = 0; k < s->nunit; k++) {
         int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
         double q = 0.0;

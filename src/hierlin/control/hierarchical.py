@@ -21,7 +21,7 @@ from hierlin.codegen.build import cache_key, lookup
 from hierlin.constraints import MonitorSpec
 from hierlin.engine.linearization import Layer, Linearization, linearize
 from hierlin.engine.symbolic import signal
-from hierlin.errors import InvalidInputError
+from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
@@ -77,6 +77,9 @@ class HierarchicalController(LinearizingController):
         R = 1, the paper's choice), ``LQR(Q, R)``, ``Poles([...])`` or an explicit row.
     singular_tol : float
         See :class:`LinearizingController`.
+    condition_tol : float
+        A state where |R(3,3)|, R11^2 + R21^2 or the thrust f / (m g) is at most this is singular
+        (default 1e-9: far below any flyable state, far above rounding).
     backend : {"auto", "compiled", "python"}
         "compiled": generated C built with the system compiler (cached on disk, see
         :mod:`hierlin.codegen.build`); "python": generated Python only; "auto" (default): compiled
@@ -91,9 +94,13 @@ class HierarchicalController(LinearizingController):
     """
 
     def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
-                 singular_tol: float = 1e-12, backend: str = "auto"):
+                 singular_tol: float = 1e-12, condition_tol: float = 1e-9, backend: str = "auto"):
         if not isinstance(model, QuadLoad):
             raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        if isinstance(condition_tol, bool) or not isinstance(condition_tol, (int, float)) \
+                or not 0 <= condition_tol < 1:
+            raise InvalidInputError(f"condition_tol must be in [0, 1); got {condition_tol!r}")
+        self.condition_tol = float(condition_tol)
         self.model = model
         params = model.params
         checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": MANIFOLD_TOL}
@@ -113,6 +120,30 @@ class HierarchicalController(LinearizingController):
         super().__init__(lin, reference, gains, backend=backend, _law=law, _module=module,
                          _cache_key=key, **common)
 
+    def _raise_if_singular(self, d: Diagnostics, x):
+        """Beyond the determinants: a state within ``condition_tol`` of R(3,3) = 0, of
+        R11^2 + R21^2 = 0 or of zero thrust (f / m g) is singular, with its own name: the law's
+        input there is not one a vehicle can apply (at pitch 90 deg in floating point R(3,3) =
+        -2e-16 and f = -1e16 N)."""
+        super()._raise_if_singular(d, x)
+        X = np.atleast_2d(np.asarray(x, dtype=float))
+        U = np.atleast_2d(np.asarray(d.u, dtype=float))
+        q0, q1, q2, q3 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+        P = self.model.params
+        vals = {"R33": 1.0 - 2.0 * (q1 ** 2 + q2 ** 2),
+                "yaw": (1.0 - 2.0 * (q2 ** 2 + q3 ** 2)) ** 2 + (2.0 * (q1 * q2 + q0 * q3)) ** 2,
+                "thrust": U[:, 0] / (P.m_total * P.g)}
+        for name, v in vals.items():
+            bad = np.abs(v) <= self.condition_tol
+            if np.any(bad):
+                k = int(np.argmax(bad))
+                tk = float(np.ravel(np.broadcast_to(d.t, bad.shape))[k])
+                where = "" if np.ndim(x) == 1 else f" (row {k})"
+                raise SingularStateError(
+                    f"the state is singular at t = {tk:.6g}{where}: {CONDITION_TEXT[name]} "
+                    f"({name} = {float(v[k]):.3e}, within condition_tol = {self.condition_tol:.0e})",
+                    which=name, value=float(v[k]), t=tk, condition=name, state=X[k].copy())
+
     def singular_condition(self, t, x):
         """The condition of §3.3 nearest to zero at (t, x): N1 = x_Lz'' + g (relative to g),
         p3, R(3,3) or (p, R e3)."""
@@ -120,7 +151,7 @@ class HierarchicalController(LinearizingController):
         ref = self.reference.derivatives(float(t), 2)
         xi1 = np.array([x[9] - ref[0, 2], x[12] - ref[1, 2]])
         N1 = float(self._F[0] @ xi1) + P.g + float(ref[2, 2])
-        cond = physical_conditions(x, N1)
+        cond = physical_conditions(x, N1, P)
         scaled = {k: abs(float(v)) / (P.g if k == "N1" else 1.0) for k, v in cond.items()}
         name = min(scaled, key=scaled.get)
         return name, f"{CONDITION_TEXT[name]} ({name} = {float(cond[name]):.3e})"
@@ -133,35 +164,48 @@ class HierarchicalController(LinearizingController):
                     sign=1, symbol="R(3,3)"),
         MonitorSpec("N1", Status.SINGULAR_DECOUPLING,
                     "N1 = x_Lz'' + g: the load in free fall; the cable goes slack", sign=1),
+        MonitorSpec("thrust", Status.SINGULAR_DECOUPLING,
+                    "zero thrust: N2 = f p3 (p, R e3) vanishes with f", sign=1, symbol="f / (m g)"),
+        MonitorSpec("yaw", Status.SINGULAR_DECOUPLING,
+                    "pitch at +-90 deg: the yaw angle is undefined", sign=1, symbol="R11^2 + R21^2"),
     )
 
     def monitor_specs(self) -> tuple:
-        """("beta1", "det_beta2", "R33", "N1"), all positive at hover and on regular
-        trajectories: the decoupling determinants and the two conditions of §3.3 that det(beta2)
-        does not show by a sign change: R(3,3) = 0 (thrust in the horizontal plane; the Z-Y-X
-        yaw output is singular there too, so det beta2 need not vanish) and
+        """("beta1", "det_beta2", "R33", "N1", "thrust", "yaw"), all positive at hover and on
+        regular trajectories: the decoupling determinants; the two conditions of §3.3 that
+        det(beta2) does not show by a sign change: R(3,3) = 0 (thrust in the horizontal plane;
+        the Z-Y-X yaw output is singular there too, so det beta2 need not vanish) and
         N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2, and on the
-        closed loop the tension is m_L N1 / |p3|)."""
+        closed loop the tension is m_L N1 / |p3|); and the two the paper's list misses: zero
+        thrust f = 0 (N2 = f p3 (p, R e3) = 0 with layer 1 regular) and R11^2 + R21^2 = 0
+        (pitch +-90 deg, the yaw coordinate's own singularity)."""
         return self._SPECS
 
     def monitor_values(self, t, x, d: Diagnostics) -> list:
-        """[beta1, det beta2, R(3,3), N1] at (t, x) from the diagnostics d of the same point."""
+        """[beta1, det beta2, R(3,3), N1, f / (m g), R11^2 + R21^2] at (t, x) from the
+        diagnostics d of the same point."""
         vals = super().monitor_values(t, x, d)
-        q1, q2 = float(x[1]), float(x[2])
+        q0, q1, q2, q3 = float(x[0]), float(x[1]), float(x[2]), float(x[3])
         zdd = float(self.reference.derivatives(float(t), 2)[2, 2])
-        g = self.model.params.g
-        return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + g + zdd]
+        P = self.model.params
+        R11, R21 = 1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 + q0 * q3)
+        return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + P.g + zdd,
+                       float(d.u[0]) / (P.m_total * P.g), R11 * R11 + R21 * R21]
 
     monitors = monitor_values
 
     def monitor_values_batch(self, t, X) -> np.ndarray:
-        """[beta1, det beta2, R(3,3), N1] along samples, (K, 4)."""
+        """[beta1, det beta2, R(3,3), N1, f / (m g), R11^2 + R21^2] along samples, (K, 6)."""
         t = np.asarray(t, dtype=float)
-        _, xi, dets = self.trajectory_values(t, X)
+        U, xi, dets = self.trajectory_values(t, X)
         zdd = self.reference.derivatives(t, 2)[:, 2, 2]
-        R33 = 1.0 - 2.0 * (X[:, 1] ** 2 + X[:, 2] ** 2)
-        N1 = xi[0] @ self._F[0] + self.model.params.g + zdd
-        return np.column_stack([np.asarray(dets, dtype=float), R33, N1])
+        P = self.model.params
+        q0, q1, q2, q3 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+        R33 = 1.0 - 2.0 * (q1 ** 2 + q2 ** 2)
+        R11, R21 = 1.0 - 2.0 * (q2 ** 2 + q3 ** 2), 2.0 * (q1 * q2 + q0 * q3)
+        N1 = xi[0] @ self._F[0] + P.g + zdd
+        return np.column_stack([np.asarray(dets, dtype=float), R33, N1, U[:, 0] / (P.m_total * P.g),
+                                R11 ** 2 + R21 ** 2])
 
     def __repr__(self):
         return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "

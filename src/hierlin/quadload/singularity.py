@@ -31,25 +31,43 @@ __all__ = ["CONDITIONS", "CONDITION_TEXT", "SingularityReport", "physical_condit
            "check_trajectory", "check_reference", "check_transient", "free_fall_period",
            "period_sweep", "critical_period"]
 
-CONDITIONS = ("N1", "p3", "R33", "pRe3")
+#: The paper's four conditions (§3.3) and the two it misses: zero thrust (N2 = f p3 (p, R e3)
+#: vanishes with f wherever layer 1 is regular: the appendix's "N2 = 0 => (p, R e3) = 0" holds
+#: only for f != 0) and the yaw coordinate's own singularity R11^2 + R21^2 = 0 (pitch +-90 deg:
+#: the Z-Y-X yaw angle is undefined, and det beta2 has R11^2 + R21^2 in its denominator).
+CONDITIONS = ("N1", "p3", "R33", "pRe3", "thrust", "yaw")
 #: The sign each condition has at hover.
-HOVER_SIGN = {"N1": 1.0, "p3": -1.0, "R33": 1.0, "pRe3": -1.0}
+HOVER_SIGN = {"N1": 1.0, "p3": -1.0, "R33": 1.0, "pRe3": -1.0, "thrust": 1.0, "yaw": 1.0}
 CONDITION_TEXT = {
     "N1": "N1 = x_Lz'' + g = 0: the load falls freely (slack cable)",
     "p3": "p3 = 0: the load is level with the drone",
     "R33": "R(3,3) = 0: the thrust lies in the horizontal plane",
     "pRe3": "(p, R e3) = 0: the load is in the rotor plane",
+    "thrust": "f = 0: zero thrust (N2 = f p3 (p, R e3) = 0; the moments are undetermined)",
+    "yaw": "R(1,1)^2 + R(2,1)^2 = 0: pitch at +-90 deg, where the yaw angle is undefined",
 }
 
 
-def physical_conditions(x, N1) -> dict:
-    """The four conditions at states x (..., 19) given N1 = x_Lz'' + g (...)."""
+def physical_conditions(x, N1, params: QuadLoadParams | None = None) -> dict:
+    """The six conditions (:data:`CONDITIONS`) at states x (..., 19) given N1 = x_Lz'' + g (...).
+
+    "thrust" is f / (m g), the thrust the closed loop needs there, from the load's vertical
+    balance on the taut cable: (p, f R e3) = m N1 / p3 + m_B l |p'|^2 (eq. 2); "yaw" is
+    R11^2 + R21^2 (1 at hover).
+    """
+    P = params or QuadLoadParams()
     x = np.asarray(x, dtype=float)
     R = quat_to_rot(*np.moveaxis(x[..., 0:4], -1, 0))
     Re3 = np.stack([np.asarray(R[i][2], dtype=float) for i in range(3)], axis=-1)
     p = x[..., 13:16]
-    return {"N1": np.asarray(N1, dtype=float), "p3": p[..., 2].copy(),
-            "R33": Re3[..., 2].copy(), "pRe3": np.sum(p * Re3, axis=-1)}
+    N1 = np.asarray(N1, dtype=float)
+    pRe3 = np.sum(p * Re3, axis=-1)
+    pdot = np.cross(x[..., 16:19], p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = (P.m_total * N1 / p[..., 2] + P.m_B * P.l * np.sum(pdot * pdot, axis=-1)) / pRe3
+    yaw = np.asarray(R[0][0], dtype=float) ** 2 + np.asarray(R[1][0], dtype=float) ** 2
+    return {"N1": N1, "p3": p[..., 2].copy(), "R33": Re3[..., 2].copy(), "pRe3": pRe3,
+            "thrust": f / (P.m_total * P.g), "yaw": yaw}
 
 
 @dataclass(frozen=True)
@@ -62,13 +80,14 @@ class SingularityReport:
     beta1, det_beta2 : numpy.ndarray, (K,)
         From the controller at the trajectory's states (NaN where a state is exactly singular).
     conditions : dict of numpy.ndarray
-        N1, p3, R33, pRe3 (see :data:`CONDITIONS`).
+        N1, p3, R33, pRe3, thrust, yaw (see :data:`CONDITIONS`).
     tension : numpy.ndarray, (K,)
     regular : bool
     first_failure : tuple or None
         (time, condition name) of the first sample where a condition has left its hover sign.
     margins : dict
-        min N1, max p3, min R33, max pRe3 over the trajectory.
+        min N1, max p3, min R33, max pRe3, min thrust (f / m g), min yaw (R11^2 + R21^2)
+        over the trajectory.
     """
 
     t: np.ndarray
@@ -92,8 +111,10 @@ class SingularityReport:
         return f"singular at t = {t:.4f} s: {CONDITION_TEXT[c]}"
 
 
-def _report(t, x, N1, tension, controller) -> SingularityReport:
-    conds = physical_conditions(x, N1)
+def _report(t, x, N1, tension, controller, params=None) -> SingularityReport:
+    if params is None and controller is not None:
+        params = controller.model.params
+    conds = physical_conditions(x, N1, params)
     first = None
     for name in CONDITIONS:
         bad = conds[name] * HOVER_SIGN[name] <= 0
@@ -109,7 +130,8 @@ def _report(t, x, N1, tension, controller) -> SingularityReport:
             beta1 = np.asarray(d.dets[0], dtype=float)
             det2 = np.asarray(d.dets[1], dtype=float)
     margins = {"min_N1": float(conds["N1"].min()), "max_p3": float(conds["p3"].max()),
-               "min_R33": float(conds["R33"].min()), "max_pRe3": float(conds["pRe3"].max())}
+               "min_R33": float(conds["R33"].min()), "max_pRe3": float(conds["pRe3"].max()),
+               "min_thrust": float(conds["thrust"].min()), "min_yaw": float(conds["yaw"].min())}
     return SingularityReport(t=t, beta1=beta1, det_beta2=det2, conditions=conds,
                              tension=np.asarray(tension), regular=first is None,
                              first_failure=first, margins=margins)
@@ -118,7 +140,7 @@ def _report(t, x, N1, tension, controller) -> SingularityReport:
 def check_trajectory(t, x_L_derivs, psi_derivs, params=None, controller=None) -> SingularityReport:
     """Conditions along a trajectory given by its flat outputs (see :func:`flat_to_state`)."""
     fs = flat_to_state(x_L_derivs, psi_derivs, params, t=t)
-    return _report(np.asarray(t, dtype=float), fs.x, fs.N1, fs.tension, controller)
+    return _report(np.asarray(t, dtype=float), fs.x, fs.N1, fs.tension, controller, params)
 
 
 def check_reference(reference, params: QuadLoadParams | None = None, *, t=None,

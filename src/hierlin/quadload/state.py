@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hierlin.constraints import STATE_MAX
 from hierlin.errors import InvalidInputError
 
 __all__ = [
@@ -242,8 +243,9 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
     """Check a state (19,) or batch (N, 19) and return it as a float64 array (never a view
     that the caller could see changed; the input is not modified).
 
-    Checks: shape, finite entries, | ‖q‖ - 1 | <= tol, | ‖p‖ - 1 | <= tol and
-    |(p, omega)| <= tol (1 + ‖omega‖), tol = 1e-9 by default.
+    Checks: shape, finite entries of magnitude at most :data:`STATE_MAX` (1e12, SI units),
+    | ‖q‖ - 1 | <= tol, | ‖p‖ - 1 | <= tol and |(p, omega)| <= tol (1 + ‖omega‖), tol = 1e-9
+    by default.
 
     Parameters
     ----------
@@ -280,6 +282,13 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
         raise InvalidInputError(
             f"{name} contains NaN or Inf (row {k}: {batch[k].tolist()}); pass finite values"
         )
+    huge = np.any(np.abs(batch) > STATE_MAX, axis=1)
+    if huge.any():
+        k = int(np.argmax(huge))
+        j = int(np.argmax(np.abs(batch[k])))
+        raise InvalidInputError(
+            f"{name}{'' if arr.ndim == 1 else f'[{k}]'}[{j}] = {batch[k, j]:.3e} is beyond {STATE_MAX:.0e} "
+            "(SI units): not a state of this vehicle; pass physical values")
     with np.errstate(over="ignore", invalid="ignore"):  # huge entries give inf: refused below
         return _check_manifold(arr, batch, name, tol)
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.singularity import CONDITION_TEXT, HOVER_SIGN, physical_conditions
+from hierlin.quadload.singularity import CONDITION_TEXT, CONDITIONS, HOVER_SIGN, physical_conditions
 from hierlin.quadload.flatness import flat_to_state
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.control.hierarchical import HierarchicalController
@@ -27,20 +27,21 @@ from hierlin.quadload.model import QuadLoad
 __all__ = ["Certificate", "certify", "trajectory_metrics", "fastest_regular"]
 
 
-def trajectory_metrics(t, x, u, tension, N1) -> dict:
+def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = None) -> dict:
     """Margins and peaks along a trajectory (arrays over samples).
 
     Returns
     -------
     dict
-        min_N1 [m/s^2], max_p3, min_R33, max_pRe3, min_tension [N], max_thrust [N],
+        min_N1 [m/s^2], max_p3, min_R33, max_pRe3, min_thrust (f / m g), min_yaw
+        (R11^2 + R21^2), min_tension [N], max_thrust [N],
         max_abs_moment [N m] (3), max_tilt_deg, max_swing_deg, regular, first_failure
         ((t, condition) or None).
     """
     t = np.asarray(t, dtype=float)
-    c = physical_conditions(x, N1)
+    c = physical_conditions(x, N1, params)
     first = None
-    for name in ("N1", "p3", "R33", "pRe3"):
+    for name in CONDITIONS:
         bad = c[name] * HOVER_SIGN[name] <= 0
         if np.any(bad):
             k = int(np.argmax(bad))
@@ -54,6 +55,7 @@ def trajectory_metrics(t, x, u, tension, N1) -> dict:
     return {
         "min_N1": float(c["N1"].min()), "max_p3": float(c["p3"].max()),
         "min_R33": float(c["R33"].min()), "max_pRe3": float(c["pRe3"].max()),
+        "min_thrust": float(c["thrust"].min()), "min_yaw": float(c["yaw"].min()),
         "min_tension": float(tension.min()), "max_thrust": float(np.max(u[:, 0])),
         "max_abs_moment": np.max(np.abs(u[:, 1:4]), axis=0).tolist(),
         "max_tilt_deg": float(np.degrees(np.arccos(np.clip(c["R33"], -1, 1))).max()),
@@ -101,6 +103,7 @@ class Certificate:
                 continue
             lines.append(f"  {name}: min N1 {m['min_N1']:.4g} m/s^2, max p3 {m['max_p3']:.4g}, "
                          f"min R(3,3) {m['min_R33']:.4g}, max (p, Re3) {m['max_pRe3']:.4g}, "
+                         f"min thrust/mg {m['min_thrust']:.4g}, min R11^2+R21^2 {m['min_yaw']:.4g}, "
                          f"min tension {m['min_tension']:.4g} N")
             lines.append(f"  {' ' * len(name)}  peak thrust {m['max_thrust']:.4g} N, peak |M| "
                          f"{np.round(m['max_abs_moment'], 5).tolist()} N m, tilt {m['max_tilt_deg']:.1f} deg, "
@@ -130,7 +133,7 @@ def _reference_metrics(reference, params, t):
         fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params, t=t)
     except SingularStateError as exc:
         return None, (exc.t, "N1" if "free fall" in str(exc) else "R33" if "R(3,3)" in str(exc) else "thrust")
-    return trajectory_metrics(t, fs.x, fs.u, fs.tension, fs.N1), None
+    return trajectory_metrics(t, fs.x, fs.u, fs.tension, fs.N1, params), None
 
 
 def _regular_reference(reference, params, n_samples) -> tuple[bool, str | None]:
@@ -215,7 +218,7 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
         ctrl = HierarchicalController(QuadLoad(params), reference, gains)
         try:
             a = analytic_solution(ctrl, x0, tt)
-            trans = trajectory_metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1)
+            trans = trajectory_metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1, params)
         except SingularStateError as exc:
             trans = {"regular": False, "first_failure": (float(exc.t), exc.condition or exc.which)}
         if first is None and trans["first_failure"] is not None:
