@@ -130,8 +130,10 @@ class HierarchicalController(LinearizingController):
         U = np.atleast_2d(np.asarray(d.u, dtype=float))
         q0, q1, q2, q3 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
         P = self.model.params
-        vals = {"R33": 1.0 - 2.0 * (q1 ** 2 + q2 ** 2),
-                "yaw": (1.0 - 2.0 * (q2 ** 2 + q3 ** 2)) ** 2 + (2.0 * (q1 * q2 + q0 * q3)) ** 2,
+        # the yaw coordinate first: at pitch +-90 deg R(3,3) = cos(pitch) cos(roll) vanishes too,
+        # and the undefined yaw angle is the more specific reason
+        vals = {"yaw": np.sqrt((1.0 - 2.0 * (q2 ** 2 + q3 ** 2)) ** 2 + (2.0 * (q1 * q2 + q0 * q3)) ** 2),
+                "R33": 1.0 - 2.0 * (q1 ** 2 + q2 ** 2),
                 "thrust": U[:, 0] / (P.m_total * P.g)}
         for name, v in vals.items():
             bad = np.abs(v) <= self.condition_tol
@@ -167,7 +169,7 @@ class HierarchicalController(LinearizingController):
         MonitorSpec("thrust", Status.SINGULAR_DECOUPLING,
                     "zero thrust: N2 = f p3 (p, R e3) vanishes with f", sign=1, symbol="f / (m g)"),
         MonitorSpec("yaw", Status.SINGULAR_DECOUPLING,
-                    "pitch at +-90 deg: the yaw angle is undefined", sign=1, symbol="R11^2 + R21^2"),
+                    "pitch at +-90 deg: the yaw angle is undefined", sign=1, symbol="sqrt(R11^2 + R21^2)"),
     )
 
     def monitor_specs(self) -> tuple:
@@ -177,12 +179,14 @@ class HierarchicalController(LinearizingController):
         the Z-Y-X yaw output is singular there too, so det beta2 need not vanish) and
         N1 = v1 + g + z_d'' = x_Lz'' + g = 0 (free fall; a double root of det beta2, and on the
         closed loop the tension is m_L N1 / |p3|); and the two the paper's list misses: zero
-        thrust f = 0 (N2 = f p3 (p, R e3) = 0 with layer 1 regular) and R11^2 + R21^2 = 0
-        (pitch +-90 deg, the yaw coordinate's own singularity)."""
+        thrust f = 0 (N2 = f p3 (p, R e3) = 0 with layer 1 regular) and
+        sqrt(R11^2 + R21^2) = |cos(pitch)| = 0 (pitch +-90 deg, the yaw coordinate's own
+        singularity; R(3,3) = cos(pitch) cos(roll) vanishes there too, so it never comes first
+        in a simulation, but a state there is refused under its own name)."""
         return self._SPECS
 
     def monitor_values(self, t, x, d: Diagnostics) -> list:
-        """[beta1, det beta2, R(3,3), N1, f / (m g), R11^2 + R21^2] at (t, x) from the
+        """[beta1, det beta2, R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)] at (t, x) from the
         diagnostics d of the same point."""
         vals = super().monitor_values(t, x, d)
         q0, q1, q2, q3 = float(x[0]), float(x[1]), float(x[2]), float(x[3])
@@ -190,12 +194,12 @@ class HierarchicalController(LinearizingController):
         P = self.model.params
         R11, R21 = 1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 + q0 * q3)
         return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + P.g + zdd,
-                       float(d.u[0]) / (P.m_total * P.g), R11 * R11 + R21 * R21]
+                       float(d.u[0]) / (P.m_total * P.g), math.sqrt(R11 * R11 + R21 * R21)]
 
     monitors = monitor_values
 
     def monitor_values_batch(self, t, X) -> np.ndarray:
-        """[beta1, det beta2, R(3,3), N1, f / (m g), R11^2 + R21^2] along samples, (K, 6)."""
+        """[beta1, det beta2, R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)] along samples, (K, 6)."""
         t = np.asarray(t, dtype=float)
         U, xi, dets = self.trajectory_values(t, X)
         zdd = self.reference.derivatives(t, 2)[:, 2, 2]
@@ -205,7 +209,7 @@ class HierarchicalController(LinearizingController):
         R11, R21 = 1.0 - 2.0 * (q2 ** 2 + q3 ** 2), 2.0 * (q1 * q2 + q0 * q3)
         N1 = xi[0] @ self._F[0] + P.g + zdd
         return np.column_stack([np.asarray(dets, dtype=float), R33, N1, U[:, 0] / (P.m_total * P.g),
-                                R11 ** 2 + R21 ** 2])
+                                np.sqrt(R11 ** 2 + R21 ** 2)])
 
     def __repr__(self):
         return (f"HierarchicalController(model={self.model!r}, reference={self.reference!r}, "

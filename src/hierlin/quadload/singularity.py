@@ -53,7 +53,7 @@ def physical_conditions(x, N1, params: QuadLoadParams | None = None) -> dict:
 
     "thrust" is f / (m g), the thrust the closed loop needs there, from the load's vertical
     balance on the taut cable: (p, f R e3) = m N1 / p3 + m_B l |p'|^2 (eq. 2); "yaw" is
-    R11^2 + R21^2 (1 at hover).
+    sqrt(R11^2 + R21^2) = |cos(pitch)| (1 at hover; R(3,3) = cos(pitch) cos(roll) <= it).
     """
     P = params or QuadLoadParams()
     x = np.asarray(x, dtype=float)
@@ -65,7 +65,7 @@ def physical_conditions(x, N1, params: QuadLoadParams | None = None) -> dict:
     pdot = np.cross(x[..., 16:19], p)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = (P.m_total * N1 / p[..., 2] + P.m_B * P.l * np.sum(pdot * pdot, axis=-1)) / pRe3
-    yaw = np.asarray(R[0][0], dtype=float) ** 2 + np.asarray(R[1][0], dtype=float) ** 2
+    yaw = np.sqrt(np.asarray(R[0][0], dtype=float) ** 2 + np.asarray(R[1][0], dtype=float) ** 2)
     return {"N1": N1, "p3": p[..., 2].copy(), "R33": Re3[..., 2].copy(), "pRe3": pRe3,
             "thrust": f / (P.m_total * P.g), "yaw": yaw}
 

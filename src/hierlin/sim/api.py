@@ -27,8 +27,11 @@ from hierlin.vehicles.system import SystemPlant
 
 __all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
 
-#: Largest number of output samples a run may ask for (about 150 MB of states for n = 19).
+#: Largest number of output samples a run may ask for, t_end / dt (about 150 MB of states for
+#: n = 19; the compiled loop's buffer is bounded by it too).
 MAX_SAMPLES = 1_000_000
+#: Largest number of RK4 substeps of a sample-and-hold run (hours of work).
+MAX_SUBSTEPS = 1e8
 
 
 def _number(name, val, *, positive=True, allow_inf=False):
@@ -141,6 +144,9 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         raise InvalidInputError(f"singular_margin must be in [0, 1); got {singular_margin!r}")
     t_end = _number("t_end", t_end)
     dt = _number("dt", dt)
+    if (t_eval is None or integrator == "compiled") and t_end / dt + 1 > MAX_SAMPLES:  # must fit in memory
+        raise InvalidInputError(f"t_end / dt = {t_end / dt:.3g} samples is more than {MAX_SAMPLES:,}; "
+                                f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
     norm_tol = _number("norm_tol", norm_tol)
     solver = _group("solver", solver, Solver, method=method, rtol=rtol, atol=atol, max_step=max_step)
     sampling = _group("sampling", sampling, SampleAndHold, control_rate=control_rate, delay=delay,
@@ -165,6 +171,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         return make_result(model, controller, T, X, status, message, t_stop, X[-1].copy(), base, n_steps,
                            n_rhs, throw, u_applied=U)
     if sampling is not None:
+        work = t_end / min(1.0 / sampling.control_rate, sampling.max_substep)
+        if work > MAX_SUBSTEPS:
+            raise InvalidInputError(
+                f"sample-and-hold over t_end = {t_end:g} s needs about {work:.3g} RK4 substeps (at most "
+                f"max_substep = {sampling.max_substep:g} s each), more than {MAX_SUBSTEPS:.0e}: shorten "
+                "t_end or raise max_substep")
         if integrator == "compiled":
             raise InvalidInputError("integrator='compiled' runs continuous control; sample-and-hold "
                                     "(control_rate, ...) runs in the RK4 loop: leave integrator='python'")
@@ -224,9 +236,6 @@ def _group(name, given, cls, required=None, **shorthand):
 
 def _sample_times(t_eval, dt, t_end):
     if t_eval is None:
-        if t_end / dt + 1 > MAX_SAMPLES:
-            raise InvalidInputError(f"t_end / dt = {t_end / dt:.3g} samples is more than {MAX_SAMPLES:,}; "
-                                    "pass a larger dt or t_eval")
         n = int(np.floor(t_end / dt + 1e-9)) + 1
         t_eval = np.linspace(0.0, (n - 1) * dt, n)
         if t_eval[-1] < t_end - 1e-12:

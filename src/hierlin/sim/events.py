@@ -151,8 +151,17 @@ class Watch:
                 ratio = np.abs(g_new) / np.abs(self.g_start)
             if np.any(ratio < self.singular_margin):
                 k = int(np.argmin(ratio))
-                return Stop(self.specs[k].status, t_new, x_new,
-                            f"{self.specs[k].label} fell to {g_new[k]:.3e} at t = {t_new:.6f} s, below "
+                t_hit, x_hit, g_hit = t_new, x_new, g_new[k]
+                if locate is not None:  # where |g_k| met the margin, on the dense output
+                    level = self.singular_margin * abs(self.g_start[k])
+                    fk = lambda s: abs(locate(s)[1][k]) - level
+                    try:
+                        t_hit = brentq(fk, t_old, t_new, xtol=1e-12, rtol=1e-15)
+                        x_hit, g_hit = locate(t_hit)[0], locate(t_hit)[1][k]
+                    except ValueError:  # already below at t_old (cannot happen after a check)
+                        pass
+                return Stop(self.specs[k].status, t_hit, x_hit,
+                            f"{self.specs[k].label} fell to {g_hit:.3e} at t = {t_hit:.6f} s, below "
                             f"singular_margin = {self.singular_margin:.0e} times its initial value "
                             f"{self.g_start[k]:.3e}: the state is at the singular condition")
         drift, which = constraint_drift(self.constraints, x_new)

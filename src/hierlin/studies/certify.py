@@ -34,7 +34,7 @@ def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = Non
     -------
     dict
         min_N1 [m/s^2], max_p3, min_R33, max_pRe3, min_thrust (f / m g), min_yaw
-        (R11^2 + R21^2), min_tension [N], max_thrust [N],
+        (sqrt(R11^2 + R21^2)), min_tension [N], max_thrust [N],
         max_abs_moment [N m] (3), max_tilt_deg, max_swing_deg, regular, first_failure
         ((t, condition) or None).
     """
@@ -103,7 +103,7 @@ class Certificate:
                 continue
             lines.append(f"  {name}: min N1 {m['min_N1']:.4g} m/s^2, max p3 {m['max_p3']:.4g}, "
                          f"min R(3,3) {m['min_R33']:.4g}, max (p, Re3) {m['max_pRe3']:.4g}, "
-                         f"min thrust/mg {m['min_thrust']:.4g}, min R11^2+R21^2 {m['min_yaw']:.4g}, "
+                         f"min thrust/mg {m['min_thrust']:.4g}, min |cos pitch| {m['min_yaw']:.4g}, "
                          f"min tension {m['min_tension']:.4g} N")
             lines.append(f"  {' ' * len(name)}  peak thrust {m['max_thrust']:.4g} N, peak |M| "
                          f"{np.round(m['max_abs_moment'], 5).tolist()} N m, tilt {m['max_tilt_deg']:.1f} deg, "
