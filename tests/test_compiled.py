@@ -3,6 +3,7 @@ export and the compiled closed loop."""
 import ctypes
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -13,6 +14,7 @@ import pytest
 import hierlin as hl
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.codegen.build import cache_dir, compiler
+from hierlin.codegen.c_kernel import export_c99
 from conftest import random_states
 
 
@@ -280,20 +282,224 @@ def test_batches_in_a_forked_child(tmp_path):
 
 def test_batch_kernel_checks_u_for_a_one_input_last_layer():
     """The batch kernel refuses a non-finite u like the one-state kernel does, also when the last
-    layer has a single input (a one-layer, one-input system: x'' = u). Its state is called x, a
-    name the generated C uses itself: user symbols are prefixed there."""
+    layer has a single input: a one-layer, one-input system x'' = exp(-x') u. At x' = 710 every
+    output of the layer is finite (beta = exp(-710) = 4.5e-309, a subnormal, not zero) but
+    u = (v - b) / beta overflows: both kernels must return NONFINITE_LAYER for u (101) for that
+    row only (the other lanes of its block unchanged), and the controller must refuse it. Its state is called x, a name the generated C
+    uses itself: user symbols are prefixed there."""
     import symengine as se
-    from hierlin.codegen.c_kernel import batch_kernel_source, kernel_spec
+    from hierlin.codegen.abi import KernelStatus
     from hierlin.engine.symbolic import ControlAffineSystem, signal
 
-    system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
+    system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"],
+                                             lambda xs: ([xs[1], 0], [[0, se.exp(-xs[1])]]))
     lin = hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])
     c = hl.LinearizingController(lin, hl.Saddle(7.0), backend="python")
-    spec = kernel_spec(lin, c._law, c._periodic, tuple(int(v.shape[0]) - 1 for v in c._vjet), c._ref_order)
-    src = batch_kernel_source(spec)
-    assert "if (!isfinite(u[i])) { rc[l] = 101; goto lane_end_0; }" in src
     cc = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
-    X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
     assert cc.backend == "compiled"
+    X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
     np.testing.assert_allclose(cc(np.zeros(3), X), np.array([c(0.0, x) for x in X]), rtol=1e-12)
     np.testing.assert_array_equal(cc(np.zeros(3), X), np.array([cc(0.0, x) for x in X]))
+    # a row whose u is not finite while its layer outputs are: the u check is what refuses it
+    bad = np.ascontiguousarray(np.repeat(X, 4, axis=0))  # 12 rows: two blocks of lanes
+    bad[9] = [0.0, 710.0]
+    u_code = KernelStatus.NONFINITE_LAYER.code(1)
+    module, ctx = cc.kernel_handle()
+    for check in (0, 1):
+        U = np.full((12, 1), np.nan)
+        D = np.full((12, 1), np.nan)
+        rc, row = module.control_batch(np.zeros(12), bad, U, D, ctx, check, 1, None)
+        assert (rc, row) == (u_code, 9)
+        assert 0.0 < D[9, 0] < 1e-300  # beta itself was finite and nonzero
+        ok = [i for i in range(12) if i != 9]
+        np.testing.assert_array_equal(U[ok], cc(np.zeros(11), bad[ok]))
+        u1, d1 = np.full(1, np.nan), np.full(1, np.nan)
+        assert module.control(0.0, bad[9], u1, d1, ctx, check, None) == u_code
+    # the general path explains the refusal (beta1's row norm underflows: singular there)
+    with pytest.raises(hl.SingularStateError, match=r"row 9\): beta1 = 4.4\d*e-309"):
+        cc(np.zeros(12), bad)
+    with pytest.raises(hl.SingularStateError):
+        cc(0.0, bad[9])
+
+
+# ---------------------------------------------------------------- empty batches
+def test_empty_batch_gives_empty_results_on_both_backends(pair):
+    """N = 0 states: (0, m) inputs and empty diagnostics, as from the Python backend (the
+    compiled batch kernel raised TypeError: its buffers need at least one state)."""
+    X = np.zeros((0, 19))
+    for ctrl in pair:
+        assert ctrl(0.0, X).shape == (0, 4)
+        assert ctrl(np.zeros(0), X).shape == (0, 4)
+        d = ctrl.diagnostics(0.0, X)
+        assert d.u.shape == (0, 4) and [np.shape(v) for v in d.dets] == [(0,), (0,)]
+        u, xi, dets = ctrl.trajectory_values(np.zeros(0), X)
+        assert u.shape == (0, 4) and dets.shape == (0, 2)
+        assert [a.shape for a in xi] == [(0, 2), (0, 6), (0, 6), (0, 2)]
+        assert ctrl.monitor_values_batch(np.zeros(0), X).shape[0] == 0
+
+
+# ---------------------------------------------------------------- the C99 export: codes, checks, files
+_DP = ctypes.POINTER(ctypes.c_double)
+
+
+def _c_compiler(name):
+    """gcc, or clang: required where HIERLIN_REQUIRE_CLANG=1 (CI installs it), else skipped
+    when missing."""
+    path = shutil.which(name)
+    if path is None:
+        if name == "clang" and os.environ.get("HIERLIN_REQUIRE_CLANG") != "1":
+            pytest.skip("clang is not installed (set HIERLIN_REQUIRE_CLANG=1 to make this a failure)")
+        pytest.fail(f"{name} is not installed")
+    return path
+
+
+STRICT = ["-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-O2", "-fPIC", "-shared"]
+
+
+def _load_export(folder, name="hierlin", cc=None):
+    """Compile {name}.c strictly (warnings are errors) and return (control, control_checked)."""
+    cc = cc or compiler()
+    so = folder / f"lib{name}_{os.path.basename(cc)}.so"
+    out = subprocess.run([cc, *STRICT, str(folder / f"{name}.c"), "-o", str(so), "-lm"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+    lib = ctypes.CDLL(str(so))
+    fns = []
+    for fn_name in (f"{name}_control", f"{name}_control_checked"):
+        f = getattr(lib, fn_name)
+        f.restype = ctypes.c_int
+        f.argtypes = [ctypes.c_double, _DP, _DP, _DP]
+        fns.append(f)
+    return fns
+
+
+def _call(f, t, x, m=4, L=2):
+    """(rc, u, diag) with u and diag filled with a sentinel before the call."""
+    x = np.ascontiguousarray(x, dtype=float)
+    u, diag = np.full(m, 7.25), np.full(L, 7.25)
+    rc = f(float(t), x.ctypes.data_as(_DP), u.ctypes.data_as(_DP), diag.ctypes.data_as(_DP))
+    return rc, u, diag
+
+
+@pytest.mark.parametrize("cc_name", ["gcc", "clang"])
+def test_c99_export_compiles_warning_free_with_gcc_and_clang(pair, tmp_path, cc_name):
+    """Strict C99 (-pedantic -Wall -Wextra -Werror, no output on stderr) with both compilers,
+    and the same u as the Python backend (1e-12 relative) from both entry points."""
+    cc = _c_compiler(cc_name)
+    _, p = pair
+    export_c99(p, tmp_path)
+    control, checked = _load_export(tmp_path, cc=cc)
+    t, X = states_near_trajectory(p, 100, 17)
+    for ti, xi in zip(t, X):
+        u = p(ti, xi)
+        for f in (control, checked):
+            rc, uc, _ = _call(f, ti, xi)
+            assert rc == 0
+            assert np.linalg.norm(uc - u) <= 1e-12 * np.linalg.norm(u)
+
+
+def _tilted(q, p):
+    x = hl.paper_initial_state()
+    x[0:4] = q
+    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
+    x[16:19] = 0.0
+    return x
+
+
+def test_c99_export_return_codes_leave_u_untouched(pair, tmp_path):
+    """Every nonzero return leaves u as it was (u[0] was written before a layer-2 failure);
+    NaN/Inf in t or x is -1, not the code of a layer; the documented codes are in the header."""
+    _, p = pair
+    export_c99(p, tmp_path)
+    control, checked = _load_export(tmp_path)
+    x0 = hl.paper_initial_state()
+    cases = {}
+    for i, bad in ((8, np.nan), (0, np.inf), (18, -np.inf)):
+        x = x0.copy()
+        x[i] = bad
+        cases[f"x[{i}] = {bad}"] = (0.0, x, -1, -1)
+    cases["t = nan"] = (np.nan, x0, -1, -1)
+    cases["t = inf"] = (np.inf, x0, -1, -1)
+    # R(3,3) = 0 exactly, layer 1 regular (p not in the rotor plane): layer 2 fails (101)
+    cases["R33 = 0"] = (0.0, _tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0]), 101, 101)
+    cases["beta1 = 0"] = (0.0, _tilted([1.0, 0, 0, 0], [1.0, 0, 0]), 1, 1)
+    q2 = x0.copy()
+    q2[0:4] *= 2.0
+    cases["|q| = 2"] = (0.0, q2, 0, -10)
+    pn = x0.copy()
+    pn[13:16] *= 1.01
+    cases["|p| = 1.01"] = (0.0, pn, 0, -11)
+    wp = x0.copy()
+    wp[16:19] = 0.5 * wp[13:16]
+    cases["omega || p"] = (0.0, wp, 0, -20)
+    huge = x0.copy()
+    huge[16:19] = [0.0, 0.0, 1e200]
+    cases["omega = 1e200"] = (0.0, huge, None, -1)
+    for what, (t, x, rc_plain, rc_checked) in cases.items():
+        for f, want in ((control, rc_plain), (checked, rc_checked)):
+            rc, u, _ = _call(f, t, x)
+            if want is not None:
+                assert rc == want, (what, f.__name__, rc)
+            if rc != 0:
+                assert np.all(u == 7.25), (what, f.__name__, u)
+    # the R33 = 0 state: the Python backend refuses it too
+    with pytest.raises(hl.SingularStateError):
+        p(0.0, cases["R33 = 0"][1])
+    header = (tmp_path / "hierlin.h").read_text()
+    for text in ("HIERLIN_BAD_INPUT (-1)", "HIERLIN_UNIT_NORM(k) (-10 - (k))", "HIERLIN_ORTHOGONALITY(k) (-20 - (k))",
+                 "HIERLIN_SINGULAR_LAYER(l) (1 + (l))", "HIERLIN_NONFINITE_LAYER(l) (100 + (l))",
+                 "HIERLIN_NONFINITE_U 102", "HIERLIN_MANIFOLD_TOL 1e-09", "u is written only when 0 is",
+                 "-10  | |x[0..3] (q0, q1, q2, q3)| - 1 |", "-11  | |x[13..15] (p1, p2, p3)| - 1 |",
+                 "-20  |(x[13..15] (p1, p2, p3), x[16..18] (omega1, omega2, omega3))|",
+                 "int hierlin_control_checked(double t, const double x[19], double u[4], double diag[2]);"):
+        assert text in header, text
+
+
+def test_c99_export_checks_the_systems_own_constraints(tmp_path):
+    """A system of one's own gets its own checks: a heading as the unit vector (c, s),
+    c' = -w s, s' = w c, w' = u, output s - y_d; the checked entry point refuses (c, s) off
+    the unit circle with -10 and accepts it on it (the same u as the Python backend)."""
+    from hierlin.constraints import UnitNorm
+    from hierlin.engine.symbolic import ControlAffineSystem, signal
+
+    system = ControlAffineSystem.from_fields(
+        "heading", ["c", "s", "w"], ["u"], lambda st: ([-st[2] * st[1], st[2] * st[0], 0], [[0, 0, 1]]),
+        constraints=[UnitNorm(0, 2, "heading")])
+    lin = hl.linearize(system, [hl.Layer((system.states[1] - signal("y_d"),), ("u",))])
+    ctrl = hl.LinearizingController(lin, hl.Saddle(7.0), backend="python")
+    export_c99(ctrl, tmp_path, name="heading")
+    header = (tmp_path / "heading.h").read_text()
+    assert "-10  | |x[0..1] (c, s)| - 1 | > 1e-09" in header and "-20  |(" not in header
+    control, checked = _load_export(tmp_path, "heading")
+    x = np.array([np.cos(0.3), np.sin(0.3), 0.2])
+    rc, u, _ = _call(checked, 1.0, x, m=1, L=1)
+    assert rc == 0 and u[0] == pytest.approx(ctrl(1.0, x)[0], rel=1e-12)
+    off = x * [1.001, 1.001, 1.0]
+    assert _call(checked, 1.0, off, m=1, L=1)[:2][0] == -10
+    assert _call(control, 1.0, off, m=1, L=1)[0] == 0  # unchecked: documented, no manifold test
+    with pytest.raises(hl.InvalidInputError):
+        ctrl(1.0, off)
+
+
+def test_c99_export_never_writes_through_links(pair, tmp_path):
+    """A symbolic link planted at hierlin.c (to a file outside) and a dangling one at hierlin.h:
+    the export replaces both links by regular files; the outside file is unchanged and the
+    dangling link's target is not created. The CLI refuses either link without --force."""
+    from hierlin.cli import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    (out / "hierlin.c").symlink_to(victim)
+    (out / "hierlin.h").symlink_to(tmp_path / "nowhere.h")
+    assert main(["codegen", "--out", str(out)]) == 2  # "exists; pass --force"
+    assert main(["codegen", "--out", str(out), "--force"]) == 0
+    assert victim.read_text() == "precious" and not (tmp_path / "nowhere.h").exists()
+    for name in ("hierlin.c", "hierlin.h"):
+        assert not (out / name).is_symlink() and (out / name).is_file()
+    assert sorted(p.name for p in out.iterdir()) == ["hierlin.c", "hierlin.h"]  # no temporaries
+    (tmp_path / "afile").write_text("")
+    assert main(["codegen", "--out", str(tmp_path / "afile")]) == 2
+    with pytest.raises(hl.InvalidInputError, match="C identifier"):
+        export_c99(pair[1], tmp_path, name="../evil")

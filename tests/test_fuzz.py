@@ -61,18 +61,69 @@ def test_controller_is_finite_or_refuses(x, t):
     assert u.shape == (4,) and np.all(np.isfinite(u))
 
 
-@settings(max_examples=300, **FUZZ)
-@given(xs=st.lists(valid_states(tilt=0.4), min_size=1, max_size=8), t=st.floats(0, 20))
-def test_batched_equals_looped_compiled_and_python(xs, t):
-    X = np.array(xs)
-    try:
-        looped = np.array([_CTRL_PY(t, x) for x in X])
-    except hl.SingularStateError:
-        with pytest.raises(hl.SingularStateError):
-            _CTRL(t, X)
-        return
-    np.testing.assert_array_equal(_CTRL(t, X), np.array([_CTRL(t, x) for x in X]))
-    np.testing.assert_allclose(_CTRL(t, X), looped, rtol=1e-9, atol=1e-9)
+@st.composite
+def horizontal_cable(draw, x):
+    """x with the cable horizontal (p3 = 0 exactly, omega kept orthogonal): beta1 = 0, singular
+    on both backends."""
+    a = draw(st.floats(0, 2 * np.pi))
+    x = x.copy()
+    x[13:16] = [np.cos(a), np.sin(a), 0.0]
+    w = x[16:19]
+    x[16:19] = w - (w @ x[13:16]) * x[13:16]
+    return x
+
+
+#: ‖u_compiled - u_python‖ / ‖u_python‖ (batched compiled against looped Python), measured on
+#: this strategy's states in three runs of 3,000 random examples (about 24,000 regular rows):
+#: median 4e-16, 99th percentile 2e-14 to 5e-14, maximum 2.6e-13, 4.6e-12 and 8.7e-12 (a heavy
+#: tail: the Taylor-mode and the symbolic chains round differently, and u amplifies xi's
+#: rounding at fast-turning states). The vectorized generated Python against the looped one:
+#: maximum 1.2e-14 to 4.8e-14.
+BATCH_RTOL = 2e-11
+VECTOR_RTOL = 2e-13
+
+
+def test_batched_equals_looped_compiled_and_python():
+    """Batches of 1 to 8 valid states, some with a singular row (the cable horizontal, beta1 = 0)
+    at a drawn place: a batch with a singular row is refused by both backends, naming its first
+    singular row; a regular batch gives, on the compiled backend, the same bits as the compiled
+    backend state by state and the looped Python backend's u to BATCH_RTOL (in the norm of u;
+    was 1e-9 elementwise), and the vectorized Python backend that u to VECTOR_RTOL.
+    Both branches must run often (they are counted)."""
+    seen = {"singular": 0, "regular": 0}
+
+    @settings(max_examples=300, **FUZZ)
+    @given(xs=st.lists(valid_states(tilt=0.4), min_size=1, max_size=8),
+           singular=st.lists(st.integers(0, 7), max_size=2), data=st.data(), t=st.floats(0, 20))
+    def check(xs, singular, data, t):
+        X = np.array(xs)
+        for i in singular:
+            if i < len(X):
+                X[i] = data.draw(horizontal_cable(X[i]))
+        looped, first_bad = [], None
+        for k, x in enumerate(X):
+            try:
+                looped.append(_CTRL_PY(t, x))
+            except hl.SingularStateError:
+                first_bad = k if first_bad is None else first_bad
+        if first_bad is not None:
+            seen["singular"] += 1
+            for ctrl in (_CTRL, _CTRL_PY):
+                with pytest.raises(hl.SingularStateError) as info:
+                    ctrl(t, X)
+                np.testing.assert_array_equal(info.value.state, X[first_bad])
+            return
+        seen["regular"] += 1
+        Uc = _CTRL(t, X)
+        np.testing.assert_array_equal(Uc, np.array([_CTRL(t, x) for x in X]))
+        Up = np.array(looped)
+        assert np.all(np.linalg.norm(Uc - Up, axis=1) <= BATCH_RTOL * np.linalg.norm(Up, axis=1))
+        Ub = _CTRL_PY(t, X)  # the vectorized generated Python, too
+        assert np.all(np.linalg.norm(Ub - Up, axis=1) <= VECTOR_RTOL * np.linalg.norm(Up, axis=1))
+
+    assert _CTRL.backend == "compiled"
+    check()
+    assert seen["singular"] >= 60 and seen["regular"] >= 60, seen
 
 
 @settings(max_examples=1500, **FUZZ)
@@ -112,15 +163,33 @@ garbage = st.one_of(
     st.lists(st.text(max_size=3), min_size=19, max_size=19).map(np.array),
     st.none(), st.text(max_size=5), st.integers(),
 )
+#: and inputs that are valid: single states and batches (the empty batch included)
+valid_x = st.one_of(valid_states(), st.lists(valid_states(), min_size=0, max_size=5).map(
+    lambda xs: np.array(xs).reshape(len(xs), 19)))
+valid_t = st.floats(0, 100)
 
 
-@settings(max_examples=2500, **FUZZ)
-@given(x=garbage, t=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2), st.none()))
-def test_garbage_gets_the_packages_errors_only(x, t):
-    for call in (lambda: _CTRL(t, x), lambda: _MODEL.dynamics(x, np.zeros(4)),
-                 lambda: _CTRL.diagnostics(t, x)):
-        try:
-            out = call()
-        except hl.HierlinError:
-            continue
-        assert np.all(np.isfinite(out.u if hasattr(out, "u") else out))
+def test_garbage_gets_the_packages_errors_only():
+    """Garbage and valid inputs, mixed: every call either raises a HierlinError or returns
+    finite numbers of the right shape. Both branches must run often (they are counted)."""
+    seen = {"error": 0, "output": 0}
+
+    @settings(max_examples=2500, **FUZZ)
+    @given(x=st.one_of(garbage, valid_x),
+           t=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2), st.none(), valid_t))
+    def check(x, t):
+        for call, shape in ((lambda: _CTRL(t, x), (4,)), (lambda: _MODEL.dynamics(x, np.zeros(4)), (19,)),
+                            (lambda: _CTRL.diagnostics(t, x).u, (4,))):
+            try:
+                out = call()
+            except hl.HierlinError:
+                seen["error"] += 1
+                continue
+            seen["output"] += 1
+            out = np.asarray(out)
+            assert out.dtype == np.float64 and out.shape[-1:] == shape
+            assert out.shape[:-1] == np.shape(x)[:-1]
+            assert np.all(np.isfinite(out))
+
+    check()
+    assert seen["output"] >= 1000 and seen["error"] >= 1000, seen

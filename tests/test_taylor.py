@@ -110,10 +110,24 @@ def _combine(children):
 _expr = st.recursive(_leaf, _combine, max_leaves=6)
 
 
-@settings(max_examples=150, deadline=None)
-@given(h=_expr, fx=_expr, fy=_expr, order=st.integers(1, 4),
+def _depends_on_the_state(e) -> bool:
+    return any(se.diff(e, v) != 0 for v in (x, y))
+
+
+#: outputs that depend on the state: a random expression times a state variable plus another,
+#: kept only if its derivative in x or y is not zero (drawn from _expr alone, 56 of 150 outputs
+#: did not depend on the state and 31 were constants, whose chains are trivially zero; now 0)
+_output = st.tuples(_expr, st.sampled_from([x, y]), _expr).map(lambda t: t[0] * t[1] + t[2]).filter(
+    _depends_on_the_state)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, database=None)
+@given(h=_output, fx=_expr, fy=_expr, order=st.integers(1, 4),
        point=st.tuples(*[st.floats(-1.5, 1.5) for _ in range(2 + 6)]))
 def test_matches_nested_lie_derivatives(h, fx, fy, order, point):
+    """Taylor mode equals nested Lie derivatives (the engine's lie_derivative_bar) for random
+    outputs h(x, y, s) that depend on the state, along random drifts, orders 1 to 4."""
+    assert _depends_on_the_state(h)
     system = ControlAffineSystem.from_fields("t", ["x", "y"], [], lambda xs: ([fx, fy], []))
     chain = [se.sympify(h)]
     for _ in range(order):

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -95,15 +96,18 @@ def _cmd_reproduce(args) -> int:
 
 def _cmd_codegen(args) -> int:
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise HierlinError(f"--out {out} is a file; pass a folder (it is created if missing)")
     for name in ("hierlin.c", "hierlin.h"):
-        if (out / name).exists() and not args.force:
+        if os.path.lexists(out / name) and not args.force:  # a link, even a dangling one, counts
             raise HierlinError(f"{out / name} exists; pass --force to overwrite it")
     ref = (make_reference("saddle", period=args.period) if args.hover is None
            else make_reference("hover", position=args.hover))
     ctrl = HierarchicalController(QuadLoad(), ref, backend="python")
     c_path, h_path = export_c99(ctrl, out)
     print(f"wrote {c_path} and {h_path}: int hierlin_control(double t, const double x[19], "
-          f"double u[4], double diag[2]) for {ref!r}")
+          f"double u[4], double diag[2]) and hierlin_control_checked (the same after the state "
+          f"checks) for {ref!r}; return codes in {h_path.name}")
     return 0
 
 

@@ -9,36 +9,62 @@ system) and a DOP853 integrator (SciPy's coefficients) for the fast closed loop.
 Cache: ``$HIERLIN_CACHE_DIR``, else ``$XDG_CACHE_HOME/hierlin``, else ``~/.cache/hierlin``.
 An entry is keyed by a SHA-256 of everything that changes the expressions or the binary
 (package version, model and parameters, layer outputs, compiler and flags, Python version,
-platform); it holds the extension, the generated Python of the fallback path and a metadata
-file with the content hash of the extension. Entries are written to a temporary name and
-renamed into place (concurrent processes race harmlessly), and an entry whose metadata or
-checksum does not match is rebuilt, never trusted.
+platform); it holds the extension, its C source and ``meta.json``: the content hash of the
+extension, the generated Python of the fallback path (which is executed) and a SHA-256
+(``digest``) over all of that content. Everything loaded from the cache is verified: an entry
+whose key, digest or extension checksum does not match is removed with a warning and rebuilt,
+never trusted. (The checksums catch corruption and edits of the files; they are not a
+signature: whoever can write to the cache folder can also replace the extension, so keep the
+folder private, as the default under the home directory is.)
+
+Entries are built in a staging folder ``.KEY.HOST-PID.xxxx`` beside them, renamed into place
+(concurrent processes race harmlessly); staging folders left by a killed build (their process
+gone, or older than an hour) are removed by the next build.
+
+Failures: an unusable cache folder (a file, under a file, read-only, a full disk, a name too
+long), no C compiler, a compiler that fails, exits 0 without writing the extension, or runs
+longer than ``$HIERLIN_CC_TIMEOUT`` seconds (default 300; its whole process group is killed)
+raise :class:`KernelBuildError`, whose message names the folder or the compiler and the fix;
+``backend="auto"`` turns it into one ``RuntimeWarning`` and the Python backend.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import importlib.machinery
 import importlib.util
 import json
+import math
 import os
 import platform
+import re
 import shutil
+import signal
+import socket
+import stat
 import subprocess
 import sys
 import sysconfig
 import tempfile
+import time
 import warnings
 from importlib import resources
 from pathlib import Path
 
+from hierlin import _util
 from hierlin.codegen import abi
 from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, batch_kernel_source, dynamics_c_source,
                                       kernel_source, reference_c_source, reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
 
-__all__ = ["cache_dir", "cache_key", "build_extension", "compiler", "compiler_available", "extension_source",
-           "lookup"]
+__all__ = ["cache_dir", "cache_key", "build_extension", "compiler", "compiler_available", "compile_timeout",
+           "extension_source", "lookup", "KernelBuildError"]
+
+#: Layout of a cache entry (meta.json's digest since 2); part of every key, so an entry of
+#: another layout is never read, and no upgrade reports one as corrupt.
+CACHE_FORMAT = 2
 
 CFLAGS = ["-O2", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-fopenmp", "-std=c99",
           "-Wno-unused-variable", "-Wno-unused-function"]
@@ -152,7 +178,7 @@ def cache_key(parts: dict) -> str:
     full = dict(parts)
     full.update(python=sys.version, platform=platform.platform(), machine=platform.machine(),
                 cflags=CFLAGS, cpu=_cpu_flags(), kernel=KERNEL_REVISION, taylor=taylor_enabled(),
-                sources=_sources_digest())
+                sources=_sources_digest(), cache_format=CACHE_FORMAT)
     return hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()[:24]
 
 
@@ -162,6 +188,13 @@ def _sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def _meta_digest(content: dict) -> str:
+    """SHA-256 of the metadata (everything in ``meta.json`` but the digest itself, the extension's
+    checksum included), over its canonical JSON."""
+    text = json.dumps(content, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _load_module(path: Path, modname: str):
@@ -179,27 +212,196 @@ def _paths(key: str):
     return modname, entry, so, entry / "meta.json"
 
 
+#: Extensions loaded by this process, by entry folder (verified when loaded).
 _LOADED: dict = {}
 
 
-def lookup(key: str):
-    """(module, meta) for a valid cache entry, else None; a corrupt or stale entry is removed
-    (with a warning) so that it is rebuilt."""
-    if key in _LOADED:
-        return _LOADED[key]
-    modname, entry, so, meta_path = _paths(key)
-    if not entry.exists():
-        return None
+def _verified(key: str):
+    """((module, meta), None) for a valid cache entry, (None, None) when there is none, and
+    (None, reason) for an entry that exists but fails verification."""
     try:
-        meta = json.loads(meta_path.read_text())
-        if meta.get("key") == key and meta.get("sha256") == _sha256_file(so):
-            _LOADED[key] = (_load_module(so, modname), meta)
-            return _LOADED[key]
-    except (OSError, ValueError, ImportError):
-        pass
-    warnings.warn(f"hierlin: cache entry {entry} is corrupt or stale; rebuilding it", RuntimeWarning)
+        modname, entry, so, meta_path = _paths(key)
+    except (OSError, RuntimeError):  # no home folder: no cache either
+        return None, None
+    if str(entry) in _LOADED:
+        return _LOADED[str(entry)], None
+    try:
+        if not entry.exists():
+            return None, None
+    except OSError:  # a name too long, a folder that cannot be searched: no entry here
+        return None, None
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        if not isinstance(meta, dict):
+            return None, "meta.json is not an object"
+        digest = meta.pop("digest", None)
+        if digest != _meta_digest(meta):
+            return None, "meta.json does not match its digest"
+        if meta.get("key") != key:
+            return None, "meta.json names another key"
+        if meta.get("sha256") != _sha256_file(so):
+            return None, "the extension does not match its checksum"
+        _LOADED[str(entry)] = (_load_module(so, modname), meta)
+        return _LOADED[str(entry)], None
+    except (OSError, ValueError, ImportError) as exc:
+        return None, f"{type(exc).__name__}: {exc}"
+
+
+def lookup(key: str):
+    """(module, meta) for a valid cache entry, else None; an entry that fails verification
+    (meta.json's digest, the key, the extension's checksum; see the module docstring) is removed
+    with a warning so that it is rebuilt.
+
+    Parameters
+    ----------
+    key : str
+        Cache key (see :func:`cache_key`).
+
+    Returns
+    -------
+    (module, dict) or None
+        The loaded extension and the verified metadata (without the digest).
+    """
+    hit, problem = _verified(key)
+    if hit is not None or problem is None:
+        return hit
+    entry = _paths(key)[1]
+    warnings.warn(f"hierlin: cache entry {entry} is corrupt or stale ({problem}); rebuilding it",
+                  RuntimeWarning, stacklevel=2)
     shutil.rmtree(entry, ignore_errors=True)
     return None
+
+
+class KernelBuildError(HierlinError):
+    """The compiled backend cannot be built here: the cache folder is unusable, there is no C
+    compiler, or the compiler failed, hung or wrote nothing. The message names the folder (or
+    the compiler) and the fix; ``backend="auto"`` falls back to Python with it as a warning.
+
+    Attributes
+    ----------
+    directory : pathlib.Path or None
+        The cache folder concerned, where the cause is the folder.
+    """
+
+    def __init__(self, message: str, *, directory: Path | None = None):
+        super().__init__(message)
+        self.directory = directory
+
+
+_NO_ROOM = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+_NO_WRITE = {errno.EACCES, errno.EPERM, errno.EROFS}
+_IN_THE_WAY = {errno.EEXIST, errno.ENOTDIR}
+
+
+def _unusable(root: Path, exc: BaseException, doing: str) -> KernelBuildError:
+    """The error for an OSError met while ``doing`` something in the cache folder ``root``."""
+    code = getattr(exc, "errno", None)
+    reason = getattr(exc, "strerror", None) or str(exc)
+    if code in _NO_ROOM:
+        fix = "free space on its disk, or set HIERLIN_CACHE_DIR to a folder on a disk with room"
+    elif code in _NO_WRITE:
+        fix = "make it writable, or set HIERLIN_CACHE_DIR to a folder you can write to"
+    elif code == errno.ENAMETOOLONG:
+        fix = ("a component of the path is longer than the file system allows; set HIERLIN_CACHE_DIR "
+               "to a shorter path")
+    elif code in _IN_THE_WAY:
+        fix = "a file is in the way of the folder; remove it, or set HIERLIN_CACHE_DIR to a folder"
+    else:
+        fix = "set HIERLIN_CACHE_DIR to a writable folder"
+    return KernelBuildError(f"the kernel cache folder {root} cannot be used: {doing} failed ({reason}); "
+                            f"{fix} (or pass backend='python')", directory=root)
+
+
+DEFAULT_CC_TIMEOUT = 300.0
+#: Staging folders older than this (s) are left by a killed build whatever their process.
+STALE_AFTER = 3600.0
+
+
+def compile_timeout() -> float:
+    """Seconds a compilation may take: ``$HIERLIN_CC_TIMEOUT``, default 300."""
+    raw = os.environ.get("HIERLIN_CC_TIMEOUT", "").strip()
+    if not raw:
+        return DEFAULT_CC_TIMEOUT
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise KernelBuildError(f"HIERLIN_CC_TIMEOUT must be a positive number of seconds; got {raw!r}; "
+                               "unset it for the default of 300 s (or pass backend='python')")
+    return value
+
+
+def _host_tag() -> str:
+    return hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+
+
+_STAGING = re.compile(r"\.[0-9a-f]{24}\.(?:(?P<host>[0-9a-f]{8})-(?P<pid>\d+)\.)?")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True  # another user's process (or not ours to judge): alive
+    return True
+
+
+def _remove_stale_staging(root: Path) -> list:
+    """Remove the staging folders of builds that cannot finish: this host's whose process is
+    gone, and anyone's older than :data:`STALE_AFTER`. Returns the names removed."""
+    removed = []
+    host, now = _host_tag(), time.time()
+    try:
+        names = os.listdir(root)
+    except OSError:
+        return removed
+    for name in names:
+        m = _STAGING.match(name)
+        if not m:
+            continue
+        path = root / name
+        try:
+            st = path.lstat()
+        except OSError:
+            continue
+        if not stat.S_ISDIR(st.st_mode):
+            continue
+        dead = m.group("host") == host and not _pid_alive(int(m.group("pid")))
+        if dead or now - st.st_mtime > STALE_AFTER:
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(name)
+    return removed
+
+
+def _run_compiler(cmd: list, timeout: float):
+    """Run the compiler in its own process group: (returncode, stderr); the whole group is
+    killed when it runs past ``timeout`` (a wrapper script's children too) or when we are
+    interrupted."""
+    try:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True, errors="replace", start_new_session=True)
+    except OSError as exc:
+        raise KernelBuildError(f"the C compiler {cmd[0]} could not be started ({exc.strerror or exc}); "
+                               "set CC to a working C compiler (or pass backend='python')") from None
+    try:
+        _, err = proc.communicate(timeout=timeout)
+        return proc.returncode, err
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.kill()
+        proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+        if isinstance(exc, subprocess.TimeoutExpired):
+            raise KernelBuildError(
+                f"the C compiler {cmd[0]} did not finish within {timeout:g} s and was stopped; set "
+                "HIERLIN_CC_TIMEOUT to more seconds, or CC to a working compiler (or pass "
+                "backend='python')") from None
+        raise
 
 
 def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
@@ -212,35 +414,73 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
     make_source : callable
         ``modname -> C source``; only called on a miss.
     extra_meta : dict, optional
-        Stored beside the binary and returned on a hit (e.g. the generated Python sources).
+        Stored beside the binary (JSON) and returned on a hit (e.g. the generated Python
+        sources); covered by the entry's digest.
 
     Returns
     -------
     (module, meta) : the loaded extension and the stored metadata.
+
+    Raises
+    ------
+    KernelBuildError
+        The cache folder cannot be used, or there is no working C compiler (see the module
+        docstring); the message names the folder or compiler and the fix.
     """
-    cc = compiler()
-    if cc is None:
-        raise HierlinError("no C compiler found (set CC); the compiled backend is unavailable")
     hit = lookup(key)
     if hit is not None:
         return hit
-    root = cache_dir()
+    cc = compiler()
+    if cc is None:
+        raise KernelBuildError("no C compiler found; set CC to one (e.g. CC=gcc), or pass backend='python'")
+    timeout = compile_timeout()
+    try:
+        root = cache_dir()
+    except RuntimeError as exc:  # Path.home() without a home folder
+        raise KernelBuildError(f"no cache folder: {exc}; set HIERLIN_CACHE_DIR to a writable folder "
+                               "(or pass backend='python')") from None
     modname, entry, so, meta_path = _paths(key)
-    root.mkdir(parents=True, exist_ok=True)
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=root))
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _unusable(root, exc, "creating it") from None
+    _remove_stale_staging(root)
+    try:
+        tmpdir = Path(tempfile.mkdtemp(prefix=f".{key}.{_host_tag()}-{os.getpid()}.", dir=root))
+    except OSError as exc:
+        raise _unusable(root, exc, "creating a staging folder in it") from None
     try:
         src = tmpdir / f"{modname}.c"
-        src.write_text(make_source(modname))
+        text = make_source(modname)
+        try:
+            _util.write_text_atomic(src, text)
+        except OSError as exc:
+            raise _unusable(root, exc, "writing the kernel's C source") from None
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
         cmd = [cc, *CFLAGS, f"-I{inc}", str(src), "-o", str(out), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise HierlinError(f"compiling the controller kernel failed ({' '.join(cmd)}):\n{proc.stderr[-2000:]}")
-        meta = {"key": key, "sha256": _sha256_file(out), "modname": modname, **(extra_meta or {})}
-        (tmpdir / "meta.json").write_text(json.dumps(meta))
-        staged = root / f".{key}.ready.{os.getpid()}"
-        os.replace(tmpdir, staged)
+        rc, err = _run_compiler(cmd, timeout)
+        if rc != 0:
+            raise KernelBuildError(f"compiling the controller kernel failed ({' '.join(cmd)}):\n{err[-2000:]}")
+        try:
+            built = out.is_file() and out.stat().st_size > 0
+        except OSError:
+            built = False
+        if not built:
+            raise KernelBuildError(f"the C compiler {cc} exited with status 0 but wrote no {out.name}; set CC "
+                                   "to a working C compiler (or pass backend='python')")
+        meta = json.loads(json.dumps({**(extra_meta or {}), "key": key, "sha256": _sha256_file(out),
+                                      "modname": modname}))
+        meta["digest"] = _meta_digest(meta)
+        try:
+            _util.write_text_atomic(tmpdir / "meta.json", json.dumps(meta))
+        except OSError as exc:
+            raise _unusable(root, exc, "writing meta.json") from None
+        staged = root / f".{key}.{_host_tag()}-{os.getpid()}.ready"
+        try:
+            os.replace(tmpdir, staged)
+        except OSError as exc:
+            raise _unusable(root, exc, "renaming the staging folder") from None
         # Another process may have finished first: a valid entry is never replaced (a process
         # may be loading it); lookup() removes an invalid one, so the rename below only meets
         # an entry that appeared in between, and then that one is used.
@@ -254,7 +494,10 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
             shutil.rmtree(staged, ignore_errors=True)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
-    hit = lookup(key)
+    hit, problem = _verified(key)
     if hit is None:
-        raise HierlinError(f"cache entry {entry} could not be loaded after building it")
+        shutil.rmtree(entry, ignore_errors=True)
+        raise KernelBuildError(f"the kernel built in {entry} could not be loaded ({problem or 'it is missing'}); "
+                               "set CC to a working C compiler, or HIERLIN_CACHE_DIR to a local folder "
+                               "(or pass backend='python')", directory=root)
     return hit

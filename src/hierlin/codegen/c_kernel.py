@@ -27,11 +27,13 @@ from pathlib import Path
 import numpy as np
 import symengine as se
 
+from hierlin._util import write_text_atomic
 from hierlin._version import __version__
 from hierlin.codegen.abi import MAX_LAYERS, KernelStatus
 from hierlin.codegen.taylor import TaylorUnsupported, taylor_program
+from hierlin.constraints import STATE_MAX
 from hierlin.engine.symbolic import parse_signal
-from hierlin.errors import InvalidInputError
+from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.references.c_form import ReferenceKind
 from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES
 
@@ -558,30 +560,84 @@ def _c_array(name: str, values) -> str:
     return f"    static const double {name}[{max(1, np.size(values))}] = {{{vals}}};"
 
 
+def _block_doc(states, start: int, length: int) -> str:
+    names = ", ".join(str(s) for s in states[start:start + length])
+    return f"x[{start}..{start + length - 1}] ({names})"
+
+
+def _manifold_checks(checks: dict, states, NAME: str) -> tuple:
+    """C statements of the checked entry point's manifold tests, from the controller's state
+    checks (the same tests and tolerance as the compiled extension's ``check_state``), and the
+    header lines that document their return codes."""
+    tol = float(checks.get("tol", 0.0))
+    lines, doc = [], []
+    for k, (a, n) in enumerate(checks.get("unit", ())):
+        code = KernelStatus.UNIT_NORM.code(k)
+        terms = " + ".join(f"x[{a + i}] * x[{a + i}]" for i in range(n))
+        lines.append(f"    /* the norm of {_block_doc(states, a, n)} is 1 within tol (compared squared) */")
+        lines.append(f"    s = {terms};")
+        lines.append(f"    if (!(s >= (1.0 - {tol!r}) * (1.0 - {tol!r}) && s <= (1.0 + {tol!r}) * (1.0 + {tol!r}))) "
+                     f"return {NAME}_UNIT_NORM({k});")
+        doc.append(f" * {code:>7}  | |{_block_doc(states, a, n)}| - 1 | > {tol:g}: not a unit vector")
+    for k, (a, b) in enumerate(checks.get("ortho", ())):
+        code = KernelStatus.ORTHOGONALITY.code(k)
+        lines.append(f"    /* {_block_doc(states, a, 3)} and {_block_doc(states, b, 3)} orthogonal: "
+                     f"|(a, b)| <= tol (1 + |b|) */")
+        lines.append(f"    s = x[{a}] * x[{b}] + x[{a + 1}] * x[{b + 1}] + x[{a + 2}] * x[{b + 2}];")
+        lines.append(f"    nb = sqrt(x[{b}] * x[{b}] + x[{b + 1}] * x[{b + 1}] + x[{b + 2}] * x[{b + 2}]);")
+        lines.append(f"    if (!(fabs(s) <= {tol!r} * (1.0 + nb))) return {NAME}_ORTHOGONALITY({k});")
+        doc.append(f" * {code:>7}  |({_block_doc(states, a, 3)}, {_block_doc(states, b, 3)})| > {tol:g} (1 + |x[{b}..{b + 2}]|): "
+                   "not orthogonal")
+    return lines, doc
+
+
+_C_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
 def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     """Write ``{name}.c`` and ``{name}.h``: dependency-free C99 with
 
-    ``int {name}_control(double t, const double x[19], double u[4], double diag[2])``
+    ``int {name}_control(double t, const double x[n], double u[m], double diag[L])``
 
-    returning 0 at a regular state and nonzero at a singular one (diag = beta1, det beta2), with
-    the gains and the reference (any reference with a C form, its parameter vector baked in)
-    generated in. No allocation, no mutable globals, only <math.h>.
+    and ``{name}_control_checked`` (same arguments): the same, after the controller's state
+    checks (for the quad-load: ‖q‖ = 1, ‖p‖ = 1 and (p, ω) = 0 within 1e-9, as
+    :func:`~hierlin.quadload.state.validate_state`; for a system of your own: the constraints
+    it declares). Both return 0 and write u at a regular state; on any other return ``u`` is
+    left untouched. Return codes (also in the header, as ``{NAME}_...`` macros):
+
+    ============  ====================================================================
+    0             success: u holds the input, diag[l] the determinant of layer l
+    -1            t or an entry of x is NaN or Inf (checked: also abs(x[i]) > 1e12)
+    -(10 + k)     checked only: unit-norm block k is off the unit sphere
+    -(20 + k)     checked only: orthogonal pair k is not orthogonal
+    l + 1         layer l's decoupling matrix is singular (diag[l] = its determinant)
+    100 + l       layer l produced a non-finite value (a denominator vanishes)
+    100 + L       u is not finite
+    ============  ====================================================================
+
+    The gains and the reference (any reference with a C form, its parameter vector baked in)
+    are generated in. No allocation, no mutable globals, only <math.h>. The files are written
+    atomically (:func:`hierlin._util.write_text_atomic`): a symbolic link at either name is
+    replaced, never followed.
 
     Parameters
     ----------
-    controller : HierarchicalController
-        The controller to export; its reference must have a C form
-        (:meth:`~hierlin.references.base.Reference.c_form`).
+    controller : LinearizingController
+        The controller to export (e.g. a :class:`~hierlin.control.hierarchical.HierarchicalController`);
+        its reference must have a C form (:meth:`~hierlin.references.base.Reference.c_form`).
     folder : str or Path
         Where the two files are written (created if missing).
     name : str
-        Base name of the files and prefix of the C functions.
+        Base name of the files and prefix of the C functions: a C identifier.
 
     Returns
     -------
     (Path, Path)
         The ``.c`` and ``.h`` files.
     """
+    if not isinstance(name, str) or not _C_NAME.fullmatch(name):
+        raise InvalidInputError(f"name must be a C identifier (letters, digits, _; not starting with a digit); "
+                                f"got {name!r}")
     form = controller.reference.c_form()
     if form is None:
         raise InvalidInputError(
@@ -592,40 +648,81 @@ def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     spec = kernel_spec(controller.linearization, controller._law, controller._periodic,
                        tuple(int(v.shape[0]) - 1 for v in controller._vjet), controller.reference_order)
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
+                                "pass a folder that can be") from None
     P, F = controller._packed_gains()
     n, m, L = spec.n_states, spec.n_inputs, len(spec.layers)
+    NAME = name.upper()
     ref_name = type(controller.reference).__name__
     system = controller.linearization.system
     state_doc = ", ".join(f"{s} [{i}]" for i, s in enumerate(system.states))
     input_doc = ", ".join(f"{s} [{i}]" for i, s in enumerate(system.inputs))
     monitors = controller.monitor_names()[:L]
     diag_doc = ", ".join(f"diag[{i}] = {mname}" for i, mname in enumerate(monitors))
+    checks = controller._state_checks
+    check_lines, check_doc = _manifold_checks(checks, system.states, NAME)
+    if not check_doc:
+        check_doc = [" *          (this system declares no manifold constraints: the checked entry point adds\n"
+                     " *          only the range check to -1)"]
     layout = ""
     if tuple(str(s) for s in system.states) == QUADLOAD_STATE_NAMES:
         layout = (" *   (q scalar first, body->world; Omega_B body frame; x_L, v_L world; p unit, drone->load;\n"
                   " *   omega the cable's angular velocity, (p, omega) = 0); u = f [N], M1, M2, M3 [N m] (body).\n")
+    SL, NF = SINGULAR_LAYER.code(0), NONFINITE_LAYER.code(0)
+    bad = KernelStatus.NONFINITE_STATE.code()
     header = f"""/* {name}.h — generated by hierlin {__version__}: hierarchical-linearization controller
  * of the system "{system.name}" (reference {ref_name} and gains baked in). SI units.
  *
  * State x[{n}]: {state_doc}
  * Input u[{m}]: {input_doc}
 {layout} */
-#ifndef {name.upper()}_H
-#define {name.upper()}_H
+#ifndef {NAME}_H
+#define {NAME}_H
 #ifdef __cplusplus
 extern "C" {{
 #endif
-/* Returns 0 at a regular state; l + 1 when the decoupling matrix of layer l (0-based) is
- * singular (zero or non-finite determinant), 100 + l when a denominator of layer l vanishes,
- * {NONFINITE_LAYER.code(L)} when u is not finite. {diag_doc}.
+/* Return codes of {name}_control and {name}_control_checked. u is written only when 0 is
+ * returned; on any other code it is left as it was. diag[l] receives the determinant of each
+ * layer l that was reached ({diag_doc}).
+ * {0:>7}  success
+ * {bad:>7}  t or an entry of x is NaN or Inf ({name}_control_checked also: |x[i]| > {STATE_MAX:g})
+{chr(10).join(check_doc)}
+ * {f"l + {SL}":>7}  the decoupling matrix of layer l (0-based) is singular (zero or non-finite determinant)
+ * {f"{NF} + l":>7}  a denominator of layer l vanishes (a non-finite value in layer l)
+ * {NONFINITE_LAYER.code(L):>7}  u is not finite
+ * The unit-norm and orthogonality codes come from {name}_control_checked only, which makes the
+ * controller's own state checks (tolerance {NAME}_MANIFOLD_TOL) before {name}_control.
  * No allocation, no globals, reentrant. */
+#define {NAME}_OK 0
+#define {NAME}_BAD_INPUT ({bad})
+#define {NAME}_UNIT_NORM(k) ({int(KernelStatus.UNIT_NORM)} - (k))
+#define {NAME}_ORTHOGONALITY(k) ({int(KernelStatus.ORTHOGONALITY)} - (k))
+#define {NAME}_SINGULAR_LAYER(l) ({SL} + (l))
+#define {NAME}_NONFINITE_LAYER(l) ({NF} + (l))
+#define {NAME}_NONFINITE_U {NONFINITE_LAYER.code(L)}
+#define {NAME}_MANIFOLD_TOL {float(checks.get("tol", 0.0))!r}
 int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}]);
+int {name}_control_checked(double t, const double x[{n}], double u[{m}], double diag[{L}]);
 #ifdef __cplusplus
 }}
 #endif
 #endif
 """
+    decl = []
+    if checks.get("unit") or checks.get("ortho"):
+        decl.append("    double s;")
+    if checks.get("ortho"):
+        decl.append("    double nb;")
+    checked_body = "\n".join(decl + [
+        "    int i;",
+        f"    if (!isfinite(t)) return {NAME}_BAD_INPUT;",
+        f"    /* finite, and no entry beyond {STATE_MAX:g} (not a state of a vehicle; squares would overflow) */",
+        f"    for (i = 0; i < {n}; i++) if (!isfinite(x[i]) || fabs(x[i]) > {STATE_MAX!r}) return {NAME}_BAD_INPUT;",
+        *check_lines,
+        f"    return {name}_control(t, x, u, diag);"])
     body = f"""/* {name}.c — generated by hierlin {__version__}; C99, depends on <math.h> only.
  * Reference: {ref_name} (C form of kind {int(kind)}, {np.size(rp)} parameters). */
 #include <math.h>
@@ -637,11 +734,26 @@ int {name}_control(double t, const double x[{n}], double u[{m}], double diag[{L}
 {_c_array("P", P)}
 {_c_array("F", F)}
 {_c_array("RP", rp)}
-    double ref[{(spec.ref_order + 1) * 4}];
+    double ref[{(spec.ref_order + 1) * 4}], uu[{m}];
+    int i, rc;
+    if (!isfinite(t)) return {NAME}_BAD_INPUT;
+    for (i = 0; i < {n}; i++) if (!isfinite(x[i])) return {NAME}_BAD_INPUT;
     {name}_reference({int(kind)}, RP, t, {spec.ref_order}, ref);
-    return {name}_kernel(x, ref, P, F, u, diag, 0, 0);
+    rc = {name}_kernel(x, ref, P, F, uu, diag, 0, 0);
+    if (rc == 0) for (i = 0; i < {m}; i++) u[i] = uu[i];  /* u only on success */
+    return rc;
+}}
+
+int {name}_control_checked(double t, const double x[{n}], double u[{m}], double diag[{L}])
+{{
+{checked_body}
 }}
 """
-    (folder / f"{name}.h").write_text(header)
-    (folder / f"{name}.c").write_text(body)
-    return folder / f"{name}.c", folder / f"{name}.h"
+    c_path, h_path = folder / f"{name}.c", folder / f"{name}.h"
+    for path, text in ((h_path, header), (c_path, body)):
+        try:
+            write_text_atomic(path, text)
+        except OSError as exc:
+            raise HierlinError(f"writing {path} failed ({exc.strerror or exc}); free space there or pass "
+                               "another folder") from None
+    return c_path, h_path

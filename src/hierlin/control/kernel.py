@@ -136,6 +136,8 @@ class KernelEvaluator(PythonEvaluator):
         U = np.empty((N, self.n_inputs))
         D = np.empty((N, self.n_layers))
         XI = np.empty((N, self.dimension)) if full else None
+        if N == 0:  # the extension asks for at least one state; an empty batch has nothing to do
+            return (U, D, XI) if full else U
         ref = None if self.ref_kind else self._jet(np.broadcast_to(tb, (N,)))
         rc, _ = self.module.control_batch(tb, x, U, D, self.ctx, int(check), self.nthreads, ref, XI)
         if rc != 0:

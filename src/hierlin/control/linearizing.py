@@ -528,7 +528,8 @@ class LinearizingController:
                     raise self._singular_error(
                         f"{plan.monitor} = {det} at t = {t:.6g}, x = {comps}: the input "
                         "transformation is singular", which=plan.monitor, value=float(det), t=t, x=x)
-                sol = (v - b) / det
+                with np.errstate(over="ignore"):  # an overflow is refused as a non-finite u
+                    sol = (v - b) / det
             else:
                 det = float(np.linalg.det(beta))
                 try:
