@@ -19,7 +19,18 @@ __all__ = ["brunovsky", "lqr_gain", "pole_gain", "LQR", "Poles", "resolve_gain",
 
 
 def brunovsky(r: int) -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) of the r-th order integrator chain (Brunovsky canonical form)."""
+    """(A, B) of the r-th order integrator chain (Brunovsky canonical form).
+
+    Parameters
+    ----------
+    r : int
+        Chain length (the relative degree), at least 1.
+
+    Returns
+    -------
+    (numpy.ndarray (r, r), numpy.ndarray (r, 1))
+        A with ones on the superdiagonal, B = e_r.
+    """
     if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 1:
         raise InvalidInputError(f"relative degree r must be a positive integer; got {r!r}")
     A = np.eye(r, k=1)
@@ -71,7 +82,17 @@ def lqr_gain(r: int, Q=None, R: float = 1.0) -> np.ndarray:
 def pole_gain(poles) -> np.ndarray:
     """Gain F placing the eigenvalues of A + B F at ``poles`` (complex poles in conjugate
     pairs; repeated poles allowed). For a chain, the characteristic polynomial of A + B F is
-    s^r - F[r-1] s^(r-1) - ... - F[0], so F is minus the coefficients of prod (s - p_k)."""
+    s^r - F[r-1] s^(r-1) - ... - F[0], so F is minus the coefficients of prod (s - p_k).
+
+    Parameters
+    ----------
+    poles : sequence of complex
+        The eigenvalues of A + B F, one per chain state (complex ones in conjugate pairs).
+
+    Returns
+    -------
+    numpy.ndarray, shape (len(poles),)
+    """
     poles = np.atleast_1d(np.asarray(poles, dtype=complex))
     if poles.ndim != 1 or poles.size == 0 or not np.all(np.isfinite(poles)):
         raise InvalidInputError(f"poles must be a nonempty list of finite numbers; got {poles!r}")
@@ -83,7 +104,16 @@ def pole_gain(poles) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LQR:
-    """Gain design by LQR for one chain: weights Q (None: identity) and R."""
+    """Gain design by LQR for one chain (:func:`lqr_gain`).
+
+    Parameters
+    ----------
+    Q : array_like, shape (r, r) or (r,), optional
+        State weight, symmetric positive semidefinite; None: the identity (as in the paper), a
+        vector: a diagonal.
+    R : float
+        Input weight, positive (default 1).
+    """
 
     Q: object = None
     R: float = 1.0

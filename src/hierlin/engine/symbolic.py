@@ -34,7 +34,20 @@ _SIGNAL_RE = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*?)__d(?P<order>\d+)$")
 
 
 def signal(name: str, order: int = 0) -> se.Symbol:
-    """The symbol of the ``order``-th time derivative of the signal ``name``."""
+    """The symbol of the ``order``-th time derivative of the signal ``name``.
+
+    Parameters
+    ----------
+    name : str
+        An identifier (letters, digits, ``_``; no ``__d``), e.g. ``"x_L"``.
+    order : int
+        The derivative's order (0: the signal itself).
+
+    Returns
+    -------
+    symengine.Symbol
+        Named ``name__d<order>``.
+    """
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name) or "__d" in name:
         raise ValueError(f"signal name must be an identifier without '__d'; got {name!r}")
     return se.Symbol(f"{name}__d{order}")

@@ -63,6 +63,12 @@ MANIFOLD_TOL = 1e-9
 class StateView:
     """Named, read-only views on a state array of shape ``(19,)`` or ``(N, 19)``.
 
+    Parameters
+    ----------
+    x : array_like, (19,) or (N, 19)
+        The state(s) in the layout [q, Omega_B, x_L, v_L, p, omega]; read, never modified
+        (the views are read-only).
+
     Examples
     --------
     >>> s = StateView(paper_initial_state())
@@ -255,11 +261,9 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
     tol : float
         Manifold tolerance (default 1e-9).
     normalize : bool
-        See below.
-
-    With ``normalize=True`` (for states from an estimator: slightly non-unit quaternions), a
-    state within :data:`NORMALIZE_TOL` (0.1) of the manifold is projected onto it (a new array,
-    see :func:`normalize_state`) instead of refused; nothing is ever renormalized silently.
+        True (for states from an estimator: slightly non-unit quaternions): a state within
+        :data:`NORMALIZE_TOL` (0.1) of the manifold is projected onto it (a new array, see
+        :func:`normalize_state`) instead of refused; nothing is ever renormalized silently.
 
     Raises
     ------
