@@ -198,10 +198,10 @@ class HierarchicalController(LinearizingController):
 
     monitors = monitor_values
 
-    def monitor_values_batch(self, t, X) -> np.ndarray:
+    def monitor_values_batch(self, t, X, traj=None) -> np.ndarray:
         """[beta1, det beta2, R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)] along samples, (K, 6)."""
         t = np.asarray(t, dtype=float)
-        U, xi, dets = self.trajectory_values(t, X)
+        U, xi, dets = traj if traj is not None else self.trajectory_values(t, X)
         zdd = self.reference.derivatives(t, 2)[:, 2, 2]
         P = self.model.params
         q0, q1, q2, q3 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]

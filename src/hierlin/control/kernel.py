@@ -86,6 +86,8 @@ class KernelEvaluator(PythonEvaluator):
         self.scratch = np.empty(n_layers)  # determinants of the fast paths (discarded)
         self.nthreads = max(1, min(os.cpu_count() or 1, 8))
         self.operations = int(getattr(module, "N_OPERATIONS", -1))
+        self._control = module.control          # the hot paths look these up once
+        self._in_c = self.ref_kind != 0
 
     def handle(self):
         """(module, ctx) for the compiled closed loop."""
@@ -104,7 +106,7 @@ class KernelEvaluator(PythonEvaluator):
             if not isinstance(t, (float, int)) or isinstance(t, bool) or not math.isfinite(t):
                 return None
             u = np.empty(self.n_inputs)
-            rc = self.module.control(float(t), x, u, self.scratch, self.ctx, 1, self._jet(t))
+            rc = self._control(float(t), x, u, self.scratch, self.ctx, 1, None if self._in_c else self._jet(t))
             return u if rc == 0 else None
         if x.ndim == 2:
             return self.batch(t, x, check=True)
@@ -113,8 +115,9 @@ class KernelEvaluator(PythonEvaluator):
     def unchecked(self, t, x):
         """u without state checks, or None where the kernel refuses."""
         u = np.empty(self.n_inputs)
-        rc = self.module.control(t, x, u, self.scratch, self.ctx, 0, self._jet(t))
-        return u if rc == 0 else None
+        if self._control(t, x, u, self.scratch, self.ctx, 0, None if self._in_c else self._jet(t)) == 0:
+            return u
+        return None
 
     def fast(self, t, x):
         """FastDiagnostics (u, dets, v), or None where the kernel refuses."""

@@ -195,7 +195,7 @@ class LinearizingController:
                             "ortho": [(c.a, c.b) for c in self._constraints if isinstance(c, Orthogonal)],
                             "tol": MANIFOLD_TOL}
         self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
-        self._ev = PythonEvaluator()
+        self._set_evaluator(PythonEvaluator())
         if backend != "python":
             try:
                 module = _module if _module is not None else self._build_kernel(_cache_key)
@@ -240,10 +240,14 @@ class LinearizingController:
         return P, F
 
     def _attach_kernel(self, module):
-        self._ev = KernelEvaluator(module, self.reference, self._state_checks, *self._packed_gains(),
-                                   n_inputs=self._n_inputs, n_layers=len(self._plans),
-                                   n_outputs=len(self._F), dimension=self.dimension,
-                                   ref_order=self._ref_order)
+        self._set_evaluator(KernelEvaluator(module, self.reference, self._state_checks, *self._packed_gains(),
+                                            n_inputs=self._n_inputs, n_layers=len(self._plans),
+                                            n_outputs=len(self._F), dimension=self.dimension,
+                                            ref_order=self._ref_order))
+
+    def _set_evaluator(self, ev):
+        self._ev = ev
+        self._call, self._unchecked = ev.call, ev.unchecked  # bound once: the hot paths
 
     @property
     def backend(self) -> str:
@@ -352,7 +356,7 @@ class LinearizingController:
         """
         if normalize:
             return self.diagnostics(t, x, normalize=True).u
-        u = self._ev.call(t, x) if type(x) is np.ndarray and x.shape[-1:] == (self._n_states,) else None
+        u = self._call(t, x) if type(x) is np.ndarray and x.shape[-1:] == (self._n_states,) else None
         if u is not None:
             return u
         # the general path (and the one that explains a refusal of the compiled path)
@@ -362,7 +366,7 @@ class LinearizingController:
         """u = k(t, x) without validating x: the fast path for a loop that validated its state
         already (x a C-contiguous float64 array of shape (n,), t a float). A singular state
         still raises :class:`SingularStateError`."""
-        u = self._ev.unchecked(t, x)
+        u = self._unchecked(t, x)
         if u is not None:
             return u
         d = self._evaluate(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
@@ -426,9 +430,9 @@ class LinearizingController:
 
     monitors = monitor_values
 
-    def monitor_values_batch(self, t, X) -> np.ndarray:
+    def monitor_values_batch(self, t, X, traj=None) -> np.ndarray:
         """The monitors along samples (K, n_monitors), from the batch kernel where it runs."""
-        _, _, dets = self.trajectory_values(np.asarray(t, dtype=float), X)
+        _, _, dets = traj if traj is not None else self.trajectory_values(np.asarray(t, dtype=float), X)
         return np.asarray(dets, dtype=float).reshape(len(X), -1)
 
     @property

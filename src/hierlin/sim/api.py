@@ -199,12 +199,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     if integrator == "compiled":
         if solver.method != "DOP853":
             raise InvalidInputError(f"integrator='compiled' integrates with DOP853; got method={solver.method!r}")
-        T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff = run_compiled(
+        T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff, traj = run_compiled(
             model, controller, x0, t_end, solver, singular_margin=singular_margin, norm_tol=norm_tol,
             progress=progress)
         base.update({"dt": None, "integrator": "compiled", "handoff_t": handoff})
         return make_result(model, controller, T, X, status, message, t_stop, x_stop, base, n_steps, n_rhs,
-                           throw)
+                           throw, traj=traj)
     t_eval = _sample_times(t_eval, dt, t_end)
     seg_t, seg_sol, status, message, t_stop, x_stop, n_steps, n_rhs = run_ode(
         model, controller, x0, 0.0, t_end, method=solver.method, rtol=solver.rtol, atol=solver.atol,

@@ -72,7 +72,8 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
 
     Returns
     -------
-    (T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff_t)
+    (T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff_t, traj) : traj the
+    controller's trajectory values at the samples (None after a handoff).
     """
     why = compiled_unavailable(plant, controller)
     if why:
@@ -99,13 +100,15 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
         x0, float(t_end), float(solver.rtol), float(solver.atol), float(min(solver.max_step, 1e300)), h, ctx,
         T, X, cap, float(singular_margin), CRAWL_FRACTION * t_end)
     T, X = T[:n_saved].copy(), X[:n_saved].copy()
-    # every accepted step through the shared mechanism, in one batch
-    U, _, _ = controller.trajectory_values(T, X)
-    G = watch.values_batch(T, X, U)
+    # every accepted step through the shared mechanism, in one batch: the first step that meets
+    # an event (a sign change, the margin, a drift) is found by array operations, and the
+    # Watch is asked about that step only
+    traj = controller.trajectory_values(T, X)
+    G = watch.values_batch(T, X, traj[0], traj=traj)
     watch.g_start = G[0].copy()
-    for k in range(1, n_saved):
-        if watch.check_step(T[k - 1], T[k], G[k - 1], G[k], X[k]) is not None:
-            return _handoff(plant, controller, T, X, k - 1, t_end, ode_args, G[0], n_steps, n_rhs)
+    k = _first_event(watch, G, X, singular_margin, norm_tol)
+    if k is not None:
+        return _handoff(plant, controller, T, X, k - 1, t_end, ode_args, G[0], n_steps, n_rhs)
     short = np.diff(T) < CRAWL_FRACTION * t_end
     if short.size >= CRAWL_STEPS and short[-CRAWL_STEPS:].all():  # the C loop stopped a crawl
         j = len(short) - int(np.argmin(short[::-1])) if not short.all() else 0
@@ -113,7 +116,7 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
     if code != 0 or T[-1] < t_end:
         return _handoff(plant, controller, T, X, n_saved - 1, t_end, ode_args, G[0], n_steps, n_rhs)
     return (T, X, Status.COMPLETED, f"completed the run to t = {t_end:g} s", float(T[-1]), X[-1].copy(),
-            int(n_steps), int(n_rhs), None)
+            int(n_steps), int(n_rhs), None, traj)
 
 
 def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rhs):
@@ -126,4 +129,23 @@ def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rh
         tail_x[-1] = x_stop
     Ts = np.concatenate([T[:j + 1], tail_t])
     Xs = np.concatenate([X[:j + 1], tail_x])
-    return Ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j])
+    return (Ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j]),
+            None)
+
+
+def _first_event(watch, G, X, singular_margin, norm_tol):
+    """Index of the first sample k >= 1 whose step [k-1, k] meets an event, or None (the same
+    tests as :meth:`Watch.check_step`, over all steps at once; that method then decides)."""
+    if len(G) < 2:
+        return None
+    with np.errstate(all="ignore"):
+        bad = np.zeros(len(G) - 1, dtype=bool)
+        if G.shape[1]:
+            g0, g1 = G[:-1], G[1:]
+            bad |= np.any(~np.isfinite(g1) | (g1 == 0) | (np.sign(g1) != np.sign(g0)), axis=1)
+            if singular_margin:
+                bad |= np.any(np.abs(g1) / np.abs(G[0]) < singular_margin, axis=1)
+        for c in watch.constraints:
+            v = c.violation(X[1:])
+            bad |= ~np.isfinite(v) | (v > norm_tol)
+    return int(np.argmax(bad)) + 1 if bad.any() else None

@@ -88,12 +88,15 @@ class Watch:
             out.extend(np.ravel(self.plant_monitor(t, x, u)).tolist())
         return np.array(out, dtype=float)
 
-    def values_batch(self, T: np.ndarray, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """All monitors along samples, (K, n_monitors)."""
+    def values_batch(self, T: np.ndarray, X: np.ndarray, U: np.ndarray, traj=None) -> np.ndarray:
+        """All monitors along samples, (K, n_monitors); ``traj``: the controller's
+        ``trajectory_values`` at the samples, when the caller has them."""
         cols = []
         with np.errstate(all="ignore"):
             if self.controller_specs:
-                cols.append(np.asarray(self.controller.monitor_values_batch(T, X), dtype=float))
+                vals = (self.controller.monitor_values_batch(T, X) if traj is None
+                        else self.controller.monitor_values_batch(T, X, traj=traj))
+                cols.append(np.asarray(vals, dtype=float))
             if self.plant_specs:
                 cols.append(np.asarray(self.plant_monitor(T, X, U), dtype=float).reshape(len(T), -1))
         return np.concatenate(cols, axis=1) if cols else np.zeros((len(T), 0))

@@ -139,15 +139,16 @@ def _plant_monitor(plant, name, ts, X, U):
 
 
 def make_result(plant, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps,
-                n_rhs, throw, u_applied=None, t0: float = 0.0) -> SimulationResult:
+                n_rhs, throw, u_applied=None, traj=None) -> SimulationResult:
     """The result of a run from its samples (every loop ends here). With linearized
     coordinates (a controller with ``closed_loop`` and ``trajectory_values``) xi, the linear
     responses from the first sample and the deviations are computed; else h comes from the
-    plant's ``tracking_outputs`` where it has one."""
+    plant's ``tracking_outputs`` where it has one. ``traj``: the controller's
+    ``trajectory_values`` at the samples, when the loop computed them already."""
     ts = np.asarray(ts, dtype=float)
     X = np.asarray(X, dtype=float).reshape(len(ts), -1)
     if hasattr(controller, "closed_loop") and hasattr(controller, "trajectory_values") and len(ts):
-        u_ctrl, xi, dets = controller.trajectory_values(ts, X)
+        u_ctrl, xi, dets = traj if traj is not None else controller.trajectory_values(ts, X)
         linear = tuple(linear_response(M, a[0], ts - ts[0]) for M, a in zip(controller.closed_loop, xi))
         h = np.stack([a[:, 0] for a in xi], axis=-1)
         Lh = np.stack([a[:, 0] for a in linear], axis=-1)
