@@ -12,13 +12,16 @@ def test_ctx_round_trip():
     checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": 1e-9}
     form = hl.Circle(5.0, 1.0, (1.0, 2.0), 3.0).c_form()
     P, F = np.arange(7.0), -np.arange(3.0)
-    ctx = pack_ctx(form, checks, P, F)
-    # [kind, n_rp, rp..., tol, n_unit, (start, len)*, n_ortho, (a, b)*, offP, offF, P..., F...]
+    ctx = pack_ctx(form, checks, P, F, u_max=[10.0, np.inf, 2.0, 3.0])
+    # [kind, n_rp, rp..., tol, n_unit, (start, len)*, n_ortho, (a, b)*, n_umax, umax...,
+    #  offP, offF, P..., F...]
     n_rp = form[1].size
     assert ctx[0] == ReferenceKind.SINUSOIDS and ctx[1] == n_rp
     np.testing.assert_array_equal(ctx[2:2 + n_rp], form[1])
-    np.testing.assert_array_equal(ctx[2 + n_rp:2 + n_rp + 10], [1e-9, 2, 0, 4, 13, 3, 1, 13, 16, 2 + n_rp + 11])
+    np.testing.assert_array_equal(ctx[2 + n_rp:2 + n_rp + 15],
+                                  [1e-9, 2, 0, 4, 13, 3, 1, 13, 16, 4, 10.0, 1e300, 2.0, 3.0, 2 + n_rp + 16])
     back = unpack_ctx(ctx)
+    np.testing.assert_array_equal(back["u_max"], [10.0, 1e300, 2.0, 3.0])
     assert back["kind"] == ReferenceKind.SINUSOIDS and back["unit"] == [(0, 4), (13, 3)]
     assert back["ortho"] == [(13, 16)] and back["tol"] == 1e-9
     np.testing.assert_array_equal(back["rp"], form[1])
@@ -54,7 +57,7 @@ def test_status_decode_and_code(code, member, index):
 
 
 def test_status_refusals():
-    for bad in (93, 99, -3, -9, -30, 100 + MAX_LAYERS + 1):
+    for bad in (94, 99, -3, -9, -30, 100 + MAX_LAYERS + 1):
         with pytest.raises(hl.InvalidInputError, match="not a status code"):
             KernelStatus.decode(bad)
     with pytest.raises(hl.InvalidInputError):

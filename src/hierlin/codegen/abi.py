@@ -56,6 +56,8 @@ class KernelStatus(enum.IntEnum):
     BUFFER_FULL          91           ``simulate``: the output buffer is full
     STEP_CRAWL           92           ``simulate``: CRAWL_STEPS accepted steps in a row
                                       shorter than the crawl step (a stiff transient)
+    INPUT_BOUND          93           an input beyond its bound (u_max of the ctx): the
+                                      state is at a singular condition
     NONFINITE_LAYER      100 + l      layer l produced a non-finite value; l = number of
                                       layers: the input u is not finite
     NONFINITE_STATE      -1           the state holds NaN or Inf (``check = 1``)
@@ -71,6 +73,7 @@ class KernelStatus(enum.IntEnum):
     STEP_COLLAPSED = 90
     BUFFER_FULL = 91
     STEP_CRAWL = 92
+    INPUT_BOUND = 93
     NONFINITE_LAYER = 100
     NONFINITE_STATE = -1
     NO_REFERENCE = -2
@@ -135,7 +138,7 @@ _FAMILIES = {KernelStatus.SINGULAR_LAYER: (1, 50), KernelStatus.DETERMINANT_MONI
              KernelStatus.ORTHOGONALITY: (20, 20 + MAX_STATE_CHECKS)}
 
 
-def pack_ctx(c_form, state_checks: dict, P, F) -> np.ndarray:
+def pack_ctx(c_form, state_checks: dict, P, F, u_max=None) -> np.ndarray:
     """The ``ctx`` vector (layout in the module docstring).
 
     Parameters
@@ -146,11 +149,17 @@ def pack_ctx(c_form, state_checks: dict, P, F) -> np.ndarray:
         ``{"unit": [(start, length), ...], "ortho": [(a, b), ...], "tol": float}``.
     P, F : array_like
         The eq. (13) matrices and the gain rows, flattened.
+    u_max : array_like, optional
+        Bound on |u_i| per input (inf: none): a larger input is refused (INPUT_BOUND), it is
+        the sign of a state at a singular condition (default: no bound).
 
     Returns
     -------
     numpy.ndarray
     """
+    u_max = np.zeros(0) if u_max is None else np.asarray(u_max, dtype=float).ravel()
+    if np.any(np.isnan(u_max)) or np.any(u_max <= 0):
+        raise InvalidInputError(f"u_max must be positive (inf: no bound); got {u_max.tolist()}")
     if c_form is None:
         kind, rp = int(ReferenceKind.JET_FROM_PYTHON), np.zeros(0)
     else:
@@ -171,6 +180,8 @@ def pack_ctx(c_form, state_checks: dict, P, F) -> np.ndarray:
     head.append(float(len(ortho)))
     for pair in ortho:
         head += [float(v) for v in pair]
+    head.append(float(u_max.size))
+    head += np.minimum(u_max, 1e300).tolist()
     P = np.asarray(P, dtype=float).ravel()
     F = np.asarray(F, dtype=float).ravel()
     offP = len(head) + 2
@@ -205,9 +216,12 @@ def unpack_ctx(ctx) -> dict:
     o += 1
     ortho = [tuple(int(v) for v in c[o + 2 * k:o + 2 * k + 2]) for k in range(n_ortho)]
     o += 2 * n_ortho
+    n_umax = int(c[o])
+    u_max = c[o + 1:o + 1 + n_umax].copy()
+    o += 1 + n_umax
     offP, offF = int(c[o]), int(c[o + 1])
-    return dict(kind=kind, rp=rp.copy(), tol=tol, unit=unit, ortho=ortho, P=c[offP:offF].copy(),
-                F=c[offF:].copy())
+    return dict(kind=kind, rp=rp.copy(), tol=tol, unit=unit, ortho=ortho, u_max=u_max,
+                P=c[offP:offF].copy(), F=c[offF:].copy())
 
 
 #: A run whose accepted steps stay below ``CRAWL_FRACTION`` of its length this many times in a
@@ -228,9 +242,19 @@ def c_source() -> str:
 #define HL_CRAWL_STEPS {CRAWL_STEPS}
 #define HL_STATE_MAX {STATE_MAX!r}
 
-/* ctx: [kind, n_rp, rp..., tol, n_unit, (start, len)*, n_ortho, (a, b)*, offP, offF, P..., F...] */
+/* ctx: [kind, n_rp, rp..., tol, n_unit, (start, len)*, n_ortho, (a, b)*, n_umax, umax...,
+        offP, offF, P..., F...] */
 typedef struct {{ int kind; const double *rp; double tol; int nunit; const double *unit;
-                 int northo; const double *ortho; const double *P; const double *F; }} ctx_t;
+                 int northo; const double *ortho; int numax; const double *umax;
+                 const double *P; const double *F; }} ctx_t;
+
+/* |u_i| beyond its bound: the state is at a singular condition (no vehicle applies it) */
+static int input_bound(const double *u, const ctx_t *s)
+{{
+    int i;
+    for (i = 0; i < s->numax; i++) if (!(fabs(u[i]) <= s->umax[i])) return HL_STATUS_INPUT_BOUND;
+    return 0;
+}}
 
 static int parse_ctx(const double *c, Py_ssize_t n, ctx_t *s)
 {{
@@ -243,8 +267,11 @@ static int parse_ctx(const double *c, Py_ssize_t n, ctx_t *s)
     if (s->nunit < 0 || s->nunit > {MAX_STATE_CHECKS} || o + 2 * s->nunit + 1 > n) return -1;
     s->unit = c + o; o += 2 * s->nunit;
     s->northo = (int)c[o++];
-    if (s->northo < 0 || s->northo > {MAX_STATE_CHECKS} || o + 2 * s->northo + 2 > n) return -1;
+    if (s->northo < 0 || s->northo > {MAX_STATE_CHECKS} || o + 2 * s->northo + 3 > n) return -1;
     s->ortho = c + o; o += 2 * s->northo;
+    s->numax = (int)c[o++];
+    if (s->numax < 0 || s->numax > NU || o + s->numax + 2 > n) return -1;
+    s->umax = c + o; o += s->numax;
     if (c[o] < (double)(o + 2) || c[o] + NP > c[o + 1] || c[o + 1] + NXI > (double)n) return -1;
     s->P = c + (Py_ssize_t)c[o]; s->F = c + (Py_ssize_t)c[o + 1];
     return 0;

@@ -67,7 +67,10 @@ static int control_one(double t, const double *x, const double *refin, const ctx
     if (refin) memcpy(ref, refin, sizeof ref);
     else if (s->kind == HL_REF_JET_FROM_PYTHON) return HL_STATUS_NO_REFERENCE;
     else hl_reference(s->kind, s->rp, t, KREF, ref);
-    return hl_kernel(x, ref, s->P, s->F, u, dets, xi, v);
+    {
+        int rc = hl_kernel(x, ref, s->P, s->F, u, dets, xi, v);
+        return rc ? rc : input_bound(u, s);
+    }
 }
 
 static int getbuf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const char *name)
@@ -147,6 +150,7 @@ static int batch_block(Py_ssize_t blk, Py_ssize_t N, Py_ssize_t nt, const double
         if (!R && s->kind == HL_REF_JET_FROM_PYTHON && !rc[l]) rc[l] = HL_STATUS_NO_REFERENCE;
     }
     hl_kernel_lanes(xs, refs, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
+    for (l = 0; l < nl; l++) if (!rc[l]) rc[l] = input_bound(us[l], s);
     for (l = 0; l < nl; l++) if (rc[l]) { *row = i0 + l; return rc[l]; }
     return 0;
 }

@@ -63,6 +63,11 @@ ENGINE_REVISION = 2
 
 _QL_LAW: dict = {}
 
+#: An input beyond this many hover thrusts (m g, and m g l for the moments) is refused as a
+#: singular state: at pitch 90 deg in floating point the law asks for f = -1e16 N, at zero
+#: thrust for moments of 1e14 N m; an aggressive real manoeuvre needs tens.
+INPUT_BOUND_FACTOR = 1e4
+
 
 class HierarchicalController(LinearizingController):
     """The paper's controller (eqs. 9, 10, 13, 14) for :class:`~hierlin.quadload.model.QuadLoad`.
@@ -104,7 +109,9 @@ class HierarchicalController(LinearizingController):
         self.model = model
         params = model.params
         checks = {"unit": [(0, 4), (13, 3)], "ortho": [(13, 16)], "tol": MANIFOLD_TOL}
+        scale = params.m_total * params.g  # the hover thrust
         common = dict(state_validator=validate_state, periodic_outputs={3: _TWO_PI},
+                      input_bound=(INPUT_BOUND_FACTOR * scale,) + (INPUT_BOUND_FACTOR * scale * params.l,) * 3,
                       singular_tol=singular_tol, state_checks=checks,
                       _lin_factory=lambda: _quad_load_linearization(params))
         key = None
@@ -120,12 +127,11 @@ class HierarchicalController(LinearizingController):
         super().__init__(lin, reference, gains, backend=backend, _law=law, _module=module,
                          _cache_key=key, **common)
 
-    def _raise_if_singular(self, d: Diagnostics, x):
+    def _check_conditions(self, d: Diagnostics, x):
         """Beyond the determinants: a state within ``condition_tol`` of R(3,3) = 0, of
         R11^2 + R21^2 = 0 or of zero thrust (f / m g) is singular, with its own name: the law's
         input there is not one a vehicle can apply (at pitch 90 deg in floating point R(3,3) =
         -2e-16 and f = -1e16 N)."""
-        super()._raise_if_singular(d, x)
         X = np.atleast_2d(np.asarray(x, dtype=float))
         U = np.atleast_2d(np.asarray(d.u, dtype=float))
         q0, q1, q2, q3 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]

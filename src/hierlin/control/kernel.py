@@ -68,6 +68,8 @@ class KernelEvaluator(PythonEvaluator):
         ``{"unit": [(start, length)], "ortho": [(a, b)], "tol": float}``.
     P, F : numpy.ndarray
         The packed eq. (13) matrices and gain rows.
+    u_max : array_like, optional
+        Bound on |u_i| (the controller's ``input_bound``); a larger input is refused.
     n_inputs, n_layers, n_outputs, dimension, ref_order : int
         Sizes of the law.
     """
@@ -75,11 +77,11 @@ class KernelEvaluator(PythonEvaluator):
     backend = "compiled"
 
     def __init__(self, module, reference, state_checks, P, F, *, n_inputs, n_layers, n_outputs,
-                 dimension, ref_order):
+                 dimension, ref_order, u_max=None):
         form = reference.c_form()
         self.module = module
         self.reference = reference
-        self.ctx = pack_ctx(form, state_checks, P, F)
+        self.ctx = pack_ctx(form, state_checks, P, F, u_max)
         self.ref_kind = 0 if form is None else int(form[0])
         self.n_inputs, self.n_layers, self.n_outputs = n_inputs, n_layers, n_outputs
         self.dimension, self.ref_order = dimension, ref_order

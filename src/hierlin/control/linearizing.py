@@ -128,12 +128,19 @@ class LinearizingController:
         compiler is available.
     state_checks : dict, optional
         What the compiled kernel checks itself: ``{"unit": [(start, length), ...],
-        "ortho": [(a, b), ...], "tol": float}`` (unit-norm blocks and orthogonal 3-vectors).
+        "ortho": [(a, b), ...], "tol": float}`` (unit-norm blocks and orthogonal 3-vectors);
+        default: the system's declared constraints.
+    input_bound : sequence of float, optional
+        |u_i| above ``input_bound[i]`` is refused as a singular state (SingularStateError with
+        ``which="input_bound"``; kernel status INPUT_BOUND) on every backend and in the C99
+        export: an input no vehicle can apply is the sign of a state at a singular condition
+        (the decoupling matrix ill-conditioned beyond what its determinant shows). Default: no
+        bound; the paper's controller bounds f by 1e4 m g and |M_i| by 1e4 m g l.
     """
 
     def __init__(self, linearization: Linearization | None, reference: Reference, gains=None, *,
                  state_validator=None, periodic_outputs=None, singular_tol: float = 1e-12,
-                 backend: str = "auto", state_checks: dict | None = None,
+                 backend: str = "auto", state_checks: dict | None = None, input_bound=None,
                  _law: dict | None = None, _module=None, _cache_key: str | None = None,
                  _lin_factory=None):
         if linearization is not None and not isinstance(linearization, Linearization):
@@ -195,6 +202,18 @@ class LinearizingController:
                             "ortho": [(c.a, c.b) for c in self._constraints if isinstance(c, Orthogonal)],
                             "tol": MANIFOLD_TOL}
         self._state_checks = state_checks or {"unit": [], "ortho": [], "tol": 0.0}
+        if input_bound is None:
+            self._input_bound = None
+        else:
+            try:
+                bound = np.asarray(input_bound, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(f"input_bound must be {self._n_inputs} positive numbers; got "
+                                        f"{input_bound!r}") from exc
+            if bound.shape != (self._n_inputs,) or np.any(np.isnan(bound)) or np.any(bound <= 0):
+                raise InvalidInputError(f"input_bound must be {self._n_inputs} positive numbers (inf: no bound); "
+                                        f"got {input_bound!r}")
+            self._input_bound = bound
         self._set_evaluator(PythonEvaluator())
         if backend != "python":
             try:
@@ -243,7 +262,7 @@ class LinearizingController:
         self._set_evaluator(KernelEvaluator(module, self.reference, self._state_checks, *self._packed_gains(),
                                             n_inputs=self._n_inputs, n_layers=len(self._plans),
                                             n_outputs=len(self._F), dimension=self.dimension,
-                                            ref_order=self._ref_order))
+                                            ref_order=self._ref_order, u_max=self._input_bound))
 
     def _set_evaluator(self, ev):
         self._ev = ev
@@ -390,7 +409,11 @@ class LinearizingController:
         """u, dets and v at (t, x) from the compiled kernel (no validation), for the simulator;
         falls back to the generated Python where the kernel refuses."""
         d = self._ev.fast(t, x)
-        return d if d is not None else self._evaluate(np.asarray(t, dtype=float), x)
+        if d is not None:
+            return d
+        d = self._evaluate(np.asarray(t, dtype=float), x)
+        self._raise_if_singular(d, x)  # where the kernel refused: the named refusal
+        return d
 
     def diagnostics(self, t, x, *, normalize: bool = False) -> Diagnostics:
         """The input together with xi, v, the decoupling matrices and their determinants.
@@ -436,6 +459,11 @@ class LinearizingController:
         return np.asarray(dets, dtype=float).reshape(len(X), -1)
 
     @property
+    def input_bound(self):
+        """The bound on |u_i| beyond which a state is refused (a copy), or None."""
+        return None if self._input_bound is None else self._input_bound.copy()
+
+    @property
     def periodic_outputs(self) -> dict:
         """``{output index: period}`` of the outputs wrapped into (-period/2, period/2]."""
         return dict(self._periodic)
@@ -449,7 +477,8 @@ class LinearizingController:
 
     def evaluate_fast(self, t: float, x: np.ndarray):
         """u, dets and v at (t, x), for a simulation loop (no validation; the compiled kernel
-        where it accepts the state, else the generated Python)."""
+        where it accepts the state, else the generated Python, which raises
+        :class:`SingularStateError` at a singular state as :meth:`__call__` does)."""
         return self._evaluate_fast(t, x)
 
     def singular_condition(self, t, x):
@@ -491,6 +520,22 @@ class LinearizingController:
                 f"the control is not finite at t = {tk:.6g}: a denominator of the linearizing "
                 "transformation vanishes at this state", which="nonfinite", value=0.0, t=tk,
                 x=np.atleast_2d(x)[k])
+        self._check_conditions(d, x)
+        if self._input_bound is not None:
+            U = np.atleast_2d(d.u)
+            over = np.any(np.abs(U) > self._input_bound, axis=-1)
+            if np.any(over):
+                k = int(np.argmax(over))
+                i = int(np.argmax(np.abs(U[k]) / self._input_bound))
+                tk = float(np.ravel(d.t)[k if np.ndim(d.t) else 0])
+                raise self._singular_error(
+                    f"the control u[{i}] = {U[k, i]:.3e} at t = {tk:.6g} exceeds input_bound = "
+                    f"{self._input_bound[i]:.3e}: no vehicle applies it; the state is at a singular "
+                    "condition", which="input_bound", value=float(U[k, i]), t=tk, x=np.atleast_2d(x)[k])
+
+    def _check_conditions(self, d, x) -> None:
+        """A subclass that knows its system's singular conditions refuses states near them
+        (after the determinants, before the input bound); the generic law knows none."""
 
     def _evaluate(self, t: np.ndarray, x: np.ndarray) -> Diagnostics:
         if x.ndim == 1:

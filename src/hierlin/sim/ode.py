@@ -94,6 +94,13 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
         u0, _ = ev(t0, x0)
         if u0 is None:
             exc = ev.refusal
+            raw = getattr(controller, "evaluate_unchecked", None)
+            if raw is not None and watch.specs:  # name the monitors on the wrong side, if any
+                d0 = raw(t0, x0)
+                with np.errstate(all="ignore"):
+                    stop = watch.check_start(t0, x0, watch.values(t0, x0, d0.u, d0))
+                if stop is not None:
+                    raise stop
             st = Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
             raise Stop(st, t0, x0, f"the controller refuses the initial state: {exc}")
         g_prev = monitors(t0, x0)
