@@ -56,7 +56,13 @@ def test_refused_by_name_on_every_call_path(ctrl, case):
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_simulations_from_there_end_singular_at_once(ctrl, case):
     x = CASES[case][0]()
-    for kw in ({}, {"integrator": "compiled"} if ctrl.backend == "compiled" else {}, {"control_rate": 100.0}):
+    loops = [{}, {"integrator": "compiled"} if ctrl.backend == "compiled" else {}, {"control_rate": 100.0}]
+    try:
+        import mujoco  # noqa: F401
+        loops.append({"control_rate": 100.0, "plant": "mujoco"})
+    except ImportError:
+        pass
+    for kw in loops:
         res = hl.simulate(MODEL, ctrl, x, 1.0, **kw)
         # (at pitch 90 deg with the load hanging, (p, R e3) = -R(3,3) ~ 0 too: beta1 may name it)
         assert res.status in (hl.Status.SINGULAR_DECOUPLING, hl.Status.SINGULAR_BETA1), (kw, res.message)

@@ -19,11 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hierlin._util import progress_bar
 from hierlin.errors import HierlinError, InvalidInputError
-from hierlin.sim.events import Stop, Watch
-from hierlin.sim.sampled import held_control, held_inputs
-from hierlin.status import Status
+from hierlin.sim.events import Watch
+from hierlin.sim.sampled import run_held
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import quat_to_rot, rot_to_quat, validate_state
 
@@ -173,53 +171,14 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
         raise InvalidInputError(f"the control period {dt:g} s must be a multiple of timestep {timestep:g} s")
     mj.reset(x0)
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol)
-    fast = getattr(controller, "evaluate_fast", None)
 
-    def monitors(t, x, u):
-        d = fast(t, x) if watch.controller_specs else None
-        return watch.values(t, x, u, d)
+    def advance(t, x, u, t_next):
+        # MuJoCo steps of one size; the last period, cut at t_end, has fewer of them
+        n_k = n if t_next - t >= dt - 1e-12 else max(1, int(round((t_next - t) / timestep)))
+        ok = mj.step(u, n_k)
+        return mj.state(), min(t + n_k * timestep, t_end), ok, n_k
 
-    if hasattr(controller, "reset"):
-        controller.reset()
-    ts, xs, us = [0.0], [mj.state()], []
-    status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s in MuJoCo", t_end
-    K = int(np.ceil(t_end / dt - 1e-9))
-    g_prev = None
-    bar = progress_bar(progress, t_end, unit="s (sim)")
-    try:
-        for k in range(K):
-            t = k * dt
-            x = xs[-1]
-            u, stop = held_control(controller, t, x)
-            if stop is not None:
-                raise stop
-            if g_prev is None:
-                g_prev = monitors(t, x, u)
-                stop = watch.check_start(t, x, g_prev)
-                if stop is not None:
-                    raise stop
-            us.append(u)
-            # the last period is cut at t_end: MuJoCo steps of the same size, fewer of them
-            n_k = n if (k + 1) * dt <= t_end + 1e-12 else max(1, int(round((t_end - t) / timestep)))
-            if not mj.step(u, n_k):
-                raise Stop(Status.SOLVER_FAILURE, t, x, f"MuJoCo diverged near t = {t + dt:.4f} s")
-            t_next = min(t + n_k * timestep, t_end)
-            xn = mj.state()
-            ts.append(t_next)
-            xs.append(xn)
-            g_new = monitors(t_next, xn, u)
-            stop = watch.check_step(t, t_next, g_prev, g_new, xn, where="control period")
-            if stop is not None:
-                raise stop
-            g_prev = g_new
-            if bar is not None:
-                bar.update(t_next - t)
-    except Stop as stop:
-        status, t_stop = stop.status, stop.t
-        message = f"{stop.status.value}: {stop.message}"
-    finally:
-        if bar is not None:
-            bar.close()
-    T, X = np.array(ts), np.array(xs)
-    U = held_inputs(us, len(T), 4)
-    return T, X, U, status, message, float(t_stop), len(T) - 1, n * (len(T) - 1), mj.mujoco.__version__
+    T, X, U, status, message, t_stop, n_steps, n_rhs = run_held(
+        plant, controller, mj.state(), t_end, dt, advance, watch, progress=progress,
+        diverged="MuJoCo diverged", completed=" in MuJoCo")
+    return T, X, U, status, message, t_stop, n_steps, n_rhs, mj.mujoco.__version__

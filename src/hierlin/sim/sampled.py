@@ -15,7 +15,7 @@ from hierlin.sim.events import Stop, Watch
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["run_sampled", "held_control", "held_inputs"]
+__all__ = ["run_sampled", "run_held", "held_control", "held_inputs"]
 
 
 def held_control(controller, t, x):
@@ -86,6 +86,40 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
         plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=_forces_at(dist, t))
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
                   plant_monitor=plant_monitor)
+    substeps = []
+
+    def measure(k, x, xs):
+        xm = xs[max(0, k - delay_steps)] if delay_steps else x
+        if std is not None:
+            xm = plant.project(xm + std * rng.normal(size=std.size))
+        return xm
+
+    def advance(t, x, u, t_next):
+        span = t_next - t
+        n_sub = max(1, int(np.ceil(span / sampling.max_substep - 1e-9)))
+        substeps.append(span / n_sub)
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging run is stopped by the loop
+            x, ok = _hold_interval(rhs, x, u, t, span / n_sub, n_sub)
+        return x, t_next, ok, 4 * n_sub
+
+    T, X, U, status, message, t_stop, n_steps, n_rhs = run_held(
+        plant, controller, x0, t_end, dt, advance, watch, measure=measure, limits=limits, progress=progress,
+        diverged="the state became non-finite")
+    h = substeps[0] if substeps else min(dt, sampling.max_substep)
+    return T, X, U, status, message, t_stop, n_steps, n_rhs, h
+
+
+def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, limits=None,
+             progress=False, diverged="the integration diverged", completed=""):
+    """The held-input loop shared by sample-and-hold (RK4) and MuJoCo: at each control instant
+    the controller's input on the measured state (``measure(k, x, xs)``, default the state), the
+    limits, the hold over the period (``advance(t, x, u, t_next) -> (x, t_next, ok, n_rhs)``;
+    the last period is cut at t_end), and the :class:`Watch`'s decision.
+
+    Returns
+    -------
+    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs)
+    """
     fast = getattr(controller, "evaluate_fast", None)
 
     def monitors(t, x, u):
@@ -102,17 +136,14 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     n_int = int(np.ceil(t_end / dt - 1e-9))
     ts, xs, us = [0.0], [np.array(x0, dtype=float)], []
     x = xs[0].copy()
-    status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s", t_end
-    n_rhs, h_used = 0, min(dt, sampling.max_substep)
+    status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s{completed}", t_end
+    n_rhs = 0
     g_prev = None
     bar = progress_bar(progress, t_end, unit="s (sim)")
     try:
         for k in range(n_int):
             t = k * dt
-            t_next = min((k + 1) * dt, t_end)
-            xm = xs[max(0, k - delay_steps)] if delay_steps else x
-            if std is not None:
-                xm = plant.project(xm + std * rng.normal(size=std.size))
+            xm = measure(k, x, xs) if measure is not None else x
             u, stop = held_control(controller, t, xm)
             if stop is not None:
                 raise stop
@@ -124,15 +155,11 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
                 if stop is not None:
                     raise stop
             us.append(u)
-            span = t_next - t
-            n_sub = max(1, int(np.ceil(span / sampling.max_substep - 1e-9)))
-            h = span / n_sub
-            h_used = h if k == 0 else h_used
-            with np.errstate(over="ignore", invalid="ignore"):  # a diverging run is stopped below
-                x, ok = _hold_interval(rhs, x, u, t, h, n_sub)
-            n_rhs += 4 * n_sub
+            x_new, t_next, ok, n = advance(t, x, u, min((k + 1) * dt, t_end))
+            n_rhs += n
             if not ok:
-                raise Stop(Status.SOLVER_FAILURE, t, xs[-1], f"the state became non-finite near t = {t_next:.4f} s")
+                raise Stop(Status.SOLVER_FAILURE, t, xs[-1], f"{diverged} near t = {t_next:.4f} s")
+            x = x_new
             ts.append(t_next)
             xs.append(x.copy())
             g_new = monitors(t_next, x, u)
@@ -141,7 +168,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
                 raise stop
             g_prev = g_new
             if bar is not None:
-                bar.update(span)
+                bar.update(t_next - t)
     except Stop as stop:
         status, t_stop = stop.status, stop.t
         message = f"{stop.status.value}: {stop.message}"
@@ -150,7 +177,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
             bar.close()
     T, X = np.array(ts), np.array(xs)
     m = len(us[0]) if us else int(getattr(plant, "input_dim", 0))
-    return T, X, held_inputs(us, len(T), m), status, message, float(t_stop), len(T) - 1, n_rhs, h_used
+    return T, X, held_inputs(us, len(T), m), status, message, float(t_stop), len(T) - 1, n_rhs
 
 
 def _forces_at(dist, t):
