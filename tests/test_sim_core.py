@@ -197,7 +197,7 @@ def test_options_objects_and_shorthand_are_one_thing():
     np.testing.assert_array_equal(c.x, d.x)
     with pytest.raises(hl.InvalidInputError, match="not both"):
         hl.simulate(MODEL, ctrl, x0, 0.5, solver=Solver(), rtol=1e-8)
-    with pytest.raises(hl.InvalidInputError, match="need control_rate"):
+    with pytest.raises(hl.InvalidInputError, match="needs control_rate"):
         hl.simulate(MODEL, ctrl, x0, 0.5, max_substep=1e-3)
     with pytest.raises(hl.InvalidInputError, match="max_substep"):
         hl.simulate(MODEL, ctrl, x0, 0.5, control_rate=10, max_substep=0)

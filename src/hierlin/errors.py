@@ -22,6 +22,7 @@ __all__ = [
     "LinearizationError",
     "SingularStateError",
     "SimulationError",
+    "PlausibilityWarning",
 ]
 
 
@@ -48,20 +49,22 @@ class SingularStateError(HierlinError):
     Attributes
     ----------
     which : str
-        ``"beta1"`` (layer-1 decoupling scalar, eq. 9) or ``"det_beta2"`` (layer-2 decoupling
-        matrix, eq. 14).
+        What is singular: a monitor's name (``"beta1"``, ``"det_beta2"``, ``"det_beta1"`` for a
+        user's two-input layer, ``"R33"``, ``"yaw"``, ``"thrust"``, ``"input_bound"``), or any
+        name a user's controller gives (default ``"controller"``). ``"beta1"`` ends a run as
+        ``SINGULAR_BETA1``, every other name as ``SINGULAR_DECOUPLING``.
     value : float
-        The value of beta1 or det(beta2) that was found too small.
+        The value that was found too small (default NaN: not given).
     t : float
-        The time of the evaluation.
+        The time of the evaluation (default NaN: not given).
     condition : str or None
         The physical condition of §3.3 that is met ("N1", "p3", "R33", "pRe3"), where known.
     state : numpy.ndarray or None
         A copy of the state.
     """
 
-    def __init__(self, message: str, *, which: str, value: float, t: float,
-                 condition: str | None = None, state=None):
+    def __init__(self, message: str, *, which: str = "controller", value: float = float("nan"),
+                 t: float = float("nan"), condition: str | None = None, state=None):
         super().__init__(message)
         self.which = which
         self.value = value
@@ -82,3 +85,10 @@ class SimulationError(HierlinError):
     def __init__(self, message: str, *, result=None):
         super().__init__(message)
         self.result = result
+
+
+class PlausibilityWarning(UserWarning):
+    """A value is valid but outside the envelope hierlin documents as plausible (a load 500
+    times the drone's mass, a cable of 1 km, ...): probably a unit slip, yet allowed, since
+    users fly other vehicles. Silence it with
+    ``warnings.filterwarnings("ignore", category=hierlin.errors.PlausibilityWarning)``."""

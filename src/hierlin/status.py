@@ -18,3 +18,4 @@ class Status(enum.Enum):
     NORM_DRIFT = "norm drift"
     SOLVER_FAILURE = "solver failure"
     NONFINITE_CONTROL = "non-finite control"
+    CONTROLLER_ERROR = "controller error"

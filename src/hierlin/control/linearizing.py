@@ -237,8 +237,13 @@ class LinearizingController:
         if given is not None:
             return given
         blob = json.dumps(self._law, sort_keys=True)
+        # the kernel also holds the system's dynamics (the compiled loop integrates them): two
+        # systems with the same law but other unobserved dynamics need two kernels
+        system = self.linearization.system
+        dyn = repr((tuple(map(str, system.states)), tuple(map(str, system.drift)),
+                    tuple(tuple(map(str, g)) for g in system.fields)))
         return cache_key({"law": hashlib.sha256(blob.encode()).hexdigest(), "periodic": self._periodic,
-                          "version": _version()})
+                          "dynamics": hashlib.sha256(dyn.encode()).hexdigest(), "version": _version()})
 
     def _build_kernel(self, key):
         key = self._kernel_cache_key(key)

@@ -11,6 +11,7 @@ any numerical differentiation.
 
 from __future__ import annotations
 
+import keyword
 import random
 import re
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from typing import Callable, Sequence
 import symengine as se
 
 from hierlin.constraints import Orthogonal, UnitNorm
+from hierlin.errors import InvalidInputError
 
 __all__ = [
     "ControlAffineSystem",
@@ -62,6 +64,24 @@ def parse_signal(sym) -> tuple[str, int] | None:
     """(name, order) of a signal symbol, or None for any other symbol."""
     m = _SIGNAL_RE.match(str(sym))
     return (m.group("name"), int(m.group("order"))) if m else None
+
+
+_RESERVED = {"sin", "cos", "tan", "exp", "log", "sqrt", "atan2", "asin", "acos", "atan", "sinh", "cosh",
+             "tanh", "pi", "E", "abs", "pow", "math", "np", "numpy", "inf", "nan"}
+
+
+def _check_names(state_names, input_names) -> None:
+    names = [*map(str, state_names), *map(str, input_names)]
+    for n in names:
+        if not n.isidentifier() or keyword.iskeyword(n) or n in _RESERVED:
+            raise InvalidInputError(f"state and input names must be Python identifiers that are not keywords or "
+                                    f"function names ({sorted(_RESERVED)}); got {n!r}: rename it (e.g. {n!r}_)"
+                                    if n.isidentifier() else
+                                    f"state and input names must be Python identifiers; got {n!r}: use letters, "
+                                    "digits and _ (e.g. 'x_pos')")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InvalidInputError(f"state and input names must be distinct; {dup} appear more than once")
 
 
 @dataclass(frozen=True)
@@ -114,7 +134,13 @@ class ControlAffineSystem:
     def from_fields(cls, name: str, state_names: Sequence[str], input_names: Sequence[str],
                     fields_fn: Callable, constraints: Sequence = ()):
         """Build from a function ``xs -> (f0 components, [g_i components])`` written with plain
-        arithmetic (the same function that evaluates the numeric dynamics)."""
+        arithmetic (the same function that evaluates the numeric dynamics).
+
+        State and input names must be distinct Python identifiers that are not keywords or the
+        names of functions the generated code uses (``sin``, ``exp``, ...); use SymEngine's
+        functions (``symengine.sin``) in ``fields_fn``, not NumPy's.
+        """
+        _check_names(state_names, input_names)
         states = tuple(se.Symbol(s) for s in state_names)
         f0, g = fields_fn(list(states))
         return cls(

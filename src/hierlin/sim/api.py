@@ -153,6 +153,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                       limits=limits, noise=noise, disturbance=disturbance, max_substep=max_substep,
                       required="control_rate")
     mujoco = _group("mujoco", mujoco, MujocoOptions, timestep=timestep)
+    if mujoco is not None and plant != "mujoco":
+        raise InvalidInputError("timestep / mujoco= apply to plant='mujoco' only; got plant='ode'")
+    if (sampling is not None or plant == "mujoco") and (solver is not None or t_eval is not None):
+        raise InvalidInputError("sample-and-hold runs integrate by RK4 substeps (max_substep) and sample at the "
+                                "control instants: method / rtol / atol / max_step / solver= and t_eval do not "
+                                "apply; drop them")
     base = {"norm_tol": norm_tol, "t_end": t_end}
     if plant == "mujoco":
         if sampling is None:
@@ -185,7 +191,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
             progress=progress)
         base.update({"method": "RK4", "rtol": None, "atol": None, "max_step": sampling.max_substep, "dt": None,
                      "singular_margin": singular_margin, "integrator": "sample-and-hold RK4",
-                     "control_rate_hz": sampling.control_rate, "substep": h, "delay": sampling.delay,
+                     "control_rate_hz": sampling.control_rate, "substep": h,
+                     "delay": sampling.delay_periods / sampling.control_rate,
                      "limits": None if sampling.limits is None else repr(sampling.limits),
                      "noise": None if sampling.noise is None else repr(sampling.noise),
                      "disturbance": None if sampling.disturbance is None else repr(sampling.disturbance)})
@@ -209,8 +216,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     seg_t, seg_sol, status, message, t_stop, x_stop, n_steps, n_rhs = run_ode(
         model, controller, x0, 0.0, t_end, method=solver.method, rtol=solver.rtol, atol=solver.atol,
         max_step=solver.max_step, singular_margin=singular_margin, norm_tol=norm_tol, progress=progress)
-    ts = t_eval[t_eval <= t_stop + 1e-12]
+    ts = t_eval[t_eval <= t_stop]
     X = sample_segments(ts, seg_t, seg_sol, x0)
+    if status is not Status.COMPLETED and (len(ts) == 0 or ts[-1] < t_stop):  # the stop is the last sample
+        ts = np.append(ts, t_stop)
+        X = np.vstack([X, x_stop])
     base.update({"dt": dt, "integrator": "python"})
     return make_result(model, controller, ts, X, status, message, t_stop, x_stop, base, n_steps, n_rhs, throw)
 
@@ -224,12 +234,13 @@ def _group(name, given, cls, required=None, **shorthand):
         if used:
             raise InvalidInputError(f"pass {name}= or its shorthand keywords ({', '.join(used)}), not both")
         if not isinstance(given, cls):
-            raise InvalidInputError(f"{name} must be a {cls.__name__}; got {given!r}")
+            raise InvalidInputError(f"{name} must be of type {cls.__name__}; got {given!r}")
         return given
     if not used:
         return None
     if required is not None and required not in used:
-        raise InvalidInputError(f"{', '.join(used)} need {required} (sample-and-hold control at a rate in Hz); "
+        raise InvalidInputError(f"{', '.join(used)} {'needs' if len(used) == 1 else 'need'} {required} "
+                                f"(sample-and-hold control at a rate in Hz); "
                                 f"got {required}=None")
     return cls(**used)
 
@@ -242,7 +253,7 @@ def _sample_times(t_eval, dt, t_end):
             t_eval = np.append(t_eval, t_end)
         return t_eval
     t_eval = np.asarray(t_eval, dtype=float)
-    if t_eval.ndim != 1 or t_eval.size == 0 or not np.all(np.isfinite(t_eval)) or np.any(np.diff(t_eval) < 0) \
-            or t_eval[0] < 0 or t_eval[-1] > t_end + 1e-12:
-        raise InvalidInputError("t_eval must be a nonempty increasing array of times in [0, t_end]")
+    if t_eval.ndim != 1 or t_eval.size == 0 or not np.all(np.isfinite(t_eval)) or np.any(np.diff(t_eval) <= 0) \
+            or t_eval[0] < 0 or t_eval[-1] > t_end:
+        raise InvalidInputError("t_eval must be a nonempty strictly increasing array of times in [0, t_end]")
     return t_eval

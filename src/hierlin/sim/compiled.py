@@ -23,8 +23,8 @@ from hierlin.status import Status
 
 __all__ = ["run_compiled", "compiled_unavailable"]
 
-#: What the C loop's codes mean (see hierlin.codegen.abi).
-_CAPACITY = 200_000
+#: Largest buffer of accepted steps (1e6 x n doubles; a longer run continues in the SciPy loop).
+_CAPACITY = 1_000_000
 
 
 def compiled_unavailable(plant, controller) -> str | None:
@@ -85,15 +85,18 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
     # the start: the same checks as the SciPy loop (it decides when it refuses)
     try:
         d0 = controller.evaluate_fast(0.0, x0)
+        watch.check_input(d0.u)
         ok = bool(np.all(np.isfinite(d0.u)))
         g0 = watch.values(0.0, x0, d0.u, d0) if ok else None
         ok = ok and watch.check_start(0.0, x0, g0) is None
+    except InvalidInputError:
+        raise
     except Exception:  # noqa: BLE001 - the SciPy loop gives the precise refusal
         ok = False
     if not ok:
         return _handoff(plant, controller, np.array([0.0]), x0[None, :], 0, t_end, ode_args, None, 0, 0)
     h = _initial_step(plant, controller, x0, t_end, solver.rtol, solver.atol, solver.max_step)
-    cap = int(min(_CAPACITY, max(1000, 50 * t_end / max(h, 1e-9))))
+    cap = int(min(_CAPACITY, max(1000, 50 * t_end / max(h, 1e-9), 1.2 * t_end / solver.max_step + 10)))
     T = np.empty(cap)
     X = np.empty((cap, x0.size))
     code, n_saved, n_steps, n_rhs, t_stop = kernel.simulate(
@@ -125,8 +128,12 @@ def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rh
         plant, controller, X[j], float(T[j]), t_end, g_start=g_start, **ode_args)
     tail_t = np.asarray(seg_t[1:], dtype=float)
     tail_x = sample_segments(tail_t, seg_t, seg_sol, X[j]) if len(tail_t) else np.zeros((0, X.shape[1]))
-    if len(tail_t) and status is not Status.COMPLETED:
-        tail_x[-1] = x_stop
+    if status is not Status.COMPLETED:  # the stop itself is the last sample
+        if len(tail_t) and abs(tail_t[-1] - t_stop) <= 1e-15 * max(1.0, t_stop):
+            tail_x[-1] = x_stop
+        elif t_stop > (tail_t[-1] if len(tail_t) else T[j]):
+            tail_t = np.append(tail_t, t_stop)
+            tail_x = np.vstack([tail_x, x_stop])
     Ts = np.concatenate([T[:j + 1], tail_t])
     Xs = np.concatenate([X[:j + 1], tail_x])
     return (Ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j]),

@@ -187,7 +187,8 @@ class SampleAndHold:
     control_rate : float
         Hz; the input is held over 1 / control_rate s.
     delay : float
-        Measurement delay in s (rounded to whole control periods).
+        Measurement delay in s, rounded to the nearest whole number of control periods
+        (halves up; :attr:`delay_periods`; the result's settings record the delay applied).
     limits : ActuatorLimits, optional
     noise : MeasurementNoise, optional
     disturbance : Disturbance, optional
@@ -210,11 +211,19 @@ class SampleAndHold:
             raise InvalidInputError(f"delay must be a nonnegative number of s; got delay = {d!r}")
         object.__setattr__(self, "delay", float(d))
         object.__setattr__(self, "max_substep", _positive("max_substep", self.max_substep))
+        if isinstance(self.noise, MeasurementNoise):
+            self.noise.std()  # its values are checked here, not in the middle of a run
         for name, cls in (("limits", ActuatorLimits), ("noise", MeasurementNoise),
                           ("disturbance", Disturbance)):
             v = getattr(self, name)
             if v is not None and not isinstance(v, cls):
-                raise InvalidInputError(f"{name} must be a {cls.__name__} or None; got {v!r}")
+                raise InvalidInputError(f"{name} must be of type {cls.__name__} or None; got {v!r}")
+
+
+    @property
+    def delay_periods(self) -> int:
+        """The delay in whole control periods (rounded to the nearest, halves up)."""
+        return int(np.floor(self.delay * self.control_rate + 0.5))
 
 
 @dataclass(frozen=True)

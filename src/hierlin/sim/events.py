@@ -23,6 +23,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from hierlin.constraints import MonitorSpec, constraint_drift
+from hierlin.errors import InvalidInputError
 from hierlin.status import Status
 
 __all__ = ["Stop", "Watch"]
@@ -101,6 +102,17 @@ class Watch:
                 cols.append(np.asarray(self.plant_monitor(T, X, U), dtype=float).reshape(len(T), -1))
         return np.concatenate(cols, axis=1) if cols else np.zeros((len(T), 0))
 
+    def check_input(self, u) -> None:
+        """Raise InvalidInputError when the controller's input does not fit the plant (a
+        controller for another system): checked once, at the first evaluation of a run."""
+        m = getattr(self.plant, "input_dim", None)
+        shape = np.shape(u)
+        if m is not None and shape != (m,):
+            raise InvalidInputError(
+                f"{type(self.controller).__name__} returned an input of shape {shape}; the plant "
+                f"{type(self.plant).__name__} has {m} inputs {tuple(getattr(self.plant, 'input_names', ()))}: "
+                "pair the controller with the plant it was built for")
+
     # ------------------------------------------------------------------ decisions
     def check_start(self, t: float, x: np.ndarray, g: np.ndarray):
         """A Stop when the initial state is singular or on the singular side of a monitor."""
@@ -108,13 +120,13 @@ class Watch:
         wrong = [k for k, (gk, s) in enumerate(zip(g, self.specs))
                  if gk == 0 or not np.isfinite(gk) or (s.sign != 0 and np.sign(gk) != s.sign)]
         if wrong:
-            listed = ", ".join(f"{self.specs[k].label} = {g[k]:.3e}" for k in wrong)
+            listed = "; ".join(f"{self.specs[k].label} = {g[k]:.3e}" for k in wrong)
             # a monitor with a value on the wrong side names the condition; non-finite ones
             # (a tension computed from an infinite input) are its consequences
             k = ([k for k in wrong if np.isfinite(g[k])] or wrong)[0]
             return Stop(self.specs[k].status, t, x,
-                        "the initial state is singular or on the singular side of a condition "
-                        f"(regular states have the hover signs): {listed}")
+                        f"the initial state is singular: {listed} (each must be nonzero, with the sign it "
+                        "has at regular states); start nearer the reference or with a gentler first demand")
         drift, which = constraint_drift(self.constraints, x)
         if drift > self.norm_tol:
             return Stop(Status.NORM_DRIFT, t, x, f"the initial state violates the constraint {which} "

@@ -169,14 +169,19 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
     n = max(1, int(round(dt / timestep)))
     if abs(n * timestep - dt) > 1e-9 * dt:
         raise InvalidInputError(f"the control period {dt:g} s must be a multiple of timestep {timestep:g} s")
+    n_end = t_end / timestep
+    if abs(n_end - round(n_end)) > 1e-9 * max(1.0, n_end):
+        raise InvalidInputError(f"plant='mujoco' steps by timestep = {timestep:g} s: t_end = {t_end:g} s must be a "
+                                "multiple of it (MuJoCo cannot take a shorter last step)")
     mj.reset(x0)
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol)
 
     def advance(t, x, u, t_next):
         # MuJoCo steps of one size; the last period, cut at t_end, has fewer of them
         n_k = n if t_next - t >= dt - 1e-12 else max(1, int(round((t_next - t) / timestep)))
+        t_next = t + n_k * timestep  # t_end is a multiple of the timestep: this is t_next
         ok = mj.step(u, n_k)
-        return mj.state(), min(t + n_k * timestep, t_end), ok, n_k
+        return mj.state(), min(t_next, t_end), ok, n_k
 
     T, X, U, status, message, t_stop, n_steps, n_rhs = run_held(
         plant, controller, mj.state(), t_end, dt, advance, watch, progress=progress,

@@ -35,23 +35,54 @@ class _Evaluator:
         self.key = None
         self.value = None
         self.refusal = None  # the last SingularStateError of a trial point
+        self.bad = None      # (kind, t) of the last trial point refused, non-finite or failed
+        self.error = None    # the last exception a controller raised (not a refusal)
 
     def __call__(self, t, x):
         key = (t, x.tobytes())
         if key == self.key:
             return self.value
+        x = np.array(x, dtype=float)  # the controller's own contiguous copy (never the solver's)
         try:
             if self.fast is not None:
                 d = self.fast(t, x)
                 u = d.u
             else:
-                u = np.asarray(self.controller.control_unchecked(t, np.ascontiguousarray(x)), dtype=float)
+                u = np.asarray(self.controller.control_unchecked(t, x), dtype=float)
                 d = None
         except SingularStateError as exc:
             self.refusal = exc
             u, d = None, None
+        except Exception as exc:  # noqa: BLE001 - a user's controller or reference failed: a status
+            self.error = exc
+            self.bad = ("error", t)
+            self.key, self.value = key, (None, None)
+            return self.value
+        if u is None:
+            self.bad = ("refused", t)
+        elif not np.all(np.isfinite(u)):
+            self.bad = ("non-finite", t)
         self.key, self.value = key, (u, d)
         return self.value
+
+    def failure(self, watch, t, x, g, why) -> Stop:
+        """The Stop of a collapsed step: the monitor that collapsed (the Watch's diagnosis), else
+        the controller's own refusal or non-finite input beyond t (every trial step past it was
+        rejected), else a solver failure."""
+        stop = watch.diagnose_failure(t, x, g, why)
+        if stop.status is not Status.SOLVER_FAILURE or self.bad is None or self.bad[1] < t:
+            return stop
+        kind, t_bad = self.bad
+        if kind == "error":
+            return Stop(Status.CONTROLLER_ERROR, t, x, f"the controller raised {type(self.error).__name__} "
+                        f"beyond t = {t:.6f} s (last at t = {t_bad:.6f} s): {self.error}")
+        if kind == "refused":
+            exc = self.refusal
+            st = Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
+            return Stop(st, t, x, f"the controller refuses every state a step beyond t = {t:.6f} s reaches "
+                        f"(last at t = {t_bad:.6f} s): {exc}")
+        return Stop(Status.NONFINITE_CONTROL, t, x, f"the control is not finite beyond t = {t:.6f} s (last "
+                    f"non-finite at t = {t_bad:.6f} s): every step past it was rejected")
 
 
 def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", rtol=1e-10,
@@ -91,7 +122,12 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
     bar = progress_bar(progress, t_end - t0, unit="s (sim)")
     solver = None
     try:
+        if hasattr(controller, "reset"):
+            controller.reset()
         u0, _ = ev(t0, x0)
+        if u0 is None and ev.bad and ev.bad[0] == "error":
+            raise Stop(Status.CONTROLLER_ERROR, t0, x0, f"the controller raised {type(ev.error).__name__} at "
+                       f"the initial state: {ev.error}")
         if u0 is None:
             exc = ev.refusal
             raw = getattr(controller, "evaluate_unchecked", None)
@@ -103,6 +139,7 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
                     raise stop
             st = Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
             raise Stop(st, t0, x0, f"the controller refuses the initial state: {exc}")
+        watch.check_input(u0)
         g_prev = monitors(t0, x0)
         stop = watch.check_start(t0, x0, g_prev)
         if stop is not None:
@@ -121,13 +158,13 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
                 why = step_message or "the step size collapsed"
                 if ev.refusal is not None:
                     why = f"{why}; the controller refused a trial point: {ev.refusal}"
-                raise watch.diagnose_failure(solver.t, solver.y, monitors(solver.t, solver.y), why)
+                raise ev.failure(watch, solver.t, solver.y, monitors(solver.t, solver.y), why)
             n_steps += 1
             crawl = crawl + 1 if solver.t - t_old < crawl_h else 0
             if crawl >= CRAWL_STEPS:
                 u_now = ev(solver.t, solver.y)[0]
-                raise watch.diagnose_failure(
-                    solver.t, solver.y, monitors(solver.t, solver.y),
+                raise ev.failure(
+                    watch, solver.t, solver.y, monitors(solver.t, solver.y),
                     f"{CRAWL_STEPS} steps in a row shorter than {crawl_h:.1e} s: the closed loop is too stiff "
                     f"to integrate here (|u| = {np.max(np.abs(u_now)) if u_now is not None else np.inf:.3g})")
             sol = solver.dense_output()

@@ -22,10 +22,13 @@ def held_control(controller, t, x):
     """(u, None) from the controller at a control instant, or (None, Stop) when it refuses
     (singular state) or returns a non-finite input — shared by the sampled loops."""
     try:
-        u = np.asarray(controller.control_unchecked(t, np.ascontiguousarray(x)), dtype=float)
+        u = np.asarray(controller.control_unchecked(t, np.array(x, dtype=float)), dtype=float)
     except SingularStateError as exc:
         status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
         return None, Stop(status, t, x, str(exc))
+    except Exception as exc:  # noqa: BLE001 - a user's controller or reference failed: a status
+        return None, Stop(Status.CONTROLLER_ERROR, t, x,
+                          f"the controller raised {type(exc).__name__} at t = {t:.4f} s: {exc}")
     if not np.all(np.isfinite(u)):
         return None, Stop(Status.NONFINITE_CONTROL, t, x, f"the control became non-finite at t = {t:.4f} s")
     return u, None
@@ -61,7 +64,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)
     """
     dt = 1.0 / sampling.control_rate
-    delay_steps = int(round(sampling.delay / dt))
+    delay_steps = sampling.delay_periods
     noise, dist, limits = sampling.noise, sampling.disturbance, sampling.limits
     std = noise.std_for(plant) if noise is not None else None
     rng = np.random.default_rng(noise.seed) if noise is not None else None
@@ -126,14 +129,14 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
         d = None
         if watch.controller_specs:
             try:
-                d = fast(t, x)
-            except SingularStateError:
+                d = fast(t, np.array(x, dtype=float))
+            except Exception:  # noqa: BLE001 - a refusal (or failure) there: the monitors are undefined
                 return np.full(len(watch.specs), np.nan)
         return watch.values(t, x, u, d)
 
     if hasattr(controller, "reset"):
         controller.reset()
-    n_int = int(np.ceil(t_end / dt - 1e-9))
+    n_int = max(1, int(np.ceil(t_end / dt * (1.0 - 1e-12))))  # at least one (cut) period
     ts, xs, us = [0.0], [np.array(x0, dtype=float)], []
     x = xs[0].copy()
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s{completed}", t_end
@@ -147,9 +150,12 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
             u, stop = held_control(controller, t, xm)
             if stop is not None:
                 raise stop
+            if g_prev is None:
+                watch.check_input(u)
             if limits is not None:
                 u = limits.apply(u)
             if g_prev is None:
+                watch.check_input(u)
                 g_prev = monitors(t, x, u)
                 stop = watch.check_start(t, x, g_prev)
                 if stop is not None:
