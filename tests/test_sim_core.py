@@ -216,3 +216,108 @@ def test_a_plant_that_breaks_the_contract_is_refused_by_name():
         hl.simulate(NoPlant(), ctrl, hl.hover_state([0, 0, 0]), 1.0)
     with pytest.raises(hl.InvalidInputError, match="control_unchecked"):
         hl.simulate(MODEL, object(), hl.hover_state([0, 0, 0]), 1.0)
+
+
+# ---------------------------------------------------------------- found by the reviews
+def test_two_systems_with_one_law_get_two_kernels():
+    """The compiled loop integrates the dynamics in the kernel: a state the output does not see
+    (b' = rate) must not be flown with another system's rate."""
+    import symengine as se
+
+    finals = []
+    for rate in (1, 3):
+        S = hl.ControlAffineSystem.from_fields("demo", ["x", "v", "b"], ["u"],
+                                               lambda s, r=rate: ([s[1], 0, se.Integer(r)], [[0, 1, 0]]))
+        c = hl.LinearizingController(hl.linearize(S, [hl.Layer((S.states[0] - hl.signal("x_d"),), ("u",))]),
+                                     hl.Hover((1, 0, 0)), backend="compiled")
+        a = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0)
+        b = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0, integrator="compiled")
+        np.testing.assert_allclose(b.x_final, a.x_final, atol=1e-9)
+        finals.append(b.x_final[2])
+    np.testing.assert_allclose(finals, [2.0, 6.0], rtol=1e-12)
+
+
+class _Failing:
+    """A user's controller that fails after t = 0.3 s in a chosen way."""
+
+    def __init__(self, how):
+        self.base = hl.HierarchicalController(MODEL, hl.Hover())
+        self.reference, self.how, self.resets = hl.Hover(), how, 0
+
+    def reset(self):
+        self.resets += 1
+
+    def __call__(self, t, x):
+        return self.control_unchecked(t, x)
+
+    def control_unchecked(self, t, x):
+        if t > 0.3:
+            if self.how == "nan":
+                return np.full(4, np.nan)
+            if self.how == "refuse":
+                raise hl.SingularStateError("my own condition")
+            raise ValueError("my reference has no value here")
+        u = self.base.control_unchecked(t, x)
+        if self.how == "mutate":
+            x[:] = 1e3  # a controller that writes into its argument after using it
+        return u
+
+
+@pytest.mark.parametrize("how, status", [("nan", hl.Status.NONFINITE_CONTROL),
+                                         ("refuse", hl.Status.SINGULAR_DECOUPLING),
+                                         ("raise", hl.Status.CONTROLLER_ERROR)])
+def test_a_failing_controller_ends_every_loop_with_one_status(how, status):
+    x0 = hl.hover_state([0, 0, 0])
+    loops = [{}, {"control_rate": 50.0}, {"control_rate": 50.0, "plant": "mujoco"}]
+    for kw in loops:
+        c = _Failing(how)
+        res = hl.simulate(MODEL, c, x0, 1.0, **kw)
+        assert res.status is status, (kw, res.message)
+        assert 0.3 - 1e-9 <= res.t_final <= 0.32 + 1e-12, (kw, res.t_final)  # the SciPy loop crawls up to 0.3
+        assert c.resets == 1 and np.all(np.isfinite(res.x)) and res.t[-1] == res.t_final
+    with pytest.raises(hl.SimulationError) as err:
+        hl.simulate(MODEL, _Failing(how), x0, 1.0, throw=True)
+    assert err.value.result.status is status and len(err.value.result.t) > 1
+
+
+def test_a_controller_cannot_change_the_loops_states():
+    x0 = hl.hover_state([0, 0, 0])
+    ref = hl.simulate(MODEL, hl.HierarchicalController(MODEL, hl.Hover()), x0, 0.25, control_rate=100.0,
+                      delay=0.02)
+    res = hl.simulate(MODEL, _Failing("mutate"), x0, 0.25, control_rate=100.0, delay=0.02)
+    np.testing.assert_array_equal(res.x, ref.x)
+
+
+def test_an_input_of_the_wrong_size_is_refused_before_the_run():
+    class Wrong(_Failing):
+        def control_unchecked(self, t, x):
+            return np.zeros(5)
+
+    for kw in ({}, {"control_rate": 50.0}):
+        with pytest.raises(hl.InvalidInputError, match="shape"):
+            hl.simulate(MODEL, Wrong("x"), hl.hover_state([0, 0, 0]), 1.0, **kw)
+
+
+def test_implicit_solvers_with_the_compiled_backend():
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover((0.1, 0, 0)), backend="compiled")
+    for method in ("Radau", "BDF"):
+        res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 0.5, method=method, rtol=1e-6, atol=1e-9)
+        assert res.ok, res.message
+
+
+def test_a_control_period_longer_than_the_run_is_one_cut_period():
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover((0.1, 0, 0)))
+    x0 = hl.hover_state([0, 0, 0])
+    a = hl.simulate(MODEL, ctrl, x0, 1.0, control_rate=1e-9)
+    b = hl.simulate(MODEL, ctrl, x0, 1.0, control_rate=0.5)
+    assert a.t.tolist() == [0.0, 1.0] and np.any(a.x_final != x0)
+    np.testing.assert_allclose(a.x_final, b.x_final, atol=1e-12)
+
+
+def test_mujoco_never_passes_t_end():
+    pytest.importorskip("mujoco")
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover())
+    with pytest.raises(hl.InvalidInputError, match="multiple"):
+        hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.2345, control_rate=100.0, plant="mujoco")
+    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 0.015, control_rate=100.0, plant="mujoco")
+    assert res.t.tolist() == [0.0, 0.01, 0.015] and res.t_final == 0.015
