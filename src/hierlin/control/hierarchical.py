@@ -167,7 +167,8 @@ class HierarchicalController(LinearizingController):
     _SPECS = (
         MonitorSpec("beta1", Status.SINGULAR_BETA1,
                     "p3 = 0 or (p, R e3) = 0: the load level with the drone or in its rotor plane", sign=1),
-        MonitorSpec("det_beta2", Status.SINGULAR_DECOUPLING, "", sign=1, symbol="det beta2"),
+        MonitorSpec("det_beta2", Status.SINGULAR_DECOUPLING, "the layer-2 decoupling matrix is singular",
+                    sign=1, symbol="det beta2"),
         MonitorSpec("R33", Status.SINGULAR_DECOUPLING, "the thrust lies in the horizontal plane",
                     sign=1, symbol="R(3,3)"),
         MonitorSpec("N1", Status.SINGULAR_DECOUPLING,

@@ -254,7 +254,8 @@ class QuadLoad:
     # ------------------------------------------------------------------ the Plant contract
     _CONSTRAINTS = (UnitNorm(0, 4, "q"), UnitNorm(13, 3, "p"), Orthogonal(13, 16, "(p, omega)"))
     _MONITORS = (MonitorSpec("tension", Status.SLACK_CABLE,
-                             "the cable tension (the cable goes slack)", sign=1, priority=1),)
+                             "in N; at zero the cable goes slack", sign=1,
+                             priority=1),)
 
     def project(self, x) -> np.ndarray:
         """The nearest state on the manifold: q and p scaled to unit norm, omega's component
