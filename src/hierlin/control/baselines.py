@@ -17,7 +17,7 @@ import scipy.linalg
 
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
-from hierlin.references.base import Reference
+from hierlin.references.base import Reference, reference_jet
 from hierlin.quadload.state import quat_to_rot, validate_state
 from hierlin.quadload.flatness import flat_reference
 
@@ -139,7 +139,7 @@ class HoverLQR:
                                     x[7:10] - xr[7:10], x[10:13] - xr[10:13],
                                     x[13:15] - xr[13:15], x[16:18] - xr[16:18]])
             return ur - self.K @ delta
-        r = self.reference.derivatives(float(t), 2)
+        r = reference_jet(self.reference, float(t), 2)
         psi = r[0, 3]
         delta = self._coords(x, psi)
         delta[6:9] -= r[0, 0:3]
@@ -270,7 +270,7 @@ class GeometricController:
 
     def control_unchecked(self, t, x):
         P = self.model.params
-        D = self.reference.derivatives(np.array([float(t)]), 6)
+        D = reference_jet(self.reference, np.array([float(t)]), 6)
         fs = flat_reference(self.reference, float(t), P)
         xr = fs.x[0]
         R = np.array(quat_to_rot(*x[0:4]))

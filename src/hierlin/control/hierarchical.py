@@ -26,7 +26,7 @@ from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
 from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
-from hierlin.references.base import Reference
+from hierlin.references.base import Reference, reference_jet
 from hierlin.status import Status
 from hierlin.control.linearizing import Diagnostics, LinearizingController
 
@@ -197,7 +197,7 @@ class HierarchicalController(LinearizingController):
         diagnostics d of the same point."""
         vals = super().monitor_values(t, x, d)
         q0, q1, q2, q3 = float(x[0]), float(x[1]), float(x[2]), float(x[3])
-        zdd = float(self.reference.derivatives(float(t), 2)[2, 2])
+        zdd = float(reference_jet(self.reference, float(t), 2)[2, 2])
         P = self.model.params
         R11, R21 = 1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 + q0 * q3)
         return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + P.g + zdd,
@@ -209,7 +209,7 @@ class HierarchicalController(LinearizingController):
         """[beta1, det beta2, R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)] along samples, (K, 6)."""
         t = np.asarray(t, dtype=float)
         U, xi, dets = traj if traj is not None else self.trajectory_values(t, X)
-        zdd = self.reference.derivatives(t, 2)[:, 2, 2]
+        zdd = reference_jet(self.reference, t, 2)[:, 2, 2]
         P = self.model.params
         q0, q1, q2, q3 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
         R33 = 1.0 - 2.0 * (q1 ** 2 + q2 ** 2)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import pack_ctx
+from hierlin.references.base import reference_jet
 
 __all__ = ["FastDiagnostics", "PythonEvaluator", "KernelEvaluator"]
 
@@ -98,14 +99,17 @@ class KernelEvaluator(PythonEvaluator):
     def _jet(self, t):
         if self.ref_kind:
             return None
-        return np.ascontiguousarray(self.reference.derivatives(t, self.ref_order), dtype=float)
+        return np.ascontiguousarray(reference_jet(self.reference, t, self.ref_order))
 
     def call(self, t, x):
         """u with the kernel's own state checks, or None (not a plain float64 state, or refused)."""
         if type(x) is not np.ndarray or x.dtype != np.float64 or not x.flags.c_contiguous:
             return None
         if x.ndim == 1:
-            if not isinstance(t, (float, int)) or isinstance(t, bool) or not math.isfinite(t):
+            if type(t) is not float and (not isinstance(t, (float, int)) or isinstance(t, bool)
+                                         or abs(t) > 2 ** 1023):
+                return None  # the general path checks it (and says why)
+            if not math.isfinite(t):
                 return None
             u = np.empty(self.n_inputs)
             rc = self._control(float(t), x, u, self.scratch, self.ctx, 1, None if self._in_c else self._jet(t))

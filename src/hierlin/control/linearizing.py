@@ -34,7 +34,7 @@ from hierlin.engine.linearization import Linearization
 from hierlin.engine.symbolic import parse_signal
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.state import MANIFOLD_TOL, validate_state
-from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference
+from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference, reference_jet
 from hierlin.status import Status
 
 __all__ = ["Diagnostics", "LinearizingController"]
@@ -340,8 +340,9 @@ class LinearizingController:
             check_constraints(self._constraints, x, "x", MANIFOLD_TOL)
         try:
             t_arr = np.asarray(t, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"t must be a real number or an array of times; got {t!r}") from exc
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise InvalidInputError(f"t must be a real number or an array of finite times in s; got "
+                                    f"{str(t)[:40]!s}") from exc
         if not np.all(np.isfinite(t_arr)):
             raise InvalidInputError(f"t must be finite; got {t!r}")
         if x.ndim == 1 and t_arr.ndim != 0:
@@ -550,7 +551,7 @@ class LinearizingController:
 
     def _evaluate_one(self, t: float, x: np.ndarray) -> Diagnostics:
         comps = x.tolist()
-        ref = self.reference.derivatives(t, self._ref_order).tolist()
+        ref = reference_jet(self.reference, t, self._ref_order).tolist()
         vjets: list = [None] * len(self._F)
         u = np.zeros(self._n_inputs)
         xis, vs, betas, dets = [], [], [], []
@@ -601,7 +602,7 @@ class LinearizingController:
         N = x.shape[0]
         comps = list(x.T)
         tb = np.broadcast_to(t, (N,))
-        ref = self.reference.derivatives(tb, self._ref_order)  # (N, K+1, 4)
+        ref = reference_jet(self.reference, tb, self._ref_order)  # (N, K+1, 4)
         vjets: list = [None] * len(self._F)
         u = np.zeros((N, self._n_inputs))
         xis, vs, betas, dets = [], [], [], []

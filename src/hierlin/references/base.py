@@ -24,10 +24,30 @@ from hierlin.errors import InvalidInputError
 from hierlin.references.c_form import ReferenceKind
 
 __all__ = ["Reference", "Saddle", "Hover", "FLAT_OUTPUT_NAMES", "validate_time", "validate_order",
-           "cos_derivatives"]
+           "validate_yaw", "cos_derivatives", "MAX_ABS_YAW"]
 
 #: Column order of a reference's flat outputs.
 FLAT_OUTPUT_NAMES = ("x_d", "y_d", "z_d", "psi_d")
+
+#: The largest |yaw| a reference accepts as a constant, in rad: one full turn. Yaw is in rad;
+#: a value like 90 or 180 is almost certainly in degrees.
+MAX_ABS_YAW = 2 * np.pi
+
+
+def validate_yaw(value, name: str = "yaw") -> float:
+    """A constant yaw angle psi_d in rad as a float, refused (InvalidInputError) unless a finite
+    real number with |psi_d| <= 2 pi (:data:`MAX_ABS_YAW`): yaw is in rad, and a larger value,
+    such as 90 or 180, is almost certainly given in degrees."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not np.isfinite(value):
+        raise InvalidInputError(f"{name} must be a finite number in rad; got {name} = {value!r}")
+    if abs(value) > MAX_ABS_YAW:
+        raise InvalidInputError(
+            f"{name} = {value!r} is more than a full turn (|{name}| <= 2 pi = 6.2832 rad); {name} "
+            f"is in rad, so this looks like degrees: pass math.radians({value!r}) = "
+            f"{np.radians(float(value)):.6g} rad (an angle beyond a turn means the same as its "
+            f"remainder modulo 2 pi)")
+    return float(value)
 
 
 def validate_time(t) -> np.ndarray:
@@ -182,7 +202,7 @@ class Hover(Reference):
     position : tuple of 3 floats
         (x_d, y_d, z_d) in m.
     yaw : float
-        psi_d in rad.
+        psi_d in rad, |yaw| <= 2 pi (a larger value is refused as probably in degrees).
     """
 
     position: tuple = (0.0, 0.0, 0.0)
@@ -192,10 +212,8 @@ class Hover(Reference):
         pos = np.asarray(self.position, dtype=float)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise InvalidInputError(f"position must be 3 finite numbers in m; got {self.position!r}")
-        if not np.isfinite(self.yaw):
-            raise InvalidInputError(f"yaw must be finite (rad); got {self.yaw!r}")
         object.__setattr__(self, "position", tuple(float(v) for v in pos))
-        object.__setattr__(self, "yaw", float(self.yaw))
+        object.__setattr__(self, "yaw", validate_yaw(self.yaw))
 
     def c_form(self) -> tuple[int, np.ndarray]:
         """``(ReferenceKind.HOVER, [x, y, z, yaw])``."""
@@ -208,3 +226,25 @@ class Hover(Reference):
         out[..., 0, :3] = self.position
         out[..., 0, 3] = self.yaw
         return out
+
+
+def reference_jet(reference, t, order: int) -> np.ndarray:
+    """``reference.derivatives(t, order)`` checked: the shape the Reference contract promises,
+    ``np.shape(t) + (order + 1, len(output_names))``, and finite values — a user's reference
+    that returns another shape or NaN is refused here, naming it, instead of failing deep in a
+    law (an IndexError, or NaN read as a singular state)."""
+    out = reference.derivatives(t, order)
+    names = getattr(reference, "output_names", FLAT_OUTPUT_NAMES)
+    want = np.shape(t) + (order + 1, len(names))
+    arr = np.asarray(out, dtype=float) if isinstance(out, np.ndarray) or out is not None else None
+    if arr is None or arr.shape != want:
+        raise InvalidInputError(
+            f"{type(reference).__name__}.derivatives(t, {order}) must return an array of shape {want} "
+            f"(derivatives 0..{order} of {tuple(names)}); got {np.shape(out) if out is not None else None}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        tb = float(np.ravel(np.asarray(t, dtype=float))[bad[0]]) if np.ndim(t) else float(t)
+        raise InvalidInputError(
+            f"{type(reference).__name__}.derivatives returned a non-finite value at t = {tb:.6g} s "
+            f"(derivative {bad[-2]} of {names[bad[-1]]}); a reference must be finite where it is used")
+    return arr

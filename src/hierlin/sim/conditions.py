@@ -21,6 +21,12 @@ __all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "Sampl
            "MujocoOptions"]
 
 
+def _seed(name, v):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+        raise InvalidInputError(f"{name} must be a nonnegative integer (NumPy's SeedSequence entropy); "
+                                f"got {name} = {v!r}")
+
+
 def _positive(name, v, *, allow_inf=False):
     ok = not isinstance(v, bool) and isinstance(v, (int, float, np.floating, np.integer)) \
         and (np.isfinite(v) or (allow_inf and v == np.inf)) and v > 0
@@ -83,6 +89,10 @@ class MeasurementNoise:
     cable_rate: float = 0.0
     seed: int = 0
 
+    def __post_init__(self):
+        self.std()
+        _seed("seed", self.seed)
+
     def std_for(self, plant) -> np.ndarray:
         """The per-state standard deviations for ``plant``: the blocks above for the quad-load
         layout (``plant.state_names`` of :class:`~hierlin.quadload.model.QuadLoad`)."""
@@ -131,6 +141,20 @@ class Disturbance:
     random_hold: float = 0.1
     seed: int = 0
     _table: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        for name in ("load", "drone", "gust_load", "gust_drone"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise InvalidInputError(f"{name} must be 3 finite forces in N (world frame); got {getattr(self, name)!r}")
+        for name in ("gust_start", "random_load", "random_drone"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or (name != "gust_start" and v < 0):
+                raise InvalidInputError(f"{name} must be finite{'' if name == 'gust_start' else ' and nonnegative'}; "
+                                        f"got {name} = {v!r}")
+        for name in ("gust_duration", "random_hold"):
+            _positive(name, getattr(self, name))
+        _seed("seed", self.seed)
 
     def forces(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         F_L = np.array(self.load, dtype=float)

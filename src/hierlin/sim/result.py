@@ -138,6 +138,22 @@ def _plant_monitor(plant, name, ts, X, U):
     return vals[:, names.index(name)]
 
 
+def _evaluable(controller, ts, X, u_applied, status):
+    """The controller's trajectory values at the samples; for a run that ended because the law
+    (its reference) failed, the samples where it still evaluates (the failing last ones are
+    dropped: their law values do not exist; t_final and x_final keep the stop)."""
+    n = len(ts)
+    while True:
+        try:
+            traj = controller.trajectory_values(ts[:n], X[:n])
+            break
+        except Exception:  # noqa: BLE001 - the failure the run ended with; re-raised if it did not
+            if status is Status.COMPLETED or n <= 1:
+                raise
+            n -= 1
+    return traj, ts[:n], X[:n], None if u_applied is None else u_applied[:n]
+
+
 def make_result(plant, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps,
                 n_rhs, throw, u_applied=None, traj=None) -> SimulationResult:
     """The result of a run from its samples (every loop ends here). With linearized
@@ -148,7 +164,9 @@ def make_result(plant, controller, ts, X, status, message, t_stop, x_stop, setti
     ts = np.asarray(ts, dtype=float)
     X = np.asarray(X, dtype=float).reshape(len(ts), -1)
     if hasattr(controller, "closed_loop") and hasattr(controller, "trajectory_values") and len(ts):
-        u_ctrl, xi, dets = traj if traj is not None else controller.trajectory_values(ts, X)
+        if traj is None:
+            traj, ts, X, u_applied = _evaluable(controller, ts, X, u_applied, status)
+        u_ctrl, xi, dets = traj
         linear = tuple(linear_response(M, a[0], ts - ts[0]) for M, a in zip(controller.closed_loop, xi))
         h = np.stack([a[:, 0] for a in xi], axis=-1)
         Lh = np.stack([a[:, 0] for a in linear], axis=-1)

@@ -130,8 +130,12 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
         if watch.controller_specs:
             try:
                 d = fast(t, np.array(x, dtype=float))
-            except Exception:  # noqa: BLE001 - a refusal (or failure) there: the monitors are undefined
-                return np.full(len(watch.specs), np.nan)
+            except SingularStateError as exc:  # the law refuses the true state: that ends the run
+                st = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
+                raise Stop(st, t, x, str(exc)) from None
+            except Exception as exc:  # noqa: BLE001 - a user's law or reference failed there
+                raise Stop(Status.CONTROLLER_ERROR, t, x,
+                           f"the controller raised {type(exc).__name__} at t = {t:.4f} s: {exc}") from None
         return watch.values(t, x, u, d)
 
     if hasattr(controller, "reset"):
