@@ -58,14 +58,19 @@ def test_held_law_error_grows_with_the_period(model, ctrl7):
 
 def test_sampled_data_variant_at_100_hz(model, ctrl7):
     """Within 1 cm of the ideal closed loop over the last period at 100 Hz (measured 7.8 mm),
-    second order in the period, and its tracking error no worse than the ideal law's + 1 mm."""
+    second order in the period: halving the period (50 -> 100 Hz) divides the distance by 4
+    (measured 31.6 mm -> 7.77 mm, ratio 4.06; first order would give 2), and its tracking error
+    no worse than the ideal law's + 1 mm."""
     x0 = hl.paper_initial_state()
-    sd = SampledDataController(ctrl7, 100)
-    res = hl.simulate(model, sd, x0, t_end=21.0, control_rate=100)
-    ideal = analytic_solution(ctrl7, x0, res.t)
-    sel = res.t >= 14
-    dev = np.linalg.norm(res.x[sel, 7:10] - ideal.x[sel, 7:10], axis=1).max()
-    assert dev <= 1e-2
+    devs = {}
+    for rate in (50, 100):
+        res = hl.simulate(model, SampledDataController(ctrl7, rate), x0, t_end=21.0, control_rate=rate)
+        assert res.status is hl.Status.COMPLETED
+        ideal = analytic_solution(ctrl7, x0, res.t)
+        sel = res.t >= 14
+        devs[rate] = np.linalg.norm(res.x[sel, 7:10] - ideal.x[sel, 7:10], axis=1).max()
+    assert devs[100] <= 1e-2
+    assert 3.5 < devs[50] / devs[100] < 4.6
     ideal_err = np.linalg.norm(ideal.h[sel, 0:3], axis=1).max()
     assert res.tracking_error(14.0).max() <= ideal_err + 1e-3
 
@@ -92,11 +97,20 @@ def test_hover_lqr_tracks_the_saddle_with_feedforward(model):
     assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 3.0
 
 
-def test_limits_noise_disturbance_and_mismatch(model, ctrl7):
+def test_limits_noise_and_delay(model, ctrl7):
+    """Actuator limits that bind, seeded noise, and a delay whose effect is checked input by
+    input (the constant force and the model mismatch have their own tests below)."""
     x0 = hl.paper_initial_state()
-    lim = ActuatorLimits(f_max=4.0, M_max=0.05)
+    # limits that bind: unlimited, the first 3 s ask for up to 4.70 N and |M1| 0.0048 N m
+    lim = ActuatorLimits(f_max=4.0, M_max=0.002)
     res = hl.simulate(model, ctrl7, x0, t_end=3.0, control_rate=500, limits=lim)
-    assert res.u[:, 0].max() <= 4.0 + 1e-12 and np.abs(res.u[:, 1:]).max() <= 0.05 + 1e-12
+    assert res.u[:, 0].max() <= 4.0 and np.abs(res.u[:, 1:]).max() <= 0.002
+    assert np.any(res.u[:, 0] == 4.0) and np.any(np.abs(res.u[:, 1]) == 0.002)  # both bind
+    # the applied input is the law at the sampled state, clipped: the same numbers recomputed
+    k = np.arange(len(res.t) - 1)  # the last sample repeats the last held input
+    law = np.array([ctrl7.control_unchecked(res.t[i], res.x[i]) for i in k])
+    np.testing.assert_allclose(res.u[k], np.array([lim.apply(u) for u in law]), rtol=0, atol=1e-12)
+    assert np.abs(law - res.u[k]).max() > 1e-3  # and the clipping changed it
     noisy = dict(control_rate=200, noise=MeasurementNoise(position=0.01, attitude=1e-3, seed=3))
     a = hl.simulate(model, ctrl7, x0, t_end=2.0, **noisy)
     b = hl.simulate(model, ctrl7, x0, t_end=2.0, **noisy)
@@ -104,19 +118,69 @@ def test_limits_noise_disturbance_and_mismatch(model, ctrl7):
     c = hl.simulate(model, ctrl7, x0, t_end=2.0, control_rate=200,
                     noise=MeasurementNoise(position=0.01, attitude=1e-3, seed=4))
     assert np.abs(c.x - a.x).max() > 0
-    # a constant push on the load shifts it: the law has no integral action, and the paper's
-    # soft position gains (Q = I) make the offset large: measured 6.43 m for 0.01 N at hover
-    hover = hl.HierarchicalController(model, hl.Hover(position=(0, 0, 0)))
-    d = hl.simulate(model, hover, x0, t_end=40.0, control_rate=500,
-                    disturbance=Disturbance(load=(0.01, 0.0, 0.0)))
-    assert d.status is hl.Status.COMPLETED and 1.0 < d.h[-1, 1] < 20.0
-    assert abs(d.h[-1, 1] - d.h[-200, 1]) < 1e-2  # settled
-    # model mismatch: the plant's load is 20 % heavier than the controller believes
-    heavy = hl.QuadLoad(hl.QuadLoadParams(m_L=0.12))
-    m = hl.simulate(heavy, SampledDataController(ctrl7, 200), x0, t_end=21.0, control_rate=200)
-    assert m.status is hl.Status.COMPLETED and m.settings["params"]["m_L"] == 0.12
+    # delay: the input applied at t_k is the law at the state of t_k - delay (2 periods at 200 Hz)
     e = hl.simulate(model, ctrl7, x0, t_end=2.0, control_rate=200, delay=0.01)
     assert e.settings["delay"] == 0.01 and e.status is hl.Status.COMPLETED
+    k = np.arange(len(e.t) - 1)
+    delayed = np.array([ctrl7.control_unchecked(e.t[i], e.x[max(0, i - 2)]) for i in k])
+    np.testing.assert_allclose(e.u[k], delayed, rtol=0, atol=1e-12)
+    undelayed = np.array([ctrl7.control_unchecked(e.t[i], e.x[i]) for i in k])
+    assert np.abs(undelayed - e.u[k]).max() > 1e-3  # a no-op delay would fail the line above
+
+
+def test_constant_force_offset_equals_the_linear_closed_loop(model):
+    """A constant push on the load shifts it: the law has no integral action. In the linear
+    coordinates the force enters as xi' = (A + B F) xi + E d, so the steady state is
+    xi = -(A + B F)^-1 E d. E is the force's effect on the controller's coordinates at hover:
+    for a force d along x on the load, 1/m_L on x_L'', -g/(l m_L) on x_L^(4) (the cable swings)
+    and (g/l)^2 m/(m_B m_L) on x_L^(6), where m = m_B + m_L (checked here against the
+    controller's own coordinates by central differences). With the paper's soft Q = I gains:
+    642.02 m per N. The simulation at 0.01 N settles at 6.42776 m against 6.42022 m predicted:
+    the gap, 1.17e-3 relative, is the second-order term (4.69e-3 at 0.02 N, four times as
+    much), so the linear prediction is required to hold to 2e-3 relative; a missing or a
+    wrongly scaled force fails it."""
+    import scipy.linalg
+
+    P = model.params
+    hover = hl.HierarchicalController(model, hl.Hover(position=(0, 0, 0)))
+    xh = hl.hover_state([0.0, 0.0, 0.0])
+
+    def xi(x):
+        return np.concatenate([np.asarray(a) for a in hover.diagnostics(0.0, x).xi])
+
+    G = model.force_terms(xh, np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    E_fd = (xi(xh + 1e-6 * G) - xi(xh - 1e-6 * G)) / 2e-6
+    w2 = P.g / P.l
+    E = np.zeros(16)
+    E[[3, 5, 7]] = np.array([1.0, -w2, w2**2 * (P.m_B + P.m_L) / P.m_B]) / P.m_L  # the x_L block: 2..7
+    np.testing.assert_allclose(E_fd, E, rtol=1e-6, atol=1e-6 * np.abs(E).max())
+    steady = -np.linalg.solve(scipy.linalg.block_diag(*hover.closed_loop), E)
+    assert steady[2] == pytest.approx(642.02, abs=0.01)
+    force = 0.01
+    # sample-and-hold at 100 Hz with one RK4 step per period: at rest the held input is the
+    # continuous one, so the equilibrium is the continuous law's
+    d = hl.simulate(model, hover, hl.paper_initial_state(), t_end=40.0, control_rate=100,
+                    max_substep=0.01, disturbance=Disturbance(load=(force, 0.0, 0.0)))
+    assert d.status is hl.Status.COMPLETED
+    assert abs(d.h[-1, 1] - d.h[-100, 1]) < 1e-5  # settled: moved < 10 um in the last second
+    assert d.h[-1, 1] == pytest.approx(steady[2] * force, rel=2e-3)
+    assert abs(d.h[-1, 2]) < 1e-9 and abs(d.h[-1, 0]) < 2e-3  # no y offset; z of second order (6.8e-4)
+
+
+def test_heavier_load_than_modelled_sags_by_the_predicted_amount(model):
+    """Model mismatch: the plant's load is 20 % heavier than the controller believes. At rest
+    the extra weight dm g acts as a vertical force on the load; layer 1 (z_L, relative degree 2,
+    gain F1 = [-1, -sqrt 3]) sets f = m (g + v) with v = F1[0] z, so the load hangs at
+    z = dm g / (m F1[0]) = -0.654 m. A plant that ignored the mismatch would hover at 0."""
+    hover = hl.HierarchicalController(model, hl.Hover(position=(0, 0, 0)))
+    P = model.params
+    heavy = hl.QuadLoad(hl.QuadLoadParams(m_L=1.2 * P.m_L))
+    res = hl.simulate(heavy, hover, hl.paper_initial_state(), t_end=30.0)
+    assert res.status is hl.Status.COMPLETED and res.settings["params"]["m_L"] == pytest.approx(0.12)
+    predicted = 0.2 * P.m_L * P.g / ((P.m_B + P.m_L) * hover.gains[0][0])
+    assert predicted == pytest.approx(-0.654)
+    assert res.h[-1, 0] == pytest.approx(predicted, abs=1e-6)
+    np.testing.assert_allclose(res.h[-1, 1:], 0.0, atol=1e-9)
 
 
 def test_compare_quick(tmp_path):

@@ -32,3 +32,76 @@ def test_cli_montecarlo(tmp_path, capsys):
                  "--out", str(tmp_path)]) == 0
     assert "2/2 completed" in capsys.readouterr().out
     assert len((tmp_path / "montecarlo.csv").read_text().splitlines()) == 3
+
+
+QUICK = MonteCarloSpec(controller="sampled-data", t_end=0.3, rate=100.0, settle=0.1)
+
+
+def test_stream_resume_and_foreign_streams(tmp_path):
+    """Every finished sample is in the stream as it finishes; a resumed run reads them back
+    (a last line cut by a kill is dropped) and returns the rows of an uninterrupted run."""
+    import json
+
+    from hierlin.errors import InvalidInputError
+
+    stream = tmp_path / "s.jsonl"
+    full = monte_carlo(QUICK, 3, seed=5, executor="serial", stream=stream)
+    lines = stream.read_text().splitlines()
+    assert len(lines) == 4 and json.loads(lines[0])["n"] == 3
+    assert [json.loads(line) for line in lines[1:]] == full
+    stream.write_text("\n".join(lines[:2]) + "\n" + lines[2][:17])  # killed while writing sample 1
+    calls = []
+    import hierlin.studies.montecarlo as mc
+
+    real = mc.run_sample
+    mc.run_sample = lambda *a: calls.append(a[1]) or real(*a)
+    try:
+        again = monte_carlo(QUICK, 3, seed=5, executor="serial", stream=stream, resume=True)
+    finally:
+        mc.run_sample = real
+    assert again == full and calls == [1, 2]  # sample 0 was read back, not run again
+    assert stream.read_text().splitlines()[1:] == lines[1:]  # the cut line was cut off first
+    with pytest.raises(InvalidInputError, match="started with seed = 5"):
+        monte_carlo(QUICK, 3, seed=6, executor="serial", stream=stream, resume=True)
+    with pytest.raises(InvalidInputError, match="started with spec"):
+        monte_carlo(MonteCarloSpec(t_end=0.2), 3, seed=5, executor="serial", stream=stream, resume=True)
+    stream.write_text(lines[0] + "\n" + '{"i": 7}\n')
+    with pytest.raises(InvalidInputError, match="line 2 is not a sample of this run"):
+        monte_carlo(QUICK, 3, seed=5, executor="serial", stream=stream, resume=True)
+
+
+def test_bad_seed_and_counts():
+    from hierlin.errors import InvalidInputError
+
+    for kw, match in (({"seed": -1}, "seed must be a nonnegative integer"), ({"seed": 1.5}, "seed"),
+                      ({"retries": -1}, "retries"), ({"executor": "gpu"}, "executor"),
+                      ({"workers": 0}, "workers")):
+        with pytest.raises(InvalidInputError, match=match):
+            monte_carlo(QUICK, 2, **kw)
+
+
+def _dies_on_sample_1(spec_d, i, entropy):
+    """A worker that dies (as if killed) whenever it runs sample 1."""
+    import os
+
+    from hierlin.studies.montecarlo import _REAL_RUN_SAMPLE
+
+    if i == 1:
+        os._exit(9)
+    return _REAL_RUN_SAMPLE(spec_d, i, entropy)
+
+
+def test_a_sample_that_always_kills_its_worker_is_given_up_after_the_retries(tmp_path, monkeypatch):
+    """The other samples finish and stay in the stream; the error names the sample."""
+    import json
+
+    import hierlin.studies.montecarlo as mc
+    from hierlin.errors import HierlinError
+
+    monkeypatch.setattr(mc, "_REAL_RUN_SAMPLE", mc.run_sample, raising=False)
+    monkeypatch.setattr(mc, "run_sample", _dies_on_sample_1)
+    stream = tmp_path / "s.jsonl"
+    with pytest.raises(HierlinError, match=r"samples \[1\] lost their worker process 2 times when run alone"):
+        monte_carlo(QUICK, 4, seed=3, executor="local", workers=2, retries=1, stream=stream)
+    kept = sorted(json.loads(line)["i"] for line in stream.read_text().splitlines()[1:])
+    assert kept == [0, 2, 3]  # its neighbours in the pool were run again, not given up

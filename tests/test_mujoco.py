@@ -43,13 +43,26 @@ def test_open_loop_agrees_with_the_ode(plant, model):
 
 
 def test_saddle_flight_in_mujoco(model, ctrl7):
-    """The sampled-data law flies the T = 7 saddle in MuJoCo at 500 Hz and converges: its
-    last-period error equals the ODE run's (1.84 cm, the transient of the ideal law itself)."""
+    """The sampled-data law flies the T = 7 saddle in MuJoCo at 500 Hz and converges, and the
+    flight equals the ODE plant's sample-and-hold run with the same law, instant by instant:
+    both integrate eqs. (1)-(7) by RK4 at 1 ms with the same held inputs, so they differ by
+    the two formulations' integration and rounding errors only (the open loop agrees to 1.4e-8
+    over 2 s; measured here 3.5e-7 in the state over 21 s, 5e-8 in u). Bounded at 1e-5, five
+    orders below the 1.84 cm last-period error (the ideal law's own transient), which the two
+    runs share to 1e-6 m."""
     sd = SampledDataController(ctrl7, 500)
     res = hl.simulate(model, sd, hl.paper_initial_state(), t_end=21.0, plant="mujoco", control_rate=500)
+    ode = hl.simulate(model, sd, hl.paper_initial_state(), t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.settings["plant"] == "mujoco"
+    assert ode.status is hl.Status.COMPLETED and ode.settings.get("plant") != "mujoco"
+    np.testing.assert_allclose(res.t, ode.t, rtol=0, atol=1e-12)
+    x_mj, x_ode = res.x.copy(), ode.x.copy()
+    x_mj[:, 0:4] *= np.sign(np.sum(x_mj[:, 0:4] * x_ode[:, 0:4], axis=1))[:, None]  # q and -q: one attitude
+    assert np.abs(x_mj - x_ode).max() < 1e-5
+    assert np.abs(res.u - ode.u).max() < 1e-5
     err = res.tracking_error(14.0).max()
     assert err < 0.025
+    assert err == pytest.approx(ode.tracking_error(14.0).max(), abs=1e-6)
     assert res.tracking_error(20.0).max() < res.tracking_error(14.0)[:10].max()  # still converging
     assert np.all(res.tension > 0)
 

@@ -54,3 +54,36 @@ def test_cli_simulate(tmp_path, capsys):
     assert "relative degrees  ((2,), (6, 6, 2))" in out
     s = json.loads((tmp_path / "simulate.json").read_text())
     assert s["status"] == "completed" and s["t_end"] == 2.0
+
+
+def test_a_failing_rerun_leaves_the_old_folder_whole(reproduced, tmp_path, monkeypatch):
+    """``reproduce --force`` writes into a hidden folder beside the output and swaps it in at
+    the end: a run that fails after writing figures 2 and 3 changes nothing (before, the new
+    fig2/fig3 sat beside the old rest, a mix that looked complete)."""
+    import shutil
+
+    import hierlin.studies.reproduce as rp
+
+    out = tmp_path / "out"
+    shutil.copytree(reproduced, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    stages = []
+
+    def fail(*args, **kwargs):
+        stages.extend(sorted(f.name for f in p.iterdir()) for p in tmp_path.iterdir()
+                      if p.name.startswith(".out.stage."))
+        raise RuntimeError("the sweep failed")
+
+    monkeypatch.setattr(rp, "period_sweep", fail)
+    with pytest.raises(RuntimeError, match="the sweep failed"):
+        rp.reproduce(out, force=True)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert stages == [["fig2.npz", "fig2.png", "fig3.npz", "fig3.png"]]  # written, then dropped
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # the staging folder is gone
+
+
+def test_foreign_files_are_refused_before_the_work(tmp_path, capsys):
+    (tmp_path / "mine.txt").write_text("keep me\n")
+    assert main(["reproduce", "--out", str(tmp_path), "--force"]) == 2
+    assert "holds files that reproduce does not write (mine.txt)" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["mine.txt"]

@@ -45,10 +45,37 @@ BAD = [
     ("bool-as-number", '[reference]\nkind = "saddle"\nperiod = true\n[run]\nt_end = 1.0\n', "period must be"),
     ("bad-value", '[reference]\nkind = "saddle"\nperiod = -1.0\n[run]\nt_end = 1.0\n', "period must be positive"),
     ("bad-vehicle", '[vehicle]\nm_B = 0.0\n[reference]\nkind = "saddle"\n[run]\nt_end = 1.0\n', r"\[vehicle\]"),
-    ("bad-state", '[reference]\nkind = "saddle"\n[initial]\nstate = "upside-down"\n[run]\nt_end = 1.0\n', "initial.state"),
+    ("bad-state", '[reference]\nkind = "saddle"\n[initial]\nstate = "upside-down"\n[run]\nt_end = 1.0\n', r"\[initial\] state"),
     ("not-toml", 'reference = [\n', "not valid TOML"),
     ("sd-without-rate", '[reference]\nkind = "saddle"\n[controller]\nkind = "sampled-data"\n[run]\nt_end = 1.0\n', "control_rate"),
     ("expression", '[reference]\nkind = "saddle"\nperiod = "2*3.5"\n[run]\nt_end = 1.0\n', "must be int or float"),
+    # list shapes and numbers inside lists (were IndexError/TypeError or numpy messages without the key)
+    ("points-flat", '[reference]\nkind = "waypoints"\npoints = [1, 2, 3]\n[run]\nt_end = 1.0\n',
+     r"\[reference\] points must be a list of rows \[x, y, z\]"),
+    ("points-strings", '[reference]\nkind = "waypoints"\npoints = [["a", 0, 0], [1, 0, 0]]\n[run]\nt_end = 1.0\n',
+     r"\[reference\] points must be rows of numbers; row 0, entry 0: got str 'a'"),
+    ("times-strings", '[reference]\nkind = "waypoints"\npoints = [[0, 0, 0], [1, 0, 0]]\ntimes = ["0", 1]\n'
+     '[run]\nt_end = 1.0\n', r"\[reference\] times must be a list of numbers.*entry 0: got str '0'"),
+    ("center-strings", '[reference]\nkind = "circle"\ncenter = ["0", 0]\n[run]\nt_end = 1.0\n',
+     r"\[reference\] center must be a list of numbers"),
+    ("ragged", '[reference]\nkind = "waypoints"\npoints = [[0, 0, 0], [1, 0], [2, 0, 0]]\n[run]\nt_end = 1.0\n',
+     r"\[reference\] points must be rows of one length .* \(ragged\)"),
+    ("29-digits", '[reference]\nkind = "saddle"\nperiod = 12345678901234567890123456789\n[run]\nt_end = 1.0\n',
+     r"\[reference\] period must be int or float; got an integer of 29 digits"),
+    ("max-step-0", '[reference]\nkind = "saddle"\n[solver]\nmax_step = 0\n[run]\nt_end = 1.0\n',
+     r"\[solver\] max_step must be a positive int or float; got 0"),
+    ("t-end-1e15", '[reference]\nkind = "saddle"\n[run]\nt_end = 1e15\n',
+     r"run.t_end / run.dt \(dt = 0.01 s by default\) = 1e\+17 samples to record .*shorten run.t_end"),
+    ("rate-samples", '[reference]\nkind = "saddle"\n[plant]\ncontrol_rate = 1e6\n[run]\nt_end = 10.0\n',
+     r"run.t_end \* plant.control_rate = 1e\+07 samples"),
+    ("offset-nan", '[reference]\nkind = "saddle"\n[initial]\noffset = [nan, 0, 0]\n[run]\nt_end = 1.0\n',
+     r"\[initial\] offset must be a list of 3 numbers.*NaN and infinities are not accepted"),
+    ("state-short", '[reference]\nkind = "saddle"\n[initial]\nstate = [1, 0]\n[run]\nt_end = 1.0\n',
+     r"\[initial\] state must be .* 19 numbers.*got 2 entries"),
+    ("gains-string-entry", '[reference]\nkind = "saddle"\n[controller]\ngains = [[-1, "a"]]\n[run]\nt_end = 1.0\n',
+     r"\[controller\] gains must be rows of numbers; row 0, entry 1"),
+    ("delay-negative", '[reference]\nkind = "saddle"\n[plant]\ncontrol_rate = 100\ndelay = -0.1\n[run]\nt_end = 1.0\n',
+     r"\[plant\] delay must be a nonnegative int or float"),
 ]
 
 
@@ -59,6 +86,45 @@ def test_strict_parser(tmp_path, name, text, match):
     with pytest.raises(ScenarioError, match=match) as err:
         load_scenario(path).build()
     assert str(path) in str(err.value)
+
+
+RAW = [
+    ("folder", None, "is a folder; pass the scenario's .toml file itself"),
+    ("not-utf8", b'[reference]\nkind = "saddle"\n# caf\xe9\n[run]\nt_end = 1.0\n',
+     r"not UTF-8 text \(byte 0xe9 at offset 33, line 3\); TOML files are UTF-8"),
+    ("deep-nesting", b'[reference]\nkind = "saddle"\n[run]\nt_end = 1.0\n[output]\ncsv = ' + b"[" * 100_000
+     + b"]" * 100_000 + b"\n", "nested too deeply"),
+    ("huge", b"# " + b"x" * (1 << 20) + b"\n", "larger than 1024 KiB"),
+]
+
+
+@pytest.mark.parametrize("name, content, match", RAW, ids=[r[0] for r in RAW])
+def test_unreadable_files(tmp_path, name, content, match):
+    """A folder, bytes that are not UTF-8, 100,000-deep nesting (IsADirectoryError,
+    UnicodeDecodeError, RecursionError before): a ScenarioError naming the file."""
+    path = tmp_path / f"{name}.toml"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ScenarioError, match=match) as err:
+        load_scenario(path)
+    assert str(path) in str(err.value)
+
+
+def test_out_is_checked_before_the_run(tmp_path, monkeypatch):
+    import hierlin.studies.scenario as scenario
+
+    monkeypatch.setattr(scenario, "simulate", lambda *a, **k: pytest.fail("simulated before checking --out"))
+    path = tmp_path / "s.toml"
+    path.write_text('[reference]\nkind = "hover"\n[run]\nt_end = 0.1\n')
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(hl.InvalidInputError, match="is an existing file, not a folder"):
+        run_scenario(path, tmp_path / "file")
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "result.json").write_text("{}")
+    with pytest.raises(hl.HierlinError, match="already holds result.json; pass --force"):
+        run_scenario(path, tmp_path / "o")
 
 
 def test_animate_writes_a_gif(tmp_path):

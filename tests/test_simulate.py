@@ -1,4 +1,5 @@
 import json
+import re
 
 import numpy as np
 import pytest
@@ -64,11 +65,15 @@ def test_transient_from_eq18_at_T6_meets_R33(model):
 
 def test_free_fall_reference_stops_at_N1(model):
     """A hover reference far below the load: v1 = -h1 - ... asks for more downward acceleration
-    than gravity, N1 = v1 + g + z_d'' < 0 at once: the cable cannot stay taut."""
+    than gravity, N1 = v1 + g + z_d'' < 0 at once: the cable cannot stay taut. The run starts on
+    the singular side of N1, a condition of the decoupling matrix (det beta2 has N1 as a factor),
+    so it ends at t = 0 with SINGULAR_DECOUPLING, naming N1 first among the violated conditions
+    (zero thrust and the tension follow from it)."""
     ctrl = hl.HierarchicalController(model, hl.Hover(position=(0, 0, -20.0)))
     res = hl.simulate(model, ctrl, hl.paper_initial_state(), t_end=5.0)
-    assert res.status in (hl.Status.SINGULAR_DECOUPLING, hl.Status.SLACK_CABLE)
+    assert res.status is hl.Status.SINGULAR_DECOUPLING
     assert res.t_final == 0.0
+    assert re.search(r"the initial state is singular: N1 \(", res.message), res.message  # N1 listed first
 
 
 def test_bad_simulation_arguments(model, ctrl7):

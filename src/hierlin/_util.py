@@ -6,23 +6,38 @@ The content is written to a fresh temporary file beside the target, created excl
 such as ``X.tmp`` is ever opened), flushed and fsynced, and then renamed over the target with
 ``os.replace``. A reader therefore sees the old file or the new one, never half of one; a
 symbolic link at the target is replaced by the new regular file, never followed; and when the
-write fails the temporary file is removed and the old target is left as it was.
+write fails the temporary file is removed and the old target is left as it was. The temporary's
+name carries the writer's process id (``.NAME.PID.XXXXXXXX.tmp``), so that one left behind by a
+killed process can be told from one being written (:func:`remove_stale_temporaries`).
+
+Beside it: :func:`check_output_dir` and :func:`check_output_file` check an output path before
+any work is done (the command line's ``--out``); :class:`AppendLog` appends complete lines to a
+log that survives a crash (the Monte Carlo stream of finished samples); :func:`staged_dir` fills
+a fresh sibling folder and swaps it in whole (``hierlin reproduce``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import json
 import os
+import re
+import shutil
+import stat
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from hierlin.errors import InvalidInputError
+
 __all__ = ["progress_bar", "atomic_write", "write_text_atomic", "write_json_atomic",
-           "write_csv_atomic", "save_npz_atomic", "save_figure_atomic"]
+           "write_csv_atomic", "save_npz_atomic", "save_figure_atomic", "check_output_dir",
+           "check_output_file", "remove_stale_temporaries", "AppendLog", "read_log_lines",
+           "staged_dir"]
 
 
 def progress_bar(enabled: bool, total, *, unit: str = "it"):
@@ -92,13 +107,13 @@ def atomic_write(path, write, *, text: bool = False, encoding: str = "utf-8") ->
 
     Notes
     -----
-    The temporary is created by ``tempfile.mkstemp(dir=target.parent, prefix="." + name + ".")``
-    (exclusively, under a random name), gets the permissions a new file would get from the
+    The temporary is created by ``tempfile.mkstemp(dir=target.parent,
+    prefix="." + name + "." + pid + ".")`` (exclusively, under a random name), gets the permissions a new file would get from the
     umask, is fsynced before ``os.replace`` and removed when ``write`` raises; the exception
     propagates and the old target is unchanged.
     """
     target = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp")
     try:
         if hasattr(os, "fchmod"):
             os.fchmod(fd, _FILE_MODE)
@@ -215,3 +230,389 @@ def save_figure_atomic(path, fig, *, close: bool = True, **savefig_kwargs) -> Pa
             import matplotlib.pyplot as plt
 
             plt.close(fig)
+
+
+def _invalid(message: str) -> InvalidInputError:
+    return InvalidInputError(message)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def _name_max(folder) -> int:
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return 255
+
+
+_PROBE = "hierlin-probe"
+
+
+def _cannot_write(folder: Path) -> str | None:
+    """Why a new file cannot be created in ``folder`` (None: it can). Tried for real: a probe
+    file is created exclusively and removed, so read-only mounts and full disks are seen."""
+    with contextlib.suppress(OSError):
+        remove_stale_temporaries(folder, (_PROBE,))  # a probe left by a killed process
+    try:
+        fd, name = tempfile.mkstemp(dir=folder, prefix=f".{_PROBE}.{os.getpid()}.", suffix=".tmp")
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(name)
+    return None
+
+
+def check_output_dir(path, *, names=(), force: bool = False, option: str = "--out") -> Path:
+    """Check, before any work, that ``path`` can be an output folder; nothing is created.
+
+    Parameters
+    ----------
+    path : str or path
+        The folder; it is created later when missing.
+    names : sequence of str
+        Files the work will write into it: one that exists already needs ``force``, and one that
+        is a folder is refused.
+    force : bool
+        Existing files in ``names`` may be overwritten.
+    option : str
+        How the caller names the path in messages (e.g. ``"--out"``).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    InvalidInputError
+        ``path`` is an existing file or a dangling link, lies under a file, has a component
+        longer than the file system allows, its nearest existing folder is not writable, or it
+        holds one of ``names`` (without ``force``) or a folder of that name.
+    """
+    if path is None or not str(path).strip():
+        raise _invalid(f"{option} must name a folder; got {path!r}")
+    target = Path(path)
+    existing = target
+    missing = []
+    while not os.path.lexists(existing):
+        missing.append(existing.name)
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if os.path.islink(existing) and not os.path.exists(existing):
+        raise _invalid(f"{option} {target}: {existing} is a dangling symbolic link; remove it or give another folder")
+    if not existing.is_dir():
+        if existing == target:
+            raise _invalid(f"{option} {target} is an existing file, not a folder; give the path of a folder "
+                           f"(it is created when missing)")
+        raise _invalid(f"{option} {target} cannot be created: {existing} is a file, not a folder")
+    limit = _name_max(existing)
+    for name in missing:
+        if len(os.fsencode(name)) > limit:
+            raise _invalid(f"{option} {target}: the component {name[:40]!r}... is {len(os.fsencode(name))} bytes "
+                           f"long; this file system allows {limit}: use a shorter name")
+    why = _cannot_write(existing)
+    if why is not None:
+        raise _invalid(f"{option} {target}: cannot create files in {existing} ({why}); choose a folder you can "
+                       f"write to")
+    if not missing:
+        folders = [n for n in names if (target / n).is_dir()]
+        if folders:
+            raise _invalid(f"{option} {target}: {', '.join(folders)} is a folder where the output file goes; "
+                           f"remove it or choose another folder")
+        present = [n for n in names if os.path.lexists(target / n)]
+        if present and not force:
+            raise _invalid(f"{target} already holds {', '.join(present)}; pass --force to overwrite")
+    return target
+
+
+def check_output_file(path, *, force: bool = False, option: str = "--out", suffixes=None) -> Path:
+    """Check, before any work, that ``path`` can be written as a file; nothing is created.
+
+    Parameters
+    ----------
+    path : str or path
+        The file; its folder is created later when missing.
+    force : bool
+        An existing file may be overwritten.
+    option : str
+        How the caller names the path in messages.
+    suffixes : sequence of str, optional
+        Accepted endings (e.g. ``(".gif", ".html")``), compared in lower case.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    InvalidInputError
+        ``path`` is a folder, exists (without ``force``), has the wrong suffix, or its folder
+        cannot be made (:func:`check_output_dir`).
+    """
+    if path is None or not str(path).strip():
+        raise _invalid(f"{option} must name a file; got {path!r}")
+    target = Path(path)
+    if target.name in ("", ".", "..") or str(path).endswith(os.sep):
+        raise _invalid(f"{option} {path} names a folder; give a file name (e.g. {Path(path) / 'out.json'})")
+    if target.is_dir():
+        raise _invalid(f"{option} {target} is a folder, not a file; give a file name "
+                       f"(e.g. {target / ('out' + (tuple(suffixes)[0] if suffixes else '.json'))})")
+    if suffixes is not None and target.suffix.lower() not in tuple(suffixes):
+        raise _invalid(f"{option} {target} must end in {' or '.join(suffixes)}")
+    check_output_dir(target.parent, option=option)
+    limit = _name_max(target.parent) if target.parent.is_dir() else 255
+    if len(os.fsencode(target.name)) > limit:
+        raise _invalid(f"{option} {target}: the file name is {len(os.fsencode(target.name))} bytes long; "
+                       f"this file system allows {limit}")
+    if os.path.lexists(target) and not force:
+        raise _invalid(f"{target} exists; pass --force to overwrite it")
+    return target
+
+
+_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[^.]+\.tmp$")
+
+
+def remove_stale_temporaries(folder, names=None) -> list:
+    """Remove the temporaries of :func:`atomic_write` that a killed process left in ``folder``.
+
+    Parameters
+    ----------
+    folder : str or path
+    names : sequence of str, optional
+        Only the temporaries of these targets (default: all).
+
+    Returns
+    -------
+    list of Path
+        What was removed: files named ``.NAME.PID.XXXX.tmp`` whose process is gone (one being
+        written by a live process is left alone).
+    """
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for entry in folder.iterdir():
+        m = _TEMP_RE.match(entry.name)
+        if not m or (names is not None and m["name"] not in names) or _pid_alive(int(m["pid"])):
+            continue
+        if entry.is_symlink() or entry.is_file():
+            with contextlib.suppress(FileNotFoundError):
+                entry.unlink()
+                removed.append(entry)
+    return removed
+
+
+def read_log_lines(path) -> tuple[list, int]:
+    """The complete lines of a log written by :class:`AppendLog` (no link followed).
+
+    Parameters
+    ----------
+    path : str or path
+
+    Returns
+    -------
+    (list of str, int)
+        The lines (without their newlines) and the length in bytes of the part they fill; a
+        last line without its newline (a writer killed while writing it) is left out.
+    """
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise _invalid(f"{path} is a symbolic link; hierlin does not read or write logs through links: "
+                           f"remove it") from None
+        raise
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            raise _invalid(f"{path} is not a regular file")
+        data = f.read()
+    good = data.rfind(b"\n") + 1
+    return data[:good].decode("utf-8", errors="replace").split("\n")[:-1], good
+
+
+class AppendLog:
+    """A log of complete lines that survives a crash: every :meth:`append` writes one whole
+    line with one ``write`` and fsyncs it, so a reader sees each line entire or not at all (a
+    last line cut by a kill is dropped by :func:`read_log_lines`, and cut off by :meth:`reopen`
+    before anything is appended). Opened without following links.
+
+    Use :meth:`create` (a new log with its first line, written by :func:`atomic_write`) or
+    :meth:`reopen` (append to an existing one).
+    """
+
+    def __init__(self, fd: int, path: Path):
+        self._fd, self.path = fd, Path(path)
+
+    @classmethod
+    def _open(cls, path, truncate_to=None) -> "AppendLog":
+        flags = os.O_WRONLY | os.O_APPEND | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(path, flags)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise _invalid(f"{path} is a symbolic link; hierlin does not write logs through links: "
+                               f"remove it") from None
+            raise
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise _invalid(f"{path} is not a regular file")
+        if truncate_to is not None:
+            os.ftruncate(fd, truncate_to)
+            os.fsync(fd)
+        return cls(fd, Path(path))
+
+    @classmethod
+    def create(cls, path, first_line: str) -> "AppendLog":
+        """A new log (replacing any file or link at ``path``) holding ``first_line``.
+
+        Parameters
+        ----------
+        path : str or path
+        first_line : str
+            One line (e.g. a JSON header); no newline inside.
+        """
+        _check_line(first_line)
+        atomic_write(path, lambda f: f.write(first_line + "\n"), text=True)
+        return cls._open(path)
+
+    @classmethod
+    def reopen(cls, path) -> tuple["AppendLog", list]:
+        """Open an existing log for appending; returns (log, its complete lines).
+
+        Parameters
+        ----------
+        path : str or path
+        """
+        lines, good = read_log_lines(path)
+        return cls._open(path, truncate_to=good), lines
+
+    def append(self, line: str) -> None:
+        """Write ``line`` (no newline inside) and a newline, then fsync.
+
+        Parameters
+        ----------
+        line : str
+        """
+        _check_line(line)
+        view = memoryview((line + "\n").encode("utf-8"))
+        while view:
+            view = view[os.write(self._fd, view):]
+        os.fsync(self._fd)
+
+    def close(self) -> None:
+        """Close the file (appending afterwards is an error)."""
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _check_line(line: str) -> None:
+    if "\n" in line or "\r" in line:
+        raise ValueError("a log line must not contain a newline")
+
+
+_STAGE_RE = r"^\.{name}\.stage\.(?P<pid>\d+)\."
+
+
+def _remove_stale_stages(parent: Path, name: str) -> None:
+    pattern = re.compile(_STAGE_RE.format(name=re.escape(name)))
+    for entry in parent.iterdir():
+        m = pattern.match(entry.name)
+        if m and entry.is_dir() and not entry.is_symlink() and not _pid_alive(int(m["pid"])):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    renameat2.restype = ctypes.c_int
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, getattr(errno, "ENOTSUP", errno.EINVAL)):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+@contextlib.contextmanager
+def staged_dir(target):
+    """Fill a fresh folder beside ``target`` and swap it in for ``target`` when the block ends
+    without an exception: a reader sees the old folder or the new one, whole, never a mix.
+
+    Parameters
+    ----------
+    target : str or path
+        The output folder. Its parent is created when missing. An existing ``target`` must be a
+        folder; it is replaced entirely (its old content is deleted), so callers refuse one
+        that holds files they do not write.
+
+    Yields
+    ------
+    Path
+        The staging folder ``.NAME.stage.PID.XXXXXXXX`` beside ``target``: write every file there.
+
+    Notes
+    -----
+    The swap is one ``renameat2(RENAME_EXCHANGE)`` on Linux (the old folder then sits at the
+    staging name and is deleted); elsewhere ``target`` is renamed aside and the staging folder
+    renamed into place (a crash between the two leaves no ``target``, never a mixed one). On an
+    exception, or when the process is killed, the staging folder is left out of the way under
+    its hidden name and removed by the next ``staged_dir`` beside it once its process is gone.
+    The new folder gets the old folder's permissions (a new one: what ``mkdir`` would give).
+    """
+    target = Path(os.path.abspath(target))  # "out/.." and "." name their folder, not a parent
+    parent = target.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_stages(parent, target.name)
+    stage = Path(tempfile.mkdtemp(dir=parent, prefix=f".{target.name}.stage.{os.getpid()}."))
+    try:
+        mode = (stat.S_IMODE(os.stat(target).st_mode) if target.is_dir() and not target.is_symlink()
+                else 0o777 & ~_read_umask())
+        os.chmod(stage, mode)
+        yield stage
+        _fsync_dir(stage)
+        if not os.path.lexists(target):
+            os.rename(stage, target)
+        elif target.is_symlink() or not target.is_dir():
+            raise _invalid(f"{target} is not a folder; it cannot be replaced by the output folder")
+        elif _exchange(stage, target):
+            shutil.rmtree(stage, ignore_errors=True)  # the old content, now at the staging name
+        else:
+            old = Path(tempfile.mkdtemp(dir=parent, prefix=f".{target.name}.stage.{os.getpid()}."))
+            os.rename(target, old)
+            os.rename(stage, target)
+            shutil.rmtree(old, ignore_errors=True)
+        _fsync_dir(parent)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise

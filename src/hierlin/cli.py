@@ -1,5 +1,12 @@
 """Command line: ``hierlin reproduce`` (the whole of the paper's §4, figures included),
-``hierlin simulate`` (the paper's closed loop) and ``hierlin codegen`` (C99 of the controller)."""
+``hierlin simulate`` (the paper's closed loop) and ``hierlin codegen`` (C99 of the controller).
+
+A user error (a bad option, a bad file, an output path that cannot be written) ends with one
+line ``hierlin: error: ...`` on stderr naming the option and the fix, and exit status 2, never a
+traceback; output paths are checked before any work is done. A closed pipe on stdout
+(``hierlin certify saddle | head -1``) ends the command quietly with status 141, as the shell's
+tools do.
+"""
 
 from __future__ import annotations
 
@@ -11,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hierlin._util import write_csv_atomic, write_json_atomic
+from hierlin._util import check_output_dir, check_output_file, remove_stale_temporaries, write_json_atomic
 from hierlin.codegen.c_kernel import export_c99
 from hierlin.control.hierarchical import HierarchicalController
-from hierlin.errors import HierlinError
+from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.state import paper_initial_state
@@ -23,12 +30,16 @@ from hierlin.sim.api import simulate
 from hierlin.studies.animate import animate_result_dir
 from hierlin.studies.certify import certify
 from hierlin.studies.compare import compare
-from hierlin.studies.factories import CONTROLLER_KINDS, REFERENCE_KINDS, make_reference
-from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
-from hierlin.studies.reproduce import reproduce
+from hierlin.studies.factories import CONTROLLER_KINDS, REFERENCE_KINDS, make_reference, reference_parameters
+from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo, rows_to_csv
+from hierlin.studies.reproduce import check_reproduce_out, reproduce
 from hierlin.studies.scenario import run_scenario
 
 __all__ = ["main"]
+
+MC_CSV = "montecarlo.csv"
+#: Where ``hierlin montecarlo`` streams finished samples until the CSV is written.
+MC_STREAM = "montecarlo.partial.jsonl"
 
 
 def _write_json(path: Path, data: dict, force: bool) -> None:
@@ -41,21 +52,34 @@ def _cmd_simulate(args) -> int:
     if args.scenario is not None:
         if args.out is None:
             raise HierlinError("a scenario run needs --out DIR")
+        given = [o for o, v in (("--period", args.period), ("--t-end", args.t_end)) if v is not None]
+        if given:
+            raise HierlinError(f"{' and '.join(given)} do not apply to a scenario file: the file sets its "
+                               f"reference and [run] t_end; edit {args.scenario}")
+        check_output_dir(args.out)
         res = run_scenario(args.scenario, args.out, csv=True if args.csv else None, force=args.force)
         print(f"hierlin simulate {args.scenario}: {res.status.value} ({res.message}); wrote {args.out}")
         return 0 if res.ok else 1
+    if args.csv:
+        raise HierlinError("--csv applies to scenario runs only (hierlin simulate FILE --out DIR --csv)")
+    if args.out:
+        check_output_dir(args.out, names=("simulate.json",), force=args.force)
+    period = 7.0 if args.period is None else args.period
 
     t0 = time.perf_counter()
     model = QuadLoad()
-    ref = make_reference("saddle", period=args.period)
+    try:
+        ref = make_reference("saddle", period=period)
+    except InvalidInputError as exc:
+        raise HierlinError(f"--period {period:g}: {exc}") from None
     ctrl = HierarchicalController(model, ref)
     t_build = time.perf_counter() - t0
-    t_end = args.t_end if args.t_end is not None else 3 * args.period
+    t_end = args.t_end if args.t_end is not None else 3 * period
     res = simulate(model, ctrl, paper_initial_state(), t_end=t_end, progress=True)
     t_total = time.perf_counter() - t0
     x = res.x
     summary = {
-        "period": args.period, "t_end": t_end, "status": res.status.value, "message": res.message,
+        "period": period, "t_end": t_end, "status": res.status.value, "message": res.message,
         "t_final": res.t_final,
         "relative_degrees": [list(r) for r in ctrl.relative_degrees], "dimension": ctrl.dimension,
         "gains": [F.tolist() for F in ctrl.gains],
@@ -68,7 +92,7 @@ def _cmd_simulate(args) -> int:
         "min_tension": float(res.tension.min()),
         "settings": res.settings,
     }
-    print(f"hierlin simulate: saddle T = {args.period:g} s from eq. (18), t in [0, {t_end:g}] s")
+    print(f"hierlin simulate: saddle T = {period:g} s from eq. (18), t in [0, {t_end:g}] s")
     print(f"  status            {res.status.value} ({res.message})")
     print(f"  relative degrees  {ctrl.relative_degrees}, linearized dimension {ctrl.dimension}")
     for name, F in zip(("F1", "F2", "F3", "F4"), ctrl.gains):
@@ -90,6 +114,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
+    check_reproduce_out(args.out, force=args.force)
     summary = reproduce(Path(args.out), force=args.force, progress=True)
     return 0 if summary["run"]["status"] == "completed" else 1
 
@@ -113,23 +138,59 @@ def _cmd_codegen(args) -> int:
 
 def _certify_reference(args):
     """A named reference (the factories' table; --period and --radius, which is the size of a
-    figure-eight) or waypoints from a file."""
+    figure-eight) or waypoints from a file (--total-time). An option that does not apply to the
+    chosen reference is refused, never ignored."""
     kind = "figure8" if args.reference == "figure-eight" else args.reference
     if kind not in REFERENCE_KINDS or kind == "waypoints":
-        return load_waypoints(args.reference, total_time=args.total_time)
-    params = {}
-    if args.period is not None:
-        params["period"] = args.period
-    if args.radius is not None:
-        params["size" if kind == "figure8" else "radius"] = args.radius
-    return make_reference(kind, **params)
+        given = [o for o, v in (("--period", args.period), ("--radius", args.radius)) if v is not None]
+        if given:
+            raise HierlinError(f"{' and '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to the "
+                               f"waypoint file {args.reference} (a waypoint file takes --total-time only)")
+        path = Path(args.reference)
+        if not path.is_file():
+            raise HierlinError(f"reference {args.reference!r} is neither a reference name "
+                               f"({', '.join(k for k in REFERENCE_KINDS if k != 'waypoints')}, figure-eight) nor "
+                               f"a waypoint file (.csv or .toml)")
+        try:
+            return load_waypoints(path, total_time=args.total_time)
+        except HierlinError:
+            raise
+        except (ValueError, TypeError, IndexError, KeyError, OSError) as exc:
+            raise HierlinError(f"cannot read the waypoint file {path}: {type(exc).__name__}: {exc}") from None
+    takes = reference_parameters(kind)
+    params, refused = {}, []
+    for option, value, name in (("--period", args.period, "period"),
+                                ("--radius", args.radius, "size" if kind == "figure8" else "radius"),
+                                ("--total-time", args.total_time, "total_time")):
+        if value is None:
+            continue
+        if name in takes and name != "total_time":
+            params[name] = value
+        else:
+            refused.append(option)
+    if refused:
+        usable = [o for o, n in (("--period", "period"), ("--radius", "size" if kind == "figure8" else "radius"))
+                  if n in takes]
+        raise HierlinError(f"{' and '.join(refused)} {'does' if len(refused) == 1 else 'do'} not apply to the "
+                           f"{kind} reference (it takes {', '.join(usable) or 'none of --period, --radius'}; "
+                           f"--total-time is for waypoint files)")
+    try:
+        return make_reference(kind, **params)
+    except InvalidInputError as exc:
+        given = " ".join(f"--{'radius' if k == 'size' else k} {v:g}" for k, v in params.items())
+        raise HierlinError(f"{given}: {exc}" if given else str(exc)) from None
 
 
 def _cmd_certify(args) -> int:
+    if args.offset is not None and args.x0 != "start":
+        raise HierlinError(f"--offset applies to --x0 start only (the transient from the reference's start); "
+                           f"got --x0 {args.x0}")
+    if args.json:
+        check_output_file(args.json, force=args.force, option="--json")
     ref = _certify_reference(args)
     x0 = {"paper": paper_initial_state(), "none": None}.get(args.x0)
     if args.x0 == "start":
-        x0 = reference_state(ref, 0.0, offset=args.offset)
+        x0 = reference_state(ref, 0.0, offset=args.offset if args.offset is not None else (0.0, 0.0, 0.0))
     cert = certify(ref, x0=x0, search=not args.no_search)
     print(cert.describe())
     if args.json:
@@ -141,49 +202,100 @@ def _cmd_certify(args) -> int:
 
 
 def _cmd_compare(args) -> int:
+    check_output_dir(args.out)  # compare() checks its files too, before its runs
     compare(Path(args.out), rate=args.rate, quick=args.quick, force=args.force, progress=True)
     return 0
 
 
 def _cmd_animate(args) -> int:
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise HierlinError(f"{out} exists; pass --force to overwrite it")
+    out = check_output_file(args.out, force=args.force, suffixes=(".gif", ".html"))
     animate_result_dir(args.result, out, frames=args.frames, progress=True)
     print(f"wrote {out}")
     return 0
 
 
 def _cmd_montecarlo(args) -> int:
+    if args.resume and args.force:
+        raise HierlinError("--resume continues an interrupted run and --force starts over: pass one of them")
+    out = check_output_dir(args.out, names=() if args.resume else (MC_CSV,), force=args.force)
+    stream = out / MC_STREAM
+    if os.path.lexists(stream) and not (args.resume or args.force):
+        raise HierlinError(f"{stream} holds the finished samples of an interrupted run; pass --resume to "
+                           f"finish it or --force to start over")
+    if args.resume and not os.path.lexists(stream) and os.path.lexists(out / MC_CSV):
+        print(f"hierlin montecarlo: nothing to resume: {out / MC_CSV} is complete and no interrupted run is "
+              f"left in {out} (pass --force to run again)", file=sys.stderr)
+        return 0
     spec = MonteCarloSpec(controller=args.controller, period=args.period, t_end=args.t_end,
                           rate=args.rate, settle=args.t_end / 2)
-    rows = monte_carlo(spec, args.n, seed=args.seed, executor=args.executor,
-                       scheduler=args.scheduler, progress=True)
-    out = Path(args.out)
-    if (out / "montecarlo.csv").exists() and not args.force:
-        raise HierlinError(f"{out / 'montecarlo.csv'} exists; pass --force to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
-    write_csv_atomic(out / "montecarlo.csv", rows)
+    remove_stale_temporaries(out, (MC_CSV, MC_STREAM))
+    rows = monte_carlo(spec, args.n, seed=args.seed, executor=args.executor, scheduler=args.scheduler,
+                       progress=True, stream=stream, resume=args.resume, connect_timeout=args.connect_timeout)
+    rows_to_csv(out / MC_CSV, rows)
+    stream.unlink()
     ok = [r for r in rows if r["status"] == "completed"]
     errs = np.array([r["max_error_m"] for r in ok]) if ok else np.array([np.nan])
     print(f"{len(ok)}/{len(rows)} completed; max load error after settling: median {np.median(errs):.4g} m, "
-          f"90th percentile {np.percentile(errs, 90):.4g} m; wrote {out / 'montecarlo.csv'}")
+          f"90th percentile {np.percentile(errs, 90):.4g} m; wrote {out / MC_CSV}")
     return 0
 
 
+def _number(kind, *, low, low_ok: bool, what: str):
+    """An argparse type: a number of ``kind`` above ``low`` (or equal when ``low_ok``)."""
+
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}; got {text!r}") from None
+        if not np.isfinite(value) or value < low or (value == low and not low_ok):
+            raise argparse.ArgumentTypeError(f"must be {what}; got {text!r}")
+        return value
+
+    return parse
+
+
+_POSITIVE_INT = _number(int, low=0, low_ok=False, what="a positive integer")
+_POSITIVE = _number(float, low=0.0, low_ok=False, what="a positive number")
+
+
+def _preflight(args) -> None:
+    """Checks of the output of commands whose functions do not check it first themselves."""
+    if args.command == "codegen":
+        check_output_dir(args.out)
+
+
+def _silence_stdout() -> None:
+    """After a closed pipe: send what is still buffered for stdout nowhere, so that the
+    interpreter's final flush does not raise again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="hierlin", description=__doc__)
+    """Run the command line with ``argv`` (default: ``sys.argv[1:]``); returns the exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+    """
+    parser = argparse.ArgumentParser(prog="hierlin", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate the paper's closed loop (or a scenario file) and print its key numbers")
     p.add_argument("scenario", nargs="?", default=None, help="a TOML scenario file (see hierlin.studies.scenario)")
     p.add_argument("--csv", action="store_true", help="also write result.csv (scenario runs)")
-    p.add_argument("--period", type=float, default=7.0, help="saddle period T in s (default 7)")
-    p.add_argument("--t-end", type=float, default=None, help="final time in s (default 3 T)")
+    p.add_argument("--period", type=_POSITIVE, default=None, help="saddle period T in s (default 7)")
+    p.add_argument("--t-end", type=_POSITIVE, default=None, help="final time in s (default 3 T)")
     p.add_argument("--out", default=None, help="folder for simulate.json")
     p.add_argument("--force", action="store_true", help="overwrite existing files")
     p.set_defaults(func=_cmd_simulate)
     r = sub.add_parser("reproduce", help="reproduce the paper's §4: figures 2-7 and summary.json")
-    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--out", required=True, help="output folder (replaced whole when every file is written)")
     r.add_argument("--force", action="store_true", help="overwrite existing files")
     r.set_defaults(func=_cmd_reproduce)
     c = sub.add_parser("codegen", help="write dependency-free C99 of the controller (hierlin.c, hierlin.h)")
@@ -197,45 +309,63 @@ def main(argv=None) -> int:
     k.add_argument("reference", help="saddle, circle, figure8, or a waypoint file (.csv or .toml)")
     k.add_argument("--period", type=float, default=None, help="period in s (periodic references)")
     k.add_argument("--radius", type=float, default=None, help="radius in m (saddle, circle) or size (figure8)")
-    k.add_argument("--total-time", type=float, default=None, help="duration in s (waypoints)")
+    k.add_argument("--total-time", type=float, default=None, help="duration in s (waypoint files)")
     k.add_argument("--x0", choices=("start", "paper", "none"), default="start",
                    help="transient from the reference's start (+ --offset), eq. (18), or none")
-    k.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("DX", "DY", "DZ"),
-                   help="initial load offset from the reference in m (with --x0 start)")
+    k.add_argument("--offset", type=float, nargs=3, default=None, metavar=("DX", "DY", "DZ"),
+                   help="initial load offset from the reference in m (with --x0 start; default 0 0 0)")
     k.add_argument("--no-search", action="store_true", help="skip the fastest-period search")
     k.add_argument("--json", default=None, help="write the certificate to this JSON file")
     k.add_argument("--force", action="store_true", help="overwrite an existing JSON file")
     k.set_defaults(func=_cmd_certify)
     m = sub.add_parser("compare", help="controllers side by side under sample-and-hold (table + figure)")
     m.add_argument("--out", required=True, help="output folder")
-    m.add_argument("--rate", type=float, default=500.0, help="control rate in Hz (default 500)")
+    m.add_argument("--rate", type=_POSITIVE, default=500.0, help="control rate in Hz (default 500)")
     m.add_argument("--quick", action="store_true", help="half-length runs and two rates (for tests)")
     m.add_argument("--force", action="store_true", help="overwrite existing files")
     m.set_defaults(func=_cmd_compare)
     a = sub.add_parser("animate", help="3-D animation (GIF) of a result folder from hierlin simulate SCENARIO")
     a.add_argument("result", help="folder with result.npz and result.json")
     a.add_argument("--out", required=True, help="output .gif, or .html for an interactive page")
-    a.add_argument("--frames", type=int, default=120, help="number of frames (default 120)")
+    a.add_argument("--frames", type=_POSITIVE_INT, default=120, help="number of frames (default 120)")
     a.add_argument("--force", action="store_true", help="overwrite an existing file")
     a.set_defaults(func=_cmd_animate)
     mc = sub.add_parser("montecarlo", help="Monte Carlo over initial states, mismatch, noise, disturbances")
-    mc.add_argument("--n", type=int, default=32, help="number of samples")
+    mc.add_argument("--n", type=_POSITIVE_INT, default=32, help="number of samples")
     mc.add_argument("--controller", default="sampled-data",
                     choices=CONTROLLER_KINDS)
-    mc.add_argument("--period", type=float, default=7.0)
-    mc.add_argument("--t-end", type=float, default=14.0)
-    mc.add_argument("--rate", type=float, default=200.0)
-    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--period", type=_POSITIVE, default=7.0, help="saddle period in s")
+    mc.add_argument("--t-end", type=_POSITIVE, default=14.0, help="duration of each run in s")
+    mc.add_argument("--rate", type=_POSITIVE, default=200.0, help="control rate in Hz")
+    mc.add_argument("--seed", type=_number(int, low=0, low_ok=True, what="a nonnegative integer (the root "
+                                           "of the seed sequence)"), default=0)
     mc.add_argument("--executor", choices=("local", "serial", "dask"), default="local")
     mc.add_argument("--scheduler", default=None, help="Dask scheduler address (with --executor dask)")
-    mc.add_argument("--out", required=True)
-    mc.add_argument("--force", action="store_true")
+    mc.add_argument("--connect-timeout", type=_POSITIVE, default=5.0,
+                    help="seconds to wait for the Dask scheduler (default 5)")
+    mc.add_argument("--out", required=True, help=f"output folder ({MC_CSV}; {MC_STREAM} while running)")
+    mc.add_argument("--force", action="store_true", help="overwrite montecarlo.csv, or drop an interrupted run")
+    mc.add_argument("--resume", action="store_true",
+                    help=f"finish an interrupted run from its {MC_STREAM} (same options)")
     mc.set_defaults(func=_cmd_montecarlo)
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        _preflight(args)
+        status = args.func(args)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's final flush
+        return status
     except HierlinError as exc:
         print(f"hierlin: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE, what a tool killed by the signal reports
+    except KeyboardInterrupt:
+        print("hierlin: interrupted", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"hierlin: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
 
 

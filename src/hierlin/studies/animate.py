@@ -16,7 +16,7 @@ import numpy as np
 from hierlin._util import atomic_write, progress_bar
 from hierlin.errors import HierlinError
 from hierlin.quadload.state import quat_to_rot
-from hierlin.studies.scenario import Scenario
+from hierlin.studies.scenario import scenario_from_data
 
 __all__ = ["animate", "animate_html", "animate_result_dir"]
 
@@ -128,17 +128,56 @@ def animate(t, x, l, out, *, reference_xyz=None, frames: int = 120, fps: int = 2
 
 
 def animate_result_dir(result_dir, out, *, frames: int = 120, progress: bool = False) -> Path:
-    """Animate the result folder written by ``hierlin simulate SCENARIO --out DIR``."""
+    """Animate the result folder written by ``hierlin simulate SCENARIO --out DIR``.
+
+    Parameters
+    ----------
+    result_dir : str or path
+        The folder with ``result.npz`` and ``result.json``.
+    out : str or path
+        A ``.gif`` (:func:`animate`) or ``.html`` (:func:`animate_html`) file.
+    frames : int
+        Number of frames.
+    progress : bool
+        Show a progress bar (GIF).
+
+    Raises
+    ------
+    HierlinError
+        The folder does not hold a readable result of ``hierlin simulate`` (a missing, broken or
+        foreign ``result.json`` or ``result.npz``): the message names the file and what to do.
+    """
     d = Path(result_dir)
-    if not (d / "result.npz").exists() or not (d / "result.json").exists():
+    if not (d / "result.npz").is_file() or not (d / "result.json").is_file():
         raise HierlinError(f"{d} holds no result.npz / result.json (write one with hierlin simulate SCENARIO --out DIR)")
-    meta = json.loads((d / "result.json").read_text())
-    with np.load(d / "result.npz") as data:
-        t, x = data["t"], data["x"]
-    _, ctrl, _, _ = Scenario(meta["scenario_file"], meta["scenario"]).build()
+    redo = f"rerun hierlin simulate SCENARIO --out {d}"
+    try:
+        meta = json.loads((d / "result.json").read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise HierlinError(f"{d / 'result.json'} is not valid JSON ({type(exc).__name__}: {exc}); {redo}") from None
+    try:
+        scenario, scenario_file = meta["scenario"], meta["scenario_file"]
+        l = float(meta["settings"]["params"]["l"])
+        status = str(meta["status"])
+        if not isinstance(scenario, dict) or not isinstance(scenario_file, str):
+            raise TypeError("scenario must be a table and scenario_file a string")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise HierlinError(f"{d / 'result.json'} is not a result of hierlin simulate (missing or wrong "
+                           f"{exc}); {redo}") from None
+    try:
+        with np.load(d / "result.npz", allow_pickle=False) as data:
+            t, x = np.asarray(data["t"], dtype=float), np.asarray(data["x"], dtype=float)
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise HierlinError(f"{d / 'result.npz'} cannot be read as a result ({type(exc).__name__}: {exc}); {redo}") from None
+    if t.ndim != 1 or t.size == 0 or x.shape != (t.size, 19) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(x))):
+        raise HierlinError(f"{d / 'result.npz'} holds t of shape {t.shape} and x of shape {x.shape}; a result has "
+                           f"finite t (K,) and x (K, 19); {redo}")
+    try:
+        _, ctrl, _, _ = scenario_from_data(scenario, scenario_file).build()
+    except HierlinError as exc:
+        raise HierlinError(f"{d / 'result.json'}: its scenario cannot be rebuilt ({exc}); {redo}") from None
     ref_xyz = ctrl.reference.derivatives(np.linspace(t[0], t[-1], 600), 0)[:, 0, 0:3]
-    l = meta["settings"]["params"]["l"]
-    title = f"{Path(meta['scenario_file']).name}: {meta['status']}"
+    title = f"{Path(scenario_file).name}: {status}"
     if Path(out).suffix.lower() == ".html":
         return animate_html(t, x, l, out, reference_xyz=ref_xyz, frames=frames, title=title)
     return animate(t, x, l, out, reference_xyz=ref_xyz, frames=frames, progress=progress, title=title)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hierlin._util import (progress_bar, save_figure_atomic, write_csv_atomic, write_json_atomic,
+from hierlin._util import (check_output_dir, progress_bar, save_figure_atomic, write_csv_atomic, write_json_atomic,
                            write_text_atomic)
 from hierlin._version import __version__
 from hierlin.control.baselines import SampledDataController
@@ -99,11 +99,8 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
     ``rates.png`` and ``compare.json`` into ``out``. The controllers are every kind of
     :data:`hierlin.studies.factories.CONTROLLER_KINDS`, built by
     :func:`~hierlin.studies.factories.make_controller`."""
-    out = Path(out)
     names = ("compare.md", "compare.csv", "rates.csv", "rates.png", "compare.json")
-    existing = [n for n in names if (out / n).exists()]
-    if existing and not force:
-        raise HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
+    out = check_output_dir(out, names=names, force=force)  # before any work
     out.mkdir(parents=True, exist_ok=True)
     model = QuadLoad()
     scenarios = SCENARIOS(quick)

@@ -5,19 +5,38 @@ Every sample i draws everything random from its own child of
 on how the work is split: the local process pool and a Dask cluster give the same numbers,
 sample for sample. Executors: ``"local"`` (processes on all cores, the default), ``"serial"``
 and ``"dask"`` (``dask.distributed``, optional extra ``hierlin[dask]``: pass ``scheduler`` =
-an address such as ``tcp://host:8786`` or a ``distributed.Client``).
+an address such as ``tcp://host:8786`` or a ``distributed.Client``; an address that does not
+answer within ``connect_timeout`` seconds is an error that says so).
+
+Nothing finished is lost. With ``stream=PATH`` every finished sample is appended at once to a
+log of one JSON line per sample (:class:`hierlin._util.AppendLog`: whole lines, fsynced), after
+a header line naming the spec, the seed and n. A local worker process that dies (killed, out
+of memory, a crash in native code) breaks the pool and the samples in flight; the samples
+already finished are kept, those in flight are run again one at a time in fresh pools (a sample
+that kills its worker each time is thus found, and given up after ``retries`` lone attempts,
+named in the error raised once every other sample has finished), and the rest goes on.
+``resume=True`` reads the log of an interrupted run (a last line cut by the kill is dropped)
+and runs only the samples it lacks. Rows pass through JSON whether they were computed now or
+read back, so an interrupted and resumed run returns exactly the rows of an uninterrupted one
+(:func:`rows_to_csv` then writes the same bytes).
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
+import numbers
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
-from hierlin._util import progress_bar
-from hierlin.errors import InvalidInputError
+from hierlin._util import AppendLog, progress_bar, read_log_lines, write_csv_atomic
+from hierlin._version import __version__
+from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
@@ -26,10 +45,18 @@ from hierlin.sim.api import simulate
 from hierlin.sim.conditions import Disturbance, MeasurementNoise
 from hierlin.studies.factories import CONTROLLER_KINDS, controller_kind, make_controller
 
-__all__ = ["MonteCarloSpec", "draw_sample", "run_sample", "monte_carlo", "CONTROLLERS"]
+__all__ = ["MonteCarloSpec", "draw_sample", "run_sample", "monte_carlo", "rows_to_csv", "CONTROLLERS",
+           "FIELDS", "STREAM_FORMAT"]
 
 #: The controller names (:data:`hierlin.studies.factories.CONTROLLER_KINDS`).
 CONTROLLERS = CONTROLLER_KINDS
+
+#: The columns of a sample's row (and of the CSV), in order.
+FIELDS = ("i", "d_position", "swing", "swing_axis", "d_velocity", "m_L_factor", "l_factor", "noise_seed",
+          "force_seed", "status", "t_final", "max_error_m", "rms_error_m")
+
+#: The header key of a stream file (its value is the format's version).
+STREAM_FORMAT = "hierlin_montecarlo_stream"
 
 
 @dataclass(frozen=True)
@@ -131,9 +158,113 @@ def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
             "rms_error_m": float(np.sqrt(np.mean(e**2))) if ok else None}
 
 
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise InvalidInputError(f"seed must be a nonnegative integer (the root of numpy's SeedSequence); "
+                                f"got seed = {seed!r}")
+    return int(seed)
+
+
+def _normalized(row: dict) -> dict:
+    """The row as it reads back from JSON (what the stream holds and the CSV is written from)."""
+    return json.loads(json.dumps({k: row[k] for k in FIELDS}, allow_nan=False))
+
+
+def _header(spec_d: dict, n: int, seed: int) -> dict:
+    return {STREAM_FORMAT: 1, "hierlin_version": __version__, "spec": spec_d, "n": n, "seed": seed}
+
+
+def _read_stream(path: Path, header: dict) -> dict:
+    """The rows of a stream file by sample index; refuses a file of another run."""
+    lines, _ = read_log_lines(path)
+    bad = f"{path} is not the stream of this Monte Carlo run"
+    try:
+        head = json.loads(lines[0]) if lines else None
+    except json.JSONDecodeError:
+        head = None
+    if not isinstance(head, dict) or STREAM_FORMAT not in head:
+        raise InvalidInputError(f"{bad} (no stream header); remove it, or pass --force to start over")
+    differ = sorted(k for k in ("hierlin_version", "spec", "n", "seed") if head.get(k) != header[k])
+    if differ:
+        was = ", ".join(f"{k} = {head.get(k)!r}" for k in differ)
+        raise InvalidInputError(f"{bad}: it was started with {was}; resume with the same options, or pass "
+                                f"--force to start over")
+    rows = {}
+    for number, line in enumerate(lines[1:], start=2):
+        try:
+            row = json.loads(line)
+            k = row["i"]
+            ok = isinstance(k, int) and 0 <= k < header["n"] and set(row) == set(FIELDS)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            raise InvalidInputError(f"{path}: line {number} is not a sample of this run; pass --force to "
+                                    f"start over")
+        rows.setdefault(k, row)
+    return rows
+
+
+def _pool_pass(spec_d, batch, seed, window, done):
+    """Run ``batch`` in a fresh local pool, at most ``window`` samples in flight. Returns
+    (samples in flight when a dead worker broke the pool, samples not started then)."""
+    queue = list(batch)
+    with ProcessPoolExecutor(max_workers=window) as pool:
+        inflight = {}
+        while queue or inflight:
+            while queue and len(inflight) < window:
+                k = queue.pop(0)
+                try:
+                    inflight[pool.submit(run_sample, spec_d, k, seed)] = k
+                except BrokenProcessPool:
+                    return sorted(inflight.values()), [k] + queue
+            finished, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+            broken = False
+            for f in finished:
+                k = inflight.pop(f)
+                try:
+                    r = f.result()
+                except BrokenProcessPool:
+                    inflight[f] = k
+                    broken = True
+                    continue
+                done(k, r)
+            if broken:  # the pool is gone: everything in flight failed with it
+                return sorted(inflight.values()), queue
+    return [], []
+
+
+def _run_local(spec_d, todo, seed, workers, retries, done):
+    """The local process pool. A dead worker breaks the pool and every sample in flight: those
+    are run again one at a time (so that a sample that kills its worker every time is found and
+    only it is charged), up to ``retries`` times alone; the rest goes on in a fresh pool. A
+    sample given up is named in the error raised once every other sample has finished."""
+    queue, suspects, given_up = list(todo), [], []
+    attempts = dict.fromkeys(todo, 0)
+    while queue or suspects:
+        alone = bool(suspects)
+        batch = [suspects.pop(0)] if alone else queue
+        lost, rest = _pool_pass(spec_d, batch, seed, 1 if alone else workers, done)
+        if not alone:
+            queue = rest
+            suspects += lost
+        elif lost:
+            k = lost[0]
+            attempts[k] += 1
+            if attempts[k] > retries:
+                given_up.append(k)
+            else:
+                suspects.insert(0, k)
+    if given_up:
+        raise HierlinError(f"samples {sorted(given_up)} lost their worker process {retries + 1} times when run "
+                           f"alone (killed, out of memory, or a crash in native code); every other sample "
+                           f"finished and is kept")
+
+
 def monte_carlo(spec: MonteCarloSpec, n: int, *, seed: int = 0, executor: str = "local",
-                scheduler=None, workers: int | None = None, progress: bool = False) -> list:
-    """Run n samples; returns one dict per sample, in sample order.
+                scheduler=None, workers: int | None = None, progress: bool = False,
+                stream=None, resume: bool = False, retries: int = 2,
+                connect_timeout: float = 5.0) -> list:
+    """Run n samples; returns one dict per sample (the columns :data:`FIELDS`), in sample order.
 
     Parameters
     ----------
@@ -141,7 +272,7 @@ def monte_carlo(spec: MonteCarloSpec, n: int, *, seed: int = 0, executor: str = 
     n : int
         Number of samples.
     seed : int
-        Root of the seed sequence.
+        Root of the seed sequence (a nonnegative integer).
     executor : {"local", "serial", "dask"}
     scheduler : str or distributed.Client, optional
         For ``executor="dask"``.
@@ -149,42 +280,143 @@ def monte_carlo(spec: MonteCarloSpec, n: int, *, seed: int = 0, executor: str = 
         Processes of the local executor (default: all cores).
     progress : bool
         Progress bar (tqdm).
+    stream : str or path, optional
+        Append every finished sample to this file as it finishes (see the module docstring);
+        a new run replaces the file.
+    resume : bool
+        Continue the run whose stream is ``stream``: its samples are read back, not run again.
+        Without an existing stream the run starts from the beginning.
+    retries : int
+        How often a sample whose worker process died is run again (local and Dask executors).
+    connect_timeout : float
+        Seconds to wait for a Dask scheduler given by address.
+
+    Raises
+    ------
+    InvalidInputError
+        A bad n, seed, executor, retries, timeout or scheduler address, or (with ``resume``) a
+        stream of another run.
+    HierlinError
+        An unreachable Dask scheduler, or a sample whose worker died more than ``retries``
+        times (the finished samples are in ``stream``).
     """
-    if not isinstance(n, (int, np.integer)) or n < 1:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise InvalidInputError(f"n must be a positive integer; got {n!r}")
+    n = int(n)
+    seed = _check_seed(seed)
+    if executor not in ("local", "serial", "dask"):
+        raise InvalidInputError(f"executor must be 'local', 'serial' or 'dask'; got {executor!r}")
+    if isinstance(retries, bool) or not isinstance(retries, numbers.Integral) or retries < 0:
+        raise InvalidInputError(f"retries must be a nonnegative integer; got retries = {retries!r}")
+    if not (isinstance(connect_timeout, numbers.Real) and np.isfinite(connect_timeout) and connect_timeout > 0):
+        raise InvalidInputError(f"connect_timeout must be a positive number of s; got {connect_timeout!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, numbers.Integral)
+                                or workers < 1):
+        raise InvalidInputError(f"workers must be a positive integer; got workers = {workers!r}")
+    if resume and stream is None:
+        raise InvalidInputError("resume=True needs stream (the file of the interrupted run)")
     spec_d = asdict(spec)
-    bar = progress_bar(progress, n, unit="sample")
+    header = _header(spec_d, n, seed)
     out = [None] * n
+    client = None
+    log, fresh, appended = None, False, []
+    if stream is not None:
+        stream = Path(stream)
+        if resume and os.path.lexists(stream):
+            for k, row in _read_stream(stream, header).items():
+                out[k] = row
+            log, _ = AppendLog.reopen(stream)
+        else:
+            log = AppendLog.create(stream, json.dumps(header, sort_keys=True, allow_nan=False))
+            fresh = True
+    todo = [k for k in range(n) if out[k] is None]
+    bar = progress_bar(progress, n, unit="sample")
+    if bar is not None:
+        bar.update(n - len(todo))
 
     def done(k, r):
-        out[k] = r
+        row = _normalized(r)
+        if log is not None:
+            log.append(json.dumps(row, allow_nan=False))
+            appended.append(k)
+        out[k] = row
         if bar is not None:
             bar.update(1)
 
-    if executor == "serial":
-        for k in range(n):
-            done(k, run_sample(spec_d, k, seed))
-    elif executor == "local":
-        with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
-            futs = {pool.submit(run_sample, spec_d, k, seed): k for k in range(n)}
-            for f in as_completed(futs):
-                done(futs[f], f.result())
-    elif executor == "dask":
-        try:
-            from distributed import Client, as_completed as dask_as_completed
-        except ImportError as exc:
-            raise InvalidInputError("executor='dask' needs the optional extra: pip install 'hierlin[dask]'") from exc
-        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-        try:
-            futs = client.map(run_sample, [spec_d] * n, list(range(n)), [seed] * n, pure=False)
-            index = {f.key: k for k, f in enumerate(futs)}
-            for f in dask_as_completed(futs):
-                done(index[f.key], f.result())
-        finally:
-            if not isinstance(scheduler, Client):
-                client.close()
-    else:
-        raise InvalidInputError(f"executor must be 'local', 'serial' or 'dask'; got {executor!r}")
-    if bar is not None:
-        bar.close()
+    try:
+        if executor == "dask" and todo:
+            client = _dask_client(scheduler, float(connect_timeout))
+        if not todo:
+            pass
+        elif executor == "serial":
+            for k in todo:
+                done(k, run_sample(spec_d, k, seed))
+        elif executor == "local":
+            _run_local(spec_d, todo, seed, workers or os.cpu_count() or 1, int(retries), done)
+        else:
+            _run_dask(spec_d, todo, seed, client, int(retries), done)
+    except BaseException:
+        if log is not None and fresh and not appended:  # nothing worth resuming: no stream left
+            log.close()
+            with contextlib.suppress(OSError):
+                os.unlink(stream)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        if log is not None:
+            log.close()
+        if client is not None and not _is_client(scheduler):
+            client.close()
     return out
+
+
+def _is_client(scheduler) -> bool:
+    try:
+        from distributed import Client
+    except ImportError:
+        return False
+    return isinstance(scheduler, Client)
+
+
+def _dask_client(scheduler, connect_timeout):
+    """The Dask client: ``scheduler`` itself, or one connected to its address (a quick, clear
+    error when nothing answers)."""
+    try:
+        from distributed import Client
+    except ImportError as exc:
+        raise InvalidInputError("executor='dask' needs the optional extra: pip install 'hierlin[dask]'") from exc
+    if isinstance(scheduler, Client):
+        return scheduler
+    try:
+        return Client(scheduler, timeout=connect_timeout)
+    except (OSError, TimeoutError) as exc:
+        raise HierlinError(f"no Dask scheduler answered at {scheduler} within {connect_timeout:g} s ({exc}); "
+                           f"start one (dask scheduler) and pass its address, e.g. tcp://host:8786, or "
+                           f"use --executor local") from None
+    except (ValueError, TypeError) as exc:
+        raise InvalidInputError(f"scheduler must be a Dask address such as tcp://host:8786; got "
+                                f"{scheduler!r} ({exc})") from None
+
+
+def _run_dask(spec_d, todo, seed, client, retries, done):
+    from distributed import as_completed as dask_as_completed
+
+    futs = client.map(run_sample, [spec_d] * len(todo), todo, [seed] * len(todo), pure=False, retries=retries)
+    index = {f.key: k for k, f in zip(todo, futs)}
+    for f in dask_as_completed(futs):
+        done(index[f.key], f.result())
+
+
+def rows_to_csv(path, rows) -> Path:
+    """Write the rows of :func:`monte_carlo` as CSV (atomically): sorted by sample index, the
+    columns :data:`FIELDS`, numbers as Python writes them (shortest round-trip), so equal rows
+    give equal bytes.
+
+    Parameters
+    ----------
+    path : str or path
+    rows : sequence of dict
+    """
+    rows = sorted((_normalized(r) for r in rows), key=lambda r: r["i"])
+    return write_csv_atomic(path, rows, fieldnames=FIELDS)

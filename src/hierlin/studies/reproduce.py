@@ -1,4 +1,12 @@
-"""``hierlin reproduce``: the paper's §4 end to end — figures 2-7, their data, summary.json."""
+"""``hierlin reproduce``: the paper's §4 end to end — figures 2-7, their data, summary.json.
+
+The output folder is written whole or not at all: every file goes into a fresh hidden folder
+beside it (:func:`hierlin._util.staged_dir`), which replaces the output folder in one rename
+when the last file is written. A run that is killed (or fails) leaves the old folder as it was
+(or none), never a mix of old and new files, and no temporary file under a final name; its
+hidden staging folder is removed by the next run. Because the whole folder is replaced, an
+existing folder that holds files reproduce does not write is refused.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hierlin._util import save_figure_atomic, save_npz_atomic, write_json_atomic
+from hierlin._util import check_output_dir, save_figure_atomic, save_npz_atomic, staged_dir, write_json_atomic
 from hierlin._version import __version__
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.errors import HierlinError
@@ -23,7 +31,7 @@ from hierlin.references.base import Saddle
 from hierlin.sim.api import simulate
 from hierlin.studies import plots
 
-__all__ = ["reproduce", "OUTPUT_FILES"]
+__all__ = ["reproduce", "check_reproduce_out", "OUTPUT_FILES"]
 
 FIGURES = tuple(f"fig{k}" for k in range(2, 8))
 OUTPUT_FILES = tuple(f"{f}.png" for f in FIGURES) + tuple(f"{f}.npz" for f in FIGURES) + ("summary.json", "timing.json")
@@ -59,13 +67,40 @@ def _align_quaternion_sign(x):
     return x
 
 
+def check_reproduce_out(out, *, force: bool = False) -> Path:
+    """Check ``out`` before any work: a folder (or a path where one can be made, in a parent
+    that can take the staging folder beside it), holding no files reproduce does not write, and
+    none of its files unless ``force``.
+
+    Parameters
+    ----------
+    out : path
+    force : bool
+
+    Returns
+    -------
+    Path
+    """
+    out = check_output_dir(out, names=OUTPUT_FILES, force=force)
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+            raise HierlinError(f"{out} holds files that reproduce does not write ({shown}); reproduce replaces "
+                               f"the whole folder, so give it an empty or a new folder")
+    check_output_dir(Path(os.path.abspath(out)).parent,
+                     option="--out's parent folder (where the new folder is prepared)")
+    return out
+
+
 def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: bool = False) -> dict:
     """Run the paper's §4 and write figures 2-7, their data and summary.json into ``out``.
 
     Parameters
     ----------
     out : path
-        Output folder (created if needed).
+        Output folder (created if needed). It is replaced whole when every file is written
+        (see the module docstring); an existing one must hold only files of a previous run.
     period : float
         Saddle period of the main run (the paper: 7 s).
     force : bool
@@ -78,11 +113,16 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     dict
         The content of summary.json.
     """
-    out = Path(out)
-    existing = [f for f in OUTPUT_FILES if (out / f).exists()]
-    if existing and not force:
-        raise HierlinError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_reproduce_out(out, force=force)
+    with staged_dir(out) as stage_dir:
+        summary, wall = _reproduce_into(stage_dir, period, progress)
+    if progress:
+        print(f"wrote {len(OUTPUT_FILES)} files to {out} in {wall:.1f} s", file=sys.stderr)
+        _print_summary(summary)
+    return summary
+
+
+def _reproduce_into(out: Path, period: float, progress: bool):
     stage = _Stage(progress, 8)
     t_start = time.perf_counter()
 
@@ -190,12 +230,16 @@ def reproduce(out: Path, *, period: float = 7.0, force: bool = False, progress: 
     wall = time.perf_counter() - t_start
     _save_json(out / "timing.json", {"wall_time_s": wall, "platform": platform.platform(),
                                      "cpus": os.cpu_count(), "python": platform.python_version()})
-    if progress:
-        print(f"wrote {len(OUTPUT_FILES)} files to {out} in {wall:.1f} s", file=sys.stderr)
-        print(f"  max |h_i - L_i|            {', '.join(f'{v:.2e}' for v in res.max_deviation)}")
-        print(f"  max |x_sim - x_analytic|   {dx.max():.2e}   max |u_sim - u_analytic| {du.max():.2e}")
-        print(f"  min beta1 {summary['min_beta1']:.4g}, min det beta2 {summary['min_det_beta2']:.4g}")
-        print(f"  free-fall bound T* = {T_star:.4f} s; critical period {T_crit:.4f} s, set by {crit_cond}")
-        print("  sweep: " + ", ".join(f"T={r['T']:g}:{'ok' if r['regular'] else r['condition']}"
-                                      for r in sweep if abs(r['T'] * 2 - round(r['T'] * 2)) < 1e-9))
-    return summary
+    return summary, wall
+
+
+def _print_summary(summary: dict) -> None:
+    dev = summary["max_abs_h_minus_L"].values()
+    print(f"  max |h_i - L_i|            {', '.join(f'{v:.2e}' for v in dev)}")
+    print(f"  max |x_sim - x_analytic|   {summary['max_abs_x_sim_minus_x_analytic']:.2e}   "
+          f"max |u_sim - u_analytic| {summary['max_abs_u_sim_minus_u_analytic']:.2e}")
+    print(f"  min beta1 {summary['min_beta1']:.4g}, min det beta2 {summary['min_det_beta2']:.4g}")
+    print(f"  free-fall bound T* = {summary['free_fall_bound_T_star_s']:.4f} s; critical period "
+          f"{summary['critical_period_s']:.4f} s, set by {summary['critical_condition']}")
+    print("  sweep: " + ", ".join(f"T={r['T']:g}:{'ok' if r['regular'] else r['condition']}"
+                                  for r in summary["sweep"] if abs(r['T'] * 2 - round(r['T'] * 2)) < 1e-9))
