@@ -93,7 +93,8 @@ def test_reproduce_killed_at_random_moments(tmp_path):
             assert not finished
         assert _visible(parent) == (["out"] if target.exists() else [])
         for hidden in (p for p in parent.iterdir() if p.name.startswith(".")):
-            assert re.match(r"^\.out\.stage\.\d+\.", hidden.name), hidden.name  # a staging folder only
+            # a staging folder (or the probe of the writability check) of the killed run only
+            assert re.match(r"^\.(out\.stage|hierlin-probe)\.\d+\.", hidden.name), hidden.name
     _run(["reproduce", "--out", target] + (["--force"] if target.exists() else []))
     _same_except_timing(_files(target), ref)
     assert [p.name for p in parent.iterdir()] == ["out"]  # the killed runs' staging folders are gone
