@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
+import scipy.linalg
 
 import hierlin as hl
-from hierlin.engine.gains import closed_loop_matrix
+from hierlin.engine.gains import LQR_RATIO_RANGE, closed_loop_matrix, resolve_gains
 
 
 def test_double_integrator_lqr_closed_form():
@@ -18,17 +19,34 @@ def test_table2_gains():
     np.testing.assert_allclose(F6, [-1, -4.381, -9.098, -11.408, -9.098, -4.381], atol=5e-4)
 
 
-def test_lqr_satisfies_riccati():
-    r = 6
-    A, B = hl.brunovsky(r)
-    Q = np.diag(np.arange(1.0, r + 1))
-    F = hl.lqr_gain(r, Q=Q, R=2.0)
-    import scipy.linalg
+def _policy_cost(F, Q, R):
+    """P_F with xi0^T P_F xi0 = integral of xi^T Q xi + R v^2 under v = F xi: the solution of
+    the Lyapunov equation (A + B F)^T P + P (A + B F) + Q + R F^T F = 0 (no Riccati solver)."""
+    Acl = closed_loop_matrix(F)
+    return scipy.linalg.solve_continuous_lyapunov(Acl.T, -(Q + R * np.outer(F, F)))
 
-    P = scipy.linalg.solve_continuous_are(A, B, Q, np.array([[2.0]]))
-    res = A.T @ P + P @ A - P @ B @ B.T @ P / 2.0 + Q
-    assert np.abs(res).max() < 1e-9
-    np.testing.assert_allclose(F, -(B.T @ P).ravel() / 2.0)
+
+@pytest.mark.parametrize("r, Q, R", [(6, np.diag(np.arange(1.0, 7.0)), 2.0), (2, np.eye(2), 1.0),
+                                     (4, np.diag([1.0, 0.0, 3.0, 0.5]), 0.1)])
+def test_lqr_gain_is_optimal(r, Q, R):
+    """Our F is the LQR gain, checked without SciPy's Riccati solver: (1) the cost-to-go P_F of
+    the policy v = F xi (a Lyapunov equation) satisfies the optimality condition
+    F = -B^T P_F / R, the fixed point of policy iteration; (2) every perturbation of F that
+    keeps A + B F Hurwitz costs more, trace(P_F) (the cost averaged over unit initial states)."""
+    A, B = hl.brunovsky(r)
+    F = hl.lqr_gain(r, Q=Q, R=R)
+    P = _policy_cost(F, Q, R)
+    np.testing.assert_allclose(F, -(B.T @ P).ravel() / R, rtol=1e-10, atol=1e-12)
+    J = np.trace(P)
+    rng = np.random.default_rng(r)
+    for eps in (1e-3, 1e-2, 1e-1):
+        for _ in range(20):
+            Fp = F + eps * rng.normal(size=r) * np.abs(F)
+            if np.max(np.linalg.eigvals(closed_loop_matrix(Fp)).real) < 0:
+                assert np.trace(_policy_cost(Fp, Q, R)) > J
+    # a wrong gain (the LQR gain of other weights) fails the optimality condition
+    Fw = hl.lqr_gain(r, Q=Q, R=2 * R)
+    assert np.abs(Fw + (B.T @ _policy_cost(Fw, Q, R)).ravel() / R).max() > 1e-3
 
 
 def test_pole_placement_places_poles():
@@ -58,3 +76,66 @@ def test_controller_accepts_every_gain_form():
     np.testing.assert_allclose(c.gains[0], [-6, -5])
     np.testing.assert_allclose(c.gains[1], hl.lqr_gain(6, np.eye(6), 0.5))
     np.testing.assert_allclose(c.gains[3], [-4, -4])
+
+
+# (bad gain, message must contain): each raised a raw LinAlgError / ValueError / TypeError
+# or a misleading message before
+_DEG, _NAMES = (2, 6, 6, 2), ("h1", "h2", "h3", "h4")
+BAD_GAINS = [
+    ("poles-huge", lambda: hl.Poles([-1e200] * 2), r"poles must be at most 1e\+06 rad/s in magnitude"),
+    ("poles-huge-row", lambda: hl.pole_gain([-1e200] * 2), r"poles must be at most 1e\+06 rad/s"),
+    ("poles-str", lambda: hl.Poles(["a", "b"]), r"poles must be a nonempty list of numbers .*got \['a', 'b'\]"),
+    ("poles-numeric-str", lambda: hl.Poles(["-1", "-2"]), r"poles must be a nonempty list of numbers"),
+    ("poles-unstable", lambda: hl.Poles([1.0, -1.0]), r"poles must have negative real parts"),
+    ("poles-nan", lambda: hl.Poles([np.nan, -1.0]), r"poles must be finite"),
+    ("lqr-R-tiny", lambda: hl.LQR(R=1e-300), r"R = 1e-300 is out of range for Q .*\[1e-08, 1e\+08\].*only their ratio matters"),
+    ("lqr-R-huge", lambda: hl.LQR(R=1e300), r"R = 1e\+300 is out of range"),
+    ("lqr-R-huge-row", lambda: hl.lqr_gain(2, R=1e300), r"R = 1e\+300 is out of range"),
+    ("lqr-Q-huge", lambda: hl.LQR(Q=[1e20, 1e20]), r"R = 1.0 is out of range for Q \(R / lambda_max\(Q\) = 1e-20\)"),
+    ("lqr-R-str", lambda: hl.LQR(R="1"), r"R must be a positive number; got R = '1'"),
+    ("lqr-Q-str", lambda: hl.LQR(Q="abc"), r"Q must be a symmetric positive semidefinite matrix of numbers"),
+    ("lqr-Q-zero", lambda: hl.LQR(Q=np.zeros(2)), r"Q must be positive semidefinite and nonzero"),
+    ("lqr-Q-shape", lambda: hl.lqr_gain(6, Q=np.eye(2)), r"Q must be 6x6 for a chain of length 6"),
+    ("gains-int", lambda: resolve_gains(4, _DEG, _NAMES), r"gains must be None or a list with one entry per output \(4: h1, h2, h3, h4\).*got 4$"),
+    ("gains-str", lambda: resolve_gains("lqr", _DEG, _NAMES), r"got the string 'lqr' \(for LQR on every chain, pass gains=None or \[hl.LQR\(\)\] \* 4\)"),
+    ("gains-one-LQR", lambda: resolve_gains(hl.LQR(), _DEG, _NAMES), r"got a single LQR \(for every chain: \[LQR\(...\)\] \* 4\)"),
+    ("gains-dict", lambda: resolve_gains({"h1": None}, _DEG, _NAMES), r"gains must be None or a list"),
+    ("gain-entry-str", lambda: resolve_gains([None, "lqr", None, None], _DEG, _NAMES), r"gains\[1\] \(h2\): a gain is None .*got the string 'lqr' \(for LQR, pass None or hl.LQR\(\)\)"),
+    ("gain-entry-poles", lambda: resolve_gains([hl.Poles([-1, -2, -3]), None, None, None], _DEG, _NAMES), r"gains\[0\] \(h1\): 3 poles given for a chain of length 2; give 2"),
+]
+
+
+@pytest.mark.parametrize("make, match", [c[1:] for c in BAD_GAINS], ids=[c[0] for c in BAD_GAINS])
+def test_bad_gain_specs_are_refused(make, match):
+    with pytest.raises(hl.InvalidInputError, match=match):
+        make()
+
+
+def test_lqr_ratio_range_is_where_the_riccati_solve_is_accurate():
+    """At both ends of the documented range the gain is still the optimum (the optimality
+    condition of test_lqr_gain_is_optimal holds to 1e-6 relative)."""
+    lo, hi = LQR_RATIO_RANGE
+    for r in (2, 6):
+        A, B = hl.brunovsky(r)
+        for R in (lo, hi):
+            F = hl.lqr_gain(r, R=R)
+            P = _policy_cost(F, np.eye(r), R)
+            np.testing.assert_allclose(F, -(B.T @ P).ravel() / R, rtol=1e-6)
+    # the ratio, not R alone, is what counts: Q scaled with R gives the same gain
+    np.testing.assert_allclose(hl.lqr_gain(6, Q=1e6 * np.eye(6), R=1e6), hl.lqr_gain(6), rtol=1e-12)
+
+
+def test_lqr_and_poles_are_validated_and_hashable():
+    assert hl.LQR(Q=np.ones(3), R=2).Q == (1.0, 1.0, 1.0)
+    assert hash(hl.LQR(Q=np.eye(2))) == hash(hl.LQR(Q=((1.0, 0.0), (0.0, 1.0))))
+    assert hl.Poles([-1, -2 + 1j, -2 - 1j]).poles == (-1 + 0j, -2 + 1j, -2 - 1j)
+
+
+@pytest.mark.xfail(strict=True, reason="LinearizingController.__init__ (control/linearizing.py, "
+                   "not this change's file) still does list(gains) itself: gains=4 raises "
+                   "TypeError and gains='lqr' says 'got 3'; it should call "
+                   "hierlin.engine.gains.resolve_gains(gains, degrees, names)")
+@pytest.mark.parametrize("gains, match", [(4, "got 4"), ("lqr", "got the string 'lqr'")])
+def test_controller_refuses_gains_that_are_not_a_list(gains, match):
+    with pytest.raises(hl.InvalidInputError, match=match):
+        hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(), gains=gains, backend="python")

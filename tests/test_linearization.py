@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 import symengine as se
+import sympy as sp
+from fractions import Fraction
 
 import hierlin as hl
 from hierlin.control.hierarchical import quad_load_layers
@@ -21,24 +23,104 @@ def test_relative_degrees_and_dimension(lin):
     assert lin.dimension == 16
 
 
-def test_lower_lie_derivatives_are_exactly_zero(lin):
-    """Recompute every lower Lie derivative along every input field and check it is the exact
-    symbolic zero (SymEngine equality after expansion, no floats)."""
-    system = lin.system
-    # layer 1 drift is f0; layer 2 drift is f1 = f0 + g01 u1 (eq. 11), rebuilt here from the
-    # engine's beta1 and b1 with v1 a signal.
+_PARAMS = sp.symbols("m_B m_L l g J_1 J_2 J_3", positive=True)
+
+
+def _sympy_model(monkeypatch):
+    """The model's fields (hierlin.quadload.model.control_affine_fields, the code the plant
+    runs) evaluated on plain SymPy symbols, the parameters symbols too (m_B, m_L, l, g and a
+    diagonal J_B): no SymEngine, no engine code."""
+    import hierlin.quadload.model as model_module
+
+    m_B, m_L, l, g, J1, J2, J3 = _PARAMS
+
+    def sympy_constants(params, exact=False):
+        J = sp.diag(J1, J2, J3)
+        return m_B, m_L, l, g, J, J.inv()
+
+    monkeypatch.setattr(model_module, "model_constants", sympy_constants)
+    x = sp.symbols(model_module.STATE_NAMES)
+    f0, g_fields = model_module.control_affine_fields(list(x), hl.QuadLoadParams())
+    return x, [sp.sympify(c) for c in f0], [[sp.sympify(c) for c in gi] for gi in g_fields]
+
+
+def test_lower_lie_derivatives_are_exactly_zero(lin, monkeypatch):
+    """Recompute the chains with plain ``sympy.diff`` from the model's fields, independently of
+    the engine's differentiator, for symbolic parameters: every Lie derivative along an input
+    field below the relative degree is the exact zero (as built, or after ``sympy.cancel``,
+    never by a float test); at the relative degree an input enters (nonzero, exactly, at a
+    rational point); and the engine's chains (Table 2 parameters) equal these, exactly, at
+    random rational states."""
+    x, f0, (g_f, *g_M) = _sympy_model(monkeypatch)
+    signals = {name: sp.symbols(f"{name}__d0:10") for name in ("x_d", "y_d", "z_d", "psi_d", "v1")}
+    rng = np.random.default_rng(7)
+    point = {v: sp.Rational(int(rng.integers(-9, 10)) or 1, int(rng.integers(1, 7)))
+             for v in (*x, *_PARAMS, *(s for jet in signals.values() for s in jet))}
+
+    def lie(phi, field):
+        return sp.Add(*[sp.diff(phi, xi) * fi for xi, fi in zip(x, field) if fi != 0])
+
+    def d_dt(phi, drift):   # along the drift, the signals as functions of time
+        out = lie(phi, drift)
+        for jet in signals.values():
+            out += sum(sp.diff(phi, jet[k]) * jet[k + 1] for k in range(9))
+        return out
+
+    def chain(h, drift, inputs, max_degree=8):
+        """(phi_0, ..., phi_{r-1}), r and the number of exact zeros shown."""
+        phis, zeros = [h], 0
+        for k in range(max_degree):
+            phi = phis[-1]
+            L = [lie(phi, gi) for gi in inputs]
+            if any(Li != 0 for Li in L) and all(Li.xreplace(point) == 0 for Li in L):
+                phi = phis[-1] = sp.cancel(phi)          # spurious terms: normalize, exactly
+                L = [sp.cancel(lie(phi, gi)) for gi in inputs]
+            if any(Li != 0 for Li in L):
+                assert any(Li.xreplace(point) != 0 for Li in L)   # an input enters: r = k + 1
+                return phis, k + 1, zeros
+            zeros += len(inputs)
+            phis.append(d_dt(phi, drift))
+        raise AssertionError("no relative degree")
+
+    zd, xd, yd, psid, v1 = (signals[n] for n in ("z_d", "x_d", "y_d", "psi_d", "v1"))
+    m_B, m_L = _PARAMS[:2]
+    q0, q1, q2, q3 = x[0:4]
+    p1, p2, p3 = x[13:16]
+    # layer 1: h1 = x_L3 - z_d along f0, inputs f, M1..M3
+    chain1, r1, zeros1 = chain(x[9] - zd[0], f0, [g_f, *g_M])
+    assert r1 == 2 and zeros1 == 4
+    # at the relative degree only the thrust enters: the moments' fields give exact zeros (the
+    # engine's 7 checks of layer 1: 4 below the degree, 3 for the later layer's inputs)
+    assert all(lie(chain1[1], gi) == 0 for gi in g_M) and lin.layers[0].zero_checks == 7
+    beta1 = sp.cancel(lie(chain1[1], g_f))
+    pRe3 = p1 * 2 * (q1 * q3 + q0 * q2) + p2 * 2 * (q2 * q3 - q0 * q1) + p3 * (1 - 2 * (q1**2 + q2**2))
+    assert sp.cancel(beta1 - p3 * pRe3 / (m_B + m_L)) == 0       # p3 (p, R e3) / (m_B + m_L)
+    b1 = sp.cancel(d_dt(chain1[1], f0))                           # includes -z_d''
+    # layer 2: f1 = f0 + g01 u1 with u1 = (v1 - b1) / beta1 (eq. 11), inputs M1..M3
+    u1 = (v1[0] - b1) / beta1
+    f1 = [sp.cancel(a + b * u1) if b != 0 else a for a, b in zip(f0, g_f)]
+    psi = sp.atan2(2 * (q0 * q3 + q1 * q2), 1 - 2 * (q2**2 + q3**2))
+    chains2 = [chain(h, f1, g_M) for h in (x[7] - xd[0], x[8] - yd[0], psi - psid[0])]
+    assert [r for _, r, _ in chains2] == [6, 6, 2]
+    assert sum(z for _, _, z in chains2) == 33 == lin.layers[1].zero_checks
+    # the engine's chains (Table 2 parameters, SymEngine) equal these at rational points
+    P = hl.QuadLoadParams()
+    table2 = {m_B: Fraction(P.m_B), m_L: Fraction(P.m_L), _PARAMS[2]: Fraction(P.l),
+              _PARAMS[3]: Fraction(P.g), _PARAMS[4]: Fraction(P.J_B[0][0]),
+              _PARAMS[5]: Fraction(P.J_B[1][1]), _PARAMS[6]: Fraction(P.J_B[2][2])}
     l1, l2 = lin.layers
-    u1 = (hl.signal("v1") - l1.b[0]) / l1.beta[0][0]
-    f1 = [d + g * u1 for d, g in zip(system.drift, system.fields[0])]
-    for layer, drift, inputs in ((l1, system.drift, range(4)), (l2, f1, range(1, 4))):
-        for chain in layer.xi:
-            for k, phi in enumerate(chain):
-                if k + 1 < len(chain):  # below the relative degree
-                    for i in inputs:
-                        assert se.expand(lie_derivative(phi, system.fields[i], system)) == 0
-                    # the chain is the sequence of L-bar derivatives along the layer's drift
-                    assert se.expand(lie_derivative_bar(phi, drift, system) - chain[k + 1]) == 0
-    assert l1.zero_checks == 7 and l2.zero_checks == 33
+    for trial in range(2):
+        pt = {v: sp.Rational(int(rng.integers(-9, 10)) or 1, int(rng.integers(1, 7))) for v in point}
+        pt.update({k: sp.Rational(v) for k, v in table2.items()})
+        pt_se = {se.Symbol(str(k)): se.Rational(int(v.p), int(v.q)) for k, v in pt.items()}
+        for ours, theirs in ((chain1, l1.xi[0]), *((c, t) for (c, _, _), t in zip(chains2, l2.xi))):
+            assert len(ours) == len(theirs)
+            for a, b in zip(ours, theirs):
+                theirs_at = se.sympify(b).xreplace(pt_se)
+                if a.has(sp.atan2):                       # psi itself: not rational, compare floats
+                    assert float(theirs_at) == pytest.approx(float(a.xreplace(pt)), rel=1e-15, abs=1e-15)
+                else:
+                    assert sp.Rational(str(theirs_at)) == a.xreplace(pt)
 
 
 def test_engine_reports_reference_orders(lin):

@@ -105,16 +105,47 @@ def test_inputs_are_not_modified(model):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"m_B": 0.0}, "m_B must be positive"),
-    ({"m_L": -1.0}, "m_L must be positive"),
-    ({"l": float("nan")}, "l must be positive and finite"),
-    ({"J_B": (1e-3, 1e-3, -1e-3)}, "positive definite"),
-    ({"J_B": ((1, 2, 0), (0, 1, 0), (0, 0, 1))}, "symmetric"),
-    ({"J_B": (1, 2)}, "3x3"),
+    ({"m_B": 0.0}, r"m_B must be positive and finite; got m_B = 0.0"),
+    ({"m_L": -1.0}, r"m_L must be positive and finite; got m_L = -1.0"),
+    ({"l": float("nan")}, r"l must be positive and finite; got l = nan"),
+    ({"g": "9.81"}, r"g must be a real number; got '9.81'"),
+    ({"J_B": (1e-3, 1e-3, -1e-3)}, r"J_B must be positive definite; its eigenvalues are"),
+    ({"J_B": ((1, 2, 0), (0, 1, 0), (0, 0, 1))}, r"J_B must be symmetric"),
+    ({"J_B": (1, 2)}, r"J_B must be a finite 3x3 matrix or 3 diagonal entries in kg m\^2"),
 ])
 def test_bad_parameters(kwargs, match):
     with pytest.raises(hl.InvalidInputError, match=match):
         hl.QuadLoadParams(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"m_L": 100.0}, r"m_L / m_B \(load 100 kg on a 0.2 kg drone\) = 500 is outside the plausible range \[0.001, 5\]"),
+    ({"m_L": 1e-5}, r"m_L / m_B .* = 5e-05 is outside"),
+    ({"m_B": 2000.0, "m_L": 1000.0, "J_B": (500.0, 500.0, 900.0)}, r"m_B \(kg\) = 2000 is outside the plausible range \[0.001, 1000\]"),
+    ({"l": 1000.0}, r"l \(m\) = 1000 is outside the plausible range \[0.01, 100\]"),
+    ({"l": 1e-3}, r"l \(m\) = 0.001 is outside"),
+    ({"g": 98.1}, r"g \(m/s\^2\) = 98.1 is outside the plausible range \[1, 30\]"),
+    ({"J_B": (2.0, 2.0, 4.0)}, r"radii of gyration sqrt\(lambda\(J_B\) / m_B\) = \[3.162, 3.162, 4.472\] m .* outside the plausible range \[0.001, 3\] m"),   # g m^2 for kg m^2
+    ({"J_B": (1e-4, 1e-4, 1e-2)}, r"violate the triangle inequality J1 \+ J2 >= J3"),
+])
+def test_implausible_parameters_warn_but_are_accepted(kwargs, match):
+    """Outside the documented envelope (hierlin.quadload.params.PLAUSIBLE): a warning of the
+    package's own class, a UserWarning, and the parameters are still built (other vehicles
+    exist). m_L = 100 on the 0.2 kg drone passed without a word before."""
+    with pytest.warns(hl.errors.PlausibilityWarning, match=match):
+        P = hl.QuadLoadParams(**kwargs)
+    assert issubclass(hl.errors.PlausibilityWarning, UserWarning)
+    assert all(getattr(P, k) == (v if k != "J_B" else P.J_B) for k, v in kwargs.items())
+
+
+def test_plausible_parameters_do_not_warn():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hl.QuadLoadParams()                                          # Table 2 (J3 = J1 + J2 exactly)
+        hl.QuadLoadParams(m_L=0.3)                                   # the comparison study's heaviest load
+        hl.QuadLoadParams(m_B=1.5, m_L=0.5, J_B=(0.03, 0.03, 0.05), l=2.0, g=1.62)   # a larger drone on the Moon
 
 
 def test_params_defaults_are_table2():
@@ -124,14 +155,17 @@ def test_params_defaults_are_table2():
 
 
 @pytest.mark.parametrize("x, u, match", [
-    (np.zeros(18), np.zeros(4), "shape"),
-    (hl.paper_initial_state(), np.zeros(3), "shape"),
-    (np.where(np.arange(19) == 7, np.nan, hl.paper_initial_state()), np.zeros(4), "NaN"),
-    (hl.paper_initial_state() * np.r_[1.01, np.ones(18)], np.zeros(4), "q"),
-    (hl.paper_initial_state() * np.r_[np.ones(15), 1.001, np.ones(3)], np.zeros(4), "p"),
-    (hl.paper_initial_state() + np.r_[np.zeros(18), 0.1], np.zeros(4), "orthogonal"),
-    (hl.paper_initial_state(), [np.inf, 0, 0, 0], "NaN or Inf"),
-    (np.array(["a"] * 19), np.zeros(4), "real numbers"),
+    (np.zeros(18), np.zeros(4), r"x must have shape \(19,\) or \(N, 19\) .*got shape \(18,\)"),
+    (hl.paper_initial_state(), np.zeros(3), r"u must have shape \(4,\) or \(N, 4\) .*got shape \(3,\)"),
+    (np.where(np.arange(19) == 7, np.nan, hl.paper_initial_state()), np.zeros(4), r"x contains NaN or Inf \(row 0: .*nan"),
+    (hl.paper_initial_state() * np.r_[1.01, np.ones(18)], np.zeros(4),
+     r"\|‖q‖ - 1\| = 1.000e-02 exceeds tol .*the quaternion q = x\[0:4\] must have unit norm"),
+    (hl.paper_initial_state() * np.r_[np.ones(15), 1.001, np.ones(3)], np.zeros(4),
+     r"\|‖p‖ - 1\| = 1.000e-03 exceeds tol .*the cable direction p = x\[13:16\] must have unit norm"),
+    (hl.paper_initial_state() + np.r_[np.zeros(18), 0.1], np.zeros(4),
+     r"\|\(p, omega\)\| = .* exceeds tol .*omega = x\[16:19\] must be orthogonal to p"),
+    (hl.paper_initial_state(), [np.inf, 0, 0, 0], r"u contains NaN or Inf \(\[inf, 0.0, 0.0, 0.0\]\)"),
+    (np.array(["a"] * 19), np.zeros(4), r"x must hold real numbers \(float64\); got dtype <U1"),
 ])
 def test_bad_states_raise(model, x, u, match):
     with pytest.raises(hl.InvalidInputError, match=match):

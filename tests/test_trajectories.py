@@ -17,16 +17,25 @@ REFS = [Circle(period=6.0, radius=1.5, center=(1, 2), height=3), FigureEight(per
 
 @pytest.mark.parametrize("ref", REFS, ids=lambda r: type(r).__name__)
 def test_derivatives_against_finite_differences(ref):
-    """Central differences of derivative k-1 (h = 1e-5 s: truncation ~ h^2 |x^(k+2)|, rounding
-    ~ 1e-16 |x^(k-1)| / h) agree with derivative k to 1e-6 relative, k = 1..7."""
+    """Central differences of derivative k-1 agree with derivative k, k = 1..7, within what
+    the difference's own error allows. With h = 1e-5 s that error is about
+    e_k = h^2 / 6 max|x^(k+2)| (truncation) + 2.3e-16 max|x^(k-1)| / h (one-ulp rounding of
+    the two evaluations, amplified by 1/h); measured, the error is 1 to 3.3 e_k for the
+    sinusoids (the rounding of the argument w t adds a few ulps) and up to 50 e_k for the
+    degree-13 polynomials (Horner's rule on coefficients ~1e4 times their sum loses tens of
+    ulps). The tolerance is 100 e_k, 4e-9 to 1e-7 of each derivative's largest value, where the earlier
+    1e-6 (1 + max|x^(k)|) max(1, max|x^(k-1)|) was 270 to 800,000 times the errors."""
     t = np.linspace(0.05, 7.9, 23)
     h = 1e-5
-    D = ref.derivatives(t, 7)
+    D = ref.derivatives(t, 9)
     Dp, Dm = ref.derivatives(t + h, 7), ref.derivatives(t - h, 7)
     for k in range(1, 8):
         fd = (Dp[:, k - 1] - Dm[:, k - 1]) / (2 * h)
-        scale = 1 + np.abs(D[:, k]).max()
-        assert np.abs(fd - D[:, k]).max() <= 1e-6 * scale * max(1, np.abs(D[:, k - 1]).max()), (k, ref)
+        e_k = h**2 / 6 * np.abs(D[:, k + 2]).max() + 2.3e-16 * np.abs(D[:, k - 1]).max() / h
+        assert np.abs(fd - D[:, k]).max() <= 100 * e_k, (k, ref)
+        # so that the test can fail: an error of 1e-6 of the largest value of a derivative is
+        # beyond the tolerance at every order (measured: the tolerance is 4e-9 to 1e-7 of it)
+        assert 100 * e_k < 1e-6 * np.abs(D[:, k]).max(), (k, ref)
 
 
 def test_closed_forms():
@@ -144,12 +153,20 @@ def test_waypoint_flight_is_flown_as_certified(model):
     for key in ("min_N1", "max_p3", "min_R33", "max_pRe3", "min_tension"):
         assert m[key] == pytest.approx(cert.transient[key], abs=1e-6), key
     # faster than the fastest regular total time: certified singular, and the flight stops
+    # where and how the certificate says: its condition (p, R e3) = 0 makes beta1 vanish, so
+    # SINGULAR_BETA1, at the certified time to within the certificate's sample spacing
     fast = w.with_total_time(0.9 * cert.fastest["value"])
-    assert not certify(fast, search=False).regular
+    cf = certify(fast, search=False)
+    assert not cf.regular and cert.fastest["condition"] == "pRe3"
+    where, t_cert, condition = cf.first_failure
+    assert (where, condition) == ("reference", "pRe3")
     D = fast.derivatives(np.array([0.0]), 6)
     x0f = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3]).x[0]
     resf = hl.simulate(model, hl.HierarchicalController(model, fast), x0f, t_end=fast.total_time + 2)
-    assert resf.status is not hl.Status.COMPLETED
+    assert resf.status is hl.Status.SINGULAR_BETA1
+    assert "(p, R e3) = 0" in resf.message
+    spacing = cf.settings["t_end_reference"] / (cf.settings["n_samples"] - 1)
+    assert abs(resf.t_final - t_cert) <= spacing, (resf.t_final, t_cert, spacing)
 
 
 def test_cli_certify(tmp_path, capsys):

@@ -1,14 +1,68 @@
-"""Physical parameters of the quadrotor with a cable-suspended load (paper Table 2)."""
+"""Physical parameters of the quadrotor with a cable-suspended load (paper Table 2).
+
+Every parameter must be positive and finite (InvalidInputError otherwise). Beyond that, values
+outside a documented envelope of plausible vehicles (:data:`PLAUSIBLE`) give a
+:class:`~hierlin.errors.PlausibilityWarning`, not an error: they are probably a unit slip
+(grams for kilograms, millimetres for metres), but users fly other vehicles.
+"""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from hierlin.errors import InvalidInputError
+from hierlin.errors import InvalidInputError, PlausibilityWarning
 
-__all__ = ["QuadLoadParams"]
+__all__ = ["QuadLoadParams", "PLAUSIBLE"]
+
+#: The envelope of plausible vehicles, (low, high), in SI units. Outside it QuadLoadParams
+#: warns (PlausibilityWarning). The defaults (paper Table 2) sit well inside every range.
+PLAUSIBLE = {
+    # drone mass in kg: from a 1 g micro drone to a 1 t heavy lifter
+    "m_B": (1e-3, 1e3),
+    # load mass relative to the drone's: a load of more than 5 drone masses needs a thrust to
+    # weight ratio above 6 for the bare drone to hover with it; below 1e-3 the load does not
+    # matter to the dynamics (use hierlin.vehicles.quadrotor)
+    "m_L/m_B": (1e-3, 5.0),
+    # cable length in m
+    "l": (1e-2, 1e2),
+    # gravity in m/s^2: the Moon (1.62) to Jupiter (24.8), with margin
+    "g": (1.0, 30.0),
+    # radius of gyration sqrt(lambda(J_B) / m_B) in m, each principal axis (Table 2: 0.10 and
+    # 0.14; about a third of the arm length on real multirotors)
+    "gyration radius": (1e-3, 3.0),
+}
+
+
+def _plausibility_warnings(P: "QuadLoadParams") -> list[str]:
+    """Messages for every value of P outside :data:`PLAUSIBLE` (and for an inertia that no
+    rigid body has)."""
+    out = []
+
+    def check(name, value, what):
+        lo, hi = PLAUSIBLE[name]
+        if not lo <= value <= hi:
+            out.append(f"{what} = {value:.6g} is outside the plausible range [{lo:g}, {hi:g}]")
+
+    check("m_B", P.m_B, "m_B (kg)")
+    check("m_L/m_B", P.m_L / P.m_B, f"m_L / m_B (load {P.m_L:g} kg on a {P.m_B:g} kg drone)")
+    check("l", P.l, "l (m)")
+    check("g", P.g, "g (m/s^2)")
+    eig = np.linalg.eigvalsh(np.array(P.J_B))
+    radii = np.sqrt(eig / P.m_B)
+    lo, hi = PLAUSIBLE["gyration radius"]
+    if radii.min() < lo or radii.max() > hi:
+        out.append(f"the radii of gyration sqrt(lambda(J_B) / m_B) = "
+                   f"{[float(f'{v:.4g}') for v in radii]} m (principal moments "
+                   f"{[float(f'{v:.4g}') for v in eig]} kg m^2) are outside the plausible range "
+                   f"[{lo:g}, {hi:g}] m")
+    a, b, c = eig
+    if a + b < c * (1 - 1e-9):
+        out.append(f"J_B's principal moments {eig.tolist()} violate the triangle inequality "
+                   f"J1 + J2 >= J3 that every rigid body satisfies")
+    return out
 
 
 def _default_inertia() -> tuple:
@@ -17,7 +71,8 @@ def _default_inertia() -> tuple:
 
 @dataclass(frozen=True)
 class QuadLoadParams:
-    """Physical parameters, validated when built (defaults: paper Table 2).
+    """Physical parameters, validated when built (defaults: paper Table 2); values outside
+    :data:`PLAUSIBLE` warn (:class:`~hierlin.errors.PlausibilityWarning`).
 
     Parameters
     ----------
@@ -68,6 +123,12 @@ class QuadLoadParams:
                 f"J_B must be positive definite; its eigenvalues are {eig.tolist()}"
             )
         object.__setattr__(self, "J_B", tuple(tuple(float(v) for v in row) for row in J))
+        for msg in _plausibility_warnings(self):
+            warnings.warn(
+                f"QuadLoadParams: {msg} (hierlin.quadload.params.PLAUSIBLE); probably a unit slip "
+                f"(SI units: kg, m, s). Allowed, since other vehicles exist: silence this with "
+                f"warnings.filterwarnings('ignore', category=hierlin.errors.PlausibilityWarning)",
+                PlausibilityWarning, stacklevel=3)
 
     @property
     def J(self) -> np.ndarray:

@@ -19,13 +19,16 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg
 
 from hierlin.errors import InvalidInputError
-from hierlin.references.base import Reference, cos_derivatives, validate_order, validate_time
+from hierlin.references.base import (Reference, cos_derivatives, validate_order, validate_time,
+                                     validate_yaw, MAX_ABS_YAW)
 from hierlin.references.c_form import piecewise_polynomial_c_form, sinusoids_c_form
 
 __all__ = ["Circle", "FigureEight", "Step", "Waypoints", "min_derivative_spline", "load_waypoints"]
@@ -59,7 +62,7 @@ class Circle(Reference):
     height : float
         z_d in m.
     yaw : float
-        psi_d in rad.
+        psi_d in rad, |yaw| <= 2 pi (a larger value is refused as probably in degrees).
     """
 
     period: float = 8.0
@@ -76,7 +79,7 @@ class Circle(Reference):
             raise InvalidInputError(f"center must be 2 finite numbers in m; got {self.center!r}")
         object.__setattr__(self, "center", tuple(float(v) for v in c))
         object.__setattr__(self, "height", _finite("height", self.height))
-        object.__setattr__(self, "yaw", _finite("yaw", self.yaw))
+        object.__setattr__(self, "yaw", validate_yaw(self.yaw))
 
     def c_form(self) -> tuple[int, np.ndarray]:
         """Sum of sinusoids (:func:`~hierlin.references.c_form.sinusoids_c_form`): x = c_x +
@@ -118,7 +121,7 @@ class FigureEight(Reference):
     climb : float
         b in m (vertical amplitude, default 0).
     yaw : float
-        psi_d in rad.
+        psi_d in rad, |yaw| <= 2 pi (a larger value is refused as probably in degrees).
     """
 
     period: float = 10.0
@@ -130,8 +133,9 @@ class FigureEight(Reference):
     def __post_init__(self):
         object.__setattr__(self, "period", _positive("period", self.period))
         object.__setattr__(self, "size", _positive("size", self.size))
-        for name in ("height", "climb", "yaw"):
+        for name in ("height", "climb"):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
+        object.__setattr__(self, "yaw", validate_yaw(self.yaw))
 
     def c_form(self) -> tuple[int, np.ndarray]:
         """Sum of sinusoids (:func:`~hierlin.references.c_form.sinusoids_c_form`), each sine
@@ -157,13 +161,240 @@ class FigureEight(Reference):
         return FigureEight(period, self.size, self.height, self.climb, self.yaw)
 
 
-def _poly_derivative_matrix(degree: int, order: int) -> np.ndarray:
-    """D[k, j] = coefficient of tau^(j-k) in d^k/dtau^k tau^j (falling factorial)."""
-    D = np.zeros((order + 1, degree + 1))
-    for k in range(order + 1):
-        for j in range(k, degree + 1):
-            D[k, j] = math.perm(j, k)
-    return D
+# ---------------------------------------------------------------------------------------------
+# Minimum-derivative splines, solved as a banded system
+# ---------------------------------------------------------------------------------------------
+
+#: Largest minimized derivative r accepted (polynomial degree 2r - 1 = 19 in the monomial basis
+#: on [0, 1]; beyond it the refined solve stops converging on some even knots; default 7).
+R_MAX = 10
+#: Largest |coordinate| of a waypoint (m for x, y, z; rad for psi).
+MAX_COORDINATE = 1e6
+#: Shortest segment, relative to the total time of the path.
+MIN_SEGMENT_FRACTION = 1e-9
+#: Shortest segment in s.
+MIN_SEGMENT_DURATION = 1e-6
+#: Largest derivative (any order up to the degree, SI units) a waypoint spline may reach.
+MAX_DERIVATIVE = 1e100
+#: Iterative refinement of the spline solve: at most this many steps, until the error left
+#: (the last correction times the observed contraction rate) is at most REFINE_TOL of the
+#: largest coefficient of each column.
+REFINE_STEPS = 10
+REFINE_TOL = 1e-13
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux: MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def spline_memory_estimate(n_points: int, r: int = 7, n_columns: int = 4) -> int:
+    """Bytes that building a spline through ``n_points`` waypoints needs at its peak, an upper
+    estimate (tracemalloc measured 5.4 kB per waypoint for r = 7 and 4 columns, 9.1 kB for
+    r = 10; this gives 6.1 kB and 10.2 kB).
+
+    Per segment: the LU band, (3r + 1) x 2r doubles; the right-hand side, solution,
+    correction, residual and coefficients, 5 x 2r x n_columns doubles; three rows of 2r - 1
+    extended-precision weights; about 200 bytes of Python tuples (``points``, ``times``)."""
+    nc = 2 * r
+    per_segment = 8 * nc * (3 * r + 1) + 8 * nc * n_columns * 5 + 16 * (nc - 1) * 3 + 200
+    return int(1.1 * per_segment * max(n_points - 1, 1)) + (1 << 20)
+
+
+def _check_memory(n_points: int, r: int, n_columns: int) -> None:
+    need = spline_memory_estimate(n_points, r, n_columns)
+    have = _available_memory()
+    if have is not None and need > have:
+        raise InvalidInputError(
+            f"{n_points} waypoints need about {need / 2**30:.1f} GiB for the spline solve "
+            f"(r = {r}), but only {have / 2**30:.1f} GiB of memory is available; thin the "
+            f"waypoints or split the path into several shorter Waypoints references")
+
+
+def _validate_r(r) -> int:
+    if isinstance(r, bool) or not isinstance(r, (int, np.integer)):
+        if isinstance(r, (float, np.floating)) and np.isfinite(r) and float(r).is_integer():
+            r = int(r)
+        else:
+            raise InvalidInputError(
+                f"r must be a whole number between 1 and {R_MAX} (the derivative minimized; "
+                f"7 gives C^6); got r = {r!r}")
+    if not 1 <= r <= R_MAX:
+        raise InvalidInputError(
+            f"r must be a whole number between 1 and {R_MAX} (the derivative minimized; 7 gives "
+            f"C^6); got r = {r!r}")
+    return int(r)
+
+
+def _derivatives_at_one(X: np.ndarray) -> np.ndarray:
+    """T[k] = sum_j j!/(j-k)! X[j]: the derivatives at tau = 1 of the polynomials
+    sum_j X[j] tau^j (coefficients along axis 0), computed in X's dtype by repeated synthetic
+    division (the Taylor coefficients at 1) times k!."""
+    T = X.copy()
+    nc = X.shape[0]
+    for k in range(nc - 1):
+        for j in range(nc - 2, k - 1, -1):
+            T[j] += T[j + 1]
+    for k in range(2, nc):
+        T[k] *= math.factorial(k)
+    return T
+
+
+def _solve_spline(h: np.ndarray, V: np.ndarray, r: int) -> np.ndarray:
+    """The minimum-r-th-derivative splines of the columns of V (n + 1, m) on segments of
+    durations ``h`` (n,): coefficients (m, n, 2r), segment i in tau = (t - t_i) / h_i.
+
+    The optimality conditions form the collocation system of the dense formulation: per
+    segment p_i(0) = v_i and p_i(1) = v_{i+1}; at each interior knot the derivatives 1..2r-2
+    continuous; rest to rest at both ends. Continuity of order k at knot i + 1 is written in
+    the time unit hbar = mean segment duration, sum_j j!/(j-k)! c_ij / (h_i/hbar)^k =
+    k! c_{i+1,k} / (h_{i+1}/hbar)^k: the same equations for any time unit, free of overflow
+    for long or many-knot paths. Rows are ordered segment by segment (the r - 1 start
+    conditions, then per segment its two values and the continuity at its end; the end
+    conditions last), so that the matrix is banded with r sub- and r superdiagonals; it is
+    solved by banded LU with partial pivoting (LAPACK gbtrf/gbtrs), one factorization for all
+    columns: O(n r^2) time and memory, where the dense solve took O(n^3) and O(n^2).
+
+    The monomial basis of degree 2r - 1 is poorly conditioned and uneven knots make it worse:
+    the solve is refined iteratively with residuals in extended precision
+    (``numpy.longdouble``, 80-bit on x86-64) until the error left is below REFINE_TOL of the
+    largest coefficient of each column; where it does not get there, _NotSolved is raised
+    (never a spline that is not the minimizer). Unrefined, the derivatives err by up to 1e-9
+    relative for r = 7 on even knots and by 100 % on uneven ones, as the dense solve did.
+    Where numpy.longdouble is plain double (some ARM platforms) the refinement gains less and
+    more uneven knot sequences are refused."""
+    n = h.size
+    ncol = V.shape[1]
+    nc = 2 * r
+    N = n * nc
+    kl = ku = r
+    ld = np.longdouble
+    perm = [[float(math.perm(j, k)) for j in range(nc)] for k in range(nc)]
+    h = h.astype(ld)
+    hn = h / (h.sum() / n)                                    # durations in units of the mean
+    fact = [math.factorial(k) for k in range(nc - 1)]
+    w = np.empty((nc - 1, n), dtype=ld)                       # w[k, i] = k! / hn_i^k
+    w[0] = 1.0
+    for k in range(1, nc - 1):
+        w[k] = w[k - 1] * (k / hn)
+    wf = w.astype(float)
+    wl = w[1:, :-1] / np.array(fact[1:], dtype=ld)[:, None]  # 1 / hn_i^k, k = 1..2r-2
+    wr = w[1:, 1:]                                            # k! / hn_{i+1}^k
+    wl_end = w[1:r, -1] / np.array(fact[1:r], dtype=ld)      # 1 / hn_{n-1}^k, k = 1..r-1
+    # LAPACK band storage ab[kl + ku + row - col, col]; row r - 1 + i nc + l is equation l of
+    # segment i (l = 0: p_i(0) = v_i; l = 1: p_i(1) = v_{i+1}; l = 1 + k: continuity of order
+    # k at its end, or, for the last segment, rest to rest), column i nc + j is c[i, j]
+    ldab = 2 * kl + ku + 1
+    band = kl + ku + r - 1                # + l - j = band index of (equation l, coefficient j)
+    # B[i, j] is column i nc + j of ab, so B.reshape(N, ldab).T is ab in Fortran order (which
+    # gbtrf factors in place); filled segment-block by segment-block for memory locality
+    B = np.zeros((n, nc, ldab))
+    B[:, 0, band] = 1.0                   # p_i(0) = v_i
+    for j in range(nc):
+        B[:, j, band + 1 - j] = 1.0       # p_i(1) = v_{i+1}
+    jj, rr, kk, cc = [], [], [], []
+    for k in range(1, nc - 1):            # continuity of order k at the end of segment i
+        for j in range(k, nc):
+            jj.append(j), rr.append(band + 1 + k - j), kk.append(k), cc.append(perm[k][j] / fact[k])
+    jj, rr, kk = (np.array(a, dtype=int) for a in (jj, rr, kk))
+    cc = np.array(cc, dtype=float)
+    wfT = np.ascontiguousarray(wf.T)     # (n, 2r - 1): wfT[i, k] = k! / hn_i^k
+    Bflat = B.reshape(n, nc * ldab)
+    Bflat[:-1, jj * ldab + rr] = cc[None, :] * wfT[:-1, kk]
+    last = kk < r                         # the last segment: rest to rest, in units of hbar
+    Bflat[-1, (jj * ldab + rr)[last]] = cc[last] * wfT[-1, kk[last]]
+    B[1:, 1:nc - 1, kl] = -wfT[1:, 1:]    # -k! / hn_{i+1}^k at c[i + 1, k]
+    B[0, 1:r, kl + ku - 1] = wfT[0, 1:r]  # rest at the start: k! c[0, k] / hn_0^k = 0, rows 0..r-2
+    del wfT, Bflat
+    ab = B.reshape(N, ldab).T
+    del B
+    rhs = np.zeros((N, ncol))
+    rhs[r - 1::nc][:n] = V[:-1]
+    rhs[r::nc][:n] = V[1:]
+    lu, piv, info = scipy.linalg.lapack.dgbtrf(ab, kl, ku, overwrite_ab=True)
+    del ab                                # (lu is the memory of ab)
+    if info != 0:
+        raise _NotSolved(np.inf)
+    x, info = scipy.linalg.lapack.dgbtrs(lu, kl, ku, rhs, piv)
+    err = np.inf
+    buf = np.zeros((N + r - 1, ncol))     # the residual; rows past N belong to no equation
+    eqs = buf[r - 1:].reshape(n, nc, ncol)    # eqs[i, l]: equation l of segment i
+    for _ in range(REFINE_STEPS):
+        scale = np.abs(x).max(axis=0)     # per column
+        xs = x.reshape(n, nc, ncol)
+        for c in range(ncol):             # column by column: small extended-precision arrays
+            X = np.ascontiguousarray(xs[:, :, c].T).astype(ld)     # X[j, i] = c[i, j]
+            T = _derivatives_at_one(X)    # T[k, i] = p_i^(k)(1) (in tau)
+            v = V[:, c].astype(ld)
+            buf[:r - 1, c] = -w[1:r, 0] * X[1:r, 0]
+            eqs[:, 0, c] = v[:-1] - X[0]
+            eqs[:, 1, c] = v[1:] - T[0]
+            for k in range(1, nc - 1):
+                eqs[:-1, 1 + k, c] = wr[k - 1] * X[k, 1:] - wl[k - 1] * T[k, :-1]
+            eqs[-1, 2:r + 1, c] = -wl_end * T[1:r, -1]
+            del X, T
+        res = buf[:N]
+        dx, info = scipy.linalg.lapack.dgbtrs(lu, kl, ku, res, piv)
+        x += dx
+        # the error left: refinement contracts it by rate = cond * eps each step, and the
+        # first correction (the initial solve's error) is itself about rate times x
+        prev, err = err, float(np.max(np.abs(dx).max(axis=0) / np.where(scale > 0, scale, 1.0)))
+        rate = err if not np.isfinite(prev) else err / prev if prev > 0 else 0.0
+        left = err * min(rate, 1.0)
+        if not left > REFINE_TOL:         # converged (or NaN: refused below)
+            break
+    if not left <= REFINE_TOL or not np.all(np.isfinite(x)):
+        raise _NotSolved(left)
+    return np.moveaxis(x.reshape(n, nc, ncol), -1, 0)
+
+
+class _NotSolved(Exception):
+    """The banded solve did not converge (``args[0]``: the relative error estimate left, inf
+    for a singular factorization)."""
+
+
+def _spline_columns(times: np.ndarray, V: np.ndarray, r: int) -> np.ndarray:
+    """The minimum-r-th-derivative splines of the columns of V (n + 1, m) on the knots
+    ``times``: coefficients (m, n, 2r), segment i in tau = (t - t_i) / (t_{i+1} - t_i).
+
+    Solved by :func:`_solve_spline`; where that does not converge, the time-reversed problem
+    is solved (the elimination runs from the start, and a short segment at the end is harder
+    for it than one at the start) and mapped back, p_i(tau) = q_{n-1-i}(1 - tau), in extended
+    precision. Refused (InvalidInputError) when neither converges."""
+    h = np.diff(times)
+    try:
+        return _solve_spline(h, V, r)
+    except _NotSolved as exc:
+        err = exc.args[0]
+    try:
+        q = _solve_spline(h[::-1], V[::-1], r)[:, ::-1]                    # (m, n, nc)
+    except _NotSolved as exc:
+        err = min(err, exc.args[0])
+    else:
+        nc = 2 * r
+        flip = np.array([[math.comb(j, k) * (-1) ** k for k in range(nc)] for j in range(nc)],
+                        dtype=np.longdouble)                                  # tau^j -> (1 - tau)^j
+        return np.matmul(q.astype(np.longdouble), flip).astype(float)
+    hn = h / h.mean()
+    ratio = float(np.max(np.maximum(h[1:] / h[:-1], h[:-1] / h[1:]), initial=1.0))
+    why = (f"its error estimate after refinement is still {err:.1e} of the coefficients"
+           if np.isfinite(err) else "the system is singular in floating point")
+    raise InvalidInputError(
+        f"the waypoint spline cannot be computed accurately in floating point ({why}, solved "
+        f"forwards and backwards in time): the knot times are too uneven (shortest segment {hn.min():.3g}, longest {hn.max():.3g} "
+        f"times the mean; neighbours differ by up to {ratio:.3g}x); space them more evenly (the "
+        f"default, times proportional to the distance between waypoints, is a good start), or "
+        f"lower r")
 
 
 def min_derivative_spline(times, values, r: int = 7) -> np.ndarray:
@@ -173,47 +404,101 @@ def min_derivative_spline(times, values, r: int = 7) -> np.ndarray:
     Parameters
     ----------
     times : array_like, (n + 1,)
-        Strictly increasing knot times in s.
+        Strictly increasing knot times in s; every segment at least ``MIN_SEGMENT_FRACTION``
+        (1e-9) of the total time and ``MIN_SEGMENT_DURATION`` (1e-6 s).
     values : array_like, (n + 1,)
+        The values at the knots, each at most ``MAX_COORDINATE`` (1e6) in magnitude.
     r : int
-        Derivative minimized (2r - 1 = polynomial degree); r >= 1.
+        Derivative minimized (2r - 1 = polynomial degree); 1 <= r <= ``R_MAX`` (10).
 
     Returns
     -------
     numpy.ndarray, (n, 2r)
         Segment i is sum_j c[i, j] tau^j with tau = (t - times[i]) / (times[i+1] - times[i]).
+
+    Notes
+    -----
+    Solved as a banded system with iterative refinement in extended precision (O(n) time and
+    memory: 10^5 points in 1.5-2.5 s, see ``docs/trajectories.md``); knot times too uneven to
+    solve accurately are refused (InvalidInputError), as are sizes that do not fit in the
+    available memory.
     """
-    times = np.asarray(times, dtype=float)
-    values = np.asarray(values, dtype=float)
-    n = times.size - 1
-    if n < 1 or values.shape != times.shape or np.any(np.diff(times) <= 0):
-        raise InvalidInputError("times must increase strictly and match values (at least 2 points)")
-    deg = 2 * r - 1
-    nc = deg + 1
-    D = _poly_derivative_matrix(deg, deg)
+    r = _validate_r(r)
+    times = _float_array("times", times)
+    values = _float_array("values", values)
+    if times.ndim != 1 or times.size < 2 or values.shape != times.shape:
+        raise InvalidInputError(
+            f"times and values must be 1-D arrays of one length (at least 2 points); got shapes "
+            f"{times.shape} and {values.shape}")
+    _check_knots(times)
+    _check_coordinates("values", values)
+    _check_memory(times.size, r, 1)
+    c = _spline_columns(times, values[:, None], r)
+    _check_coefficients(c, times)
+    return c[0]
+
+
+def _float_array(name, values) -> np.ndarray:
+    try:
+        return np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be an array of real numbers; got {values!r:.200}") from exc
+
+
+def _check_knots(times: np.ndarray) -> None:
+    """Finite, strictly increasing, no segment below the documented minimum."""
+    if not np.all(np.isfinite(times)):
+        raise InvalidInputError(f"times must be finite; got {times.tolist()!r:.200}")
     h = np.diff(times)
-    A = np.zeros((n * nc, n * nc))
-    b = np.zeros(n * nc)
-    row = 0
-    for i in range(n):
-        A[row, i * nc] = 1.0                      # p_i(0) = v_i
-        b[row] = values[i]
-        row += 1
-        A[row, i * nc:(i + 1) * nc] = 1.0         # p_i(1) = v_{i+1}
-        b[row] = values[i + 1]
-        row += 1
-    for i in range(n - 1):                        # C^(2r-2) at interior knots (in t, not tau)
-        for k in range(1, deg):
-            A[row, i * nc:(i + 1) * nc] = D[k] / h[i] ** k
-            A[row, (i + 1) * nc + k] = -math.factorial(k) / h[i + 1] ** k
-            row += 1
-    for k in range(1, r):                         # rest to rest
-        A[row, k] = 1.0
-        row += 1
-        A[row, (n - 1) * nc:n * nc] = D[k]
-        row += 1
-    assert row == n * nc
-    return np.linalg.solve(A, b).reshape(n, nc)
+    if np.any(h <= 0):
+        i = int(np.argmax(h <= 0))
+        raise InvalidInputError(
+            f"times must increase strictly; times[{i}] = {float(times[i])!r} and times[{i + 1}] = "
+            f"{float(times[i + 1])!r}")
+    total = times[-1] - times[0]
+    floor = max(MIN_SEGMENT_FRACTION * total, MIN_SEGMENT_DURATION)
+    if h.min() < floor:
+        i = int(np.argmin(h))
+        raise InvalidInputError(
+            f"segment {i} (times[{i}] = {float(times[i])!r} to times[{i + 1}] = {float(times[i + 1])!r}) lasts "
+            f"{h[i]:.3g} s; every segment must last at least {MIN_SEGMENT_FRACTION:g} of the total "
+            f"time ({total:.6g} s) and at least {MIN_SEGMENT_DURATION:g} s, or its derivatives "
+            f"are not computable in floating point; merge the nearby waypoints or space the "
+            f"times more evenly")
+
+
+def _check_coordinates(name: str, values: np.ndarray) -> None:
+    if not np.all(np.isfinite(values)):
+        raise InvalidInputError(f"{name} must be finite; got NaN or Inf")
+    big = np.abs(values).max(initial=0.0)
+    if big > MAX_COORDINATE:
+        raise InvalidInputError(
+            f"{name}: |{big:.6g}| exceeds {MAX_COORDINATE:g} (m or rad), the largest coordinate a "
+            f"waypoint may have; the polynomial's derivatives would overflow. Shift the path "
+            f"to a local origin (positions are in m)")
+
+
+def _check_coefficients(coeffs: np.ndarray, times: np.ndarray) -> None:
+    """Refuse a spline whose coefficients are not finite or whose derivatives (any order up to
+    the degree, on any segment) could exceed MAX_DERIVATIVE in SI units."""
+    if not np.all(np.isfinite(coeffs)):
+        raise InvalidInputError(
+            "the waypoint spline's coefficients are not finite (overflow in the solve); space "
+            "the times more evenly or bring the waypoints closer to the origin")
+    nc = coeffs.shape[-1]
+    perm = np.array([[math.perm(j, k) for j in range(nc)] for k in range(nc)], dtype=float)
+    logh = np.log10(np.diff(times))[:, None] * np.arange(nc)
+    worst = np.full(logh.shape, -np.inf)
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        for col in coeffs:                                    # (n, nc) each
+            S = np.abs(col) @ perm.T                          # bound of |p^(k)| in tau
+            worst = np.maximum(worst, np.where(np.isfinite(S), np.log10(S) - logh, np.inf))
+    if worst.max() > math.log10(MAX_DERIVATIVE):
+        i, k = np.unravel_index(int(np.argmax(worst)), worst.shape)
+        raise InvalidInputError(
+            f"segment {i} (t = {times[i]:.6g} to {times[i + 1]:.6g} s) asks for a derivative of "
+            f"order {k} of about 1e{worst[i, k]:.0f}, beyond {MAX_DERIVATIVE:g} (SI units): the "
+            f"segment is far too short for the distance it covers; lengthen the times")
 
 
 def _eval_pieces(coeffs, times, t, order):
@@ -245,6 +530,24 @@ def _eval_pieces(coeffs, times, t, order):
     return out
 
 
+def _check_yaw_column(psi: np.ndarray) -> None:
+    """The yaw column of waypoints (rad): the first within a turn, no step above half a turn."""
+    if abs(psi[0]) > MAX_ABS_YAW:
+        raise InvalidInputError(
+            f"points[0][3] (yaw) = {float(psi[0])!r} is more than a full turn (|yaw| <= 2 pi = 6.2832 "
+            f"rad); yaw is in rad, so this column looks like degrees: convert it with "
+            f"numpy.radians")
+    step = np.abs(np.diff(psi))
+    if step.size and step.max() > np.pi:
+        i = int(np.argmax(step))
+        raise InvalidInputError(
+            f"the yaw (rad) jumps from points[{i}][3] = {float(psi[i])!r} to points[{i + 1}][3] = "
+            f"{float(psi[i + 1])!r}, by more than half a turn (pi); if the yaw column is in degrees, "
+            f"convert it with numpy.radians; if the angles wrap around +-pi, unwrap them "
+            f"(numpy.unwrap); to turn further than pi between two waypoints, add waypoints in "
+            f"between")
+
+
 @dataclass(frozen=True)
 class Waypoints(Reference):
     """A piecewise-polynomial reference through waypoints (rest to rest, held at the end).
@@ -252,14 +555,27 @@ class Waypoints(Reference):
     Parameters
     ----------
     points : array_like, (n + 1, 3) or (n + 1, 4)
-        Load positions (x, y, z) in m, optionally with yaw psi in rad as a 4th column.
+        Load positions (x, y, z) in m, optionally with yaw psi in rad as a 4th column; every
+        coordinate at most ``MAX_COORDINATE`` (1e6) in magnitude. Yaw: the first within a turn
+        (|psi| <= 2 pi), consecutive values less than half a turn (pi) apart (larger values
+        are refused as probably in degrees or wrapped).
     times : array_like, (n + 1,), optional
-        Knot times in s, starting at 0. Default: proportional to the distance between
-        waypoints, scaled to ``total_time``.
+        Knot times in s, starting at 0, strictly increasing; every segment at least
+        ``MIN_SEGMENT_FRACTION`` (1e-9) of the total and ``MIN_SEGMENT_DURATION`` (1e-6 s).
+        Default: proportional to the distance between waypoints (+ 1 mm), scaled to
+        ``total_time``.
     total_time : float, optional
-        Duration in s when ``times`` is not given (default: 2 s per metre of path, at least 1 s).
+        Duration in s when ``times`` is not given (default: 2 s per metre of path, at least
+        1 s); with ``times``, it must equal times[-1] or be None.
     r : int
-        Minimized derivative (default 7: C^6, see the module docstring).
+        Minimized derivative, 1 <= r <= ``R_MAX`` (10); default 7: C^6, see the module
+        docstring.
+
+    Notes
+    -----
+    Solved as a banded system (:func:`min_derivative_spline`): 10^5 waypoints take about a
+    second; a path whose solve would not fit in the available memory is refused before it
+    starts, and so is one whose knot times are too uneven to solve accurately.
     """
 
     points: tuple
@@ -267,31 +583,51 @@ class Waypoints(Reference):
     total_time: float | None = None
     r: int = 7
     _coeffs: tuple = field(default=(), repr=False, compare=False)
+    _stack: np.ndarray = field(default=None, repr=False, compare=False)
+    _knots: np.ndarray = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
-        P = np.asarray(self.points, dtype=float)
-        if P.ndim != 2 or P.shape[1] not in (3, 4) or P.shape[0] < 2 or not np.all(np.isfinite(P)):
+        P = _float_array("points", self.points)
+        if P.ndim != 2 or P.shape[1] not in (3, 4) or P.shape[0] < 2:
             raise InvalidInputError(
-                f"points must be a finite (n + 1, 3) or (n + 1, 4) array with at least 2 waypoints; "
-                f"got shape {P.shape}")
+                f"points must be an (n + 1, 3) or (n + 1, 4) array (x, y, z in m[, psi in rad]) "
+                f"with at least 2 waypoints; got shape {P.shape}")
+        _check_coordinates("points", P)
         if P.shape[1] == 3:
             P = np.column_stack([P, np.zeros(len(P))])
-        if not isinstance(self.r, (int, np.integer)) or self.r < 1:
-            raise InvalidInputError(f"r must be a positive integer; got {self.r!r}")
+        else:
+            _check_yaw_column(P[:, 3])
+        r = _validate_r(self.r)
         if self.times is None:
             seg = np.linalg.norm(np.diff(P[:, :3], axis=0), axis=1) + 1e-3
             T = self.total_time if self.total_time is not None else max(1.0, 2.0 * float(seg.sum()))
             T = _positive("total_time", T)
             times = np.concatenate([[0.0], np.cumsum(seg)]) * (T / seg.sum())
+            times[-1] = T
         else:
-            times = np.asarray(self.times, dtype=float)
-            if times.shape != (P.shape[0],) or times[0] != 0 or np.any(np.diff(times) <= 0) or not np.all(np.isfinite(times)):
-                raise InvalidInputError("times must start at 0, increase strictly and give one time per waypoint")
+            times = _float_array("times", self.times)
+            if times.shape != (P.shape[0],):
+                raise InvalidInputError(
+                    f"times must give one time per waypoint ({P.shape[0]}); got shape {times.shape}")
+            if times[0] != 0:
+                raise InvalidInputError(f"times must start at 0; got times[0] = {times[0]!r}")
+            if self.total_time is not None and _positive("total_time", self.total_time) != times[-1]:
+                raise InvalidInputError(
+                    f"total_time = {self.total_time!r} contradicts times[-1] = {float(times[-1])!r}; give "
+                    f"one of them (Waypoints.with_total_time rescales given times)")
+        _check_knots(times)
+        _check_memory(P.shape[0], r, 4)
+        coeffs = _spline_columns(times, P, r)
+        _check_coefficients(coeffs, times)
+        coeffs.setflags(write=False)
+        times.setflags(write=False)
         object.__setattr__(self, "points", tuple(map(tuple, P.tolist())))
         object.__setattr__(self, "times", tuple(times.tolist()))
         object.__setattr__(self, "total_time", float(times[-1]))
-        coeffs = tuple(min_derivative_spline(times, P[:, k], self.r) for k in range(4))
-        object.__setattr__(self, "_coeffs", coeffs)
+        object.__setattr__(self, "r", r)
+        object.__setattr__(self, "_coeffs", tuple(coeffs))
+        object.__setattr__(self, "_stack", coeffs)
+        object.__setattr__(self, "_knots", times)
 
     @property
     def max_order(self) -> int | None:
@@ -304,17 +640,16 @@ class Waypoints(Reference):
     def c_form(self) -> tuple[int, np.ndarray]:
         """Piecewise polynomial (:func:`~hierlin.references.c_form.piecewise_polynomial_c_form`):
         the knot times and each column's coefficients, as :meth:`derivatives` evaluates them."""
-        return piecewise_polynomial_c_form(self.times, self._coeffs)
+        return piecewise_polynomial_c_form(self._knots, self._coeffs)
 
     def derivatives(self, t, order: int) -> np.ndarray:
         t, order = validate_time(t), validate_order(order)
-        times = np.asarray(self.times)
-        return _eval_pieces(np.stack(self._coeffs), times, t, order)
+        return _eval_pieces(self._stack, self._knots, t, order)
 
     def with_total_time(self, total_time: float) -> "Waypoints":
         """The same path with all knot times scaled to a new duration."""
         s = _positive("total_time", total_time) / self.total_time
-        return Waypoints(self.points, tuple(np.asarray(self.times) * s), None, self.r)
+        return Waypoints(self.points, tuple(self._knots * s), None, self.r)
 
 
 @dataclass(frozen=True)
@@ -329,9 +664,9 @@ class Step(Reference):
     t0 : float
         Start of the move in s.
     duration : float
-        Length of the move in s.
+        Length of the move in s (at least ``MIN_SEGMENT_DURATION``, 1e-6 s).
     yaw : float
-        psi_d in rad.
+        psi_d in rad, |yaw| <= 2 pi (a larger value is refused as probably in degrees).
     """
 
     start: tuple = (0.0, 0.0, 0.0)
@@ -344,13 +679,18 @@ class Step(Reference):
 
     def __post_init__(self):
         for name in ("start", "end"):
-            v = np.asarray(getattr(self, name), dtype=float)
+            v = _float_array(name, getattr(self, name))
             if v.shape != (3,) or not np.all(np.isfinite(v)):
                 raise InvalidInputError(f"{name} must be 3 finite numbers in m; got {getattr(self, name)!r}")
+            _check_coordinates(name, v)
             object.__setattr__(self, name, tuple(v.tolist()))
         object.__setattr__(self, "duration", _positive("duration", self.duration))
+        if self.duration < MIN_SEGMENT_DURATION:
+            raise InvalidInputError(
+                f"duration must be at least {MIN_SEGMENT_DURATION:g} s (the blend's derivatives "
+                f"grow like duration^-k); got duration = {self.duration!r}")
         object.__setattr__(self, "t0", _finite("t0", self.t0))
-        object.__setattr__(self, "yaw", _finite("yaw", self.yaw))
+        object.__setattr__(self, "yaw", validate_yaw(self.yaw))
         object.__setattr__(self, "_path", Waypoints((self.start + (self.yaw,), self.end + (self.yaw,)),
                                                     (0.0, self.duration)))
 
@@ -368,52 +708,167 @@ class Step(Reference):
         return self._path.derivatives(t - self.t0, order)
 
 
-def load_waypoints(path, *, total_time: float | None = None, r: int = 7) -> Waypoints:
-    """Waypoints from a CSV (columns x, y, z[, psi][, t], header optional) or a TOML file
-    (``points = [[x, y, z], ...]``, optional ``times``, ``total_time``, ``r``).
+#: The column names a waypoint CSV header may use, in the order of a Waypoints row.
+CSV_COLUMNS = ("x", "y", "z", "psi", "t")
+#: The keys a TOML waypoint file may hold.
+TOML_KEYS = ("points", "times", "total_time", "r")
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except IsADirectoryError as exc:
+        raise InvalidInputError(f"waypoint file {path} is a directory; pass a .csv or .toml file") from exc
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(
+            f"waypoint file {path} is not UTF-8 text ({exc.reason} at byte {exc.start}); save "
+            f"it as UTF-8 CSV or TOML") from exc
+    except OSError as exc:
+        raise InvalidInputError(f"waypoint file {path} cannot be read: {exc.strerror or exc}") from exc
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_csv(path: Path):
+    """(points, times or None) from a waypoint CSV; see :func:`load_waypoints` for the rules."""
+    lines = [(no, line) for no, line in enumerate(_read_text(path).splitlines(), start=1)
+             if line.strip() and not line.lstrip().startswith("#")]
+    if not lines:
+        raise InvalidInputError(
+            f"{path}: the file holds no waypoints; write one waypoint per line, 'x,y,z' in m "
+            f"(or a header line naming the columns, then the rows)")
+    rows = [(no, [c.strip() for c in row]) for (no, _), row in
+            zip(lines, csv.reader([line for _, line in lines]))]
+    no0, first = rows[0]
+    numeric = [_is_number(c) for c in first]
+    if all(numeric):
+        header = None
+        if len(first) != 3:
+            raise InvalidInputError(
+                f"{path}: a waypoint CSV without a header must have exactly 3 columns (x, y, z in "
+                f"m); line {no0} has {len(first)}, and a 4th or 5th column is ambiguous (yaw psi "
+                f"or time t?). Add a header line naming the columns, e.g. 'x,y,z,psi' (yaw in "
+                f"rad), 'x,y,z,t' (time in s) or 'x,y,z,psi,t'")
+        names = ["x", "y", "z"]
+    elif any(numeric):
+        raise InvalidInputError(
+            f"{path}: line {no0} mixes numbers and names ({','.join(first)}); the first line is "
+            f"either a header naming the columns ({', '.join(CSV_COLUMNS)}) or a waypoint x,y,z")
+    else:
+        header = [c.lower() for c in first]
+        unknown = [c for c in header if c not in CSV_COLUMNS]
+        if unknown:
+            hint = " (yaw is called psi, in rad)" if "yaw" in unknown else ""
+            raise InvalidInputError(
+                f"{path}: unknown column name(s) {unknown} in the header; the columns are "
+                f"{', '.join(CSV_COLUMNS)} (x, y, z in m, psi in rad, t in s){hint}")
+        dup = sorted({c for c in header if header.count(c) > 1})
+        if dup:
+            raise InvalidInputError(f"{path}: column(s) {dup} named twice in the header")
+        if not {"x", "y", "z"} <= set(header):
+            raise InvalidInputError(
+                f"{path}: the header must name x, y and z (and optionally psi, t); got {first}")
+        names = header
+        rows = rows[1:]
+    data = []
+    for no, row in rows:
+        if len(row) != len(names):
+            raise InvalidInputError(
+                f"{path}: line {no} has {len(row)} values, but there are {len(names)} columns "
+                f"({','.join(names)})")
+        try:
+            data.append([float(c) for c in row])
+        except ValueError:
+            bad = next(c for c in row if not _is_number(c))
+            raise InvalidInputError(
+                f"{path}: line {no}: {bad!r} is not a number; every waypoint row holds "
+                f"numbers only") from None
+    if len(data) < 2:
+        raise InvalidInputError(f"{path}: at least 2 waypoints are needed; the file has {len(data)}")
+    A = np.array(data)
+    col = {c: i for i, c in enumerate(names)}
+    pts = A[:, [col["x"], col["y"], col["z"]] + ([col["psi"]] if "psi" in col else [])]
+    times = tuple(A[:, col["t"]].tolist()) if "t" in col else None
+    return pts, times
+
+
+def _read_toml(path: Path):
+    """(points, times, total_time, r) from a waypoint TOML file."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(_read_text(path))
+    except tomllib.TOMLDecodeError as exc:
+        raise InvalidInputError(f"{path}: not valid TOML ({exc}); see docs/trajectories.md for the format") from exc
+    except RecursionError as exc:
+        raise InvalidInputError(f"{path}: not valid TOML (nested too deeply)") from exc
+    unknown = sorted(set(data) - set(TOML_KEYS))
+    if unknown:
+        raise InvalidInputError(
+            f"{path}: unknown key(s) {unknown}; a TOML waypoint file holds {', '.join(TOML_KEYS)}")
+    if "points" not in data:
+        raise InvalidInputError(f"{path}: a TOML waypoint file needs 'points = [[x, y, z], ...]'")
+    points = data["points"]
+    if not isinstance(points, list) or not all(
+            isinstance(p, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+            for p in points):
+        raise InvalidInputError(
+            f"{path}: points must be a list of waypoints, each a list of 3 or 4 numbers "
+            f"[x, y, z] in m or [x, y, z, psi] with psi in rad; got {points!r:.200}")
+    times = data.get("times")
+    if times is not None and (not isinstance(times, list) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in times)):
+        raise InvalidInputError(f"{path}: times must be a list of numbers in s; got {times!r:.200}")
+    total_time = data.get("total_time")
+    if total_time is not None and (isinstance(total_time, bool) or not isinstance(total_time, (int, float))):
+        raise InvalidInputError(f"{path}: total_time must be a number in s; got {total_time!r}")
+    r = data.get("r")
+    if r is not None and (isinstance(r, bool) or not isinstance(r, int)):
+        raise InvalidInputError(
+            f"{path}: r must be a whole number between 1 and {R_MAX} (the derivative minimized; "
+            f"7 gives C^6); got r = {r!r}")
+    return points, times, total_time, r
+
+
+def load_waypoints(path, *, total_time: float | None = None, r: int | None = None) -> Waypoints:
+    """Waypoints from a CSV or a TOML file.
+
+    CSV: one waypoint per line; blank lines and lines starting with ``#`` are skipped. Without
+    a header a file has exactly 3 columns, x, y, z in m. Yaw and times need a header line that
+    names the columns, from ``x, y, z, psi, t`` (psi in rad, t in s), in any order: a
+    headerless 4th or 5th column is refused as ambiguous.
+
+    TOML: ``points = [[x, y, z], ...]`` (or ``[x, y, z, psi]``), optional ``times``,
+    ``total_time`` and ``r``; no other keys.
 
     Parameters
     ----------
     path : str or Path
-        A ``.csv`` or ``.toml`` file.
+        A ``.csv`` or ``.toml`` file (any other suffix is read as CSV).
     total_time : float, optional
-        Duration when the file gives no times.
-    r : int
-        Minimized derivative (default 7, C^6).
+        Duration in s when the file gives no times (overrides the TOML's ``total_time``).
+    r : int, optional
+        Minimized derivative (default: the TOML's ``r``, else 7, C^6); a value that
+        contradicts the file's is refused.
     """
     path = Path(path)
     if not path.exists():
         raise InvalidInputError(f"waypoint file {path} does not exist")
     if path.suffix.lower() == ".toml":
-        import tomllib
-
-        data = tomllib.loads(path.read_text())
-        if "points" not in data:
-            raise InvalidInputError(f"{path}: a TOML waypoint file needs 'points = [[x, y, z], ...]'")
-        return Waypoints(data["points"], data.get("times"), total_time or data.get("total_time"),
-                         int(data.get("r", r)))
-    rows = list(csv.reader(path.read_text().splitlines()))
-    rows = [r_ for r_ in rows if r_ and not r_[0].lstrip().startswith("#")]
-    header = None
-    try:
-        [float(v) for v in rows[0]]
-    except ValueError:
-        header = [h.strip().lower() for h in rows[0]]
-        rows = rows[1:]
-    try:
-        A = np.array([[float(v) for v in r_] for r_ in rows])
-    except ValueError as exc:
-        raise InvalidInputError(f"{path}: every row must hold numbers ({exc})") from exc
-    if A.ndim != 2 or A.shape[0] < 2:
-        raise InvalidInputError(f"{path}: at least 2 waypoints are needed")
-    times = None
-    if header is not None:
-        col = {h: i for i, h in enumerate(header)}
-        if not {"x", "y", "z"} <= set(col):
-            raise InvalidInputError(f"{path}: the header must name x, y, z (and optionally psi, t); got {header}")
-        pts = A[:, [col["x"], col["y"], col["z"]] + ([col["psi"]] if "psi" in col else [])]
-        if "t" in col:
-            times = A[:, col["t"]]
+        points, times, file_total, file_r = _read_toml(path)
+        if r is not None and file_r is not None and _validate_r(r) != file_r:
+            raise InvalidInputError(f"r = {r!r} contradicts the file's r = {file_r}; give one of them")
+        r = r if r is not None else file_r
+        total_time = total_time if total_time is not None else file_total
     else:
-        pts = A[:, :4] if A.shape[1] >= 4 else A[:, :3]
-    return Waypoints(pts, None if times is None else tuple(times), total_time, r)
+        points, times = _read_csv(path)
+    try:
+        return Waypoints(points, times, total_time, 7 if r is None else r)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{path}: {exc}") from exc
