@@ -4,6 +4,9 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
 import hierlin as hl
+
+# the fuzz draws vehicles outside the plausible envelope on purpose (they warn, and are allowed)
+pytestmark = pytest.mark.filterwarnings("ignore::hierlin.errors.PlausibilityWarning")
 from hierlin.quadload.analytic import output_jets
 from hierlin.quadload.flatness import flat_to_state
 

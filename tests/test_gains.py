@@ -131,10 +131,6 @@ def test_lqr_and_poles_are_validated_and_hashable():
     assert hl.Poles([-1, -2 + 1j, -2 - 1j]).poles == (-1 + 0j, -2 + 1j, -2 - 1j)
 
 
-@pytest.mark.xfail(strict=True, reason="LinearizingController.__init__ (control/linearizing.py, "
-                   "not this change's file) still does list(gains) itself: gains=4 raises "
-                   "TypeError and gains='lqr' says 'got 3'; it should call "
-                   "hierlin.engine.gains.resolve_gains(gains, degrees, names)")
 @pytest.mark.parametrize("gains, match", [(4, "got 4"), ("lqr", "got the string 'lqr'")])
 def test_controller_refuses_gains_that_are_not_a_list(gains, match):
     with pytest.raises(hl.InvalidInputError, match=match):

@@ -6,8 +6,9 @@ v_L (3, world), p (3, unit, drone -> load), omega (3, world, (p, omega) = 0)]``;
 input u = [f, M1, M2, M3].
 """
 
-from hierlin.errors import (HierlinError, InvalidInputError, LinearizationError, SimulationError,
-                     SingularStateError)
+from hierlin.errors import (HierlinError, InvalidInputError, LinearizationError, PlausibilityWarning,
+                            SimulationError, SingularStateError)
+from hierlin.codegen.build import KernelBuildError
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import (SLICES, StateView, hover_state, paper_initial_state, quat_to_rot,
                     rot_to_quat, validate_state, yaw_of_quat)
@@ -27,7 +28,7 @@ from hierlin._version import __version__
 
 __all__ = [
     "HierlinError", "InvalidInputError", "LinearizationError", "SimulationError",
-    "SingularStateError",
+    "SingularStateError", "KernelBuildError", "PlausibilityWarning",
     "QuadLoadParams", "QuadLoad",
     "SLICES", "StateView", "hover_state", "paper_initial_state", "quat_to_rot", "rot_to_quat",
     "validate_state", "yaw_of_quat",

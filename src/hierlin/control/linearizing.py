@@ -29,7 +29,7 @@ from hierlin.codegen.c_kernel import kernel_spec
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
 from hierlin.control.kernel import KernelEvaluator, PythonEvaluator
 from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, check_constraints
-from hierlin.engine.gains import closed_loop_matrix, resolve_gain
+from hierlin.engine.gains import closed_loop_matrix, resolve_gains
 from hierlin.engine.linearization import Linearization
 from hierlin.engine.symbolic import parse_signal
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
@@ -167,14 +167,8 @@ class LinearizingController:
         self._n_inputs = law["n_inputs"]
         degrees = [r for layer in law["layers"] for r in layer["degrees"]]
         n_out = len(degrees)
-        if gains is None:
-            gains = [None] * n_out
-        gains = list(gains)
-        if len(gains) != n_out:
-            raise InvalidInputError(f"gains must have one entry per output ({n_out}); got {len(gains)}")
         names = [n for layer in law["layers"] for n in layer["output_names"]]
-        self._F = tuple(resolve_gain(g, r, f"gains[{i}] ({names[i]})")
-                        for i, (g, r) in enumerate(zip(gains, degrees)))
+        self._F = tuple(resolve_gains(gains, degrees, names))
         self._periodic = dict(periodic_outputs or {})
         self.output_names = tuple(names)
         self.relative_degrees = tuple(tuple(layer["degrees"]) for layer in law["layers"])
