@@ -27,7 +27,7 @@ from hierlin.quadload.params import QuadLoadParams
 from hierlin.references.base import Saddle
 from hierlin.quadload.state import quat_to_rot
 
-__all__ = ["CONDITIONS", "CONDITION_TEXT", "SingularityReport", "physical_conditions",
+__all__ = ["CONDITIONS", "CONDITION_TEXT", "SingularityReport", "physical_conditions", "first_failure",
            "check_trajectory", "check_reference", "check_transient", "free_fall_period",
            "period_sweep", "critical_period"]
 
@@ -111,10 +111,9 @@ class SingularityReport:
         return f"singular at t = {t:.4f} s: {CONDITION_TEXT[c]}"
 
 
-def _report(t, x, N1, tension, controller, params=None) -> SingularityReport:
-    if params is None and controller is not None:
-        params = controller.model.params
-    conds = physical_conditions(x, N1, params)
+def first_failure(t, conds) -> tuple | None:
+    """(time, name) of the first sample where a condition of :data:`CONDITIONS` has left its
+    hover sign (zero included), or None."""
     first = None
     for name in CONDITIONS:
         bad = conds[name] * HOVER_SIGN[name] <= 0
@@ -122,6 +121,14 @@ def _report(t, x, N1, tension, controller, params=None) -> SingularityReport:
             k = int(np.argmax(bad))
             if first is None or t[k] < first[0]:
                 first = (float(t[k]), name)
+    return first
+
+
+def _report(t, x, N1, tension, controller, params=None) -> SingularityReport:
+    if params is None and controller is not None:
+        params = controller.model.params
+    conds = physical_conditions(x, N1, params)
+    first = first_failure(t, conds)
     beta1 = np.full(len(t), np.nan)
     det2 = np.full(len(t), np.nan)
     if controller is not None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.singularity import CONDITION_TEXT, CONDITIONS, HOVER_SIGN, physical_conditions
+from hierlin.quadload.singularity import CONDITION_TEXT, first_failure, physical_conditions
 from hierlin.quadload.flatness import flat_to_state
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.control.hierarchical import HierarchicalController
@@ -40,13 +40,7 @@ def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = Non
     """
     t = np.asarray(t, dtype=float)
     c = physical_conditions(x, N1, params)
-    first = None
-    for name in CONDITIONS:
-        bad = c[name] * HOVER_SIGN[name] <= 0
-        if np.any(bad):
-            k = int(np.argmax(bad))
-            if first is None or t[k] < first[0]:
-                first = (float(t[k]), name)
+    first = first_failure(t, c)
     tension = np.asarray(tension, dtype=float)
     if np.any(tension <= 0):
         k = int(np.argmax(tension <= 0))
