@@ -89,3 +89,11 @@ def test_a_reference_of_the_wrong_shape_is_named():
         c(0.0, hl.hover_state([0, 0, 0]))
     with pytest.raises(hl.InvalidInputError, match="_Shape.derivatives"):
         hl.simulate(MODEL, c, hl.hover_state([0, 0, 0]), 1.0)
+
+
+@pytest.mark.parametrize("make", [lambda: hl.Saddle(1e-300), lambda: hl.Circle(period=1e-300),
+                                  lambda: hl.FigureEight(period=1e-4), lambda: hl.Circle(period=np.inf)])
+def test_periods_no_vehicle_follows_are_refused(make):
+    """A period of 1e-300 s overflowed to NaN derivatives (w^6 = inf)."""
+    with pytest.raises(hl.InvalidInputError, match="period must be positive, finite and at least 0.001 s"):
+        make()

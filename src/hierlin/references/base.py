@@ -26,6 +26,20 @@ from hierlin.references.c_form import ReferenceKind
 __all__ = ["Reference", "Saddle", "Hover", "FLAT_OUTPUT_NAMES", "validate_time", "validate_order",
            "validate_yaw", "cos_derivatives", "MAX_ABS_YAW"]
 
+#: The shortest period of a periodic reference, in s: below it (w = 2 pi / T beyond 6e3 rad/s)
+#: no vehicle follows it, and the sixth derivatives the law needs overflow for T ~ 1e-50 s.
+MIN_PERIOD = 1e-3
+
+
+def check_period(period) -> float:
+    """The period as a float, refused below :data:`MIN_PERIOD` (and when not finite)."""
+    if isinstance(period, bool) or not isinstance(period, (int, float, np.floating, np.integer)) \
+            or not np.isfinite(period) or period < MIN_PERIOD:
+        raise InvalidInputError(f"period must be positive, finite and at least {MIN_PERIOD:g} s; got period = "
+                                f"{period!r}")
+    return float(period)
+
+
 #: Column order of a reference's flat outputs.
 FLAT_OUTPUT_NAMES = ("x_d", "y_d", "z_d", "psi_d")
 
@@ -170,8 +184,7 @@ class Saddle(Reference):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
                 raise InvalidInputError(f"{name} must be a finite real number; got {v!r}")
             object.__setattr__(self, name, float(v))
-        if self.period <= 0:
-            raise InvalidInputError(f"period must be positive (in s); got period = {self.period!r}")
+        check_period(self.period)
 
     def with_period(self, period: float) -> "Saddle":
         """The same saddle with another period."""

@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg
 
 from hierlin.errors import InvalidInputError
-from hierlin.references.base import (Reference, cos_derivatives, validate_order, validate_time,
+from hierlin.references.base import (Reference, check_period, cos_derivatives, validate_order, validate_time,
                                      validate_yaw, MAX_ABS_YAW)
 from hierlin.references.c_form import piecewise_polynomial_c_form, sinusoids_c_form
 
@@ -72,7 +72,7 @@ class Circle(Reference):
     yaw: float = 0.0
 
     def __post_init__(self):
-        object.__setattr__(self, "period", _positive("period", self.period))
+        object.__setattr__(self, "period", check_period(self.period))
         object.__setattr__(self, "radius", _positive("radius", self.radius))
         c = np.asarray(self.center, dtype=float)
         if c.shape != (2,) or not np.all(np.isfinite(c)):
@@ -131,7 +131,7 @@ class FigureEight(Reference):
     yaw: float = 0.0
 
     def __post_init__(self):
-        object.__setattr__(self, "period", _positive("period", self.period))
+        object.__setattr__(self, "period", check_period(self.period))
         object.__setattr__(self, "size", _positive("size", self.size))
         for name in ("height", "climb"):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
