@@ -27,8 +27,8 @@ import numpy as np
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm
 from hierlin.errors import InvalidInputError
-from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, quat_to_rot, validate_input,
-                                    validate_state, yaw_of_quat)
+from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, position_yaw_outputs, quat_to_rot,
+                                    validate_input, validate_state)
 from hierlin.status import Status
 from hierlin.engine.symbolic import ControlAffineSystem
 
@@ -284,11 +284,7 @@ class QuadLoad:
     def tracking_outputs(self, t, x: np.ndarray, reference) -> np.ndarray:
         """h = (x_Lz - z_d, x_Lx - x_d, x_Ly - y_d, psi - psi_d) (psi wrapped), shape (K, 4): the
         paper's outputs, for controllers without linearized coordinates."""
-        r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
-        h = np.stack([x[:, 9] - r[:, 2], x[:, 7] - r[:, 0], x[:, 8] - r[:, 1],
-                      yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
-        h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
-        return h
+        return position_yaw_outputs(t, x, reference, 7)
 
     def symbolic(self):
         """The model as a :class:`hierlin.engine.symbolic.ControlAffineSystem` of SymEngine expressions."""

@@ -331,3 +331,15 @@ def validate_input(u, name: str = "u") -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(f"{name} contains NaN or Inf ({arr.tolist()}); pass finite values")
     return arr
+
+
+def position_yaw_outputs(t, x, reference, position: int) -> np.ndarray:
+    """h = (z - z_d, x - x_d, y - y_d, psi - psi_d) (psi wrapped into (-pi, pi]), shape (K, 4),
+    for states (K, n) whose quaternion is x[:, 0:4] and whose tracked position is
+    x[:, position:position + 3] (the load for the quad-load, the body for the bare quadrotor)."""
+    r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
+    p = x[:, position:position + 3]
+    h = np.stack([p[:, 2] - r[:, 2], p[:, 0] - r[:, 0], p[:, 1] - r[:, 1],
+                  yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
+    h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
+    return h

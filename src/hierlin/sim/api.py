@@ -17,7 +17,7 @@ from hierlin.control.protocols import Controller, Plant, satisfies
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import run_compiled
-from hierlin.sim.conditions import MujocoOptions, SampleAndHold, Solver
+from hierlin.sim.conditions import MujocoOptions, SampleAndHold, Solver, positive_number
 from hierlin.sim.mujoco import run_mujoco
 from hierlin.sim.ode import run_ode, sample_segments
 from hierlin.sim.result import SimulationResult, linear_response, make_result
@@ -32,15 +32,6 @@ __all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
 MAX_SAMPLES = 1_000_000
 #: Largest number of RK4 substeps of a sample-and-hold run (hours of work).
 MAX_SUBSTEPS = 1e8
-
-
-def _number(name, val, *, positive=True, allow_inf=False):
-    ok = not isinstance(val, bool) and isinstance(val, (int, float, np.floating, np.integer))
-    ok = ok and (np.isfinite(val) or (allow_inf and val == np.inf)) and (val > 0 if positive else val >= 0)
-    if not ok:
-        raise InvalidInputError(f"{name} must be a {'positive' if positive else 'nonnegative'} "
-                                f"{'number' if allow_inf else 'finite number'}; got {name} = {val!r}")
-    return float(val)
 
 
 def _as_plant(model):
@@ -142,12 +133,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     if not (isinstance(singular_margin, (int, float)) and not isinstance(singular_margin, bool)
             and 0 <= singular_margin < 1):
         raise InvalidInputError(f"singular_margin must be in [0, 1); got {singular_margin!r}")
-    t_end = _number("t_end", t_end)
-    dt = _number("dt", dt)
+    t_end = positive_number("t_end", t_end)
+    dt = positive_number("dt", dt)
     if (t_eval is None or integrator == "compiled") and t_end / dt + 1 > MAX_SAMPLES:  # must fit in memory
         raise InvalidInputError(f"t_end / dt = {t_end / dt:.3g} samples is more than {MAX_SAMPLES:,}; "
                                 f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
-    norm_tol = _number("norm_tol", norm_tol)
+    norm_tol = positive_number("norm_tol", norm_tol)
     solver = _group("solver", solver, Solver, method=method, rtol=rtol, atol=atol, max_step=max_step)
     sampling = _group("sampling", sampling, SampleAndHold, control_rate=control_rate, delay=delay,
                       limits=limits, noise=noise, disturbance=disturbance, max_substep=max_substep,

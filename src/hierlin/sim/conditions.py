@@ -27,7 +27,7 @@ def _seed(name, v):
                                 f"got {name} = {v!r}")
 
 
-def _positive(name, v, *, allow_inf=False):
+def positive_number(name, v, *, allow_inf=False):
     ok = not isinstance(v, bool) and isinstance(v, (int, float, np.floating, np.integer)) \
         and (np.isfinite(v) or (allow_inf and v == np.inf)) and v > 0
     if not ok:
@@ -153,7 +153,7 @@ class Disturbance:
                 raise InvalidInputError(f"{name} must be finite{'' if name == 'gust_start' else ' and nonnegative'}; "
                                         f"got {name} = {v!r}")
         for name in ("gust_duration", "random_hold"):
-            _positive(name, getattr(self, name))
+            positive_number(name, getattr(self, name))
         _seed("seed", self.seed)
 
     def forces(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -197,9 +197,9 @@ class Solver:
         methods = ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA")
         if self.method not in methods:
             raise InvalidInputError(f"method must be one of {sorted(methods)}; got {self.method!r}")
-        object.__setattr__(self, "rtol", _positive("rtol", self.rtol))
-        object.__setattr__(self, "atol", _positive("atol", self.atol))
-        object.__setattr__(self, "max_step", _positive("max_step", self.max_step, allow_inf=True))
+        object.__setattr__(self, "rtol", positive_number("rtol", self.rtol))
+        object.__setattr__(self, "atol", positive_number("atol", self.atol))
+        object.__setattr__(self, "max_step", positive_number("max_step", self.max_step, allow_inf=True))
 
 
 @dataclass(frozen=True)
@@ -228,13 +228,13 @@ class SampleAndHold:
     max_substep: float = 1e-3
 
     def __post_init__(self):
-        object.__setattr__(self, "control_rate", _positive("control_rate", self.control_rate))
+        object.__setattr__(self, "control_rate", positive_number("control_rate", self.control_rate))
         d = self.delay
         if isinstance(d, bool) or not isinstance(d, (int, float, np.floating, np.integer)) \
                 or not np.isfinite(d) or d < 0:
             raise InvalidInputError(f"delay must be a nonnegative number of s; got delay = {d!r}")
         object.__setattr__(self, "delay", float(d))
-        object.__setattr__(self, "max_substep", _positive("max_substep", self.max_substep))
+        object.__setattr__(self, "max_substep", positive_number("max_substep", self.max_substep))
         if isinstance(self.noise, MeasurementNoise):
             self.noise.std()  # its values are checked here, not in the middle of a run
         for name, cls in (("limits", ActuatorLimits), ("noise", MeasurementNoise),
@@ -263,4 +263,4 @@ class MujocoOptions:
     timestep: float = 1e-3
 
     def __post_init__(self):
-        object.__setattr__(self, "timestep", _positive("timestep", self.timestep))
+        object.__setattr__(self, "timestep", positive_number("timestep", self.timestep))

@@ -26,7 +26,7 @@ from hierlin.constraints import MonitorSpec, constraint_drift
 from hierlin.errors import InvalidInputError
 from hierlin.status import Status
 
-__all__ = ["Stop", "Watch"]
+__all__ = ["Stop", "Watch", "refusal_status"]
 
 
 class Stop(Exception):
@@ -35,6 +35,12 @@ class Stop(Exception):
     def __init__(self, status: Status, t, x, message: str):
         super().__init__(message)
         self.status, self.t, self.x, self.message = status, float(t), np.array(x, dtype=float), message
+
+
+def refusal_status(exc) -> Status:
+    """The status of a :class:`~hierlin.errors.SingularStateError`: ``SINGULAR_BETA1`` for the
+    scalar beta1, ``SINGULAR_DECOUPLING`` for every other condition."""
+    return Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
 
 
 def _specs(obj) -> tuple:

@@ -14,7 +14,7 @@ import scipy.integrate
 
 from hierlin.codegen.abi import CRAWL_FRACTION, CRAWL_STEPS
 from hierlin.errors import SingularStateError
-from hierlin.sim.events import Stop, Watch
+from hierlin.sim.events import Stop, Watch, refusal_status
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
@@ -78,7 +78,7 @@ class _Evaluator:
                         f"beyond t = {t:.6f} s (last at t = {t_bad:.6f} s): {self.error}")
         if kind == "refused":
             exc = self.refusal
-            st = Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
+            st = refusal_status(exc)
             return Stop(st, t, x, f"the controller refuses every state a step beyond t = {t:.6f} s reaches "
                         f"(last at t = {t_bad:.6f} s): {exc}")
         return Stop(Status.NONFINITE_CONTROL, t, x, f"the control is not finite beyond t = {t:.6f} s (last "
@@ -137,7 +137,7 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
                     stop = watch.check_start(t0, x0, watch.values(t0, x0, d0.u, d0))
                 if stop is not None:
                     raise stop
-            st = Status.SINGULAR_BETA1 if getattr(exc, "which", "") == "beta1" else Status.SINGULAR_DECOUPLING
+            st = refusal_status(exc)
             raise Stop(st, t0, x0, f"the controller refuses the initial state: {exc}")
         watch.check_input(u0)
         g_prev = monitors(t0, x0)

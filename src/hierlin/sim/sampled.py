@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from hierlin.errors import InvalidInputError, SingularStateError
-from hierlin.sim.events import Stop, Watch
+from hierlin.sim.events import Stop, Watch, refusal_status
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
@@ -24,7 +24,7 @@ def held_control(controller, t, x):
     try:
         u = np.asarray(controller.control_unchecked(t, np.array(x, dtype=float)), dtype=float)
     except SingularStateError as exc:
-        status = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
+        status = refusal_status(exc)
         return None, Stop(status, t, x, str(exc))
     except Exception as exc:  # noqa: BLE001 - a user's controller or reference failed: a status
         return None, Stop(Status.CONTROLLER_ERROR, t, x,
@@ -131,7 +131,7 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
             try:
                 d = fast(t, np.array(x, dtype=float))
             except SingularStateError as exc:  # the law refuses the true state: that ends the run
-                st = Status.SINGULAR_BETA1 if exc.which == "beta1" else Status.SINGULAR_DECOUPLING
+                st = refusal_status(exc)
                 raise Stop(st, t, x, str(exc)) from None
             except Exception as exc:  # noqa: BLE001 - a user's law or reference failed there
                 raise Stop(Status.CONTROLLER_ERROR, t, x,

@@ -27,7 +27,8 @@ from hierlin.constraints import UnitNorm
 from hierlin.engine.linearization import Layer, linearize
 from hierlin.quadload.model import model_constants, rigid_body_drift
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.state import MANIFOLD_TOL, as_float_array, quat_to_rot, validate_input, yaw_of_quat
+from hierlin.quadload.state import (MANIFOLD_TOL, as_float_array, position_yaw_outputs, quat_to_rot,
+                                    validate_input, yaw_of_quat)
 from hierlin.engine.symbolic import ControlAffineSystem, signal
 
 __all__ = ["Quadrotor", "quadrotor_layers", "quadrotor_controller"]
@@ -106,11 +107,7 @@ class Quadrotor:
 
     def tracking_outputs(self, t, x, reference) -> np.ndarray:
         """(z_B - z_d, x_B - x_d, y_B - y_d, psi - psi_d) (psi wrapped), shape (K, 4)."""
-        r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
-        h = np.stack([x[:, 9] - r[:, 2], x[:, 7] - r[:, 0], x[:, 8] - r[:, 1],
-                      yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
-        h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
-        return h
+        return position_yaw_outputs(t, x, reference, 7)
 
     def symbolic(self) -> ControlAffineSystem:
         return ControlAffineSystem.from_fields("quadrotor", STATE_NAMES, ("f", "M1", "M2", "M3"),
