@@ -118,7 +118,7 @@ def main():
     kernel = c.kernel_handle()[0]
     Tb, Xb = np.empty(200000), np.empty((200000, 19))
     cl_kernel = 21.0 / med(lambda: kernel.simulate(x, 21.0, 1e-10, 1e-12, 1e300, 1e-3, c.kernel_handle()[1], Tb, Xb,
-                                                   200000, 1e-6), 1, repeat=7)
+                                                   200000, 1e-6, 21e-6, np.empty(0), np.empty((0, 19))), 1, repeat=7)
     res_c = hl.simulate(model, c, x, t_end=21.0, integrator="compiled")
     cl_full = 21.0 / med(lambda: hl.simulate(model, c, x, t_end=21.0, integrator="compiled"), 1, repeat=5)
     t0 = time.perf_counter()

@@ -3,6 +3,29 @@ import pytest
 
 import hierlin as hl
 
+#: One of every shipped reference kind (each C form), for the tests that fly them all.
+SHIPPED_REFERENCES = {
+    "saddle": hl.Saddle(7.0),
+    "hover": hl.Hover(position=(0.5, -0.3, 1.0), yaw=0.2),
+    "circle": hl.Circle(period=8.0, radius=2.0, center=(0.3, -0.2), height=0.5, yaw=0.1),
+    "figure8": hl.FigureEight(period=10.0, size=2.0, height=0.5, climb=0.3),
+    "step": hl.Step(start=(0.0, 0.0, 0.0), end=(3.0, 0.0, 1.0), t0=1.0, duration=3.0),
+    "waypoints": hl.Waypoints([[0, 0, 0], [1, 0.5, 0.5], [2, 0, 1], [3, -0.5, 0.5]], times=[0, 2, 4, 6]),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(SHIPPED_REFERENCES))
+def flight(request):
+    """(name, reference, compiled controller, a start offset from the reference state) for each
+    shipped reference kind."""
+    from hierlin.quadload.flatness import reference_state
+
+    ref = SHIPPED_REFERENCES[request.param]
+    model = hl.QuadLoad()
+    ctrl = hl.HierarchicalController(model, ref, backend="compiled")
+    x0 = reference_state(ref, 0.0, model.params, offset=(0.2, -0.1, 0.1))
+    return request.param, ref, ctrl, x0
+
 
 @pytest.fixture(scope="session")
 def model():
@@ -17,7 +40,7 @@ def ctrl7(model):
 @pytest.fixture(scope="session")
 def paper_run(model, ctrl7):
     """The paper's run: T = 7, three periods, from eq. (18)."""
-    return hl.simulate(model, ctrl7, hl.paper_initial_state(), t_end=21.0)
+    return hl.simulate(model, ctrl7, hl.paper_initial_state(), t_end=21.0, integrator="python")
 
 
 def random_states(rng, n, spread=0.3):

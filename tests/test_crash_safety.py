@@ -73,7 +73,8 @@ def _same_except_timing(got: dict, ref: dict):
 
 def test_reproduce_killed_at_random_moments(tmp_path):
     ref_dir = tmp_path / "ref" / "out"
-    wall = _run(["reproduce", "--out", ref_dir])
+    _run(["reproduce", "--out", ref_dir])  # the first may build the kernels (not timed)
+    wall = _run(["reproduce", "--out", ref_dir, "--force"])
     ref = _files(ref_dir)
     assert sorted(ref) == sorted(OUTPUT_FILES)
     parent = tmp_path / "run"
@@ -84,8 +85,11 @@ def test_reproduce_killed_at_random_moments(tmp_path):
         runs += 1
         assert runs <= TRIALS + 10, "runs keep finishing before their kill: the reference was slow"
         args = ["reproduce", "--out", target] + (["--force"] if target.exists() else [])
+        t0 = time.perf_counter()
         finished = _kill_after(_start(args), rng.uniform(0.02, 0.98) * wall)
         kills += not finished
+        if finished:  # the machine got faster (other load went away): aim at the new length
+            wall = min(wall, time.perf_counter() - t0)
         # the folder is the old one or the new one, whole; nothing else is visible beside it
         if target.exists():
             _same_except_timing(_files(target), ref)

@@ -66,7 +66,7 @@ def ctrls(lin):
 
 @pytest.fixture(scope="module")
 def scipy_runs(system, ctrls):
-    return {b: hl.simulate(system, c, np.array(ex.X0), ex.T_END) for b, c in ctrls.items()}
+    return {b: hl.simulate(system, c, np.array(ex.X0), ex.T_END, integrator="python") for b, c in ctrls.items()}
 
 
 def _x_singular():

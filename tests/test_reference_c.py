@@ -247,7 +247,8 @@ def test_compiled_closed_loop_refuses_kind_0(model):
     x0 = hl.hover_state(np.array([2.0, 0.0, 0.0]))
     T, X = np.empty(10), np.empty((10, 19))
     with pytest.raises(ValueError, match="no C form"):
-        c.kernel_handle()[0].simulate(x0, 1.0, 1e-8, 1e-10, 1e300, 1e-3, c.kernel_handle()[1], T, X, 10, 1e-6)
+        c.kernel_handle()[0].simulate(x0, 1.0, 1e-8, 1e-10, 1e300, 1e-3, c.kernel_handle()[1], T, X, 10, 1e-6,
+                                      1e-6, np.empty(0), np.empty((0, 19)))
     u, d = np.empty(4), np.empty(2)
     assert c.kernel_handle()[0].control(0.0, x0, u, d, c.kernel_handle()[1], 0, None) == KernelStatus.NO_REFERENCE
     np.testing.assert_allclose(c(0.3, x0), hl.HierarchicalController(model, hl.Circle(), backend="python")(0.3, x0),

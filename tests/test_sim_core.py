@@ -6,27 +6,13 @@ import numpy as np
 import pytest
 
 import hierlin as hl
+from conftest import SHIPPED_REFERENCES
 from hierlin.quadload.flatness import reference_state
 
 MODEL = hl.QuadLoad()
 P = MODEL.params
 
-REFERENCES = {
-    "saddle": hl.Saddle(7.0),
-    "hover": hl.Hover(position=(0.5, -0.3, 1.0), yaw=0.2),
-    "circle": hl.Circle(period=8.0, radius=2.0, center=(0.3, -0.2), height=0.5, yaw=0.1),
-    "figure8": hl.FigureEight(period=10.0, size=2.0, height=0.5, climb=0.3),
-    "step": hl.Step(start=(0.0, 0.0, 0.0), end=(3.0, 0.0, 1.0), t0=1.0, duration=3.0),
-    "waypoints": hl.Waypoints([[0, 0, 0], [1, 0.5, 0.5], [2, 0, 1], [3, -0.5, 0.5]], times=[0, 2, 4, 6]),
-}
-
-
-@pytest.fixture(scope="module", params=sorted(REFERENCES))
-def flight(request):
-    ref = REFERENCES[request.param]
-    ctrl = hl.HierarchicalController(MODEL, ref, backend="compiled")
-    x0 = reference_state(ref, 0.0, P, offset=(0.2, -0.1, 0.1))
-    return request.param, ref, ctrl, x0
+REFERENCES = SHIPPED_REFERENCES
 
 
 def test_compiled_loop_tracks_every_reference_kind_like_the_scipy_loop(flight):
@@ -34,7 +20,7 @@ def test_compiled_loop_tracks_every_reference_kind_like_the_scipy_loop(flight):
     (both DOP853 at rtol 1e-10, atol 1e-12 over a few seconds: ~1e-10 differences)."""
     name, ref, ctrl, x0 = flight
     t_end = 6.0
-    a = hl.simulate(MODEL, ctrl, x0, t_end)
+    a = hl.simulate(MODEL, ctrl, x0, t_end, integrator="python")
     b = hl.simulate(MODEL, ctrl, x0, t_end, integrator="compiled")
     assert a.status is b.status is hl.Status.COMPLETED, (a.message, b.message)
     assert b.t_final == t_end and b.t[-1] == t_end
@@ -66,7 +52,7 @@ def test_equal_statuses_on_forty_fuzzed_states_in_both_loops():
     ctrl = hl.HierarchicalController(MODEL, ref, backend="compiled")
     statuses = []
     for x0 in _fuzzed_states(40, 7):
-        a = hl.simulate(MODEL, ctrl, x0, 1.0)
+        a = hl.simulate(MODEL, ctrl, x0, 1.0, integrator="python")
         b = hl.simulate(MODEL, ctrl, x0, 1.0, integrator="compiled")
         assert a.status is b.status, (a.message, b.message)
         assert abs(a.t_final - b.t_final) < 1e-6, (a.message, b.message)
@@ -175,7 +161,7 @@ def test_a_slack_cable_is_found_by_every_loop():
     ctrl = hl.HierarchicalController(MODEL, hl.Hover())
     x0 = hl.hover_state([0, 0, 0])
     x0[10:13] = [0, 0, 6.0]  # thrown up: the load outruns the cable's pull
-    a = hl.simulate(MODEL, ctrl, x0, 2.0)
+    a = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="python")
     b = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="compiled")
     c = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=500.0)
     assert a.status is b.status is c.status, (a.message, b.message, c.message)
@@ -230,7 +216,7 @@ def test_two_systems_with_one_law_get_two_kernels():
                                                lambda s, r=rate: ([s[1], 0, se.Integer(r)], [[0, 1, 0]]))
         c = hl.LinearizingController(hl.linearize(S, [hl.Layer((S.states[0] - hl.signal("x_d"),), ("u",))]),
                                      hl.Hover((1, 0, 0)), backend="compiled")
-        a = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0)
+        a = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0, integrator="python")
         b = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0, integrator="compiled")
         np.testing.assert_allclose(b.x_final, a.x_final, atol=1e-9)
         finals.append(b.x_final[2])

@@ -99,8 +99,13 @@ def _dop_coefficients() -> str:
     rows = ",\n".join("{" + ", ".join(repr(float(v)) for v in row) + "}" for row in c.A[:12, :12])
     vec = lambda name, v: (f"static const double {name}[{len(v)}] = {{"
                            + ", ".join(repr(float(x)) for x in v) + "};")
+    extra = ",\n".join("{" + ", ".join(repr(float(v)) for v in row) + "}" for row in c.A[13:16, :16])
+    dense = ",\n".join("{" + ", ".join(repr(float(v)) for v in row) + "}" for row in c.D)
     return (f"static const double DOP_A[12][12] = {{\n{rows}}};\n" + vec("DOP_B", c.B) + "\n"
-            + vec("DOP_C", c.C[:12]) + "\n" + vec("DOP_E3", c.E3) + "\n" + vec("DOP_E5", c.E5) + "\n")
+            + vec("DOP_C", c.C[:12]) + "\n" + vec("DOP_E3", c.E3) + "\n" + vec("DOP_E5", c.E5) + "\n"
+            # the dense output (SciPy's Dop853DenseOutput): three more stages and the interpolant
+            + f"static const double DOP_A_EXTRA[3][16] = {{\n{extra}}};\n" + vec("DOP_C_EXTRA", c.C[13:16]) + "\n"
+            + f"static const double DOP_D[4][16] = {{\n{dense}}};\n")
 
 
 def glue_template() -> str:
@@ -157,7 +162,7 @@ def _sources_digest() -> str:
     """SHA-256 of the C that does not come from the expressions (glue, references, ABI): an
     edit to it changes the key even where KERNEL_REVISION was not bumped."""
     h = hashlib.sha256()
-    for text in (glue_template(), reference_template(), abi.c_source()):
+    for text in (glue_template(), reference_template(), abi.c_source(), _dop_coefficients()):
         h.update(text.encode())
     return h.hexdigest()[:16]
 

@@ -246,8 +246,51 @@ static double scaled_sq(const double *e, const double *y0, const double *y1, dou
     return acc;
 }
 
-/* simulate(x0, t_end, rtol, atol, max_step, h0, ctx, T_out, X_out, cap, margin) ->
-   (status, n_saved, n_steps, n_rhs, t_stop)
+/* The dense output of an accepted step [t0, t0 + hh] (SciPy's Dop853DenseOutput): three more
+   stages K[13..15], then the interpolant's coefficients F[0..6]; 0 or the failing rhs status. */
+static int dense_coefficients(double t0, double hh, const double *y0, const double *y1, double K[16][NX],
+                              const ctx_t *s, double F[7][NX], long *nrhs)
+{
+    double tmp[NX], u[NU], d[NL];
+    int i, j, k, rc;
+    for (k = 0; k < 3; k++) {
+        int st = 13 + k;
+        for (i = 0; i < NX; i++) { double acc = 0.0; for (j = 0; j < st; j++) acc += K[j][i] * DOP_A_EXTRA[k][j]; tmp[i] = y0[i] + acc * hh; }
+        rc = closed_rhs(t0 + DOP_C_EXTRA[k] * hh, tmp, s, K[st], u, d); (*nrhs)++;
+        if (rc) return rc;
+    }
+    for (i = 0; i < NX; i++) {
+        double dy = y1[i] - y0[i];
+        F[0][i] = dy;
+        F[1][i] = hh * K[0][i] - dy;
+        F[2][i] = 2.0 * dy - hh * (K[12][i] + K[0][i]);
+    }
+    for (k = 0; k < 4; k++)
+        for (i = 0; i < NX; i++) { double acc = 0.0; for (j = 0; j < 16; j++) acc += DOP_D[k][j] * K[j][i]; F[3 + k][i] = hh * acc; }
+    return 0;
+}
+
+/* y(t) on the step [t0, t0 + hh] from its coefficients, in SciPy's order of operations */
+static void dense_eval(double t, double t0, double hh, const double *y0, double F[7][NX], double *y)
+{
+    double xx = (t - t0) / hh;
+    int i, k;
+    for (i = 0; i < NX; i++) y[i] = 0.0;
+    for (k = 0; k < 7; k++) {
+        for (i = 0; i < NX; i++) y[i] += F[6 - k][i];
+        if (k % 2 == 0) for (i = 0; i < NX; i++) y[i] *= xx;
+        else for (i = 0; i < NX; i++) y[i] *= 1.0 - xx;
+    }
+    for (i = 0; i < NX; i++) y[i] += y0[i];
+}
+
+/* simulate(x0, t_end, rtol, atol, max_step, h0, ctx, T_out, X_out, cap, margin, crawl_h, t_eval, X_eval) ->
+   (status, n_saved, n_steps, n_rhs, t_stop, n_eval)
+   Samples: the state at each time of t_eval (increasing, in [0, t_end]) from the dense output of
+   the accepted step [t_k, t_k+1) that holds it (the last step holds t_end), as
+   hierlin.sim.ode.sample_segments does on SciPy's steps; n_eval of them are written (those
+   before the stop). A failing extra stage of the dense output stops the run with its status,
+   the step not accepted.
    status (hierlin.codegen.abi.KernelStatus): OK completed; SINGULAR_LAYER + l layer l singular
    (kernel); DETERMINANT_MONITOR + l det of layer l changed sign or fell below margin times its
    initial value; STEP_COLLAPSED; BUFFER_FULL; NONFINITE_LAYER + l non-finite.
@@ -255,42 +298,48 @@ static double scaled_sq(const double *e, const double *y0, const double *y1, dou
    Python for the jet, and must not track zeros. */
 static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer bx0, bc, bt, bX;
+    Py_buffer bx0, bc, bt, bX, bte, bXe;
     ctx_t s;
     double t_end, rtol, atol, max_step, h, margin, crawl_h = 0.0, t = 0.0;
     int rejected = 0;
     long crawl = 0;
-    Py_ssize_t cap, nsaved = 0;
+    Py_ssize_t cap, nsaved = 0, neval = 0, ie = 0;
     long nsteps = 0, nrhs = 0;
     int status = HL_STATUS_OK, i, j, k, rc;
-    double y[NX], ynew[NX], K[16][NX], tmp[NX], err3[NX], err5[NX], u[NU], d0[NL], dcur[NL];
-    if (nargs != 11 && nargs != 12) { PyErr_SetString(PyExc_TypeError, "simulate: 11 or 12 arguments"); return NULL; }
+    double y[NX], ynew[NX], K[16][NX], tmp[NX], err3[NX], err5[NX], u[NU], d0[NL], dcur[NL], F[7][NX];
+    if (nargs != 14) { PyErr_SetString(PyExc_TypeError, "simulate: 14 arguments"); return NULL; }
     if (getbuf(args[0], &bx0, 0, NX, "x0")) return NULL;
     t_end = PyFloat_AsDouble(args[1]); rtol = PyFloat_AsDouble(args[2]); atol = PyFloat_AsDouble(args[3]);
     max_step = PyFloat_AsDouble(args[4]); h = PyFloat_AsDouble(args[5]);
     if (getbuf(args[6], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx0); return NULL; }
     cap = PyLong_AsSsize_t(args[9]);
     margin = PyFloat_AsDouble(args[10]);
-    if (nargs == 12) crawl_h = PyFloat_AsDouble(args[11]);
+    crawl_h = PyFloat_AsDouble(args[11]);
     if (getbuf(args[7], &bt, 1, cap, "T_out")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); return NULL; }
     if (getbuf(args[8], &bX, 1, cap * NX, "X_out")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); return NULL; }
+    if (getbuf(args[12], &bte, 0, 0, "t_eval")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX); return NULL; }
+    neval = bte.len / 8;
+    if (getbuf(args[13], &bXe, 1, neval * NX, "X_eval")) { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX); PyBuffer_Release(&bte); return NULL; }
+#define HL_RELEASE_SIM() do { PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX); PyBuffer_Release(&bte); PyBuffer_Release(&bXe); } while (0)
     if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
-        PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX);
+        HL_RELEASE_SIM();
         return bad_ctx();
     }
     if (s.kind == HL_REF_JET_FROM_PYTHON) {
-        PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX);
+        HL_RELEASE_SIM();
         PyErr_SetString(PyExc_ValueError, "simulate: the reference has no C form (kind 0); the compiled "
                         "closed loop cannot evaluate it (Reference.c_form() is None)");
         return NULL;
     }
     memcpy(y, bx0.buf, sizeof y);
     {
-        double *TO = (double *)bt.buf, *XO = (double *)bX.buf;
+        double *TO = (double *)bt.buf, *XO = (double *)bX.buf, *XE = (double *)bXe.buf;
+        const double *TE = (const double *)bte.buf;
         Py_BEGIN_ALLOW_THREADS
         rc = closed_rhs(t, y, &s, K[0], u, d0); nrhs++;
         if (rc) status = rc;
         TO[0] = t; memcpy(XO, y, sizeof y); nsaved = 1;
+        while (ie < neval && TE[ie] <= t) { memcpy(XE + ie * NX, y, sizeof y); ie++; }  /* t_eval[0] = 0: x0 itself */
         while (!status && t < t_end) {
             double hh = fmin(h, t_end - t), errn, err5n, err3n, denom, fac;
             int fail = 0;
@@ -317,6 +366,17 @@ static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t n
             denom = err5n + 0.01 * err3n;
             errn = (err5n == 0.0 && err3n == 0.0) ? 0.0 : fabs(hh) * err5n / sqrt(denom * NX);
             if (errn < 1.0) {
+                double t_new = t + hh;
+                /* the samples this step holds: [t, t_new), and at the last step every one left */
+                if (ie < neval && (TE[ie] < t_new || t_new >= t_end)) {
+                    rc = dense_coefficients(t, hh, y, ynew, K, &s, F, &nrhs);
+                    if (rc) { status = rc; break; }
+                    while (ie < neval && (TE[ie] < t_new || t_new >= t_end)) {
+                        if (TE[ie] == t) memcpy(XE + ie * NX, y, sizeof y);
+                        else dense_eval(TE[ie], t, hh, y, F, XE + ie * NX);
+                        ie++;
+                    }
+                }
                 fac = errn == 0.0 ? 10.0 : fmin(10.0, 0.9 * pow(errn, -1.0 / 8.0));
                 if (rejected) fac = fmin(1.0, fac);
                 rejected = 0;
@@ -339,8 +399,9 @@ static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t n
         }
         Py_END_ALLOW_THREADS
     }
-    PyBuffer_Release(&bx0); PyBuffer_Release(&bc); PyBuffer_Release(&bt); PyBuffer_Release(&bX);
-    return Py_BuildValue("(inlld)", status, nsaved, nsteps, nrhs, t);
+    HL_RELEASE_SIM();
+#undef HL_RELEASE_SIM
+    return Py_BuildValue("(inlldn)", status, nsaved, nsteps, nrhs, t, ie);
 }
 
 static PyMethodDef methods[] = {

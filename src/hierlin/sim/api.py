@@ -16,7 +16,7 @@ from hierlin._util import progress_bar as _progress_bar  # noqa: F401  (kept for
 from hierlin.control.protocols import Controller, Plant, satisfies
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
-from hierlin.sim.compiled import run_compiled
+from hierlin.sim.compiled import compiled_unavailable, run_compiled
 from hierlin.sim.conditions import MujocoOptions, SampleAndHold, Solver, positive_number
 from hierlin.sim.mujoco import run_mujoco
 from hierlin.sim.ode import run_ode, sample_segments
@@ -47,7 +47,7 @@ def _as_plant(model):
 
 def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.01,
              solver: Solver | None = None, sampling: SampleAndHold | None = None,
-             mujoco: MujocoOptions | None = None, integrator: str = "python", plant: str = "ode",
+             mujoco: MujocoOptions | None = None, integrator: str = "auto", plant: str = "ode",
              norm_tol: float = 1e-6, singular_margin: float = 1e-6,
              throw: bool = False, progress: bool = False,
              method: str | None = None, rtol: float | None = None, atol: float | None = None,
@@ -83,13 +83,17 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         ``noise``, ``disturbance``, ``max_substep``.
     mujoco : MujocoOptions, optional
         With ``plant="mujoco"`` (shorthand: ``timestep``).
-    integrator : {"python", "compiled"}
-        Continuous control: "python" (default) SciPy's solver stepped from Python, events
-        located by root finding on its dense output; "compiled" the whole loop in the
-        controller's C extension (:mod:`hierlin.sim.compiled`; results at its accepted steps,
-        ``t_eval`` and ``dt`` are not used), with the same statuses, events handed to the
-        SciPy loop for their location. Needs a compiled controller, a reference with a C form
-        and the controller's own plant.
+    integrator : {"auto", "python", "compiled"}
+        Continuous control: "auto" (default) the compiled loop where it can fly the case (a
+        controller with a compiled kernel, a reference with a C form, the controller's own
+        plant, DOP853; :func:`hierlin.sim.compiled.compiled_unavailable` says why not), else
+        the SciPy loop; the result's ``settings["integrator"]`` records which ran.
+        "python": SciPy's solver stepped from Python, events located by root finding on its
+        dense output — the reference the compiled loop is tested against. "compiled": the
+        whole loop in the controller's C extension (:mod:`hierlin.sim.compiled`), refused with
+        the reason when it cannot fly the case; the same samples (``t_eval``/``dt``, from the
+        dense output of its steps) and statuses, an event handed to the SciPy loop from the
+        step before it, which locates it as precisely as a SciPy run does.
     plant : {"ode", "mujoco"}
         "mujoco" flies the quad-load in MuJoCo (optional extra) under sample-and-hold.
     norm_tol : float
@@ -122,8 +126,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         raise InvalidInputError(f"controller must satisfy the Controller contract "
                                 f"(hierlin.control.protocols.Controller); {type(controller).__name__} "
                                 f"lacks {', '.join(missing)}")
-    if integrator not in ("python", "compiled"):
-        raise InvalidInputError(f"integrator must be 'python' or 'compiled'; got {integrator!r}")
+    if integrator not in ("auto", "python", "compiled"):
+        raise InvalidInputError(f"integrator must be 'auto', 'python' or 'compiled'; got {integrator!r}")
     if plant not in ("ode", "mujoco"):
         raise InvalidInputError(f"plant must be 'ode' or 'mujoco'; got {plant!r}")
     x0 = model.validate_state(x0, "x0")
@@ -135,7 +139,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         raise InvalidInputError(f"singular_margin must be in [0, 1); got {singular_margin!r}")
     t_end = positive_number("t_end", t_end)
     dt = positive_number("dt", dt)
-    if (t_eval is None or integrator == "compiled") and t_end / dt + 1 > MAX_SAMPLES:  # must fit in memory
+    if t_eval is None and t_end / dt + 1 > MAX_SAMPLES:  # must fit in memory
         raise InvalidInputError(f"t_end / dt = {t_end / dt:.3g} samples is more than {MAX_SAMPLES:,}; "
                                 f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
     norm_tol = positive_number("norm_tol", norm_tol)
@@ -194,16 +198,18 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                  "max_step": None if np.isinf(solver.max_step) else solver.max_step,
                  "singular_margin": singular_margin,
                  "controller_backend": getattr(controller, "backend", "python")})
+    t_eval = _sample_times(t_eval, dt, t_end)
+    if integrator == "auto":
+        integrator = "compiled" if solver.method == "DOP853" and compiled_unavailable(model, controller) is None \
+            else "python"
     if integrator == "compiled":
         if solver.method != "DOP853":
             raise InvalidInputError(f"integrator='compiled' integrates with DOP853; got method={solver.method!r}")
-        T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff, traj = run_compiled(
+        ts, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff = run_compiled(
             model, controller, x0, t_end, solver, singular_margin=singular_margin, norm_tol=norm_tol,
-            progress=progress)
-        base.update({"dt": None, "integrator": "compiled", "handoff_t": handoff})
-        return make_result(model, controller, T, X, status, message, t_stop, x_stop, base, n_steps, n_rhs,
-                           throw, traj=traj)
-    t_eval = _sample_times(t_eval, dt, t_end)
+            t_eval=t_eval, progress=progress)
+        base.update({"dt": dt, "integrator": "compiled", "handoff_t": handoff})
+        return make_result(model, controller, ts, X, status, message, t_stop, x_stop, base, n_steps, n_rhs, throw)
     seg_t, seg_sol, status, message, t_stop, x_stop, n_steps, n_rhs = run_ode(
         model, controller, x0, 0.0, t_end, method=solver.method, rtol=solver.rtol, atol=solver.atol,
         max_step=solver.max_step, singular_margin=singular_margin, norm_tol=norm_tol, progress=progress)

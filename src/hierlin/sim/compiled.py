@@ -1,13 +1,16 @@
-"""The compiled loop: model, controller and DOP853 (SciPy's coefficients and step-size control)
-in the controller's C extension, about 100x faster than the SciPy loop.
+"""The compiled loop: model, controller and DOP853 (SciPy's coefficients, step-size control and
+dense output) in the controller's C extension, about 100x faster than the SciPy loop; the
+default of :func:`hierlin.simulate` wherever it can fly the case (:func:`compiled_unavailable`).
+The samples at ``t_eval`` come from the dense output of the accepted step that holds each time,
+as the SciPy loop samples its own steps.
 
 It reports the same statuses as the SciPy loop, by the same mechanism: after the C integration
 the shared :class:`~hierlin.sim.events.Watch` checks every accepted step (the controller's and
 the plant's monitors, computed in one batch, and the plant's constraints). Where a step meets
 an event, or where the C loop stopped early (a singular state, a collapsed step, a full
 buffer), the run is handed to the SciPy loop (:func:`hierlin.sim.ode.run_ode`) from the last
-accepted step before it, which locates the event on its dense output exactly as a SciPy run
-does. Requirements, checked up front: a controller with a compiled kernel, a reference with a C
+accepted step before it, with the step the C loop took there, which locates the event on its
+dense output exactly as a SciPy run does. Requirements, checked up front: a controller with a compiled kernel, a reference with a C
 form (every shipped one), and the plant the controller was built for.
 """
 
@@ -67,13 +70,18 @@ def _initial_step(plant, controller, x0, t_end, rtol, atol, max_step):
     return float(min(100 * h0, h1, max_step, t_end))
 
 
-def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_tol, progress=False):
+def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_tol, t_eval, progress=False):
     """Run the loop (see the module docstring).
+
+    ``t_eval`` (increasing, in [0, t_end], starting at 0) are the sample times: each sample is
+    taken from the dense output of the accepted step that holds it (the C loop's, or the SciPy
+    loop's after a handoff), as the SciPy loop samples its own steps.
 
     Returns
     -------
-    (T, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff_t, traj) : traj the
-    controller's trajectory values at the samples (None after a handoff).
+    (ts, X, status, message, t_stop, x_stop, n_steps, n_rhs, handoff_t) : the samples at the
+    times of t_eval up to the stop (the stop itself the last sample when the run did not
+    complete).
     """
     why = compiled_unavailable(plant, controller)
     if why:
@@ -93,16 +101,20 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
         raise
     except Exception:  # noqa: BLE001 - the SciPy loop gives the precise refusal
         ok = False
+    t_eval = np.ascontiguousarray(t_eval, dtype=float)
     if not ok:
-        return _handoff(plant, controller, np.array([0.0]), x0[None, :], 0, t_end, ode_args, None, 0, 0)
+        return _handoff(plant, controller, np.array([0.0]), x0[None, :], 0, t_end, ode_args, None, 0, 0,
+                        t_eval, np.zeros((0, x0.size)))
     h = _initial_step(plant, controller, x0, t_end, solver.rtol, solver.atol, solver.max_step)
     cap = int(min(_CAPACITY, max(1000, 50 * t_end / max(h, 1e-9), 1.2 * t_end / solver.max_step + 10)))
     T = np.empty(cap)
     X = np.empty((cap, x0.size))
-    code, n_saved, n_steps, n_rhs, t_stop = kernel.simulate(
+    XE = np.empty((t_eval.size, x0.size))
+    code, n_saved, n_steps, n_rhs, _t_stop, n_eval = kernel.simulate(
         x0, float(t_end), float(solver.rtol), float(solver.atol), float(min(solver.max_step, 1e300)), h, ctx,
-        T, X, cap, float(singular_margin), CRAWL_FRACTION * t_end)
+        T, X, cap, float(singular_margin), CRAWL_FRACTION * t_end, t_eval, XE)
     T, X = T[:n_saved].copy(), X[:n_saved].copy()
+    XE = XE[:n_eval]
     # every accepted step through the shared mechanism, in one batch: the first step that meets
     # an event (a sign change, the margin, a drift) is found by array operations, and the
     # Watch is asked about that step only
@@ -110,34 +122,36 @@ def run_compiled(plant, controller, x0, t_end, solver, *, singular_margin, norm_
     G = watch.values_batch(T, X, traj[0], traj=traj)
     watch.g_start = G[0].copy()
     k = _first_event(watch, G, X, singular_margin, norm_tol)
+    args = (plant, controller, T, X)
+    rest = (t_end, ode_args, G[0], n_steps, n_rhs, t_eval, XE)
     if k is not None:
-        return _handoff(plant, controller, T, X, k - 1, t_end, ode_args, G[0], n_steps, n_rhs)
+        return _handoff(*args, k - 1, *rest)
     short = np.diff(T) < CRAWL_FRACTION * t_end
     if short.size >= CRAWL_STEPS and short[-CRAWL_STEPS:].all():  # the C loop stopped a crawl
         j = len(short) - int(np.argmin(short[::-1])) if not short.all() else 0
-        return _handoff(plant, controller, T, X, j, t_end, ode_args, G[0], n_steps, n_rhs)
-    if code != 0 or T[-1] < t_end:
-        return _handoff(plant, controller, T, X, n_saved - 1, t_end, ode_args, G[0], n_steps, n_rhs)
-    return (T, X, Status.COMPLETED, f"completed the run to t = {t_end:g} s", float(T[-1]), X[-1].copy(),
-            int(n_steps), int(n_rhs), None, traj)
+        return _handoff(*args, j, *rest)
+    if code != 0 or T[-1] < t_end or n_eval < t_eval.size:
+        return _handoff(*args, n_saved - 1, *rest)
+    return (t_eval, XE, Status.COMPLETED, f"completed the run to t = {t_end:g} s", float(T[-1]), X[-1].copy(),
+            int(n_steps), int(n_rhs), None)
 
 
-def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rhs):
-    """The SciPy loop from the accepted step j on (it locates the event precisely)."""
+def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rhs, t_eval, XE):
+    """The SciPy loop from the accepted step j on (it locates the event precisely); the samples
+    before T[j] from the C loop's dense output, the rest from the SciPy loop's."""
+    # the step the C loop took from T[j]: the SciPy loop goes on with the same steps
+    first = float(T[j + 1] - T[j]) if j + 1 < len(T) else None
     seg_t, seg_sol, status, message, t_stop, x_stop, m_steps, m_rhs = run_ode(
-        plant, controller, X[j], float(T[j]), t_end, g_start=g_start, **ode_args)
-    tail_t = np.asarray(seg_t[1:], dtype=float)
-    tail_x = sample_segments(tail_t, seg_t, seg_sol, X[j]) if len(tail_t) else np.zeros((0, X.shape[1]))
-    if status is not Status.COMPLETED:  # the stop itself is the last sample
-        if len(tail_t) and abs(tail_t[-1] - t_stop) <= 1e-15 * max(1.0, t_stop):
-            tail_x[-1] = x_stop
-        elif t_stop > (tail_t[-1] if len(tail_t) else T[j]):
-            tail_t = np.append(tail_t, t_stop)
-            tail_x = np.vstack([tail_x, x_stop])
-    Ts = np.concatenate([T[:j + 1], tail_t])
-    Xs = np.concatenate([X[:j + 1], tail_x])
-    return (Ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j]),
-            None)
+        plant, controller, X[j], float(T[j]), t_end, g_start=g_start, first_step=first, **ode_args)
+    n_c = int(np.searchsorted(t_eval, T[j], side="left"))  # samples strictly before the handoff
+    head_t, head_x = t_eval[:n_c], XE[:n_c]
+    tail_t = t_eval[n_c:]
+    tail_t = tail_t[tail_t <= t_stop]
+    tail_x = sample_segments(tail_t, seg_t, seg_sol, X[j])
+    ts, Xs = np.concatenate([head_t, tail_t]), np.concatenate([head_x, tail_x])
+    if status is not Status.COMPLETED and (len(ts) == 0 or ts[-1] < t_stop):  # the stop is the last sample
+        ts, Xs = np.append(ts, t_stop), np.vstack([Xs, x_stop])
+    return (ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j]))
 
 
 def _first_event(watch, G, X, singular_margin, norm_tol):

@@ -147,50 +147,82 @@ class Watch:
         an event is reported at ``t_new`` ("located to one {where}")."""
         crossed = [k for k in range(len(g_new))
                    if not np.isfinite(g_new[k]) or g_new[k] == 0 or np.sign(g_new[k]) != np.sign(g_old[k])]
-        if crossed:
-            if locate is not None:
-                roots = []
-                for k in crossed:
-                    fk = lambda s, k=k: locate(s)[1][k]
-                    try:
-                        r = brentq(fk, t_old, t_new, xtol=1e-12, rtol=1e-15) if np.isfinite(g_new[k]) else t_new
-                    except ValueError:  # not bracketed (non-finite inside): the step's end
-                        r = t_new
-                    roots.append((r, k))
-                root = min(r for r, _ in roots)
-                tied = [(r, k) for r, k in roots if r - root <= 1e-9]
-                root, k = max(tied, key=lambda rk: (self.specs[rk[1]].priority, -rk[0]))
-                x_root = locate(root)[0]
-                return Stop(self.specs[k].status, root, x_root,
-                            f"{self.specs[k].label} crossed zero at t = {root:.6f} s")
+        if locate is not None:
+            stop = self._located(crossed, t_old, t_new, g_new, x_new, locate)
+        elif crossed:
             k = max(crossed, key=lambda k: self.specs[k].priority)
-            return Stop(self.specs[k].status, t_new, x_new,
-                        f"{self.specs[k].label} reached {g_new[k]:.3e} at t = {t_new:.6f} s "
-                        f"(located to one {where})")
-        if self.singular_margin and len(g_new):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.abs(g_new) / np.abs(self.g_start)
-            if np.any(ratio < self.singular_margin):
-                k = int(np.argmin(ratio))
-                t_hit, x_hit, g_hit = t_new, x_new, g_new[k]
-                if locate is not None:  # where |g_k| met the margin, on the dense output
-                    level = self.singular_margin * abs(self.g_start[k])
-                    fk = lambda s: abs(locate(s)[1][k]) - level
-                    try:
-                        t_hit = brentq(fk, t_old, t_new, xtol=1e-12, rtol=1e-15)
-                        x_hit, g_hit = locate(t_hit)[0], locate(t_hit)[1][k]
-                    except ValueError:  # already below at t_old (cannot happen after a check)
-                        pass
-                return Stop(self.specs[k].status, t_hit, x_hit,
-                            f"{self.specs[k].label} fell to {g_hit:.3e} at t = {t_hit:.6f} s, below "
-                            f"singular_margin = {self.singular_margin:.0e} times its initial value "
-                            f"{self.g_start[k]:.3e}: the state is at the singular condition")
+            stop = Stop(self.specs[k].status, t_new, x_new, f"{self.specs[k].label} reached {g_new[k]:.3e} at "
+                        f"t = {t_new:.6f} s (located to one {where})")
+        else:
+            stop = self._margin_at_end(t_new, g_new, x_new)
+        if stop is not None:
+            return stop
         drift, which = constraint_drift(self.constraints, x_new)
         if drift > self.norm_tol:
             return Stop(Status.NORM_DRIFT, t_new, x_new,
                         f"the constraint {which} drifted by {drift:.2e} > norm_tol = {self.norm_tol:.1e} "
                         f"at t = {t_new:.6f} s")
         return None
+
+    def _levels(self):
+        return self.singular_margin * np.abs(self.g_start) if self.singular_margin else None
+
+    def _located(self, crossed, t_old, t_new, g_new, x_new, locate):
+        """The earliest event in the step on its dense output: for each monitor that crossed zero
+        or ends the step below its margin, the time its magnitude met singular_margin times its
+        initial one (a monitor that reaches zero continuously meets that level first, so the
+        event does not depend on where the steps end), else — margin disabled, or a crossing
+        through a pole or a non-finite value — the time of its sign change."""
+        levels = self._levels()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            below = [] if levels is None else [k for k in np.flatnonzero(np.abs(g_new) < levels) if k not in crossed]
+        events = []  # (t, -priority, k, kind, root)
+        for k in list(crossed) + below:
+            root = None
+            if k in crossed:
+                try:
+                    root = (brentq(lambda s, k=k: locate(s)[1][k], t_old, t_new, xtol=1e-12, rtol=1e-15)
+                            if np.isfinite(g_new[k]) else t_new)
+                except ValueError:  # not bracketed (non-finite inside): the step's end
+                    root = t_new
+            t_k, kind = (root, "zero") if root is not None else (t_new, "margin")
+            if levels is not None and levels[k] > 0:
+                end = t_new if root is None else root
+                fk = lambda s, k=k: abs(locate(s)[1][k]) - levels[k]
+                try:
+                    if fk(end) <= 0:
+                        t_k, kind = brentq(fk, t_old, end, xtol=1e-12, rtol=1e-15), "margin"
+                except ValueError:  # not bracketed: above the level at t_old too (a jump)
+                    pass
+            events.append((t_k, -self.specs[k].priority, int(k), kind, root))
+        if not events:
+            return None
+        t0 = min(e[0] for e in events)
+        t_hit, _, k, kind, root = min((e for e in events if e[0] - t0 <= 1e-9), key=lambda e: (e[1], e[0]))
+        x_hit, g_all = locate(t_hit)
+        spec = self.specs[k]
+        if kind == "zero":
+            return Stop(spec.status, t_hit, x_hit, f"{spec.label} crossed zero at t = {t_hit:.6f} s")
+        then = f"; it crosses zero at t = {root:.6f} s" if root is not None else ""
+        return Stop(spec.status, t_hit, x_hit,
+                    f"{spec.label} fell to {g_all[k]:.3e} at t = {t_hit:.6f} s, below singular_margin = "
+                    f"{self.singular_margin:.0e} times its initial value {self.g_start[k]:.3e}{then}: the "
+                    "state is at the singular condition")
+
+    def _margin_at_end(self, t_new, g_new, x_new):
+        """Without a dense output: the monitor furthest below its margin at the step's end."""
+        levels = self._levels()
+        if levels is None or not len(g_new):
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.abs(g_new) / np.abs(self.g_start)
+        if not np.any(ratio < self.singular_margin):
+            return None
+        k = int(np.nanargmin(ratio))
+        return Stop(self.specs[k].status, t_new, x_new,
+                    f"{self.specs[k].label} fell to {g_new[k]:.3e} at t = {t_new:.6f} s, below "
+                    f"singular_margin = {self.singular_margin:.0e} times its initial value "
+                    f"{self.g_start[k]:.3e}: the state is at the singular condition")
 
     def diagnose_failure(self, t: float, x: np.ndarray, g_end: np.ndarray, why: str) -> Stop:
         """A solver whose step collapsed next to a singular condition names that condition: the

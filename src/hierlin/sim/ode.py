@@ -87,9 +87,10 @@ class _Evaluator:
 
 def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", rtol=1e-10,
             atol=1e-12, max_step=np.inf, singular_margin=1e-6, norm_tol=1e-6, progress=False,
-            g_start=None):
+            g_start=None, first_step=None):
     """Integrate the closed loop from (t0, x0) to t_end (``g_start``: the monitors' initial
-    values for the margin test, when the run continues another from t0 > 0). A run whose
+    values for the margin test, when the run continues another from t0 > 0; ``first_step``:
+    its step there, so that the continuation takes the steps the other run would have). A run whose
     accepted steps stay shorter than ``CRAWL_FRACTION * t_end`` for ``CRAWL_STEPS`` steps in a
     row ends as a solver failure (diagnosed): a stiff transient that would take hours.
 
@@ -148,7 +149,8 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
             raise Stop(Status.NONFINITE_CONTROL, t0, x0, "the control is not finite at the initial state")
         if g_start is not None:
             watch.g_start = np.array(g_start, dtype=float)
-        solver = SOLVERS[method](rhs, t0, x0, t_end, rtol=rtol, atol=atol, max_step=max_step)
+        extra = {} if first_step is None else {"first_step": min(first_step, t_end - t0)}
+        solver = SOLVERS[method](rhs, t0, x0, t_end, rtol=rtol, atol=atol, max_step=max_step, **extra)
         crawl_h, crawl = CRAWL_FRACTION * t_end, 0
         while solver.status == "running":
             t_old = solver.t

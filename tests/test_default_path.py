@@ -1,0 +1,147 @@
+"""The default simulate() is the compiled loop wherever it can fly the case (issue #14 item 1),
+with the SciPy loop's outputs: the same sample times, states from the dense output of its steps,
+u, xi, the linear responses and the deviations, the same statuses and stop times. The SciPy loop
+(integrator="python") is the reference.
+
+Tolerances: both loops are DOP853 with SciPy's step-size control at rtol 1e-10, atol 1e-12; the
+compiled loop takes the same steps up to rounding (a step h computed as (t + h) - t in SciPy, as
+h in C), so the samples differ by accumulated rounding, measured ~1e-12..1e-10 over these runs:
+1e-8 on states, 1e-7 on inputs (f ~ 3 N, M ~ 1e-3 N m, and u is a rational function of the
+state with gains up to ~1e2) leaves two orders of margin and still fails on any wrong sample
+(a sample from the wrong step, or interpolated at the wrong time, is off by ~h |x'| ~ 1e-3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from conftest import SHIPPED_REFERENCES
+from hierlin.quadload.flatness import reference_state
+
+MODEL = hl.QuadLoad()
+P = MODEL.params
+
+REFERENCES = SHIPPED_REFERENCES
+
+pytestmark = pytest.mark.skipif(not hl.codegen.build.compiler_available(), reason="needs a C compiler")
+
+
+def _same_outputs(a, b, *, atol_x=1e-8, atol_u=1e-7, upto=None):
+    """``upto``: compare the law's values on the samples before it only (at a located stop next
+    to a singular condition the input grows like 1 / margin: compared relative there)."""
+    assert a.status is b.status, (a.message, b.message)
+    n = upto if upto is not None else len(a.t)
+    np.testing.assert_array_equal(a.t[:n], b.t[:n])
+    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=atol_x)
+    np.testing.assert_allclose(b.u[:n], a.u[:n], rtol=0, atol=atol_u)
+    assert len(a.xi) == len(b.xi)
+    for xa, xb in zip(a.xi, b.xi):
+        np.testing.assert_allclose(xb[:n], xa[:n], rtol=0, atol=atol_u)
+    for la, lb in zip(a.linear, b.linear):
+        np.testing.assert_allclose(lb[:n], la[:n], rtol=0, atol=atol_u)
+    if a.deviation is not None:
+        np.testing.assert_allclose(b.deviation[:n], a.deviation[:n], rtol=0, atol=atol_u)
+    np.testing.assert_allclose(b.tension[:n], a.tension[:n], rtol=0, atol=atol_u)
+    assert abs(a.t_final - b.t_final) <= 1e-9
+
+
+def test_the_default_is_the_compiled_loop_with_the_scipy_loops_samples(flight):
+    _, _, ctrl, x0 = flight
+    a = hl.simulate(MODEL, ctrl, x0, 5.0, integrator="python")
+    b = hl.simulate(MODEL, ctrl, x0, 5.0)
+    assert b.settings["integrator"] == "compiled" and a.settings["integrator"] == "python"
+    assert b.settings["handoff_t"] is None and b.status is hl.Status.COMPLETED
+    assert b.settings["dt"] == a.settings["dt"] == 0.01
+    _same_outputs(a, b)
+
+
+def test_paper_run_by_default_equals_the_scipy_loop(paper_run, ctrl7, model):
+    b = hl.simulate(model, ctrl7, hl.paper_initial_state(), t_end=21.0)
+    assert b.settings["integrator"] == "compiled"
+    assert b.n_steps == paper_run.n_steps  # the same step-size control
+    _same_outputs(paper_run, b)
+    assert np.all(b.max_deviation <= 1e-9)
+
+
+@pytest.mark.parametrize("t_eval", [
+    np.array([0.0, 0.013, 0.5, 0.50001, 1.7, 2.9999, 3.0]),   # uneven, two within one step
+    np.array([0.25, 1.0, 2.0]),                               # not starting at 0
+    np.array([3.0]),                                          # t_end alone
+    np.linspace(0.0, 3.0, 7),                                 # coarser than the steps
+])
+def test_any_t_eval(t_eval, ctrl7, model):
+    x0 = hl.paper_initial_state()
+    a = hl.simulate(model, ctrl7, x0, 3.0, t_eval=t_eval, integrator="python")
+    b = hl.simulate(model, ctrl7, x0, 3.0, t_eval=t_eval)
+    assert b.settings["integrator"] == "compiled"
+    _same_outputs(a, b)
+
+
+def test_an_event_is_located_as_the_scipy_loop_locates_it(model):
+    """Saddle(6) from eq. (18): R(3,3) reaches zero at 2.64 s — located on the SciPy loop's dense
+    output after the handoff; the samples before it come from the C loop."""
+    c = hl.HierarchicalController(model, hl.Saddle(6.0), backend="compiled")
+    x0 = hl.paper_initial_state()
+    a = hl.simulate(model, c, x0, 6.0, integrator="python")
+    b = hl.simulate(model, c, x0, 6.0)
+    assert a.status is hl.Status.SINGULAR_DECOUPLING and "R(3,3)" in b.message
+    assert b.settings["handoff_t"] is not None and 0 < b.settings["handoff_t"] < b.t_final
+    _same_outputs(a, b, upto=len(a.t) - 1)
+    # the stop itself (located to ~1e-12 s in two different step grids): relative
+    np.testing.assert_allclose(b.u[-1], a.u[-1], rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=1e-8)
+    assert b.t[-1] == b.t_final and not np.any(np.diff(b.t) <= 0)
+
+
+@pytest.mark.parametrize("duration", [0.8, 1.5, 2.0])
+def test_a_fast_descent_ends_alike(duration):
+    """A descent faster than free fall: the cable goes slack, or det beta2 dips to its margin
+    first (1.5 s: inside one long SciPy step; the handoff goes on with the C loop's step, so the
+    SciPy loop after it takes the steps a SciPy run takes)."""
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, -3.0), t0=0.2, duration=duration)
+    c = hl.HierarchicalController(MODEL, ref, backend="compiled")
+    x0 = reference_state(ref, 0.0, P)
+    a = hl.simulate(MODEL, c, x0, 2.0, integrator="python")
+    b = hl.simulate(MODEL, c, x0, 2.0)
+    assert a.status in (hl.Status.SLACK_CABLE, hl.Status.SINGULAR_DECOUPLING), a.message
+    assert b.settings["handoff_t"] is not None
+    _same_outputs(a, b, upto=len(a.t) - 1)
+
+
+def test_fuzzed_starts_end_alike():
+    """Starts off the reference (some end singular within the second): the same statuses, stop
+    times and samples."""
+    rng = np.random.default_rng(3)
+    ctrl = hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="compiled")
+    for _ in range(8):
+        x = hl.paper_initial_state()
+        x[7:13] += rng.normal(size=6) * 0.5
+        x[16:19] += np.cross(x[13:16], rng.normal(size=3)) * 0.5
+        a = hl.simulate(MODEL, ctrl, x, 1.0, integrator="python")
+        b = hl.simulate(MODEL, ctrl, x, 1.0)
+        assert a.status is b.status, (a.message, b.message)
+        assert len(a.t) == len(b.t) and abs(a.t_final - b.t_final) <= 1e-9
+        np.testing.assert_allclose(b.x[:-1], a.x[:-1], rtol=0, atol=1e-8)
+
+
+def test_the_default_falls_back_to_the_scipy_loop_where_the_compiled_one_cannot_fly():
+    """No kernel, a baseline, a mismatched plant, another method: the SciPy loop, bit for bit
+    what integrator='python' gives, and the settings say so."""
+    ref = hl.Hover((0.2, 0.0, 0.1))
+    x0 = hl.hover_state([0, 0, 0])
+    cases = [
+        (MODEL, hl.HierarchicalController(MODEL, ref, backend="python"), {}),
+        (MODEL, hl.GeometricController(MODEL, ref), {}),
+        (hl.QuadLoad(hl.QuadLoadParams(m_L=0.12)), hl.HierarchicalController(MODEL, ref, backend="compiled"), {}),
+        (MODEL, hl.HierarchicalController(MODEL, ref, backend="compiled"), {"method": "RK45"}),
+    ]
+    for plant, ctrl, kw in cases:
+        a = hl.simulate(plant, ctrl, x0, 0.5, **kw)
+        b = hl.simulate(plant, ctrl, x0, 0.5, integrator="python", **kw)
+        assert a.settings["integrator"] == "python", (ctrl, kw)
+        np.testing.assert_array_equal(a.x, b.x)
+        assert a.status is b.status
+    with pytest.raises(hl.InvalidInputError, match="'auto', 'python' or 'compiled'"):
+        hl.simulate(MODEL, cases[0][1], x0, 0.5, integrator="fast")
