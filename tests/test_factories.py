@@ -57,9 +57,10 @@ def test_missing_rate_is_refused_before_any_work(model, saddle, monkeypatch):
 
 
 def test_options_are_checked(model, saddle):
-    with pytest.raises(InvalidInputError, match=r"'hover-lqr' takes the options \['Q', 'R'\]; got also \['backend'\]"):
-        make_controller("hover-lqr", model, saddle, backend="python")
-    assert "backend" in controller_kind("hierarchical").options
+    with pytest.raises(InvalidInputError, match=r"'hover-lqr' takes the options \['Q', 'R', 'backend'\]; got also \['substeps'\]"):
+        make_controller("hover-lqr", model, saddle, substeps=4)
+    for kind in ("hierarchical", "geometric", "hover-lqr", "hover-lqr-ff"):
+        assert "backend" in controller_kind(kind).options
     assert "substeps" in controller_kind("sampled-data").options
 
 
@@ -126,8 +127,8 @@ def test_scenario_runs_a_baseline_in_continuous_time(tmp_path, kind):
 
 
 def test_scenario_refuses_options_of_other_kinds_and_mujoco_without_rate(tmp_path):
-    path = _scenario_file(tmp_path, "hover-lqr", extra='backend = "python"\n')
-    with pytest.raises(scenario.ScenarioError, match="'hover-lqr' takes no backend"):
+    path = _scenario_file(tmp_path, "hover-lqr", extra='gains = "lqr"\n')
+    with pytest.raises(scenario.ScenarioError, match="'hover-lqr' takes no gains"):
         scenario.load_scenario(path)
     path = tmp_path / "mj.toml"
     path.write_text('[reference]\nkind = "saddle"\n[plant]\nkind = "mujoco"\n[run]\nt_end = 0.1\n')

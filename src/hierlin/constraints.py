@@ -17,7 +17,7 @@ import numpy as np
 from hierlin.errors import InvalidInputError
 from hierlin.status import Status
 
-__all__ = ["UnitNorm", "Orthogonal", "MonitorSpec", "constraint_drift", "check_constraints"]
+__all__ = ["UnitNorm", "Orthogonal", "MonitorSpec", "constraint_drift", "check_constraints", "check_times"]
 
 
 def _index(name, v):
@@ -156,3 +156,39 @@ def check_constraints(constraints, x: np.ndarray, name: str, tol: float) -> None
             raise InvalidInputError(
                 f"{name} violates the constraint {c!r} by {np.nanmax(v) if np.any(np.isfinite(v)) else np.inf:.3e} "
                 f"> {tol:.1e}; project the state onto the manifold first")
+
+
+def check_times(t, x: np.ndarray) -> np.ndarray:
+    """The time argument of a controller call ``ctrl(t, x)`` for a checked state or batch ``x``.
+
+    Parameters
+    ----------
+    t : float or array_like
+        A finite time in s; for a batch of N states also an array of shape (N,).
+    x : numpy.ndarray, (n,) or (N, n)
+
+    Returns
+    -------
+    numpy.ndarray
+        ``t`` as float64 (0-d, or (N,)).
+
+    Raises
+    ------
+    InvalidInputError
+        Not a number, not finite, or of a shape that does not fit ``x``.
+    """
+    try:
+        t_arr = np.asarray(t, dtype=float)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InvalidInputError(f"t must be a real number or an array of finite times in s; got "
+                                f"{str(t)[:40]!s}") from exc
+    if not np.all(np.isfinite(t_arr)):
+        raise InvalidInputError(f"t must be finite; got {t!r}")
+    if x.ndim == 1 and t_arr.ndim != 0:
+        raise InvalidInputError(f"t must be a scalar for a single state; got shape {t_arr.shape}")
+    if x.ndim == 2 and t_arr.ndim != 0 and t_arr.shape != (x.shape[0],):
+        raise InvalidInputError(
+            f"t must be a scalar or have shape ({x.shape[0]},) for a batch of {x.shape[0]} states; "
+            f"got shape {t_arr.shape}"
+        )
+    return t_arr

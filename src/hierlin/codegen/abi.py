@@ -232,7 +232,9 @@ CRAWL_FRACTION = 1e-6
 
 def c_source() -> str:
     """C of the status codes (``HL_STATUS_<member>``), ``HL_REF_JET_FROM_PYTHON`` and
-    ``ctx_t`` / ``parse_ctx(ctx, n, &s)``: 0, or -1 when the n doubles do not hold a valid ctx
+    ``ctx_t`` / ``bad_ctx()`` / ``getbuf(obj, &buf, writable, n, name)`` (a C-contiguous float64
+    buffer of at least n items, else a TypeError naming it) / ``check_state(x, &s)`` (the ctx's state checks on ``NX`` entries: 0 or the
+    status of the first that fails) / ``parse_ctx(ctx, n, &s)``: 0, or -1 when the n doubles do not hold a valid ctx
     (counts out of range, offsets out of order, or fewer than ``NP`` entries of P and ``NXI``
     of F: the extension defines both macros, the kernel's sizes)."""
     defines = "\n".join(f"#define HL_STATUS_{m.name} ({int(m)})" for m in KernelStatus)
@@ -253,6 +255,50 @@ static int input_bound(const double *u, const ctx_t *s)
 {{
     int i;
     for (i = 0; i < s->numax; i++) if (!(fabs(u[i]) <= s->umax[i])) return HL_STATUS_INPUT_BOUND;
+    return 0;
+}}
+
+/* the Python side of a call: a ctx that does not parse, a float64 buffer of n items */
+static PyObject *bad_ctx(void)
+{{
+    PyErr_SetString(PyExc_ValueError, "ctx does not hold a valid context (hierlin.codegen.abi.pack_ctx)");
+    return NULL;
+}}
+
+static int getbuf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const char *name)
+{{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return -1;
+    if (b->itemsize != 8 || !b->format || strcmp(b->format, "d") != 0 || b->len < n * 8) {{
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer of at least %zd items", name, n);
+        PyBuffer_Release(b);
+        return -1;
+    }}
+    return 0;
+}}
+
+/* the state checks of the ctx (NX entries): 0, or the status of the first that fails */
+static int check_state(const double *x, const ctx_t *s)
+{{
+    int i, k;
+    double acc = 0.0;
+    for (i = 0; i < NX; i++) acc += 0.0 * x[i];   /* NaN iff some entry is NaN or infinite */
+    if (acc != 0.0) return HL_STATUS_NONFINITE_STATE;
+    /* entries beyond HL_STATE_MAX are not states of a vehicle; their squares overflow */
+    for (i = 0; i < NX; i++) if (fabs(x[i]) > HL_STATE_MAX) return HL_STATUS_NONFINITE_STATE;
+    for (k = 0; k < s->nunit; k++) {{
+        int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
+        double q = 0.0;
+        for (i = 0; i < n; i++) q += x[a + i] * x[a + i];
+        /* | sqrt(q) - 1 | <= tol without the square root */
+        if (!(q >= (1.0 - s->tol) * (1.0 - s->tol) && q <= (1.0 + s->tol) * (1.0 + s->tol))) return HL_STATUS_UNIT_NORM - k;
+    }}
+    for (k = 0; k < s->northo; k++) {{
+        int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
+        double d = x[a] * x[b] + x[a + 1] * x[b + 1] + x[a + 2] * x[b + 2];
+        double nb = sqrt(x[b] * x[b] + x[b + 1] * x[b + 1] + x[b + 2] * x[b + 2]);
+        if (fabs(d) > s->tol * (1.0 + nb)) return HL_STATUS_ORTHOGONALITY - k;
+    }}
     return 0;
 }}
 

@@ -29,35 +29,6 @@
 
 @ABI@
 
-static PyObject *bad_ctx(void)
-{
-    PyErr_SetString(PyExc_ValueError, "ctx does not hold a valid context (hierlin.codegen.abi.pack_ctx)");
-    return NULL;
-}
-
-static int check_state(const double *x, const ctx_t *s)
-{
-    int i, k;
-    double acc = 0.0;
-    for (i = 0; i < NX; i++) acc += 0.0 * x[i];   /* NaN iff some entry is NaN or infinite */
-    if (acc != 0.0) return HL_STATUS_NONFINITE_STATE;
-    /* entries beyond HL_STATE_MAX are not states of a vehicle; their squares overflow */
-    for (i = 0; i < NX; i++) if (fabs(x[i]) > HL_STATE_MAX) return HL_STATUS_NONFINITE_STATE;
-    for (k = 0; k < s->nunit; k++) {
-        int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
-        double q = 0.0;
-        for (i = 0; i < n; i++) q += x[a + i] * x[a + i];
-        /* | sqrt(q) - 1 | <= tol without the square root */
-        if (!(q >= (1.0 - s->tol) * (1.0 - s->tol) && q <= (1.0 + s->tol) * (1.0 + s->tol))) return HL_STATUS_UNIT_NORM - k;
-    }
-    for (k = 0; k < s->northo; k++) {
-        int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
-        double d = x[a] * x[b] + x[a + 1] * x[b + 1] + x[a + 2] * x[b + 2];
-        double nb = sqrt(x[b] * x[b] + x[b + 1] * x[b + 1] + x[b + 2] * x[b + 2]);
-        if (fabs(d) > s->tol * (1.0 + nb)) return HL_STATUS_ORTHOGONALITY - k;
-    }
-    return 0;
-}
 
 static int control_one(double t, const double *x, const double *refin, const ctx_t *s,
                        double *u, double *dets, int check, double *xi, double *v)
@@ -71,18 +42,6 @@ static int control_one(double t, const double *x, const double *refin, const ctx
         int rc = hl_kernel(x, ref, s->P, s->F, u, dets, xi, v);
         return rc ? rc : input_bound(u, s);
     }
-}
-
-static int getbuf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const char *name)
-{
-    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
-        return -1;
-    if (b->itemsize != 8 || !b->format || strcmp(b->format, "d") != 0 || b->len < n * 8) {
-        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer of at least %zd items", name, n);
-        PyBuffer_Release(b);
-        return -1;
-    }
-    return 0;
 }
 
 /* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status */

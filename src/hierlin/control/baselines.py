@@ -8,17 +8,33 @@ option of :func:`hierlin.simulate`.
   held input is the average (Simpson) of the continuous law along the closed-loop trajectory
   that the model predicts over the coming control period (RK4), so that the hold's first-order
   lag (an effective delay of half a period) cancels.
+* :class:`GeometricController` — Sreenath, Lee and Kumar's geometric controller.
+
+Backends of the geometric controller and the hover LQR (``backend=``): ``"compiled"`` runs the
+law generated from expressions by :mod:`hierlin.codegen.baseline_kernel` (the flatness map
+included, the vehicle and the gains as runtime parameters), ``"python"`` the formulas below,
+which stay the reference implementation; ``"auto"`` (default) compiles where a C compiler is
+available and the reference has a C form (:meth:`~hierlin.references.base.Reference.c_form`),
+and otherwise uses Python (a failed build with one ``RuntimeWarning``). Wherever the compiled
+law refuses a call (a state off the manifold, a singular flatness map, a non-finite input) the
+Python formulas answer it, so the errors are the same on both backends.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
+
 import numpy as np
 import scipy.linalg
 
-from hierlin.errors import InvalidInputError
+from hierlin.codegen.abi import pack_ctx
+from hierlin.codegen.baseline_kernel import build_baseline, model_vector
+from hierlin.constraints import Orthogonal, UnitNorm, check_times
+from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad
 from hierlin.references.base import Reference, reference_jet
-from hierlin.quadload.state import quat_to_rot, validate_state
+from hierlin.quadload.state import MANIFOLD_TOL, quat_to_rot, validate_state
 from hierlin.quadload.flatness import flat_reference
 
 __all__ = ["HoverLQR", "SampledDataController", "GeometricController"]
@@ -46,6 +62,134 @@ def _quat_log(q):
     return 2 * np.arctan2(s, q[0]) * v / s
 
 
+_BACKENDS = ("auto", "compiled", "python")
+
+
+class _CompiledLaw:
+    """A compiled baseline (:mod:`hierlin.codegen.baseline_kernel`) with its ctx: each method
+    answers with u, or None where the kernel refuses (the controller then takes the Python
+    formulas, which say why)."""
+
+    backend = "compiled"
+
+    def __init__(self, module, ctx):
+        self.module, self.ctx = module, ctx
+        self.operations = int(module.N_OPERATIONS)
+        self._control, self._batch = module.control, module.control_batch
+
+    def call(self, t, x, check: int):
+        """u at one state (x a C-contiguous float64 (19,), t a finite float), or None."""
+        u = np.empty(4)
+        return u if self._control(t, x, u, self.ctx, check) == 0 else None
+
+    def batch(self, t, X, check: int):
+        """U (N, 4) for a C-contiguous float64 (N, 19) batch, or None (t not a finite scalar or
+        (N,) array, or a row refused)."""
+        try:
+            T = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
+        except (TypeError, ValueError, OverflowError):
+            return None
+        N = X.shape[0]
+        if N == 0 or T.size not in (1, N) or (np.ndim(t) and np.shape(t) != (N,)) or not np.all(np.isfinite(T)):
+            return None
+        U = np.empty((N, 4))
+        rc, _ = self._batch(T, X, U, self.ctx, check)
+        return U if rc == 0 else None
+
+
+def _compiled_law(law: str, model: QuadLoad, reference: Reference, gains, backend: str):
+    """The compiled evaluator of ``law`` for ``backend`` (None: the Python formulas)."""
+    if backend not in _BACKENDS:
+        raise InvalidInputError(f"backend must be 'auto', 'compiled' or 'python'; got {backend!r}")
+    if backend == "python":
+        return None
+    form = reference.c_form()
+    if form is None:
+        if backend == "compiled":
+            raise InvalidInputError(
+                f"backend='compiled' needs a reference with a C form; {type(reference).__name__}.c_form() is None "
+                "(see hierlin.references.c_form); pass backend='auto' or 'python'")
+        return None
+    try:
+        module = build_baseline(law)
+    except HierlinError as exc:
+        if backend == "compiled":
+            raise
+        warnings.warn(f"hierlin: using the Python backend ({exc})", RuntimeWarning, stacklevel=3)
+        return None
+    cons = model.constraints()
+    checks = {"unit": [(c.start, c.length) for c in cons if isinstance(c, UnitNorm)],
+              "ortho": [(c.a, c.b) for c in cons if isinstance(c, Orthogonal)], "tol": MANIFOLD_TOL}
+    return _CompiledLaw(module, pack_ctx(form, checks, model_vector(model.params), gains))
+
+
+def _plain_state(t, x) -> bool:
+    """Whether (t, x) can go to the compiled law as they are: one C-contiguous float64 state
+    and a finite real time."""
+    return (type(x) is np.ndarray and x.shape == (19,) and x.dtype == np.float64 and x.flags.c_contiguous
+            and isinstance(t, (float, int)) and not isinstance(t, bool) and abs(t) <= 2 ** 1023
+            and math.isfinite(t))
+
+
+def _plain_batch(x) -> bool:
+    return type(x) is np.ndarray and x.ndim == 2 and x.shape[1] == 19 and x.dtype == np.float64 \
+        and x.flags.c_contiguous
+
+
+def _finite(u, t, x, who: str):
+    """u, or SingularStateError where it is not finite."""
+    if not np.all(np.isfinite(u)):
+        raise SingularStateError(f"the {who} has no finite input at t = {float(t):g} (u = {u.tolist()}): the "
+                                 "state is where its commanded direction or thrust is undefined; start the "
+                                 "run elsewhere", which="controller", t=float(t), state=np.array(x))
+    return u
+
+
+def _evaluate(ctrl, t, x, who: str):
+    """ctrl(t, x) validated in Python, one state or a batch: the compiled law where it
+    answers, else the Python formulas (which name a refusal)."""
+    x = np.ascontiguousarray(validate_state(x))
+    tt = check_times(t, x)
+    ev = ctrl._ev
+    if ev is not None:
+        got = ev.call(float(tt), x, 0) if x.ndim == 1 else ev.batch(tt, x, 0)
+        if got is not None:
+            return got
+    if x.ndim == 1:
+        return _finite(ctrl._python_control(float(tt), x), tt, x, who)
+    tt = np.broadcast_to(tt, (x.shape[0],))
+    U = np.empty((x.shape[0], 4))
+    for i in range(x.shape[0]):
+        U[i] = _finite(ctrl._python_control(float(tt[i]), x[i]), tt[i], x[i], who)
+    return U
+
+
+def _dispatch(ctrl, t, x, who: str):
+    """ctrl(t, x): a plain float64 state or batch goes straight to the compiled law (which
+    checks it), anything else (or a refusal) through :func:`_evaluate`."""
+    ev = ctrl._ev
+    if ev is not None:
+        if _plain_state(t, x):
+            u = ev.call(float(t), x, 1)
+            if u is not None:
+                return u
+        elif _plain_batch(x):
+            U = ev.batch(t, x, 1)
+            if U is not None:
+                return U
+    return _evaluate(ctrl, t, x, who)
+
+
+def _unchecked(ctrl, t, x, who: str):
+    """ctrl.control_unchecked(t, x): no state validation on the compiled law."""
+    ev = ctrl._ev
+    if ev is not None and _plain_state(t, x):
+        u = ev.call(float(t), x, 0)
+        if u is not None:
+            return u
+    return _finite(ctrl._python_control(float(t), x), t, x, who)
+
+
 class HoverLQR:
     """LQR on the linearization at hover, tracking a reference's position and velocity.
 
@@ -66,10 +210,14 @@ class HoverLQR:
         False (default): regulate x_L - x_d, v_L - v_d around hover with the thrust
         feed-forward m z_d'' (the plain baseline). True: feed-forward state and input from the
         flatness map of the reference, u = u_ref(t) - K delta(x, x_ref(t)).
+    backend : {"auto", "compiled", "python"}
+        The compiled law (:mod:`hierlin.codegen.baseline_kernel`) or the Python formulas;
+        "auto" (default) compiles where a C compiler is available and the reference has a C
+        form (see the module docstring).
     """
 
     def __init__(self, model: QuadLoad, reference: Reference, Q=None, R=None, *,
-                 feedforward: bool = False):
+                 feedforward: bool = False, backend: str = "auto"):
         if not isinstance(model, QuadLoad):
             raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
         if not isinstance(reference, Reference):
@@ -91,6 +239,13 @@ class HoverLQR:
         self.K = np.linalg.solve(R, B.T @ S)
         self.A, self.B = A, B
         self.gains = (self.K.copy(),)
+        self._ev = _compiled_law("hover_lqr_ff" if self.feedforward else "hover_lqr", model, reference,
+                                 self.K.ravel(), backend)
+
+    @property
+    def backend(self) -> str:
+        """"compiled" (the generated C answers the calls) or "python"."""
+        return "python" if self._ev is None else "compiled"
 
     @staticmethod
     def _chart(delta, psi=0.0):
@@ -131,6 +286,11 @@ class HoverLQR:
         return A, B
 
     def control_unchecked(self, t, x):
+        """u at (t, x) without validating x: for a loop that validated its state (x a
+        C-contiguous float64 array of shape (19,), t a float)."""
+        return _unchecked(self, t, x, "hover LQR")
+
+    def _python_control(self, t, x):
         if self.feedforward:
             fs = flat_reference(self.reference, float(t), self.model.params)
             xr, ur = fs.x[0], fs.u[0]
@@ -149,12 +309,9 @@ class HoverLQR:
         return u
 
     def __call__(self, t, x):
-        """u = u_hover - K delta(x - x_d(t)) (+ m z_d'' on the thrust)."""
-        x = validate_state(x)
-        if x.ndim == 2:
-            tt = np.broadcast_to(np.asarray(t, dtype=float), (x.shape[0],))
-            return np.array([self.control_unchecked(ti, xi) for ti, xi in zip(tt, x)])
-        return self.control_unchecked(t, x)
+        """u = u_hover - K delta(x - x_d(t)) (+ m z_d'' on the thrust); t and x as for
+        :meth:`GeometricController.__call__` (one state or a batch, the same errors)."""
+        return _dispatch(self, t, x, "hover LQR")
 
     def __repr__(self):
         return f"HoverLQR(model={self.model!r}, reference={self.reference!r})"
@@ -246,10 +403,14 @@ class GeometricController:
     k_x, k_v, k_q, k_w, k_R, k_W : float, optional
         Gains; the defaults give natural frequencies of about 2, 6 and 25 rad/s for the load,
         cable and attitude loops (damping 0.9) on the vehicle's masses and inertia.
+    backend : {"auto", "compiled", "python"}
+        The compiled law (:mod:`hierlin.codegen.baseline_kernel`) or the Python formulas;
+        "auto" (default) compiles where a C compiler is available and the reference has a C
+        form (see the module docstring).
     """
 
     def __init__(self, model: QuadLoad, reference: Reference, *, k_x=None, k_v=None, k_q=None,
-                 k_w=None, k_R=None, k_W=None):
+                 k_w=None, k_R=None, k_W=None, backend: str = "auto"):
         if not isinstance(model, QuadLoad):
             raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
         if not isinstance(reference, Reference):
@@ -267,8 +428,20 @@ class GeometricController:
         self.k_W = 2 * z * 25.0 * J if k_W is None else np.broadcast_to(np.asarray(k_W, dtype=float), (3,))
         self.gains = (np.array([self.k_x, self.k_v]), np.array([self.k_q, self.k_w]),
                       np.concatenate([self.k_R, self.k_W]))
+        self._ev = _compiled_law("geometric", model, reference, np.concatenate(
+            [[self.k_x, self.k_v, self.k_q, self.k_w], self.k_R, self.k_W]), backend)
+
+    @property
+    def backend(self) -> str:
+        """"compiled" (the generated C answers the calls) or "python"."""
+        return "python" if self._ev is None else "compiled"
 
     def control_unchecked(self, t, x):
+        """u at (t, x) without validating x: for a loop that validated its state (x a
+        C-contiguous float64 array of shape (19,), t a float)."""
+        return _unchecked(self, t, x, "geometric controller")
+
+    def _python_control(self, t, x):
         P = self.model.params
         D = reference_jet(self.reference, np.array([float(t)]), 6)
         fs = flat_reference(self.reference, float(t), P)
@@ -307,8 +480,27 @@ class GeometricController:
         return np.concatenate([[f], M])
 
     def __call__(self, t, x):
-        """u = [f, M] at (t, x)."""
-        return self.control_unchecked(float(t), validate_state(x))
+        """u = [f, M] at (t, x).
+
+        Parameters
+        ----------
+        t : float or array_like, (N,)
+            Time in s (a scalar for a batch: one time for all states).
+        x : array_like, (19,) or (N, 19)
+
+        Returns
+        -------
+        numpy.ndarray, (4,) or (N, 4)
+
+        Raises
+        ------
+        InvalidInputError
+            A bad state or time.
+        SingularStateError
+            The reference's flatness map is singular at t, or u is not finite (the commanded
+            cable direction or thrust direction is undefined at x).
+        """
+        return _dispatch(self, t, x, "geometric controller")
 
     def __repr__(self):
         return f"GeometricController(model={self.model!r}, reference={self.reference!r})"

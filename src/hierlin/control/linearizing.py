@@ -28,7 +28,7 @@ from hierlin.codegen.build import build_extension, cache_key, extension_source
 from hierlin.codegen.c_kernel import kernel_spec
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
 from hierlin.control.kernel import KernelEvaluator, PythonEvaluator
-from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, check_constraints
+from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, check_constraints, check_times
 from hierlin.engine.gains import closed_loop_matrix, resolve_gains
 from hierlin.engine.linearization import Linearization
 from hierlin.engine.symbolic import parse_signal
@@ -332,21 +332,7 @@ class LinearizingController:
                     f"got shape {x.shape}"
                 )
             check_constraints(self._constraints, x, "x", MANIFOLD_TOL)
-        try:
-            t_arr = np.asarray(t, dtype=float)
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise InvalidInputError(f"t must be a real number or an array of finite times in s; got "
-                                    f"{str(t)[:40]!s}") from exc
-        if not np.all(np.isfinite(t_arr)):
-            raise InvalidInputError(f"t must be finite; got {t!r}")
-        if x.ndim == 1 and t_arr.ndim != 0:
-            raise InvalidInputError(f"t must be a scalar for a single state; got shape {t_arr.shape}")
-        if x.ndim == 2 and t_arr.ndim != 0 and t_arr.shape != (x.shape[0],):
-            raise InvalidInputError(
-                f"t must be a scalar or have shape ({x.shape[0]},) for a batch of {x.shape[0]} states; "
-                f"got shape {t_arr.shape}"
-            )
-        return t_arr, x
+        return check_times(t, x), x
 
     def __call__(self, t, x, *, normalize: bool = False) -> np.ndarray:
         """u = k(t, x).

@@ -24,20 +24,26 @@ is raised, where
   undefined (gimbal lock).
 
 The quaternion is returned with q0 >= 0 (q and -q are the same attitude).
+
+The map itself (:func:`flat_map`) is written once, on jets whose coefficients are floats,
+arrays or SymEngine expressions: :func:`flat_to_state` evaluates it on numbers (and checks the
+singular conditions), :mod:`hierlin.codegen.baseline_kernel` on symbols (and prints it to C).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+import symengine as se
 
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import rot_to_quat
 from hierlin.quadload.state import validate_state, yaw_of_quat
 
-__all__ = ["Jet", "FlatState", "flat_to_state", "flat_reference", "reference_state", "state_to_flat"]
+__all__ = ["Jet", "FlatJets", "FlatState", "flat_map", "flat_to_state", "flat_reference", "reference_state", "state_to_flat"]
 
 #: Relative size below which a norm is treated as zero by the flatness map.
 SINGULAR_EPS = 1e-9
@@ -47,21 +53,21 @@ class Jet:
     """A truncated Taylor series c_0 + c_1 s + ... + c_K s^K, batched: ``c`` has shape
     ``(..., K + 1)`` with c_k = (k-th derivative) / k!.
 
-    Supports +, -, *, / with jets and numbers, :meth:`sqrt`, :meth:`derivative`.
+    Supports +, -, *, / with jets and numbers, :meth:`sqrt`, :meth:`derivative`. The
+    coefficients are float64, or SymEngine expressions (an object array) for the symbolic map.
     """
 
     __slots__ = ("c",)
 
     def __init__(self, c):
-        self.c = np.asarray(c, dtype=float)
+        self.c = _coefficients(c)
 
     @classmethod
     def from_derivatives(cls, d) -> "Jet":
         """From derivatives d[..., k] = value^(k)."""
-        d = np.asarray(d, dtype=float)
+        d = _coefficients(d)
         K = d.shape[-1] - 1
-        fact = np.array([float(np.prod(np.arange(1, k + 1))) for k in range(K + 1)])
-        return cls(d / fact)
+        return cls(d / _factorials(K))
 
     @property
     def order(self) -> int:
@@ -70,8 +76,7 @@ class Jet:
     def derivatives(self) -> np.ndarray:
         """d[..., k] = value^(k)."""
         K = self.order
-        fact = np.array([float(np.prod(np.arange(1, k + 1))) for k in range(K + 1)])
-        return self.c * fact
+        return self.c * _factorials(K)
 
     def value(self) -> np.ndarray:
         return self.c[..., 0]
@@ -111,10 +116,10 @@ class Jet:
 
     def __mul__(self, other):
         if not isinstance(other, Jet):
-            return Jet(self.c * np.asarray(other, dtype=float)[..., None])
+            return Jet(self.c * _coefficients(other)[..., None])
         a, b = self._coerce(other)
         K = a.shape[-1] - 1
-        out = np.zeros(np.broadcast_shapes(a.shape, b.shape))
+        out = np.zeros(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
         for k in range(K + 1):
             out[..., k] = np.sum(a[..., : k + 1] * b[..., k::-1], axis=-1)
         return Jet(out)
@@ -123,10 +128,10 @@ class Jet:
 
     def __truediv__(self, other):
         if not isinstance(other, Jet):
-            return Jet(self.c / np.asarray(other, dtype=float)[..., None])
+            return Jet(self.c / _coefficients(other)[..., None])
         a, b = self._coerce(other)
         K = a.shape[-1] - 1
-        out = np.zeros(np.broadcast_shapes(a.shape, b.shape))
+        out = np.zeros(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
         for k in range(K + 1):
             acc = a[..., k] - np.sum(b[..., 1:k + 1] * out[..., k - 1::-1][..., :k], axis=-1) if k else a[..., 0]
             out[..., k] = acc / b[..., 0]
@@ -141,7 +146,7 @@ class Jet:
         a = self.c
         K = self.order
         out = np.zeros_like(a)
-        out[..., 0] = np.sqrt(a[..., 0])
+        out[..., 0] = _elementwise(np.sqrt, se.sqrt, a[..., 0])
         for k in range(1, K + 1):
             acc = a[..., k] - np.sum(out[..., 1:k] * out[..., k - 1:0:-1], axis=-1)
             out[..., k] = acc / (2 * out[..., 0])
@@ -153,13 +158,34 @@ class Jet:
         K = self.order
         c = np.zeros_like(a)
         s = np.zeros_like(a)
-        c[..., 0] = np.cos(a[..., 0])
-        s[..., 0] = np.sin(a[..., 0])
+        c[..., 0] = _elementwise(np.cos, se.cos, a[..., 0])
+        s[..., 0] = _elementwise(np.sin, se.sin, a[..., 0])
         for k in range(1, K + 1):
             j = np.arange(1, k + 1)
             c[..., k] = -np.sum(j * a[..., 1:k + 1] * s[..., k - 1::-1][..., :k], axis=-1) / k
             s[..., k] = np.sum(j * a[..., 1:k + 1] * c[..., k - 1::-1][..., :k], axis=-1) / k
         return Jet(c), Jet(s)
+
+
+def _factorials(K: int) -> np.ndarray:
+    """0!, ..., K! as integers (exact in float64 and exact rationals for symbols)."""
+    return np.array([math.factorial(k) for k in range(K + 1)])
+
+
+def _coefficients(values) -> np.ndarray:
+    """float64 coefficients, or an object array where any entry is a SymEngine expression."""
+    arr = np.asarray(values)
+    if arr.dtype == object and any(isinstance(v, se.Basic) for v in arr.flat):
+        return arr
+    return np.asarray(arr, dtype=float)
+
+
+def _elementwise(numeric, symbolic, a):
+    """``numeric(a)`` for floats, ``symbolic`` entry by entry for SymEngine expressions."""
+    a = np.asarray(a)
+    if a.dtype != object:
+        return numeric(a)
+    return np.frompyfunc(symbolic, 1, 1)(a)
 
 
 def _dot(a, b):
@@ -248,52 +274,122 @@ def flat_to_state(x_L_derivs, psi_derivs, params: QuadLoadParams | None = None, 
         raise InvalidInputError(f"psi_derivs must have shape {XL.shape[:-2] + (3,)}; got {PS.shape}")
     if not (np.all(np.isfinite(XL)) and np.all(np.isfinite(PS))):
         raise InvalidInputError("the flat outputs contain NaN or Inf")
-    g, m_B, m_L, l = P.g, P.m_B, P.m_L, P.l
+    with np.errstate(all="ignore"):  # a singular map is refused below, in the order of its steps
+        fj = flat_map(XL, PS, P.g, P.m_B, P.m_L, P.l, P.J)
+    _check_nonzero(fj.A_norm.value(), P.g, "‖x_L'' + g e3‖ (free fall: the cable would be slack)",
+                   "the reference asks the load to fall freely; slow it down", t)
+    _check_nonzero(fj.f.value(), (P.m_B + P.m_L) * P.g, "the thrust f",
+                   "the attitude is undefined at zero thrust", t)
+    _check_nonzero(fj.R[2][2].value(), 1.0, "R(3,3) (the thrust lies in the horizontal plane)",
+                   "the Z-Y-X yaw is undefined there", t)
+    _check_nonzero(fj.n_b3_norm.value(), 1.0, "‖n × R e3‖ (the thrust axis is horizontal, "
+                   "perpendicular to the yaw heading)", "the Z-Y-X yaw is undefined there", t)
+    stack = lambda jets, k=0: np.stack([_nth(c, k) for c in jets], axis=-1)
+    Wv, Wd = stack(fj.Omega), stack(fj.Omega, 1)
+    Rm = np.stack([np.stack([col[i].value() for col in fj.R], axis=-1) for i in range(3)], axis=-2)
+    q = rot_to_quat(Rm)
+    pv, pd = stack(fj.p), stack(fj.p, 1)
+    x = np.concatenate([q, Wv, XL[..., 0, :], XL[..., 1, :], pv, np.cross(pv, pd)], axis=-1)
+    u = np.concatenate([fj.f.value()[..., None], np.stack(fj.M, axis=-1)], axis=-1)
+    return FlatState(x=x, u=u, tension=P.m_L * fj.A_norm.value(), x_B=stack(fj.x_B), R=Rm,
+                     N1=fj.A[2].value(), p_derivs=np.stack([pv, pd, stack(fj.p, 2)], axis=-2), Omega_dot=Wd)
+
+
+def _nth(jet: "Jet", k: int):
+    """The k-th derivative of a jet at s = 0."""
+    return jet.c[..., k] * math.factorial(k)
+
+
+@dataclass(frozen=True)
+class FlatJets:
+    """The steps of the flatness map (:func:`flat_map`) as jets in time; vectors are lists of
+    3 components, ``R`` a list of its 3 columns, each a list of 3 jets.
+
+    Attributes
+    ----------
+    A : list of Jet
+        x_L'' + g e3 (order 4), m/s^2.
+    A_norm : Jet
+        ‖A‖ (order 4); the tension is m_L ‖A‖.
+    p : list of Jet
+        The cable direction -A / ‖A‖ (order 4).
+    x_B : list of Jet
+        The drone position x_L - l p (order 4), m.
+    f : Jet
+        The thrust ‖f R e3‖ (order 2), N.
+    n_b3_norm : Jet
+        ‖n × R e3‖ (order 2), n = (-sin psi, cos psi, 0).
+    R : list of list of Jet
+        The attitude's columns b1, b2, b3 (order 2).
+    Omega : list of Jet
+        Omega_B = vee(R^T R') (order 1), rad/s.
+    M : list
+        The moment J_B Omega_B' + Omega_B × J_B Omega_B (values, not jets), N m.
+    """
+
+    A: list
+    A_norm: Jet
+    p: list
+    x_B: list
+    f: Jet
+    n_b3_norm: Jet
+    R: list
+    Omega: list
+    M: list
+
+
+def flat_map(x_L_derivs, psi_derivs, g, m_B, m_L, l, J) -> FlatJets:
+    """The flatness map (the module docstring), step by step, without any check.
+
+    The one writing of the map: its arguments may be floats and arrays (sample axes first,
+    as in :func:`flat_to_state`, which checks the singular conditions on the result) or
+    SymEngine expressions (the compiled baselines print the map to C).
+
+    Parameters
+    ----------
+    x_L_derivs : array_like, shape (..., 7, 3)
+        x_L and its derivatives 1..6, world frame (m, m/s, ..., m/s^6).
+    psi_derivs : array_like, shape (..., 3)
+        psi, psi', psi'' (rad, rad/s, rad/s^2).
+    g, m_B, m_L, l : float or SymEngine expression
+        Gravity (m/s^2), the drone's and the load's masses (kg), the cable length (m).
+    J : array_like, (3, 3)
+        The drone's inertia J_B (kg m^2), numbers or expressions.
+
+    Returns
+    -------
+    FlatJets
+        Where the map is singular (free fall, zero thrust, horizontal thrust) its values are
+        infinite or NaN; :func:`flat_to_state` names the condition.
+    """
+    XL, PS = _coefficients(x_L_derivs), _coefficients(psi_derivs)
     xL = [Jet.from_derivatives(XL[..., :, i]) for i in range(3)]          # order 6
     acc = [c.derivative().derivative() for c in xL]                        # order 4
     A = [acc[0], acc[1], acc[2] + g]
-    A2 = _dot(A, A)
-    _check_nonzero(np.sqrt(A2.value()), g, "‖x_L'' + g e3‖ (free fall: the cable would be slack)",
-                   "the reference asks the load to fall freely; slow it down", t)
-    nA = A2.sqrt()
+    nA = _dot(A, A).sqrt()
     p = [-(a / nA) for a in A]                                             # order 4
     xB = [xL[i].truncate(4) - l * p[i] for i in range(3)]                  # order 4
     aB = [c.derivative().derivative() for c in xB]                         # order 2
     F = [m_B * aB[i] + m_L * A[i].truncate(2) for i in range(3)]
     F[2] = F[2] + m_B * g
-    F2 = _dot(F, F)
-    _check_nonzero(np.sqrt(F2.value()), (m_B + m_L) * g, "the thrust f",
-                   "the attitude is undefined at zero thrust", t)
-    f = F2.sqrt()
+    f = _dot(F, F).sqrt()
     b3 = [c / f for c in F]                                                # order 2
     psi = Jet.from_derivatives(PS)
     cpsi, spsi = psi.cos_sin()
-    n = [-spsi, cpsi, 0.0 * cpsi]
+    n = [-spsi, cpsi, Jet(np.zeros_like(cpsi.c))]
     nb = _cross(n, b3)
-    _check_nonzero(b3[2].value(), 1.0, "R(3,3) (the thrust lies in the horizontal plane)",
-                   "the Z-Y-X yaw is undefined there", t)
-    nb2 = _dot(nb, nb)
-    _check_nonzero(np.sqrt(nb2.value()), 1.0, "‖n × R e3‖ (the thrust axis is horizontal, "
-                   "perpendicular to the yaw heading)", "the Z-Y-X yaw is undefined there", t)
-    nn = nb2.sqrt()
+    nn = _dot(nb, nb).sqrt()
     b1 = [c / nn for c in nb]
     b2 = _cross(b3, b1)
     R = [b1, b2, b3]  # columns
     dR = [[c.derivative() for c in col] for col in R]
     W = [_dot(b3, dR[1]), _dot(b1, dR[2]), _dot(b2, dR[0])]                # order 1 jets
-    Wv = np.stack([w.value() for w in W], axis=-1)
-    Wd = np.stack([w.derivative().value() for w in W], axis=-1)
-    J = P.J
-    M = Wd @ J.T + np.cross(Wv, Wv @ J.T)
-    Rm = np.stack([np.stack([col[i].value() for col in R], axis=-1) for i in range(3)], axis=-2)
-    q = rot_to_quat(Rm)
-    pv = np.stack([c.value() for c in p], axis=-1)
-    pd = np.stack([c.derivative().value() for c in p], axis=-1)
-    x = np.concatenate([q, Wv, XL[..., 0, :], XL[..., 1, :], pv, np.cross(pv, pd)], axis=-1)
-    u = np.concatenate([f.value()[..., None], M], axis=-1)
-    pdd = np.stack([c.derivative().derivative().value() for c in p], axis=-1)
-    return FlatState(x=x, u=u, tension=m_L * nA.value(), x_B=np.stack([c.value() for c in xB], axis=-1),
-                     R=Rm, N1=A[2].value(), p_derivs=np.stack([pv, pd, pdd], axis=-2), Omega_dot=Wd)
+    Wv = [w.value() for w in W]
+    Wd = [w.derivative().value() for w in W]
+    J = np.asarray(J)
+    JW = [_dot(J[i], Wv) for i in range(3)]
+    M = [a + b for a, b in zip([_dot(J[i], Wd) for i in range(3)], _cross(Wv, JW))]
+    return FlatJets(A=A, A_norm=nA, p=p, x_B=xB, f=f, n_b3_norm=nn, R=R, Omega=W, M=M)
 
 
 def flat_reference(reference, t, params: QuadLoadParams | None = None) -> FlatState:
