@@ -17,8 +17,8 @@ Schema (every table but ``[reference]`` and ``[run]`` is optional)::
     [reference]    kind = "saddle" | "circle" | "figure8" | "hover" | "step" | "waypoints",
                    and the keyword arguments of that class (see hierlin.references.trajectories)
     [controller]   kind = "hierarchical" | "sampled-data" | "geometric" | "hover-lqr-ff" |
-                   "hover-lqr", gains = "lqr" or 4 rows and backend = "auto" | ... (the
-                   hierarchical kinds only)
+                   "hover-lqr", gains = "lqr" or 4 rows (the hierarchical kinds only) and
+                   backend = "auto" | "compiled" | "python" (every kind)
     [initial]      state = "paper" | "reference" | "hover" | 19 numbers; offset = 3 numbers
     [plant]        kind = "ode" | "mujoco"; control_rate (Hz), delay (s), timestep (s, MuJoCo);
                    [plant.vehicle] for mismatch
