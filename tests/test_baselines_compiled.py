@@ -206,6 +206,22 @@ def test_a_singular_flatness_map_is_refused_on_both_backends(law, backend):
         ctrl(np.array([1.0, 2.0]), np.stack([x, x]))
 
 
+@pytest.mark.parametrize("backend", ["compiled", "python"])
+def test_an_undefined_cable_command_raises_instead_of_nan(backend):
+    """Closed form: at hover with k_x = m g / 2 and the load 2 m above the reference, at rest,
+    A = -k_x e_x + m g e3 = 0, so the commanded cable direction -A / |A| is undefined."""
+    model = QuadLoad()
+    m_g = model.params.m_total * model.params.g
+    ctrl = hl.GeometricController(model, hl.Hover(position=(0.0, 0.0, 0.0)), k_x=m_g / 2, backend=backend)
+    x = hl.paper_initial_state()
+    x[9] = 2.0
+    for call in (ctrl, ctrl.control_unchecked):
+        with pytest.raises(SingularStateError, match="geometric controller has no finite input"):
+            call(0.0, x)
+    x[9] = 1.5  # 0.5 m lower it is defined again
+    assert np.all(np.isfinite(ctrl(0.0, x)))
+
+
 BAD = [
     (lambda x: x[:5], "shape"),
     (lambda x: np.where(np.arange(19) == 8, np.nan, x), "NaN or Inf"),

@@ -360,10 +360,11 @@ def _key(law: str) -> str:
 
 
 def _source_digest() -> str:
-    """SHA-256 of the modules whose formulas the expressions come from (this one, the
+    """SHA-256 of the modules the generated C comes from (this one, the C printer, the
     flatness map, the state helpers): an edit to them changes the key."""
     h = hashlib.sha256()
-    for mod in ("hierlin.codegen.baseline_kernel", "hierlin.quadload.flatness", "hierlin.quadload.state"):
+    for mod in ("hierlin.codegen.baseline_kernel", "hierlin.codegen.c_kernel", "hierlin.quadload.flatness",
+                "hierlin.quadload.state"):
         pkg, name = mod.rsplit(".", 1)
         h.update(resources.files(pkg).joinpath(name + ".py").read_bytes())
     return h.hexdigest()[:16]

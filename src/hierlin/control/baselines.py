@@ -155,12 +155,13 @@ def _evaluate(ctrl, t, x, who: str):
         got = ev.call(float(tt), x, 0) if x.ndim == 1 else ev.batch(tt, x, 0)
         if got is not None:
             return got
-    if x.ndim == 1:
-        return _finite(ctrl._python_control(float(tt), x), tt, x, who)
-    tt = np.broadcast_to(tt, (x.shape[0],))
-    U = np.empty((x.shape[0], 4))
-    for i in range(x.shape[0]):
-        U[i] = _finite(ctrl._python_control(float(tt[i]), x[i]), tt[i], x[i], who)
+    with np.errstate(all="ignore"):  # a non-finite input is refused by name below
+        if x.ndim == 1:
+            return _finite(ctrl._python_control(float(tt), x), tt, x, who)
+        tt = np.broadcast_to(tt, (x.shape[0],))
+        U = np.empty((x.shape[0], 4))
+        for i in range(x.shape[0]):
+            U[i] = _finite(ctrl._python_control(float(tt[i]), x[i]), tt[i], x[i], who)
     return U
 
 
@@ -187,7 +188,8 @@ def _unchecked(ctrl, t, x, who: str):
         u = ev.call(float(t), x, 0)
         if u is not None:
             return u
-    return _finite(ctrl._python_control(float(t), x), t, x, who)
+    with np.errstate(all="ignore"):  # a non-finite input is refused by name
+        return _finite(ctrl._python_control(float(t), x), t, x, who)
 
 
 class HoverLQR:
