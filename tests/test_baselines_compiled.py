@@ -273,3 +273,26 @@ def test_generated_laws_and_their_sizes():
         assert 0 < n_ops and len(ex.args) == len(set(ex.args))
     with pytest.raises(InvalidInputError, match="law must be one of"):
         bk.baseline_expressions("pid")
+
+
+def test_the_laws_can_be_included_together_in_another_extension(tmp_path):
+    """The documented entry points: the three laws, each with its own prefix, in one translation
+    unit after the ABI, the references and the chart (as the compiled flight loop will hold
+    them), compile cleanly."""
+    import subprocess
+    import sysconfig
+    from hierlin.codegen.abi import c_source
+    from hierlin.codegen.build import compiler
+    from hierlin.codegen.c_kernel import reference_c_source
+    laws = "\n".join(bk.baseline_c_source(bk.baseline_expressions(law), f"flight_{law}")[0] for law in bk.LAWS)
+    src = ("#define PY_SSIZE_T_CLEAN\n#include <Python.h>\n#include <math.h>\n#include <string.h>\n"
+           "#define NX 19\n#define NU 4\n#define NP 13\n#define NXI 64\n" + c_source() + reference_c_source("hl")
+           + bk.chart_c_source() + laws
+           + "int flight_step(double t, const double *x, const ctx_t *s, double *u)\n"
+             "{ return flight_geometric(t, x, s, u) || flight_hover_lqr(t, x, s, u) || flight_hover_lqr_ff(t, x, s, u); }\n")
+    path = tmp_path / "flight.c"
+    path.write_text(src)
+    out = subprocess.run([compiler(), "-std=c99", "-Wall", "-Werror", "-Wno-unused-function", "-c",
+                          f"-I{sysconfig.get_paths()['include']}", str(path), "-o", str(tmp_path / "flight.o")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
