@@ -56,11 +56,12 @@ from pathlib import Path
 from hierlin import _util
 from hierlin.codegen import abi
 from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, batch_kernel_source, dynamics_c_source,
-                                      kernel_source, reference_c_source, reference_template, taylor_enabled)
+                                      flight_template, kernel_source, quadload_plant_c_source, reference_c_source,
+                                      reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
 
 __all__ = ["cache_dir", "cache_key", "build_extension", "compiler", "compiler_available", "compile_timeout",
-           "extension_source", "lookup", "KernelBuildError"]
+           "extension_source", "flight_source", "lookup", "KernelBuildError"]
 
 #: Layout of a cache entry (meta.json's digest since 2); part of every key, so an entry of
 #: another layout is never read, and no upgrade reports one as corrupt.
@@ -111,7 +112,8 @@ def glue_template() -> str:
 
 def extension_source(spec, system, modname: str) -> str:
     """C source of the extension ``modname``: ``glue.c`` with the ABI (:func:`hierlin.codegen.abi.c_source`),
-    the kernels, the references' C forms, the model's dynamics and SciPy's DOP853 tableau filled in.
+    the kernels, the references' C forms, the model's dynamics, SciPy's DOP853 tableau and the
+    compiled flight (:func:`flight_source`) filled in.
 
     Parameters
     ----------
@@ -134,9 +136,22 @@ def extension_source(spec, system, modname: str) -> str:
                      ("@LANES@", str(LANES)), ("@NOPS@", str(spec.n_operations)),
                      ("@NXI@", str(spec.n_xi)), ("@NP@", str(n_p)), ("@REFERENCE@", reference_c_source()),
                      ("@DYNAMICS@", dynamics_c_source(system, spec.n_inputs)),
-                     ("@DOPCOEF@", _dop_coefficients()), ("@MODNAME@", modname)):
+                     ("@DOPCOEF@", _dop_coefficients()), ("@FLIGHT@", flight_source()), ("@MODNAME@", modname)):
         src = src.replace(key, val)
     return src
+
+
+def flight_source() -> str:
+    """The C of the compiled sample-and-hold flight put into every extension: the flight
+    context's layout (:func:`hierlin.codegen.abi.flight_c_source`), the quad-load plant with
+    runtime parameters (:func:`hierlin.codegen.c_kernel.quadload_plant_c_source`) and
+    ``flight.c`` (package data).
+
+    Returns
+    -------
+    str
+    """
+    return abi.flight_c_source() + quadload_plant_c_source() + flight_template()
 
 
 def _cpu_flags() -> str:
@@ -157,7 +172,7 @@ def _sources_digest() -> str:
     """SHA-256 of the C that does not come from the expressions (glue, references, ABI): an
     edit to it changes the key even where KERNEL_REVISION was not bumped."""
     h = hashlib.sha256()
-    for text in (glue_template(), reference_template(), abi.c_source()):
+    for text in (glue_template(), reference_template(), abi.c_source(), flight_source()):
         h.update(text.encode())
     return h.hexdigest()[:16]
 

@@ -35,10 +35,10 @@ from hierlin.constraints import STATE_MAX
 from hierlin.engine.symbolic import parse_signal
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.references.c_form import ReferenceKind
-from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES
+from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES, control_affine_fields, force_fields
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
-           "reference_template", "dynamics_c_source", "c_expression", "export_c99", "taylor_enabled",
+           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "c_expression", "export_c99", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
 _TEMP = re.compile(r"x(\d+)")
@@ -544,15 +544,67 @@ def dynamics_c_source(system, n_inputs: int) -> str:
     us = [se.Symbol(f"u_in{i}") for i in range(n_inputs)]
     exprs = [d + sum((g[k] * us[i] for i, g in enumerate(system.fields) if g[k] != 0), se.Integer(0))
              for k, d in enumerate(system.drift)]
-    rep, red = se.cse(exprs)
-    lines = ["static void hl_dynamics(const double *restrict x, const double *restrict u, double *restrict xdot)", "{",
-             f"    double w[{max(1, len(rep))}];", "    (void)w;"]
-    lines += [f"    const double {SYMBOL_PREFIX}{s} = x[{i}];" for i, s in enumerate(system.states)]
-    lines += [f"    const double {SYMBOL_PREFIX}{s} = u[{i}];" for i, s in enumerate(us)]
+    inputs = [(s, f"x[{i}]") for i, s in enumerate(system.states)] + [(s, f"u[{i}]") for i, s in enumerate(us)]
+    return _straight_line("static void hl_dynamics(const double *restrict x, const double *restrict u, "
+                          "double *restrict xdot)", inputs, exprs, "xdot")
+
+
+def _straight_line(signature: str, inputs, exprs, out: str) -> str:
+    """A C function ``signature`` that reads the symbols of ``inputs`` ((symbol, C value) pairs)
+    and writes ``out[i]`` = exprs[i], after common-subexpression elimination."""
+    rep, red = se.cse(list(exprs))
+    lines = [signature, "{", f"    double w[{max(1, len(rep))}];", "    (void)w;"]
+    lines += [f"    const double {SYMBOL_PREFIX}{s} = {v};" for s, v in inputs]
     lines += [f"    w[{str(s)[1:]}] = {c_expression(e)};" for s, e in rep]
-    lines += [f"    xdot[{i}] = {c_expression(e)};" for i, e in enumerate(red)]
+    lines += [f"    {out}[{i}] = {c_expression(e)};" for i, e in enumerate(red)]
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+_QUADLOAD_PLANT_C = []
+
+
+def quadload_plant_c_source() -> str:
+    """C of the quad-load plant with its parameters as runtime inputs, for the compiled flight
+    (:mod:`hierlin.sim.flight`): ``hl_quadload(pp, x, u, xdot)`` = f0 + g u and
+    ``hl_quadload_forced(pp, x, u, F, xdot)``, the same plus the terms of the external forces
+    ``F = [F_L, F_B]`` (N, world). ``pp = [m_B, m_L, l, g, J (row-major), J^-1 (row-major)]``
+    (:data:`hierlin.codegen.abi.FLIGHT_N_PARAMS` entries). Generated from the one owner of the
+    equations, :func:`hierlin.quadload.model.control_affine_fields` and
+    :func:`~hierlin.quadload.model.force_fields`, given symbolic constants.
+
+    Returns
+    -------
+    str
+    """
+    if _QUADLOAD_PLANT_C:
+        return _QUADLOAD_PLANT_C[0]
+    xs = [se.Symbol(n) for n in QUADLOAD_STATE_NAMES]
+    us = [se.Symbol(f"u_in{i}") for i in range(4)]
+    m_B, m_L, l, g = (se.Symbol(f"pp_{n}") for n in ("m_B", "m_L", "l", "g"))
+    J = se.DenseMatrix(3, 3, [se.Symbol(f"pp_J{i}{j}") for i in range(3) for j in range(3)])
+    Jinv = se.DenseMatrix(3, 3, [se.Symbol(f"pp_Jinv{i}{j}") for i in range(3) for j in range(3)])
+    consts = (m_B, m_L, l, g, J, Jinv)
+    F = [se.Symbol(f"F_ext{i}") for i in range(6)]
+    f0, fields = control_affine_fields(xs, constants=consts)
+    free = [f0[k] + sum((fields[i][k] * us[i] for i in range(4)), se.Integer(0)) for k in range(len(xs))]
+    ext = force_fields(xs, F[0:3], F[3:6], consts)
+    forced = [free[k] + ext[k] for k in range(len(xs))]
+    pp = [m_B, m_L, l, g] + list(J) + list(Jinv)
+    inputs = ([(s, f"pp[{i}]") for i, s in enumerate(pp)] + [(s, f"x[{i}]") for i, s in enumerate(xs)]
+              + [(s, f"u[{i}]") for i, s in enumerate(us)])
+    text = (_straight_line("static void hl_quadload(const double *restrict pp, const double *restrict x, "
+                           "const double *restrict u, double *restrict xdot)", inputs, free, "xdot")
+            + _straight_line("static void hl_quadload_forced(const double *restrict pp, const double *restrict x, "
+                             "const double *restrict u, const double *restrict F, double *restrict xdot)",
+                             inputs + [(s, f"F[{i}]") for i, s in enumerate(F)], forced, "xdot"))
+    _QUADLOAD_PLANT_C.append(text)
+    return text
+
+
+def flight_template() -> str:
+    """The compiled sample-and-hold flight, ``flight.c`` (package data)."""
+    return resources.files("hierlin.codegen").joinpath("flight.c").read_text(encoding="utf-8")
 
 
 def _c_array(name: str, values) -> str:

@@ -343,10 +343,15 @@ static PyObject *py_simulate(PyObject *self, PyObject *const *args, Py_ssize_t n
     return Py_BuildValue("(inlld)", status, nsaved, nsteps, nrhs, t);
 }
 
+/* ---------------- the sample-and-hold flight (hierlin/codegen/flight.c) ---------------- */
+@FLIGHT@
+
 static PyMethodDef methods[] = {
     {"control", (PyCFunction)(void (*)(void))py_control, METH_FASTCALL, "u = k(t, x)"},
     {"control_batch", (PyCFunction)(void (*)(void))py_control_batch, METH_FASTCALL, "batched u = k(t, x)"},
     {"simulate", (PyCFunction)(void (*)(void))py_simulate, METH_FASTCALL, "DOP853 closed loop"},
+    {"fly", (PyCFunction)(void (*)(void))py_fly, METH_FASTCALL, "sample-and-hold flight"},
+    {"fly_batch", (PyCFunction)(void (*)(void))py_fly_batch, METH_FASTCALL, "sample-and-hold flights, OpenMP"},
     {NULL, NULL, 0, NULL}
 };
 

@@ -189,9 +189,19 @@ class SampledDataController:
         w[1:-1:2], w[2:-1:2] = 4.0, 2.0
         self._w = w / (3.0 * n)
 
+    @property
+    def weights(self) -> np.ndarray:
+        """Simpson's weights of the average over the period's substeps + 1 points (a copy)."""
+        return self._w.copy()
+
+    @property
+    def prediction_step(self) -> float:
+        """The RK4 step of the prediction in s: 1 / rate / substeps."""
+        return 1.0 / self.rate / self.substeps
+
     def control_unchecked(self, t, x):
         c, m = self.controller, self.model
-        h = 1.0 / self.rate / self.substeps
+        h = self.prediction_step
         f = lambda tt, xx: m.dynamics_unchecked(xx, c.control_unchecked(tt, xx))
         us = [c.control_unchecked(t, x)]
         for j in range(self.substeps):

@@ -32,7 +32,7 @@ from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, posit
 from hierlin.status import Status
 from hierlin.engine.symbolic import ControlAffineSystem
 
-__all__ = ["QuadLoad", "control_affine_fields", "STATE_NAMES", "INPUT_NAMES"]
+__all__ = ["QuadLoad", "control_affine_fields", "force_fields", "model_constants", "STATE_NAMES", "INPUT_NAMES"]
 
 STATE_NAMES = (
     "q0", "q1", "q2", "q3",
@@ -87,7 +87,7 @@ def model_constants(params: QuadLoadParams, exact: bool = False):
     return rat(params.m_B), rat(params.m_L), rat(params.l), rat(params.g), J, J.inv()
 
 
-def control_affine_fields(x, params: QuadLoadParams, exact: bool = False):
+def control_affine_fields(x, params: QuadLoadParams | None = None, exact: bool = False, *, constants=None):
     """The drift f0 and the four input fields g01..g04 of the model, component by component.
 
     Parameters
@@ -96,8 +96,13 @@ def control_affine_fields(x, params: QuadLoadParams, exact: bool = False):
         Floats, NumPy arrays of a common shape, or symbols, in the state layout
         [q, Omega_B, x_L, v_L, p, omega].
     params : QuadLoadParams
+        The vehicle (ignored when ``constants`` is given).
     exact : bool
         Use exact rational constants (for symbols); see :func:`model_constants`.
+    constants : tuple, optional
+        (m_B, m_L, l, g, J, J^-1) in place of ``params``, as :func:`model_constants` returns
+        them: floats, or symbols (J and J^-1 indexable as ``J[i, j]``), e.g. for C code whose
+        parameters are runtime inputs (:func:`hierlin.codegen.c_kernel.quadload_plant_c_source`).
 
     Returns
     -------
@@ -106,7 +111,7 @@ def control_affine_fields(x, params: QuadLoadParams, exact: bool = False):
         Components that vanish identically are the integer 0.
     """
     q0, q1, q2, q3, W1, W2, W3, _, _, _, vx, vy, vz, p1, p2, p3, w1, w2, w3 = x
-    m_B, m_L, l, g, J, Jinv = model_constants(params, exact)
+    m_B, m_L, l, g, J, Jinv = model_constants(params, exact) if constants is None else constants
     m = m_B + m_L
     R = quat_to_rot(q0, q1, q2, q3)
     Re3 = [R[0][2], R[1][2], R[2][2]]
@@ -126,6 +131,34 @@ def control_affine_fields(x, params: QuadLoadParams, exact: bool = False):
         -pxRe3[0] / (m_B * l), -pxRe3[1] / (m_B * l), -pxRe3[2] / (m_B * l)]
     g_moments = [[0] * 4 + [Jinv[0, k], Jinv[1, k], Jinv[2, k]] + [0] * 12 for k in range(3)]
     return f0, [g_thrust] + g_moments
+
+
+def force_fields(x, F_L, F_B, constants):
+    """What external forces F_L on the load and F_B on the drone (N, world frame) add to xdot,
+    component by component (floats or symbols; see :meth:`QuadLoad.force_terms` for the
+    derivation).
+
+    Parameters
+    ----------
+    x : sequence of 19 components
+        The state [q, Omega_B, x_L, v_L, p, omega].
+    F_L, F_B : sequences of 3 components
+        The forces.
+    constants : tuple
+        (m_B, m_L, l, g, J, J^-1), as :func:`model_constants` returns them (only m_B, m_L and l
+        enter).
+
+    Returns
+    -------
+    list of 19 components
+        Components that vanish identically are the integer 0.
+    """
+    m_B, m_L, l = constants[0], constants[1], constants[2]
+    p = [x[13], x[14], x[15]]
+    dT = (-m_L * _dot(p, F_B) + m_B * _dot(p, F_L)) / (m_B + m_L)
+    a = [F_L[i] / m_L - F_B[i] / m_B for i in range(3)]
+    c = _cross(p, a)
+    return [0] * 10 + [F_L[i] / m_L - dT * p[i] / m_L for i in range(3)] + [0] * 3 + [c[i] / l for i in range(3)]
 
 
 def _stack(components, shape):
@@ -222,15 +255,12 @@ class QuadLoad:
         v_L' = (F_L - T p) / m_L - g e3 and omega' = p × (F_L / m_L - (f R e3 + F_B) / m_B) / l.
         The terms below are what F_L, F_B add to eqs. (2) and (4).
         """
+        # (a diverging run may overflow here; it is stopped)
+        F_L = np.asarray(F_L, dtype=float).tolist()
+        F_B = np.asarray(F_B, dtype=float).tolist()
         P = self.params
-        p = x[13:16]
-        F_L = np.asarray(F_L, dtype=float)  # (a diverging run may overflow here; it is stopped)
-        F_B = np.asarray(F_B, dtype=float)
-        dT = (-P.m_L * (p @ F_B) + P.m_B * (p @ F_L)) / P.m_total
-        out = np.zeros(STATE_DIM)
-        out[10:13] = F_L / P.m_L - dT * p / P.m_L
-        out[16:19] = np.cross(p, F_L / P.m_L - F_B / P.m_B) / P.l
-        return out
+        return np.array(force_fields(np.asarray(x, dtype=float).tolist(), F_L, F_B, (P.m_B, P.m_L, P.l, P.g, None, None)),
+                        dtype=float)
 
     def tension(self, x, u) -> np.ndarray:
         """Cable tension in N: T = m_L (m_B l (p', p') - (p, f R e3)) / (m_B + m_L).

@@ -141,18 +141,6 @@ def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rh
 
 
 def _first_event(watch, G, X, singular_margin, norm_tol):
-    """Index of the first sample k >= 1 whose step [k-1, k] meets an event, or None (the same
-    tests as :meth:`Watch.check_step`, over all steps at once; that method then decides)."""
-    if len(G) < 2:
-        return None
-    with np.errstate(all="ignore"):
-        bad = np.zeros(len(G) - 1, dtype=bool)
-        if G.shape[1]:
-            g0, g1 = G[:-1], G[1:]
-            bad |= np.any(~np.isfinite(g1) | (g1 == 0) | (np.sign(g1) != np.sign(g0)), axis=1)
-            if singular_margin:
-                bad |= np.any(np.abs(g1) / np.abs(G[0]) < singular_margin, axis=1)
-        for c in watch.constraints:
-            v = c.violation(X[1:])
-            bad |= ~np.isfinite(v) | (v > norm_tol)
-    return int(np.argmax(bad)) + 1 if bad.any() else None
+    """Index of the first sample k >= 1 whose step [k-1, k] meets an event, or None
+    (:meth:`Watch.first_event`; ``singular_margin`` and ``norm_tol`` are the watch's)."""
+    return watch.first_event(G, X)

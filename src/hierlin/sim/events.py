@@ -192,6 +192,37 @@ class Watch:
                         f"at t = {t_new:.6f} s")
         return None
 
+    def first_event(self, G: np.ndarray, X: np.ndarray):
+        """Index of the first sample k >= 1 whose step [k-1, k] meets an event, or None: the
+        tests of :meth:`check_step` over all steps at once (sign change, zero or non-finite
+        monitor, the margin relative to ``G[0]``, a constraint's drift), for a loop whose
+        samples are computed already; :meth:`check_step` then decides that step.
+
+        Parameters
+        ----------
+        G : numpy.ndarray, shape (K, n_monitors)
+            The monitors at the samples (:meth:`values_batch`).
+        X : numpy.ndarray, shape (K, n)
+            The states at the samples.
+
+        Returns
+        -------
+        int or None
+        """
+        if len(G) < 2:
+            return None
+        with np.errstate(all="ignore"):
+            bad = np.zeros(len(G) - 1, dtype=bool)
+            if G.shape[1]:
+                g0, g1 = G[:-1], G[1:]
+                bad |= np.any(~np.isfinite(g1) | (g1 == 0) | (np.sign(g1) != np.sign(g0)), axis=1)
+                if self.singular_margin:
+                    bad |= np.any(np.abs(g1) / np.abs(G[0]) < self.singular_margin, axis=1)
+            for c in self.constraints:
+                v = c.violation(X[1:])
+                bad |= ~np.isfinite(v) | (v > self.norm_tol)
+        return int(np.argmax(bad)) + 1 if bad.any() else None
+
     def diagnose_failure(self, t: float, x: np.ndarray, g_end: np.ndarray, why: str) -> Stop:
         """A solver whose step collapsed next to a singular condition names that condition: the
         monitor that shrank most, if it fell below 1e-6 of its initial magnitude (an asymptotic

@@ -15,7 +15,7 @@ from hierlin.sim.events import Stop, Watch, refusal_status
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["run_sampled", "run_held", "held_control", "held_inputs"]
+__all__ = ["run_sampled", "run_held", "held_control", "held_inputs", "held_noise_std"]
 
 
 def held_control(controller, t, x):
@@ -56,18 +56,12 @@ def _hold_interval(rhs, x, u, t, h, n_sub):
     return x, True
 
 
-def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_margin, progress=False):
-    """Run the loop (see the module docstring).
-
-    Returns
-    -------
-    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)
-    """
-    dt = 1.0 / sampling.control_rate
-    delay_steps = sampling.delay_periods
+def held_noise_std(plant, sampling):
+    """The noise's per-state standard deviations for ``plant`` (None without noise), after
+    checking that the plant can take the conditions of ``sampling`` (forces, limits, noise):
+    :class:`~hierlin.errors.InvalidInputError` naming what is missing otherwise."""
     noise, dist, limits = sampling.noise, sampling.disturbance, sampling.limits
     std = noise.std_for(plant) if noise is not None else None
-    rng = np.random.default_rng(noise.seed) if noise is not None else None
     if dist is not None and not hasattr(plant, "force_terms"):
         raise InvalidInputError(f"disturbance needs a plant with force_terms(x, F_L, F_B); "
                                 f"{type(plant).__name__} has none")
@@ -76,6 +70,30 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
                                 f"{plant.input_dim} inputs (limit them in a controller wrapper)")
     if std is not None and not hasattr(plant, "project"):
         raise InvalidInputError(f"noise needs a plant with project(x); {type(plant).__name__} has none")
+    return std
+
+
+def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_margin, progress=False,
+                resume=None):
+    """Run the loop (see the module docstring).
+
+    ``resume``: ``(ts, xs, us, n_rhs)``, the first ``len(us)`` control periods of this very run
+    flown already (by the compiled flight, :mod:`hierlin.sim.flight`): the instants ``ts``, the
+    states ``xs`` at them, the inputs ``us`` applied and the right-hand sides they took; the
+    loop goes on from the last instant as if it had flown them itself (the noise's stream
+    advanced past their draws), and checks the start as it would have.
+
+    Returns
+    -------
+    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)
+    """
+    dt = 1.0 / sampling.control_rate
+    delay_steps = sampling.delay_periods
+    noise, dist, limits = sampling.noise, sampling.disturbance, sampling.limits
+    std = held_noise_std(plant, sampling)
+    rng = np.random.default_rng(noise.seed) if noise is not None else None
+    if rng is not None and resume is not None and len(resume[2]):
+        rng.normal(size=(len(resume[2]), std.size))  # the draws of the periods flown already
 
     def rhs(t, x, u):
         xd = plant.dynamics_unchecked(x, u)
@@ -107,17 +125,22 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
 
     T, X, U, status, message, t_stop, n_steps, n_rhs = run_held(
         plant, controller, x0, t_end, dt, advance, watch, measure=measure, limits=limits, progress=progress,
-        diverged="the state became non-finite")
+        diverged="the state became non-finite", resume=resume)
+    if resume is not None and len(resume[2]):
+        span = min(dt, t_end)
+        n_sub = max(1, int(np.ceil(span / sampling.max_substep - 1e-9)))
+        substeps.insert(0, span / n_sub)  # the first period's, as a run from the start has it
     h = substeps[0] if substeps else min(dt, sampling.max_substep)
     return T, X, U, status, message, t_stop, n_steps, n_rhs, h
 
 
 def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, limits=None,
-             progress=False, diverged="the integration diverged", completed=""):
+             progress=False, diverged="the integration diverged", completed="", resume=None):
     """The held-input loop shared by sample-and-hold (RK4) and MuJoCo: at each control instant
     the controller's input on the measured state (``measure(k, x, xs)``, default the state), the
     limits, the hold over the period (``advance(t, x, u, t_next) -> (x, t_next, ok, n_rhs)``;
-    the last period is cut at t_end), and the :class:`Watch`'s decision.
+    the last period is cut at t_end), and the :class:`Watch`'s decision. ``resume``: see
+    :func:`run_sampled` (the periods flown already; the start is checked as in a full run).
 
     Returns
     -------
@@ -146,9 +169,25 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s{completed}", t_end
     n_rhs = 0
     g_prev = None
+    k0 = 0
     bar = progress_bar(progress, t_end, unit="s (sim)")
     try:
-        for k in range(n_int):
+        if resume is not None and len(resume[2]):
+            r_t, r_x, r_u, n_rhs = resume
+            k0 = len(r_u)
+            g_prev = monitors(0.0, xs[0], np.array(r_u[0], dtype=float))
+            stop = watch.check_start(0.0, xs[0], g_prev)
+            if stop is not None:  # the start's own check refuses it: as a run from the start
+                n_rhs = 0
+                raise stop
+            ts = [float(v) for v in r_t[:k0 + 1]]
+            xs = [np.array(v, dtype=float) for v in r_x[:k0 + 1]]
+            us = [np.array(v, dtype=float) for v in r_u]
+            x = xs[-1].copy()
+            g_prev = monitors(ts[-1], x, us[-1])
+            if bar is not None:
+                bar.update(ts[-1])
+        for k in range(k0, n_int):
             t = k * dt
             xm = measure(k, x, xs) if measure is not None else x
             u, stop = held_control(controller, t, xm)

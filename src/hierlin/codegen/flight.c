@@ -1,0 +1,297 @@
+/* The compiled sample-and-hold flight (hierlin/sim/flight.py is its Python side; the Python
+   loop hierlin/sim/sampled.py is its reference, statement for statement): at each control
+   instant the law on the measured state (delay in whole periods, noise drawn in Python, the
+   projection onto the manifold), the actuator limits, the input held over the period, the plant
+   integrated by classical RK4 substeps with the external forces. The flight context's layout
+   (FL_* offsets) and the FL_STATUS_* codes come from hierlin/codegen/abi.py; the quad-load
+   plant with runtime parameters (hl_quadload, hl_quadload_forced) is generated from
+   hierlin/quadload/model.py. The statuses of the run are decided in Python (the shared Watch)
+   from what this loop returns. */
+
+/* the external forces F = [F_L, F_B] at t (Disturbance.forces): constant, (1 - cos) gust, the
+   random table's row floor(t / random_hold); -1 when the table is too short */
+static int fl_forces(const double *fc, const double *rtab, double t, double *F)
+{
+    int i;
+    double gs = fc[FL_GUST_START], gd = fc[FL_GUST_DURATION];
+    for (i = 0; i < 3; i++) { F[i] = fc[FL_LOAD + i]; F[3 + i] = fc[FL_DRONE + i]; }
+    if (gd > 0 && gs <= t && t <= gs + gd) {
+        double s = 0.5 * (1 - cos(2 * 3.141592653589793 * (t - gs) / gd));
+        for (i = 0; i < 3; i++) { F[i] = F[i] + s * fc[FL_GUST_LOAD + i]; F[3 + i] = F[3 + i] + s * fc[FL_GUST_DRONE + i]; }
+    }
+    if (fc[FL_RANDOM_LOAD] != 0.0 || fc[FL_RANDOM_DRONE] != 0.0) {
+        double kk = floor(t / fc[FL_RANDOM_HOLD]);
+        const double *r;
+        if (!(kk >= 0.0 && kk < fc[FL_N_TABLE])) return -1;
+        r = rtab + 6 * (Py_ssize_t)kk;
+        for (i = 0; i < 3; i++) {
+            F[i] = F[i] + fc[FL_RANDOM_LOAD] * r[i];
+            F[3 + i] = F[3 + i] + fc[FL_RANDOM_DRONE] * r[3 + i];
+        }
+    }
+    return 0;
+}
+
+/* the plant's xdot: 0 the controller's own system (the kernel's dynamics), 1 the quad-load with
+   the context's parameters (and forces when there is a disturbance) */
+static int fl_rhs(const double *fc, const double *rtab, double t, const double *x, const double *u, double *xd)
+{
+    if (fc[FL_PLANT] == 0.0) { hl_dynamics(x, u, xd); return 0; }
+    if (fc[FL_DISTURBANCE] != 0.0) {
+        double F[6];
+        if (fl_forces(fc, rtab, t, F)) return -1;
+        hl_quadload_forced(fc + FL_PARAMS, x, u, F, xd);
+    } else {
+        hl_quadload(fc + FL_PARAMS, x, u, xd);
+    }
+    return 0;
+}
+
+/* normalize_state: q and p to unit norm, omega's component along p removed */
+static void fl_project(double *x)
+{
+    double n, d;
+    int i;
+    n = sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3]);
+    for (i = 0; i < 4; i++) x[i] = x[i] / n;
+    n = sqrt(x[13] * x[13] + x[14] * x[14] + x[15] * x[15]);
+    for (i = 13; i < 16; i++) x[i] = x[i] / n;
+    d = x[13] * x[16] + x[14] * x[17] + x[15] * x[18];
+    for (i = 0; i < 3; i++) x[16 + i] = x[16 + i] - d * x[13 + i];
+}
+
+/* the law at a control instant: the kernel (control_unchecked), or SampledDataController's
+   Simpson average along its RK4 prediction with the controller's model */
+static int fl_control(const double *fc, const ctx_t *s, double t, const double *x, double *u)
+{
+    double dets[NL];
+    int n = (int)fc[FL_SUBSTEPS], i, j, rc;
+    if (n == 0) return control_one(t, x, NULL, s, u, dets, 0, NULL, NULL);
+    {
+        double h = fc[FL_H_PRED], us[FL_MAX_SUBSTEPS + 1][NU], ua[NU];
+        double xx[NX], tmp[NX], k1[NX], k2[NX], k3[NX], k4[NX];
+        const double *w = fc + FL_WEIGHTS;
+        if ((rc = control_one(t, x, NULL, s, us[0], dets, 0, NULL, NULL))) return rc;
+        memcpy(xx, x, sizeof xx);
+        for (j = 0; j < n; j++) {
+            double tj = t + j * h;
+            hl_dynamics(xx, us[j], k1);
+            for (i = 0; i < NX; i++) tmp[i] = xx[i] + h / 2 * k1[i];
+            if ((rc = control_one(tj + h / 2, tmp, NULL, s, ua, dets, 0, NULL, NULL))) return rc;
+            hl_dynamics(tmp, ua, k2);
+            for (i = 0; i < NX; i++) tmp[i] = xx[i] + h / 2 * k2[i];
+            if ((rc = control_one(tj + h / 2, tmp, NULL, s, ua, dets, 0, NULL, NULL))) return rc;
+            hl_dynamics(tmp, ua, k3);
+            for (i = 0; i < NX; i++) tmp[i] = xx[i] + h * k3[i];
+            if ((rc = control_one(tj + h, tmp, NULL, s, ua, dets, 0, NULL, NULL))) return rc;
+            hl_dynamics(tmp, ua, k4);
+            for (i = 0; i < NX; i++) xx[i] = xx[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
+            if ((rc = control_one(tj + h, xx, NULL, s, us[j + 1], dets, 0, NULL, NULL))) return rc;
+        }
+        for (i = 0; i < NU; i++) {
+            double acc = 0.0;
+            for (j = 0; j <= n; j++) acc += w[j] * us[j][i];
+            u[i] = acc;
+        }
+    }
+    return 0;
+}
+
+/* One flight. T (n_int + 1), X ((n_int + 1) x NX), U (n_int x NU, the applied inputs), FR
+   ((n_int + 1) x 6, the forces at the instants; NULL: not wanted). Returns the FL_STATUS; *kstop
+   the instant where it stopped, *nsaved the samples written, *nrhs the right-hand sides. */
+static int fly_one(const double *x0, const double *fc, const ctx_t *s, const double *noise, const double *rtab,
+                   double *T, double *X, double *U, double *FR, Py_ssize_t *kstop, Py_ssize_t *nsaved, long *nrhs)
+{
+    Py_ssize_t n_int = (Py_ssize_t)fc[FL_N_INT], delay = (Py_ssize_t)fc[FL_DELAY], k;
+    double dt = fc[FL_DT], t_end = fc[FL_T_END], ms = fc[FL_MAX_SUBSTEP];
+    double x[NX], xm[NX], xn[NX], tmp[NX], k1[NX], k2[NX], k3[NX], k4[NX], u[NU];
+    int i, status = FL_STATUS_COMPLETED;
+    const double *std = fc + FL_STD;
+    *nrhs = 0;
+    *kstop = n_int;
+    memcpy(x, x0, sizeof x);
+    T[0] = 0.0;
+    memcpy(X, x, sizeof x);
+    if (FR && fc[FL_DISTURBANCE] != 0.0 && fl_forces(fc, rtab, 0.0, FR)) { *kstop = 0; *nsaved = 1; return FL_STATUS_NO_TABLE_ROW; }
+    for (k = 0; k < n_int; k++) {
+        double t = k * dt, t_next, span, h, nsub_d;
+        long nsub, jj;
+        int ok = 1;
+        if (delay) memcpy(xm, X + NX * (k - delay > 0 ? k - delay : 0), sizeof xm);
+        else memcpy(xm, x, sizeof xm);
+        if (fc[FL_NOISE] != 0.0) {
+            for (i = 0; i < NX; i++) xm[i] = xm[i] + std[i] * noise[k * NX + i];
+            fl_project(xm);
+        }
+        if (fl_control(fc, s, t, xm, u)) { status = FL_STATUS_REFUSED; *kstop = k; break; }
+        for (i = 0; i < NU; i++) if (!isfinite(u[i])) break;
+        if (i < NU) { status = FL_STATUS_REFUSED; *kstop = k; break; }
+        if (fc[FL_LIMITS] != 0.0) {
+            double lo = fc[FL_F_MIN], hi = fc[FL_F_MAX];
+            if (lo > u[0]) u[0] = lo;      /* min(max(f, f_min), f_max), as Python's min and max */
+            if (hi < u[0]) u[0] = hi;
+            for (i = 0; i < 3; i++) {
+                double m = fc[FL_M_MAX + i];
+                if (u[1 + i] < -m) u[1 + i] = -m;
+                if (u[1 + i] > m) u[1 + i] = m;
+            }
+        }
+        memcpy(U + k * NU, u, sizeof u);
+        t_next = (k + 1) * dt;
+        if (t_end < t_next) t_next = t_end;
+        span = t_next - t;
+        nsub_d = ceil(span / ms - 1e-9);
+        nsub = nsub_d < 1.0 ? 1 : (long)nsub_d;
+        h = span / nsub;
+        memcpy(xn, x, sizeof xn);
+        for (jj = 0; jj < nsub && ok; jj++) {
+            double tj = t + jj * h;
+            if (fl_rhs(fc, rtab, tj, xn, u, k1)) { status = FL_STATUS_NO_TABLE_ROW; break; }
+            for (i = 0; i < NX; i++) tmp[i] = xn[i] + h / 2 * k1[i];
+            if (fl_rhs(fc, rtab, tj + h / 2, tmp, u, k2)) { status = FL_STATUS_NO_TABLE_ROW; break; }
+            for (i = 0; i < NX; i++) tmp[i] = xn[i] + h / 2 * k2[i];
+            if (fl_rhs(fc, rtab, tj + h / 2, tmp, u, k3)) { status = FL_STATUS_NO_TABLE_ROW; break; }
+            for (i = 0; i < NX; i++) tmp[i] = xn[i] + h * k3[i];
+            if (fl_rhs(fc, rtab, tj + h, tmp, u, k4)) { status = FL_STATUS_NO_TABLE_ROW; break; }
+            for (i = 0; i < NX; i++) xn[i] = xn[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
+            for (i = 0; i < NX; i++) if (!isfinite(xn[i])) { ok = 0; break; }
+        }
+        *nrhs += 4 * nsub;
+        if (status) { *kstop = k; break; }
+        if (!ok) { status = FL_STATUS_NONFINITE_STATE; *kstop = k; break; }
+        memcpy(x, xn, sizeof x);
+        T[k + 1] = t_next;
+        memcpy(X + (k + 1) * NX, x, sizeof x);
+        if (FR && fc[FL_DISTURBANCE] != 0.0 && fl_forces(fc, rtab, t_next, FR + 6 * (k + 1))) {
+            status = FL_STATUS_NO_TABLE_ROW; *kstop = k + 1; break;
+        }
+    }
+    *nsaved = (status ? *kstop : n_int) + 1;
+    return status;
+}
+
+/* fly(x0, fctx, ctx, noise, rtab, T, X, U, FR) -> (status, k_stop, n_saved, n_rhs);
+   noise (n_int x NX), rtab (n_table x 6) and FR may be None where the flight has none. */
+static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer b[9];
+    int have[9] = {0}, i, status = 0;
+    ctx_t s;
+    Py_ssize_t n_int, kstop = 0, nsaved = 0, need[9];
+    long nrhs = 0;
+    const char *names[9] = {"x0", "fctx", "ctx", "noise", "rtab", "T", "X", "U", "FR"};
+    if (nargs != 9) { PyErr_SetString(PyExc_TypeError, "fly: 9 arguments"); return NULL; }
+    if (getbuf(args[1], &b[1], 0, FL_STD + NX, "fctx")) return NULL;
+    have[1] = 1;
+    n_int = (Py_ssize_t)((const double *)b[1].buf)[FL_N_INT];
+    need[0] = NX; need[2] = 1; need[3] = n_int * NX; need[4] = 6 * (Py_ssize_t)((const double *)b[1].buf)[FL_N_TABLE];
+    need[5] = n_int + 1; need[6] = (n_int + 1) * NX; need[7] = n_int * NU; need[8] = 6 * (n_int + 1);
+    for (i = 0; i < 9; i++) {
+        if (i == 1 || args[i] == Py_None) continue;
+        if (getbuf(args[i], &b[i], i >= 5, need[i] > 0 ? need[i] : 1, names[i])) goto fail;
+        have[i] = 1;
+    }
+    if (!have[0] || !have[2] || !have[5] || !have[6] || !have[7]
+        || (((const double *)b[1].buf)[FL_NOISE] != 0.0 && !have[3])
+        || (((const double *)b[1].buf)[FL_N_TABLE] > 0 && !have[4])) {
+        PyErr_SetString(PyExc_TypeError, "fly: x0, ctx, T, X, U are required, and noise / rtab where the context has them");
+        goto fail;
+    }
+    if (parse_ctx((const double *)b[2].buf, b[2].len / 8, &s)) {
+        for (i = 0; i < 9; i++) if (have[i]) PyBuffer_Release(&b[i]);
+        return bad_ctx();
+    }
+    {
+        const double *fc = (const double *)b[1].buf;
+        Py_BEGIN_ALLOW_THREADS
+        status = fly_one((const double *)b[0].buf, fc, &s, have[3] ? (const double *)b[3].buf : NULL,
+                         have[4] ? (const double *)b[4].buf : NULL, (double *)b[5].buf, (double *)b[6].buf,
+                         (double *)b[7].buf, have[8] ? (double *)b[8].buf : NULL, &kstop, &nsaved, &nrhs);
+        Py_END_ALLOW_THREADS
+    }
+    for (i = 0; i < 9; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    return Py_BuildValue("(innl)", status, kstop, nsaved, nrhs);
+fail:
+    for (i = 0; i < 9; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    return NULL;
+}
+
+/* fly_batch(X0, FCTX, ctx, NOISE, RTAB, T, X, U, FR, OUT, cap, nf, nthreads): N flights, flight i
+   with x0 = X0[i], its context FCTX[i] (nf doubles each), its noise NOISE[i] (cap x NX), its table
+   RTAB[i] (n_table_max x 6, the stride given by the context of each... see below), writing
+   T[i] (cap + 1), X[i] ((cap + 1) x NX), U[i] (cap x NU), FR[i] ((cap + 1) x 6) and
+   OUT[i] = (status, k_stop, n_saved, n_rhs). cap: the largest n_int of the batch; the random
+   tables have rows of 6 and a common stride ntab (the largest n_table), passed as RTAB's
+   length / (6 N). One flight per OpenMP task (omp_owner decides, as for control_batch). */
+static PyObject *py_fly_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer b[10];
+    int have[10] = {0}, i, nthreads;
+    ctx_t s;
+    Py_ssize_t N, cap, nf, ntab = 0, f;
+    const char *names[10] = {"X0", "FCTX", "ctx", "NOISE", "RTAB", "T", "X", "U", "FR", "OUT"};
+    if (nargs != 13) { PyErr_SetString(PyExc_TypeError, "fly_batch: 13 arguments"); return NULL; }
+    cap = PyLong_AsSsize_t(args[10]);
+    nf = PyLong_AsSsize_t(args[11]);
+    nthreads = (int)PyLong_AsLong(args[12]);
+    if (PyErr_Occurred()) return NULL;
+    if (nf < FL_STD + NX || cap < 1) { PyErr_SetString(PyExc_ValueError, "fly_batch: bad cap or context size"); return NULL; }
+    if (getbuf(args[0], &b[0], 0, NX, "X0")) return NULL;
+    have[0] = 1;
+    N = b[0].len / (8 * NX);
+    {
+        Py_ssize_t need[10] = {0, N * nf, 1, N * cap * NX, 6 * N, N * (cap + 1), N * (cap + 1) * NX,
+                               N * cap * NU, N * (cap + 1) * 6, 4 * N};
+        for (i = 1; i < 10; i++) {
+            if (args[i] == Py_None) continue;
+            if (getbuf(args[i], &b[i], i >= 5, need[i], names[i])) goto fail;
+            have[i] = 1;
+        }
+    }
+    if (!have[1] || !have[2] || !have[5] || !have[6] || !have[7] || !have[9]) {
+        PyErr_SetString(PyExc_TypeError, "fly_batch: X0, FCTX, ctx, T, X, U, OUT are required");
+        goto fail;
+    }
+    if (have[4]) ntab = b[4].len / (8 * 6 * N);
+    for (f = 0; f < N; f++) {
+        const double *fc = (const double *)b[1].buf + f * nf;
+        if (fc[FL_N_INT] > cap || fc[FL_N_INT] < 1 || (fc[FL_NOISE] != 0.0 && !have[3])
+            || (fc[FL_N_TABLE] > 0 && (!have[4] || fc[FL_N_TABLE] > ntab))) {
+            PyErr_Format(PyExc_ValueError, "fly_batch: flight %zd's context does not fit the buffers", f);
+            goto fail;
+        }
+    }
+    if (parse_ctx((const double *)b[2].buf, b[2].len / 8, &s)) {
+        for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
+        return bad_ctx();
+    }
+    {
+        const double *X0 = (const double *)b[0].buf, *FC = (const double *)b[1].buf;
+        const double *NOISE = have[3] ? (const double *)b[3].buf : NULL, *RT = have[4] ? (const double *)b[4].buf : NULL;
+        double *TT = (double *)b[5].buf, *XX = (double *)b[6].buf, *UU = (double *)b[7].buf;
+        double *FR = have[8] ? (double *)b[8].buf : NULL, *OUT = (double *)b[9].buf;
+        int parallel = nthreads > 1 && N > 1;
+        if (parallel) {
+            long me = (long)getpid();
+            if (!omp_owner) omp_owner = me;
+            else if (omp_owner != me) parallel = 0;
+        }
+        Py_BEGIN_ALLOW_THREADS
+        #pragma omp parallel for schedule(dynamic, 1) num_threads(nthreads) if (parallel)
+        for (f = 0; f < N; f++) {
+            Py_ssize_t kstop = 0, nsaved = 0;
+            long nrhs = 0;
+            int st = fly_one(X0 + f * NX, FC + f * nf, &s, NOISE ? NOISE + f * cap * NX : NULL,
+                             RT ? RT + f * ntab * 6 : NULL, TT + f * (cap + 1), XX + f * (cap + 1) * NX,
+                             UU + f * cap * NU, FR ? FR + f * (cap + 1) * 6 : NULL, &kstop, &nsaved, &nrhs);
+            OUT[4 * f] = st; OUT[4 * f + 1] = (double)kstop; OUT[4 * f + 2] = (double)nsaved; OUT[4 * f + 3] = (double)nrhs;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    Py_RETURN_NONE;
+fail:
+    for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    return NULL;
+}

@@ -1,0 +1,300 @@
+"""The compiled sample-and-hold flight: the loop of :mod:`hierlin.sim.sampled` (held input,
+delay, actuator limits, seeded measurement noise, external forces, RK4 substeps) in the
+controller's C extension (``fly`` in ``hierlin/codegen/flight.c``), with the same results.
+
+What is in C: the law (the controller's kernel, or :class:`SampledDataController`'s RK4
+prediction with the controller's model and its Simpson average), the projection of the noisy
+state (``plant.project``), the limits, the forces (constant, gust; the seeded random table is
+drawn here, from the same ``SeedSequence([seed, k])`` as :meth:`Disturbance.forces`), the plant
+(the quad-load with *its own* parameters as runtime inputs, generated from
+:func:`hierlin.quadload.model.control_affine_fields`, or the controller's own system). The noise
+is drawn here with the Generator calls of the Python loop (one ``normal(size=(n_instants, n))``
+gives the same numbers as ``n_instants`` calls of ``normal(size=n)``).
+
+The statuses are the Python loop's, by the same mechanism (the pattern of
+:mod:`hierlin.sim.compiled`): the shared :class:`~hierlin.sim.events.Watch` checks the start
+and every control period in one batch; where a period meets an event, or where the C loop
+stopped (the kernel refused the measured state, the input or the state became non-finite), the
+run is handed to the Python loop (:func:`hierlin.sim.sampled.run_sampled` with ``resume=``) at
+the instant before it, which ends it exactly as a run from the start does (status, message,
+stop time, final state). :func:`held_compiled_unavailable` says why a case cannot be flown
+here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
+from hierlin.control.baselines import SampledDataController
+from hierlin.control.linearizing import LinearizingController
+from hierlin.errors import HierlinError, InvalidInputError
+from hierlin.quadload.model import QuadLoad
+from hierlin.sim.conditions import SampleAndHold
+from hierlin.sim.events import Watch
+from hierlin.sim.sampled import held_inputs, held_noise_std, run_sampled
+from hierlin.status import Status
+from hierlin._util import progress_bar
+
+__all__ = ["run_held_compiled", "held_compiled_unavailable", "FlightPlan", "plan_flight", "finish_flight"]
+
+#: Plant kinds of the flight context: the controller's own system (the kernel's dynamics), the
+#: quad-load with the plant's parameters.
+_OWN_SYSTEM, _QUADLOAD = 0, 1
+
+
+def _law(controller):
+    """(the linearizing controller whose kernel flies, the prediction's substeps or 0)."""
+    if type(controller) is SampledDataController:
+        return controller.controller, controller.substeps
+    return controller, 0
+
+
+def _plant_kind(plant, base):
+    """The flight context's plant kind for (plant, the law's controller), or None."""
+    model = getattr(base, "model", None)
+    if type(plant) is QuadLoad and isinstance(model, QuadLoad):
+        return _QUADLOAD
+    if model is not None:
+        same = type(plant) is type(model) and getattr(plant, "params", None) == getattr(model, "params", None)
+        return _OWN_SYSTEM if same else None
+    system = getattr(plant, "system", None)
+    if system is None and hasattr(plant, "symbolic"):
+        system = plant.symbolic()
+    return _OWN_SYSTEM if system is not None and system == base.linearization.system else None
+
+
+def held_compiled_unavailable(plant, controller, sampling) -> str | None:
+    """Why the compiled flight cannot fly (plant, controller) under ``sampling``, or None when
+    it can.
+
+    Parameters
+    ----------
+    plant : Plant
+        A :class:`~hierlin.quadload.model.QuadLoad` (any parameters: model mismatch is flown)
+        or the controller's own system.
+    controller : Controller
+        A linearizing controller with a compiled kernel (e.g. HierarchicalController with
+        backend="compiled"), or a :class:`SampledDataController` of one.
+    sampling : SampleAndHold
+        The conditions.
+
+    Returns
+    -------
+    str or None
+        The reason, in words a user can act on.
+    """
+    if not isinstance(sampling, SampleAndHold):
+        return f"the compiled flight needs a SampleAndHold; got {type(sampling).__name__}"
+    base, substeps = _law(controller)
+    if not isinstance(base, LinearizingController) or \
+            type(base).control_unchecked is not LinearizingController.control_unchecked:
+        return (f"the compiled flight evaluates a linearizing controller's compiled kernel in C; "
+                f"{type(controller).__name__} has none: use the Python loop (run_sampled)")
+    if base.kernel_handle() is None:
+        return (f"the compiled flight needs a controller with a compiled kernel (backend='compiled' and a C "
+                f"compiler); this {type(base).__name__} has the Python backend: use the Python loop (run_sampled)")
+    ref = base.reference
+    c_form = getattr(ref, "c_form", None)
+    if c_form is None or c_form() is None:
+        return (f"the compiled flight evaluates the reference in C; {type(ref).__name__} has no C form "
+                "(implement c_form(), see docs/contracts.md): use the Python loop (run_sampled)")
+    if substeps > FLIGHT_MAX_SUBSTEPS:
+        return (f"the compiled flight predicts with at most {FLIGHT_MAX_SUBSTEPS} RK4 substeps; this "
+                f"SampledDataController takes {substeps}: use the Python loop (run_sampled)")
+    kind = _plant_kind(plant, base)
+    if kind is None:
+        return (f"the compiled flight integrates a QuadLoad (any parameters) or the controller's own system; "
+                f"the plant {type(plant).__name__} is neither: use the Python loop (run_sampled)")
+    if kind != _QUADLOAD and (sampling.disturbance is not None or sampling.noise is not None):
+        return ("the compiled flight adds forces and measurement noise to the quad-load plant only (its "
+                f"force terms and projection are compiled); the plant is {type(plant).__name__}: use the "
+                "Python loop (run_sampled)")
+    return None
+
+
+class FlightPlan:
+    """One flight packed for the C loop: the context vector, the noise draws, the random force
+    table, and what the Python side needs to finish it (internal to the compiled flights)."""
+
+    __slots__ = ("plant", "controller", "x0", "t_end", "sampling", "fc", "noise", "table", "n_int", "module", "ctx")
+
+    def __init__(self, **kw):
+        for k, v in kw.items():
+            setattr(self, k, v)
+
+
+def _n_periods(t_end, dt):
+    return max(1, int(np.ceil(t_end / dt * (1.0 - 1e-12))))  # as run_held
+
+
+def _period_rhs(n, dt, t_end, max_substep):
+    """Right-hand sides of the first n periods (4 per RK4 substep), as the Python loop counts."""
+    k = np.arange(n)
+    span = np.minimum((k + 1) * dt, t_end) - k * dt
+    n_sub = np.maximum(1, np.ceil(span / max_substep - 1e-9).astype(np.int64))
+    return int(4 * n_sub.sum())
+
+
+def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
+    """Pack one flight (see :class:`FlightPlan`); raises InvalidInputError where
+    :func:`held_compiled_unavailable` or the Python loop would refuse it.
+
+    Parameters
+    ----------
+    plant, controller, x0, t_end, sampling
+        As for :func:`run_held_compiled`.
+
+    Returns
+    -------
+    FlightPlan
+    """
+    why = held_compiled_unavailable(plant, controller, sampling)
+    if why:
+        raise InvalidInputError(why)
+    std = held_noise_std(plant, sampling)
+    base, substeps = _law(controller)
+    module, ctx = base.kernel_handle()
+    x0 = np.array(x0, dtype=float)
+    n_x = x0.size
+    L = FLIGHT_LAYOUT
+    fc = np.zeros(L["std"] + n_x)
+    dt = 1.0 / sampling.control_rate
+    n_int = _n_periods(t_end, dt)
+    fc[L["n_int"]], fc[L["dt"]], fc[L["t_end"]] = n_int, dt, t_end
+    fc[L["max_substep"]], fc[L["delay"]] = sampling.max_substep, sampling.delay_periods
+    kind = _plant_kind(plant, base)
+    fc[L["plant"]] = kind
+    if kind == _QUADLOAD:
+        P = plant.params
+        J = P.J
+        pp = np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
+        assert pp.size == FLIGHT_N_PARAMS
+        fc[L["params"]:L["params"] + FLIGHT_N_PARAMS] = pp
+    noise = None
+    if std is not None:
+        fc[L["noise"]] = 1.0
+        fc[L["std"]:] = std
+        noise = np.random.default_rng(sampling.noise.seed).normal(size=(n_int, std.size))
+    lim = sampling.limits
+    if lim is not None:
+        fc[L["limits"]], fc[L["f_min"]], fc[L["f_max"]] = 1.0, lim.f_min, lim.f_max
+        fc[L["M_max"]:L["M_max"] + 3] = lim.M_max
+    table = None
+    dist = sampling.disturbance
+    if dist is not None:
+        fc[L["disturbance"]] = 1.0
+        for name in ("load", "drone", "gust_load", "gust_drone"):
+            fc[L[name]:L[name] + 3] = getattr(dist, name)
+        for name in ("gust_start", "gust_duration", "random_load", "random_drone", "random_hold"):
+            fc[L[name]] = getattr(dist, name)
+        if dist.random_load or dist.random_drone:
+            # every row the loop can meet: the substeps' times stay within a rounding of t_end
+            n_rows = int(np.floor(t_end / dist.random_hold)) + 2
+            table = np.array([np.random.default_rng(np.random.SeedSequence([dist.seed, k])).normal(size=6)
+                              for k in range(n_rows)])
+            fc[L["n_table"]] = n_rows
+    if substeps:
+        fc[L["substeps"]], fc[L["h_pred"]] = substeps, controller.prediction_step
+        fc[L["weights"]:L["weights"] + substeps + 1] = controller.weights
+    return FlightPlan(plant=plant, controller=controller, x0=x0, t_end=float(t_end), sampling=sampling, fc=fc,
+                      noise=noise, table=table, n_int=n_int, module=module, ctx=ctx)
+
+
+def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, *, norm_tol, singular_margin,
+                  progress=False):
+    """The run's result from what the C loop returned (see the module docstring): the
+    Watch's checks over every control period, and the Python loop from the instant before the
+    first event (or where the C loop stopped).
+
+    Returns
+    -------
+    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep) : as run_sampled.
+    """
+    plant, controller, sampling, t_end = plan.plant, plan.controller, plan.sampling, plan.t_end
+    code = FlightStatus(int(code))
+    if code is FlightStatus.NO_TABLE_ROW:
+        raise HierlinError(f"the compiled flight met a time beyond its random force table at instant {k_stop} "
+                           "(a bug of hierlin.sim.flight: please report it)")
+    n = int(n_saved)
+    T, X = T[:n], X[:n]
+    n_u = n - 1 if code is FlightStatus.COMPLETED or code is FlightStatus.REFUSED else n
+    U = U[:n_u]
+    dt = 1.0 / sampling.control_rate
+    python = dict(norm_tol=norm_tol, singular_margin=singular_margin, progress=progress)
+    if len(U) == 0:  # refused at the first instant: the Python loop says how
+        return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
+    dist = sampling.disturbance
+    plant_monitor = None
+    if dist is not None and hasattr(plant, "monitor_specs") and plant.monitor_specs():
+        forces = (FR[:n, 0:3], FR[:n, 3:6])
+        plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=forces)
+    watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
+                  plant_monitor=plant_monitor)
+    Uc = U[np.maximum(np.arange(n) - 1, 0)]  # the input held over the period ending at each sample
+    G = watch.values_batch(T, X, Uc)
+    if watch.check_start(0.0, X[0], G[0]) is not None:
+        return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
+    e = watch.first_event(G, X)
+    j = e - 1 if e is not None else (None if code is FlightStatus.COMPLETED else int(k_stop))
+    if j is None:
+        span = min(dt, t_end)
+        h = span / max(1, int(np.ceil(span / sampling.max_substep - 1e-9)))
+        bar = progress_bar(progress, t_end, unit="s (sim)")
+        if bar is not None:
+            bar.update(t_end)
+            bar.close()
+        return (T.copy(), X.copy(), held_inputs(list(U), n, U.shape[1]), Status.COMPLETED,
+                f"completed the run to t = {t_end:g} s", float(t_end), n - 1, int(n_rhs), h)
+    if j == 0:
+        return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
+    resume = (T[:j + 1], X[:j + 1], U[:j], _period_rhs(j, dt, t_end, sampling.max_substep))
+    return run_sampled(plant, controller, plan.x0, t_end, sampling, resume=resume, **python)
+
+
+def run_held_compiled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_margin, progress=False):
+    """The sample-and-hold loop of :func:`hierlin.sim.sampled.run_sampled`, flown in C (see
+    the module docstring): the same statuses, stop time and final state, the states and
+    inputs equal to the Python loop's to rounding.
+
+    Parameters
+    ----------
+    plant : Plant
+        A QuadLoad (its own parameters: model mismatch) or the controller's own system.
+    controller : Controller
+        A compiled linearizing controller or a SampledDataController of one
+        (:func:`held_compiled_unavailable`).
+    x0 : array_like, shape (n,)
+        The initial state (validated by the caller, as for run_sampled).
+    t_end : float
+        Length of the run in s.
+    sampling : SampleAndHold
+        Rate, delay, limits, noise, disturbance, max_substep.
+    norm_tol : float
+        Largest constraint violation.
+    singular_margin : float
+        A monitor below this fraction of its initial magnitude ends the run.
+    progress : bool
+        A progress bar on a terminal.
+
+    Returns
+    -------
+    tuple
+        ``(T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)``, as
+        :func:`~hierlin.sim.sampled.run_sampled` returns it.
+
+    Raises
+    ------
+    InvalidInputError
+        Where the compiled flight cannot fly the case (the reason of
+        :func:`held_compiled_unavailable`) or the Python loop would refuse it.
+    """
+    plan = plan_flight(plant, controller, x0, t_end, sampling)
+    n_int, n_x = plan.n_int, plan.x0.size
+    T = np.empty(n_int + 1)
+    X = np.empty((n_int + 1, n_x))
+    U = np.empty((n_int, int(plan.plant.input_dim)))
+    FR = np.zeros((n_int + 1, 6)) if plan.sampling.disturbance is not None else None
+    code, k_stop, n_saved, n_rhs = plan.module.fly(plan.x0, plan.fc, plan.ctx, plan.noise, plan.table, T, X, U, FR)
+    return finish_flight(plan, code, k_stop, n_saved, n_rhs, T, X, U, FR, norm_tol=norm_tol,
+                         singular_margin=singular_margin, progress=progress)
