@@ -292,7 +292,7 @@ _FLIGHT_FIELDS = (("n_int", 1), ("dt", 1), ("t_end", 1), ("max_substep", 1), ("d
                   ("load", 3), ("drone", 3), ("gust_load", 3), ("gust_drone", 3), ("gust_start", 1),
                   ("gust_duration", 1), ("random_load", 1), ("random_drone", 1), ("random_hold", 1),
                   ("n_table", 1), ("substeps", 1), ("h_pred", 1), ("weights", FLIGHT_MAX_SUBSTEPS + 1),
-                  ("params", FLIGHT_N_PARAMS), ("std", 0))
+                  ("params", FLIGHT_N_PARAMS), ("model", 1), ("model_params", FLIGHT_N_PARAMS), ("std", 0))
 
 
 def _flight_layout() -> dict:

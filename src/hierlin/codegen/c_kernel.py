@@ -561,17 +561,70 @@ def _straight_line(signature: str, inputs, exprs, out: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+class _Traced:
+    """A float64 of generated C: each arithmetic operation on it (with another one, or with a
+    Python int or float) appends one C statement, in the order Python evaluates the
+    expression, so that the C rounds exactly as Python's floats do (no reassociation, and the
+    extension is built without contraction into fused multiply-adds)."""
+
+    __slots__ = ("name", "lines")
+
+    def __init__(self, name: str, lines: list):
+        self.name, self.lines = name, lines
+
+    @staticmethod
+    def _text(v) -> str:
+        if isinstance(v, _Traced):
+            return v.name
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise TypeError(f"cannot trace {type(v).__name__}")
+        return f"({float(v)!r})"
+
+    def _emit(self, a, op, b):
+        name = f"t{len(self.lines)}"
+        self.lines.append(f"    const double {name} = {self._text(a)} {op} {self._text(b)};")
+        return _Traced(name, self.lines)
+
+    def __add__(self, o): return self._emit(self, "+", o)
+    def __radd__(self, o): return self._emit(o, "+", self)
+    def __sub__(self, o): return self._emit(self, "-", o)
+    def __rsub__(self, o): return self._emit(o, "-", self)
+    def __mul__(self, o): return self._emit(self, "*", o)
+    def __rmul__(self, o): return self._emit(o, "*", self)
+    def __truediv__(self, o): return self._emit(self, "/", o)
+    def __rtruediv__(self, o): return self._emit(o, "/", self)
+
+    def __neg__(self):
+        name = f"t{len(self.lines)}"
+        self.lines.append(f"    const double {name} = -{self.name};")
+        return _Traced(name, self.lines)
+
+
+def _traced_function(signature: str, build) -> str:
+    """A C function ``signature`` whose body is traced from ``build(var, lines)``, which
+    returns the components of ``xdot`` (``var(c_value)`` makes an input)."""
+    lines: list = []
+    var = lambda text: _Traced(text, lines)
+    out = build(var, lines)
+    body = [f"    xdot[{i}] = {_Traced._text(v)};" for i, v in enumerate(out)]
+    return "\n".join([signature, "{", *lines, *body, "}"]) + "\n"
+
+
 _QUADLOAD_PLANT_C = []
 
 
 def quadload_plant_c_source() -> str:
     """C of the quad-load plant with its parameters as runtime inputs, for the compiled flight
-    (:mod:`hierlin.sim.flight`): ``hl_quadload(pp, x, u, xdot)`` = f0 + g u and
-    ``hl_quadload_forced(pp, x, u, F, xdot)``, the same plus the terms of the external forces
-    ``F = [F_L, F_B]`` (N, world). ``pp = [m_B, m_L, l, g, J (row-major), J^-1 (row-major)]``
-    (:data:`hierlin.codegen.abi.FLIGHT_N_PARAMS` entries). Generated from the one owner of the
-    equations, :func:`hierlin.quadload.model.control_affine_fields` and
-    :func:`~hierlin.quadload.model.force_fields`, given symbolic constants.
+    (:mod:`hierlin.sim.flight`): ``hl_quadload(pp, x, u, xdot)`` = f0 + g u (as
+    :meth:`QuadLoad.dynamics_unchecked` sums it) and ``hl_quadload_forced(pp, x, u, F, xdot)``,
+    the same plus :meth:`QuadLoad.force_terms` of the external forces ``F = [F_L, F_B]`` (N,
+    world). ``pp = [m_B, m_L, l, g, J (row-major), J^-1 (row-major)]``
+    (:data:`hierlin.codegen.abi.FLIGHT_N_PARAMS` entries).
+
+    Generated from the one owner of the equations, :func:`hierlin.quadload.model.control_affine_fields`
+    and :func:`~hierlin.quadload.model.force_fields`, run on traced symbols (the constants
+    among them): the C performs the Python floats' operations in their order, so it returns
+    the Python model's numbers bit for bit.
 
     Returns
     -------
@@ -579,25 +632,32 @@ def quadload_plant_c_source() -> str:
     """
     if _QUADLOAD_PLANT_C:
         return _QUADLOAD_PLANT_C[0]
-    xs = [se.Symbol(n) for n in QUADLOAD_STATE_NAMES]
-    us = [se.Symbol(f"u_in{i}") for i in range(4)]
-    m_B, m_L, l, g = (se.Symbol(f"pp_{n}") for n in ("m_B", "m_L", "l", "g"))
-    J = se.DenseMatrix(3, 3, [se.Symbol(f"pp_J{i}{j}") for i in range(3) for j in range(3)])
-    Jinv = se.DenseMatrix(3, 3, [se.Symbol(f"pp_Jinv{i}{j}") for i in range(3) for j in range(3)])
-    consts = (m_B, m_L, l, g, J, Jinv)
-    F = [se.Symbol(f"F_ext{i}") for i in range(6)]
-    f0, fields = control_affine_fields(xs, constants=consts)
-    free = [f0[k] + sum((fields[i][k] * us[i] for i in range(4)), se.Integer(0)) for k in range(len(xs))]
-    ext = force_fields(xs, F[0:3], F[3:6], consts)
-    forced = [free[k] + ext[k] for k in range(len(xs))]
-    pp = [m_B, m_L, l, g] + list(J) + list(Jinv)
-    inputs = ([(s, f"pp[{i}]") for i, s in enumerate(pp)] + [(s, f"x[{i}]") for i, s in enumerate(xs)]
-              + [(s, f"u[{i}]") for i, s in enumerate(us)])
-    text = (_straight_line("static void hl_quadload(const double *restrict pp, const double *restrict x, "
-                           "const double *restrict u, double *restrict xdot)", inputs, free, "xdot")
-            + _straight_line("static void hl_quadload_forced(const double *restrict pp, const double *restrict x, "
-                             "const double *restrict u, const double *restrict F, double *restrict xdot)",
-                             inputs + [(s, f"F[{i}]") for i, s in enumerate(F)], forced, "xdot"))
+
+    def fields(var):
+        pp = [var(f"pp[{i}]") for i in range(22)]
+        J = np.array(pp[4:13], dtype=object).reshape(3, 3)
+        Jinv = np.array(pp[13:22], dtype=object).reshape(3, 3)
+        consts = (pp[0], pp[1], pp[2], pp[3], J, Jinv)
+        xs = [var(f"x[{i}]") for i in range(len(QUADLOAD_STATE_NAMES))]
+        us = [var(f"u[{i}]") for i in range(4)]
+        f0, g = control_affine_fields(xs, constants=consts)
+        free = [f0[i] + g[0][i] * us[0] + g[1][i] * us[1] + g[2][i] * us[2] + g[3][i] * us[3]
+                for i in range(len(xs))]
+        return xs, consts, free
+
+    def free(var, lines):
+        return fields(var)[2]
+
+    def forced(var, lines):
+        xs, consts, out = fields(var)
+        F = [var(f"F[{i}]") for i in range(6)]
+        ext = force_fields(xs, F[0:3], F[3:6], consts)
+        return [o + (e if isinstance(e, _Traced) else float(e)) for o, e in zip(out, ext)]
+
+    text = (_traced_function("static void hl_quadload(const double *restrict pp, const double *restrict x, "
+                             "const double *restrict u, double *restrict xdot)", free)
+            + _traced_function("static void hl_quadload_forced(const double *restrict pp, const double *restrict x, "
+                               "const double *restrict u, const double *restrict F, double *restrict xdot)", forced))
     _QUADLOAD_PLANT_C.append(text)
     return text
 

@@ -60,6 +60,14 @@ static void fl_project(double *x)
     for (i = 0; i < 3; i++) x[16 + i] = x[16 + i] - d * x[13 + i];
 }
 
+/* the controller's model in SampledDataController's prediction: the quad-load with the
+   model's parameters (model = 1), else the kernel's own dynamics */
+static void fl_model(const double *fc, const double *x, const double *u, double *xd)
+{
+    if (fc[FL_MODEL] != 0.0) hl_quadload(fc + FL_MODEL_PARAMS, x, u, xd);
+    else hl_dynamics(x, u, xd);
+}
+
 /* the law at a control instant: the kernel (control_unchecked), or SampledDataController's
    Simpson average along its RK4 prediction with the controller's model */
 static int fl_control(const double *fc, const ctx_t *s, double t, const double *x, double *u)
@@ -75,16 +83,16 @@ static int fl_control(const double *fc, const ctx_t *s, double t, const double *
         memcpy(xx, x, sizeof xx);
         for (j = 0; j < n; j++) {
             double tj = t + j * h;
-            hl_dynamics(xx, us[j], k1);
+            fl_model(fc, xx, us[j], k1);
             for (i = 0; i < NX; i++) tmp[i] = xx[i] + h / 2 * k1[i];
             if ((rc = control_one(tj + h / 2, tmp, NULL, s, ua, dets, 0, NULL, NULL))) return rc;
-            hl_dynamics(tmp, ua, k2);
+            fl_model(fc, tmp, ua, k2);
             for (i = 0; i < NX; i++) tmp[i] = xx[i] + h / 2 * k2[i];
             if ((rc = control_one(tj + h / 2, tmp, NULL, s, ua, dets, 0, NULL, NULL))) return rc;
-            hl_dynamics(tmp, ua, k3);
+            fl_model(fc, tmp, ua, k3);
             for (i = 0; i < NX; i++) tmp[i] = xx[i] + h * k3[i];
             if ((rc = control_one(tj + h, tmp, NULL, s, ua, dets, 0, NULL, NULL))) return rc;
-            hl_dynamics(tmp, ua, k4);
+            fl_model(fc, tmp, ua, k4);
             for (i = 0; i < NX; i++) xx[i] = xx[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
             if ((rc = control_one(tj + h, xx, NULL, s, us[j + 1], dets, 0, NULL, NULL))) return rc;
         }

@@ -136,6 +136,12 @@ def _period_rhs(n, dt, t_end, max_substep):
     return int(4 * n_sub.sum())
 
 
+def _packed_params(P) -> np.ndarray:
+    """[m_B, m_L, l, g, J, J^-1] (row-major), the values QuadLoad's Python dynamics use."""
+    J = P.J
+    return np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
+
+
 def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
     """Pack one flight (see :class:`FlightPlan`); raises InvalidInputError where
     :func:`held_compiled_unavailable` or the Python loop would refuse it.
@@ -166,11 +172,10 @@ def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
     kind = _plant_kind(plant, base)
     fc[L["plant"]] = kind
     if kind == _QUADLOAD:
-        P = plant.params
-        J = P.J
-        pp = np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
-        assert pp.size == FLIGHT_N_PARAMS
-        fc[L["params"]:L["params"] + FLIGHT_N_PARAMS] = pp
+        fc[L["params"]:L["params"] + FLIGHT_N_PARAMS] = _packed_params(plant.params)
+    if substeps and isinstance(controller.model, QuadLoad):  # the prediction's model, as Python's
+        fc[L["model"]] = 1.0
+        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = _packed_params(controller.model.params)
     noise = None
     if std is not None:
         fc[L["noise"]] = 1.0

@@ -1,0 +1,213 @@
+"""The compiled sample-and-hold flight (hierlin.sim.flight) against its reference, the Python
+loop (hierlin.sim.sampled.run_sampled), run after run with the same seeds: the same status,
+message, stop time, number of periods and right-hand sides, the same instants, and the states
+and applied inputs equal to 1e-12 of the state's scale (the C performs the Python floats'
+operations in their order; the measured differences are 0 for the hierarchical law and ~1e-16
+for SampledDataController, whose Simpson average NumPy sums with BLAS). Short flights."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.control.baselines import GeometricController, SampledDataController
+from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
+from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
+from hierlin.sim.sampled import run_sampled
+from hierlin.vehicles.system import SystemPlant
+
+MODEL = hl.QuadLoad()
+KW = dict(norm_tol=1e-6, singular_margin=1e-6)
+NOISE = MeasurementNoise(position=1e-3, velocity=1e-3, attitude=1e-4, rate=1e-3, cable=1e-4, cable_rate=1e-3, seed=3)
+MISMATCH = QuadLoadParams(m_L=0.12)  # the load 20 % heavier than the controller's model
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    ODD = QuadLoadParams(m_B=0.21, m_L=0.09, J_B=((2.1e-3, 1e-5, 0.0), (1e-5, 1.9e-3, 0.0), (0.0, 0.0, 4.1e-3)),
+                         l=0.95, g=9.80)
+
+
+@pytest.fixture(scope="module")
+def saddle():
+    return hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="compiled")
+
+
+def assert_same_run(a, b, tol=1e-12):
+    """Two runs' tuples (T, X, U, status, message, t_stop, n_steps, n_rhs, substep) agree."""
+    Ta, Xa, Ua, *rest_a = a
+    Tb, Xb, Ub, *rest_b = b
+    assert rest_a[0] is rest_b[0], (rest_a[1], rest_b[1])
+    assert rest_a == rest_b  # status, message, t_stop, n_steps, n_rhs, substep
+    np.testing.assert_array_equal(Ta, Tb)
+    assert Xa.shape == Xb.shape and Ua.shape == Ub.shape
+    scale = max(1.0, float(np.abs(Xa).max()))
+    assert np.abs(Xa - Xb).max() <= tol * scale
+    assert np.abs(Ua - Ub).max() <= tol * max(1.0, float(np.abs(Ua).max()))
+
+
+def both(plant, ctrl, x0, t_end, sampling, **kw):
+    kw = {**KW, **kw}
+    a = run_sampled(plant, ctrl, np.array(x0, dtype=float), t_end, sampling, **kw)
+    b = run_held_compiled(plant, ctrl, np.array(x0, dtype=float), t_end, sampling, **kw)
+    assert_same_run(a, b)
+    return a, b
+
+
+CONDITIONS = {
+    "none": SampleAndHold(100.0),
+    "delay": SampleAndHold(100.0, delay=0.02),
+    "limits": SampleAndHold(100.0, limits=ActuatorLimits(f_max=3.2, M_max=(0.002, 0.002, 0.01))),
+    "noise": SampleAndHold(100.0, noise=NOISE),
+    "constant force": SampleAndHold(100.0, disturbance=Disturbance(load=(0.1, 0, 0), drone=(0, 0.05, 0))),
+    "gust": SampleAndHold(100.0, disturbance=Disturbance(gust_load=(0.1, 0, 0.05), gust_drone=(0, 0.1, 0),
+                                                         gust_start=0.2, gust_duration=0.5)),
+    "random force": SampleAndHold(100.0, disturbance=Disturbance(random_load=0.1, random_drone=0.05,
+                                                                 random_hold=0.05, seed=7)),
+    "cut last period": SampleAndHold(30.0, max_substep=0.004),
+    "everything": SampleAndHold(100.0, delay=0.01, limits=ActuatorLimits(f_max=4.0, M_max=(0.01, 0.01, 0.01)),
+                                noise=NOISE, disturbance=Disturbance(load=(0.05, 0, 0), gust_load=(0, 0.1, 0),
+                                                                     gust_start=0.3, random_load=0.05, seed=2)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CONDITIONS))
+def test_every_condition_flies_as_the_python_loop(saddle, name):
+    t_end = 0.237 if name == "cut last period" else 1.0
+    a, _ = both(MODEL, saddle, hl.paper_initial_state(), t_end, CONDITIONS[name])
+    assert a[3] is hl.Status.COMPLETED and a[0][-1] == t_end
+
+
+@pytest.mark.parametrize("params", [MISMATCH, ODD], ids=["heavier load", "every parameter"])
+def test_model_mismatch_flies_the_plants_own_parameters(saddle, params):
+    """The plant's parameters reach the C plant (a full J_B and another g included): the
+    mismatched flight equals the Python one and differs from the nominal flight."""
+    plant = hl.QuadLoad(params)
+    a, b = both(plant, saddle, hl.paper_initial_state(), 1.0, CONDITIONS["everything"])
+    nominal = run_held_compiled(MODEL, saddle, hl.paper_initial_state(), 1.0, CONDITIONS["everything"], **KW)
+    assert np.abs(nominal[1][-1] - b[1][-1]).max() > 1e-4
+
+
+@pytest.mark.parametrize("name", ["none", "everything"])
+def test_sampled_data_controller_flies_as_the_python_loop(saddle, name):
+    both(hl.QuadLoad(MISMATCH), SampledDataController(saddle, 100.0), hl.paper_initial_state(), 1.0,
+         CONDITIONS[name])
+
+
+REFERENCES = {
+    "saddle": hl.Saddle(7.0),
+    "hover": hl.Hover(position=(0.5, -0.3, 1.0), yaw=0.2),
+    "circle": hl.Circle(period=8.0, radius=2.0, center=(0.3, -0.2), height=0.5, yaw=0.1),
+    "figure8": hl.FigureEight(period=10.0, size=2.0, height=0.5, climb=0.3),
+    "step": hl.Step(start=(0.0, 0.0, 0.0), end=(3.0, 0.0, 1.0), t0=0.5, duration=3.0),
+    "waypoints": hl.Waypoints([[0, 0, 0], [1, 0.5, 0.5], [2, 0, 1], [3, -0.5, 0.5]], times=[0, 2, 4, 6]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCES))
+def test_every_shipped_reference(name):
+    ref = REFERENCES[name]
+    ctrl = hl.HierarchicalController(MODEL, ref, backend="compiled")
+    x0 = reference_state(ref, 0.0, MODEL.params, offset=(0.2, -0.1, 0.1))
+    a, _ = both(hl.QuadLoad(MISMATCH), ctrl, x0, 1.0, SampleAndHold(100.0, noise=NOISE))
+    assert a[3] is hl.Status.COMPLETED
+
+
+def test_noise_draws_in_one_call_are_the_per_instant_draws():
+    """What the compiled flight relies on: one normal(size=(n, 19)) gives the numbers of n
+    calls of normal(size=19), and skipping k draws in one call continues the same stream."""
+    one = np.random.default_rng(11).normal(size=(40, 19))
+    rng = np.random.default_rng(11)
+    np.testing.assert_array_equal(one, np.array([rng.normal(size=19) for _ in range(40)]))
+    rng = np.random.default_rng(11)
+    rng.normal(size=(25, 19))
+    np.testing.assert_array_equal(rng.normal(size=19), one[25])
+
+
+# ---------------------------------------------------------------- runs that end early
+def test_singular_decoupling_mid_run(saddle):
+    """T = 6 from eq. (18): R(3,3) or det beta2 ends the run between 2 and 3 s; the compiled
+    flight hands the period to the Python loop, which ends it the same way."""
+    ctrl = hl.HierarchicalController(MODEL, hl.Saddle(6.0), backend="compiled")
+    a, _ = both(MODEL, ctrl, hl.paper_initial_state(), 3.0, SampleAndHold(100.0))
+    assert a[3] is hl.Status.SINGULAR_DECOUPLING and 2.0 < a[5] < 3.0
+
+
+def test_singular_start():
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover(position=(0, 0, -20.0)), backend="compiled")
+    a, _ = both(MODEL, ctrl, hl.paper_initial_state(), 1.0, SampleAndHold(100.0))
+    assert a[3] is hl.Status.SINGULAR_DECOUPLING and a[5] == 0.0 and "initial state is singular" in a[4]
+
+
+def test_slack_cable_from_a_gust():
+    ctrl = hl.HierarchicalController(MODEL, hl.Hover(), backend="compiled")
+    s = SampleAndHold(100.0, disturbance=Disturbance(gust_load=(0, 0, 2.0), gust_start=0.3, gust_duration=0.5))
+    a, _ = both(MODEL, ctrl, hl.hover_state([0, 0, 0]), 2.0, s)
+    assert a[3] is hl.Status.SLACK_CABLE and 0.3 < a[5] < 0.8
+
+
+def test_norm_drift(saddle):
+    a, _ = both(MODEL, saddle, hl.paper_initial_state(), 1.0, SampleAndHold(100.0), norm_tol=1e-15)
+    assert a[3] is hl.Status.NORM_DRIFT and 0 < a[5] < 1.0
+
+
+def test_controller_refusal_mid_run(saddle):
+    """A 0.5 Hz hold over 2 s RK4 steps (norm and margin checks off) drives the law to an input
+    beyond its bound at t = 4 s: the kernel refuses the state, the Python loop names it."""
+    a, _ = both(MODEL, saddle, hl.paper_initial_state(), 20.0, SampleAndHold(0.5, max_substep=2.0),
+                norm_tol=1e300, singular_margin=0)
+    assert a[3] is hl.Status.SINGULAR_DECOUPLING and a[5] == 4.0 and "exceeds" in a[4]
+
+
+@pytest.fixture(scope="module")
+def double_integrator():
+    """A user's ControlAffineSystem: p'' = a, tracking x_d with one layer."""
+    system = hl.ControlAffineSystem.from_fields("double integrator", ["p", "v"], ["a"],
+                                                lambda s: ([s[1], 0], [[0, 1]]))
+    lin = hl.linearize(system, [hl.Layer((system.states[0] - hl.signal("x_d"),), ("a",), name="position")])
+    ref = hl.Hover(position=(1.0, 0.0, 0.0))
+    return system, hl.LinearizingController(lin, ref, backend="compiled")
+
+
+def test_a_users_system_flies_as_the_python_loop(double_integrator):
+    system, ctrl = double_integrator
+    a, _ = both(SystemPlant(system), ctrl, [0.0, 0.0], 3.0, SampleAndHold(20.0, delay=0.05))
+    assert a[3] is hl.Status.COMPLETED and abs(a[1][-1, 0] - 1.0) < 0.5
+
+
+def test_a_state_that_overflows_ends_as_in_the_python_loop(double_integrator):
+    """Held over 10 s the loop x+ = -9 x (gain 1) overflows: the state becomes non-finite."""
+    system, ctrl = double_integrator
+    a, _ = both(SystemPlant(system), ctrl, [0.5, 0.0], 1e4, SampleAndHold(0.1, max_substep=10.0))
+    assert a[3] is not hl.Status.COMPLETED and a[5] < 1e4
+    assert np.all(np.isfinite(a[1]))
+
+
+# ---------------------------------------------------------------- what cannot be flown
+def test_unavailable_cases_say_why(saddle, double_integrator):
+    s = SampleAndHold(100.0)
+    assert held_compiled_unavailable(MODEL, saddle, s) is None
+    assert held_compiled_unavailable(MODEL, SampledDataController(saddle, 100.0), s) is None
+    geo = GeometricController(MODEL, hl.Saddle(7.0))
+    assert "GeometricController has none" in held_compiled_unavailable(MODEL, geo, s)
+    py = hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="python")
+    assert "Python backend" in held_compiled_unavailable(MODEL, py, s)
+    system, ctrl = double_integrator
+    assert "is neither" in held_compiled_unavailable(MODEL, ctrl, s)
+    assert "is neither" in held_compiled_unavailable(SystemPlant(system), saddle, s)
+    noisy = SampleAndHold(20.0, noise=MeasurementNoise(position=0.1))
+    assert "quad-load plant only" in held_compiled_unavailable(SystemPlant(system), ctrl, noisy)
+    assert "SampleAndHold" in held_compiled_unavailable(MODEL, saddle, 100.0)
+    with pytest.raises(hl.InvalidInputError, match="GeometricController has none"):
+        run_held_compiled(MODEL, geo, hl.paper_initial_state(), 1.0, s, **KW)
+    with pytest.raises(hl.InvalidInputError, match="at most 64 RK4 substeps"):
+        run_held_compiled(MODEL, SampledDataController(saddle, 100.0, substeps=66), hl.paper_initial_state(),
+                          1.0, s, **KW)
+
+
+def test_inputs_are_not_changed(saddle):
+    x0 = hl.paper_initial_state()
+    keep = x0.copy()
+    run_held_compiled(MODEL, saddle, x0, 0.1, CONDITIONS["everything"], **KW)
+    np.testing.assert_array_equal(x0, keep)
