@@ -15,6 +15,7 @@ from hierlin.control.baselines import GeometricController, SampledDataController
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
+from hierlin.sim.batch import simulate_batch
 from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
 from hierlin.sim.sampled import run_sampled
 from hierlin.vehicles.system import SystemPlant
@@ -211,3 +212,99 @@ def test_inputs_are_not_changed(saddle):
     keep = x0.copy()
     run_held_compiled(MODEL, saddle, x0, 0.1, CONDITIONS["everything"], **KW)
     np.testing.assert_array_equal(x0, keep)
+
+
+# ---------------------------------------------------------------- batches
+@pytest.fixture(scope="module")
+def saddle6():
+    return hl.HierarchicalController(MODEL, hl.Saddle(6.0), backend="compiled")
+
+
+def _mixed_batch(n=10):
+    """n flights with their own vehicles, conditions and seeds; from eq. (18) at T = 6 most of
+    them end early, at different times and with different statuses."""
+    rng = np.random.default_rng(0)
+    params = [QuadLoadParams(m_L=0.1 * (1 + 0.2 * rng.uniform(-1, 1))) for _ in range(n)]
+    conds = [SampleAndHold(100.0 if i % 3 else 50.0, delay=0.01 * (i % 2),
+                           limits=ActuatorLimits(f_max=8.0) if i % 4 == 0 else None,
+                           noise=MeasurementNoise(position=1e-3, attitude=1e-4 * (i % 5), seed=i),
+                           disturbance=Disturbance(load=(0.05 * i, 0, 0), gust_load=(0, 0, 0.5 * (i % 3)),
+                                                   gust_start=0.5, random_load=0.02, seed=100 + i))
+             for i in range(n)]
+    return params, conds, np.tile(hl.paper_initial_state(), (n, 1))
+
+
+@pytest.mark.parametrize("sampled", [False, True], ids=["hierarchical", "sampled-data"])
+def test_batch_flights_are_the_single_flights_bit_for_bit(saddle6, sampled):
+    ctrl = SampledDataController(saddle6, 100.0) if sampled else saddle6
+    params, conds, x0 = _mixed_batch()
+    res = simulate_batch(ctrl, x0, 3.0, conds, params=params, trajectories=True, chunk=4, nthreads=2)
+    assert len(res) == 10 and len(set(res.t_stop)) > 5  # they end at different times
+    assert len(set(res.status)) >= 2 and not all(res.completed)
+    for i in range(10):
+        T, X, U, status, message, t_stop, n_steps, _, _ = run_held_compiled(
+            hl.QuadLoad(params[i]), ctrl, x0[i], 3.0, conds[i], **KW)
+        Tb, Xb, Ub = res.trajectories[i]
+        assert res.status[i] is status and res.message[i] == message and res.t_stop[i] == t_stop
+        assert res.n_steps[i] == n_steps
+        np.testing.assert_array_equal(Tb, T)
+        np.testing.assert_array_equal(Xb, X)
+        np.testing.assert_array_equal(Ub, U)
+        np.testing.assert_array_equal(res.x_final[i], X[-1])
+        # the metrics from their definitions, on the single flight
+        e = np.linalg.norm(X[:, 7:10] - ctrl.reference(T)[:, :3], axis=1)
+        assert res.max_error[i] == e.max() and abs(res.rms_error[i] - np.sqrt(np.mean(e ** 2))) <= 1e-15 * e.max()
+        assert res.peak_thrust[i] == U[:, 0].max()
+        F = [conds[i].disturbance.forces(float(t)) for t in T]
+        tension = hl.QuadLoad(params[i]).monitor_values(T, X, U[np.maximum(np.arange(len(T)) - 1, 0)],
+                                                        forces=(np.array([a for a, _ in F]), np.array([b for _, b in F])))
+        assert abs(res.min_tension[i] - tension.min()) <= 1e-12
+
+
+def test_batch_shared_conditions_and_seeds(saddle):
+    """One SampleAndHold for all; per-flight seeds replace its noise and force seeds; the
+    results are read-only."""
+    s = CONDITIONS["everything"]
+    res = simulate_batch(saddle, hl.paper_initial_state(), 0.5, s, noise_seeds=[1, 2, 1],
+                         disturbance_seeds=[5, 6, 5])
+    assert all(res.completed)
+    np.testing.assert_array_equal(res.x_final[0], res.x_final[2])
+    assert np.abs(res.x_final[0] - res.x_final[1]).max() > 0
+    import dataclasses
+    one = run_held_compiled(MODEL, saddle, hl.paper_initial_state(), 0.5,
+                            dataclasses.replace(s, noise=dataclasses.replace(s.noise, seed=2),
+                                                disturbance=dataclasses.replace(s.disturbance, seed=6)), **KW)
+    np.testing.assert_array_equal(res.x_final[1], one[1][-1])
+    with pytest.raises(ValueError):
+        res.t_stop[0] = 1.0
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(t_end=-1.0), "t_end"),
+    (dict(x0=np.zeros((2, 5))), "x0"),
+    (dict(x0=np.zeros((2, 19))), r"x0\[0\]"),
+    (dict(params=[QuadLoadParams()] * 3), "disagree on the number of flights"),
+    (dict(params=["heavy", "light"]), r"params\[0\] must be a QuadLoadParams"),
+    (dict(sampling=[SampleAndHold(100.0), 5.0]), r"sampling\[1\]"),
+    (dict(noise_seeds=[1, -2]), "noise_seeds"),
+    (dict(disturbance_seeds=[1, 2]), "disturbance_seeds.*no disturbance"),
+    (dict(chunk=0), "chunk"),
+    (dict(nthreads=1.5), "nthreads"),
+    (dict(singular_margin=2.0), "singular_margin"),
+    (dict(x0=np.zeros((0, 19))), "at least one flight"),
+])
+def test_batch_bad_inputs(saddle, kwargs, match):
+    args = dict(x0=np.tile(hl.paper_initial_state(), (2, 1)), t_end=0.1,
+                sampling=SampleAndHold(100.0, noise=MeasurementNoise(position=1e-3)))
+    args.update(kwargs)
+    with pytest.raises(hl.InvalidInputError, match=match):
+        simulate_batch(saddle, args.pop("x0"), args.pop("t_end"), args.pop("sampling"), **args)
+
+
+def test_batch_refuses_what_the_flight_cannot_fly():
+    geo = GeometricController(MODEL, hl.Saddle(7.0))
+    with pytest.raises(hl.InvalidInputError, match="GeometricController"):
+        simulate_batch(geo, hl.paper_initial_state(), 0.1, SampleAndHold(100.0))
+    py = hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="python")
+    with pytest.raises(hl.InvalidInputError, match="Python backend"):
+        simulate_batch(py, hl.paper_initial_state(), 0.1, SampleAndHold(100.0))

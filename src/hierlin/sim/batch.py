@@ -1,0 +1,300 @@
+"""Many sample-and-hold flights of one controller at once: :func:`simulate_batch`.
+
+Each flight has its own initial state, vehicle (the plant's :class:`QuadLoadParams`: model
+mismatch), conditions (:class:`SampleAndHold`: rate, delay, limits, noise, forces) and seeds;
+the controller is one, compiled (a HierarchicalController with backend="compiled", or a
+:class:`SampledDataController` of one). The flights run in C across OpenMP threads, one flight
+per task (``fly_batch`` in ``hierlin/codegen/flight.c``), in chunks; each is then finished
+exactly as a single flight (:func:`hierlin.sim.flight.run_held_compiled`) is: so a flight of a
+batch is the single flight, bit for bit, whatever the others do (tested, with flights that end
+at different times).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from hierlin.control.baselines import SampledDataController
+from hierlin.errors import InvalidInputError
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.params import QuadLoadParams
+from hierlin.sim.conditions import SampleAndHold, positive_number
+from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
+from hierlin.status import Status
+from hierlin._util import progress_bar
+
+__all__ = ["simulate_batch", "BatchResult", "flight_metrics"]
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """The flights of :func:`simulate_batch`, flight i at index i (arrays read-only).
+
+    Attributes
+    ----------
+    status : tuple of Status
+        How each flight ended.
+    message : tuple of str
+        The status in words (as :func:`hierlin.simulate`'s ``message``).
+    t_stop : numpy.ndarray, shape (N,)
+        Where each flight stopped, s (t_end when completed).
+    x_final : numpy.ndarray, shape (N, 19)
+        The state at the last sample.
+    n_steps : numpy.ndarray, shape (N,)
+        Control periods flown.
+    max_error, rms_error : numpy.ndarray, shape (N,)
+        Largest and root-mean-square distance of the load from the reference position over the
+        samples, m.
+    peak_thrust : numpy.ndarray, shape (N,)
+        Largest applied thrust f, N.
+    min_tension : numpy.ndarray, shape (N,)
+        Smallest cable tension over the samples (external forces included), N.
+    trajectories : tuple of (T, X, U) or None
+        Each flight's instants (K,), states (K, 19) and applied inputs (K, 4), when asked for.
+    settings : dict
+        How the batch was made (t_end, N, nthreads, chunk, norm_tol, singular_margin).
+    """
+
+    status: tuple
+    message: tuple
+    t_stop: np.ndarray
+    x_final: np.ndarray
+    n_steps: np.ndarray
+    max_error: np.ndarray
+    rms_error: np.ndarray
+    peak_thrust: np.ndarray
+    min_tension: np.ndarray
+    trajectories: tuple | None
+    settings: dict
+
+    @property
+    def completed(self) -> np.ndarray:
+        """Whether each flight reached t_end, (N,) bool."""
+        return np.array([s is Status.COMPLETED for s in self.status])
+
+    def __len__(self) -> int:
+        return len(self.status)
+
+
+def flight_metrics(plant, reference, T, X, U, forces=None) -> tuple:
+    """(max_error, rms_error, peak_thrust, min_tension) of one flight.
+
+    Parameters
+    ----------
+    plant : QuadLoad
+        The flight's plant (its parameters give the tension).
+    reference : Reference
+        The tracked reference (its position columns).
+    T, X, U : numpy.ndarray
+        Instants (K,), states (K, 19), applied inputs (K, 4) as a run returns them (U[k] is
+        applied from sample k on).
+    forces : (F_L, F_B), optional
+        External forces at the samples, (K, 3) each.
+
+    Returns
+    -------
+    tuple of 4 floats
+    """
+    e = np.linalg.norm(X[:, 7:10] - np.asarray(reference(T))[:, 0:3], axis=1)
+    held = U[np.maximum(np.arange(len(T)) - 1, 0)]  # the input held over the period ending at each sample
+    tension = plant.monitor_values(T, X, held, forces=forces)[:, 0]
+    return float(e.max()), float(np.sqrt(np.mean(e * e))), float(U[:, 0].max()), float(tension.min())
+
+
+def _per_flight(name, value, n, kind, make=None):
+    """A sequence of n values of type ``kind`` (one shared value repeated)."""
+    if value is None or isinstance(value, kind):
+        return [value] * n
+    try:
+        seq = list(value)
+    except TypeError:
+        raise InvalidInputError(f"{name} must be a {kind.__name__} or a sequence of {n} of them; "
+                                f"got {type(value).__name__}") from None
+    if len(seq) != n:
+        raise InvalidInputError(f"{name} must hold one entry per flight ({n}); got {len(seq)}")
+    for i, v in enumerate(seq):
+        if not isinstance(v, kind):
+            raise InvalidInputError(f"{name}[{i}] must be a {kind.__name__}; got {v!r}")
+    return seq
+
+
+def _seeds(name, seeds, n):
+    if seeds is None:
+        return [None] * n
+    arr = np.asarray(seeds)
+    if arr.shape != (n,) or arr.dtype.kind not in "iu" or np.any(arr < 0):
+        raise InvalidInputError(f"{name} must be {n} nonnegative integers (one per flight); got {seeds!r}")
+    return [int(s) for s in arr]
+
+
+def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=None, disturbance_seeds=None,
+                   norm_tol=1e-6, singular_margin=1e-6, trajectories=False, nthreads=None, chunk=256,
+                   progress=False) -> BatchResult:
+    """Fly N sample-and-hold flights of one compiled controller (see the module docstring).
+
+    Parameters
+    ----------
+    controller : HierarchicalController or SampledDataController
+        With a compiled kernel (backend="compiled"); its model is the nominal vehicle.
+    x0 : array_like, shape (N, 19) or (19,)
+        Initial states (one for all flights when 1-D; N then comes from the other arguments).
+    t_end : float
+        Length of every flight in s.
+    sampling : SampleAndHold or sequence of N
+        The conditions, shared or per flight.
+    params : QuadLoadParams or sequence of N, optional
+        Each flight's vehicle (default: the controller's model, no mismatch).
+    noise_seeds, disturbance_seeds : sequence of N int, optional
+        Replace the seeds of each flight's noise / random forces (its conditions must have them).
+    norm_tol, singular_margin : float
+        As for :func:`hierlin.simulate`.
+    trajectories : bool
+        Keep each flight's (T, X, U).
+    nthreads : int, optional
+        OpenMP threads (default: the controller's).
+    chunk : int
+        Flights per call of the C loop (memory: chunk x samples x 19 doubles).
+    progress : bool
+        A progress bar over the flights on a terminal.
+
+    Returns
+    -------
+    BatchResult
+
+    Raises
+    ------
+    InvalidInputError
+        A bad argument (named, with its value), or a controller or plant the compiled flight
+        cannot fly (:func:`hierlin.sim.flight.held_compiled_unavailable`).
+    """
+    base = controller.controller if type(controller) is SampledDataController else controller
+    model = getattr(base, "model", None)
+    if not isinstance(model, QuadLoad):
+        raise InvalidInputError(f"simulate_batch flies quad-load controllers (a HierarchicalController or a "
+                                f"SampledDataController of one); got {type(controller).__name__}")
+    t_end = positive_number("t_end", t_end)
+    norm_tol = positive_number("norm_tol", norm_tol)
+    if isinstance(singular_margin, bool) or not isinstance(singular_margin, (int, float, np.floating)) \
+            or not 0 <= singular_margin < 1:
+        raise InvalidInputError(f"singular_margin must be a number in [0, 1); got singular_margin = {singular_margin!r}")
+    for name, v in (("chunk", chunk), ("nthreads", nthreads)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+            raise InvalidInputError(f"{name} must be a positive integer; got {name} = {v!r}")
+    try:
+        X0 = np.array(x0, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"x0 must be states of shape (N, 19) or (19,); got {type(x0).__name__}") from None
+    lengths = {len(v) for v in (params, sampling, noise_seeds, disturbance_seeds)
+               if v is not None and not isinstance(v, (QuadLoadParams, SampleAndHold))
+               and hasattr(v, "__len__")}
+    if X0.ndim == 2:
+        lengths.add(X0.shape[0])
+    if len(lengths) > 1:
+        raise InvalidInputError(f"the per-flight arguments (x0, params, sampling, seeds) disagree on the number "
+                                f"of flights: {sorted(lengths)}")
+    n = lengths.pop() if lengths else 1
+    if n < 1:
+        raise InvalidInputError("simulate_batch needs at least one flight; got 0")
+    if X0.ndim == 1:
+        X0 = np.broadcast_to(X0, (n, X0.size))
+    if X0.ndim != 2 or X0.shape[1] != 19:
+        raise InvalidInputError(f"x0 must be states of shape (N, 19) or (19,); got shape {np.shape(x0)}")
+    vehicles = [model.params if p is None else p for p in _per_flight("params", params, n, QuadLoadParams)]
+    conds = _per_flight("sampling", sampling, n, SampleAndHold)
+    if any(c is None for c in conds):
+        raise InvalidInputError("sampling must be a SampleAndHold (or one per flight); got None")
+    nseeds, dseeds = _seeds("noise_seeds", noise_seeds, n), _seeds("disturbance_seeds", disturbance_seeds, n)
+    plans = []
+    for i in range(n):
+        c = conds[i]
+        if nseeds[i] is not None:
+            if c.noise is None:
+                raise InvalidInputError(f"noise_seeds[{i}] = {nseeds[i]} but flight {i}'s sampling has no noise")
+            c = dataclasses.replace(c, noise=dataclasses.replace(c.noise, seed=nseeds[i]))
+        if dseeds[i] is not None:
+            if c.disturbance is None:
+                raise InvalidInputError(f"disturbance_seeds[{i}] = {dseeds[i]} but flight {i}'s sampling has no "
+                                        "disturbance")
+            c = dataclasses.replace(c, disturbance=dataclasses.replace(c.disturbance, seed=dseeds[i]))
+        plant = model if vehicles[i] == model.params else QuadLoad(vehicles[i])
+        why = held_compiled_unavailable(plant, controller, c)
+        if why:
+            raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")
+        x = plant.validate_state(X0[i], f"x0[{i}]")
+        conds[i] = c
+        plans.append((plant, x, c))
+    threads = int(nthreads) if nthreads is not None else int(base.nthreads or 1)
+    out = dict(status=[], message=[], t_stop=np.empty(n), x_final=np.empty((n, 19)), n_steps=np.empty(n, dtype=np.int64),
+               max_error=np.empty(n), rms_error=np.empty(n), peak_thrust=np.empty(n), min_tension=np.empty(n))
+    trajs = [] if trajectories else None
+    bar = progress_bar(progress, n, unit="flight")
+    try:
+        for lo in range(0, n, int(chunk)):
+            hi = min(n, lo + int(chunk))
+            _fly_chunk(controller, base, plans[lo:hi], lo, t_end, out, trajs, threads,
+                       norm_tol=norm_tol, singular_margin=float(singular_margin))
+            if bar is not None:
+                bar.update(hi - lo)
+    finally:
+        if bar is not None:
+            bar.close()
+    arrays = {k: v for k, v in out.items() if isinstance(v, np.ndarray)}
+    for v in arrays.values():
+        v.setflags(write=False)
+    return BatchResult(status=tuple(out["status"]), message=tuple(out["message"]), trajectories=
+                       None if trajs is None else tuple(trajs),
+                       settings=dict(t_end=t_end, n_flights=n, nthreads=threads, chunk=int(chunk),
+                                     norm_tol=norm_tol, singular_margin=float(singular_margin),
+                                     controller=repr(controller)),
+                       **arrays)
+
+
+def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *, norm_tol, singular_margin):
+    """Plan, fly in C and finish the flights of one chunk, writing their entries of ``out``."""
+    plans = [plan_flight(plant, controller, x, t_end, c) for plant, x, c in flights]
+    m = len(plans)
+    module, ctx = plans[0].module, plans[0].ctx
+    cap = max(p.n_int for p in plans)
+    nf = plans[0].fc.size
+    FC = np.stack([p.fc for p in plans])
+    X0 = np.stack([p.x0 for p in plans])
+    noisy = any(p.noise is not None for p in plans)
+    NOISE = np.zeros((m, cap, 19)) if noisy else None
+    ntab = max((0 if p.table is None else len(p.table)) for p in plans)
+    RTAB = np.zeros((m, max(ntab, 1), 6)) if ntab else None
+    for i, p in enumerate(plans):
+        if p.noise is not None:
+            NOISE[i, :p.n_int] = p.noise
+        if p.table is not None:
+            RTAB[i, :len(p.table)] = p.table
+    forced = [p.sampling.disturbance is not None for p in plans]
+    T = np.empty((m, cap + 1))
+    X = np.empty((m, cap + 1, 19))
+    U = np.empty((m, cap, 4))
+    FR = np.zeros((m, cap + 1, 6)) if any(forced) else None
+    OUT = np.empty((m, 4))
+    module.fly_batch(X0, FC, ctx, NOISE, RTAB, T, X, U, FR, OUT, cap, nf, threads)
+    ref = base.reference
+    for i, p in enumerate(plans):
+        fr = FR[i] if forced[i] else None
+        code, k_stop, n_saved, n_rhs = (int(v) for v in OUT[i])
+        Ti, Xi, Ui, status, message, t_stop, n_steps, _, _ = finish_flight(
+            p, code, k_stop, n_saved, n_rhs, T[i], X[i], U[i], fr, norm_tol=norm_tol, singular_margin=singular_margin)
+        j = offset + i
+        out["status"].append(status)
+        out["message"].append(message)
+        out["t_stop"][j], out["x_final"][j], out["n_steps"][j] = t_stop, Xi[-1], n_steps
+        forces = None
+        if fr is not None:
+            if len(Ti) <= n_saved:
+                forces = (fr[:len(Ti), 0:3], fr[:len(Ti), 3:6])
+            else:  # the Python loop flew on past the C loop's stop: its forces, from the conditions
+                pairs = [p.sampling.disturbance.forces(float(s)) for s in Ti]
+                forces = (np.array([a for a, _ in pairs]), np.array([b for _, b in pairs]))
+        (out["max_error"][j], out["rms_error"][j], out["peak_thrust"][j],
+         out["min_tension"][j]) = flight_metrics(p.plant, ref, Ti, Xi, Ui, forces)
+        if trajs is not None:
+            trajs.append((Ti, Xi, Ui))
