@@ -16,7 +16,8 @@ from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
 from hierlin.sim.batch import simulate_batch
-from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
+from hierlin.sim.events import Watch
+from hierlin.sim.flight import held_compiled_unavailable, plan_flight, run_held_compiled
 from hierlin.sim.sampled import run_sampled
 from hierlin.vehicles.system import SystemPlant
 
@@ -308,3 +309,25 @@ def test_batch_refuses_what_the_flight_cannot_fly():
     py = hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="python")
     with pytest.raises(hl.InvalidInputError, match="Python backend"):
         simulate_batch(py, hl.paper_initial_state(), 0.1, SampleAndHold(100.0))
+
+
+@pytest.mark.parametrize("sampled", [False, True], ids=["hierarchical", "sampled-data"])
+def test_the_monitors_computed_in_c_are_the_watchs(saddle, sampled):
+    """The C loop computes the Watch's monitors at every instant (the determinants, R(3,3),
+    N1, f / (m g), the yaw coordinate, the tension with the forces); the Python Watch, one state
+    at a time as the Python loop asks it, is the reference: equal to 1e-12 relative."""
+    ctrl = SampledDataController(saddle, 100.0) if sampled else saddle
+    plant = hl.QuadLoad(ODD)
+    s = CONDITIONS["everything"]
+    plan = plan_flight(plant, ctrl, hl.paper_initial_state(), 1.0, s, singular_margin=1e-6)
+    n = plan.n_int
+    T, X, U, FR = np.empty(n + 1), np.empty((n + 1, 19)), np.empty((n, 4)), np.zeros((n + 1, 6))
+    G = np.empty((n + 1, plan.n_monitors))
+    code, _, n_saved, _ = plan.module.fly(plan.x0, plan.fc, plan.ctx, plan.noise, plan.table, T, X, U, FR, G)
+    assert code == 0 and n_saved == n + 1
+    watch = Watch(plant, ctrl, plant_monitor=lambda t, x, u: plant.monitor_values(t, x, u, forces=s.disturbance.forces(t)))
+    assert G.shape[1] == len(watch.specs) == (1 if sampled else 7)
+    for k in range(n + 1):
+        d = ctrl.evaluate_fast(T[k], X[k]) if watch.controller_specs else None
+        want = watch.values(T[k], X[k], U[max(k - 1, 0)], d)
+        np.testing.assert_allclose(G[k], want, rtol=1e-12, atol=0)  # each monitor to its own scale

@@ -292,7 +292,8 @@ _FLIGHT_FIELDS = (("n_int", 1), ("dt", 1), ("t_end", 1), ("max_substep", 1), ("d
                   ("load", 3), ("drone", 3), ("gust_load", 3), ("gust_drone", 3), ("gust_start", 1),
                   ("gust_duration", 1), ("random_load", 1), ("random_drone", 1), ("random_hold", 1),
                   ("n_table", 1), ("substeps", 1), ("h_pred", 1), ("weights", FLIGHT_MAX_SUBSTEPS + 1),
-                  ("params", FLIGHT_N_PARAMS), ("model", 1), ("model_params", FLIGHT_N_PARAMS), ("std", 0))
+                  ("params", FLIGHT_N_PARAMS), ("model", 1), ("model_params", FLIGHT_N_PARAMS), ("monitors", 1), ("tension", 1),
+                  ("n_monitors", 1), ("margin", 1), ("std", 0))
 
 
 def _flight_layout() -> dict:
@@ -318,6 +319,8 @@ class FlightStatus(enum.IntEnum):
     REFUSED = 1         #: the kernel refused the measured state at the stop instant
     NONFINITE_STATE = 2  #: the state became non-finite in the stop instant's period
     NO_TABLE_ROW = 3    #: the random force table does not reach a time the loop met (a bug)
+    EVENT = 4           #: a monitor computed in C changed sign, vanished, became non-finite or
+                        #: fell below the margin at the stop instant (the Watch decides)
 
 
 def flight_c_source() -> str:

@@ -105,12 +105,68 @@ static int fl_control(const double *fc, const ctx_t *s, double t, const double *
     return 0;
 }
 
+/* The run's monitors at (t, x) in the Watch's order (hierlin/sim/events.py), as the Python loop
+   computes them one state at a time: monitors = 1 the layer determinants
+   (LinearizingController.monitor_values), 2 those and R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)
+   (HierarchicalController.monitor_values, the controller's model in model_params); tension = 1
+   the quad-load's cable tension with the held input u and the forces F (QuadLoad.monitor_values).
+   A state the kernel refuses gets NaN for the controller's monitors (the Watch hands it to the
+   Python loop, which names the refusal). */
+static void fl_monitors(const double *fc, const ctx_t *s, double t, const double *x, const double *uh,
+                        const double *F, double *g)
+{
+    int mk = (int)fc[FL_MONITORS], n = 0, i;
+    if (mk) {
+        double u[NU], dets[NL], v[NOUT];
+        int rc = control_one(t, x, NULL, s, u, dets, 0, NULL, v);
+        for (i = 0; i < NL; i++) g[n++] = rc ? NAN : dets[i];
+        if (mk == 2) {
+            const double *mp = fc + FL_MODEL_PARAMS;
+            double ref[4 * (KREF + 1)], q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3], R11, R21;
+            hl_reference(s->kind, s->rp, t, KREF, ref);
+            R11 = 1.0 - 2.0 * (q2 * q2 + q3 * q3);
+            R21 = 2.0 * (q1 * q2 + q0 * q3);
+            g[n++] = 1.0 - 2.0 * (q1 * q1 + q2 * q2);
+            g[n++] = rc ? NAN : v[0] + mp[3] + ref[4 * 2 + 2];
+            g[n++] = rc ? NAN : u[0] / ((mp[0] + mp[1]) * mp[3]);
+            g[n++] = sqrt(R11 * R11 + R21 * R21);
+        }
+    }
+    if (fc[FL_TENSION] != 0.0) {
+        const double *pp = fc + FL_PARAMS, *p = x + 13, *w = x + 16;
+        double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3], m = pp[0] + pp[1], T;
+        double re0 = 2 * (q1 * q3 + q0 * q2), re1 = 2 * (q2 * q3 - q0 * q1), re2 = 1 - 2 * (q1 * q1 + q2 * q2);  /* R e3 */
+        double pd0 = w[1] * p[2] - w[2] * p[1], pd1 = w[2] * p[0] - w[0] * p[2], pd2 = w[0] * p[1] - w[1] * p[0];
+        T = pp[1] * (pp[0] * pp[2] * (pd0 * pd0 + pd1 * pd1 + pd2 * pd2) - uh[0] * (p[0] * re0 + p[1] * re1 + p[2] * re2)) / m;
+        if (F) T = T + (-pp[1] * (p[0] * F[3] + p[1] * F[4] + p[2] * F[5]) + pp[0] * (p[0] * F[0] + p[1] * F[1] + p[2] * F[2])) / m;
+        g[n++] = T;
+    }
+}
+
+/* the Watch's tests of one step (Watch.first_event): a monitor non-finite, zero or of another
+   sign than at the step's start, or below margin times its initial magnitude */
+static int fl_event(const double *fc, const double *g0, const double *gp, const double *g)
+{
+    int i, n = (int)fc[FL_N_MONITORS];
+    double margin = fc[FL_MARGIN];
+    for (i = 0; i < n; i++) {
+        double a = gp[i], b = g[i];
+        if (!isfinite(b) || b == 0.0 || (b > 0.0) != (a > 0.0) || (a == 0.0)) return 1;
+        if (margin != 0.0 && fabs(b) / fabs(g0[i]) < margin) return 1;
+    }
+    return 0;
+}
+
 /* One flight. T (n_int + 1), X ((n_int + 1) x NX), U (n_int x NU, the applied inputs), FR
    ((n_int + 1) x 6, the forces at the instants; NULL: not wanted). Returns the FL_STATUS; *kstop
    the instant where it stopped, *nsaved the samples written, *nrhs the right-hand sides. */
 static int fly_one(const double *x0, const double *fc, const ctx_t *s, const double *noise, const double *rtab,
-                   double *T, double *X, double *U, double *FR, Py_ssize_t *kstop, Py_ssize_t *nsaved, long *nrhs)
+                   double *T, double *X, double *U, double *FR, double *G, Py_ssize_t *kstop, Py_ssize_t *nsaved,
+                   long *nrhs)
 {
+    const Py_ssize_t nm = (Py_ssize_t)fc[FL_N_MONITORS];
+    double Fm[6];
+    const int forced = fc[FL_DISTURBANCE] != 0.0;
     Py_ssize_t n_int = (Py_ssize_t)fc[FL_N_INT], delay = (Py_ssize_t)fc[FL_DELAY], k;
     double dt = fc[FL_DT], t_end = fc[FL_T_END], ms = fc[FL_MAX_SUBSTEP];
     double x[NX], xm[NX], xn[NX], tmp[NX], k1[NX], k2[NX], k3[NX], k4[NX], u[NU];
@@ -146,6 +202,10 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
             }
         }
         memcpy(U + k * NU, u, sizeof u);
+        if (G && k == 0) {  /* the start's monitors, with the first input */
+            if (forced && fl_forces(fc, rtab, 0.0, Fm)) { status = FL_STATUS_NO_TABLE_ROW; *kstop = 0; break; }
+            fl_monitors(fc, s, 0.0, x, u, forced ? Fm : NULL, G);
+        }
         t_next = (k + 1) * dt;
         if (t_end < t_next) t_next = t_end;
         span = t_next - t;
@@ -171,43 +231,51 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
         memcpy(x, xn, sizeof x);
         T[k + 1] = t_next;
         memcpy(X + (k + 1) * NX, x, sizeof x);
-        if (FR && fc[FL_DISTURBANCE] != 0.0 && fl_forces(fc, rtab, t_next, FR + 6 * (k + 1))) {
+        if (forced && (FR || G) && fl_forces(fc, rtab, t_next, FR ? FR + 6 * (k + 1) : Fm)) {
             status = FL_STATUS_NO_TABLE_ROW; *kstop = k + 1; break;
+        }
+        if (G) {
+            fl_monitors(fc, s, t_next, x, u, forced ? (FR ? FR + 6 * (k + 1) : Fm) : NULL, G + nm * (k + 1));
+            if (fl_event(fc, G, G + nm * k, G + nm * (k + 1))) { status = FL_STATUS_EVENT; *kstop = k + 1; break; }
         }
     }
     *nsaved = (status ? *kstop : n_int) + 1;
+    if (status == FL_STATUS_REFUSED && *kstop == 0) *nsaved = 1;
     return status;
 }
 
-/* fly(x0, fctx, ctx, noise, rtab, T, X, U, FR) -> (status, k_stop, n_saved, n_rhs);
-   noise (n_int x NX), rtab (n_table x 6) and FR may be None where the flight has none. */
+/* fly(x0, fctx, ctx, noise, rtab, T, X, U, FR, G) -> (status, k_stop, n_saved, n_rhs);
+   noise (n_int x NX), rtab (n_table x 6), FR and G ((n_int + 1) x n_monitors) may be None where
+   the flight has none. */
 static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer b[9];
-    int have[9] = {0}, i, status = 0;
+    Py_buffer b[10];
+    int have[10] = {0}, i, status = 0;
     ctx_t s;
-    Py_ssize_t n_int, kstop = 0, nsaved = 0, need[9];
+    Py_ssize_t n_int, kstop = 0, nsaved = 0, need[10];
     long nrhs = 0;
-    const char *names[9] = {"x0", "fctx", "ctx", "noise", "rtab", "T", "X", "U", "FR"};
-    if (nargs != 9) { PyErr_SetString(PyExc_TypeError, "fly: 9 arguments"); return NULL; }
+    const char *names[10] = {"x0", "fctx", "ctx", "noise", "rtab", "T", "X", "U", "FR", "G"};
+    if (nargs != 10) { PyErr_SetString(PyExc_TypeError, "fly: 10 arguments"); return NULL; }
     if (getbuf(args[1], &b[1], 0, FL_STD + NX, "fctx")) return NULL;
     have[1] = 1;
     n_int = (Py_ssize_t)((const double *)b[1].buf)[FL_N_INT];
     need[0] = NX; need[2] = 1; need[3] = n_int * NX; need[4] = 6 * (Py_ssize_t)((const double *)b[1].buf)[FL_N_TABLE];
     need[5] = n_int + 1; need[6] = (n_int + 1) * NX; need[7] = n_int * NU; need[8] = 6 * (n_int + 1);
-    for (i = 0; i < 9; i++) {
+    need[9] = (n_int + 1) * (Py_ssize_t)((const double *)b[1].buf)[FL_N_MONITORS];
+    for (i = 0; i < 10; i++) {
         if (i == 1 || args[i] == Py_None) continue;
         if (getbuf(args[i], &b[i], i >= 5, need[i] > 0 ? need[i] : 1, names[i])) goto fail;
         have[i] = 1;
     }
     if (!have[0] || !have[2] || !have[5] || !have[6] || !have[7]
         || (((const double *)b[1].buf)[FL_NOISE] != 0.0 && !have[3])
-        || (((const double *)b[1].buf)[FL_N_TABLE] > 0 && !have[4])) {
-        PyErr_SetString(PyExc_TypeError, "fly: x0, ctx, T, X, U are required, and noise / rtab where the context has them");
+        || (((const double *)b[1].buf)[FL_N_TABLE] > 0 && !have[4])
+        || (((const double *)b[1].buf)[FL_N_MONITORS] > 0 && !have[9])) {
+        PyErr_SetString(PyExc_TypeError, "fly: x0, ctx, T, X, U are required, and noise / rtab / G where the context has them");
         goto fail;
     }
     if (parse_ctx((const double *)b[2].buf, b[2].len / 8, &s)) {
-        for (i = 0; i < 9; i++) if (have[i]) PyBuffer_Release(&b[i]);
+        for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
         return bad_ctx();
     }
     {
@@ -215,70 +283,75 @@ static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         Py_BEGIN_ALLOW_THREADS
         status = fly_one((const double *)b[0].buf, fc, &s, have[3] ? (const double *)b[3].buf : NULL,
                          have[4] ? (const double *)b[4].buf : NULL, (double *)b[5].buf, (double *)b[6].buf,
-                         (double *)b[7].buf, have[8] ? (double *)b[8].buf : NULL, &kstop, &nsaved, &nrhs);
+                         (double *)b[7].buf, have[8] ? (double *)b[8].buf : NULL, have[9] ? (double *)b[9].buf : NULL,
+                         &kstop, &nsaved, &nrhs);
         Py_END_ALLOW_THREADS
     }
-    for (i = 0; i < 9; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
     return Py_BuildValue("(innl)", status, kstop, nsaved, nrhs);
 fail:
-    for (i = 0; i < 9; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
     return NULL;
 }
 
-/* fly_batch(X0, FCTX, ctx, NOISE, RTAB, T, X, U, FR, OUT, cap, nf, nthreads): N flights, flight i
-   with x0 = X0[i], its context FCTX[i] (nf doubles each), its noise NOISE[i] (cap x NX), its table
-   RTAB[i] (n_table_max x 6, the stride given by the context of each... see below), writing
-   T[i] (cap + 1), X[i] ((cap + 1) x NX), U[i] (cap x NU), FR[i] ((cap + 1) x 6) and
-   OUT[i] = (status, k_stop, n_saved, n_rhs). cap: the largest n_int of the batch; the random
-   tables have rows of 6 and a common stride ntab (the largest n_table), passed as RTAB's
-   length / (6 N). One flight per OpenMP task (omp_owner decides, as for control_batch). */
+/* fly_batch(X0, FCTX, ctx, NOISE, RTAB, T, X, U, FR, G, OUT, cap, nf, nthreads): N flights,
+   flight i with x0 = X0[i], its context FCTX[i] (nf doubles each), its noise NOISE[i] (cap x NX)
+   and its random force table RTAB[i] (ntab x 6; ntab, the largest n_table of the batch, is
+   RTAB's length / (6 N)), writing T[i] (cap + 1), X[i] ((cap + 1) x NX), U[i] (cap x NU),
+   FR[i] ((cap + 1) x 6), G[i] ((cap + 1) x n_monitors; every flight has the same monitors) and
+   OUT[i] = (status, k_stop, n_saved, n_rhs). cap: the largest n_int of the batch. One flight per
+   OpenMP task (omp_owner decides, as for control_batch). */
 static PyObject *py_fly_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer b[10];
-    int have[10] = {0}, i, nthreads;
+    Py_buffer b[11];
+    int have[11] = {0}, i, nthreads;
     ctx_t s;
-    Py_ssize_t N, cap, nf, ntab = 0, f;
-    const char *names[10] = {"X0", "FCTX", "ctx", "NOISE", "RTAB", "T", "X", "U", "FR", "OUT"};
-    if (nargs != 13) { PyErr_SetString(PyExc_TypeError, "fly_batch: 13 arguments"); return NULL; }
-    cap = PyLong_AsSsize_t(args[10]);
-    nf = PyLong_AsSsize_t(args[11]);
-    nthreads = (int)PyLong_AsLong(args[12]);
+    Py_ssize_t N, cap, nf, ntab = 0, f, nm;
+    const char *names[11] = {"X0", "FCTX", "ctx", "NOISE", "RTAB", "T", "X", "U", "FR", "G", "OUT"};
+    if (nargs != 14) { PyErr_SetString(PyExc_TypeError, "fly_batch: 14 arguments"); return NULL; }
+    cap = PyLong_AsSsize_t(args[11]);
+    nf = PyLong_AsSsize_t(args[12]);
+    nthreads = (int)PyLong_AsLong(args[13]);
     if (PyErr_Occurred()) return NULL;
     if (nf < FL_STD + NX || cap < 1) { PyErr_SetString(PyExc_ValueError, "fly_batch: bad cap or context size"); return NULL; }
     if (getbuf(args[0], &b[0], 0, NX, "X0")) return NULL;
     have[0] = 1;
     N = b[0].len / (8 * NX);
+    if (getbuf(args[1], &b[1], 0, N * nf, "FCTX")) goto fail;
+    have[1] = 1;
+    nm = (Py_ssize_t)((const double *)b[1].buf)[FL_N_MONITORS];
     {
-        Py_ssize_t need[10] = {0, N * nf, 1, N * cap * NX, 6 * N, N * (cap + 1), N * (cap + 1) * NX,
-                               N * cap * NU, N * (cap + 1) * 6, 4 * N};
-        for (i = 1; i < 10; i++) {
+        Py_ssize_t need[11] = {0, N * nf, 1, N * cap * NX, 6 * N, N * (cap + 1), N * (cap + 1) * NX,
+                               N * cap * NU, N * (cap + 1) * 6, N * (cap + 1) * (nm > 0 ? nm : 1), 4 * N};
+        for (i = 2; i < 11; i++) {
             if (args[i] == Py_None) continue;
             if (getbuf(args[i], &b[i], i >= 5, need[i], names[i])) goto fail;
             have[i] = 1;
         }
     }
-    if (!have[1] || !have[2] || !have[5] || !have[6] || !have[7] || !have[9]) {
-        PyErr_SetString(PyExc_TypeError, "fly_batch: X0, FCTX, ctx, T, X, U, OUT are required");
+    if (!have[1] || !have[2] || !have[5] || !have[6] || !have[7] || !have[10] || (nm > 0 && !have[9])) {
+        PyErr_SetString(PyExc_TypeError, "fly_batch: X0, FCTX, ctx, T, X, U, OUT are required, and G with monitors");
         goto fail;
     }
     if (have[4]) ntab = b[4].len / (8 * 6 * N);
     for (f = 0; f < N; f++) {
         const double *fc = (const double *)b[1].buf + f * nf;
         if (fc[FL_N_INT] > cap || fc[FL_N_INT] < 1 || (fc[FL_NOISE] != 0.0 && !have[3])
-            || (fc[FL_N_TABLE] > 0 && (!have[4] || fc[FL_N_TABLE] > ntab))) {
+            || (fc[FL_N_TABLE] > 0 && (!have[4] || fc[FL_N_TABLE] > ntab)) || fc[FL_N_MONITORS] != (double)nm) {
             PyErr_Format(PyExc_ValueError, "fly_batch: flight %zd's context does not fit the buffers", f);
             goto fail;
         }
     }
     if (parse_ctx((const double *)b[2].buf, b[2].len / 8, &s)) {
-        for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
+        for (i = 0; i < 11; i++) if (have[i]) PyBuffer_Release(&b[i]);
         return bad_ctx();
     }
     {
         const double *X0 = (const double *)b[0].buf, *FC = (const double *)b[1].buf;
         const double *NOISE = have[3] ? (const double *)b[3].buf : NULL, *RT = have[4] ? (const double *)b[4].buf : NULL;
         double *TT = (double *)b[5].buf, *XX = (double *)b[6].buf, *UU = (double *)b[7].buf;
-        double *FR = have[8] ? (double *)b[8].buf : NULL, *OUT = (double *)b[9].buf;
+        double *FR = have[8] ? (double *)b[8].buf : NULL, *GG = have[9] ? (double *)b[9].buf : NULL;
+        double *OUT = (double *)b[10].buf;
         int parallel = nthreads > 1 && N > 1;
         if (parallel) {
             long me = (long)getpid();
@@ -292,14 +365,15 @@ static PyObject *py_fly_batch(PyObject *self, PyObject *const *args, Py_ssize_t 
             long nrhs = 0;
             int st = fly_one(X0 + f * NX, FC + f * nf, &s, NOISE ? NOISE + f * cap * NX : NULL,
                              RT ? RT + f * ntab * 6 : NULL, TT + f * (cap + 1), XX + f * (cap + 1) * NX,
-                             UU + f * cap * NU, FR ? FR + f * (cap + 1) * 6 : NULL, &kstop, &nsaved, &nrhs);
+                             UU + f * cap * NU, FR ? FR + f * (cap + 1) * 6 : NULL,
+                             GG ? GG + f * (cap + 1) * nm : NULL, &kstop, &nsaved, &nrhs);
             OUT[4 * f] = st; OUT[4 * f + 1] = (double)kstop; OUT[4 * f + 2] = (double)nsaved; OUT[4 * f + 3] = (double)nrhs;
         }
         Py_END_ALLOW_THREADS
     }
-    for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    for (i = 0; i < 11; i++) if (have[i]) PyBuffer_Release(&b[i]);
     Py_RETURN_NONE;
 fail:
-    for (i = 0; i < 10; i++) if (have[i]) PyBuffer_Release(&b[i]);
+    for (i = 0; i < 11; i++) if (have[i]) PyBuffer_Release(&b[i]);
     return NULL;
 }

@@ -254,7 +254,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
 
 def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *, norm_tol, singular_margin):
     """Plan, fly in C and finish the flights of one chunk, writing their entries of ``out``."""
-    plans = [plan_flight(plant, controller, x, t_end, c) for plant, x, c in flights]
+    plans = [plan_flight(plant, controller, x, t_end, c, singular_margin=singular_margin) for plant, x, c in flights]
     m = len(plans)
     module, ctx = plans[0].module, plans[0].ctx
     cap = max(p.n_int for p in plans)
@@ -275,14 +275,19 @@ def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *,
     X = np.empty((m, cap + 1, 19))
     U = np.empty((m, cap, 4))
     FR = np.zeros((m, cap + 1, 6)) if any(forced) else None
+    nm = plans[0].n_monitors
+    if any(p.n_monitors != nm for p in plans):
+        raise InvalidInputError("the flights of a batch must have the same monitors (the same kind of plant)")
+    G = np.empty((m, cap + 1, nm)) if nm else None
     OUT = np.empty((m, 4))
-    module.fly_batch(X0, FC, ctx, NOISE, RTAB, T, X, U, FR, OUT, cap, nf, threads)
+    module.fly_batch(X0, FC, ctx, NOISE, RTAB, T, X, U, FR, G, OUT, cap, nf, threads)
     ref = base.reference
     for i, p in enumerate(plans):
         fr = FR[i] if forced[i] else None
         code, k_stop, n_saved, n_rhs = (int(v) for v in OUT[i])
         Ti, Xi, Ui, status, message, t_stop, n_steps, _, _ = finish_flight(
-            p, code, k_stop, n_saved, n_rhs, T[i], X[i], U[i], fr, norm_tol=norm_tol, singular_margin=singular_margin)
+            p, code, k_stop, n_saved, n_rhs, T[i], X[i], U[i], fr, None if G is None else G[i], norm_tol=norm_tol,
+            singular_margin=singular_margin)
         j = offset + i
         out["status"].append(status)
         out["message"].append(message)

@@ -27,12 +27,13 @@ import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
 from hierlin.control.baselines import SampledDataController
+from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.linearizing import LinearizingController
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
-from hierlin.sim.sampled import held_inputs, held_noise_std, run_sampled
+from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
@@ -117,7 +118,8 @@ class FlightPlan:
     """One flight packed for the C loop: the context vector, the noise draws, the random force
     table, and what the Python side needs to finish it (internal to the compiled flights)."""
 
-    __slots__ = ("plant", "controller", "x0", "t_end", "sampling", "fc", "noise", "table", "n_int", "module", "ctx")
+    __slots__ = ("plant", "controller", "x0", "t_end", "sampling", "fc", "noise", "table", "n_int", "module", "ctx",
+                 "n_monitors")
 
     def __init__(self, **kw):
         for k, v in kw.items():
@@ -142,7 +144,27 @@ def _packed_params(P) -> np.ndarray:
     return np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
 
 
-def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
+def _c_monitors(plant, controller, kind):
+    """(controller monitors, tension) of the flight context when C can compute every monitor
+    of the run's Watch (the shipped controllers on the quad-load or their own system), else
+    None: the Watch then computes them from the samples."""
+    ctl = type(controller)
+    if ctl is SampledDataController:
+        mode = 0  # no monitors of its own
+    elif ctl is HierarchicalController:
+        mode = 2
+    elif ctl is LinearizingController:
+        mode = 1
+    else:
+        return None
+    if kind == _QUADLOAD and type(plant) is QuadLoad:
+        return mode, 1
+    if hasattr(plant, "monitor_specs") and tuple(plant.monitor_specs()):
+        return None
+    return mode, 0
+
+
+def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) -> FlightPlan:
     """Pack one flight (see :class:`FlightPlan`); raises InvalidInputError where
     :func:`held_compiled_unavailable` or the Python loop would refuse it.
 
@@ -150,6 +172,8 @@ def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
     ----------
     plant, controller, x0, t_end, sampling
         As for :func:`run_held_compiled`.
+    singular_margin : float
+        The run's margin (the C loop stops at the first period whose monitors meet an event).
 
     Returns
     -------
@@ -173,9 +197,15 @@ def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
     fc[L["plant"]] = kind
     if kind == _QUADLOAD:
         fc[L["params"]:L["params"] + FLIGHT_N_PARAMS] = _packed_params(plant.params)
-    if substeps and isinstance(controller.model, QuadLoad):  # the prediction's model, as Python's
+    if isinstance(base.model if hasattr(base, "model") else None, QuadLoad):  # the prediction's model, N1, thrust
         fc[L["model"]] = 1.0
-        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = _packed_params(controller.model.params)
+        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = _packed_params(base.model.params)
+    n_monitors = 0
+    monitors = _c_monitors(plant, controller, kind)
+    if monitors is not None:
+        n_monitors = len(Watch(plant, controller).specs)
+        fc[L["monitors"]], fc[L["tension"]] = monitors
+        fc[L["n_monitors"]], fc[L["margin"]] = n_monitors, singular_margin
     noise = None
     if std is not None:
         fc[L["noise"]] = 1.0
@@ -203,13 +233,14 @@ def plan_flight(plant, controller, x0, t_end, sampling) -> FlightPlan:
         fc[L["substeps"]], fc[L["h_pred"]] = substeps, controller.prediction_step
         fc[L["weights"]:L["weights"] + substeps + 1] = controller.weights
     return FlightPlan(plant=plant, controller=controller, x0=x0, t_end=float(t_end), sampling=sampling, fc=fc,
-                      noise=noise, table=table, n_int=n_int, module=module, ctx=ctx)
+                      noise=noise, table=table, n_int=n_int, module=module, ctx=ctx, n_monitors=n_monitors)
 
 
-def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, *, norm_tol, singular_margin,
-                  progress=False):
+def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G=None, *, norm_tol,
+                  singular_margin, progress=False):
     """The run's result from what the C loop returned (see the module docstring): the
-    Watch's checks over every control period, and the Python loop from the instant before the
+    Watch's checks over every control period (on the monitors the C loop computed, ``G``, or
+    else computed here from the samples), and the Python loop from the instant before the
     first event (or where the C loop stopped).
 
     Returns
@@ -223,7 +254,7 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, *
                            "(a bug of hierlin.sim.flight: please report it)")
     n = int(n_saved)
     T, X = T[:n], X[:n]
-    n_u = n - 1 if code is FlightStatus.COMPLETED or code is FlightStatus.REFUSED else n
+    n_u = n if code is FlightStatus.NONFINITE_STATE else n - 1  # its last period's input was applied
     U = U[:n_u]
     dt = 1.0 / sampling.control_rate
     python = dict(norm_tol=norm_tol, singular_margin=singular_margin, progress=progress)
@@ -236,8 +267,11 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, *
         plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=forces)
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
                   plant_monitor=plant_monitor)
-    Uc = U[np.maximum(np.arange(n) - 1, 0)]  # the input held over the period ending at each sample
-    G = watch.values_batch(T, X, Uc)
+    if G is not None and plan.n_monitors:
+        G = G[:n]
+    else:
+        Uc = U[np.maximum(np.arange(n) - 1, 0)]  # the input held over the period ending at each sample
+        G = watch.values_batch(T, X, Uc)
     if watch.check_start(0.0, X[0], G[0]) is not None:
         return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
     e = watch.first_event(G, X)
@@ -249,7 +283,7 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, *
         if bar is not None:
             bar.update(t_end)
             bar.close()
-        return (T.copy(), X.copy(), held_inputs(list(U), n, U.shape[1]), Status.COMPLETED,
+        return (T.copy(), X.copy(), np.concatenate([U, U[-1:]]), Status.COMPLETED,
                 f"completed the run to t = {t_end:g} s", float(t_end), n - 1, int(n_rhs), h)
     if j == 0:
         return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
@@ -294,12 +328,14 @@ def run_held_compiled(plant, controller, x0, t_end, sampling, *, norm_tol, singu
         Where the compiled flight cannot fly the case (the reason of
         :func:`held_compiled_unavailable`) or the Python loop would refuse it.
     """
-    plan = plan_flight(plant, controller, x0, t_end, sampling)
+    plan = plan_flight(plant, controller, x0, t_end, sampling, singular_margin=singular_margin)
     n_int, n_x = plan.n_int, plan.x0.size
     T = np.empty(n_int + 1)
     X = np.empty((n_int + 1, n_x))
     U = np.empty((n_int, int(plan.plant.input_dim)))
     FR = np.zeros((n_int + 1, 6)) if plan.sampling.disturbance is not None else None
-    code, k_stop, n_saved, n_rhs = plan.module.fly(plan.x0, plan.fc, plan.ctx, plan.noise, plan.table, T, X, U, FR)
-    return finish_flight(plan, code, k_stop, n_saved, n_rhs, T, X, U, FR, norm_tol=norm_tol,
+    G = np.empty((n_int + 1, plan.n_monitors)) if plan.n_monitors else None
+    code, k_stop, n_saved, n_rhs = plan.module.fly(plan.x0, plan.fc, plan.ctx, plan.noise, plan.table, T, X, U, FR,
+                                                   G)
+    return finish_flight(plan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G, norm_tol=norm_tol,
                          singular_margin=singular_margin, progress=progress)
