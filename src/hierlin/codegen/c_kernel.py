@@ -610,6 +610,25 @@ def _traced_function(signature: str, build) -> str:
     return "\n".join([signature, "{", *lines, *body, "}"]) + "\n"
 
 
+def _nonzero(v) -> bool:
+    """Whether a component is not the integer 0 that the fields write for "vanishes identically"."""
+    return isinstance(v, _Traced) or not (isinstance(v, int) and v == 0)
+
+
+def _sum_nonzero(terms):
+    """The terms' sum in Python's order, without the identically-zero ones: a term 0 * u or a
+    + 0 changes no value (u is finite where the plant is called; only the sign of a zero
+    result could differ, and -0.0 == 0.0), so the C skips them (61 of the 76 products of
+    f0 + g u)."""
+    kept = [t for t in terms if _nonzero(t)]
+    if not kept:
+        return 0.0
+    out = kept[0]
+    for t in kept[1:]:
+        out = out + t
+    return out
+
+
 _QUADLOAD_PLANT_C = []
 
 
@@ -641,9 +660,8 @@ def quadload_plant_c_source() -> str:
         xs = [var(f"x[{i}]") for i in range(len(QUADLOAD_STATE_NAMES))]
         us = [var(f"u[{i}]") for i in range(4)]
         f0, g = control_affine_fields(xs, constants=consts)
-        free = [f0[i] + g[0][i] * us[0] + g[1][i] * us[1] + g[2][i] * us[2] + g[3][i] * us[3]
-                for i in range(len(xs))]
-        return xs, consts, free
+        return xs, consts, [_sum_nonzero([f0[i]] + [g[k][i] * us[k] if _nonzero(g[k][i]) else 0 for k in range(4)])
+                            for i in range(len(xs))]
 
     def free(var, lines):
         return fields(var)[2]
@@ -652,7 +670,7 @@ def quadload_plant_c_source() -> str:
         xs, consts, out = fields(var)
         F = [var(f"F[{i}]") for i in range(6)]
         ext = force_fields(xs, F[0:3], F[3:6], consts)
-        return [o + (e if isinstance(e, _Traced) else float(e)) for o, e in zip(out, ext)]
+        return [_sum_nonzero([o, e]) for o, e in zip(out, ext)]
 
     text = (_traced_function("static void hl_quadload(const double *restrict pp, const double *restrict x, "
                              "const double *restrict u, double *restrict xdot)", free)
