@@ -293,6 +293,7 @@ def test_batch_shared_conditions_and_seeds(saddle):
     (dict(nthreads=1.5), "nthreads"),
     (dict(singular_margin=2.0), "singular_margin"),
     (dict(x0=np.zeros((0, 19))), "at least one flight"),
+    (dict(trajectories="yes"), "trajectories must be True or False"),
 ])
 def test_batch_bad_inputs(saddle, kwargs, match):
     args = dict(x0=np.tile(hl.paper_initial_state(), (2, 1)), t_end=0.1,

@@ -21,6 +21,7 @@ from hierlin.control.linearizing import Diagnostics, LinearizingController
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
 from hierlin.sim.api import SimulationResult, Status, simulate
+from hierlin.sim.batch import BatchResult, simulate_batch
 from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints
 from hierlin.studies.certify import Certificate, certify
 
@@ -37,7 +38,7 @@ __all__ = [
     "Hover", "Reference", "Saddle",
     "Diagnostics", "HierarchicalController", "LinearizingController",
     "SampledDataController", "GeometricController", "HoverLQR",
-    "SimulationResult", "Status", "simulate",
+    "SimulationResult", "Status", "simulate", "BatchResult", "simulate_batch",
     "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify",
     "__version__",
 ]

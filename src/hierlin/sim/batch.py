@@ -180,6 +180,9 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     if isinstance(singular_margin, bool) or not isinstance(singular_margin, (int, float, np.floating)) \
             or not 0 <= singular_margin < 1:
         raise InvalidInputError(f"singular_margin must be a number in [0, 1); got singular_margin = {singular_margin!r}")
+    for name, v in (("trajectories", trajectories), ("progress", progress)):
+        if not isinstance(v, (bool, np.bool_)):
+            raise InvalidInputError(f"{name} must be True or False; got {name} = {v!r}")
     for name, v in (("chunk", chunk), ("nthreads", nthreads)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise InvalidInputError(f"{name} must be a positive integer; got {name} = {v!r}")

@@ -23,6 +23,8 @@ here.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
@@ -114,16 +116,41 @@ def held_compiled_unavailable(plant, controller, sampling) -> str | None:
     return None
 
 
+@dataclass(frozen=True)
 class FlightPlan:
-    """One flight packed for the C loop: the context vector, the noise draws, the random force
-    table, and what the Python side needs to finish it (internal to the compiled flights)."""
+    """One flight packed for the C loop (:func:`plan_flight`): what ``fly`` reads and what
+    :func:`finish_flight` needs.
 
-    __slots__ = ("plant", "controller", "x0", "t_end", "sampling", "fc", "noise", "table", "n_int", "module", "ctx",
-                 "n_monitors")
+    Attributes
+    ----------
+    plant, controller, x0, t_end, sampling
+        The flight, as given to :func:`run_held_compiled`.
+    fc : numpy.ndarray
+        The flight context (:data:`hierlin.codegen.abi.FLIGHT_LAYOUT`).
+    noise : numpy.ndarray or None
+        The measurement noise's draws, (n_int, n).
+    table : numpy.ndarray or None
+        The random forces' table, (rows, 6), row k drawn from SeedSequence([seed, k]).
+    n_int : int
+        Control periods of the flight.
+    module, ctx
+        The controller's extension and its ctx.
+    n_monitors : int
+        Monitors the C loop computes (0: the Watch computes them from the samples).
+    """
 
-    def __init__(self, **kw):
-        for k, v in kw.items():
-            setattr(self, k, v)
+    plant: object
+    controller: object
+    x0: np.ndarray
+    t_end: float
+    sampling: SampleAndHold
+    fc: np.ndarray
+    noise: np.ndarray | None
+    table: np.ndarray | None
+    n_int: int
+    module: object
+    ctx: np.ndarray
+    n_monitors: int
 
 
 def _n_periods(t_end, dt):
@@ -243,9 +270,28 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G
     else computed here from the samples), and the Python loop from the instant before the
     first event (or where the C loop stopped).
 
+    Parameters
+    ----------
+    plan : FlightPlan
+        The flight.
+    code, k_stop, n_saved, n_rhs : int
+        What ``fly`` returned: its :class:`~hierlin.codegen.abi.FlightStatus`, the instant it
+        stopped at, the samples written, the right-hand sides evaluated.
+    T, X, U, FR : numpy.ndarray
+        The buffers ``fly`` wrote: instants, states, applied inputs, forces (None without a
+        disturbance).
+    G : numpy.ndarray, optional
+        The monitors ``fly`` computed (None: computed here).
+    norm_tol, singular_margin : float
+        As for :func:`run_held_compiled`.
+    progress : bool
+        A progress bar for the Python loop's part.
+
     Returns
     -------
-    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep) : as run_sampled.
+    tuple
+        ``(T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)``, as
+        :func:`~hierlin.sim.sampled.run_sampled` returns it.
     """
     plant, controller, sampling, t_end = plan.plant, plan.controller, plan.sampling, plan.t_end
     code = FlightStatus(int(code))
