@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hierlin.codegen.abi import FLIGHT_LAYOUT
 from hierlin.control.baselines import SampledDataController
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
@@ -79,7 +80,7 @@ class BatchResult:
         return len(self.status)
 
 
-def flight_metrics(plant, reference, T, X, U, forces=None) -> tuple:
+def flight_metrics(plant, reference, T, X, U, forces=None, *, tension=None, ref_position=None) -> tuple:
     """(max_error, rms_error, peak_thrust, min_tension) of one flight.
 
     Parameters
@@ -93,15 +94,21 @@ def flight_metrics(plant, reference, T, X, U, forces=None) -> tuple:
         applied from sample k on).
     forces : (F_L, F_B), optional
         External forces at the samples, (K, 3) each.
+    tension : numpy.ndarray, optional
+        The tension at the samples when known already (the C loop's monitor), (K,).
+    ref_position : numpy.ndarray, optional
+        The reference's position at T when known already, (K, 3).
 
     Returns
     -------
     tuple of 4 floats
     """
-    e = np.linalg.norm(X[:, 7:10] - np.asarray(reference(T))[:, 0:3], axis=1)
-    held = U[np.maximum(np.arange(len(T)) - 1, 0)]  # the input held over the period ending at each sample
-    tension = plant.monitor_values(T, X, held, forces=forces)[:, 0]
-    return float(e.max()), float(np.sqrt(np.mean(e * e))), float(U[:, 0].max()), float(tension.min())
+    r = np.asarray(reference(T))[:, 0:3] if ref_position is None else ref_position
+    e = np.linalg.norm(X[:, 7:10] - r, axis=1)
+    if tension is None:
+        held = U[np.maximum(np.arange(len(T)) - 1, 0)]  # the input held over the period ending at each sample
+        tension = plant.monitor_values(T, X, held, forces=forces)[:, 0]
+    return float(e.max()), float(np.sqrt(np.mean(e * e))), float(U[:, 0].max()), float(np.min(tension))
 
 
 def _per_flight(name, value, n, kind, make=None):
@@ -285,6 +292,7 @@ def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *,
     OUT = np.empty((m, 4))
     module.fly_batch(X0, FC, ctx, NOISE, RTAB, T, X, U, FR, G, OUT, cap, nf, threads)
     ref = base.reference
+    ref_T, ref_R = np.zeros(0), np.zeros((0, 3))
     for i, p in enumerate(plans):
         fr = FR[i] if forced[i] else None
         code, k_stop, n_saved, n_rhs = (int(v) for v in OUT[i])
@@ -302,7 +310,12 @@ def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *,
             else:  # the Python loop flew on past the C loop's stop: its forces, from the conditions
                 pairs = [p.sampling.disturbance.forces(float(s)) for s in Ti]
                 forces = (np.array([a for a, _ in pairs]), np.array([b for _, b in pairs]))
+        known = len(Ti) <= n_saved and G is not None and p.fc[FLIGHT_LAYOUT["tension"]]
+        tension = G[i, :len(Ti), -1] if known else None  # the C loop's (equal to the Python one to 1e-12)
+        if len(Ti) > len(ref_T) or not np.array_equal(ref_T[:len(Ti)], Ti):  # flights share their instants
+            ref_T, ref_R = Ti, np.asarray(ref(Ti))[:, 0:3]
         (out["max_error"][j], out["rms_error"][j], out["peak_thrust"][j],
-         out["min_tension"][j]) = flight_metrics(p.plant, ref, Ti, Xi, Ui, forces)
+         out["min_tension"][j]) = flight_metrics(p.plant, ref, Ti, Xi, Ui, forces, tension=tension,
+                                                 ref_position=ref_R[:len(Ti)])
         if trajs is not None:
             trajs.append((Ti, Xi, Ui))
