@@ -154,6 +154,13 @@ def test_norm_drift(saddle):
     assert a[3] is hl.Status.NORM_DRIFT and 0 < a[5] < 1.0
 
 
+def test_a_monitor_below_the_margin(saddle):
+    """singular_margin = 0.5: a monitor that falls to half its initial magnitude ends the run
+    (the margin test of the Watch, in C and in Python alike)."""
+    a, _ = both(MODEL, saddle, hl.paper_initial_state(), 3.0, SampleAndHold(100.0), singular_margin=0.5)
+    assert a[3] is not hl.Status.COMPLETED and "below singular_margin" in a[4]
+
+
 def test_controller_refusal_mid_run(saddle):
     """A 0.5 Hz hold over 2 s RK4 steps (norm and margin checks off) drives the law to an input
     beyond its bound at t = 4 s: the kernel refuses the state, the Python loop names it."""
