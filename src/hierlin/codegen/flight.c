@@ -359,6 +359,7 @@ static PyObject *py_fly_batch(PyObject *self, PyObject *const *args, Py_ssize_t 
             else if (omp_owner != me) parallel = 0;
         }
         Py_BEGIN_ALLOW_THREADS
+        if (nthreads < 1) nthreads = 1;
         #pragma omp parallel for schedule(dynamic, 1) num_threads(nthreads) if (parallel)
         for (f = 0; f < N; f++) {
             Py_ssize_t kstop = 0, nsaved = 0;
