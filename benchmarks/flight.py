@@ -15,7 +15,9 @@ table). Benchmarks are not tests: the tests check correctness only.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import os
+import pstats
 import platform
 import time
 
@@ -91,6 +93,18 @@ def main():
     print("|---|---:|---:|")
     for name, r, ratio, _ in rows:
         print(f"| {name} | {r:,.0f} | {ratio:,.0f}x |")
+    # where a batch's time goes: the C loop (fly_batch) against the Python around it
+    for name, c in (("hierarchical law", ctrl), ("SampledDataController", sd)):
+        prof = cProfile.Profile()
+        prof.enable()
+        simulate_batch(c, X0, 21.0, conds, params=params, noise_seeds=seeds, disturbance_seeds=seeds + 10_000)
+        prof.disable()
+        st = pstats.Stats(prof).stats
+        total = max(v[3] for v in st.values())
+        in_c = sum(v[2] for k, v in st.items() if "fly_batch" in k[2])
+        print(f"\n{name} batch under cProfile: {total:.2f} s, of which the C loop (fly_batch) {in_c:.2f} s "
+              f"({100 * in_c / total:.0f} %), per flight in Python {1e3 * (total - in_c) / n:.2f} ms")
+    print(f"\nload average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":

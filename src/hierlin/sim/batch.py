@@ -13,6 +13,7 @@ at different times).
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -138,7 +139,7 @@ def _seeds(name, seeds, n):
 
 
 def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=None, disturbance_seeds=None,
-                   norm_tol=1e-6, singular_margin=1e-6, trajectories=False, nthreads=None, chunk=256,
+                   norm_tol=1e-6, singular_margin=1e-6, trajectories=False, nthreads=None, chunk=128,
                    progress=False) -> BatchResult:
     """Fly N sample-and-hold flights of one compiled controller (see the module docstring).
 
@@ -241,13 +242,26 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
                max_error=np.empty(n), rms_error=np.empty(n), peak_thrust=np.empty(n), min_tension=np.empty(n))
     trajs = [] if trajectories else None
     bar = progress_bar(progress, n, unit="flight")
+    finish = dict(norm_tol=norm_tol, singular_margin=float(singular_margin))
+    # a pipeline: while the C loop flies chunk i (in a worker thread, without the GIL), Python
+    # packs chunk i + 1 and finishes chunk i - 1 (a core would idle otherwise)
     try:
-        for lo in range(0, n, int(chunk)):
-            hi = min(n, lo + int(chunk))
-            _fly_chunk(controller, base, plans[lo:hi], lo, t_end, out, trajs, threads,
-                       norm_tol=norm_tol, singular_margin=float(singular_margin))
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            prev = None
+            for lo in range(0, n, int(chunk)):
+                packed = _pack_chunk(controller, plans[lo:min(n, lo + int(chunk))], t_end, float(singular_margin))
+                if prev is not None:
+                    prev[2].result()
+                flying = pool.submit(_run_chunk, packed, threads)
+                if prev is not None:
+                    _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
+                    if bar is not None:
+                        bar.update(len(prev[1]["plans"]))
+                prev = (lo, packed, flying)
+            prev[2].result()
+            _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
             if bar is not None:
-                bar.update(hi - lo)
+                bar.update(len(prev[1]["plans"]))
     finally:
         if bar is not None:
             bar.close()
@@ -262,15 +276,11 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
                        **arrays)
 
 
-def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *, norm_tol, singular_margin):
-    """Plan, fly in C and finish the flights of one chunk, writing their entries of ``out``."""
+def _pack_chunk(controller, flights, t_end, singular_margin) -> dict:
+    """The plans of one chunk's flights and the buffers of its call of ``fly_batch``."""
     plans = [plan_flight(plant, controller, x, t_end, c, singular_margin=singular_margin) for plant, x, c in flights]
     m = len(plans)
-    module, ctx = plans[0].module, plans[0].ctx
     cap = max(p.n_int for p in plans)
-    nf = plans[0].fc.size
-    FC = np.stack([p.fc for p in plans])
-    X0 = np.stack([p.x0 for p in plans])
     noisy = any(p.noise is not None for p in plans)
     NOISE = np.zeros((m, cap, 19)) if noisy else None
     ntab = max((0 if p.table is None else len(p.table)) for p in plans)
@@ -281,20 +291,31 @@ def _fly_chunk(controller, base, flights, offset, t_end, out, trajs, threads, *,
         if p.table is not None:
             RTAB[i, :len(p.table)] = p.table
     forced = [p.sampling.disturbance is not None for p in plans]
-    T = np.empty((m, cap + 1))
-    X = np.empty((m, cap + 1, 19))
-    U = np.empty((m, cap, 4))
-    FR = np.zeros((m, cap + 1, 6)) if any(forced) else None
     nm = plans[0].n_monitors
     if any(p.n_monitors != nm for p in plans):
         raise InvalidInputError("the flights of a batch must have the same monitors (the same kind of plant)")
-    G = np.empty((m, cap + 1, nm)) if nm else None
-    OUT = np.empty((m, 4))
-    module.fly_batch(X0, FC, ctx, NOISE, RTAB, T, X, U, FR, G, OUT, cap, nf, threads)
+    return dict(plans=plans, forced=forced, cap=cap, X0=np.stack([p.x0 for p in plans]),
+                FC=np.stack([p.fc for p in plans]), NOISE=NOISE, RTAB=RTAB, T=np.empty((m, cap + 1)),
+                X=np.empty((m, cap + 1, 19)), U=np.empty((m, cap, 4)),
+                FR=np.zeros((m, cap + 1, 6)) if any(forced) else None,
+                G=np.empty((m, cap + 1, nm)) if nm else None, OUT=np.empty((m, 4)))
+
+
+def _run_chunk(c: dict, threads: int) -> None:
+    """The C loop over one chunk (it releases the GIL: the next chunk is packed meanwhile)."""
+    p0 = c["plans"][0]
+    p0.module.fly_batch(c["X0"], c["FC"], p0.ctx, c["NOISE"], c["RTAB"], c["T"], c["X"], c["U"], c["FR"], c["G"],
+                        c["OUT"], c["cap"], p0.fc.size, threads)
+
+
+def _finish_chunk(base, c: dict, offset, out, trajs, *, norm_tol, singular_margin) -> None:
+    """Finish the flights of one flown chunk as single flights are finished, writing their
+    entries of ``out``."""
+    T, X, U, FR, G, OUT = c["T"], c["X"], c["U"], c["FR"], c["G"], c["OUT"]
     ref = base.reference
     ref_T, ref_R = np.zeros(0), np.zeros((0, 3))
-    for i, p in enumerate(plans):
-        fr = FR[i] if forced[i] else None
+    for i, p in enumerate(c["plans"]):
+        fr = FR[i] if c["forced"][i] else None
         code, k_stop, n_saved, n_rhs = (int(v) for v in OUT[i])
         Ti, Xi, Ui, status, message, t_stop, n_steps, _, _ = finish_flight(
             p, code, k_stop, n_saved, n_rhs, T[i], X[i], U[i], fr, None if G is None else G[i], norm_tol=norm_tol,
