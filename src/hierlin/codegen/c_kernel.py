@@ -35,10 +35,10 @@ from hierlin.constraints import STATE_MAX
 from hierlin.engine.symbolic import parse_signal
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.references.c_form import ReferenceKind
-from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES
+from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES, control_affine_fields, force_fields
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
-           "reference_template", "dynamics_c_source", "c_expression", "export_c99", "taylor_enabled",
+           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "c_expression", "export_c99", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
 _TEMP = re.compile(r"x(\d+)")
@@ -544,15 +544,145 @@ def dynamics_c_source(system, n_inputs: int) -> str:
     us = [se.Symbol(f"u_in{i}") for i in range(n_inputs)]
     exprs = [d + sum((g[k] * us[i] for i, g in enumerate(system.fields) if g[k] != 0), se.Integer(0))
              for k, d in enumerate(system.drift)]
-    rep, red = se.cse(exprs)
-    lines = ["static void hl_dynamics(const double *restrict x, const double *restrict u, double *restrict xdot)", "{",
-             f"    double w[{max(1, len(rep))}];", "    (void)w;"]
-    lines += [f"    const double {SYMBOL_PREFIX}{s} = x[{i}];" for i, s in enumerate(system.states)]
-    lines += [f"    const double {SYMBOL_PREFIX}{s} = u[{i}];" for i, s in enumerate(us)]
+    inputs = [(s, f"x[{i}]") for i, s in enumerate(system.states)] + [(s, f"u[{i}]") for i, s in enumerate(us)]
+    return _straight_line("static void hl_dynamics(const double *restrict x, const double *restrict u, "
+                          "double *restrict xdot)", inputs, exprs, "xdot")
+
+
+def _straight_line(signature: str, inputs, exprs, out: str) -> str:
+    """A C function ``signature`` that reads the symbols of ``inputs`` ((symbol, C value) pairs)
+    and writes ``out[i]`` = exprs[i], after common-subexpression elimination."""
+    rep, red = se.cse(list(exprs))
+    lines = [signature, "{", f"    double w[{max(1, len(rep))}];", "    (void)w;"]
+    lines += [f"    const double {SYMBOL_PREFIX}{s} = {v};" for s, v in inputs]
     lines += [f"    w[{str(s)[1:]}] = {c_expression(e)};" for s, e in rep]
-    lines += [f"    xdot[{i}] = {c_expression(e)};" for i, e in enumerate(red)]
+    lines += [f"    {out}[{i}] = {c_expression(e)};" for i, e in enumerate(red)]
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+class _Traced:
+    """A float64 of generated C: each arithmetic operation on it (with another one, or with a
+    Python int or float) appends one C statement, in the order Python evaluates the
+    expression, so that the C rounds exactly as Python's floats do (no reassociation, and the
+    extension is built without contraction into fused multiply-adds)."""
+
+    __slots__ = ("name", "lines")
+
+    def __init__(self, name: str, lines: list):
+        self.name, self.lines = name, lines
+
+    @staticmethod
+    def _text(v) -> str:
+        if isinstance(v, _Traced):
+            return v.name
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise TypeError(f"cannot trace {type(v).__name__}")
+        return f"({float(v)!r})"
+
+    def _emit(self, a, op, b):
+        name = f"t{len(self.lines)}"
+        self.lines.append(f"    const double {name} = {self._text(a)} {op} {self._text(b)};")
+        return _Traced(name, self.lines)
+
+    def __add__(self, o): return self._emit(self, "+", o)
+    def __radd__(self, o): return self._emit(o, "+", self)
+    def __sub__(self, o): return self._emit(self, "-", o)
+    def __rsub__(self, o): return self._emit(o, "-", self)
+    def __mul__(self, o): return self._emit(self, "*", o)
+    def __rmul__(self, o): return self._emit(o, "*", self)
+    def __truediv__(self, o): return self._emit(self, "/", o)
+    def __rtruediv__(self, o): return self._emit(o, "/", self)
+
+    def __neg__(self):
+        name = f"t{len(self.lines)}"
+        self.lines.append(f"    const double {name} = -{self.name};")
+        return _Traced(name, self.lines)
+
+
+def _traced_function(signature: str, build) -> str:
+    """A C function ``signature`` whose body is traced from ``build(var, lines)``, which
+    returns the components of ``xdot`` (``var(c_value)`` makes an input)."""
+    lines: list = []
+    var = lambda text: _Traced(text, lines)
+    out = build(var, lines)
+    body = [f"    xdot[{i}] = {_Traced._text(v)};" for i, v in enumerate(out)]
+    return "\n".join([signature, "{", *lines, *body, "}"]) + "\n"
+
+
+def _nonzero(v) -> bool:
+    """Whether a component is not the integer 0 that the fields write for "vanishes identically"."""
+    return isinstance(v, _Traced) or not (isinstance(v, int) and v == 0)
+
+
+def _sum_nonzero(terms):
+    """The terms' sum in Python's order, without the identically-zero ones: a term 0 * u or a
+    + 0 changes no value (u is finite where the plant is called; only the sign of a zero
+    result could differ, and -0.0 == 0.0), so the C skips them (61 of the 76 products of
+    f0 + g u)."""
+    kept = [t for t in terms if _nonzero(t)]
+    if not kept:
+        return 0.0
+    out = kept[0]
+    for t in kept[1:]:
+        out = out + t
+    return out
+
+
+_QUADLOAD_PLANT_C = []
+
+
+def quadload_plant_c_source() -> str:
+    """C of the quad-load plant with its parameters as runtime inputs, for the compiled flight
+    (:mod:`hierlin.sim.flight`): ``hl_quadload(pp, x, u, xdot)`` = f0 + g u (as
+    :meth:`QuadLoad.dynamics_unchecked` sums it) and ``hl_quadload_forced(pp, x, u, F, xdot)``,
+    the same plus :meth:`QuadLoad.force_terms` of the external forces ``F = [F_L, F_B]`` (N,
+    world). ``pp = [m_B, m_L, l, g, J (row-major), J^-1 (row-major)]``
+    (:data:`hierlin.codegen.abi.FLIGHT_N_PARAMS` entries).
+
+    Generated from the one owner of the equations, :func:`hierlin.quadload.model.control_affine_fields`
+    and :func:`~hierlin.quadload.model.force_fields`, run on traced symbols (the constants
+    among them): the C performs the Python floats' operations in their order, so it returns
+    the Python model's numbers bit for bit.
+
+    Returns
+    -------
+    str
+    """
+    if _QUADLOAD_PLANT_C:
+        return _QUADLOAD_PLANT_C[0]
+
+    def fields(var):
+        pp = [var(f"pp[{i}]") for i in range(22)]
+        J = np.array(pp[4:13], dtype=object).reshape(3, 3)
+        Jinv = np.array(pp[13:22], dtype=object).reshape(3, 3)
+        consts = (pp[0], pp[1], pp[2], pp[3], J, Jinv)
+        xs = [var(f"x[{i}]") for i in range(len(QUADLOAD_STATE_NAMES))]
+        us = [var(f"u[{i}]") for i in range(4)]
+        f0, g = control_affine_fields(xs, constants=consts)
+        return xs, consts, [_sum_nonzero([f0[i]] + [g[k][i] * us[k] if _nonzero(g[k][i]) else 0 for k in range(4)])
+                            for i in range(len(xs))]
+
+    def free(var, lines):
+        return fields(var)[2]
+
+    def forced(var, lines):
+        xs, consts, out = fields(var)
+        F = [var(f"F[{i}]") for i in range(6)]
+        ext = force_fields(xs, F[0:3], F[3:6], consts)
+        return [_sum_nonzero([o, e]) for o, e in zip(out, ext)]
+
+    text = (_traced_function("static void hl_quadload(const double *restrict pp, const double *restrict x, "
+                             "const double *restrict u, double *restrict xdot)", free)
+            + _traced_function("static void hl_quadload_forced(const double *restrict pp, const double *restrict x, "
+                               "const double *restrict u, const double *restrict F, double *restrict xdot)", forced))
+    _QUADLOAD_PLANT_C.append(text)
+    return text
+
+
+def flight_template() -> str:
+    """The compiled sample-and-hold flight, ``flight.c`` (package data)."""
+    return resources.files("hierlin.codegen").joinpath("flight.c").read_text(encoding="utf-8")
 
 
 def _c_array(name: str, values) -> str:
