@@ -145,3 +145,33 @@ def test_the_default_falls_back_to_the_scipy_loop_where_the_compiled_one_cannot_
         assert a.status is b.status
     with pytest.raises(hl.InvalidInputError, match="'auto', 'python' or 'compiled'"):
         hl.simulate(MODEL, cases[0][1], x0, 0.5, integrator="fast")
+
+
+def test_sample_and_hold_defaults_to_the_compiled_flight():
+    """control_rate with noise, limits, forces and a 20 % heavier load: flown in C by default,
+    the Python RK4 loop's samples to rounding (the same operations in another order: 1e-12 of
+    the state's scale over 2 s at 100 Hz, measured ~1e-14), the same status; a baseline falls
+    back to the Python loop, and integrator='compiled' refuses it with the reason."""
+    from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
+
+    ref = hl.Saddle(7.0)
+    ctrl = hl.HierarchicalController(MODEL, ref, backend="compiled")
+    plant = hl.QuadLoad(hl.QuadLoadParams(m_L=1.2 * P.m_L))
+    x0 = reference_state(ref, 0.0, P, offset=(0.05, 0.0, -0.05))
+    sampling = SampleAndHold(100.0, limits=ActuatorLimits(f_max=6.0, M_max=(0.05, 0.05, 0.02)),
+                             noise=MeasurementNoise(position=1e-3, velocity=1e-3, seed=4),
+                             disturbance=Disturbance(load=(0.01, 0.0, 0.0), random_load=0.005, seed=2))
+    a = hl.simulate(plant, ctrl, x0, 2.0, sampling=sampling, integrator="python")
+    b = hl.simulate(plant, ctrl, x0, 2.0, sampling=sampling)
+    assert b.settings["integrator"] == "sample-and-hold RK4, compiled"
+    assert a.settings["integrator"] == "sample-and-hold RK4"
+    assert a.status is b.status and a.t_final == b.t_final
+    np.testing.assert_array_equal(a.t, b.t)
+    scale = 1.0 + np.abs(a.x).max(axis=0)
+    assert np.max(np.abs(b.x - a.x) / scale) <= 1e-12
+    np.testing.assert_allclose(b.u, a.u, rtol=1e-12, atol=1e-12)
+    geo = hl.GeometricController(MODEL, ref)
+    c = hl.simulate(MODEL, geo, x0, 0.2, control_rate=100.0)
+    assert c.settings["integrator"] == "sample-and-hold RK4"
+    with pytest.raises(hl.InvalidInputError, match="integrator='compiled'.*GeometricController"):
+        hl.simulate(MODEL, geo, x0, 0.2, control_rate=100.0, integrator="compiled")

@@ -18,6 +18,7 @@ from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import compiled_unavailable, run_compiled
 from hierlin.sim.conditions import MujocoOptions, SampleAndHold, Solver, positive_number
+from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
 from hierlin.sim.mujoco import run_mujoco
 from hierlin.sim.ode import run_ode, sample_segments
 from hierlin.sim.result import SimulationResult, linear_response, make_result
@@ -84,6 +85,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     mujoco : MujocoOptions, optional
         With ``plant="mujoco"`` (shorthand: ``timestep``).
     integrator : {"auto", "python", "compiled"}
+        Sample-and-hold (``sampling``): "auto" flies it in C (:mod:`hierlin.sim.flight`: the
+        same statuses and samples as the Python RK4 loop, to rounding) wherever
+        :func:`hierlin.sim.flight.held_compiled_unavailable` allows (a compiled linearizing
+        controller or a SampledDataController of one, on a QuadLoad of any parameters or the
+        controller's own system), "python" the Python loop, "compiled" refuses otherwise.
         Continuous control: "auto" (default) the compiled loop where it can fly the case (a
         controller with a compiled kernel, a reference with a C form, the controller's own
         plant, DOP853; :func:`hierlin.sim.compiled.compiled_unavailable` says why not), else
@@ -178,14 +184,16 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                 f"sample-and-hold over t_end = {t_end:g} s needs about {work:.3g} RK4 substeps (at most "
                 f"max_substep = {sampling.max_substep:g} s each), more than {MAX_SUBSTEPS:.0e}: shorten "
                 "t_end or raise max_substep")
-        if integrator == "compiled":
-            raise InvalidInputError("integrator='compiled' runs continuous control; sample-and-hold "
-                                    "(control_rate, ...) runs in the RK4 loop: leave integrator='python'")
-        T, X, U, status, message, t_stop, n_steps, n_rhs, h = run_sampled(
+        why = held_compiled_unavailable(model, controller, sampling)
+        if integrator == "compiled" and why:
+            raise InvalidInputError(f"integrator='compiled': {why}")
+        loop = run_held_compiled if (integrator != "python" and why is None) else run_sampled
+        T, X, U, status, message, t_stop, n_steps, n_rhs, h = loop(
             model, controller, x0, t_end, sampling, norm_tol=norm_tol, singular_margin=singular_margin,
             progress=progress)
         base.update({"method": "RK4", "rtol": None, "atol": None, "max_step": sampling.max_substep, "dt": None,
-                     "singular_margin": singular_margin, "integrator": "sample-and-hold RK4",
+                     "singular_margin": singular_margin,
+                     "integrator": "sample-and-hold RK4" + (", compiled" if loop is run_held_compiled else ""),
                      "control_rate_hz": sampling.control_rate, "substep": h,
                      "delay": sampling.delay_periods / sampling.control_rate,
                      "limits": None if sampling.limits is None else repr(sampling.limits),
