@@ -53,12 +53,12 @@ def test_stream_resume_and_foreign_streams(tmp_path):
     calls = []
     import hierlin.studies.montecarlo as mc
 
-    real = mc.run_sample
-    mc.run_sample = lambda *a: calls.append(a[1]) or real(*a)
+    real = mc.run_samples
+    mc.run_samples = lambda *a: calls.extend(a[1]) or real(*a)
     try:
         again = monte_carlo(QUICK, 3, seed=5, executor="serial", stream=stream, resume=True)
     finally:
-        mc.run_sample = real
+        mc.run_samples = real
     assert again == full and calls == [1, 2]  # sample 0 was read back, not run again
     assert stream.read_text().splitlines()[1:] == lines[1:]  # the cut line was cut off first
     with pytest.raises(InvalidInputError, match="started with seed = 5"):
@@ -80,15 +80,15 @@ def test_bad_seed_and_counts():
             monte_carlo(QUICK, 2, **kw)
 
 
-def _dies_on_sample_1(spec_d, i, entropy):
-    """A worker that dies (as if killed) whenever it runs sample 1."""
+def _dies_on_sample_1(spec_d, indices, entropy, nthreads=None):
+    """A worker that dies (as if killed) whenever its chunk holds sample 1."""
     import os
 
-    from hierlin.studies.montecarlo import _REAL_RUN_SAMPLE
+    from hierlin.studies.montecarlo import _REAL_RUN_SAMPLES
 
-    if i == 1:
+    if 1 in indices:
         os._exit(9)
-    return _REAL_RUN_SAMPLE(spec_d, i, entropy)
+    return _REAL_RUN_SAMPLES(spec_d, indices, entropy, nthreads)
 
 
 def test_a_sample_that_always_kills_its_worker_is_given_up_after_the_retries(tmp_path, monkeypatch):
@@ -98,10 +98,37 @@ def test_a_sample_that_always_kills_its_worker_is_given_up_after_the_retries(tmp
     import hierlin.studies.montecarlo as mc
     from hierlin.errors import HierlinError
 
-    monkeypatch.setattr(mc, "_REAL_RUN_SAMPLE", mc.run_sample, raising=False)
-    monkeypatch.setattr(mc, "run_sample", _dies_on_sample_1)
+    monkeypatch.setattr(mc, "_REAL_RUN_SAMPLES", mc.run_samples, raising=False)
+    monkeypatch.setattr(mc, "run_samples", _dies_on_sample_1)
     stream = tmp_path / "s.jsonl"
     with pytest.raises(HierlinError, match=r"samples \[1\] lost their worker process 2 times when run alone"):
         monte_carlo(QUICK, 4, seed=3, executor="local", workers=2, retries=1, stream=stream)
     kept = sorted(json.loads(line)["i"] for line in stream.read_text().splitlines()[1:])
     assert kept == [0, 2, 3]  # its neighbours in the pool were run again, not given up
+
+
+def test_a_row_does_not_depend_on_its_batch_nor_on_the_loop():
+    """The samples flown in one batch, in batches of other sizes, one at a time, and one at a
+    time through simulate() on the Python RK4 loop: the same rows (the batch bit for bit; the
+    Python loop to rounding, 1e-12 of the errors' scale)."""
+    import dataclasses
+
+    import hierlin.studies.montecarlo as mc
+    from hierlin.sim.api import simulate
+
+    spec = dataclasses.replace(SPEC, t_end=1.0, settle=0.5, m_L=0.2)
+    d = dataclasses.asdict(spec)
+    whole = mc.run_samples(d, [0, 1, 2, 3, 4], 9)
+    assert mc.run_samples(d, [3, 1], 9) == [whole[3], whole[1]]
+    assert [mc.run_sample(d, k, 9) for k in range(5)] == whole
+    for k in (0, 3):
+        s, params, x0, cond = mc._setup(spec, k, 9)
+        ctrl = mc.make_controller(spec.controller, mc.QuadLoad(), mc.Saddle(spec.period), rate=spec.rate)
+        res = simulate(mc.QuadLoad(params), ctrl, x0, spec.t_end, sampling=cond, integrator="python")
+        row = mc._row(spec, k, s, mc.Saddle(spec.period), res.status, res.t_final, res.t, res.x)
+        assert row["status"] == whole[k]["status"] == "completed"
+        assert row["max_error_m"] == pytest.approx(whole[k]["max_error_m"], rel=1e-12, abs=1e-14)
+        assert row["rms_error_m"] == pytest.approx(whole[k]["rms_error_m"], rel=1e-12, abs=1e-14)
+    # the seeds: SeedSequence(seed, spawn_key=(i,)) is the i-th child the old spawn gave
+    assert mc._child(9, 3).generate_state(4).tolist() == \
+        np.random.SeedSequence(9).spawn(4)[3].generate_state(4).tolist()

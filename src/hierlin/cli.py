@@ -230,14 +230,18 @@ def _cmd_montecarlo(args) -> int:
                           rate=args.rate, settle=args.t_end / 2)
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out, (MC_CSV, MC_STREAM))
+    t0 = time.perf_counter()
     rows = monte_carlo(spec, args.n, seed=args.seed, executor=args.executor, scheduler=args.scheduler,
                        progress=True, stream=stream, resume=args.resume, connect_timeout=args.connect_timeout)
+    wall = time.perf_counter() - t0
     rows_to_csv(out / MC_CSV, rows)
     stream.unlink()
     ok = [r for r in rows if r["status"] == "completed"]
     errs = np.array([r["max_error_m"] for r in ok]) if ok else np.array([np.nan])
+    flown = sum(r["t_final"] for r in rows)
     print(f"{len(ok)}/{len(rows)} completed; max load error after settling: median {np.median(errs):.4g} m, "
-          f"90th percentile {np.percentile(errs, 90):.4g} m; wrote {out / MC_CSV}")
+          f"90th percentile {np.percentile(errs, 90):.4g} m; {flown:.6g} flight-s in {wall:.3g} s "
+          f"({flown / max(wall, 1e-9):.4g} flight-s per wall-s, resumed samples included); wrote {out / MC_CSV}")
     return 0
 
 

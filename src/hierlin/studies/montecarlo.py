@@ -3,7 +3,10 @@
 Every sample i draws everything random from its own child of
 ``numpy.random.SeedSequence(seed).spawn(n)``, so a result depends only on (spec, seed, i), never
 on how the work is split: the local process pool and a Dask cluster give the same numbers,
-sample for sample. Executors: ``"local"`` (processes on all cores, the default), ``"serial"``
+sample for sample. The unit of work is a chunk of samples (:func:`run_samples`, at most
+:data:`CHUNK`): one controller, the flights in C in one batch
+(:func:`hierlin.sim.batch.simulate_batch`, a flight of a batch being the single flight bit for
+bit) where the compiled flight can fly the controller, else one simulation each. Executors: ``"local"`` (processes on all cores, the default), ``"serial"``
 and ``"dask"`` (``dask.distributed``, optional extra ``hierlin[dask]``: pass ``scheduler`` =
 an address such as ``tcp://host:8786`` or a ``distributed.Client``; an address that does not
 answer within ``connect_timeout`` seconds is an error that says so).
@@ -24,6 +27,7 @@ read back, so an interrupted and resumed run returns exactly the rows of an unin
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import numbers
 import os
@@ -42,10 +46,13 @@ from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.references.base import Saddle
 from hierlin.sim.api import simulate
-from hierlin.sim.conditions import Disturbance, MeasurementNoise
+from hierlin.sim.batch import simulate_batch
+from hierlin.sim.conditions import Disturbance, MeasurementNoise, SampleAndHold
+from hierlin.sim.flight import held_compiled_unavailable
+from hierlin.status import Status
 from hierlin.studies.factories import CONTROLLER_KINDS, controller_kind, make_controller
 
-__all__ = ["MonteCarloSpec", "draw_sample", "run_sample", "monte_carlo", "rows_to_csv", "CONTROLLERS",
+__all__ = ["MonteCarloSpec", "draw_sample", "run_sample", "run_samples", "monte_carlo", "rows_to_csv", "CONTROLLERS",
            "FIELDS", "STREAM_FORMAT"]
 
 #: The controller names (:data:`hierlin.studies.factories.CONTROLLER_KINDS`).
@@ -125,17 +132,18 @@ def draw_sample(spec: MonteCarloSpec, child: np.random.SeedSequence) -> dict:
             "noise_seed": int(rng.integers(2**31)), "force_seed": int(rng.integers(2**31))}
 
 
-def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
-    """Run sample i (a plain function of plain data, for any executor)."""
-    spec = MonteCarloSpec(**spec_dict)
-    child = np.random.SeedSequence(entropy).spawn(i + 1)[i]
-    s = draw_sample(spec, child)
+def _child(entropy: int, i: int) -> np.random.SeedSequence:
+    """Sample i's seed sequence: ``SeedSequence(entropy).spawn(i + 1)[i]``, made directly (O(1),
+    not O(i): spawning 10,000 children per sample of a large run is quadratic)."""
+    return np.random.SeedSequence(entropy, spawn_key=(i,))
+
+
+def _setup(spec: MonteCarloSpec, i: int, entropy: int):
+    """Sample i's draws and what they make: (draws, plant parameters, x0, conditions)."""
+    s = draw_sample(spec, _child(entropy, i))
     P = QuadLoadParams()
-    model = QuadLoad(P)
-    plant = QuadLoad(QuadLoadParams(m_B=P.m_B, m_L=P.m_L * s["m_L_factor"], J_B=P.J_B,
-                                    l=P.l * s["l_factor"], g=P.g))
-    ref = Saddle(spec.period)
-    x0 = reference_state(ref, 0.0, P)
+    params = QuadLoadParams(m_B=P.m_B, m_L=P.m_L * s["m_L_factor"], J_B=P.J_B, l=P.l * s["l_factor"], g=P.g)
+    x0 = reference_state(Saddle(spec.period), 0.0, P)
     a = np.array([*s["swing_axis"], 0.0])
     a = a / (np.linalg.norm(a) or 1.0)
     p = x0[13:16]
@@ -145,17 +153,93 @@ def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
     x0[16:19] -= (x0[16:19] @ x0[13:16]) * x0[13:16]
     x0[7:10] += s["d_position"]
     x0[10:13] += s["d_velocity"]
-    ctrl = make_controller(spec.controller, model, ref, rate=spec.rate)
     noise = None
     if spec.noise_position or spec.noise_attitude:
         noise = MeasurementNoise(position=spec.noise_position, attitude=spec.noise_attitude, seed=s["noise_seed"])
     dist = Disturbance(random_load=spec.force, seed=s["force_seed"]) if spec.force else None
-    res = simulate(plant, ctrl, x0, t_end=spec.t_end, control_rate=spec.rate, noise=noise, disturbance=dist)
-    e = res.tracking_error(spec.settle)
-    ok = res.ok and e.size > 0
-    return {"i": i, **s, "status": res.status.value, "t_final": float(res.t_final),
+    return s, params, x0, SampleAndHold(spec.rate, noise=noise, disturbance=dist)
+
+
+def _row(spec, i, s, reference, status, t_final, T, X) -> dict:
+    """The row of sample i from its samples: the load's position error ‖x_L - x_d‖ for t >=
+    settle (the same arithmetic for every path, so a row does not depend on which ran it)."""
+    sel = T >= spec.settle
+    e = np.linalg.norm(X[sel, 7:10] - np.asarray(reference(T[sel]))[:, 0:3], axis=1)
+    ok = status is Status.COMPLETED and e.size > 0
+    return {"i": i, **s, "status": status.value, "t_final": float(t_final),
             "max_error_m": float(e.max()) if ok else None,
             "rms_error_m": float(np.sqrt(np.mean(e**2))) if ok else None}
+
+
+@functools.lru_cache(maxsize=4)
+def _controller(kind: str, period: float, rate: float):
+    """(model, reference, controller) of a spec, made once per process (the LQR design and the
+    kernel's loading cost ~0.1 s, more than flying a chunk of samples); the controllers are
+    stateless between runs (a run resets what it needs)."""
+    model = QuadLoad(QuadLoadParams())
+    ref = Saddle(period)
+    return model, ref, make_controller(kind, model, ref, rate=rate)
+
+
+def run_samples(spec_dict: dict, indices, entropy: int, nthreads: int | None = None) -> list:
+    """Run the samples ``indices`` (a plain function of plain data, for any executor): one
+    controller for all, the flights in C in one batch (:func:`hierlin.sim.batch.simulate_batch`)
+    where the compiled flight can fly the controller, else one :func:`hierlin.simulate` each.
+    A sample's row is the same whichever samples share its batch (a batch flight is the single
+    flight, bit for bit).
+
+    Parameters
+    ----------
+    spec_dict : dict
+        The :class:`MonteCarloSpec` as a dict.
+    indices : sequence of int
+        The sample indices.
+    entropy : int
+        The run's seed.
+    nthreads : int, optional
+        Threads of the batch (default: the controller's; 1 in a worker of a pool).
+
+    Returns
+    -------
+    list of dict
+        The rows, in the order of ``indices``.
+    """
+    spec = MonteCarloSpec(**spec_dict)
+    model, ref, ctrl = _controller(spec.controller, spec.period, spec.rate)
+    setups = [_setup(spec, int(i), entropy) for i in indices]
+    if not setups:
+        return []
+    if held_compiled_unavailable(model, ctrl, setups[0][3]) is None:
+        batch = simulate_batch(ctrl, np.array([x0 for _, _, x0, _ in setups]), spec.t_end,
+                               [c for *_, c in setups], params=[p for _, p, _, _ in setups],
+                               trajectories=True, nthreads=nthreads)
+        return [_row(spec, int(i), s, ref, st, t, T, X)
+                for i, (s, *_), st, t, (T, X, _) in zip(indices, setups, batch.status, batch.t_stop,
+                                                        batch.trajectories)]
+    rows = []
+    for i, (s, params, x0, cond) in zip(indices, setups):
+        res = simulate(QuadLoad(params), ctrl, x0, t_end=spec.t_end, sampling=cond)
+        rows.append(_row(spec, int(i), s, ref, res.status, res.t_final, res.t, res.x))
+    return rows
+
+
+def run_sample(spec_dict: dict, i: int, entropy: int) -> dict:
+    """Run sample i alone (:func:`run_samples` of one).
+
+    Parameters
+    ----------
+    spec_dict : dict
+        The :class:`MonteCarloSpec` as a dict.
+    i : int
+        The sample index.
+    entropy : int
+        The run's seed.
+
+    Returns
+    -------
+    dict
+    """
+    return run_samples(spec_dict, [i], entropy)[0]
 
 
 def _check_seed(seed) -> int:
@@ -204,45 +288,63 @@ def _read_stream(path: Path, header: dict) -> dict:
     return rows
 
 
-def _pool_pass(spec_d, batch, seed, window, done):
-    """Run ``batch`` in a fresh local pool, at most ``window`` samples in flight. Returns
-    (samples in flight when a dead worker broke the pool, samples not started then)."""
-    queue = list(batch)
+#: Largest number of samples flown in one batch (one task of a pool or a Dask cluster).
+CHUNK = 256
+
+
+def _chunks(todo, parts: int) -> list:
+    """``todo`` in consecutive chunks: at least ``parts`` of them where there are enough samples
+    (every worker busy), at most :data:`CHUNK` samples each."""
+    size = max(1, min(CHUNK, -(-len(todo) // max(1, parts))))
+    return [tuple(todo[j:j + size]) for j in range(0, len(todo), size)]
+
+
+def _done_all(done, chunk, rows):
+    for k, r in zip(chunk, rows):
+        done(k, r)
+
+
+def _pool_pass(spec_d, chunks, seed, window, done):
+    """Run ``chunks`` in a fresh local pool, at most ``window`` in flight (one thread each).
+    Returns (the samples of the chunks in flight when a dead worker broke the pool, the chunks
+    not started then)."""
+    queue = list(chunks)
     with ProcessPoolExecutor(max_workers=window) as pool:
         inflight = {}
         while queue or inflight:
             while queue and len(inflight) < window:
-                k = queue.pop(0)
+                c = queue.pop(0)
                 try:
-                    inflight[pool.submit(run_sample, spec_d, k, seed)] = k
+                    inflight[pool.submit(run_samples, spec_d, c, seed, 1)] = c
                 except BrokenProcessPool:
-                    return sorted(inflight.values()), [k] + queue
+                    return sorted(k for ch in inflight.values() for k in ch), [c] + queue
             finished, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
             broken = False
             for f in finished:
-                k = inflight.pop(f)
+                c = inflight.pop(f)
                 try:
-                    r = f.result()
+                    rows = f.result()
                 except BrokenProcessPool:
-                    inflight[f] = k
+                    inflight[f] = c
                     broken = True
                     continue
-                done(k, r)
+                _done_all(done, c, rows)
             if broken:  # the pool is gone: everything in flight failed with it
-                return sorted(inflight.values()), queue
+                return sorted(k for ch in inflight.values() for k in ch), queue
     return [], []
 
 
 def _run_local(spec_d, todo, seed, workers, retries, done):
-    """The local process pool. A dead worker breaks the pool and every sample in flight: those
-    are run again one at a time (so that a sample that kills its worker every time is found and
-    only it is charged), up to ``retries`` times alone; the rest goes on in a fresh pool. A
-    sample given up is named in the error raised once every other sample has finished."""
-    queue, suspects, given_up = list(todo), [], []
+    """The local process pool, a chunk of samples a task. A dead worker breaks the pool and
+    every chunk in flight: their samples are run again one at a time (so that a sample that
+    kills its worker every time is found and only it is charged), up to ``retries`` times
+    alone; the rest goes on in a fresh pool. A sample given up is named in the error raised once
+    every other sample has finished."""
+    queue, suspects, given_up = _chunks(list(todo), 4 * workers), [], []
     attempts = dict.fromkeys(todo, 0)
     while queue or suspects:
         alone = bool(suspects)
-        batch = [suspects.pop(0)] if alone else queue
+        batch = [(suspects.pop(0),)] if alone else queue
         lost, rest = _pool_pass(spec_d, batch, seed, 1 if alone else workers, done)
         if not alone:
             queue = rest
@@ -348,9 +450,9 @@ def monte_carlo(spec: MonteCarloSpec, n: int, *, seed: int = 0, executor: str = 
             client = _dask_client(scheduler, float(connect_timeout))
         if not todo:
             pass
-        elif executor == "serial":
-            for k in todo:
-                done(k, run_sample(spec_d, k, seed))
+        elif executor == "serial":  # in this process, each batch on the controller's threads
+            for c in _chunks(todo, 1):
+                _done_all(done, c, run_samples(spec_d, c, seed))
         elif executor == "local":
             _run_local(spec_d, todo, seed, workers or os.cpu_count() or 1, int(retries), done)
         else:
@@ -402,10 +504,13 @@ def _dask_client(scheduler, connect_timeout):
 def _run_dask(spec_d, todo, seed, client, retries, done):
     from distributed import as_completed as dask_as_completed
 
-    futs = client.map(run_sample, [spec_d] * len(todo), todo, [seed] * len(todo), pure=False, retries=retries)
-    index = {f.key: k for k, f in zip(todo, futs)}
+    workers = max(1, sum(client.nthreads().values())) if hasattr(client, "nthreads") else 1
+    chunks = _chunks(list(todo), 4 * workers)  # one task a chunk of flights, each on one thread
+    futs = client.map(run_samples, [spec_d] * len(chunks), chunks, [seed] * len(chunks), [1] * len(chunks),
+                      pure=False, retries=retries)
+    index = {f.key: c for c, f in zip(chunks, futs)}
     for f in dask_as_completed(futs):
-        done(index[f.key], f.result())
+        _done_all(done, index[f.key], f.result())
 
 
 def rows_to_csv(path, rows) -> Path:
