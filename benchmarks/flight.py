@@ -15,9 +15,7 @@ table). Benchmarks are not tests: the tests check correctness only.
 from __future__ import annotations
 
 import argparse
-import cProfile
 import os
-import pstats
 import platform
 import time
 
@@ -26,6 +24,7 @@ import numpy as np
 import hierlin as hl
 from hierlin.control.baselines import SampledDataController
 from hierlin.quadload.params import QuadLoadParams
+from hierlin.sim import batch
 from hierlin.sim.batch import simulate_batch
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
 from hierlin.sim.flight import run_held_compiled
@@ -61,7 +60,7 @@ def batch_inputs(n, seed=0):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flights", type=int, default=400, help="flights of the measured batch (default 400)")
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=5, help="repeats of each timing (medians)")
     args = ap.parse_args()
     model = hl.QuadLoad()
     ctrl = hl.HierarchicalController(model, hl.Saddle(7.0), backend="compiled")
@@ -82,7 +81,7 @@ def main():
     time.sleep(1.0)  # OpenBLAS threads spinning after the LQR designs would halve the batch (benchmarks/run.py)
     for name, c in (("hierarchical law", ctrl), ("SampledDataController", sd)):
         br, res = rate(lambda: simulate_batch(c, X0, 21.0, conds, params=params, noise_seeds=seeds,
-                                              disturbance_seeds=seeds + 10_000), n * 21.0, 3)
+                                              disturbance_seeds=seeds + 10_000), n * 21.0, args.repeat)
         py = rows[0][1] if c is ctrl else rows[2][1]
         done = int(np.sum(res.completed))
         rows.append((f"{name}, simulate_batch, {n} flights of 21 s ({done} completed); 10,000 flights: "
@@ -93,17 +92,26 @@ def main():
     print("|---|---:|---:|")
     for name, r, ratio, _ in rows:
         print(f"| {name} | {r:,.0f} | {ratio:,.0f}x |")
-    # where a batch's time goes: the C loop (fly_batch) against the Python around it
+    # where a batch's time goes: the C loop (fly_batch, in the batch's worker thread, timed by
+    # wrapping the module's call of it) against the wall time of the whole batch
     for name, c in (("hierarchical law", ctrl), ("SampledDataController", sd)):
-        prof = cProfile.Profile()
-        prof.enable()
-        simulate_batch(c, X0, 21.0, conds, params=params, noise_seeds=seeds, disturbance_seeds=seeds + 10_000)
-        prof.disable()
-        st = pstats.Stats(prof).stats
-        total = max(v[3] for v in st.values())
-        in_c = sum(v[2] for k, v in st.items() if "fly_batch" in k[2])
-        print(f"\n{name} batch under cProfile: {total:.2f} s, of which the C loop (fly_batch) {in_c:.2f} s "
-              f"({100 * in_c / total:.0f} %), per flight in Python {1e3 * (total - in_c) / n:.2f} ms")
+        spent = []
+        inner = batch._run_chunk
+
+        def timed(chunk, threads):
+            t0 = time.perf_counter()
+            inner(chunk, threads)
+            spent.append(time.perf_counter() - t0)
+
+        batch._run_chunk = timed
+        try:
+            t0 = time.perf_counter()
+            simulate_batch(c, X0, 21.0, conds, params=params, noise_seeds=seeds, disturbance_seeds=seeds + 10_000)
+            total = time.perf_counter() - t0
+        finally:
+            batch._run_chunk = inner
+        print(f"\n{name} batch of {n}: {total:.2f} s wall, the C loop (fly_batch) {sum(spent):.2f} s of it "
+              f"({100 * sum(spent) / total:.0f} %; Python packs and finishes the chunks beside it)")
     print(f"\nload average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
