@@ -18,6 +18,7 @@ export of ``hierlin codegen`` (:func:`export_c99`): no allocation, no globals, o
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 from dataclasses import dataclass
@@ -629,9 +630,7 @@ def _sum_nonzero(terms):
     return out
 
 
-_QUADLOAD_PLANT_C = []
-
-
+@functools.lru_cache(maxsize=1)
 def quadload_plant_c_source() -> str:
     """C of the quad-load plant with its parameters as runtime inputs, for the compiled flight
     (:mod:`hierlin.sim.flight`): ``hl_quadload(pp, x, u, xdot)`` = f0 + g u (as
@@ -649,9 +648,6 @@ def quadload_plant_c_source() -> str:
     -------
     str
     """
-    if _QUADLOAD_PLANT_C:
-        return _QUADLOAD_PLANT_C[0]
-
     def fields(var):
         pp = [var(f"pp[{i}]") for i in range(22)]
         J = np.array(pp[4:13], dtype=object).reshape(3, 3)
@@ -676,7 +672,6 @@ def quadload_plant_c_source() -> str:
                              "const double *restrict u, double *restrict xdot)", free)
             + _traced_function("static void hl_quadload_forced(const double *restrict pp, const double *restrict x, "
                                "const double *restrict u, const double *restrict F, double *restrict xdot)", forced))
-    _QUADLOAD_PLANT_C.append(text)
     return text
 
 
