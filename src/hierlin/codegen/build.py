@@ -55,7 +55,7 @@ from pathlib import Path
 
 from hierlin import _util
 from hierlin.codegen import abi
-from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, batch_kernel_source, dynamics_c_source,
+from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, atan2_source, batch_kernel_source, dynamics_c_source,
                                       kernel_source, reference_c_source, reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
 
@@ -154,10 +154,10 @@ def _cpu_flags() -> str:
 
 
 def _sources_digest() -> str:
-    """SHA-256 of the C that does not come from the expressions (glue, references, ABI): an
-    edit to it changes the key even where KERNEL_REVISION was not bumped."""
+    """SHA-256 of the C that does not come from the expressions (glue, references, atan2, ABI):
+    an edit to it changes the key even where KERNEL_REVISION was not bumped."""
     h = hashlib.sha256()
-    for text in (glue_template(), reference_template(), abi.c_source()):
+    for text in (glue_template(), reference_template(), atan2_source(), abi.c_source()):
         h.update(text.encode())
     return h.hexdigest()[:16]
 

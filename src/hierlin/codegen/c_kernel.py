@@ -37,7 +37,7 @@ from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.references.c_form import ReferenceKind
 from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES
 
-__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
+__all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source", "atan2_source",
            "reference_template", "dynamics_c_source", "c_expression", "export_c99", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
@@ -48,7 +48,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 12
+KERNEL_REVISION = 13
 
 
 @dataclass(frozen=True)
@@ -217,7 +217,7 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     sym_index, replacements, reduced = layer["cse"]
     args = layer["args"]
     T, sfx = ("hv", "_v") if vector else ("double", "")
-    fix = _vector_calls if vector else (lambda text: text)
+    fix = _vector_calls if vector else (lambda text: _ATAN2.sub("hl_atan2(", text))
     names = [SYMBOL_PREFIX + a for a in args]
     unpack = [f"    const {T} {n} = a[{i}];" for i, n in enumerate(names)]
     used = lambda text: [line for n, line in zip(names, unpack) if re.search(rf"\b{n}\b", text)]
@@ -247,6 +247,14 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
 
 
 _IDENT = re.compile(r"\b[A-Za-z_]\w*")
+_ATAN2 = re.compile(r"\batan2\(")
+
+
+def atan2_source() -> str:
+    """``atan2.c`` (package data): ``hl_atan2`` for the one-state kernel and, where
+    ``HL_ATAN2_LANES`` is defined, ``hv_atan2`` over the batch kernel's vector type, with the
+    same bits lane by lane."""
+    return resources.files("hierlin.codegen").joinpath("atan2.c").read_text(encoding="utf-8")
 
 
 def _vector_calls(text: str) -> str:
@@ -270,6 +278,8 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     (l = number of layers: u).
     """
     parts = [_layer_functions(li, layer) for li, layer in enumerate(spec.layers)]
+    if any("hl_atan2(" in part for part in parts):
+        parts.insert(0, atan2_source())
     g = _glue(spec)
     lines = [f"static int {prefix}_kernel(const double *restrict x, const double *restrict ref,",
              "        const double *restrict P, const double *restrict F, double *restrict u,",
@@ -296,20 +306,55 @@ _FAIL = re.compile(r"FAIL\(([^()]*)\)")
 SINGULAR_LAYER, NONFINITE_LAYER = KernelStatus.SINGULAR_LAYER, KernelStatus.NONFINITE_LAYER
 
 
+def _offsets(spec: KernelSpec) -> tuple:
+    """Where each output's xi chain (xi_off), eq. (13) matrix (p_off) and v jet (vj_off) start
+    in the kernel's xi, P and vj arrays."""
+    xi_off = [0]
+    for r in spec.degrees:
+        xi_off.append(xi_off[-1] + r)
+    p_off, vj_off = [0], [0]
+    for r, K in zip(spec.degrees, spec.vjet_orders):
+        p_off.append(p_off[-1] + (K + 1) * r)
+        vj_off.append(vj_off[-1] + K + 1)
+    return xi_off, p_off, vj_off
+
+
+#: The consume step's names in the one-state kernel and in the batch kernel (vectors over lanes).
+_SCALAR_NAMES = dict(xi="xi", out="out", v="v", vj="vj", floor="floor", zero="0.0")
+_VECTOR_NAMES = dict(xi="xiv", out="outv", v="vv", vj="vjv", floor="hv_floor", zero="hv_zero")
+
+
+def _consume(spec: KernelSpec, layer: dict, n: dict) -> list:
+    """C of what follows a layer's outputs: its xi chains (the periodic ones wrapped), v = F xi
+    and the v jets of eq. (13) — one text for the one-state kernel and the batch kernel, with
+    the names ``n`` (:data:`_SCALAR_NAMES`, :data:`_VECTOR_NAMES`): the same operations in the
+    same order."""
+    xi_off, p_off, vj_off = _offsets(spec)
+    xi, out, v, vj, floor, zero = n["xi"], n["out"], n["v"], n["vj"], n["floor"], n["zero"]
+    lines, pos = [], 0
+    for j, r in enumerate(layer["degrees"]):
+        g = layer["first"] + j
+        o = xi_off[g]
+        lines.append(f"    for (i = 0; i < {r}; i++) {xi}[{o} + i] = {out}[{pos} + i];")
+        period = spec.periodic.get(g)
+        if period is not None:
+            lines.append(f"    {xi}[{o}] -= {period!r} * {floor}({xi}[{o}] / {period!r} + 0.5);")
+        lines.append(f"    {v}[{g}] = {zero}; for (i = 0; i < {r}; i++) {v}[{g}] += F[{o} + i] * {xi}[{o} + i];")
+        K = spec.vjet_orders[g]
+        if K >= 0:
+            lines.append(f"    for (k = 0; k <= {K}; k++) {{ {vj}[{vj_off[g]} + k] = {zero}; "
+                         f"for (i = 0; i < {r}; i++) {vj}[{vj_off[g]} + k] += P[{p_off[g]} + k * {r} + i] * {xi}[{o} + i]; }}")
+        pos += r
+    return lines
+
+
 def _glue(spec: KernelSpec) -> dict:
     """The kernel's numeric glue around the layer functions, per layer: the argument assembly
     (state, reference jet, jets of earlier virtual inputs by eq. 13) and what consumes the
     outputs (xi, v = F xi, the v jets, the solve of beta u = v - b by Gaussian elimination with
     partial pivoting). Failures are written ``FAIL(code)``: a return in the one-state kernel, the
     end of the lane in the batch kernel."""
-    deg = spec.degrees
-    xi_off = np.concatenate([[0], np.cumsum(deg)]).astype(int)
-    p_off = [0]
-    for r, K in zip(deg, spec.vjet_orders):
-        p_off.append(p_off[-1] + (K + 1) * r)
-    vj_off = [0]
-    for K in spec.vjet_orders:
-        vj_off.append(vj_off[-1] + K + 1)
+    _, _, vj_off = _offsets(spec)
     L = len(spec.layers)
     assemble, consume, solve = [], [], []
     for li, layer in enumerate(spec.layers):
@@ -324,20 +369,9 @@ def _glue(spec: KernelSpec) -> dict:
                 lines.append(f"    a[{pos}] = vj[{vj_off[c] + k}];")
         assemble.append(lines)
         lines = [f"    for (i = 0; i < {layer['n_out']}; i++) if (!isfinite(out[i])) FAIL({NONFINITE_LAYER.code(li)});"]
-        pos = 0
-        for j, r in enumerate(layer["degrees"]):
-            g = layer["first"] + j
-            lines.append(f"    for (i = 0; i < {r}; i++) xi[{xi_off[g]} + i] = out[{pos} + i];")
-            period = spec.periodic.get(g)
-            if period is not None:
-                lines.append(f"    xi[{xi_off[g]}] -= {period!r} * floor(xi[{xi_off[g]}] / {period!r} + 0.5);")
-            lines.append(f"    v[{g}] = 0.0; for (i = 0; i < {r}; i++) v[{g}] += F[{xi_off[g]} + i] * xi[{xi_off[g]} + i];")
-            K = spec.vjet_orders[g]
-            if K >= 0:
-                lines.append(f"    for (k = 0; k <= {K}; k++) {{ vj[{vj_off[g]} + k] = 0.0; "
-                             f"for (i = 0; i < {r}; i++) vj[{vj_off[g]} + k] += P[{p_off[g]} + k * {r} + i] * xi[{xi_off[g]} + i]; }}")
-            pos += r
-        bpos, rpos = pos, pos + m * m
+        lines += _consume(spec, layer, _SCALAR_NAMES)
+        bpos = sum(layer["degrees"])
+        rpos = bpos + m * m
         consume.append(lines)
         lines = []
         if m == 1:
@@ -374,30 +408,34 @@ def _glue(spec: KernelSpec) -> dict:
 _VECTOR_PRELUDE = """
 typedef double hv __attribute__((vector_size(8 * @LANES@)));
 typedef long long hvi __attribute__((vector_size(8 * @LANES@)));
+#define @PREFIX@_LANES @LANES@
 static const hv hv_zero = {0};
 static inline hv hv_sel(hvi m, hv a, hv b) { return (hv)(((hvi)a & m) | ((hvi)b & ~m)); }
 static inline hvi hv_seli(hvi m, hvi a, hvi b) { return (a & m) | (b & ~m); }
 static inline hv hv_abs(hv a) { return (hv)((hvi)a & 0x7fffffffffffffffLL); }
+/* entry i of LANES rows, one row per lane (a gather: built from its lanes at once) */
+static inline hv hv_rows(const double *const *p, long i) { return (hv){@ROWS@}; }
 #define HV_MAP1(name, fn) static inline hv name(hv a) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l]); return r; }
 #define HV_MAP2(name, fn) static inline hv name(hv a, hv b) { hv r; int l; for (l = 0; l < @LANES@; l++) r[l] = fn(a[l], b[l]); return r; }
 HV_MAP1(hv_sqrt, sqrt) HV_MAP1(hv_sin, sin) HV_MAP1(hv_cos, cos) HV_MAP1(hv_tan, tan)
-HV_MAP1(hv_exp, exp) HV_MAP1(hv_log, log) HV_MAP1(hv_fabs, fabs)
-HV_MAP2(hv_atan2, atan2) HV_MAP2(hv_pow, pow)
+HV_MAP1(hv_exp, exp) HV_MAP1(hv_log, log) HV_MAP1(hv_fabs, fabs) HV_MAP1(hv_floor, floor)
+HV_MAP2(hv_pow, pow)
+#define HL_ATAN2_LANES @LANES@
 """
 
 
-def _vector_solve(m: int, bpos: int, rpos: int) -> list:
+def _vector_solve(m: int, bpos: int, rpos: int, first: int) -> list:
     """Gaussian elimination with partial pivoting over the lanes: beta = outv[bpos..], b =
-    outv[rpos..], v = vv. Pivot choice and row swaps by masks (the same first-largest rule as
-    the one-state kernel), then exactly its arithmetic: the same bits lane by lane. Leaves the
-    solution in MV[j][m], the determinant in det and a zero-pivot flag in zp."""
+    outv[rpos..], v = vv[first..]. Pivot choice and row swaps by masks (the same first-largest
+    rule as the one-state kernel), then exactly its arithmetic: the same bits lane by lane.
+    Leaves the solution in MV[j][m], the determinant in det and a zero-pivot flag in zp."""
     L = ["    {  /* the lanes' solve; closed after the loop that reads it */",
          f"    hv MV[{m}][{m + 1}], rp[{m}], piv, f, best, cand, tmp, det = hv_zero + 1.0;",
          "    hvi idx, gt, isr, zp = {0};"]
     for i in range(m):
         for j in range(m):
             L.append(f"    MV[{i}][{j}] = outv[{bpos + i * m + j}];")
-        L.append(f"    MV[{i}][{m}] = vv[{i}] - outv[{rpos + i}];")
+        L.append(f"    MV[{i}][{m}] = vv[{first + i}] - outv[{rpos + i}];")
     for k in range(m):
         L.append(f"    idx = (hvi){{0}} + {k}; best = hv_abs(MV[{k}][{k}]);")
         for i in range(k + 1, m):
@@ -426,63 +464,62 @@ def _vector_solve(m: int, bpos: int, rpos: int) -> list:
 def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     """C (GCC vector extensions, for the Python extension only) of
 
-    ``static void {prefix}_kernel_lanes(xs, refs, P, F, us, dets, rc, xis)``: the kernel of
-    :func:`kernel_source` for :data:`LANES` states at once, ``xs[l]``, ``refs[l]``, ``us[l]``,
-    ``dets[l]`` pointing at lane l's state, reference jet and outputs (``xis[l]``, when ``xis``
-    is not NULL, receives the lane's xi). ``rc[l]`` comes in as 0 (or a failure code: the lane
-    is skipped) and leaves as the lane's status.
+    ``static void {prefix}_kernel_lanes(xv, refv, P, F, us, dets, rc, xis)``: the kernel of
+    :func:`kernel_source` for :data:`LANES` states at once. ``xv[i]`` holds entry i of the
+    lanes' states and ``refv[4 k + c]`` entry (k, c) of their reference jets, one vector
+    each; ``us[l]``, ``dets[l]`` point at lane l's outputs (``xis[l]``, when ``xis`` is not
+    NULL, receives the lane's xi). ``rc[l]`` comes in as 0 (or a failure code: the lane's
+    results are not written) and leaves as the lane's status.
 
-    The layer functions (their own, ``hl_layer{li}_v``), the argument assembly, the finiteness
-    check and the pivoted solve of the layers with several inputs run over the vector type, with
-    the same operations in the same order as the one-state kernel, so the same bits; the rest
-    of the glue runs lane by lane."""
+    Everything runs over the vector type: the layer functions (their own, ``hl_layer{li}_v``),
+    the argument assembly, the finiteness checks, xi with the periodic wrap, v = F xi, the
+    eq. (13) jets of v, and the solves (one division for a one-input layer; the pivoted
+    elimination with masks for several inputs) — the same operations in the same order as the
+    one-state kernel, so the same bits lane by lane. Only the statuses and the stores of each
+    lane's results go lane by lane. (Lanes that failed compute on: IEEE arithmetic does not
+    trap, and their results are discarded.)"""
     W = LANES
-    parts = [_VECTOR_PRELUDE.replace("@LANES@", str(W))]
+    rows = ", ".join(f"p[{l}][i]" for l in range(W))
+    parts = [_VECTOR_PRELUDE.replace("@LANES@", str(W)).replace("@PREFIX@", prefix).replace("@ROWS@", rows),
+             atan2_source()]
     parts += [_layer_functions(li, layer, vector=True) for li, layer in enumerate(spec.layers)]
     g = _glue(spec)
-    lines = [f"static void {prefix}_kernel_lanes(const double *const *xs, const double *const *refs,",
+    L = len(spec.layers)
+    lines = [f"static void {prefix}_kernel_lanes(const hv *restrict xv, const hv *restrict refv,",
              "        const double *restrict P, const double *restrict F, double *const *us,",
              "        double *const *dets_l, int *rc, double *const *xis)",
              "{",
-             f"    hv av[{g['max_args']}], outv[{g['max_out']}], vv[{max(layer['m'] for layer in spec.layers)}], nf;",
-             f"    double out[{g['max_out']}], XI[{W}][{spec.n_xi}], V[{W}][{spec.n_outputs}];",
-             f"    double VJ[{W}][{g['n_vj']}] = {{{{0}}}};",
-             "    int i, j, k, l;"]
-    # a loop over the lanes that still run, with lane l's pointers under the kernel's names
+             f"    hv av[{g['max_args']}], outv[{g['max_out']}], xiv[{spec.n_xi}], vv[{spec.n_outputs}], "
+             f"vjv[{g['n_vj']}], nf, uq;",
+             "    int i, k, l;",
+             "    (void)k; (void)uq; (void)P;"]
     lane_loop = [f"    for (l = 0; l < {W}; l++) {{",
-                 "        const double *x = xs[l], *ref = refs[l]; double *xi = XI[l], *v = V[l], "
-                 "*vj = VJ[l], *u = us[l], *dets = dets_l[l];",
-                 "        (void)x; (void)ref; (void)xi; (void)v; (void)vj; (void)u; (void)dets;",
+                 "        double *u = us[l], *dets = dets_l[l];",
+                 "        (void)u; (void)dets;",
                  "        if (rc[l]) continue;"]
-    # an argument vector built from its lanes at once (writing lanes one by one into memory and
-    # reading the vector back stalls on store forwarding); failed lanes compute on their own
-    # data too, their results are discarded
-    lanes = lambda src: "(hv){" + ", ".join(src.format(l=l) for l in range(W)) + "}"
-    lane_fail = lambda t, label: "    " + _FAIL.sub(rf"{{ rc[l] = \1; goto {label}; }}", t)
     for li, layer in enumerate(spec.layers):
-        m, last, label = layer["m"], li == len(spec.layers) - 1, f"lane_end_{li}"
-        for i in range(spec.n_states):
-            lines.append(f"    av[{i}] = {lanes('xs[{l}][' + str(i) + ']')};")
+        m, last = layer["m"], li == L - 1
+        lines.append(f"    /* layer {li + 1}: arguments, outputs, their finiteness */")
+        lines.append(f"    for (i = 0; i < {spec.n_states}; i++) av[i] = xv[i];")
         for s_i, (kind, c, k) in enumerate(layer["sources"]):
-            src = f"refs[{{l}}][{k * 4 + c}]" if kind == "ref" else f"VJ[{{l}}][{g['vj_off'][c] + k}]"
-            lines.append(f"    av[{spec.n_states + s_i}] = {lanes(src)};")
+            src = f"refv[{k * 4 + c}]" if kind == "ref" else f"vjv[{g['vj_off'][c] + k}]"
+            lines.append(f"    av[{spec.n_states + s_i}] = {src};")
         lines.append(f"    hl_layer{li}_v(av, outv);")
-        # all outputs finite, for every lane at once: 0 * y is 0 for finite y and NaN otherwise
+        # 0 * y is 0 for finite y and NaN otherwise
         lines.append(f"    nf = hv_zero; for (i = 0; i < {layer['n_out']}; i++) nf += 0.0 * outv[i];")
-        lines += lane_loop
-        lines.append(f"        if (nf[l] != 0.0) {{ rc[l] = {NONFINITE_LAYER.code(li)}; continue; }}")
-        lines.append(f"        for (i = 0; i < {layer['n_out']}; i++) out[i] = outv[i][l];")
-        assert "isfinite(out[i])" in g["consume"][li][0]  # done above for all lanes at once
-        lines += [lane_fail(t, label) for t in g["consume"][li][1:]]
+        lines.append(f"    for (l = 0; l < {W}; l++) if (!rc[l] && nf[l] != 0.0) rc[l] = {NONFINITE_LAYER.code(li)};")
+        lines.append("    /* xi, v = F xi and the v jets of eq. (13), as in the one-state kernel */")
+        lines += _consume(spec, layer, _VECTOR_NAMES)
+        bpos = sum(layer["degrees"])
+        rpos = bpos + m * m
         if m == 1:
-            lines += [lane_fail(t, label) for t in g["solve"][li]]
+            lines.append(f"    uq = (vv[{layer['first']}] - outv[{rpos}]) / outv[{bpos}];")
+            lines += lane_loop
+            lines.append(f"        dets[{li}] = outv[{bpos}][l];")
+            lines.append(f"        if (dets[{li}] == 0.0) {{ rc[l] = {SINGULAR_LAYER.code(li)}; continue; }}")
+            lines.append(f"        u[{layer['inputs'][0]}] = uq[l];")
         else:
-            bpos = sum(layer["degrees"])
-            lines.append(f"        for (i = 0; i < {m}; i++) vv[i][l] = v[{layer['first']} + i];")
-            lines.append(f"        {label}: ;")
-            lines.append("    }")
-            lines += _vector_solve(m, bpos, bpos + m * m)
-            label = f"fin_end_{li}"
+            lines += _vector_solve(m, bpos, rpos, layer["first"])
             lines += lane_loop
             lines.append(f"        if (zp[l]) {{ dets[{li}] = 0.0; rc[l] = {SINGULAR_LAYER.code(li)}; continue; }}")
             lines.append(f"        dets[{li}] = det[l];")
@@ -490,9 +527,9 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
             for j, inp in enumerate(layer["inputs"]):
                 lines.append(f"        u[{inp}] = MV[{j}][{m}][l];")
         if last:
-            lines += [lane_fail(t, label) for t in g["tail"]]
-            lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xi[i];")
-        lines.append(f"        {label}: ;")
+            lines.append(f"        for (i = 0; i < {spec.n_inputs}; i++) if (!isfinite(u[i])) break;")
+            lines.append(f"        if (i < {spec.n_inputs}) {{ rc[l] = {NONFINITE_LAYER.code(L)}; continue; }}")
+            lines.append(f"        if (xis) for (i = 0; i < {spec.n_xi}; i++) xis[l][i] = xiv[i][l];")
         lines.append("    }")
         if m > 1:
             lines.append("    }  /* the lanes' solve */")

@@ -59,6 +59,35 @@ static int check_state(const double *x, const ctx_t *s)
     return 0;
 }
 
+/* check_state for the LANES states of a batch block at once (xv[i]: entry i of each lane's
+   state): the same tests in the same order with the same arithmetic, so the same status per
+   lane; lanes l >= nl (padding) are not checked. */
+static void check_lanes(const hv *xv, const ctx_t *s, Py_ssize_t nl, int *rc)
+{
+    int i, k, l, code[LANES] = {0};
+    hv acc = hv_zero;
+    hvi big = {0};
+    for (i = 0; i < NX; i++) { acc += 0.0 * xv[i]; big |= hv_abs(xv[i]) > HL_STATE_MAX; }
+    for (l = 0; l < LANES; l++) if (acc[l] != 0.0 || big[l]) code[l] = HL_STATUS_NONFINITE_STATE;
+    for (k = 0; k < s->nunit; k++) {
+        int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
+        const double lo = (1.0 - s->tol) * (1.0 - s->tol), hi = (1.0 + s->tol) * (1.0 + s->tol);
+        hv q = hv_zero;
+        hvi ok;
+        for (i = 0; i < n; i++) q += xv[a + i] * xv[a + i];
+        ok = (q >= lo) & (q <= hi);
+        for (l = 0; l < LANES; l++) if (!code[l] && !ok[l]) code[l] = HL_STATUS_UNIT_NORM - k;
+    }
+    for (k = 0; k < s->northo; k++) {
+        int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
+        hv d = xv[a] * xv[b] + xv[a + 1] * xv[b + 1] + xv[a + 2] * xv[b + 2];
+        hv nb = hv_sqrt(xv[b] * xv[b] + xv[b + 1] * xv[b + 1] + xv[b + 2] * xv[b + 2]);
+        hvi bad = hv_abs(d) > s->tol * (1.0 + nb);
+        for (l = 0; l < LANES; l++) if (!code[l] && bad[l]) code[l] = HL_STATUS_ORTHOGONALITY - k;
+    }
+    for (l = 0; l < nl && l < LANES; l++) rc[l] = code[l];
+}
+
 static int control_one(double t, const double *x, const double *refin, const ctx_t *s,
                        double *u, double *dets, int check, double *xi, double *v)
 {
@@ -85,19 +114,34 @@ static int getbuf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const c
     return 0;
 }
 
-/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status */
+/* An output buffer of exactly n float64 items in one dimension (u: a (4, 1) or (5,) array is a
+   mistake, not room to spare) */
+static int getout(PyObject *o, Py_buffer *b, Py_ssize_t n, const char *name)
+{
+    if (getbuf(o, b, 1, n, name)) return -1;
+    if (b->ndim != 1 || b->len != n * 8) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer of shape (%zd,)", name, n);
+        PyBuffer_Release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status. The kernel writes into locals that
+   are copied out at the end, and only on success: u, dets and v may overlap x (numpy's rule
+   for out=: the result is as if computed into a temporary), and a refusal writes nothing. */
 static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer bx, bu, bd, bc, br, bv;
     ctx_t s;
-    double t;
+    double t, u[NU], dets[NL], v[NOUT];
     int check, rc, have_ref = 0, have_v = 0;
     if (nargs < 6) { PyErr_SetString(PyExc_TypeError, "control: 6 or 7 arguments"); return NULL; }
     t = PyFloat_AsDouble(args[0]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
     check = (int)PyLong_AsLong(args[5]);
     if (getbuf(args[1], &bx, 0, NX, "x")) return NULL;
-    if (getbuf(args[2], &bu, 1, NU, "u")) { PyBuffer_Release(&bx); return NULL; }
+    if (getout(args[2], &bu, NU, "u")) { PyBuffer_Release(&bx); return NULL; }
     if (getbuf(args[3], &bd, 1, NL, "dets")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL; }
     if (getbuf(args[4], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL; }
     if (nargs > 6 && args[6] != Py_None) {
@@ -115,7 +159,11 @@ static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t na
         return bad_ctx();
     }
     rc = control_one(t, (const double *)bx.buf, have_ref ? (const double *)br.buf : NULL, &s,
-                     (double *)bu.buf, (double *)bd.buf, check, NULL, have_v ? (double *)bv.buf : NULL);
+                     u, dets, check, NULL, have_v ? v : NULL);
+    if (rc == 0) {   /* the outputs only on success: a refusal leaves them as they were */
+        memcpy(bu.buf, u, sizeof u); memcpy(bd.buf, dets, sizeof dets);
+        if (have_v) memcpy(bv.buf, v, sizeof v);
+    }
     PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
     if (have_ref) PyBuffer_Release(&br);
     if (have_v) PyBuffer_Release(&bv);
@@ -128,28 +176,51 @@ static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t na
 static long omp_owner = 0;
 
 /* One block of LANES states of a batch: returns the status of its first failing row (and the
-   row), 0 when all succeed. Padding lanes repeat the block's last state. */
+   row), 0 when all succeed. Padding lanes repeat the block's last state. The block's states and
+   reference jets go to the kernel as vectors over the lanes: the jets from R (passed in), or
+   shared (one time for the whole batch: computed once by the caller), or computed here for the
+   lanes' times at once (hl_reference_lanes; lane by lane for the kinds it leaves out). */
 static int batch_block(Py_ssize_t blk, Py_ssize_t N, Py_ssize_t nt, const double *T, const double *X,
-                       const double *R, double *U, double *D, double *XIO, const ctx_t *s, int check,
-                       Py_ssize_t *row)
+                       const double *R, const hv *shared_ref, double *U, double *D, double *XIO,
+                       const ctx_t *s, int check, Py_ssize_t *row)
 {
-    const double *xs[LANES], *refs[LANES];
+    const double *xs[LANES], *rows[LANES];
     double *us[LANES], *ds[LANES], *xis[LANES];
-    double refbuf[LANES][4 * (KREF + 1)], ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
-    int rc[LANES], l;
-    Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES;
+    double ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
+    hv xv[NX], refbuf[4 * (KREF + 1)];
+    const hv *refv = shared_ref;
+    int rc[LANES], l, k;
+    Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES, idx[LANES];
     for (l = 0; l < LANES; l++) {
         Py_ssize_t i = i0 + (l < nl ? l : nl - 1);
+        idx[l] = i;
         xs[l] = X + i * NX;
-        if (R) refs[l] = R + i * 4 * (KREF + 1);
-        else { hl_reference(s->kind, s->rp, nt == 1 ? T[0] : T[i], KREF, refbuf[l]); refs[l] = refbuf[l]; }
         us[l] = l < nl ? U + i * NU : ujunk[l];
         ds[l] = l < nl ? D + i * NL : djunk[l];
         xis[l] = (XIO && l < nl) ? XIO + i * NXI : xijunk[l];
-        rc[l] = (check && l < nl) ? check_state(xs[l], s) : 0;
-        if (!R && s->kind == HL_REF_JET_FROM_PYTHON && !rc[l]) rc[l] = HL_STATUS_NO_REFERENCE;
+        rc[l] = 0;
     }
-    hl_kernel_lanes(xs, refs, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
+    for (k = 0; k < NX; k++) xv[k] = hv_rows(xs, k);
+    if (check) check_lanes(xv, s, nl, rc);
+    if (R) {
+        for (l = 0; l < LANES; l++) rows[l] = R + idx[l] * 4 * (KREF + 1);
+        for (k = 0; k < 4 * (KREF + 1); k++) refbuf[k] = hv_rows(rows, k);
+        refv = refbuf;
+    } else if (s->kind == HL_REF_JET_FROM_PYTHON) {
+        for (l = 0; l < nl; l++) if (!rc[l]) rc[l] = HL_STATUS_NO_REFERENCE;
+        for (k = 0; k < 4 * (KREF + 1); k++) refbuf[k] = hv_zero;
+        refv = refbuf;
+    } else if (!refv) {
+        hv tv;
+        for (l = 0; l < LANES; l++) tv[l] = T[nt == 1 ? 0 : idx[l]];
+        if (hl_reference_lanes(s->kind, s->rp, tv, KREF, refbuf)) {
+            double jets[LANES][4 * (KREF + 1)];
+            for (l = 0; l < LANES; l++) { hl_reference(s->kind, s->rp, tv[l], KREF, jets[l]); rows[l] = jets[l]; }
+            for (k = 0; k < 4 * (KREF + 1); k++) refbuf[k] = hv_rows(rows, k);
+        }
+        refv = refbuf;
+    }
+    hl_kernel_lanes(xv, refv, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
     for (l = 0; l < nl; l++) if (!rc[l]) rc[l] = input_bound(us[l], s);
     for (l = 0; l < nl; l++) if (rc[l]) { *row = i0 + l; return rc[l]; }
     return 0;
@@ -194,6 +265,15 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         double *XIO = have_xi ? (double *)bxi.buf : NULL;
         Py_ssize_t nblocks = (N + LANES - 1) / LANES, blk;
         int parallel = nthreads > 1 && N > 64;
+        /* one time for all states: the jet once, broadcast over the lanes */
+        double jet1[4 * (KREF + 1)];
+        hv shared[4 * (KREF + 1)];
+        const hv *sref = NULL;
+        if (nt == 1 && !R && s.kind != HL_REF_JET_FROM_PYTHON) {
+            hl_reference(s.kind, s.rp, T[0], KREF, jet1);
+            for (i = 0; i < 4 * (KREF + 1); i++) shared[i] = jet1[i] - hv_zero;  /* keeps the sign of a zero */
+            sref = shared;
+        }
         if (parallel) {
             long me = (long)getpid();
             if (!omp_owner) omp_owner = me;
@@ -204,7 +284,7 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
             #pragma omp parallel for schedule(static) num_threads(nthreads)
             for (blk = 0; blk < nblocks; blk++) {
                 Py_ssize_t r = -1;
-                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                int c = batch_block(blk, N, nt, T, X, R, sref, U, D, XIO, &s, check, &r);
                 if (c) {
                     #pragma omp critical
                     { if (first_row < 0 || r < first_row) { first_row = r; first_rc = c; } }
@@ -213,7 +293,7 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         } else {
             for (blk = 0; blk < nblocks; blk++) {
                 Py_ssize_t r = -1;
-                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                int c = batch_block(blk, N, nt, T, X, R, sref, U, D, XIO, &s, check, &r);
                 if (c && (first_row < 0 || r < first_row)) { first_row = r; first_rc = c; }
             }
         }

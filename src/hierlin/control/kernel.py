@@ -45,7 +45,7 @@ class PythonEvaluator:
     def call(self, t, x):
         return None
 
-    def unchecked(self, t, x):
+    def unchecked(self, t, x, out=None):
         return None
 
     def fast(self, t, x):
@@ -91,6 +91,9 @@ class KernelEvaluator(PythonEvaluator):
         self.operations = int(getattr(module, "N_OPERATIONS", -1))
         self._control = module.control          # the hot paths look these up once
         self._in_c = self.ref_kind != 0
+        # the same memory as memoryviews: a memoryview hands out its buffer without numpy's
+        # export (about 40 ns per array and call, a tenth of an unchecked call)
+        self._ctx_view, self._scratch_view = memoryview(self.ctx), memoryview(self.scratch)
 
     def handle(self):
         """(module, ctx) for the compiled closed loop."""
@@ -112,16 +115,18 @@ class KernelEvaluator(PythonEvaluator):
             if not math.isfinite(t):
                 return None
             u = np.empty(self.n_inputs)
-            rc = self._control(float(t), x, u, self.scratch, self.ctx, 1, None if self._in_c else self._jet(t))
+            rc = self._control(float(t), x, u, self._scratch_view, self._ctx_view, 1,
+                               None if self._in_c else self._jet(t))
             return u if rc == 0 else None
         if x.ndim == 2:
             return self.batch(t, x, check=True)
         return None
 
-    def unchecked(self, t, x):
-        """u without state checks, or None where the kernel refuses."""
-        u = np.empty(self.n_inputs)
-        if self._control(t, x, u, self.scratch, self.ctx, 0, None if self._in_c else self._jet(t)) == 0:
+    def unchecked(self, t, x, out=None):
+        """u without state checks (into ``out`` when given: the extension checks its buffer and
+        raises TypeError, ValueError or BufferError), or None where the kernel refuses (``out`` untouched)."""
+        u = np.empty(self.n_inputs) if out is None else out
+        if self._control(t, x, u, self._scratch_view, self._ctx_view, 0, None if self._in_c else self._jet(t)) == 0:
             return u
         return None
 

@@ -104,6 +104,21 @@ def _layer_monitor_name(index: int, m: int) -> str:
     return f"beta{index + 1}" if m == 1 else f"det_beta{index + 1}"
 
 
+
+def _check_out(out, m: int) -> None:
+    """Raise InvalidInputError unless ``out`` can receive an input vector u of m entries."""
+    if (type(out) is np.ndarray and out.dtype == np.float64 and out.shape == (m,)
+            and out.flags.c_contiguous and out.flags.writeable):
+        return
+    if type(out) is not np.ndarray:
+        got = type(out).__name__
+    else:
+        got = (f"dtype {out.dtype}, shape {out.shape}"
+               + ("" if out.flags.c_contiguous else ", not C-contiguous")
+               + ("" if out.flags.writeable else ", read-only"))
+    raise InvalidInputError(f"out must be a writable, C-contiguous float64 numpy array of shape ({m},); "
+                            f"got {got}; pass numpy.empty({m}) (or omit out for a new array)")
+
 class LinearizingController:
     """The static state feedback realized by a :class:`~hierlin.engine.linearization.Linearization`.
 
@@ -381,16 +396,51 @@ class LinearizingController:
         # the general path (and the one that explains a refusal of the compiled path)
         return self.diagnostics(t, x).u
 
-    def control_unchecked(self, t: float, x: np.ndarray) -> np.ndarray:
+    def control_unchecked(self, t: float, x: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
         """u = k(t, x) without validating x: the fast path for a loop that validated its state
-        already (x a C-contiguous float64 array of shape (n,), t a float). A singular state
-        still raises :class:`SingularStateError`."""
-        u = self._unchecked(t, x)
+        already.
+
+        Parameters
+        ----------
+        t : float
+            Time in s.
+        x : numpy.ndarray, shape (n,)
+            The state, a C-contiguous float64 array (not checked: NaN, a state off the manifold
+            or another dtype give meaningless numbers or a TypeError).
+        out : numpy.ndarray, shape (m,), optional
+            Where u is written (and returned): a writable, C-contiguous float64 array. It saves
+            the allocation of the result (about 0.1 µs of the call). It may share memory with
+            x: u is computed before it is written. A refusal leaves it untouched.
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,)
+            u, a new array or ``out``.
+
+        Raises
+        ------
+        InvalidInputError
+            ``out`` of another type, dtype, shape or layout, or read-only.
+        SingularStateError
+            The input transformation is singular at x (as in :meth:`__call__`).
+        """
+        if out is not None and type(out) is not np.ndarray:
+            _check_out(out, self._n_inputs)
+        try:
+            u = self._unchecked(t, x, out)
+        except (TypeError, ValueError, BufferError):
+            if out is not None:
+                _check_out(out, self._n_inputs)  # the extension refused out: say why in our words
+            raise
         if u is not None:
             return u
         d = self._evaluate(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
         self._raise_if_singular(d, x)
-        return d.u
+        if out is None:
+            return d.u
+        _check_out(out, self._n_inputs)
+        out[...] = d.u
+        return out
 
     def trajectory_values(self, t: np.ndarray, x: np.ndarray) -> tuple:
         """(u, xi, dets) along a computed trajectory (no validation): u (N, m), xi a tuple of
