@@ -109,11 +109,36 @@ def main():
     c = hl.HierarchicalController(model, ref, backend="compiled")
     one_c = med(lambda: c(0.3, x), 20000)
     fast_c = med(lambda: c.control_unchecked(0.3, x), 20000)
+    # the same on 1000 different states and times (arrays made beforehand, as a loop holds its
+    # state), without and with out= (no allocation of u)
+    rng = np.random.default_rng(14)
+    Xv = X[:1000] + 0.0
+    Xv[:, 7:13] += rng.normal(size=(1000, 6))
+    tv, xv, o = [float(a) for a in rng.uniform(0, 14, 1000)], [np.array(r) for r in Xv], np.empty(4)
+    cu = c.control_unchecked
+
+    def varied():
+        for ti, xi in zip(tv, xv):
+            cu(ti, xi)
+
+    def varied_out():
+        for ti, xi in zip(tv, xv):
+            cu(ti, xi, out=o)
+
+    def varied_checked():
+        for ti, xi in zip(tv, xv):
+            c(ti, xi)
+
+    one_varied = med(varied_checked, 10) / 1000
+    fast_varied = med(varied, 20) / 1000
+    fast_out = med(varied_out, 20) / 1000
     time.sleep(1.0)  # let the BLAS threads of the LQR design go to sleep (see the note above med)
     batch_c = N / med(lambda: c(T, X), 5)
+    batch_shared = N / med(lambda: c(0.3, X), 5)
     threads = c.nthreads
     c.nthreads = 1
     batch_1 = N / med(lambda: c(T, X), 5)
+    batch_shared_1 = N / med(lambda: c(0.3, X), 5)
     c.nthreads = threads
     kernel = c.kernel_handle()[0]
     Tb, Xb = np.empty(200000), np.empty((200000, 19))
@@ -127,6 +152,10 @@ def main():
     rows.append(["hierlin compiled (backend='compiled'): ctrl(t, x) / control_unchecked, "
                  f"closed loop = compiled DOP853 kernel; {c.kernel_operations} ops", b_first, one_c, fast_c, batch_c, cl_kernel,
                  float(res_c.max_deviation.max())])
+    rows.append(["  same, 1000 varied states and times; batch: one shared time ctrl(0.3, X)", None, one_varied,
+                 fast_varied, batch_shared, None, None])
+    rows.append(["  same, varied states, control_unchecked(t, x, out=u) (no allocation of u)", None, None, fast_out,
+                 None, None, None])
     rows.append([f"  same kernel with the engine's symbolic chains (HIERLIN_TAYLOR=0), {int(ops_sym)} ops",
                  b_sym, one_sym, fast_sym, batch_sym, None, None])
     rows.append(["  same, simulate(integrator='compiled') incl. outputs, xi, L_i", None, None, None, None,
@@ -155,7 +184,8 @@ def main():
               f"| {fmt(cl, '{:.3g}')}{ratio(cl, base[5], False)} | {fmt(dev, '{:.1e}')} |")
     print()
     print("ratios are speed-ups against the naive row, measured in this run")
-    print(f"compiled batch on one core: {batch_1:.3g} states/s (the table: {threads} threads, {batch_c:.3g})")
+    print(f"compiled batch on one core: {batch_1:.3g} states/s with a time per state, {batch_shared_1:.3g} with one "
+          f"shared time (the table: {threads} threads, {batch_c:.3g} and {batch_shared:.3g})")
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "hierlin.cli", "reproduce", "--out", d], check=True,

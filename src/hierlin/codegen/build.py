@@ -53,6 +53,8 @@ import warnings
 from importlib import resources
 from pathlib import Path
 
+import numpy
+
 from hierlin import _util
 from hierlin.codegen import abi
 from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, atan2_source, batch_kernel_source, dynamics_c_source,
@@ -176,7 +178,7 @@ def cache_key(parts: dict) -> str:
     str
     """
     full = dict(parts)
-    full.update(python=sys.version, platform=platform.platform(), machine=platform.machine(),
+    full.update(python=sys.version, numpy=numpy.__version__, platform=platform.platform(), machine=platform.machine(),
                 cflags=CFLAGS, cpu=_cpu_flags(), kernel=KERNEL_REVISION, taylor=taylor_enabled(),
                 sources=_sources_digest(), cache_format=CACHE_FORMAT)
     return hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()[:24]
@@ -458,7 +460,7 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
             raise _unusable(root, exc, "writing the kernel's C source") from None
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
-        cmd = [cc, *CFLAGS, f"-I{inc}", str(src), "-o", str(out), "-lm"]
+        cmd = [cc, *CFLAGS, f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
         rc, err = _run_compiler(cmd, timeout)
         if rc != 0:
             raise KernelBuildError(f"compiling the controller kernel failed ({' '.join(cmd)}):\n{err[-2000:]}")

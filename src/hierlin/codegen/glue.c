@@ -3,6 +3,8 @@
    and the status codes come from hierlin/codegen/abi.py (the ABI placeholder below). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
+#include <numpy/arrayobject.h>
 #include <math.h>
 #include <string.h>
 #include <unistd.h>
@@ -127,47 +129,94 @@ static int getout(PyObject *o, Py_buffer *b, Py_ssize_t n, const char *name)
     return 0;
 }
 
-/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status. The kernel writes into locals that
-   are copied out at the end, and only on success: u, dets and v may overlap x (numpy's rule
-   for out=: the result is as if computed into a temporary), and a refusal writes nothing. */
+/* numpy's C API for the one-state call: a float64 ndarray's data without the buffer protocol
+   (numpy's buffer export costs about 40 ns an array, a tenth of an unchecked call) and the new
+   u array (PyArray_SimpleNew: a third of numpy.empty from Python). Imported on the first call;
+   where it cannot be (np_state -1), the buffer protocol serves alone. */
+static int np_state = 0;
+
+static void np_init(void)
+{
+    if (np_state == 0) {
+        if (_import_array() < 0) { PyErr_Clear(); np_state = -1; }
+        else np_state = 1;
+    }
+}
+
+/* The data of o if it is an aligned, C-contiguous, native float64 ndarray (writable if asked)
+   of at least n items (exactly n in one dimension if exact); NULL (no error set) otherwise:
+   the caller then takes the buffer protocol, which also explains a refusal. */
+static double *np_data(PyObject *o, Py_ssize_t n, int writable, int exact)
+{
+    PyArrayObject *a = (PyArrayObject *)o;
+    if (np_state != 1 || !PyArray_CheckExact(o)) return NULL;
+    if (PyArray_TYPE(a) != NPY_DOUBLE || !PyArray_ISNOTSWAPPED(a) || !PyArray_ISALIGNED(a)
+        || !PyArray_IS_C_CONTIGUOUS(a) || (writable && !PyArray_ISWRITEABLE(a))) return NULL;
+    if (exact ? (PyArray_NDIM(a) != 1 || PyArray_DIM(a, 0) != n) : PyArray_SIZE(a) < n) return NULL;
+    return (double *)PyArray_DATA(a);
+}
+
+/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status, or, with u None, the new u array
+   on success and the status otherwise. The kernel writes into locals that are copied out at
+   the end, and only on success: u, dets and v may overlap x (numpy's rule for out=: the result
+   is as if computed into a temporary), and a refusal writes nothing. */
 static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer bx, bu, bd, bc, br, bv;
+    int hx = 0, hu = 0, hd = 0, hc = 0, hr = 0, hv_ = 0;
     ctx_t s;
     double t, u[NU], dets[NL], v[NOUT];
-    int check, rc, have_ref = 0, have_v = 0;
+    const double *xp;
+    double *up = NULL;
+    PyObject *unew = NULL, *result = NULL;
+    int check, rc;
     if (nargs < 6) { PyErr_SetString(PyExc_TypeError, "control: 6 or 7 arguments"); return NULL; }
     t = PyFloat_AsDouble(args[0]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
     check = (int)PyLong_AsLong(args[5]);
-    if (getbuf(args[1], &bx, 0, NX, "x")) return NULL;
-    if (getout(args[2], &bu, NU, "u")) { PyBuffer_Release(&bx); return NULL; }
-    if (getbuf(args[3], &bd, 1, NL, "dets")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL; }
-    if (getbuf(args[4], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL; }
+    np_init();
+    if (!(xp = np_data(args[1], NX, 0, 0))) {
+        if (getbuf(args[1], &bx, 0, NX, "x")) goto done;
+        hx = 1; xp = (const double *)bx.buf;
+    }
+    if (args[2] == Py_None) {
+        npy_intp dim = NU;
+        if (np_state != 1) { PyErr_SetString(PyExc_TypeError, "control: u is required (numpy's C API is unavailable)"); goto done; }
+        if (!(unew = PyArray_SimpleNew(1, &dim, NPY_DOUBLE))) goto done;
+        up = (double *)PyArray_DATA((PyArrayObject *)unew);
+    } else if (!(up = np_data(args[2], NU, 1, 1))) {
+        if (getout(args[2], &bu, NU, "u")) goto done;
+        hu = 1; up = (double *)bu.buf;
+    }
+    if (getbuf(args[3], &bd, 1, NL, "dets")) goto done;
+    hd = 1;
+    if (getbuf(args[4], &bc, 0, 1, "ctx")) goto done;
+    hc = 1;
     if (nargs > 6 && args[6] != Py_None) {
-        if (getbuf(args[6], &br, 0, 4 * (KREF + 1), "ref")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); return NULL; }
-        have_ref = 1;
+        if (getbuf(args[6], &br, 0, 4 * (KREF + 1), "ref")) goto done;
+        hr = 1;
     }
     if (nargs > 7 && args[7] != Py_None) {
-        if (getbuf(args[7], &bv, 1, NOUT, "v")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); if (have_ref) PyBuffer_Release(&br); return NULL; }
-        have_v = 1;
+        if (getbuf(args[7], &bv, 1, NOUT, "v")) goto done;
+        hv_ = 1;
     }
-    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
-        PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
-        if (have_ref) PyBuffer_Release(&br);
-        if (have_v) PyBuffer_Release(&bv);
-        return bad_ctx();
-    }
-    rc = control_one(t, (const double *)bx.buf, have_ref ? (const double *)br.buf : NULL, &s,
-                     u, dets, check, NULL, have_v ? v : NULL);
+    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) { bad_ctx(); goto done; }
+    rc = control_one(t, xp, hr ? (const double *)br.buf : NULL, &s, u, dets, check, NULL, hv_ ? v : NULL);
     if (rc == 0) {   /* the outputs only on success: a refusal leaves them as they were */
-        memcpy(bu.buf, u, sizeof u); memcpy(bd.buf, dets, sizeof dets);
-        if (have_v) memcpy(bv.buf, v, sizeof v);
+        memcpy(up, u, sizeof u); memcpy(bd.buf, dets, sizeof dets);
+        if (hv_) memcpy(bv.buf, v, sizeof v);
     }
-    PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
-    if (have_ref) PyBuffer_Release(&br);
-    if (have_v) PyBuffer_Release(&bv);
-    return PyLong_FromLong(rc);
+    if (unew && rc == 0) { result = unew; unew = NULL; }
+    else result = PyLong_FromLong(rc);
+done:
+    Py_XDECREF(unew);
+    if (hx) PyBuffer_Release(&bx);
+    if (hu) PyBuffer_Release(&bu);
+    if (hd) PyBuffer_Release(&bd);
+    if (hc) PyBuffer_Release(&bc);
+    if (hr) PyBuffer_Release(&br);
+    if (hv_) PyBuffer_Release(&bv);
+    return result;
 }
 
 /* The process whose OpenMP threads run the batches. libgomp is not fork-safe: in a child forked
@@ -281,7 +330,10 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         }
         Py_BEGIN_ALLOW_THREADS
         if (parallel) {
-            #pragma omp parallel for schedule(static) num_threads(nthreads)
+            /* dynamic chunks of 4 blocks (32 states, a few microseconds): on a shared machine a
+               thread that loses its core leaves its blocks to the others, where a static split
+               waits for it (measured: two threads at a quarter of one thread's rate) */
+            #pragma omp parallel for schedule(dynamic, 4) num_threads(nthreads)
             for (blk = 0; blk < nblocks; blk++) {
                 Py_ssize_t r = -1;
                 int c = batch_block(blk, N, nt, T, X, R, sref, U, D, XIO, &s, check, &r);

@@ -94,6 +94,22 @@ class KernelEvaluator(PythonEvaluator):
         # the same memory as memoryviews: a memoryview hands out its buffer without numpy's
         # export (about 40 ns per array and call, a tenth of an unchecked call)
         self._ctx_view, self._scratch_view = memoryview(self.ctx), memoryview(self.scratch)
+        if self._in_c:
+            self.unchecked = self._unchecked_bound()
+
+    def _unchecked_bound(self):
+        """:meth:`unchecked` for a reference with a C form, its attribute lookups done once
+        (locals of a closure: about 20 ns of a 0.6 µs call)."""
+        control, scratch, ctx = self._control, self._scratch_view, self._ctx_view
+
+        def unchecked(t, x, out=None):
+            r = control(t, x, out, scratch, ctx, 0, None)
+            if out is None:  # the new u, or the status of a refusal
+                return None if type(r) is int else r
+            return out if r == 0 else None
+
+        unchecked.__doc__ = KernelEvaluator.unchecked.__doc__
+        return unchecked
 
     def handle(self):
         """(module, ctx) for the compiled closed loop."""
@@ -114,10 +130,10 @@ class KernelEvaluator(PythonEvaluator):
                 return None  # the general path checks it (and says why)
             if not math.isfinite(t):
                 return None
-            u = np.empty(self.n_inputs)
-            rc = self._control(float(t), x, u, self._scratch_view, self._ctx_view, 1,
-                               None if self._in_c else self._jet(t))
-            return u if rc == 0 else None
+            # u None: the extension allocates u and returns it, or returns the refusal's status
+            u = self._control(float(t), x, None, self._scratch_view, self._ctx_view, 1,
+                              None if self._in_c else self._jet(t))
+            return None if type(u) is int else u
         if x.ndim == 2:
             return self.batch(t, x, check=True)
         return None
@@ -125,10 +141,10 @@ class KernelEvaluator(PythonEvaluator):
     def unchecked(self, t, x, out=None):
         """u without state checks (into ``out`` when given: the extension checks its buffer and
         raises TypeError, ValueError or BufferError), or None where the kernel refuses (``out`` untouched)."""
-        u = np.empty(self.n_inputs) if out is None else out
-        if self._control(t, x, u, self._scratch_view, self._ctx_view, 0, None if self._in_c else self._jet(t)) == 0:
-            return u
-        return None
+        r = self._control(t, x, out, self._scratch_view, self._ctx_view, 0, None if self._in_c else self._jet(t))
+        if out is None:  # the new u, or the status of a refusal
+            return None if type(r) is int else r
+        return out if r == 0 else None
 
     def fast(self, t, x):
         """FastDiagnostics (u, dets, v), or None where the kernel refuses."""

@@ -160,6 +160,9 @@ class Watch:
                 root = min(r for r, _ in roots)
                 tied = [(r, k) for r, k in roots if r - root <= 1e-9]
                 root, k = max(tied, key=lambda rk: (self.specs[rk[1]].priority, -rk[0]))
+                margin = self._margin_hit(k, t_old, root, g_old, locate)
+                if margin is not None:  # on its way to zero it fell below the margin first
+                    return margin
                 x_root = locate(root)[0]
                 return Stop(self.specs[k].status, root, x_root,
                             f"{self.specs[k].label} crossed zero at t = {root:.6f} s")
@@ -181,16 +184,38 @@ class Watch:
                         x_hit, g_hit = locate(t_hit)[0], locate(t_hit)[1][k]
                     except ValueError:  # already below at t_old (cannot happen after a check)
                         pass
-                return Stop(self.specs[k].status, t_hit, x_hit,
-                            f"{self.specs[k].label} fell to {g_hit:.3e} at t = {t_hit:.6f} s, below "
-                            f"singular_margin = {self.singular_margin:.0e} times its initial value "
-                            f"{self.g_start[k]:.3e}: the state is at the singular condition")
+                return self._margin_stop(k, t_hit, x_hit, g_hit)
         drift, which = constraint_drift(self.constraints, x_new)
         if drift > self.norm_tol:
             return Stop(Status.NORM_DRIFT, t_new, x_new,
                         f"the constraint {which} drifted by {drift:.2e} > norm_tol = {self.norm_tol:.1e} "
                         f"at t = {t_new:.6f} s")
         return None
+
+    def _margin_stop(self, k: int, t: float, x: np.ndarray, g: float) -> Stop:
+        return Stop(self.specs[k].status, t, x,
+                    f"{self.specs[k].label} fell to {g:.3e} at t = {t:.6f} s, below "
+                    f"singular_margin = {self.singular_margin:.0e} times its initial value "
+                    f"{self.g_start[k]:.3e}: the state is at the singular condition")
+
+    def _margin_hit(self, k: int, t_old: float, root: float, g_old: np.ndarray, locate):
+        """The margin Stop of monitor k on [t_old, root] when |g_k| met the margin before its
+        zero at root (a step that jumps past both reports the earlier: the one a shorter step
+        reports), else None."""
+        if not self.singular_margin or self.g_start is None or not np.isfinite(self.g_start[k]):
+            return None
+        level = self.singular_margin * abs(self.g_start[k])
+        if not abs(g_old[k]) > level:
+            return None
+        side = np.sign(g_old[k])  # g_k comes down from this side: |g_k| meets the level where side g_k does
+        try:
+            t_hit = brentq(lambda s: side * locate(s)[1][k] - level, t_old, root, xtol=1e-12, rtol=1e-15)
+        except ValueError:  # not bracketed (or non-finite, the controller refusing on the way)
+            return None
+        if not t_hit < root:
+            return None
+        x_hit, g_hit = locate(t_hit)
+        return self._margin_stop(k, t_hit, x_hit, g_hit[k])
 
     def diagnose_failure(self, t: float, x: np.ndarray, g_end: np.ndarray, why: str) -> Stop:
         """A solver whose step collapsed next to a singular condition names that condition: the
