@@ -77,6 +77,8 @@ res["checked ctrl(t, x), varied states [us]"] = med(checked, 20) / n * 1e6
 N = 10000
 idx = rng.integers(0, n, N)
 XB, TB = np.ascontiguousarray(X[idx]), np.ascontiguousarray(t[idx])
+# every state regular: the kernel answers the whole batch (a refused row would time the Python path)
+assert c._ev.batch(TB, XB, check=True) is not None and c._ev.batch(0.3, XB, check=True) is not None
 time.sleep(1.0)   # BLAS threads of the LQR design asleep (docs/speed.md, Noise)
 threads = c.nthreads
 for nth in (threads, 1):

@@ -113,8 +113,9 @@ def main():
     # state), without and with out= (no allocation of u)
     rng = np.random.default_rng(14)
     Xv = X[:1000] + 0.0
-    Xv[:, 7:13] += rng.normal(size=(1000, 6))
+    Xv[:, 7:13] += 0.3 * rng.normal(size=(1000, 6))
     tv, xv, o = [float(a) for a in rng.uniform(0, 14, 1000)], [np.array(r) for r in Xv], np.empty(4)
+    c(np.array(tv), Xv)  # every state regular (a singular one would raise here, not time a refusal)
     cu = c.control_unchecked
 
     def varied():

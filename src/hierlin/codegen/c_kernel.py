@@ -48,7 +48,7 @@ CHUNK = 150
 #: two AVX2 registers, four SSE2 registers, whatever the CPU has).
 LANES = 8
 #: Bump when the generated kernel changes for the same expressions (part of every cache key).
-KERNEL_REVISION = 13
+KERNEL_REVISION = 14
 
 
 @dataclass(frozen=True)
@@ -236,18 +236,26 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
                    + "\n".join(used(stmts)) + "\n" + stmts + "\n}\n")
     by_index = {i: c_expression(e) for i, e in zip(sym_index, reduced)}
     by_index.update(taylor_out)
-    outs = "\n".join(f"    out[{i}] = {fix(by_index[i])};" for i in range(n_out))
+    outs = [f"    out[{i}] = {fix(by_index[i])};" for i in range(n_out)]
+    # each output right after the chunk that computes the last temporary it reads: a long
+    # chain (the yaw's atan2) then overlaps the later chunks instead of ending the layer
+    chunk_of = {int(str(sym)[1:]): k // CHUNK for k, (sym, _) in enumerate(replacements)}
+    after = [len(chunks) if "tw[" in text else
+             max((chunk_of[int(j)] + 1 for j in _TEMP_USE.findall(text)), default=0) for text in outs]
     nw = max(1, len(replacements))
     ntw = max(1, prog.n_temps if prog is not None else 0)
+    calls = [f"    {name}(a, {arr});" for name, arr, _ in chunks]
+    steps = [line for pos in range(len(chunks) + 1)
+             for line in ([calls[pos - 1]] if pos else []) + [o for o, at in zip(outs, after) if at == pos]]
     body = (f"static void hl_layer{li}{sfx}(const {T} *restrict a, {T} *restrict out)\n{{\n"
             f"    {T} w[{nw}], tw[{ntw}];\n    (void)w; (void)tw;\n"
-            + "".join(f"    {name}(a, {arr});\n" for name, arr, _ in chunks)
-            + "\n".join(used(outs)) + "\n" + outs + "\n}\n")
+            + "\n".join(used("\n".join(outs))) + "\n" + "\n".join(steps) + "\n}\n")
     return "\n".join(out) + "\n" + body
 
 
 _IDENT = re.compile(r"\b[A-Za-z_]\w*")
 _ATAN2 = re.compile(r"\batan2\(")
+_TEMP_USE = re.compile(r"\bw\[(\d+)\]")
 
 
 def atan2_source() -> str:
