@@ -179,8 +179,8 @@ def main():
     print("|---|---|---|---|---|---|---|")
     for name, b, one, fast, thr, cl, dev in rows:
         print(f"| {name} | {fmt(b, '{:.2f}')}{ratio(b, base[1], True)} "
-              f"| {fmt(None if one is None else one * 1e6, '{:.1f}')}{ratio(one, base[2], True)} "
-              f"| {fmt(None if fast is None else fast * 1e6, '{:.1f}')}{ratio(fast, base[2], True)} "
+              f"| {fmt(None if one is None else one * 1e6, '{:.3g}')}{ratio(one, base[2], True)} "
+              f"| {fmt(None if fast is None else fast * 1e6, '{:.3g}')}{ratio(fast, base[2], True)} "
               f"| {fmt(thr, '{:.3g}')}{ratio(thr, base[4], False)} "
               f"| {fmt(cl, '{:.3g}')}{ratio(cl, base[5], False)} | {fmt(dev, '{:.1e}')} |")
     print()
