@@ -29,28 +29,37 @@ import os
 import subprocess
 import sys
 import tempfile
-import textwrap
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 
+
+def varied_states(n: int, seed: int = 14):
+    """n regular states near hover (unit q and p, omega orthogonal to p) and n times in [0, 14]
+    s: (t, X), X C-contiguous (n, 19)."""
+    rng = np.random.default_rng(seed)
+    q = np.tile([1.0, 0, 0, 0], (n, 1)) + 0.1 * rng.normal(size=(n, 4)) * [0.3, 1, 1, 1]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    p = np.tile([0, 0, -1.0], (n, 1)) + 0.1 * rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    w = 0.1 * rng.normal(size=(n, 3))
+    w -= np.sum(w * p, axis=1, keepdims=True) * p
+    X = np.ascontiguousarray(np.concatenate([q, 0.1 * rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
+                                             rng.normal(size=(n, 3)), p, w], axis=1))
+    return rng.uniform(0.0, 14.0, n), X
+
+
 CHILD = r"""
-import json, time, timeit, numpy as np
+import json, sys, time, timeit, numpy as np
 import hierlin as hl
+sys.path.insert(0, BENCH)
+from kernel_speed import varied_states
 c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
-rng = np.random.default_rng(14)
+rng = np.random.default_rng(15)
 n = 1000
-q = np.tile([1.0, 0, 0, 0], (n, 1)) + 0.1 * rng.normal(size=(n, 4)) * [0.3, 1, 1, 1]
-q /= np.linalg.norm(q, axis=1, keepdims=True)
-p = np.tile([0, 0, -1.0], (n, 1)) + 0.1 * rng.normal(size=(n, 3))
-p /= np.linalg.norm(p, axis=1, keepdims=True)
-w = 0.1 * rng.normal(size=(n, 3))
-w -= np.sum(w * p, axis=1, keepdims=True) * p
-X = np.ascontiguousarray(np.concatenate([q, 0.1 * rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
-                                         rng.normal(size=(n, 3)), p, w], axis=1))
-t = rng.uniform(0.0, 14.0, n)
+t, X = varied_states(n)
 tl, xl = [float(a) for a in t], [np.array(row) for row in X]
 med = lambda f, number, repeat=7: float(np.median(timeit.repeat(f, number=number, repeat=repeat)) / number)
 f = c.control_unchecked
@@ -91,7 +100,8 @@ print(json.dumps(res))
 
 def run(src: Path, cache: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src), HIERLIN_CACHE_DIR=cache, OPENBLAS_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, check=True)
+    code = f"BENCH = {str(Path(__file__).resolve().parent)!r}\n" + CHILD
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
