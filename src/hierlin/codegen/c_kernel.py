@@ -472,10 +472,11 @@ def _vector_solve(m: int, bpos: int, rpos: int, first: int) -> list:
 def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     """C (GCC vector extensions, for the Python extension only) of
 
-    ``static void {prefix}_kernel_lanes(xv, refv, P, F, us, dets, rc, xis)``: the kernel of
-    :func:`kernel_source` for :data:`LANES` states at once. ``xv[i]`` holds entry i of the
-    lanes' states and ``refv[4 k + c]`` entry (k, c) of their reference jets, one vector
-    each; ``us[l]``, ``dets[l]`` point at lane l's outputs (``xis[l]``, when ``xis`` is not
+    ``static void {prefix}_kernel_lanes(av, refv, P, F, us, dets, rc, xis)``: the kernel of
+    :func:`kernel_source` for :data:`LANES` states at once. ``av`` (``{PREFIX}_KERNEL_ARGS``
+    vectors) holds in ``av[i]``, i < n, entry i of the lanes' states (left as it is; the rest
+    of ``av`` is the kernel's) and ``refv[4 k + c]`` entry (k, c) of their reference jets, one
+    vector each; ``us[l]``, ``dets[l]`` point at lane l's outputs (``xis[l]``, when ``xis`` is not
     NULL, receives the lane's xi). ``rc[l]`` comes in as 0 (or a failure code: the lane's
     results are not written) and leaves as the lane's status.
 
@@ -493,12 +494,12 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     parts += [_layer_functions(li, layer, vector=True) for li, layer in enumerate(spec.layers)]
     g = _glue(spec)
     L = len(spec.layers)
-    lines = [f"static void {prefix}_kernel_lanes(const hv *restrict xv, const hv *restrict refv,",
+    lines = [f"#define {prefix.upper()}_KERNEL_ARGS {g['max_args']}  /* entries of the kernel's av */",
+             f"static void {prefix}_kernel_lanes(hv *restrict av, const hv *restrict refv,",
              "        const double *restrict P, const double *restrict F, double *const *us,",
              "        double *const *dets_l, int *rc, double *const *xis)",
              "{",
-             f"    hv av[{g['max_args']}], outv[{g['max_out']}], xiv[{spec.n_xi}], vv[{spec.n_outputs}], "
-             f"vjv[{g['n_vj']}], nf, uq;",
+             f"    hv outv[{g['max_out']}], xiv[{spec.n_xi}], vv[{spec.n_outputs}], vjv[{g['n_vj']}], nf, uq;",
              "    int i, k, l;",
              "    (void)k; (void)uq; (void)P;"]
     lane_loop = [f"    for (l = 0; l < {W}; l++) {{",
@@ -507,8 +508,7 @@ def batch_kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
                  "        if (rc[l]) continue;"]
     for li, layer in enumerate(spec.layers):
         m, last = layer["m"], li == L - 1
-        lines.append(f"    /* layer {li + 1}: arguments, outputs, their finiteness */")
-        lines.append(f"    for (i = 0; i < {spec.n_states}; i++) av[i] = xv[i];")
+        lines.append(f"    /* layer {li + 1}: arguments (the state is in place), outputs, their finiteness */")
         for s_i, (kind, c, k) in enumerate(layer["sources"]):
             src = f"refv[{k * 4 + c}]" if kind == "ref" else f"vjv[{g['vj_off'][c] + k}]"
             lines.append(f"    av[{spec.n_states + s_i}] = {src};")

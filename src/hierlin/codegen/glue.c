@@ -236,7 +236,7 @@ static int batch_block(Py_ssize_t blk, Py_ssize_t N, Py_ssize_t nt, const double
     const double *xs[LANES], *rows[LANES];
     double *us[LANES], *ds[LANES], *xis[LANES];
     double ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
-    hv xv[NX], refbuf[4 * (KREF + 1)];
+    hv xv[HL_KERNEL_ARGS], refbuf[4 * (KREF + 1)];   /* xv: the state, then the kernel's arguments */
     const hv *refv = shared_ref;
     int rc[LANES], l, k;
     Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES, idx[LANES];
