@@ -1,6 +1,6 @@
 """The faster controller kernel (docs/speed.md, section 6): ``control_unchecked(..., out=)``,
-the batch kernel's vector reference jets, state checks and atan2, and the sin/cos/atan2 of the
-generated C.
+the batch kernel's vector reference jets, state checks and atan2, the sin/cos/atan2 of the
+generated C, and the loop event its ulp-level change exposed (a step past a monitor's zero).
 
 What is exact and what has a tolerance:
 * batched against looped, and ``out=`` against a new array: the same IEEE operations in the
@@ -22,6 +22,7 @@ import pytest
 import hierlin as hl
 from hierlin.codegen.build import compiler
 from hierlin.codegen.c_kernel import atan2_source, reference_c_source
+from hierlin.sim.events import Watch
 from conftest import random_states
 
 WP = np.array([[0.0, 0.0, 0.0, 0.0], [2.0, 1.0, 1.0, 0.5], [4.0, 0.0, 0.5, 1.0]])
@@ -252,3 +253,28 @@ def test_atan2_against_libm(cmath):
             got, want = at(yi, xi), math.atan2(yi, xi)
             if yi == 0.0 or xi == 0.0 or not (math.isfinite(yi) and math.isfinite(xi)):
                 assert _same(got, want), (yi, xi, got, want)
+
+
+# ---------------------------------------------------------------- a step past a monitor's zero
+
+@pytest.mark.parametrize("refuses_near_zero", [False, True])
+def test_a_step_past_a_zero_reports_the_margin_met_first(model, pair, refuses_near_zero):
+    """A step that jumps past a monitor's zero stops where |g| met the margin on the way (as a
+    shorter step would), also when the controller refuses next to the zero (NaN monitors there,
+    which made the zero's root search fall back to the step's end)."""
+    watch = Watch(model, pair[0], singular_margin=1e-6)
+    n = len(watch.specs)
+    watch.g_start = np.ones(n)
+    t_old, t_new = 1.0, 1.5
+
+    def g(s):
+        out = np.ones(n)
+        out[0] = 1e-3 - 2e-3 * (s - t_old) / (t_new - t_old)
+        if refuses_near_zero and abs(out[0]) < 1e-8:
+            out[:] = np.nan
+        return out
+
+    stop = watch.check_step(t_old, t_new, g(t_old), g(t_new), np.zeros(19), locate=lambda s: (np.full(19, s), g(s)))
+    t_margin = t_old + (1e-3 - 1e-6) / 2e-3 * (t_new - t_old)   # where g_0 = 1e-6 = margin * |g_start|
+    assert stop is not None and stop.status is watch.specs[0].status
+    assert abs(stop.t - t_margin) <= 1e-9 and "below singular_margin" in stop.message
