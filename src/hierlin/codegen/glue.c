@@ -131,7 +131,7 @@ static int getout(PyObject *o, Py_buffer *b, Py_ssize_t n, const char *name)
 
 /* numpy's C API for the one-state call: a float64 ndarray's data without the buffer protocol
    (numpy's buffer export costs about 40 ns an array, a tenth of an unchecked call) and the new
-   u array (PyArray_SimpleNew: a third of numpy.empty from Python). Imported on the first call;
+   u array (PyArray_SimpleNew, without numpy.empty's Python call). Imported on the first call;
    where it cannot be (np_state -1), the buffer protocol serves alone. */
 static int np_state = 0;
 
