@@ -53,9 +53,11 @@ import warnings
 from importlib import resources
 from pathlib import Path
 
+import numpy
+
 from hierlin import _util
 from hierlin.codegen import abi
-from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, batch_kernel_source, dynamics_c_source,
+from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, atan2_source, batch_kernel_source, dynamics_c_source,
                                       flight_template, kernel_source, quadload_plant_c_source, reference_c_source,
                                       reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
@@ -174,10 +176,11 @@ def _cpu_flags() -> str:
 
 
 def _sources_digest() -> str:
-    """SHA-256 of the C that does not come from the expressions (glue, references, ABI): an
-    edit to it changes the key even where KERNEL_REVISION was not bumped."""
+    """SHA-256 of the C that does not come from the expressions (glue, references, atan2, ABI):
+    an edit to it changes the key even where KERNEL_REVISION was not bumped."""
     h = hashlib.sha256()
-    for text in (glue_template(), reference_template(), abi.c_source(), _dop_coefficients(), flight_source()):
+    for text in (glue_template(), reference_template(), atan2_source(), abi.c_source(), _dop_coefficients(),
+                 flight_source()):
         h.update(text.encode())
     return h.hexdigest()[:16]
 
@@ -196,7 +199,7 @@ def cache_key(parts: dict) -> str:
     str
     """
     full = dict(parts)
-    full.update(python=sys.version, platform=platform.platform(), machine=platform.machine(),
+    full.update(python=sys.version, numpy=numpy.__version__, platform=platform.platform(), machine=platform.machine(),
                 cflags=CFLAGS, cpu=_cpu_flags(), kernel=KERNEL_REVISION, taylor=taylor_enabled(),
                 sources=_sources_digest(), cache_format=CACHE_FORMAT)
     return hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()[:24]
@@ -478,7 +481,7 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
             raise _unusable(root, exc, "writing the kernel's C source") from None
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
-        cmd = [cc, *CFLAGS, f"-I{inc}", str(src), "-o", str(out), "-lm"]
+        cmd = [cc, *CFLAGS, f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
         rc, err = _run_compiler(cmd, timeout)
         if rc != 0:
             raise KernelBuildError(f"compiling the controller kernel failed ({' '.join(cmd)}):\n{err[-2000:]}")

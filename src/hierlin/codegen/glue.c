@@ -3,6 +3,8 @@
    and the status codes come from hierlin/codegen/abi.py (the ABI placeholder below). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
+#include <numpy/arrayobject.h>
 #include <math.h>
 #include <string.h>
 #include <unistd.h>
@@ -30,6 +32,35 @@
 @ABI@
 
 
+/* check_state for the LANES states of a batch block at once (xv[i]: entry i of each lane's
+   state): the same tests in the same order with the same arithmetic, so the same status per
+   lane; lanes l >= nl (padding) are not checked. */
+static void check_lanes(const hv *xv, const ctx_t *s, Py_ssize_t nl, int *rc)
+{
+    int i, k, l, code[LANES] = {0};
+    hv acc = hv_zero;
+    hvi big = {0};
+    for (i = 0; i < NX; i++) { acc += 0.0 * xv[i]; big |= hv_abs(xv[i]) > HL_STATE_MAX; }
+    for (l = 0; l < LANES; l++) if (acc[l] != 0.0 || big[l]) code[l] = HL_STATUS_NONFINITE_STATE;
+    for (k = 0; k < s->nunit; k++) {
+        int a = (int)s->unit[2 * k], n = (int)s->unit[2 * k + 1];
+        const double lo = (1.0 - s->tol) * (1.0 - s->tol), hi = (1.0 + s->tol) * (1.0 + s->tol);
+        hv q = hv_zero;
+        hvi ok;
+        for (i = 0; i < n; i++) q += xv[a + i] * xv[a + i];
+        ok = (q >= lo) & (q <= hi);
+        for (l = 0; l < LANES; l++) if (!code[l] && !ok[l]) code[l] = HL_STATUS_UNIT_NORM - k;
+    }
+    for (k = 0; k < s->northo; k++) {
+        int a = (int)s->ortho[2 * k], b = (int)s->ortho[2 * k + 1];
+        hv d = xv[a] * xv[b] + xv[a + 1] * xv[b + 1] + xv[a + 2] * xv[b + 2];
+        hv nb = hv_sqrt(xv[b] * xv[b] + xv[b + 1] * xv[b + 1] + xv[b + 2] * xv[b + 2]);
+        hvi bad = hv_abs(d) > s->tol * (1.0 + nb);
+        for (l = 0; l < LANES; l++) if (!code[l] && bad[l]) code[l] = HL_STATUS_ORTHOGONALITY - k;
+    }
+    for (l = 0; l < nl && l < LANES; l++) rc[l] = code[l];
+}
+
 static int control_one(double t, const double *x, const double *refin, const ctx_t *s,
                        double *u, double *dets, int check, double *xi, double *v)
 {
@@ -44,41 +75,107 @@ static int control_one(double t, const double *x, const double *refin, const ctx
     }
 }
 
-/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status */
+/* An output buffer of exactly n float64 items in one dimension (u: a (4, 1) or (5,) array is a
+   mistake, not room to spare) */
+static int getout(PyObject *o, Py_buffer *b, Py_ssize_t n, const char *name)
+{
+    if (getbuf(o, b, 1, n, name)) return -1;
+    if (b->ndim != 1 || b->len != n * 8) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer of shape (%zd,)", name, n);
+        PyBuffer_Release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* numpy's C API for the one-state call: a float64 ndarray's data without the buffer protocol
+   (numpy's buffer export costs about 40 ns an array, a tenth of an unchecked call) and the new
+   u array (PyArray_SimpleNew, without numpy.empty's Python call). Imported on the first call;
+   where it cannot be (np_state -1), the buffer protocol serves alone. */
+static int np_state = 0;
+
+static void np_init(void)
+{
+    if (np_state == 0) {
+        if (_import_array() < 0) { PyErr_Clear(); np_state = -1; }
+        else np_state = 1;
+    }
+}
+
+/* The data of o if it is an aligned, C-contiguous, native float64 ndarray (writable if asked)
+   of at least n items (exactly n in one dimension if exact); NULL (no error set) otherwise:
+   the caller then takes the buffer protocol, which also explains a refusal. */
+static double *np_data(PyObject *o, Py_ssize_t n, int writable, int exact)
+{
+    PyArrayObject *a = (PyArrayObject *)o;
+    if (np_state != 1 || !PyArray_CheckExact(o)) return NULL;
+    if (PyArray_TYPE(a) != NPY_DOUBLE || !PyArray_ISNOTSWAPPED(a) || !PyArray_ISALIGNED(a)
+        || !PyArray_IS_C_CONTIGUOUS(a) || (writable && !PyArray_ISWRITEABLE(a))) return NULL;
+    if (exact ? (PyArray_NDIM(a) != 1 || PyArray_DIM(a, 0) != n) : PyArray_SIZE(a) < n) return NULL;
+    return (double *)PyArray_DATA(a);
+}
+
+/* control(t, x, u, dets, ctx, check[, ref[, v]]) -> status, or, with u None, the new u array
+   on success and the status otherwise. The kernel writes into locals that are copied out at
+   the end, and only on success: u, dets and v may overlap x (numpy's rule for out=: the result
+   is as if computed into a temporary), and a refusal writes nothing. */
 static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer bx, bu, bd, bc, br, bv;
+    int hx = 0, hu = 0, hd = 0, hc = 0, hr = 0, hv_ = 0;
     ctx_t s;
-    double t;
-    int check, rc, have_ref = 0, have_v = 0;
+    double t, u[NU], dets[NL], v[NOUT];
+    const double *xp;
+    double *up = NULL;
+    PyObject *unew = NULL, *result = NULL;
+    int check, rc;
     if (nargs < 6) { PyErr_SetString(PyExc_TypeError, "control: 6 or 7 arguments"); return NULL; }
     t = PyFloat_AsDouble(args[0]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
     check = (int)PyLong_AsLong(args[5]);
-    if (getbuf(args[1], &bx, 0, NX, "x")) return NULL;
-    if (getbuf(args[2], &bu, 1, NU, "u")) { PyBuffer_Release(&bx); return NULL; }
-    if (getbuf(args[3], &bd, 1, NL, "dets")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL; }
-    if (getbuf(args[4], &bc, 0, 1, "ctx")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL; }
+    np_init();
+    if (!(xp = np_data(args[1], NX, 0, 0))) {
+        if (getbuf(args[1], &bx, 0, NX, "x")) goto done;
+        hx = 1; xp = (const double *)bx.buf;
+    }
+    if (args[2] == Py_None) {
+        npy_intp dim = NU;
+        if (np_state != 1) { PyErr_SetString(PyExc_TypeError, "control: u is required (numpy's C API is unavailable)"); goto done; }
+        if (!(unew = PyArray_SimpleNew(1, &dim, NPY_DOUBLE))) goto done;
+        up = (double *)PyArray_DATA((PyArrayObject *)unew);
+    } else if (!(up = np_data(args[2], NU, 1, 1))) {
+        if (getout(args[2], &bu, NU, "u")) goto done;
+        hu = 1; up = (double *)bu.buf;
+    }
+    if (getbuf(args[3], &bd, 1, NL, "dets")) goto done;
+    hd = 1;
+    if (getbuf(args[4], &bc, 0, 1, "ctx")) goto done;
+    hc = 1;
     if (nargs > 6 && args[6] != Py_None) {
-        if (getbuf(args[6], &br, 0, 4 * (KREF + 1), "ref")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); return NULL; }
-        have_ref = 1;
+        if (getbuf(args[6], &br, 0, 4 * (KREF + 1), "ref")) goto done;
+        hr = 1;
     }
     if (nargs > 7 && args[7] != Py_None) {
-        if (getbuf(args[7], &bv, 1, NOUT, "v")) { PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc); if (have_ref) PyBuffer_Release(&br); return NULL; }
-        have_v = 1;
+        if (getbuf(args[7], &bv, 1, NOUT, "v")) goto done;
+        hv_ = 1;
     }
-    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) {
-        PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
-        if (have_ref) PyBuffer_Release(&br);
-        if (have_v) PyBuffer_Release(&bv);
-        return bad_ctx();
+    if (parse_ctx((const double *)bc.buf, bc.len / 8, &s)) { bad_ctx(); goto done; }
+    rc = control_one(t, xp, hr ? (const double *)br.buf : NULL, &s, u, dets, check, NULL, hv_ ? v : NULL);
+    if (rc == 0) {   /* the outputs only on success: a refusal leaves them as they were */
+        memcpy(up, u, sizeof u); memcpy(bd.buf, dets, sizeof dets);
+        if (hv_) memcpy(bv.buf, v, sizeof v);
     }
-    rc = control_one(t, (const double *)bx.buf, have_ref ? (const double *)br.buf : NULL, &s,
-                     (double *)bu.buf, (double *)bd.buf, check, NULL, have_v ? (double *)bv.buf : NULL);
-    PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); PyBuffer_Release(&bc);
-    if (have_ref) PyBuffer_Release(&br);
-    if (have_v) PyBuffer_Release(&bv);
-    return PyLong_FromLong(rc);
+    if (unew && rc == 0) { result = unew; unew = NULL; }
+    else result = PyLong_FromLong(rc);
+done:
+    Py_XDECREF(unew);
+    if (hx) PyBuffer_Release(&bx);
+    if (hu) PyBuffer_Release(&bu);
+    if (hd) PyBuffer_Release(&bd);
+    if (hc) PyBuffer_Release(&bc);
+    if (hr) PyBuffer_Release(&br);
+    if (hv_) PyBuffer_Release(&bv);
+    return result;
 }
 
 /* The process whose OpenMP threads run the batches. libgomp is not fork-safe: in a child forked
@@ -87,28 +184,51 @@ static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t na
 static long omp_owner = 0;
 
 /* One block of LANES states of a batch: returns the status of its first failing row (and the
-   row), 0 when all succeed. Padding lanes repeat the block's last state. */
+   row), 0 when all succeed. Padding lanes repeat the block's last state. The block's states and
+   reference jets go to the kernel as vectors over the lanes: the jets from R (passed in), or
+   shared (one time for the whole batch: computed once by the caller), or computed here for the
+   lanes' times at once (hl_reference_lanes; lane by lane for the kinds it leaves out). */
 static int batch_block(Py_ssize_t blk, Py_ssize_t N, Py_ssize_t nt, const double *T, const double *X,
-                       const double *R, double *U, double *D, double *XIO, const ctx_t *s, int check,
-                       Py_ssize_t *row)
+                       const double *R, const hv *shared_ref, double *U, double *D, double *XIO,
+                       const ctx_t *s, int check, Py_ssize_t *row)
 {
-    const double *xs[LANES], *refs[LANES];
+    const double *xs[LANES], *rows[LANES];
     double *us[LANES], *ds[LANES], *xis[LANES];
-    double refbuf[LANES][4 * (KREF + 1)], ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
-    int rc[LANES], l;
-    Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES;
+    double ujunk[LANES][NU], djunk[LANES][NL], xijunk[LANES][NXI];
+    hv xv[HL_KERNEL_ARGS], refbuf[4 * (KREF + 1)];   /* xv: the state, then the kernel's arguments */
+    const hv *refv = shared_ref;
+    int rc[LANES], l, k;
+    Py_ssize_t i0 = blk * LANES, nl = N - i0 < LANES ? N - i0 : LANES, idx[LANES];
     for (l = 0; l < LANES; l++) {
         Py_ssize_t i = i0 + (l < nl ? l : nl - 1);
+        idx[l] = i;
         xs[l] = X + i * NX;
-        if (R) refs[l] = R + i * 4 * (KREF + 1);
-        else { hl_reference(s->kind, s->rp, nt == 1 ? T[0] : T[i], KREF, refbuf[l]); refs[l] = refbuf[l]; }
         us[l] = l < nl ? U + i * NU : ujunk[l];
         ds[l] = l < nl ? D + i * NL : djunk[l];
         xis[l] = (XIO && l < nl) ? XIO + i * NXI : xijunk[l];
-        rc[l] = (check && l < nl) ? check_state(xs[l], s) : 0;
-        if (!R && s->kind == HL_REF_JET_FROM_PYTHON && !rc[l]) rc[l] = HL_STATUS_NO_REFERENCE;
+        rc[l] = 0;
     }
-    hl_kernel_lanes(xs, refs, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
+    for (k = 0; k < NX; k++) xv[k] = hv_rows(xs, k);
+    if (check) check_lanes(xv, s, nl, rc);
+    if (R) {
+        for (l = 0; l < LANES; l++) rows[l] = R + idx[l] * 4 * (KREF + 1);
+        for (k = 0; k < 4 * (KREF + 1); k++) refbuf[k] = hv_rows(rows, k);
+        refv = refbuf;
+    } else if (s->kind == HL_REF_JET_FROM_PYTHON) {
+        for (l = 0; l < nl; l++) if (!rc[l]) rc[l] = HL_STATUS_NO_REFERENCE;
+        for (k = 0; k < 4 * (KREF + 1); k++) refbuf[k] = hv_zero;
+        refv = refbuf;
+    } else if (!refv) {
+        hv tv;
+        for (l = 0; l < LANES; l++) tv[l] = T[nt == 1 ? 0 : idx[l]];
+        if (hl_reference_lanes(s->kind, s->rp, tv, KREF, refbuf)) {
+            double jets[LANES][4 * (KREF + 1)];
+            for (l = 0; l < LANES; l++) { hl_reference(s->kind, s->rp, tv[l], KREF, jets[l]); rows[l] = jets[l]; }
+            for (k = 0; k < 4 * (KREF + 1); k++) refbuf[k] = hv_rows(rows, k);
+        }
+        refv = refbuf;
+    }
+    hl_kernel_lanes(xv, refv, s->P, s->F, us, ds, rc, XIO ? xis : NULL);
     for (l = 0; l < nl; l++) if (!rc[l]) rc[l] = input_bound(us[l], s);
     for (l = 0; l < nl; l++) if (rc[l]) { *row = i0 + l; return rc[l]; }
     return 0;
@@ -153,6 +273,15 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         double *XIO = have_xi ? (double *)bxi.buf : NULL;
         Py_ssize_t nblocks = (N + LANES - 1) / LANES, blk;
         int parallel = nthreads > 1 && N > 64;
+        /* one time for all states: the jet once, broadcast over the lanes */
+        double jet1[4 * (KREF + 1)];
+        hv shared[4 * (KREF + 1)];
+        const hv *sref = NULL;
+        if (nt == 1 && !R && s.kind != HL_REF_JET_FROM_PYTHON) {
+            hl_reference(s.kind, s.rp, T[0], KREF, jet1);
+            for (i = 0; i < 4 * (KREF + 1); i++) shared[i] = jet1[i] - hv_zero;  /* keeps the sign of a zero */
+            sref = shared;
+        }
         if (parallel) {
             long me = (long)getpid();
             if (!omp_owner) omp_owner = me;
@@ -160,10 +289,13 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         }
         Py_BEGIN_ALLOW_THREADS
         if (parallel) {
-            #pragma omp parallel for schedule(static) num_threads(nthreads)
+            /* dynamic chunks of 4 blocks (32 states, a few microseconds): on a shared machine a
+               thread that loses its core leaves its blocks to the others, where a static split
+               waits for it (measured: two threads at a quarter of one thread's rate) */
+            #pragma omp parallel for schedule(dynamic, 4) num_threads(nthreads)
             for (blk = 0; blk < nblocks; blk++) {
                 Py_ssize_t r = -1;
-                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                int c = batch_block(blk, N, nt, T, X, R, sref, U, D, XIO, &s, check, &r);
                 if (c) {
                     #pragma omp critical
                     { if (first_row < 0 || r < first_row) { first_row = r; first_rc = c; } }
@@ -172,7 +304,7 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         } else {
             for (blk = 0; blk < nblocks; blk++) {
                 Py_ssize_t r = -1;
-                int c = batch_block(blk, N, nt, T, X, R, U, D, XIO, &s, check, &r);
+                int c = batch_block(blk, N, nt, T, X, R, sref, U, D, XIO, &s, check, &r);
                 if (c && (first_row < 0 || r < first_row)) { first_row = r; first_rc = c; }
             }
         }

@@ -148,7 +148,7 @@ class Watch:
         crossed = [k for k in range(len(g_new))
                    if not np.isfinite(g_new[k]) or g_new[k] == 0 or np.sign(g_new[k]) != np.sign(g_old[k])]
         if locate is not None:
-            stop = self._located(crossed, t_old, t_new, g_new, x_new, locate)
+            stop = self._located(crossed, t_old, t_new, g_old, g_new, x_new, locate)
         elif crossed:
             k = max(crossed, key=lambda k: self.specs[k].priority)
             stop = Stop(self.specs[k].status, t_new, x_new, f"{self.specs[k].label} reached {g_new[k]:.3e} at "
@@ -167,7 +167,7 @@ class Watch:
     def _levels(self):
         return self.singular_margin * np.abs(self.g_start) if self.singular_margin else None
 
-    def _located(self, crossed, t_old, t_new, g_new, x_new, locate):
+    def _located(self, crossed, t_old, t_new, g_old, g_new, x_new, locate):
         """The earliest event in the step on its dense output: for each monitor that crossed zero
         or ends the step below its margin, the time its magnitude met singular_margin times its
         initial one (a monitor that reaches zero continuously meets that level first, so the
@@ -186,13 +186,18 @@ class Watch:
                 except ValueError:  # not bracketed (non-finite inside): the step's end
                     root = t_new
             t_k, kind = (root, "zero") if root is not None else (t_new, "margin")
-            if levels is not None and levels[k] > 0:
+            if levels is not None and levels[k] > 0 and abs(g_old[k]) > levels[k]:
+                # g_k comes down from the side it had: |g_k| meets the level where side * g_k
+                # does, bracketed on [t_old, root] even when the root search fell back to the
+                # step's end (a refusal next to the zero: side * g_k is below the level there)
+                side = np.sign(g_old[k])
                 end = t_new if root is None else root
-                fk = lambda s, k=k: abs(locate(s)[1][k]) - levels[k]
                 try:
-                    if fk(end) <= 0:
-                        t_k, kind = brentq(fk, t_old, end, xtol=1e-12, rtol=1e-15), "margin"
-                except ValueError:  # not bracketed: above the level at t_old too (a jump)
+                    t_m = brentq(lambda s, k=k: side * locate(s)[1][k] - levels[k], t_old, end,
+                                 xtol=1e-12, rtol=1e-15)
+                    if t_m <= t_k:
+                        t_k, kind = t_m, "margin"
+                except ValueError:  # not bracketed (non-finite on the way): the zero, or the end
                     pass
             events.append((t_k, -self.specs[k].priority, int(k), kind, root))
         if not events:
