@@ -21,8 +21,8 @@ def test_dask_local_cluster_equals_local():
     import distributed  # the dask extra: installed in CI
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        dask_rows = monte_carlo(SPEC, 4, seed=11, executor="dask", scheduler=client)
-    assert dask_rows == monte_carlo(SPEC, 4, seed=11, executor="serial")
+        dask_rows = monte_carlo(SPEC, 10, seed=11, executor="dask", scheduler=client)  # chunks of 2 samples
+    assert dask_rows == monte_carlo(SPEC, 10, seed=11, executor="serial")  # one chunk of 10
 
 
 def test_cli_montecarlo(tmp_path, capsys):
