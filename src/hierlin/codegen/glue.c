@@ -272,7 +272,10 @@ static PyObject *py_control_batch(PyObject *self, PyObject *const *args, Py_ssiz
         double *U = (double *)bu.buf, *D = (double *)bd.buf;
         double *XIO = have_xi ? (double *)bxi.buf : NULL;
         Py_ssize_t nblocks = (N + LANES - 1) / LANES, blk;
-        int parallel = nthreads > 1 && N > 64;
+        /* threads only for batches long enough to pay for waking them: one thread does 4096
+           states in ~0.4 ms, and a wake-up that waits for a busy core costs ~8 ms (docs/speed.md
+           section 6), so a simulation's outputs (a few thousand samples) stay on one thread */
+        int parallel = nthreads > 1 && N > 4096;
         /* one time for all states: the jet once, broadcast over the lanes */
         double jet1[4 * (KREF + 1)];
         hv shared[4 * (KREF + 1)];
