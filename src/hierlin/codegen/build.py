@@ -56,12 +56,12 @@ from pathlib import Path
 from hierlin import _util
 from hierlin.codegen import abi
 from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, batch_kernel_source, dynamics_c_source,
-                                      flight_template, kernel_source, quadload_plant_c_source, reference_c_source,
-                                      reference_template, taylor_enabled)
+                                      flight_template, kernel_source, plant_template, quadload_plant_c_source,
+                                      reference_c_source, reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
 
 __all__ = ["cache_dir", "cache_key", "build_extension", "compiler", "compiler_available", "compile_timeout",
-           "extension_source", "flight_source", "lookup", "KernelBuildError"]
+           "extension_source", "flight_source", "plant_source", "lookup", "KernelBuildError"]
 
 #: Layout of a cache entry (meta.json's digest since 2); part of every key, so an entry of
 #: another layout is never read, and no upgrade reports one as corrupt.
@@ -146,17 +146,29 @@ def extension_source(spec, system, modname: str) -> str:
     return src
 
 
-def flight_source() -> str:
-    """The C of the compiled sample-and-hold flight put into every extension: the flight
-    context's layout (:func:`hierlin.codegen.abi.flight_c_source`), the quad-load plant with
-    runtime parameters (:func:`hierlin.codegen.c_kernel.quadload_plant_c_source`) and
-    ``flight.c`` (package data).
+def plant_source() -> str:
+    """The C of the quad-load plant held over a control period: the flight context's layout
+    (:func:`hierlin.codegen.abi.flight_c_source`), the quad-load plant with runtime parameters
+    (:func:`hierlin.codegen.c_kernel.quadload_plant_c_source`) and ``plant.c`` (package data:
+    the forces and the RK4 substeps). Shared by :func:`flight_source` and the plant's hold
+    extension (:mod:`hierlin.codegen.hold_kernel`); needs ``NX`` defined before it.
 
     Returns
     -------
     str
     """
-    return abi.flight_c_source() + quadload_plant_c_source() + flight_template()
+    return abi.flight_c_source() + quadload_plant_c_source() + plant_template()
+
+
+def flight_source() -> str:
+    """The C of the compiled sample-and-hold flight put into every extension: the plant held
+    over a period (:func:`plant_source`) and ``flight.c`` (package data).
+
+    Returns
+    -------
+    str
+    """
+    return plant_source() + flight_template()
 
 
 def _cpu_flags() -> str:

@@ -39,7 +39,7 @@ from hierlin.references.c_form import ReferenceKind
 from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES, control_affine_fields, force_fields
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source",
-           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "c_expression", "export_c99", "taylor_enabled",
+           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "plant_template", "c_expression", "export_c99", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
 _TEMP = re.compile(r"x(\d+)")
@@ -678,6 +678,12 @@ def quadload_plant_c_source() -> str:
 def flight_template() -> str:
     """The compiled sample-and-hold flight, ``flight.c`` (package data)."""
     return resources.files("hierlin.codegen").joinpath("flight.c").read_text(encoding="utf-8")
+
+
+def plant_template() -> str:
+    """The quad-load plant held over a control period (forces, xdot, RK4 substeps), ``plant.c``
+    (package data): shared by the compiled flight and the plant's hold extension."""
+    return resources.files("hierlin.codegen").joinpath("plant.c").read_text(encoding="utf-8")
 
 
 def _c_array(name: str, values) -> str:

@@ -5,46 +5,17 @@
    integrated by classical RK4 substeps with the external forces. The flight context's layout
    (FL_* offsets) and the FL_STATUS_* codes come from hierlin/codegen/abi.py; the quad-load
    plant with runtime parameters (hl_quadload, hl_quadload_forced) is generated from
-   hierlin/quadload/model.py. The statuses of the run are decided in Python (the shared Watch)
+   hierlin/quadload/model.py; its forces and the RK4 hold over a period (fl_forces,
+   fl_quadload_rhs, fl_hold) are plant.c, shared with the plant's hold extension (hold.c).
+   The statuses of the run are decided in Python (the shared Watch)
    from what this loop returns. */
-
-/* the external forces F = [F_L, F_B] at t (Disturbance.forces): constant, (1 - cos) gust, the
-   random table's row floor(t / random_hold); -1 when the table is too short */
-static int fl_forces(const double *fc, const double *rtab, double t, double *F)
-{
-    int i;
-    double gs = fc[FL_GUST_START], gd = fc[FL_GUST_DURATION];
-    for (i = 0; i < 3; i++) { F[i] = fc[FL_LOAD + i]; F[3 + i] = fc[FL_DRONE + i]; }
-    if (gd > 0 && gs <= t && t <= gs + gd) {
-        double s = 0.5 * (1 - cos(2 * 3.141592653589793 * (t - gs) / gd));
-        for (i = 0; i < 3; i++) { F[i] = F[i] + s * fc[FL_GUST_LOAD + i]; F[3 + i] = F[3 + i] + s * fc[FL_GUST_DRONE + i]; }
-    }
-    if (fc[FL_RANDOM_LOAD] != 0.0 || fc[FL_RANDOM_DRONE] != 0.0) {
-        double kk = floor(t / fc[FL_RANDOM_HOLD]);
-        const double *r;
-        if (!(kk >= 0.0 && kk < fc[FL_N_TABLE])) return -1;
-        r = rtab + 6 * (Py_ssize_t)kk;
-        for (i = 0; i < 3; i++) {
-            F[i] = F[i] + fc[FL_RANDOM_LOAD] * r[i];
-            F[3 + i] = F[3 + i] + fc[FL_RANDOM_DRONE] * r[3 + i];
-        }
-    }
-    return 0;
-}
 
 /* the plant's xdot: 0 the controller's own system (the kernel's dynamics), 1 the quad-load with
    the context's parameters (and forces when there is a disturbance) */
 static int fl_rhs(const double *fc, const double *rtab, double t, const double *x, const double *u, double *xd)
 {
     if (fc[FL_PLANT] == 0.0) { hl_dynamics(x, u, xd); return 0; }
-    if (fc[FL_DISTURBANCE] != 0.0) {
-        double F[6];
-        if (fl_forces(fc, rtab, t, F)) return -1;
-        hl_quadload_forced(fc + FL_PARAMS, x, u, F, xd);
-    } else {
-        hl_quadload(fc + FL_PARAMS, x, u, xd);
-    }
-    return 0;
+    return fl_quadload_rhs(fc, rtab, t, x, u, xd);
 }
 
 /* normalize_state: q and p to unit norm, omega's component along p removed */
@@ -169,7 +140,7 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
     const int forced = fc[FL_DISTURBANCE] != 0.0;
     Py_ssize_t n_int = (Py_ssize_t)fc[FL_N_INT], delay = (Py_ssize_t)fc[FL_DELAY], k;
     double dt = fc[FL_DT], t_end = fc[FL_T_END], ms = fc[FL_MAX_SUBSTEP];
-    double x[NX], xm[NX], xn[NX], tmp[NX], k1[NX], k2[NX], k3[NX], k4[NX], u[NU];
+    double x[NX], xm[NX], xn[NX], u[NU];
     int i, status = FL_STATUS_COMPLETED;
     const double *std = fc + FL_STD;
     *nrhs = 0;
@@ -180,8 +151,7 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
     if (FR && fc[FL_DISTURBANCE] != 0.0 && fl_forces(fc, rtab, 0.0, FR)) { *kstop = 0; *nsaved = 1; return FL_STATUS_NO_TABLE_ROW; }
     for (k = 0; k < n_int; k++) {
         double t = k * dt, t_next, span, h, nsub_d;
-        long nsub, jj;
-        int ok = 1;
+        long nsub;
         if (delay) memcpy(xm, X + NX * (k - delay > 0 ? k - delay : 0), sizeof xm);
         else memcpy(xm, x, sizeof xm);
         if (fc[FL_NOISE] != 0.0) {
@@ -213,21 +183,9 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
         nsub = nsub_d < 1.0 ? 1 : (long)nsub_d;
         h = span / nsub;
         memcpy(xn, x, sizeof xn);
-        for (jj = 0; jj < nsub && ok; jj++) {
-            double tj = t + jj * h;
-            if (fl_rhs(fc, rtab, tj, xn, u, k1)) { status = FL_STATUS_NO_TABLE_ROW; break; }
-            for (i = 0; i < NX; i++) tmp[i] = xn[i] + h / 2 * k1[i];
-            if (fl_rhs(fc, rtab, tj + h / 2, tmp, u, k2)) { status = FL_STATUS_NO_TABLE_ROW; break; }
-            for (i = 0; i < NX; i++) tmp[i] = xn[i] + h / 2 * k2[i];
-            if (fl_rhs(fc, rtab, tj + h / 2, tmp, u, k3)) { status = FL_STATUS_NO_TABLE_ROW; break; }
-            for (i = 0; i < NX; i++) tmp[i] = xn[i] + h * k3[i];
-            if (fl_rhs(fc, rtab, tj + h, tmp, u, k4)) { status = FL_STATUS_NO_TABLE_ROW; break; }
-            for (i = 0; i < NX; i++) xn[i] = xn[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
-            for (i = 0; i < NX; i++) if (!isfinite(xn[i])) { ok = 0; break; }
-        }
+        status = fl_hold(fl_rhs, fc, rtab, t, h, nsub, u, xn);  /* plant.c */
         *nrhs += 4 * nsub;
         if (status) { *kstop = k; break; }
-        if (!ok) { status = FL_STATUS_NONFINITE_STATE; *kstop = k; break; }
         memcpy(x, xn, sizeof x);
         T[k + 1] = t_next;
         memcpy(X + (k + 1) * NX, x, sizeof x);

@@ -35,6 +35,7 @@ from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
+from hierlin.sim.plant_hold import packed_params, plant_context
 from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
 from hierlin._util import progress_bar
@@ -165,12 +166,6 @@ def _period_rhs(n, dt, t_end, max_substep):
     return int(4 * n_sub.sum())
 
 
-def _packed_params(P) -> np.ndarray:
-    """[m_B, m_L, l, g, J, J^-1] (row-major), the values QuadLoad's Python dynamics use."""
-    J = P.J
-    return np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
-
-
 def _c_monitors(plant, controller, kind):
     """(controller monitors, tension) of the flight context when C can compute every monitor
     of the run's Watch (the shipped controllers on the quad-load or their own system), else
@@ -215,18 +210,16 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     x0 = np.array(x0, dtype=float)
     n_x = x0.size
     L = FLIGHT_LAYOUT
-    fc = np.zeros(L["std"] + n_x)
+    kind = _plant_kind(plant, base)
+    fc, table = plant_context(plant.params if kind == _QUADLOAD else None, sampling.disturbance, t_end, n_x)
     dt = 1.0 / sampling.control_rate
     n_int = _n_periods(t_end, dt)
     fc[L["n_int"]], fc[L["dt"]], fc[L["t_end"]] = n_int, dt, t_end
     fc[L["max_substep"]], fc[L["delay"]] = sampling.max_substep, sampling.delay_periods
-    kind = _plant_kind(plant, base)
     fc[L["plant"]] = kind
-    if kind == _QUADLOAD:
-        fc[L["params"]:L["params"] + FLIGHT_N_PARAMS] = _packed_params(plant.params)
     if isinstance(base.model if hasattr(base, "model") else None, QuadLoad):  # the prediction's model, N1, thrust
         fc[L["model"]] = 1.0
-        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = _packed_params(base.model.params)
+        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = packed_params(base.model.params)
     n_monitors = 0
     monitors = _c_monitors(plant, controller, kind)
     if monitors is not None:
@@ -242,20 +235,6 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     if lim is not None:
         fc[L["limits"]], fc[L["f_min"]], fc[L["f_max"]] = 1.0, lim.f_min, lim.f_max
         fc[L["M_max"]:L["M_max"] + 3] = lim.M_max
-    table = None
-    dist = sampling.disturbance
-    if dist is not None:
-        fc[L["disturbance"]] = 1.0
-        for name in ("load", "drone", "gust_load", "gust_drone"):
-            fc[L[name]:L[name] + 3] = getattr(dist, name)
-        for name in ("gust_start", "gust_duration", "random_load", "random_drone", "random_hold"):
-            fc[L[name]] = getattr(dist, name)
-        if dist.random_load or dist.random_drone:
-            # every row the loop can meet: the substeps' times stay within a rounding of t_end
-            n_rows = int(np.floor(t_end / dist.random_hold)) + 2
-            table = np.array([np.random.default_rng(np.random.SeedSequence([dist.seed, k])).normal(size=6)
-                              for k in range(n_rows)])
-            fc[L["n_table"]] = n_rows
     if substeps:
         fc[L["substeps"]], fc[L["h_pred"]] = substeps, controller.prediction_step
         fc[L["weights"]:L["weights"] + substeps + 1] = controller.weights

@@ -8,14 +8,17 @@ period is cut at ``t_end``: a run never goes past it.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.sim.events import Stop, Watch, refusal_status
+from hierlin.sim.plant_hold import compiled_hold
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["run_sampled", "run_held", "held_control", "held_inputs", "held_noise_std"]
+__all__ = ["run_sampled", "run_held", "held_control", "held_inputs", "held_noise_std", "held_rhs"]
 
 
 def held_control(controller, t, x):
@@ -56,6 +59,32 @@ def _hold_interval(rhs, x, u, t, h, n_sub):
     return x, True
 
 
+def held_rhs(plant, disturbance):
+    """The right-hand side ``rhs(t, x, u)`` the Python hold integrates: the plant's
+    ``dynamics_unchecked`` plus, with a disturbance, its ``force_terms`` of
+    :meth:`Disturbance.forces` at t.
+
+    Parameters
+    ----------
+    plant : Plant
+        The run's plant.
+    disturbance : Disturbance or None
+        The external forces.
+
+    Returns
+    -------
+    callable
+    """
+    def rhs(t, x, u):
+        xd = plant.dynamics_unchecked(x, u)
+        if disturbance is not None:
+            F_L, F_B = disturbance.forces(t)
+            xd = xd + plant.force_terms(x, F_L, F_B)
+        return xd
+
+    return rhs
+
+
 def held_noise_std(plant, sampling):
     """The noise's per-state standard deviations for ``plant`` (None without noise), after
     checking that the plant can take the conditions of ``sampling`` (forces, limits, noise):
@@ -74,8 +103,13 @@ def held_noise_std(plant, sampling):
 
 
 def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_margin, progress=False,
-                resume=None):
+                resume=None, python_hold=False):
     """Run the loop (see the module docstring).
+
+    The hold of a :class:`~hierlin.quadload.model.QuadLoad` plant runs in C
+    (:func:`hierlin.sim.plant_hold.compiled_hold`, the same numbers) where a C compiler is
+    available; ``python_hold=True`` keeps it in Python (the reference the C is tested against),
+    as it always is for any other plant.
 
     ``resume``: ``(ts, xs, us, n_rhs)``, the first ``len(us)`` control periods of this very run
     flown already (by the compiled flight, :mod:`hierlin.sim.flight`): the instants ``ts``, the
@@ -95,13 +129,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     if rng is not None and resume is not None and len(resume[2]):
         rng.normal(size=(len(resume[2]), std.size))  # the draws of the periods flown already
 
-    def rhs(t, x, u):
-        xd = plant.dynamics_unchecked(x, u)
-        if dist is not None:
-            F_L, F_B = dist.forces(t)
-            xd = xd + plant.force_terms(x, F_L, F_B)
-        return xd
-
+    rhs = held_rhs(plant, dist)
     plant_monitor = None
     if dist is not None and hasattr(plant, "monitor_specs") and plant.monitor_specs():
         plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=_forces_at(dist, t))
@@ -115,10 +143,16 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
             xm = plant.project(xm + std * rng.normal(size=std.size))
         return xm
 
+    c_hold = None if python_hold else compiled_hold(plant, dist, t_end)
+    max_substep = sampling.max_substep
+
     def advance(t, x, u, t_next):
         span = t_next - t
-        n_sub = max(1, int(np.ceil(span / sampling.max_substep - 1e-9)))
+        n_sub = max(1, math.ceil(span / max_substep - 1e-9))
         substeps.append(span / n_sub)
+        if c_hold is not None:
+            x, ok = c_hold(x, u, t, span, n_sub)
+            return x, t_next, ok, 4 * n_sub
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging run is stopped by the loop
             x, ok = _hold_interval(rhs, x, u, t, span / n_sub, n_sub)
         return x, t_next, ok, 4 * n_sub

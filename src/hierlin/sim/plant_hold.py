@@ -1,0 +1,124 @@
+"""The quad-load plant held over one control period in C, for the Python sample-and-hold loop
+(:func:`hierlin.sim.sampled.run_sampled`): the flight context's plant part (the plant's
+parameters, the disturbance, the seeded random force table), shared with the compiled flight
+(:mod:`hierlin.sim.flight`), and :func:`compiled_hold`, the hold of
+:mod:`hierlin.codegen.hold_kernel` bound to one run.
+
+The C performs the Python hold's operations in their order (the generated plant is the Python
+model's arithmetic, ``plant.c`` the RK4 substeps of ``_hold_interval``), so it returns the
+Python hold's states (``tests/test_hold_c.py`` checks it on random states, inputs, forces and
+parameter sets).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_N_PARAMS, FlightStatus
+from hierlin.codegen.hold_kernel import hold_module
+from hierlin.errors import HierlinError
+from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.state import STATE_DIM
+
+__all__ = ["packed_params", "plant_context", "compiled_hold"]
+
+
+def packed_params(P) -> np.ndarray:
+    """[m_B, m_L, l, g, J, J^-1] (row-major), the values QuadLoad's Python dynamics use.
+
+    Parameters
+    ----------
+    P : QuadLoadParams
+
+    Returns
+    -------
+    numpy.ndarray, (:data:`hierlin.codegen.abi.FLIGHT_N_PARAMS`,)
+    """
+    J = P.J
+    return np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
+
+
+def plant_context(params, disturbance, t_end, n_x=STATE_DIM):
+    """A flight context (:data:`hierlin.codegen.abi.FLIGHT_LAYOUT`, ``n_x`` noise entries)
+    holding the plant's part: the quad-load's parameters and the disturbance, every other field
+    zero; and the random forces' table.
+
+    Parameters
+    ----------
+    params : QuadLoadParams or None
+        The plant's parameters (None: left zero, for a plant that is not a QuadLoad).
+    disturbance : Disturbance or None
+        The external forces.
+    t_end : float
+        The run's length in s: the table has every row a time up to it can meet.
+    n_x : int
+        The state's entries (the noise's standard deviations at the context's end).
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray or None)
+        The context and the table ((rows, 6), row k drawn from ``SeedSequence([seed, k])`` as
+        :meth:`Disturbance.forces` draws it; None without random forces).
+    """
+    L = FLIGHT_LAYOUT
+    fc = np.zeros(L["std"] + n_x)
+    if params is not None:
+        fc[L["params"]:L["params"] + FLIGHT_N_PARAMS] = packed_params(params)
+    table = None
+    dist = disturbance
+    if dist is not None:
+        fc[L["disturbance"]] = 1.0
+        for name in ("load", "drone", "gust_load", "gust_drone"):
+            fc[L[name]:L[name] + 3] = getattr(dist, name)
+        for name in ("gust_start", "gust_duration", "random_load", "random_drone", "random_hold"):
+            fc[L[name]] = getattr(dist, name)
+        if dist.random_load or dist.random_drone:
+            # every row the loop can meet: the substeps' times stay within a rounding of t_end
+            n_rows = int(np.floor(t_end / dist.random_hold)) + 2
+            table = np.array([np.random.default_rng(np.random.SeedSequence([dist.seed, k])).normal(size=6)
+                              for k in range(n_rows)])
+            fc[L["n_table"]] = n_rows
+    return fc, table
+
+
+def compiled_hold(plant, disturbance, t_end):
+    """The C hold of one run, or None where the Python hold must integrate: a plant that is not
+    a :class:`~hierlin.quadload.model.QuadLoad` (a subclass or a user's plant), or no hold
+    extension (no C compiler: :func:`hierlin.codegen.hold_kernel.hold_module`).
+
+    Parameters
+    ----------
+    plant : Plant
+        The run's plant.
+    disturbance : Disturbance or None
+        The run's external forces.
+    t_end : float
+        The run's length in s.
+
+    Returns
+    -------
+    callable or None
+        ``hold(x, u, t, span, n_sub) -> (x_new, finite?)``: ``n_sub`` RK4 substeps of
+        ``span / n_sub`` from ``t`` with ``u`` held, as ``_hold_interval`` in
+        :mod:`hierlin.sim.sampled` computes them (a new array; the inputs are not written).
+    """
+    if type(plant) is not QuadLoad:
+        return None
+    module = hold_module()
+    if module is None:
+        return None
+    fc, table = plant_context(plant.params, disturbance, t_end)
+    c_hold, completed, nonfinite = module.hold, int(FlightStatus.COMPLETED), int(FlightStatus.NONFINITE_STATE)
+    empty, contiguous = np.empty, np.ascontiguousarray
+
+    def hold(x, u, t, span, n_sub):
+        out = empty(STATE_DIM)
+        code = c_hold(contiguous(x, dtype=float), contiguous(u, dtype=float), t, span, n_sub, fc, table, out)
+        if code == completed:
+            return out, True
+        if code == nonfinite:
+            return out, False
+        raise HierlinError(f"the compiled hold met a time beyond its random force table near t = {t:.4f} s "
+                           "(a bug of hierlin.sim.plant_hold: please report it)")
+
+    return hold
