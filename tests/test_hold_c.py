@@ -163,3 +163,27 @@ def test_whole_run_identical(law, case):
     assert a[4:] == b[4:]
     for got, want in zip(a[:3], b[:3]):
         np.testing.assert_array_equal(got, want)
+
+
+def test_one_state_monitors_equal_batch():
+    """The loop's per-period paths on one state (QuadLoad.tension_unchecked / monitor_values
+    with forces, UnitNorm / Orthogonal.violation, all on floats) equal the batch paths' NumPy
+    numbers exactly, on 2000 random states (unit-norm and off the manifold), inputs, forces and
+    vehicles."""
+    rng = np.random.default_rng(11)
+    from hierlin.constraints import Orthogonal, UnitNorm
+
+    X = np.concatenate([rng.normal(size=(2000, 13)), rng.normal(size=(2000, 6)) * 3], axis=1)
+    X[::2] = np.array([normalize_state(x) for x in X[::2]])
+    U = np.column_stack([rng.uniform(0, 6, 2000), rng.normal(scale=1e-2, size=(2000, 3))])
+    F_L, F_B = rng.normal(scale=0.2, size=(2000, 3)), rng.normal(scale=0.2, size=(2000, 3))
+    for j in range(4):
+        plant = hl.QuadLoad(random_params(rng)) if j else hl.QuadLoad()
+        batch = plant.monitor_values(0.0, X, U)[:, 0]
+        batch_f = plant.monitor_values(0.0, X, U, forces=(F_L, F_B))[:, 0]
+        one = np.array([plant.monitor_values(0.0, x, u)[0] for x, u in zip(X, U)])
+        one_f = np.array([plant.monitor_values(0.0, x, u, forces=(fl, fb))[0] for x, u, fl, fb in zip(X, U, F_L, F_B)])
+        np.testing.assert_array_equal(one, batch)
+        np.testing.assert_array_equal(one_f, batch_f)
+    for c in (UnitNorm(0, 4), UnitNorm(13, 3), Orthogonal(13, 16), UnitNorm(0, 2), UnitNorm(0, 10)):
+        np.testing.assert_array_equal(np.array([c.violation(x) for x in X]), c.violation(X))

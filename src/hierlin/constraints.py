@@ -10,6 +10,8 @@ user's planar quadrotor declares none.
 
 from __future__ import annotations
 
+import contextlib
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +26,18 @@ def _index(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
         raise InvalidInputError(f"{name} must be a nonnegative integer index; got {name} = {v!r}")
     return int(v)
+
+
+def _sum_squares(v: list) -> float:
+    """``np.sum(a * a)`` of a short list of floats: NumPy adds fewer than 8 entries left to
+    right (pairwise beyond, where this hands the sum to NumPy)."""
+    if len(v) >= 8:
+        a = np.array(v)
+        return float(np.sum(a * a))
+    acc = v[0] * v[0]
+    for e in v[1:]:
+        acc = acc + e * e
+    return acc
 
 
 @dataclass(frozen=True)
@@ -52,6 +66,8 @@ class UnitNorm:
 
     def violation(self, x: np.ndarray) -> np.ndarray:
         """| ‖block‖ - 1 | for a state (n,) or a batch (K, n)."""
+        if x.ndim == 1 and x.dtype == np.float64:  # one state (the loops' checks): NumPy's sum of a few entries, left to right, on floats
+            return np.float64(abs(math.sqrt(_sum_squares(x[self.start:self.start + self.length].tolist())) - 1.0))
         blk = x[..., self.start:self.start + self.length]
         return np.abs(np.sqrt(np.sum(blk * blk, axis=-1)) - 1.0)
 
@@ -78,6 +94,10 @@ class Orthogonal:
         object.__setattr__(self, "b", _index("b", self.b))
 
     def violation(self, x: np.ndarray) -> np.ndarray:
+        if x.ndim == 1 and x.dtype == np.float64:  # one state: as below, on floats
+            a0, a1, a2 = x[self.a:self.a + 3].tolist()
+            b = x[self.b:self.b + 3].tolist()
+            return np.float64(abs(a0 * b[0] + a1 * b[1] + a2 * b[2]) / (1.0 + math.sqrt(_sum_squares(b))))
         va, vb = x[..., self.a:self.a + 3], x[..., self.b:self.b + 3]
         nb = np.sqrt(np.sum(vb * vb, axis=-1))
         return np.abs(np.sum(va * vb, axis=-1)) / (1.0 + nb)
@@ -127,10 +147,12 @@ class MonitorSpec:
 def constraint_drift(constraints, x: np.ndarray) -> tuple[float, str]:
     """(largest violation, name of the constraint) at a state x (n,); (0.0, "") when none."""
     worst, which = 0.0, ""
-    with np.errstate(over="ignore", invalid="ignore"):
+    # the built-in constraints compute one float64 state on floats (no NumPy warnings to silence)
+    quiet = x.ndim == 1 and x.dtype == np.float64 and all(type(c) in (UnitNorm, Orthogonal) for c in constraints)
+    with contextlib.nullcontext() if quiet else np.errstate(over="ignore", invalid="ignore"):
         for c in constraints:
             v = float(c.violation(x))
-            if not np.isfinite(v):
+            if not math.isfinite(v):
                 return np.inf, c.name
             if v > worst:
                 worst, which = v, c.name

@@ -165,6 +165,22 @@ def _stack(components, shape):
     return np.stack([np.broadcast_to(np.asarray(c, dtype=float), shape) for c in components], axis=-1)
 
 
+def _pdot_squared(x) -> float:
+    """|p'|^2 with p' = omega x p at one state, as ``np.sum(np.cross(omega, p) ** 2)`` computes it
+    (NumPy sums three entries left to right)."""
+    p0, p1, p2, w0, w1, w2 = x[13:19].tolist()
+    d0, d1, d2 = w1 * p2 - w2 * p1, w2 * p0 - w0 * p2, w0 * p1 - w1 * p0
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+def _p_dot_re3(x) -> float:
+    """(p, R e3) at one state, R e3 the third column of :func:`quat_to_rot`."""
+    q0, q1, q2, q3 = x[0:4].tolist()
+    p0, p1, p2 = x[13:16].tolist()
+    return (p0 * (2 * (q1 * q3 + q0 * q2)) + p1 * (2 * (q2 * q3 - q0 * q1))
+            + p2 * (1 - 2 * (q1 * q1 + q2 * q2)))
+
+
 class QuadLoad:
     """The quadrotor + suspended-load plant (paper §2).
 
@@ -272,6 +288,8 @@ class QuadLoad:
     def tension_unchecked(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:meth:`tension` without validation (for integrators)."""
         P = self.params
+        if x.ndim == 1 and np.ndim(u) == 1 and x.dtype == np.float64:  # one state (the loops' monitors): same floats
+            return np.float64(P.m_L * (P.m_B * P.l * _pdot_squared(x) - float(u[0]) * _p_dot_re3(x)) / P.m_total)
         q = np.moveaxis(x[..., 0:4], -1, 0)
         R = quat_to_rot(*q)
         Re3 = np.stack([np.asarray(R[i][2]) for i in range(3)], axis=-1)
@@ -304,7 +322,13 @@ class QuadLoad:
         """[tension] at a state (1,) or a batch (K, 1); ``forces`` = (F_L, F_B) external forces
         (N, world; (3,) or (K, 3)) change it by (m_B (p, F_L) - m_L (p, F_B)) / (m_B + m_L)."""
         T = np.asarray(self.tension_unchecked(x, u), dtype=float)
-        if forces is not None:
+        if forces is not None and T.ndim == 0:  # one state: the sums below in their order, on floats
+            P = self.params
+            F_L, F_B = (np.asarray(F, dtype=float).tolist() for F in forces)
+            p0, p1, p2 = x[13:16].tolist()
+            T = T + (-P.m_L * (p0 * F_B[0] + p1 * F_B[1] + p2 * F_B[2])
+                     + P.m_B * (p0 * F_L[0] + p1 * F_L[1] + p2 * F_L[2])) / P.m_total
+        elif forces is not None:
             P = self.params
             p = x[..., 13:16]
             F_L, F_B = (np.asarray(F, dtype=float) for F in forces)

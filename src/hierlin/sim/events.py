@@ -17,6 +17,7 @@ result's.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,11 @@ class Stop(Exception):
     def __init__(self, status: Status, t, x, message: str):
         super().__init__(message)
         self.status, self.t, self.x, self.message = status, float(t), np.array(x, dtype=float), message
+
+
+def _sign(a: float) -> float:
+    """np.sign of a float (NaN for NaN)."""
+    return (a > 0) - (a < 0) if a == a else math.nan
 
 
 def refusal_status(exc) -> Status:
@@ -145,8 +151,9 @@ class Watch:
 
         ``locate``: ``s -> (x(s), monitor values at s)`` on the step's dense output; without it
         an event is reported at ``t_new`` ("located to one {where}")."""
-        crossed = [k for k in range(len(g_new))
-                   if not np.isfinite(g_new[k]) or g_new[k] == 0 or np.sign(g_new[k]) != np.sign(g_old[k])]
+        new, old = np.ravel(g_new).tolist(), np.ravel(g_old).tolist()  # floats: np.sign's tests, cheaper
+        crossed = [k for k in range(len(new))
+                   if not math.isfinite(new[k]) or new[k] == 0 or _sign(new[k]) != _sign(old[k])]
         if locate is not None:
             stop = self._located(crossed, t_old, t_new, g_new, x_new, locate)
         elif crossed:
@@ -211,13 +218,15 @@ class Watch:
 
     def _margin_at_end(self, t_new, g_new, x_new):
         """Without a dense output: the monitor furthest below its margin at the step's end."""
-        levels = self._levels()
-        if levels is None or not len(g_new):
+        margin = self.singular_margin
+        if not margin or not len(g_new):
+            return None
+        # |g| / |g_start| < margin on floats (a zero g_start: a ratio inf or NaN, never below)
+        if not any(g0 != 0 and abs(g) / abs(g0) < margin
+                   for g, g0 in zip(np.ravel(g_new).tolist(), np.ravel(self.g_start).tolist())):
             return None
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.abs(g_new) / np.abs(self.g_start)
-        if not np.any(ratio < self.singular_margin):
-            return None
         k = int(np.nanargmin(ratio))
         return Stop(self.specs[k].status, t_new, x_new,
                     f"{self.specs[k].label} fell to {g_new[k]:.3e} at t = {t_new:.6f} s, below "
