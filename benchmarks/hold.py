@@ -6,8 +6,8 @@ loop with the Python RK4 hold (``python_hold=True``), measured in the same run (
     python benchmarks/hold.py --repeat 7
 
 Every row is one 14 s run at 200 Hz of a compiled baseline (the runs of ``hierlin compare``'s
-robustness grids): the paper's Saddle (T = 7 s) from eq. (18), the plant's load 20 % heavier
-than the controller's model. Both holds give the same samples (asserted here, tested in
+robustness grids): the paper's Saddle (T = 7 s) started on the reference, the plant's load 20 %
+heavier than the controller's model. Both holds give the same samples (asserted here, tested in
 tests/test_hold_c.py). Benchmarks are not tests: the tests check correctness only.
 """
 
@@ -22,6 +22,7 @@ import numpy as np
 
 import hierlin as hl
 from hierlin.control.baselines import GeometricController, HoverLQR
+from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.sampled import run_sampled
@@ -47,7 +48,7 @@ def main():
     model = hl.QuadLoad()
     plant = hl.QuadLoad(QuadLoadParams(m_L=0.12))
     ref = hl.Saddle(7.0)
-    x0 = hl.paper_initial_state()
+    x0 = reference_state(ref)
     sampling = SampleAndHold(200.0)
     laws = (("GeometricController", GeometricController(model, ref)),
             ("HoverLQR (feed-forward)", HoverLQR(model, ref, feedforward=True)),

@@ -1,7 +1,8 @@
 """The sample-and-hold loop: the controller evaluated at control instants on the *measured*
 state (delay, seeded noise), its input limited and held over the control period, the plant
 integrated between instants by classical RK4 substeps (at most ``max_substep``; the held input
-makes the right-hand side smooth there), external forces added; statuses from the shared
+makes the right-hand side smooth there), external forces added — in C for a QuadLoad plant
+(:mod:`hierlin.sim.plant_hold`, the same numbers), in Python otherwise; statuses from the shared
 :class:`~hierlin.sim.events.Watch` at every instant (located to one control period). The last
 period is cut at ``t_end``: a run never goes past it.
 """
