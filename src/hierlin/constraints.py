@@ -10,7 +10,6 @@ user's planar quadrotor declares none.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 
@@ -144,18 +143,27 @@ class MonitorSpec:
         return f"{sym} ({self.text})" if self.text else sym
 
 
+#: Constraints whose violation at one float64 state is computed on Python floats.
+_ON_FLOATS = (UnitNorm, Orthogonal)
+
+
 def constraint_drift(constraints, x: np.ndarray) -> tuple[float, str]:
     """(largest violation, name of the constraint) at a state x (n,); (0.0, "") when none."""
-    worst, which = 0.0, ""
     # the built-in constraints compute one float64 state on floats (no NumPy warnings to silence)
-    quiet = x.ndim == 1 and x.dtype == np.float64 and all(type(c) in (UnitNorm, Orthogonal) for c in constraints)
-    with contextlib.nullcontext() if quiet else np.errstate(over="ignore", invalid="ignore"):
-        for c in constraints:
-            v = float(c.violation(x))
-            if not math.isfinite(v):
-                return np.inf, c.name
-            if v > worst:
-                worst, which = v, c.name
+    if x.ndim == 1 and x.dtype == np.float64 and all(type(c) in _ON_FLOATS for c in constraints):
+        return _worst(constraints, x)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _worst(constraints, x)
+
+
+def _worst(constraints, x) -> tuple[float, str]:
+    worst, which = 0.0, ""
+    for c in constraints:
+        v = float(c.violation(x))
+        if not math.isfinite(v):
+            return np.inf, c.name
+        if v > worst:
+            worst, which = v, c.name
     return worst, which
 
 

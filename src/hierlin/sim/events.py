@@ -38,6 +38,11 @@ class Stop(Exception):
         self.status, self.t, self.x, self.message = status, float(t), np.array(x, dtype=float), message
 
 
+def _floats(g) -> list:
+    """A monitor vector's entries as Python floats."""
+    return g.tolist() if type(g) is np.ndarray and g.ndim == 1 else np.ravel(g).tolist()
+
+
 def _sign(a: float) -> float:
     """np.sign of a float (NaN for NaN)."""
     return (a > 0) - (a < 0) if a == a else math.nan
@@ -90,6 +95,7 @@ class Watch:
         if self.plant_monitor is None and self.plant_specs:
             self.plant_monitor = self.plant.monitor_values
         self.g_start = None
+        self._start_floats = (None, [])  # (g_start, its floats) for the margin's test
 
     # ------------------------------------------------------------------ values
     def values(self, t: float, x: np.ndarray, u: np.ndarray, d=None) -> np.ndarray:
@@ -151,7 +157,7 @@ class Watch:
 
         ``locate``: ``s -> (x(s), monitor values at s)`` on the step's dense output; without it
         an event is reported at ``t_new`` ("located to one {where}")."""
-        new, old = np.ravel(g_new).tolist(), np.ravel(g_old).tolist()  # floats: np.sign's tests, cheaper
+        new, old = _floats(g_new), _floats(g_old)  # floats: np.sign's tests, cheaper
         crossed = [k for k in range(len(new))
                    if not math.isfinite(new[k]) or new[k] == 0 or _sign(new[k]) != _sign(old[k])]
         if locate is not None:
@@ -222,8 +228,10 @@ class Watch:
         if not margin or not len(g_new):
             return None
         # |g| / |g_start| < margin on floats (a zero g_start: a ratio inf or NaN, never below)
+        if self._start_floats[0] is not self.g_start:  # check_start sets g_start once a run
+            self._start_floats = (self.g_start, _floats(self.g_start))
         if not any(g0 != 0 and abs(g) / abs(g0) < margin
-                   for g, g0 in zip(np.ravel(g_new).tolist(), np.ravel(self.g_start).tolist())):
+                   for g, g0 in zip(_floats(g_new), self._start_floats[1])):
             return None
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.abs(g_new) / np.abs(self.g_start)

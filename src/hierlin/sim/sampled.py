@@ -33,7 +33,7 @@ def held_control(controller, t, x):
     except Exception as exc:  # noqa: BLE001 - a user's controller or reference failed: a status
         return None, Stop(Status.CONTROLLER_ERROR, t, x,
                           f"the controller raised {type(exc).__name__} at t = {t:.4f} s: {exc}")
-    if not np.all(np.isfinite(u)):
+    if not np.isfinite(u).all():
         return None, Stop(Status.NONFINITE_CONTROL, t, x, f"the control became non-finite at t = {t:.4f} s")
     return u, None
 

@@ -123,9 +123,11 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
         row = {"rate_hz": r_hz}
         # the sampled-data law wraps the one base law (the same as make_controller("sampled-data",
         # ..., rate=r_hz), without building the hierarchical law once per rate)
+        ideal = None
         for label, ctrl in (("held", base), ("sampled_data", SampledDataController(base, r_hz))):
             res = simulate(model, ctrl, x0, t_end=t_end, control_rate=r_hz)
-            ideal = analytic_solution(base, x0, res.t)
+            if ideal is None or not np.array_equal(ideal.t, res.t):  # both runs' instants, as a rule: once
+                ideal = analytic_solution(base, x0, res.t)
             sel = res.t >= settle
             row[f"{label}_max_error_m"] = float(res.tracking_error(settle).max())
             row[f"{label}_max_dev_from_ideal_m"] = float(
