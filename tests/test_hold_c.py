@@ -187,3 +187,21 @@ def test_one_state_monitors_equal_batch():
         np.testing.assert_array_equal(one_f, batch_f)
     for c in (UnitNorm(0, 4), UnitNorm(13, 3), Orthogonal(13, 16), UnitNorm(0, 2), UnitNorm(0, 10)):
         np.testing.assert_array_equal(np.array([c.violation(x) for x in X]), c.violation(X))
+
+
+def test_hold_build_failure_warns(monkeypatch):
+    """A compiler that fails: one RuntimeWarning naming the cause, then the Python hold."""
+    import hierlin.codegen.hold_kernel as hk
+    from hierlin.codegen.build import KernelBuildError
+
+    def broken():
+        raise KernelBuildError("compiling the controller kernel failed (a test)")
+
+    monkeypatch.setattr(hk, "build_hold", broken)
+    hk.hold_module.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="compiled plant hold is unavailable.*a test"):
+            assert hk.hold_module() is None
+        assert compiled_hold(hl.QuadLoad(), None, 1.0) is None
+    finally:
+        hk.hold_module.cache_clear()
