@@ -177,20 +177,26 @@ def _children(pid: int) -> list:
     return kids
 
 
-def test_a_killed_local_worker_is_retried(tmp_path, mc_reference):
+#: Long enough that the pool's workers live for seconds (the flights are compiled: MC_ARGS's
+#: whole run takes well under a second).
+MC_LONG = ["montecarlo", "--n", "64", "--t-end", "30", "--rate", "100", "--executor", "local"]
+
+
+def test_a_killed_local_worker_is_retried(tmp_path):
     """Killing one worker of the local pool broke the whole run (BrokenProcessPool, no CSV);
     now the samples it was running run again in a fresh pool, and the CSV is the same."""
-    proc = _start(MC_ARGS + ["--out", tmp_path])
+    ref = tmp_path / "ref"
+    _run(MC_LONG + ["--out", ref])
+    proc = _start(MC_LONG + ["--out", tmp_path / "run"])
     deadline = time.monotonic() + 60
     while not _children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    time.sleep(0.3)  # the workers are at their first samples
-    victims = _children(proc.pid)
+        time.sleep(0.005)
+    victims = _children(proc.pid)  # killed at once: starting, or at its first chunk
     assert victims, "no worker process seen"
     os.kill(victims[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err.decode()[-3000:]
-    assert (tmp_path / "montecarlo.csv").read_bytes() == mc_reference[1].read_bytes()
+    assert (tmp_path / "run" / "montecarlo.csv").read_bytes() == (ref / "montecarlo.csv").read_bytes()
 
 
 WRITES = {"write_text", "write_bytes", "savefig", "to_csv", "save", "savez", "savez_compressed", "savetxt",

@@ -228,12 +228,13 @@ def saddle6():
     return hl.HierarchicalController(MODEL, hl.Saddle(6.0), backend="compiled")
 
 
-def _mixed_batch(n=10):
+def _mixed_batch(n=10, mixed_rates=True):
     """n flights with their own vehicles, conditions and seeds; from eq. (18) at T = 6 most of
-    them end early, at different times and with different statuses."""
+    them end early, at different times and with different statuses (mixed rates: 100 and 50 Hz;
+    a SampledDataController flies at its own rate only)."""
     rng = np.random.default_rng(0)
     params = [QuadLoadParams(m_L=0.1 * (1 + 0.2 * rng.uniform(-1, 1))) for _ in range(n)]
-    conds = [SampleAndHold(100.0 if i % 3 else 50.0, delay=0.01 * (i % 2),
+    conds = [SampleAndHold(100.0 if i % 3 or not mixed_rates else 50.0, delay=0.01 * (i % 2),
                            limits=ActuatorLimits(f_max=8.0) if i % 4 == 0 else None,
                            noise=MeasurementNoise(position=1e-3, attitude=1e-4 * (i % 5), seed=i),
                            disturbance=Disturbance(load=(0.05 * i, 0, 0), gust_load=(0, 0, 0.5 * (i % 3)),
@@ -245,7 +246,7 @@ def _mixed_batch(n=10):
 @pytest.mark.parametrize("sampled", [False, True], ids=["hierarchical", "sampled-data"])
 def test_batch_flights_are_the_single_flights_bit_for_bit(saddle6, sampled):
     ctrl = SampledDataController(saddle6, 100.0) if sampled else saddle6
-    params, conds, x0 = _mixed_batch()
+    params, conds, x0 = _mixed_batch(mixed_rates=not sampled)
     res = simulate_batch(ctrl, x0, 3.0, conds, params=params, trajectories=True, chunk=4, nthreads=2)
     assert len(res) == 10 and len(set(res.t_stop)) > 5  # they end at different times
     assert len(set(res.status)) >= 2 and not all(res.completed)

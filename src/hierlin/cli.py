@@ -230,6 +230,11 @@ def _cmd_montecarlo(args) -> int:
                           rate=args.rate, settle=args.t_end / 2)
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out, (MC_CSV, MC_STREAM))
+    if args.scheduler is not None and args.executor != "dask":
+        raise HierlinError(f"--scheduler {args.scheduler} is for --executor dask; got --executor {args.executor}")
+    if args.executor == "dask" and args.scheduler is None:
+        print("hierlin montecarlo: no --scheduler: starting a Dask LocalCluster on this machine "
+              "(docs/scaling.md: running on a real cluster)", file=sys.stderr)
     t0 = time.perf_counter()
     rows = monte_carlo(spec, args.n, seed=args.seed, executor=args.executor, scheduler=args.scheduler,
                        progress=True, stream=stream, resume=args.resume, connect_timeout=args.connect_timeout)
@@ -239,9 +244,11 @@ def _cmd_montecarlo(args) -> int:
     ok = [r for r in rows if r["status"] == "completed"]
     errs = np.array([r["max_error_m"] for r in ok]) if ok else np.array([np.nan])
     flown = sum(r["t_final"] for r in rows)
-    print(f"{len(ok)}/{len(rows)} completed; max load error after settling: median {np.median(errs):.4g} m, "
-          f"90th percentile {np.percentile(errs, 90):.4g} m; {flown:.6g} flight-s in {wall:.3g} s "
-          f"({flown / max(wall, 1e-9):.4g} flight-s per wall-s, resumed samples included); wrote {out / MC_CSV}")
+    speed = (f"{flown:.6g} flight-s in {wall:.3g} s ({flown / max(wall, 1e-9):.4g} flight-s per wall-s)"
+             if not args.resume else f"{wall:.3g} s (resumed: the samples read back are not timed apart)")
+    print(f"{len(ok)}/{len(rows)} completed; max load error for t >= {spec.settle:g} s (the second half): "
+          f"median {np.median(errs):.4g} m, 90th percentile {np.percentile(errs, 90):.4g} m; {speed}; "
+          f"wrote {out / MC_CSV}")
     return 0
 
 

@@ -134,9 +134,12 @@ static PyObject *py_control(PyObject *self, PyObject *const *args, Py_ssize_t na
     if (t == -1.0 && PyErr_Occurred()) return NULL;
     check = (int)PyLong_AsLong(args[5]);
     np_init();
-    if (!(xp = np_data(args[1], NX, 0, 0))) {
+    if (!(xp = np_data(args[1], NX, 0, 1))) {
         if (getbuf(args[1], &bx, 0, NX, "x")) goto done;
         hx = 1; xp = (const double *)bx.buf;
+        /* exactly one state: a batch or a longer vector is refused (the caller's general path
+           then evaluates or explains it), never read as its first NX numbers */
+        if (bx.len != NX * 8) { result = PyLong_FromLong(HL_STATUS_NONFINITE_STATE); goto done; }
     }
     if (args[2] == Py_None) {
         npy_intp dim = NU;

@@ -10,29 +10,28 @@ the controller through the contracts of :mod:`hierlin.control.protocols` only.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from hierlin._util import progress_bar as _progress_bar  # noqa: F401  (kept for callers being moved)
+from hierlin.control.baselines import SampledDataController
 from hierlin.control.protocols import Controller, Plant, satisfies
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import compiled_unavailable, run_compiled
-from hierlin.sim.conditions import MujocoOptions, SampleAndHold, Solver, positive_number
+from hierlin.sim.conditions import (MAX_SAMPLES, MAX_SUBSTEPS, MujocoOptions, SampleAndHold, Solver,  # noqa: F401
+                                    check_held_work, positive_number)
 from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
 from hierlin.sim.mujoco import run_mujoco
 from hierlin.sim.ode import run_ode, sample_segments
 from hierlin.sim.result import SimulationResult, linear_response, make_result
-from hierlin.sim.sampled import run_sampled
+from hierlin.sim.sampled import forces_at, run_sampled
 from hierlin.status import Status
 from hierlin.vehicles.system import SystemPlant
 
 __all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
 
-#: Largest number of output samples a run may ask for, t_end / dt (about 150 MB of states for
-#: n = 19; the compiled loop's buffer is bounded by it too).
-MAX_SAMPLES = 1_000_000
-#: Largest number of RK4 substeps of a sample-and-hold run (hours of work).
-MAX_SUBSTEPS = 1e8
 
 
 def _as_plant(model):
@@ -46,7 +45,7 @@ def _as_plant(model):
     return model
 
 
-def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.01,
+def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | None = None,
              solver: Solver | None = None, sampling: SampleAndHold | None = None,
              mujoco: MujocoOptions | None = None, integrator: str = "auto", plant: str = "ode",
              norm_tol: float = 1e-6, singular_margin: float = 1e-6,
@@ -73,8 +72,9 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         Final time in s; no loop goes past it.
     t_eval : array_like, optional
         Sample times of the SciPy loop (default: 0, dt, 2 dt, ..., t_end).
-    dt : float
-        Sample spacing when t_eval is not given (default 0.01 s).
+    dt : float, optional
+        Sample spacing of the ODE loops when t_eval is not given (default 0.01 s); a
+        sample-and-hold run samples at its control instants and refuses dt.
     solver : Solver, optional
         Method and tolerances of the ODE loops (default ``Solver()``: DOP853, rtol 1e-10,
         atol 1e-12). Shorthand: ``method``, ``rtol``, ``atol``, ``max_step``.
@@ -144,10 +144,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
             and 0 <= singular_margin < 1):
         raise InvalidInputError(f"singular_margin must be in [0, 1); got {singular_margin!r}")
     t_end = positive_number("t_end", t_end)
-    dt = positive_number("dt", dt)
-    if t_eval is None and t_end / dt + 1 > MAX_SAMPLES:  # must fit in memory
-        raise InvalidInputError(f"t_end / dt = {t_end / dt:.3g} samples is more than {MAX_SAMPLES:,}; "
-                                f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
+    dt_given = dt is not None
+    dt = positive_number("dt", dt) if dt_given else 0.01
     norm_tol = positive_number("norm_tol", norm_tol)
     solver = _group("solver", solver, Solver, method=method, rtol=rtol, atol=atol, max_step=max_step)
     sampling = _group("sampling", sampling, SampleAndHold, control_rate=control_rate, delay=delay,
@@ -156,10 +154,25 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
     mujoco = _group("mujoco", mujoco, MujocoOptions, timestep=timestep)
     if mujoco is not None and plant != "mujoco":
         raise InvalidInputError("timestep / mujoco= apply to plant='mujoco' only; got plant='ode'")
-    if (sampling is not None or plant == "mujoco") and (solver is not None or t_eval is not None):
+    if (sampling is not None or plant == "mujoco") and (solver is not None or t_eval is not None or dt_given):
         raise InvalidInputError("sample-and-hold runs integrate by RK4 substeps (max_substep) and sample at the "
-                                "control instants: method / rtol / atol / max_step / solver= and t_eval do not "
-                                "apply; drop them")
+                                "control instants: method / rtol / atol / max_step / solver=, t_eval and dt do "
+                                "not apply; drop them")
+    if sampling is None and plant == "ode" and t_eval is None and t_end / dt + 1 > MAX_SAMPLES:  # fits in memory
+        raise InvalidInputError(f"t_end / dt = {t_end / dt:.3g} samples is more than {MAX_SAMPLES:,}; "
+                                f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
+    if sampling is not None:
+        check_held_work(sampling, t_end)
+    law_rate = getattr(controller, "rate", None) if isinstance(controller, SampledDataController) else None
+    if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
+        raise InvalidInputError(
+            f"the SampledDataController predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
+            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} or build the law "
+            f"for the loop's rate (SampledDataController(ctrl, rate={sampling.control_rate:g}))")
+    if law_rate is not None and sampling is None and plant == "ode":
+        warnings.warn(f"a SampledDataController (rate = {law_rate:g} Hz) under continuous control averages its "
+                      f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "
+                      f"control_rate={law_rate:g}", RuntimeWarning, stacklevel=2)
     base = {"norm_tol": norm_tol, "t_end": t_end}
     if plant == "mujoco":
         if sampling is None:
@@ -178,13 +191,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
         return make_result(model, controller, T, X, status, message, t_stop, X[-1].copy(), base, n_steps,
                            n_rhs, throw, u_applied=U)
     if sampling is not None:
-        work = t_end / min(1.0 / sampling.control_rate, sampling.max_substep)
-        if work > MAX_SUBSTEPS:
-            raise InvalidInputError(
-                f"sample-and-hold over t_end = {t_end:g} s needs about {work:.3g} RK4 substeps (at most "
-                f"max_substep = {sampling.max_substep:g} s each), more than {MAX_SUBSTEPS:.0e}: shorten "
-                "t_end or raise max_substep")
-        why = held_compiled_unavailable(model, controller, sampling)
+        why = held_compiled_unavailable(model, controller, sampling, t_end)
         if integrator == "compiled" and why:
             raise InvalidInputError(f"integrator='compiled': {why}")
         loop = run_held_compiled if (integrator != "python" and why is None) else run_sampled
@@ -199,8 +206,10 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float = 0.
                      "limits": None if sampling.limits is None else repr(sampling.limits),
                      "noise": None if sampling.noise is None else repr(sampling.noise),
                      "disturbance": None if sampling.disturbance is None else repr(sampling.disturbance)})
+        dist = sampling.disturbance
+        forces = None if dist is None or not hasattr(model, "force_terms") else (lambda ts: forces_at(dist, ts))
         return make_result(model, controller, T, X, status, message, t_stop, X[-1].copy(), base, n_steps,
-                           n_rhs, throw, u_applied=U)
+                           n_rhs, throw, u_applied=U, forces=forces)
     solver = solver or Solver()
     base.update({"method": solver.method, "rtol": solver.rtol, "atol": solver.atol,
                  "max_step": None if np.isinf(solver.max_step) else solver.max_step,

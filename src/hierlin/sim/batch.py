@@ -23,7 +23,7 @@ from hierlin.control.baselines import SampledDataController
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.sim.conditions import SampleAndHold, positive_number
+from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work, positive_number
 from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
 from hierlin.status import Status
 from hierlin._util import progress_bar
@@ -231,7 +231,13 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
                                         "disturbance")
             c = dataclasses.replace(c, disturbance=dataclasses.replace(c.disturbance, seed=dseeds[i]))
         plant = model if vehicles[i] == model.params else QuadLoad(vehicles[i])
-        why = held_compiled_unavailable(plant, controller, c)
+        check_held_work(c, t_end, what=f"flight {i}" if n > 1 else "the flight")
+        if type(controller) is SampledDataController and c.control_rate != controller.rate:
+            raise InvalidInputError(f"{'flight ' + str(i) + ': ' if n > 1 else ''}the SampledDataController predicts "
+                                    f"over its own period (rate = {controller.rate:g} Hz); the flight holds its "
+                                    f"input at control_rate = {c.control_rate:g} Hz: pass "
+                                    f"SampleAndHold({controller.rate:g}, ...)")
+        why = held_compiled_unavailable(plant, controller, c, t_end)
         if why:
             raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")
         x = plant.validate_state(X0[i], f"x0[{i}]")
@@ -241,6 +247,10 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     out = dict(status=[], message=[], t_stop=np.empty(n), x_final=np.empty((n, 19)), n_steps=np.empty(n, dtype=np.int64),
                max_error=np.empty(n), rms_error=np.empty(n), peak_thrust=np.empty(n), min_tension=np.empty(n))
     trajs = [] if trajectories else None
+    # a chunk's buffers hold chunk x (instants + 1) x 19 doubles (and as many monitors): at most
+    # MAX_SAMPLES instants of all its flights together, whatever chunk asks (~150 MB a buffer)
+    longest = max(int(np.ceil(t_end * c.control_rate)) + 1 for c in conds)
+    chunk = max(1, min(int(chunk), MAX_SAMPLES // longest))
     bar = progress_bar(progress, n, unit="flight")
     finish = dict(norm_tol=norm_tol, singular_margin=float(singular_margin))
     # a pipeline: while the C loop flies chunk i (in a worker thread, without the GIL), Python

@@ -151,7 +151,9 @@ def _handoff(plant, controller, T, X, j, t_end, ode_args, g_start, n_steps, n_rh
     ts, Xs = np.concatenate([head_t, tail_t]), np.concatenate([head_x, tail_x])
     if status is not Status.COMPLETED and (len(ts) == 0 or ts[-1] < t_stop):  # the stop is the last sample
         ts, Xs = np.append(ts, t_stop), np.vstack([Xs, x_stop])
-    return (ts, Xs, status, message, t_stop, x_stop, int(n_steps) + m_steps, int(n_rhs) + m_rhs, float(T[j]))
+    # steps: the C loop's up to the handoff and the SciPy loop's after it (a SciPy run's count);
+    # right-hand sides: every evaluation made, the C loop's past the handoff included (the work)
+    return (ts, Xs, status, message, t_stop, x_stop, int(j) + m_steps, int(n_rhs) + m_rhs, float(T[j]))
 
 
 def _first_event(watch, G, X, singular_margin, norm_tol):

@@ -18,7 +18,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import STATE_NAMES
 
 __all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
-           "MujocoOptions"]
+           "MujocoOptions", "MAX_SAMPLES", "MAX_SUBSTEPS", "check_held_work"]
 
 
 def _seed(name, v):
@@ -140,7 +140,9 @@ class Disturbance:
     random_drone: float = 0.0
     random_hold: float = 0.1
     seed: int = 0
-    _table: dict = field(default_factory=dict, repr=False, compare=False)
+    # the draws by row, filled as the run reads them; not an init field, so that
+    # dataclasses.replace (a new seed) starts an empty table instead of sharing this one
+    _table: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         for name in ("load", "drone", "gust_load", "gust_drone"):
@@ -248,6 +250,38 @@ class SampleAndHold:
     def delay_periods(self) -> int:
         """The delay in whole control periods (rounded to the nearest, halves up)."""
         return int(np.floor(self.delay * self.control_rate + 0.5))
+
+
+#: Largest number of samples a run may record (about 150 MB of states for n = 19).
+MAX_SAMPLES = 1_000_000
+#: Largest number of RK4 substeps of a sample-and-hold run (hours of work).
+MAX_SUBSTEPS = 1e8
+
+
+def check_held_work(sampling: SampleAndHold, t_end: float, what: str = "sample-and-hold") -> None:
+    """Refuse a sample-and-hold run of length t_end that would record more than
+    :data:`MAX_SAMPLES` instants or take more than :data:`MAX_SUBSTEPS` RK4 substeps (before any
+    work or allocation), naming the numbers and the fix.
+
+    Parameters
+    ----------
+    sampling : SampleAndHold
+    t_end : float
+        The run's length in s.
+    what : str
+        How the message names the run.
+    """
+    instants = t_end * sampling.control_rate
+    if instants + 1 > MAX_SAMPLES:
+        raise InvalidInputError(
+            f"{what} over t_end = {t_end:g} s at control_rate = {sampling.control_rate:g} Hz records "
+            f"{instants:.3g} samples (one per control instant), more than {MAX_SAMPLES:,}: shorten t_end or "
+            "lower control_rate")
+    work = t_end / min(1.0 / sampling.control_rate, sampling.max_substep)
+    if work > MAX_SUBSTEPS:
+        raise InvalidInputError(
+            f"{what} over t_end = {t_end:g} s needs about {work:.3g} RK4 substeps (at most max_substep = "
+            f"{sampling.max_substep:g} s each), more than {MAX_SUBSTEPS:.0e}: shorten t_end or raise max_substep")
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
-from hierlin.sim.plant_hold import packed_params, plant_context
+from hierlin.sim.plant_hold import MAX_TABLE_ROWS, packed_params, plant_context, table_rows
 from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
 from hierlin._util import progress_bar
@@ -68,7 +68,7 @@ def _plant_kind(plant, base):
     return _OWN_SYSTEM if system is not None and system == base.linearization.system else None
 
 
-def held_compiled_unavailable(plant, controller, sampling) -> str | None:
+def held_compiled_unavailable(plant, controller, sampling, t_end: float | None = None) -> str | None:
     """Why the compiled flight cannot fly (plant, controller) under ``sampling``, or None when
     it can.
 
@@ -82,6 +82,9 @@ def held_compiled_unavailable(plant, controller, sampling) -> str | None:
         backend="compiled"), or a :class:`SampledDataController` of one.
     sampling : SampleAndHold
         The conditions.
+    t_end : float, optional
+        The run's length (a random force with a very short ``random_hold`` over a long run
+        is left to the Python loop, which draws only the rows of forces it meets).
 
     Returns
     -------
@@ -94,26 +97,32 @@ def held_compiled_unavailable(plant, controller, sampling) -> str | None:
     if not isinstance(base, LinearizingController) or \
             type(base).control_unchecked is not LinearizingController.control_unchecked:
         return (f"the compiled flight evaluates a linearizing controller's compiled kernel in C; "
-                f"{type(controller).__name__} has none: use the Python loop (run_sampled)")
+                f"{type(controller).__name__} has none: simulate(..., integrator='python') flies it in the Python loop")
     if base.kernel_handle() is None:
         return (f"the compiled flight needs a controller with a compiled kernel (backend='compiled' and a C "
-                f"compiler); this {type(base).__name__} has the Python backend: use the Python loop (run_sampled)")
+                f"compiler); this {type(base).__name__} has the Python backend: simulate(..., integrator='python') flies it in the Python loop")
     ref = base.reference
     c_form = getattr(ref, "c_form", None)
     if c_form is None or c_form() is None:
         return (f"the compiled flight evaluates the reference in C; {type(ref).__name__} has no C form "
-                "(implement c_form(), see docs/contracts.md): use the Python loop (run_sampled)")
+                "(implement c_form(), see docs/contracts.md): simulate(..., integrator='python') flies it in the Python loop")
     if substeps > FLIGHT_MAX_SUBSTEPS:
         return (f"the compiled flight predicts with at most {FLIGHT_MAX_SUBSTEPS} RK4 substeps; this "
-                f"SampledDataController takes {substeps}: use the Python loop (run_sampled)")
+                f"SampledDataController takes {substeps}: simulate(..., integrator='python') flies it in the Python loop")
     kind = _plant_kind(plant, base)
     if kind is None:
         return (f"the compiled flight integrates a QuadLoad (any parameters) or the controller's own system; "
-                f"the plant {type(plant).__name__} is neither: use the Python loop (run_sampled)")
+                f"the plant {type(plant).__name__} is neither: simulate(..., integrator='python') flies it in the Python loop")
     if kind != _QUADLOAD and (sampling.disturbance is not None or sampling.noise is not None):
         return ("the compiled flight adds forces and measurement noise to the quad-load plant only (its "
                 f"force terms and projection are compiled); the plant is {type(plant).__name__}: use the "
                 "Python loop (run_sampled)")
+    rows = table_rows(sampling.disturbance, t_end) if t_end is not None else 0
+    if rows > MAX_TABLE_ROWS:
+        return (f"the compiled flight draws the random forces up front: random_hold = "
+                f"{sampling.disturbance.random_hold:g} s over t_end = {t_end:g} s is {rows:.3g} rows, more than "
+                f"{MAX_TABLE_ROWS:,}; simulate(..., integrator='python') flies it in the Python loop, which draws "
+                "only the rows it meets (or use a longer random_hold)")
     return None
 
 
@@ -201,7 +210,7 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     -------
     FlightPlan
     """
-    why = held_compiled_unavailable(plant, controller, sampling)
+    why = held_compiled_unavailable(plant, controller, sampling, t_end)
     if why:
         raise InvalidInputError(why)
     std = held_noise_std(plant, sampling)

@@ -74,11 +74,34 @@ def plant_context(params, disturbance, t_end, n_x=STATE_DIM):
             fc[L[name]] = getattr(dist, name)
         if dist.random_load or dist.random_drone:
             # every row the loop can meet: the substeps' times stay within a rounding of t_end
-            n_rows = int(np.floor(t_end / dist.random_hold)) + 2
+            n_rows = table_rows(dist, t_end)
             table = np.array([np.random.default_rng(np.random.SeedSequence([dist.seed, k])).normal(size=6)
                               for k in range(n_rows)])
             fc[L["n_table"]] = n_rows
     return fc, table
+
+
+#: Most rows of random forces drawn up front for a compiled hold or flight (about 12 µs a row:
+#: 1.2 s); a shorter random_hold is left to the Python loop, which draws the rows it meets.
+MAX_TABLE_ROWS = 100_000
+
+
+def table_rows(disturbance, t_end: float) -> int:
+    """Rows of random forces a run of length t_end draws up front (0 without random forces).
+
+    Parameters
+    ----------
+    disturbance : Disturbance or None
+    t_end : float
+
+    Returns
+    -------
+    int
+    """
+    d = disturbance
+    if d is None or not (d.random_load or d.random_drone):
+        return 0
+    return int(min(np.floor(t_end / d.random_hold), 1e18)) + 2
 
 
 def compiled_hold(plant, disturbance, t_end):
@@ -102,7 +125,7 @@ def compiled_hold(plant, disturbance, t_end):
         ``span / n_sub`` from ``t`` with ``u`` held, as ``_hold_interval`` in
         :mod:`hierlin.sim.sampled` computes them (a new array; the inputs are not written).
     """
-    if type(plant) is not QuadLoad:
+    if type(plant) is not QuadLoad or table_rows(disturbance, t_end) > MAX_TABLE_ROWS:
         return None
     module = hold_module()
     if module is None:

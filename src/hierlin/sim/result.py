@@ -128,13 +128,14 @@ def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> 
     return E @ xi0
 
 
-def _plant_monitor(plant, name, ts, X, U):
+def _plant_monitor(plant, name, ts, X, U, forces=None):
     specs = tuple(plant.monitor_specs()) if hasattr(plant, "monitor_specs") else ()
     names = [s.name for s in specs]
     if name not in names or len(ts) == 0:
         return None
     with np.errstate(all="ignore"):
-        vals = np.asarray(plant.monitor_values(ts, X, U), dtype=float)
+        vals = np.asarray(plant.monitor_values(ts, X, U) if forces is None
+                          else plant.monitor_values(ts, X, U, forces=forces(ts)), dtype=float)
     return vals[:, names.index(name)]
 
 
@@ -155,12 +156,15 @@ def _evaluable(controller, ts, X, u_applied, status):
 
 
 def make_result(plant, controller, ts, X, status, message, t_stop, x_stop, settings, n_steps,
-                n_rhs, throw, u_applied=None, traj=None) -> SimulationResult:
+                n_rhs, throw, u_applied=None, traj=None, forces=None) -> SimulationResult:
     """The result of a run from its samples (every loop ends here). With linearized
     coordinates (a controller with ``closed_loop`` and ``trajectory_values``) xi, the linear
     responses from the first sample and the deviations are computed; else h comes from the
     plant's ``tracking_outputs`` where it has one. ``traj``: the controller's
-    ``trajectory_values`` at the samples, when the loop computed them already."""
+    ``trajectory_values`` at the samples, when the loop computed them already. A held run
+    (``u_applied``: the input applied from each sample on) has its tension computed as its
+    loop's monitor computes it: with the input held over the period ending at each sample and
+    the external forces (``forces``: times -> (F_L, F_B)) there."""
     ts = np.asarray(ts, dtype=float)
     X = np.asarray(X, dtype=float).reshape(len(ts), -1)
     if hasattr(controller, "closed_loop") and hasattr(controller, "trajectory_values") and len(ts):
@@ -188,7 +192,8 @@ def make_result(plant, controller, ts, X, status, message, t_stop, x_stop, setti
         else:
             h = np.zeros((len(ts), 0))
         dets = np.zeros((len(ts), 0))
-    tension = _plant_monitor(plant, "tension", ts, X, u)
+    held = u if u_applied is None or len(u) == 0 else u[np.maximum(np.arange(len(u)) - 1, 0)]
+    tension = _plant_monitor(plant, "tension", ts, X, held, forces)
     settings = dict(settings)
     params = getattr(plant, "params", None)
     settings.update({

@@ -19,7 +19,7 @@ from hierlin.sim.plant_hold import compiled_hold
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["run_sampled", "run_held", "held_control", "held_inputs", "held_noise_std", "held_rhs"]
+__all__ = ["run_sampled", "run_held", "held_control", "held_inputs", "held_noise_std", "held_rhs", "forces_at"]
 
 
 def held_control(controller, t, x):
@@ -133,7 +133,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     rhs = held_rhs(plant, dist)
     plant_monitor = None
     if dist is not None and hasattr(plant, "monitor_specs") and plant.monitor_specs():
-        plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=_forces_at(dist, t))
+        plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=forces_at(dist, t))
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
                   plant_monitor=plant_monitor)
     substeps = []
@@ -264,7 +264,19 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
     return T, X, held_inputs(us, len(T), m), status, message, float(t_stop), len(T) - 1, n_rhs
 
 
-def _forces_at(dist, t):
+def forces_at(dist, t):
+    """The external forces (F_L, F_B) of ``dist`` at a time (two (3,) arrays) or at times ((K,
+    3) each).
+
+    Parameters
+    ----------
+    dist : Disturbance
+    t : float or numpy.ndarray
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+    """
     t = np.asarray(t, dtype=float)
     if t.ndim == 0:
         return dist.forces(float(t))

@@ -47,7 +47,7 @@ from hierlin.quadload.params import QuadLoadParams
 from hierlin.references.base import Saddle
 from hierlin.sim.api import simulate
 from hierlin.sim.batch import simulate_batch
-from hierlin.sim.conditions import Disturbance, MeasurementNoise, SampleAndHold
+from hierlin.sim.conditions import Disturbance, MeasurementNoise, SampleAndHold, check_held_work
 from hierlin.sim.flight import held_compiled_unavailable
 from hierlin.status import Status
 from hierlin.studies.factories import CONTROLLER_KINDS, controller_kind, make_controller
@@ -119,6 +119,7 @@ class MonteCarloSpec:
         for name in ("period", "t_end", "rate"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
+        check_held_work(SampleAndHold(self.rate), self.t_end, what="each sample's flight")
 
 
 def draw_sample(spec: MonteCarloSpec, child: np.random.SeedSequence) -> dict:
@@ -209,7 +210,7 @@ def run_samples(spec_dict: dict, indices, entropy: int, nthreads: int | None = N
     setups = [_setup(spec, int(i), entropy) for i in indices]
     if not setups:
         return []
-    if held_compiled_unavailable(model, ctrl, setups[0][3]) is None:
+    if held_compiled_unavailable(model, ctrl, setups[0][3], spec.t_end) is None:
         batch = simulate_batch(ctrl, np.array([x0 for _, _, x0, _ in setups]), spec.t_end,
                                [c for *_, c in setups], params=[p for _, p, _, _ in setups],
                                trajectories=True, nthreads=nthreads)
