@@ -145,10 +145,11 @@ def main():
     Tb, Xb = np.empty(200000), np.empty((200000, 19))
     cl_kernel = 21.0 / med(lambda: kernel.simulate(x, 21.0, 1e-10, 1e-12, 1e300, 1e-3, c.kernel_handle()[1], Tb, Xb,
                                                    200000, 1e-6, 21e-6, np.empty(0), np.empty((0, 19))), 1, repeat=7)
-    res_c = hl.simulate(model, c, x, t_end=21.0, integrator="compiled")
-    cl_full = 21.0 / med(lambda: hl.simulate(model, c, x, t_end=21.0, integrator="compiled"), 1, repeat=5)
+    res_c = hl.simulate(model, c, x, t_end=21.0)
+    assert res_c.settings["integrator"] == "compiled"
+    cl_full = 21.0 / med(lambda: hl.simulate(model, c, x, t_end=21.0), 1, repeat=5)
     t0 = time.perf_counter()
-    res_pc = hl.simulate(model, c, x, t_end=21.0)
+    res_pc = hl.simulate(model, c, x, t_end=21.0, integrator="python")
     cl_pyloop = 21.0 / (time.perf_counter() - t0)
     rows.append(["hierlin compiled (backend='compiled'): ctrl(t, x) / control_unchecked, "
                  f"closed loop = compiled DOP853 kernel; {c.kernel_operations} ops", b_first, one_c, fast_c, batch_c, cl_kernel,
@@ -159,9 +160,9 @@ def main():
                  None, None, None])
     rows.append([f"  same kernel with the engine's symbolic chains (HIERLIN_TAYLOR=0), {int(ops_sym)} ops",
                  b_sym, one_sym, fast_sym, batch_sym, None, None])
-    rows.append(["  same, simulate(integrator='compiled') incl. outputs, xi, L_i", None, None, None, None,
+    rows.append(["  same, simulate() default = the compiled loop, incl. samples, u, xi, L_i", None, None, None, None,
                  cl_full, float(res_c.max_deviation.max())])
-    rows.append(["  same, simulate() (SciPy stepping, events by root finding)", None, None, None, None,
+    rows.append(["  same, simulate(integrator='python'): SciPy stepping, the reference", None, None, None, None,
                  cl_pyloop, float(res_pc.max_deviation.max())])
 
     base = rows[0]
