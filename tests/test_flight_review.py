@@ -105,3 +105,14 @@ def test_steps_after_a_handoff_count_as_a_scipy_run_counts_them(ctrl):
     assert a.status is b.status
     if b.settings["handoff_t"] is not None:
         assert abs(a.n_steps - b.n_steps) <= 3, (a.n_steps, b.n_steps)
+
+
+def test_a_start_where_not_even_the_raw_law_evaluates_is_a_status_in_every_loop():
+    """beta1 = 0 exactly (p horizontal): the SciPy loop's attempt to name the monitors raised
+    SingularStateError out of simulate(); every loop now ends with SINGULAR_BETA1 at t = 0."""
+    lvl = np.zeros(19)
+    lvl[0] = lvl[13] = 1.0
+    c = hl.HierarchicalController(MODEL, hl.Hover(), backend="compiled")
+    for kw in ({}, {"integrator": "python"}, {"control_rate": 100.0}, {"control_rate": 100.0, "integrator": "python"}):
+        r = hl.simulate(MODEL, c, lvl, 1.0, **kw)
+        assert r.status is hl.Status.SINGULAR_BETA1 and r.t_final == 0.0, (kw, r.message)

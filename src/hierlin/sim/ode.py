@@ -133,11 +133,15 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
             exc = ev.refusal
             raw = getattr(controller, "evaluate_unchecked", None)
             if raw is not None and watch.specs:  # name the monitors on the wrong side, if any
-                d0 = raw(t0, x0)
-                with np.errstate(all="ignore"):
-                    stop = watch.check_start(t0, x0, watch.values(t0, x0, d0.u, d0))
-                if stop is not None:
-                    raise stop
+                try:
+                    d0 = raw(t0, x0)
+                except SingularStateError:  # not even the raw law evaluates there (beta1 = 0 exactly)
+                    d0 = None
+                if d0 is not None:
+                    with np.errstate(all="ignore"):
+                        stop = watch.check_start(t0, x0, watch.values(t0, x0, d0.u, d0))
+                    if stop is not None:
+                        raise stop
             st = refusal_status(exc)
             raise Stop(st, t0, x0, f"the controller refuses the initial state: {exc}")
         watch.check_input(u0)
