@@ -28,6 +28,7 @@ from hierlin.quadload.state import paper_initial_state
 from hierlin.references.trajectories import load_waypoints
 from hierlin.sim.api import simulate
 from hierlin.studies.animate import animate_result_dir
+from hierlin.sim.conditions import ActuatorLimits
 from hierlin.studies.certify import certify
 from hierlin.studies.compare import compare
 from hierlin.studies.factories import CONTROLLER_KINDS, REFERENCE_KINDS, make_reference, reference_parameters
@@ -191,7 +192,12 @@ def _cmd_certify(args) -> int:
     x0 = {"paper": paper_initial_state(), "none": None}.get(args.x0)
     if args.x0 == "start":
         x0 = reference_state(ref, 0.0, offset=args.offset if args.offset is not None else (0.0, 0.0, 0.0))
-    cert = certify(ref, x0=x0, search=not args.no_search)
+    limits = None
+    if args.f_max is not None or args.m_max is not None:
+        limits = ActuatorLimits(f_max=args.f_max if args.f_max is not None else np.inf,
+                                M_max=tuple(args.m_max) if args.m_max is not None else (np.inf,) * 3)
+    cert = certify(ref, x0=x0, search=not args.no_search, limits=limits, max_tilt=args.max_tilt,
+                   min_tension=args.min_tension)
     print(cert.describe())
     if args.json:
         out = Path(args.json)
@@ -326,6 +332,14 @@ def main(argv=None) -> int:
     k.add_argument("--offset", type=float, nargs=3, default=None, metavar=("DX", "DY", "DZ"),
                    help="initial load offset from the reference in m (with --x0 start; default 0 0 0)")
     k.add_argument("--no-search", action="store_true", help="skip the fastest-period search")
+    k.add_argument("--f-max", type=_POSITIVE, default=None, metavar="N",
+                   help="largest thrust in N: FLYABLE only within it (default: no limit)")
+    k.add_argument("--m-max", type=_POSITIVE, nargs=3, default=None, metavar=("M1", "M2", "M3"),
+                   help="largest |moment| per body axis in N m (default: no limit)")
+    k.add_argument("--max-tilt", type=_POSITIVE, default=None, metavar="DEG",
+                   help="largest tilt of the drone from vertical in degrees (default: no limit)")
+    k.add_argument("--min-tension", type=_POSITIVE, default=None, metavar="N",
+                   help="smallest cable tension in N (default: no limit)")
     k.add_argument("--json", default=None, help="write the certificate to this JSON file")
     k.add_argument("--force", action="store_true", help="overwrite an existing JSON file")
     k.set_defaults(func=_cmd_certify)

@@ -23,8 +23,9 @@ from hierlin.quadload.flatness import flat_to_state
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.quadload.model import QuadLoad
+from hierlin.sim.conditions import ActuatorLimits
 
-__all__ = ["Certificate", "certify", "trajectory_metrics", "fastest_regular"]
+__all__ = ["Certificate", "certify", "trajectory_metrics", "limit_violations", "fastest_regular"]
 
 
 def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = None) -> dict:
@@ -58,6 +59,64 @@ def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = Non
     }
 
 
+def limit_violations(t, u, tilt_deg, tension, *, limits=None, max_tilt=None, min_tension=None) -> list:
+    """Where a trajectory leaves the vehicle's limits: for each quantity the first sample that
+    does, as (t, quantity, value, limit), sorted by time (empty: flyable within them).
+
+    Parameters
+    ----------
+    t : numpy.ndarray, shape (K,)
+    u : numpy.ndarray, shape (K, 4)
+        [f, M1, M2, M3] in N and N m.
+    tilt_deg : numpy.ndarray, shape (K,)
+        Angle of R e3 from vertical in degrees.
+    tension : numpy.ndarray, shape (K,)
+        Cable tension in N.
+    limits : ActuatorLimits, optional
+        f in [f_min, f_max], |M_i| <= M_max[i].
+    max_tilt : float, optional
+        Largest tilt in degrees.
+    min_tension : float, optional
+        Smallest cable tension in N.
+
+    Returns
+    -------
+    list of tuple
+    """
+    t, u = np.asarray(t, dtype=float), np.asarray(u, dtype=float)
+    checks = []  # (quantity, values, limit, exceeded mask)
+    if limits is not None:
+        checks.append(("thrust f [N] above f_max", u[:, 0], limits.f_max, u[:, 0] > limits.f_max))
+        checks.append(("thrust f [N] below f_min", u[:, 0], limits.f_min, u[:, 0] < limits.f_min))
+        for i, m in enumerate(limits.M_max):
+            checks.append((f"|M{i + 1}| [N m] above M_max[{i}]", np.abs(u[:, 1 + i]), m, np.abs(u[:, 1 + i]) > m))
+    if max_tilt is not None:
+        tilt = np.asarray(tilt_deg, dtype=float)
+        checks.append(("tilt [deg] above max_tilt", tilt, max_tilt, tilt > max_tilt))
+    if min_tension is not None:
+        ten = np.asarray(tension, dtype=float)
+        checks.append(("cable tension [N] below min_tension", ten, min_tension, ten < min_tension))
+    out = []
+    for quantity, values, limit, bad in checks:
+        bad = bad | ~np.isfinite(values)
+        if bad.any():
+            k = int(np.argmax(bad))
+            out.append((float(t[k]), quantity, float(values[k]), float(limit)))
+    return sorted(out)
+
+
+def _check_limits(limits, max_tilt, min_tension):
+    if limits is not None and not isinstance(limits, ActuatorLimits):
+        raise InvalidInputError(f"limits must be an ActuatorLimits (hierlin.sim.conditions); got {limits!r}")
+    for name, v, lo in (("max_tilt", max_tilt, 0.0), ("min_tension", min_tension, None)):
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v) \
+                or (lo is not None and not 0 < v <= 180):
+            raise InvalidInputError(f"{name} must be a finite number{' of degrees in (0, 180]' if lo is not None else ' of N'}; "
+                                    f"got {name} = {v!r}")
+
+
 @dataclass(frozen=True)
 class Certificate:
     """The outcome of :func:`certify`.
@@ -75,7 +134,13 @@ class Certificate:
     fastest : dict or None
         {"kind": "period" or "total_time", "value": s, "condition": met just below}.
     settings : dict
-        How it was made (reference, horizon, samples, parameters, gains).
+        How it was made (reference, horizon, samples, parameters, gains, limits).
+    flyable : bool or None
+        With limits given (actuator limits, max_tilt, min_tension): True when the flight is
+        regular and the reference and the transient stay within every one of them; None
+        without limits (regular is not flyable: a regular 0.5 s circle needs 63 N of thrust).
+    first_violation : tuple or None
+        (segment, time [s], quantity, value, limit) of the earliest limit left, or None.
     """
 
     regular: bool
@@ -84,10 +149,17 @@ class Certificate:
     transient: dict | None
     fastest: dict | None
     settings: dict = field(default_factory=dict)
+    flyable: bool | None = None
+    first_violation: tuple | None = None
 
     def describe(self) -> str:
-        lines = [f"certificate for {self.settings.get('reference')}: "
-                 + ("REGULAR" if self.regular else "SINGULAR")]
+        verdict = "REGULAR" if self.regular else "SINGULAR"
+        if self.flyable is not None:
+            verdict += ", FLYABLE within the limits" if self.flyable else ", NOT FLYABLE within the limits"
+        lines = [f"certificate for {self.settings.get('reference')}: {verdict}"]
+        if self.first_violation:
+            where, t, quantity, value, limit = self.first_violation
+            lines.append(f"  first limit left: {where} at t = {t:.4f} s: {quantity}: {value:.4g} (limit {limit:.4g})")
         if self.first_failure:
             where, t, cond = self.first_failure
             text = CONDITION_TEXT.get(cond, "the cable tension reaches zero (slack)")
@@ -109,6 +181,7 @@ class Certificate:
 
     def as_dict(self) -> dict:
         return {"regular": self.regular, "first_failure": self.first_failure,
+                "flyable": self.flyable, "first_violation": self.first_violation,
                 "reference": self.reference, "transient": self.transient,
                 "fastest": self.fastest, "settings": self.settings}
 
@@ -121,13 +194,26 @@ def _horizon(reference) -> float:
     raise InvalidInputError("t_end is required for a reference with neither a period nor a total_time")
 
 
-def _reference_metrics(reference, params, t):
+def _reference_flat(reference, params, t):
+    """The reference's flat state (flat_to_state), or (None, (t, condition)) where it is singular."""
     D = reference.derivatives(t, 6)
     try:
-        fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params, t=t)
+        return flat_to_state(D[:, :, 0:3], D[:, 0:3, 3], params, t=t), None
     except SingularStateError as exc:
         return None, (exc.t, "N1" if "free fall" in str(exc) else "R33" if "R(3,3)" in str(exc) else "thrust")
+
+
+def _reference_metrics(reference, params, t):
+    fs, fail = _reference_flat(reference, params, t)
+    if fs is None:
+        return None, fail
     return trajectory_metrics(t, fs.x, fs.u, fs.tension, fs.N1, params), None
+
+
+def _tilt_deg(x):
+    """Angle of R e3 from vertical in degrees (R(3,3) = 1 - 2 (q1^2 + q2^2))."""
+    r33 = 1.0 - 2.0 * (x[:, 1] ** 2 + x[:, 2] ** 2)
+    return np.degrees(np.arccos(np.clip(r33, -1.0, 1.0)))
 
 
 def _regular_reference(reference, params, n_samples) -> tuple[bool, str | None]:
@@ -171,7 +257,8 @@ def fastest_regular(make, start: float, params=None, *, tol: float = 1e-3, n_sam
 
 def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=None,
             t_end: float | None = None, n_samples: int = 4001, search: bool = True,
-            tol: float = 1e-3) -> Certificate:
+            tol: float = 1e-3, limits=None, max_tilt: float | None = None,
+            min_tension: float | None = None) -> Certificate:
     """Certify a reference (and the transient from ``x0``) before flight.
 
     Parameters
@@ -191,11 +278,31 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
         Find the fastest regular period / total time.
     tol : float
         Bisection tolerance in s.
+    limits : ActuatorLimits, optional
+        The vehicle's thrust and moment limits (:class:`hierlin.sim.conditions.ActuatorLimits`).
+    max_tilt : float, optional
+        Largest tilt of the drone (angle of R e3 from vertical), degrees.
+    min_tension : float, optional
+        Smallest cable tension, N.
+
+    Returns
+    -------
+    Certificate
+        ``regular`` (no singular condition met), and with any limit given ``flyable`` and the
+        earliest limit left (``first_violation``), along the reference and the transient, on
+        the samples (n_samples over each horizon).
     """
+    _check_limits(limits, max_tilt, min_tension)
     params = params or QuadLoadParams()
     T_ref = t_end if t_end is not None else _horizon(reference)
     t = np.linspace(0.0, T_ref, n_samples)
+    fs, _ = _reference_flat(reference, params, t)
     ref_m, ref_fail = _reference_metrics(reference, params, t)
+    checking = limits is not None or max_tilt is not None or min_tension is not None
+    lim = dict(limits=limits, max_tilt=max_tilt, min_tension=min_tension)
+    violations = []
+    if checking and fs is not None:
+        violations += [("reference", *v) for v in limit_violations(t, fs.u, _tilt_deg(fs.x), fs.tension, **lim)]
     first = None
     if ref_m is None:
         first = ("reference", float(ref_fail[0]), ref_fail[1])
@@ -213,6 +320,9 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
         try:
             a = analytic_solution(ctrl, x0, tt)
             trans = trajectory_metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1, params)
+            if checking:
+                violations += [("transient", *v)
+                               for v in limit_violations(tt, a.u, _tilt_deg(a.x), a.flat.tension, **lim)]
         except SingularStateError as exc:
             trans = {"regular": False, "first_failure": (float(exc.t), exc.condition or exc.which)}
         if first is None and trans["first_failure"] is not None:
@@ -227,6 +337,10 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
             fastest = {"kind": "total_time", "value": s, "condition": cond}
     settings = {"reference": repr(reference), "t_end_reference": T_ref, "n_samples": n_samples,
                 "params": params.as_dict(), "x0": None if x0 is None else np.asarray(x0).tolist(),
-                "tol": tol}
+                "tol": tol, "limits": None if limits is None else repr(limits), "max_tilt_deg": max_tilt,
+                "min_tension_N": min_tension}
+    first_violation = min(violations, key=lambda v: (v[1], v[0] != "reference")) if violations else None
+    flyable = (first is None and first_violation is None) if checking else None
     return Certificate(regular=first is None, first_failure=first, reference=ref_m,
-                       transient=trans, fastest=fastest, settings=settings)
+                       transient=trans, fastest=fastest, settings=settings, flyable=flyable,
+                       first_violation=first_violation)
