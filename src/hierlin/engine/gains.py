@@ -14,7 +14,7 @@ import scipy.linalg
 
 from hierlin.errors import InvalidInputError
 
-__all__ = ["brunovsky", "lqr_gain", "pole_gain", "LQR", "Poles", "resolve_gain", "resolve_gains",
+__all__ = ["brunovsky", "linear_response", "lqr_gain", "pole_gain", "LQR", "Poles", "resolve_gain", "resolve_gains",
            "closed_loop_matrix", "LQR_RATIO_RANGE", "MAX_POLE"]
 
 #: The range of R / lambda_max(Q) in which the Riccati solve is accurate (measured: relative
@@ -297,3 +297,32 @@ def resolve_gains(gains, degrees, names) -> tuple:
         raise InvalidInputError(f"gains must have one entry per output ({n}); got {len(gains)}")
     return tuple(resolve_gain(g, r, f"gains[{i}] ({names[i]})")
                  for i, (g, r) in enumerate(zip(gains, degrees)))
+
+
+def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """exp(M t) xi0 for each time in t; returns (len(t), r).
+
+    By the eigendecomposition M = V diag(w) V^-1 when V is well conditioned (cond <= 1e3: the
+    error is then below ~1e-13 |xi0|, checked against scipy.linalg.expm in the tests), else by
+    scipy.linalg.expm (repeated or close poles, e.g. Poles([-1, -1])): stepping from sample to
+    sample with one exponential per distinct spacing when the times have few distinct spacings
+    (a grid; K steps add ~K 1e-16 relative), at every time otherwise.
+    """
+    t = np.asarray(t, dtype=float)
+    M = np.asarray(closed_loop, dtype=float)
+    xi0 = np.asarray(xi0, dtype=float)
+    w, V = np.linalg.eig(M)
+    if np.linalg.cond(V) <= 1e3:
+        c = np.linalg.solve(V, xi0.astype(complex))
+        return ((np.exp(np.outer(t, w)) * c) @ V.T).real
+    if t.size > 1:
+        steps, which = np.unique(np.diff(t), return_inverse=True)
+        if steps.size <= 64:
+            E = [scipy.linalg.expm(h * M) for h in steps]
+            out = np.empty((t.size, xi0.size))
+            out[0] = scipy.linalg.expm(t[0] * M) @ xi0
+            for k, j in enumerate(which):
+                out[k + 1] = E[j] @ out[k]
+            return out
+    E = scipy.linalg.expm(t[:, None, None] * M[None])
+    return E @ xi0

@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
+from hierlin.engine.gains import linear_response
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import FlatState, flat_to_state
 
@@ -94,8 +94,7 @@ def analytic_solution(controller, x0, t) -> AnalyticSolution:
     flat = ref.copy()
     xis, hs = [], []
     for i, (M, a0) in enumerate(zip(Ms, xi0)):
-        E = scipy.linalg.expm(t[:, None, None] * M[None])
-        xi = E @ a0
+        xi = linear_response(M, a0, t)  # exp(M t) xi(0): eigendecomposition, or expm where ill-conditioned
         jets = output_jets(M, xi, 6)                            # (K, 7)
         flat[:, :, _OUTPUT_COLUMN[i]] += jets
         xis.append(xi)
