@@ -24,6 +24,7 @@ from hierlin.sim.api import SimulationResult, Status, simulate
 from hierlin.sim.batch import BatchResult, simulate_batch
 from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints
 from hierlin.studies.certify import Certificate, certify
+from hierlin.studies.tune import TuneResult, tune
 
 from hierlin._version import __version__
 
@@ -39,6 +40,6 @@ __all__ = [
     "Diagnostics", "HierarchicalController", "LinearizingController",
     "SampledDataController", "GeometricController", "HoverLQR",
     "SimulationResult", "Status", "simulate", "BatchResult", "simulate_batch",
-    "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify",
+    "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify", "TuneResult", "tune",
     "__version__",
 ]

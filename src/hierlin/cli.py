@@ -30,6 +30,7 @@ from hierlin.sim.api import simulate
 from hierlin.studies.animate import animate_result_dir
 from hierlin.sim.conditions import ActuatorLimits
 from hierlin.studies.certify import certify
+from hierlin.studies.tune import SPEEDS, tune
 from hierlin.studies.compare import compare
 from hierlin.studies.factories import CONTROLLER_KINDS, REFERENCE_KINDS, make_reference, reference_parameters
 from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo, rows_to_csv
@@ -182,6 +183,68 @@ def _certify_reference(args):
         raise HierlinError(f"{given}: {exc}" if given else str(exc)) from None
 
 
+def _limits_of(args):
+    """The ActuatorLimits of --f-max / --m-max, or None."""
+    if args.f_max is None and args.m_max is None:
+        return None
+    return ActuatorLimits(f_max=args.f_max if args.f_max is not None else np.inf,
+                          M_max=tuple(args.m_max) if args.m_max is not None else (np.inf,) * 3)
+
+
+def _cmd_tune(args) -> int:
+    if args.offset is not None and args.x0 != "start":
+        raise HierlinError(f"--offset applies to --x0 start only; got --x0 {args.x0}")
+    if args.json:
+        check_output_file(args.json, force=args.force, option="--json")
+    ref = _certify_reference(args)
+    x0 = paper_initial_state() if args.x0 == "paper" else reference_state(
+        ref, 0.0, offset=args.offset if args.offset is not None else (0.0, 0.0, 0.0))
+    r = tune(QuadLoad(), ref, x0, limits=_limits_of(args), max_tilt=args.max_tilt, min_tension=args.min_tension,
+             speeds=tuple(args.speeds) if args.speeds else SPEEDS, confirm=not args.no_confirm, progress=True)
+    print(r.describe())
+    print("| horizontal x | vertical x | RMS load error [m] | rejected because |")
+    print("|---|---|---|---|")
+    for c in r.candidates:
+        err = f"{c['rms_error']:.4g}" if c["rms_error"] is not None else "—"
+        print(f"| {c['speeds'][0]:g} | {c['speeds'][1]:g} | {err} | {c['rejected'] or ''} |")
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        doc = {"gains_poles": None if r.gains is None else [[[complex(p).real, complex(p).imag] for p in g.poles]
+                                                          for g in r.gains],
+               "speeds": r.speeds, "rms_error_m": r.rms_error, "candidates": list(r.candidates),
+               "certificate": None if r.certificate is None else r.certificate.as_dict(),
+               "confirmed": r.confirmed, "settings": r.settings}
+        _write_json(out, doc, args.force)
+        print(f"wrote {out}")
+    return 0
+
+
+def _reference_options(p, starts) -> None:
+    """The reference and the transient's start, for certify and tune."""
+    p.add_argument("reference", help="saddle, circle, figure8, or a waypoint file (.csv or .toml)")
+    p.add_argument("--period", type=float, default=None, help="period in s (periodic references)")
+    p.add_argument("--radius", type=float, default=None, help="radius in m (saddle, circle) or size (figure8)")
+    p.add_argument("--total-time", type=float, default=None, help="duration in s (waypoint files)")
+    p.add_argument("--x0", choices=starts, default="start",
+                   help="transient from the reference's start (+ --offset), eq. (18)"
+                        + (", or none" if "none" in starts else "") + " (default start)")
+    p.add_argument("--offset", type=float, nargs=3, default=None, metavar=("DX", "DY", "DZ"),
+                   help="initial load offset from the reference in m (with --x0 start; default 0 0 0)")
+
+
+def _limit_options(p) -> None:
+    """The vehicle's limits, for certify and tune."""
+    p.add_argument("--f-max", type=_POSITIVE, default=None, metavar="N",
+                   help="largest thrust in N: FLYABLE only within it (default: no limit)")
+    p.add_argument("--m-max", type=_POSITIVE, nargs=3, default=None, metavar=("M1", "M2", "M3"),
+                   help="largest |moment| per body axis in N m (default: no limit)")
+    p.add_argument("--max-tilt", type=_POSITIVE, default=None, metavar="DEG",
+                   help="largest tilt of the drone from vertical in degrees (default: no limit)")
+    p.add_argument("--min-tension", type=_POSITIVE, default=None, metavar="N",
+                   help="smallest cable tension in N (default: no limit)")
+
+
 def _cmd_certify(args) -> int:
     if args.offset is not None and args.x0 != "start":
         raise HierlinError(f"--offset applies to --x0 start only (the transient from the reference's start); "
@@ -192,11 +255,7 @@ def _cmd_certify(args) -> int:
     x0 = {"paper": paper_initial_state(), "none": None}.get(args.x0)
     if args.x0 == "start":
         x0 = reference_state(ref, 0.0, offset=args.offset if args.offset is not None else (0.0, 0.0, 0.0))
-    limits = None
-    if args.f_max is not None or args.m_max is not None:
-        limits = ActuatorLimits(f_max=args.f_max if args.f_max is not None else np.inf,
-                                M_max=tuple(args.m_max) if args.m_max is not None else (np.inf,) * 3)
-    cert = certify(ref, x0=x0, search=not args.no_search, limits=limits, max_tilt=args.max_tilt,
+    cert = certify(ref, x0=x0, search=not args.no_search, limits=_limits_of(args), max_tilt=args.max_tilt,
                    min_tension=args.min_tension)
     print(cert.describe())
     if args.json:
@@ -323,26 +382,22 @@ def main(argv=None) -> int:
     c.add_argument("--force", action="store_true", help="overwrite existing files")
     c.set_defaults(func=_cmd_codegen)
     k = sub.add_parser("certify", help="pre-flight certificate of regularity for a reference")
-    k.add_argument("reference", help="saddle, circle, figure8, or a waypoint file (.csv or .toml)")
-    k.add_argument("--period", type=float, default=None, help="period in s (periodic references)")
-    k.add_argument("--radius", type=float, default=None, help="radius in m (saddle, circle) or size (figure8)")
-    k.add_argument("--total-time", type=float, default=None, help="duration in s (waypoint files)")
-    k.add_argument("--x0", choices=("start", "paper", "none"), default="start",
-                   help="transient from the reference's start (+ --offset), eq. (18), or none")
-    k.add_argument("--offset", type=float, nargs=3, default=None, metavar=("DX", "DY", "DZ"),
-                   help="initial load offset from the reference in m (with --x0 start; default 0 0 0)")
+    _reference_options(k, ("start", "paper", "none"))
     k.add_argument("--no-search", action="store_true", help="skip the fastest-period search")
-    k.add_argument("--f-max", type=_POSITIVE, default=None, metavar="N",
-                   help="largest thrust in N: FLYABLE only within it (default: no limit)")
-    k.add_argument("--m-max", type=_POSITIVE, nargs=3, default=None, metavar=("M1", "M2", "M3"),
-                   help="largest |moment| per body axis in N m (default: no limit)")
-    k.add_argument("--max-tilt", type=_POSITIVE, default=None, metavar="DEG",
-                   help="largest tilt of the drone from vertical in degrees (default: no limit)")
-    k.add_argument("--min-tension", type=_POSITIVE, default=None, metavar="N",
-                   help="smallest cable tension in N (default: no limit)")
+    _limit_options(k)
     k.add_argument("--json", default=None, help="write the certificate to this JSON file")
     k.add_argument("--force", action="store_true", help="overwrite an existing JSON file")
     k.set_defaults(func=_cmd_certify)
+    tu = sub.add_parser("tune", help="chain gains chosen from the closed form within the vehicle's limits, "
+                                     "confirmed by simulation")
+    _reference_options(tu, ("start", "paper"))
+    tu.add_argument("--speeds", type=_POSITIVE, nargs="+", default=None, metavar="S",
+                    help="speed factors of the paper's poles to try (default 0.5 0.75 1 1.5 2 3)")
+    tu.add_argument("--no-confirm", action="store_true", help="skip the confirming simulation")
+    _limit_options(tu)
+    tu.add_argument("--json", default=None, help="write the result to this JSON file")
+    tu.add_argument("--force", action="store_true", help="overwrite an existing JSON file")
+    tu.set_defaults(func=_cmd_tune)
     m = sub.add_parser("compare", help="controllers side by side under sample-and-hold (table + figure)")
     m.add_argument("--out", required=True, help="output folder")
     m.add_argument("--rate", type=_POSITIVE, default=500.0, help="control rate in Hz (default 500)")

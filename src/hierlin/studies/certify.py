@@ -25,7 +25,7 @@ from hierlin.control.hierarchical import HierarchicalController
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.conditions import ActuatorLimits
 
-__all__ = ["Certificate", "certify", "trajectory_metrics", "limit_violations", "fastest_regular"]
+__all__ = ["Certificate", "certify", "trajectory_metrics", "limit_violations", "check_limits", "fastest_regular"]
 
 
 def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = None) -> dict:
@@ -105,7 +105,16 @@ def limit_violations(t, u, tilt_deg, tension, *, limits=None, max_tilt=None, min
     return sorted(out)
 
 
-def _check_limits(limits, max_tilt, min_tension):
+def check_limits(limits, max_tilt, min_tension) -> None:
+    """Refuse limits that are not an ActuatorLimits, a tilt outside (0, 180] degrees or a
+    non-finite tension, naming the argument.
+
+    Parameters
+    ----------
+    limits : ActuatorLimits or None
+    max_tilt : float or None
+    min_tension : float or None
+    """
     if limits is not None and not isinstance(limits, ActuatorLimits):
         raise InvalidInputError(f"limits must be an ActuatorLimits (hierlin.sim.conditions); got {limits!r}")
     for name, v, lo in (("max_tilt", max_tilt, 0.0), ("min_tension", min_tension, None)):
@@ -292,7 +301,7 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
         earliest limit left (``first_violation``), along the reference and the transient, on
         the samples (n_samples over each horizon).
     """
-    _check_limits(limits, max_tilt, min_tension)
+    check_limits(limits, max_tilt, min_tension)
     params = params or QuadLoadParams()
     T_ref = t_end if t_end is not None else _horizon(reference)
     t = np.linspace(0.0, T_ref, n_samples)
