@@ -80,6 +80,18 @@ class BatchResult:
     def __len__(self) -> int:
         return len(self.status)
 
+    def __repr__(self) -> str:
+        """A summary (a batch of thousands of flights would print thousands of lines): the
+        count of each status and the spread of the errors."""
+        counts = {}
+        for st in self.status:
+            counts[st.value] = counts.get(st.value, 0) + 1
+        done = self.completed
+        err = (f", max_error median {np.median(self.max_error[done]):.4g} m (max {self.max_error[done].max():.4g})"
+               if done.any() else "")
+        return (f"BatchResult({len(self)} flights: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items()))
+                + f"{err}, t_end = {self.settings.get('t_end')})")
+
 
 def flight_metrics(plant, reference, T, X, U, forces=None, *, tension=None, ref_position=None) -> tuple:
     """(max_error, rms_error, peak_thrust, min_tension) of one flight.
