@@ -33,7 +33,7 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError
 
-__all__ = ["ReferenceKind", "sinusoids_c_form", "piecewise_polynomial_c_form"]
+__all__ = ["ReferenceKind", "sinusoids_c_form", "piecewise_polynomial_c_form", "missing_c_form"]
 
 
 class ReferenceKind(enum.IntEnum):
@@ -45,6 +45,27 @@ class ReferenceKind(enum.IntEnum):
     HOVER = 2
     SINUSOIDS = 3
     PIECEWISE_POLYNOMIAL = 4
+
+
+def missing_c_form(reference, who: str) -> str | None:
+    """Why ``who`` (a compiled loop) cannot evaluate ``reference`` in C, or None when it has a
+    C form: the one message the compiled loops give.
+
+    Parameters
+    ----------
+    reference : Reference
+    who : str
+        The loop, as the message names it (e.g. "integrator='compiled'").
+
+    Returns
+    -------
+    str or None
+    """
+    c_form = getattr(reference, "c_form", None)
+    if c_form is not None and c_form() is not None:
+        return None
+    return (f"{who} evaluates the reference in C; {type(reference).__name__} has no C form "
+            "(implement c_form(), see docs/contracts.md)")
 
 
 def _finite_array(name, values, ndim) -> np.ndarray:

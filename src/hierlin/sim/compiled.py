@@ -20,6 +20,7 @@ import numpy as np
 
 from hierlin.codegen.abi import CRAWL_FRACTION, CRAWL_STEPS
 from hierlin.errors import InvalidInputError
+from hierlin.references.c_form import missing_c_form
 from hierlin.sim.events import Watch
 from hierlin.sim.ode import run_ode, sample_segments
 from hierlin.status import Status
@@ -36,11 +37,9 @@ def compiled_unavailable(plant, controller) -> str | None:
     if handle is None or handle() is None:
         return (f"integrator='compiled' needs a controller with a compiled kernel (backend='compiled' and a C "
                 f"compiler); {type(controller).__name__} has none: use integrator='python'")
-    ref = controller.reference
-    c_form = getattr(ref, "c_form", None)
-    if c_form is None or c_form() is None:
-        return (f"integrator='compiled' evaluates the reference in C; {type(ref).__name__} has no C form "
-                "(implement c_form(), see docs/contracts.md): use integrator='python'")
+    why = missing_c_form(controller.reference, "integrator='compiled'")
+    if why:
+        return f"{why}: use integrator='python'"
     model = getattr(controller, "model", None)
     if model is not None:
         if type(plant) is not type(model) or getattr(plant, "params", None) != getattr(model, "params", None):

@@ -35,6 +35,7 @@ from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
+from hierlin.references.c_form import missing_c_form
 from hierlin.sim.plant_hold import MAX_TABLE_ROWS, packed_params, plant_context, table_rows
 from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
@@ -68,6 +69,10 @@ def _plant_kind(plant, base):
     return _OWN_SYSTEM if system is not None and system == base.linearization.system else None
 
 
+#: What every reason of :func:`held_compiled_unavailable` ends with: the way that flies it.
+_PYTHON_LOOP = "simulate(..., integrator='python') flies it in the Python loop"
+
+
 def held_compiled_unavailable(plant, controller, sampling, t_end: float | None = None) -> str | None:
     """Why the compiled flight cannot fly (plant, controller) under ``sampling``, or None when
     it can.
@@ -97,31 +102,29 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     if not isinstance(base, LinearizingController) or \
             type(base).control_unchecked is not LinearizingController.control_unchecked:
         return (f"the compiled flight evaluates a linearizing controller's compiled kernel in C; "
-                f"{type(controller).__name__} has none: simulate(..., integrator='python') flies it in the Python loop")
+                f"{type(controller).__name__} has none: {_PYTHON_LOOP}")
     if base.kernel_handle() is None:
         return (f"the compiled flight needs a controller with a compiled kernel (backend='compiled' and a C "
-                f"compiler); this {type(base).__name__} has the Python backend: simulate(..., integrator='python') flies it in the Python loop")
-    ref = base.reference
-    c_form = getattr(ref, "c_form", None)
-    if c_form is None or c_form() is None:
-        return (f"the compiled flight evaluates the reference in C; {type(ref).__name__} has no C form "
-                "(implement c_form(), see docs/contracts.md): simulate(..., integrator='python') flies it in the Python loop")
+                f"compiler); this {type(base).__name__} has the Python backend: {_PYTHON_LOOP}")
+    why = missing_c_form(base.reference, "the compiled flight")
+    if why:
+        return f"{why}: {_PYTHON_LOOP}"
     if substeps > FLIGHT_MAX_SUBSTEPS:
         return (f"the compiled flight predicts with at most {FLIGHT_MAX_SUBSTEPS} RK4 substeps; this "
-                f"SampledDataController takes {substeps}: simulate(..., integrator='python') flies it in the Python loop")
+                f"SampledDataController takes {substeps}: {_PYTHON_LOOP}")
     kind = _plant_kind(plant, base)
     if kind is None:
         return (f"the compiled flight integrates a QuadLoad (any parameters) or the controller's own system; "
-                f"the plant {type(plant).__name__} is neither: simulate(..., integrator='python') flies it in the Python loop")
+                f"the plant {type(plant).__name__} is neither: {_PYTHON_LOOP}")
     if kind != _QUADLOAD and (sampling.disturbance is not None or sampling.noise is not None):
         return ("the compiled flight adds forces and measurement noise to the quad-load plant only (its "
-                f"force terms and projection are compiled); the plant is {type(plant).__name__}: use the "
-                "Python loop (run_sampled)")
+                f"force terms and projection are compiled); the plant is {type(plant).__name__}: "
+                f"{_PYTHON_LOOP}")
     rows = table_rows(sampling.disturbance, t_end) if t_end is not None else 0
     if rows > MAX_TABLE_ROWS:
         return (f"the compiled flight draws the random forces up front: random_hold = "
                 f"{sampling.disturbance.random_hold:g} s over t_end = {t_end:g} s is {rows:.3g} rows, more than "
-                f"{MAX_TABLE_ROWS:,}; simulate(..., integrator='python') flies it in the Python loop, which draws "
+                f"{MAX_TABLE_ROWS:,}; {_PYTHON_LOOP}, which draws "
                 "only the rows it meets (or use a longer random_hold)")
     return None
 

@@ -28,8 +28,10 @@ from hierlin.sim.conditions import ActuatorLimits
 __all__ = ["Certificate", "certify", "trajectory_metrics", "limit_violations", "check_limits", "fastest_regular"]
 
 
-def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = None) -> dict:
-    """Margins and peaks along a trajectory (arrays over samples).
+def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = None, *, limits=None,
+                       max_tilt: float | None = None, min_tension: float | None = None) -> dict:
+    """Margins and peaks along a trajectory (arrays over samples), and where it leaves the
+    vehicle's limits when any is given (:func:`limit_violations`).
 
     Returns
     -------
@@ -37,7 +39,7 @@ def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = Non
         min_N1 [m/s^2], max_p3, min_R33, max_pRe3, min_thrust (f / m g), min_yaw
         (sqrt(R11^2 + R21^2)), min_tension [N], max_thrust [N],
         max_abs_moment [N m] (3), max_tilt_deg, max_swing_deg, regular, first_failure
-        ((t, condition) or None).
+        ((t, condition) or None), violations (list of (t, quantity, value, limit)).
     """
     t = np.asarray(t, dtype=float)
     c = physical_conditions(x, N1, params)
@@ -47,15 +49,17 @@ def trajectory_metrics(t, x, u, tension, N1, params: QuadLoadParams | None = Non
         k = int(np.argmax(tension <= 0))
         if first is None or t[k] < first[0]:
             first = (float(t[k]), "tension")
+    tilt = np.degrees(np.arccos(np.clip(c["R33"], -1, 1)))
+    violations = limit_violations(t, u, tilt, tension, limits=limits, max_tilt=max_tilt, min_tension=min_tension)
     return {
         "min_N1": float(c["N1"].min()), "max_p3": float(c["p3"].max()),
         "min_R33": float(c["R33"].min()), "max_pRe3": float(c["pRe3"].max()),
         "min_thrust": float(c["thrust"].min()), "min_yaw": float(c["yaw"].min()),
         "min_tension": float(tension.min()), "max_thrust": float(np.max(u[:, 0])),
         "max_abs_moment": np.max(np.abs(u[:, 1:4]), axis=0).tolist(),
-        "max_tilt_deg": float(np.degrees(np.arccos(np.clip(c["R33"], -1, 1))).max()),
+        "max_tilt_deg": float(tilt.max()),
         "max_swing_deg": float(np.degrees(np.arccos(np.clip(-x[:, 15], -1, 1))).max()),
-        "regular": first is None, "first_failure": first,
+        "regular": first is None, "first_failure": first, "violations": violations,
     }
 
 
@@ -212,17 +216,11 @@ def _reference_flat(reference, params, t):
         return None, (exc.t, "N1" if "free fall" in str(exc) else "R33" if "R(3,3)" in str(exc) else "thrust")
 
 
-def _reference_metrics(reference, params, t):
+def _reference_metrics(reference, params, t, **limits):
     fs, fail = _reference_flat(reference, params, t)
     if fs is None:
         return None, fail
-    return trajectory_metrics(t, fs.x, fs.u, fs.tension, fs.N1, params), None
-
-
-def _tilt_deg(x):
-    """Angle of R e3 from vertical in degrees (R(3,3) = 1 - 2 (q1^2 + q2^2))."""
-    r33 = 1.0 - 2.0 * (x[:, 1] ** 2 + x[:, 2] ** 2)
-    return np.degrees(np.arccos(np.clip(r33, -1.0, 1.0)))
+    return trajectory_metrics(t, fs.x, fs.u, fs.tension, fs.N1, params, **limits), None
 
 
 def _regular_reference(reference, params, n_samples) -> tuple[bool, str | None]:
@@ -305,13 +303,10 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
     params = params or QuadLoadParams()
     T_ref = t_end if t_end is not None else _horizon(reference)
     t = np.linspace(0.0, T_ref, n_samples)
-    fs, _ = _reference_flat(reference, params, t)
-    ref_m, ref_fail = _reference_metrics(reference, params, t)
     checking = limits is not None or max_tilt is not None or min_tension is not None
     lim = dict(limits=limits, max_tilt=max_tilt, min_tension=min_tension)
-    violations = []
-    if checking and fs is not None:
-        violations += [("reference", *v) for v in limit_violations(t, fs.u, _tilt_deg(fs.x), fs.tension, **lim)]
+    ref_m, ref_fail = _reference_metrics(reference, params, t, **lim)
+    violations = [("reference", *v) for v in (ref_m or {}).get("violations", ())]
     first = None
     if ref_m is None:
         first = ("reference", float(ref_fail[0]), ref_fail[1])
@@ -328,10 +323,8 @@ def certify(reference, *, params: QuadLoadParams | None = None, x0=None, gains=N
         ctrl = HierarchicalController(QuadLoad(params), reference, gains)
         try:
             a = analytic_solution(ctrl, x0, tt)
-            trans = trajectory_metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1, params)
-            if checking:
-                violations += [("transient", *v)
-                               for v in limit_violations(tt, a.u, _tilt_deg(a.x), a.flat.tension, **lim)]
+            trans = trajectory_metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1, params, **lim)
+            violations += [("transient", *v) for v in trans["violations"]]
         except SingularStateError as exc:
             trans = {"regular": False, "first_failure": (float(exc.t), exc.condition or exc.which)}
         if first is None and trans["first_failure"] is not None:

@@ -29,9 +29,8 @@ from hierlin.engine.gains import Poles
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.quadload.model import QuadLoad
-from hierlin.quadload.singularity import first_failure, physical_conditions
 from hierlin.sim.api import simulate
-from hierlin.studies.certify import certify, check_limits, limit_violations
+from hierlin.studies.certify import certify, check_limits, trajectory_metrics
 
 __all__ = ["tune", "TuneResult", "SPEEDS"]
 
@@ -104,15 +103,12 @@ def _score(ctrl, x0s, t, lim) -> tuple:
             a = analytic_solution(ctrl, x0, t)
         except SingularStateError as exc:
             return None, f"x0[{j}]: singular at t = {exc.t:.4g} s"
-        fail = first_failure(t, physical_conditions(a.x, a.flat.N1, ctrl.model.params))
-        if fail is None and np.any(a.flat.tension <= 0):
-            fail = (float(t[int(np.argmax(a.flat.tension <= 0))]), "tension")
-        if fail is not None:
-            return None, f"x0[{j}]: {fail[1]} at t = {fail[0]:.4g} s"
-        tilt = np.degrees(np.arccos(np.clip(1 - 2 * (a.x[:, 1] ** 2 + a.x[:, 2] ** 2), -1, 1)))
-        v = limit_violations(t, a.u, tilt, a.flat.tension, **lim)
-        if v:
-            tv, quantity, value, limit = v[0]
+        m = trajectory_metrics(t, a.x, a.u, a.flat.tension, a.flat.N1, ctrl.model.params, **lim)
+        if m["first_failure"] is not None:
+            tf, cond = m["first_failure"]
+            return None, f"x0[{j}]: {cond} at t = {tf:.4g} s"
+        if m["violations"]:
+            tv, quantity, value, limit = m["violations"][0]
             return None, f"x0[{j}]: {quantity} {value:.4g} (limit {limit:.4g}) at t = {tv:.4g} s"
         e = np.linalg.norm(a.x[:, 7:10] - ref_pos, axis=1)
         worst = max(worst, float(np.sqrt(np.mean(e * e))))
