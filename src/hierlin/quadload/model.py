@@ -322,17 +322,12 @@ class QuadLoad:
         """[tension] at a state (1,) or a batch (K, 1); ``forces`` = (F_L, F_B) external forces
         (N, world; (3,) or (K, 3)) change it by (m_B (p, F_L) - m_L (p, F_B)) / (m_B + m_L)."""
         T = np.asarray(self.tension_unchecked(x, u), dtype=float)
-        if forces is not None and T.ndim == 0:  # one state: the sums below in their order, on floats
+        if forces is not None:  # one expression for a state and a batch (the sums in one order)
             P = self.params
-            F_L, F_B = (np.asarray(F, dtype=float).tolist() for F in forces)
-            p0, p1, p2 = x[13:16].tolist()
-            T = T + (-P.m_L * (p0 * F_B[0] + p1 * F_B[1] + p2 * F_B[2])
-                     + P.m_B * (p0 * F_L[0] + p1 * F_L[1] + p2 * F_L[2])) / P.m_total
-        elif forces is not None:
-            P = self.params
-            p = x[..., 13:16]
             F_L, F_B = (np.asarray(F, dtype=float) for F in forces)
-            T = T + (-P.m_L * np.sum(p * F_B, axis=-1) + P.m_B * np.sum(p * F_L, axis=-1)) / P.m_total
+            p = [x[..., 13], x[..., 14], x[..., 15]]
+            T = T + (-P.m_L * _dot(p, [F_B[..., i] for i in range(3)])
+                     + P.m_B * _dot(p, [F_L[..., i] for i in range(3)])) / P.m_total
         return T[..., None]
 
     def tracking_outputs(self, t, x: np.ndarray, reference) -> np.ndarray:
