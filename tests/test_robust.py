@@ -212,7 +212,7 @@ def test_factory_and_monte_carlo_kind():
 
 def test_estimate_helps_a_heavier_load():
     """A 50 % heavier load than modelled, from the reference's start at 200 Hz: the estimate
-    brings the last-period error of integral action alone under 0.1 m (docs/robust.md: 0.097 m
+    brings the last-period error of integral action alone under 0.1 m (docs/robust.md: 0.0995 m
     and 0.144 m)."""
     from hierlin.quadload.flatness import reference_state
     plant = hl.QuadLoad(dataclasses.replace(MODEL.params, m_L=1.5 * MODEL.params.m_L))
@@ -297,3 +297,38 @@ def test_the_environment_refuses_a_law_of_another_rate():
     from hierlin.envs import QuadLoadEnv
     with pytest.raises(InvalidInputError, match="built for 50 Hz"):
         QuadLoadEnv(mode="residual", controller=hl.robust_controller(MODEL, SADDLE, 50.0), control_rate=100.0)
+
+
+def test_first_level_defect_is_kinematic():
+    """delta_0 = 0 whatever e (h' is the measured velocity or the yaw rate from q, Omega_B): a
+    residual of the outputs alone (measurement noise on x_L or the yaw) corrects nothing, and
+    the other levels solve the rows 1..r-1 of e = Phi delta exactly."""
+    from hierlin.control.robust import _DEGREE, _OFFSET, _defects, _phi
+    rng = np.random.default_rng(5)
+    T = 0.01
+    e = np.zeros(16)
+    e[list(_OFFSET)] = rng.normal(size=4)  # outputs only
+    assert np.array_equal(_defects(e, T), np.zeros(16))
+    delta = rng.normal(size=16)
+    delta[list(_OFFSET)] = 0.0
+    e = np.concatenate([_phi(r, T) @ delta[o:o + r] for o, r in zip(_OFFSET, _DEGREE)])
+    np.testing.assert_allclose(_defects(e, T), delta, rtol=1e-9, atol=1e-9)
+
+
+def test_filtered_corrections_survive_a_stepping_gust():
+    """A random force on the load that steps every 0.1 s (sigma 0.02 N, a heavier load, an
+    offset start: Monte Carlo sample 2 of benchmarks/robust.py without the noise): the raw
+    differences of the corrections (correction_bandwidth=inf) turn each step into impulses
+    and leave the regular set; the filtered default flies it (docs/robust.md: singular at
+    10.6 s; 6.3 cm)."""
+    from hierlin.studies.montecarlo import MonteCarloSpec, _setup
+    spec = MonteCarloSpec(controller="robust", period=7.0, t_end=21.0, rate=100.0, settle=14.0, position=0.1,
+                          swing=0.05, velocity=0.05, m_L=0.15, l=0.05, inertia=0.1, force=0.02)
+    _, _, x0, cond = _setup(spec, 2, 1)
+    out = {}
+    for cb in (math.inf, None):
+        kw = {} if cb is None else {"correction_bandwidth": cb}
+        rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, **kw)
+        out[cb] = hl.simulate(MODEL, rc, x0, 21.0, control_rate=100, disturbance=cond.disturbance)
+    assert not out[math.inf].ok and out[math.inf].t[-1] < 21.0
+    assert out[None].ok and out[None].tracking_error(14.0).max() < 0.1

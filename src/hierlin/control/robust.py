@@ -147,6 +147,10 @@ class RobustDesign:
         omega_o in rad/s of the disturbance estimate (None: no estimate).
     correct : bool
         The estimate corrects every entry of the chains, not only the input (module docstring).
+    correction_bandwidth : float
+        rad/s of the first-order filter on the rate of change c_j' of each correction that the
+        level above it takes (c_{j+1} = delta_j + c_j'): a step in a defect (a gust) is not
+        differentiated r times (docs/robust.md).
     rate : float
         The control rate in Hz the sampled-data law is built for.
     average : bool
@@ -161,6 +165,7 @@ class RobustDesign:
     correct: bool
     rate: float
     average: bool
+    correction_bandwidth: float = 50.0
 
     @property
     def poles(self) -> tuple:
@@ -261,6 +266,7 @@ class RobustController:
         self._on = np.zeros(4, dtype=bool)
         self._dhat = np.zeros(4)
         self._c = np.zeros(16)
+        self._dc = np.zeros(16)
         self._n_updates = 0
         self._h_prev = None
         self._t_prev = None
@@ -399,12 +405,18 @@ class RobustController:
         of its estimate over the horizon (from ``c_then``, the estimate at its start; none at the
         first update: no history yet), and d^ is the level above the top."""
         a = self._alpha
+        b = 1.0 - math.exp(-self.design.correction_bandwidth * H)
         old_c, new_c = self._c, self._c.copy()
         top = m[self._xi_top].copy()
         if self.design.correct:
             for i, (o, r) in enumerate(zip(_OFFSET, _DEGREE)):
                 for j in range(1, r + 1):
-                    deriv = 0.0 if (j == 1 or self._n_updates == 0) else (new_c[o + j - 1] - c_then[o + j - 1]) / H
+                    if j == 1 or self._n_updates == 0:
+                        deriv = 0.0
+                    else:  # c_j' through a first-order filter: a step defect is not differentiated r times
+                        raw = (new_c[o + j - 1] - c_then[o + j - 1]) / H
+                        self._dc[o + j - 1] += b * (raw - self._dc[o + j - 1])
+                        deriv = self._dc[o + j - 1]
                     target = m[o + j - 1] + deriv
                     if j < r:
                         new_c[o + j] = old_c[o + j] + a * (target - old_c[o + j])
@@ -556,10 +568,17 @@ def _defects(e, T):
     the difference e (16,) of measured and predicted chain entries over a period T from e(0) = 0:
     e(T) = Phi delta with Phi = int_0^T exp(A s) ds, upper triangular (Phi_{j, j+k} =
     T^(k+1) / (k+1)!). Dividing e by T instead leaves a bias of T/2 times the next level's
-    defect, which for the 6th-order chains is larger than the defect itself."""
-    out = np.empty(16)
+    defect, which for the 6th-order chains is larger than the defect itself.
+
+    The first level's defect is zero by kinematics, whatever the vehicle: h' is v_L - v_d (z,
+    x, y: the measured velocity is the position's derivative) or the yaw rate from q and
+    Omega_B, so delta_0 = 0 and the rows 1..r-1 of e = Phi delta give the others (the block
+    Phi[1:, 1:]). Solving row 0 as well made the position's measurement noise n a velocity
+    correction of size n / T (0.28 m/s for 2 mm at 100 Hz) that the law multiplied by its
+    largest gains."""
+    out = np.zeros(16)
     for o, r in zip(_OFFSET, _DEGREE):
-        out[o:o + r] = scipy.linalg.solve_triangular(_phi(r, T), e[o:o + r])
+        out[o + 1:o + r] = scipy.linalg.solve_triangular(_phi(r, T)[1:, 1:], e[o + 1:o + r])
     return out
 
 
@@ -575,7 +594,7 @@ def _phi(r, T):
 def robust_controller(model, reference, rate: float, *, gains=None, integral: bool = True,
                       integral_poles=None, integral_window=(0.25, 0.25, 0.25, 0.25),
                       observer_bandwidth: float | None = None, observer_window: int = 1, correct: bool = True,
-                      average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
+                      correction_bandwidth: float = 50.0, average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
                       backend: str = "auto") -> RobustController:
     """The flight-ready hierarchical law for a loop that holds its input at ``rate`` Hz.
 
@@ -613,6 +632,14 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         With the estimate: correct every entry of the chains from the prediction's defects
         (default True), not only the chains' inputs (a classical extended-state observer,
         which cannot cancel a mismatch that enters a 6th-order chain below its input).
+    correction_bandwidth : float
+        With the corrections: the bandwidth in rad/s of the filter on each correction's rate of
+        change, which the level above takes (default 50; ``math.inf``: the raw difference over
+        the window). A step of the force on the load makes the raw differences impulses of
+        order step / T^k at level k: a random force stepping every 0.1 s (sigma 0.02 N) drove
+        the law singular at 10.6 s with the raw differences and is flown to 6.3 cm with the
+        filter; a lower bandwidth lags a mismatch that varies along the reference (a 50 %
+        heavier load: 0.097 m raw, 0.0995 m at 50, 0.114 m at 10; docs/robust.md).
     average : bool
         Simpson average of the law over the predicted period (default True).
     limits : ActuatorLimits, optional
@@ -631,6 +658,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     rate = positive_number("rate", rate)
     if observer_bandwidth is not None:
         observer_bandwidth = positive_number("observer_bandwidth", observer_bandwidth)
+    correction_bandwidth = positive_number("correction_bandwidth", correction_bandwidth, allow_inf=True)
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 2 or substeps % 2:
         raise InvalidInputError(f"substeps must be an even integer >= 2; got {substeps!r}")
     if isinstance(observer_window, bool) or not isinstance(observer_window, int) or not 1 <= observer_window <= 10**4:
@@ -679,6 +707,6 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         K = tuple(np.concatenate([[0.0], Fi]) for Fi in F)
     design = RobustDesign(base=F, gains=K, integral=bool(integral), integral_window=window,
                           observer_bandwidth=observer_bandwidth, correct=bool(correct), rate=float(rate),
-                          average=bool(average))
+                          average=bool(average), correction_bandwidth=correction_bandwidth)
     return RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
                             observer_window=observer_window)
