@@ -332,3 +332,51 @@ def test_filtered_corrections_survive_a_stepping_gust():
         out[cb] = hl.simulate(MODEL, rc, x0, 21.0, control_rate=100, disturbance=cond.disturbance)
     assert not out[math.inf].ok and out[math.inf].t[-1] < 21.0
     assert out[None].ok and out[None].tracking_error(14.0).max() < 0.1
+
+
+def test_measurement_filter_leaves_a_clean_flight_as_it_is():
+    """Without noise or mismatch the filter's prior is the measurement: the default law (filter
+    at 5 rad/s) and the raw one hold the same inputs (to rounding) over the saddle from eq. 18."""
+    out = []
+    for wf in (5.0, None):
+        rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, measurement_filter=wf)
+        out.append(hl.simulate(MODEL, rc, hl.paper_initial_state(), 3.0, control_rate=100))
+    assert out[0].ok and out[1].ok
+    np.testing.assert_allclose(out[0].u, out[1].u, rtol=0, atol=1e-8 * np.abs(out[1].u).max())
+
+
+def test_measurement_filter_reduces_position_and_attitude_noise():
+    """A hand-written sample-and-hold loop at hover (the model's own RK4 hold) feeding the law
+    noisy measurements: the state the law uses (state["x_filtered"]) is within a third of the
+    noise of the truth in x_L and q (kappa = 1 - exp(-5 / 100): the steady-state variance of
+    the blend is kappa / (2 - kappa) = 0.026 of the noise's, std 0.16 of it)."""
+    from hierlin.sim.sampled import held_rhs, hold_interval
+    rng = np.random.default_rng(11)
+    ref = hl.Hover()
+    rc = hl.robust_controller(MODEL, ref, 100.0)
+    rhs = held_rhs(MODEL, None)
+    x = hl.hover_state([0.0, 0.0, 0.0])
+    rc.reset()
+    raw, filt = [], []
+    for k in range(300):
+        t = k / 100.0
+        y = x.copy()
+        y[7:10] += 0.002 * rng.normal(size=3)
+        q = y[0:4] + 1e-3 * rng.normal(size=4)
+        y[0:4] = q / np.linalg.norm(q)
+        u = rc.control_unchecked(t, y)
+        if k >= 100:
+            raw.append(np.concatenate([y[7:10] - x[7:10], y[0:4] - x[0:4]]))
+            xf = rc.state["x_filtered"]
+            filt.append(np.concatenate([xf[7:10] - x[7:10], xf[0:4] - x[0:4]]))
+        x, ok = hold_interval(rhs, x, u, t, 1e-3, 10)
+        assert ok
+    raw, filt = np.std(raw, axis=0), np.std(filt, axis=0)
+    assert np.all(filt[0:3] < raw[0:3] / 3), (filt, raw)
+    assert np.all(filt[3:7] < raw[3:7] / 3 + 1e-6), (filt, raw)
+
+
+@pytest.mark.parametrize("bad", [-1.0, 0.0, float("nan"), math.inf, "5", True])
+def test_measurement_filter_bad_values(bad):
+    with pytest.raises(InvalidInputError, match="measurement_filter"):
+        hl.robust_controller(MODEL, SADDLE, 100.0, measurement_filter=bad)

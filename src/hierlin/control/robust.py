@@ -147,6 +147,9 @@ class RobustDesign:
         omega_o in rad/s of the disturbance estimate (None: no estimate).
     correct : bool
         The estimate corrects every entry of the chains, not only the input (module docstring).
+    measurement_filter : float or None
+        rad/s of the law's filter on the measured x_L, q, p (:func:`robust_controller`); None:
+        the raw measurement.
     correction_bandwidth : float
         rad/s of the first-order filter on the rate of change c_j' of each correction that the
         level above it takes (c_{j+1} = delta_j + c_j'): a step in a defect (a gust) is not
@@ -166,6 +169,7 @@ class RobustDesign:
     rate: float
     average: bool
     correction_bandwidth: float = 50.0
+    measurement_filter: float | None = 5.0
 
     @property
     def poles(self) -> tuple:
@@ -253,6 +257,8 @@ class RobustController:
         self._xi_top = np.cumsum(_DEGREE) - 1  # index of h_i^(r_i - 1) in the kernel's xi
         omega = design.observer_bandwidth
         self._alpha = 0.0 if omega is None else 1.0 - math.exp(-omega * self.period)
+        wf = design.measurement_filter
+        self._kappa = 0.0 if wf is None else 1.0 - math.exp(-wf * self.period)
         self._max_substep = float(max_substep)
         self._hold = compiled_hold(self.model, None, math.inf)
         self._w = simpson_weights(self.substeps)
@@ -271,15 +277,19 @@ class RobustController:
         self._h_prev = None
         self._t_prev = None
         self._past = collections.deque(maxlen=self.observer_window)
+        self._prior = None
+        self._x_used = None
         self._gaps = 0
 
     @property
     def state(self) -> dict:
         """The controller's state now: ``z`` (integrals, (4,)), ``integrating`` (4 bools),
         ``d_hat`` (input estimates, (4,)), ``c_hat`` (entry corrections, (16,), the kernel's xi
-        layout), ``t`` (the last control instant, or None)."""
+        layout), ``t`` (the last control instant, or None), ``x_filtered`` (the state the law
+        used at t: the measurement through ``measurement_filter``, (19,), or None)."""
         return {"z": self._z.copy(), "integrating": self._on.copy(), "d_hat": self._dhat.copy(),
-                "c_hat": self._c.copy(), "t": self._t_prev}
+                "c_hat": self._c.copy(), "t": self._t_prev,
+                "x_filtered": None if self._x_used is None else self._x_used.copy()}
 
     # ------------------------------------------------------------------ the law
     def _outputs(self, R, x):
@@ -446,14 +456,14 @@ class RobustController:
         modes, the integrals and the estimates from the previous instant, evaluate, predict the
         next instant. Instants must increase (by the period the law is built for)."""
         t = float(t)
-        x = np.asarray(x, dtype=float)
+        if self._t_prev is not None and not t - self._t_prev > 0:
+            raise InvalidInputError(f"the robust law is called at increasing control instants; got t = {t!r} "
+                                    f"after t = {self._t_prev!r} (call reset() before a new run)")
+        x = self._filtered(t, np.asarray(x, dtype=float))
         R = reference_jet(self.reference, t, self._ref_order)
         h = self._outputs(R, x)
         if self._t_prev is not None:
             dt = t - self._t_prev
-            if not dt > 0:
-                raise InvalidInputError(f"the robust law is called at increasing control instants; got t = {t!r} "
-                                        f"after t = {self._t_prev!r} (call reset() before a new run)")
             if abs(dt - self.period) > 1e-9 * max(1.0, abs(t)):
                 # not one period after the last instant (a loop that skipped instants, or a
                 # fallback that flew in between): the prediction does not reach this instant, so
@@ -476,8 +486,37 @@ class RobustController:
         u = self._average(t, x, R)
         if self._alpha > 0.0:
             self._past.append((t, x.copy(), self._held(u), self._c.copy()))
-        self._h_prev, self._t_prev = h, t
+        if self._kappa > 0.0:
+            x_next, ok = self._advance(x, self._held(u), t, self.period)
+            self._prior = (t + self.period, x_next) if ok else None
+        self._h_prev, self._t_prev, self._x_used = h, t, x
         return u
+
+    def _filtered(self, t, y):
+        """The measured state y with its positions and orientations (x_L, q, p) filtered
+        (``design.measurement_filter``): the prior is the model's prediction of this instant from
+        the last filtered state with the input held, its kinematic blocks moved on by the
+        measured velocities' innovations (trapezoid: x_L by v_L, q by Omega_B, p by omega), and
+        the filtered state is the prior moved kappa of the way to y (q and p normalized, omega
+        made normal to p). The velocities are y's. Without mismatch and noise the prior is y
+        and so is the result; the first instant, or one after a gap, is y."""
+        prior, self._prior = self._prior, None
+        if prior is None or abs(t - prior[0]) > 1e-9 * max(1.0, abs(t)):
+            return y
+        xp, k, hT = prior[1], self._kappa, 0.5 * self.period
+        x = y.copy()
+        pos = xp[7:10] + hT * (y[10:13] - xp[10:13])
+        x[7:10] = pos + k * (y[7:10] - pos)
+        a, b = xp[0:4], 0.5 * hT * (y[4:7] - xp[4:7])  # q (x) [1, theta / 2], theta in the body frame
+        q = np.array([a[0] - a[1:] @ b, *(a[0] * b + a[1:] + np.cross(a[1:], b))])
+        q = (1.0 - k) * q + k * math.copysign(1.0, q @ y[0:4]) * y[0:4]
+        x[0:4] = q / np.linalg.norm(q)
+        pp = xp[13:16] + hT * np.cross(y[16:19] - xp[16:19], xp[13:16])
+        pp = (1.0 - k) * pp + k * y[13:16]
+        pp /= np.linalg.norm(pp)
+        x[13:16] = pp
+        x[16:19] = y[16:19] - (y[16:19] @ pp) * pp
+        return x
 
     # ------------------------------------------------------------------ monitors
     def monitor_specs(self) -> tuple:
@@ -594,7 +633,8 @@ def _phi(r, T):
 def robust_controller(model, reference, rate: float, *, gains=None, integral: bool = True,
                       integral_poles=None, integral_window=(0.25, 0.25, 0.25, 0.25),
                       observer_bandwidth: float | None = None, observer_window: int = 1, correct: bool = True,
-                      correction_bandwidth: float = 50.0, average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
+                      correction_bandwidth: float = 50.0, measurement_filter: float | None = 5.0,
+                      average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
                       backend: str = "auto") -> RobustController:
     """The flight-ready hierarchical law for a loop that holds its input at ``rate`` Hz.
 
@@ -632,6 +672,15 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         With the estimate: correct every entry of the chains from the prediction's defects
         (default True), not only the chains' inputs (a classical extended-state observer,
         which cannot cancel a mismatch that enters a 6th-order chain below its input).
+    measurement_filter : float or None
+        Bandwidth in rad/s of the law's filter on the measured positions and orientations
+        (x_L, q, p; default 5, None: the raw measurement): each instant's prior is the model's
+        prediction from the last filtered state with the input held, moved on by the measured
+        velocities' innovations (x_L by v_L, q by Omega_B, p by omega: kinematics, whatever the
+        vehicle), and the law uses the prior moved 1 - exp(-bandwidth / rate) of the way to the
+        measurement. Without noise or mismatch the prior is the measurement (the law is
+        unchanged); with 2 mm of position and 1e-3 of quaternion noise it takes the estimate's
+        input noise from 174 to 3.7 (x chain, m/s^6; docs/robust.md).
     correction_bandwidth : float
         With the corrections: the bandwidth in rad/s of the filter on each correction's rate of
         change, which the level above takes (default 50; ``math.inf``: the raw difference over
@@ -659,6 +708,8 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     if observer_bandwidth is not None:
         observer_bandwidth = positive_number("observer_bandwidth", observer_bandwidth)
     correction_bandwidth = positive_number("correction_bandwidth", correction_bandwidth, allow_inf=True)
+    if measurement_filter is not None:
+        measurement_filter = positive_number("measurement_filter", measurement_filter)
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 2 or substeps % 2:
         raise InvalidInputError(f"substeps must be an even integer >= 2; got {substeps!r}")
     if isinstance(observer_window, bool) or not isinstance(observer_window, int) or not 1 <= observer_window <= 10**4:
@@ -707,6 +758,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         K = tuple(np.concatenate([[0.0], Fi]) for Fi in F)
     design = RobustDesign(base=F, gains=K, integral=bool(integral), integral_window=window,
                           observer_bandwidth=observer_bandwidth, correct=bool(correct), rate=float(rate),
-                          average=bool(average), correction_bandwidth=correction_bandwidth)
+                          average=bool(average), correction_bandwidth=correction_bandwidth,
+                          measurement_filter=measurement_filter)
     return RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
                             observer_window=observer_window)

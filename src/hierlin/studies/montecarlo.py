@@ -48,6 +48,7 @@ from hierlin.references.base import Saddle
 from hierlin.sim.api import simulate
 from hierlin.sim.batch import simulate_batch
 from hierlin.sim.conditions import Disturbance, MeasurementNoise, SampleAndHold, check_held_work
+from hierlin.vehicles.wind import Aerodynamics, Dryden, Wind
 from hierlin.sim.flight import held_compiled_unavailable
 from hierlin.status import Status
 from hierlin.studies.factories import CONTROLLER_KINDS, controller_kind, make_controller, make_reference
@@ -60,14 +61,14 @@ CONTROLLERS = CONTROLLER_KINDS
 
 #: The columns of a sample's row (and of the CSV), in order.
 FIELDS = ("i", "d_position", "swing", "swing_axis", "d_velocity", "m_L_factor", "l_factor", "noise_seed",
-          "force_seed", "J_factor", "status", "t_final", "max_error_m", "rms_error_m")
+          "force_seed", "J_factor", "turbulence_seed", "status", "t_final", "max_error_m", "rms_error_m")
 
 #: The columns of the CSV (and Parquet) table: :data:`FIELDS` with every list spread over one
 #: column per entry (``d_position_x``, ...), so that each cell holds one number or word and the
 #: table loads into pandas as it is (``docs/results.md``).
 TABLE_COLUMNS = ("i", "d_position_x", "d_position_y", "d_position_z", "swing", "swing_axis_x", "swing_axis_y",
                  "d_velocity_x", "d_velocity_y", "d_velocity_z", "m_L_factor", "l_factor", "noise_seed",
-                 "force_seed", "J_factor", "status", "t_final", "max_error_m", "rms_error_m")
+                 "force_seed", "J_factor", "turbulence_seed", "status", "t_final", "max_error_m", "rms_error_m")
 _SPREAD = {"d_position": ("x", "y", "z"), "swing_axis": ("x", "y"), "d_velocity": ("x", "y", "z")}
 
 #: The header key of a stream file (its value is the format's version).
@@ -107,6 +108,12 @@ class MonteCarloSpec:
         Measurement noise (m, quaternion components).
     force : float
         Random force on the load, N (per axis, piecewise constant over 0.1 s).
+    turbulence : {"light", "moderate", "severe"} or None
+        Dryden turbulence (MIL-F-8785C low altitude, :class:`~hierlin.vehicles.wind.Dryden`,
+        seeded per sample) acting on both bodies through the default drag
+        (:class:`~hierlin.vehicles.wind.Aerodynamics`): smooth gusts, where ``force`` steps.
+        Its seed is drawn after every other quantity, so a spec without it draws the same
+        samples as before.
     settle : float
         Errors are measured for t >= settle (s).
     """
@@ -124,6 +131,7 @@ class MonteCarloSpec:
     noise_position: float = 0.0
     noise_attitude: float = 0.0
     force: float = 0.0
+    turbulence: str | None = None
     settle: float = 7.0
     reference: dict | None = None
 
@@ -142,6 +150,8 @@ class MonteCarloSpec:
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
         check_held_work(SampleAndHold(self.rate), self.t_end, what="each sample's flight")
+        if self.turbulence is not None:
+            Dryden(severity=self.turbulence, duration=self.t_end + 1.0)  # a bad severity is refused by name
 
 
 def draw_sample(spec: MonteCarloSpec, child: np.random.SeedSequence) -> dict:
@@ -153,7 +163,7 @@ def draw_sample(spec: MonteCarloSpec, child: np.random.SeedSequence) -> dict:
             "d_velocity": (spec.velocity * rng.normal(size=3)).tolist(),
             "m_L_factor": float(1 + spec.m_L * rng.normal()), "l_factor": float(1 + spec.l * rng.normal()),
             "noise_seed": int(rng.integers(2**31)), "force_seed": int(rng.integers(2**31)),
-            "J_factor": float(1 + spec.inertia * rng.normal())}
+            "J_factor": float(1 + spec.inertia * rng.normal()), "turbulence_seed": int(rng.integers(2**31))}
 
 
 def _child(entropy: int, i: int) -> np.random.SeedSequence:
@@ -182,7 +192,11 @@ def _setup(spec: MonteCarloSpec, i: int, entropy: int):
     if spec.noise_position or spec.noise_attitude:
         noise = MeasurementNoise(position=spec.noise_position, attitude=spec.noise_attitude, seed=s["noise_seed"])
     dist = Disturbance(random_load=spec.force, seed=s["force_seed"]) if spec.force else None
-    return s, params, x0, SampleAndHold(spec.rate, noise=noise, disturbance=dist)
+    aero = None
+    if spec.turbulence is not None:
+        aero = Aerodynamics(wind=Wind(turbulence=Dryden(severity=spec.turbulence, seed=s["turbulence_seed"],
+                                                        duration=spec.t_end + 1.0)))
+    return s, params, x0, SampleAndHold(spec.rate, noise=noise, disturbance=dist, aero=aero)
 
 
 def _row(spec, i, s, reference, status, t_final, T, X) -> dict:
