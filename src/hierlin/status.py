@@ -19,3 +19,7 @@ class Status(enum.Enum):
     SOLVER_FAILURE = "solver failure"
     NONFINITE_CONTROL = "non-finite control"
     CONTROLLER_ERROR = "controller error"
+    #: The run left the reference: a tracked body farther than the loop's ``max_error`` from it
+    #: (:func:`hierlin.sim.slack.simulate_slack`); a state that became non-finite is a
+    #: ``SOLVER_FAILURE``, as in every loop.
+    DIVERGED = "diverged"

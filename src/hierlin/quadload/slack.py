@@ -180,13 +180,19 @@ class SlackCableQuadLoad(QuadLoad):
             raise InvalidInputError(f"x must be one state of shape (19,); got shape {x.shape}")
         return self._to_free(x)
 
-    def _to_free(self, x: np.ndarray) -> np.ndarray:
-        l = self.params.l
+    def _to_free(self, x: np.ndarray, distance: float | None = None, rate: float = 0.0) -> np.ndarray:
+        """The free state of taut coordinates x; with ``distance`` (r = |x_L - x_B| in m) and
+        ``rate`` (r' = (v_L - v_B, p) in m/s) that of a slack cable's coordinates:
+        x_B = x_L - r p, v_B = v_L - r omega x p - r' p (the inverse of :meth:`to_taut` with the
+        two numbers it drops; without them r = l, r' = 0, eq. 7)."""
+        r = self.params.l if distance is None else distance
         p, w = x[13:16], x[16:19]
         y = np.empty(19)
         y[0:7] = x[0:7]
-        y[7:10] = x[7:10] - l * p
-        y[10:13] = x[10:13] - l * np.cross(w, p)
+        y[7:10] = x[7:10] - r * p
+        y[10:13] = x[10:13] - r * np.cross(w, p)
+        if distance is not None:
+            y[10:13] -= rate * p
         y[13:16] = x[7:10]
         y[16:19] = x[10:13]
         return y
@@ -269,6 +275,27 @@ class SlackCableQuadLoad(QuadLoad):
         vL = y[16:19].tolist()
         return np.array(qdot + Wdot + vB + [a * R[0][2], a * R[1][2], a * R[2][2] - P.g]
                         + vL + [0.0, 0.0, -P.g], dtype=float)
+
+    def free_force_terms(self, y: np.ndarray, F_L, F_B) -> np.ndarray:
+        """Change of y' in the slack mode caused by external forces F_L on the load and F_B on
+        the drone (N, world frame): F_B / m_B on v_B', F_L / m_L on v_L' (the bodies are free;
+        :meth:`force_terms` is the taut mode's).
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (19,)
+            Free state (not read: the forces enter linearly).
+        F_L, F_B : array_like, shape (3,)
+
+        Returns
+        -------
+        numpy.ndarray, shape (19,)
+        """
+        P = self.params
+        out = np.zeros(19)
+        out[10:13] = np.asarray(F_B, dtype=float) / P.m_B
+        out[16:19] = np.asarray(F_L, dtype=float) / P.m_L
+        return out
 
     def separation(self, y) -> float:
         """|x_L - x_B| - l in m: negative while the cable is slack, zero when it is taut."""

@@ -138,9 +138,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
     Notes
     -----
     A :class:`~hierlin.quadload.slack.SlackCableQuadLoad` (a cable that may go slack) is flown by
-    :func:`hierlin.sim.slack.simulate_slack`, under sample-and-hold only: ``control_rate`` (and
-    ``max_substep``, ``norm_tol``, ``throw``, ``progress``) apply; the other options are
-    refused, naming that function.
+    :func:`hierlin.sim.slack.simulate_slack`, under sample-and-hold only: ``sampling`` or its
+    shorthand (``control_rate``, ``delay``, ``limits``, ``noise``, ``disturbance``, ``aero``,
+    ``max_substep``) and ``norm_tol``, ``throw``, ``progress`` apply, with the same meaning; the
+    ODE and MuJoCo options are refused, naming that function. The run ends with
+    ``Status.DIVERGED`` where the load leaves the reference by more than 20 m
+    (``simulate_slack``'s ``max_error``).
     """
     if isinstance(model, SlackCableQuadLoad):
         return _simulate_slack(model, controller, x0, t_end, locals())
@@ -280,38 +283,31 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
 
 
 _SLACK_DEFAULTS = {"t_eval": None, "dt": None, "solver": None, "mujoco": None, "integrator": "auto",
-                   "plant": "ode", "method": None, "rtol": None, "atol": None, "max_step": None,
-                   "delay": None, "limits": None, "noise": None, "disturbance": None, "timestep": None}
+                   "plant": "ode", "method": None, "rtol": None, "atol": None, "max_step": None, "timestep": None}
 
 
 def _simulate_slack(model, controller, x0, t_end, given):
-    """Route a SlackCableQuadLoad to :func:`hierlin.sim.slack.simulate_slack` (refusing what
-    that loop does not take)."""
+    """Route a SlackCableQuadLoad to :func:`hierlin.sim.slack.simulate_slack` with the
+    sample-and-hold conditions (``sampling=`` or its shorthand, validated as for any plant),
+    refusing what that loop does not take."""
     used = [k for k, v in _SLACK_DEFAULTS.items()
             if ((given[k] is not None) if v is None else (given[k] != v))]
-    if given["delay"] == 0:  # delay=0 is no delay
-        used.remove("delay")
-    sampling = given["sampling"]
-    control_rate, max_substep = given["control_rate"], given["max_substep"]
-    if sampling is not None:
-        if control_rate is not None or max_substep is not None:
-            raise InvalidInputError("pass sampling= or its shorthand keywords (control_rate, max_substep), not both")
-        if not isinstance(sampling, SampleAndHold):
-            raise InvalidInputError(f"sampling must be of type SampleAndHold; got {sampling!r}")
-        used += [k for k in ("delay", "limits", "noise", "disturbance")
-                 if getattr(sampling, k if k != "delay" else "delay_periods") not in (None, 0)]
-        control_rate, max_substep = sampling.control_rate, sampling.max_substep
     if used:
         raise InvalidInputError(
             f"a SlackCableQuadLoad is flown by hierlin.sim.slack.simulate_slack (sample-and-hold through the "
             f"cable's transitions), which does not take {', '.join(sorted(set(used)))}: drop "
             f"{'it' if len(set(used)) == 1 else 'them'}, or fly a QuadLoad")
-    if control_rate is None:
+    sampling = _group("sampling", given["sampling"], SampleAndHold, control_rate=given["control_rate"],
+                      delay=given["delay"], limits=given["limits"], noise=given["noise"],
+                      disturbance=given["disturbance"], max_substep=given["max_substep"], aero=given["aero"],
+                      required="control_rate")
+    if sampling is None:
         raise InvalidInputError("a SlackCableQuadLoad is flown under sample-and-hold by "
                                 "hierlin.sim.slack.simulate_slack: pass control_rate in Hz; got control_rate=None")
-    return simulate_slack(model, controller, x0, t_end, control_rate=control_rate,
-                          max_substep=1e-3 if max_substep is None else max_substep,
-                          norm_tol=given["norm_tol"], throw=given["throw"], progress=given["progress"])
+    return simulate_slack(model, controller, x0, t_end, control_rate=sampling.control_rate, delay=sampling.delay,
+                          limits=sampling.limits, noise=sampling.noise, disturbance=sampling.disturbance,
+                          aero=sampling.aero, max_substep=sampling.max_substep, norm_tol=given["norm_tol"],
+                          throw=given["throw"], progress=given["progress"])
 
 
 def _group(name, given, cls, required=None, **shorthand):

@@ -31,12 +31,14 @@ from scipy.optimize import brentq
 from hierlin.errors import InvalidInputError, SimulationError
 from hierlin.quadload.slack import SlackCableQuadLoad, Transition
 from hierlin.quadload.state import quat_to_rot
-from hierlin.sim.conditions import positive_number
-from hierlin.sim.sampled import held_control, hold_interval
+from hierlin.sim.conditions import (ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold, check_held_work,
+                                    positive_number)
+from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_noise_std, held_rhs, hold_interval,
+                                 total_forces)
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["SlackFallback", "SlackResult", "simulate_slack"]
+__all__ = ["SlackFallback", "SlackResult", "simulate_slack", "MAX_ERROR"]
 
 #: Events located to this fraction of a substep (Brent's method's xtol, relative).
 EVENT_XTOL = 1e-12
@@ -277,17 +279,41 @@ class _Stop(Exception):
         self.status, self.t, self.message = status, float(t), message
 
 
+#: The default ``max_error`` of :func:`simulate_slack` in m: a load this far from the reference
+#: (or a drone this far plus l) has left it (the paper's saddle starts 5 m off; the worst
+#: recapture in docs/slack.md wanders 4.7 m).
+MAX_ERROR = 20.0
+
+
 def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, control_rate: float,
-                   max_substep: float = 1e-3, fallback: SlackFallback | None = None, free_start: bool = False,
+                   delay: float = 0.0, limits: ActuatorLimits | None = None, noise: MeasurementNoise | None = None,
+                   disturbance: Disturbance | None = None, aero=None, max_substep: float = 1e-3,
+                   fallback: SlackFallback | None = None, free_start: bool = False, max_error: float = MAX_ERROR,
                    norm_tol: float = 1e-6, max_transitions: int = 10_000, throw: bool = False,
                    progress: bool = False) -> SlackResult:
     """Fly ``controller`` on the hybrid plant from ``x0`` on [0, t_end] under sample-and-hold.
+
+    ``control_rate``, ``delay``, ``limits``, ``noise``, ``disturbance``, ``aero`` and
+    ``max_substep`` mean what they mean in :func:`hierlin.simulate` (they are validated by the same
+    :class:`~hierlin.sim.conditions.SampleAndHold`): at each control instant the measurement is
+    the sample ``delay`` periods back with the noise of that instant (one draw of
+    ``MeasurementNoise``'s generator per instant, as the held loop draws it); the controller
+    (taut) or the fallback (slack) reads it, and the limits bound either's input. The forces act
+    in both modes: on the taut model as in :func:`hierlin.simulate`, and while slack ``F_L`` on
+    the ballistic load and ``F_B`` on the drone. A run that stays taut is therefore the held
+    loop's run with the same conditions, sample for sample.
+
+    While slack the measurement is the noisy taut coordinates of the delayed free state (p the
+    direction drone -> load, omega its rate; :meth:`SlackCableQuadLoad.to_taut`) with that
+    state's distance |x_L - x_B| and its rate, which the noise has no block for, exact. The
+    mode itself (who flies) is the true one: the loop knows whether the cable is taut, as a
+    tension sensor would.
 
     Parameters
     ----------
     plant : SlackCableQuadLoad
     controller : Controller
-        Called with the taut 19-state at the control instants where the cable is taut
+        Called with the (measured) taut 19-state at the control instants where the cable is taut
         (``control_unchecked(t, x)``); its ``reference`` is also the fallback's.
     x0 : array_like, shape (19,)
         The initial taut state, or with ``free_start`` the free state
@@ -296,13 +322,29 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         Final time in s; the last period is cut there.
     control_rate : float
         Control rate in Hz.
+    delay : float
+        Measurement delay in s, rounded to whole control periods (``SampleAndHold.delay``).
+    limits : ActuatorLimits, optional
+        Saturation of the input, the controller's and the fallback's.
+    noise : MeasurementNoise, optional
+        Seeded Gaussian noise on the measured state (both modes, see above).
+    disturbance : Disturbance, optional
+        External forces on the load and the drone (both modes).
+    aero : Aerodynamics, optional
+        Drag and wind (:class:`hierlin.vehicles.wind.Aerodynamics`), through each body's own
+        velocity in both modes.
     max_substep : float
         Largest RK4 substep in s (default 1 ms, as SampleAndHold).
     fallback : SlackFallback, optional
         The law while slack (default ``SlackFallback()``): any object with
-        ``control(t, y, plant, reference) -> u``, y the free state.
+        ``control(t, y, plant, reference) -> u``, y the (measured) free state.
     free_start : bool
         ``x0`` is a free state.
+    max_error : float
+        The run ends with ``Status.DIVERGED`` at the first control instant where the load is
+        farther than this from the reference's position (x_d, y_d, z_d), or the drone farther
+        than ``max_error + l``, in m (default :data:`MAX_ERROR`, 20 m; ``inf`` disables it).
+        A start already beyond it is refused.
     norm_tol : float
         Largest |‖q‖ - 1| (and |‖p‖ - 1|, |(p, omega)| while taut) before ``NORM_DRIFT``.
     max_transitions : int
@@ -323,9 +365,14 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         raise InvalidInputError(f"controller must satisfy the Controller contract (control_unchecked, reference); "
                                 f"got {type(controller).__name__}")
     t_end = positive_number("t_end", t_end)
-    control_rate = positive_number("control_rate", control_rate)
-    max_substep = positive_number("max_substep", max_substep)
+    sampling = SampleAndHold(control_rate=control_rate, delay=delay, limits=limits, noise=noise,
+                             disturbance=disturbance, max_substep=max_substep, aero=aero)
+    check_held_work(sampling, t_end, "simulate_slack")
+    std = held_noise_std(plant, sampling)
+    control_rate, max_substep = sampling.control_rate, sampling.max_substep
+    delay_steps = sampling.delay_periods
     norm_tol = positive_number("norm_tol", norm_tol)
+    max_error = positive_number("max_error", max_error, allow_inf=True)
     fallback = SlackFallback() if fallback is None else fallback
     if not callable(getattr(fallback, "control", None)):
         raise InvalidInputError(f"fallback must have control(t, y, plant, reference) -> u (e.g. a SlackFallback); "
@@ -333,25 +380,36 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     if isinstance(max_transitions, bool) or not isinstance(max_transitions, int) or max_transitions < 1:
         raise InvalidInputError(f"max_transitions must be a positive int; got {max_transitions!r}")
     dt = 1.0 / control_rate
-    if t_end / dt > 1e6:
-        raise InvalidInputError(f"t_end * control_rate = {t_end / dt:.3g} control periods is more than 1e6; "
-                                f"shorten t_end ({t_end:g} s) or lower control_rate ({control_rate:g} Hz)")
     reference = controller.reference
     P = plant.params
     capture = plant.capture_speed if plant.capture_speed is not None else P.g * min(max_substep, dt)
+    dist, aero = sampling.disturbance, sampling.aero
+    forced = dist is not None or aero is not None
+    rng = np.random.default_rng(sampling.noise.seed) if std is not None else None
 
-    def taut_rhs(t, x, u):
-        return plant.dynamics_unchecked(x, u)
+    taut_rhs = held_rhs(plant, dist, aero)  # the held loop's own right-hand side
+
+    def free_forces(t, y):
+        F_L, F_B = forces_at(dist, t) if dist is not None else (np.zeros(3), np.zeros(3))
+        if aero is not None:
+            A_L, A_B = aero.forces_at_velocities(t, y[0:4], y[16:19], y[10:13])
+            F_L, F_B = F_L + A_L, F_B + A_B
+        return F_L, F_B
 
     def free_rhs(t, y, u):
-        return plant.free_dynamics_unchecked(y, u)
+        yd = plant.free_dynamics_unchecked(y, u)
+        if forced:
+            yd = yd + plant.free_force_terms(y, *free_forces(t, y))
+        return yd
 
-    def tension(x, u):
-        return float(plant.tension_unchecked(x, u))
+    def tension(t, x, u):
+        if not forced:
+            return float(plant.tension_unchecked(x, u))
+        return float(plant.monitor_values(t, x, u, forces=total_forces(dist, aero, plant, t, x))[0])
 
     transitions: list[Transition] = []
 
-    def diverged(z, t):
+    def finite_or_stop(z, t):
         if not np.all(np.isfinite(z)):
             raise _Stop(Status.SOLVER_FAILURE, t, f"the state became non-finite near t = {t:.4f} s")
 
@@ -382,12 +440,17 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         record(tr)
         if tr.kind == "taut":
             x = plant._to_taut(y_after)
-            if tension(x, u) > 0:
+            if tension(t, x, u) > 0:
                 return True, x
             # the held input pulls the bodies together: slack again at once
             Pm = tr.momentum_after
             record(Transition(t=t, kind="slack", momentum_before=Pm, momentum_after=Pm))
         return False, y_after
+
+    def errors(t, y):
+        """(load error, drone error) in m from the reference's position at t."""
+        r_d = np.asarray(reference.derivatives(float(t), 0), dtype=float).reshape(-1)[0:3]
+        return float(np.linalg.norm(y[13:16] - r_d)), float(np.linalg.norm(y[7:10] - r_d))
 
     # ------------------------------------------------------------------ the start
     x0 = np.array(x0, dtype=float)
@@ -403,6 +466,11 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         if x.ndim != 1:
             raise InvalidInputError(f"x0 must be one state of shape (19,); got shape {x.shape}")
         taut, y = True, None
+    e_L, e_B = errors(0.0, y if y is not None else plant._to_free(x))
+    if e_L > max_error or e_B > max_error + P.l:
+        raise InvalidInputError(f"x0 is already {max(e_L, e_B - P.l):.4g} m from the reference at t = 0 (the load "
+                                f"{e_L:.4g} m, the drone {e_B:.4g} m), more than max_error = {max_error:g} m: pass a "
+                                f"larger max_error (inf disables the check)")
 
     if hasattr(controller, "reset"):
         controller.reset()
@@ -419,6 +487,18 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             X.append(plant._to_taut(y))
         modes.append(taut)
 
+    def measure(k):
+        """(taut coordinates, free state) measured at instant k: the sample ``delay_steps`` back,
+        with this instant's noise (one draw per instant, as :func:`run_sampled` draws it)."""
+        j = max(0, k - delay_steps)
+        if std is None:
+            return X[j], Y[j]
+        xm = plant.project(X[j] + std * rng.normal(size=std.size))
+        if modes[j]:
+            return xm, plant._to_free(xm)
+        d = Y[j][13:16] - Y[j][7:10]
+        return xm, plant._to_free(xm, math.sqrt(float(d @ d)), plant.separation_rate(Y[j]))
+
     sample(0.0)
     grace = False
     status, message, t_stop = Status.COMPLETED, f"completed the run to t = {t_end:g} s", t_end
@@ -430,18 +510,21 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         for k in range(n_int):
             t = k * dt
             t_next = min((k + 1) * dt, t_end)
+            xm, ym = measure(k)
             if taut:
-                u, stop = held_control(controller, t, x)
+                u, stop = held_control(controller, t, xm)
                 if stop is not None:
                     raise _Stop(stop.status, stop.t, stop.message)
                 if k == 0 and np.shape(u) != (4,):
                     raise InvalidInputError(f"the controller's input must have shape (4,); got {np.shape(u)}")
-                if not tension(x, u) > 0:  # the new input slackens the cable at this instant
+                if limits is not None:
+                    u = limits.apply(u)
+                if not tension(t, x, u) > 0:  # the new input slackens the cable at this instant
                     y = go_slack(t, x)
                     taut, x, grace = False, None, True
             if not taut:
                 try:
-                    u = fallback.control(t, y, plant, reference)
+                    u = fallback.control(t, ym, plant, reference)
                 except Exception as exc:  # noqa: BLE001 - a reference failed inside the fallback
                     raise _Stop(Status.CONTROLLER_ERROR, t,
                                 f"the slack fallback raised {type(exc).__name__} at t = {t:.4f} s: {exc}") from None
@@ -451,6 +534,8 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 if not np.all(np.isfinite(u)):
                     raise _Stop(Status.NONFINITE_CONTROL, t, f"the slack fallback's input became non-finite at "
                                                              f"t = {t:.4f} s")
+                if limits is not None:
+                    u = limits.apply(u)
             fb.append(not taut)
             us.append(np.array(u, dtype=float))
             span = t_next - t
@@ -463,18 +548,18 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 while True:
                     if taut:
                         x1 = _rk4(taut_rhs, x, u, s0, left)
-                        diverged(x1, s0)
-                        if tension(x1, u) > 0:
+                        finite_or_stop(x1, s0)
+                        if tension(s0 + left, x1, u) > 0:
                             x = x1
                             break
                         xs = x
-                        s = locate(lambda s: tension(_rk4(taut_rhs, xs, u, s0, s), u), left, s0, "tension")
+                        s = locate(lambda s: tension(s0 + s, _rk4(taut_rhs, xs, u, s0, s), u), left, s0, "tension")
                         x_e = _rk4(taut_rhs, x, u, s0, s)
                         y = go_slack(s0 + s, x_e)
                         taut, x, grace = False, None, True
                     else:
                         y1 = _rk4(free_rhs, y, u, s0, left)
-                        diverged(y1, s0)
+                        finite_or_stop(y1, s0)
                         g0 = plant.separation(y)
                         if plant.separation(y1) < 0 or (g0 >= 0 and (grace or plant.separation_rate(y) <= 0)):
                             y, grace = y1, False  # (at length after a snap that left the cable slack: no event)
@@ -501,6 +586,19 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             if drift > norm_tol:
                 raise _Stop(Status.NORM_DRIFT, t_next, f"a unit-norm or orthogonality constraint drifted by "
                                                        f"{drift:.3e} > norm_tol = {norm_tol:g} at t = {t_next:.4f} s")
+            if max_error < np.inf:
+                try:
+                    e_L, e_B = errors(t_next, Y[-1])
+                except Exception as exc:  # noqa: BLE001 - the user's reference failed
+                    raise _Stop(Status.CONTROLLER_ERROR, t_next, f"the reference raised {type(exc).__name__} at "
+                                                                 f"t = {t_next:.4f} s: {exc}") from None
+                if e_L > max_error or e_B > max_error + P.l:
+                    who = (f"the load is {e_L:.4g} m from the reference" if e_L > max_error
+                           else f"the drone is {e_B:.4g} m from the reference's position")
+                    raise _Stop(Status.DIVERGED, t_next,
+                                f"{who} at t = {t_next:.4f} s, more than max_error = {max_error:g} m"
+                                f"{'' if e_L > max_error else f' + l = {max_error + P.l:g} m'} (raise max_error, "
+                                f"inf disables the check)")
             if bar is not None:
                 bar.update(t_next - t)
     except _Stop as stop:
@@ -510,7 +608,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         errstate.__exit__(None, None, None)
         if bar is not None:
             bar.close()
-    U = np.array(us + [us[-1]])[:len(ts)] if us else np.zeros((len(ts), 4))
+    U = held_inputs(us, len(ts), 4)
     res = SlackResult(t=np.array(ts), x=np.array(X), y=np.array(Y), u=U, taut=np.array(modes, dtype=bool),
                       fallback=np.array(fb + fb[-1:], dtype=bool)[:len(ts)] if fb else np.zeros(len(ts), bool),
                       transitions=tuple(transitions), status=status, message=message, t_stop=float(t_stop),
@@ -519,7 +617,12 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                 "restitution": plant.restitution, "capture_speed": capture,
                                 "fallback": repr(fallback),
                                 "integrator": "sample-and-hold RK4, hybrid (taut/slack)", "t_end": t_end,
-                                "norm_tol": norm_tol, "params": P.as_dict()})
+                                "delay": delay_steps / control_rate,
+                                "limits": None if limits is None else repr(limits),
+                                "noise": None if noise is None else repr(noise),
+                                "disturbance": None if dist is None else repr(dist),
+                                "aero": None if aero is None else repr(aero),
+                                "max_error": max_error, "norm_tol": norm_tol, "params": P.as_dict()})
     if throw and status is not Status.COMPLETED:
         raise SimulationError(message, result=res)
     return res

@@ -300,13 +300,32 @@ class Aerodynamics:
     def forces(self, t: float, x: np.ndarray, l: float) -> tuple[np.ndarray, np.ndarray]:
         """(F_L, F_B) in N, world frame, at a state whose first 19 entries are the quad-load's,
         cable length ``l`` in m."""
-        q0, q1, q2, q3 = (float(v) for v in x[0:4])
         vx, vy, vz, p1, p2, p3, w1, w2, w3 = (float(v) for v in x[10:19])
-        wx, wy, wz = self.wind.velocity(t).tolist() if self.wind is not None else (0.0, 0.0, 0.0)
         # v_B = v_L - l omega x p
-        bx = vx - l * (w2 * p3 - w3 * p2) - wx
-        by = vy - l * (w3 * p1 - w1 * p3) - wy
-        bz = vz - l * (w1 * p2 - w2 * p1) - wz
+        v_B = (vx - l * (w2 * p3 - w3 * p2), vy - l * (w3 * p1 - w1 * p3), vz - l * (w1 * p2 - w2 * p1))
+        return self.forces_at_velocities(t, x[0:4], (vx, vy, vz), v_B)
+
+    def forces_at_velocities(self, t: float, q, v_L, v_B) -> tuple[np.ndarray, np.ndarray]:
+        """(F_L, F_B) in N, world frame, from the attitude and the two bodies' velocities (what
+        :meth:`forces` reads from a taut state; a slack cable's free state gives them directly).
+
+        Parameters
+        ----------
+        t : float
+            Time in s (the wind's).
+        q : array_like, shape (4,)
+            The drone's unit quaternion, scalar first (for the rotor drag's rotor plane).
+        v_L, v_B : array_like, shape (3,)
+            The load's and the drone's velocities in m/s, world frame.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+        """
+        q0, q1, q2, q3 = (float(v) for v in q)
+        vx, vy, vz = (float(v) for v in v_L)
+        wx, wy, wz = self.wind.velocity(t).tolist() if self.wind is not None else (0.0, 0.0, 0.0)
+        bx, by, bz = (float(v_B[0]) - wx, float(v_B[1]) - wy, float(v_B[2]) - wz)
         lx, ly, lz = vx - wx, vy - wy, vz - wz
         cL = -0.5 * self.rho * self.load_cda * math.sqrt(lx * lx + ly * ly + lz * lz)
         cB = -0.5 * self.rho * self.drone_cda * math.sqrt(bx * bx + by * by + bz * bz)
