@@ -33,9 +33,11 @@ __all__ = ["Stop", "Watch", "refusal_status"]
 class Stop(Exception):
     """How and where a run ends (raised inside a loop, caught by it)."""
 
-    def __init__(self, status: Status, t, x, message: str):
+    def __init__(self, status: Status, t, x, message: str, condition: str | None = None):
         super().__init__(message)
         self.status, self.t, self.x, self.message = status, float(t), np.array(x, dtype=float), message
+        #: the physical condition a refusing law named (SingularStateError.condition), if any
+        self.condition = condition
 
 
 def _floats(g) -> list:

@@ -32,7 +32,7 @@ def held_control(controller, t, x):
         u = np.asarray(controller.control_unchecked(t, np.array(x, dtype=float)), dtype=float)
     except SingularStateError as exc:
         status = refusal_status(exc)
-        return None, Stop(status, t, x, str(exc))
+        return None, Stop(status, t, x, str(exc), condition=getattr(exc, "condition", None))
     except Exception as exc:  # noqa: BLE001 - a user's controller or reference failed: a status
         return None, Stop(Status.CONTROLLER_ERROR, t, x,
                           f"the controller raised {type(exc).__name__} at t = {t:.4f} s: {exc}")

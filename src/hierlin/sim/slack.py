@@ -283,12 +283,17 @@ class _Stop(Exception):
 #: (or a drone this far plus l) has left it (the paper's saddle starts 5 m off; the worst
 #: recapture in docs/slack.md wanders 4.7 m).
 MAX_ERROR = 20.0
+#: The default ``max_rate`` of :func:`simulate_slack` in rad/s: a drone turning faster tumbles
+#: (racing quadrotors reach about 35 rad/s, 2000 deg/s); RK4 at 1 ms substeps then drifts off
+#: the unit quaternion within a few periods (NORM_DRIFT), which would hide the cause.
+MAX_RATE = 100.0
 
 
 def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, control_rate: float,
                    delay: float = 0.0, limits: ActuatorLimits | None = None, noise: MeasurementNoise | None = None,
                    disturbance: Disturbance | None = None, aero=None, max_substep: float = 1e-3,
                    fallback: SlackFallback | None = None, free_start: bool = False, max_error: float = MAX_ERROR,
+                   max_rate: float = MAX_RATE,
                    norm_tol: float = 1e-6, max_transitions: int = 10_000, throw: bool = False,
                    progress: bool = False) -> SlackResult:
     """Fly ``controller`` on the hybrid plant from ``x0`` on [0, t_end] under sample-and-hold.
@@ -345,6 +350,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         farther than this from the reference's position (x_d, y_d, z_d), or the drone farther
         than ``max_error + l``, in m (default :data:`MAX_ERROR`, 20 m; ``inf`` disables it).
         A start already beyond it is refused.
+    max_rate : float
+        The run also ends with ``Status.DIVERGED`` where the drone's angular rate |Omega_B|
+        exceeds this, in rad/s (default :data:`MAX_RATE`, 100 rad/s: a tumbling drone; ``inf``
+        disables it). Both are checked at the control instants, before the norm drift.
     norm_tol : float
         Largest |‖q‖ - 1| (and |‖p‖ - 1|, |(p, omega)| while taut) before ``NORM_DRIFT``.
     max_transitions : int
@@ -373,6 +382,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     delay_steps = sampling.delay_periods
     norm_tol = positive_number("norm_tol", norm_tol)
     max_error = positive_number("max_error", max_error, allow_inf=True)
+    max_rate = positive_number("max_rate", max_rate, allow_inf=True)
     fallback = SlackFallback() if fallback is None else fallback
     if not callable(getattr(fallback, "control", None)):
         raise InvalidInputError(f"fallback must have control(t, y, plant, reference) -> u (e.g. a SlackFallback); "
@@ -467,6 +477,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             raise InvalidInputError(f"x0 must be one state of shape (19,); got shape {x.shape}")
         taut, y = True, None
     e_L, e_B = errors(0.0, y if y is not None else plant._to_free(x))
+    rate0 = float(np.linalg.norm(x0[4:7]))
+    if not rate0 <= max_rate:
+        raise InvalidInputError(f"x0's angular rate |Omega_B| = {rate0:.4g} rad/s is more than max_rate = "
+                                f"{max_rate:g} rad/s: pass a larger max_rate (inf disables the check)")
     if e_L > max_error or e_B > max_error + P.l:
         raise InvalidInputError(f"x0 is already {max(e_L, e_B - P.l):.4g} m from the reference at t = 0 (the load "
                                 f"{e_L:.4g} m, the drone {e_B:.4g} m), more than max_error = {max_error:g} m: pass a "
@@ -511,18 +525,21 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             t = k * dt
             t_next = min((k + 1) * dt, t_end)
             xm, ym = measure(k)
+            flown = not taut  # by the fallback
             if taut:
                 u, stop = held_control(controller, t, xm)
-                if stop is not None:
+                if stop is not None and stop.condition != "N1":
                     raise _Stop(stop.status, stop.t, stop.message)
-                if k == 0 and np.shape(u) != (4,):
-                    raise InvalidInputError(f"the controller's input must have shape (4,); got {np.shape(u)}")
-                if limits is not None:
-                    u = limits.apply(u)
-                if not tension(t, x, u) > 0:  # the new input slackens the cable at this instant
-                    y = go_slack(t, x)
-                    taut, x, grace = False, None, True
-            if not taut:
+                flown = stop is not None  # the law refused the load in free fall: the slack boundary
+                if not flown:
+                    if k == 0 and np.shape(u) != (4,):
+                        raise InvalidInputError(f"the controller's input must have shape (4,); got {np.shape(u)}")
+                    if limits is not None:
+                        u = limits.apply(u)
+                    if not tension(t, x, u) > 0:  # the new input slackens the cable at this instant
+                        y = go_slack(t, x)
+                        taut, x, grace, flown = False, None, True, True
+            if flown:
                 try:
                     u = fallback.control(t, ym, plant, reference)
                 except Exception as exc:  # noqa: BLE001 - a reference failed inside the fallback
@@ -536,7 +553,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                                              f"t = {t:.4f} s")
                 if limits is not None:
                     u = limits.apply(u)
-            fb.append(not taut)
+            if taut and not tension(t, x, u) > 0:  # the fallback's input slackens it (after a refusal)
+                y = go_slack(t, x)
+                taut, x, grace = False, None, True
+            fb.append(flown)
             us.append(np.array(u, dtype=float))
             span = t_next - t
             n_sub = max(1, math.ceil(span / max_substep - 1e-9))
@@ -583,9 +603,6 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 drift = max(drift, abs(float(np.linalg.norm(x[13:16])) - 1.0),
                             abs(float(x[13:16] @ x[16:19])) / (1.0 + float(np.linalg.norm(x[16:19]))))
             sample(t_next)
-            if drift > norm_tol:
-                raise _Stop(Status.NORM_DRIFT, t_next, f"a unit-norm or orthogonality constraint drifted by "
-                                                       f"{drift:.3e} > norm_tol = {norm_tol:g} at t = {t_next:.4f} s")
             if max_error < np.inf:
                 try:
                     e_L, e_B = errors(t_next, Y[-1])
@@ -599,6 +616,14 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                 f"{who} at t = {t_next:.4f} s, more than max_error = {max_error:g} m"
                                 f"{'' if e_L > max_error else f' + l = {max_error + P.l:g} m'} (raise max_error, "
                                 f"inf disables the check)")
+            rate = float(np.linalg.norm(state[4:7]))
+            if rate > max_rate:
+                raise _Stop(Status.DIVERGED, t_next, f"the drone turns at |Omega_B| = {rate:.4g} rad/s at t = "
+                                                     f"{t_next:.4f} s, more than max_rate = {max_rate:g} rad/s: it "
+                                                     f"tumbles (raise max_rate, inf disables the check)")
+            if drift > norm_tol:
+                raise _Stop(Status.NORM_DRIFT, t_next, f"a unit-norm or orthogonality constraint drifted by "
+                                                       f"{drift:.3e} > norm_tol = {norm_tol:g} at t = {t_next:.4f} s")
             if bar is not None:
                 bar.update(t_next - t)
     except _Stop as stop:
@@ -622,7 +647,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                 "noise": None if noise is None else repr(noise),
                                 "disturbance": None if dist is None else repr(dist),
                                 "aero": None if aero is None else repr(aero),
-                                "max_error": max_error, "norm_tol": norm_tol, "params": P.as_dict()})
+                                "max_error": max_error, "max_rate": max_rate, "norm_tol": norm_tol, "params": P.as_dict()})
     if throw and status is not Status.COMPLETED:
         raise SimulationError(message, result=res)
     return res
