@@ -414,3 +414,267 @@ def test_the_plant_satisfies_the_plant_contract_and_is_quadload_when_taut():
     xd, yd = plant.dynamics(x, u0), plant.free_dynamics(y, u0)
     np.testing.assert_allclose(yd[16:19], xd[10:13], atol=1e-13)  # the load's acceleration: -g e3 both
     np.testing.assert_allclose(yd[0:7], xd[0:7], atol=1e-15)
+
+
+# ---------------------------------------------------------------- the flight conditions (issue 17 item 3)
+def _conditions(**over):
+    """Every condition of the held loop at once; the moment limit binds on the saddle's start."""
+    from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
+    c = dict(delay=0.02, limits=ActuatorLimits(f_max=3.0 * P.m_total * P.g, M_max=(1e-3, 1e-3, 1e-3)),
+             noise=MeasurementNoise(position=1e-3, velocity=1e-3, attitude=1e-4, rate=1e-3, cable=1e-4,
+                                    cable_rate=1e-3, seed=3),
+             disturbance=Disturbance(load=(0.05, 0.0, 0.0), random_drone=0.02, seed=4),
+             aero=hl.Aerodynamics(wind=hl.Wind(mean=(1.0, 0.5, 0.0))))
+    c.update(over)
+    return c
+
+
+@pytest.mark.parametrize("aero", [False, True])
+def test_a_taut_run_under_every_condition_is_the_held_loops_bit_for_bit(aero):
+    """Delay, limits, noise, disturbance (and aero): a run that stays taut takes the held loop's
+    steps exactly — the same right-hand side (sampled.held_rhs), the same RK4 substeps at the same
+    times (hold_interval), the same generator calls for the noise (one 19-vector per instant), the
+    same limits after the law — so its samples are equal, not only close."""
+    ref = hl.Saddle(period=7.0)
+    ctrl = hl.HierarchicalController(hl.QuadLoad(), ref)
+    x0 = hl.paper_initial_state()
+    c = _conditions() if aero else _conditions(aero=None)
+    r = simulate_slack(SlackCableQuadLoad(), ctrl, x0, 2.0, control_rate=100, **c)
+    assert r.status is hl.Status.COMPLETED and r.transitions == () and r.taut.all() and not r.fallback.any()
+    assert (np.abs(r.u[:, 1:3]) == 1e-3).any()  # the moment limit did bind
+    T, X, U, status, *_ = run_sampled(hl.QuadLoad(), ctrl, x0, 2.0, SampleAndHold(control_rate=100, **c),
+                                      norm_tol=1e-6, singular_margin=1e-6, python_hold=True)
+    assert status is hl.Status.COMPLETED
+    np.testing.assert_array_equal(r.t, T)
+    np.testing.assert_array_equal(r.x, X)
+    np.testing.assert_array_equal(r.u, U)
+    s = hl.simulate(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100, **c)  # whichever loop simulate picks
+    np.testing.assert_allclose(r.x, s.x, rtol=0, atol=1e-12)
+    # hl.simulate routes the same conditions to simulate_slack (sampling= or the shorthand)
+    for routed in (hl.simulate(SlackCableQuadLoad(), ctrl, x0, 2.0, control_rate=100, **c),
+                   hl.simulate(SlackCableQuadLoad(), ctrl, x0, 2.0, sampling=SampleAndHold(control_rate=100, **c))):
+        assert isinstance(routed, hl.SlackResult)
+        np.testing.assert_array_equal(routed.x, r.x)
+    assert r.settings["delay"] == 0.02 and r.settings["noise"] == repr(c["noise"])
+
+
+def test_the_conditions_change_the_run_and_the_seed_reproduces_it():
+    ref = hl.Saddle(period=7.0)
+    ctrl = hl.HierarchicalController(hl.QuadLoad(), ref)
+    x0 = hl.paper_initial_state()
+    from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
+    base = simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100)
+    runs = {name: simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100, **{name: v})
+            for name, v in _conditions(limits=ActuatorLimits(M_max=(1e-4, 1e-4, 1e-4))).items()}
+    for name, r in runs.items():
+        assert r.status is hl.Status.COMPLETED
+        assert np.abs(r.x[-1] - base.x[-1]).max() > 1e-9, name  # each condition acts on its own
+    again = simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100, noise=_conditions()["noise"])
+    np.testing.assert_array_equal(again.x, runs["noise"].x)
+    other = simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100,
+                           noise=MeasurementNoise(position=1e-3, velocity=1e-3, attitude=1e-4, rate=1e-3, cable=1e-4,
+                                                  cable_rate=1e-3, seed=4))
+    assert np.abs(other.x[-1] - runs["noise"].x[-1]).max() > 1e-9
+
+
+class Recording(Constant):
+    """A constant input that records what it is shown, as controller and as fallback."""
+
+    def __init__(self, u):
+        super().__init__(u)
+        self.seen_x, self.seen_y = [], []
+
+    def control_unchecked(self, t, x):
+        self.seen_x.append((t, np.array(x)))
+        return self.u.copy()
+
+    def control(self, t, y, plant, reference):
+        self.seen_y.append((t, np.array(y)))
+        return self.u.copy()
+
+
+def test_the_fallback_sees_the_delayed_noisy_measurement():
+    """Slack start: the fallback is shown the free state three periods back (30 ms at 100 Hz);
+    with noise, the noisy taut coordinates of that state with its distance and its rate exact."""
+    from hierlin.sim.conditions import MeasurementNoise
+    plant = SlackCableQuadLoad()
+    y0 = _free(xB=(0, 0, 1.0), xL=(0.1, 0, 0.3), vL=(0.2, 0, 1.0))
+    rec = Recording([P.m_B * P.g, 0, 0, 0])
+    r = simulate_slack(plant, rec, y0, 0.3, control_rate=100, delay=0.03, fallback=rec, free_start=True)
+    assert r.status is hl.Status.COMPLETED and not r.taut.any() and len(rec.seen_y) == len(r.t) - 1
+    for k, (t, y) in enumerate(rec.seen_y):
+        assert t == pytest.approx(r.t[k])
+        np.testing.assert_array_equal(y, r.y[max(0, k - 3)])
+    noise = MeasurementNoise(position=0.01, velocity=0.01, cable=0.01, seed=1)
+    rec = Recording([P.m_B * P.g, 0, 0, 0])
+    r = simulate_slack(plant, rec, y0, 0.3, control_rate=100, delay=0.03, noise=noise, fallback=rec, free_start=True)
+    rng = np.random.default_rng(1)  # the held loop's draws, one per instant
+    for k, (t, y) in enumerate(rec.seen_y):
+        truth = r.y[max(0, k - 3)]
+        xm = plant.project(plant.to_taut(truth) + noise.std() * rng.normal(size=19))
+        np.testing.assert_allclose(y[13:16], xm[7:10], rtol=0, atol=1e-15)  # the load's position: noisy
+        assert 1e-4 < np.linalg.norm(y[13:16] - truth[13:16]) < 0.1
+        d, dt_ = y[13:16] - y[7:10], truth[13:16] - truth[7:10]
+        assert np.linalg.norm(d) == pytest.approx(np.linalg.norm(dt_), abs=1e-12)  # the distance exact
+        assert plant.separation_rate(y) == pytest.approx(plant.separation_rate(truth), abs=1e-12)  # its rate exact
+        np.testing.assert_allclose(d / np.linalg.norm(d), xm[13:16], rtol=0, atol=1e-12)  # the noisy direction
+
+
+def test_the_limits_bound_the_law_and_the_fallback():
+    from hierlin.sim.conditions import ActuatorLimits
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
+    plant = SlackCableQuadLoad()
+    hover = P.m_total * P.g
+    free = simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 3.0,
+                          control_rate=200)
+    lim = ActuatorLimits(f_max=2 * hover, M_max=(1e-3, 1e-3, 1e-3))
+    r = simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 3.0,
+                       control_rate=200, limits=lim)
+    assert free.u[:, 0].max() > 2.5 * hover  # the law asks for more than the limit
+    assert r.u[:, 0].max() == 2 * hover and np.abs(r.u[:, 1:]).max() <= 1e-3
+    assert r.fallback.any() and np.abs(r.u[r.fallback, 1:]).max() <= 1e-3  # the fallback's moments too
+    # a fallback asking for more thrust than f_max gets f_max
+    y0 = _free(xB=(0, 0, 1.0), xL=(0, 0, 0.5))
+    u = Constant([10.0, 0.5, -0.5, 0.5])
+    r = simulate_slack(plant, u, y0, 0.1, control_rate=100, fallback=u, free_start=True,
+                       limits=ActuatorLimits(f_max=1.0, M_max=(1e-3, 2e-3, 3e-3)))
+    np.testing.assert_array_equal(r.u, np.broadcast_to([1.0, 1e-3, -2e-3, 3e-3], r.u.shape))
+
+
+def test_forces_act_on_both_bodies_while_slack():
+    """Constant forces on a ballistic phase: the load accelerates at F_L / m_L - g e3, the drone
+    at (f R e3 + F_B) / m_B - g e3, to rounding (RK4 is exact on quadratics)."""
+    from hierlin.sim.conditions import Disturbance
+    plant = SlackCableQuadLoad()
+    f = 1.1 * P.m_B * P.g
+    F_L, F_B = np.array([0.05, -0.02, 0.03]), np.array([-0.1, 0.04, 0.2])
+    y0 = _free(xB=(0.1, -0.2, 1.0), vB=(0.3, 0.0, -0.2), xL=(0.0, 0.0, 0.4), vL=(0.4, -0.3, 0.8))
+    u = Constant([f, 0, 0, 0])
+    r = simulate_slack(plant, u, y0, 0.3, control_rate=100, fallback=u, free_start=True,
+                       disturbance=Disturbance(load=tuple(F_L), drone=tuple(F_B)))
+    assert r.status is hl.Status.COMPLETED and r.transitions == () and not r.taut.any()
+    t = r.t[:, None]
+    aB = (f * np.array([0, 0, 1.0]) + F_B) / P.m_B - np.array([0, 0, P.g])
+    aL = F_L / P.m_L - np.array([0, 0, P.g])
+    np.testing.assert_allclose(r.y[:, 7:10], y0[7:10] + y0[10:13] * t + 0.5 * aB * t * t, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(r.y[:, 13:16], y0[13:16] + y0[16:19] * t + 0.5 * aL * t * t, rtol=0, atol=1e-13)
+
+
+def test_drag_slows_the_falling_slack_load_as_the_closed_form_says():
+    """The load falling from rest, slack, with quadratic drag: v(t) = -v_t tanh(g t / v_t),
+    z(t) = z0 - (v_t^2 / g) ln cosh(g t / v_t), v_t = sqrt(2 m_L g / (rho C_d A)); the drone at
+    rest holds its weight (no airspeed, no drag)."""
+    plant = SlackCableQuadLoad()
+    aero = hl.Aerodynamics(load_cda=0.05)
+    y0 = _free(xB=(0, 0, 0.0), xL=(0.0, 0.5, 0.8))  # the load above the drone, beside it: slack for 0.7 s
+    u = Constant([P.m_B * P.g, 0, 0, 0])
+    r = simulate_slack(plant, u, y0, 0.5, control_rate=100, fallback=u, free_start=True, aero=aero)
+    assert r.status is hl.Status.COMPLETED and not r.taut.any()
+    vt = math.sqrt(2 * P.m_L * P.g / (aero.rho * aero.load_cda))
+    z = 0.8 - vt ** 2 / P.g * np.log(np.cosh(P.g * r.t / vt))
+    np.testing.assert_allclose(r.y[:, 18], -vt * np.tanh(P.g * r.t / vt), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=1e-9)
+    assert r.y[-1, 18] > -P.g * 0.5 + 0.5  # slower than the vacuum's fall by more than 0.5 m/s
+    np.testing.assert_allclose(r.y[:, 7:13], np.broadcast_to(y0[7:13], (len(r.t), 6)), rtol=0, atol=1e-15)
+
+
+def test_hl_simulate_passes_aero_to_the_slack_loop():
+    """(It dropped aero= silently before.)"""
+    ref = hl.Hover()
+    plant = SlackCableQuadLoad()
+    ctrl = hl.HierarchicalController(plant, ref)
+    aero = hl.Aerodynamics(wind=hl.Wind(mean=(3.0, 0.0, 0.0)))
+    r = hl.simulate(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100, aero=aero)
+    still = hl.simulate(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100)
+    assert r.settings["aero"] == repr(aero) and r.x[-1, 7] > still.x[-1, 7] + 1e-4  # blown downwind
+
+
+# ---------------------------------------------------------------- bad conditions: simulate's own errors
+@pytest.mark.parametrize("bad", [dict(delay=-0.01), dict(delay="1"), dict(noise="loud"), dict(limits=(1, 2)),
+                                 dict(disturbance=3), dict(aero="windy"), dict(control_rate=0),
+                                 dict(max_substep=-1e-3), dict(control_rate=1e6)])
+def test_bad_conditions_get_simulates_errors(bad):
+    ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Hover())
+    kw = dict(dict(control_rate=100), **bad)
+    with pytest.raises(hl.InvalidInputError) as ours:
+        simulate_slack(SlackCableQuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
+    with pytest.raises(hl.InvalidInputError) as theirs:
+        hl.simulate(hl.QuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
+    key = next(iter(bad))
+    assert key in str(ours.value)
+    if key != "control_rate" or bad[key] == 0:  # (the work check names the loop it refuses)
+        assert str(ours.value) == str(theirs.value)
+    with pytest.raises(hl.InvalidInputError) as routed:
+        hl.simulate(SlackCableQuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
+    assert key in str(routed.value)
+
+
+def test_bad_divergence_bounds_and_a_start_beyond_them_are_refused():
+    ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Hover())
+    x0 = hl.paper_initial_state()
+    for name in ("max_error", "max_rate"):
+        for v in (0, -1.0, float("nan"), "20"):
+            with pytest.raises(hl.InvalidInputError, match=name):
+                simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100, **{name: v})
+    far = x0.copy()
+    far[7:10] = (30.0, 0.0, 0.0)
+    with pytest.raises(hl.InvalidInputError, match="already 30 m from the reference.*max_error = 20 m"):
+        simulate_slack(SlackCableQuadLoad(), ctrl, far, 1.0, control_rate=100)
+    spin = x0.copy()
+    spin[6] = 150.0
+    with pytest.raises(hl.InvalidInputError, match="max_rate = 100"):
+        simulate_slack(SlackCableQuadLoad(), ctrl, spin, 1.0, control_rate=100)
+    with pytest.raises(hl.InvalidInputError, match="not both"):
+        hl.simulate(SlackCableQuadLoad(), ctrl, x0, 1.0, sampling=SampleAndHold(control_rate=100), delay=0.01)
+
+
+# ---------------------------------------------------------------- divergence is a status
+def test_a_run_leaving_the_reference_ends_diverged_not_completed():
+    """Twice the hover thrust, open loop: the vehicle climbs at g, the load passes 20 m from the
+    hover reference near t = 2.02 s; the run says so instead of completing."""
+    plant = SlackCableQuadLoad()
+    up = Constant([2 * P.m_total * P.g, 0, 0, 0])
+    r = simulate_slack(plant, up, hl.paper_initial_state(), 4.0, control_rate=100, fallback=up)
+    assert r.status is hl.Status.DIVERGED and not r.success and r.status.value == "diverged"
+    err = r.load_error(hl.Hover())
+    assert err[-1] > 20.0 >= err[-2] and r.t_stop == r.t[-1] == pytest.approx(math.sqrt(40 / P.g), abs=0.01)
+    assert "the load is" in r.message and "max_error = 20 m" in r.message
+    with pytest.raises(hl.SimulationError) as info:
+        simulate_slack(plant, up, hl.paper_initial_state(), 4.0, control_rate=100, fallback=up, throw=True)
+    assert info.value.result.status is hl.Status.DIVERGED
+    r5 = simulate_slack(plant, up, hl.paper_initial_state(), 4.0, control_rate=100, fallback=up, max_error=5.0)
+    assert r5.status is hl.Status.DIVERGED and r5.t_stop == pytest.approx(math.sqrt(10 / P.g), abs=0.01)
+    off = simulate_slack(plant, up, hl.paper_initial_state(), 4.0, control_rate=100, fallback=up,
+                         max_error=float("inf"))
+    assert off.status is hl.Status.COMPLETED and off.load_error(hl.Hover())[-1] > 70
+
+
+def test_a_tumbling_drone_ends_diverged_before_the_norm_drifts():
+    """A constant roll moment on a slack start (both bodies free): the drone spins up at
+    M / J_xx = 50 rad/s^2 and passes 100 rad/s at 2 s."""
+    plant = SlackCableQuadLoad()
+    u = Constant([0.0, 0.1, 0, 0])
+    y0 = _free(xB=(0, 0, 1.0), xL=(0, 0, 0.5))
+    r = simulate_slack(plant, u, y0, 3.0, control_rate=100, fallback=u, free_start=True, max_error=float("inf"))
+    assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
+    W = np.linalg.norm(r.y[:, 4:7], axis=1)
+    assert W[-1] > 100 >= W[-2] and r.t_stop == pytest.approx(2.0, abs=0.011)
+
+
+def test_a_law_refusing_the_load_in_free_fall_hands_the_period_to_the_fallback():
+    """A refusal naming the free-fall condition N1 = 0 (the slack boundary) is the fallback's
+    period, and the run goes on; a refusal of any other condition still ends it."""
+
+    class FreeFall(Constant):
+        def control_unchecked(self, t, x):
+            if 0.05 <= t < 0.08:
+                raise hl.SingularStateError("N1 = 0", which="input_bound", condition="N1")
+            return self.u.copy()
+
+    plant = SlackCableQuadLoad()
+    ctrl = FreeFall([P.m_total * P.g, 0, 0, 0])
+    fb = Constant([P.m_total * P.g, 0, 0, 1e-4])
+    r = simulate_slack(plant, ctrl, hl.paper_initial_state(), 0.2, control_rate=100, fallback=fb)
+    assert r.status is hl.Status.COMPLETED and r.taut.all()
+    np.testing.assert_array_equal(np.flatnonzero(r.fallback), [5, 6, 7])
+    assert (r.u[5:8, 3] == 1e-4).all() and (r.u[:5, 3] == 0).all() and (r.u[8:, 3] == 0).all()
