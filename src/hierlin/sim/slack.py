@@ -534,9 +534,13 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 if not flown:
                     if k == 0 and np.shape(u) != (4,):
                         raise InvalidInputError(f"the controller's input must have shape (4,); got {np.shape(u)}")
+                    asked = u
                     if limits is not None:
                         u = limits.apply(u)
-                    if not tension(t, x, u) > 0:  # the new input slackens the cable at this instant
+                    # the law's input slackens the cable at this instant: as it asks for it (before the
+                    # limits: a thrust below f_min asks for more downward acceleration than a cable
+                    # gives, though the clipped one may leave a tension at rounding level) or as limited
+                    if not (tension(t, x, asked) > 0 and (asked is u or tension(t, x, u) > 0)):
                         y = go_slack(t, x)
                         taut, x, grace, flown = False, None, True, True
             if flown:
