@@ -678,3 +678,34 @@ def test_a_law_refusing_the_load_in_free_fall_hands_the_period_to_the_fallback()
     assert r.status is hl.Status.COMPLETED and r.taut.all()
     np.testing.assert_array_equal(np.flatnonzero(r.fallback), [5, 6, 7])
     assert (r.u[5:8, 3] == 1e-4).all() and (r.u[:5, 3] == 0).all() and (r.u[8:, 3] == 0).all()
+
+
+def test_a_thrust_clipped_at_zero_still_hands_the_drop_to_the_fallback():
+    """With f in [0, 2 hover] the law's negative thrust is clipped to 0, which under noise leaves
+    a tension at rounding level (the cable swings by a hair): the law asked for a slack cable,
+    so the fallback flies, as without the limits — the run recovers (it tumbled before)."""
+    from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
+    plant = SlackCableQuadLoad()
+    lim = ActuatorLimits(f_max=2 * P.m_total * P.g)
+    r = simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
+                       noise=MeasurementNoise(position=1e-6, seed=0), delay=0.01, limits=lim)
+    assert r.status is hl.Status.COMPLETED, r.message
+    assert sum(tr.kind == "slack" for tr in r.transitions) > 10 and r.fallback.any()
+    assert r.u[:, 0].min() >= 0 and r.u[:, 0].max() == 2 * P.m_total * P.g
+    assert r.load_error(ref)[-1] < 0.01
+
+
+def test_the_measured_noisy_drop_of_the_docs():
+    """docs/slack.md: the 2 m drop with 2 mm position noise (seed 0), 10 ms delay and f <= 2 hover
+    goes slack and snaps taut as without noise, then the law, taking over near free fall, tumbles
+    the drone: DIVERGED, not a completed run with its error in the metrics."""
+    from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
+    plant = SlackCableQuadLoad()
+    hover = P.m_total * P.g
+    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
+                    noise=MeasurementNoise(position=2e-3, seed=0), delay=0.01, limits=ActuatorLimits(f_max=2 * hover))
+    assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
+    assert sum(tr.kind == "slack" for tr in r.transitions) == 58
+    assert r.t_stop == pytest.approx(1.900) and 0.7 < r.load_error(ref)[-1] < 0.9
