@@ -15,9 +15,14 @@ most ``max_substep``, the last period cut at ``t_end``) with two modes and locat
   holds (e = 0 and a positive tension with the held input), the taut coordinates resume; the
   law takes over again at the next control instant (recapture).
 
-Every transition is recorded (:class:`~hierlin.quadload.slack.Transition`); a run without
-slack takes exactly the steps of :func:`hierlin.sim.sampled.run_sampled` (Python hold), so its
-numbers are QuadLoad's.
+The held loop's conditions apply with their meaning (delay, actuator limits, seeded measurement
+noise, disturbance forces, aero; validated by :class:`~hierlin.sim.conditions.SampleAndHold`):
+the controller and the fallback read the delayed, noisy measurement, the limits bound both, the
+forces act in both modes. Every transition is recorded
+(:class:`~hierlin.quadload.slack.Transition`); a run without slack takes exactly the steps of
+:func:`hierlin.sim.sampled.run_sampled` (Python hold) under the same conditions, so its numbers
+are QuadLoad's. A run that leaves the reference (``max_error``) or tumbles (``max_rate``) ends
+with ``Status.DIVERGED``.
 """
 
 from __future__ import annotations
@@ -153,15 +158,16 @@ class SlackResult:
     taut : numpy.ndarray of bool, (K,)
         The mode at each sample.
     fallback : numpy.ndarray of bool, (K,)
-        Whether the input from this instant on came from the fallback (slack) instead of the
-        controller.
+        Whether the input from this instant on came from the fallback (slack, or taut where the
+        law refused the load in free fall) instead of the controller.
     transitions : tuple of Transition
         Every change of mode, in time order.
     status : Status
     message : str
     t_stop : float
     settings : dict
-        control_rate_hz, max_substep, substep, restitution, fallback, integrator.
+        control_rate_hz, max_substep, substep, restitution, fallback, integrator, delay (s, as
+        applied), limits, noise, disturbance, aero (their reprs or None), max_error, max_rate.
     """
 
     t: np.ndarray
