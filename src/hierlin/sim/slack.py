@@ -43,7 +43,7 @@ from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_nois
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["SlackFallback", "SlackResult", "simulate_slack", "MAX_ERROR"]
+__all__ = ["SlackFallback", "SlackResult", "simulate_slack", "MAX_ERROR", "MAX_RATE"]
 
 #: Events located to this fraction of a substep (Brent's method's xtol, relative).
 EVENT_XTOL = 1e-12
