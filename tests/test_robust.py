@@ -247,9 +247,9 @@ def test_a_gap_between_instants_restarts_the_estimate():
     x = hl.hover_state([0.05, 0.0, 0.0])
     for t in (0.0, 0.01, 0.02):
         rc(t, x)
-    assert len(rc._past) == 1 and rc._gaps == 0
+    assert len(rc._meas) == 1 and len(rc._inputs) == 3 and rc._gaps == 0
     rc(0.04, x)   # one instant skipped: the prediction from 0.02 does not reach 0.04
-    assert len(rc._past) == 1 and rc._gaps == 1
+    assert len(rc._meas) == 1 and len(rc._inputs) == 1 and rc._gaps == 1   # histories start again
     assert np.all(np.isfinite(rc.state["d_hat"]))
 
 
@@ -380,3 +380,29 @@ def test_measurement_filter_reduces_position_and_attitude_noise():
 def test_measurement_filter_bad_values(bad):
     with pytest.raises(InvalidInputError, match="measurement_filter"):
         hl.robust_controller(MODEL, SADDLE, 100.0, measurement_filter=bad)
+
+
+def test_delay_is_predicted_through():
+    """Two periods of measurement delay, built into the law (delay=0.02 s at 100 Hz): the law
+    predicts each measurement on to its instant with the inputs it held, so with the model's own
+    plant it holds the inputs of the undelayed flight (to rounding), the estimate included; the
+    law built for no delay, in the same loop, does not (and simulate warns)."""
+    import warnings
+    plain = hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
+                        hl.paper_initial_state(), 4.0, control_rate=100)
+    rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
+    delayed = hl.simulate(MODEL, rc, hl.paper_initial_state(), 4.0, control_rate=100, delay=0.02)
+    assert plain.ok and delayed.ok and rc.design.delay_periods == 2
+    np.testing.assert_allclose(delayed.u, plain.u, rtol=0, atol=1e-7 * np.abs(plain.u).max())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        blind = hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
+                            hl.paper_initial_state(), 4.0, control_rate=100, delay=0.02)
+    assert any("delays the measurement by 2" in str(w.message) for w in caught)
+    assert np.abs(blind.u[: len(plain.u)] - plain.u[: len(blind.u)]).max() > 1e-3
+
+
+@pytest.mark.parametrize("bad", [-0.01, float("nan"), math.inf, "0.01", True, 11.0])
+def test_delay_bad_values(bad):
+    with pytest.raises(InvalidInputError, match="delay"):
+        hl.robust_controller(MODEL, SADDLE, 100.0, delay=bad)

@@ -150,6 +150,10 @@ class RobustDesign:
     measurement_filter : float or None
         rad/s of the law's filter on the measured x_L, q, p (:func:`robust_controller`); None:
         the raw measurement.
+    delay_periods : int
+        The loop's measurement delay in control periods: the law predicts the delayed
+        measurement on to the instant it acts at, and the estimate compares measurements with
+        predictions of their own instants.
     correction_bandwidth : float
         rad/s of the first-order filter on the rate of change c_j' of each correction that the
         level above it takes (c_{j+1} = delta_j + c_j'): a step in a defect (a gust) is not
@@ -170,6 +174,7 @@ class RobustDesign:
     average: bool
     correction_bandwidth: float = 50.0
     measurement_filter: float | None = 5.0
+    delay_periods: int = 0
 
     @property
     def poles(self) -> tuple:
@@ -276,8 +281,9 @@ class RobustController:
         self._n_updates = 0
         self._h_prev = None
         self._t_prev = None
-        self._past = collections.deque(maxlen=self.observer_window)
-        self._prior = None
+        self._meas = collections.deque(maxlen=self.observer_window)   # (tau, filtered y, c then)
+        self._inputs = collections.deque(maxlen=self.observer_window + self.design.delay_periods + 2)
+        self._t0, self._n = None, 0
         self._x_used = None
         self._gaps = 0
 
@@ -436,74 +442,109 @@ class RobustController:
         self._dhat = self._dhat + a * (top - self._dhat)
         self._n_updates += 1
 
-    def _predicted(self):
-        """The state now predicted from the measured state ``observer_window`` instants ago (or
-        the oldest kept) with the inputs applied since, held (the model, the loop's own RK4):
-        (x_pred, horizon, the estimate c then), or None."""
-        past = self._past
-        if len(past) < past.maxlen:  # a short horizon amplifies measurement noise: wait
-            return None
-        t0, x, _, c_then = past[0]
-        for j, (tj, _, uj, _) in enumerate(past):
-            t_next = past[j + 1][0] if j + 1 < len(past) else self._t_prev + self.period
-            x, ok = self._advance(x, uj, tj, t_next - tj)
+    def _propagate(self, x, ta, tb):
+        """The model from the state x at the instant ta to the instant tb >= ta through the
+        inputs the law held at the instants in between (the loop's RK4): (x, ok), ok False where
+        an input of the span is not in the history (after a reset or a gap)."""
+        eps = 1e-9 * max(1.0, abs(tb))
+        if tb - ta <= eps:
+            return x, True
+        steps = [(ti, ui) for ti, ui in self._inputs if ta - eps <= ti < tb - eps]
+        if not steps or abs(steps[0][0] - ta) > eps or len(steps) != round((tb - ta) / self.period):
+            return x, False
+        for ti, ui in steps:
+            x, ok = self._advance(x, ui, ti, self.period)
             if not ok:
-                return None
-        return x, t_next - t0, c_then
+                return x, False
+        return x, True
 
     def control_unchecked(self, t, x):
-        """u at the control instant t from the measured state x (no validation): update the
-        modes, the integrals and the estimates from the previous instant, evaluate, predict the
-        next instant. Instants must increase (by the period the law is built for)."""
+        """u at the control instant t from the measured state x (no validation): filter the
+        measurement, update the estimates from it, predict it on through the measurement delay to
+        t, update the modes and the integrals, evaluate. Instants must increase (by the period
+        the law is built for); the measurement at the k-th instant of a run is the state at the
+        (k - m)-th (the first while k < m), m = ``design.delay_periods``, as the sample-and-hold
+        loop delays it."""
         t = float(t)
         if self._t_prev is not None and not t - self._t_prev > 0:
             raise InvalidInputError(f"the robust law is called at increasing control instants; got t = {t!r} "
                                     f"after t = {self._t_prev!r} (call reset() before a new run)")
-        x = self._filtered(t, np.asarray(x, dtype=float))
+        dt = None if self._t_prev is None else t - self._t_prev
+        if dt is None or abs(dt - self.period) > 1e-9 * max(1.0, abs(t)):
+            if dt is not None:
+                # not one period after the last instant (a loop that skipped instants, or a
+                # fallback that flew in between): the predictions do not reach this instant, so
+                # the filter, the estimate's window and the delay's history start again here
+                # (the integral takes the gap whole)
+                self._gaps += 1
+            self._inputs.clear()
+            self._meas.clear()
+            self._t0, self._n = t, 0
+        m = self.design.delay_periods
+        tau = t - m * self.period if self._n >= m else self._t0   # when the measurement was taken
+        y = np.asarray(x, dtype=float)
+        yf, prior = self._filtered(tau, y)
+        if self._alpha > 0.0:
+            self._estimate(tau, yf, prior)
+        x, ok = self._propagate(yf, tau, t)
+        if not ok:
+            x = yf
         R = reference_jet(self.reference, t, self._ref_order)
         h = self._outputs(R, x)
-        if self._t_prev is not None:
-            dt = t - self._t_prev
-            if abs(dt - self.period) > 1e-9 * max(1.0, abs(t)):
-                # not one period after the last instant (a loop that skipped instants, or a
-                # fallback that flew in between): the prediction does not reach this instant, so
-                # the estimate's window starts again here (the integral takes the gap whole)
-                self._past.clear()
-                self._gaps += 1
-            if self.design.integral:
-                kept = self._update_modes(h)
-                self._z = self._z + 0.5 * dt * (self._h_prev + h) * (self._on & kept)
-            if self._alpha > 0.0:
-                pred = self._predicted()
-                if pred is not None:
-                    x_pred, H, c_then = pred
-                    X = np.stack([x, x_pred])
-                    refs = self._layer1(np.broadcast_to(R, (2,) + R.shape), X, self._z, self._on, self._c)
-                    _, XI = self._kernel(t, X, refs, want_xi=True)   # layer 2's shifts leave xi as it is
-                    self._update_estimates(_defects(XI[0] - XI[1], H), H, c_then)
+        if dt is not None and self.design.integral:
+            kept = self._update_modes(h)
+            self._z = self._z + 0.5 * dt * (self._h_prev + h) * (self._on & kept)
         elif self.design.integral:
             self._update_modes(h)
         u = self._average(t, x, R)
-        if self._alpha > 0.0:
-            self._past.append((t, x.copy(), self._held(u), self._c.copy()))
-        if self._kappa > 0.0:
-            x_next, ok = self._advance(x, self._held(u), t, self.period)
-            self._prior = (t + self.period, x_next) if ok else None
-        self._h_prev, self._t_prev, self._x_used = h, t, x
+        if self._meas and abs(self._meas[-1][0] - tau) <= 1e-9 * max(1.0, abs(t)):
+            self._meas.pop()  # the same instant measured again (the delay's start): the latest counts
+        self._meas.append((tau, yf, self._c.copy()))
+        self._inputs.append((t, self._held(u)))
+        self._n += 1
+        self._h_prev, self._t_prev, self._x_used = h, t, yf
         return u
 
-    def _filtered(self, t, y):
-        """The measured state y with its positions and orientations (x_L, q, p) filtered
-        (``design.measurement_filter``): the prior is the model's prediction of this instant from
-        the last filtered state with the input held, its kinematic blocks moved on by the
-        measured velocities' innovations (trapezoid: x_L by v_L, q by Omega_B, p by omega), and
-        the filtered state is the prior moved kappa of the way to y (q and p normalized, omega
-        made normal to p). The velocities are y's. Without mismatch and noise the prior is y
-        and so is the result; the first instant, or one after a gap, is y."""
-        prior, self._prior = self._prior, None
-        if prior is None or abs(t - prior[0]) > 1e-9 * max(1.0, abs(t)):
-            return y
-        xp, k, hT = prior[1], self._kappa, 0.5 * self.period
+    def _estimate(self, tau, yf, prior):
+        """Update the estimates from the measurement yf (taken at tau) against its prediction
+        from the one ``observer_window`` measurements back (``prior``: the prediction from the
+        last one, reused when the window is 1)."""
+        if len(self._meas) < self.observer_window:  # a short horizon amplifies measurement noise: wait
+            return
+        ta, ya, c_then = self._meas[0]
+        H = tau - ta
+        if H <= 1e-9 * max(1.0, abs(tau)):
+            return
+        if self.observer_window == 1 and prior is not None:
+            x_pred = prior
+        else:
+            x_pred, ok = self._propagate(ya, ta, tau)
+            if not ok:
+                return
+        R = reference_jet(self.reference, tau, self._ref_order)
+        X = np.stack([yf, x_pred])
+        refs = self._layer1(np.broadcast_to(R, (2,) + R.shape), X, self._z, self._on, self._c)
+        _, XI = self._kernel(tau, X, refs, want_xi=True)   # layer 2's shifts leave xi as it is
+        self._update_estimates(_defects(XI[0] - XI[1], H), H, c_then)
+
+    def _filtered(self, tau, y):
+        """(the filtered measurement, the prior): y (taken at tau) with its positions and
+        orientations (x_L, q, p) filtered (``design.measurement_filter``). The prior is the
+        model's prediction of tau from the last filtered measurement with the inputs held, its
+        kinematic blocks moved on by the measured velocities' innovations (trapezoid: x_L by v_L,
+        q by Omega_B, p by omega), and the filtered state is the prior moved kappa of the way to
+        y (q and p normalized, omega made normal to p); the velocities are y's. Without mismatch
+        and noise the prior is y and so is the result; the first measurement, or one after a
+        gap, is y (prior None)."""
+        if not self._meas:
+            return y, None
+        tp, yp, _ = self._meas[-1]
+        xp, ok = self._propagate(yp, tp, tau)
+        if not ok:
+            return y, None
+        if self._kappa == 0.0:
+            return y, xp
+        k, hT = self._kappa, 0.5 * (tau - tp)
         x = y.copy()
         pos = xp[7:10] + hT * (y[10:13] - xp[10:13])
         x[7:10] = pos + k * (y[7:10] - pos)
@@ -516,7 +557,7 @@ class RobustController:
         pp /= np.linalg.norm(pp)
         x[13:16] = pp
         x[16:19] = y[16:19] - (y[16:19] @ pp) * pp
-        return x
+        return x, xp
 
     # ------------------------------------------------------------------ monitors
     def monitor_specs(self) -> tuple:
@@ -634,7 +675,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
                       integral_poles=None, integral_window=(0.25, 0.25, 0.25, 0.25),
                       observer_bandwidth: float | None = None, observer_window: int = 1, correct: bool = True,
                       correction_bandwidth: float = 50.0, measurement_filter: float | None = 5.0,
-                      average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
+                      delay: float = 0.0, average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
                       backend: str = "auto") -> RobustController:
     """The flight-ready hierarchical law for a loop that holds its input at ``rate`` Hz.
 
@@ -681,6 +722,12 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         measurement. Without noise or mismatch the prior is the measurement (the law is
         unchanged); with 2 mm of position and 1e-3 of quaternion noise it takes the estimate's
         input noise from 174 to 3.7 (x chain, m/s^6; docs/robust.md).
+    delay : float
+        The loop's measurement delay in s (``simulate(..., delay=)``; rounded to whole periods
+        as the loop rounds it; default 0): the law predicts each measurement on to the instant it
+        acts at with the inputs it held since (a Smith-predictor-like compensation with the
+        model), and the estimate compares each measurement with the prediction of its own
+        instant. Without it one period of delay threw the estimate off at once (docs/robust.md).
     correction_bandwidth : float
         With the corrections: the bandwidth in rad/s of the filter on each correction's rate of
         change, which the level above takes (default 50; ``math.inf``: the raw difference over
@@ -710,6 +757,11 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     correction_bandwidth = positive_number("correction_bandwidth", correction_bandwidth, allow_inf=True)
     if measurement_filter is not None:
         measurement_filter = positive_number("measurement_filter", measurement_filter)
+    if isinstance(delay, bool) or not isinstance(delay, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(delay) and 0 <= delay <= 10.0):
+        raise InvalidInputError(f"delay must be the loop's measurement delay in s, in [0, 10] (simulate(..., delay=)); "
+                                f"got delay = {delay!r}")
+    delay_periods = int(math.floor(float(delay) * rate + 0.5))
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 2 or substeps % 2:
         raise InvalidInputError(f"substeps must be an even integer >= 2; got {substeps!r}")
     if isinstance(observer_window, bool) or not isinstance(observer_window, int) or not 1 <= observer_window <= 10**4:
@@ -759,6 +811,6 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     design = RobustDesign(base=F, gains=K, integral=bool(integral), integral_window=window,
                           observer_bandwidth=observer_bandwidth, correct=bool(correct), rate=float(rate),
                           average=bool(average), correction_bandwidth=correction_bandwidth,
-                          measurement_filter=measurement_filter)
+                          measurement_filter=measurement_filter, delay_periods=delay_periods)
     return RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
                             observer_window=observer_window)

@@ -197,6 +197,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         warnings.warn("the loop limits the input (limits=) but the RobustController predicts with other limits "
                       f"({controller.limits!r}): its estimate then reads the saturation as a disturbance; build it "
                       "with robust_controller(..., limits=the same ActuatorLimits)", RuntimeWarning, stacklevel=2)
+    if (isinstance(controller, RobustController) and sampling is not None
+            and sampling.delay_periods != controller.design.delay_periods):
+        warnings.warn(f"the loop delays the measurement by {sampling.delay_periods} control period(s) but the "
+                      f"RobustController is built for {controller.design.delay_periods}: its predictions compare "
+                      f"states of different instants; build it with robust_controller(..., delay=the loop's delay)",
+                      RuntimeWarning, stacklevel=2)
     if isinstance(controller, RobustController) and sampling is None and plant == "ode":
         raise InvalidInputError(
             f"the RobustController is a sampled-data law with a state (integrals, estimates) updated at its control "
