@@ -34,8 +34,8 @@ feasible, else scaled down along their own direction to the largest feasible fra
 tilt direction is kept); (3) the yaw moment is the feasible value closest to the command
 given f, M1, M2 (so the yaw may be moved off its command, even off zero, where that lets
 roll/pitch keep more: the yaw yields). Steps 1 and 3 are interval computations (each thrust is
-affine in the scalar being chosen), step 2 a linear program in (fraction, yaw) solved by
-SciPy's HiGHS, so the result is the achievable [f, M] closest to the command under this
+affine in the scalar being chosen), step 2 a linear program in (fraction, yaw) solved exactly
+in closed form (:func:`_largest_fraction`: the pairs of rows' yaw bounds), so the result is the achievable [f, M] closest to the command under this
 priority.
 """
 
@@ -228,16 +228,33 @@ def saturate(u, layout: RotorLayout, limits: RotorLimits) -> np.ndarray:
 
 
 def _largest_fraction(base, rp, yaw, lo, hi) -> float:
-    """max s in [0, 1] such that lo <= base + s rp + m yaw <= hi for some m (a linear program in
-    (s, m), solved exactly by scipy's HiGHS)."""
-    iv = _interval(base + rp, yaw, lo, hi)
-    if iv is not None:
+    """max s in [0, 1] such that lo <= base + s rp + m yaw <= hi for some m: a linear program
+    in (s, m) solved exactly. For s given, row i bounds m to [lower_i(s), upper_i(s)], both
+    affine in s; some m exists iff lower_i(s) <= upper_j(s) for every pair (i, j), each a
+    bound s <= -c / g where its slope g is positive (s = 0 is feasible: f is clipped). A row
+    without yaw (|yaw_i| < 1e-15) bounds s itself. The compiled flight (``fl_largest_fraction``
+    in ``hierlin/codegen/plant.c``) performs these operations in this order."""
+    if _interval(base + rp, yaw, lo, hi) is not None:
         return 1.0
-    from scipy.optimize import linprog
-    A_ub = np.vstack([np.stack([rp, yaw], axis=1), -np.stack([rp, yaw], axis=1)])
-    b_ub = np.concatenate([hi - base, base - lo])
-    res = linprog([-1.0, 0.0], A_ub=A_ub, b_ub=b_ub, bounds=[(0.0, 1.0), (None, None)], method="highs")
-    return float(res.x[0]) if res.status == 0 else 0.0
+    b, r, y = base.tolist(), rp.tolist(), yaw.tolist()
+    s = 1.0
+    la, lb, ua, ub = [], [], [], []
+    for i in range(4):
+        if abs(y[i]) < 1e-15:  # lo <= b_i + s r_i <= hi
+            if r[i] > 0.0:
+                s = min(s, (hi - b[i]) / r[i])
+            elif r[i] < 0.0:
+                s = min(s, (lo - b[i]) / r[i])
+            continue
+        e1, e2, g = (lo - b[i]) / y[i], (hi - b[i]) / y[i], -r[i] / y[i]
+        lo_i, hi_i = (e1, e2) if y[i] > 0.0 else (e2, e1)
+        la.append(lo_i), lb.append(g), ua.append(hi_i), ub.append(g)
+    for i in range(len(la)):
+        for j in range(len(ua)):
+            g = lb[i] - ub[j]
+            if g > 0.0:
+                s = min(s, -(la[i] - ua[j]) / g)
+    return max(s, 0.0)
 
 
 def motor_rates(thrust, command, tau: float) -> np.ndarray:
