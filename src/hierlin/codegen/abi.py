@@ -339,7 +339,15 @@ _FLIGHT_FIELDS = (("n_int", 1), ("dt", 1), ("t_end", 1), ("max_substep", 1), ("d
                   ("gust_duration", 1), ("random_load", 1), ("random_drone", 1), ("random_hold", 1),
                   ("n_table", 1), ("substeps", 1), ("h_pred", 1), ("weights", FLIGHT_MAX_SUBSTEPS + 1),
                   ("params", FLIGHT_N_PARAMS), ("model", 1), ("model_params", FLIGHT_N_PARAMS), ("monitors", 1), ("tension", 1),
-                  ("n_monitors", 1), ("margin", 1), ("std", 0))
+                  ("n_monitors", 1), ("margin", 1),
+                  # the rotors (plant 2, RotorQuadLoad): A, A^-1 (row-major), limits (flag, t_min, t_max), tau
+                  ("alloc", 16), ("alloc_inv", 16), ("rotor_limits", 1), ("t_min", 1), ("t_max", 1), ("tau", 1),
+                  # drag and wind (Aerodynamics): rho, (C_d A) of load and drone, k_r; the wind's mean, gust
+                  # (peak, start, duration), turbulence (flag, axes row-major, first table row, points, dt)
+                  ("aero", 1), ("rho", 1), ("load_cda", 1), ("drone_cda", 1), ("rotor_drag", 1), ("wind", 1),
+                  ("wind_mean", 3), ("wind_gust", 3), ("wind_gust_start", 1), ("wind_gust_duration", 1),
+                  ("turbulence", 1), ("wind_axes", 9), ("turb_row", 1), ("turb_n", 1), ("turb_dt", 1),
+                  ("std", 0))
 
 
 def _flight_layout() -> dict:

@@ -11,11 +11,19 @@
    from what this loop returns. */
 
 /* the plant's xdot: 0 the controller's own system (the kernel's dynamics), 1 the quad-load with
-   the context's parameters (and forces when there is a disturbance) */
+   the context's parameters (and forces when there is a disturbance or drag), 2 the quad-load
+   with its rotors and motors (x of NX + 4 entries, u the rotor commands held over the period) */
 static int fl_rhs(const double *fc, const double *rtab, double t, const double *x, const double *u, double *xd)
 {
     if (fc[FL_PLANT] == 0.0) { hl_dynamics(x, u, xd); return 0; }
+    if (fc[FL_PLANT] == 2.0) return fl_rotor_rhs(fc, rtab, t, x, u, xd);
     return fl_quadload_rhs(fc, rtab, t, x, u, xd);
+}
+
+/* the plant state's entries: NX, and four rotor thrusts more for plant 2 */
+static int fl_nxp(const double *fc)
+{
+    return fc[FL_PLANT] == 2.0 ? NX + 4 : NX;
 }
 
 /* normalize_state: q and p to unit norm, omega's component along p removed */
@@ -80,7 +88,8 @@ static int fl_control(const double *fc, const ctx_t *s, double t, const double *
    computes them one state at a time: monitors = 1 the layer determinants
    (LinearizingController.monitor_values), 2 those and R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)
    (HierarchicalController.monitor_values, the controller's model in model_params); tension = 1
-   the quad-load's cable tension with the held input u and the forces F (QuadLoad.monitor_values).
+   the quad-load's cable tension with the held input u and the forces F (QuadLoad.monitor_values;
+   RotorQuadLoad's: the applied thrust A t of the rotor states, for plant 2).
    A state the kernel refuses gets NaN for the controller's monitors (the Watch hands it to the
    Python loop, which names the refusal). */
 static void fl_monitors(const double *fc, const ctx_t *s, double t, const double *x, const double *uh,
@@ -108,7 +117,12 @@ static void fl_monitors(const double *fc, const ctx_t *s, double t, const double
         double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3], m = pp[0] + pp[1], T;
         double re0 = 2 * (q1 * q3 + q0 * q2), re1 = 2 * (q2 * q3 - q0 * q1), re2 = 1 - 2 * (q1 * q1 + q2 * q2);  /* R e3 */
         double pd0 = w[1] * p[2] - w[2] * p[1], pd1 = w[2] * p[0] - w[0] * p[2], pd2 = w[0] * p[1] - w[1] * p[0];
-        T = pp[1] * (pp[0] * pp[2] * (pd0 * pd0 + pd1 * pd1 + pd2 * pd2) - uh[0] * (p[0] * re0 + p[1] * re1 + p[2] * re2)) / m;
+        double f = uh[0];
+        if (fc[FL_PLANT] == 2.0) {
+            const double *A = fc + FL_ALLOC;
+            f = A[0] * x[19] + A[1] * x[20] + A[2] * x[21] + A[3] * x[22];
+        }
+        T = pp[1] * (pp[0] * pp[2] * (pd0 * pd0 + pd1 * pd1 + pd2 * pd2) - f * (p[0] * re0 + p[1] * re1 + p[2] * re2)) / m;
         if (F) T = T + (-pp[1] * (p[0] * F[3] + p[1] * F[4] + p[2] * F[5]) + pp[0] * (p[0] * F[0] + p[1] * F[1] + p[2] * F[2])) / m;
         g[n++] = T;
     }
@@ -128,7 +142,7 @@ static int fl_event(const double *fc, const double *g0, const double *gp, const 
     return 0;
 }
 
-/* One flight. T (n_int + 1), X ((n_int + 1) x NX), U (n_int x NU, the applied inputs), FR
+/* One flight. T (n_int + 1), X ((n_int + 1) x nxp; nxp = fl_nxp(fc)), U (n_int x NU, the applied inputs), FR
    ((n_int + 1) x 6, the forces at the instants; NULL: not wanted). Returns the FL_STATUS; *kstop
    the instant where it stopped, *nsaved the samples written, *nrhs the right-hand sides. */
 static int fly_one(const double *x0, const double *fc, const ctx_t *s, const double *noise, const double *rtab,
@@ -137,26 +151,28 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
 {
     const Py_ssize_t nm = (Py_ssize_t)fc[FL_N_MONITORS];
     double Fm[6];
-    const int forced = fc[FL_DISTURBANCE] != 0.0;
+    const int forced = fc[FL_DISTURBANCE] != 0.0 || fc[FL_AERO] != 0.0, rotors = fc[FL_PLANT] == 2.0;
+    const int nxp = fl_nxp(fc);
+    const size_t nb = nxp * sizeof(double);
     Py_ssize_t n_int = (Py_ssize_t)fc[FL_N_INT], delay = (Py_ssize_t)fc[FL_DELAY], k;
     double dt = fc[FL_DT], t_end = fc[FL_T_END], ms = fc[FL_MAX_SUBSTEP];
-    double x[NX], xm[NX], xn[NX], u[NU];
+    double x[FL_NXP], xm[FL_NXP], xn[FL_NXP], u[NU], tc[4];
     int i, status = FL_STATUS_COMPLETED;
     const double *std = fc + FL_STD;
     *nrhs = 0;
     *kstop = n_int;
-    memcpy(x, x0, sizeof x);
+    memcpy(x, x0, nb);
     T[0] = 0.0;
-    memcpy(X, x, sizeof x);
-    if (FR && fc[FL_DISTURBANCE] != 0.0 && fl_forces(fc, rtab, 0.0, FR)) { *kstop = 0; *nsaved = 1; return FL_STATUS_NO_TABLE_ROW; }
+    memcpy(X, x, nb);
+    if (FR && forced && fl_all_forces(fc, rtab, 0.0, x, FR)) { *kstop = 0; *nsaved = 1; return FL_STATUS_NO_TABLE_ROW; }
     for (k = 0; k < n_int; k++) {
         double t = k * dt, t_next, span, h, nsub_d;
         long nsub;
-        if (delay) memcpy(xm, X + NX * (k - delay > 0 ? k - delay : 0), sizeof xm);
-        else memcpy(xm, x, sizeof xm);
+        if (delay) memcpy(xm, X + nxp * (k - delay > 0 ? k - delay : 0), nb);
+        else memcpy(xm, x, nb);
         if (fc[FL_NOISE] != 0.0) {
-            for (i = 0; i < NX; i++) xm[i] = xm[i] + std[i] * noise[k * NX + i];
-            fl_project(xm);
+            for (i = 0; i < nxp; i++) xm[i] = xm[i] + std[i] * noise[k * nxp + i];
+            fl_project(xm);   /* the rotor thrusts have no constraint (RotorQuadLoad.project) */
         }
         if (fl_control(fc, s, t, xm, u)) { status = FL_STATUS_REFUSED; *kstop = k; break; }
         for (i = 0; i < NU; i++) if (!isfinite(u[i])) break;
@@ -173,7 +189,7 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
         }
         memcpy(U + k * NU, u, sizeof u);
         if (G && k == 0) {  /* the start's monitors, with the first input */
-            if (forced && fl_forces(fc, rtab, 0.0, Fm)) { status = FL_STATUS_NO_TABLE_ROW; *kstop = 0; break; }
+            if (forced && fl_all_forces(fc, rtab, 0.0, x, Fm)) { status = FL_STATUS_NO_TABLE_ROW; *kstop = 0; break; }
             fl_monitors(fc, s, 0.0, x, u, forced ? Fm : NULL, G);
         }
         t_next = (k + 1) * dt;
@@ -182,14 +198,15 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
         nsub_d = ceil(span / ms - 1e-9);
         nsub = nsub_d < 1.0 ? 1 : (long)nsub_d;
         h = span / nsub;
-        memcpy(xn, x, sizeof xn);
-        status = fl_hold(fl_rhs, fc, rtab, t, h, nsub, u, xn);  /* plant.c */
+        memcpy(xn, x, nb);
+        if (rotors) fl_rotor_command(fc, u, tc);  /* plant.c: allocation, saturation */
+        status = fl_hold_n(fl_rhs, nxp, fc, rtab, t, h, nsub, rotors ? tc : u, xn);  /* plant.c */
         *nrhs += 4 * nsub;
         if (status) { *kstop = k; break; }
-        memcpy(x, xn, sizeof x);
+        memcpy(x, xn, nb);
         T[k + 1] = t_next;
-        memcpy(X + (k + 1) * NX, x, sizeof x);
-        if (forced && (FR || G) && fl_forces(fc, rtab, t_next, FR ? FR + 6 * (k + 1) : Fm)) {
+        memcpy(X + (k + 1) * nxp, x, nb);
+        if (forced && (FR || G) && fl_all_forces(fc, rtab, t_next, x, FR ? FR + 6 * (k + 1) : Fm)) {
             status = FL_STATUS_NO_TABLE_ROW; *kstop = k + 1; break;
         }
         if (G) {
@@ -203,22 +220,34 @@ static int fly_one(const double *x0, const double *fc, const ctx_t *s, const dou
 }
 
 /* fly(x0, fctx, ctx, noise, rtab, T, X, U, FR, G) -> (status, k_stop, n_saved, n_rhs);
-   noise (n_int x NX), rtab (n_table x 6), FR and G ((n_int + 1) x n_monitors) may be None where
+   noise (n_int x nxp), rtab (n_table x 6, then the turbulence's series), FR and G ((n_int + 1) x n_monitors) may be None where
    the flight has none. */
 static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer b[10];
     int have[10] = {0}, i, status = 0;
     ctx_t s;
-    Py_ssize_t n_int, kstop = 0, nsaved = 0, need[10];
+    Py_ssize_t n_int, kstop = 0, nsaved = 0, need[10], nxp;
     long nrhs = 0;
+    int tab;
     const char *names[10] = {"x0", "fctx", "ctx", "noise", "rtab", "T", "X", "U", "FR", "G"};
     if (nargs != 10) { PyErr_SetString(PyExc_TypeError, "fly: 10 arguments"); return NULL; }
     if (getbuf(args[1], &b[1], 0, FL_STD + NX, "fctx")) return NULL;
     have[1] = 1;
-    n_int = (Py_ssize_t)((const double *)b[1].buf)[FL_N_INT];
-    need[0] = NX; need[2] = 1; need[3] = n_int * NX; need[4] = 6 * (Py_ssize_t)((const double *)b[1].buf)[FL_N_TABLE];
-    need[5] = n_int + 1; need[6] = (n_int + 1) * NX; need[7] = n_int * NU; need[8] = 6 * (n_int + 1);
+    {
+        const double *fc = (const double *)b[1].buf;
+        if (b[1].len / 8 < FL_STD + fl_nxp(fc)) {
+            PyErr_SetString(PyExc_TypeError, "fly: fctx must hold a standard deviation for every state entry");
+            goto fail;
+        }
+        nxp = fl_nxp(fc);
+        n_int = (Py_ssize_t)fc[FL_N_INT];
+        need[4] = fc[FL_TURBULENCE] != 0.0 ? 6 * (Py_ssize_t)fc[FL_TURB_ROW] + 3 * (Py_ssize_t)fc[FL_TURB_N]
+                                            : 6 * (Py_ssize_t)fc[FL_N_TABLE];
+        tab = fc[FL_N_TABLE] > 0 || fc[FL_TURBULENCE] != 0.0;
+    }
+    need[0] = nxp; need[2] = 1; need[3] = n_int * nxp;
+    need[5] = n_int + 1; need[6] = (n_int + 1) * nxp; need[7] = n_int * NU; need[8] = 6 * (n_int + 1);
     need[9] = (n_int + 1) * (Py_ssize_t)((const double *)b[1].buf)[FL_N_MONITORS];
     for (i = 0; i < 10; i++) {
         if (i == 1 || args[i] == Py_None) continue;
@@ -227,7 +256,7 @@ static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     }
     if (!have[0] || !have[2] || !have[5] || !have[6] || !have[7]
         || (((const double *)b[1].buf)[FL_NOISE] != 0.0 && !have[3])
-        || (((const double *)b[1].buf)[FL_N_TABLE] > 0 && !have[4])
+        || (tab && !have[4])
         || (((const double *)b[1].buf)[FL_N_MONITORS] > 0 && !have[9])) {
         PyErr_SetString(PyExc_TypeError, "fly: x0, ctx, T, X, U are required, and noise / rtab / G where the context has them");
         goto fail;
@@ -294,6 +323,10 @@ static PyObject *py_fly_batch(PyObject *self, PyObject *const *args, Py_ssize_t 
     if (have[4]) ntab = b[4].len / (8 * 6 * N);
     for (f = 0; f < N; f++) {
         const double *fc = (const double *)b[1].buf + f * nf;
+        if (fc[FL_PLANT] == 2.0) {
+            PyErr_SetString(PyExc_ValueError, "fly_batch: a flight with rotors is flown by fly (one at a time)");
+            goto fail;
+        }
         if (fc[FL_N_INT] > cap || fc[FL_N_INT] < 1 || (fc[FL_NOISE] != 0.0 && !have[3])
             || (fc[FL_N_TABLE] > 0 && (!have[4] || fc[FL_N_TABLE] > ntab)) || fc[FL_N_MONITORS] != (double)nm) {
             PyErr_Format(PyExc_ValueError, "fly_batch: flight %zd's context does not fit the buffers", f);

@@ -204,11 +204,14 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                       f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "
                       f"control_rate={law_rate:g}", RuntimeWarning, stacklevel=2)
     if hasattr(model, "controller_state"):  # the plant holds more than the controller reads
-        if plant == "mujoco" or integrator == "compiled":
+        if integrator == "compiled" and sampling is None:
             raise InvalidInputError(
-                f"{'plant=' + repr(plant) if plant == 'mujoco' else 'integrator=' + repr(integrator)} flies the "
-                f"19-state quad-load only; {type(model).__name__} has {model.state_dim} states (its controller "
-                "reads controller_state(x)): use integrator='python' (the default 'auto' picks it)")
+                f"integrator='compiled' without control_rate flies the 19-state quad-load only; "
+                f"{type(model).__name__} has {model.state_dim} states (its controller reads controller_state(x)): "
+                "pass control_rate= (the compiled sample-and-hold flight flies it) or integrator='python'")
+        if plant == "mujoco":
+            raise InvalidInputError(f"plant='mujoco' flies the 19-state quad-load only; {type(model).__name__} has "
+                                    f"{model.state_dim} states: use plant='ode'")
         controller = measured_controller(model, controller)
     base = {"norm_tol": norm_tol, "t_end": t_end}
     if plant == "mujoco":

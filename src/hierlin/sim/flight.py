@@ -5,9 +5,14 @@ controller's C extension (``fly`` in ``hierlin/codegen/flight.c``), with the sam
 What is in C: the law (the controller's kernel, or :class:`SampledDataController`'s RK4
 prediction with the controller's model and its Simpson average), the projection of the noisy
 state (``plant.project``), the limits, the forces (constant, gust; the seeded random table is
-drawn here, from the same ``SeedSequence([seed, k])`` as :meth:`Disturbance.forces`), the plant
+drawn here, from the same ``SeedSequence([seed, k])`` as :meth:`Disturbance.forces`), drag
+and wind (:class:`~hierlin.vehicles.wind.Aerodynamics`: constant wind, gust, and the Dryden
+series, drawn here by :meth:`Dryden.series` and interpolated in C as in Python), the plant
 (the quad-load with *its own* parameters as runtime inputs, generated from
-:func:`hierlin.quadload.model.control_affine_fields`, or the controller's own system). The noise
+:func:`hierlin.quadload.model.control_affine_fields`; a
+:class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad`, its allocation, per-rotor saturation and
+first-order motors as four more states of the same RK4 substeps; or the controller's own
+system). The noise
 is drawn here with the Generator calls of the Python loop (one ``normal(size=(n_instants, n))``
 gives the same numbers as ``n_instants`` calls of ``normal(size=n)``).
 
@@ -35,21 +40,27 @@ from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
+from hierlin.sim.measured import MeasuredController, measured_controller
 from hierlin.references.c_form import missing_c_form
 from hierlin.sim.plant_hold import MAX_TABLE_ROWS, packed_params, plant_context, table_rows
 from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
+from hierlin.vehicles.rotorcraft import RotorQuadLoad
 from hierlin._util import progress_bar
 
 __all__ = ["run_held_compiled", "held_compiled_unavailable", "FlightPlan", "plan_flight", "finish_flight"]
 
 #: Plant kinds of the flight context: the controller's own system (the kernel's dynamics), the
-#: quad-load with the plant's parameters.
-_OWN_SYSTEM, _QUADLOAD = 0, 1
+#: quad-load with the plant's parameters, the quad-load with its rotors and motors.
+_OWN_SYSTEM, _QUADLOAD, _ROTORS = 0, 1, 2
 
 
 def _law(controller):
-    """(the linearizing controller whose kernel flies, the prediction's substeps or 0)."""
+    """(the linearizing controller whose kernel flies, the prediction's substeps or 0); a
+    controller seen through a plant's ``controller_state`` (:class:`MeasuredController`: the C
+    loop hands the kernel the quad-load part itself) is its wrapped one."""
+    if isinstance(controller, MeasuredController):
+        controller = controller.wrapped
     if type(controller) is SampledDataController:
         return controller.controller, controller.substeps
     return controller, 0
@@ -60,6 +71,8 @@ def _plant_kind(plant, base):
     model = getattr(base, "model", None)
     if type(plant) is QuadLoad and isinstance(model, QuadLoad):
         return _QUADLOAD
+    if type(plant) is RotorQuadLoad:
+        return _ROTORS if type(plant.model) is QuadLoad and isinstance(model, QuadLoad) else None
     if model is not None:
         same = type(plant) is type(model) and getattr(plant, "params", None) == getattr(model, "params", None)
         return _OWN_SYSTEM if same else None
@@ -80,8 +93,9 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     Parameters
     ----------
     plant : Plant
-        A :class:`~hierlin.quadload.model.QuadLoad` (any parameters: model mismatch is flown)
-        or the controller's own system.
+        A :class:`~hierlin.quadload.model.QuadLoad` (any parameters: model mismatch is flown),
+        a :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad` of one, or the controller's own
+        system.
     controller : Controller
         A linearizing controller with a compiled kernel (e.g. HierarchicalController with
         backend="compiled"), or a :class:`SampledDataController` of one.
@@ -98,8 +112,6 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     """
     if not isinstance(sampling, SampleAndHold):
         return f"the compiled flight needs a SampleAndHold; got {type(sampling).__name__}"
-    if getattr(sampling, "aero", None) is not None:
-        return (f"the compiled flight has no drag or wind (aero=; forces that depend on the state): {_PYTHON_LOOP}")
     base, substeps = _law(controller)
     if not isinstance(base, LinearizingController) or \
             type(base).control_unchecked is not LinearizingController.control_unchecked:
@@ -116,10 +128,14 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
                 f"SampledDataController takes {substeps}: {_PYTHON_LOOP}")
     kind = _plant_kind(plant, base)
     if kind is None:
-        return (f"the compiled flight integrates a QuadLoad (any parameters) or the controller's own system; "
-                f"the plant {type(plant).__name__} is neither: {_PYTHON_LOOP}")
-    if kind != _QUADLOAD and (sampling.disturbance is not None or sampling.noise is not None):
-        return ("the compiled flight adds forces and measurement noise to the quad-load plant only (its "
+        if type(plant) is RotorQuadLoad:
+            return (f"the compiled flight integrates a RotorQuadLoad of a QuadLoad (not a subclass: "
+                    f"{type(plant.model).__name__}) under a controller whose model is a QuadLoad; {_PYTHON_LOOP}")
+        return (f"the compiled flight integrates a QuadLoad (any parameters), a RotorQuadLoad of one or the "
+                f"controller's own system; the plant {type(plant).__name__} is none of them: {_PYTHON_LOOP}")
+    aero = getattr(sampling, "aero", None)
+    if kind == _OWN_SYSTEM and (sampling.disturbance is not None or sampling.noise is not None or aero is not None):
+        return ("the compiled flight adds forces, drag and measurement noise to the quad-load plant only (its "
                 f"force terms and projection are compiled); the plant is {type(plant).__name__}: "
                 f"{_PYTHON_LOOP}")
     rows = table_rows(sampling.disturbance, t_end) if t_end is not None else 0
@@ -184,7 +200,7 @@ def _c_monitors(plant, controller, kind):
     """(controller monitors, tension) of the flight context when C can compute every monitor
     of the run's Watch (the shipped controllers on the quad-load or their own system), else
     None: the Watch then computes them from the samples."""
-    ctl = type(controller)
+    ctl = type(controller.wrapped if isinstance(controller, MeasuredController) else controller)
     if ctl is SampledDataController:
         mode = 0  # no monitors of its own
     elif ctl is HierarchicalController:
@@ -193,7 +209,7 @@ def _c_monitors(plant, controller, kind):
         mode = 1
     else:
         return None
-    if kind == _QUADLOAD and type(plant) is QuadLoad:
+    if (kind == _QUADLOAD and type(plant) is QuadLoad) or kind == _ROTORS:
         return mode, 1
     if hasattr(plant, "monitor_specs") and tuple(plant.monitor_specs()):
         return None
@@ -218,6 +234,7 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     why = held_compiled_unavailable(plant, controller, sampling, t_end)
     if why:
         raise InvalidInputError(why)
+    controller = measured_controller(plant, controller)  # what the Watch and the Python loop see
     std = held_noise_std(plant, sampling)
     base, substeps = _law(controller)
     module, ctx = base.kernel_handle()
@@ -225,7 +242,10 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     n_x = x0.size
     L = FLIGHT_LAYOUT
     kind = _plant_kind(plant, base)
-    fc, table = plant_context(plant.params if kind == _QUADLOAD else None, sampling.disturbance, t_end, n_x)
+    fc, table = plant_context(plant.params if kind != _OWN_SYSTEM else None, sampling.disturbance, t_end, n_x,
+                              aero=sampling.aero)
+    if kind == _ROTORS:
+        _pack_rotors(fc, plant)
     dt = 1.0 / sampling.control_rate
     n_int = _n_periods(t_end, dt)
     fc[L["n_int"]], fc[L["dt"]], fc[L["t_end"]] = n_int, dt, t_end
@@ -254,6 +274,17 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
         fc[L["weights"]:L["weights"] + substeps + 1] = controller.weights
     return FlightPlan(plant=plant, controller=controller, x0=x0, t_end=float(t_end), sampling=sampling, fc=fc,
                       noise=noise, table=table, n_int=n_int, module=module, ctx=ctx, n_monitors=n_monitors)
+
+
+def _pack_rotors(fc, plant):
+    """The rotors of a RotorQuadLoad into the flight context: its allocation matrix and inverse
+    (the plant's own, :func:`hierlin.vehicles.rotors.allocation`), limits and motor constant."""
+    L = FLIGHT_LAYOUT
+    fc[L["alloc"]:L["alloc"] + 16] = plant._A.ravel()
+    fc[L["alloc_inv"]:L["alloc_inv"] + 16] = plant._Ai.ravel()
+    if plant.limits is not None:
+        fc[L["rotor_limits"]], fc[L["t_min"]], fc[L["t_max"]] = 1.0, plant.limits.t_min, plant.limits.t_max
+    fc[L["tau"]] = plant.tau
 
 
 def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G=None, *, norm_tol,
@@ -301,7 +332,7 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G
         return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
     dist = sampling.disturbance
     plant_monitor = None
-    if dist is not None and hasattr(plant, "monitor_specs") and plant.monitor_specs():
+    if (dist is not None or sampling.aero is not None) and hasattr(plant, "monitor_specs") and plant.monitor_specs():
         forces = (FR[:n, 0:3], FR[:n, 3:6])
         plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=forces)
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
@@ -372,7 +403,8 @@ def run_held_compiled(plant, controller, x0, t_end, sampling, *, norm_tol, singu
     T = np.empty(n_int + 1)
     X = np.empty((n_int + 1, n_x))
     U = np.empty((n_int, int(plan.plant.input_dim)))
-    FR = np.zeros((n_int + 1, 6)) if plan.sampling.disturbance is not None else None
+    forced = plan.sampling.disturbance is not None or plan.sampling.aero is not None
+    FR = np.zeros((n_int + 1, 6)) if forced else None
     G = np.empty((n_int + 1, plan.n_monitors)) if plan.n_monitors else None
     code, k_stop, n_saved, n_rhs = plan.module.fly(plan.x0, plan.fc, plan.ctx, plan.noise, plan.table, T, X, U, FR,
                                                    G)

@@ -38,10 +38,10 @@ def packed_params(P) -> np.ndarray:
     return np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
 
 
-def plant_context(params, disturbance, t_end, n_x=STATE_DIM):
+def plant_context(params, disturbance, t_end, n_x=STATE_DIM, *, aero=None):
     """A flight context (:data:`hierlin.codegen.abi.FLIGHT_LAYOUT`, ``n_x`` noise entries)
-    holding the plant's part: the quad-load's parameters and the disturbance, every other field
-    zero; and the random forces' table.
+    holding the plant's part: the quad-load's parameters, the disturbance and the drag and
+    wind, every other field zero; and the table of the random forces and the turbulence.
 
     Parameters
     ----------
@@ -53,12 +53,22 @@ def plant_context(params, disturbance, t_end, n_x=STATE_DIM):
         The run's length in s: the table has every row a time up to it can meet.
     n_x : int
         The state's entries (the noise's standard deviations at the context's end).
+    aero : Aerodynamics, optional
+        Drag and wind (:mod:`hierlin.vehicles.wind`); a Dryden turbulence's series
+        (:meth:`~hierlin.vehicles.wind.Dryden.series`, three values a grid point) follows the
+        random forces' rows in the table, from row ``turb_row`` on.
 
     Returns
     -------
     (numpy.ndarray, numpy.ndarray or None)
-        The context and the table ((rows, 6), row k drawn from ``SeedSequence([seed, k])`` as
-        :meth:`Disturbance.forces` draws it; None without random forces).
+        The context and the table ((rows, 6), row k < n_table drawn from
+        ``SeedSequence([seed, k])`` as :meth:`Disturbance.forces` draws it, then the
+        turbulence; None without random forces or turbulence).
+
+    Raises
+    ------
+    InvalidInputError
+        A turbulence generated over less than t_end (as its ``velocity`` refuses such a time).
     """
     L = FLIGHT_LAYOUT
     fc = np.zeros(L["std"] + n_x)
@@ -78,7 +88,37 @@ def plant_context(params, disturbance, t_end, n_x=STATE_DIM):
             table = np.array([np.random.default_rng(np.random.SeedSequence([dist.seed, k])).normal(size=6)
                               for k in range(n_rows)])
             fc[L["n_table"]] = n_rows
+    if aero is not None:
+        table = _pack_aero(fc, aero, t_end, table)
     return fc, table
+
+
+def _pack_aero(fc, aero, t_end, table):
+    """Aerodynamics into the context; the table with the turbulence's series appended."""
+    L = FLIGHT_LAYOUT
+    fc[L["aero"]] = 1.0
+    for name in ("rho", "load_cda", "drone_cda", "rotor_drag"):
+        fc[L[name]] = getattr(aero, name)
+    wind = aero.wind
+    if wind is None:
+        return table
+    fc[L["wind"]] = 1.0
+    fc[L["wind_mean"]:L["wind_mean"] + 3] = wind.mean
+    fc[L["wind_gust"]:L["wind_gust"] + 3] = wind.gust
+    fc[L["wind_gust_start"]], fc[L["wind_gust_duration"]] = wind.gust_start, wind.gust_duration
+    turb = wind.turbulence
+    if turb is None:
+        return table
+    turb.velocity(np.array([t_end]))  # refused past its duration, as the Python loop would be
+    _, U = turb.series()
+    flat = np.zeros(-(-U.size // 6) * 6)
+    flat[:U.size] = U.ravel()
+    rows = 0 if table is None else len(table)
+    fc[L["turbulence"]] = 1.0
+    fc[L["wind_axes"]:L["wind_axes"] + 9] = wind.axes.ravel()
+    fc[L["turb_row"]], fc[L["turb_n"]], fc[L["turb_dt"]] = rows, len(U), turb.dt
+    series = flat.reshape(-1, 6)
+    return series if table is None else np.concatenate([table, series])
 
 
 #: Most rows of random forces drawn up front for a compiled hold or flight (about 12 µs a row:

@@ -254,6 +254,13 @@ class Wind:
         c, s = (self.mean[0] / mh, self.mean[1] / mh) if mh > 0 else (1.0, 0.0)
         object.__setattr__(self, "_axes", np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
 
+    @property
+    def axes(self) -> np.ndarray:
+        """The turbulence's (u, v, w) axes in the world frame, as the columns of a (3, 3)
+        rotation (u along the mean wind's horizontal direction, world x without one); a new
+        array."""
+        return self._axes.copy()
+
     def velocity(self, t: float) -> np.ndarray:
         """The wind at t, (3,) m/s, world frame."""
         w = np.array(self.mean)
