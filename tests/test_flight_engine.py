@@ -203,8 +203,8 @@ def test_unavailable_cases_say_why(saddle, double_integrator):
     py = hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="python")
     assert "Python backend" in held_compiled_unavailable(MODEL, py, s)
     system, ctrl = double_integrator
-    assert "is neither" in held_compiled_unavailable(MODEL, ctrl, s)
-    assert "is neither" in held_compiled_unavailable(SystemPlant(system), saddle, s)
+    assert "is none of them" in held_compiled_unavailable(MODEL, ctrl, s)
+    assert "is none of them" in held_compiled_unavailable(SystemPlant(system), saddle, s)
     noisy = SampleAndHold(20.0, noise=MeasurementNoise(position=0.1))
     assert "quad-load plant only" in held_compiled_unavailable(SystemPlant(system), ctrl, noisy)
     assert "SampleAndHold" in held_compiled_unavailable(MODEL, saddle, 100.0)

@@ -191,7 +191,10 @@ def test_every_shipped_controller_flies_the_rotor_plant(name):
     x0 = plant.extend_state(reference_state(ref, 0.0))
     res = hl.simulate(plant, ctrl, x0, 1.0, control_rate=100)
     assert res.ok, res.message
-    assert res.settings["integrator"] == "sample-and-hold RK4"
+    # the compiled flight flies the compiled linearizing laws (tests/test_rotors_compiled.py)
+    law = {"hierarchical": ctrl, "sampled": getattr(ctrl, "controller", None)}.get(name)
+    compiled = law is not None and law.kernel_handle() is not None
+    assert res.settings["integrator"] == "sample-and-hold RK4" + (", compiled" if compiled else "")
     assert np.max(res.tracking_error()) < 0.5
 
 
@@ -212,10 +215,8 @@ def test_loops_that_cannot_fly_it_refuse_with_the_reason():
     ctrl = hl.HierarchicalController(model, hl.Saddle(7.0), backend="compiled")
     plant = hl.RotorQuadLoad()
     x0 = plant.extend_state(hl.paper_initial_state())
-    with pytest.raises(InvalidInputError, match="integrator='compiled' flies the 19-state quad-load only"):
-        hl.simulate(plant, ctrl, x0, 0.1, control_rate=100, integrator="compiled")
-    with pytest.raises(InvalidInputError, match="plant='mujoco'"):
-        hl.simulate(plant, ctrl, x0, 0.1, control_rate=100, plant="mujoco")
+    with pytest.raises(InvalidInputError, match="integrator='compiled' without control_rate"):
+        hl.simulate(plant, ctrl, x0, 0.1, integrator="compiled")
     with pytest.raises(InvalidInputError, match="extend_state"):
         hl.simulate(plant, ctrl, hl.paper_initial_state(), 0.1, control_rate=100)
     fast = hl.RotorQuadLoad(tau=2e-4)  # RK4 at the default 1 ms substep would blow up on the motors

@@ -124,11 +124,10 @@ def test_wind_in_the_sample_and_hold_loop():
     assert a.settings["integrator"] == "sample-and-hold RK4" and "Dryden" in a.settings["aero"]
     still = _saddle(None)
     assert np.max(np.abs(a.x - still.x)) > 1e-4  # the wind moved it
-    with pytest.raises(InvalidInputError, match="no drag or wind"):
+    # the robust law flies in Python only; the compiled flight's drag and wind are checked against
+    # this loop in tests/test_rotors_compiled.py
+    with pytest.raises(InvalidInputError, match="RobustController has none"):
         _saddle(aero, integrator="compiled")
-    with pytest.raises(InvalidInputError, match="no drag or wind"):  # the batched flight is compiled too
-        hl.simulate_batch(hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled"),
-                          hl.paper_initial_state(), 1.0, SampleAndHold(100.0, aero=aero))
 
 
 def test_wind_on_the_rotor_plant():

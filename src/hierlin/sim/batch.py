@@ -25,6 +25,7 @@ from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work, positive_number
 from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
+from hierlin.sim.sampled import total_forces
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
@@ -312,7 +313,7 @@ def _pack_chunk(controller, flights, t_end, singular_margin) -> dict:
             NOISE[i, :p.n_int] = p.noise
         if p.table is not None:
             RTAB[i, :len(p.table)] = p.table
-    forced = [p.sampling.disturbance is not None for p in plans]
+    forced = [p.sampling.disturbance is not None or p.sampling.aero is not None for p in plans]
     nm = plans[0].n_monitors
     if any(p.n_monitors != nm for p in plans):
         raise InvalidInputError("the flights of a batch must have the same monitors (the same kind of plant)")
@@ -351,8 +352,7 @@ def _finish_chunk(base, c: dict, offset, out, trajs, *, norm_tol, singular_margi
             if len(Ti) <= n_saved:
                 forces = (fr[:len(Ti), 0:3], fr[:len(Ti), 3:6])
             else:  # the Python loop flew on past the C loop's stop: its forces, from the conditions
-                pairs = [p.sampling.disturbance.forces(float(s)) for s in Ti]
-                forces = (np.array([a for a, _ in pairs]), np.array([b for _, b in pairs]))
+                forces = total_forces(p.sampling.disturbance, p.sampling.aero, p.plant, Ti, Xi)
         known = len(Ti) <= n_saved and G is not None and p.fc[FLIGHT_LAYOUT["tension"]]
         tension = G[i, :len(Ti), -1] if known else None  # the C loop's (equal to the Python one to 1e-12)
         if len(Ti) > len(ref_T) or not np.array_equal(ref_T[:len(Ti)], Ti):  # flights share their instants

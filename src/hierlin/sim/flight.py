@@ -55,12 +55,15 @@ __all__ = ["run_held_compiled", "held_compiled_unavailable", "FlightPlan", "plan
 _OWN_SYSTEM, _QUADLOAD, _ROTORS = 0, 1, 2
 
 
+def _unwrapped(controller):
+    """The controller itself, for one seen through a plant's ``controller_state``
+    (:class:`MeasuredController`: the C loop hands the kernel the quad-load part itself)."""
+    return controller.wrapped if isinstance(controller, MeasuredController) else controller
+
+
 def _law(controller):
-    """(the linearizing controller whose kernel flies, the prediction's substeps or 0); a
-    controller seen through a plant's ``controller_state`` (:class:`MeasuredController`: the C
-    loop hands the kernel the quad-load part itself) is its wrapped one."""
-    if isinstance(controller, MeasuredController):
-        controller = controller.wrapped
+    """(the linearizing controller whose kernel flies, the prediction's substeps or 0)."""
+    controller = _unwrapped(controller)
     if type(controller) is SampledDataController:
         return controller.controller, controller.substeps
     return controller, 0
@@ -116,7 +119,7 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     if not isinstance(base, LinearizingController) or \
             type(base).control_unchecked is not LinearizingController.control_unchecked:
         return (f"the compiled flight evaluates a linearizing controller's compiled kernel in C; "
-                f"{type(controller).__name__} has none: {_PYTHON_LOOP}")
+                f"{type(_unwrapped(controller)).__name__} has none: {_PYTHON_LOOP}")
     if base.kernel_handle() is None:
         return (f"the compiled flight needs a controller with a compiled kernel (backend='compiled' and a C "
                 f"compiler); this {type(base).__name__} has the Python backend: {_PYTHON_LOOP}")
@@ -200,7 +203,7 @@ def _c_monitors(plant, controller, kind):
     """(controller monitors, tension) of the flight context when C can compute every monitor
     of the run's Watch (the shipped controllers on the quad-load or their own system), else
     None: the Watch then computes them from the samples."""
-    ctl = type(controller.wrapped if isinstance(controller, MeasuredController) else controller)
+    ctl = type(_unwrapped(controller))
     if ctl is SampledDataController:
         mode = 0  # no monitors of its own
     elif ctl is HierarchicalController:
