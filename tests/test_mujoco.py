@@ -70,3 +70,63 @@ def test_saddle_flight_in_mujoco(model, ctrl7):
 def test_mujoco_needs_a_rate(model, ctrl7):
     with pytest.raises(hl.InvalidInputError, match="control_rate"):
         hl.simulate(model, ctrl7, hl.paper_initial_state(), t_end=1.0, plant="mujoco")
+
+
+# ---------------------------------------------------------------- rotors and motors in MuJoCo
+def test_rotor_actuators_are_the_layout(model):
+    rotors = hl.RotorQuadLoad(tau=0.03)
+    mj = MujocoPlant(model.params, rotors=rotors)
+    m = mj.model
+    assert m.nu == 4 and m.na == 4
+    mujoco = mj.mujoco
+    for i in range(4):
+        assert m.actuator_dyntype[i] == mujoco.mjtDyn.mjDYN_FILTER and m.actuator_dynprm[i, 0] == 0.03
+        np.testing.assert_allclose(m.actuator_gear[i], [0, 0, 1, 0, 0, -rotors.layout.spins[i] * rotors.layout.kappa])
+        np.testing.assert_allclose(m.site_pos[m.actuator_trnid[i, 0]], rotors.layout.positions[i])
+    with pytest.raises(hl.InvalidInputError, match="stable RK4 step"):
+        MujocoPlant(model.params, timestep=0.1, rotors=rotors)
+
+
+def test_rotors_open_loop_agree_with_the_ode(model):
+    """A constant command for 2 s from a swinging, rotating state, the motors off their steady
+    state: MuJoCo's RK4 at 1 ms integrates the activations (the rotor thrusts) with the bodies,
+    so it agrees with DOP853 on RotorQuadLoad's ODE as the bare vehicle does (below 1e-7;
+    measured 1.5e-8, the thrusts to 1e-15: their filter is linear)."""
+    rotors = hl.RotorQuadLoad(limits=None)
+    mj = MujocoPlant(model.params, rotors=rotors)
+    x0 = hl.paper_initial_state()
+    x0[16:19] = [0.3, -0.2, 0.0]
+    x0[4:7] = [0.1, 0.05, -0.1]
+    x0 = rotors.extend_state(x0)
+    u = np.array([3.2, 1e-3, -2e-3, 5e-4])
+    mj.reset(x0)
+    assert mj.step(u, 2000)
+    sol = scipy.integrate.solve_ivp(lambda t, x: rotors.dynamics_unchecked(x, u), (0, 2.0), x0,
+                                    method="DOP853", rtol=1e-12, atol=1e-13)
+    d = np.abs(mj.state() - sol.y[:, -1])
+    assert d.max() < 1e-7 and d[19:23].max() < 1e-12
+
+
+@pytest.mark.parametrize("ratio", [None, 1.2], ids=["unlimited", "saturating"])
+def test_rotor_flight_in_mujoco_is_the_ode_flight(model, ratio):
+    """The hierarchical law on the T = 7 saddle with rotors (unlimited, and limits at 1.2 x
+    hover that clip most commands from the first second on) for 5 s at 100 Hz: MuJoCo and the
+    ODE plant's sample-and-hold loop, both RK4 at 1 ms with the same held commands allocated and
+    saturated by the same RotorQuadLoad, agree instant by instant as the bare vehicle's flights
+    do: bounded at 1e-5 (measured 2.7e-7 unlimited, 9e-7 saturating in the state; 2.4e-6 in
+    u)."""
+    from hierlin.quadload.flatness import reference_state
+    ref = hl.Saddle(7.0)
+    ctrl = hl.HierarchicalController(model, ref)
+    plant = hl.RotorQuadLoad(limits=None if ratio is None else hl.RotorLimits.from_hover(ratio=ratio))
+    x0 = plant.extend_state(reference_state(ref, 0.0))
+    res = hl.simulate(plant, ctrl, x0, 5.0, plant="mujoco", control_rate=100)
+    ode = hl.simulate(plant, ctrl, x0, 5.0, control_rate=100, integrator="python")
+    assert res.status is hl.Status.COMPLETED and ode.status is hl.Status.COMPLETED
+    assert res.settings["plant"] == "mujoco" and res.x.shape == (501, 23)
+    x_mj, x_ode = res.x.copy(), ode.x.copy()
+    x_mj[:, 0:4] *= np.sign(np.sum(x_mj[:, 0:4] * x_ode[:, 0:4], axis=1))[:, None]
+    assert np.abs(x_mj - x_ode).max() < 1e-5
+    assert np.abs(res.u - ode.u).max() < 1e-5
+    if ratio is not None:
+        assert res.x[:, 19:23].max() == pytest.approx(plant.limits.t_max, abs=1e-6)  # saturated

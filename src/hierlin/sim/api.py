@@ -32,6 +32,7 @@ from hierlin.sim.sampled import run_sampled, total_forces
 from hierlin.sim.slack import simulate_slack
 from hierlin.quadload.slack import SlackCableQuadLoad
 from hierlin.status import Status
+from hierlin.vehicles.rotorcraft import RotorQuadLoad
 from hierlin.vehicles.system import SystemPlant
 
 __all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
@@ -209,9 +210,9 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                 f"integrator='compiled' without control_rate flies the 19-state quad-load only; "
                 f"{type(model).__name__} has {model.state_dim} states (its controller reads controller_state(x)): "
                 "pass control_rate= (the compiled sample-and-hold flight flies it) or integrator='python'")
-        if plant == "mujoco":
-            raise InvalidInputError(f"plant='mujoco' flies the 19-state quad-load only; {type(model).__name__} has "
-                                    f"{model.state_dim} states: use plant='ode'")
+        if plant == "mujoco" and type(model) is not RotorQuadLoad:
+            raise InvalidInputError(f"plant='mujoco' flies the quad-load and the RotorQuadLoad; {type(model).__name__} "
+                                    f"has {model.state_dim} states: use plant='ode'")
         controller = measured_controller(model, controller)
     base = {"norm_tol": norm_tol, "t_end": t_end}
     if plant == "mujoco":

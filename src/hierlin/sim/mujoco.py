@@ -13,6 +13,17 @@ axes, through a site at the centre of mass. MuJoCo's RK4 integrator is used.
 
 Conversions: :meth:`MujocoPlant.to_mujoco` (19-dim state -> qpos, qvel) and
 :meth:`MujocoPlant.from_mujoco` (-> 19-dim state), inverse of each other.
+
+With rotors (a :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad` plant): in place of the
+[f, M] motors, four ``general`` actuators on sites at the rotor positions of its
+:class:`~hierlin.vehicles.rotors.RotorLayout`, each pushing along the body z axis with the yaw
+torque -spin_i kappa t_i about it (the site's ``gear = (0, 0, 1, 0, 0, -spin_i kappa)``; the
+roll and pitch moments are the thrusts' own, r_i x t_i e3), with MuJoCo's first-order actuator
+dynamics ``dyntype="filter"``, ``dynprm = tau`` (act' = (ctrl - act) / tau, the force = act:
+the rotor thrust is the actuator's activation, integrated by MuJoCo's RK4 with the bodies).
+The control is the plant's :meth:`~hierlin.vehicles.rotorcraft.RotorQuadLoad.commanded_thrusts`
+of the held u (allocation and per-rotor saturation), and the state is the 19 entries and the
+four activations.
 """
 
 from __future__ import annotations
@@ -24,13 +35,32 @@ from hierlin.sim.events import Watch
 from hierlin.sim.sampled import run_held
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import quat_to_rot, rot_to_quat, validate_state
+from hierlin.vehicles.rotorcraft import RotorQuadLoad
 
 __all__ = ["MujocoPlant", "mjcf"]
 
 
-def mjcf(params: QuadLoadParams, timestep: float = 1e-3) -> str:
-    """The MJCF text of the vehicle."""
+def _actuators(rotors) -> tuple[str, str]:
+    """(sites, actuators) of the MJCF: the [f, M] motors at the centre of mass, or the rotors
+    of a RotorQuadLoad (see the module docstring)."""
+    if rotors is None:
+        sites = '<site name="rotor" pos="0 0 0"/>'
+        acts = "\n".join(f'    <motor name="{n}" site="rotor" gear="{g}" ctrllimited="false"/>' for n, g in
+                         (("f", "0 0 1 0 0 0"), ("M1", "0 0 0 1 0 0"), ("M2", "0 0 0 0 1 0"), ("M3", "0 0 0 0 0 1")))
+        return sites, acts
+    lay = rotors.layout
+    sites = "\n      ".join(f'<site name="rotor{i}" pos="{r[0]!r} {r[1]!r} 0"/>'
+                            for i, r in enumerate(lay.positions.tolist()))
+    acts = "\n".join(f'    <general name="t{i + 1}" site="rotor{i}" gear="0 0 1 0 0 {-s * lay.kappa!r}" '
+                     f'dyntype="filter" dynprm="{rotors.tau!r}" gaintype="fixed" gainprm="1" biastype="none" '
+                     f'ctrllimited="false"/>' for i, s in enumerate(lay.spins))
+    return sites, acts
+
+
+def mjcf(params: QuadLoadParams, timestep: float = 1e-3, rotors=None) -> str:
+    """The MJCF text of the vehicle (with the rotors and motors of a RotorQuadLoad ``rotors``)."""
     J = [[float(v) for v in row] for row in params.J_B]
+    sites, acts = _actuators(rotors)
     return f"""
 <mujoco model="hierlin-quad-load">
   <compiler angle="radian"/>
@@ -41,7 +71,7 @@ def mjcf(params: QuadLoadParams, timestep: float = 1e-3) -> str:
     <body name="drone" pos="0 0 {params.l!r}">
       <freejoint name="drone"/>
       <inertial pos="0 0 0" mass="{params.m_B!r}" fullinertia="{J[0][0]!r} {J[1][1]!r} {J[2][2]!r} {J[0][1]!r} {J[0][2]!r} {J[1][2]!r}"/>
-      <site name="rotor" pos="0 0 0"/>
+      {sites}
       <geom type="box" size="0.15 0.15 0.02" contype="0" conaffinity="0" mass="0"/>
       <body name="load" pos="0 0 {-params.l!r}">
         <joint name="cable" type="ball" pos="0 0 {params.l!r}" damping="0"/>
@@ -51,10 +81,7 @@ def mjcf(params: QuadLoadParams, timestep: float = 1e-3) -> str:
     </body>
   </worldbody>
   <actuator>
-    <motor name="f" site="rotor" gear="0 0 1 0 0 0" ctrllimited="false"/>
-    <motor name="M1" site="rotor" gear="0 0 0 1 0 0" ctrllimited="false"/>
-    <motor name="M2" site="rotor" gear="0 0 0 0 1 0" ctrllimited="false"/>
-    <motor name="M3" site="rotor" gear="0 0 0 0 0 1" ctrllimited="false"/>
+{acts}
   </actuator>
 </mujoco>
 """
@@ -82,9 +109,12 @@ class MujocoPlant:
     params : QuadLoadParams, optional
     timestep : float
         MuJoCo's step in s (RK4; default 1 ms).
+    rotors : RotorQuadLoad, optional
+        Fly its rotors and motors (module docstring): the state then has its 23 entries, the
+        input is the commanded u that the plant allocates and saturates.
     """
 
-    def __init__(self, params: QuadLoadParams | None = None, timestep: float = 1e-3):
+    def __init__(self, params: QuadLoadParams | None = None, timestep: float = 1e-3, rotors=None):
         try:
             import mujoco
         except ImportError as exc:  # pragma: no cover - the extra is installed in CI
@@ -93,7 +123,13 @@ class MujocoPlant:
         self.params = params or QuadLoadParams()
         if not (np.isfinite(timestep) and timestep > 0):
             raise InvalidInputError(f"timestep must be a positive number of s; got {timestep!r}")
-        self.model = mujoco.MjModel.from_xml_string(mjcf(self.params, timestep))
+        if rotors is not None and not isinstance(rotors, RotorQuadLoad):
+            raise InvalidInputError(f"rotors must be a RotorQuadLoad or None; got {rotors!r}")
+        if rotors is not None and timestep > rotors.max_substep:
+            raise InvalidInputError(f"timestep = {timestep:g} s is longer than the motors' stable RK4 step "
+                                    f"{rotors.max_substep:g} s (2.5 tau): pass timestep={rotors.max_substep:g} or less")
+        self.rotors = rotors
+        self.model = mujoco.MjModel.from_xml_string(mjcf(self.params, timestep, rotors))
         self.data = mujoco.MjData(self.model)
 
     # ------------------------------------------------------------------ conversions
@@ -130,19 +166,28 @@ class MujocoPlant:
 
     # ------------------------------------------------------------------ running
     def reset(self, x) -> None:
-        qpos, qvel = self.to_mujoco(x)
+        """Set the state: 19 entries, and the four rotor thrusts (the activations) with rotors."""
+        x = np.asarray(x, dtype=float)
+        if self.rotors is not None:
+            x = self.rotors.validate_state(x)
+        qpos, qvel = self.to_mujoco(x[:19])
         self.mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = qpos
         self.data.qvel[:] = qvel
+        if self.rotors is not None:
+            self.data.act[:] = x[19:23]
         self.mujoco.mj_forward(self.model, self.data)
 
     def state(self) -> np.ndarray:
-        return self.from_mujoco(self.data.qpos.copy(), self.data.qvel.copy())
+        """The state (19 entries, then the four rotor thrusts with rotors)."""
+        x = self.from_mujoco(self.data.qpos.copy(), self.data.qvel.copy())
+        return x if self.rotors is None else np.concatenate([x, self.data.act])
 
     def step(self, u, n: int) -> bool:
         """Hold u for n MuJoCo steps; False when MuJoCo diverged (non-finite state or a
-        simulation warning), which MuJoCo would otherwise hide by resetting its data."""
-        self.data.ctrl[:] = u
+        simulation warning), which MuJoCo would otherwise hide by resetting its data. With rotors
+        u is the commanded [f, M]: the actuators get the plant's rotor commands."""
+        self.data.ctrl[:] = u if self.rotors is None else self.rotors.commanded_thrusts(u)
         warn_before = int(self.data.warning[self.mujoco.mjtWarning.mjWARN_BADQACC].number)
         for _ in range(n):
             self.mujoco.mj_step(self.model, self.data)
@@ -164,7 +209,7 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
         raise InvalidInputError(f"plant='mujoco' needs control_rate in Hz; got {control_rate!r}")
     if not hasattr(plant, "params") or not isinstance(plant.params, QuadLoadParams):
         raise InvalidInputError(f"plant='mujoco' flies the quad-load; got a {type(plant).__name__}")
-    mj = MujocoPlant(plant.params, timestep)
+    mj = MujocoPlant(plant.params, timestep, rotors=plant if type(plant) is RotorQuadLoad else None)
     dt = 1.0 / control_rate
     n = max(1, int(round(dt / timestep)))
     if abs(n * timestep - dt) > 1e-9 * dt:
