@@ -7,9 +7,10 @@ Why 1e-9 and not 0: the C performs the Python loop's floating-point operations i
 (the saturation's closed form, the interpolation of the Dryden series, the drag), except the
 small matrix products that NumPy leaves to BLAS (A t, A^-1 u, the wind axes times the
 turbulence; BLAS may fuse and reorder), which differ in the last bit; the closed loop carries
-such a difference along without growing it (measured: at most 1e-12 over the 21 s T = 7 saddle
-with rotors, 4e-15 with wind, in this file's runs), so 1e-9 is a margin of 1000 over the
-largest measured difference that still catches any different operation (a wrong branch of the
+such a difference along without growing it much (measured: 2.6e-12 over the 21 s T = 7
+saddle with rotors, benchmarks/rotors.py; 5e-13 to its stop at 6.19 s with rotor limits at
+1.2 x hover; 4e-15 with wind), so 1e-9 is a margin of over 100 over the largest measured
+difference that still catches any different operation (a wrong branch of the
 saturation moves a thrust by 1e-3 N or more)."""
 
 import numpy as np

@@ -1,0 +1,78 @@
+"""Speed of the compiled sample-and-hold flight with rotors and motors (and with drag and
+Dryden wind) against the Python loop, measured in the same run (medians).
+
+    python benchmarks/rotors.py              # a Markdown table (about a minute)
+    python benchmarks/rotors.py --repeat 5
+
+Every row flies the paper's Saddle (T = 7 s) for 21 s at 100 Hz from its reference state with
+the hierarchical law (compiled kernel) on a :class:`hierlin.RotorQuadLoad` (X layout, rotor
+limits 1.5 x hover, tau = 20 ms), RK4 substeps of 1 ms; the wind rows add drag on the load and
+a wind of 1 m/s with light Dryden turbulence (``Aerodynamics(drone_cda=0, rotor_drag=0,
+wind=Wind(mean=(1, 0, 0), turbulence=Dryden("light")))``: with the default drag on the drone
+too the hierarchical law loses its decoupling at 4 s on this saddle, a run too short to time). Both loops fly the
+same run (the compiled flight agrees with the Python loop to 1e-12 here; the tests bound it at
+1e-9: tests/test_rotors_compiled.py). Benchmarks are not tests: the tests check correctness
+only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+import hierlin as hl
+from hierlin.quadload.flatness import reference_state
+
+T_END = 21.0
+
+
+def wall(fn, repeat):
+    """Median wall time in s of ``fn`` over ``repeat`` calls, and its last result."""
+    times, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3, help="repeats of each timing (medians; default 3)")
+    args = ap.parse_args()
+    model = hl.QuadLoad()
+    ref = hl.Saddle(7.0)
+    ctrl = hl.HierarchicalController(model, ref, backend="compiled")
+    plant = hl.RotorQuadLoad()
+    x0 = plant.extend_state(reference_state(ref, 0.0))
+    wind = hl.Aerodynamics(drone_cda=0.0, rotor_drag=0.0, wind=hl.Wind(mean=(1.0, 0.0, 0.0), turbulence=hl.Dryden(severity="light", seed=1,
+                                                                                    duration=T_END)))
+    rows = []
+    for name, aero in (("rotors", None), ("rotors, load drag and Dryden wind", wind)):
+        hl.simulate(plant, ctrl, x0, 0.1, control_rate=100, aero=aero)  # the extension built and loaded
+        runs = {}
+        for integrator in ("python", "compiled"):
+            runs[integrator] = wall(lambda: hl.simulate(plant, ctrl, x0, T_END, control_rate=100, aero=aero,
+                                                        integrator=integrator), args.repeat)
+        (t_py, a), (t_c, b) = runs["python"], runs["compiled"]
+        assert a.status is b.status is hl.Status.COMPLETED, (a.message, b.message)
+        diff = float(np.abs(a.x - b.x).max())
+        rows.append((name, a.settings["integrator"], t_py, 1.0, diff))
+        rows.append((name, b.settings["integrator"], t_c, t_py / t_c, diff))
+    print(f"# Rotors in the compiled flight, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"Python {platform.python_version()}, numpy {np.__version__} (medians of {args.repeat}; shared, busy "
+          "machine)\n")
+    print(f"T = 7 saddle, {T_END:g} s at 100 Hz, hierarchical law, RotorQuadLoad (limits 1.5 x hover, tau 20 ms)\n")
+    print("| plant | loop (settings['integrator']) | wall s | speed-up | max state difference |")
+    print("|---|---|---:|---:|---:|")
+    for name, loop, t, ratio, diff in rows:
+        print(f"| {name} | {loop} | {t:.3f} | {ratio:,.0f}x | {diff:.1e} |")
+    print(f"\nload average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()
