@@ -5,6 +5,7 @@ import scipy.integrate
 
 import hierlin as hl
 from hierlin.control.baselines import SampledDataController
+from hierlin.sim.conditions import ActuatorLimits
 from hierlin.sim.mujoco import MujocoPlant
 from conftest import random_states
 
@@ -130,3 +131,11 @@ def test_rotor_flight_in_mujoco_is_the_ode_flight(model, ratio):
     assert np.abs(res.u - ode.u).max() < 1e-5
     if ratio is not None:
         assert res.x[:, 19:23].max() == pytest.approx(plant.limits.t_max, abs=1e-6)  # saturated
+
+
+@pytest.mark.parametrize("kwargs", [dict(aero=hl.Aerodynamics()), dict(delay=0.01),
+                                    dict(limits=ActuatorLimits(f_max=5.0))], ids=["aero", "delay", "limits"])
+def test_mujoco_refuses_conditions_it_would_drop(model, ctrl7, kwargs):
+    name = next(iter(kwargs))
+    with pytest.raises(hl.InvalidInputError, match=f"plant='mujoco' flies the held input only; {name}"):
+        hl.simulate(model, ctrl7, hl.paper_initial_state(), 0.1, plant="mujoco", control_rate=100, **kwargs)

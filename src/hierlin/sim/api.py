@@ -221,6 +221,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                     "got control_rate=None")
         if integrator == "compiled":
             raise InvalidInputError("plant='mujoco' is integrated by MuJoCo; integrator='compiled' does not apply")
+        unused = [name for name in ("delay", "limits", "noise", "disturbance", "aero")
+                  if getattr(sampling, name) not in (None, 0, 0.0)]
+        if unused:  # the MuJoCo loop holds the controller's input only: it would drop them silently
+            raise InvalidInputError(f"plant='mujoco' flies the held input only; {', '.join(unused)} "
+                                    "(sample-and-hold conditions) do not apply there: drop them, or fly them with "
+                                    "plant='ode'")
         mujoco = mujoco or MujocoOptions()
         T, X, U, status, message, t_stop, n_steps, n_rhs, version = run_mujoco(
             model, controller, x0, t_end, control_rate=sampling.control_rate, timestep=mujoco.timestep,
