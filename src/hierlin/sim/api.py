@@ -95,8 +95,9 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         Sample-and-hold (``sampling``): "auto" flies it in C (:mod:`hierlin.sim.flight`: the
         same statuses and samples as the Python RK4 loop, to rounding) wherever
         :func:`hierlin.sim.flight.held_compiled_unavailable` allows (a compiled linearizing
-        controller or a SampledDataController of one, on a QuadLoad of any parameters or the
-        controller's own system), "python" the Python loop, "compiled" refuses otherwise.
+        controller or a SampledDataController of one, on a QuadLoad of any parameters, a
+        RotorQuadLoad of one, or the controller's own system; with drag and wind too),
+        "python" the Python loop, "compiled" refuses otherwise.
         Continuous control: "auto" (default) the compiled loop where it can fly the case (a
         controller with a compiled kernel, a reference with a C form, the controller's own
         plant, DOP853; :func:`hierlin.sim.compiled.compiled_unavailable` says why not), else
@@ -108,7 +109,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         dense output of its steps) and statuses, an event handed to the SciPy loop from the
         step before it, which locates it as precisely as a SciPy run does.
     plant : {"ode", "mujoco"}
-        "mujoco" flies the quad-load in MuJoCo (optional extra) under sample-and-hold.
+        "mujoco" flies the quad-load in MuJoCo (optional extra) under sample-and-hold (a
+        RotorQuadLoad with its rotors as MuJoCo actuators, :mod:`hierlin.sim.mujoco`).
     norm_tol : float
         The run ends with ``Status.NORM_DRIFT`` when a constraint the plant declares (unit
         norms, orthogonality) is violated by more than this.

@@ -132,8 +132,8 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     kind = _plant_kind(plant, base)
     if kind is None:
         if type(plant) is RotorQuadLoad:
-            return (f"the compiled flight integrates a RotorQuadLoad of a QuadLoad (not a subclass: "
-                    f"{type(plant.model).__name__}) under a controller whose model is a QuadLoad; {_PYTHON_LOOP}")
+            return (f"the compiled flight integrates a RotorQuadLoad under a controller whose model is a QuadLoad "
+                    f"(the kernel reads the quad-load part of its state); {_PYTHON_LOOP}")
         return (f"the compiled flight integrates a QuadLoad (any parameters), a RotorQuadLoad of one or the "
                 f"controller's own system; the plant {type(plant).__name__} is none of them: {_PYTHON_LOOP}")
     aero = getattr(sampling, "aero", None)

@@ -17,7 +17,8 @@ _STATE_MEMBERS = ("control_unchecked", "evaluate_fast", "monitor_values", "monit
 class MeasuredController:
     """``controller`` seen through ``plant.controller_state`` (see the module docstring); other
     members (reference, gains, closed_loop, reset, ...) are the controller's own. It has no
-    compiled kernel: the compiled loops fly the bare quad-load only."""
+    compiled kernel of its own: the compiled sample-and-hold flight unwraps it and hands the wrapped
+    controller's kernel the quad-load part itself (:mod:`hierlin.sim.flight`)."""
 
     def __init__(self, plant, controller):
         self.wrapped = controller
