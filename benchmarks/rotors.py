@@ -1,5 +1,6 @@
 """Speed of the compiled sample-and-hold flight with rotors and motors (and with drag and
-Dryden wind) against the Python loop, measured in the same run (medians).
+Dryden wind) against the Python loop (with its Python hold, the reference, and with its C hold),
+measured in the same run (medians).
 
     python benchmarks/rotors.py              # a Markdown table (about a minute)
     python benchmarks/rotors.py --repeat 5
@@ -26,8 +27,13 @@ import numpy as np
 
 import hierlin as hl
 from hierlin.quadload.flatness import reference_state
+from hierlin.sim.conditions import SampleAndHold
+from hierlin.sim.flight import run_held_compiled
+from hierlin.sim.measured import measured_controller
+from hierlin.sim.sampled import run_sampled
 
 T_END = 21.0
+KW = dict(norm_tol=1e-6, singular_margin=1e-6)
 
 
 def wall(fn, repeat):
@@ -46,28 +52,32 @@ def main():
     args = ap.parse_args()
     model = hl.QuadLoad()
     ref = hl.Saddle(7.0)
-    ctrl = hl.HierarchicalController(model, ref, backend="compiled")
+    law = hl.HierarchicalController(model, ref, backend="compiled")
     plant = hl.RotorQuadLoad()
+    ctrl = measured_controller(plant, law)  # as simulate hands it to the loops
     x0 = plant.extend_state(reference_state(ref, 0.0))
-    wind = hl.Aerodynamics(drone_cda=0.0, rotor_drag=0.0, wind=hl.Wind(mean=(1.0, 0.0, 0.0), turbulence=hl.Dryden(severity="light", seed=1,
-                                                                                    duration=T_END)))
+    wind = hl.Aerodynamics(drone_cda=0.0, rotor_drag=0.0, wind=hl.Wind(mean=(1.0, 0.0, 0.0), turbulence=hl.Dryden(
+        severity="light", seed=1, duration=T_END)))
+    loops = (("Python loop, Python hold (run_sampled(python_hold=True))",
+              lambda s: run_sampled(plant, ctrl, x0, T_END, s, python_hold=True, **KW)),
+             ("Python loop, C hold (run_sampled; simulate(integrator='python'))",
+              lambda s: run_sampled(plant, ctrl, x0, T_END, s, **KW)),
+             ("compiled flight (run_held_compiled; simulate's default)",
+              lambda s: run_held_compiled(plant, ctrl, x0, T_END, s, **KW)))
     rows = []
     for name, aero in (("rotors", None), ("rotors, load drag and Dryden wind", wind)):
-        hl.simulate(plant, ctrl, x0, 0.1, control_rate=100, aero=aero)  # the extension built and loaded
-        runs = {}
-        for integrator in ("python", "compiled"):
-            runs[integrator] = wall(lambda: hl.simulate(plant, ctrl, x0, T_END, control_rate=100, aero=aero,
-                                                        integrator=integrator), args.repeat)
-        (t_py, a), (t_c, b) = runs["python"], runs["compiled"]
-        assert a.status is b.status is hl.Status.COMPLETED, (a.message, b.message)
-        diff = float(np.abs(a.x - b.x).max())
-        rows.append((name, a.settings["integrator"], t_py, 1.0, diff))
-        rows.append((name, b.settings["integrator"], t_c, t_py / t_c, diff))
+        s = SampleAndHold(100.0, aero=aero)
+        hl.simulate(plant, law, x0, 0.1, sampling=s)  # the extensions built and loaded
+        runs = [(loop, *wall(lambda: fly(s), args.repeat)) for loop, fly in loops]
+        ref_t, ref_run = runs[0][1], runs[0][2]
+        for loop, t, run in runs:
+            assert run[3] is hl.Status.COMPLETED, run[4]
+            rows.append((name, loop, t, ref_t / t, float(np.abs(run[1] - ref_run[1]).max())))
     print(f"# Rotors in the compiled flight, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, numpy {np.__version__} (medians of {args.repeat}; shared, busy "
           "machine)\n")
     print(f"T = 7 saddle, {T_END:g} s at 100 Hz, hierarchical law, RotorQuadLoad (limits 1.5 x hover, tau 20 ms)\n")
-    print("| plant | loop (settings['integrator']) | wall s | speed-up | max state difference |")
+    print("| plant | loop | wall s | speed-up | max state difference to the Python hold |")
     print("|---|---|---:|---:|---:|")
     for name, loop, t, ratio, diff in rows:
         print(f"| {name} | {loop} | {t:.3f} | {ratio:,.0f}x | {diff:.1e} |")

@@ -13,6 +13,8 @@ saddle with rotors, benchmarks/rotors.py; 5e-13 to its stop at 6.19 s with rotor
 difference that still catches any different operation (a wrong branch of the
 saturation moves a thrust by 1e-3 N or more)."""
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -22,8 +24,10 @@ from hierlin.quadload.flatness import reference_state
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
 from hierlin.sim.events import Watch
 from hierlin.sim.flight import held_compiled_unavailable, plan_flight, run_held_compiled
+from hierlin.quadload.state import normalize_state
 from hierlin.sim.measured import measured_controller
-from hierlin.sim.sampled import run_sampled, total_forces
+from hierlin.sim.plant_hold import compiled_hold
+from hierlin.sim.sampled import hold_interval, held_rhs, run_sampled, total_forces
 from hierlin.vehicles.rotors import rotor_thrusts, saturate
 
 MODEL = hl.QuadLoad()
@@ -63,7 +67,7 @@ def assert_same_run(a, b, tol=TOL):
 
 def both(plant, ctrl, x0, t_end, sampling):
     ctrl = measured_controller(plant, ctrl)  # as simulate hands it to either loop
-    a = run_sampled(plant, ctrl, np.array(x0, dtype=float), t_end, sampling, **KW)
+    a = run_sampled(plant, ctrl, np.array(x0, dtype=float), t_end, sampling, python_hold=True, **KW)
     b = run_held_compiled(plant, ctrl, np.array(x0, dtype=float), t_end, sampling, **KW)
     assert_same_run(a, b)
     return a, b
@@ -207,6 +211,48 @@ def test_batched_flights_with_wind_are_the_single_flights(saddle):
         tension = MODEL.monitor_values(one[0], one[1], one[2][np.maximum(np.arange(len(one[0])) - 1, 0)],
                                        forces=(F_L, F_B))
         assert abs(res.min_tension[i] - tension.min()) <= 1e-12
+
+
+# ---------------------------------------------------------------- the Python loop's hold in C
+@pytest.mark.parametrize("plant", [hl.QuadLoad(), hl.RotorQuadLoad(limits=None), hl.RotorQuadLoad(),
+                                   hl.RotorQuadLoad(limits=hl.RotorLimits.from_hover(ratio=1.1, t_min=0.2))],
+                         ids=["quadload", "rotors", "rotor limits", "rotor limits, t_min"])
+@pytest.mark.parametrize("forces", ["aero", "disturbance", "both", "none"])
+def test_the_c_hold_of_rotors_and_drag_is_the_python_hold(plant, forces):
+    """The Python loop's hold (compiled_hold, for any controller) of a rotor plant and with drag
+    and wind: 60 random periods (states off the manifold's neighbourhood, thrusts, commands that
+    saturate, start times in and around the gust, spans, substeps) against hold_interval on the
+    Python right-hand side: equal to 1e-14 relative (measured 2e-16: the BLAS products)."""
+    rng = np.random.default_rng(zlib.crc32(f"{plant!r} {forces}".encode()))  # seeded per case
+    aero = AERO if forces in ("aero", "both") else None
+    dist = Disturbance(load=(0.1, 0, 0), random_load=0.1, random_hold=0.05, seed=3) \
+        if forces in ("disturbance", "both") else None
+    hold, rhs = compiled_hold(plant, dist, 2.0, aero), held_rhs(plant, dist, aero)
+    assert hold is not None
+    for _ in range(60):
+        x = normalize_state(np.concatenate([rng.normal(size=13), rng.normal(size=3), rng.normal(size=3)]))
+        if plant.state_dim == 23:
+            x = np.concatenate([x, rng.uniform(0.0, 1.2, 4)])
+        u = np.array([rng.uniform(0.0, 6.0), *rng.normal(0.0, 0.1, 3)])
+        t, span, n = rng.uniform(0.0, 1.5), rng.uniform(1e-3, 0.02), int(rng.integers(1, 8))
+        xc, ok = hold(x, u, t, span, n)
+        xp, ok_p = hold_interval(rhs, x, u, t, span / n, n)
+        assert ok and ok_p
+        assert np.abs(xc - xp).max() <= 1e-14 * max(1.0, np.abs(xp).max())
+
+
+def test_the_robust_law_on_rotors_in_wind_takes_the_c_hold():
+    """The robust law flies in the Python loop only; its hold of the rotor plant with drag and
+    wind is C: the same run as the Python hold's to 1e-9."""
+    model, ref = hl.QuadLoad(), hl.Saddle(12.0)
+    plant = hl.RotorQuadLoad()
+    x0 = _start(plant, ref)
+    s = SampleAndHold(100.0, aero=AERO)
+    ctrl = measured_controller(plant, hl.robust_controller(model, ref, 100.0))
+    a = run_sampled(plant, ctrl, x0, 1.0, s, python_hold=True, **KW)
+    b = run_sampled(plant, ctrl, x0, 1.0, s, **KW)
+    assert_same_run(a, b)
+    assert a[3] is hl.Status.COMPLETED
 
 
 # ---------------------------------------------------------------- what is still refused

@@ -246,9 +246,7 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     L = FLIGHT_LAYOUT
     kind = _plant_kind(plant, base)
     fc, table = plant_context(plant.params if kind != _OWN_SYSTEM else None, sampling.disturbance, t_end, n_x,
-                              aero=sampling.aero)
-    if kind == _ROTORS:
-        _pack_rotors(fc, plant)
+                              aero=sampling.aero, rotors=plant if kind == _ROTORS else None)
     dt = 1.0 / sampling.control_rate
     n_int = _n_periods(t_end, dt)
     fc[L["n_int"]], fc[L["dt"]], fc[L["t_end"]] = n_int, dt, t_end
@@ -277,17 +275,6 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
         fc[L["weights"]:L["weights"] + substeps + 1] = controller.weights
     return FlightPlan(plant=plant, controller=controller, x0=x0, t_end=float(t_end), sampling=sampling, fc=fc,
                       noise=noise, table=table, n_int=n_int, module=module, ctx=ctx, n_monitors=n_monitors)
-
-
-def _pack_rotors(fc, plant):
-    """The rotors of a RotorQuadLoad into the flight context: its allocation matrix and inverse
-    (the plant's own, :func:`hierlin.vehicles.rotors.allocation`), limits and motor constant."""
-    L = FLIGHT_LAYOUT
-    fc[L["alloc"]:L["alloc"] + 16] = plant._A.ravel()
-    fc[L["alloc_inv"]:L["alloc_inv"] + 16] = plant._Ai.ravel()
-    if plant.limits is not None:
-        fc[L["rotor_limits"]], fc[L["t_min"]], fc[L["t_max"]] = 1.0, plant.limits.t_min, plant.limits.t_max
-    fc[L["tau"]] = plant.tau
 
 
 def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G=None, *, norm_tol,

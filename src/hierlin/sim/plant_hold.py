@@ -38,7 +38,7 @@ def packed_params(P) -> np.ndarray:
     return np.concatenate([[P.m_B, P.m_L, P.l, P.g], J.ravel(), np.linalg.inv(J).ravel()])
 
 
-def plant_context(params, disturbance, t_end, n_x=STATE_DIM, *, aero=None):
+def plant_context(params, disturbance, t_end, n_x=STATE_DIM, *, aero=None, rotors=None):
     """A flight context (:data:`hierlin.codegen.abi.FLIGHT_LAYOUT`, ``n_x`` noise entries)
     holding the plant's part: the quad-load's parameters, the disturbance and the drag and
     wind, every other field zero; and the table of the random forces and the turbulence.
@@ -57,6 +57,9 @@ def plant_context(params, disturbance, t_end, n_x=STATE_DIM, *, aero=None):
         Drag and wind (:mod:`hierlin.vehicles.wind`); a Dryden turbulence's series
         (:meth:`~hierlin.vehicles.wind.Dryden.series`, three values a grid point) follows the
         random forces' rows in the table, from row ``turb_row`` on.
+    rotors : RotorQuadLoad, optional
+        Its rotors and motors (the allocation and its inverse, the limits, tau; the plant kind
+        2 of the flight context).
 
     Returns
     -------
@@ -90,7 +93,21 @@ def plant_context(params, disturbance, t_end, n_x=STATE_DIM, *, aero=None):
             fc[L["n_table"]] = n_rows
     if aero is not None:
         table = _pack_aero(fc, aero, t_end, table)
+    if rotors is not None:
+        _pack_rotors(fc, rotors)
     return fc, table
+
+
+def _pack_rotors(fc, plant):
+    """A RotorQuadLoad's rotors into the context: its allocation matrix and inverse (the plant's
+    own, :func:`hierlin.vehicles.rotors.allocation`), limits and motor constant."""
+    L = FLIGHT_LAYOUT
+    fc[L["plant"]] = 2.0
+    fc[L["alloc"]:L["alloc"] + 16] = plant._A.ravel()
+    fc[L["alloc_inv"]:L["alloc_inv"] + 16] = plant._Ai.ravel()
+    if plant.limits is not None:
+        fc[L["rotor_limits"]], fc[L["t_min"]], fc[L["t_max"]] = 1.0, plant.limits.t_min, plant.limits.t_max
+    fc[L["tau"]] = plant.tau
 
 
 def _pack_aero(fc, aero, t_end, table):
@@ -144,10 +161,11 @@ def table_rows(disturbance, t_end: float) -> int:
     return int(min(np.floor(t_end / d.random_hold), 1e18)) + 2
 
 
-def compiled_hold(plant, disturbance, t_end):
-    """The C hold of one run, or None where the Python hold must integrate: a plant that is not
-    a :class:`~hierlin.quadload.model.QuadLoad` (a subclass or a user's plant), or no hold
-    extension (no C compiler: :func:`hierlin.codegen.hold_kernel.hold_module`).
+def compiled_hold(plant, disturbance, t_end, aero=None):
+    """The C hold of one run, or None where the Python hold must integrate: a plant that is
+    neither a :class:`~hierlin.quadload.model.QuadLoad` nor a
+    :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad` of one (a subclass or a user's plant),
+    or no hold extension (no C compiler: :func:`hierlin.codegen.hold_kernel.hold_module`).
 
     Parameters
     ----------
@@ -157,6 +175,8 @@ def compiled_hold(plant, disturbance, t_end):
         The run's external forces.
     t_end : float
         The run's length in s.
+    aero : Aerodynamics, optional
+        The run's drag and wind.
 
     Returns
     -------
@@ -165,17 +185,21 @@ def compiled_hold(plant, disturbance, t_end):
         ``span / n_sub`` from ``t`` with ``u`` held, as ``hold_interval`` in
         :mod:`hierlin.sim.sampled` computes them (a new array; the inputs are not written).
     """
-    if type(plant) is not QuadLoad or table_rows(disturbance, t_end) > MAX_TABLE_ROWS:
+    from hierlin.vehicles.rotorcraft import RotorQuadLoad  # the vehicles import the conditions of hierlin.sim
+
+    rotors = type(plant) is RotorQuadLoad
+    if not (type(plant) is QuadLoad or rotors) or table_rows(disturbance, t_end) > MAX_TABLE_ROWS:
         return None
     module = hold_module()
     if module is None:
         return None
-    fc, table = plant_context(plant.params, disturbance, t_end)
+    fc, table = plant_context(plant.params, disturbance, t_end, aero=aero, rotors=plant if rotors else None)
+    n_x = 23 if rotors else STATE_DIM
     c_hold, completed, nonfinite = module.hold, int(FlightStatus.COMPLETED), int(FlightStatus.NONFINITE_STATE)
     empty, contiguous = np.empty, np.ascontiguousarray
 
     def hold(x, u, t, span, n_sub):
-        out = empty(STATE_DIM)
+        out = empty(n_x)
         code = c_hold(contiguous(x, dtype=float), contiguous(u, dtype=float), t, span, n_sub, fc, table, out)
         if code == completed:
             return out, True

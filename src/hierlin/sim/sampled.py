@@ -1,8 +1,9 @@
 """The sample-and-hold loop: the controller evaluated at control instants on the *measured*
 state (delay, seeded noise), its input limited and held over the control period, the plant
 integrated between instants by classical RK4 substeps (at most ``max_substep``; the held input
-makes the right-hand side smooth there), external forces added — in C for a QuadLoad plant
-(:mod:`hierlin.sim.plant_hold`, the same numbers), in Python otherwise; statuses from the shared
+makes the right-hand side smooth there), external forces and drag added — in C for a QuadLoad
+plant or a RotorQuadLoad of one (:mod:`hierlin.sim.plant_hold`, the same numbers), in Python
+otherwise; statuses from the shared
 :class:`~hierlin.sim.events.Watch` at every instant (located to one control period). The last
 period is cut at ``t_end``: a run never goes past it.
 """
@@ -168,8 +169,9 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
                 resume=None, python_hold=False):
     """Run the loop (see the module docstring).
 
-    The hold of a :class:`~hierlin.quadload.model.QuadLoad` plant runs in C
-    (:func:`hierlin.sim.plant_hold.compiled_hold`, the same numbers) where a C compiler is
+    The hold of a :class:`~hierlin.quadload.model.QuadLoad` plant or a
+    :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad` of one, with its forces, drag and wind,
+    runs in C (:func:`hierlin.sim.plant_hold.compiled_hold`, the same numbers) where a C compiler is
     available; ``python_hold=True`` keeps it in Python (the reference the C is tested against),
     as it always is for any other plant.
 
@@ -207,7 +209,7 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
             xm = plant.project(xm + std * rng.normal(size=std.size))
         return xm
 
-    c_hold = None if python_hold or aero is not None else compiled_hold(plant, dist, t_end)
+    c_hold = None if python_hold else compiled_hold(plant, dist, t_end, aero)
     max_substep = sampling.max_substep
 
     def advance(t, x, u, t_next):
