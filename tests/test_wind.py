@@ -11,7 +11,6 @@ import scipy.signal
 import hierlin as hl
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import reference_state
-from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.sampled import held_rhs
 from hierlin.vehicles.wind import SEVERITY_W20, dryden_autocorrelation, dryden_parameters, dryden_psd
 

@@ -75,7 +75,7 @@ def _plant_kind(plant, base):
     if type(plant) is QuadLoad and isinstance(model, QuadLoad):
         return _QUADLOAD
     if type(plant) is RotorQuadLoad:
-        return _ROTORS if type(plant.model) is QuadLoad and isinstance(model, QuadLoad) else None
+        return _ROTORS if isinstance(model, QuadLoad) else None  # its model is a QuadLoad (it checks)
     if model is not None:
         same = type(plant) is type(model) and getattr(plant, "params", None) == getattr(model, "params", None)
         return _OWN_SYSTEM if same else None
