@@ -32,6 +32,7 @@ from hierlin.sim.sampled import run_sampled, total_forces
 from hierlin.sim.slack import simulate_slack
 from hierlin.quadload.slack import SlackCableQuadLoad
 from hierlin.status import Status
+from hierlin.vehicles.rotorcraft import RotorQuadLoad
 from hierlin.vehicles.system import SystemPlant
 
 __all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
@@ -94,8 +95,9 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         Sample-and-hold (``sampling``): "auto" flies it in C (:mod:`hierlin.sim.flight`: the
         same statuses and samples as the Python RK4 loop, to rounding) wherever
         :func:`hierlin.sim.flight.held_compiled_unavailable` allows (a compiled linearizing
-        controller or a SampledDataController of one, on a QuadLoad of any parameters or the
-        controller's own system), "python" the Python loop, "compiled" refuses otherwise.
+        controller or a SampledDataController of one, on a QuadLoad of any parameters, a
+        RotorQuadLoad of one, or the controller's own system; with drag and wind too),
+        "python" the Python loop, "compiled" refuses otherwise.
         Continuous control: "auto" (default) the compiled loop where it can fly the case (a
         controller with a compiled kernel, a reference with a C form, the controller's own
         plant, DOP853; :func:`hierlin.sim.compiled.compiled_unavailable` says why not), else
@@ -107,7 +109,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         dense output of its steps) and statuses, an event handed to the SciPy loop from the
         step before it, which locates it as precisely as a SciPy run does.
     plant : {"ode", "mujoco"}
-        "mujoco" flies the quad-load in MuJoCo (optional extra) under sample-and-hold.
+        "mujoco" flies the quad-load in MuJoCo (optional extra) under sample-and-hold (a
+        RotorQuadLoad with its rotors as MuJoCo actuators, :mod:`hierlin.sim.mujoco`).
     norm_tol : float
         The run ends with ``Status.NORM_DRIFT`` when a constraint the plant declares (unit
         norms, orthogonality) is violated by more than this.
@@ -213,11 +216,14 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                       f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "
                       f"control_rate={law_rate:g}", RuntimeWarning, stacklevel=2)
     if hasattr(model, "controller_state"):  # the plant holds more than the controller reads
-        if plant == "mujoco" or integrator == "compiled":
+        if integrator == "compiled" and sampling is None:
             raise InvalidInputError(
-                f"{'plant=' + repr(plant) if plant == 'mujoco' else 'integrator=' + repr(integrator)} flies the "
-                f"19-state quad-load only; {type(model).__name__} has {model.state_dim} states (its controller "
-                "reads controller_state(x)): use integrator='python' (the default 'auto' picks it)")
+                f"integrator='compiled' without control_rate flies the 19-state quad-load only; "
+                f"{type(model).__name__} has {model.state_dim} states (its controller reads controller_state(x)): "
+                "pass control_rate= (the compiled sample-and-hold flight flies it) or integrator='python'")
+        if plant == "mujoco" and type(model) is not RotorQuadLoad:
+            raise InvalidInputError(f"plant='mujoco' flies the quad-load and the RotorQuadLoad; {type(model).__name__} "
+                                    f"has {model.state_dim} states: use plant='ode'")
         controller = measured_controller(model, controller)
     base = {"norm_tol": norm_tol, "t_end": t_end}
     if plant == "mujoco":
@@ -226,6 +232,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                     "got control_rate=None")
         if integrator == "compiled":
             raise InvalidInputError("plant='mujoco' is integrated by MuJoCo; integrator='compiled' does not apply")
+        unused = [name for name in ("delay", "limits", "noise", "disturbance", "aero")
+                  if getattr(sampling, name) not in (None, 0, 0.0)]
+        if unused:  # the MuJoCo loop holds the controller's input only: it would drop them silently
+            raise InvalidInputError(f"plant='mujoco' flies the held input only; {', '.join(unused)} "
+                                    "(sample-and-hold conditions) do not apply there: drop them, or fly them with "
+                                    "plant='ode'")
         mujoco = mujoco or MujocoOptions()
         T, X, U, status, message, t_stop, n_steps, n_rhs, version = run_mujoco(
             model, controller, x0, t_end, control_rate=sampling.control_rate, timestep=mujoco.timestep,
