@@ -19,6 +19,7 @@ from hierlin.codegen.hold_kernel import hold_module
 from hierlin.errors import HierlinError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.state import STATE_DIM
+from hierlin.vehicles.rotorcraft import RotorQuadLoad
 
 __all__ = ["packed_params", "plant_context", "compiled_hold"]
 
@@ -185,8 +186,6 @@ def compiled_hold(plant, disturbance, t_end, aero=None):
         ``span / n_sub`` from ``t`` with ``u`` held, as ``hold_interval`` in
         :mod:`hierlin.sim.sampled` computes them (a new array; the inputs are not written).
     """
-    from hierlin.vehicles.rotorcraft import RotorQuadLoad  # the vehicles import the conditions of hierlin.sim
-
     rotors = type(plant) is RotorQuadLoad
     if not (type(plant) is QuadLoad or rotors) or table_rows(disturbance, t_end) > MAX_TABLE_ROWS:
         return None
