@@ -17,6 +17,7 @@ import dataclasses
 import json
 import platform
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -34,9 +35,9 @@ SADDLE = hl.Saddle(7.0)
 VARIANTS = {"robust (integral)": {}, "robust + estimate": {"observer_bandwidth": 20.0}}
 
 
-def _controller(name, ref, rate):
+def _controller(name, ref, rate, delay=0.0):
     if name in VARIANTS:
-        return hl.robust_controller(MODEL, ref, rate, **VARIANTS[name])
+        return hl.robust_controller(MODEL, ref, rate, delay=delay, **VARIANTS[name])
     return make_controller(name, MODEL, ref, rate=rate)
 
 
@@ -60,10 +61,16 @@ def targets(names):
                           control_rate=100, disturbance=forces)
         hover = hl.simulate(MODEL, _controller(name, hl.Hover(), 100.0), hl.hover_state([0.0, 0.0, 0.0]), 30.0,
                             control_rate=100, disturbance=Disturbance(load=(0.05, 0.0, 0.0)))
-        rows.append((name, _err(nominal, 14.0), _err(mis, 14.0), _err(hover, 25.0), f"{wall:.2f} s"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the robust law is built for the delay; the others cannot be
+            late = hl.simulate(MODEL, _controller(name, SADDLE, 100.0, delay=0.02), hl.paper_initial_state(), 21.0,
+                               control_rate=100, delay=0.02)
+        rows.append((name, _err(nominal, 14.0), _err(mis, 14.0), _err(hover, 25.0), _err(late, 14.0),
+                     f"{wall:.2f} s"))
     print("| controller | saddle from eq. 18: last period | + mismatch (m_L x1.3, l x1.1, J x1.2, "
-          "0.1 N drone, 0.05 N load) | hover, 0.05 N push: offset after 25 s | wall time of the 21 s flight |")
-    print("|---|---|---|---|---|")
+          "0.1 N drone, 0.05 N load) | hover, 0.05 N push: offset after 25 s | saddle, 20 ms measurement delay "
+          "| wall time of the 21 s flight |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         print("| " + " | ".join(r) + " |")
 
@@ -101,18 +108,21 @@ MC_SPEC = dict(period=7.0, t_end=21.0, rate=100.0, settle=14.0, position=0.1, sw
                m_L=0.15, l=0.05, inertia=0.1, noise_position=0.002, noise_attitude=0.001, force=0.02)
 
 
-def mc(n, kinds, workers):
+def mc(n, kinds, workers, turbulence=None):
+    spec = dict(MC_SPEC, **({"force": 0.0, "turbulence": turbulence} if turbulence else {}))
     print("| controller | flights | completed | median last-period max error | 90th percentile | wall time |")
     print("|---|---|---|---|---|---|")
-    for kind in kinds:
+    for name in kinds:
+        kind, options = ("robust", {"observer_bandwidth": 20.0}) if name == "robust + estimate" else (name, {})
         t0 = time.perf_counter()
-        rows = monte_carlo(MonteCarloSpec(controller=kind, **MC_SPEC), n, seed=1, workers=workers)
+        rows = monte_carlo(MonteCarloSpec(controller=kind, controller_options=options, **spec), n, seed=1,
+                           workers=workers)
         wall = time.perf_counter() - t0
         errs = np.array([r["max_error_m"] for r in rows if r["status"] == "completed"])
         med = f"{np.median(errs):.3g} m" if errs.size else "—"
         p90 = f"{np.percentile(errs, 90):.3g} m" if errs.size else "—"
-        print(f"| {kind} | {n} | {errs.size / n:.1%} | {med} | {p90} | {wall:.0f} s |")
-    print(f"(spec: {json.dumps(MC_SPEC)}; Gaussian draws, seed 1)")
+        print(f"| {name} | {n} | {errs.size / n:.1%} | {med} | {p90} | {wall:.0f} s |")
+    print(f"(spec: {json.dumps(spec)}; Gaussian draws, seed 1)")
 
 
 def main(argv=None):
@@ -120,6 +130,10 @@ def main(argv=None):
     ap.add_argument("--only", choices=("targets", "grid", "mc"), default=None)
     ap.add_argument("--mc", type=int, default=0, metavar="N", help="Monte Carlo flights per controller (0: none)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--turbulence", choices=("light", "moderate", "severe"), default=None,
+                    help="Monte Carlo: Dryden gusts (with drag) in place of the stepping random force")
+    ap.add_argument("--estimate", action="store_true",
+                    help="Monte Carlo: also the robust law with the estimate (observer_bandwidth=20)")
     args = ap.parse_args(argv)
     print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}, "
           f"hierlin {hl.__version__}\n")
@@ -131,7 +145,8 @@ def main(argv=None):
         grid(names, args.workers)
         print()
     if args.only == "mc" or args.mc:
-        mc(args.mc or 100, ["robust", "geometric"], args.workers)
+        mc(args.mc or 100, ["robust"] + (["robust + estimate"] if args.estimate else []) + ["geometric"],
+           args.workers, args.turbulence)
 
 
 if __name__ == "__main__":

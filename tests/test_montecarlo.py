@@ -1,6 +1,8 @@
 import numpy as np
 import pytest
 
+from hierlin.errors import InvalidInputError
+
 from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
 
 SPEC = MonteCarloSpec(controller="sampled-data", t_end=2.0, rate=100.0, settle=1.0,
@@ -132,3 +134,28 @@ def test_a_row_does_not_depend_on_its_batch_nor_on_the_loop():
     # the seeds: SeedSequence(seed, spawn_key=(i,)) is the i-th child the old spawn gave
     assert mc._child(9, 3).generate_state(4).tolist() == \
         np.random.SeedSequence(9).spawn(4)[3].generate_state(4).tolist()
+
+
+def test_turbulence_and_controller_options():
+    """Dryden gusts per sample (a seed drawn after every other quantity: the other draws are the
+    same as without), the robust law's options carried to every worker as plain data; bad
+    values refused by name."""
+    from hierlin.studies.montecarlo import MonteCarloSpec, _child, _setup, draw_sample, run_samples
+    import dataclasses as dc
+    base = MonteCarloSpec(controller="robust", t_end=1.0, rate=100.0, settle=0.5)
+    gust = dc.replace(base, turbulence="light", controller_options={"observer_bandwidth": 20.0})
+    a, b = draw_sample(base, _child(3, 0)), draw_sample(gust, _child(3, 0))
+    assert a == b and "turbulence_seed" in a
+    assert _setup(base, 0, 3)[3].aero is None
+    aero = _setup(gust, 0, 3)[3].aero
+    assert aero.wind.turbulence.seed == a["turbulence_seed"] and aero.wind.turbulence.severity == "light"
+    rows = run_samples(dc.asdict(gust), [0, 1], 3)
+    assert [r["status"] for r in rows] == ["completed", "completed"]
+    calm = run_samples(dc.asdict(dc.replace(gust, turbulence=None)), [0], 3)
+    assert calm[0]["max_error_m"] != rows[0]["max_error_m"]
+    with pytest.raises(InvalidInputError, match="severity"):
+        dc.replace(base, turbulence="gale")
+    with pytest.raises(InvalidInputError, match="not options of the 'robust'"):
+        dc.replace(base, controller_options={"observer_bandwith": 20.0})
+    with pytest.raises(InvalidInputError, match="plain data"):
+        dc.replace(base, controller_options={"limits": object()})

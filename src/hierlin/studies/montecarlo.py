@@ -116,6 +116,9 @@ class MonteCarloSpec:
         samples as before.
     settle : float
         Errors are measured for t >= settle (s).
+    controller_options : dict, optional
+        Keyword options of the controller kind (:func:`~hierlin.studies.factories.make_controller`),
+        plain data, e.g. ``{"observer_bandwidth": 20.0}`` for ``"robust"``.
     """
 
     controller: str = "sampled-data"
@@ -133,6 +136,7 @@ class MonteCarloSpec:
     force: float = 0.0
     turbulence: str | None = None
     settle: float = 7.0
+    controller_options: dict | None = None
     reference: dict | None = None
 
     def __post_init__(self):
@@ -149,6 +153,19 @@ class MonteCarloSpec:
         for name in ("period", "t_end", "rate"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
+        if self.controller_options is not None:
+            if not isinstance(self.controller_options, dict):
+                raise InvalidInputError(f"controller_options must be a dict of the controller's keyword options; "
+                                        f"got controller_options = {self.controller_options!r}")
+            try:
+                json.dumps(self.controller_options)
+            except (TypeError, ValueError):
+                raise InvalidInputError(f"controller_options must be plain data (numbers, strings, lists): each "
+                                        f"worker rebuilds the controller from it; got {self.controller_options!r}") from None
+            unknown = sorted(set(self.controller_options) - set(controller_kind(self.controller).options))
+            if unknown:
+                raise InvalidInputError(f"controller_options {unknown} are not options of the {self.controller!r} "
+                                        f"controller; it takes {list(controller_kind(self.controller).options)}")
         check_held_work(SampleAndHold(self.rate), self.t_end, what="each sample's flight")
         if self.turbulence is not None:
             Dryden(severity=self.turbulence, duration=self.t_end + 1.0)  # a bad severity is refused by name
@@ -231,13 +248,14 @@ def _reference(key, period):
 
 
 @functools.lru_cache(maxsize=4)
-def _controller(kind: str, period: float, rate: float, reference_key=None):
+def _controller(kind: str, period: float, rate: float, reference_key=None, options_key=None):
     """(model, reference, controller) of a spec, made once per process (the LQR design and the
     kernel's loading cost ~0.1 s, more than flying a chunk of samples); the controllers are
     reset by every run (a stateful one, the robust law, starts each flight afresh)."""
     model = QuadLoad(QuadLoadParams())
     ref = _reference(reference_key, period)
-    return model, ref, make_controller(kind, model, ref, rate=rate)
+    options = {} if options_key is None else json.loads(options_key)
+    return model, ref, make_controller(kind, model, ref, rate=rate, **options)
 
 
 def run_samples(spec_dict: dict, indices, entropy: int, nthreads: int | None = None) -> list:
@@ -264,7 +282,9 @@ def run_samples(spec_dict: dict, indices, entropy: int, nthreads: int | None = N
         The rows, in the order of ``indices``.
     """
     spec = MonteCarloSpec(**spec_dict)
-    model, ref, ctrl = _controller(spec.controller, spec.period, spec.rate, _reference_key(spec))
+    model, ref, ctrl = _controller(spec.controller, spec.period, spec.rate, _reference_key(spec),
+                                   None if spec.controller_options is None
+                                   else json.dumps(spec.controller_options, sort_keys=True))
     setups = [_setup(spec, int(i), entropy) for i in indices]
     if not setups:
         return []
