@@ -484,12 +484,12 @@ class RobustController:
         tau = t - m * self.period if self._n >= m else self._t0   # when the measurement was taken
         y = np.asarray(x, dtype=float)
         yf, prior = self._filtered(tau, y)
+        R = reference_jet(self.reference, t, self._ref_order)
         if self._alpha > 0.0:
-            self._estimate(tau, yf, prior)
+            self._estimate(tau, yf, prior, R if tau == t else reference_jet(self.reference, tau, self._ref_order))
         x, ok = self._propagate(yf, tau, t)
         if not ok:
             x = yf
-        R = reference_jet(self.reference, t, self._ref_order)
         h = self._outputs(R, x)
         if dt is not None and self.design.integral:
             kept = self._update_modes(h)
@@ -505,10 +505,10 @@ class RobustController:
         self._h_prev, self._t_prev, self._x_used = h, t, yf
         return u
 
-    def _estimate(self, tau, yf, prior):
+    def _estimate(self, tau, yf, prior, R):
         """Update the estimates from the measurement yf (taken at tau) against its prediction
         from the one ``observer_window`` measurements back (``prior``: the prediction from the
-        last one, reused when the window is 1)."""
+        last one, reused when the window is 1; R: the reference jet at tau)."""
         if len(self._meas) < self.observer_window:  # a short horizon amplifies measurement noise: wait
             return
         ta, ya, c_then = self._meas[0]
@@ -521,7 +521,6 @@ class RobustController:
             x_pred, ok = self._propagate(ya, ta, tau)
             if not ok:
                 return
-        R = reference_jet(self.reference, tau, self._ref_order)
         X = np.stack([yf, x_pred])
         refs = self._layer1(np.broadcast_to(R, (2,) + R.shape), X, self._z, self._on, self._c)
         _, XI = self._kernel(tau, X, refs, want_xi=True)   # layer 2's shifts leave xi as it is
@@ -549,10 +548,13 @@ class RobustController:
         pos = xp[7:10] + hT * (y[10:13] - xp[10:13])
         x[7:10] = pos + k * (y[7:10] - pos)
         a, b = xp[0:4], 0.5 * hT * (y[4:7] - xp[4:7])  # q (x) [1, theta / 2], theta in the body frame
-        q = np.array([a[0] - a[1:] @ b, *(a[0] * b + a[1:] + np.cross(a[1:], b))])
+        v = a[1:]
+        q = np.array([a[0] - v @ b, a[0] * b[0] + v[0] + v[1] * b[2] - v[2] * b[1],
+                      a[0] * b[1] + v[1] + v[2] * b[0] - v[0] * b[2], a[0] * b[2] + v[2] + v[0] * b[1] - v[1] * b[0]])
         q = (1.0 - k) * q + k * math.copysign(1.0, q @ y[0:4]) * y[0:4]
         x[0:4] = q / np.linalg.norm(q)
-        pp = xp[13:16] + hT * np.cross(y[16:19] - xp[16:19], xp[13:16])
+        w, pq = y[16:19] - xp[16:19], xp[13:16]
+        pp = pq + hT * np.array([w[1] * pq[2] - w[2] * pq[1], w[2] * pq[0] - w[0] * pq[2], w[0] * pq[1] - w[1] * pq[0]])
         pp = (1.0 - k) * pp + k * y[13:16]
         pp /= np.linalg.norm(pp)
         x[13:16] = pp
@@ -658,8 +660,16 @@ def _defects(e, T):
     largest gains."""
     out = np.zeros(16)
     for o, r in zip(_OFFSET, _DEGREE):
-        out[o + 1:o + r] = scipy.linalg.solve_triangular(_phi(r, T)[1:, 1:], e[o + 1:o + r])
+        out[o + 1:o + r] = _phi_inverse(r, T) @ e[o + 1:o + r]
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _phi_inverse(r, T):
+    """The inverse of Phi[1:, 1:] (upper triangular, by back substitution; cached per (r, T))."""
+    inv = scipy.linalg.solve_triangular(_phi(r, T)[1:, 1:], np.eye(r - 1))
+    inv.flags.writeable = False
+    return inv
 
 
 @functools.lru_cache(maxsize=64)
