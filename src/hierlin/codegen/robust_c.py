@@ -1,0 +1,278 @@
+"""The C99 export of the robust hierarchical law (:func:`export_robust_c99`): the sampled-data
+step of :class:`~hierlin.control.robust.RobustController` as dependency-free C99 with its state
+in a caller-owned struct.
+
+The law is the compiled kernel of the paper's law called with shifted reference jets
+(docs/robust.md), so the export is the static export's kernel and reference
+(:func:`~hierlin.codegen.c_kernel.kernel_source`, :func:`~hierlin.codegen.c_kernel.reference_c_source`),
+the quad-load plant generated from the model's one owner of the equations
+(:func:`~hierlin.codegen.c_kernel.quadload_plant_c_source`) for the prediction's RK4 hold, the
+design's constants, and ``robust.c`` (package data): ``RobustController.control_unchecked``
+written out in C, step for step.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from hierlin._util import write_text_atomic
+from hierlin._version import __version__
+from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
+from hierlin.codegen.c_kernel import kernel_spec, kernel_source, quadload_plant_c_source, reference_c_source
+from hierlin.control.baselines import simpson_weights
+from hierlin.errors import HierlinError, InvalidInputError
+from hierlin.quadload.model import QuadLoad
+from hierlin.sim.plant_hold import packed_params
+
+__all__ = ["export_robust_c99", "NOT_INCREASING"]
+
+_C_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_TEMP_DEF = re.compile(r"^\s*const double (t\d+) = ")
+_TEMP_USE = re.compile(r"\b(t\d+)\b")
+
+#: The step's return code for an instant that is not after the last one (the Python law raises
+#: InvalidInputError there); -2 is the kernel ABI's NO_REFERENCE, which no export returns.
+NOT_INCREASING = -3
+
+
+def robust_template() -> str:
+    """``robust.c`` (package data): the step, with its @N@ / @NAME@ placeholders."""
+    return resources.files("hierlin.codegen").joinpath("robust.c").read_text(encoding="utf-8")
+
+
+def _num(v) -> str:
+    v = float(v)
+    if math.isnan(v):
+        raise InvalidInputError("a constant of the robust law is NaN; the law cannot be exported")
+    if math.isinf(v):
+        return "INFINITY" if v > 0 else "(-INFINITY)"
+    return repr(v)
+
+
+def _array(name: str, values, shape=None) -> str:
+    a = np.asarray(values, dtype=float)
+    if a.ndim <= 1:
+        return f"static const double {name}[{max(1, a.size)}] = {{{', '.join(_num(v) for v in a.ravel()) or '0.0'}}};"
+    rows = ", ".join("{" + ", ".join(_num(v) for v in row) + "}" for row in a)
+    return f"static const double {name}[{a.shape[0]}][{a.shape[1]}] = {{{rows}}};"
+
+
+def _plant_source() -> str:
+    """``hl_quadload`` alone (the forced variant would be an unused static function)."""
+    text = quadload_plant_c_source()
+    lines = text[:text.index("static void hl_quadload_forced(")].splitlines()
+    # the traced plant computes some temporaries only the forced variant reads: drop the dead
+    # ones (an unused variable is an error under -Wall -Werror), the rest is untouched
+    while True:
+        defined = {m.group(1): i for i, ln in enumerate(lines) if (m := _TEMP_DEF.match(ln))}
+        used = set(_TEMP_USE.findall("\n".join(_TEMP_DEF.sub("", ln) for ln in lines)))
+        dead = [i for name, i in defined.items() if name not in used]
+        if not dead:
+            return "\n".join(lines) + "\n"
+        lines = [ln for i, ln in enumerate(lines) if i not in set(dead)]
+
+
+def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
+    """Write ``{name}.c`` and ``{name}.h``: the robust law's sampled-data step as dependency-free
+    C99 (only <math.h>; no allocation, no globals, reentrant) with its state in a caller-owned
+    struct::
+
+        struct {name}_robust_state s;
+        {name}_robust_reset(&s);                       /* before a run */
+        rc = {name}_robust_step(&s, t, x, u);          /* once per control instant */
+
+    ``{name}_robust_step`` does what :meth:`RobustController.control_unchecked` does at the
+    control instant t with the measured state x (the measurement filter, the prediction
+    through the measurement delay, the estimate with its window and corrections, the integral
+    action with its window and hysteresis, the Simpson average over the predicted period with
+    the loop's limits): same protocol (instants in increasing time at the law's rate; an
+    instant not one period after the last restarts the filter's, the estimate's and the delay's
+    history), same u (to rounding: ``tests/test_robust_c99.py``). The sizes are fixed at export
+    (the estimate's window and the delay's input history are arrays in the struct).
+
+    Return codes (macros ``{NAME}_...`` in the header): 0, u written; -1 t or x not finite
+    (nothing changed); ``{NAME}_NOT_INCREASING`` (-3) t not after the last instant (nothing
+    changed); l + 1 layer l singular, 100 + l a non-finite value in layer l, 102 u not finite,
+    93 an input beyond the paper law's bound — the kernel's codes as the static export
+    (:func:`~hierlin.codegen.c_kernel.export_c99`) returns them, where the Python law raises
+    SingularStateError; u is then left untouched and the state is not usable (reset it).
+
+    Parameters
+    ----------
+    law : RobustController
+        The law (:func:`hierlin.robust_controller`); its model must be a
+        :class:`~hierlin.quadload.model.QuadLoad` (the prediction is the quad-load's C) and its
+        reference must have a C form.
+    folder : str or Path
+        Where the two files are written (created if missing).
+    name : str
+        Base name of the files and prefix of the C names: a C identifier.
+
+    Returns
+    -------
+    (Path, Path)
+        The ``.c`` and ``.h`` files.
+    """
+    from hierlin.control.robust import RobustController
+
+    if not isinstance(law, RobustController):
+        raise InvalidInputError(f"law must be a RobustController (hl.robust_controller(...)); got {type(law).__name__} "
+                                "(the static paper law: hierlin.codegen.c_kernel.export_c99)")
+    if not isinstance(name, str) or not _C_NAME.fullmatch(name):
+        raise InvalidInputError(f"name must be a C identifier (letters, digits, _; not starting with a digit); "
+                                f"got {name!r}")
+    if type(law.model) is not QuadLoad:
+        raise InvalidInputError(f"the robust law's C predicts with the quad-load's C; its model is a "
+                                f"{type(law.model).__name__} (build the law on a hl.QuadLoad)")
+    ctrl = law.controller
+    form = ctrl.reference.c_form()
+    if form is None:
+        raise InvalidInputError(
+            f"the C99 export generates the reference in; {type(ctrl.reference).__name__} has no C form "
+            "(Reference.c_form() returns None; the shipped references Saddle, Hover, Circle, FigureEight, "
+            "Step and Waypoints have one)")
+    kind, rp = form
+    spec = kernel_spec(ctrl.linearization, ctrl._law, ctrl._periodic,
+                       tuple(int(v.shape[0]) - 1 for v in ctrl._vjet), ctrl.reference_order)
+    if spec.n_states != 19 or spec.n_inputs != 4 or spec.n_xi != 16 or len(spec.layers) != 2:
+        raise InvalidInputError("the robust law's export expects the quad-load's kernel (19 states, 4 inputs, "
+                                f"16 chain entries, 2 layers); got {spec.n_states}, {spec.n_inputs}, {spec.n_xi}, "
+                                f"{len(spec.layers)}")
+    K = int(spec.ref_order)
+    n_jet = int(law._P1.shape[0])
+    if K < 6 or n_jet + 2 > K + 1:
+        raise InvalidInputError(f"the reference jet of order {K} cannot hold layer 1's shifts ({n_jet} rows from "
+                                "the 2nd derivative) and layer 2's (the 6th)")
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
+                                "pass a folder that can be") from None
+    d = law.design
+    P, F = ctrl._packed_gains()
+    bound = ctrl.input_bound
+    umax = [math.inf] * 4 if bound is None else [min(float(b), 1e300) for b in bound]
+    W, M = law.observer_window, d.delay_periods
+    hist = W + M + 2
+    n_points = law.substeps + 1
+    lim = law.limits
+    cb = float(d.correction_bandwidth)
+    NAME = name.upper()
+    flags = {
+        "RB_INTEGRAL": int(d.integral), "RB_ESTIMATE": int(law._alpha > 0.0), "RB_CORRECT": int(d.correct),
+        "RB_FILTER": int(law._kappa != 0.0), "RB_AVERAGE": int(d.average), "RB_HAS_LIMITS": int(lim is not None),
+        "RB_NEEDS_XI": int(law._needs_xi), "RB_CORRECTION_INF": int(math.isinf(cb)),
+    }
+    consts = [
+        f"#define RB_W {W}", f"#define RB_HIST {hist}", f"#define RB_DELAY {M}", f"#define RB_K {K}",
+        f"#define RB_NREF {4 * (K + 1)}", f"#define RB_NJET {n_jet}", f"#define RB_SUBSTEPS {law.substeps}",
+        f"#define RB_NPOINTS {n_points}", f"#define RB_PASSES {law.passes}", f"#define RB_REF_KIND {int(kind)}",
+        f"#define RB_INPUT_BOUND {int(KernelStatus.INPUT_BOUND)}",
+        *(f"#define {k} {v}" for k, v in flags.items()),
+        f"#define RB_T ({law.period!r})               /* the period 1 / rate, s */",
+        f"#define RB_MAX_SUBSTEP ({law._max_substep!r})  /* the hold's RK4 step, s */",
+        f"#define RB_ALPHA ({law._alpha!r})  /* 1 - exp(-observer_bandwidth T) */",
+        f"#define RB_KAPPA ({law._kappa!r})  /* 1 - exp(-measurement_filter T) */",
+        f"#define RB_CORRECTION_BANDWIDTH ({_num(cb if math.isfinite(cb) else 0.0)})",
+        f"#define RB_TWO_PI ({2.0 * math.pi!r})",
+        f"#define RB_F_MIN ({_num(lim.f_min if lim else 0.0)})",
+        f"#define RB_F_MAX ({_num(lim.f_max if lim else 0.0)})",
+        *([_array("RB_M_MAX", lim.M_max)] if lim is not None else []),
+        _array("RB_RP", rp), _array("RB_P", P), _array("RB_F", F), _array("RB_UMAX", umax),
+        _array("RB_PP", packed_params(law.model.params)),
+        _array("RB_P1", law._P1), _array("RB_G1", law._G1), _array("RB_KZ", law._kz),
+        _array("RB_KC", law._Kc), _array("RB_FC", law._Fc), _array("RB_DK", law._dK),
+        _array("RB_WINDOW", law._window), _array("RB_SIMPSON", simpson_weights(law.substeps)),
+    ]
+    if len(packed_params(law.model.params)) != FLIGHT_N_PARAMS:
+        raise HierlinError("the quad-load's packed parameters do not match the flight ABI")
+    header = f"""/* {name}.h — generated by hierlin {__version__}: the robust hierarchical law
+ * (hl.robust_controller) of the quad-load, reference {type(ctrl.reference).__name__}, at {d.rate:g} Hz;
+ * gains, reference, model and options baked in. SI units.
+ *
+ * State x[19]: q (4, scalar first, body->world), Omega_B (3, body), x_L (3), v_L (3),
+ *   p (3, unit, drone->load), omega (3, (p, omega) = 0); u[4] = f [N], M1, M2, M3 [N m] (body).
+ *
+ * Options: integral {d.integral} (window {', '.join(f'{w:g}' for w in d.integral_window)}),
+ *   observer_bandwidth {d.observer_bandwidth}, observer_window {W}, correct {d.correct},
+ *   correction_bandwidth {cb:g}, measurement_filter {d.measurement_filter}, delay {M} periods,
+ *   average {d.average} ({law.substeps} substeps, {law.passes} passes), limits {lim!r},
+ *   max_substep {law._max_substep:g} s.
+ *
+ * Protocol: {name}_robust_reset(&s) before a run, then {name}_robust_step(&s, t, x, u) once per
+ * control instant in increasing time, every 1/{d.rate:g} s; x is the measurement the loop has at t
+ * (with the delay, the state {M} periods before). An instant not one period after the last one
+ * restarts the filter, the estimate's window and the delay's history (the integral takes the
+ * gap whole), as the Python law does. No allocation, no globals, reentrant: one struct per law.
+ *
+ * Return codes of {name}_robust_step (u is written only when 0 is returned):
+ *       0  success
+ *      -1  t or an entry of x is NaN or Inf (the state is unchanged)
+ *      -3  t is not after the last instant (the state is unchanged; reset before a new run)
+ *   l + 1  the decoupling matrix of layer l (0-based) is singular
+ * 100 + l  a denominator of layer l vanishes; 102: u is not finite
+ *      93  an input beyond the paper law's bound (a state at a singular condition)
+ * After a code > 0 the state is part-way through the step: reset it before going on. */
+#ifndef {NAME}_H
+#define {NAME}_H
+#ifdef __cplusplus
+extern "C" {{
+#endif
+#define {NAME}_OK 0
+#define {NAME}_BAD_INPUT ({int(KernelStatus.NONFINITE_STATE)})
+#define {NAME}_NOT_INCREASING ({NOT_INCREASING})
+#define {NAME}_SINGULAR_LAYER(l) ({int(KernelStatus.SINGULAR_LAYER)} + (l))
+#define {NAME}_NONFINITE_LAYER(l) ({int(KernelStatus.NONFINITE_LAYER)} + (l))
+#define {NAME}_NONFINITE_U {int(KernelStatus.NONFINITE_LAYER) + 2}
+#define {NAME}_INPUT_BOUND {int(KernelStatus.INPUT_BOUND)}
+#define {NAME}_ROBUST_WINDOW {W}      /* observer_window: the measurements the estimate keeps */
+#define {NAME}_ROBUST_HISTORY {hist}     /* the held inputs the predictions need */
+/* The law's state (RobustController.state): read it, never write it; reset with {name}_robust_reset. */
+struct {name}_robust_state {{
+    double z[4];            /* the integrals of h1..h4 (m s, rad s) */
+    int integrating[4];     /* which chains integrate (window and hysteresis) */
+    double d_hat[4];        /* the estimates of the chains' inputs */
+    double c_hat[16];       /* the corrections of the chain entries (the kernel's xi layout) */
+    double dc[16];          /* the filtered rates of change of the corrections */
+    double h_prev[4];       /* h at the last instant */
+    double x_filtered[19];  /* the measurement the law used at the last instant (filtered) */
+    double dets[2];         /* beta1 and det beta2 of the law at the last instant's state */
+    double t_prev, t0;      /* the last instant; the first of the present run of periods */
+    long n_updates, n, gaps;
+    int started;
+    int n_meas, meas_first;  /* the measurements: a ring of {W} */
+    double meas_t[{W}], meas_y[{W}][19], meas_c[{W}][16];
+    int n_inputs, inputs_first;  /* the held inputs: a ring of {hist} */
+    double input_t[{hist}], input_u[{hist}][4];
+}};
+void {name}_robust_reset(struct {name}_robust_state *s);
+int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[19], double u[4]);
+#ifdef __cplusplus
+}}
+#endif
+#endif
+"""
+    body = "\n".join([
+        f"/* {name}.c — generated by hierlin {__version__}; C99, depends on <math.h> only. */",
+        "#include <math.h>",
+        f'#include "{name}.h"',
+        reference_c_source(name),
+        kernel_source(spec, prefix=name),
+        _plant_source(),
+        *consts,
+        robust_template().replace("@NAME@", NAME).replace("@N@", name),
+    ])
+    c_path, h_path = folder / f"{name}.c", folder / f"{name}.h"
+    for path, text in ((h_path, header), (c_path, body)):
+        try:
+            write_text_atomic(path, text)
+        except OSError as exc:
+            raise HierlinError(f"writing {path} failed ({exc.strerror or exc}); free space there or pass "
+                               "another folder") from None
+    return c_path, h_path
