@@ -29,6 +29,7 @@ from hierlin._util import (check_output_dir, check_output_file, progress_ticker,
                            write_json_atomic)
 from hierlin._version import __version__
 from hierlin.codegen.c_kernel import export_c99
+from hierlin.codegen.robust_c import export_robust_c99
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.errors import HierlinError, InvalidInputError, PlausibilityWarning
 from hierlin.quadload.model import QuadLoad
@@ -192,9 +193,20 @@ def _cmd_codegen(args) -> int:
     elif args.period is not None and args.hover is not None:
         raise HierlinError("--period is the saddle's and --hover a hover reference: pass one of them")
     with progress_ticker(not args.quiet, "hierlin codegen: building the controller and writing C99"):
-        if args.scenario is not None:
-            ctrl = load_scenario(args.scenario).hierarchical_controller(backend="python",
-                                                                         purpose="codegen writes the hierarchical law")
+        scenario = None if args.scenario is None else load_scenario(args.scenario)
+        if scenario is not None and scenario.controller_kind == "robust":
+            # the law `hierlin simulate FILE` flies: the file's vehicle, reference, rate and options
+            # (the file is refused without [plant] control_rate when it is loaded)
+            law = scenario.controller(QuadLoad(scenario.params()), scenario.reference())
+            c_path, h_path = export_robust_c99(law, out)
+            print(f"struct hierlin_robust_state, hierlin_robust_reset(state) and int hierlin_robust_step(state, "
+                  f"double t, const double x[19], double u[4]) for the robust law at {law.rate:g} Hz on "
+                  f"{law.reference!r}; return codes in {h_path.name}")
+            _print_files([c_path, h_path])
+            return 0
+        if scenario is not None:
+            ctrl = scenario.hierarchical_controller(backend="python",
+                                                    purpose="codegen writes the hierarchical law or the robust law")
         else:
             ref = (make_reference("saddle", period=7.0 if args.period is None else args.period) if args.hover is None
                    else make_reference("hover", position=args.hover))
@@ -603,7 +615,9 @@ def _parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_reproduce)
     c = command("codegen")
     c.add_argument("scenario", nargs="?", default=None, metavar="FILE.toml",
-                   help="a scenario file: its reference, vehicle and hierarchical gains (default: the saddle)")
+                   help="a scenario file: its reference, vehicle and hierarchical gains; with [controller] kind = "
+                        "\"robust\": the robust law at its [plant] control_rate, its state in a struct "
+                        "(default: the saddle)")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder")
     c.add_argument("--period", type=float, default=None, metavar="T", help="saddle period T in s (default: 7)")
     c.add_argument("--hover", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),

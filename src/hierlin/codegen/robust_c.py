@@ -188,7 +188,8 @@ def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
         _array("RB_PP", packed_params(law.model.params)),
         _array("RB_P1", law._P1), _array("RB_G1", law._G1), _array("RB_KZ", law._kz),
         _array("RB_KC", law._Kc), _array("RB_FC", law._Fc), _array("RB_DK", law._dK),
-        _array("RB_WINDOW", law._window), _array("RB_SIMPSON", simpson_weights(law.substeps)),
+        *([_array("RB_WINDOW", law._window)] if d.integral else []),
+        *([_array("RB_SIMPSON", simpson_weights(law.substeps))] if d.average else []),
     ]
     if len(packed_params(law.model.params)) != FLIGHT_N_PARAMS:
         raise HierlinError("the quad-load's packed parameters do not match the flight ABI")
