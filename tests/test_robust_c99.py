@@ -1,0 +1,298 @@
+"""The C99 export of the robust law (hierlin.codegen.robust_c.export_robust_c99) against
+RobustController.control_unchecked.
+
+The C is compiled with the system compiler into a shared library (the export plus a
+two-line harness that reports the struct's size) and stepped, through ctypes, with the very
+measurements the Python law got in a sample-and-hold flight: the T = 7 saddle from eq. (18) at
+100 Hz, a plant with a 30 % heavier load than the model (the integral and the estimate work),
+seeded measurement noise (the filter works) and two periods of measurement delay (the
+prediction through it works).
+
+Tolerance. The C performs the Python law's operations in its order where the law writes them
+out (the filter, the estimate's recursions, the integrals, the RK4 hold: the plant is the
+quad-load's traced C, bit for bit the Python model) and differs by rounding where NumPy and
+LAPACK choose their own order (the dot products of the shifts, the Simpson sum, the triangular
+solve of the defects) and in the reference jet (the C form's sinusoids, <= 1e-13 of the column's
+scale: tests/test_reference_c.py). These differences are fed back through the law's state (the
+estimate divides the chain differences by up to T^5, the corrections' rates by H per level), so
+the assertion leaves them room to grow over the flight: 1e-9 of |u| at every instant (measured:
+at most 3e-14 over the 700 instants of every option set below).
+"""
+import ctypes
+import math
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.codegen.build import compiler
+from hierlin.codegen.robust_c import NOT_INCREASING, export_robust_c99
+from hierlin.errors import InvalidInputError
+from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
+
+pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
+
+STRICT = ["-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror"]
+_DP = ctypes.POINTER(ctypes.c_double)
+MODEL = hl.QuadLoad()
+SADDLE = hl.Saddle(period=7.0)
+HEAVY = hl.QuadLoad(hl.QuadLoadParams(m_L=0.13))
+NOISE = MeasurementNoise(position=5e-4, attitude=2e-4, seed=3)
+RTOL = 1e-9
+
+HARNESS = """#include <stddef.h>
+#include "{name}.h"
+size_t {name}_state_size(void) {{ return sizeof(struct {name}_robust_state); }}
+"""
+
+#: option sets that take every branch of the C (each flag on and off)
+OPTIONS = {
+    "estimate+delay": dict(observer_bandwidth=20.0, delay=0.02),
+    "default": dict(),
+    "raw, no average": dict(average=False, measurement_filter=None, delay=0.01),
+    "limits, ESO, no integral": dict(observer_bandwidth=20.0, correct=False, integral=False,
+                                     limits=ActuatorLimits(f_max=4.0, M_max=(0.05, 0.05, 0.02))),
+    "window 3, raw rates": dict(observer_bandwidth=20.0, observer_window=3, correction_bandwidth=math.inf,
+                                gains="paper", substeps=6),
+}
+
+
+class CLaw:
+    """The exported law, compiled and loaded: ``reset()``, ``step(t, x) -> (rc, u)``."""
+
+    def __init__(self, folder, name="hierlin", cc=None):
+        cc = cc or compiler()
+        (folder / "harness.c").write_text(HARNESS.format(name=name))
+        so = folder / f"lib{name}_{os.path.basename(cc)}.so"
+        out = subprocess.run([cc, *STRICT, "-O2", "-fPIC", "-shared", str(folder / f"{name}.c"),
+                              str(folder / "harness.c"), f"-I{folder}", "-o", str(so), "-lm"],
+                             capture_output=True, text=True)
+        assert out.returncode == 0 and out.stderr == "", out.stderr
+        self.lib = ctypes.CDLL(str(so))
+        size = getattr(self.lib, f"{name}_state_size")
+        size.restype = ctypes.c_size_t
+        self.state = ctypes.create_string_buffer(size())
+        self._reset = getattr(self.lib, f"{name}_robust_reset")
+        self._reset.argtypes = [ctypes.c_void_p]
+        self._step = getattr(self.lib, f"{name}_robust_step")
+        self._step.restype = ctypes.c_int
+        self._step.argtypes = [ctypes.c_void_p, ctypes.c_double, _DP, _DP]
+        self.reset()
+
+    def reset(self):
+        self._reset(self.state)
+
+    def step(self, t, x):
+        x = np.ascontiguousarray(x, dtype=float)
+        u = np.full(4, 7.25)
+        rc = self._step(self.state, float(t), x.ctypes.data_as(_DP), u.ctypes.data_as(_DP))
+        return rc, u
+
+
+def _recorded_flight(law, t_end=7.0, **kw):
+    """The Python law's flight on the heavy plant with noise: (the (t, measured x, u) of each
+    control instant, the result); the law is left as it is after the flight."""
+    rec = []
+    plain = law.control_unchecked
+
+    def recording(t, x):
+        u = plain(t, x)
+        rec.append((t, np.array(x, dtype=float), np.array(u, dtype=float)))
+        return u
+
+    law.control_unchecked = recording
+    try:
+        res = hl.simulate(HEAVY, law, hl.paper_initial_state(), t_end, control_rate=law.rate,
+                          delay=law.design.delay_periods / law.rate, noise=NOISE, limits=law.limits, **kw)
+    finally:
+        del law.control_unchecked
+    return rec, res
+
+
+@pytest.fixture(scope="module")
+def flights():
+    out = {}
+    for key, opts in OPTIONS.items():
+        law = hl.robust_controller(MODEL, SADDLE, 100.0, **opts)
+        rec, res = _recorded_flight(law)
+        out[key] = (law, rec, res)
+    return out
+
+
+@pytest.mark.parametrize("key", list(OPTIONS))
+def test_c_law_is_the_python_law_along_a_flight(flights, tmp_path, key):
+    """The same u at every one of the 700 instants (1e-9 of |u|, module docstring), the same
+    state at the end (integrals, modes, estimates, corrections), on a flight that exercises
+    the option set (it completes; the integral and, where on, the estimate are not zero)."""
+    law, rec, res = flights[key]
+    assert res.ok, res.status
+    assert len(rec) == 700
+    export_robust_c99(law, tmp_path)
+    c = CLaw(tmp_path)
+    worst = 0.0
+    for t, x, u in rec:
+        rc, uc = c.step(t, x)
+        assert rc == 0, (t, rc)
+        worst = max(worst, np.linalg.norm(uc - u) / np.linalg.norm(u))
+    assert worst <= RTOL, worst
+    st = law.state
+    if law.design.integral:
+        assert np.any(np.abs(st["z"]) > 1e-4)
+    if law.design.observer_bandwidth is not None:
+        assert np.any(np.abs(st["d_hat"]) > 1e-2)
+    # the struct's fields at its start (header order): z, integrating, d_hat, c_hat
+    buf = bytes(c.state)
+    z = np.frombuffer(buf, dtype=np.float64, count=4)
+    on = np.frombuffer(buf, dtype=np.intc, count=4, offset=32)
+    off = 32 + 4 * np.dtype(np.intc).itemsize
+    off += (-off) % 8
+    d_hat = np.frombuffer(buf, dtype=np.float64, count=4, offset=off)
+    c_hat = np.frombuffer(buf, dtype=np.float64, count=16, offset=off + 32)
+    np.testing.assert_array_equal(on.astype(bool), st["integrating"])
+    for got, want in ((z, st["z"]), (d_hat, st["d_hat"]), (c_hat, st["c_hat"])):
+        np.testing.assert_allclose(got, want, rtol=0, atol=RTOL * max(1.0, np.abs(want).max()))
+
+
+def test_reset_repeats_the_run(flights, tmp_path):
+    """reset() forgets the run: the second pass gives the first's u bit for bit."""
+    law, rec, _ = flights["estimate+delay"]
+    export_robust_c99(law, tmp_path)
+    c = CLaw(tmp_path)
+    first = [c.step(t, x)[1] for t, x, _ in rec[:120]]
+    c.reset()
+    second = [c.step(t, x)[1] for t, x, _ in rec[:120]]
+    np.testing.assert_array_equal(np.array(first), np.array(second))
+
+
+@pytest.mark.parametrize("cc_name", ["gcc", "clang"])
+@pytest.mark.parametrize("key", ["estimate+delay", "raw, no average", "limits, ESO, no integral"])
+def test_c99_clean_with_gcc_and_clang(tmp_path, cc_name, key):
+    """Strict C99 (-pedantic -Wall -Wextra -Werror, nothing on stderr) for option sets that
+    switch every conditional part of the step on and off."""
+    cc = shutil.which(cc_name)
+    if cc is None:
+        if cc_name == "clang" and os.environ.get("HIERLIN_REQUIRE_CLANG") != "1":
+            pytest.skip("clang is not installed (set HIERLIN_REQUIRE_CLANG=1 to make this a failure)")
+        pytest.fail(f"{cc_name} is not installed")
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, **OPTIONS[key])
+    export_robust_c99(law, tmp_path, name="robust_law")
+    out = subprocess.run([cc, *STRICT, "-c", str(tmp_path / "robust_law.c"), "-o", str(tmp_path / "robust_law.o")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+    header = (tmp_path / "robust_law.h").read_text()
+    for text in ("struct robust_law_robust_state {", "void robust_law_robust_reset(struct robust_law_robust_state *s);",
+                 "int robust_law_robust_step(struct robust_law_robust_state *s, double t, const double x[19], double u[4]);",
+                 "#define ROBUST_LAW_NOT_INCREASING (-3)", "#define ROBUST_LAW_BAD_INPUT (-1)"):
+        assert text in header, text
+    source = (tmp_path / "robust_law.c").read_text()
+    assert "#include <math.h>" in source and "malloc" not in source
+    assert [ln for ln in source.splitlines() if ln.startswith("#include")] == ["#include <math.h>",
+                                                                               '#include "robust_law.h"']
+
+
+def _tilted(q, p):
+    x = hl.paper_initial_state()
+    x[0:4] = q
+    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
+    x[16:19] = 0.0
+    return x
+
+
+@pytest.mark.parametrize("what, x, code", [
+    ("beta1 = 0 (cable in the rotor plane)", _tilted([1.0, 0, 0, 0], [1.0, 0, 0]), 1),
+    ("R33 = 0 (drone on its side)", _tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0]), 101),
+])
+def test_singular_start_same_status(tmp_path, what, x, code):
+    """At a singular start the Python law refuses (SingularStateError) and the C returns the
+    kernel's code for it, the static export's (layer 1 singular: 1; a layer-2 denominator: 101),
+    u untouched."""
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0)
+    law.reset()
+    with pytest.raises(hl.SingularStateError):
+        law.control_unchecked(0.0, x)
+    export_robust_c99(law, tmp_path)
+    rc, u = CLaw(tmp_path).step(0.0, x)
+    assert rc == code, (what, rc)
+    assert np.all(u == 7.25)
+
+
+def test_bad_input_and_time_order_leave_the_state_alone(flights, tmp_path):
+    """NaN in t or x: -1; an instant not after the last: -3 (the Python law raises
+    InvalidInputError); neither changes the state (the run goes on as if they had not been
+    called) and neither writes u."""
+    law, rec, _ = flights["estimate+delay"]
+    export_robust_c99(law, tmp_path)
+    c = CLaw(tmp_path)
+    for t, x, _ in rec[:50]:
+        c.step(t, x)
+    t50, x50, u50 = rec[50]
+    bad = x50.copy()
+    bad[8] = np.nan
+    for t, x, want in ((t50, bad, -1), (np.nan, x50, -1), (rec[49][0], x50, NOT_INCREASING),
+                       (rec[10][0], x50, NOT_INCREASING)):
+        before = bytes(c.state)
+        rc, u = c.step(t, x)
+        assert rc == want and np.all(u == 7.25)
+        assert bytes(c.state) == before
+    rc, u = c.step(t50, x50)
+    assert rc == 0 and np.linalg.norm(u - u50) <= RTOL * np.linalg.norm(u50)
+    fresh = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
+    fresh.reset()
+    fresh.control_unchecked(0.0, rec[0][1])
+    with pytest.raises(InvalidInputError, match="increasing"):
+        fresh.control_unchecked(0.0, rec[0][1])
+
+
+def test_gap_restarts_the_history_as_python_does(tmp_path):
+    """An instant two periods after the last (a loop that skipped one) restarts the filter,
+    the estimate's window and the delay's history in both."""
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
+    rec, _ = _recorded_flight(law, t_end=1.0)
+    export_robust_c99(law, tmp_path)
+    c = CLaw(tmp_path)
+    law.reset()
+    for k, (t, x, _) in enumerate(rec):
+        if k == 40:
+            continue
+        u = law.control_unchecked(t, x)
+        rc, uc = c.step(t, x)
+        assert rc == 0
+        assert np.linalg.norm(uc - u) <= RTOL * np.linalg.norm(u), t
+    assert law._gaps == 1
+
+
+def test_export_refuses_what_it_cannot_write(tmp_path):
+    law = hl.robust_controller(MODEL, SADDLE, 100.0)
+    with pytest.raises(InvalidInputError, match="RobustController"):
+        export_robust_c99(hl.HierarchicalController(MODEL, SADDLE), tmp_path)
+    with pytest.raises(InvalidInputError, match="C identifier"):
+        export_robust_c99(law, tmp_path, name="../evil")
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_codegen_writes_the_robust_law_of_a_scenario(tmp_path):
+    """`hierlin codegen FILE.toml` with [controller] kind = "robust" writes the law the file
+    flies (its rate and options), which compiles strictly and steps as the Python law."""
+    import sys
+
+    scenario = tmp_path / "robust.toml"
+    scenario.write_text('[reference]\nkind = "saddle"\nperiod = 7.0\n\n[controller]\nkind = "robust"\n'
+                        'observer_bandwidth = 20.0\n\n[plant]\ncontrol_rate = 50.0\n\n[run]\nt_end = 7.0\n')
+    out = tmp_path / "c"
+    proc = subprocess.run([sys.executable, "-m", "hierlin.cli", "codegen", str(scenario), "--out", str(out), "--quiet"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "hierlin_robust_step" in proc.stdout and "at 50 Hz" in proc.stdout
+    assert "observer_bandwidth 20.0" in (out / "hierlin.h").read_text()
+    c = CLaw(out)
+    law = hl.robust_controller(MODEL, SADDLE, 50.0, observer_bandwidth=20.0)
+    law.reset()
+    x = hl.paper_initial_state()
+    for k in range(5):
+        t = k / 50.0
+        u = law.control_unchecked(t, x)
+        rc, uc = c.step(t, x)
+        assert rc == 0 and np.linalg.norm(uc - u) <= RTOL * np.linalg.norm(u)
