@@ -25,6 +25,7 @@ from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
 from hierlin.codegen.c_kernel import kernel_spec, kernel_source, quadload_plant_c_source, reference_c_source
 from hierlin.control.baselines import simpson_weights
+from hierlin.control.robust import RobustController
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.plant_hold import packed_params
@@ -118,8 +119,6 @@ def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
     (Path, Path)
         The ``.c`` and ``.h`` files.
     """
-    from hierlin.control.robust import RobustController
-
     if not isinstance(law, RobustController):
         raise InvalidInputError(f"law must be a RobustController (hl.robust_controller(...)); got {type(law).__name__} "
                                 "(the static paper law: hierlin.codegen.c_kernel.export_c99)")
