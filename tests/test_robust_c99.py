@@ -29,6 +29,7 @@ import pytest
 
 import hierlin as hl
 from hierlin.codegen.build import compiler
+from hierlin.codegen.c_kernel import export_c99
 from hierlin.codegen.robust_c import NOT_INCREASING, export_robust_c99
 from hierlin.errors import InvalidInputError
 from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
@@ -271,6 +272,8 @@ def test_export_refuses_what_it_cannot_write(tmp_path):
     with pytest.raises(InvalidInputError, match="C identifier"):
         export_robust_c99(law, tmp_path, name="../evil")
     assert not list(tmp_path.iterdir())
+    with pytest.raises(InvalidInputError, match="export_robust_c99"):
+        export_c99(law, tmp_path)  # the static export names the one that writes the robust law
 
 
 def test_cli_codegen_writes_the_robust_law_of_a_scenario(tmp_path):

@@ -817,6 +817,12 @@ def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     if not isinstance(name, str) or not _C_NAME.fullmatch(name):
         raise InvalidInputError(f"name must be a C identifier (letters, digits, _; not starting with a digit); "
                                 f"got {name!r}")
+    if not hasattr(controller, "linearization"):
+        robust = hasattr(controller, "design") and hasattr(controller, "reset")
+        raise InvalidInputError(
+            f"export_c99 writes a static linearizing law (a LinearizingController); got a {type(controller).__name__}"
+            + ("; the robust law, with its state in a struct: hierlin.codegen.robust_c.export_robust_c99" if robust
+               else ""))
     form = controller.reference.c_form()
     if form is None:
         raise InvalidInputError(
