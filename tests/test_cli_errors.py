@@ -35,7 +35,7 @@ def no_work(monkeypatch):
     def reached(*args, **kwargs):
         raise AssertionError("the work started before the output was checked")
 
-    for name in ("simulate", "reproduce", "monte_carlo", "certify", "export_c99", "HierarchicalController",
+    for name in ("simulate", "reproduce", "monte_carlo", "certify", "export_c99", "export_robust_c99", "HierarchicalController",
                  "animate_result_dir", "scenario_run", "compare"):
         monkeypatch.setattr(cli, name, reached)
     import hierlin.studies.scenario as scenario
