@@ -212,25 +212,52 @@ def test_a_taut_run_is_quadloads_exactly():
 
 
 # ---------------------------------------------------------------- the episode: a drop faster than g
-def test_a_drop_faster_than_g_goes_slack_and_recovers():
+def test_a_drop_faster_than_g_is_flown_by_the_fallback_with_the_cable_taut():
     """Step down 2 m in 1.2 s: the reference asks for 1.9 g downward; the law's thrust goes
-    negative, the cable slackens, the fallback holds the drone, the cable snaps taut, the law
-    takes over again; the error returns under 2 cm."""
+    negative, so the fallback flies those periods; its positive thrust (m_B g / 2) keeps the cable
+    taut (T = m_L f / (m_B + m_L) > 0: the mode is decided by the input applied), so there is no
+    slack episode (there were 58 one-substep ones when the mode read the law's thrust); the law
+    takes over again and the error returns under 2 cm."""
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
     assert ref.derivatives(np.linspace(1, 2.2, 1201), 2)[:, 2, 2].min() < -1.8 * P.g
     plant = SlackCableQuadLoad()
     ctrl = hl.HierarchicalController(plant, ref)
     r = hl.simulate(plant, ctrl, hl.paper_initial_state(), 8.0, control_rate=200)
     assert isinstance(r, hl.SlackResult) and r.status is hl.Status.COMPLETED, r.message
-    kinds = {tr.kind for tr in r.transitions}
-    assert kinds == {"slack", "taut"} and r.fallback.any() and r.slack_time() > 0
-    for tr in r.transitions:
-        assert tr.momentum_error() <= 1e-12
-        assert abs(tr.energy_lost - tr.energy_predicted) <= 1e-12
+    assert r.transitions == () and r.taut.all() and r.slack_time() == 0
+    k = np.flatnonzero(r.fallback)
+    assert len(k) == 58 and r.t[k[0]] == pytest.approx(1.28) and r.t[k[-1]] == pytest.approx(1.565)
+    for i in k:  # the fallback's thrust pulls the cable
+        assert r.u[i, 0] == pytest.approx(0.5 * P.m_B * P.g)
+        assert plant.tension(r.x[i], r.u[i]) == pytest.approx(P.m_L * r.u[i, 0] / P.m_total, rel=1e-9)
     err = r.load_error(ref)
     assert err.max() > 0.5  # it did lose the reference
     assert err[r.t >= 7.0].max() < 0.02
-    assert r.taut[r.t >= 3.0].all() and not r.fallback[r.t >= 3.0].any()
+    assert not r.fallback[r.t >= 3.0].any()
+
+
+def test_a_zero_tension_free_fall_stays_taut():
+    """The thrust cut with a level drone (at rest, and climbing at 5 m/s): both bodies fall at g
+    and the taut tension is 0 to rounding, where the taut and the free motions coincide. The cable
+    stays taut with T = 0 (no transition; it went slack and snapped at rounding speeds before),
+    and the fall is the closed form's."""
+    plant = SlackCableQuadLoad()
+    cut = Constant([0, 0, 0, 0])
+    for v in (0.0, 5.0):
+        x0 = hl.paper_initial_state()
+        x0[12] = v
+        r = simulate_slack(plant, cut, x0, 1.0, control_rate=200, fallback=cut, max_error=float("inf"))
+        assert r.status is hl.Status.COMPLETED and r.transitions == () and r.taut.all() and r.fallback.all()
+        z = v * r.t - 0.5 * P.g * r.t ** 2
+        np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.y[:, 9], z + P.l, rtol=0, atol=1e-12)
+        assert r.settings["tension_tol"] == pytest.approx(1e-9 * P.m_L * P.g)
+    # a swinging load in the same free fall keeps the cable taut by its centripetal pull (T > 0)
+    x0 = hl.paper_initial_state()
+    x0[16] = 1.0  # omega about e1: the load swings
+    r = simulate_slack(plant, cut, x0, 0.5, control_rate=200, fallback=cut, max_error=float("inf"))
+    assert r.transitions == () and r.taut.all()
+    assert min(plant.tension(x, cut.u) for x in r.x) > 0.01
 
 
 def test_recapture_after_a_slack_start():
@@ -691,15 +718,15 @@ def test_a_thrust_clipped_at_zero_still_hands_the_drop_to_the_fallback():
     r = simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
                        noise=MeasurementNoise(position=1e-6, seed=0), delay=0.01, limits=lim)
     assert r.status is hl.Status.COMPLETED, r.message
-    assert sum(tr.kind == "slack" for tr in r.transitions) > 10 and r.fallback.any()
+    assert r.transitions == () and r.fallback.sum() == 58
     assert r.u[:, 0].min() >= 0 and r.u[:, 0].max() == 2 * P.m_total * P.g
     assert r.load_error(ref)[-1] < 0.01
 
 
 def test_the_measured_noisy_drop_of_the_docs():
     """docs/slack.md: the 2 m drop with 2 mm position noise (seed 0), 10 ms delay and f <= 2 hover
-    goes slack and snaps taut as without noise, then the law, taking over near free fall, tumbles
-    the drone: DIVERGED, not a completed run with its error in the metrics."""
+    is flown by the fallback with the cable taut as without noise, then the law, taking over near
+    free fall, tumbles the drone: DIVERGED, not a completed run with its error in the metrics."""
     from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
     plant = SlackCableQuadLoad()
@@ -707,5 +734,5 @@ def test_the_measured_noisy_drop_of_the_docs():
     r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
                     noise=MeasurementNoise(position=2e-3, seed=0), delay=0.01, limits=ActuatorLimits(f_max=2 * hover))
     assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
-    assert sum(tr.kind == "slack" for tr in r.transitions) == 58
+    assert r.transitions == () and r.fallback.sum() == 58
     assert r.t_stop == pytest.approx(1.900) and 0.7 < r.load_error(ref)[-1] < 0.9

@@ -43,10 +43,16 @@ from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_nois
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
-__all__ = ["SlackFallback", "SlackResult", "simulate_slack", "MAX_ERROR", "MAX_RATE"]
+__all__ = ["SlackFallback", "SlackResult", "simulate_slack", "MAX_ERROR", "MAX_RATE", "TENSION_RTOL"]
 
 #: Events located to this fraction of a substep (Brent's method's xtol, relative).
 EVENT_XTOL = 1e-12
+#: The taut cable goes slack only where its tension with the input applied is below
+#: ``-TENSION_RTOL * m_L * g`` (about -1e-9 N on Table 2's vehicle): a tension between that and 0 is
+#: rounding of T = 0, where the taut and the free motions coincide (both bodies falling at g with a
+#: level drone and no thrust), and the cable stays taut with T = 0 instead of switching mode at every
+#: substep.
+TENSION_RTOL = 1e-9
 
 
 def _vee(S):
@@ -399,6 +405,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     reference = controller.reference
     P = plant.params
     capture = plant.capture_speed if plant.capture_speed is not None else P.g * min(max_substep, dt)
+    tension_tol = TENSION_RTOL * P.m_L * P.g
     dist, aero = sampling.disturbance, sampling.aero
     forced = dist is not None or aero is not None
     rng = np.random.default_rng(sampling.noise.seed) if std is not None else None
@@ -456,7 +463,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         record(tr)
         if tr.kind == "taut":
             x = plant._to_taut(y_after)
-            if tension(t, x, u) > 0:
+            if tension(t, x, u) >= -tension_tol:
                 return True, x
             # the held input pulls the bodies together: slack again at once
             Pm = tr.momentum_after
@@ -543,12 +550,12 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                     asked = u
                     if limits is not None:
                         u = limits.apply(u)
-                    # the law's input slackens the cable at this instant: as it asks for it (before the
-                    # limits: a thrust below f_min asks for more downward acceleration than a cable
-                    # gives, though the clipped one may leave a tension at rounding level) or as limited
-                    if not (tension(t, x, asked) > 0 and (asked is u or tension(t, x, u) > 0)):
-                        y = go_slack(t, x)
-                        taut, x, grace, flown = False, None, True, True
+                    # the law asks for a cable that does not pull (as it asks for it, before the limits:
+                    # a thrust below f_min asks for more downward acceleration than a cable gives, though
+                    # the clipped one may leave a tension at rounding level; or as limited): its taut
+                    # model does not hold there, so the fallback flies this period. Whether the cable
+                    # goes slack is decided below, from the input applied.
+                    flown = not (tension(t, x, asked) > 0 and (asked is u or tension(t, x, u) > 0))
             if flown:
                 try:
                     u = fallback.control(t, ym, plant, reference)
@@ -563,7 +570,9 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                                              f"t = {t:.4f} s")
                 if limits is not None:
                     u = limits.apply(u)
-            if taut and not tension(t, x, u) > 0:  # the fallback's input slackens it (after a refusal)
+            # the mode from the input applied (the law's or the fallback's, limited): slack only where the
+            # tension it gives is negative beyond rounding; at T = 0 the taut and the free motions are one
+            if taut and tension(t, x, u) < -tension_tol:
                 y = go_slack(t, x)
                 taut, x, grace = False, None, True
             fb.append(flown)
@@ -579,11 +588,13 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                     if taut:
                         x1 = _rk4(taut_rhs, x, u, s0, left)
                         finite_or_stop(x1, s0)
-                        if tension(s0 + left, x1, u) > 0:
+                        if tension(s0 + left, x1, u) >= -tension_tol:
                             x = x1
                             break
-                        xs = x
-                        s = locate(lambda s: tension(s0 + s, _rk4(taut_rhs, xs, u, s0, s), u), left, s0, "tension")
+                        # the tension's zero (its crossing of -tension_tol where it starts in the band)
+                        xs, off = x, (0.0 if tension(s0, x, u) > 0 else tension_tol)
+                        s = locate(lambda s: tension(s0 + s, _rk4(taut_rhs, xs, u, s0, s), u) + off, left, s0,
+                                   "tension")
                         x_e = _rk4(taut_rhs, x, u, s0, s)
                         y = go_slack(s0 + s, x_e)
                         taut, x, grace = False, None, True
@@ -650,6 +661,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                       settings={"control_rate_hz": control_rate, "max_substep": max_substep,
                                 "substep": substep if substep is not None else min(dt, max_substep),
                                 "restitution": plant.restitution, "capture_speed": capture,
+                                "tension_tol": tension_tol,
                                 "fallback": repr(fallback),
                                 "integrator": "sample-and-hold RK4, hybrid (taut/slack)", "t_end": t_end,
                                 "delay": delay_steps / control_rate,
