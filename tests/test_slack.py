@@ -260,6 +260,55 @@ def test_a_zero_tension_free_fall_stays_taut():
     assert min(plant.tension(x, cut.u) for x in r.x) > 0.01
 
 
+def _climb_and_stop(aero):
+    """Climb 4 m in 1 s (up to 11.7 m/s), then stop (the reference asks for 5.4 g downward)."""
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, 4.0), t0=0.5, duration=1.0)
+    plant = SlackCableQuadLoad()
+    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 10.0, control_rate=200,
+                    aero=aero)
+    return plant, ref, r
+
+
+def test_a_fast_climb_and_a_sudden_stop_goes_slack_once_and_snaps_taut():
+    """A physically unambiguous slack episode, through hl.simulate: at the stop the law asks for a
+    negative thrust and the fallback flies; its thrust is positive, but the drone's drag at
+    10.8 m/s (C_d A = 0.03 m^2, about its rotor disks) decelerates it faster than the load (the
+    load's drag per mass is a quarter of the drone's): the tension with the input applied is
+    -0.137 N (+0.51 N without the drag), the cable goes slack, the load rises towards the drone
+    (the distance down to 0.815 m), the two meet the cable's length again at 1.906 s and the cable
+    snaps taut at 1.19 m/s; the law resumes and brings the load to the top (under 2 cm after 8 s).
+    Without drag a positive thrust keeps the cable taut (no transition)."""
+    from hierlin.sim.sampled import total_forces
+    aero = hl.Aerodynamics(drone_cda=0.03)
+    plant, ref, r = _climb_and_stop(aero)
+    assert isinstance(r, hl.SlackResult) and r.status is hl.Status.COMPLETED, r.message
+    assert [tr.kind for tr in r.transitions] == ["slack", "taut"]
+    slack, snap = r.transitions
+    assert slack.t == pytest.approx(1.015, abs=1e-9)  # at a control instant, with the fallback's input
+    assert snap.t == pytest.approx(1.9058, abs=1e-3) and snap.v_along == pytest.approx(1.185, abs=0.01)
+    assert snap.momentum_error() <= 1e-12
+    assert abs(snap.energy_lost - snap.energy_predicted) <= 1e-12 * max(snap.energy_predicted, 1.0)
+    i = int(np.flatnonzero(np.isclose(r.t, slack.t))[0])
+    assert r.fallback[i] and r.u[i, 0] > 1.0  # a positive thrust, applied
+    x, u = r.x[i], r.u[i]
+    T = plant.monitor_values(r.t[i], x, u, forces=total_forces(None, aero, plant, r.t[i], x))[0]
+    assert T < -0.1 and plant.tension(x, u) > 0.4  # the drag slackens it, not a rounding
+    d = np.linalg.norm(r.y[:, 13:16] - r.y[:, 7:10], axis=1)
+    assert d.min() < 0.82 and (d[~r.taut] < P.l).all() and not r.taut[(r.t > 1.02) & (r.t < 1.9)].any()
+    err = r.load_error(ref)
+    assert err.max() > 3.0 and err[r.t >= 8.0].max() < 0.02
+    fig = r.plot(ref)
+    assert "went slack once, snapped taut once" in fig._suptitle.get_text()
+    assert len(fig.axes[0].patches) == int(r.fallback[:-1].sum())
+    marks = [ln for ln in fig.axes[1].get_lines() if ln.get_label() == "snap"]
+    assert len(marks) == 1 and marks[0].get_xdata()[0] == pytest.approx(snap.t)
+    assert fig.axes[1].get_ylim()[0] < d.min() and fig.axes[1].get_ylim()[1] > P.l
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    _, _, still = _climb_and_stop(None)
+    assert still.status is hl.Status.COMPLETED and still.transitions == () and still.fallback.any()
+
+
 def test_recapture_after_a_slack_start():
     """Slack start, load thrown straight up: the fallback holds the drone until the snap (at
     0.37 s, 2.6 m/s); the law then brings the load back to hover. (A horizontal offset at the

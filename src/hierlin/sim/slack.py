@@ -5,10 +5,13 @@ The loop is the sample-and-hold loop of :mod:`hierlin.sim.sampled` (the input co
 control instant and held over the period, the plant integrated by classical RK4 substeps of at
 most ``max_substep``, the last period cut at ``t_end``) with two modes and located events:
 
-* taut: the controller's law on the taut 19-state, eqs. (1)-(7). At a control instant where the
-  tension with the new input is not positive the cable goes slack there; inside a substep, a
-  tension that reaches zero is located by Brent's method on the substep re-stepped from its
-  start (RK4 over [t_j, t_j + s], s the unknown).
+* taut: the controller's law on the taut 19-state, eqs. (1)-(7). Where the law's input would not
+  pull the cable (tension <= 0, as asked or as limited) the :class:`SlackFallback` flies that
+  period instead. The mode is decided by the input applied (the law's or the fallback's, after the
+  limits): at a control instant where its tension is below ``-TENSION_RTOL m_L g`` (rounding of
+  zero: at T = 0 the taut and the free motions coincide, and the cable stays taut) the cable goes
+  slack there; inside a substep, a tension that reaches zero is located by Brent's method on the
+  substep re-stepped from its start (RK4 over [t_j, t_j + s], s the unknown).
 * slack: the :class:`SlackFallback` (the controller is not called: it has no taut state to
   read); the distance reaching l while separating is located the same way, the
   re-tautening impulse applied (:meth:`SlackCableQuadLoad.snap`) and, where the cable then
@@ -241,8 +244,12 @@ class SlackResult:
         if reference is not None:
             ax.plot(t, reference.derivatives(t, 0)[:, 0, 2], "k--", lw=1, label="z_d")
         ax.set_ylabel("altitude (m)")
-        axes[1].plot(t, np.linalg.norm(self.y[:, 13:16] - self.y[:, 7:10], axis=1), label="|x_L - x_B|")
-        axes[1].axhline(float(self.settings["params"]["l"]), color="k", lw=0.8, ls=":", label="l")
+        dist = np.linalg.norm(self.y[:, 13:16] - self.y[:, 7:10], axis=1)
+        l = float(self.settings["params"]["l"])
+        axes[1].plot(t, dist, label="|x_L - x_B|")
+        axes[1].axhline(l, color="k", lw=0.8, ls=":", label="l")
+        lo = min(float(np.nanmin(dist)), 0.95 * l) if len(dist) else 0.95 * l  # a taut run's rounding not zoomed in
+        axes[1].set_ylim(lo - 0.02 * l, 1.02 * l)
         axes[1].set_ylabel("distance (m)")
         axes[2].step(t, self.u[:, 0], where="post", label="thrust f")
         axes[2].axhline(0.0, color="k", lw=0.8)
