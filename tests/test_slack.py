@@ -260,6 +260,42 @@ def test_a_zero_tension_free_fall_stays_taut():
     assert min(plant.tension(x, cut.u) for x in r.x) > 0.01
 
 
+def test_the_rounding_band_keeps_a_zero_tension_taut_and_a_push_goes_slack_once():
+    """The band: a tension of -1e-12 N (a thrust of -3e-12 N, level drone, at rest) is a taut
+    cable with T = 0 to rounding; -1e-8 N is below the band: slack at the start, one episode
+    (the drone accelerates away from the cable's length towards the load, nothing snaps)."""
+    plant = SlackCableQuadLoad()
+    x0 = hl.paper_initial_state()
+    for f, slack in ((-3e-12, False), (-3e-8, True)):
+        u = Constant([f, 0, 0, 0])
+        assert plant.tension(x0, u.u) == pytest.approx(P.m_L * f / P.m_total, rel=1e-9)
+        r = simulate_slack(plant, u, x0, 0.5, control_rate=100, fallback=u, max_error=float("inf"))
+        assert r.status is hl.Status.COMPLETED
+        assert [tr.kind for tr in r.transitions] == (["slack"] if slack else [])
+        assert r.taut[1:].any() != slack
+
+
+def test_a_tension_leaving_the_band_inside_a_substep_is_located():
+    """Free fall with the thrust cut (T = 0 at the start, inside the band), then a (1 - cos) gust
+    pushing the drone down from t = 12.3 ms: the tension leaves the band inside a substep; the
+    event is located where it crosses -tension_tol, the same instant with 1 ms and 0.1 ms
+    substeps, and the run goes on slack."""
+    from hierlin.sim.conditions import Disturbance
+    plant = SlackCableQuadLoad()
+    cut = Constant([0, 0, 0, 0])
+    gust = Disturbance(gust_drone=(0.0, 0.0, -0.05), gust_start=0.0123, gust_duration=0.2)
+    times = []
+    for h in (1e-3, 1e-4):
+        r = simulate_slack(plant, cut, hl.paper_initial_state(), 0.1, control_rate=100, max_substep=h, fallback=cut,
+                           disturbance=gust, max_error=float("inf"))
+        assert r.status is hl.Status.COMPLETED, r.message
+        assert [tr.kind for tr in r.transitions] == ["slack"]
+        times.append(r.transitions[0].t)
+    assert times[0] == pytest.approx(times[1], abs=1e-9)
+    assert 0.0123 < times[0] < 0.014 and (times[0] * 1e3) % 1 > 1e-3  # after the gust begins, inside a substep
+    assert not r.taut[r.t > times[0]].any()
+
+
 def _climb_and_stop(aero):
     """Climb 4 m in 1 s (up to 11.7 m/s), then stop (the reference asks for 5.4 g downward)."""
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, 4.0), t0=0.5, duration=1.0)
