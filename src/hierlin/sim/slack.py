@@ -15,7 +15,7 @@ most ``max_substep``, the last period cut at ``t_end``) with two modes and locat
 * slack: the :class:`SlackFallback` (the controller is not called: it has no taut state to
   read); the distance reaching l while separating is located the same way, the
   re-tautening impulse applied (:meth:`SlackCableQuadLoad.snap`) and, where the cable then
-  holds (e = 0 and a positive tension with the held input), the taut coordinates resume; the
+  holds (e = 0 and a tension not below the band with the held input), the taut coordinates resume; the
   law takes over again at the next control instant (recapture).
 
 The held loop's conditions apply with their meaning (delay, actuator limits, seeded measurement
@@ -338,7 +338,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     plant : SlackCableQuadLoad
     controller : Controller
         Called with the (measured) taut 19-state at the control instants where the cable is taut
-        (``control_unchecked(t, x)``); its ``reference`` is also the fallback's.
+        (``control_unchecked(t, x)``); its ``reference`` is also the fallback's. Where its input
+        would not pull the cable (tension <= 0 as asked or as limited) the fallback's input is
+        applied for that period instead; the cable goes slack only where the input applied gives a
+        tension below ``-TENSION_RTOL * m_L * g`` (``settings["tension_tol"]``).
     x0 : array_like, shape (19,)
         The initial taut state, or with ``free_start`` the free state
         [q, Omega_B, x_B, v_B, x_L, v_L] (slack where |x_L - x_B| < l).
