@@ -212,25 +212,137 @@ def test_a_taut_run_is_quadloads_exactly():
 
 
 # ---------------------------------------------------------------- the episode: a drop faster than g
-def test_a_drop_faster_than_g_goes_slack_and_recovers():
+def test_a_drop_faster_than_g_is_flown_by_the_fallback_with_the_cable_taut():
     """Step down 2 m in 1.2 s: the reference asks for 1.9 g downward; the law's thrust goes
-    negative, the cable slackens, the fallback holds the drone, the cable snaps taut, the law
-    takes over again; the error returns under 2 cm."""
+    negative, so the fallback flies those periods; its positive thrust (m_B g / 2) keeps the cable
+    taut (T = m_L f / (m_B + m_L) > 0: the mode is decided by the input applied), so there is no
+    slack episode (there were 58 one-substep ones when the mode read the law's thrust); the law
+    takes over again and the error returns under 2 cm."""
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
     assert ref.derivatives(np.linspace(1, 2.2, 1201), 2)[:, 2, 2].min() < -1.8 * P.g
     plant = SlackCableQuadLoad()
     ctrl = hl.HierarchicalController(plant, ref)
     r = hl.simulate(plant, ctrl, hl.paper_initial_state(), 8.0, control_rate=200)
     assert isinstance(r, hl.SlackResult) and r.status is hl.Status.COMPLETED, r.message
-    kinds = {tr.kind for tr in r.transitions}
-    assert kinds == {"slack", "taut"} and r.fallback.any() and r.slack_time() > 0
-    for tr in r.transitions:
-        assert tr.momentum_error() <= 1e-12
-        assert abs(tr.energy_lost - tr.energy_predicted) <= 1e-12
+    assert r.transitions == () and r.taut.all() and r.slack_time() == 0
+    k = np.flatnonzero(r.fallback)
+    assert len(k) == 58 and r.t[k[0]] == pytest.approx(1.28) and r.t[k[-1]] == pytest.approx(1.565)
+    for i in k:  # the fallback's thrust pulls the cable
+        assert r.u[i, 0] == pytest.approx(0.5 * P.m_B * P.g)
+        assert plant.tension(r.x[i], r.u[i]) == pytest.approx(P.m_L * r.u[i, 0] / P.m_total, rel=1e-9)
     err = r.load_error(ref)
     assert err.max() > 0.5  # it did lose the reference
     assert err[r.t >= 7.0].max() < 0.02
-    assert r.taut[r.t >= 3.0].all() and not r.fallback[r.t >= 3.0].any()
+    assert not r.fallback[r.t >= 3.0].any()
+
+
+def test_a_zero_tension_free_fall_stays_taut():
+    """The thrust cut with a level drone (at rest, and climbing at 5 m/s): both bodies fall at g
+    and the taut tension is 0 to rounding, where the taut and the free motions coincide. The cable
+    stays taut with T = 0 (no transition; it went slack and snapped at rounding speeds before),
+    and the fall is the closed form's."""
+    plant = SlackCableQuadLoad()
+    cut = Constant([0, 0, 0, 0])
+    for v in (0.0, 5.0):
+        x0 = hl.paper_initial_state()
+        x0[12] = v
+        r = simulate_slack(plant, cut, x0, 1.0, control_rate=200, fallback=cut, max_error=float("inf"))
+        assert r.status is hl.Status.COMPLETED and r.transitions == () and r.taut.all() and r.fallback.all()
+        z = v * r.t - 0.5 * P.g * r.t ** 2
+        np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.y[:, 9], z + P.l, rtol=0, atol=1e-12)
+        assert r.settings["tension_tol"] == pytest.approx(1e-9 * P.m_L * P.g)
+    # a swinging load in the same free fall keeps the cable taut by its centripetal pull (T > 0)
+    x0 = hl.paper_initial_state()
+    x0[16] = 1.0  # omega about e1: the load swings
+    r = simulate_slack(plant, cut, x0, 0.5, control_rate=200, fallback=cut, max_error=float("inf"))
+    assert r.transitions == () and r.taut.all()
+    assert min(plant.tension(x, cut.u) for x in r.x) > 0.01
+
+
+def test_the_rounding_band_keeps_a_zero_tension_taut_and_a_push_goes_slack_once():
+    """The band: a tension of -1e-12 N (a thrust of -3e-12 N, level drone, at rest) is a taut
+    cable with T = 0 to rounding; -1e-8 N is below the band: slack at the start, one episode
+    (the drone accelerates away from the cable's length towards the load, nothing snaps)."""
+    plant = SlackCableQuadLoad()
+    x0 = hl.paper_initial_state()
+    for f, slack in ((-3e-12, False), (-3e-8, True)):
+        u = Constant([f, 0, 0, 0])
+        assert plant.tension(x0, u.u) == pytest.approx(P.m_L * f / P.m_total, rel=1e-9)
+        r = simulate_slack(plant, u, x0, 0.5, control_rate=100, fallback=u, max_error=float("inf"))
+        assert r.status is hl.Status.COMPLETED
+        assert [tr.kind for tr in r.transitions] == (["slack"] if slack else [])
+        assert r.taut[1:].any() != slack
+
+
+def test_a_tension_leaving_the_band_inside_a_substep_is_located():
+    """Free fall with the thrust cut (T = 0 at the start, inside the band), then a (1 - cos) gust
+    pushing the drone down from t = 12.3 ms: the tension leaves the band inside a substep; the
+    event is located where it crosses -tension_tol, the same instant with 1 ms and 0.1 ms
+    substeps, and the run goes on slack."""
+    from hierlin.sim.conditions import Disturbance
+    plant = SlackCableQuadLoad()
+    cut = Constant([0, 0, 0, 0])
+    gust = Disturbance(gust_drone=(0.0, 0.0, -0.05), gust_start=0.0123, gust_duration=0.2)
+    times = []
+    for h in (1e-3, 1e-4):
+        r = simulate_slack(plant, cut, hl.paper_initial_state(), 0.1, control_rate=100, max_substep=h, fallback=cut,
+                           disturbance=gust, max_error=float("inf"))
+        assert r.status is hl.Status.COMPLETED, r.message
+        assert [tr.kind for tr in r.transitions] == ["slack"]
+        times.append(r.transitions[0].t)
+    assert times[0] == pytest.approx(times[1], abs=1e-9)
+    assert 0.0123 < times[0] < 0.014 and (times[0] * 1e3) % 1 > 1e-3  # after the gust begins, inside a substep
+    assert not r.taut[r.t > times[0]].any()
+
+
+def _climb_and_stop(aero):
+    """Climb 4 m in 1 s (up to 11.7 m/s), then stop (the reference asks for 5.4 g downward)."""
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, 4.0), t0=0.5, duration=1.0)
+    plant = SlackCableQuadLoad()
+    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 10.0, control_rate=200,
+                    aero=aero)
+    return plant, ref, r
+
+
+def test_a_fast_climb_and_a_sudden_stop_goes_slack_once_and_snaps_taut():
+    """A physically unambiguous slack episode, through hl.simulate: at the stop the law asks for a
+    negative thrust and the fallback flies; its thrust is positive, but the drone's drag at
+    10.8 m/s (C_d A = 0.03 m^2, about its rotor disks) decelerates it faster than the load (the
+    load's drag per mass is a quarter of the drone's): the tension with the input applied is
+    -0.137 N (+0.51 N without the drag), the cable goes slack, the load rises towards the drone
+    (the distance down to 0.815 m), the two meet the cable's length again at 1.906 s and the cable
+    snaps taut at 1.19 m/s; the law resumes and brings the load to the top (under 2 cm after 8 s).
+    Without drag a positive thrust keeps the cable taut (no transition)."""
+    from hierlin.sim.sampled import total_forces
+    aero = hl.Aerodynamics(drone_cda=0.03)
+    plant, ref, r = _climb_and_stop(aero)
+    assert isinstance(r, hl.SlackResult) and r.status is hl.Status.COMPLETED, r.message
+    assert [tr.kind for tr in r.transitions] == ["slack", "taut"]
+    slack, snap = r.transitions
+    assert slack.t == pytest.approx(1.015, abs=1e-9)  # at a control instant, with the fallback's input
+    assert snap.t == pytest.approx(1.9058, abs=1e-3) and snap.v_along == pytest.approx(1.185, abs=0.01)
+    assert snap.momentum_error() <= 1e-12
+    assert abs(snap.energy_lost - snap.energy_predicted) <= 1e-12 * max(snap.energy_predicted, 1.0)
+    i = int(np.flatnonzero(np.isclose(r.t, slack.t))[0])
+    assert r.fallback[i] and r.u[i, 0] > 1.0  # a positive thrust, applied
+    x, u = r.x[i], r.u[i]
+    T = plant.monitor_values(r.t[i], x, u, forces=total_forces(None, aero, plant, r.t[i], x))[0]
+    assert T < -0.1 and plant.tension(x, u) > 0.4  # the drag slackens it, not a rounding
+    d = np.linalg.norm(r.y[:, 13:16] - r.y[:, 7:10], axis=1)
+    assert d.min() < 0.82 and (d[~r.taut] < P.l).all() and not r.taut[(r.t > 1.02) & (r.t < 1.9)].any()
+    err = r.load_error(ref)
+    assert err.max() > 3.0 and err[r.t >= 8.0].max() < 0.02
+    fig = r.plot(ref)
+    assert "went slack once, snapped taut once" in fig._suptitle.get_text()
+    assert len(fig.axes[0].patches) == int(r.fallback[:-1].sum())
+    marks = [ln for ln in fig.axes[1].get_lines() if ln.get_label() == "snap"]
+    assert len(marks) == 1 and marks[0].get_xdata()[0] == pytest.approx(snap.t)
+    assert fig.axes[1].get_ylim()[0] < d.min() and fig.axes[1].get_ylim()[1] > P.l
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    _, _, still = _climb_and_stop(None)
+    assert still.status is hl.Status.COMPLETED and still.transitions == () and still.fallback.any()
 
 
 def test_recapture_after_a_slack_start():
@@ -691,15 +803,15 @@ def test_a_thrust_clipped_at_zero_still_hands_the_drop_to_the_fallback():
     r = simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
                        noise=MeasurementNoise(position=1e-6, seed=0), delay=0.01, limits=lim)
     assert r.status is hl.Status.COMPLETED, r.message
-    assert sum(tr.kind == "slack" for tr in r.transitions) > 10 and r.fallback.any()
+    assert r.transitions == () and r.fallback.sum() == 58
     assert r.u[:, 0].min() >= 0 and r.u[:, 0].max() == 2 * P.m_total * P.g
     assert r.load_error(ref)[-1] < 0.01
 
 
 def test_the_measured_noisy_drop_of_the_docs():
     """docs/slack.md: the 2 m drop with 2 mm position noise (seed 0), 10 ms delay and f <= 2 hover
-    goes slack and snaps taut as without noise, then the law, taking over near free fall, tumbles
-    the drone: DIVERGED, not a completed run with its error in the metrics."""
+    is flown by the fallback with the cable taut as without noise, then the law, taking over near
+    free fall, tumbles the drone: DIVERGED, not a completed run with its error in the metrics."""
     from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
     plant = SlackCableQuadLoad()
@@ -707,5 +819,5 @@ def test_the_measured_noisy_drop_of_the_docs():
     r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
                     noise=MeasurementNoise(position=2e-3, seed=0), delay=0.01, limits=ActuatorLimits(f_max=2 * hover))
     assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
-    assert sum(tr.kind == "slack" for tr in r.transitions) == 58
+    assert r.transitions == () and r.fallback.sum() == 58
     assert r.t_stop == pytest.approx(1.900) and 0.7 < r.load_error(ref)[-1] < 0.9
