@@ -178,3 +178,19 @@ def test_certify_tune_and_codegen_take_a_scenario(tmp_path):
     p = _cli("tune", f, "--speeds", "1", "--no-confirm")
     assert p.returncode == 0, p.stderr
     assert "f_max" in p.stdout or "thrust" in p.stdout
+
+
+def test_robust_law_takes_the_loops_delay_and_limits(tmp_path):
+    """[plant] delay and [limits] are the robust law's too (it predicts through them), with its
+    filter options; the CLI flies the file without a warning and with the undelayed accuracy."""
+    f = _file(tmp_path, SADDLE + '[controller]\nkind = "robust"\nobserver_bandwidth = 20.0\nmeasurement_filter = 4.0\n'
+                                 'correction_bandwidth = 30.0\nintegral_poles = [-1.0, -1.0, -1.0, -1.0]\n'
+                                 '[plant]\ncontrol_rate = 100.0\ndelay = 0.02\n[limits]\nf_max = 8.0\n'
+                                 '[run]\nt_end = 1.0\n')
+    _, ctrl, _, kw = load_scenario(f).build()
+    d = ctrl.design
+    assert d.delay_periods == 2 and ctrl.limits == ActuatorLimits(f_max=8.0) == kw["limits"]
+    assert d.measurement_filter == 4.0 and d.correction_bandwidth == 30.0
+    r = _cli("simulate", f, "--out", tmp_path / "out", "-q")
+    assert r.returncode == 0, r.stderr
+    assert "warning" not in r.stderr, r.stderr

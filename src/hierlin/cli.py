@@ -686,13 +686,18 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Where hierlin's modules are: a warning issued from a file here is the package's own.
+_PACKAGE_DIR = str(Path(__file__).resolve().parent)
+
+
 @contextlib.contextmanager
 def _warnings_as_lines(enabled: bool):
     """On the command line (``enabled``), a warning of hierlin's own (a
-    :class:`~hierlin.errors.PlausibilityWarning`: a value that looks like a unit slip) is one
-    line ``hierlin: warning: ...`` on stderr, once per message, without the source line that
-    Python's default display adds; other warnings are shown as Python shows them. Called from
-    Python (``main(argv)``), warnings are left to the caller."""
+    :class:`~hierlin.errors.PlausibilityWarning`: a value that looks like a unit slip, or any
+    warning issued from hierlin's modules, e.g. a robust law built for another delay than the
+    loop's) is one line ``hierlin: warning: ...`` on stderr, once per message, without the source
+    line that Python's default display adds; other warnings are shown as Python shows them.
+    Called from Python (``main(argv)``), warnings are left to the caller."""
     if not enabled:
         yield
         return
@@ -701,7 +706,8 @@ def _warnings_as_lines(enabled: bool):
         default = warnings.showwarning
 
         def show(message, category, filename, lineno, file=None, line=None):
-            if not issubclass(category, PlausibilityWarning):
+            ours = issubclass(category, PlausibilityWarning) or os.path.realpath(str(filename)).startswith(_PACKAGE_DIR)
+            if not ours:
                 return default(message, category, filename, lineno, file, line)
             text = str(message)
             if text not in seen:

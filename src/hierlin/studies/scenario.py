@@ -23,7 +23,9 @@ the same list with units and an example of each)::
                    "hover-lqr" and that kind's options (make_controller): gains = "lqr" or 4 rows,
                    singular_tol, condition_tol (the hierarchical kinds), substeps ("sampled-data",
                    "robust"), integral, integral_window (m), observer_bandwidth (rad/s),
-                   observer_window (periods), correct, average ("robust"),
+                   observer_window (periods), correct, average, measurement_filter (rad/s),
+                   correction_bandwidth (rad/s), integral_poles (4, 1/s) ("robust": it also
+                   takes [plant] delay and [limits], the loop's),
                    k_x, k_v, k_q, k_w (numbers), k_R, k_W (a number or 3; "geometric"), Q, R (a
                    diagonal or a square matrix; the hover LQRs), backend = "auto" | "compiled" |
                    "python" (every kind)
@@ -98,7 +100,9 @@ _SCHEMA = {
                    "k_x": "positive", "k_v": "positive", "k_q": "positive", "k_w": "positive",
                    "k_R": "positive or 3", "k_W": "positive or 3", "Q": "weights", "R": "weights",
                    "integral": bool, "integral_window": "positive", "observer_bandwidth": "positive",
-                   "observer_window": "positive integer", "correct": bool, "average": bool},
+                   "observer_window": "positive integer", "correct": bool, "average": bool,
+                   "measurement_filter": "positive", "correction_bandwidth": "positive",
+                   "integral_poles": "numbers"},
     "limits": {"f_max": "positive", "f_min": "nonnegative", "M_max": "positive or 3"},
     "noise": {"position": "nonnegative", "velocity": "nonnegative", "attitude": "nonnegative",
               "rate": "nonnegative", "cable": "nonnegative", "cable_rate": "nonnegative", "seed": "seed"},
@@ -179,10 +183,19 @@ class Scenario:
 
     def controller(self, model, reference):
         """The controller of [controller] for ``model`` and ``reference``."""
-        rate = self.data.get("plant", {}).get("control_rate")
+        plant = self.data.get("plant", {})
+        rate = plant.get("control_rate")
+        opts = self.controller_options()
+        if self.controller_kind == "robust":
+            # the robust law predicts through the loop's delay and with its limits: the file's
+            # [plant] delay and [limits] are the law's too (simulate warns where they differ)
+            if plant.get("delay"):
+                opts["delay"] = float(plant["delay"])
+            if "limits" in self.data:
+                opts["limits"] = self.limits()
         try:
             return make_controller(self.controller_kind, model, reference,
-                                   rate=None if rate is None else float(rate), **self.controller_options())
+                                   rate=None if rate is None else float(rate), **opts)
         except InvalidInputError as exc:
             self._fail("[controller]", exc)
 
