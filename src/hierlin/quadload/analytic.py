@@ -63,16 +63,21 @@ def output_jets(closed_loop: np.ndarray, xi: np.ndarray, order: int) -> np.ndarr
     return xi @ np.array(rows).T
 
 
-def analytic_solution(controller, x0, t) -> AnalyticSolution:
+def analytic_solution(controller, x0, t, *, t0: float = 0.0) -> AnalyticSolution:
     """Closed-loop trajectory of the paper's controller from ``x0`` at times ``t``.
 
     Parameters
     ----------
     controller : HierarchicalController
     x0 : array_like, (19,)
-        Initial state; xi_i(0) are computed from it by the controller (eqs. 19-22).
+        Initial state, at time ``t0``; xi_i(t0) are computed from it by the controller (eqs.
+        19-22).
     t : array_like, (K,)
-        Times in s (>= 0).
+        Times in s (>= t0).
+    t0 : float
+        The time of ``x0`` (default 0): the closed loop from a state met later in a flight,
+        ``xi_i(t) = exp((A_i + B_i F_i)(t - t0)) xi_i(t0)`` against the reference at t (the
+        supervisor's capture test, :mod:`hierlin.control.supervised`).
 
     Returns
     -------
@@ -85,16 +90,20 @@ def analytic_solution(controller, x0, t) -> AnalyticSolution:
         thrust in the horizontal plane).
     """
     t = np.asarray(t, dtype=float)
-    if t.ndim != 1 or not np.all(np.isfinite(t)) or np.any(t < 0):
-        raise InvalidInputError(f"t must be a 1-D array of finite nonnegative times; got shape {t.shape}")
-    d0 = controller.diagnostics(0.0, x0)
+    if isinstance(t0, bool) or not isinstance(t0, (int, float, np.floating, np.integer)) or not np.isfinite(t0):
+        raise InvalidInputError(f"t0 must be a finite time in s (the time of x0); got t0 = {t0!r}")
+    t0 = float(t0)
+    if t.ndim != 1 or not np.all(np.isfinite(t)) or np.any(t < t0):
+        raise InvalidInputError(f"t must be a 1-D array of finite times >= t0 = {t0:g} s; got shape {t.shape}"
+                                + ("" if t.ndim != 1 or not np.all(np.isfinite(t)) else f", min {t.min():g} s"))
+    d0 = controller.diagnostics(t0, x0)
     xi0 = tuple(np.array(a) for a in d0.xi)
     Ms = controller.closed_loop
     ref = controller.reference.derivatives(t, 6)              # (K, 7, 4)
     flat = ref.copy()
     xis, hs = [], []
     for i, (M, a0) in enumerate(zip(Ms, xi0)):
-        xi = linear_response(M, a0, t)  # exp(M t) xi(0): eigendecomposition, or expm where ill-conditioned
+        xi = linear_response(M, a0, t - t0)  # exp(M t) xi(0): eigendecomposition, or expm where ill-conditioned
         jets = output_jets(M, xi, 6)                            # (K, 7)
         flat[:, :, _OUTPUT_COLUMN[i]] += jets
         xis.append(xi)
