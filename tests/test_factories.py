@@ -107,9 +107,9 @@ def test_scenario_builds_through_the_table(tmp_path, kind, model, saddle):
     assert kw["control_rate"] == 200.0
 
 
-@pytest.mark.parametrize("kind", ["sampled-data", "robust"])
+@pytest.mark.parametrize("kind", ["sampled-data", "robust", "supervised"])
 def test_scenario_refuses_a_kind_built_for_a_rate_without_one(tmp_path, kind):
-    assert [k for k in CONTROLLER_KINDS if controller_kind(k).needs_rate] == ["sampled-data", "robust"]
+    assert [k for k in CONTROLLER_KINDS if controller_kind(k).needs_rate] == ["sampled-data", "robust", "supervised"]
     path = _scenario_file(tmp_path, kind, rate=False)
     with pytest.raises(scenario.ScenarioError,
                        match=f"{path}: missing plant.control_rate.*'{kind}' is built for a control rate"):

@@ -41,6 +41,9 @@ CONTROLLERS = [
     ("geometric", "k_x = 1.5\nk_R = [0.02, 0.02, 0.01]\n", GeometricController,
      lambda c: c.k_x == 1.5 and np.allclose(c.k_R, [0.02, 0.02, 0.01])),
     ("hover-lqr-ff", "R = [1.0, 50.0, 50.0, 50.0]\n", HoverLQR, lambda c: c.feedforward),
+    ("supervised", "margin = 0.25\nobserver_bandwidth = 10.0\nrecovery = \"geometric\"\n", hl.SupervisedController,
+     lambda c: c.margin == 0.25 and c.primary.design.observer_bandwidth == 10.0 and c.rate == 100.0
+     and type(c.recovery) is GeometricController),
     ("hover-lqr", "Q = [2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0]\n", HoverLQR,
      lambda c: not c.feedforward),
 ]

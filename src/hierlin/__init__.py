@@ -22,6 +22,7 @@ from hierlin.control.linearizing import Diagnostics, LinearizingController
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
 from hierlin.control.robust import RobustController, RobustDesign, integral_gains, robust_controller
+from hierlin.control.supervised import SupervisedController, supervised_controller
 from hierlin.sim.api import SimulationResult, Status, simulate
 from hierlin.sim.batch import BatchResult, simulate_batch
 from hierlin.quadload.slack import SlackCableQuadLoad
@@ -48,6 +49,7 @@ __all__ = [
     "Diagnostics", "HierarchicalController", "LinearizingController",
     "SampledDataController", "GeometricController", "HoverLQR",
     "RobustController", "RobustDesign", "integral_gains", "robust_controller",
+    "SupervisedController", "supervised_controller",
     "SimulationResult", "Status", "simulate", "BatchResult", "simulate_batch",
     "SlackCableQuadLoad", "SlackFallback", "SlackResult", "simulate_slack",
     "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify", "TuneResult", "tune",

@@ -19,8 +19,9 @@ The supervisor (:class:`SupervisedController`) flies
 **The capture test** (:meth:`SupervisedController.capture`), at a control instant t with the
 measured state x:
 
-1. a necessary check: the angle of the cable p from its direction on the reference at t (the
-   swing the transient must remove) at most ``capture_swing``;
+1. necessary checks at the present state: the swing angle of the cable (p from -e3) at most
+   ``capture_swing``, and N1 = x_Lz'' + g of the primary's law at least ``margin`` g (its
+   closed loop holds the cable at the tension m_L N1 / |p3|);
 2. the closed form of the primary's chains from (t, x) over ``horizon`` s (``n_samples``
    samples), scored by :func:`hierlin.studies.certify.trajectory_metrics` (the function
    :func:`~hierlin.studies.certify.certify` and :func:`~hierlin.studies.tune.tune` score a
@@ -279,11 +280,17 @@ class SupervisedController:
         """
         t = float(t)
         x = np.asarray(x, dtype=float)
-        p_ref = reference_state(self.reference, t, self.model.params)[13:16]
-        swing = math.acos(min(1.0, max(-1.0, float(x[13:16] @ p_ref))))
+        swing = math.acos(min(1.0, max(-1.0, -float(x[15]))))
         if swing > self.capture_swing:
-            return Capture(False, f"the cable is {swing:.3f} rad from its direction on the reference > "
-                                  f"capture_swing = {self.capture_swing:g} rad")
+            return Capture(False, f"swing {swing:.3f} rad > capture_swing = {self.capture_swing:g} rad")
+        try:
+            N1 = float(self._base.monitor_values(t, x, self._base.evaluate_fast(t, x))[3])
+        except SingularStateError as exc:
+            return Capture(False, f"the primary refuses the state: {exc}")
+        g = self.model.params.g
+        if not N1 >= self.margin * g:
+            return Capture(False, f"N1 / g = {N1 / g:.3g} < margin = {self.margin:g} now (the primary would slacken "
+                                  "the cable: its tension is m_L N1 / |p3|)")
         self._checks += 1
         tt = t + self._tau
         try:
@@ -311,7 +318,7 @@ class SupervisedController:
             return Capture(False, f"the primary's closed form leaves a limit at t = {tv:.4g} s: {quantity} "
                                   f"{value:.4g} (limit {limit:.4g})", m)
         return Capture(True, f"the primary's closed form over {self.horizon:g} s stays within the limits and "
-                             f"the margins (cable {swing:.3f} rad from the reference's)", m)
+                             f"the margins (swing {swing:.3f} rad)", m)
 
     def _hand_back(self, t, x, u) -> str | None:
         """Why the primary must hand back at (t, x) with its input u, or None: a normalized
@@ -412,7 +419,7 @@ class SupervisedController:
 
 
 def supervised_controller(primary, recovery, *, limits=CAPTURE_LIMITS, max_tilt: float = 45.0, margin: float = 0.2,
-                          exit_margin: float | None = None, capture_swing: float = 0.5, horizon: float = 4.0,
+                          exit_margin: float | None = None, capture_swing: float = 1.0, horizon: float = 4.0,
                           n_samples: int = 201, check_interval: float = 0.05, dwell: float = 0.1
                           ) -> SupervisedController:
     """A hierarchical law that takes over from a recovery law once its closed form says it can
@@ -438,8 +445,9 @@ def supervised_controller(primary, recovery, *, limits=CAPTURE_LIMITS, max_tilt:
         In (0, margin): the primary hands back when one of them falls below this at the present
         state (default margin / 2).
     capture_swing : float
-        The largest angle of the cable p from its direction on the reference, rad in (0, pi/2),
-        at which the closed form is tried (default 0.5).
+        The largest swing angle of the cable (p from -e3), rad in (0, pi/2), at which the closed
+        form is tried (default 1.0; the closed form is the test, this only spares it where it
+        is hopeless).
     horizon : float
         The closed form's horizon in s (default 4).
     n_samples : int

@@ -17,6 +17,7 @@ import numpy as np
 from hierlin._util import progress_bar as _progress_bar  # noqa: F401  (kept for callers being moved)
 from hierlin.control.baselines import SampledDataController
 from hierlin.control.robust import RobustController
+from hierlin.control.supervised import SupervisedController
 from hierlin.control.protocols import Controller, Plant, satisfies
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
@@ -181,10 +182,12 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                 f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
     if sampling is not None:
         check_held_work(sampling, t_end)
-    law_rate = getattr(controller, "rate", None) if isinstance(controller, (SampledDataController, RobustController)) else None
+    law_rate = (getattr(controller, "rate", None)
+                if isinstance(controller, (SampledDataController, RobustController, SupervisedController)) else None)
     if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
         name = type(controller).__name__
-        fix = ("SampledDataController(ctrl, rate=" if name == "SampledDataController" else "robust_controller(model, reference, rate=")
+        fix = {"SampledDataController": "SampledDataController(ctrl, rate=",
+               "RobustController": "robust_controller(model, reference, rate="}.get(name, "the primary law for rate=")
         raise InvalidInputError(
             f"the {name} predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
             f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} or build the law "
@@ -199,6 +202,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
             f"the RobustController is a sampled-data law with a state (integrals, estimates) updated at its control "
             f"instants; a continuous-time run would call it at the solver's trial points: pass "
             f"control_rate={law_rate:g} (its continuous-time form is RobustController.continuous)")
+    if isinstance(controller, SupervisedController) and sampling is None and plant == "ode":
+        raise InvalidInputError(
+            "the SupervisedController is a sampled-data law with a state (the law flying, its switches, a stateful "
+            "primary) decided at its control instants; a continuous-time run would call it at the solver's trial "
+            "points: pass control_rate=" + (f"{law_rate:g}" if law_rate is not None else "HZ"))
     if law_rate is not None and sampling is None and plant == "ode":
         warnings.warn(f"a SampledDataController (rate = {law_rate:g} Hz) under continuous control averages its "
                       f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "

@@ -45,6 +45,7 @@ __all__ = ["compare", "SCENARIOS", "FILES"]
 #: How the comparison's tables name each controller kind (:mod:`hierlin.studies.factories`).
 LABELS = {"hierarchical": "hierarchical (held)", "sampled-data": "hierarchical sampled-data",
           "robust": "hierarchical robust (integral action)",
+          "supervised": "robust, supervised (hover LQR + ff recovers)",
           "geometric": "geometric (Sreenath-Lee-Kumar)",
           "hover-lqr-ff": "hover LQR + flatness feed-forward", "hover-lqr": "hover LQR"}
 

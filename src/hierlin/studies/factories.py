@@ -11,6 +11,11 @@ Controller kinds (:data:`CONTROLLER_KINDS`)
                          :class:`~hierlin.control.baselines.SampledDataController` (needs ``rate``)
     ``"robust"``         the law with integral action and disturbance estimation at ``rate`` Hz,
                          :func:`~hierlin.control.robust.robust_controller` (needs ``rate``)
+    ``"supervised"``     a hierarchical law (``primary``, default ``"robust"``) that takes over from
+                         a recovery law (``recovery``, default ``"hover-lqr-ff"``) once its
+                         closed-form transient is within the limits,
+                         :func:`~hierlin.control.supervised.supervised_controller` (needs ``rate``);
+                         its other options are the supervisor's and the primary's
     ``"geometric"``      Sreenath-Lee-Kumar, :class:`~hierlin.control.baselines.GeometricController`
     ``"hover-lqr-ff"``   LQR at hover with the flatness feed-forward,
                          :class:`~hierlin.control.baselines.HoverLQR` ``(feedforward=True)``
@@ -45,6 +50,7 @@ import numpy as np
 from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.robust import RobustController, robust_controller
+from hierlin.control.supervised import SupervisedController, supervised_controller
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.state import hover_state, paper_initial_state, validate_state
@@ -96,15 +102,39 @@ def _build_sampled_data(model, reference, rate, options):
 
 
 _HC_OPTIONS = _keywords(HierarchicalController, "model", "reference")
+_SD_OPTIONS = _HC_OPTIONS + _keywords(SampledDataController, "controller", "rate")
+_ROBUST_OPTIONS = _keywords(robust_controller, "model", "reference", "rate")
+#: The kinds a supervised law can hand over to (their chains have a closed form), with their options.
+SUPERVISED_PRIMARIES = {"hierarchical": _HC_OPTIONS, "sampled-data": _SD_OPTIONS, "robust": _ROBUST_OPTIONS}
+_SUPERVISOR_OPTIONS = _keywords(supervised_controller, "primary", "recovery")
+
+
+def _build_supervised(model, reference, rate, options):
+    primary = options.pop("primary", "robust")
+    recovery = options.pop("recovery", "hover-lqr-ff")
+    if not isinstance(primary, str) or primary not in SUPERVISED_PRIMARIES:
+        raise InvalidInputError(f"primary must be one of {list(SUPERVISED_PRIMARIES)} (a hierarchical law, whose "
+                                f"closed form is the capture test); got primary = {primary!r}")
+    recoveries = [k for k in _CONTROLLERS if k != "supervised"]
+    if not isinstance(recovery, str) or recovery not in recoveries:
+        raise InvalidInputError(f"recovery must be one of {recoveries}; got recovery = {recovery!r}")
+    sup = {k: options.pop(k) for k in _SUPERVISOR_OPTIONS if k in options}
+    wrong = sorted(set(options) - set(SUPERVISED_PRIMARIES[primary]))
+    if wrong:
+        raise InvalidInputError(f"controller kind 'supervised' with primary = {primary!r} passes the options "
+                                f"{list(SUPERVISED_PRIMARIES[primary])} to the primary and takes "
+                                f"{list(_SUPERVISOR_OPTIONS)} itself; got also {wrong}")
+    return supervised_controller(make_controller(primary, model, reference, rate=rate, **options),
+                                 make_controller(recovery, model, reference, rate=rate), **sup)
 _CONTROLLERS = {k.name: k for k in (
     ControllerKind("hierarchical", HierarchicalController, needs_rate=False,
                    options=_HC_OPTIONS,
                    build=lambda model, ref, rate, opts: HierarchicalController(model, ref, **opts)),
     ControllerKind("sampled-data", SampledDataController, needs_rate=True,
-                   options=_HC_OPTIONS + _keywords(SampledDataController, "controller", "rate"),
+                   options=_SD_OPTIONS,
                    build=_build_sampled_data),
     ControllerKind("robust", RobustController, needs_rate=True,
-                   options=_keywords(robust_controller, "model", "reference", "rate"),
+                   options=_ROBUST_OPTIONS,
                    build=lambda model, ref, rate, opts: robust_controller(model, ref, rate, **opts)),
     ControllerKind("geometric", GeometricController, needs_rate=False,
                    options=_keywords(GeometricController, "model", "reference"),
@@ -115,6 +145,10 @@ _CONTROLLERS = {k.name: k for k in (
     ControllerKind("hover-lqr", HoverLQR, needs_rate=False,
                    options=_keywords(HoverLQR, "model", "reference", "feedforward"),
                    build=lambda model, ref, rate, opts: HoverLQR(model, ref, feedforward=False, **opts)),
+    ControllerKind("supervised", SupervisedController, needs_rate=True,
+                   options=tuple(dict.fromkeys(("primary", "recovery") + _SUPERVISOR_OPTIONS + _HC_OPTIONS
+                                               + _SD_OPTIONS + _ROBUST_OPTIONS)),
+                   build=_build_supervised),
 )}
 
 #: The controller names, in the order the comparison tables list them.

@@ -20,10 +20,14 @@ the same list with units and an example of each)::
                    for "waypoints" either points (and times) or file = "path.csv" | "path.toml"
                    (a waypoint file, relative to the scenario's folder), with total_time, r
     [controller]   kind = "hierarchical" | "sampled-data" | "robust" | "geometric" | "hover-lqr-ff" |
-                   "hover-lqr" and that kind's options (make_controller): gains = "lqr" or 4 rows,
+                   "hover-lqr" | "supervised" and that kind's options (make_controller): gains = "lqr" or 4 rows,
                    singular_tol, condition_tol (the hierarchical kinds), substeps ("sampled-data",
                    "robust"), integral, integral_window (m), observer_bandwidth (rad/s),
                    observer_window (periods), correct, average ("robust"),
+                   primary = "robust" | "sampled-data" | "hierarchical", recovery = a kind,
+                   max_tilt (deg), margin, exit_margin, capture_swing (rad), horizon (s),
+                   n_samples, check_interval (s), dwell (s) ("supervised", which passes the
+                   primary's options on to it),
                    k_x, k_v, k_q, k_w (numbers), k_R, k_W (a number or 3; "geometric"), Q, R (a
                    diagonal or a square matrix; the hover LQRs), backend = "auto" | "compiled" |
                    "python" (every kind)
@@ -69,7 +73,8 @@ from hierlin.references.trajectories import load_waypoints
 from hierlin.sim.api import MAX_SAMPLES, simulate
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.sim.result import parquet_available, result_columns, result_metrics, write_result_tables
-from hierlin.studies.factories import (CONTROLLER_KINDS, DEFAULT_START, REFERENCE_KINDS, controller_kind,
+from hierlin.studies.factories import (CONTROLLER_KINDS, DEFAULT_START, REFERENCE_KINDS, SUPERVISED_PRIMARIES,
+                                       controller_kind,
                                        describe_start, initial_state, make_controller, make_reference,
                                        reference_parameters)
 
@@ -98,7 +103,10 @@ _SCHEMA = {
                    "k_x": "positive", "k_v": "positive", "k_q": "positive", "k_w": "positive",
                    "k_R": "positive or 3", "k_W": "positive or 3", "Q": "weights", "R": "weights",
                    "integral": bool, "integral_window": "positive", "observer_bandwidth": "positive",
-                   "observer_window": "positive integer", "correct": bool, "average": bool},
+                   "observer_window": "positive integer", "correct": bool, "average": bool,
+                   "primary": str, "recovery": str, "max_tilt": "positive", "margin": "positive",
+                   "exit_margin": "positive", "capture_swing": "positive", "horizon": "positive",
+                   "n_samples": "positive integer", "check_interval": "positive", "dwell": "nonnegative"},
     "limits": {"f_max": "positive", "f_min": "nonnegative", "M_max": "positive or 3"},
     "noise": {"position": "nonnegative", "velocity": "nonnegative", "attitude": "nonnegative",
               "rate": "nonnegative", "cable": "nonnegative", "cable_rate": "nonnegative", "seed": "seed"},
@@ -114,6 +122,8 @@ _SCHEMA = {
     "output": {"csv": bool},
 }
 _CHOICES = {("controller", "kind"): CONTROLLER_KINDS,
+            ("controller", "primary"): tuple(SUPERVISED_PRIMARIES),
+            ("controller", "recovery"): tuple(k for k in CONTROLLER_KINDS if k != "supervised"),
             ("controller", "backend"): ("auto", "compiled", "python"),
             ("plant", "kind"): ("ode", "mujoco"),
             ("solver", "method"): ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA"),
@@ -171,7 +181,8 @@ class Scenario:
         gains = "lqr" is the default and dropped)."""
         c = {k: v for k, v in self.data.get("controller", {}).items() if k != "kind"}
         if c.get("gains") == "lqr":
-            if self.controller_kind == "robust":
+            if self.controller_kind == "robust" or (self.controller_kind == "supervised"
+                                                    and c.get("primary", "robust") == "robust"):
                 c["gains"] = "paper"  # the robust law's default is its tuned poles: "lqr" asks for the paper's
             else:
                 del c["gains"]  # the class's default: LQR with Q = I, R = 1

@@ -1,0 +1,196 @@
+"""The supervised law (hierlin.control.supervised): the closed form from a later instant, the
+capture test, the handover and the hand-back with hysteresis, the resets, the monitors the
+loops watch, equality with the primary where it accepts the start, the capture of a 1.2 rad
+swing, and bad inputs."""
+
+import math
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.control.supervised import CAPTURE_LIMITS, PRIMARY, RECOVERY
+from hierlin.errors import InvalidInputError
+from hierlin.quadload.analytic import analytic_solution
+from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.state import rot_to_quat
+from hierlin.studies.compare import _robust_run
+from hierlin.studies.factories import make_controller
+
+REF = hl.Saddle(7.0)
+
+
+@pytest.fixture(scope="module")
+def law(model):
+    return hl.supervised_controller(hl.robust_controller(model, REF, rate=100.0),
+                                    hl.HoverLQR(model, REF, feedforward=True))
+
+
+def _swung(angle):
+    """The grid's swing start (compare._robust_run): on the reference, p tilted in x-z."""
+    x = reference_state(REF, 0.0)
+    p = np.array([math.sin(angle), 0.0, -math.cos(angle)])
+    x[13:16] = p
+    x[16:19] -= (x[16:19] @ p) * p
+    return x
+
+
+def test_closed_form_from_a_later_instant_is_the_closed_form_from_the_start(ctrl7):
+    t = np.linspace(0.0, 6.0, 601)
+    a = analytic_solution(ctrl7, hl.paper_initial_state(), t)
+    k = 200  # t = 2 s
+    b = analytic_solution(ctrl7, a.x[k], t[k:], t0=float(t[k]))
+    np.testing.assert_allclose(b.x, a.x[k:], atol=1e-7)
+    np.testing.assert_allclose(b.u, a.u[k:], rtol=1e-6, atol=1e-7)
+    with pytest.raises(InvalidInputError, match=r"t must be a 1-D array of finite times >= t0 = 2 s"):
+        analytic_solution(ctrl7, a.x[k], t, t0=2.0)
+    with pytest.raises(InvalidInputError, match="t0 must be a finite time"):
+        analytic_solution(ctrl7, a.x[k], t, t0=float("nan"))
+
+
+def test_capture_test(law):
+    c = law.capture(0.0, hl.paper_initial_state())  # eq. (18): the robust gains were tuned for it
+    assert c.accepted, c.why
+    assert min(c.metrics["margins"].values()) >= law.margin and not c.metrics["violations"]
+    assert law.capture(0.0, reference_state(REF, 0.0)).accepted
+    far = law.capture(0.0, _swung(1.2))  # the necessary check
+    assert not far.accepted and far.metrics is None and "swing 1.200 rad > capture_swing = 1 rad" in far.why
+    # within capture_swing, but the closed form meets a singular condition (the thrust in the
+    # cable's plane) or asks for more moment than the limits give
+    sing = law.capture(0.0, _swung(1.0))
+    assert not sing.accepted and "closed form meets pRe3" in sing.why, sing.why
+    near = law.capture(0.0, _swung(0.2))
+    assert not near.accepted and "leaves a limit" in near.why and "M_max[1]" in near.why, near.why
+    assert near.metrics["max_abs_moment"][1] > CAPTURE_LIMITS.M_max[1]
+    assert law.capture(0.0, _swung(0.5)).accepted
+
+
+def test_handover_hand_back_hysteresis_and_resets(model):
+    primary = hl.robust_controller(model, REF, rate=100.0)
+    resets = []
+    primary_reset = primary.reset
+    primary.reset = lambda: (resets.append(1), primary_reset())[1]
+    law = hl.supervised_controller(primary, hl.HoverLQR(model, REF, feedforward=True), dwell=0.1,
+                                   check_interval=0.05)
+    law.reset()
+    n0 = len(resets)
+    x_ref = reference_state(REF, 0.0)
+    u = law.control_unchecked(0.0, x_ref)
+    assert law.state["mode"] == PRIMARY and len(resets) == n0 + 1  # the handover resets the primary
+    primary_fresh = hl.robust_controller(model, REF, rate=100.0)
+    np.testing.assert_array_equal(u, primary_fresh.control_unchecked(0.0, x_ref))
+    # the drone pitched 86 deg (R(3,3) = 0.07 < exit_margin = 0.1): the recovery law flies at once
+    x_bad = reference_state(REF, 0.01)
+    x_bad[0:4] = rot_to_quat(np.array([[math.cos(1.5), 0, math.sin(1.5)], [0, 1, 0],
+                                       [-math.sin(1.5), 0, math.cos(1.5)]]))
+    u_bad = law.control_unchecked(0.01, x_bad)
+    assert law.state["mode"] == RECOVERY
+    np.testing.assert_array_equal(u_bad, law.recovery.control_unchecked(0.01, x_bad))
+    why = law.modes[-1].why
+    assert why.endswith("< exit_margin = 0.1"), why  # the lowest condition named (here the thrust, -0.77)
+    # hysteresis: within dwell the capture test is not even tried, on the reference itself
+    checks = law.state["capture_checks"]
+    for t in (0.02, 0.05, 0.1):
+        law.control_unchecked(t, reference_state(REF, t))
+        assert law.state["mode"] == RECOVERY
+    assert law.state["capture_checks"] == checks
+    law.control_unchecked(0.11, reference_state(REF, 0.11))  # dwell and check_interval passed
+    assert law.state["mode"] == PRIMARY and len(resets) == n0 + 2
+    assert [m.mode for m in law.modes] == [PRIMARY, RECOVERY, PRIMARY]
+    assert list(law.mode_at([0.0, 0.005, 0.01, 0.1, 0.2])) == [PRIMARY, PRIMARY, RECOVERY, RECOVERY, PRIMARY]
+    with pytest.raises(InvalidInputError, match="increasing control instants"):
+        law.control_unchecked(0.11, x_ref)
+    law.reset()
+    assert law.modes == () and law.state["mode"] is None and law.state["capture_checks"] == 0
+    assert not np.any(law.primary.state["z"]) and law.primary.state["t"] is None
+
+
+def test_monitors_are_the_active_laws(law):
+    specs = law.monitor_specs()
+    assert specs == law.primary.monitor_specs()  # the hover LQR has none
+    law.reset()
+    x = _swung(1.2)
+    law.control_unchecked(0.0, x)
+    assert law.state["mode"] == RECOVERY
+    idle = law.monitor_values(0.0, x, law.evaluate_fast(0.0, x))
+    x_ref = reference_state(REF, 0.0)
+    assert len(idle) == len(specs) and all(v > 0 for v in idle)
+    np.testing.assert_allclose(idle, law.primary.monitor_values(0.0, x_ref, law.primary.evaluate_fast(0.0, x_ref)))
+    law.reset()
+    law.control_unchecked(0.0, x_ref)
+    assert law.state["mode"] == PRIMARY
+    d = law.evaluate_fast(0.0, x_ref)
+    assert law.monitor_values(0.0, x_ref, d) == law.primary.monitor_values(0.0, x_ref, law.primary.evaluate_fast(0.0, x_ref))
+
+
+def test_accepted_start_is_the_primary_exactly(model):
+    x0 = hl.paper_initial_state()
+    robust = hl.robust_controller(model, REF, rate=100.0)
+    sup = hl.supervised_controller(hl.robust_controller(model, REF, rate=100.0), hl.HoverLQR(model, REF, feedforward=True))
+    a = hl.simulate(model, robust, x0, 3.0, control_rate=100)
+    b = hl.simulate(model, sup, x0, 3.0, control_rate=100)
+    assert a.status == b.status == hl.Status.COMPLETED
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.u, b.u)
+    assert [m.mode for m in sup.modes] == [PRIMARY] and sup.modes[0].t == 0.0
+    # a start the primary cannot survive ends the same way for both when nothing can recover it
+    # is not asserted here: the supervisor's point is that it recovers (the next test)
+
+
+def test_a_1_2_rad_swing_is_captured():
+    kind, what, value, ok, status = _robust_run(("supervised", "swing_rad", 1.2, 14.0, 7.0, {}))
+    assert ok and status == "completed"
+    assert not _robust_run(("robust", "swing_rad", 1.2, 14.0, 7.0, {}))[3]  # the primary alone does not
+
+
+def test_the_capture_run_flies_recovery_then_primary(model):
+    law = make_controller("supervised", model, REF, rate=200.0)
+    res = hl.simulate(model, law, _swung(1.2), 4.0, control_rate=200)
+    assert res.status == hl.Status.COMPLETED
+    modes = law.modes
+    assert [m.mode for m in modes] == [RECOVERY, PRIMARY]
+    assert "swing 1.200 rad > capture_swing" in modes[0].why
+    assert 0.0 < modes[1].t < 2.0  # measured: 0.75 s
+    flown = law.mode_at(res.t)
+    assert flown[0] == RECOVERY and flown[-1] == PRIMARY
+    # the primary's state starts at its handover (reset there): its integrals are of 3.25 s at most
+    assert law.state["primary"]["t"] == pytest.approx(res.t[-2])
+
+
+def test_simulate_needs_the_control_rate(law, model):
+    with pytest.raises(InvalidInputError, match="SupervisedController is a sampled-data law.*control_rate=100"):
+        hl.simulate(model, law, hl.paper_initial_state(), 1.0)
+    with pytest.raises(InvalidInputError, match="control_rate = 200 Hz: pass control_rate=100"):
+        hl.simulate(model, law, hl.paper_initial_state(), 1.0, control_rate=200)
+
+
+def test_bad_inputs(model):
+    rob = hl.robust_controller(model, REF, rate=100.0)
+    lqr = hl.HoverLQR(model, REF, feedforward=True)
+    with pytest.raises(InvalidInputError, match="primary must be a hierarchical law.*got HoverLQR"):
+        hl.supervised_controller(lqr, lqr)
+    with pytest.raises(InvalidInputError, match="recovery must track the primary's reference"):
+        hl.supervised_controller(rob, hl.HoverLQR(model, hl.Saddle(8.0), feedforward=True))
+    with pytest.raises(InvalidInputError, match="recovery must be a controller"):
+        hl.supervised_controller(rob, "hover-lqr-ff")
+    for kw, match in [({"margin": 1.0}, r"margin must be in \(0, 1\).*got margin = 1.0"),
+                      ({"margin": 0.2, "exit_margin": 0.3}, r"exit_margin must be in \(0, margin = 0.2\)"),
+                      ({"capture_swing": 2.0}, r"capture_swing must be an angle in rad in \(0, pi/2\)"),
+                      ({"n_samples": 5}, "n_samples must be an integer >= 10; got n_samples = 5"),
+                      ({"dwell": -1.0}, "dwell must be a nonnegative number of s; got dwell = -1.0"),
+                      ({"horizon": 0.0}, "horizon must be a positive finite number; got horizon = 0.0"),
+                      ({"check_interval": math.inf}, "check_interval must be a positive finite number"),
+                      ({"max_tilt": 200}, r"max_tilt must be a number of degrees in \(0, 180\]"),
+                      ({"limits": (8.0, 0.1)}, "limits must be an ActuatorLimits"),
+                      ({"limits": hl.sim.conditions.ActuatorLimits(f_max=3.5)},
+                       "the capture test refuses the reference's own state at t = 0.*f_max")]:
+        with pytest.raises(InvalidInputError, match=match):
+            hl.supervised_controller(rob, lqr, **kw)
+    with pytest.raises(InvalidInputError, match="primary must be one of"):
+        make_controller("supervised", model, REF, rate=100.0, primary="geometric")
+    with pytest.raises(InvalidInputError, match="recovery must be one of"):
+        make_controller("supervised", model, REF, rate=100.0, recovery="supervised")
+    with pytest.raises(InvalidInputError, match=r"primary = 'hierarchical' passes the options.*got also \['integral'\]"):
+        make_controller("supervised", model, REF, rate=100.0, primary="hierarchical", integral=False)
+    with pytest.raises(InvalidInputError, match="'supervised' needs rate"):
+        make_controller("supervised", model, REF)
