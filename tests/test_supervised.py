@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import hierlin as hl
-from hierlin.control.supervised import CAPTURE_LIMITS, PRIMARY, RECOVERY
+from hierlin.control.supervised import PRIMARY, RECOVERY
+from hierlin.sim.conditions import ActuatorLimits
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.quadload.flatness import reference_state
@@ -59,10 +60,22 @@ def test_capture_test(law):
     # cable's plane) or asks for more moment than the limits give
     sing = law.capture(0.0, _swung(1.0))
     assert not sing.accepted and "closed form meets pRe3" in sing.why, sing.why
-    near = law.capture(0.0, _swung(0.2))
+    assert law.capture(0.0, _swung(0.2)).accepted  # no limits given: regular with the margins
+    limits = ActuatorLimits(f_max=8.0, M_max=(0.1, 0.1, 0.05))
+    limited = hl.supervised_controller(law.primary, law.recovery, limits=limits, max_tilt=45.0)
+    near = limited.capture(0.0, _swung(0.2))
     assert not near.accepted and "leaves a limit" in near.why and "M_max[1]" in near.why, near.why
-    assert near.metrics["max_abs_moment"][1] > CAPTURE_LIMITS.M_max[1]
-    assert law.capture(0.0, _swung(0.5)).accepted
+    assert near.metrics["max_abs_moment"][1] > limits.M_max[1]
+    assert limited.capture(0.0, _swung(0.5)).accepted
+    # from eq. (18) the robust law's y chain integrates from the start: 0.10 N m of M1 at 0.3 s
+    # (flown at 200 Hz: 0.155 N m), beyond these limits
+    assert "|M1| [N m] above M_max[0]" in limited.capture(0.0, hl.paper_initial_state()).why
+    # a fast start whose transient under the primary (integrating from its reset: the augmented
+    # chains) tilts the thrust into the horizontal plane
+    x = reference_state(REF, 0.0)
+    x[10:13] += (0.0, 4.0, 0.0)
+    fast = law.capture(0.0, x)
+    assert not fast.accepted and "meets R33" in fast.why, fast.why
 
 
 def test_handover_hand_back_hysteresis_and_resets(model):
@@ -150,7 +163,7 @@ def test_the_capture_run_flies_recovery_then_primary(model):
     modes = law.modes
     assert [m.mode for m in modes] == [RECOVERY, PRIMARY]
     assert "swing 1.200 rad > capture_swing" in modes[0].why
-    assert 0.0 < modes[1].t < 2.0  # measured: 0.75 s
+    assert 0.0 < modes[1].t < 2.0  # measured: 0.3 s
     flown = law.mode_at(res.t)
     assert flown[0] == RECOVERY and flown[-1] == PRIMARY
     # the primary's state starts at its handover (reset there): its integrals are of 3.25 s at most

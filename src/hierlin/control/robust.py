@@ -557,6 +557,17 @@ class RobustController:
         _, XI = self._evaluate(float(t), x[None], R[None], self._zero4, on, self._zero4, self._zero16, want_xi=True)
         return np.concatenate([self._zero4, XI[0, self._xi_top], self._zero4])
 
+    def chain_state(self, t, x) -> tuple:
+        """The chain states xi_i (shapes (2,), (6,), (6,), (2,)) at (t, x) as this law realizes
+        them from a reset (z = 0, integrating where |h_i| is within the window, no estimate):
+        layer 2's entries h^(4), h^(5) read the thrust's derivatives, so they depend on layer 1's
+        law (the closed form from a handover, :mod:`hierlin.control.supervised`)."""
+        x = np.asarray(x, dtype=float)
+        R = reference_jet(self.reference, float(t), self._ref_order)
+        on = (np.abs(self._outputs(R, x)) <= self._window) & self.design.integral
+        _, XI = self._evaluate(float(t), x[None], R[None], self._zero4, on, self._zero4, self._zero16, want_xi=True)
+        return tuple(XI[0, o:o + r].copy() for o, r in zip(_OFFSET, _DEGREE))
+
     def __repr__(self):
         d = self.design
         return (f"RobustController(rate={d.rate:g}, integral={d.integral}, observer_bandwidth={d.observer_bandwidth}, "

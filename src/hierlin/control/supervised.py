@@ -23,10 +23,11 @@ measured state x:
    ``capture_swing``, and N1 = x_Lz'' + g of the primary's law at least ``margin`` g (its
    closed loop holds the cable at the tension m_L N1 / |p3|);
 2. the closed form of the primary's chains from (t, x) over ``horizon`` s (``n_samples``
-   samples), scored by :func:`hierlin.studies.certify.trajectory_metrics` (the function
+   samples; the robust law's conditional integration included: a chain integrates from
+   z = 0 where |h_i| is within its window and stops beyond twice it, as the law does), scored by :func:`hierlin.studies.certify.trajectory_metrics` (the function
    :func:`~hierlin.studies.certify.certify` and :func:`~hierlin.studies.tune.tune` score a
    transient with): regular (no singular condition met), within ``limits`` (thrust, moments)
-   and ``max_tilt``, and the six conditions of §3.3 and the tension away from their zeros by
+   and ``max_tilt`` where given, and the six conditions of §3.3 and the tension away from their zeros by
    ``margin`` — each as a fraction of its value at hover, where all are 1: R(3,3), N1 / g,
    -p3, -(p, R e3), f / (m g), sqrt(R11^2 + R21^2) = |cos pitch| and the tension / (m_L g).
 
@@ -69,7 +70,7 @@ import numpy as np
 
 from hierlin.control.baselines import SampledDataController
 from hierlin.control.hierarchical import HierarchicalController
-from hierlin.control.robust import RobustController
+from hierlin.control.robust import RobustController, _augmented
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.quadload.flatness import reference_state
@@ -77,16 +78,10 @@ from hierlin.quadload.singularity import physical_conditions
 from hierlin.quadload.state import validate_state
 from hierlin.sim.conditions import ActuatorLimits, positive_number
 
-__all__ = ["SupervisedController", "ModeSwitch", "Capture", "supervised_controller", "CAPTURE_LIMITS",
-           "PRIMARY", "RECOVERY"]
+__all__ = ["SupervisedController", "ModeSwitch", "Capture", "supervised_controller", "PRIMARY", "RECOVERY"]
 
 #: The name of each law in :attr:`SupervisedController.modes` and ``state["mode"]``.
 PRIMARY, RECOVERY = "primary", "recovery"
-
-#: The default limits of the capture test: those the robust law's default gains were tuned
-#: within (``hierlin tune saddle --x0 paper``: f <= 8 N, |M| <= (0.1, 0.1, 0.05) N m; with
-#: ``max_tilt`` 45 deg), so that the transient from eq. (18) is accepted.
-CAPTURE_LIMITS = ActuatorLimits(f_max=8.0, M_max=(0.1, 0.1, 0.05))
 
 #: The normalized conditions of the capture test and the hand-back, each 1 at hover.
 CONDITIONS = ("R33", "N1/g", "-p3", "-(p,Re3)", "f/(m g)", "|cos pitch|", "tension/(m_L g)")
@@ -152,8 +147,8 @@ class SupervisedController:
     primary : HierarchicalController, SampledDataController or RobustController
     recovery : Controller
         Any controller of the same reference (e.g. ``HoverLQR(..., feedforward=True)``).
-    limits : ActuatorLimits
-    max_tilt : float
+    limits : ActuatorLimits or None
+    max_tilt : float or None
         Degrees.
     margin, exit_margin : float
         Fractions of the hover values (capture, hand-back).
@@ -186,13 +181,19 @@ class SupervisedController:
         self.model = self._base.model
         self.reference = primary.reference
         self.rate = getattr(primary, "rate", None)
-        self.limits, self.max_tilt = limits, float(max_tilt)
+        self.limits, self.max_tilt = limits, None if max_tilt is None else float(max_tilt)
         self.margin, self.exit_margin = float(margin), float(exit_margin)
         self.capture_swing, self.horizon = float(capture_swing), float(horizon)
         self.n_samples, self.check_interval, self.dwell = int(n_samples), float(check_interval), float(dwell)
         P = self.model.params
         self._hover_tension = P.m_L * P.g
         self._tau = np.linspace(0.0, self.horizon, self.n_samples)
+        # the robust law integrates from a reset on the chains within its window, and stops
+        # beyond twice it: the closed form switches between the augmented chain, (z, xi) from
+        # (0, xi), and the base one as the law does
+        d = getattr(primary, "design", None)
+        self._aug = ((tuple(_augmented(K) for K in d.gains), np.asarray(d.integral_window, dtype=float))
+                     if isinstance(primary, RobustController) and d.integral else None)
         self._specs_p, self._specs_r = _specs(primary), _specs(recovery)
         names = [s.name for s in self._specs_p]
         self._i_N1 = names.index("N1") if "N1" in names else None
@@ -279,7 +280,9 @@ class SupervisedController:
         Capture
         """
         t = float(t)
-        x = np.asarray(x, dtype=float)
+        # on the manifold: a loop lets the state drift up to its norm_tol (1e-6), the paper law's
+        # closed form (diagnostics) checks it to 1e-9
+        x = self.model.project(np.asarray(x, dtype=float))
         swing = math.acos(min(1.0, max(-1.0, -float(x[15]))))
         if swing > self.capture_swing:
             return Capture(False, f"swing {swing:.3f} rad > capture_swing = {self.capture_swing:g} rad")
@@ -295,7 +298,9 @@ class SupervisedController:
         tt = t + self._tau
         try:
             with np.errstate(all="ignore"):
-                a = analytic_solution(self._base, x, tt, t0=t)
+                aug, win = (None, None) if self._aug is None else self._aug
+                xi0 = self.primary.chain_state(t, x) if isinstance(self.primary, RobustController) else None
+                a = analytic_solution(self._base, x, tt, t0=t, augmented=aug, integral_window=win, xi0=xi0)
         except SingularStateError as exc:
             return Capture(False, f"the primary's closed form is singular at t = {exc.t:.4g} s ({exc.which})")
         lim = dict(limits=self.limits, max_tilt=self.max_tilt)
@@ -418,7 +423,7 @@ class SupervisedController:
                 f"margin={self.margin:g}, capture_swing={self.capture_swing:g}, horizon={self.horizon:g})")
 
 
-def supervised_controller(primary, recovery, *, limits=CAPTURE_LIMITS, max_tilt: float = 45.0, margin: float = 0.2,
+def supervised_controller(primary, recovery, *, limits=None, max_tilt: float | None = None, margin: float = 0.2,
                           exit_margin: float | None = None, capture_swing: float = 1.0, horizon: float = 4.0,
                           n_samples: int = 201, check_interval: float = 0.05, dwell: float = 0.1
                           ) -> SupervisedController:
@@ -433,11 +438,12 @@ def supervised_controller(primary, recovery, *, limits=CAPTURE_LIMITS, max_tilt:
     recovery : Controller
         The law flown outside it (e.g. ``hl.HoverLQR(model, ref, feedforward=True)``), for the
         same reference.
-    limits : ActuatorLimits
-        The thrust and moments the primary's predicted transient must stay within (default
-        :data:`CAPTURE_LIMITS`: f <= 8 N, |M| <= (0.1, 0.1, 0.05) N m).
-    max_tilt : float
-        The largest tilt of the predicted transient, degrees in (0, 180] (default 45).
+    limits : ActuatorLimits, optional
+        The vehicle's thrust and moments, which the primary's predicted transient must stay
+        within (default none: only regularity and the margins). With the loop's limits
+        (``simulate(..., limits=)``) the primary takes over only where it will not saturate.
+    max_tilt : float, optional
+        The largest tilt of the predicted transient, degrees in (0, 180] (default none).
     margin : float
         In (0, 1): the predicted R(3,3), N1 / g, -p3, -(p, R e3), f / (m g), |cos pitch| and
         tension / (m_L g) (each 1 at hover) must stay at least this (default 0.2).
@@ -483,10 +489,12 @@ def supervised_controller(primary, recovery, *, limits=CAPTURE_LIMITS, max_tilt:
     if rec_model is not None and getattr(rec_model, "params", None) != _base_law(primary).model.params:
         raise InvalidInputError(f"recovery must be built for the primary's model {_base_law(primary).model.params!r}; "
                                 f"got {getattr(rec_model, 'params', rec_model)!r}")
-    if not isinstance(limits, ActuatorLimits):
-        raise InvalidInputError(f"limits must be an ActuatorLimits (the vehicle's, for the capture test); got {limits!r}")
-    if isinstance(max_tilt, bool) or not isinstance(max_tilt, (int, float)) or not 0 < max_tilt <= 180:
-        raise InvalidInputError(f"max_tilt must be a number of degrees in (0, 180]; got max_tilt = {max_tilt!r}")
+    if limits is not None and not isinstance(limits, ActuatorLimits):
+        raise InvalidInputError(f"limits must be an ActuatorLimits (the vehicle's, for the capture test) or None; "
+                                f"got {limits!r}")
+    if max_tilt is not None and (isinstance(max_tilt, bool) or not isinstance(max_tilt, (int, float))
+                                 or not 0 < max_tilt <= 180):
+        raise InvalidInputError(f"max_tilt must be a number of degrees in (0, 180] or None; got max_tilt = {max_tilt!r}")
     for name, v in (("margin", margin),):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1:
             raise InvalidInputError(f"{name} must be in (0, 1) (a fraction of the hover values); got {name} = {v!r}")
