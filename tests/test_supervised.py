@@ -170,6 +170,32 @@ def test_the_capture_run_flies_recovery_then_primary(model):
     assert law.state["primary"]["t"] == pytest.approx(res.t[-2])
 
 
+def test_the_closed_form_at_the_handover_is_the_primarys_flight(model):
+    """The capture test's prediction is the robust law's flight after the handover: its
+    conditional integration (augmented chains from z = 0, switched at the window) and its own
+    chain state (layer 2's entries read layer 1's law) in the closed form."""
+    law = make_controller("supervised", model, REF, rate=200.0)
+    res = hl.simulate(model, law, _swung(1.2), 3.0, control_rate=200)
+    t_h = law.modes[1].t
+    k = int(np.searchsorted(res.t, t_h - 1e-9))
+    xk = model.project(res.x[k])
+    law.primary.reset()
+    aug, win = law._aug
+    a = analytic_solution(law._base, xk, res.t[k:], t0=float(res.t[k]), augmented=aug, integral_window=win,
+                          xi0=law.primary.chain_state(res.t[k], xk))
+    assert np.abs(res.x[k:] - a.x).max() < 0.02  # measured 6.4e-3 (200 Hz sample-and-hold)
+    np.testing.assert_allclose(np.abs(res.u[k:, 1:]).max(axis=0), np.abs(a.u[:, 1:]).max(axis=0), rtol=0.02)
+    # without the law's own chain state (the paper law's, F1's thrust derivatives) it is not
+    b = analytic_solution(law._base, xk, res.t[k:], t0=float(res.t[k]), augmented=aug, integral_window=win)
+    assert np.abs(res.x[k:] - b.x).max() > 0.1
+    with pytest.raises(InvalidInputError, match=r"xi0 must be 4 finite chain states of lengths \[2, 6, 6, 2\]"):
+        analytic_solution(law._base, xk, res.t[k:], t0=float(res.t[k]), xi0=[np.zeros(2)] * 4)
+    with pytest.raises(InvalidInputError, match=r"augmented\[1\] must be the \(7, 7\) matrix"):
+        analytic_solution(law._base, xk, res.t[k:], t0=float(res.t[k]), augmented=(None, np.eye(3), None, None))
+    with pytest.raises(InvalidInputError, match="integral_window must be 4 positive numbers"):
+        analytic_solution(law._base, xk, res.t[k:], t0=float(res.t[k]), augmented=aug, integral_window=(0.25, 0.25))
+
+
 def test_simulate_needs_the_control_rate(law, model):
     with pytest.raises(InvalidInputError, match="SupervisedController is a sampled-data law.*control_rate=100"):
         hl.simulate(model, law, hl.paper_initial_state(), 1.0)

@@ -137,7 +137,8 @@ def analytic_solution(controller, x0, t, *, t0: float = 0.0, augmented=None, int
         raise InvalidInputError(f"t0 must be a finite time in s (the time of x0); got t0 = {t0!r}")
     t0 = float(t0)
     if t.ndim != 1 or not np.all(np.isfinite(t)) or np.any(t < t0):
-        raise InvalidInputError(f"t must be a 1-D array of finite times >= t0 = {t0:g} s; got shape {t.shape}"
+        which = "nonnegative times" if t0 == 0 else f"times >= t0 = {t0:g} s"
+        raise InvalidInputError(f"t must be a 1-D array of finite {which}; got shape {t.shape}"
                                 + ("" if t.ndim != 1 or not np.all(np.isfinite(t)) else f", min {t.min():g} s"))
     if xi0 is None:
         xi0 = tuple(np.array(a) for a in controller.diagnostics(t0, x0).xi)
