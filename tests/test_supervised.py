@@ -55,7 +55,7 @@ def test_capture_test(law):
     assert min(c.metrics["margins"].values()) >= law.margin and not c.metrics["violations"]
     assert law.capture(0.0, reference_state(REF, 0.0)).accepted
     far = law.capture(0.0, _swung(1.2))  # the necessary check
-    assert not far.accepted and far.metrics is None and "swing 1.200 rad > capture_swing = 1 rad" in far.why
+    assert not far.accepted and far.metrics is None and "swing 1.200 rad > 1 rad (capture_swing" in far.why
     # within capture_swing, but the closed form meets a singular condition (the thrust in the
     # cable's plane) or asks for more moment than the limits give
     sing = law.capture(0.0, _swung(1.0))
@@ -100,7 +100,7 @@ def test_handover_hand_back_hysteresis_and_resets(model):
     assert law.state["mode"] == RECOVERY
     np.testing.assert_array_equal(u_bad, law.recovery.control_unchecked(0.01, x_bad))
     why = law.modes[-1].why
-    assert why.endswith("< exit_margin = 0.1"), why  # the lowest condition named (here the thrust, -0.77)
+    assert why.endswith("(exit_margin = 0.1)") and "exit floor" in why, why  # the lowest condition named
     # hysteresis: within dwell the capture test is not even tried, on the reference itself
     checks = law.state["capture_checks"]
     for t in (0.02, 0.05, 0.1):
@@ -116,6 +116,21 @@ def test_handover_hand_back_hysteresis_and_resets(model):
     law.reset()
     assert law.modes == () and law.state["mode"] is None and law.state["capture_checks"] == 0
     assert not np.any(law.primary.state["z"]) and law.primary.state["t"] is None
+
+
+def test_floors_follow_a_fast_reference(model):
+    """The floors are the margin, or half of what the reference itself comes to: the saddle at
+    T = 6.2 (above the critical 5.947 s) needs 0.28 of the hover thrust somewhere."""
+    ref = hl.Saddle(6.2)
+    law = hl.supervised_controller(hl.robust_controller(model, ref, rate=100.0), hl.HoverLQR(model, ref, feedforward=True))
+    floors = law.floors
+    assert floors["R33"] == pytest.approx((0.2, 0.1))  # R(3,3) stays above 0.4 along it: the margin
+    f_capture, f_exit = floors["f/(m g)"]
+    assert 0.1 < f_capture < 0.2 and f_exit == pytest.approx(f_capture / 2)
+    assert law.capture(0.0, reference_state(ref, 0.0)).accepted
+    with pytest.raises(InvalidInputError, match="the reference is singular|the reference itself meets"):
+        hl.supervised_controller(hl.robust_controller(model, hl.Saddle(5.0), rate=100.0),
+                                 hl.HoverLQR(model, hl.Saddle(5.0), feedforward=True))
 
 
 def test_monitors_are_the_active_laws(law):
@@ -146,8 +161,6 @@ def test_accepted_start_is_the_primary_exactly(model):
     np.testing.assert_array_equal(a.x, b.x)
     np.testing.assert_array_equal(a.u, b.u)
     assert [m.mode for m in sup.modes] == [PRIMARY] and sup.modes[0].t == 0.0
-    # a start the primary cannot survive ends the same way for both when nothing can recover it
-    # is not asserted here: the supervisor's point is that it recovers (the next test)
 
 
 def test_a_1_2_rad_swing_is_captured():
@@ -162,7 +175,7 @@ def test_the_capture_run_flies_recovery_then_primary(model):
     assert res.status == hl.Status.COMPLETED
     modes = law.modes
     assert [m.mode for m in modes] == [RECOVERY, PRIMARY]
-    assert "swing 1.200 rad > capture_swing" in modes[0].why
+    assert "swing 1.200 rad > 1 rad (capture_swing" in modes[0].why
     assert 0.0 < modes[1].t < 2.0  # measured: 0.3 s
     flown = law.mode_at(res.t)
     assert flown[0] == RECOVERY and flown[-1] == PRIMARY

@@ -20,7 +20,7 @@ The supervisor (:class:`SupervisedController`) flies
 measured state x:
 
 1. necessary checks at the present state: the swing angle of the cable (p from -e3) at most
-   ``capture_swing``, and N1 = x_Lz'' + g of the primary's law at least ``margin`` g (its
+   ``capture_swing`` (or the reference's own largest swing, where larger), and N1 = x_Lz'' + g of the primary's law at least ``margin`` g (its
    closed loop holds the cable at the tension m_L N1 / |p3|);
 2. the closed form of the primary's chains from (t, x) over ``horizon`` s (``n_samples``
    samples; the robust law's conditional integration included: a chain integrates from
@@ -28,16 +28,18 @@ measured state x:
    :func:`~hierlin.studies.certify.certify` and :func:`~hierlin.studies.tune.tune` score a
    transient with): regular (no singular condition met), within ``limits`` (thrust, moments)
    and ``max_tilt`` where given, and the six conditions of §3.3 and the tension away from their zeros by
-   ``margin`` — each as a fraction of its value at hover, where all are 1: R(3,3), N1 / g,
+   a floor — each as a fraction of its value at hover, where all are 1: R(3,3), N1 / g,
    -p3, -(p, R e3), f / (m g), sqrt(R11^2 + R21^2) = |cos pitch| and the tension / (m_L g).
+   Each floor is ``margin``, or half of what the reference itself comes to over a period where
+   that is lower (the saddle at T = 6.2 needs f = 0.28 m g somewhere; :attr:`floors`).
 
 The test runs at most every ``check_interval`` s, and not within ``dwell`` s of a switch to
 recovery. **The hand-back** (primary -> recovery), at every instant the primary flies: the
 primary refuses the state (:class:`~hierlin.errors.SingularStateError`) or returns a
 non-finite input, or one of the seven normalized conditions at the present state — R(3,3),
 N1 and f / (m g) from the primary's own monitors, p3 and (p, R e3) (the factors of beta1) from
-the state, the tension from the input — falls below ``exit_margin`` (default half of
-``margin``: the hysteresis).
+the state, the tension from the input — falls below its exit floor, the floor times
+``exit_margin`` / ``margin`` (default one half: the hysteresis).
 
 At each handover the primary is **reset** (a stateful law, such as the robust law's
 integrals and estimates, must not carry a state across the recovery phase), and so is the
@@ -199,8 +201,12 @@ class SupervisedController:
         self._i_N1 = names.index("N1") if "N1" in names else None
         self._i_f = names.index("thrust") if "thrust" in names else None
         self.reset()
-        # an inactive law's monitors: its values on the reference at t = 0 (positive, usual size)
+        # each condition's floor: the margin, or half of what the reference itself comes to
+        # over a period (a fast reference needs less thrust than margin m g somewhere)
         x_ref = reference_state(self.reference, 0.0, P)
+        self._floor = self._reference_floors(x_ref)
+        self._exit_floor = {k: v * self.exit_margin / self.margin for k, v in self._floor.items()}
+        # an inactive law's monitors: its values on the reference at t = 0 (positive, usual size)
         self._idle_p = self._values(primary, self._specs_p, 0.0, x_ref)
         self._idle_r = self._values(recovery, self._specs_r, 0.0, x_ref)
         on_ref = self.capture(0.0, x_ref)
@@ -209,6 +215,35 @@ class SupervisedController:
                                     "the primary would never take over; widen limits / max_tilt, lower margin, or "
                                     "fly a gentler reference")
         self.reset()
+
+    def _reference_floors(self, x_ref) -> dict:
+        """min(margin, half the reference's own minimum) per condition, along the reference over
+        a period (its total time, or the horizon); refuses a reference that is not regular."""
+        span = getattr(self.reference, "period", None) or getattr(self.reference, "total_time", None) or self.horizon
+        tt = np.linspace(0.0, max(float(span), self.horizon), max(self.n_samples, 401))
+        try:
+            with np.errstate(all="ignore"):
+                a = analytic_solution(self._base, x_ref, tt)   # from the reference state: the reference
+        except SingularStateError as exc:
+            raise InvalidInputError(f"the reference is singular at t = {exc.t:.4g} s ({exc.which}): no law can "
+                                    "take it over") from None
+        norm = self._conditions_along(a)
+        low = {k: float(np.min(v)) for k, v in norm.items()}
+        bad = [k for k, v in low.items() if not v > 0]
+        if bad:
+            raise InvalidInputError(f"the reference itself meets {bad[0]} = {low[bad[0]]:.3g} <= 0: no law can take it over")
+        swing = np.arccos(np.clip(-a.x[:, 15], -1.0, 1.0))
+        self._swing_limit = max(self.capture_swing, float(swing.max()))
+        return {k: min(self.margin, 0.5 * v) for k, v in low.items()}
+
+    def _conditions_along(self, a) -> dict:
+        """The normalized conditions along a closed form (arrays)."""
+        P = self.model.params
+        with np.errstate(all="ignore"):
+            conds = physical_conditions(a.x, a.flat.N1, P)
+            # the thrust the flatness map gives (the input), not the state's estimate of it
+            conds["thrust"] = a.u[:, 0] / (P.m_total * P.g)
+            return self._normalized(conds, a.flat.tension)
 
     @staticmethod
     def _values(law, specs, t, x):
@@ -230,6 +265,12 @@ class SupervisedController:
         self._checks = 0
         self._last = None  # the last capture test's outcome
         self._t_prev = None
+
+    @property
+    def floors(self) -> dict:
+        """{condition: (capture floor, exit floor)} of :data:`CONDITIONS` (fractions of the
+        hover values)."""
+        return {k: (self._floor[k], self._exit_floor[k]) for k in CONDITIONS}
 
     @property
     def modes(self) -> tuple:
@@ -284,16 +325,17 @@ class SupervisedController:
         # closed form (diagnostics) checks it to 1e-9
         x = self.model.project(np.asarray(x, dtype=float))
         swing = math.acos(min(1.0, max(-1.0, -float(x[15]))))
-        if swing > self.capture_swing:
-            return Capture(False, f"swing {swing:.3f} rad > capture_swing = {self.capture_swing:g} rad")
+        if swing > self._swing_limit:
+            return Capture(False, f"swing {swing:.3f} rad > {self._swing_limit:.4g} rad (capture_swing, or the "
+                                  "reference's own largest swing)")
         try:
             N1 = float(self._base.monitor_values(t, x, self._base.evaluate_fast(t, x))[3])
         except SingularStateError as exc:
             return Capture(False, f"the primary refuses the state: {exc}")
         g = self.model.params.g
-        if not N1 >= self.margin * g:
-            return Capture(False, f"N1 / g = {N1 / g:.3g} < margin = {self.margin:g} now (the primary would slacken "
-                                  "the cable: its tension is m_L N1 / |p3|)")
+        if not N1 >= self._floor["N1/g"] * g:
+            return Capture(False, f"N1 / g = {N1 / g:.3g} < its floor {self._floor['N1/g']:.3g} now (the primary would "
+                                  "slacken the cable: its tension is m_L N1 / |p3|)")
         self._checks += 1
         tt = t + self._tau
         try:
@@ -306,18 +348,15 @@ class SupervisedController:
         lim = dict(limits=self.limits, max_tilt=self.max_tilt)
         with np.errstate(all="ignore"):
             m = self._metrics(tt, a.x, a.u, a.flat.tension, a.flat.N1, self.model.params, **lim)
-            conds = physical_conditions(a.x, a.flat.N1, self.model.params)
-            # the thrust the flatness map gives (the input), not the state's estimate of it
-            conds["thrust"] = a.u[:, 0] / (self.model.params.m_total * self.model.params.g)
-            norm = self._normalized(conds, a.flat.tension)
+        norm = self._conditions_along(a)
         m["margins"] = {k: float(np.nanmin(v)) if np.all(np.isfinite(v)) else -math.inf for k, v in norm.items()}
         if m["first_failure"] is not None:
             tf, cond = m["first_failure"]
             return Capture(False, f"the primary's closed form meets {cond} at t = {tf:.4g} s", m)
-        low = [(k, v) for k, v in m["margins"].items() if not v >= self.margin]
+        low = [(k, v) for k, v in m["margins"].items() if not v >= self._floor[k]]
         if low:
-            k, v = min(low, key=lambda kv: kv[1])
-            return Capture(False, f"the primary's closed form takes {k} to {v:.3g} < margin = {self.margin:g}", m)
+            k, v = min(low, key=lambda kv: kv[1] / self._floor[kv[0]])
+            return Capture(False, f"the primary's closed form takes {k} to {v:.3g} < its floor {self._floor[k]:.3g}", m)
         if m["violations"]:
             tv, quantity, value, limit = m["violations"][0]
             return Capture(False, f"the primary's closed form leaves a limit at t = {tv:.4g} s: {quantity} "
@@ -342,11 +381,11 @@ class SupervisedController:
             conds["thrust"] = (float(mon[self._i_f]) if mon is not None and self._i_f is not None
                                else float(u[0]) / (P.m_total * P.g))
             norm = self._normalized(conds, self.model.tension_unchecked(x, np.asarray(u, dtype=float)))
-        low = [(k, float(v)) for k, v in norm.items() if not float(v) >= self.exit_margin]
+        low = [(k, float(v)) for k, v in norm.items() if not float(v) >= self._exit_floor[k]]
         if not low:
             return None
-        k, v = min(low, key=lambda kv: kv[1])
-        return f"{k} = {v:.3g} < exit_margin = {self.exit_margin:g}"
+        k, v = min(low, key=lambda kv: kv[1] / self._exit_floor[kv[0]])
+        return f"{k} = {v:.3g} < its exit floor {self._exit_floor[k]:.3g} (exit_margin = {self.exit_margin:g})"
 
     # ------------------------------------------------------------------ the law
     def _switch(self, t, mode, why):
@@ -446,14 +485,15 @@ def supervised_controller(primary, recovery, *, limits=None, max_tilt: float | N
         The largest tilt of the predicted transient, degrees in (0, 180] (default none).
     margin : float
         In (0, 1): the predicted R(3,3), N1 / g, -p3, -(p, R e3), f / (m g), |cos pitch| and
-        tension / (m_L g) (each 1 at hover) must stay at least this (default 0.2).
+        tension / (m_L g) (each 1 at hover) must stay at least this, or at least half of what
+        the reference itself comes to where that is lower (default 0.2).
     exit_margin : float, optional
-        In (0, margin): the primary hands back when one of them falls below this at the present
-        state (default margin / 2).
+        In (0, margin): the primary hands back when one of them falls below its floor times
+        exit_margin / margin at the present state (default margin / 2).
     capture_swing : float
         The largest swing angle of the cable (p from -e3), rad in (0, pi/2), at which the closed
-        form is tried (default 1.0; the closed form is the test, this only spares it where it
-        is hopeless).
+        form is tried (default 1.0; or the reference's own largest swing, where larger; the
+        closed form is the test, this only spares it where it is hopeless).
     horizon : float
         The closed form's horizon in s (default 4).
     n_samples : int
