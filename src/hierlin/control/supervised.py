@@ -20,18 +20,22 @@ The supervisor (:class:`SupervisedController`) flies
 measured state x:
 
 1. necessary checks at the present state: the swing angle of the cable (p from -e3) at most
-   ``capture_swing`` (or the reference's own largest swing, where larger), and N1 = x_Lz'' + g of the primary's law at least ``margin`` g (its
-   closed loop holds the cable at the tension m_L N1 / |p3|);
+   ``capture_swing`` (or the reference's own largest swing, where larger), and N1 = x_Lz'' + g
+   of the primary's law at least its floor (below) times g (its closed loop holds the cable at
+   the tension m_L N1 / |p3|);
 2. the closed form of the primary's chains from (t, x) over ``horizon`` s (``n_samples``
-   samples; the robust law's conditional integration included: a chain integrates from
-   z = 0 where |h_i| is within its window and stops beyond twice it, as the law does), scored by :func:`hierlin.studies.certify.trajectory_metrics` (the function
+   samples), as the primary flies: for the robust law its conditional integration (a chain
+   integrates from z = 0 where |h_i| is within its window and stops beyond twice it) and its
+   own chain state (:meth:`~hierlin.control.robust.RobustController.chain_state`). Scored by
+   :func:`hierlin.studies.certify.trajectory_metrics` (the function
    :func:`~hierlin.studies.certify.certify` and :func:`~hierlin.studies.tune.tune` score a
    transient with): regular (no singular condition met), within ``limits`` (thrust, moments)
-   and ``max_tilt`` where given, and the six conditions of §3.3 and the tension away from their zeros by
-   a floor — each as a fraction of its value at hover, where all are 1: R(3,3), N1 / g,
-   -p3, -(p, R e3), f / (m g), sqrt(R11^2 + R21^2) = |cos pitch| and the tension / (m_L g).
-   Each floor is ``margin``, or half of what the reference itself comes to over a period where
-   that is lower (the saddle at T = 6.2 needs f = 0.28 m g somewhere; :attr:`floors`).
+   and ``max_tilt`` where given, and the six conditions of §3.3 and the tension away from
+   their zeros by a floor — each as a fraction of its value at hover, where all are 1: R(3,3),
+   N1 / g, -p3, -(p, R e3), f / (m g), sqrt(R11^2 + R21^2) = |cos pitch| and the tension /
+   (m_L g). Each floor is ``margin``, or half of what the reference itself comes to over a
+   period where that is lower (the saddle at T = 6.2 needs f = 0.28 m g somewhere;
+   :attr:`SupervisedController.floors`).
 
 The test runs at most every ``check_interval`` s, and not within ``dwell`` s of a switch to
 recovery. **The hand-back** (primary -> recovery), at every instant the primary flies: the
