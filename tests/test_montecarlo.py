@@ -157,5 +157,39 @@ def test_turbulence_and_controller_options():
         dc.replace(base, turbulence="gale")
     with pytest.raises(InvalidInputError, match="not options of the 'robust'"):
         dc.replace(base, controller_options={"observer_bandwith": 20.0})
-    with pytest.raises(InvalidInputError, match="plain data"):
+    with pytest.raises(InvalidInputError, match="plain finite data"):
         dc.replace(base, controller_options={"limits": object()})
+
+
+def test_spec_is_plain_data_and_resumes(tmp_path):
+    """Tuples in the options or the reference are the lists the stream reads back, so a resume
+    accepts its own stream; NaN options, and delay or limits (the flights have none), are
+    refused by name before any flight."""
+    import dataclasses as dc
+    from hierlin.studies.montecarlo import monte_carlo
+    sp = MonteCarloSpec(controller="robust", t_end=0.5, settle=0.25, rate=100.0,
+                        controller_options={"integral_window": (0.2,) * 4},
+                        reference={"kind": "step", "start": (0.0, 0.0, 0.0), "end": (0.5, 0.0, 0.0), "t0": 0.0,
+                                   "duration": 1.0})
+    assert sp.controller_options == {"integral_window": [0.2] * 4} and sp.reference["start"] == [0.0] * 3
+    p = tmp_path / "s.jsonl"
+    first = monte_carlo(sp, 2, executor="serial", stream=p)
+    again = monte_carlo(sp, 2, executor="serial", stream=p, resume=True)
+    assert again == first
+    for bad, match in (({"observer_bandwidth": float("nan")}, "plain finite"), ({"delay": 0.02}, "delay or limits"),
+                       ({"observer_bandwidth": -1.0}, "observer_bandwidth")):
+        with pytest.raises(InvalidInputError, match=match):
+            dc.replace(sp, controller_options=bad)
+
+
+def test_a_stateful_law_is_one_object_per_thread():
+    """Two threads of one process (a Dask worker's) get their own robust law: the rows equal
+    the serial ones."""
+    from concurrent.futures import ThreadPoolExecutor
+    import dataclasses as dc
+    from hierlin.studies.montecarlo import run_samples
+    sp = dc.asdict(MonteCarloSpec(controller="robust", t_end=1.0, settle=0.5, rate=100.0, noise_position=0.001))
+    serial = [run_samples(sp, [i], 4)[0] for i in range(4)]
+    with ThreadPoolExecutor(2) as ex:
+        threaded = list(ex.map(lambda i: run_samples(sp, [i], 4)[0], range(4)))
+    assert threaded == serial

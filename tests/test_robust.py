@@ -16,7 +16,7 @@ from hierlin.control.robust import INTEGRAL_POLE_FACTOR, _DEGREE, _OFFSET, _augm
 from hierlin.engine.gains import closed_loop_matrix
 from hierlin.errors import InvalidInputError
 from hierlin.references.base import reference_jet
-from hierlin.sim.conditions import Disturbance
+from hierlin.sim.conditions import ActuatorLimits, Disturbance
 from hierlin.studies.factories import make_controller
 
 MODEL = hl.QuadLoad()
@@ -406,3 +406,66 @@ def test_delay_is_predicted_through():
 def test_delay_bad_values(bad):
     with pytest.raises(InvalidInputError, match="delay"):
         hl.robust_controller(MODEL, SADDLE, 100.0, delay=bad)
+
+
+def test_loop_checks_hold_for_every_held_loop():
+    """The law-for-loop checks: limits the loop does not apply warn (both ways), a delay that is
+    not whole periods warns, the slack cable's loop refuses another rate as the rigid plant's
+    does, and the Gymnasium env refuses a law built for a delay it does not have."""
+    import warnings
+    from hierlin.envs import QuadLoadEnv
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, limits=ActuatorLimits(f_max=8.0))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        hl.simulate(MODEL, law, hl.paper_initial_state(), 0.05, control_rate=100)
+        hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0), hl.paper_initial_state(), 0.05,
+                    control_rate=100, delay=0.003)
+    text = " ".join(str(w.message) for w in caught)
+    assert "the loop does not apply (limits=None)" in text and "0.3 control periods" in text
+    slack = hl.SlackCableQuadLoad()
+    with pytest.raises(InvalidInputError, match="rate = 100 Hz"):
+        hl.simulate(slack, hl.robust_controller(slack, SADDLE, 100.0), hl.paper_initial_state(), 0.1, control_rate=200)
+    with pytest.raises(InvalidInputError, match="measurement delay of 2"):
+        QuadLoadEnv(controller=hl.robust_controller(MODEL, SADDLE, 100.0, delay=0.02), mode="residual",
+                    control_rate=100)
+
+
+def test_a_refused_instant_leaves_the_law_as_it_was_and_the_measurement_is_copied():
+    """A SingularStateError at an instant restores the integrals, modes, estimates and
+    histories of before it; the law keeps its own copy of each measurement (a loop that reuses
+    one buffer flies as one that hands fresh arrays)."""
+    rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, measurement_filter=None)
+    x = hl.paper_initial_state()
+    for k in range(5):
+        rc(k / 100.0, x)
+    before = rc.state
+    bad = x.copy()
+    bad[0:4] = [np.cos(0.25 * np.pi), np.sin(0.25 * np.pi), 0.0, 0.0]   # 90 deg roll: R(3,3) = 0
+    with pytest.raises(hl.SingularStateError):
+        rc.control_unchecked(0.05, bad)
+    after = rc.state
+    for k in ("z", "integrating", "d_hat", "c_hat"):
+        assert np.array_equal(before[k], after[k]), k
+    assert after["t"] == before["t"] and len(rc._meas) == 1 and len(rc._inputs) == rc._inputs.maxlen == 3
+    # one buffer, rewritten every instant, against fresh copies
+    plant = hl.QuadLoad(dataclasses.replace(MODEL.params, m_L=1.3 * MODEL.params.m_L))
+    fresh = hl.simulate(plant, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0), x, 0.5,
+                        control_rate=100)
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0)
+    buf = np.empty(19)
+
+    class Reuse:
+        rate, design, limits = law.rate, law.design, law.limits
+
+        def reset(self):
+            law.reset()
+
+        def control_unchecked(self, t, y):
+            buf[:] = y
+            return law.control_unchecked(t, buf)
+
+        def __getattr__(self, name):
+            return getattr(law, name)
+
+    reused = hl.simulate(plant, Reuse(), x, 0.5, control_rate=100)
+    np.testing.assert_array_equal(reused.u, fresh.u)

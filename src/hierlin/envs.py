@@ -244,6 +244,11 @@ class _Episodes:
                     f"the {type(controller).__name__} is built for {law_rate:g} Hz and predicts over its own period; "
                     f"the environment steps at control_rate = {self.rate:g} Hz: build the law for "
                     f"rate={self.rate:g} or pass control_rate={law_rate:g}")
+            design = getattr(controller, "design", None)
+            if getattr(design, "delay_periods", 0):
+                raise InvalidInputError(
+                    f"the {type(controller).__name__} is built for a measurement delay of {design.delay_periods} "
+                    f"period(s); the environment measures without delay: build it with delay=0")
             if reference is None:
                 reference = controller.reference
             elif getattr(controller, "reference", reference) is not reference:

@@ -291,8 +291,9 @@ class RobustController:
     def state(self) -> dict:
         """The controller's state now: ``z`` (integrals, (4,)), ``integrating`` (4 bools),
         ``d_hat`` (input estimates, (4,)), ``c_hat`` (entry corrections, (16,), the kernel's xi
-        layout), ``t`` (the last control instant, or None), ``x_filtered`` (the state the law
-        used at t: the measurement through ``measurement_filter``, (19,), or None)."""
+        layout), ``t`` (the last control instant, or None), ``x_filtered`` (the measurement the law
+        used at t, through ``measurement_filter``: the state at t - delay for a law built for a
+        delay, which it predicts on to t; (19,), or None)."""
         return {"z": self._z.copy(), "integrating": self._on.copy(), "d_hat": self._dhat.copy(),
                 "c_hat": self._c.copy(), "t": self._t_prev,
                 "x_filtered": None if self._x_used is None else self._x_used.copy()}
@@ -469,6 +470,25 @@ class RobustController:
         if self._t_prev is not None and not t - self._t_prev > 0:
             raise InvalidInputError(f"the robust law is called at increasing control instants; got t = {t!r} "
                                     f"after t = {self._t_prev!r} (call reset() before a new run)")
+        saved = self._saved()
+        try:
+            return self._step(t, np.array(x, dtype=float))   # a copy: the law keeps the measurement
+        except BaseException:
+            self._restore(saved)  # a refused instant (a singular state, an interrupt) leaves the law as it was
+            raise
+
+    def _saved(self):
+        """The law's mutable state (copies), for :meth:`_restore`."""
+        return (self._z.copy(), self._on.copy(), self._dhat.copy(), self._c.copy(), self._dc.copy(),
+                self._n_updates, self._gaps, self._t0, self._n, collections.deque(self._meas, self._meas.maxlen),
+                collections.deque(self._inputs, self._inputs.maxlen))
+
+    def _restore(self, saved):
+        (self._z, self._on, self._dhat, self._c, self._dc, self._n_updates, self._gaps, self._t0, self._n,
+         self._meas, self._inputs) = saved
+
+    def _step(self, t, y):
+        """:meth:`control_unchecked` past its check of the instant (y: the law's own copy)."""
         dt = None if self._t_prev is None else t - self._t_prev
         if dt is None or abs(dt - self.period) > 1e-9 * max(1.0, abs(t)):
             if dt is not None:
@@ -482,7 +502,6 @@ class RobustController:
             self._t0, self._n = t, 0
         m = self.design.delay_periods
         tau = t - m * self.period if self._n >= m else self._t0   # when the measurement was taken
-        y = np.asarray(x, dtype=float)
         yf, prior = self._filtered(tau, y)
         R = reference_jet(self.reference, t, self._ref_order)
         if self._alpha > 0.0:

@@ -188,27 +188,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                 f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
     if sampling is not None:
         check_held_work(sampling, t_end)
-    law_rate = (getattr(controller, "rate", None)
-                if isinstance(controller, (SampledDataController, RobustController, SupervisedController)) else None)
-    if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
-        name = type(controller).__name__
-        fix = {"SampledDataController": "SampledDataController(ctrl, rate=",
-               "RobustController": "robust_controller(model, reference, rate="}.get(name, "the primary law for rate=")
-        raise InvalidInputError(
-            f"the {name} predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
-            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} or build the law "
-            f"for the loop's rate ({fix}{sampling.control_rate:g}))")
-    if (isinstance(controller, RobustController) and sampling is not None and sampling.limits is not None
-            and controller.limits != sampling.limits):
-        warnings.warn("the loop limits the input (limits=) but the RobustController predicts with other limits "
-                      f"({controller.limits!r}): its estimate then reads the saturation as a disturbance; build it "
-                      "with robust_controller(..., limits=the same ActuatorLimits)", RuntimeWarning, stacklevel=2)
-    if (isinstance(controller, RobustController) and sampling is not None
-            and sampling.delay_periods != controller.design.delay_periods):
-        warnings.warn(f"the loop delays the measurement by {sampling.delay_periods} control period(s) but the "
-                      f"RobustController is built for {controller.design.delay_periods}: its predictions compare "
-                      f"states of different instants; build it with robust_controller(..., delay=the loop's delay)",
-                      RuntimeWarning, stacklevel=2)
+    law_rate = _check_law_for_loop(controller, sampling)
     if isinstance(controller, RobustController) and sampling is None and plant == "ode":
         raise InvalidInputError(
             f"the RobustController is a sampled-data law with a state (integrals, estimates) updated at its control "
@@ -312,6 +292,48 @@ _SLACK_DEFAULTS = {"t_eval": None, "dt": None, "solver": None, "mujoco": None, "
                    "plant": "ode", "method": None, "rtol": None, "atol": None, "max_step": None, "timestep": None}
 
 
+
+def _check_law_for_loop(controller, sampling):
+    """Refuse a sampled-data law at another rate than the loop's and warn where a robust law is
+    built for other limits or another delay than the loop applies, or where the loop's delay
+    is not a whole number of periods (every held loop: the rigid plant's and the slack
+    cable's); the law's rate (or None)."""
+    law_rate = (getattr(controller, "rate", None)
+                if isinstance(controller, (SampledDataController, RobustController, SupervisedController)) else None)
+    if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
+        name = type(controller).__name__
+        fix = {"SampledDataController": "SampledDataController(ctrl, rate=",
+               "RobustController": "robust_controller(model, reference, rate="}.get(name, "the primary law for rate=")
+        raise InvalidInputError(
+            f"the {name} predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
+            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} or build the law "
+            f"for the loop's rate ({fix}{sampling.control_rate:g}))")
+    if sampling is not None and sampling.delay > 0:
+        periods = sampling.delay * sampling.control_rate
+        if abs(periods - sampling.delay_periods) > 1e-6:
+            warnings.warn(f"delay = {sampling.delay:g} s is {periods:g} control periods at {sampling.control_rate:g} "
+                          f"Hz; the loop delays the measurement by whole periods: {sampling.delay_periods} "
+                          f"({sampling.delay_periods / sampling.control_rate:g} s)", RuntimeWarning, stacklevel=3)
+    if isinstance(controller, RobustController) and sampling is not None:
+        loop_limits, law_limits = sampling.limits, controller.limits
+        if loop_limits != law_limits:
+            why = ("its estimate then reads the saturation as a disturbance" if controller.design.observer_bandwidth
+                   else "its averaging prediction then holds another input than the loop")
+            if loop_limits is None:
+                text = (f"the RobustController predicts with limits ({law_limits!r}) the loop does not apply "
+                        f"(limits=None): {why}; pass the same limits= to simulate, or build the law without them")
+            else:
+                text = (f"the loop limits the input (limits=) but the RobustController predicts with other limits "
+                        f"({law_limits!r}): {why}; build it with robust_controller(..., limits=the same "
+                        f"ActuatorLimits)")
+            warnings.warn(text, RuntimeWarning, stacklevel=3)
+        if sampling.delay_periods != controller.design.delay_periods:
+            warnings.warn(f"the loop delays the measurement by {sampling.delay_periods} control period(s) but the "
+                          f"RobustController is built for {controller.design.delay_periods}: its predictions compare "
+                          f"states of different instants; build it with robust_controller(..., delay=the loop's "
+                          f"delay)", RuntimeWarning, stacklevel=3)
+    return law_rate
+
 def _simulate_slack(model, controller, x0, t_end, given):
     """Route a SlackCableQuadLoad to :func:`hierlin.sim.slack.simulate_slack` with the
     sample-and-hold conditions (``sampling=`` or its shorthand, validated as for any plant),
@@ -330,6 +352,7 @@ def _simulate_slack(model, controller, x0, t_end, given):
     if sampling is None:
         raise InvalidInputError("a SlackCableQuadLoad is flown under sample-and-hold by "
                                 "hierlin.sim.slack.simulate_slack: pass control_rate in Hz; got control_rate=None")
+    _check_law_for_loop(controller, sampling)
     return simulate_slack(model, controller, x0, t_end, control_rate=sampling.control_rate, delay=sampling.delay,
                           limits=sampling.limits, noise=sampling.noise, disturbance=sampling.disturbance,
                           aero=sampling.aero, max_substep=sampling.max_substep, norm_tol=given["norm_tol"],

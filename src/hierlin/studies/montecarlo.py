@@ -31,6 +31,7 @@ import functools
 import json
 import numbers
 import os
+import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
@@ -144,6 +145,11 @@ class MonteCarloSpec:
             if not isinstance(self.reference, dict) or "kind" not in self.reference:
                 raise InvalidInputError(f"reference must be a dict {{'kind': name, **parameters}} (or None: the "
                                         f"saddle); got reference = {self.reference!r}")
+            try:  # as the stream's header reads it back (tuples become lists)
+                object.__setattr__(self, "reference", json.loads(json.dumps(self.reference, allow_nan=False)))
+            except (TypeError, ValueError):
+                raise InvalidInputError(f"reference must be plain finite data (numbers, strings, lists); got "
+                                        f"reference = {self.reference!r}") from None
             spec_reference(self)  # builds it: a bad kind or parameter is refused here, by name
         try:
             controller_kind(self.controller)
@@ -157,15 +163,25 @@ class MonteCarloSpec:
             if not isinstance(self.controller_options, dict):
                 raise InvalidInputError(f"controller_options must be a dict of the controller's keyword options; "
                                         f"got controller_options = {self.controller_options!r}")
-            try:
-                json.dumps(self.controller_options)
+            try:  # as the stream's header and every worker read it back (tuples become lists)
+                plain = json.loads(json.dumps(self.controller_options, allow_nan=False))
             except (TypeError, ValueError):
-                raise InvalidInputError(f"controller_options must be plain data (numbers, strings, lists): each "
-                                        f"worker rebuilds the controller from it; got {self.controller_options!r}") from None
-            unknown = sorted(set(self.controller_options) - set(controller_kind(self.controller).options))
+                raise InvalidInputError(f"controller_options must be plain finite data (numbers, strings, lists): "
+                                        f"each worker rebuilds the controller from it; got "
+                                        f"{self.controller_options!r}") from None
+            object.__setattr__(self, "controller_options", plain)
+            unknown = sorted(set(plain) - set(controller_kind(self.controller).options))
             if unknown:
                 raise InvalidInputError(f"controller_options {unknown} are not options of the {self.controller!r} "
                                         f"controller; it takes {list(controller_kind(self.controller).options)}")
+            if "delay" in plain or "limits" in plain:
+                raise InvalidInputError("controller_options cannot set delay or limits: the Monte Carlo flights "
+                                        "have neither (a law built for them would predict what does not happen)")
+            try:  # the values, here rather than in every worker (cached for this process)
+                _controller(self.controller, self.period, self.rate, _reference_key(self),
+                            json.dumps(plain, sort_keys=True), threading.get_ident())
+            except InvalidInputError as exc:
+                raise InvalidInputError(f"controller_options: {exc}") from None
         check_held_work(SampleAndHold(self.rate), self.t_end, what="each sample's flight")
         if self.turbulence is not None:
             Dryden(severity=self.turbulence, duration=self.t_end + 1.0)  # a bad severity is refused by name
@@ -247,11 +263,13 @@ def _reference(key, period):
     return make_reference(kind, **params)
 
 
-@functools.lru_cache(maxsize=4)
-def _controller(kind: str, period: float, rate: float, reference_key=None, options_key=None):
-    """(model, reference, controller) of a spec, made once per process (the LQR design and the
-    kernel's loading cost ~0.1 s, more than flying a chunk of samples); the controllers are
-    reset by every run (a stateful one, the robust law, starts each flight afresh)."""
+@functools.lru_cache(maxsize=16)
+def _controller(kind: str, period: float, rate: float, reference_key=None, options_key=None, thread=None):
+    """(model, reference, controller) of a spec, made once per process and thread (the LQR
+    design and the kernel's loading cost ~0.1 s, more than flying a chunk of samples); the
+    controllers are reset by every run (a stateful one, the robust law, starts each flight
+    afresh). ``thread``: the calling thread's id — a stateful controller must not fly two
+    samples at once, as two threads of a Dask worker would with one shared object."""
     model = QuadLoad(QuadLoadParams())
     ref = _reference(reference_key, period)
     options = {} if options_key is None else json.loads(options_key)
@@ -284,7 +302,8 @@ def run_samples(spec_dict: dict, indices, entropy: int, nthreads: int | None = N
     spec = MonteCarloSpec(**spec_dict)
     model, ref, ctrl = _controller(spec.controller, spec.period, spec.rate, _reference_key(spec),
                                    None if spec.controller_options is None
-                                   else json.dumps(spec.controller_options, sort_keys=True))
+                                   else json.dumps(spec.controller_options, sort_keys=True),
+                                   threading.get_ident())
     setups = [_setup(spec, int(i), entropy) for i in indices]
     if not setups:
         return []
