@@ -59,3 +59,18 @@ def test_cli_takes_a_scenario_file(tmp_path):
     h.write_text('[reference]\nkind = "saddle"\n[run]\nt_end = 7.0\n')
     proc = _cli("montecarlo", h, "--n", 3, "--out", tmp_path / "o4")
     assert proc.returncode == 2 and "needs [plant] control_rate" in proc.stderr
+
+
+def test_cli_takes_the_controllers_options_and_turbulence(tmp_path):
+    """[controller]'s options reach every sample (the robust law with its estimate), and
+    --turbulence draws a Dryden seed per sample (the CSV's turbulence_seed column)."""
+    import pandas as pd
+    f = tmp_path / "mc.toml"
+    f.write_text('[reference]\nkind = "saddle"\nperiod = 7.0\n[controller]\nkind = "robust"\nobserver_bandwidth = 20.0\n'
+                 '[plant]\ncontrol_rate = 100\n[run]\nt_end = 1.0\n')
+    r = _cli("montecarlo", f, "--n", "2", "--executor", "serial", "--turbulence", "light", "--out", tmp_path / "o", "-q")
+    assert r.returncode == 0, r.stderr
+    d = pd.read_csv(tmp_path / "o" / "montecarlo.csv")
+    assert list(d["status"]) == ["completed"] * 2 and d["turbulence_seed"].nunique() == 2
+    r = _cli("montecarlo", f, "--n", "2", "--turbulence", "gale", "--out", tmp_path / "p")
+    assert r.returncode != 0 and "gale" in r.stderr

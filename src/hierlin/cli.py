@@ -414,7 +414,7 @@ def _cmd_animate(args) -> int:
 
 
 #: What hierlin montecarlo takes from a scenario file; the rest it draws itself.
-_MC_FROM_SCENARIO = {"reference": None, "controller": ("kind",), "plant": ("control_rate", "kind"), "run": ("t_end",),
+_MC_FROM_SCENARIO = {"reference": None, "controller": None, "plant": ("control_rate", "kind"), "run": ("t_end",),
                      "output": None}
 
 
@@ -425,7 +425,7 @@ def _montecarlo_spec(args) -> MonteCarloSpec:
         t_end = 14.0 if args.t_end is None else args.t_end
         return MonteCarloSpec(controller=args.controller or "sampled-data", period=7.0 if args.period is None
                               else args.period, t_end=t_end, rate=200.0 if args.rate is None else args.rate,
-                              settle=t_end / 2)
+                              settle=t_end / 2, turbulence=args.turbulence)
     given = [o for o, v in (("--controller", args.controller), ("--period", args.period), ("--t-end", args.t_end),
                             ("--rate", args.rate)) if v is not None]
     if given:
@@ -439,7 +439,8 @@ def _montecarlo_spec(args) -> MonteCarloSpec:
     if extra:
         raise HierlinError(f"{args.scenario}: hierlin montecarlo draws the vehicle, the start, the noise and the "
                            f"forces of each sample itself and takes from a scenario only [reference], [controller] "
-                           f"kind, [plant] control_rate and [run] t_end; the file also sets {', '.join(extra)} "
+                           f"(kind and options), [plant] control_rate and [run] t_end; the file also sets "
+                           f"{', '.join(extra)} "
                            f"(run it with hierlin simulate, or drop them)")
     if data.get("plant", {}).get("kind", "ode") != "ode":
         raise HierlinError(f"{args.scenario}: hierlin montecarlo flies the ODE plant; the file sets [plant] kind = "
@@ -450,8 +451,11 @@ def _montecarlo_spec(args) -> MonteCarloSpec:
                            f"[plant] control_rate (Hz)")
     t_end = float(data["run"]["t_end"])
     try:
-        return MonteCarloSpec(controller=data.get("controller", {}).get("kind", "hierarchical"), t_end=t_end,
-                              rate=float(rate), settle=t_end / 2, reference=dict(data["reference"]))
+        scenario = load_scenario(args.scenario)
+        options = scenario.controller_options()
+        return MonteCarloSpec(controller=scenario.controller_kind, t_end=t_end, rate=float(rate), settle=t_end / 2,
+                              reference=dict(data["reference"]), turbulence=args.turbulence,
+                              controller_options=options or None)
     except InvalidInputError as exc:
         raise HierlinError(f"{args.scenario}: {exc}") from None
 
@@ -657,8 +661,8 @@ def _parser() -> argparse.ArgumentParser:
     a.set_defaults(func=_cmd_animate)
     mc = command("montecarlo")
     mc.add_argument("scenario", nargs="?", default=None, metavar="FILE.toml",
-                    help="a scenario file: its [reference], [controller] kind, [plant] control_rate and [run] "
-                         "t_end (default: the saddle and the options below)")
+                    help="a scenario file: its [reference], [controller] (kind and options), [plant] control_rate "
+                         "and [run] t_end (default: the saddle and the options below)")
     mc.add_argument("--n", type=_POSITIVE_INT, default=32, metavar="N", help="number of samples")
     mc.add_argument("--controller", default=None, choices=CONTROLLER_KINDS,
                     help="the controller flown in every sample (default: sampled-data)")
@@ -666,6 +670,9 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--t-end", type=_POSITIVE, default=None, metavar="S",
                     help="duration of each run in s (errors are taken over its second half) (default: 14)")
     mc.add_argument("--rate", type=_POSITIVE, default=None, metavar="HZ", help="control rate in Hz (default: 200)")
+    mc.add_argument("--turbulence", choices=("light", "moderate", "severe"), default=None,
+                    help="Dryden turbulence (MIL-F-8785C, seeded per sample) on both bodies through the default "
+                         "drag (default: none)")
     mc.add_argument("--seed", type=_number(int, low=0, low_ok=True, what="a nonnegative integer (the root "
                                            "of the seed sequence)"), default=0, metavar="SEED",
                     help="root of the seed sequence: sample i draws from its own child, so the same seed "
