@@ -135,6 +135,8 @@ def main(argv=None):
     ap.add_argument("--estimate", action="store_true",
                     help="Monte Carlo: also the robust law with the estimate (observer_bandwidth=20)")
     args = ap.parse_args(argv)
+    if (args.turbulence or args.estimate) and not (args.mc or args.only == "mc"):
+        ap.error("--turbulence and --estimate set the Monte Carlo study: add --mc N (or --only mc)")
     print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}, "
           f"hierlin {hl.__version__}\n")
     names = list(VARIANTS) + ["sampled-data", "geometric", "hover-lqr-ff"]

@@ -47,7 +47,7 @@ def wall(fn, repeat):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
     ap.add_argument("--repeat", type=int, default=3, help="repeats of each timing (medians; default 3)")
     args = ap.parse_args()
     model = hl.QuadLoad()

@@ -12,7 +12,7 @@ import scipy.integrate
 import scipy.linalg
 
 import hierlin as hl
-from hierlin.control.robust import INTEGRAL_POLE_FACTOR, _DEGREE, _OFFSET, _augmented
+from hierlin.control.robust import INTEGRAL_POLE_FACTOR, _DEGREE, _OFFSET, augmented_matrix
 from hierlin.engine.gains import closed_loop_matrix
 from hierlin.errors import InvalidInputError
 from hierlin.references.base import reference_jet
@@ -35,7 +35,7 @@ def test_integral_gains_closed_form():
     K = hl.integral_gains(F)  # the added pole: INTEGRAL_POLE_FACTOR times the slowest real part
     # the augmented poles: those of the chain (s^2 + sqrt(3) s + 1) and the added one
     want = np.polymul([1.0, math.sqrt(3), 1.0], [1.0, INTEGRAL_POLE_FACTOR * math.sqrt(3) / 2])
-    np.testing.assert_allclose(np.real(np.poly(np.linalg.eigvals(_augmented(K)))), want, atol=1e-12)
+    np.testing.assert_allclose(np.real(np.poly(np.linalg.eigvals(augmented_matrix(K)))), want, atol=1e-12)
     with pytest.raises(InvalidInputError, match="does not stabilize"):
         hl.integral_gains([1.0, -1.0])
     with pytest.raises(InvalidInputError, match="pole must be a negative"):
@@ -79,7 +79,7 @@ def test_shifted_reference_is_the_law_with_other_virtual_inputs(robust):
         xi1 = base.diagnostics(t, x).xi[0] + c[0:2]   # xi1 does not depend on the shifts
         if on[0]:
             zeta = np.concatenate([[z[0]], xi1])
-            jet = np.array([d.gains[0] @ np.linalg.matrix_power(_augmented(d.gains[0]), n) @ zeta for n in range(5)])
+            jet = np.array([d.gains[0] @ np.linalg.matrix_power(augmented_matrix(d.gains[0]), n) @ zeta for n in range(5)])
         else:
             jet = np.array([d.base[0] @ np.linalg.matrix_power(closed_loop_matrix(d.base[0]), n) @ xi1 for n in range(5)])
         refs = robust._layer1(R[None], x[None], z, on, c)[0]
@@ -116,7 +116,7 @@ def test_continuous_law_is_the_augmented_linear_system():
                              np.zeros(16), want_xi=True)
     for i, (K, o, r) in enumerate(zip(robust.design.gains, _OFFSET, _DEGREE)):
         zeta0 = np.concatenate([[0.0], XI[0, o:o + r]])
-        L = np.array([(scipy.linalg.expm(_augmented(K) * t) @ zeta0)[1] for t in ts])
+        L = np.array([(scipy.linalg.expm(augmented_matrix(K) * t) @ zeta0)[1] for t in ts])
         h = np.array([robust._outputs(reference_jet(SADDLE, t, 6), Y[:19, k])[i] for k, t in enumerate(ts)])
         assert np.max(np.abs(h - L)) <= 1e-9, i
 

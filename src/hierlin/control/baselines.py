@@ -32,7 +32,7 @@ from hierlin.codegen.abi import pack_ctx
 from hierlin.codegen.baseline_kernel import build_baseline, model_vector
 from hierlin.constraints import Orthogonal, UnitNorm, check_times
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
-from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.references.base import Reference, reference_jet
 from hierlin.quadload.state import MANIFOLD_TOL, quat_to_rot, validate_state
 from hierlin.quadload.flatness import flat_reference
@@ -220,8 +220,7 @@ class HoverLQR:
 
     def __init__(self, model: QuadLoad, reference: Reference, Q=None, R=None, *,
                  feedforward: bool = False, backend: str = "auto"):
-        if not isinstance(model, QuadLoad):
-            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        require_quadload(model)
         if not isinstance(reference, Reference):
             raise InvalidInputError(f"reference must be a hierlin Reference; got {type(reference).__name__}")
         self.model = model
@@ -438,8 +437,7 @@ class GeometricController:
 
     def __init__(self, model: QuadLoad, reference: Reference, *, k_x=None, k_v=None, k_q=None,
                  k_w=None, k_R=None, k_W=None, backend: str = "auto"):
-        if not isinstance(model, QuadLoad):
-            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        require_quadload(model)
         if not isinstance(reference, Reference):
             raise InvalidInputError(f"reference must be a hierlin Reference; got {type(reference).__name__}")
         self.model, self.reference = model, reference

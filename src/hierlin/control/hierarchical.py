@@ -22,7 +22,7 @@ from hierlin.constraints import MonitorSpec
 from hierlin.engine.linearization import Layer, Linearization, linearize
 from hierlin.engine.symbolic import signal
 from hierlin.errors import InvalidInputError, SingularStateError
-from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
 from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
@@ -100,8 +100,7 @@ class HierarchicalController(LinearizingController):
 
     def __init__(self, model: QuadLoad, reference: Reference, gains: Sequence | None = None, *,
                  singular_tol: float = 1e-12, condition_tol: float = 1e-9, backend: str = "auto"):
-        if not isinstance(model, QuadLoad):
-            raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+        require_quadload(model)
         if isinstance(condition_tol, bool) or not isinstance(condition_tol, (int, float)) \
                 or not 0 <= condition_tol < 1:
             raise InvalidInputError(f"condition_tol must be in [0, 1); got {condition_tol!r}")

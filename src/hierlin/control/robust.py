@@ -63,7 +63,7 @@ from hierlin.references.base import reference_jet
 from hierlin.sim.plant_hold import compiled_hold
 from hierlin.sim.sampled import held_rhs, hold_interval
 
-__all__ = ["RobustDesign", "RobustController", "integral_gains", "robust_controller"]
+__all__ = ["RobustDesign", "RobustController", "augmented_matrix", "integral_gains", "robust_controller"]
 
 #: The chains' relative degrees: h1 (z), h2 (x), h3 (y), h4 (psi).
 _DEGREE = (2, 6, 6, 2)
@@ -117,7 +117,7 @@ def integral_gains(F, pole: float | None = None) -> np.ndarray:
     return -coeffs[:0:-1]
 
 
-def _augmented(K) -> np.ndarray:
+def augmented_matrix(K) -> np.ndarray:
     """The closed-loop matrix of (z, xi) under v = K (z, xi): z' = xi_0, xi' = A xi + B v."""
     n = len(K)
     M = np.zeros((n, n))
@@ -179,7 +179,7 @@ class RobustDesign:
     @property
     def poles(self) -> tuple:
         """The closed-loop poles of each chain while it integrates (1/s)."""
-        return tuple(np.sort_complex(np.linalg.eigvals(_augmented(K) if self.integral else closed_loop_matrix(F)))
+        return tuple(np.sort_complex(np.linalg.eigvals(augmented_matrix(K) if self.integral else closed_loop_matrix(F)))
                      for K, F in zip(self.gains, self.base))
 
 
@@ -242,7 +242,7 @@ class RobustController:
         # eq. (13) of layer 1, integrating (G1: v1^(k) = G1[k] (z1, xi1)) and not (P1 xi1, the kernel's)
         self._P1 = controller._vjet[0].copy()
         n_jet = self._P1.shape[0]
-        M1, rows, Pk = _augmented(K[0]), [], np.eye(3)
+        M1, rows, Pk = augmented_matrix(K[0]), [], np.eye(3)
         for _ in range(n_jet):
             rows.append(K[0] @ Pk)
             Pk = M1 @ Pk
@@ -616,6 +616,10 @@ class RobustController:
 
     def __call__(self, t, x):
         """u at the control instant t (validated state); see :meth:`control_unchecked`."""
+        if np.ndim(x) != 1:
+            raise InvalidInputError(f"the robust law is stateful: it takes one state (19,) per control instant, in "
+                                    f"increasing time; got x of shape {np.shape(x)} (a batch of states has no "
+                                    f"order; call it once per instant, or use the paper's law for batches)")
         return self.control_unchecked(float(t), validate_state(x))
 
     # ------------------------------------------------------------------ continuous time

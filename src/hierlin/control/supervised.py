@@ -76,13 +76,14 @@ import numpy as np
 
 from hierlin.control.baselines import SampledDataController
 from hierlin.control.hierarchical import HierarchicalController
-from hierlin.control.robust import RobustController, _augmented
+from hierlin.control.robust import RobustController, augmented_matrix
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.singularity import physical_conditions
 from hierlin.quadload.state import validate_state
 from hierlin.sim.conditions import ActuatorLimits, positive_number
+from hierlin.sim.envelope import trajectory_metrics
 
 __all__ = ["SupervisedController", "ModeSwitch", "Capture", "supervised_controller", "PRIMARY", "RECOVERY"]
 
@@ -179,8 +180,6 @@ class SupervisedController:
 
     def __init__(self, primary, recovery, *, limits, max_tilt, margin, exit_margin, capture_swing, horizon,
                  n_samples, check_interval, dwell):
-        from hierlin.studies.certify import trajectory_metrics  # studies imports control: here, not above
-
         self._metrics = trajectory_metrics
         self.primary, self.recovery = primary, recovery
         self._base = _base_law(primary)
@@ -198,7 +197,7 @@ class SupervisedController:
         # beyond twice it: the closed form switches between the augmented chain, (z, xi) from
         # (0, xi), and the base one as the law does
         d = getattr(primary, "design", None)
-        self._aug = ((tuple(_augmented(K) for K in d.gains), np.asarray(d.integral_window, dtype=float))
+        self._aug = ((tuple(augmented_matrix(K) for K in d.gains), np.asarray(d.integral_window, dtype=float))
                      if isinstance(primary, RobustController) and d.integral else None)
         self._specs_p, self._specs_r = _specs(primary), _specs(recovery)
         names = [s.name for s in self._specs_p]

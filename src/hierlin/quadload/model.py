@@ -32,7 +32,7 @@ from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, posit
 from hierlin.status import Status
 from hierlin.engine.symbolic import ControlAffineSystem
 
-__all__ = ["QuadLoad", "control_affine_fields", "force_fields", "model_constants", "STATE_NAMES", "INPUT_NAMES"]
+__all__ = ["QuadLoad", "require_quadload", "control_affine_fields", "force_fields", "model_constants", "STATE_NAMES", "INPUT_NAMES"]
 
 STATE_NAMES = (
     "q0", "q1", "q2", "q3",
@@ -341,3 +341,16 @@ class QuadLoad:
             "quad_load", STATE_NAMES, INPUT_NAMES,
             lambda xs: control_affine_fields(xs, self.params, exact=True),
         )
+
+
+def require_quadload(model, name: str = "model") -> None:
+    """Refuse anything but a :class:`QuadLoad` as the model a controller is designed for,
+    pointing at the rigid model inside a plant that wraps one (a ``RotorQuadLoad``'s
+    ``.model``)."""
+    if isinstance(model, QuadLoad):
+        return
+    inner = getattr(model, "model", None)
+    hint = (f": a controller is designed for the rigid quad-load; pass {name}={name}.model (the "
+            f"{type(model).__name__}'s QuadLoad) and fly the {type(model).__name__} as the plant"
+            if isinstance(inner, QuadLoad) else "")
+    raise InvalidInputError(f"{name} must be a QuadLoad; got {type(model).__name__}{hint}")

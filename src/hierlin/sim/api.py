@@ -364,6 +364,9 @@ def _group(name, given, cls, required=None, **shorthand):
     used = {k: v for k, v in shorthand.items() if v is not None}
     if used.get("delay") == 0 and len(used) == 1:  # delay=0 alone is continuous control
         used = {}
+    if type(shorthand.get("limits")).__name__ == "RotorLimits":
+        raise InvalidInputError("limits= of simulate are ActuatorLimits on [f, M]; per-rotor limits belong to the "
+                                "plant: RotorQuadLoad(limits=RotorLimits(...)) (None there: unlimited rotors)")
     if given is not None:
         if used:
             raise InvalidInputError(f"pass {name}= or its shorthand keywords ({', '.join(used)}), not both")

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from hierlin.errors import InvalidInputError, SimulationError
+from hierlin.errors import HierlinError, InvalidInputError, SimulationError
 from hierlin.quadload.slack import SlackCableQuadLoad, Transition
 from hierlin.quadload.state import quat_to_rot
 from hierlin.sim.conditions import (ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold, check_held_work,
@@ -278,7 +278,11 @@ class SlackResult:
     def transition_table(self):
         """The transitions as a pandas DataFrame (t, kind, impulse, v_along, energy_lost,
         energy_predicted, momentum_error)."""
-        import pandas as pd
+        try:
+            import pandas as pd
+        except ImportError:
+            raise HierlinError("transition_table() needs pandas (pip install pandas, or hierlin[test]); "
+                               "the transitions themselves are in .transitions") from None
         return pd.DataFrame([{"t": tr.t, "kind": tr.kind, "impulse": tr.impulse, "v_along": tr.v_along,
                               "energy_lost": tr.energy_lost, "energy_predicted": tr.energy_predicted,
                               "momentum_error": tr.momentum_error()} for tr in self.transitions],

@@ -28,7 +28,7 @@ from hierlin.control.hierarchical import HierarchicalController
 from hierlin.engine.gains import Poles
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.analytic import analytic_solution
-from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.sim.api import simulate
 from hierlin.studies.certify import certify, check_limits, trajectory_metrics
 
@@ -149,8 +149,7 @@ def tune(model: QuadLoad, reference, x0s, *, limits=None, max_tilt: float | None
     -------
     TuneResult
     """
-    if not isinstance(model, QuadLoad):
-        raise InvalidInputError(f"model must be a QuadLoad; got {type(model).__name__}")
+    require_quadload(model)
     check_limits(limits, max_tilt, min_tension)
     try:
         sp = tuple(float(s) for s in speeds)

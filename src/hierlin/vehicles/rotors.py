@@ -174,7 +174,11 @@ class RotorLimits:
         """t_max = ratio x the hover thrust per rotor, (m_B + m_L) g / 4, of ``params``
         (default Table 2)."""
         P = params or QuadLoadParams()
-        return cls(t_max=_positive("ratio", ratio) * P.m_total * P.g / 4, t_min=t_min)
+        ratio = _positive("ratio", ratio)
+        if ratio <= 1.0:
+            raise InvalidInputError(f"ratio must be above 1: at ratio = {ratio:g} the four rotors together give at "
+                                    f"most {ratio:g} x the hover thrust and cannot hold the vehicle up (typical: 1.5-3)")
+        return cls(t_max=ratio * P.m_total * P.g / 4, t_min=t_min)
 
 
 def _interval(c, d, lo, hi):
