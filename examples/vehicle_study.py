@@ -78,11 +78,13 @@ def wind_flights(severity: str, flights: int, t_end: float, first_seed: int = 0)
     model, ref = hl.QuadLoad(), hl.Saddle(7.0)
     x0 = reference_state(ref, 0.0)
     rows = []
-    for name in ("robust", "geometric"):
+    builders = {"robust": lambda: hl.robust_controller(model, ref, 100.0),
+                "robust + estimate": lambda: hl.robust_controller(model, ref, 100.0, observer_bandwidth=20.0),
+                "geometric": lambda: hl.GeometricController(model, ref)}
+    for name, build in builders.items():
         for seed in range(first_seed, first_seed + flights):
             t0 = time.perf_counter()
-            ctrl = (hl.robust_controller(model, ref, 100.0) if name == "robust"
-                    else hl.GeometricController(model, ref))
+            ctrl = build()
             aero = hl.Aerodynamics(wind=hl.Wind(turbulence=hl.Dryden(severity=severity, seed=seed,
                                                                      duration=t_end + 1.0)))
             res = hl.simulate(model, ctrl, x0, t_end, control_rate=100, aero=aero)
