@@ -821,3 +821,13 @@ def test_the_measured_noisy_drop_of_the_docs():
     assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
     assert r.transitions == () and r.fallback.sum() == 58
     assert r.t_stop == pytest.approx(1.900) and 0.7 < r.load_error(ref)[-1] < 0.9
+
+
+def test_a_turbulence_shorter_than_the_run_is_refused_before_flying():
+    import hierlin as hl
+    plant = hl.SlackCableQuadLoad()
+    ref = hl.Hover()
+    aero = hl.Aerodynamics(wind=hl.Wind(turbulence=hl.Dryden("light", seed=0, duration=1.0)))
+    with pytest.raises(hl.InvalidInputError, match="raise Dryden"):
+        hl.simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.hover_state([0.0, 0.0, 0.0]), 2.0,
+                          control_rate=100, aero=aero)
