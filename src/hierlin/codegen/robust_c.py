@@ -25,12 +25,11 @@ from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
 from hierlin.codegen.c_kernel import kernel_spec, kernel_source, quadload_plant_c_source, reference_c_source
 from hierlin.control.baselines import simpson_weights
-from hierlin.control.robust import RobustController
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.sim.plant_hold import packed_params
 
-__all__ = ["export_robust_c99", "NOT_INCREASING"]
+__all__ = ["export_robust_c99", "robust_c_sources", "NOT_INCREASING"]
 
 _C_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _TEMP_DEF = re.compile(r"^\s*const double (t\d+) = ")
@@ -78,48 +77,30 @@ def _plant_source() -> str:
         lines = [ln for i, ln in enumerate(lines) if i not in set(dead)]
 
 
-def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
-    """Write ``{name}.c`` and ``{name}.h``: the robust law's sampled-data step as dependency-free
-    C99 (only <math.h>; no allocation, no globals, reentrant) with its state in a caller-owned
-    struct::
-
-        struct {name}_robust_state s;
-        {name}_robust_reset(&s);                       /* before a run */
-        rc = {name}_robust_step(&s, t, x, u);          /* once per control instant */
-
-    ``{name}_robust_step`` does what :meth:`RobustController.control_unchecked` does at the
-    control instant t with the measured state x (the measurement filter, the prediction
-    through the measurement delay, the estimate with its window and corrections, the integral
-    action with its window and hysteresis, the Simpson average over the predicted period with
-    the loop's limits): same protocol (instants in increasing time at the law's rate; an
-    instant not one period after the last restarts the filter's, the estimate's and the delay's
-    history), same u (to rounding: ``tests/test_robust_c99.py``). The sizes are fixed at export
-    (the estimate's window and the delay's input history are arrays in the struct).
-
-    Return codes (macros ``{NAME}_...`` in the header): 0, u written; -1 t or x not finite
-    (nothing changed); ``{NAME}_NOT_INCREASING`` (-3) t not after the last instant (nothing
-    changed); l + 1 layer l singular, 100 + l a non-finite value in layer l, 102 u not finite,
-    93 an input beyond the paper law's bound — the kernel's codes as the static export
-    (:func:`~hierlin.codegen.c_kernel.export_c99`) returns them, where the Python law raises
-    SingularStateError; u is then left untouched and the state is not usable (reset it).
+def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
+    """The text of the robust law's ``{name}.h`` and ``{name}.c`` (:func:`export_robust_c99`
+    writes them; :mod:`hierlin.codegen.robust_kernel` compiles them into the law's own step).
 
     Parameters
     ----------
     law : RobustController
-        The law (:func:`hierlin.robust_controller`); its model must be a
-        :class:`~hierlin.quadload.model.QuadLoad` (the prediction is the quad-load's C) and its
-        reference must have a C form.
-    folder : str or Path
-        Where the two files are written (created if missing).
+        As for :func:`export_robust_c99`.
     name : str
-        Base name of the files and prefix of the C names: a C identifier.
+        Prefix of the C names: a C identifier.
 
     Returns
     -------
-    (Path, Path)
-        The ``.c`` and ``.h`` files.
+    (str, str)
+        The header and the C source (which includes ``"{name}.h"``).
+
+    Raises
+    ------
+    InvalidInputError
+        The law cannot be written (:func:`export_robust_c99`).
     """
-    if not isinstance(law, RobustController):
+    # by its parts (the kernel's export does the same): robust.py builds its own step from this
+    # module (hierlin.codegen.robust_kernel), so this module cannot import it
+    if not all(hasattr(law, a) for a in ("design", "controller", "observer_window", "_P1")):
         raise InvalidInputError(f"law must be a RobustController (hl.robust_controller(...)); got {type(law).__name__} "
                                 "(the static paper law: hierlin.codegen.c_kernel.export_c99)")
     if not isinstance(name, str) or not _C_NAME.fullmatch(name):
@@ -147,12 +128,6 @@ def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
     if K < 6 or n_jet + 2 > K + 1:
         raise InvalidInputError(f"the reference jet of order {K} cannot hold layer 1's shifts ({n_jet} rows from "
                                 "the 2nd derivative) and layer 2's (the 6th)")
-    folder = Path(folder)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
-                                "pass a folder that can be") from None
     d = law.design
     P, F = ctrl._packed_gains()
     bound = ctrl.input_bound
@@ -268,6 +243,59 @@ int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[1
         *consts,
         robust_template().replace("@NAME@", NAME).replace("@N@", name),
     ])
+    return header, body
+
+
+def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
+    """Write ``{name}.c`` and ``{name}.h``: the robust law's sampled-data step as dependency-free
+    C99 (only <math.h>; no allocation, no globals, reentrant) with its state in a caller-owned
+    struct::
+
+        struct {name}_robust_state s;
+        {name}_robust_reset(&s);                       /* before a run */
+        rc = {name}_robust_step(&s, t, x, u);          /* once per control instant */
+
+    ``{name}_robust_step`` does what :meth:`RobustController.control_unchecked` does at the
+    control instant t with the measured state x (the measurement filter, the prediction
+    through the measurement delay, the estimate with its window and corrections, the integral
+    action with its window and hysteresis, the Simpson average over the predicted period with
+    the loop's limits): same protocol (instants in increasing time at the law's rate; an
+    instant not one period after the last restarts the filter's, the estimate's and the delay's
+    history), same u (to rounding: ``tests/test_robust_c99.py``). The sizes are fixed at export
+    (the estimate's window and the delay's input history are arrays in the struct). The same C
+    flies the law itself where it is built with ``backend="auto"``
+    (:mod:`hierlin.codegen.robust_kernel`).
+
+    Return codes (macros ``{NAME}_...`` in the header): 0, u written; -1 t or x not finite
+    (nothing changed); ``{NAME}_NOT_INCREASING`` (-3) t not after the last instant (nothing
+    changed); l + 1 layer l singular, 100 + l a non-finite value in layer l, 102 u not finite,
+    93 an input beyond the paper law's bound — the kernel's codes as the static export
+    (:func:`~hierlin.codegen.c_kernel.export_c99`) returns them, where the Python law raises
+    SingularStateError; u is then left untouched and the state is not usable (reset it).
+
+    Parameters
+    ----------
+    law : RobustController
+        The law (:func:`hierlin.robust_controller`); its model must be a
+        :class:`~hierlin.quadload.model.QuadLoad` (the prediction is the quad-load's C) and its
+        reference must have a C form.
+    folder : str or Path
+        Where the two files are written (created if missing).
+    name : str
+        Base name of the files and prefix of the C names: a C identifier.
+
+    Returns
+    -------
+    (Path, Path)
+        The ``.c`` and ``.h`` files.
+    """
+    header, body = robust_c_sources(law, name=name)
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
+                                "pass a folder that can be") from None
     c_path, h_path = folder / f"{name}.c", folder / f"{name}.h"
     for path, text in ((h_path, header), (c_path, body)):
         try:

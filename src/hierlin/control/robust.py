@@ -47,11 +47,14 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
+from hierlin.codegen.build import KernelBuildError
+from hierlin.codegen.robust_kernel import build_robust_step
 from hierlin.control.baselines import simpson_weights
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.kernel import FastDiagnostics
@@ -267,6 +270,7 @@ class RobustController:
         self._max_substep = float(max_substep)
         self._hold = compiled_hold(self.model, None, math.inf)
         self._w = simpson_weights(self.substeps)
+        self._backend = None   # the compiled step (:meth:`_attach_step`), which then owns the state
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -286,6 +290,8 @@ class RobustController:
         self._t0, self._n = None, 0
         self._x_used = None
         self._gaps = 0
+        if self._backend is not None:
+            self._backend.reset()
 
     @property
     def state(self) -> dict:
@@ -293,9 +299,55 @@ class RobustController:
         ``d_hat`` (input estimates, (4,)), ``c_hat`` (entry corrections, (16,), the kernel's xi
         layout), ``t`` (the last control instant, or None), ``x_filtered`` (the state the law
         used at t: the measurement through ``measurement_filter``, (19,), or None)."""
-        return {"z": self._z.copy(), "integrating": self._on.copy(), "d_hat": self._dhat.copy(),
-                "c_hat": self._c.copy(), "t": self._t_prev,
-                "x_filtered": None if self._x_used is None else self._x_used.copy()}
+        st = self._full_state()
+        return {"z": st["z"], "integrating": st["on"], "d_hat": st["dhat"], "c_hat": st["c"], "t": st["t_prev"],
+                "x_filtered": st["x_used"]}
+
+    @property
+    def backend(self) -> str:
+        """"compiled": the law's step is its exported C (:mod:`hierlin.codegen.robust_kernel`),
+        or "python": :meth:`control_unchecked`'s Python (both evaluate the compiled kernel)."""
+        return "python" if self._backend is None else self._backend.backend
+
+    def _attach_step(self, backend: str) -> None:
+        """Step with the law's exported C (``backend`` "auto": where it can be had, else in
+        Python, with a ``RuntimeWarning`` where the build fails; "compiled": or raise)."""
+        try:
+            self._backend = build_robust_step(self)
+        except InvalidInputError:  # no C form (the model is not a QuadLoad, the reference has none)
+            if backend == "compiled":
+                raise
+        except KernelBuildError as exc:
+            if backend == "compiled":
+                raise
+            warnings.warn(f"hierlin: the robust law's compiled step is unavailable ({exc}); it steps in Python",
+                          RuntimeWarning, stacklevel=3)
+
+    def _full_state(self) -> dict:
+        """Everything the law remembers, as plain data (new arrays; the keys of
+        :meth:`CompiledRobustStep.read <hierlin.codegen.robust_kernel.CompiledRobustStep.read>`),
+        from the compiled step where it owns the state."""
+        return self._python_state() if self._backend is None else self._backend.read()
+
+    def _python_state(self) -> dict:
+        """The Python step's state as :meth:`_full_state`'s data."""
+        cp = lambda a: None if a is None else np.array(a, dtype=float)
+        return {"z": self._z.copy(), "on": self._on.copy(), "dhat": self._dhat.copy(), "c": self._c.copy(),
+                "dc": self._dc.copy(), "n_updates": self._n_updates, "h_prev": cp(self._h_prev),
+                "t_prev": self._t_prev, "t0": self._t0, "n": self._n, "gaps": self._gaps, "x_used": cp(self._x_used),
+                "meas": [(tau, y.copy(), c.copy()) for tau, y, c in self._meas],
+                "inputs": [(ti, np.array(u, dtype=float)) for ti, u in self._inputs]}
+
+    def _set_full_state(self, st: dict) -> None:
+        """The Python step's state from :meth:`_full_state`'s data."""
+        self._z, self._on, self._dhat = st["z"].copy(), st["on"].astype(bool), st["dhat"].copy()
+        self._c, self._dc, self._n_updates = st["c"].copy(), st["dc"].copy(), st["n_updates"]
+        self._h_prev, self._t_prev, self._t0 = st["h_prev"], st["t_prev"], st["t0"]
+        self._n, self._gaps, self._x_used = st["n"], st["gaps"], st["x_used"]
+        self._meas.clear()
+        self._meas.extend(st["meas"])
+        self._inputs.clear()
+        self._inputs.extend(st["inputs"])
 
     # ------------------------------------------------------------------ the law
     def _outputs(self, R, x):
@@ -459,6 +511,24 @@ class RobustController:
         return x, True
 
     def control_unchecked(self, t, x):
+        """u at the control instant t from the measured state x (no validation); see
+        :meth:`_step_python` (the compiled step, :attr:`backend` "compiled", does the same in C;
+        where it refuses, the Python step takes over from its state and raises as it does)."""
+        if self._backend is None:
+            return self._step_python(t, x)
+        t = float(t)
+        u = self._backend.step(t, np.ascontiguousarray(x, dtype=float))
+        if u is not None:
+            return u
+        # the C refused (a singular state, an instant out of order, a non-finite value) and left
+        # its state as it was: the Python step goes on from it and says why in its own words
+        self._set_full_state(self._backend.read())
+        try:
+            return self._step_python(t, x)
+        finally:
+            self._backend.write(self._python_state())
+
+    def _step_python(self, t, x):
         """u at the control instant t from the measured state x (no validation): filter the
         measurement, update the estimates from it, predict it on through the measurement delay to
         t, update the modes and the integrals, evaluate. Instants must increase (by the period
@@ -584,6 +654,12 @@ class RobustController:
         """
         t = float(t)
         x = np.asarray(x, dtype=float)
+        if self._backend is not None:
+            out = self._backend.evaluate(t, np.ascontiguousarray(x))
+            if out is not None:
+                u, dets, v = out
+                return FastDiagnostics(t=t, u=u, dets=(float(dets[0]), float(dets[1])), v=v)
+            self._set_full_state(self._backend.read())   # the kernel refuses: the Python law says why
         R = reference_jet(self.reference, t, self._ref_order)
         z, on, c = self._z, self._on, self._c
         U, XI, D = self._evaluate(t, x[None], R[None], z, on, self._dhat, c, want_xi=True, want_dets=True)
@@ -753,9 +829,16 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     max_substep, substeps : float, int
         The RK4 step of the loop's hold (its ``max_substep``, default 1e-3 s) and the substeps
         of the averaging prediction.
-    backend : {"auto", "compiled"}
-        The law needs the compiled kernel ("python" is refused: the law evaluates the kernel
-        with its reference jet as an argument).
+    backend : {"auto", "compiled", "python"}
+        Where the law's step runs (its kernel is compiled on every backend: the law evaluates
+        it with its reference jet as an argument). "auto" (default): the law's exported C
+        (:func:`~hierlin.codegen.robust_c.export_robust_c99`, built into a cached extension:
+        :mod:`hierlin.codegen.robust_kernel`) where it can be had, the same u to rounding and
+        tens of times faster per instant, else the Python step: silently where the law has no
+        C form (a model other than a :class:`~hierlin.quadload.model.QuadLoad`, a reference
+        without one), with a ``RuntimeWarning`` where the build fails. "compiled": the C step
+        or an error saying why not. "python": the Python step (the reference the C is tested
+        against). The law's :attr:`~RobustController.backend` says which flies.
 
     Returns
     -------
@@ -786,19 +869,20 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
                                 f"got {max_substep!r}")
     if isinstance(integral_window, bool):
         raise InvalidInputError(f"integral_window must be a positive number or 4 (m, m, m, rad); got {integral_window!r}")
-    if backend not in ("auto", "compiled"):
-        raise InvalidInputError(f"backend must be 'auto' or 'compiled' (the robust law evaluates the compiled kernel); "
-                                f"got {backend!r}")
+    if backend not in ("auto", "compiled", "python"):
+        raise InvalidInputError(f"backend must be 'auto', 'compiled' or 'python' (where the law's step runs; its "
+                                f"kernel is compiled on all three); got {backend!r}")
+    kernel_backend = "compiled" if backend == "compiled" else "auto"
     if limits is not None and not isinstance(limits, ActuatorLimits):
         raise InvalidInputError(f"limits must be an ActuatorLimits (the loop's); got {type(limits).__name__}")
     paper = gains is None or (isinstance(gains, str) and gains == "paper")
     if isinstance(gains, str) and gains != "paper":
         raise InvalidInputError(f"gains must be 'paper', None or 4 gain entries; got {gains!r}")
-    base = HierarchicalController(model, reference, None if paper else gains, backend=backend)
+    base = HierarchicalController(model, reference, None if paper else gains, backend=kernel_backend)
     if gains is None:  # the paper's poles scaled per chain family (hl.tune's best on the saddle)
         scaled = [Poles(list(np.linalg.eigvals(closed_loop_matrix(F)) * k))
                   for F, k in zip(base.gains, DEFAULT_POLE_SCALE)]
-        base = HierarchicalController(model, reference, scaled, backend=backend)
+        base = HierarchicalController(model, reference, scaled, backend=kernel_backend)
     if integral_poles is None:
         integral_poles = (None,) * 4
     try:
@@ -822,5 +906,8 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
                           observer_bandwidth=observer_bandwidth, correct=bool(correct), rate=float(rate),
                           average=bool(average), correction_bandwidth=correction_bandwidth,
                           measurement_filter=measurement_filter, delay_periods=delay_periods)
-    return RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
-                            observer_window=observer_window)
+    law = RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
+                           observer_window=observer_window)
+    if backend != "python":
+        law._attach_step(backend)
+    return law

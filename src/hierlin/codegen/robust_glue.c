@@ -1,0 +1,213 @@
+/* The robust law's own extension (hierlin/codegen/robust_kernel.py fills in the placeholders):
+   the C99 export of the law (hierlin/codegen/robust_c.py: its header and its source, pasted
+   in below, with the prefix of its names) stepped from Python, its state in a float64 buffer
+   the caller owns.
+
+     state_size()              float64 entries of the state buffer (sizeof the struct)
+     flat_size()               entries of the state written out (dump/load)
+     reset(s)                  @N@_robust_reset
+     step(s, b, t, x, u) -> rc @N@_robust_step; on a code other than 0 the state is put back as
+                               it was before the call (the Python law then says why, from it),
+                               through b (a second buffer of state_size(), the caller's: the
+                               struct may be too large for the stack)
+     fast(s, t, x, u, dets, v) -> rc   the law at (t, x) with the present state, not advancing
+                               it (RobustController.evaluate_fast): u, beta1 and det beta2, v
+     dump(s, out), load(s, a)  the state as flat float64 (the layout below), and back
+
+   The flat layout (ints as doubles): z 4, integrating 4, d_hat 4, c_hat 16, dc 16, h_prev 4,
+   x_filtered 19, dets 2, t_prev, t0, n_updates, n, gaps, started, n_meas, meas_first, n_inputs,
+   inputs_first, meas_t W, meas_y W x 19, meas_c W x 16, input_t H, input_u H x 4 (W, H: the
+   struct's rings, in their slots). */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <string.h>
+
+@HEADER@
+
+@SOURCE@
+
+typedef struct @N@_robust_state rg_state;
+#define RG_FLAT (79 + 36 * RB_W + 5 * RB_HIST)
+#define RG_STATE_DOUBLES ((Py_ssize_t)((sizeof(rg_state) + sizeof(double) - 1) / sizeof(double)))
+
+/* a C-contiguous float64 buffer of at least n items */
+static int rg_buf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const char *name)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return -1;
+    if (b->itemsize != 8 || !b->format || strcmp(b->format, "d") != 0 || b->len < n * 8) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer of at least %zd items", name, n);
+        PyBuffer_Release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* the law at (t, x) with the present state (RobustController.evaluate_fast): the jet with
+   layer 1's and layer 2's shifts, the kernel, the thrust's cancellation of d1^, and each
+   chain's input as the chain is expected to see it, v = K (z, xi + c) or F (xi + c) */
+static int rg_fast(const rg_state *s, double t, const double *x, double *u, double *dets, double *v)
+{
+    double R[RB_NREF], refs[RB_NREF], xi[16], xs[16];
+    int i, j, rc, with_xi = RB_NEEDS_XI && (s->integrating[1] || s->integrating[2] || s->integrating[3]);
+    rb_jet(t, R);
+    rb_layer1(R, x, s, refs);
+    if (with_xi && (rc = rb_kernel(x, refs, u, dets, xi)) != 0) return rc;
+    rb_layer2(refs, with_xi ? xi : 0, s);
+    if ((rc = rb_kernel(x, refs, u, dets, xs)) != 0) return rc;
+    if (s->d_hat[0] != 0.0) u[0] -= s->d_hat[0] / dets[0];
+    for (j = 0; j < 16; j++) xs[j] += s->c_hat[j];
+    for (i = 0; i < 4; i++) {
+        double a = 0.0;
+        if (s->integrating[i]) {
+            for (j = 0; j < 16; j++) a += RB_KC[i][j] * xs[j];
+            v[i] = RB_KZ[i] * s->z[i] + a;
+        } else {
+            for (j = 0; j < 16; j++) a += RB_FC[i][j] * xs[j];
+            v[i] = a;
+        }
+    }
+    return 0;
+}
+
+static PyObject *py_state_size(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self; (void)args; (void)nargs;
+    return PyLong_FromSsize_t(RG_STATE_DOUBLES);
+}
+
+static PyObject *py_flat_size(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self; (void)args; (void)nargs;
+    return PyLong_FromSsize_t(RG_FLAT);
+}
+
+static PyObject *py_reset(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer bs;
+    (void)self;
+    if (nargs != 1) { PyErr_SetString(PyExc_TypeError, "reset: 1 argument"); return NULL; }
+    if (rg_buf(args[0], &bs, 1, RG_STATE_DOUBLES, "s")) return NULL;
+    @N@_robust_reset((rg_state *)bs.buf);
+    PyBuffer_Release(&bs);
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer bs, bb, bx, bu;
+    double t;
+    int rc;
+    (void)self;
+    if (nargs != 5) { PyErr_SetString(PyExc_TypeError, "step: 5 arguments"); return NULL; }
+    t = PyFloat_AsDouble(args[2]);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    if (rg_buf(args[0], &bs, 1, RG_STATE_DOUBLES, "s")) return NULL;
+    if (rg_buf(args[1], &bb, 1, RG_STATE_DOUBLES, "b")) { PyBuffer_Release(&bs); return NULL; }
+    if (bb.buf == bs.buf) {
+        PyErr_SetString(PyExc_ValueError, "step: b must be another buffer than s");
+        PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL;
+    }
+    if (rg_buf(args[3], &bx, 0, 19, "x")) { PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL; }
+    if (rg_buf(args[4], &bu, 1, 4, "u")) {
+        PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); return NULL;
+    }
+    memcpy(bb.buf, bs.buf, sizeof(rg_state));
+    rc = @N@_robust_step((rg_state *)bs.buf, t, (const double *)bx.buf, (double *)bu.buf);
+    if (rc != 0) memcpy(bs.buf, bb.buf, sizeof(rg_state));
+    PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); PyBuffer_Release(&bu);
+    return PyLong_FromLong(rc);
+}
+
+static PyObject *py_fast(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer bs, bx, bu, bd, bv;
+    double t;
+    int rc;
+    (void)self;
+    if (nargs != 6) { PyErr_SetString(PyExc_TypeError, "fast: 6 arguments"); return NULL; }
+    t = PyFloat_AsDouble(args[1]);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    if (rg_buf(args[0], &bs, 0, RG_STATE_DOUBLES, "s")) return NULL;
+    if (rg_buf(args[2], &bx, 0, 19, "x")) { PyBuffer_Release(&bs); return NULL; }
+    if (rg_buf(args[3], &bu, 1, 4, "u")) { PyBuffer_Release(&bs); PyBuffer_Release(&bx); return NULL; }
+    if (rg_buf(args[4], &bd, 1, 2, "dets")) {
+        PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL;
+    }
+    if (rg_buf(args[5], &bv, 1, 4, "v")) {
+        PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL;
+    }
+    rc = rg_fast((const rg_state *)bs.buf, t, (const double *)bx.buf, (double *)bu.buf, (double *)bd.buf,
+                 (double *)bv.buf);
+    PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd);
+    PyBuffer_Release(&bv);
+    return PyLong_FromLong(rc);
+}
+
+/* the state <-> the flat layout (module comment); to 1 (dump) or from it */
+static void rg_flat(rg_state *s, double *a, int to)
+{
+    int i, k = 0;
+#define RG_D(field) do { if (to) a[k] = (field); else (field) = a[k]; k++; } while (0)
+#define RG_I(field) do { if (to) a[k] = (double)(field); else (field) = (int)a[k]; k++; } while (0)
+#define RG_L(field) do { if (to) a[k] = (double)(field); else (field) = (long)a[k]; k++; } while (0)
+    for (i = 0; i < 4; i++) RG_D(s->z[i]);
+    for (i = 0; i < 4; i++) RG_I(s->integrating[i]);
+    for (i = 0; i < 4; i++) RG_D(s->d_hat[i]);
+    for (i = 0; i < 16; i++) RG_D(s->c_hat[i]);
+    for (i = 0; i < 16; i++) RG_D(s->dc[i]);
+    for (i = 0; i < 4; i++) RG_D(s->h_prev[i]);
+    for (i = 0; i < 19; i++) RG_D(s->x_filtered[i]);
+    for (i = 0; i < 2; i++) RG_D(s->dets[i]);
+    RG_D(s->t_prev); RG_D(s->t0); RG_L(s->n_updates); RG_L(s->n); RG_L(s->gaps); RG_I(s->started);
+    RG_I(s->n_meas); RG_I(s->meas_first); RG_I(s->n_inputs); RG_I(s->inputs_first);
+    for (i = 0; i < RB_W; i++) RG_D(s->meas_t[i]);
+    for (i = 0; i < 19 * RB_W; i++) RG_D(s->meas_y[i / 19][i % 19]);
+    for (i = 0; i < 16 * RB_W; i++) RG_D(s->meas_c[i / 16][i % 16]);
+    for (i = 0; i < RB_HIST; i++) RG_D(s->input_t[i]);
+    for (i = 0; i < 4 * RB_HIST; i++) RG_D(s->input_u[i / 4][i % 4]);
+#undef RG_D
+#undef RG_I
+#undef RG_L
+}
+
+static PyObject *py_dump_load(PyObject *const *args, Py_ssize_t nargs, int to)
+{
+    Py_buffer bs, ba;
+    if (nargs != 2) { PyErr_SetString(PyExc_TypeError, "dump/load: 2 arguments"); return NULL; }
+    if (rg_buf(args[0], &bs, !to, RG_STATE_DOUBLES, "s")) return NULL;
+    if (rg_buf(args[1], &ba, to, RG_FLAT, to ? "out" : "a")) { PyBuffer_Release(&bs); return NULL; }
+    rg_flat((rg_state *)bs.buf, (double *)ba.buf, to);
+    PyBuffer_Release(&bs); PyBuffer_Release(&ba);
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_dump(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    return py_dump_load(args, nargs, 1);
+}
+
+static PyObject *py_load(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    return py_dump_load(args, nargs, 0);
+}
+
+static PyMethodDef methods[] = {
+    {"state_size", (PyCFunction)(void (*)(void))py_state_size, METH_FASTCALL, "float64 entries of the state"},
+    {"flat_size", (PyCFunction)(void (*)(void))py_flat_size, METH_FASTCALL, "entries of the dumped state"},
+    {"reset", (PyCFunction)(void (*)(void))py_reset, METH_FASTCALL, "reset(s)"},
+    {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL, "step(s, b, t, x, u) -> rc"},
+    {"fast", (PyCFunction)(void (*)(void))py_fast, METH_FASTCALL, "fast(s, t, x, u, dets, v) -> rc"},
+    {"dump", (PyCFunction)(void (*)(void))py_dump, METH_FASTCALL, "dump(s, out)"},
+    {"load", (PyCFunction)(void (*)(void))py_load, METH_FASTCALL, "load(s, a)"},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "@MODNAME@", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit_@MODNAME@(void)
+{
+    return PyModule_Create(&moddef);
+}

@@ -1,0 +1,193 @@
+"""The robust law's own compiled step: the C99 export of the law
+(:func:`hierlin.codegen.robust_c.robust_c_sources`, the code a user puts on a vehicle) built
+into a small cached CPython extension that :class:`~hierlin.control.robust.RobustController`
+steps at every control instant (``robust_controller(..., backend="auto")``).
+
+The extension is ``robust_glue.c`` (package data) around the exported header and source; it
+is keyed by that text (:func:`hierlin.codegen.build.cache_key`: the design's constants are in
+the source, so each law's design has its own entry), built once (about a second) and loaded once
+per process (:func:`hierlin.codegen.build.build_extension`). :class:`CompiledRobustStep` owns
+the C struct of one law (a float64 buffer) and reads it back as plain data
+(:meth:`CompiledRobustStep.read`, the keys of ``RobustController``'s full state) or writes it
+(:meth:`CompiledRobustStep.write`), so that the Python step can take over from the C's state
+exactly where the C refuses (a singular state, an instant out of order) and say why in its own
+words.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from importlib import resources
+
+import numpy as np
+
+from hierlin.codegen.build import build_extension, cache_key
+from hierlin.codegen.robust_c import robust_c_sources
+
+__all__ = ["ROBUST_STEP_REVISION", "CompiledRobustStep", "build_robust_step", "extension_source"]
+
+#: Bump when the extension changes for the same sources (part of the cache key).
+ROBUST_STEP_REVISION = 1
+
+#: The prefix of the C names inside the extension.
+_PREFIX = "hlr"
+_FIXED = 79   # the flat state's entries before the rings (robust_glue.c)
+
+
+def _glue() -> str:
+    return resources.files("hierlin.codegen").joinpath("robust_glue.c").read_text(encoding="utf-8")
+
+
+def extension_source(header: str, source: str, modname: str) -> str:
+    """C source of the extension ``modname``: ``robust_glue.c`` with the exported header and
+    source (its ``#include`` of the header dropped: the header is pasted in).
+
+    Parameters
+    ----------
+    header, source : str
+        :func:`hierlin.codegen.robust_c.robust_c_sources` with the name ``"hlr"``.
+    modname : str
+        The extension module's name.
+
+    Returns
+    -------
+    str
+    """
+    source = source.replace(f'#include "{_PREFIX}.h"\n', "", 1)
+    text = _glue()
+    for key, val in (("@HEADER@", header), ("@SOURCE@", source), ("@N@", _PREFIX), ("@MODNAME@", modname)):
+        text = text.replace(key, val)
+    return text
+
+
+def build_robust_step(law) -> CompiledRobustStep:
+    """The compiled step of ``law``, from the cache or built.
+
+    Parameters
+    ----------
+    law : RobustController
+
+    Returns
+    -------
+    CompiledRobustStep
+        Reset (a fresh run).
+
+    Raises
+    ------
+    InvalidInputError
+        The law has no C form (its model is not a QuadLoad, its reference has no C form).
+    KernelBuildError
+        No C compiler, an unusable cache folder or a failed build (the message says which).
+    """
+    header, source = robust_c_sources(law, name=_PREFIX)
+    digest = hashlib.sha256((_glue() + header + source).encode()).hexdigest()[:16]
+    key = cache_key({"robust_step": ROBUST_STEP_REVISION, "source": digest})
+    module, _ = build_extension(key, lambda modname: extension_source(header, source, modname),
+                                extra_meta={"robust_step": ROBUST_STEP_REVISION})
+    window = int(law.observer_window)
+    history = window + int(law.design.delay_periods) + 2
+    return CompiledRobustStep(module, window, history)
+
+
+class CompiledRobustStep:
+    """The C struct of one robust law and its calls (module docstring).
+
+    Parameters
+    ----------
+    module : module
+        The extension (:func:`build_robust_step`).
+    window, history : int
+        The struct's rings: the estimate's measurements (``observer_window``) and the held
+        inputs (``observer_window + delay_periods + 2``).
+    """
+
+    backend = "compiled"
+
+    def __init__(self, module, window: int, history: int):
+        self._m = module
+        self._W, self._H = int(window), int(history)
+        n = module.state_size()
+        self._s = np.zeros(n)
+        self._before = np.zeros(n)
+        self._flat = np.zeros(module.flat_size())
+        if self._flat.size != _FIXED + 36 * self._W + 5 * self._H:
+            raise ValueError(f"the robust step's state has {self._flat.size} entries; expected "
+                             f"{_FIXED + 36 * self._W + 5 * self._H} (window {self._W}, history {self._H})")
+        self._u, self._dets, self._v = np.empty(4), np.empty(2), np.empty(4)
+        module.reset(self._s)
+
+    def reset(self) -> None:
+        """A fresh run (``{name}_robust_reset``)."""
+        self._m.reset(self._s)
+
+    def step(self, t: float, x: np.ndarray):
+        """u (4,) at the control instant t from the measurement x (C-contiguous float64, (19,)),
+        or None where the C refuses (the state is then as it was before the call)."""
+        u = np.empty(4)
+        if self._m.step(self._s, self._before, t, x, u) != 0:
+            return None
+        return u
+
+    def evaluate(self, t: float, x: np.ndarray):
+        """(u, dets, v) of the law at (t, x) with the present state (new arrays), or None where
+        the kernel refuses."""
+        u, d, v = np.empty(4), np.empty(2), np.empty(4)
+        if self._m.fast(self._s, t, x, u, d, v) != 0:
+            return None
+        return u, d, v
+
+    def read(self) -> dict:
+        """The whole state as plain data: ``z``, ``on``, ``dhat``, ``c``, ``dc``, ``n_updates``,
+        ``h_prev``, ``t_prev``, ``t0`` (None before the first instant), ``n``, ``gaps``,
+        ``x_used`` (None before the first instant), ``meas`` (the estimate's measurements,
+        oldest first: (tau, y (19,), c (16,))), ``inputs`` (the held inputs: (t, u (4,)))."""
+        a = self._flat
+        self._m.dump(self._s, a)
+        W, H = self._W, self._H
+        started = bool(a[74])
+        n_meas, meas_first, n_inputs, inputs_first = (int(v) for v in a[75:79])
+        k = _FIXED
+        meas_t, k = a[k:k + W], k + W
+        meas_y, k = a[k:k + 19 * W].reshape(W, 19), k + 19 * W
+        meas_c, k = a[k:k + 16 * W].reshape(W, 16), k + 16 * W
+        input_t, k = a[k:k + H], k + H
+        input_u = a[k:k + 4 * H].reshape(H, 4)
+        meas = []
+        for j in range(n_meas):
+            s = (meas_first + j) % W
+            meas.append((float(meas_t[s]), meas_y[s].copy(), meas_c[s].copy()))
+        inputs = []
+        for j in range(n_inputs):
+            s = (inputs_first + j) % H
+            inputs.append((float(input_t[s]), input_u[s].copy()))
+        return {"z": a[0:4].copy(), "on": a[4:8] != 0.0, "dhat": a[8:12].copy(), "c": a[12:28].copy(),
+                "dc": a[28:44].copy(), "h_prev": a[44:48].copy() if started else None,
+                "x_used": a[48:67].copy() if started else None,
+                "t_prev": float(a[69]) if started else None, "t0": float(a[70]) if started else None,
+                "n_updates": int(a[71]), "n": int(a[72]), "gaps": int(a[73]), "meas": meas, "inputs": inputs}
+
+    def write(self, st: dict) -> None:
+        """Set the whole state from plain data with :meth:`read`'s keys."""
+        W, H = self._W, self._H
+        if len(st["meas"]) > W or len(st["inputs"]) > H:
+            raise ValueError(f"the state holds {len(st['meas'])} measurements and {len(st['inputs'])} inputs; "
+                             f"the struct has room for {W} and {H}")
+        a = np.zeros(self._flat.size)
+        started = st["t_prev"] is not None
+        a[0:4], a[4:8], a[8:12] = st["z"], np.asarray(st["on"], dtype=float), st["dhat"]
+        a[12:28], a[28:44] = st["c"], st["dc"]
+        if started:
+            a[44:48], a[48:67] = st["h_prev"], st["x_used"]
+            a[69], a[70] = st["t_prev"], st["t0"]
+        a[71], a[72], a[73], a[74] = st["n_updates"], st["n"], st["gaps"], float(started)
+        a[75], a[76], a[77], a[78] = len(st["meas"]), 0, len(st["inputs"]), 0
+        k = _FIXED
+        for j, (tau, y, c) in enumerate(st["meas"]):
+            a[k + j] = tau
+            a[k + W + 19 * j:k + W + 19 * (j + 1)] = y
+            a[k + 20 * W + 16 * j:k + 20 * W + 16 * (j + 1)] = c
+        k += 36 * W
+        for j, (ti, u) in enumerate(st["inputs"]):
+            a[k + j] = ti
+            a[k + H + 4 * j:k + H + 4 * (j + 1)] = u
+        self._m.load(self._s, a)
