@@ -242,14 +242,18 @@ def test_the_paper_laws_monitors_stop_the_robust_law():
     assert len(rc.monitor_values(0.0, hl.paper_initial_state(), d)) == len(rc.monitor_specs())
 
 
-def test_a_gap_between_instants_restarts_the_estimate():
-    rc = hl.robust_controller(MODEL, hl.Hover(), 100.0, observer_bandwidth=20.0)
+@pytest.mark.parametrize("backend", ["python", "compiled"])
+def test_a_gap_between_instants_restarts_the_estimate(backend):
+    rc = hl.robust_controller(MODEL, hl.Hover(), 100.0, observer_bandwidth=20.0, backend=backend)
+    assert rc.backend == backend
     x = hl.hover_state([0.05, 0.0, 0.0])
     for t in (0.0, 0.01, 0.02):
         rc(t, x)
-    assert len(rc._meas) == 1 and len(rc._inputs) == 3 and rc._gaps == 0
+    st = rc._full_state()   # the Python step's attributes, or the C struct read back
+    assert len(st["meas"]) == 1 and len(st["inputs"]) == 3 and st["gaps"] == 0
     rc(0.04, x)   # one instant skipped: the prediction from 0.02 does not reach 0.04
-    assert len(rc._meas) == 1 and len(rc._inputs) == 1 and rc._gaps == 1   # histories start again
+    st = rc._full_state()
+    assert len(st["meas"]) == 1 and len(st["inputs"]) == 1 and st["gaps"] == 1   # histories start again
     assert np.all(np.isfinite(rc.state["d_hat"]))
 
 
@@ -263,7 +267,7 @@ def test_a_gap_between_instants_restarts_the_estimate():
     (dict(integral_window=True), "integral_window must be"),
     (dict(integral_window=-1.0), "integral_window must be positive"),
     (dict(observer_window=0), "observer_window must be"),
-    (dict(backend="python"), "backend must be 'auto' or 'compiled'"),
+    (dict(backend="cython"), "backend must be 'auto', 'compiled' or 'python'"),
 ])
 def test_more_bad_options(kw, match):
     with pytest.raises(InvalidInputError, match=match):

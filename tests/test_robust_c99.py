@@ -117,7 +117,7 @@ def _recorded_flight(law, t_end=7.0, **kw):
 def flights():
     out = {}
     for key, opts in OPTIONS.items():
-        law = hl.robust_controller(MODEL, SADDLE, 100.0, **opts)
+        law = hl.robust_controller(MODEL, SADDLE, 100.0, backend="python", **opts)
         rec, res = _recorded_flight(law)
         out[key] = (law, rec, res)
     return out
@@ -210,7 +210,7 @@ def test_singular_start_same_status(tmp_path, what, x, code):
     """At a singular start the Python law refuses (SingularStateError) and the C returns the
     kernel's code for it, the static export's (layer 1 singular: 1; a layer-2 denominator: 101),
     u untouched."""
-    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0)
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, backend="python")
     law.reset()
     with pytest.raises(hl.SingularStateError):
         law.control_unchecked(0.0, x)
@@ -240,7 +240,7 @@ def test_bad_input_and_time_order_leave_the_state_alone(flights, tmp_path):
         assert bytes(c.state) == before
     rc, u = c.step(t50, x50)
     assert rc == 0 and np.linalg.norm(u - u50) <= RTOL * np.linalg.norm(u50)
-    fresh = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
+    fresh = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02, backend="python")
     fresh.reset()
     fresh.control_unchecked(0.0, rec[0][1])
     with pytest.raises(InvalidInputError, match="increasing"):
@@ -250,7 +250,7 @@ def test_bad_input_and_time_order_leave_the_state_alone(flights, tmp_path):
 def test_gap_restarts_the_history_as_python_does(tmp_path):
     """An instant two periods after the last (a loop that skipped one) restarts the filter,
     the estimate's window and the delay's history in both."""
-    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02, backend="python")
     rec, _ = _recorded_flight(law, t_end=1.0)
     export_robust_c99(law, tmp_path)
     c = CLaw(tmp_path)
@@ -291,7 +291,7 @@ def test_cli_codegen_writes_the_robust_law_of_a_scenario(tmp_path):
     assert "hierlin_robust_step" in proc.stdout and "at 50 Hz" in proc.stdout
     assert "observer_bandwidth 20.0" in (out / "hierlin.h").read_text()
     c = CLaw(out)
-    law = hl.robust_controller(MODEL, SADDLE, 50.0, observer_bandwidth=20.0)
+    law = hl.robust_controller(MODEL, SADDLE, 50.0, observer_bandwidth=20.0, backend="python")
     law.reset()
     x = hl.paper_initial_state()
     for k in range(5):

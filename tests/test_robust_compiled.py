@@ -1,0 +1,313 @@
+"""The robust law flown by its exported C (``robust_controller(..., backend="auto")``, the
+default: hierlin.codegen.robust_kernel) against the same law stepped in Python
+(``backend="python"``, the reference), in every loop that flies it.
+
+Tolerance. The C is the export that tests/test_robust_c99.py checks against the Python step on
+replayed measurements (3e-14 of |u| per step: the same operations, in another order where NumPy
+and LAPACK choose theirs). Here the two fly closed loops, so a difference of one instant is fed
+back through the plant, the filter, the integrals and the estimate (which divides the chain
+differences by up to T^5 = 1e-10 s^5) into every later instant. The loops are stable and so the
+differences stay at rounding: measured over the runs below, at most 3e-13 of |u| at an instant
+and 5e-12 in a state entry (the mismatched plant with noise, delay, limits and the estimate;
+2e-14 and 9e-14 on the nominal 21 s saddle). The assertions allow 1e-9 of |u| and 1e-9 in the
+state (m, m/s, rad, rad/s), three orders above what is measured and far below anything a flight
+can show (the tracking targets are millimetres).
+"""
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin.codegen.build import KernelBuildError, compiler
+from hierlin.errors import InvalidInputError
+from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
+
+pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
+
+RTOL_U = 1e-9
+ATOL_X = 1e-9
+MODEL = hl.QuadLoad()
+SADDLE = hl.Saddle(7.0)
+_P0 = MODEL.params
+_J = np.asarray(_P0.J_B)
+_J = np.diag(_J) if _J.ndim == 2 else _J
+MISMATCHED = hl.QuadLoad(dataclasses.replace(_P0, m_L=1.3 * _P0.m_L, l=1.1 * _P0.l, J_B=tuple(1.2 * _J)))
+HEAVY = hl.QuadLoad(hl.QuadLoadParams(m_L=0.13))
+NOISE = MeasurementNoise(position=5e-4, attitude=2e-4, seed=3)
+LIMITS = ActuatorLimits(f_max=6.0, M_max=(0.1, 0.1, 0.05))
+
+#: (plant, reference, law options, start, t_end, simulate's conditions)
+RUNS = {
+    "nominal saddle": (MODEL, SADDLE, {}, hl.paper_initial_state(), 21.0, {}),
+    "mismatch, noise, delay, limits, estimate": (
+        MISMATCHED, SADDLE, dict(observer_bandwidth=20.0, delay=0.02, limits=LIMITS), hl.paper_initial_state(), 7.0,
+        dict(noise=NOISE, delay=0.02, limits=LIMITS,
+             disturbance=Disturbance(load=(0.03, 0.0, -0.04), drone=(0.06, 0.08, 0.0)))),
+    "hover with a push": (MODEL, hl.Hover(), {}, hl.hover_state([0.0, 0.0, 0.0]), 10.0,
+                          dict(disturbance=Disturbance(load=(0.05, 0.0, 0.0)))),
+}
+#: tests/test_robust_c99.py's option sets (each branch of the C on and off), on its flight
+C99_OPTIONS = {
+    "estimate+delay": dict(observer_bandwidth=20.0, delay=0.02),
+    "raw, no average": dict(average=False, measurement_filter=None, delay=0.01),
+    "limits, ESO, no integral": dict(observer_bandwidth=20.0, correct=False, integral=False,
+                                     limits=ActuatorLimits(f_max=4.0, M_max=(0.05, 0.05, 0.02))),
+    "window 3, raw rates": dict(observer_bandwidth=20.0, observer_window=3, correction_bandwidth=math.inf,
+                                gains="paper", substeps=6),
+}
+for _key, _opts in C99_OPTIONS.items():
+    RUNS[_key] = (HEAVY, SADDLE, _opts, hl.paper_initial_state(), 7.0,
+                  dict(noise=NOISE, delay=_opts.get("delay", 0.0), limits=_opts.get("limits")))
+
+
+def _laws(ref=SADDLE, **opts):
+    py = hl.robust_controller(MODEL, ref, 100.0, backend="python", **opts)
+    c = hl.robust_controller(MODEL, ref, 100.0, **opts)
+    assert (py.backend, c.backend) == ("python", "compiled")
+    return py, c
+
+
+def _same_u(a, b):
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    assert a.shape == b.shape
+    scale = np.maximum(np.linalg.norm(a, axis=1), 1e-300)
+    worst = float(np.max(np.linalg.norm(a - b, axis=1) / scale))
+    assert worst <= RTOL_U, worst
+
+
+def _same_state(a, b):
+    assert a["t"] == b["t"]
+    np.testing.assert_array_equal(a["integrating"], b["integrating"])
+    for k in ("z", "d_hat", "c_hat", "x_filtered"):
+        if a[k] is None:
+            assert b[k] is None
+            continue
+        want = np.asarray(a[k])
+        np.testing.assert_allclose(b[k], want, rtol=0, atol=RTOL_U * max(1.0, float(np.abs(want).max())), err_msg=k)
+
+
+def _same_result(rp, rc):
+    assert rc.status is rp.status and rc.message == rp.message and rc.t_final == rp.t_final
+    np.testing.assert_array_equal(rc.t, rp.t)
+    np.testing.assert_allclose(rc.x, rp.x, rtol=0, atol=ATOL_X)
+    _same_u(rp.u, rc.u)
+
+
+@pytest.mark.parametrize("key", list(RUNS))
+def test_c_backed_law_flies_as_the_python_law(key):
+    """The same flight (status, message, every state and input to the module's tolerance) and the
+    same state at its end, for every option set, plant mismatch and condition of the loop."""
+    plant, ref, opts, x0, t_end, cond = RUNS[key]
+    py, c = _laws(ref, **opts)
+    rp = hl.simulate(plant, py, x0, t_end, control_rate=100, **cond)
+    rc = hl.simulate(plant, c, x0, t_end, control_rate=100, **cond)
+    assert rp.ok, rp.message
+    _same_result(rp, rc)
+    _same_state(py.state, c.state)
+    if py.design.integral:
+        assert np.any(np.abs(c.state["z"]) > 1e-6)   # the integral took part
+    if py.design.observer_bandwidth is not None:
+        assert np.any(np.abs(c.state["d_hat"]) > 1e-2)   # and the estimate
+
+
+def _measurements(n=60):
+    """(t, x) of the first n instants of the Python law's flight on the heavy plant with noise."""
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, backend="python", observer_bandwidth=20.0, delay=0.02)
+    rec, plain = [], law.control_unchecked
+
+    def recording(t, x):
+        rec.append((t, np.array(x, dtype=float)))
+        return plain(t, x)
+
+    law.control_unchecked = recording
+    hl.simulate(HEAVY, law, hl.paper_initial_state(), n / 100.0, control_rate=100, noise=NOISE, delay=0.02)
+    return rec[:n]
+
+
+def test_state_reset_time_order_and_gaps_are_the_python_laws():
+    """Step for step the same u and state; an instant repeated or earlier raises the Python
+    law's InvalidInputError (same message) and changes nothing; reset() repeats the run bit for
+    bit; a skipped instant restarts the histories (the gap counted) in both."""
+    py, c = _laws(observer_bandwidth=20.0, delay=0.02)
+    rec = _measurements()
+    assert c.state.keys() == py.state.keys() == {"z", "integrating", "d_hat", "c_hat", "t", "x_filtered"}
+    _same_state(py.state, c.state)
+    assert c.state["t"] is None and c.state["x_filtered"] is None
+    first = []
+    for t, x in rec[:40]:
+        u = py.control_unchecked(t, x)
+        first.append(c.control_unchecked(t, x))
+        _same_u(u, first[-1])
+        _same_state(py.state, c.state)
+    for t_bad in (rec[39][0], rec[10][0]):
+        msgs = []
+        for law in (py, c):
+            before = law._full_state()
+            with pytest.raises(InvalidInputError, match="increasing control instants") as err:
+                law.control_unchecked(t_bad, rec[40][1])
+            msgs.append(str(err.value))
+            after = law._full_state()
+            assert after["t_prev"] == before["t_prev"] and after["n"] == before["n"]
+        assert msgs[0] == msgs[1]
+    for t, x in rec[40:50]:   # the run goes on as if the bad calls had not been made
+        _same_u(py.control_unchecked(t, x), c.control_unchecked(t, x))
+    for t, x in rec[51:]:     # one instant skipped: a gap
+        _same_u(py.control_unchecked(t, x), c.control_unchecked(t, x))
+    fp, fc = py._full_state(), c._full_state()
+    assert fp["gaps"] == fc["gaps"] == 1 and len(fp["meas"]) == len(fc["meas"]) and fp["n"] == fc["n"]
+    c.reset()
+    assert c.state["t"] is None and not np.any(c.state["z"])
+    again = [c.control_unchecked(t, x) for t, x in rec[:40]]
+    np.testing.assert_array_equal(np.array(again), np.array(first))
+
+
+def _tilted(q, p):
+    x = hl.paper_initial_state()
+    x[0:4] = q
+    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
+    x[16:19] = 0.0
+    return x
+
+
+@pytest.mark.parametrize("x", [_tilted([1.0, 0, 0, 0], [1.0, 0, 0]),            # beta1 = 0
+                               _tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0])])  # R33 = 0
+def test_singular_state_raises_the_python_laws_error(x):
+    """At a singular state the C refuses and the Python step, from the C's state, raises the
+    SingularStateError the Python law raises (same which, value, t, message); evaluate_fast too."""
+    errors = []
+    for law in _laws(observer_bandwidth=20.0):
+        law.reset()
+        with pytest.raises(hl.SingularStateError) as step:
+            law.control_unchecked(0.0, x)
+        with pytest.raises(hl.SingularStateError) as fast:
+            law.evaluate_fast(0.0, x)
+        errors.append([(e.value.which, e.value.value, e.value.t, str(e.value)) for e in (step, fast)])
+    assert errors[0] == errors[1]
+
+
+def test_a_flight_into_a_singular_condition_ends_the_same():
+    """The T = 5 saddle meets det beta2 = 0 at 2.01 s (tests/test_robust.py): the monitors of
+    the C-backed law (evaluate_fast at every instant) end the flight with the same status,
+    message and time."""
+    ref = hl.Saddle(5.0)
+    py = hl.robust_controller(MODEL, ref, 200.0, gains="paper", integral=False, average=False, backend="python")
+    c = hl.robust_controller(MODEL, ref, 200.0, gains="paper", integral=False, average=False)
+    rp = hl.simulate(MODEL, py, hl.paper_initial_state(), 15.0, control_rate=200)
+    rc = hl.simulate(MODEL, c, hl.paper_initial_state(), 15.0, control_rate=200)
+    assert rp.status is hl.Status.SINGULAR_DECOUPLING and "det beta2" in rp.message
+    _same_result(rp, rc)
+
+
+def test_monitors_read_the_present_state():
+    """evaluate_fast and monitor_values at a state of the run, with each law's present state
+    (integrating, with an estimate): the same u, determinants, chain inputs and monitors, and
+    neither advances the law."""
+    py, c = _laws(observer_bandwidth=20.0, delay=0.02)
+    rec = _measurements()
+    for t, x in rec:
+        py.control_unchecked(t, x)
+        c.control_unchecked(t, x)
+    assert np.any(c.state["integrating"]) and np.any(c.state["d_hat"])
+    before = c._full_state()
+    t, x = rec[-1][0] + 0.01, rec[-1][1]
+    dp, dc = py.evaluate_fast(t, x), c.evaluate_fast(t, x)
+    assert dc.t == dp.t
+    _same_u(dp.u, dc.u)
+    _same_u(dp.v, dc.v)
+    np.testing.assert_allclose(dc.dets, dp.dets, rtol=RTOL_U)
+    np.testing.assert_allclose(c.monitor_values(t, x, dc), py.monitor_values(t, x, dp), rtol=RTOL_U, atol=1e-12)
+    after = c._full_state()
+    assert after["t_prev"] == before["t_prev"] and np.array_equal(after["z"], before["z"])
+
+
+def test_backend_choice_and_fallbacks(tmp_path, monkeypatch):
+    """The default steps in C, "python" in Python; a law with no C form (a model that is not
+    the QuadLoad) steps in Python without a word, or raises with "compiled"; a compiler that
+    fails gives one RuntimeWarning and the Python step, or the KernelBuildError with "compiled"."""
+    assert hl.robust_controller(MODEL, SADDLE, 100.0).backend == "compiled"
+    assert hl.robust_controller(MODEL, SADDLE, 100.0, backend="compiled").backend == "compiled"
+    assert hl.robust_controller(MODEL, SADDLE, 100.0, backend="python").backend == "python"
+
+    class OwnQuadLoad(hl.QuadLoad):
+        pass
+
+    own = OwnQuadLoad()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert hl.robust_controller(own, SADDLE, 100.0).backend == "python"
+    with pytest.raises(InvalidInputError, match="quad-load's C"):
+        hl.robust_controller(own, SADDLE, 100.0, backend="compiled")
+
+    hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345, backend="python")  # the kernel is cached
+    fake = tmp_path / "failing-cc"
+    fake.write_text("#!/bin/sh\necho 'fake compiler: no' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    with pytest.warns(RuntimeWarning, match="(?s)robust law.s compiled step is unavailable.*fake compiler: no"):
+        law = hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345)
+    assert law.backend == "python"
+    res = hl.simulate(MODEL, law, hl.paper_initial_state(), 0.5, control_rate=100)
+    assert res.ok
+    with pytest.raises(KernelBuildError, match="fake compiler: no"):
+        hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345, backend="compiled")
+
+
+def test_mujoco_flies_the_c_backed_law():
+    """plant="mujoco" with the robust law: the C-backed flight is the Python-backed one."""
+    pytest.importorskip("mujoco")
+    py, c = _laws()
+    rp = hl.simulate(MODEL, py, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100)
+    rc = hl.simulate(MODEL, c, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100)
+    assert rp.ok and rp.settings["plant"] == "mujoco"
+    _same_result(rp, rc)
+
+
+def test_monte_carlo_picks_the_c_backed_law():
+    """controller="robust" in the Monte Carlo study builds the C-backed law, and its rows are
+    those of the Python-backed law (controller_options backend="python")."""
+    import dataclasses as dc
+
+    from hierlin.studies.montecarlo import MonteCarloSpec, _controller, run_samples
+
+    spec = MonteCarloSpec(controller="robust", t_end=1.0, rate=100.0, settle=0.5, noise_position=0.002)
+    assert _controller("robust", spec.period, spec.rate)[2].backend == "compiled"
+    rows_c = run_samples(dc.asdict(spec), [0, 1], 3)
+    rows_p = run_samples(dc.asdict(dc.replace(spec, controller_options={"backend": "python"})), [0, 1], 3)
+    assert [r["status"] for r in rows_c] == [r["status"] for r in rows_p] == ["completed", "completed"]
+    for a, b in zip(rows_c, rows_p):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], float):
+                assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), k
+            else:
+                assert a[k] == b[k], k
+
+
+def test_gym_residual_mode_flies_the_c_backed_law():
+    """QuadLoadEnv(mode="residual", controller="robust") steps the C-backed law: with a zero
+    residual it is the Python-backed law's episode."""
+    pytest.importorskip("gymnasium")
+    from hierlin.envs import QuadLoadEnv
+
+    envs = [QuadLoadEnv(mode="residual", controller="robust", t_end=1.0),
+            QuadLoadEnv(mode="residual", t_end=1.0,
+                        controller=hl.robust_controller(MODEL, SADDLE, 100.0, backend="python"))]
+    assert [e.controller.backend for e in envs] == ["compiled", "python"]
+    runs = []
+    for env in envs:
+        env.reset(seed=5)
+        obs, rewards, us = [], [], []
+        for _ in range(100):
+            o, r, term, trunc, info = env.step(np.zeros(4))
+            obs.append(o)
+            rewards.append(r)
+            us.append(info["u"])
+        assert trunc and not term
+        runs.append((np.array(obs), np.array(rewards), np.array(us)))
+    (oc, rc, uc), (op, rp, up) = runs
+    _same_u(up, uc)
+    np.testing.assert_allclose(oc, op, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(rc, rp, rtol=1e-9)
