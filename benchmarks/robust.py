@@ -4,6 +4,7 @@ the geometric controller and the paper's sampled-data law beside it where the ta
     python benchmarks/robust.py                 # targets and the robustness grid (a few minutes)
     python benchmarks/robust.py --mc 1000       # and the Monte Carlo study, 1000 flights each
     python benchmarks/robust.py --only targets  # one part: targets | grid | mc
+    python benchmarks/robust.py --backend python  # the robust law stepped in Python (default: its C)
 
 Flights at 100 Hz sample-and-hold unless a line says otherwise; "last period" = the last 7 s of
 a 21 s run of the T = 7 saddle. Every number is measured in this run; nothing is asserted (the
@@ -33,11 +34,13 @@ SADDLE = hl.Saddle(7.0)
 
 #: The robust law with and without the estimate (the default has none).
 VARIANTS = {"robust (integral)": {}, "robust + estimate": {"observer_bandwidth": 20.0}}
+#: Where the robust law's step runs (--backend): robust_controller(..., backend=)
+BACKEND = {"backend": "auto"}
 
 
 def _controller(name, ref, rate, delay=0.0):
     if name in VARIANTS:
-        return hl.robust_controller(MODEL, ref, rate, delay=delay, **VARIANTS[name])
+        return hl.robust_controller(MODEL, ref, rate, delay=delay, **VARIANTS[name], **BACKEND)
     return make_controller(name, MODEL, ref, rate=rate)
 
 
@@ -53,9 +56,9 @@ def targets(names):
     forces = Disturbance(load=(0.03, 0.0, -0.04), drone=(0.06, 0.08, 0.0))
     rows = []
     for name in names:
+        law = _controller(name, SADDLE, 100.0)   # built (and its C compiled, on a cache miss) before the clock
         t0 = time.perf_counter()
-        nominal = hl.simulate(MODEL, _controller(name, SADDLE, 100.0), hl.paper_initial_state(), 21.0,
-                              control_rate=100)
+        nominal = hl.simulate(MODEL, law, hl.paper_initial_state(), 21.0, control_rate=100)
         wall = time.perf_counter() - t0
         mis = hl.simulate(mismatched, _controller(name, SADDLE, 100.0), hl.paper_initial_state(), 21.0,
                           control_rate=100, disturbance=forces)
@@ -77,7 +80,7 @@ def targets(names):
 
 def _grid_job(name, what, value):
     """The job of compare's robustness study (studies.compare._robust_run) for a row here."""
-    kind, options = ("robust", VARIANTS[name]) if name in VARIANTS else (name, {})
+    kind, options = ("robust", dict(VARIANTS[name], **BACKEND)) if name in VARIANTS else (name, {})
     return (kind, what, value, 14.0, 7.0, options)
 
 
@@ -114,6 +117,8 @@ def mc(n, kinds, workers, turbulence=None):
     print("|---|---|---|---|---|---|")
     for name in kinds:
         kind, options = ("robust", {"observer_bandwidth": 20.0}) if name == "robust + estimate" else (name, {})
+        if kind == "robust":
+            options = dict(options, **BACKEND)
         t0 = time.perf_counter()
         rows = monte_carlo(MonteCarloSpec(controller=kind, controller_options=options, **spec), n, seed=1,
                            workers=workers)
@@ -134,9 +139,13 @@ def main(argv=None):
                     help="Monte Carlo: Dryden gusts (with drag) in place of the stepping random force")
     ap.add_argument("--estimate", action="store_true",
                     help="Monte Carlo: also the robust law with the estimate (observer_bandwidth=20)")
+    ap.add_argument("--backend", choices=("auto", "python"), default="auto",
+                    help="where the robust law's step runs: its exported C where it can be built (auto, the "
+                         "default) or Python")
     args = ap.parse_args(argv)
+    BACKEND["backend"] = args.backend
     print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}, "
-          f"hierlin {hl.__version__}\n")
+          f"hierlin {hl.__version__}; the robust law's step: backend={args.backend!r}\n")
     names = list(VARIANTS) + ["sampled-data", "geometric", "hover-lqr-ff"]
     if args.only in (None, "targets"):
         targets(names)

@@ -1,5 +1,7 @@
 """Time per control instant of the robust law: the exported C99 (hierlin.codegen.robust_c)
-against the Python law (RobustController.control_unchecked), on the same measurements.
+against the Python law (RobustController.control_unchecked with backend="python"), on the same
+measurements, and the law as it flies by default (backend="auto": the same C built into an
+extension, hierlin.codegen.robust_kernel, called from RobustController.control_unchecked).
 
     python benchmarks/robust_c99.py            # prints a Markdown table (docs/robust.md)
     python benchmarks/robust_c99.py --repeat 5
@@ -9,7 +11,8 @@ plant with a 30 % heavier load, with measurement noise (tests/test_robust_c99.py
 700 instants, replayed after reset() through each law; the best of --repeat passes. The C is
 compiled with the system compiler at -O2 and timed two ways: a loop in C over the 700 instants
 (one ctypes call; the law alone) and one ctypes call per instant (as Python would call it). The
-two agree to rounding (the test asserts 1e-9 of |u|); nothing is asserted here.
+two agree to rounding (the test asserts 1e-9 of |u|); nothing is asserted here. The C-backed
+law's column is the whole Python call (its wrapper, the extension's argument checks, the C step).
 """
 
 from __future__ import annotations
@@ -66,7 +69,7 @@ def _flight(law):
 
 
 def _measure(name, opts, repeat, folder):
-    law = hl.robust_controller(hl.QuadLoad(), hl.Saddle(7.0), 100.0, **opts)
+    law = hl.robust_controller(hl.QuadLoad(), hl.Saddle(7.0), 100.0, backend="python", **opts)
     T, X = _flight(law)
     n = len(T)
     best_py = np.inf
@@ -76,6 +79,14 @@ def _measure(name, opts, repeat, folder):
         for t, x in zip(T, X):
             law.control_unchecked(t, x)
         best_py = min(best_py, (time.perf_counter() - t0) / n)
+    flying = hl.robust_controller(hl.QuadLoad(), hl.Saddle(7.0), 100.0, **opts)
+    best_backed = np.inf
+    for _ in range(repeat):
+        flying.reset()
+        t0 = time.perf_counter()
+        for t, x in zip(T, X):
+            flying.control_unchecked(t, x)
+        best_backed = min(best_backed, (time.perf_counter() - t0) / n)
     export_robust_c99(law, folder)
     (folder / "bench.c").write_text(LOOP)
     so = folder / "libbench.so"
@@ -103,7 +114,7 @@ def _measure(name, opts, repeat, folder):
         for t, x in zip(T, rows):
             lib.hierlin_robust_step(state, float(t), x.ctypes.data_as(dp), u.ctypes.data_as(dp))
         best_call = min(best_call, (time.perf_counter() - t0) / n)
-    return name, n, best_py, best_loop, best_call, lib.bench_size()
+    return name, n, best_py, best_loop, best_call, best_backed, flying.backend, lib.bench_size()
 
 
 def main():
@@ -113,14 +124,14 @@ def main():
     print(f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}, "
           f"{Path(compiler()).name} -O2; {args.repeat} passes, the best")
     print("| law | instants | Python per step | C per step (loop in C) | C per step (ctypes call each) | "
-          "Python / C | struct size |")
-    print("|---|---|---|---|---|---|---|")
+          "Python / C | the law as it flies (backend='auto') per step | struct size |")
+    print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for k, (name, opts) in enumerate(VARIANTS.items()):
             folder = Path(tmp) / str(k)
-            name, n, py, loop, call, size = _measure(name, opts, args.repeat, folder)
+            name, n, py, loop, call, backed, backend, size = _measure(name, opts, args.repeat, folder)
             print(f"| {name} | {n} | {py * 1e6:.0f} µs | {loop * 1e6:.1f} µs | {call * 1e6:.1f} µs | "
-                  f"{py / loop:.0f} | {size} B |")
+                  f"{py / loop:.0f} | {backed * 1e6:.1f} µs ({backend}) | {size} B |")
 
 
 if __name__ == "__main__":
