@@ -1,5 +1,6 @@
 """The C99 export of the robust law (hierlin.codegen.robust_c.export_robust_c99) against
-RobustController.control_unchecked.
+RobustController.control_unchecked of the law built with backend="python" (the default flies
+this very C: tests/test_robust_compiled.py).
 
 The C is compiled with the system compiler into a shared library (the export plus a
 two-line harness that reports the struct's size) and stepped, through ctypes, with the very
