@@ -225,7 +225,8 @@ def test_monitors_read_the_present_state():
 
 def test_backend_choice_and_fallbacks(tmp_path, monkeypatch):
     """The default steps in C, "python" in Python; a law with no C form (a model that is not
-    the QuadLoad) steps in Python without a word, or raises with "compiled"; a compiler that
+    the QuadLoad, a reference without one) steps in Python without a word, or raises with
+    "compiled"; a compiler that
     fails gives one RuntimeWarning and the Python step, or the KernelBuildError with "compiled"."""
     assert hl.robust_controller(MODEL, SADDLE, 100.0).backend == "compiled"
     assert hl.robust_controller(MODEL, SADDLE, 100.0, backend="compiled").backend == "compiled"
@@ -234,12 +235,19 @@ def test_backend_choice_and_fallbacks(tmp_path, monkeypatch):
     class OwnQuadLoad(hl.QuadLoad):
         pass
 
+    class NoCSaddle(hl.Saddle):
+        def c_form(self):
+            return None
+
     own = OwnQuadLoad()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert hl.robust_controller(own, SADDLE, 100.0).backend == "python"
+        assert hl.robust_controller(MODEL, NoCSaddle(7.0), 100.0).backend == "python"
     with pytest.raises(InvalidInputError, match="quad-load's C"):
         hl.robust_controller(own, SADDLE, 100.0, backend="compiled")
+    with pytest.raises(InvalidInputError, match="has no C form"):
+        hl.robust_controller(MODEL, NoCSaddle(7.0), 100.0, backend="compiled")
 
     hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345, backend="python")  # the kernel is cached
     fake = tmp_path / "failing-cc"
