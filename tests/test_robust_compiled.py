@@ -188,6 +188,37 @@ def test_singular_state_raises_the_python_laws_error(x):
     assert errors[0] == errors[1]
 
 
+def test_a_refusal_mid_run_leaves_the_python_laws_state():
+    """A singular measurement after 30 instants of a run with the estimate: the same error, and
+    the C-backed law's state afterwards is the Python law's (the Python step's, written back)."""
+    py, c = _laws(observer_bandwidth=20.0, measurement_filter=None)   # the raw measurement reaches the kernel
+    rec = _measurements(31)
+    for t, x in rec[:30]:
+        py.control_unchecked(t, x)
+        c.control_unchecked(t, x)
+    bad = _tilted([1.0, 0, 0, 0], [1.0, 0, 0])
+    errors = []
+    for law in (py, c):
+        with pytest.raises(hl.SingularStateError) as err:
+            law.control_unchecked(rec[30][0], bad)
+        errors.append((err.value.which, err.value.t, str(err.value)))
+    assert errors[0] == errors[1]
+    fp, fc = py._full_state(), c._full_state()
+    assert fp.keys() == fc.keys()
+    for k in fp:
+        if k in ("meas", "inputs"):
+            assert len(fp[k]) == len(fc[k]), k
+            for a, b in zip(fp[k], fc[k]):
+                assert a[0] == b[0]
+                for va, vb in zip(a[1:], b[1:]):
+                    np.testing.assert_allclose(vb, va, rtol=0, atol=RTOL_U * max(1.0, float(np.abs(va).max())))
+        elif isinstance(fp[k], np.ndarray):
+            np.testing.assert_allclose(fc[k], fp[k], rtol=0, atol=RTOL_U * max(1.0, float(np.abs(fp[k]).max())),
+                                       err_msg=k)
+        else:
+            assert fc[k] == fp[k], k
+
+
 def test_a_flight_into_a_singular_condition_ends_the_same():
     """The T = 5 saddle meets det beta2 = 0 at 2.01 s (tests/test_robust.py): the monitors of
     the C-backed law (evaluate_fast at every instant) end the flight with the same status,
