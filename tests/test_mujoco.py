@@ -5,7 +5,8 @@ import scipy.integrate
 
 import hierlin as hl
 from hierlin.control.baselines import SampledDataController
-from hierlin.sim.conditions import ActuatorLimits
+from hierlin.quadload.flatness import reference_state
+from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.sim.mujoco import MujocoPlant
 from conftest import random_states
 
@@ -133,9 +134,26 @@ def test_rotor_flight_in_mujoco_is_the_ode_flight(model, ratio):
         assert res.x[:, 19:23].max() == pytest.approx(plant.limits.t_max, abs=1e-6)  # saturated
 
 
-@pytest.mark.parametrize("kwargs", [dict(aero=hl.Aerodynamics()), dict(delay=0.01),
-                                    dict(limits=ActuatorLimits(f_max=5.0))], ids=["aero", "delay", "limits"])
-def test_mujoco_refuses_conditions_it_would_drop(model, ctrl7, kwargs):
-    name = next(iter(kwargs))
-    with pytest.raises(hl.InvalidInputError, match=f"plant='mujoco' flies the held input only; {name}"):
-        hl.simulate(model, ctrl7, hl.paper_initial_state(), 0.1, plant="mujoco", control_rate=100, **kwargs)
+_CONDITIONS = {
+    "delay, noise, limits": (dict(delay=0.02, noise=MeasurementNoise(position=1e-3, seed=2),
+                                  limits=ActuatorLimits(f_max=6.0)), 1e-5),
+    "constant forces": (dict(disturbance=Disturbance(load=(0.03, 0.0, 0.0), drone=(0.0, 0.05, 0.0))), 1e-5),
+    "drag and wind": (dict(aero=hl.Aerodynamics(wind=hl.Wind(mean=(2.0, 0.0, 0.0)))), 1e-3),
+}
+
+
+@pytest.mark.parametrize("name", list(_CONDITIONS))
+def test_mujoco_flies_the_held_loops_conditions(model, name):
+    """Delay, seeded noise and limits measured and applied as the Python hold does (the same
+    draws: the states agree to MuJoCo's integration error, measured 2.4e-7 over 5 s); forces
+    at the bodies' centres (constant: 1.0e-6); drag and wind held over each 1 ms MuJoCo step at
+    their extrapolated midpoint (1.5e-4 over 5 s; a value held from the step's start lagged
+    the drag into a 5.6 cm bias)."""
+    kwargs, tol = _CONDITIONS[name]
+    ref = hl.Saddle(7.0)
+    x0 = reference_state(ref, 0.0)
+    runs = [hl.simulate(model, hl.SampledDataController(hl.HierarchicalController(model, ref), 100.0), x0, 5.0,
+                        control_rate=100, plant=plant, **kwargs) for plant in ("ode", "mujoco")]
+    assert all(r.status is hl.Status.COMPLETED for r in runs)
+    assert runs[1].settings["plant"] == "mujoco" and runs[1].settings["delay"] == kwargs.get("delay", 0.0)
+    assert np.abs(runs[0].x - runs[1].x).max() < tol

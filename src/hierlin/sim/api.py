@@ -220,22 +220,16 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                     "got control_rate=None")
         if integrator == "compiled":
             raise InvalidInputError("plant='mujoco' is integrated by MuJoCo; integrator='compiled' does not apply")
-        unused = [name for name in ("delay", "limits", "noise", "disturbance", "aero")
-                  if getattr(sampling, name) not in (None, 0, 0.0)]
-        if unused:  # the MuJoCo loop holds the controller's input only: it would drop them silently
-            raise InvalidInputError(f"plant='mujoco' flies the held input only; {', '.join(unused)} "
-                                    "(sample-and-hold conditions) do not apply there: drop them, or fly them with "
-                                    "plant='ode'")
         mujoco = mujoco or MujocoOptions()
         T, X, U, status, message, t_stop, n_steps, n_rhs, version = run_mujoco(
             model, controller, x0, t_end, control_rate=sampling.control_rate, timestep=mujoco.timestep,
-            norm_tol=norm_tol, singular_margin=singular_margin, progress=progress)
+            norm_tol=norm_tol, singular_margin=singular_margin, progress=progress, sampling=sampling)
         base.update({"method": "MuJoCo RK4", "rtol": None, "atol": None, "max_step": mujoco.timestep,
                      "dt": None, "singular_margin": singular_margin, "integrator": "MuJoCo RK4",
                      "plant": "mujoco", "timestep": mujoco.timestep,
-                     "control_rate_hz": sampling.control_rate, "mujoco_version": version})
+                     "control_rate_hz": sampling.control_rate, "mujoco_version": version, **_held_settings(sampling)})
         return make_result(model, controller, T, X, status, message, t_stop, X[-1].copy(), base, n_steps,
-                           n_rhs, throw, u_applied=U)
+                           n_rhs, throw, u_applied=U, forces=_result_forces(model, sampling))
     if sampling is not None:
         why = held_compiled_unavailable(model, controller, sampling, t_end)
         if integrator == "compiled" and why:
@@ -247,18 +241,9 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         base.update({"method": "RK4", "rtol": None, "atol": None, "max_step": sampling.max_substep, "dt": None,
                      "singular_margin": singular_margin,
                      "integrator": "sample-and-hold RK4" + (", compiled" if loop is run_held_compiled else ""),
-                     "control_rate_hz": sampling.control_rate, "substep": h,
-                     "delay": sampling.delay_periods / sampling.control_rate,
-                     "limits": None if sampling.limits is None else repr(sampling.limits),
-                     "noise": None if sampling.noise is None else repr(sampling.noise),
-                     "disturbance": None if sampling.disturbance is None else repr(sampling.disturbance),
-                     "aero": None if sampling.aero is None else repr(sampling.aero)})
-        dist, aero = sampling.disturbance, sampling.aero
-        forces = None
-        if (dist is not None or aero is not None) and hasattr(model, "force_terms"):
-            forces = lambda ts, X: total_forces(dist, aero, model, ts, X)  # noqa: E731
+                     "control_rate_hz": sampling.control_rate, "substep": h, **_held_settings(sampling)})
         return make_result(model, controller, T, X, status, message, t_stop, X[-1].copy(), base, n_steps,
-                           n_rhs, throw, u_applied=U, forces=forces)
+                           n_rhs, throw, u_applied=U, forces=_result_forces(model, sampling))
     solver = solver or Solver()
     base.update({"method": solver.method, "rtol": solver.rtol, "atol": solver.atol,
                  "max_step": None if np.isinf(solver.max_step) else solver.max_step,
@@ -291,6 +276,21 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
 _SLACK_DEFAULTS = {"t_eval": None, "dt": None, "solver": None, "mujoco": None, "integrator": "auto",
                    "plant": "ode", "method": None, "rtol": None, "atol": None, "max_step": None, "timestep": None}
 
+
+
+def _held_settings(sampling) -> dict:
+    """The conditions of a held run as its result's settings record them."""
+    rep = lambda v: None if v is None else repr(v)  # noqa: E731
+    return {"delay": sampling.delay_periods / sampling.control_rate, "limits": rep(sampling.limits),
+            "noise": rep(sampling.noise), "disturbance": rep(sampling.disturbance), "aero": rep(sampling.aero)}
+
+
+def _result_forces(model, sampling):
+    """The external forces of a held run for its result's tension (None without any)."""
+    dist, aero = sampling.disturbance, sampling.aero
+    if (dist is None and aero is None) or not hasattr(model, "force_terms"):
+        return None
+    return lambda ts, X: total_forces(dist, aero, model, ts, X)
 
 
 def _check_law_for_loop(controller, sampling):

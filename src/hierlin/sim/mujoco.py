@@ -31,8 +31,9 @@ from __future__ import annotations
 import numpy as np
 
 from hierlin.errors import HierlinError, InvalidInputError
-from hierlin.sim.events import Watch
-from hierlin.sim.sampled import run_held
+from hierlin.sim.conditions import SampleAndHold
+from hierlin.sim.measured import measured_controller
+from hierlin.sim.sampled import held_measure, held_watch, run_held, total_forces
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import quat_to_rot, rot_to_quat, validate_state
 from hierlin.vehicles.rotorcraft import RotorQuadLoad
@@ -131,6 +132,9 @@ class MujocoPlant:
         self.rotors = rotors
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.params, timestep, rotors))
         self.data = mujoco.MjData(self.model)
+        self._F_prev = None
+        self._drone_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "drone")
+        self._load_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "load")
 
     # ------------------------------------------------------------------ conversions
     def to_mujoco(self, x) -> tuple[np.ndarray, np.ndarray]:
@@ -172,6 +176,7 @@ class MujocoPlant:
             x = self.rotors.validate_state(x)
         qpos, qvel = self.to_mujoco(x[:19])
         self.mujoco.mj_resetData(self.model, self.data)
+        self._F_prev = None
         self.data.qpos[:] = qpos
         self.data.qvel[:] = qvel
         if self.rotors is not None:
@@ -183,23 +188,40 @@ class MujocoPlant:
         x = self.from_mujoco(self.data.qpos.copy(), self.data.qvel.copy())
         return x if self.rotors is None else np.concatenate([x, self.data.act])
 
-    def step(self, u, n: int) -> bool:
+    def step(self, u, n: int, forces=None, t: float = 0.0) -> bool:
         """Hold u for n MuJoCo steps; False when MuJoCo diverged (non-finite state or a
         simulation warning), which MuJoCo would otherwise hide by resetting its data. With rotors
-        u is the commanded [f, M]: the actuators get the plant's rotor commands."""
+        u is the commanded [f, M]: the actuators get the plant's rotor commands. ``forces(t, x)
+        -> (F_L, F_B)`` (world frame, N; a disturbance, drag and wind): applied at the bodies'
+        centres of mass, evaluated at the start of each MuJoCo step from ``t`` and held over it
+        at its midpoint value extrapolated from the step before (MuJoCo's RK4 takes
+        xfrc_applied as constant within a step)."""
         self.data.ctrl[:] = u if self.rotors is None else self.rotors.commanded_thrusts(u)
         warn_before = int(self.data.warning[self.mujoco.mjtWarning.mjWARN_BADQACC].number)
-        for _ in range(n):
+        h = self.model.opt.timestep
+        for j in range(n):
+            if forces is not None:
+                F = np.concatenate(forces(t + j * h, self.state()[:19]))
+                # held over the step at its midpoint value, extrapolated from the last step's
+                # (second order: a value held from the step's start lags a drag by h/2, a bias
+                # of 5 cm over 5 s of the saddle at 1 ms)
+                F_mid = F if self._F_prev is None else 1.5 * F - 0.5 * self._F_prev
+                self._F_prev = F
+                self.data.xfrc_applied[self._load_id, 0:3] = F_mid[0:3]
+                self.data.xfrc_applied[self._drone_id, 0:3] = F_mid[3:6]
             self.mujoco.mj_step(self.model, self.data)
         bad = int(self.data.warning[self.mujoco.mjtWarning.mjWARN_BADQACC].number) > warn_before
         return not bad and bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
 
 
 def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol, singular_margin,
-               progress=False):
+               progress=False, sampling=None):
     """Sample-and-hold flight in MuJoCo; statuses from the shared
     :class:`~hierlin.sim.events.Watch` at every control instant (the ODE ``plant`` declares
-    the monitors and constraints; MuJoCo integrates).
+    the monitors and constraints; MuJoCo integrates). ``sampling``: the
+    :class:`~hierlin.sim.conditions.SampleAndHold` conditions — the delay and the seeded noise
+    measured as the Python hold measures them, the limits, the disturbance, drag and wind as
+    forces at the bodies (:meth:`MujocoPlant.step`).
 
     Returns
     -------
@@ -219,16 +241,23 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
         raise InvalidInputError(f"plant='mujoco' steps by timestep = {timestep:g} s: t_end = {t_end:g} s must be a "
                                 "multiple of it (MuJoCo cannot take a shorter last step)")
     mj.reset(x0)
-    watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol)
+    sampling = SampleAndHold(control_rate) if sampling is None else sampling
+    controller = measured_controller(plant, controller)
+    measure = held_measure(plant, sampling)
+    watch = held_watch(plant, controller, sampling, singular_margin=singular_margin, norm_tol=norm_tol)
+    dist, aero = sampling.disturbance, sampling.aero
+    forces = None
+    if dist is not None or aero is not None:
+        forces = lambda t, x: total_forces(dist, aero, plant, t, x)  # noqa: E731
 
     def advance(t, x, u, t_next):
         # MuJoCo steps of one size; the last period, cut at t_end, has fewer of them
         n_k = n if t_next - t >= dt - 1e-12 else max(1, int(round((t_next - t) / timestep)))
         t_next = t + n_k * timestep  # t_end is a multiple of the timestep: this is t_next
-        ok = mj.step(u, n_k)
+        ok = mj.step(u, n_k, forces, t)
         return mj.state(), min(t_next, t_end), ok, n_k
 
     T, X, U, status, message, t_stop, n_steps, n_rhs = run_held(
-        plant, controller, mj.state(), t_end, dt, advance, watch, progress=progress,
-        diverged="MuJoCo diverged", completed=" in MuJoCo")
+        plant, controller, mj.state(), t_end, dt, advance, watch, measure=measure, limits=sampling.limits,
+        progress=progress, diverged="MuJoCo diverged", completed=" in MuJoCo")
     return T, X, U, status, message, t_stop, n_steps, n_rhs, mj.mujoco.__version__

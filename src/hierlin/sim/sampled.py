@@ -186,28 +186,12 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
     (T, X, U_applied, status, message, t_stop, n_steps, n_rhs, substep)
     """
     dt = 1.0 / sampling.control_rate
-    delay_steps = sampling.delay_periods
-    noise, dist, limits = sampling.noise, sampling.disturbance, sampling.limits
-    aero = sampling.aero
+    dist, limits, aero = sampling.disturbance, sampling.limits, sampling.aero
     controller = measured_controller(plant, controller)
-    std = held_noise_std(plant, sampling)
-    rng = np.random.default_rng(noise.seed) if noise is not None else None
-    if rng is not None and resume is not None and len(resume[2]):
-        rng.normal(size=(len(resume[2]), std.size))  # the draws of the periods flown already
-
+    measure = held_measure(plant, sampling, flown=0 if resume is None else len(resume[2]))
     rhs = held_rhs(plant, dist, aero)
-    plant_monitor = None
-    if (dist is not None or aero is not None) and hasattr(plant, "monitor_specs") and plant.monitor_specs():
-        plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=total_forces(dist, aero, plant, t, x))
-    watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
-                  plant_monitor=plant_monitor)
+    watch = held_watch(plant, controller, sampling, singular_margin=singular_margin, norm_tol=norm_tol)
     substeps = []
-
-    def measure(k, x, xs):
-        xm = xs[max(0, k - delay_steps)] if delay_steps else x
-        if std is not None:
-            xm = plant.project(xm + std * rng.normal(size=std.size))
-        return xm
 
     c_hold = None if python_hold else compiled_hold(plant, dist, t_end, aero)
     max_substep = sampling.max_substep
@@ -232,6 +216,36 @@ def run_sampled(plant, controller, x0, t_end, sampling, *, norm_tol, singular_ma
         substeps.insert(0, span / n_sub)  # the first period's, as a run from the start has it
     h = substeps[0] if substeps else min(dt, sampling.max_substep)
     return T, X, U, status, message, t_stop, n_steps, n_rhs, h
+
+
+def held_measure(plant, sampling, flown: int = 0):
+    """The measurement of a held loop, ``measure(k, x, xs)``: the state of ``delay_periods``
+    instants ago (the first while k is smaller), with the seeded noise drawn once per instant
+    (``flown``: the instants flown already, whose draws are skipped) and put back on the
+    manifold; every held loop measures with it (the Python hold, MuJoCo, the slack cable's)."""
+    delay_steps = sampling.delay_periods
+    noise = sampling.noise
+    std = held_noise_std(plant, sampling)
+    rng = np.random.default_rng(noise.seed) if noise is not None else None
+    if rng is not None and flown:
+        rng.normal(size=(flown, std.size))  # the draws of the periods flown already
+
+    def measure(k, x, xs):
+        xm = xs[max(0, k - delay_steps)] if delay_steps else x
+        if std is not None:
+            xm = plant.project(xm + std * rng.normal(size=std.size))
+        return xm
+    return measure
+
+
+def held_watch(plant, controller, sampling, *, singular_margin, norm_tol):
+    """The :class:`Watch` of a held loop, with the plant's own monitors under the forces of
+    ``sampling`` (disturbance, drag and wind) where it has them."""
+    dist, aero = sampling.disturbance, sampling.aero
+    plant_monitor = None
+    if (dist is not None or aero is not None) and hasattr(plant, "monitor_specs") and plant.monitor_specs():
+        plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=total_forces(dist, aero, plant, t, x))
+    return Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol, plant_monitor=plant_monitor)
 
 
 def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, limits=None,
