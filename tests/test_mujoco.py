@@ -157,3 +157,16 @@ def test_mujoco_flies_the_held_loops_conditions(model, name):
     assert all(r.status is hl.Status.COMPLETED for r in runs)
     assert runs[1].settings["plant"] == "mujoco" and runs[1].settings["delay"] == kwargs.get("delay", 0.0)
     assert np.abs(runs[0].x - runs[1].x).max() < tol
+
+
+def test_mujoco_refuses_what_it_would_drop_and_records_the_vehicle(model, ctrl7):
+    """max_substep is the Python hold's (MuJoCo steps by timestep), a turbulence shorter than
+    the run is refused before flying (as the other held loops refuse it); the settings name the
+    vehicle flown."""
+    with pytest.raises(hl.InvalidInputError, match="max_substep"):
+        hl.simulate(model, ctrl7, hl.paper_initial_state(), 0.1, plant="mujoco", control_rate=100, max_substep=1e-4)
+    aero = hl.Aerodynamics(wind=hl.Wind(turbulence=hl.Dryden(duration=1.0)))
+    with pytest.raises(hl.InvalidInputError, match="raise Dryden"):
+        hl.simulate(model, ctrl7, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100, aero=aero)
+    res = hl.simulate(model, ctrl7, hl.paper_initial_state(), 0.05, plant="mujoco", control_rate=100)
+    assert res.settings["plant"] == "mujoco" and res.settings["vehicle"] == "QuadLoad"

@@ -220,13 +220,17 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                     "got control_rate=None")
         if integrator == "compiled":
             raise InvalidInputError("plant='mujoco' is integrated by MuJoCo; integrator='compiled' does not apply")
+        if max_substep is not None or (sampling.max_substep != SampleAndHold(sampling.control_rate).max_substep):
+            raise InvalidInputError("plant='mujoco' integrates by MuJoCo steps of timestep= (MujocoOptions); "
+                                    "max_substep (the Python hold's RK4 step) does not apply there: drop it, or "
+                                    "pass timestep=")
         mujoco = mujoco or MujocoOptions()
         T, X, U, status, message, t_stop, n_steps, n_rhs, version = run_mujoco(
             model, controller, x0, t_end, control_rate=sampling.control_rate, timestep=mujoco.timestep,
             norm_tol=norm_tol, singular_margin=singular_margin, progress=progress, sampling=sampling)
         base.update({"method": "MuJoCo RK4", "rtol": None, "atol": None, "max_step": mujoco.timestep,
                      "dt": None, "singular_margin": singular_margin, "integrator": "MuJoCo RK4",
-                     "plant": "mujoco", "timestep": mujoco.timestep,
+                     "plant": "mujoco", "vehicle": type(model).__name__, "timestep": mujoco.timestep,
                      "control_rate_hz": sampling.control_rate, "mujoco_version": version, **_held_settings(sampling)})
         return make_result(model, controller, T, X, status, message, t_stop, X[-1].copy(), base, n_steps,
                            n_rhs, throw, u_applied=U, forces=_result_forces(model, sampling))

@@ -222,7 +222,8 @@ def held_measure(plant, sampling, flown: int = 0):
     """The measurement of a held loop, ``measure(k, x, xs)``: the state of ``delay_periods``
     instants ago (the first while k is smaller), with the seeded noise drawn once per instant
     (``flown``: the instants flown already, whose draws are skipped) and put back on the
-    manifold; every held loop measures with it (the Python hold, MuJoCo, the slack cable's)."""
+    manifold; the Python hold and MuJoCo measure with it (the slack cable's loop draws the same
+    noise in its own measurement, which also rebuilds the free states)."""
     delay_steps = sampling.delay_periods
     noise = sampling.noise
     std = held_noise_std(plant, sampling)
