@@ -31,17 +31,17 @@ def _table(text):
 def test_wind_study_table(tmp_path):
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
     df = _table(_run("wind", "--severity", "light", "--flights", "2", "--t-end", "0.5", "--csv", str(a)))
-    assert list(df["controller"].str.strip()) == ["robust", "geometric"]
-    assert list(df["completed"].str.strip()) == ["2/2", "2/2"]
+    assert list(df["controller"].str.strip()) == ["robust", "robust + estimate", "geometric"]
+    assert list(df["completed"].str.strip()) == ["2/2", "2/2", "2/2"]
     assert (df["mean max [m]"] >= df["mean RMS [m]"]).all() and (df["mean RMS [m]"] > 0).all()
     flights = pd.read_csv(a)
-    assert list(flights["seed"]) == [0, 1, 0, 1] and (flights["status"] == "COMPLETED").all()
+    assert list(flights["seed"]) == [0, 1] * 3 and (flights["status"] == "COMPLETED").all()
     # split by seeds and summarized: the same flights as one run of both
     _run("wind", "--severity", "light", "--flights", "1", "--first-seed", "1", "--t-end", "0.5", "--csv", str(b))
     again = pd.read_csv(b)
     np.testing.assert_array_equal(again["max_error_m"], flights[flights["seed"] == 1]["max_error_m"])
     both = _table(_run("summarize", str(a), str(b)))
-    assert list(both["flights"]) == [3, 3]
+    assert list(both["flights"]) == [3, 3, 3]
 
 
 def test_rotor_study_table():
