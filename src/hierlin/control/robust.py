@@ -822,10 +822,11 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         system from any start).
     observer_bandwidth : float or None
         omega_o of the disturbance estimate in rad/s, e.g. 20; None (default): no estimate. The
-        estimate tracks a mismatched vehicle better where the measurement is clean (a 50 %
-        heavier load: 0.144 m -> 0.097 m of last-period error) and is thrown off by measurement
-        noise (2 mm, 1e-3 in the quaternion: 4 of 6 Monte Carlo flights left the regular set;
-        docs/robust.md), so it is off unless asked for.
+        estimate tracks a mismatched vehicle and wind (a 50 % heavier load: 0.144 m -> 0.0995 m
+        of last-period error; light Dryden turbulence with measurement noise: 100 % of 1,000
+        Monte Carlo flights, median 9.0 cm, against 71 cm without it) but a force that steps
+        drives it out of the regular set (32 % of 1,000 flights with a random force new every
+        0.1 s; docs/robust.md), so it is off unless asked for: in wind, turn it on.
     observer_window : int
         Periods of the prediction the estimate compares with (default 1, the best on clean
         measurements; a longer window divides the noise by a higher power of it, and lags).
@@ -840,8 +841,9 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         velocities' innovations (x_L by v_L, q by Omega_B, p by omega: kinematics, whatever the
         vehicle), and the law uses the prior moved 1 - exp(-bandwidth / rate) of the way to the
         measurement. Without noise or mismatch the prior is the measurement (the law is
-        unchanged); with 2 mm of position and 1e-3 of quaternion noise it takes the estimate's
-        input noise from 174 to 3.7 (x chain, m/s^6; docs/robust.md).
+        unchanged); with the corrections' filter it takes the estimate's input noise (std, m/s^6,
+        x and y chains) from 185 and 227 to 1.95 and 3.75 under 2 mm of position noise, from 171
+        and 194 to 6.66 and 11.8 under 1e-3 of quaternion noise (``benchmarks/robust_noise.py``).
     delay : float
         The loop's measurement delay in s (``simulate(..., delay=)``; rounded to whole periods
         as the loop rounds it; default 0): the law predicts each measurement on to the instant it
