@@ -197,3 +197,13 @@ def test_robust_law_takes_the_loops_delay_and_limits(tmp_path):
     r = _cli("simulate", f, "--out", tmp_path / "out", "-q")
     assert r.returncode == 0, r.stderr
     assert "warning" not in r.stderr, r.stderr
+
+
+def test_supervised_robust_primary_takes_the_loops_delay_and_limits(tmp_path):
+    """With a robust primary the file's [plant] delay and [limits] are the primary's (it
+    predicts through them) and the limits the capture test's."""
+    f = _file(tmp_path, SADDLE + '[controller]\nkind = "supervised"\n[plant]\ncontrol_rate = 100.0\ndelay = 0.02\n'
+                                 '[limits]\nf_max = 8.0\n[run]\nt_end = 0.5\n')
+    _, ctrl, _, kw = load_scenario(f).build()
+    lim = ActuatorLimits(f_max=8.0)
+    assert ctrl.primary.design.delay_periods == 2 and ctrl.primary.limits == lim == ctrl.limits == kw["limits"]

@@ -119,6 +119,8 @@ def _build_supervised(model, reference, rate, options):
     if not isinstance(recovery, str) or recovery not in recoveries:
         raise InvalidInputError(f"recovery must be one of {recoveries}; got recovery = {recovery!r}")
     sup = {k: options.pop(k) for k in _SUPERVISOR_OPTIONS if k in options}
+    if "limits" in sup and "limits" in SUPERVISED_PRIMARIES[primary]:
+        options["limits"] = sup["limits"]  # the vehicle's: the capture test's and the primary's prediction
     wrong = sorted(set(options) - set(SUPERVISED_PRIMARIES[primary]))
     if wrong:
         raise InvalidInputError(f"controller kind 'supervised' with primary = {primary!r} passes the options "

@@ -200,6 +200,8 @@ class Scenario:
         robust_primary = self.controller_kind == "supervised" and opts.get("primary", "robust") == "robust"
         if robust_primary and plant.get("delay"):
             opts["delay"] = float(plant["delay"])   # the primary's, which predicts through it
+        if robust_primary and "limits" in self.data:
+            opts["limits"] = self.limits()          # the capture test's and the primary's
         if self.controller_kind == "robust":
             # the robust law predicts through the loop's delay and with its limits: the file's
             # [plant] delay and [limits] are the law's too (simulate warns where they differ)
