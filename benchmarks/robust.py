@@ -25,7 +25,7 @@ import numpy as np
 
 import hierlin as hl
 from hierlin.sim.conditions import Disturbance
-from hierlin.studies.compare import ROBUST_TOL, ROBUSTNESS_GRIDS, _robust_run
+from hierlin.studies.compare import ROBUST_TOL, ROBUSTNESS_GRIDS, _robust_run, robustness_row
 from hierlin.studies.factories import make_controller
 from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
 
@@ -93,16 +93,8 @@ def grid(names, workers):
     print(f"| controller | {' | '.join(ROBUSTNESS_GRIDS)} |")
     print("|---" * (len(ROBUSTNESS_GRIDS) + 1) + "|")
     for n in names:
-        cells = []
-        for w, vals in ROBUSTNESS_GRIDS.items():
-            ok = {v: o for nn, ww, v, o in results if nn == n and ww == w}
-            if w == "rate_hz":
-                good = [v for v in vals if all(ok[u] for u in vals if u >= v)]
-                cells.append(f"{min(good)}" if good else "—")
-            else:
-                good = [v for v in vals if all(ok[u] for u in vals if u <= v)]
-                cells.append(f"{max(good)}" if good else "—")
-        print(f"| {n} | " + " | ".join(cells) + " |")
+        row = robustness_row([(w, v, o) for nn, w, v, o in results if nn == n])
+        print(f"| {n} | " + " | ".join("—" if c is None else f"{c}" for c in row.values()) + " |")
     print(f"(largest value, smallest rate, that still tracks: completes, max error after 7 s < {ROBUST_TOL} m)")
 
 

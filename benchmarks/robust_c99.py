@@ -68,25 +68,25 @@ def _flight(law):
     return np.array([r[0] for r in rec]), np.array([r[1] for r in rec])
 
 
-def _measure(name, opts, repeat, folder):
-    law = hl.robust_controller(hl.QuadLoad(), hl.Saddle(7.0), 100.0, backend="python", **opts)
-    T, X = _flight(law)
-    n = len(T)
-    best_py = np.inf
+def _best_step(law, T, X, repeat):
+    """The best over ``repeat`` runs of the law's mean time per step along the recorded instants."""
+    best = np.inf
     for _ in range(repeat):
         law.reset()
         t0 = time.perf_counter()
         for t, x in zip(T, X):
             law.control_unchecked(t, x)
-        best_py = min(best_py, (time.perf_counter() - t0) / n)
+        best = min(best, (time.perf_counter() - t0) / len(T))
+    return best
+
+
+def _measure(name, opts, repeat, folder):
+    law = hl.robust_controller(hl.QuadLoad(), hl.Saddle(7.0), 100.0, backend="python", **opts)
+    T, X = _flight(law)
+    n = len(T)
+    best_py = _best_step(law, T, X, repeat)
     flying = hl.robust_controller(hl.QuadLoad(), hl.Saddle(7.0), 100.0, **opts)
-    best_backed = np.inf
-    for _ in range(repeat):
-        flying.reset()
-        t0 = time.perf_counter()
-        for t, x in zip(T, X):
-            flying.control_unchecked(t, x)
-        best_backed = min(best_backed, (time.perf_counter() - t0) / n)
+    best_backed = _best_step(flying, T, X, repeat)
     export_robust_c99(law, folder)
     (folder / "bench.c").write_text(LOOP)
     so = folder / "libbench.so"

@@ -21,7 +21,8 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -32,18 +33,11 @@ from hierlin.sim.flight import run_held_compiled
 from hierlin.sim.measured import measured_controller
 from hierlin.sim.sampled import run_sampled
 
+sys.path.insert(0, str(Path(__file__).parent))
+from hold import median_time  # noqa: E402  (the benchmarks' one timer)
+
 T_END = 21.0
 KW = dict(norm_tol=1e-6, singular_margin=1e-6)
-
-
-def wall(fn, repeat):
-    """Median wall time in s of ``fn`` over ``repeat`` calls, and its last result."""
-    times, out = [], None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
 
 
 def main():
@@ -68,7 +62,7 @@ def main():
     for name, aero in (("rotors", None), ("rotors, load drag and Dryden wind", wind)):
         s = SampleAndHold(100.0, aero=aero)
         hl.simulate(plant, law, x0, 0.1, sampling=s)  # the extensions built and loaded
-        runs = [(loop, *wall(lambda: fly(s), args.repeat)) for loop, fly in loops]
+        runs = [(loop, *median_time(lambda: fly(s), args.repeat)) for loop, fly in loops]
         ref_t, ref_run = runs[0][1], runs[0][2]
         for loop, t, run in runs:
             assert run[3] is hl.Status.COMPLETED, run[4]

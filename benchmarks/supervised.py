@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import hierlin as hl
-from hierlin.studies.compare import ROBUST_TOL, ROBUSTNESS_GRIDS, _on_reference, _robust_run
+from hierlin.studies.compare import ROBUST_TOL, ROBUSTNESS_GRIDS, _on_reference, _robust_run, robustness_row
 from hierlin.studies.factories import make_controller
 
 MODEL = hl.QuadLoad()
@@ -40,15 +40,7 @@ def grid(workers):
             runs = list(ex.map(_robust_run, jobs))
     else:
         runs = [_robust_run(j) for j in jobs]
-    row = {}
-    for w, vals in ROBUSTNESS_GRIDS.items():
-        oks = {v: ok for _, ww, v, ok, _ in runs if ww == w}
-        if w == "rate_hz":
-            good = [v for v in vals if all(oks[u] for u in vals if u >= v)]
-            row[w] = min(good) if good else None
-        else:
-            good = [v for v in vals if all(oks[u] for u in vals if u <= v)]
-            row[w] = max(good) if good else None
+    row = robustness_row([(w, v, ok) for _, w, v, ok, _ in runs])
     for r in runs:
         print("  ", r)
     print(f"grid row (tolerance {ROBUST_TOL} m): {row}  [{time.perf_counter() - t0:.0f} s]")

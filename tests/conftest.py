@@ -56,6 +56,29 @@ def random_states(rng, n, spread=0.3):
     return x
 
 
+def tilted(q, p):
+    """Eq. (18)'s state with the attitude q and the cable direction p (normalized), omega = 0:
+    the singular starts of the C exports' and the compiled law's tests."""
+    x = hl.paper_initial_state()
+    x[0:4] = q
+    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
+    x[16:19] = 0.0
+    return x
+
+
+def assert_same_run(a, b, tol=1e-12):
+    """Two held runs' tuples (T, X, U, status, message, t_stop, n_steps, n_rhs, substep) agree:
+    the same status, message, stop, counts and instants, states and inputs to ``tol`` relative."""
+    Ta, Xa, Ua, *rest_a = a
+    Tb, Xb, Ub, *rest_b = b
+    assert rest_a[0] is rest_b[0], (rest_a[1], rest_b[1])
+    assert rest_a == rest_b  # status, message, t_stop, n_steps, n_rhs, substep
+    np.testing.assert_array_equal(Ta, Tb)
+    assert Xa.shape == Xb.shape and Ua.shape == Ub.shape
+    assert np.abs(Xa - Xb).max() <= tol * max(1.0, float(np.abs(Xa).max()))
+    assert np.abs(Ua - Ub).max() <= tol * max(1.0, float(np.abs(Ua).max()))
+
+
 def pytest_configure(config):
     """Compiled kernels of the test session go to a fresh cache (never the user's)."""
     import os

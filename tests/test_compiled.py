@@ -15,7 +15,7 @@ import hierlin as hl
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.codegen.build import cache_dir, compiler
 from hierlin.codegen.c_kernel import export_c99
-from conftest import random_states
+from conftest import random_states, tilted
 
 
 @pytest.fixture(scope="module")
@@ -398,14 +398,6 @@ def test_c99_export_compiles_warning_free_with_gcc_and_clang(pair, tmp_path, cc_
             assert np.linalg.norm(uc - u) <= 1e-12 * np.linalg.norm(u)
 
 
-def _tilted(q, p):
-    x = hl.paper_initial_state()
-    x[0:4] = q
-    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
-    x[16:19] = 0.0
-    return x
-
-
 def test_c99_export_return_codes_leave_u_untouched(pair, tmp_path):
     """Every nonzero return leaves u as it was (u[0] was written before a layer-2 failure);
     NaN/Inf in t or x is -1, not the code of a layer; the documented codes are in the header."""
@@ -421,8 +413,8 @@ def test_c99_export_return_codes_leave_u_untouched(pair, tmp_path):
     cases["t = nan"] = (np.nan, x0, -1, -1)
     cases["t = inf"] = (np.inf, x0, -1, -1)
     # R(3,3) = 0 exactly, layer 1 regular (p not in the rotor plane): layer 2 fails (101)
-    cases["R33 = 0"] = (0.0, _tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0]), 101, 101)
-    cases["beta1 = 0"] = (0.0, _tilted([1.0, 0, 0, 0], [1.0, 0, 0]), 1, 1)
+    cases["R33 = 0"] = (0.0, tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0]), 101, 101)
+    cases["beta1 = 0"] = (0.0, tilted([1.0, 0, 0, 0], [1.0, 0, 0]), 1, 1)
     q2 = x0.copy()
     q2[0:4] *= 2.0
     cases["|q| = 2"] = (0.0, q2, 0, -10)

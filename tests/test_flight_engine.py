@@ -20,6 +20,7 @@ from hierlin.sim.events import Watch
 from hierlin.sim.flight import held_compiled_unavailable, plan_flight, run_held_compiled
 from hierlin.sim.sampled import run_sampled
 from hierlin.vehicles.system import SystemPlant
+from conftest import assert_same_run
 
 MODEL = hl.QuadLoad()
 KW = dict(norm_tol=1e-6, singular_margin=1e-6)
@@ -34,19 +35,6 @@ with warnings.catch_warnings():
 @pytest.fixture(scope="module")
 def saddle():
     return hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="compiled")
-
-
-def assert_same_run(a, b, tol=1e-12):
-    """Two runs' tuples (T, X, U, status, message, t_stop, n_steps, n_rhs, substep) agree."""
-    Ta, Xa, Ua, *rest_a = a
-    Tb, Xb, Ub, *rest_b = b
-    assert rest_a[0] is rest_b[0], (rest_a[1], rest_b[1])
-    assert rest_a == rest_b  # status, message, t_stop, n_steps, n_rhs, substep
-    np.testing.assert_array_equal(Ta, Tb)
-    assert Xa.shape == Xb.shape and Ua.shape == Ub.shape
-    scale = max(1.0, float(np.abs(Xa).max()))
-    assert np.abs(Xa - Xb).max() <= tol * scale
-    assert np.abs(Ua - Ub).max() <= tol * max(1.0, float(np.abs(Ua).max()))
 
 
 def both(plant, ctrl, x0, t_end, sampling, **kw):

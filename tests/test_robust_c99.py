@@ -34,6 +34,7 @@ from hierlin.codegen.c_kernel import export_c99
 from hierlin.codegen.robust_c import NOT_INCREASING, export_robust_c99
 from hierlin.errors import InvalidInputError
 from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
+from conftest import tilted
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
 
@@ -195,17 +196,9 @@ def test_c99_clean_with_gcc_and_clang(tmp_path, cc_name, key):
                                                                                '#include "robust_law.h"']
 
 
-def _tilted(q, p):
-    x = hl.paper_initial_state()
-    x[0:4] = q
-    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
-    x[16:19] = 0.0
-    return x
-
-
 @pytest.mark.parametrize("what, x, code", [
-    ("beta1 = 0 (cable in the rotor plane)", _tilted([1.0, 0, 0, 0], [1.0, 0, 0]), 1),
-    ("R33 = 0 (drone on its side)", _tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0]), 101),
+    ("beta1 = 0 (cable in the rotor plane)", tilted([1.0, 0, 0, 0], [1.0, 0, 0]), 1),
+    ("R33 = 0 (drone on its side)", tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0]), 101),
 ])
 def test_singular_start_same_status(tmp_path, what, x, code):
     """At a singular start the Python law refuses (SingularStateError) and the C returns the

@@ -24,6 +24,7 @@ import hierlin as hl
 from hierlin.codegen.build import KernelBuildError, compiler
 from hierlin.errors import InvalidInputError
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
+from conftest import tilted
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
 
@@ -164,16 +165,8 @@ def test_state_reset_time_order_and_gaps_are_the_python_laws():
     np.testing.assert_array_equal(np.array(again), np.array(first))
 
 
-def _tilted(q, p):
-    x = hl.paper_initial_state()
-    x[0:4] = q
-    x[13:16] = np.asarray(p, dtype=float) / np.linalg.norm(p)
-    x[16:19] = 0.0
-    return x
-
-
-@pytest.mark.parametrize("x", [_tilted([1.0, 0, 0, 0], [1.0, 0, 0]),            # beta1 = 0
-                               _tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0])])  # R33 = 0
+@pytest.mark.parametrize("x", [tilted([1.0, 0, 0, 0], [1.0, 0, 0]),            # beta1 = 0
+                               tilted([0.5, 0.5, 0.5, 0.5], [0.3, 0.0, -1.0])])  # R33 = 0
 def test_singular_state_raises_the_python_laws_error(x):
     """At a singular state the C refuses and the Python step, from the C's state, raises the
     SingularStateError the Python law raises (same which, value, t, message); evaluate_fast too."""
@@ -196,7 +189,7 @@ def test_a_refusal_mid_run_leaves_the_python_laws_state():
     for t, x in rec[:30]:
         py.control_unchecked(t, x)
         c.control_unchecked(t, x)
-    bad = _tilted([1.0, 0, 0, 0], [1.0, 0, 0])
+    bad = tilted([1.0, 0, 0, 0], [1.0, 0, 0])
     errors = []
     for law in (py, c):
         with pytest.raises(hl.SingularStateError) as err:

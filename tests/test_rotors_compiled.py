@@ -29,6 +29,7 @@ from hierlin.sim.measured import measured_controller
 from hierlin.sim.plant_hold import compiled_hold
 from hierlin.sim.sampled import hold_interval, held_rhs, run_sampled, total_forces
 from hierlin.vehicles.rotors import rotor_thrusts, saturate
+from conftest import assert_same_run as same_run
 
 MODEL = hl.QuadLoad()
 KW = dict(norm_tol=1e-6, singular_margin=1e-6)
@@ -54,15 +55,8 @@ def double_integrator():
 
 
 def assert_same_run(a, b, tol=TOL):
-    """Two runs' tuples (T, X, U, status, message, t_stop, n_steps, n_rhs, substep) agree."""
-    Ta, Xa, Ua, *rest_a = a
-    Tb, Xb, Ub, *rest_b = b
-    assert rest_a[0] is rest_b[0], (rest_a[1], rest_b[1])
-    assert rest_a == rest_b  # status, message, t_stop, n_steps, n_rhs, substep
-    np.testing.assert_array_equal(Ta, Tb)
-    assert Xa.shape == Xb.shape and Ua.shape == Ub.shape
-    assert np.abs(Xa - Xb).max() <= tol * max(1.0, float(np.abs(Xa).max()))
-    assert np.abs(Ua - Ub).max() <= tol * max(1.0, float(np.abs(Ua).max()))
+    """:func:`conftest.assert_same_run` at this file's tolerance."""
+    same_run(a, b, tol)
 
 
 def both(plant, ctrl, x0, t_end, sampling):

@@ -197,24 +197,24 @@ def _cmd_codegen(args) -> int:
         if scenario is not None and scenario.controller_kind == "robust":
             # the law `hierlin simulate FILE` flies: the file's vehicle, reference, rate and options
             # (the file is refused without [plant] control_rate when it is loaded)
-            law = scenario.controller(QuadLoad(scenario.params()), scenario.reference())
+            # (the Python step: the export needs the law's kernel, not its compiled step)
+            law = scenario.controller(QuadLoad(scenario.params()), scenario.reference(), backend="python")
             c_path, h_path = export_robust_c99(law, out)
-            print(f"struct hierlin_robust_state, hierlin_robust_reset(state) and int hierlin_robust_step(state, "
-                  f"double t, const double x[19], double u[4]) for the robust law at {law.rate:g} Hz on "
-                  f"{law.reference!r}; return codes in {h_path.name}")
-            _print_files([c_path, h_path])
-            return 0
-        if scenario is not None:
-            ctrl = scenario.hierarchical_controller(backend="python",
-                                                    purpose="codegen writes the hierarchical law or the robust law")
+            what = (f"struct hierlin_robust_state, hierlin_robust_reset(state) and int hierlin_robust_step(state, "
+                    f"double t, const double x[19], double u[4]) for the robust law at {law.rate:g} Hz on "
+                    f"{law.reference!r}")
         else:
-            ref = (make_reference("saddle", period=7.0 if args.period is None else args.period) if args.hover is None
-                   else make_reference("hover", position=args.hover))
-            ctrl = HierarchicalController(QuadLoad(), ref, backend="python")
-        c_path, h_path = export_c99(ctrl, out)
-    print(f"int hierlin_control(double t, const double x[19], double u[4], double diag[2]) and "
-          f"hierlin_control_checked (the same after the state checks) for {ctrl.reference!r}; return codes in "
-          f"{h_path.name}")
+            if scenario is not None:
+                ctrl = scenario.hierarchical_controller(
+                    backend="python", purpose="codegen writes the hierarchical law or the robust law")
+            else:
+                ref = (make_reference("saddle", period=7.0 if args.period is None else args.period)
+                       if args.hover is None else make_reference("hover", position=args.hover))
+                ctrl = HierarchicalController(QuadLoad(), ref, backend="python")
+            c_path, h_path = export_c99(ctrl, out)
+            what = (f"int hierlin_control(double t, const double x[19], double u[4], double diag[2]) and "
+                    f"hierlin_control_checked (the same after the state checks) for {ctrl.reference!r}")
+    print(f"{what}; return codes in {h_path.name}")
     _print_files([c_path, h_path])
     return 0
 

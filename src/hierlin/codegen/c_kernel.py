@@ -40,7 +40,7 @@ from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES, control_
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source", "atan2_source",
            "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "plant_template",
-           "c_expression", "export_c99", "taylor_enabled",
+           "c_expression", "export_c99", "export_folder", "write_export", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
 _TEMP = re.compile(r"x(\d+)")
@@ -771,6 +771,32 @@ def _manifold_checks(checks: dict, states, NAME: str) -> tuple:
 _C_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
+
+def export_folder(folder) -> Path:
+    """The folder of a C99 export, created if missing (an InvalidInputError where it cannot be),
+    before the code is generated."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
+                                "pass a folder that can be") from None
+    return folder
+
+
+def write_export(folder: Path, name: str, header: str, body: str) -> tuple:
+    """Write ``{name}.h`` and ``{name}.c`` into ``folder`` atomically
+    (:func:`hierlin._util.write_text_atomic`: a symbolic link at either name is replaced, never
+    followed); (the .c path, the .h path)."""
+    c_path, h_path = folder / f"{name}.c", folder / f"{name}.h"
+    for path, text in ((h_path, header), (c_path, body)):
+        try:
+            write_text_atomic(path, text)
+        except OSError as exc:
+            raise HierlinError(f"writing {path} failed ({exc.strerror or exc}); free space there or pass "
+                               "another folder") from None
+    return c_path, h_path
+
 def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     """Write ``{name}.c`` and ``{name}.h``: dependency-free C99 with
 
@@ -832,12 +858,7 @@ def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     kind, rp = form
     spec = kernel_spec(controller.linearization, controller._law, controller._periodic,
                        tuple(int(v.shape[0]) - 1 for v in controller._vjet), controller.reference_order)
-    folder = Path(folder)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
-                                "pass a folder that can be") from None
+    folder = export_folder(folder)
     P, F = controller._packed_gains()
     n, m, L = spec.n_states, spec.n_inputs, len(spec.layers)
     NAME = name.upper()
@@ -941,11 +962,4 @@ int {name}_control_checked(double t, const double x[{n}], double u[{m}], double 
 {checked_body}
 }}
 """
-    c_path, h_path = folder / f"{name}.c", folder / f"{name}.h"
-    for path, text in ((h_path, header), (c_path, body)):
-        try:
-            write_text_atomic(path, text)
-        except OSError as exc:
-            raise HierlinError(f"writing {path} failed ({exc.strerror or exc}); free space there or pass "
-                               "another folder") from None
-    return c_path, h_path
+    return write_export(folder, name, header, body)

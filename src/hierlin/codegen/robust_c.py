@@ -16,14 +16,13 @@ from __future__ import annotations
 import math
 import re
 from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
-from hierlin._util import write_text_atomic
 from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
-from hierlin.codegen.c_kernel import kernel_spec, kernel_source, quadload_plant_c_source, reference_c_source
+from hierlin.codegen.c_kernel import (export_folder, kernel_spec, kernel_source, quadload_plant_c_source,
+                                       reference_c_source, write_export)
 from hierlin.control.baselines import simpson_weights
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
@@ -290,17 +289,4 @@ def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:
         The ``.c`` and ``.h`` files.
     """
     header, body = robust_c_sources(law, name=name)
-    folder = Path(folder)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InvalidInputError(f"the export folder {folder} cannot be created ({exc.strerror or exc}); "
-                                "pass a folder that can be") from None
-    c_path, h_path = folder / f"{name}.c", folder / f"{name}.h"
-    for path, text in ((h_path, header), (c_path, body)):
-        try:
-            write_text_atomic(path, text)
-        except OSError as exc:
-            raise HierlinError(f"writing {path} failed ({exc.strerror or exc}); free space there or pass "
-                               "another folder") from None
-    return c_path, h_path
+    return write_export(export_folder(folder), name, header, body)

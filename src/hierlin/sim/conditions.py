@@ -276,8 +276,10 @@ MAX_SUBSTEPS = 1e8
 
 def check_held_work(sampling: SampleAndHold, t_end: float, what: str = "sample-and-hold") -> None:
     """Refuse a sample-and-hold run of length t_end that would record more than
-    :data:`MAX_SAMPLES` instants or take more than :data:`MAX_SUBSTEPS` RK4 substeps (before any
-    work or allocation), naming the numbers and the fix.
+    :data:`MAX_SAMPLES` instants or take more than :data:`MAX_SUBSTEPS` RK4 substeps, or whose
+    Dryden turbulence is generated over less than the run (before any work or allocation, in
+    every held loop: the Python and the compiled hold, MuJoCo, the slack cable's), naming the
+    numbers and the fix.
 
     Parameters
     ----------
@@ -298,6 +300,9 @@ def check_held_work(sampling: SampleAndHold, t_end: float, what: str = "sample-a
         raise InvalidInputError(
             f"{what} over t_end = {t_end:g} s needs about {work:.3g} RK4 substeps (at most max_substep = "
             f"{sampling.max_substep:g} s each), more than {MAX_SUBSTEPS:.0e}: shorten t_end or raise max_substep")
+    turbulence = getattr(getattr(sampling.aero, "wind", None), "turbulence", None)
+    if turbulence is not None:
+        turbulence.velocity(np.array([t_end]))  # refused past its duration, by name
 
 
 @dataclass(frozen=True)

@@ -246,9 +246,6 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
     measure = held_measure(plant, sampling)
     watch = held_watch(plant, controller, sampling, singular_margin=singular_margin, norm_tol=norm_tol)
     dist, aero = sampling.disturbance, sampling.aero
-    turbulence = getattr(getattr(aero, "wind", None), "turbulence", None)
-    if turbulence is not None:
-        turbulence.velocity(np.array([t_end]))  # refused before flying, as the other held loops refuse it
     forces = None
     if dist is not None or aero is not None:
         forces = lambda t, x: total_forces(dist, aero, plant, t, x)  # noqa: E731

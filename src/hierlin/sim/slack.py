@@ -403,9 +403,6 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     sampling = SampleAndHold(control_rate=control_rate, delay=delay, limits=limits, noise=noise,
                              disturbance=disturbance, max_substep=max_substep, aero=aero)
     check_held_work(sampling, t_end, "simulate_slack")
-    turbulence = getattr(getattr(aero, "wind", None), "turbulence", None)
-    if turbulence is not None:
-        turbulence.velocity(np.array([t_end]))  # refused before flying, as the rigid plant's loops refuse it
     std = held_noise_std(plant, sampling)
     control_rate, max_substep = sampling.control_rate, sampling.max_substep
     delay_steps = sampling.delay_periods

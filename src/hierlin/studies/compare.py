@@ -40,7 +40,7 @@ from hierlin.references.trajectories import Step
 from hierlin.sim.api import simulate
 from hierlin.studies.factories import CONTROLLER_KINDS, make_controller
 
-__all__ = ["compare", "SCENARIOS", "FILES"]
+__all__ = ["compare", "robustness_row", "SCENARIOS", "FILES"]
 
 #: How the comparison's tables name each controller kind (:mod:`hierlin.studies.factories`).
 LABELS = {"hierarchical": "hierarchical (held)", "sampled-data": "hierarchical sampled-data",
@@ -253,6 +253,22 @@ ROBUSTNESS_GRIDS = {
 ROBUST_TOL = 0.1  # m: "still tracks" = completes with max error after settling below this
 
 
+def robustness_row(outcomes, grids=ROBUSTNESS_GRIDS) -> dict:
+    """One controller's row of the robustness grid from its runs ``outcomes`` ((what, value,
+    tracks?) each): per column the largest value (the smallest rate) up to which every run
+    tracks, or None where the first already fails."""
+    row = {}
+    for w, vals in grids.items():
+        oks = {v: ok for ww, v, ok in outcomes if ww == w}
+        if w == "rate_hz":
+            good = [v for v in vals if all(oks[u] for u in vals if u >= v)]
+            row[w] = min(good) if good else None
+        else:
+            good = [v for v in vals if all(oks[u] for u in vals if u <= v)]
+            row[w] = max(good) if good else None
+    return row
+
+
 def _robust_run(args):
     """One run of the robustness study (plain data in, plain data out, for a process pool):
     ``(kind, what, value, t_end, settle[, options])``, ``options`` the controller's keyword
@@ -305,17 +321,6 @@ def robustness(controllers, *, quick: bool = False, workers: int | None = None, 
                 bar.update(1)
     if bar is not None:
         bar.close()
-    table = {}
-    for c in controllers:
-        row = {}
-        for w, vals in grids.items():
-            oks = {v: ok for cc, ww, v, ok, _ in results if cc == c and ww == w}
-            if w == "rate_hz":
-                good = [v for v in vals if all(oks[u] for u in vals if u >= v)]
-                row[w] = min(good) if good else None
-            else:
-                good = [v for v in vals if all(oks[u] for u in vals if u <= v)]
-                row[w] = max(good) if good else None
-        table[c] = row
+    table = {c: robustness_row([(w, v, ok) for cc, w, v, ok, _ in results if cc == c], grids) for c in controllers}
     return {"grids": {k: list(v) for k, v in grids.items()}, "table": table,
             "runs": [list(r) for r in results], "tolerance_m": ROBUST_TOL, "t_end_s": t_end, "settle_s": settle}

@@ -192,11 +192,15 @@ class Scenario:
                 del c["gains"]  # the class's default: LQR with Q = I, R = 1
         return c
 
-    def controller(self, model, reference):
-        """The controller of [controller] for ``model`` and ``reference``."""
+    def controller(self, model, reference, *, backend: str | None = None):
+        """The controller of [controller] for ``model`` and ``reference`` (``backend``: in place
+        of the file's, e.g. "python" where only the law's equations are needed, as the C99 export
+        of the robust law needs its kernel and not its compiled step)."""
         plant = self.data.get("plant", {})
         rate = plant.get("control_rate")
         opts = self.controller_options()
+        if backend is not None:
+            opts["backend"] = backend
         robust_primary = self.controller_kind == "supervised" and opts.get("primary", "robust") == "robust"
         if robust_primary and plant.get("delay"):
             opts["delay"] = float(plant["delay"])   # the primary's, which predicts through it
