@@ -540,22 +540,12 @@ class RobustController:
         if self._t_prev is not None and not t - self._t_prev > 0:
             raise InvalidInputError(f"the robust law is called at increasing control instants; got t = {t!r} "
                                     f"after t = {self._t_prev!r} (call reset() before a new run)")
-        saved = self._saved()
+        saved = self._python_state()
         try:
             return self._step(t, np.array(x, dtype=float))   # a copy: the law keeps the measurement
         except BaseException:
-            self._restore(saved)  # a refused instant (a singular state, an interrupt) leaves the law as it was
+            self._set_full_state(saved)  # a refused instant (a singular state, an interrupt) leaves the law as it was
             raise
-
-    def _saved(self):
-        """The law's mutable state (copies), for :meth:`_restore`."""
-        return (self._z.copy(), self._on.copy(), self._dhat.copy(), self._c.copy(), self._dc.copy(),
-                self._n_updates, self._gaps, self._t0, self._n, collections.deque(self._meas, self._meas.maxlen),
-                collections.deque(self._inputs, self._inputs.maxlen))
-
-    def _restore(self, saved):
-        (self._z, self._on, self._dhat, self._c, self._dc, self._n_updates, self._gaps, self._t0, self._n,
-         self._meas, self._inputs) = saved
 
     def _step(self, t, y):
         """:meth:`control_unchecked` past its check of the instant (y: the law's own copy)."""
