@@ -320,22 +320,65 @@ def test_first_level_defect_is_kinematic():
 
 
 def test_filtered_corrections_survive_a_stepping_gust():
-    """A random force on the load that steps every 0.1 s (sigma 0.02 N, a heavier load, an
-    offset start: Monte Carlo sample 2 of benchmarks/robust.py without the noise): the raw
-    differences of the corrections (correction_bandwidth=inf) turn each step into impulses
-    and leave the regular set; the filtered default flies it (docs/robust.md: singular at
-    10.6 s; 6.3 cm)."""
+    """A random force on the load that steps every 0.1 s (sigma 0.02 N, an offset start: Monte
+    Carlo sample 2 of benchmarks/robust.py without the noise): the raw differences of the
+    corrections (correction_bandwidth=inf) turn each step into impulses and leave the regular
+    set; filtered at 10 rad/s they fly it (docs/robust.md: singular at 10.5 s; 4.6 cm; the
+    default 50 rad/s leaves too, at 10.6 s: the trade-off table there)."""
     from hierlin.studies.montecarlo import MonteCarloSpec, _setup
     spec = MonteCarloSpec(controller="robust", period=7.0, t_end=21.0, rate=100.0, settle=14.0, position=0.1,
                           swing=0.05, velocity=0.05, m_L=0.15, l=0.05, inertia=0.1, force=0.02)
     _, _, x0, cond = _setup(spec, 2, 1)
     out = {}
-    for cb in (math.inf, None):
-        kw = {} if cb is None else {"correction_bandwidth": cb}
-        rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, **kw)
+    for cb in (math.inf, 10.0):
+        rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, correction_bandwidth=cb)
         out[cb] = hl.simulate(MODEL, rc, x0, 21.0, control_rate=100, disturbance=cond.disturbance)
     assert not out[math.inf].ok and out[math.inf].t[-1] < 21.0
-    assert out[None].ok and out[None].tracking_error(14.0).max() < 0.1
+    assert out[10.0].ok and out[10.0].tracking_error(14.0).max() < 0.1
+
+
+def test_corrections_match_the_true_model():
+    """The corrections c_j the estimate builds for a load 30 % heavier than the model against
+    the exact ones, from an independent derivation: the kernel of the law built for the true
+    load gives the true chain entries at the same state and jets, so c_j = xi_j(true) -
+    xi_j(model). The x, y accelerations and jerks are mass-independent once the z chain
+    follows its target ((z_L'' + g) p_x / p_z), so c_2 = c_3 = 0 exactly; c_4, c_5 are not.
+    Before the predictions held layer 1's estimate (RobustController._offset) the law built
+    c_2, c_3 of 0.25 m/s^2 and 1.3 m/s^3 there and c_5 of 35 against 5.4 m/s^5 (5.8 cm of
+    last-period error instead of 0.9 cm). A fast estimate (200 rad/s) so that its lag is small
+    against the 15 % / 25 % tolerances on the upper levels (measured 8 % and 14 %)."""
+    from hierlin.sim.plant_hold import compiled_hold
+    from hierlin.sim.sampled import held_rhs, hold_interval
+    true = hl.QuadLoad(dataclasses.replace(MODEL.params, m_L=1.3 * MODEL.params.m_L))
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=200.0)
+    exact = hl.robust_controller(true, SADDLE, 100.0, backend="python")
+    hold = compiled_hold(true, None, math.inf)
+    x, T = hl.paper_initial_state(), 0.01
+    got, want = [], []
+    for k in range(2101):
+        t = k * T
+        u = law(t, x)
+        if t >= 14.0:
+            st = law.state
+            xf = st["x_filtered"]
+            R = reference_jet(SADDLE, t, law._ref_order)[None]
+            refs = law._layer1(R, xf[None], st["z"], st["integrating"], st["c_hat"])
+            _, xi_model = law._kernel(t, xf[None], refs.copy(), want_xi=True)
+            _, xi_true = exact._kernel(t, xf[None], refs.copy(), want_xi=True)
+            got.append(st["c_hat"])
+            want.append((xi_true - xi_model)[0])
+        if hold is not None:
+            x, ok = hold(x, u, t, T, 10)
+        else:
+            x, ok = hold_interval(held_rhs(true, None), x, u, t, T / 10, 10)
+        assert ok
+    got, want = np.array(got), np.array(want)
+    for o in (2, 8):   # the x and y chains: entries h .. h^(5) at o .. o + 5
+        np.testing.assert_allclose(want[:, o + 2:o + 4], 0.0, atol=1e-12)
+        assert np.abs(got[:, o + 2]).max() < 0.01 and np.abs(got[:, o + 3]).max() < 0.05
+        for j, tol in ((4, 0.15), (5, 0.25)):
+            scale = np.abs(want[:, o + j]).max()
+            assert scale > 0.5 and np.abs(got[:, o + j] - want[:, o + j]).max() < tol * scale
 
 
 def test_measurement_filter_leaves_a_clean_flight_as_it_is():

@@ -155,8 +155,15 @@ static int rb_evaluate(const struct @N@_robust_state *s, int n, const double (*X
     return 0;
 }
 
+/* what the model's predictions add to the held thrust: d1^ / beta1, layer 1's estimate at the
+   state of the last evaluation's first point (RobustController._offset) */
+static double rb_offset(const struct @N@_robust_state *s)
+{
+    return s->d_hat[0] != 0.0 ? s->d_hat[0] / s->dets[0] : 0.0;
+}
+
 /* the Simpson average of the law over the next period along the prediction with the input
-   held, PASSES times (RobustController._average) */
+   held (and the offset), PASSES times (RobustController._average) */
 static int rb_average(struct @N@_robust_state *s, double t, const double *x, const double *R0, double *u)
 {
     double X[RB_NPOINTS][19], R[RB_NPOINTS][RB_NREF], U[RB_NPOINTS][4], ua[4];
@@ -172,6 +179,7 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
         for (pass = 0; pass < RB_PASSES; pass++) {
             rb_copy(X[0], x, 19);
             rb_held(u, ua);
+            ua[0] += rb_offset(s);
             for (j = 0; j < RB_SUBSTEPS; j++)
                 if (!rb_advance(X[j], ua, t + h * j, h, X[j + 1])) return 0;
             if ((rc = rb_evaluate(s, RB_SUBSTEPS + 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0)) != 0)
@@ -308,6 +316,15 @@ static int rb_estimate(struct @N@_robust_state *s, double tau, const double *yf,
     if ((rc = rb_kernel(xp, refs, u, d, xi1)) != 0) return rc;
     for (i = 0; i < 16; i++) e[i] = xi0[i] - xi1[i];
     rb_defects(e, H, m);
+    {   /* the prediction held layer 1's estimate: add back the mean the horizon's inputs held */
+        double eps = 1e-9 * fmax(1.0, fabs(tau)), sum = 0.0, ta = s->meas_t[j];
+        int k, count = 0;
+        for (k = 0; k < s->n_inputs; k++) {
+            int q = rb_input_slot(s, k);
+            if (ta - eps <= s->input_t[q] && s->input_t[q] < tau - eps) { sum += s->input_d1[q]; count++; }
+        }
+        if (count) m[1] += sum / count;
+    }
     rb_update_estimates(s, m, H, c_then);
     return 0;
 }
@@ -379,6 +396,8 @@ int @N@_robust_step(struct @N@_robust_state *s, double t, const double x[19], do
     slot = rb_input_slot(s, s->n_inputs++);
     s->input_t[slot] = t;
     rb_held(uu, s->input_u[slot]);
+    s->input_u[slot][0] += rb_offset(s);
+    s->input_d1[slot] = s->d_hat[0];
     s->n++;
     for (i = 0; i < 4; i++) s->h_prev[i] = h[i];
     s->t_prev = t;

@@ -223,7 +223,8 @@ struct {name}_robust_state {{
     int n_meas, meas_first;  /* the measurements: a ring of {W} */
     double meas_t[{W}], meas_y[{W}][19], meas_c[{W}][16];
     int n_inputs, inputs_first;  /* the held inputs: a ring of {hist} */
-    double input_t[{hist}], input_u[{hist}][4];
+    double input_t[{hist}], input_u[{hist}][4];  /* the instants and the inputs the predictions hold */
+    double input_d1[{hist}];  /* layer 1's estimate each input held (its thrust is in input_u) */
 }};
 void {name}_robust_reset(struct {name}_robust_state *s);
 int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[19], double u[4]);

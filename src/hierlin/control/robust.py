@@ -337,7 +337,7 @@ class RobustController:
                 "dc": self._dc.copy(), "n_updates": self._n_updates, "h_prev": cp(self._h_prev),
                 "t_prev": self._t_prev, "t0": self._t0, "n": self._n, "gaps": self._gaps, "x_used": cp(self._x_used),
                 "meas": [(tau, y.copy(), c.copy()) for tau, y, c in self._meas],
-                "inputs": [(ti, np.array(u, dtype=float)) for ti, u in self._inputs]}
+                "inputs": [(ti, np.array(u, dtype=float), float(d1)) for ti, u, d1 in self._inputs]}
 
     def _set_full_state(self, st: dict) -> None:
         """The Python step's state from :meth:`_full_state`'s data."""
@@ -427,28 +427,43 @@ class RobustController:
         return self.limits.apply(u) if self.limits is not None else u
 
     def _average(self, t, x, R0):
-        """The Simpson average of the law over the next period along the model's prediction
-        with the input held (the controller's state held): the law at the start, the
-        prediction with it held (RK4 substeps, in C where available), the law at the
-        prediction's substep points in one batched evaluation, their average; the average is
-        predicted and averaged again (``passes`` times in all)."""
+        """(u, offset): the Simpson average of the law over the next period along the model's
+        prediction with the input held (the controller's state held), and the offset of the
+        input the prediction holds (:meth:`_offset`). The law at the start, the prediction with
+        it held (RK4 substeps, in C where available), the law at the prediction's substep points
+        in one batched evaluation, their average; the average is predicted and averaged again
+        (``passes`` times in all)."""
         st = (self._z, self._on, self._dhat, self._c)
+        U, _, D = self._evaluate(t, x[None], R0[None], *st, want_dets=True)
+        u, off = U[0], self._offset(D[0, 0])
         if not self.design.average:
-            return self._evaluate(t, x[None], R0[None], *st)[0]
+            return u, off
         n, h = self.substeps, self.period / self.substeps
         ts = t + h * np.arange(n + 1)
         R = reference_jet(self.reference, ts, self._ref_order)
-        u = self._evaluate(t, x[None], R0[None], *st)[0]
         X = np.empty((n + 1, x.size))
         for _ in range(self.passes):
             X[0] = x
-            ua = self._held(u)
+            ua = self._held(u) + off
             for j in range(n):
                 X[j + 1], ok = self._advance(X[j], ua, ts[j], h)
                 if not ok:
-                    return u
+                    return u, off
             u = self._w @ self._evaluate(ts, X, R, *st)
-        return u
+        return u, off
+
+    def _offset(self, beta1):
+        """What the model's predictions add to the held input (4,): the thrust d1^ / beta1 that
+        layer 1's estimate cancels. The law expects the plant to follow the z chain it closes
+        (v1 + z_d'', the model's error d1 cancelled), and the kernel's x, y chain entries are
+        the model's for that z acceleration; the model with the held thrust alone would fall
+        short by d1^, and its predicted x, y entries would differ from the law's by that
+        shortfall, which the estimate then took for corrections of those chains (5.8 cm over
+        the last period of the saddle with a 30 % heavier load, 0.9 cm without)."""
+        off = np.zeros(4)
+        if self._dhat[0]:
+            off[0] = self._dhat[0] / beta1
+        return off
 
     def _advance(self, x, u, t, span):
         """The model over ``span`` with u held, by the loop's RK4 substeps."""
@@ -502,7 +517,7 @@ class RobustController:
         eps = 1e-9 * max(1.0, abs(tb))
         if tb - ta <= eps:
             return x, True
-        steps = [(ti, ui) for ti, ui in self._inputs if ta - eps <= ti < tb - eps]
+        steps = [(ti, ui) for ti, ui, _ in self._inputs if ta - eps <= ti < tb - eps]
         if not steps or abs(steps[0][0] - ta) > eps or len(steps) != round((tb - ta) / self.period):
             return x, False
         for ti, ui in steps:
@@ -575,11 +590,11 @@ class RobustController:
             self._z = self._z + 0.5 * dt * (self._h_prev + h) * (self._on & kept)
         elif self.design.integral:
             self._update_modes(h)
-        u = self._average(t, x, R)
+        u, off = self._average(t, x, R)
         if self._meas and abs(self._meas[-1][0] - tau) <= 1e-9 * max(1.0, abs(t)):
             self._meas.pop()  # the same instant measured again (the delay's start): the latest counts
         self._meas.append((tau, yf, self._c.copy()))
-        self._inputs.append((t, self._held(u)))
+        self._inputs.append((t, self._held(u) + off, float(self._dhat[0])))
         self._n += 1
         self._h_prev, self._t_prev, self._x_used = h, t, yf
         return u
@@ -603,7 +618,13 @@ class RobustController:
         X = np.stack([yf, x_pred])
         refs = self._layer1(np.broadcast_to(R, (2,) + R.shape), X, self._z, self._on, self._c)
         _, XI = self._kernel(tau, X, refs, want_xi=True)   # layer 2's shifts leave xi as it is
-        self._update_estimates(_defects(XI[0] - XI[1], H), H, c_then)
+        m = _defects(XI[0] - XI[1], H)
+        # the prediction held layer 1's estimate (:meth:`_offset`): the z chain's top defect is
+        # what is left of d1 beyond the estimate the inputs of the horizon held
+        eps = 1e-9 * max(1.0, abs(tau))
+        held = [d1 for ti, _, d1 in self._inputs if ta - eps <= ti < tau - eps]
+        m[self._xi_top[0]] += sum(held) / len(held) if held else 0.0
+        self._update_estimates(m, H, c_then)
 
     def _filtered(self, tau, y):
         """(the filtered measurement, the prior): y (taken at tau) with its positions and
