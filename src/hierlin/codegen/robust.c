@@ -155,16 +155,12 @@ static int rb_evaluate(const struct @N@_robust_state *s, int n, const double (*X
     return 0;
 }
 
-/* what the model's predictions add to the held thrust: d1^ / beta1, layer 1's estimate at the
-   state of the last evaluation's first point (RobustController._offset) */
-static double rb_offset(const struct @N@_robust_state *s)
-{
-    return s->d_hat[0] != 0.0 ? s->d_hat[0] / s->dets[0] : 0.0;
-}
-
-/* the Simpson average of the law over the next period along the prediction with the input
-   held (and the offset), PASSES times (RobustController._average) */
-static int rb_average(struct @N@_robust_state *s, double t, const double *x, const double *R0, double *u)
+/* the Simpson average u of the law over the next period along the prediction with the input
+   held, PASSES times, and what the predictions add to the held input, off: the part of u that
+   cancels the estimates (d1^ / beta1 in the thrust; u with the layer-2 estimates zero, minus
+   u, in the moments) taken out again (RobustController._average, _offset) */
+static int rb_average(struct @N@_robust_state *s, double t, const double *x, const double *R0, double *u,
+                      double *off)
 {
     double X[RB_NPOINTS][19], R[RB_NPOINTS][RB_NREF], U[RB_NPOINTS][4], ua[4];
     int rc, j, i, pass;
@@ -172,6 +168,16 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
     rb_copy(R[0], R0, RB_NREF);
     if ((rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, s->dets)) != 0) return rc;
     rb_copy(u, U[0], 4);
+    for (i = 0; i < 4; i++) off[i] = 0.0;
+    if (s->d_hat[0] != 0.0) off[0] = s->d_hat[0] / s->dets[0];
+    if (s->d_hat[1] != 0.0 || s->d_hat[2] != 0.0 || s->d_hat[3] != 0.0) {
+        double saved[3];
+        for (i = 0; i < 3; i++) { saved[i] = s->d_hat[i + 1]; s->d_hat[i + 1] = 0.0; }
+        rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0);
+        for (i = 0; i < 3; i++) s->d_hat[i + 1] = saved[i];
+        if (rc != 0) return rc;
+        for (i = 1; i < 4; i++) off[i] = U[0][i] - u[i];
+    }
 #if RB_AVERAGE
     {
         const double h = RB_T / RB_SUBSTEPS;
@@ -179,7 +185,7 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
         for (pass = 0; pass < RB_PASSES; pass++) {
             rb_copy(X[0], x, 19);
             rb_held(u, ua);
-            ua[0] += rb_offset(s);
+            for (i = 0; i < 4; i++) ua[i] += off[i];
             for (j = 0; j < RB_SUBSTEPS; j++)
                 if (!rb_advance(X[j], ua, t + h * j, h, X[j + 1])) return 0;
             if ((rc = rb_evaluate(s, RB_SUBSTEPS + 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0)) != 0)
@@ -316,14 +322,18 @@ static int rb_estimate(struct @N@_robust_state *s, double tau, const double *yf,
     if ((rc = rb_kernel(xp, refs, u, d, xi1)) != 0) return rc;
     for (i = 0; i < 16; i++) e[i] = xi0[i] - xi1[i];
     rb_defects(e, H, m);
-    {   /* the prediction held layer 1's estimate: add back the mean the horizon's inputs held */
-        double eps = 1e-9 * fmax(1.0, fabs(tau)), sum = 0.0, ta = s->meas_t[j];
+    {   /* the predictions held the estimates: add back the mean the horizon's inputs held */
+        static const int TOP[4] = {1, 7, 13, 15};
+        double eps = 1e-9 * fmax(1.0, fabs(tau)), sum[4] = {0.0, 0.0, 0.0, 0.0}, ta = s->meas_t[j];
         int k, count = 0;
         for (k = 0; k < s->n_inputs; k++) {
             int q = rb_input_slot(s, k);
-            if (ta - eps <= s->input_t[q] && s->input_t[q] < tau - eps) { sum += s->input_d1[q]; count++; }
+            if (ta - eps <= s->input_t[q] && s->input_t[q] < tau - eps) {
+                for (i = 0; i < 4; i++) sum[i] += s->input_dhat[q][i];
+                count++;
+            }
         }
-        if (count) m[1] += sum / count;
+        if (count) for (i = 0; i < 4; i++) m[TOP[i]] += sum[i] / count;
     }
     rb_update_estimates(s, m, H, c_then);
     return 0;
@@ -349,7 +359,7 @@ void @N@_robust_reset(struct @N@_robust_state *s)
 
 int @N@_robust_step(struct @N@_robust_state *s, double t, const double x[19], double u[4])
 {
-    double dt = 0.0, tau, yf[19], prior[19], xa[19], R[RB_NREF], h[4], uu[4];
+    double dt = 0.0, tau, yf[19], prior[19], xa[19], R[RB_NREF], h[4], uu[4], off[4];
     int i, rc, have_prior, slot;
     if (!isfinite(t)) return @NAME@_BAD_INPUT;
     for (i = 0; i < 19; i++) if (!isfinite(x[i])) return @NAME@_BAD_INPUT;
@@ -384,7 +394,7 @@ int @N@_robust_step(struct @N@_robust_state *s, double t, const double x[19], do
         if (s->started) s->z[i] = s->z[i] + 0.5 * dt * (s->h_prev[i] + h[i]) * ((s->integrating[i] && !(start || stop)) ? 1.0 : 0.0);
     }
 #endif
-    if ((rc = rb_average(s, t, xa, R, uu)) != 0) return rc;
+    if ((rc = rb_average(s, t, xa, R, uu, off)) != 0) return rc;
     if (s->n_meas > 0 && fabs(s->meas_t[rb_meas_slot(s, s->n_meas - 1)] - tau) <= 1e-9 * fmax(1.0, fabs(t)))
         s->n_meas--;  /* the same instant measured again (the delay's start): the latest counts */
     if (s->n_meas == RB_W) { s->meas_first = (s->meas_first + 1) % RB_W; s->n_meas--; }
@@ -396,8 +406,7 @@ int @N@_robust_step(struct @N@_robust_state *s, double t, const double x[19], do
     slot = rb_input_slot(s, s->n_inputs++);
     s->input_t[slot] = t;
     rb_held(uu, s->input_u[slot]);
-    s->input_u[slot][0] += rb_offset(s);
-    s->input_d1[slot] = s->d_hat[0];
+    for (i = 0; i < 4; i++) { s->input_u[slot][i] += off[i]; s->input_dhat[slot][i] = s->d_hat[i]; }
     s->n++;
     for (i = 0; i < 4; i++) s->h_prev[i] = h[i];
     s->t_prev = t;

@@ -224,7 +224,7 @@ struct {name}_robust_state {{
     double meas_t[{W}], meas_y[{W}][19], meas_c[{W}][16];
     int n_inputs, inputs_first;  /* the held inputs: a ring of {hist} */
     double input_t[{hist}], input_u[{hist}][4];  /* the instants and the inputs the predictions hold */
-    double input_d1[{hist}];  /* layer 1's estimate each input held (its thrust is in input_u) */
+    double input_dhat[{hist}][4];  /* the estimates each input held (input_u: with their cancellation taken out) */
 }};
 void {name}_robust_reset(struct {name}_robust_state *s);
 int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[19], double u[4]);

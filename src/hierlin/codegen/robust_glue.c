@@ -16,7 +16,7 @@
 
    The flat layout (ints as doubles): z 4, integrating 4, d_hat 4, c_hat 16, dc 16, h_prev 4,
    x_filtered 19, dets 2, t_prev, t0, n_updates, n, gaps, started, n_meas, meas_first, n_inputs,
-   inputs_first, meas_t W, meas_y W x 19, meas_c W x 16, input_t H, input_u H x 4, input_d1 H (W, H: the
+   inputs_first, meas_t W, meas_y W x 19, meas_c W x 16, input_t H, input_u H x 4, input_dhat H x 4 (W, H: the
    struct's rings, in their slots). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -27,7 +27,7 @@
 @SOURCE@
 
 typedef struct @N@_robust_state rg_state;
-#define RG_FLAT (79 + 36 * RB_W + 6 * RB_HIST)
+#define RG_FLAT (79 + 36 * RB_W + 9 * RB_HIST)
 #define RG_STATE_DOUBLES ((Py_ssize_t)((sizeof(rg_state) + sizeof(double) - 1) / sizeof(double)))
 
 /* a C-contiguous float64 buffer of at least n items */
@@ -166,7 +166,7 @@ static void rg_flat(rg_state *s, double *a, int to)
     for (i = 0; i < 16 * RB_W; i++) RG_D(s->meas_c[i / 16][i % 16]);
     for (i = 0; i < RB_HIST; i++) RG_D(s->input_t[i]);
     for (i = 0; i < 4 * RB_HIST; i++) RG_D(s->input_u[i / 4][i % 4]);
-    for (i = 0; i < RB_HIST; i++) RG_D(s->input_d1[i]);
+    for (i = 0; i < 4 * RB_HIST; i++) RG_D(s->input_dhat[i / 4][i % 4]);
 #undef RG_D
 #undef RG_I
 #undef RG_L

@@ -110,9 +110,9 @@ class CompiledRobustStep:
         self._s = np.zeros(n)
         self._before = np.zeros(n)
         self._flat = np.zeros(module.flat_size())
-        if self._flat.size != _FIXED + 36 * self._W + 6 * self._H:
+        if self._flat.size != _FIXED + 36 * self._W + 9 * self._H:
             raise ValueError(f"the robust step's state has {self._flat.size} entries; expected "
-                             f"{_FIXED + 36 * self._W + 6 * self._H} (window {self._W}, history {self._H})")
+                             f"{_FIXED + 36 * self._W + 9 * self._H} (window {self._W}, history {self._H})")
         self._u, self._dets, self._v = np.empty(4), np.empty(2), np.empty(4)
         module.reset(self._s)
 
@@ -140,7 +140,7 @@ class CompiledRobustStep:
         """The whole state as plain data: ``z``, ``on``, ``dhat``, ``c``, ``dc``, ``n_updates``,
         ``h_prev``, ``t_prev``, ``t0`` (None before the first instant), ``n``, ``gaps``,
         ``x_used`` (None before the first instant), ``meas`` (the estimate's measurements,
-        oldest first: (tau, y (19,), c (16,))), ``inputs`` (the held inputs: (t, u (4,), d1^), u with the thrust the predictions add, d1^ layer 1's estimate then)."""
+        oldest first: (tau, y (19,), c (16,))), ``inputs`` (the held inputs: (t, u (4,), d^ (4,)), u with what the predictions add, d^ the estimates then)."""
         a = self._flat
         self._m.dump(self._s, a)
         W, H = self._W, self._H
@@ -152,7 +152,7 @@ class CompiledRobustStep:
         meas_c, k = a[k:k + 16 * W].reshape(W, 16), k + 16 * W
         input_t, k = a[k:k + H], k + H
         input_u, k = a[k:k + 4 * H].reshape(H, 4), k + 4 * H
-        input_d1 = a[k:k + H]
+        input_dhat = a[k:k + 4 * H].reshape(H, 4)
         meas = []
         for j in range(n_meas):
             s = (meas_first + j) % W
@@ -160,7 +160,7 @@ class CompiledRobustStep:
         inputs = []
         for j in range(n_inputs):
             s = (inputs_first + j) % H
-            inputs.append((float(input_t[s]), input_u[s].copy(), float(input_d1[s])))
+            inputs.append((float(input_t[s]), input_u[s].copy(), input_dhat[s].copy()))
         return {"z": a[0:4].copy(), "on": a[4:8] != 0.0, "dhat": a[8:12].copy(), "c": a[12:28].copy(),
                 "dc": a[28:44].copy(), "h_prev": a[44:48].copy() if started else None,
                 "x_used": a[48:67].copy() if started else None,
@@ -188,8 +188,8 @@ class CompiledRobustStep:
             a[k + W + 19 * j:k + W + 19 * (j + 1)] = y
             a[k + 20 * W + 16 * j:k + 20 * W + 16 * (j + 1)] = c
         k += 36 * W
-        for j, (ti, u, d1) in enumerate(st["inputs"]):
+        for j, (ti, u, d) in enumerate(st["inputs"]):
             a[k + j] = ti
             a[k + H + 4 * j:k + H + 4 * (j + 1)] = u
-            a[k + 5 * H + j] = d1
+            a[k + 5 * H + 4 * j:k + 5 * H + 4 * (j + 1)] = d
         self._m.load(self._s, a)

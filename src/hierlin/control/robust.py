@@ -337,7 +337,7 @@ class RobustController:
                 "dc": self._dc.copy(), "n_updates": self._n_updates, "h_prev": cp(self._h_prev),
                 "t_prev": self._t_prev, "t0": self._t0, "n": self._n, "gaps": self._gaps, "x_used": cp(self._x_used),
                 "meas": [(tau, y.copy(), c.copy()) for tau, y, c in self._meas],
-                "inputs": [(ti, np.array(u, dtype=float), float(d1)) for ti, u, d1 in self._inputs]}
+                "inputs": [(ti, np.array(u, dtype=float), np.array(d, dtype=float)) for ti, u, d in self._inputs]}
 
     def _set_full_state(self, st: dict) -> None:
         """The Python step's state from :meth:`_full_state`'s data."""
@@ -435,7 +435,7 @@ class RobustController:
         (``passes`` times in all)."""
         st = (self._z, self._on, self._dhat, self._c)
         U, _, D = self._evaluate(t, x[None], R0[None], *st, want_dets=True)
-        u, off = U[0], self._offset(D[0, 0])
+        u, off = U[0], self._offset(t, x, R0, U[0], D[0, 0])
         if not self.design.average:
             return u, off
         n, h = self.substeps, self.period / self.substeps
@@ -452,17 +452,27 @@ class RobustController:
             u = self._w @ self._evaluate(ts, X, R, *st)
         return u, off
 
-    def _offset(self, beta1):
-        """What the model's predictions add to the held input (4,): the thrust d1^ / beta1 that
-        layer 1's estimate cancels. The law expects the plant to follow the z chain it closes
-        (v1 + z_d'', the model's error d1 cancelled), and the kernel's x, y chain entries are
-        the model's for that z acceleration; the model with the held thrust alone would fall
-        short by d1^, and its predicted x, y entries would differ from the law's by that
-        shortfall, which the estimate then took for corrections of those chains (5.8 cm over
-        the last period of the saddle with a 30 % heavier load, 0.9 cm without)."""
+    def _offset(self, t, x, R0, u, beta1):
+        """What the model's predictions add to the input the loop holds (4,): the part of u that
+        cancels the estimates d^, taken out again (the thrust d1^ / beta1 of layer 1, the
+        moments beta2^-1 d^ of layer 2: u at (t, x) with the layer-2 estimates zero, minus u),
+        so that the model predicts what the law expects of the plant (its chains with the
+        estimated inputs cancelled) and not the model short of the estimates. The estimate then
+        measures what is left beyond the estimates the inputs held, and adds them back
+        (:meth:`_estimate`). Predicted without the thrust, the model fell short of the z
+        acceleration the law expects by d1^, and its x, y chain entries, which the kernel
+        computes for the law's z acceleration ((z_L'' + g) p_x / p_z), differed from the
+        measured ones by that shortfall: the estimate took it for corrections of those chains
+        (a 30 % heavier load: c_2 of 0.25 m/s^2 where the exact value is 0, 5.8 cm over the
+        last period of the saddle; 0.9 cm with the thrust). Without the moments, the predictions
+        drifted by the estimate over each period (the mismatched saddle of docs/robust.md: 2.6 cm
+        -> 2.2 cm, 3.8 -> 2.7 cm with 20 ms of delay)."""
         off = np.zeros(4)
         if self._dhat[0]:
             off[0] = self._dhat[0] / beta1
+        if np.any(self._dhat[1:]):
+            d0 = np.array([self._dhat[0], 0.0, 0.0, 0.0])
+            off[1:] = self._evaluate(t, x[None], R0[None], self._z, self._on, d0, self._c)[0][1:] - u[1:]
         return off
 
     def _advance(self, x, u, t, span):
@@ -594,7 +604,7 @@ class RobustController:
         if self._meas and abs(self._meas[-1][0] - tau) <= 1e-9 * max(1.0, abs(t)):
             self._meas.pop()  # the same instant measured again (the delay's start): the latest counts
         self._meas.append((tau, yf, self._c.copy()))
-        self._inputs.append((t, self._held(u) + off, float(self._dhat[0])))
+        self._inputs.append((t, self._held(u) + off, self._dhat.copy()))
         self._n += 1
         self._h_prev, self._t_prev, self._x_used = h, t, yf
         return u
@@ -619,11 +629,12 @@ class RobustController:
         refs = self._layer1(np.broadcast_to(R, (2,) + R.shape), X, self._z, self._on, self._c)
         _, XI = self._kernel(tau, X, refs, want_xi=True)   # layer 2's shifts leave xi as it is
         m = _defects(XI[0] - XI[1], H)
-        # the prediction held layer 1's estimate (:meth:`_offset`): the z chain's top defect is
-        # what is left of d1 beyond the estimate the inputs of the horizon held
+        # the prediction held the estimates (:meth:`_offset`): the chains' top defects are what
+        # is left beyond the estimates the inputs of the horizon held
         eps = 1e-9 * max(1.0, abs(tau))
-        held = [d1 for ti, _, d1 in self._inputs if ta - eps <= ti < tau - eps]
-        m[self._xi_top[0]] += sum(held) / len(held) if held else 0.0
+        held = [d for ti, _, d in self._inputs if ta - eps <= ti < tau - eps]
+        if held:
+            m[self._xi_top] += np.mean(held, axis=0)
         self._update_estimates(m, H, c_then)
 
     def _filtered(self, tau, y):
