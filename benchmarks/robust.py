@@ -32,8 +32,11 @@ from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
 MODEL = hl.QuadLoad()
 SADDLE = hl.Saddle(7.0)
 
-#: The robust law with and without the estimate (the default has none).
-VARIANTS = {"robust (integral)": {}, "robust + estimate": {"observer_bandwidth": 20.0}}
+#: The robust law with and without the estimate (the default has none): the estimate for wind
+#: and mismatch (its corrections at the default 20 rad/s) and the one that survives a stepping
+#: force too (corrections at 7 rad/s); docs/robust.md.
+VARIANTS = {"robust (integral)": {}, "robust + estimate": {"observer_bandwidth": 120.0},
+            "robust + estimate, steps": {"observer_bandwidth": 120.0, "correction_bandwidth": 7.0}}
 #: Where the robust law's step runs (--backend): robust_controller(..., backend=)
 BACKEND = {"backend": "auto"}
 
@@ -103,12 +106,14 @@ MC_SPEC = dict(period=7.0, t_end=21.0, rate=100.0, settle=14.0, position=0.1, sw
                m_L=0.15, l=0.05, inertia=0.1, noise_position=0.002, noise_attitude=0.001, force=0.02)
 
 
-def mc(n, kinds, workers, turbulence=None):
+def mc(n, kinds, workers, turbulence=None, force=None):
     spec = dict(MC_SPEC, **({"force": 0.0, "turbulence": turbulence} if turbulence else {}))
+    if force is not None and not turbulence:
+        spec["force"] = force
     print("| controller | flights | completed | median last-period max error | 90th percentile | wall time |")
     print("|---|---|---|---|---|---|")
     for name in kinds:
-        kind, options = ("robust", {"observer_bandwidth": 20.0}) if name == "robust + estimate" else (name, {})
+        kind, options = ("robust", VARIANTS[name]) if name in VARIANTS else (name, {})
         if kind == "robust":
             options = dict(options, **BACKEND)
         t0 = time.perf_counter()
@@ -130,13 +135,18 @@ def main(argv=None):
     ap.add_argument("--turbulence", choices=("light", "moderate", "severe"), default=None,
                     help="Monte Carlo: Dryden gusts (with drag) in place of the stepping random force")
     ap.add_argument("--estimate", action="store_true",
-                    help="Monte Carlo: also the robust law with the estimate (observer_bandwidth=20)")
+                    help="Monte Carlo: also the robust law with the estimate (both settings of VARIANTS)")
+    ap.add_argument("--force", type=float, default=None, metavar="SIGMA",
+                    help="Monte Carlo: sigma in N of the stepping random force on the load (default 0.02; 0: none, "
+                         "the vehicle's mismatch and the noise alone); not with --turbulence")
     ap.add_argument("--backend", choices=("auto", "python"), default="auto",
                     help="where the robust law's step runs: its exported C where it can be built (auto, the "
                          "default) or Python")
     args = ap.parse_args(argv)
-    if (args.turbulence or args.estimate) and not (args.mc or args.only == "mc"):
-        ap.error("--turbulence and --estimate set the Monte Carlo study: add --mc N (or --only mc)")
+    if (args.turbulence or args.estimate or args.force is not None) and not (args.mc or args.only == "mc"):
+        ap.error("--turbulence, --force and --estimate set the Monte Carlo study: add --mc N (or --only mc)")
+    if args.force is not None and (args.turbulence or not args.force >= 0):
+        ap.error(f"--force must be a sigma >= 0 in N, without --turbulence; got --force {args.force}")
     BACKEND["backend"] = args.backend
     print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}, "
           f"hierlin {hl.__version__}; the robust law's step: backend={args.backend!r}\n")
@@ -148,8 +158,8 @@ def main(argv=None):
         grid(names, args.workers)
         print()
     if args.only == "mc" or args.mc:
-        mc(args.mc or 100, ["robust"] + (["robust + estimate"] if args.estimate else []) + ["geometric"],
-           args.workers, args.turbulence)
+        mc(args.mc or 100, ["robust"] + (["robust + estimate", "robust + estimate, steps"] if args.estimate else [])
+           + ["geometric"], args.workers, args.turbulence, args.force)
 
 
 if __name__ == "__main__":

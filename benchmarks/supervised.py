@@ -30,10 +30,10 @@ MODEL = hl.QuadLoad()
 SADDLE = hl.Saddle(7.0)
 
 
-def grid(workers):
+def grid(workers, options=None):
     """The supervised law's row: for each column the largest value (smallest rate) up to which
-    every run tracks."""
-    jobs = [("supervised", w, v, 14.0, 7.0) for w, vals in ROBUSTNESS_GRIDS.items() for v in vals]
+    every run tracks (``options``: the robust primary's, e.g. the estimate's)."""
+    jobs = [("supervised", w, v, 14.0, 7.0, dict(options or {})) for w, vals in ROBUSTNESS_GRIDS.items() for v in vals]
     t0 = time.perf_counter()
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as ex:
@@ -119,6 +119,8 @@ def main(argv=None):
     ap.add_argument("--only", choices=("grid", "nominal", "swing"), default=None)
     ap.add_argument("--out", type=Path, required=True, help="folder for the figure and supervised.json")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--estimate", action="store_true",
+                    help="grid: the robust primary with the estimate (observer_bandwidth=120, docs/robust.md)")
     args = ap.parse_args(argv)
     summary = {}
     if args.only in (None, "nominal"):
@@ -126,7 +128,7 @@ def main(argv=None):
     if args.only in (None, "swing"):
         summary["swing"] = swing(args.out)
     if args.only in (None, "grid"):
-        summary["grid"] = grid(args.workers)
+        summary["grid"] = grid(args.workers, {"observer_bandwidth": 120.0} if args.estimate else None)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "supervised.json").write_text(json.dumps(summary, indent=1, default=str))
 

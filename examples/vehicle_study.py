@@ -79,7 +79,7 @@ def wind_flights(severity: str, flights: int, t_end: float, first_seed: int = 0)
     x0 = reference_state(ref, 0.0)
     rows = []
     builders = {"robust": lambda: hl.robust_controller(model, ref, 100.0),
-                "robust + estimate": lambda: hl.robust_controller(model, ref, 100.0, observer_bandwidth=20.0),
+                "robust + estimate": lambda: hl.robust_controller(model, ref, 100.0, observer_bandwidth=120.0),
                 "geometric": lambda: hl.GeometricController(model, ref)}
     for name, build in builders.items():
         for seed in range(first_seed, first_seed + flights):

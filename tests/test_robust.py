@@ -345,12 +345,13 @@ def test_corrections_match_the_true_model():
     follows its target ((z_L'' + g) p_x / p_z), so c_2 = c_3 = 0 exactly; c_4, c_5 are not.
     Before the predictions held layer 1's estimate (RobustController._offset) the law built
     c_2, c_3 of 0.25 m/s^2 and 1.3 m/s^3 there and c_5 of 35 against 5.4 m/s^5 (5.8 cm of
-    last-period error instead of 0.9 cm). A fast estimate (200 rad/s) so that its lag is small
-    against the 15 % / 25 % tolerances on the upper levels (measured 8 % and 14 %)."""
+    last-period error instead of 1.1 cm at 20 rad/s). A fast estimate (200 rad/s, its
+    corrections' rates at 50) so that its lag is small against the 15 % / 25 % tolerances on
+    the upper levels (measured 8 % and 14 %)."""
     from hierlin.sim.plant_hold import compiled_hold
     from hierlin.sim.sampled import held_rhs, hold_interval
     true = hl.QuadLoad(dataclasses.replace(MODEL.params, m_L=1.3 * MODEL.params.m_L))
-    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=200.0)
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=200.0, correction_bandwidth=50.0)
     exact = hl.robust_controller(true, SADDLE, 100.0, backend="python")
     hold = compiled_hold(true, None, math.inf)
     x, T = hl.paper_initial_state(), 0.01

@@ -175,7 +175,7 @@ class RobustDesign:
     correct: bool
     rate: float
     average: bool
-    correction_bandwidth: float = 50.0
+    correction_bandwidth: float = 20.0
     measurement_filter: float | None = 5.0
     delay_periods: int = 0
 
@@ -464,9 +464,10 @@ class RobustController:
         computes for the law's z acceleration ((z_L'' + g) p_x / p_z), differed from the
         measured ones by that shortfall: the estimate took it for corrections of those chains
         (a 30 % heavier load: c_2 of 0.25 m/s^2 where the exact value is 0, 5.8 cm over the
-        last period of the saddle; 0.9 cm with the thrust). Without the moments, the predictions
-        drifted by the estimate over each period (the mismatched saddle of docs/robust.md: 2.6 cm
-        -> 2.2 cm, 3.8 -> 2.7 cm with 20 ms of delay)."""
+        last period of the saddle; 1.1 cm with the thrust and the moments, at 20 rad/s with the
+        corrections at 50). Without the moments, the predictions drifted by the estimate over
+        each period (the mismatched saddle of docs/robust.md: 2.6 cm -> 2.2 cm, 3.8 -> 2.7 cm
+        with 20 ms of delay)."""
         off = np.zeros(4)
         if self._dhat[0]:
             off[0] = self._dhat[0] / beta1
@@ -816,7 +817,7 @@ def _phi(r, T):
 def robust_controller(model, reference, rate: float, *, gains=None, integral: bool = True,
                       integral_poles=None, integral_window=(0.25, 0.25, 0.25, 0.25),
                       observer_bandwidth: float | None = None, observer_window: int = 1, correct: bool = True,
-                      correction_bandwidth: float = 50.0, measurement_filter: float | None = 5.0,
+                      correction_bandwidth: float = 20.0, measurement_filter: float | None = 5.0,
                       delay: float = 0.0, average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
                       backend: str = "auto") -> RobustController:
     """The flight-ready hierarchical law for a loop that holds its input at ``rate`` Hz.
@@ -843,12 +844,15 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         wind-up); ``math.inf``: always integrate (the closed loop is then the augmented linear
         system from any start).
     observer_bandwidth : float or None
-        omega_o of the disturbance estimate in rad/s, e.g. 20; None (default): no estimate. The
-        estimate tracks a mismatched vehicle and wind (a 50 % heavier load: 0.144 m -> 0.0995 m
-        of last-period error; light Dryden turbulence with measurement noise: 100 % of 1,000
-        Monte Carlo flights, median 9.0 cm, against 71 cm without it) but a force that steps
-        drives it out of the regular set (32 % of 1,000 flights with a random force new every
-        0.1 s; docs/robust.md), so it is off unless asked for: in wind, turn it on.
+        omega_o of the disturbance estimate in rad/s, e.g. 120; None (default): no estimate. The
+        estimate tracks wind and a mismatched vehicle (the saddle with a 30 % heavier load, a
+        10 % longer cable, 20 % more inertia and two steady forces: 0.92 cm over the last period
+        at 120 rad/s, 68 cm without it; light Dryden turbulence with measurement noise: 100 % of
+        1,000 Monte Carlo flights, median 1.88 cm, against 71 cm without it), but with its
+        corrections at the default 20 rad/s a force that steps drives it out of the regular set
+        (995 of 1,000 flights under a random force new every 0.1 s; with
+        ``correction_bandwidth=7`` 16 of 1,000, median 5.0 cm, and the rest tracked less
+        closely: docs/robust.md). Off unless asked for: in wind, turn it on.
     observer_window : int
         Periods of the prediction the estimate compares with (default 1, the best on clean
         measurements; a longer window divides the noise by a higher power of it, and lags).
@@ -874,12 +878,14 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         instant. Without it one period of delay threw the estimate off at once (docs/robust.md).
     correction_bandwidth : float
         With the corrections: the bandwidth in rad/s of the filter on each correction's rate of
-        change, which the level above takes (default 50; ``math.inf``: the raw difference over
+        change, which the level above takes (default 20; ``math.inf``: the raw difference over
         the window). A step of the force on the load makes the raw differences impulses of
-        order step / T^k at level k: a random force stepping every 0.1 s (sigma 0.02 N) drove
-        the law singular at 10.6 s with the raw differences and is flown to 6.3 cm with the
-        filter; a lower bandwidth lags a mismatch that varies along the reference (a 50 %
-        heavier load: 0.097 m raw, 0.0995 m at 50, 0.114 m at 10; docs/robust.md).
+        order step / T^k at level k, and a fast filter passes them: with the estimate at 120
+        rad/s, 60 Monte Carlo flights under a random force stepping every 0.1 s complete 100 %
+        at 5 and 7 (98.4 % of 1,000 at 7), 87 % at 10, none at 20; a slow filter lags the mismatch that varies along
+        the reference (the mismatched saddle: 3.4 cm at 5, 2.5 at 7, 0.92 at 20, 0.58 at 50)
+        and light Dryden turbulence (5.7, 4.0, 1.9 cm median; at 50, 52 % complete:
+        docs/robust.md).
     average : bool
         Simpson average of the law over the predicted period (default True).
     limits : ActuatorLimits, optional

@@ -119,7 +119,7 @@ class MonteCarloSpec:
         Errors are measured for t >= settle (s).
     controller_options : dict, optional
         Keyword options of the controller kind (:func:`~hierlin.studies.factories.make_controller`),
-        plain data, e.g. ``{"observer_bandwidth": 20.0}`` for ``"robust"``.
+        plain data, e.g. ``{"observer_bandwidth": 120.0}`` for ``"robust"``.
     """
 
     controller: str = "sampled-data"
