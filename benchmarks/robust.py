@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import platform
 import time
 import warnings
@@ -130,7 +131,8 @@ def mc(n, kinds, workers, turbulence=None, force=None):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", choices=("targets", "grid", "mc"), default=None)
-    ap.add_argument("--mc", type=int, default=0, metavar="N", help="Monte Carlo flights per controller (0: none)")
+    ap.add_argument("--mc", type=int, default=0, metavar="N",
+                    help="Monte Carlo flights per controller (0: none; with --only mc: 100)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--turbulence", choices=("light", "moderate", "severe"), default=None,
                     help="Monte Carlo: Dryden gusts (with drag) in place of the stepping random force")
@@ -145,8 +147,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if (args.turbulence or args.estimate or args.force is not None) and not (args.mc or args.only == "mc"):
         ap.error("--turbulence, --force and --estimate set the Monte Carlo study: add --mc N (or --only mc)")
-    if args.force is not None and (args.turbulence or not args.force >= 0):
-        ap.error(f"--force must be a sigma >= 0 in N, without --turbulence; got --force {args.force}")
+    if args.force is not None and args.turbulence:
+        ap.error("--force sets the stepping random force, which --turbulence replaces (Dryden gusts, no random "
+                 "force): give one of them")
+    if args.force is not None and not (math.isfinite(args.force) and args.force >= 0):
+        ap.error(f"--force must be a finite sigma >= 0 in N (0: no random force); got --force {args.force}")
     BACKEND["backend"] = args.backend
     print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}, "
           f"hierlin {hl.__version__}; the robust law's step: backend={args.backend!r}\n")

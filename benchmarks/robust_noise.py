@@ -1,7 +1,8 @@
 """How much measurement noise reaches the robust law's disturbance estimate (docs/robust.md, the
 table under "A disturbance estimate"): the standard deviation of d^ (the estimate of each chain's
 input, m/s^6 for x and y) over 3 s of the T = 7 saddle from eq. (18) at 100 Hz, with 2 mm of
-position noise or 1e-3 of quaternion noise (seed 3), for the estimate's three configurations.
+position noise or 1e-3 of quaternion noise (seed 3), for the estimate's configurations (the
+estimate at 20 rad/s).
 
     python benchmarks/robust_noise.py      # a Markdown table (about 10 s)
 """
@@ -18,7 +19,9 @@ from hierlin.sim.conditions import MeasurementNoise
 
 CONFIGS = {
     "raw differences, raw measurement": {"measurement_filter": None, "correction_bandwidth": math.inf},
-    "+ the corrections' rates filtered (50 rad/s)": {"measurement_filter": None},
+    "+ the corrections' rates filtered (50 rad/s)": {"measurement_filter": None, "correction_bandwidth": 50.0},
+    "+ the measurement filtered (5 rad/s)": {"correction_bandwidth": 50.0},
+    "the corrections' rates at 20 rad/s, raw measurement": {"measurement_filter": None},
     "+ the measurement filtered (5 rad/s): the default": {},
 }
 

@@ -43,8 +43,9 @@ def grid(workers, options=None):
     row = robustness_row([(w, v, ok) for _, w, v, ok, _ in runs])
     for r in runs:
         print("  ", r)
-    print(f"grid row (tolerance {ROBUST_TOL} m): {row}  [{time.perf_counter() - t0:.0f} s]")
-    return {"row": row, "runs": [list(r) for r in runs]}
+    print(f"grid row (tolerance {ROBUST_TOL} m; the robust primary's options {options or {}}): {row}  "
+          f"[{time.perf_counter() - t0:.0f} s]")
+    return {"row": row, "primary_options": dict(options or {}), "runs": [list(r) for r in runs]}
 
 
 def nominal():

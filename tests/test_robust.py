@@ -323,8 +323,9 @@ def test_filtered_corrections_survive_a_stepping_gust():
     """A random force on the load that steps every 0.1 s (sigma 0.02 N, an offset start: Monte
     Carlo sample 2 of benchmarks/robust.py without the noise): the raw differences of the
     corrections (correction_bandwidth=inf) turn each step into impulses and leave the regular
-    set; filtered at 10 rad/s they fly it (docs/robust.md: singular at 10.5 s; 4.6 cm; the
-    default 50 rad/s leaves too, at 10.6 s: the trade-off table there)."""
+    set; filtered at 10 rad/s they fly it (docs/robust.md: singular at 10.5 s; 4.7 cm; at 50
+    rad/s it leaves too, at 10.55 s, at the default 20 it flies, 3.2 cm: the trade-off table
+    there is over 60 such flights)."""
     from hierlin.studies.montecarlo import MonteCarloSpec, _setup
     spec = MonteCarloSpec(controller="robust", period=7.0, t_end=21.0, rate=100.0, settle=14.0, position=0.1,
                           swing=0.05, velocity=0.05, m_L=0.15, l=0.05, inertia=0.1, force=0.02)

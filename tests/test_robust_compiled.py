@@ -47,6 +47,9 @@ RUNS = {
         MISMATCHED, SADDLE, dict(observer_bandwidth=20.0, delay=0.02, limits=LIMITS), hl.paper_initial_state(), 7.0,
         dict(noise=NOISE, delay=0.02, limits=LIMITS,
              disturbance=Disturbance(load=(0.03, 0.0, -0.04), drone=(0.06, 0.08, 0.0)))),
+    "wind setting: the estimate at 120 rad/s, mismatch, noise, delay": (
+        MISMATCHED, SADDLE, dict(observer_bandwidth=120.0, delay=0.02), hl.paper_initial_state(), 7.0,
+        dict(noise=NOISE, delay=0.02, disturbance=Disturbance(load=(0.03, 0.0, -0.04), drone=(0.06, 0.08, 0.0)))),
     "hover with a push": (MODEL, hl.Hover(), {}, hl.hover_state([0.0, 0.0, 0.0]), 10.0,
                           dict(disturbance=Disturbance(load=(0.05, 0.0, 0.0)))),
 }

@@ -775,7 +775,8 @@ class RobustController:
     def __repr__(self):
         d = self.design
         return (f"RobustController(rate={d.rate:g}, integral={d.integral}, observer_bandwidth={d.observer_bandwidth}, "
-                f"average={d.average}, reference={self.reference!r})")
+                f"correction_bandwidth={d.correction_bandwidth:g}, measurement_filter={d.measurement_filter}, "
+                f"delay_periods={d.delay_periods}, average={d.average}, reference={self.reference!r})")
 
 
 def _defects(e, T):
@@ -867,9 +868,10 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         velocities' innovations (x_L by v_L, q by Omega_B, p by omega: kinematics, whatever the
         vehicle), and the law uses the prior moved 1 - exp(-bandwidth / rate) of the way to the
         measurement. Without noise or mismatch the prior is the measurement (the law is
-        unchanged); with the corrections' filter it takes the estimate's input noise (std, m/s^6,
-        x and y chains) from 185 and 227 to 1.95 and 3.75 under 2 mm of position noise, from 171
-        and 194 to 6.66 and 11.8 under 1e-3 of quaternion noise (``benchmarks/robust_noise.py``).
+        unchanged); with the corrections' filter at its default it takes the estimate's input
+        noise (std, m/s^6, x and y chains, the estimate at 20 rad/s) from 185 and 227 (raw) to
+        0.452 and 1.47 under 2 mm of position noise, from 171 and 194 to 4.68 and 8.26 under 1e-3
+        of quaternion noise (``benchmarks/robust_noise.py``).
     delay : float
         The loop's measurement delay in s (``simulate(..., delay=)``; rounded to whole periods
         as the loop rounds it; default 0): the law predicts each measurement on to the instant it
