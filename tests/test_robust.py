@@ -16,7 +16,7 @@ from hierlin.control.robust import INTEGRAL_POLE_FACTOR, _DEGREE, _OFFSET, augme
 from hierlin.engine.gains import closed_loop_matrix
 from hierlin.errors import InvalidInputError
 from hierlin.references.base import reference_jet
-from hierlin.sim.conditions import ActuatorLimits, Disturbance
+from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.studies.factories import make_controller
 
 MODEL = hl.QuadLoad()
@@ -518,3 +518,17 @@ def test_a_refused_instant_leaves_the_law_as_it_was_and_the_measurement_is_copie
 
     reused = hl.simulate(plant, Reuse(), x, 0.5, control_rate=100)
     np.testing.assert_array_equal(reused.u, fresh.u)
+
+
+def test_a_long_window_predicts_with_the_plain_input():
+    """An estimate window of more than 2 periods predicts with the plain held input (no
+    offsets, nothing added back): held over 3 periods, the offsets made the estimate at 120
+    rad/s diverge near the saddle's half period (4 of 4 noisy flights of the nominal vehicle
+    lost at 3.6 s); with the plain input it flies, as the law did before the offsets."""
+    noise = MeasurementNoise(position=5e-4, attitude=2e-4, seed=0)
+    for window, offsets in ((2, True), (3, False)):
+        law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=120.0, observer_window=window)
+        res = hl.simulate(MODEL, law, hl.paper_initial_state(), 7.0, control_rate=100, noise=noise)
+        assert res.ok, (window, res.message)
+        held = np.array([d for _, _, d in law._full_state()["inputs"]])
+        assert np.any(held != 0.0) == offsets

@@ -169,8 +169,8 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
     if ((rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, s->dets)) != 0) return rc;
     rb_copy(u, U[0], 4);
     for (i = 0; i < 4; i++) off[i] = 0.0;
-    if (s->d_hat[0] != 0.0) off[0] = s->d_hat[0] / s->dets[0];
-    if (s->d_hat[1] != 0.0 || s->d_hat[2] != 0.0 || s->d_hat[3] != 0.0) {
+    if (RB_OFFSETS && s->d_hat[0] != 0.0) off[0] = s->d_hat[0] / s->dets[0];
+    if (RB_OFFSETS && (s->d_hat[1] != 0.0 || s->d_hat[2] != 0.0 || s->d_hat[3] != 0.0)) {
         double saved[3];
         for (i = 0; i < 3; i++) { saved[i] = s->d_hat[i + 1]; s->d_hat[i + 1] = 0.0; }
         rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0);
@@ -406,7 +406,10 @@ int @N@_robust_step(struct @N@_robust_state *s, double t, const double x[19], do
     slot = rb_input_slot(s, s->n_inputs++);
     s->input_t[slot] = t;
     rb_held(uu, s->input_u[slot]);
-    for (i = 0; i < 4; i++) { s->input_u[slot][i] += off[i]; s->input_dhat[slot][i] = s->d_hat[i]; }
+    for (i = 0; i < 4; i++) {
+        s->input_u[slot][i] += off[i];
+        s->input_dhat[slot][i] = RB_OFFSETS ? s->d_hat[i] : 0.0;
+    }
     s->n++;
     for (i = 0; i < 4; i++) s->h_prev[i] = h[i];
     s->t_prev = t;

@@ -141,6 +141,7 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
         "RB_INTEGRAL": int(d.integral), "RB_ESTIMATE": int(law._alpha > 0.0), "RB_CORRECT": int(d.correct),
         "RB_FILTER": int(law._kappa != 0.0), "RB_AVERAGE": int(d.average), "RB_HAS_LIMITS": int(lim is not None),
         "RB_NEEDS_XI": int(law._needs_xi), "RB_CORRECTION_INF": int(math.isinf(cb)),
+        "RB_OFFSETS": int(law._use_offsets),
     }
     consts = [
         f"#define RB_W {W}", f"#define RB_HIST {hist}", f"#define RB_DELAY {M}", f"#define RB_K {K}",

@@ -72,6 +72,12 @@ __all__ = ["RobustDesign", "RobustController", "augmented_matrix", "integral_gai
 _DEGREE = (2, 6, 6, 2)
 _OFFSET = (0, 2, 8, 14)  # where each chain starts in the kernel's xi (16,)
 _TWO_PI = 2.0 * math.pi
+#: The longest estimate window (periods) whose predictions hold the estimates
+#: (:meth:`RobustController._offset`); a longer one predicts with the plain held input, as the
+#: law did before: held over 3 periods, the offsets made the estimate at 120 rad/s diverge near
+#: the T = 7 saddle's half periods (window 3: fine at 90 rad/s, 4 of 4 noisy flights lost at 120;
+#: window 4 at 120 too), while window 2 flies at 200 rad/s.
+_OFFSET_WINDOW = 2
 
 #: The default gains: the paper's chain poles (LQR, Q = I) times 1.5 for h1, h4 (vertical, yaw)
 #: and 3 for h2, h3 (horizontal): the best candidate of ``hierlin tune saddle --x0 paper`` with
@@ -232,6 +238,7 @@ class RobustController:
         self.substeps = int(substeps)
         self.passes = int(passes)
         self.observer_window = int(observer_window)
+        self._use_offsets = self.observer_window <= _OFFSET_WINDOW   # the predictions hold the estimates
         handle = controller.kernel_handle()
         if handle is None:
             raise InvalidInputError("the robust law evaluates the compiled kernel; the controller has the Python "
@@ -435,7 +442,8 @@ class RobustController:
         (``passes`` times in all)."""
         st = (self._z, self._on, self._dhat, self._c)
         U, _, D = self._evaluate(t, x[None], R0[None], *st, want_dets=True)
-        u, off = U[0], self._offset(t, x, R0, U[0], D[0, 0])
+        u = U[0]
+        off = self._offset(t, x, R0, u, D[0, 0]) if self._use_offsets else np.zeros(4)
         if not self.design.average:
             return u, off
         n, h = self.substeps, self.period / self.substeps
@@ -605,7 +613,7 @@ class RobustController:
         if self._meas and abs(self._meas[-1][0] - tau) <= 1e-9 * max(1.0, abs(t)):
             self._meas.pop()  # the same instant measured again (the delay's start): the latest counts
         self._meas.append((tau, yf, self._c.copy()))
-        self._inputs.append((t, self._held(u) + off, self._dhat.copy()))
+        self._inputs.append((t, self._held(u) + off, self._dhat.copy() if self._use_offsets else np.zeros(4)))
         self._n += 1
         self._h_prev, self._t_prev, self._x_used = h, t, yf
         return u
@@ -857,6 +865,8 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     observer_window : int
         Periods of the prediction the estimate compares with (default 1, the best on clean
         measurements; a longer window divides the noise by a higher power of it, and lags).
+        Beyond 2 the predictions hold the plain input, not the estimates (held over 3 periods
+        they made the estimate at 120 rad/s diverge; docs/robust.md).
     correct : bool
         With the estimate: correct every entry of the chains from the prediction's defects
         (default True), not only the chains' inputs (a classical extended-state observer,
