@@ -35,7 +35,7 @@ def _errors(res):
     return float(e.max()), float(np.sqrt(np.mean(e ** 2)))
 
 
-def rotors(t_end: float = 7.0) -> list[str]:
+def rotors(t_end: float = 7.0, observer_bandwidth: float | None = None) -> list[str]:
     model = hl.QuadLoad()
     layout = hl.RotorLayout()
     lines = ["| saddle T [s] | rotor thrust along the reference [N] | motor lag tau | rotor limits | rotors start at "
@@ -50,7 +50,7 @@ def rotors(t_end: float = 7.0) -> list[str]:
         demand = rotor_thrusts(flat_reference(ref, np.linspace(0.0, T, 2001)).u, layout)
         limits = None if ratio is None else hl.RotorLimits.from_hover(ratio=ratio)
         plant = hl.RotorQuadLoad(model, layout, limits, tau=tau)
-        ctrl = hl.robust_controller(model, ref, 100.0)
+        ctrl = hl.robust_controller(model, ref, 100.0, observer_bandwidth=observer_bandwidth)
         x0r = plant.extend_state(x0, u_ref if start == "reference" else None)
         res = hl.simulate(plant, ctrl, x0r, t_end, control_rate=100)
         if limits is None:
@@ -186,6 +186,8 @@ def main(argv=None):
     sub = ap.add_subparsers(dest="what", required=True)
     r = sub.add_parser("rotors")
     r.add_argument("--t-end", type=float, default=7.0)
+    r.add_argument("--observer-bandwidth", type=float, default=None, metavar="RAD_S",
+                   help="fly the robust law with the disturbance estimate at this bandwidth (default: none)")
     w = sub.add_parser("wind")
     w.add_argument("--severity", choices=("light", "moderate", "severe"), default="light")
     w.add_argument("--flights", type=int, default=20)
@@ -198,7 +200,7 @@ def main(argv=None):
     m.add_argument("csv", nargs="+", help="per-flight CSV files of 'wind --csv'")
     a = ap.parse_args(argv)
     if a.what == "rotors":
-        lines = rotors(a.t_end)
+        lines = rotors(a.t_end, a.observer_bandwidth)
     elif a.what == "wind":
         df = wind_flights(a.severity, a.flights, a.t_end, a.first_seed)
         if a.csv:
