@@ -63,16 +63,27 @@ static void rb_held(const double *u, double *out)
 
 /* the model from x at ta to tb >= ta through the inputs held at the instants in between
    (RobustController._propagate); 0 where an input of the span is not in the history */
+/* the held inputs of the instants in [ta, tb): their count, the first's place in the ring's
+   order in *first (-1: none; RobustController._held_between) */
+static int rb_held_between(const struct @N@_robust_state *s, double ta, double tb, int *first)
+{
+    double eps = 1e-9 * fmax(1.0, fabs(tb));
+    int k, count = 0;
+    *first = -1;
+    for (k = 0; k < s->n_inputs; k++) {
+        double ti = s->input_t[rb_input_slot(s, k)];
+        if (ta - eps <= ti && ti < tb - eps) { if (*first < 0) *first = k; count++; }
+    }
+    return count;
+}
+
 static int rb_propagate(const struct @N@_robust_state *s, const double *x, double ta, double tb, double *out)
 {
     double eps = 1e-9 * fmax(1.0, fabs(tb)), y[19];
-    int k, first = -1, count = 0;
+    int k, first, count;
     rb_copy(out, x, 19);
     if (tb - ta <= eps) return 1;
-    for (k = 0; k < s->n_inputs; k++) {
-        double ti = s->input_t[rb_input_slot(s, k)];
-        if (ta - eps <= ti && ti < tb - eps) { if (first < 0) first = k; count++; }
-    }
+    count = rb_held_between(s, ta, tb, &first);
     if (first < 0 || fabs(s->input_t[rb_input_slot(s, first)] - ta) > eps
         || count != (int)floor((tb - ta) / RB_T + 0.5)) return 0;
     for (k = first; k < first + count; k++) {
@@ -324,15 +335,10 @@ static int rb_estimate(struct @N@_robust_state *s, double tau, const double *yf,
     rb_defects(e, H, m);
     {   /* the predictions held the estimates: add back the mean the horizon's inputs held */
         static const int TOP[4] = {1, 7, 13, 15};
-        double eps = 1e-9 * fmax(1.0, fabs(tau)), sum[4] = {0.0, 0.0, 0.0, 0.0}, ta = s->meas_t[j];
-        int k, count = 0;
-        for (k = 0; k < s->n_inputs; k++) {
-            int q = rb_input_slot(s, k);
-            if (ta - eps <= s->input_t[q] && s->input_t[q] < tau - eps) {
-                for (i = 0; i < 4; i++) sum[i] += s->input_dhat[q][i];
-                count++;
-            }
-        }
+        double sum[4] = {0.0, 0.0, 0.0, 0.0};
+        int k, first, count = rb_held_between(s, s->meas_t[j], tau, &first);
+        for (k = first; k < first + count; k++)
+            for (i = 0; i < 4; i++) sum[i] += s->input_dhat[rb_input_slot(s, k)][i];
         if (count) for (i = 0; i < 4; i++) m[TOP[i]] += sum[i] / count;
     }
     rb_update_estimates(s, m, H, c_then);

@@ -84,6 +84,11 @@ _OFFSET_WINDOW = 2
 #: f <= 8 N, |M| <= (0.1, 0.1, 0.05) N m, tilt <= 45 deg (docs/robust.md).
 DEFAULT_POLE_SCALE = (1.5, 3.0, 3.0, 1.5)
 
+#: The default bandwidths (rad/s) of the filter on the corrections' rates and of the measurement
+#: filter (:func:`robust_controller`'s ``correction_bandwidth`` and ``measurement_filter``).
+DEFAULT_CORRECTION_BANDWIDTH = 20.0
+DEFAULT_MEASUREMENT_FILTER = 5.0
+
 #: The default integral pole: this many times the slowest pole's real part (a slow integrator
 #: leaves a load-mass error in the loop for seconds: at 3 the T = 7 saddle tracks a 50 %
 #: heavier load to 7.6 cm, at 1 to 13 cm; docs/robust.md).
@@ -181,8 +186,8 @@ class RobustDesign:
     correct: bool
     rate: float
     average: bool
-    correction_bandwidth: float = 20.0
-    measurement_filter: float | None = 5.0
+    correction_bandwidth: float = DEFAULT_CORRECTION_BANDWIDTH
+    measurement_filter: float | None = DEFAULT_MEASUREMENT_FILTER
     delay_periods: int = 0
 
     @property
@@ -536,14 +541,19 @@ class RobustController:
         eps = 1e-9 * max(1.0, abs(tb))
         if tb - ta <= eps:
             return x, True
-        steps = [(ti, ui) for ti, ui, _ in self._inputs if ta - eps <= ti < tb - eps]
+        steps = self._held_between(ta, tb)
         if not steps or abs(steps[0][0] - ta) > eps or len(steps) != round((tb - ta) / self.period):
             return x, False
-        for ti, ui in steps:
+        for ti, ui, _ in steps:
             x, ok = self._advance(x, ui, ti, self.period)
             if not ok:
                 return x, False
         return x, True
+
+    def _held_between(self, ta, tb):
+        """The input history's entries (t, u, d^) of the instants in [ta, tb), oldest first."""
+        eps = 1e-9 * max(1.0, abs(tb))
+        return [e for e in self._inputs if ta - eps <= e[0] < tb - eps]
 
     def control_unchecked(self, t, x):
         """u at the control instant t from the measured state x (no validation); see
@@ -640,8 +650,7 @@ class RobustController:
         m = _defects(XI[0] - XI[1], H)
         # the prediction held the estimates (:meth:`_offset`): the chains' top defects are what
         # is left beyond the estimates the inputs of the horizon held
-        eps = 1e-9 * max(1.0, abs(tau))
-        held = [d for ti, _, d in self._inputs if ta - eps <= ti < tau - eps]
+        held = [d for _, _, d in self._held_between(ta, tau)]
         if held:
             m[self._xi_top] += np.mean(held, axis=0)
         self._update_estimates(m, H, c_then)
@@ -826,7 +835,8 @@ def _phi(r, T):
 def robust_controller(model, reference, rate: float, *, gains=None, integral: bool = True,
                       integral_poles=None, integral_window=(0.25, 0.25, 0.25, 0.25),
                       observer_bandwidth: float | None = None, observer_window: int = 1, correct: bool = True,
-                      correction_bandwidth: float = 20.0, measurement_filter: float | None = 5.0,
+                      correction_bandwidth: float = DEFAULT_CORRECTION_BANDWIDTH,
+                      measurement_filter: float | None = DEFAULT_MEASUREMENT_FILTER,
                       delay: float = 0.0, average: bool = True, limits=None, max_substep: float = 1e-3, substeps: int = 4,
                       backend: str = "auto") -> RobustController:
     """The flight-ready hierarchical law for a loop that holds its input at ``rate`` Hz.
