@@ -62,15 +62,46 @@ from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, atan2_source, batc
                                       reference_c_source, reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
 
-__all__ = ["cache_dir", "cache_key", "build_extension", "compiler", "compiler_available", "compile_timeout",
+__all__ = ["cache_dir", "cache_key", "cflags", "march", "build_extension", "compiler", "compiler_available", "compile_timeout",
            "extension_source", "flight_source", "plant_source", "lookup", "KernelBuildError"]
 
 #: Layout of a cache entry (meta.json's digest since 2); part of every key, so an entry of
 #: another layout is never read, and no upgrade reports one as corrupt.
 CACHE_FORMAT = 2
 
-CFLAGS = ["-O2", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-fopenmp", "-std=c99",
+#: The compiler's flags but the target (see :func:`cflags`, which adds ``-march``).
+CFLAGS = ["-O2", "-fno-math-errno", "-fPIC", "-shared", "-fopenmp", "-std=c99",
           "-Wno-unused-variable", "-Wno-unused-function"]
+
+#: The default instruction-set target of the kernels: the building CPU's own.
+DEFAULT_MARCH = "native"
+
+
+def march() -> str:
+    """The ``-march`` target of the kernels: ``$HIERLIN_MARCH`` when set, else ``native``.
+
+    ``native`` (the default) builds for the CPU at hand (AVX2, AVX-512, FMA where it has them);
+    a portable target such as ``x86-64-v2`` (SSE4.2, no FMA) or ``x86-64-v3`` gives the same
+    binary, and the same rounding, on every CPU of that level, e.g. to compare two machines
+    bit for bit or to share a cache folder between them. ``HIERLIN_MARCH=none`` passes no
+    ``-march`` (the compiler's default target). The target is part of the cache key.
+
+    Raises
+    ------
+    KernelBuildError
+        The value is not a plausible target name (letters, digits, ``-``, ``_``, ``.``, ``+``).
+    """
+    value = os.environ.get("HIERLIN_MARCH", "").strip() or DEFAULT_MARCH
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}", value):
+        raise KernelBuildError(f"HIERLIN_MARCH={value!r} is not a -march target; set it to e.g. native, "
+                               "x86-64-v2 or x86-64-v3 (or none for the compiler's default), or unset it")
+    return value
+
+
+def cflags() -> list[str]:
+    """The flags the kernels are compiled with: :data:`CFLAGS` and ``-march=`` :func:`march`."""
+    target = march()
+    return [*CFLAGS, *([] if target == "none" else [f"-march={target}"])]
 
 
 def cache_dir() -> Path:
@@ -174,7 +205,7 @@ def flight_source() -> str:
 
 
 def _cpu_flags() -> str:
-    """The CPU's instruction-set flags (the kernels are built with -march=native, so a cache
+    """The CPU's instruction-set flags (the kernels are built with -march=native by default, so a cache
     shared between machines, e.g. a home directory on a cluster, must not hand one CPU's
     kernel to another)."""
     try:
@@ -212,7 +243,7 @@ def cache_key(parts: dict) -> str:
     """
     full = dict(parts)
     full.update(python=sys.version, numpy=numpy.__version__, platform=platform.platform(), machine=platform.machine(),
-                cflags=CFLAGS, cpu=_cpu_flags(), kernel=KERNEL_REVISION, taylor=taylor_enabled(),
+                cflags=cflags(), cpu=_cpu_flags(), kernel=KERNEL_REVISION, taylor=taylor_enabled(),
                 sources=_sources_digest(), cache_format=CACHE_FORMAT)
     return hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()[:24]
 
@@ -493,7 +524,7 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
             raise _unusable(root, exc, "writing the kernel's C source") from None
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
-        cmd = [cc, *CFLAGS, f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
+        cmd = [cc, *cflags(), f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
         rc, err = _run_compiler(cmd, timeout)
         if rc != 0:
             raise KernelBuildError(f"compiling the controller kernel failed ({' '.join(cmd)}):\n{err[-2000:]}")
