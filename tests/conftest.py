@@ -86,3 +86,45 @@ def pytest_configure(config):
 
     if "HIERLIN_CACHE_DIR" not in os.environ:
         os.environ["HIERLIN_CACHE_DIR"] = tempfile.mkdtemp(prefix="hierlin-test-cache-")
+
+
+def run_cli(*argv, env=None, cwd=None, columns=None):
+    """``hierlin ARGV`` in this process, as the program runs it: ``cli.main(argv, command_line=True)``
+    with stdout and stderr captured (not a terminal, as a pipe), the interpreter's default
+    warning filters (our own warnings become ``hierlin: warning:`` lines), argparse's exits
+    turned into their status, ``env`` added to the environment and ``cwd`` the working folder
+    for the call only. Returns a ``subprocess.CompletedProcess`` (returncode, stdout, stderr),
+    the shape the subprocess calls it replaces returned; an exception that would be a raw
+    traceback of the program propagates, and fails the test. Starting the interpreter and
+    importing hierlin costs ~2 s a call; the few end-to-end tests of ``python -m hierlin`` keep
+    subprocess."""
+    import contextlib
+    import io
+    import os
+    import subprocess
+    import warnings
+
+    from hierlin import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    saved_env, saved_cwd = dict(os.environ), os.getcwd()
+    try:
+        os.environ.update({k: str(v) for k, v in (env or {}).items()})
+        if columns is not None:
+            os.environ["COLUMNS"] = str(columns)
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+            warnings.resetwarnings()
+            warnings.simplefilter("default")
+            # as pyproject's filterwarnings: a kernel that fails to compile is a bug in the tests
+            warnings.filterwarnings("error", "hierlin. using the Python backend", RuntimeWarning)
+            try:
+                code = cli.main([str(a) for a in argv], command_line=True)
+            except SystemExit as exc:  # argparse: --help, --version, a usage error
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved_env)
+        os.chdir(saved_cwd)
+    return subprocess.CompletedProcess(["hierlin", *map(str, argv)], code, out.getvalue(), err.getvalue())

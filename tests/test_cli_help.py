@@ -2,8 +2,8 @@
 ``hierlin --help`` lists every sub-command with a line of its own, ``--version`` prints the
 version, every option of every sub-command has help text that shows its default, ``animate``
 names the suffixes it writes; README and docs cite the paper instead of a file users lack, the
-LICENSE agrees with pyproject, docs/scenarios.md counts the examples. The CLI through
-subprocess."""
+LICENSE agrees with pyproject, docs/scenarios.md counts the examples. The CLI in process
+(``conftest.run_cli``), ``--version`` through subprocess."""
 import argparse
 import os
 import re
@@ -16,6 +16,7 @@ import pytest
 
 import hierlin
 import hierlin.cli as cli
+from conftest import run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 #: User-facing docs: everything but the developers' evidence file.
@@ -23,9 +24,8 @@ USER_DOCS = [ROOT / "README.md"] + sorted(p for p in (ROOT / "docs").glob("*.md"
 
 
 def _hierlin(*argv, cwd=None, columns=80):
-    env = {**os.environ, "COLUMNS": str(columns)}  # argparse wraps help to $COLUMNS
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *map(str, argv)], capture_output=True, text=True,
-                          timeout=120, cwd=cwd, env=env)
+    """The command line in process (argparse wraps help to $COLUMNS)."""
+    return run_cli(*argv, cwd=cwd, columns=columns)
 
 
 def _subparsers():
@@ -45,7 +45,9 @@ def test_top_level_help_lists_every_command_with_a_line():
 
 
 def test_version():
-    proc = _hierlin("--version")
+    """End to end: the program as a user starts it, in a fresh interpreter."""
+    proc = subprocess.run([sys.executable, "-m", "hierlin.cli", "--version"], capture_output=True, text=True,
+                          timeout=120)
     assert proc.returncode == 0
     assert proc.stdout.strip() == f"hierlin {hierlin.__version__}"
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())

@@ -1,8 +1,6 @@
 """Monte Carlo of another reference than the saddle: MonteCarloSpec(reference=...) and
 hierlin montecarlo FILE.toml (its reference, controller kind, rate and duration)."""
 
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -11,6 +9,7 @@ import pytest
 import hierlin as hl
 from hierlin.errors import InvalidInputError
 from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo, spec_reference
+from conftest import run_cli
 
 CIRCLE = {"kind": "circle", "radius": 1.0, "period": 8.0}
 
@@ -37,8 +36,7 @@ def test_spec_refuses_a_bad_reference(bad, match):
 
 
 def _cli(*argv):
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *map(str, argv)], capture_output=True, text=True,
-                          timeout=300)
+    return run_cli(*argv)
 
 
 def test_cli_takes_a_scenario_file(tmp_path):

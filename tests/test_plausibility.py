@@ -1,9 +1,7 @@
 """Plausible mistakes (issue #16 item 7): a value in the wrong unit warns
 (:class:`hierlin.errors.PlausibilityWarning`) naming the argument, the value and the likely fix;
 a bad value in a waypoint CSV is refused naming the file, the line and the column. The library
-through warnings, the command line through subprocess."""
-import subprocess
-import sys
+through warnings, the command line in process (``conftest.run_cli``)."""
 import warnings
 
 import numpy as np
@@ -11,6 +9,7 @@ import pytest
 
 import hierlin as hl
 from hierlin.references.trajectories import MAX_PLAUSIBLE_YAW_RATE, load_waypoints
+from conftest import run_cli
 
 
 def _plausibility(fn):
@@ -73,8 +72,7 @@ def test_a_constant_yaw_in_degrees_is_refused(make):
 
 
 def _cli(*argv, cwd):
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *map(str, argv)], capture_output=True, text=True,
-                          cwd=cwd, timeout=300)
+    return run_cli(*argv, cwd=cwd)
 
 
 def test_the_command_line_shows_each_warning_once_as_one_line(tmp_path):

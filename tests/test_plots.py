@@ -1,11 +1,9 @@
 """hierlin.plots, ``hierlin plot DIR`` and ``hierlin simulate ... --plot`` (issue 16 item 4), and
-the animation's legend (item 9): the command line through subprocess, the PNGs loaded back,
+the animation's legend (item 9): the command line in process (``conftest.run_cli``), the PNGs loaded back,
 the figures checked by their axes and artists."""
 import csv
 import inspect
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import matplotlib
@@ -19,14 +17,14 @@ from PIL import Image  # noqa: E402
 import hierlin as hl  # noqa: E402
 import hierlin.plots as hp  # noqa: E402
 from hierlin.sim.conditions import ActuatorLimits  # noqa: E402
+from conftest import run_cli  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 WAYPOINTS = [[0, 0, 0], [2, 1, 1], [4, 0, 0.5], [5, -1, 0]]
 
 
-def _hierlin(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout)
+def _hierlin(*args):
+    return run_cli(*args)
 
 
 @pytest.fixture(scope="module")

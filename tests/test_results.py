@@ -3,8 +3,6 @@ ends with the files written; result.csv has named columns with the reference and
 result.json holds the metrics; the Monte Carlo table is tidy. Every table is loaded with pandas."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -14,6 +12,7 @@ import hierlin as hl
 from hierlin.quadload.model import INPUT_NAMES, STATE_NAMES
 from hierlin.sim import result as result_mod
 from hierlin.sim.result import ERROR_COLUMNS, REFERENCE_COLUMNS, result_columns, result_metrics
+from conftest import run_cli
 
 SCENARIO = """
 [reference]
@@ -29,8 +28,7 @@ dt = 0.01
 
 
 def _cli(*argv):
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *map(str, argv)], capture_output=True, text=True,
-                          timeout=300)
+    return run_cli(*argv)
 
 
 def _wrote(stdout):

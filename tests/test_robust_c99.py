@@ -34,7 +34,7 @@ from hierlin.codegen.c_kernel import export_c99
 from hierlin.codegen.robust_c import NOT_INCREASING, export_robust_c99
 from hierlin.errors import InvalidInputError
 from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
-from conftest import tilted
+from conftest import run_cli, tilted
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
 
@@ -273,14 +273,11 @@ def test_export_refuses_what_it_cannot_write(tmp_path):
 def test_cli_codegen_writes_the_robust_law_of_a_scenario(tmp_path):
     """`hierlin codegen FILE.toml` with [controller] kind = "robust" writes the law the file
     flies (its rate and options), which compiles strictly and steps as the Python law."""
-    import sys
-
     scenario = tmp_path / "robust.toml"
     scenario.write_text('[reference]\nkind = "saddle"\nperiod = 7.0\n\n[controller]\nkind = "robust"\n'
                         'observer_bandwidth = 20.0\n\n[plant]\ncontrol_rate = 50.0\n\n[run]\nt_end = 7.0\n')
     out = tmp_path / "c"
-    proc = subprocess.run([sys.executable, "-m", "hierlin.cli", "codegen", str(scenario), "--out", str(out), "--quiet"],
-                          capture_output=True, text=True)
+    proc = run_cli("codegen", scenario, "--out", out, "--quiet")
     assert proc.returncode == 0, proc.stderr
     assert "hierlin_robust_step" in proc.stdout and "at 50 Hz" in proc.stdout
     assert "observer_bandwidth 20.0" in (out / "hierlin.h").read_text()

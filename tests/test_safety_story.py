@@ -3,18 +3,17 @@
 flyable within limits), and so ``hierlin certify`` and ``hierlin simulate`` agree."""
 
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import hierlin as hl
 from hierlin.studies.factories import DEFAULT_START, describe_start, initial_state
+from conftest import run_cli
 
 
 def _run(*argv):
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *argv], capture_output=True, text=True, timeout=300)
+    return run_cli(*argv)
 
 
 @pytest.mark.parametrize("period, regular", [(6.0, False), (7.0, True)])

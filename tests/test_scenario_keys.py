@@ -3,8 +3,6 @@ its options, actuator limits, noise, disturbances, CSV waypoints; certify, tune 
 the same files; unknown keys name the file, the key and the valid keys."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -15,6 +13,7 @@ from hierlin.control.baselines import GeometricController, HoverLQR, SampledData
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.studies.factories import CONTROLLER_KINDS
 from hierlin.studies.scenario import ScenarioError, load_scenario, run_scenario
+from conftest import run_cli
 
 SADDLE = '[reference]\nkind = "saddle"\nperiod = 7.0\n[initial]\nstate = "reference"\n'
 
@@ -26,8 +25,7 @@ def _file(tmp_path, text, name="s.toml"):
 
 
 def _cli(*argv, cwd=None):
-    return subprocess.run([sys.executable, "-m", "hierlin.cli", *map(str, argv)], capture_output=True, text=True,
-                          timeout=300, cwd=cwd)
+    return run_cli(*argv, cwd=cwd)
 
 
 CONTROLLERS = [

@@ -255,8 +255,8 @@ def test_max_excursion_reallocates_or_refuses():
 
 def test_certificate_reports_the_excursion(tmp_path):
     import json
-    import subprocess
-    import sys
+
+    from conftest import run_cli
     w = Waypoints(WP, total_time=8.0)
     cert = certify(w, search=False)
     e = cert.excursion
@@ -265,8 +265,7 @@ def test_certificate_reports_the_excursion(tmp_path):
     assert cert.as_dict()["excursion"]["max_overshoot_m"] == pytest.approx(e["max_overshoot_m"])
     assert certify(hl.Saddle(7.0), search=False).excursion is None
     (tmp_path / "w.toml").write_text("points = [[0, 0, 0], [2, 1, 1], [4, 0, 0.5], [5, -1, 0]]\ntotal_time = 8.0\n")
-    out = subprocess.run([sys.executable, "-m", "hierlin.cli", "certify", str(tmp_path / "w.toml"), "--no-search",
-                          "--json", str(tmp_path / "c.json")], capture_output=True, text=True, timeout=300)
+    out = run_cli("certify", tmp_path / "w.toml", "--no-search", "--json", tmp_path / "c.json")
     assert out.returncode == 0, out.stderr
     assert f"max distance from the waypoint polyline {e['max_polyline_distance_m']:.3g} m" in out.stdout
     doc = json.loads((tmp_path / "c.json").read_text())

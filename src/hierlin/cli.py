@@ -726,18 +726,22 @@ def _warnings_as_lines(enabled: bool):
         yield
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, command_line: bool | None = None) -> int:
     """Run the command line with ``argv`` (default: ``sys.argv[1:]``); returns the exit status.
 
     Parameters
     ----------
     argv : list of str, optional
+    command_line : bool, optional
+        Show hierlin's warnings as ``hierlin: warning: ...`` lines on stderr, as the
+        ``hierlin`` program does (default: only when ``argv`` is None, i.e. when run as the
+        program); called from Python with ``argv``, warnings are left to the caller.
     """
     parser = _parser()
     args = parser.parse_args(argv)
     try:
         _preflight(args)
-        with _warnings_as_lines(argv is None):
+        with _warnings_as_lines(argv is None if command_line is None else command_line):
             status = args.func(args)
         sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's final flush
         return status
