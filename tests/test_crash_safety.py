@@ -22,7 +22,15 @@ import pytest
 
 from hierlin.studies.reproduce import OUTPUT_FILES
 
-TRIALS = 20
+#: Kills per test. The moments are stratified (one drawn in each of TRIALS equal slices of the
+#: run, in a seeded random order), so a few kills cover the whole run, the writing phase included.
+TRIALS = 8
+
+
+def _moments(rng, lo: float, hi: float, n: int = TRIALS):
+    """n fractions of a run, one uniform in each of n equal slices of [lo, hi], shuffled."""
+    edges = np.linspace(lo, hi, n + 1)
+    return list(rng.permutation(rng.uniform(edges[:-1], edges[1:])))
 MC_ARGS = ["montecarlo", "--n", "6", "--t-end", "0.4", "--rate", "100", "--executor", "local"]
 
 
@@ -71,6 +79,48 @@ def _same_except_timing(got: dict, ref: dict):
             assert got[name] == ref[name], f"{name} differs"
 
 
+def _swap_forever(target: Path, n_files: int = 8, size: int = 1 << 16):
+    """The child of a fork: replace ``target`` by generation after generation through
+    ``staged_dir`` (each generation's files hold its number), until it is killed."""
+    from hierlin import _util
+
+    try:
+        gen = int((target / "f0").read_text().split()[0]) if target.exists() else 0
+        while True:
+            gen += 1
+            with _util.staged_dir(target) as stage:
+                for k in range(n_files):
+                    (stage / f"f{k}").write_text(f"{gen}\n" * (size // (len(str(gen)) + 1)))
+    finally:
+        os._exit(0)
+
+
+def test_staged_folder_killed_at_random_moments_is_old_or_new_whole(tmp_path):
+    """The mechanism under every result folder, killed 60 times at random moments of its
+    writing and swapping (a forked child, so no interpreter start per kill): the folder is
+    always one generation whole, and nothing else is visible beside it."""
+    target = tmp_path / "out"
+    rng = np.random.default_rng(11)
+    seen = set()
+    for _ in range(60):
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - the child
+            _swap_forever(target)
+        time.sleep(rng.uniform(0.0, 0.03))
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        assert _visible(tmp_path) == (["out"] if target.exists() else [])
+        if target.exists():
+            files = _files(target)
+            assert sorted(files) == [f"f{k}" for k in range(8)]
+            gens = {data.split(b"\n")[0] for data in files.values()}
+            assert len(gens) == 1 and all(len(data) > 60000 for data in files.values()), gens
+            seen |= gens
+        for hidden in (p for p in tmp_path.iterdir() if p.name.startswith(".")):
+            assert re.match(r"^\.out\.stage\.\d+\.", hidden.name), hidden.name
+    assert len(seen) > 10  # the kills fell in many generations, not always before the first swap
+
+
 def test_reproduce_killed_at_random_moments(tmp_path):
     ref_dir = tmp_path / "ref" / "out"
     _run(["reproduce", "--out", ref_dir])  # the first may build the kernels (not timed)
@@ -80,15 +130,19 @@ def test_reproduce_killed_at_random_moments(tmp_path):
     parent = tmp_path / "run"
     target = parent / "out"
     rng = np.random.default_rng(20240613)
+    # a few kills end to end (the mechanism itself is killed 60 times in the test above)
+    moments = _moments(rng, 0.02, 0.98, n=4)
     kills = runs = 0
-    while kills < TRIALS:  # a run that finishes before its delay is not counted as a kill
+    while moments:  # a run that finishes before its delay is not counted as a kill
         runs += 1
-        assert runs <= TRIALS + 10, "runs keep finishing before their kill: the reference was slow"
+        assert runs <= 14, "runs keep finishing before their kill: the reference was slow"
         args = ["reproduce", "--out", target] + (["--force"] if target.exists() else [])
         t0 = time.perf_counter()
-        finished = _kill_after(_start(args), rng.uniform(0.02, 0.98) * wall)
-        kills += not finished
-        if finished:  # the machine got faster (other load went away): aim at the new length
+        finished = _kill_after(_start(args), moments[-1] * wall)
+        if not finished:
+            kills += 1
+            moments.pop()
+        else:  # the machine got faster (other load went away): aim at the new length
             wall = min(wall, time.perf_counter() - t0)
         # the folder is the old one or the new one, whole; nothing else is visible beside it
         if target.exists():
@@ -138,10 +192,12 @@ def _check_interrupted_mc(folder: Path, ref_lines: list):
 
 @pytest.fixture(scope="module")
 def mc_reference(tmp_path_factory):
-    """An uninterrupted run: (its wall time, its CSV)."""
+    """An uninterrupted run: (its wall time, its CSV). The first run may build the kernels; the
+    wall time is the second's."""
     out = tmp_path_factory.mktemp("mc-ref")
-    wall = _run(MC_ARGS + ["--out", out])
-    return wall, out / "montecarlo.csv"
+    _run(MC_ARGS + ["--out", out / "warm"])
+    wall = _run(MC_ARGS + ["--out", out / "ref"])
+    return wall, out / "ref" / "montecarlo.csv"
 
 
 def test_montecarlo_killed_at_random_moments_resumes_to_the_same_bytes(tmp_path, mc_reference):
@@ -149,17 +205,23 @@ def test_montecarlo_killed_at_random_moments_resumes_to_the_same_bytes(tmp_path,
     ref_lines = _csv_lines(ref_csv)
     assert len(ref_lines) == 7
     rng = np.random.default_rng(7)
+    moments = _moments(rng, 0.0, 0.95)
     kills = runs = pair = 0
-    while kills < TRIALS:
+    while moments:
         folder = tmp_path / f"run{pair}"
         pair += 1
         for attempt in range(2):  # killed, resumed and killed again, then resumed to the end
+            if not moments:
+                break
             runs += 1
-            assert runs <= 2 * TRIALS, "runs keep finishing before their kill: the reference was slow"
+            assert runs <= 3 * TRIALS, "runs keep finishing before their kill: the reference was slow"
             extra = ["--resume"] if attempt else []
-            if _kill_after(_start(MC_ARGS + ["--out", folder] + extra), rng.uniform(0.0, 0.95) * wall):
+            t0 = time.perf_counter()
+            if _kill_after(_start(MC_ARGS + ["--out", folder] + extra), moments[-1] * wall):
+                wall = min(wall, time.perf_counter() - t0)  # faster than the reference: aim anew
                 break
             kills += 1
+            moments.pop()
             _check_interrupted_mc(folder, ref_lines)
         _run(MC_ARGS + ["--out", folder, "--resume"])
         assert _csv_lines(folder / "montecarlo.csv") == ref_lines
