@@ -1,3 +1,6 @@
+import io
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -88,25 +91,32 @@ def pytest_configure(config):
         os.environ["HIERLIN_CACHE_DIR"] = tempfile.mkdtemp(prefix="hierlin-test-cache-")
 
 
-def run_cli(*argv, env=None, cwd=None, columns=None):
+class FakeTerminal(io.StringIO):
+    """A captured stream that says it is a terminal (progress bars draw on it)."""
+
+    def isatty(self):
+        return True
+
+
+def run_cli(*argv, env=None, cwd=None, columns=None, tty=False):
     """``hierlin ARGV`` in this process, as the program runs it: ``cli.main(argv, command_line=True)``
     with stdout and stderr captured (not a terminal, as a pipe), the interpreter's default
     warning filters (our own warnings become ``hierlin: warning:`` lines), argparse's exits
     turned into their status, ``env`` added to the environment and ``cwd`` the working folder
-    for the call only. Returns a ``subprocess.CompletedProcess`` (returncode, stdout, stderr),
+    for the call only; ``tty``: stderr says it is a terminal (:class:`FakeTerminal`), so
+    progress is drawn as on one. Returns a ``subprocess.CompletedProcess`` (returncode, stdout, stderr),
     the shape the subprocess calls it replaces returned; an exception that would be a raw
     traceback of the program propagates, and fails the test. Starting the interpreter and
     importing hierlin costs ~2 s a call; the few end-to-end tests of ``python -m hierlin`` keep
     subprocess."""
     import contextlib
-    import io
     import os
     import subprocess
     import warnings
 
     from hierlin import cli
 
-    out, err = io.StringIO(), io.StringIO()
+    out, err = io.StringIO(), (FakeTerminal() if tty else io.StringIO())
     saved_env, saved_cwd = dict(os.environ), os.getcwd()
     try:
         os.environ.update({k: str(v) for k, v in (env or {}).items()})
@@ -128,3 +138,25 @@ def run_cli(*argv, env=None, cwd=None, columns=None):
         os.environ.update(saved_env)
         os.chdir(saved_cwd)
     return subprocess.CompletedProcess(["hierlin", *map(str, argv)], code, out.getvalue(), err.getvalue())
+
+
+@pytest.fixture(scope="session")
+def compare_quick(tmp_path_factory):
+    """The suite's one ``hierlin compare --quick`` (the longest command the tests fly): in process,
+    stderr on a (fake) terminal, each figure kept as it is saved. Returns (folder, the
+    CompletedProcess, {file name: figure})."""
+    from hierlin.studies import compare as cmp
+
+    out = tmp_path_factory.mktemp("compare") / "cmp"
+    figures = {}
+    real_save = cmp.save_figure_atomic
+
+    def spy(path, fig, **kw):
+        figures[Path(path).name] = fig
+        return real_save(path, fig, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cmp, "save_figure_atomic", spy)
+        proc = run_cli("compare", "--quick", "--out", out, tty=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc, figures

@@ -14,6 +14,7 @@ import termios
 import pytest
 
 from hierlin import _util
+from conftest import run_cli
 
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 
@@ -62,9 +63,35 @@ COMMANDS = {
     "tune": (["tune", "saddle", "--speeds", "0.75", "1", "1.5", "--no-confirm"], "candidate"),
     "montecarlo": (["montecarlo", "--n", "6", "--t-end", "4", "--out", "{d}/mc"], "sample"),
     "reproduce": (["reproduce", "--out", "{d}/rep"], "[1/8"),
-    "compare --quick": (["compare", "--quick", "--out", "{d}/cmp"], "run/s"),
     "animate": (["animate", "{s}", "--out", "{d}/a.gif", "--frames", "12"], "frame"),
 }
+
+
+def test_compare_progress_on_a_terminal_only(compare_quick, monkeypatch, tmp_path):
+    """compare (the suite's one run, in process on a terminal, conftest.compare_quick) draws
+    its bars and ends with what it wrote, the trajectory figures too; with --quiet every bar and
+    line of it is disabled from the start (its first one is asked for disabled, then the run is
+    stopped: the rest of the run draws through the same switch)."""
+    from hierlin.studies import compare as cmp
+
+    d, proc, _ = compare_quick
+    assert "run/s" in proc.stderr and BAR in proc.stderr, proc.stderr[-2000:]
+    listed = proc.stdout[proc.stdout.rindex("wrote:\n"):].splitlines()[1:]
+    assert listed == [f"  {d / n}" for n in cmp.FILES + tuple(s.figure for s in cmp.SCENARIOS(True))], listed
+    assert all((d / n.strip()).is_file() for n in listed)
+    asked = []
+
+    class Stop(Exception):
+        pass
+
+    def first_bar(enabled, *a, **kw):
+        asked.append(enabled)
+        raise Stop
+
+    monkeypatch.setattr(cmp, "progress_bar", first_bar)
+    with pytest.raises(Stop):
+        run_cli("compare", "--quick", "--quiet", "--out", tmp_path / "cmp", tty=True)
+    assert asked == [False]
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
@@ -88,12 +115,6 @@ def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir):
         assert status == 0, err
         assert mark not in err and BAR not in err and "\r" not in err.replace("\r\n", ""), (tag, err[-2000:])
         assert out2.strip(), f"{tag}: the results are printed with --quiet and when piped too"
-        if name == "compare --quick":  # it ends with what it wrote, the trajectory figures too
-            d = tmp_path / tag / "cmp"
-            from hierlin.studies.compare import FILES, SCENARIOS
-            listed = out2[out2.rindex("wrote:\n"):].splitlines()[1:]
-            assert listed == [f"  {d / n}" for n in FILES + tuple(s.figure for s in SCENARIOS(True))], listed
-            assert all((d / n.strip()).is_file() for n in listed)
 
 
 def test_every_command_takes_quiet():

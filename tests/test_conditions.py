@@ -185,10 +185,11 @@ def test_heavier_load_than_modelled_sags_by_the_predicted_amount(model):
     np.testing.assert_allclose(res.h[-1, 1:], 0.0, atol=1e-9)
 
 
-def test_compare_quick(tmp_path, monkeypatch):
-    """compare --quick: the tables, and per scenario a trajectory figure (issue 16 item 4) drawn
-    from the runs of the table (each controller's line ends where its run ended), written as
-    a PNG that loads and is not blank, listed in compare.md and compare.json."""
+def test_compare_quick(compare_quick):
+    """compare --quick (the suite's one run, conftest.compare_quick): the tables, and per scenario
+    a trajectory figure (issue 16 item 4) drawn from the runs of the table (each controller's
+    line ends where its run ended), written as a PNG that loads and is not blank, listed in
+    compare.md and compare.json."""
     import json
 
     import matplotlib.image as mpimg
@@ -196,15 +197,8 @@ def test_compare_quick(tmp_path, monkeypatch):
     from hierlin.studies import compare as cmp
     from test_plots import _legend_clear_of_axes
 
-    figures = {}
-    real_save = cmp.save_figure_atomic
-
-    def spy(path, fig, **kw):
-        figures[Path(path).name] = fig
-        return real_save(path, fig, **kw)
-
-    monkeypatch.setattr(cmp, "save_figure_atomic", spy)
-    s = cmp.compare(tmp_path, quick=True)
+    tmp_path, _, figures = compare_quick
+    s = json.loads((tmp_path / "compare.json").read_text())
     scenarios = cmp.SCENARIOS(quick=True)
     pngs = [scen.figure for scen in scenarios]
     assert pngs == ["trajectories_saddle_T7.png", "trajectories_step_2m.png", "trajectories_saddle_T6.2_offset.png"]
