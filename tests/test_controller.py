@@ -3,6 +3,7 @@ import pytest
 
 import hierlin as hl
 from conftest import random_states
+from tolerances import FEW_OPS, LAW_ROUNDOFF, roundoff
 
 
 def test_xi0_matches_eqs_19_to_22(ctrl7):
@@ -14,8 +15,9 @@ def test_xi0_matches_eqs_19_to_22(ctrl7):
     np.testing.assert_allclose(d.xi[3], [0, 0], atol=0.05)
     # and the closed forms behind them: h2'' = -x_d'' = 3 w^2, h2'''' = -3 w^4, h3' = -3 w, ...
     w = 2 * np.pi / 7
-    np.testing.assert_allclose(d.xi[1][[0, 2, 4]], [-3, 3 * w**2, -3 * w**4], rtol=1e-12)
-    np.testing.assert_allclose(d.xi[2][[1, 3, 5]], [-3 * w, 3 * w**3, -3 * w**5], rtol=1e-12)
+    # tol: at rest (p = -e3, v = omega = 0) the state's terms are exact zeros; left: the jet r w^k cos, FEW_OPS
+    np.testing.assert_allclose(d.xi[1][[0, 2, 4]], [-3, 3 * w**2, -3 * w**4], rtol=FEW_OPS)
+    np.testing.assert_allclose(d.xi[2][[1, 3, 5]], [-3 * w, 3 * w**3, -3 * w**5], rtol=FEW_OPS)  # tol: as above
 
 
 def test_hover_reference_at_rest(model):
@@ -24,9 +26,11 @@ def test_hover_reference_at_rest(model):
     x = hl.hover_state(pos)
     d = ctrl.diagnostics(3.0, x)
     P = model.params
-    assert d.u[0] == pytest.approx(P.m_total * P.g, rel=1e-13)
-    np.testing.assert_allclose(d.u[1:], 0, atol=1e-12)
-    assert d.beta1 == pytest.approx(1 / P.m_total, rel=1e-13)
+    # tol: u1 = g / beta1 with beta1 = p3 (p, R e3) / m = 1 / m, a few operations: FEW_OPS
+    assert d.u[0] == pytest.approx(P.m_total * P.g, rel=FEW_OPS)
+    # tol: at hover each torque term has an exact zero factor (p1 = p2 = 0, omega = Omega = 0, xi = 0): FEW_OPS
+    np.testing.assert_allclose(d.u[1:], 0, atol=FEW_OPS)
+    assert d.beta1 == pytest.approx(1 / P.m_total, rel=FEW_OPS)  # tol: one division, FEW_OPS
     assert d.det_beta2 > 0
 
 
@@ -49,8 +53,10 @@ def test_thrust_by_hand(ctrl7, model):
         beta1 = p[2] * (p @ R[:, 2]) / P.m_total
         u1 = (v1 + ref[2, 2] - Lf0) / beta1
         u = ctrl7(t, x)
+        # tol: u1 by the kernel and by ~40 ops here: roundoff(200, condition=10) = 3e-13 (1e-11 kept, looser)
         assert u[0] == pytest.approx(u1, rel=1e-11)
         a_Lz = model.dynamics(x, u)[12]
+        # tol: u1's 3e-13 relative times a_L's scale g, + the dynamics' roundoff(100, scale=10): 4e-12 (kept, looser)
         assert a_Lz == pytest.approx(v1 + ref[2, 2], rel=1e-10, abs=1e-10)
 
 
@@ -60,11 +66,12 @@ def test_batched_equals_looped(ctrl7):
     t = rng.uniform(0, 10, 64)
     U = ctrl7(t, X)
     looped = np.array([ctrl7(ti, xi) for ti, xi in zip(t, X)])
-    np.testing.assert_allclose(U, looped, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(U, looped, rtol=LAW_ROUNDOFF, atol=LAW_ROUNDOFF)
     D = ctrl7.diagnostics(t, X)
-    np.testing.assert_allclose(D.det_beta2, [ctrl7.diagnostics(ti, xi).det_beta2 for ti, xi in zip(t, X)], rtol=1e-11)
+    np.testing.assert_allclose(D.det_beta2, [ctrl7.diagnostics(ti, xi).det_beta2 for ti, xi in zip(t, X)],
+                               rtol=LAW_ROUNDOFF)
     # a scalar t for a whole batch
-    np.testing.assert_allclose(ctrl7(1.5, X), [ctrl7(1.5, xi) for xi in X], rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(ctrl7(1.5, X), [ctrl7(1.5, xi) for xi in X], rtol=LAW_ROUNDOFF, atol=LAW_ROUNDOFF)
 
 
 def test_inputs_not_modified(ctrl7):
@@ -86,7 +93,8 @@ def test_gains_are_copies(ctrl7):
 def test_yaw_error_is_wrapped(model):
     ctrl = hl.HierarchicalController(model, hl.Hover(yaw=np.pi - 0.1))
     x = hl.hover_state([0, 0, 0], yaw=-np.pi + 0.1)  # 0.2 rad away through +-pi
-    assert ctrl.diagnostics(0.0, x).xi[3][0] == pytest.approx(0.2, abs=1e-12)
+    # tol: atan2, a difference and a 2 pi wrap of values ~6: roundoff(10, scale=2 * pi) = 4e-14 <= FEW_OPS
+    assert ctrl.diagnostics(0.0, x).xi[3][0] == pytest.approx(0.2, abs=FEW_OPS)
 
 
 def test_singular_state_raises(ctrl7):
@@ -132,12 +140,15 @@ def test_saddle_derivatives_closed_form():
     t = np.array([0.3, 1.7])
     D = ref.derivatives(t, 6)
     w = 2 * np.pi / 6
-    np.testing.assert_allclose(D[:, 6, 0], -3 * w**6 * np.cos(w * t), rtol=1e-12)
-    np.testing.assert_allclose(D[:, 5, 1], 3 * w**5 * np.cos(w * t), rtol=1e-12)
-    np.testing.assert_allclose(D[:, 2, 2], -2 * (2 * w) ** 2 * np.cos(2 * w * t), rtol=1e-12)
-    np.testing.assert_allclose(D[:, 0, 2], 2 * np.cos(2 * w * t) + 2, rtol=1e-12)
+    # tol: a few ops; cos at theta = wt + k pi/2 <= 11.2 with cos = -0.21: condition |theta tan| = 53
+    tol = roundoff(10, condition=60)  # 4e-13
+    np.testing.assert_allclose(D[:, 6, 0], -3 * w**6 * np.cos(w * t), rtol=tol)
+    np.testing.assert_allclose(D[:, 5, 1], 3 * w**5 * np.cos(w * t), rtol=tol)
+    np.testing.assert_allclose(D[:, 2, 2], -2 * (2 * w) ** 2 * np.cos(2 * w * t), rtol=tol)
+    np.testing.assert_allclose(D[:, 0, 2], 2 * np.cos(2 * w * t) + 2, rtol=tol)
     assert np.all(D[..., 3] == 0)
-    # finite differences of a lower derivative (central, h = 1e-5: error ~ h^2 |x'''| ~ 1e-9)
+    # finite differences of a lower derivative (central, h = 1e-5)
     h = 1e-5
     fd = (ref.derivatives(t + h, 5)[:, 5] - ref.derivatives(t - h, 5)[:, 5]) / (2 * h)
+    # tol: h^2/6 max|z^(8)| = 1.7e-11 * 2 (2w)^8 = 1.2e-8, + eps |z^(5)| / h = 1.8e-9 (measured 1.5e-8)
     np.testing.assert_allclose(fd, D[:, 6], atol=1e-7)
