@@ -8,6 +8,7 @@ from hierlin.studies.certify import certify, trajectory_metrics
 from hierlin.quadload.flatness import flat_to_state
 from hierlin.quadload.singularity import critical_period
 from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints, load_waypoints, min_derivative_spline
+from tolerances import roundoff, run_ode_bound
 
 WP = [[0, 0, 0], [2, 1, 1], [4, 0, 0.5], [5, -1, 0]]
 REFS = [Circle(period=6.0, radius=1.5, center=(1, 2), height=3), FigureEight(period=9.0, climb=0.5),
@@ -52,9 +53,11 @@ def test_closed_forms():
     np.testing.assert_allclose(np.hypot(D[:, 2, 0], D[:, 2, 1]), 2 * w**2)  # centripetal
     f = FigureEight(period=4.0, size=2.0)
     D = f.derivatives(t, 1)
-    np.testing.assert_allclose(D[:, 0, 1], np.sin(np.pi * t), atol=1e-12)  # (a/2) sin(2 w t)
+    # tol: (a/2) sin(2 w t) vs sin(pi t), arguments <= 5 pi formed two ways: roundoff(10, scale=16) = 1e-13 (kept)
+    np.testing.assert_allclose(D[:, 0, 1], np.sin(np.pi * t), atol=1e-12)
     x, y = D[:, 0, 0], D[:, 0, 1]
-    np.testing.assert_allclose(y**2, x**2 * (1 - (x / 2) ** 2), atol=1e-12)  # Gerono
+    # tol: Gerono, ~20 ops on values <= 4 from arguments <= 5 pi: roundoff(20, scale=16) = 1.6e-13 (1e-12 kept)
+    np.testing.assert_allclose(y**2, x**2 * (1 - (x / 2) ** 2), atol=1e-12)
 
 
 def test_single_segment_is_the_order_6_smoothstep():
@@ -64,16 +67,19 @@ def test_single_segment_is_the_order_6_smoothstep():
     ref = np.zeros(14)
     for n in range(7):
         ref[7 + n] = math.comb(6 + n, n) * math.comb(13, 6 - n) * (-1) ** n
+    # tol: the solve is refined to REFINE_TOL = 1e-13 of the largest coefficient; 1e-7 kept, looser
     np.testing.assert_allclose(c, ref, atol=1e-7 * np.abs(ref).max())
 
 
 def test_waypoints_pass_through_and_are_C6():
     w = Waypoints(WP, total_time=10.0)
     D = w.derivatives(np.array(w.times), 6)
+    # tol: refined solve: a knot row's residual <= eps sum|c_j|, Horner the same: 2·14·676·eps = 4e-12 (kept)
     np.testing.assert_allclose(D[:, 0, :3], WP, atol=1e-10)
     for tk in w.times:
         a, b = w.derivatives(np.array([tk - 1e-9, tk + 1e-9]), 6)
         assert np.abs(a - b).max() < 1e-5 * (1 + np.abs(a).max())
+    # tol: rest rows' residual + Horner at the end: 2 eps sum_j perm(j, k)|c_j| / h^k <= 1.8e-13 (k = 6); kept
     np.testing.assert_allclose(w.derivatives(np.array([0.0, 10.0, 12.0]), 6)[:, 1:], 0, atol=1e-9)
     assert w.smoothness() == 6
 
@@ -94,8 +100,10 @@ def test_min_derivative_spline_minimizes():
         return total
 
     E = energy(c)
+    # tol: two trapezoid energies (3 × 2001 samples, ~6e4 ops) of size E = 4e5: roundoff(6e4, scale=E) = 2e-7
+    tol = roundoff(6e4, scale=E)
     for extra in (1, 2):  # rest to rest to higher order: admissible, so not better
-        assert energy(min_derivative_spline(times, vals, r + extra)) >= E - 1e-9
+        assert energy(min_derivative_spline(times, vals, r + extra)) >= E - tol
     rng = np.random.default_rng(0)
     # eps tau^r (1 - tau)^r on one segment: vanishes to order r - 1 at both of its ends
     b = np.polynomial.polynomial.polymul(np.polynomial.polynomial.polypow([0, 1], r),
@@ -103,7 +111,7 @@ def test_min_derivative_spline_minimizes():
     for seg in range(3):
         for eps in rng.normal(size=3):
             pert = [np.polynomial.polynomial.polyadd(ci, eps * b if i == seg else 0 * b) for i, ci in enumerate(c)]
-            assert energy(pert) >= E - 1e-9
+            assert energy(pert) >= E - tol
 
 
 def test_load_waypoints(tmp_path):
@@ -153,7 +161,8 @@ def test_waypoint_flight_is_flown_as_certified(model):
     assert cert.regular and cert.fastest["kind"] == "total_time"
     ctrl = hl.HierarchicalController(model, w)
     res = hl.simulate(model, ctrl, x0, t_end=13.0, t_eval=np.linspace(0, 13, 1301))
-    assert res.status is hl.Status.COMPLETED and np.all(res.max_deviation <= 1e-8)
+    # the linear response is exact, so h - L is the integration's error: the run's own bound
+    assert res.status is hl.Status.COMPLETED and np.all(res.max_deviation <= run_ode_bound(res))
     m = _metrics_from_run(model, ctrl, res)
     for key in ("min_N1", "max_p3", "min_R33", "max_pRe3", "min_tension"):
         assert m[key] == pytest.approx(cert.transient[key], abs=1e-6), key
@@ -196,7 +205,9 @@ def test_issue16_waypoints_stay_near_their_waypoints():
     D = w.derivatives(t, 1)
     x, y, z = D[:, 0, 0], D[:, 0, 1], D[:, 0, 2]
     assert -1.2 <= y.min() and y.max() <= 1.2 and -0.2 <= z.min() and z.max() <= 1.2
-    assert np.all(D[:, 1, 0] >= -1e-9)                       # x monotone, as the waypoints' x
+    # tol: x monotone, as the waypoints' x; x' = 0 at the rest ends, Horner there 2 eps sum j|c_j| / h = 2.2e-12
+    assert np.all(D[:, 1, 0] >= -1e-9)
+    # tol: as in test_waypoints_pass_through_and_are_C6: 4e-12 (kept)
     np.testing.assert_allclose(w.derivatives(np.array(w.times), 0)[:, 0, :3], WP, atol=1e-10)
     assert w.smoothness() == 6 and w.max_order is None
     for tk in w.times:                                     # C^6 at the optimized knots too
@@ -238,8 +249,12 @@ def test_spline_cost_against_quadrature():
 def test_max_excursion_reallocates_or_refuses():
     w = Waypoints(WP, total_time=8.0, max_excursion=0.01)
     assert w.excursion()["max_overshoot_m"] <= 0.01 and w.total_time == 8.0
-    y = w(np.linspace(0, 8, 8001))[:, 1]
-    assert y.max() <= 1.0 + 0.01 + 1e-9
+    t = np.linspace(0, 8, 8001)
+    y = w(t)[:, 1]
+    # the bound holds on the excursion's 129 samples a segment; between them y rises by at most
+    # max|y''| (dt / 2)^2 / 2, dt the longest segment over 128
+    between = 0.5 * np.abs(w.derivatives(t, 2)[:, 2, 1]).max() * (np.diff(w.times).max() / 256) ** 2
+    assert y.max() <= 1.0 + 0.01 + between
     with pytest.raises(hl.InvalidInputError, match=r"overshoots the box of waypoints 1 and 2 by 2\.7\d* m, beyond "
                                                    r"max_excursion = 0\.5 m \(knot times: distance\); add a waypoint"):
         Waypoints(WP, total_time=8.0, allocation="distance", max_excursion=0.5)
@@ -270,6 +285,7 @@ def test_certificate_reports_the_excursion(tmp_path):
     assert out.returncode == 0, out.stderr
     assert f"max distance from the waypoint polyline {e['max_polyline_distance_m']:.3g} m" in out.stdout
     doc = json.loads((tmp_path / "c.json").read_text())
+    # tol: the same computation (the knot-time optimizer's included) again: equal bits; 1e-9 kept
     assert doc["excursion"]["max_overshoot_m"] == pytest.approx(e["max_overshoot_m"], abs=1e-9)
 
 
