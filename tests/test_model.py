@@ -4,6 +4,7 @@ from hypothesis import given, settings, strategies as st
 
 import hierlin as hl
 from conftest import random_states
+from tolerances import roundoff
 
 
 def hat(w):
@@ -46,14 +47,16 @@ def test_dynamics_agree_with_newton_euler(model):
     rng = np.random.default_rng(1)
     X = random_states(rng, 50)
     U = np.column_stack([rng.uniform(1, 5, 50), 0.01 * rng.normal(size=(50, 3))])
+    # tol: a 7x7 solve (cond 21) and ~60 ops against the model's ~150: roundoff(450, condition=21) = 1e-12
+    tol = roundoff(450, condition=21)
     for x, u in zip(X, U):
         xdot_ref, T_ref = newton_euler(x, u, model.params)
-        np.testing.assert_allclose(model.dynamics(x, u), xdot_ref, rtol=1e-12, atol=1e-12)
-        assert abs(model.tension(x, u) - T_ref) < 1e-12
+        np.testing.assert_allclose(model.dynamics(x, u), xdot_ref, rtol=tol, atol=tol)
+        assert abs(model.tension(x, u) - T_ref) < tol * max(1.0, abs(T_ref))
 
 
 def test_rotation_kinematics_rdot_equals_r_hat_omega(model):
-    # dR/dt along q' (central difference, step 1e-6: error ~1e-12) equals R hat(Omega) (eq. 5).
+    # dR/dt along q' (central difference, step 1e-6) equals R hat(Omega) (eq. 5).
     rng = np.random.default_rng(2)
     for x in random_states(rng, 20):
         q = x[0:4]
@@ -62,13 +65,16 @@ def test_rotation_kinematics_rdot_equals_r_hat_omega(model):
         Rp = np.array(hl.quat_to_rot(*(q + eps * qdot)))
         Rm = np.array(hl.quat_to_rot(*(q - eps * qdot)))
         R = np.array(hl.quat_to_rot(*q))
+        # tol: R's ~10 ops rounded over the step: roundoff(10) / 1e-6 = 7e-9; truncation step^2 |R'''| / 6 ~ 1e-13
         np.testing.assert_allclose((Rp - Rm) / (2 * eps), R @ hat(x[4:7]), atol=1e-8)
 
 
 def test_hover_is_an_equilibrium(model):
     x = hl.hover_state([1.0, -2.0, 3.0], yaw=0.7)
     u = [model.params.m_total * model.params.g, 0, 0, 0]
+    # tol: all else exact zeros (q1 = q2 = 0: R e3 = e3 exactly); (1/m)(m g) - g, 3 roundings: 3 eps g = 6.5e-15
     assert np.abs(model.dynamics(x, u)).max() < 1e-14
+    # tol: m_L (m g) / m, 3 roundings: 3 eps = 6.7e-16 relative
     assert model.tension(x, u) == pytest.approx(model.params.m_L * model.params.g, rel=1e-14)
 
 
@@ -78,6 +84,7 @@ def test_batched_equals_looped(model):
     U = rng.normal(size=(30, 4)) + [3, 0, 0, 0]
     batched = model.dynamics(X, U)
     looped = np.array([model.dynamics(x, u) for x, u in zip(X, U)])
+    # tol: the same +, *, / in the same order on floats and on arrays, each correctly rounded: equal bits
     np.testing.assert_allclose(batched, looped, rtol=1e-14, atol=1e-14)
 
 
@@ -88,10 +95,12 @@ def test_constraints_preserved_to_first_order(seed, f, M):
     x = random_states(np.random.default_rng(seed), 1, spread=1.0)[0]
     xd = model.dynamics(x, [f, *M])
     scale = 1 + np.abs(xd).max()
-    assert abs(x[0:4] @ xd[0:4]) < 1e-13 * scale            # q . q' = 0
-    assert abs(x[13:16] @ xd[13:16]) < 1e-13 * scale        # p . p' = 0
+    # tol: ~20 ops of terms up to |omega|^2 and |xd|: roundoff(20, condition=10) = 1e-13 of the scale
+    tol = roundoff(20, condition=10) * scale
+    assert abs(x[0:4] @ xd[0:4]) < tol            # q . q' = 0
+    assert abs(x[13:16] @ xd[13:16]) < tol        # p . p' = 0
     # d/dt (p, omega) = p' . omega + p . omega' = 0
-    assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) < 1e-13 * scale
+    assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) < tol
 
 
 def test_inputs_are_not_modified(model):
