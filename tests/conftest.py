@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import hierlin as hl
+from tolerances import LAW_CONDITION, LAW_ROUNDOFF, loop_roundoff
 
 #: One of every shipped reference kind (each C form), for the tests that fly them all.
 SHIPPED_REFERENCES = {
@@ -69,17 +70,27 @@ def tilted(q, p):
     return x
 
 
-def assert_same_run(a, b, tol=1e-12):
+def assert_same_run(a, b, tol=None):
     """Two held runs' tuples (T, X, U, status, message, t_stop, n_steps, n_rhs, substep) agree:
-    the same status, message, stop, counts and instants, states and inputs to ``tol`` relative."""
+    the same status, message, stop, counts and instants, states to ``tol`` relative to
+    max(1, max|X|) and inputs to it relative to max(1, max|U|). Without ``tol``, the bound of
+    two runs that perform the same operations (tolerances.loop_roundoff, from the run's own
+    periods and right-hand sides) on the states, and on the inputs the law's sensitivity to the
+    state (LAW_CONDITION) times it plus the law's own rounding (LAW_ROUNDOFF)."""
     Ta, Xa, Ua, *rest_a = a
     Tb, Xb, Ub, *rest_b = b
     assert rest_a[0] is rest_b[0], (rest_a[1], rest_b[1])
     assert rest_a == rest_b  # status, message, t_stop, n_steps, n_rhs, substep
     np.testing.assert_array_equal(Ta, Tb)
     assert Xa.shape == Xb.shape and Ua.shape == Ub.shape
-    assert np.abs(Xa - Xb).max() <= tol * max(1.0, float(np.abs(Xa).max()))
-    assert np.abs(Ua - Ub).max() <= tol * max(1.0, float(np.abs(Ua).max()))
+    x_scale, u_scale = max(1.0, float(np.abs(Xa).max())), max(1.0, float(np.abs(Ua).max()))
+    if tol is None:
+        bound_x = loop_roundoff(max(int(rest_a[3]), 1), max(int(rest_a[4]), 1), scale=x_scale)
+        bound_u = LAW_CONDITION * bound_x + LAW_ROUNDOFF * u_scale
+    else:
+        bound_x, bound_u = tol * x_scale, tol * u_scale
+    assert np.abs(Xa - Xb).max() <= bound_x
+    assert np.abs(Ua - Ub).max() <= bound_u
 
 
 def pytest_configure(config):

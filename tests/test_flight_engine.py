@@ -1,9 +1,11 @@
 """The compiled sample-and-hold flight (hierlin.sim.flight) against its reference, the Python
 loop (hierlin.sim.sampled.run_sampled), run after run with the same seeds: the same status,
 message, stop time, number of periods and right-hand sides, the same instants, and the states
-and applied inputs equal to 1e-12 of the state's scale (the C performs the Python floats'
-operations in their order; the measured differences are 0 for the hierarchical law and ~1e-16
-for SampledDataController, whose Simpson average NumPy sums with BLAS). Short flights."""
+and applied inputs equal to rounding: the C performs the Python floats' operations in their
+order, so the two differ by rounding only (SIMD, FMA, BLAS sums), bounded by
+tolerances.loop_roundoff from each run's periods and right-hand sides (conftest.assert_same_run;
+measured: 0 for the hierarchical law, ~1e-16 for SampledDataController, whose Simpson average
+NumPy sums with BLAS). Short flights."""
 
 import warnings
 
@@ -21,6 +23,7 @@ from hierlin.sim.flight import held_compiled_unavailable, plan_flight, run_held_
 from hierlin.sim.sampled import run_sampled
 from hierlin.vehicles.system import SystemPlant
 from conftest import assert_same_run
+from tolerances import FEW_OPS, LAW_ROUNDOFF, roundoff
 
 MODEL = hl.QuadLoad()
 KW = dict(norm_tol=1e-6, singular_margin=1e-6)
@@ -138,6 +141,7 @@ def test_slack_cable_from_a_gust():
 
 
 def test_norm_drift(saddle):
+    # tol: not a bound: norm_tol, a setting below the RK4 loop's drift, so that the run ends with NORM_DRIFT
     a, _ = both(MODEL, saddle, hl.paper_initial_state(), 1.0, SampleAndHold(100.0), norm_tol=1e-15)
     assert a[3] is hl.Status.NORM_DRIFT and 0 < a[5] < 1.0
 
@@ -250,13 +254,17 @@ def test_batch_flights_are_the_single_flights_bit_for_bit(saddle6, sampled):
         np.testing.assert_array_equal(res.x_final[i], X[-1])
         # the metrics from their definitions, on the single flight
         e = np.linalg.norm(X[:, 7:10] - ctrl.reference(T)[:, :3], axis=1)
-        assert abs(res.max_error[i] - e.max()) <= 1e-12 * e.max()
-        assert abs(res.rms_error[i] - np.sqrt(np.mean(e ** 2))) <= 1e-12 * e.max()
+        # the same X (bit for bit, above); the C's norm and the reference's jets vs NumPy's: FEW_OPS of the
+        # error's scale, and for the rms its 3 operations per sample summed: roundoff(3 n)
+        assert abs(res.max_error[i] - e.max()) <= FEW_OPS * e.max()
+        assert abs(res.rms_error[i] - np.sqrt(np.mean(e ** 2))) <= (FEW_OPS + roundoff(3 * len(e))) * e.max()
         assert res.peak_thrust[i] == U[:, 0].max()
         F = [conds[i].disturbance.forces(float(t)) for t in T]
         tension = hl.QuadLoad(params[i]).monitor_values(T, X, U[np.maximum(np.arange(len(T)) - 1, 0)],
                                                         forces=(np.array([a for a, _ in F]), np.array([b for _, b in F])))
-        assert abs(res.min_tension[i] - tension.min()) <= 1e-12
+        # the tension's ~50 operations (R e3, p', the forces), condition 10 (m_B l |p'|^2 - f (p, R e3) cancels)
+        tension_tol = roundoff(50, condition=10, scale=max(1.0, np.abs(tension).max()))
+        assert abs(res.min_tension[i] - tension.min()) <= tension_tol
 
 
 def test_batch_shared_conditions_and_seeds(saddle):
@@ -313,7 +321,8 @@ def test_batch_refuses_what_the_flight_cannot_fly():
 def test_the_monitors_computed_in_c_are_the_watchs(saddle, sampled):
     """The C loop computes the Watch's monitors at every instant (the determinants, R(3,3),
     N1, f / (m g), the yaw coordinate, the tension with the forces); the Python Watch, one state
-    at a time as the Python loop asks it, is the reference: equal to 1e-12 relative."""
+    at a time as the Python loop asks it, is the reference: equal to LAW_ROUNDOFF relative (the
+    monitors are the law's products and quotients, the C's and NumPy's rounding)."""
     ctrl = SampledDataController(saddle, 100.0) if sampled else saddle
     plant = hl.QuadLoad(ODD)
     s = CONDITIONS["everything"]
@@ -328,4 +337,4 @@ def test_the_monitors_computed_in_c_are_the_watchs(saddle, sampled):
     for k in range(n + 1):
         d = ctrl.evaluate_fast(T[k], X[k]) if watch.controller_specs else None
         want = watch.values(T[k], X[k], U[max(k - 1, 0)], d)
-        np.testing.assert_allclose(G[k], want, rtol=1e-12, atol=0)  # each monitor to its own scale
+        np.testing.assert_allclose(G[k], want, rtol=LAW_ROUNDOFF, atol=0)  # each monitor to its own scale

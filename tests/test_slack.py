@@ -9,9 +9,55 @@ import hierlin as hl
 from hierlin.quadload.slack import SlackCableQuadLoad
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.sampled import run_sampled
-from hierlin.sim.slack import SlackFallback, simulate_slack
+from hierlin.sim.slack import EVENT_XTOL, SlackFallback, simulate_slack
+from tolerances import EPS, FEW_OPS, loop_roundoff, rk4_bound, roundoff, run_roundoff
 
 P = hl.QuadLoadParams()
+
+#: The impulse's arithmetic: the unit direction (3 differences, a dot product, a root, 3
+#: quotients), the speed along it (8), the impulse and the two velocity updates (15), the
+#: momenta (9) and the kinetic energies (14): about 60 operations.
+IMPULSE_OPS = 60
+
+
+def _impulse_tols(speed_B, speed_L, j, w):
+    """(momentum, energy, speed) bounds of an impulse j (N s) at a relative speed w along the
+    cable between bodies at speeds up to speed_B, speed_L: roundoff(IMPULSE_OPS) of the size of
+    the terms that cancel: the bodies' momenta and 2 j (kg m/s), the kinetic energies and j
+    times the speeds (J), the relative speed and the change (1 + e) w <= 2 w (m/s)."""
+    tol = roundoff(IMPULSE_OPS)
+    return (tol * (P.m_B * speed_B + P.m_L * speed_L + 2 * j),
+            tol * (0.5 * P.m_B * speed_B ** 2 + 0.5 * P.m_L * speed_L ** 2 + j * (speed_B + speed_L)),
+            tol * (speed_B + speed_L + 2 * w))
+
+
+def _state_impulse_tols(y, j, w, m_L=P.m_L):
+    return _impulse_tols(float(np.linalg.norm(y[10:13])), float(np.linalg.norm(y[16:19])), j, w)
+
+
+def _run_impulse_tols(r, tr):
+    """:func:`_impulse_tols` of a transition of the run r, at the run's largest speeds."""
+    return _impulse_tols(float(np.linalg.norm(r.y[:, 10:13], axis=1).max()),
+                         float(np.linalg.norm(r.y[:, 16:19], axis=1).max()), tr.impulse, tr.v_along)
+
+
+def _substeps(r):
+    """The RK4 substeps of a slack-loop run r."""
+    return int(round(r.t[-1] / r.settings["substep"]))
+
+
+def _substep_roundoff(r):
+    """The rounding of a slack-loop run where RK4 is exact (a ballistic phase, a free fall:
+    quadratics in t): ~10 operations per entry and substep (the stages' x + c h k and the
+    combination x + h/6 (k1 + 2 k2 + 2 k3 + k4)) over its substeps, entries up to max|y|."""
+    return roundoff(10 * _substeps(r), scale=float(np.abs(r.y).max()))
+
+
+def _slack_roundoff(r):
+    """tolerances.loop_roundoff of a slack-loop run (the held loop's operations): the law once
+    a period, four right-hand sides per substep."""
+    n = max(len(r.t) - 1, 1)
+    return loop_roundoff(n, 4 * _substeps(r), scale=max(1.0, float(np.abs(r.x).max())))
 
 
 class Constant:
@@ -58,19 +104,20 @@ def test_impulse_conserves_momentum_and_loses_the_predicted_energy(e):
         w = plant.separation_rate(y)
         after, tr = plant.snap(y, 0.0)
         P0, P1 = plant.momentum(y), plant.momentum(after)
-        assert np.linalg.norm(P1 - P0) <= 1e-12 * np.linalg.norm(P0)
-        assert tr.momentum_error() <= 1e-12
+        tol_P, tol_E, tol_w = _state_impulse_tols(y, tr.impulse, w)
+        assert np.linalg.norm(P1 - P0) <= tol_P
+        assert tr.momentum_error() <= tol_P / np.linalg.norm(P0)
         mu = P.m_B * P.m_L / (P.m_B + P.m_L)
         predicted = 0.5 * mu * (1 - e * e) * w * w
-        assert tr.energy_predicted == pytest.approx(predicted, rel=1e-14)
+        # tol: w two ways ((v, d) / |d| and (v, d / |d|)), squared: FEW_OPS relative
+        assert tr.energy_predicted == pytest.approx(predicted, rel=FEW_OPS)
         lost = plant.kinetic_energy(y) - plant.kinetic_energy(after)
-        scale = plant.kinetic_energy(y)
-        assert abs(lost - predicted) <= 1e-12 * scale
-        assert abs(tr.energy_lost - predicted) <= 1e-12 * scale
+        assert abs(lost - predicted) <= tol_E
+        assert abs(tr.energy_lost - predicted) <= tol_E
         if e == 1.0:
-            assert abs(lost) <= 1e-12 * scale
+            assert abs(lost) <= tol_E
         # after it the bodies separate at -e w along the cable; nothing else changed
-        assert plant.separation_rate(after) == pytest.approx(-e * w, abs=1e-12 * (1 + w))
+        assert plant.separation_rate(after) == pytest.approx(-e * w, abs=tol_w)
         np.testing.assert_array_equal(after[0:10], y[0:10])
         np.testing.assert_array_equal(after[13:16], y[13:16])
         assert tr.kind == ("taut" if e == 0 else "bounce")
@@ -82,11 +129,13 @@ def test_impulse_invariants_hold_for_any_state_mass_and_restitution(seed, e, m_L
     plant = SlackCableQuadLoad(hl.QuadLoadParams(m_L=m_L), restitution=e, capture_speed=0.0)
     y = _random_separating(np.random.default_rng(seed), plant)
     after, tr = plant.snap(y)
-    scale = plant.kinetic_energy(y)
-    assert tr.momentum_error() <= 1e-12
-    assert abs(tr.energy_lost - tr.energy_predicted) <= 1e-12 * scale
-    assert tr.energy_lost >= -1e-12 * scale  # an impulse between the bodies never adds energy
-    assert plant.separation_rate(after) == pytest.approx(-e * tr.v_along, abs=1e-12 * (1 + tr.v_along))
+    speeds = float(np.linalg.norm(y[10:13])), float(np.linalg.norm(y[16:19]))
+    tol_P, tol_E, tol_w = _impulse_tols(speeds[0] * P.m_B / plant.params.m_B, speeds[1] * m_L / P.m_L,
+                                        tr.impulse, tr.v_along)  # the momenta at this m_L
+    assert tr.momentum_error() <= tol_P / np.linalg.norm(plant.momentum(y))
+    assert abs(tr.energy_lost - tr.energy_predicted) <= tol_E
+    assert tr.energy_lost >= -tol_E  # an impulse between the bodies never adds energy
+    assert plant.separation_rate(after) == pytest.approx(-e * tr.v_along, abs=tol_w)
 
 
 def test_snap_refuses_approaching_bodies():
@@ -108,9 +157,10 @@ def test_conversions_round_trip():
         w = rng.normal(size=3)
         x[4:7], x[10:13], x[13:16], x[16:19] = rng.normal(size=3), rng.normal(size=3), p, w - (w @ p) * p
         y = plant.to_free(x)
-        assert plant.separation(y) == pytest.approx(0.0, abs=1e-15)
-        assert plant.separation_rate(y) == pytest.approx(0.0, abs=1e-14)
-        np.testing.assert_allclose(plant.to_taut(y), x, rtol=0, atol=1e-14)
+        scale = max(1.0, float(np.abs(x).max()))  # tol: each a few operations on entries up to scale: FEW_OPS
+        assert plant.separation(y) == pytest.approx(0.0, abs=FEW_OPS * scale)
+        assert plant.separation_rate(y) == pytest.approx(0.0, abs=FEW_OPS * scale)
+        np.testing.assert_allclose(plant.to_taut(y), x, rtol=0, atol=FEW_OPS * scale)
 
 
 # ---------------------------------------------------------------- the slack phase
@@ -129,11 +179,13 @@ def test_ballistic_phase_against_the_closed_form():
     Re3 = np.array(hl.quat_to_rot(*q))[:, 2]
     aB = f / P.m_B * Re3 - np.array([0, 0, P.g])
     aL = np.array([0, 0, -P.g])
-    np.testing.assert_allclose(r.y[:, 7:10], y0[7:10] + y0[10:13] * t + 0.5 * aB * t * t, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(r.y[:, 10:13], y0[10:13] + aB * t, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(r.y[:, 13:16], y0[13:16] + y0[16:19] * t + 0.5 * aL * t * t, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(r.y[:, 16:19], y0[16:19] + aL * t, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(r.y[:, 0:4], np.broadcast_to(q, (len(r.t), 4)), rtol=0, atol=1e-15)
+    tol = _substep_roundoff(r)
+    np.testing.assert_allclose(r.y[:, 7:10], y0[7:10] + y0[10:13] * t + 0.5 * aB * t * t, rtol=0, atol=tol)
+    np.testing.assert_allclose(r.y[:, 10:13], y0[10:13] + aB * t, rtol=0, atol=tol)
+    np.testing.assert_allclose(r.y[:, 13:16], y0[13:16] + y0[16:19] * t + 0.5 * aL * t * t, rtol=0, atol=tol)
+    np.testing.assert_allclose(r.y[:, 16:19], y0[16:19] + aL * t, rtol=0, atol=tol)
+    # Omega = 0, M = 0: q' = 0 exactly; only a normalization rounds (FEW_OPS)
+    np.testing.assert_allclose(r.y[:, 0:4], np.broadcast_to(q, (len(r.t), 4)), rtol=0, atol=FEW_OPS)
     assert (np.linalg.norm(r.y[:, 13:16] - r.y[:, 7:10], axis=1) < P.l).all()
 
 
@@ -153,14 +205,18 @@ def test_each_impulse_of_a_run_is_bookkept(e):
     snaps = [tr for tr in r.transitions if tr.kind in ("taut", "bounce")]
     assert snaps and snaps[0].kind == ("taut" if e == 0 else "bounce")
     assert snaps[0].t == pytest.approx(0.2157, abs=2e-4) and snaps[0].v_along > 3
+    tols = []
     for tr in snaps:
-        assert tr.momentum_error() <= 1e-12
-        assert abs(tr.energy_lost - tr.energy_predicted) <= 1e-12 * max(tr.energy_predicted, 0.5 * P.m_total * 4)
+        tol_P, tol_E, _ = _run_impulse_tols(r, tr)
+        tols.append(tol_P / np.linalg.norm(tr.momentum_before))
+        assert tr.momentum_error() <= tols[-1]
+        assert abs(tr.energy_lost - tr.energy_predicted) <= tol_E
         if tr.restitution == 1.0:
-            assert abs(tr.energy_lost) <= 1e-12
+            assert abs(tr.energy_lost) <= tol_E
     table = r.transition_table()
     assert list(table["kind"]) == [tr.kind for tr in r.transitions]
-    assert (table["momentum_error"] <= 1e-12).all()
+    assert (table["momentum_error"][table["kind"] != "slack"].to_numpy() <= tols).all()
+    assert (table["momentum_error"][table["kind"] == "slack"] == 0).all()
 
 
 def test_the_located_event_puts_the_load_at_cable_length():
@@ -168,11 +224,15 @@ def test_the_located_event_puts_the_load_at_cable_length():
     tr = r.transitions[0]
     # the same run with ten times finer substeps finds the same instant
     _, _, fine = _snap_episode(0.0, max_substep=1e-4)
-    assert fine.transitions[0].t == pytest.approx(tr.t, abs=1e-9)
-    # the distance never exceeds l, and stays at l once taut
+    # up to the snap RK4 is exact (the drone at rest, the load ballistic): Brent's xtol and rtol (the
+    # loop's) and the distance's rounding over the substeps, over the speed it closes at
+    event_tol = 2 * EVENT_XTOL * 1e-3 + 8 * EPS * tr.t + _substep_roundoff(r) / tr.v_along
+    assert fine.transitions[0].t == pytest.approx(tr.t, abs=event_tol)
+    # the distance never exceeds l, and stays at l once taut: |x_L - x_B| = l |p|, |p| = 1 to the rounding
+    # of the substeps (RK4's own change of |p| is (|omega| h)^6 / 144 a substep)
     d = np.linalg.norm(r.y[:, 13:16] - r.y[:, 7:10], axis=1)
-    assert d.max() <= P.l * (1 + 1e-12)
-    np.testing.assert_allclose(d[r.t > tr.t], P.l, rtol=1e-12)
+    assert d.max() <= P.l * (1 + roundoff(10 * _substeps(r)))
+    np.testing.assert_allclose(d[r.t > tr.t], P.l, rtol=roundoff(10 * _substeps(r)))
 
 
 def test_tension_reaching_zero_inside_a_substep_is_located():
@@ -188,7 +248,10 @@ def test_tension_reaching_zero_inside_a_substep_is_located():
         slack = [tr for tr in r.transitions if tr.kind == "slack"]
         assert slack and r.status is hl.Status.COMPLETED
         times.append(slack[0].t)
-    assert times[0] == pytest.approx(times[1], abs=1e-9)
+    # the fastest motion is the drone's rotation at w = 10 rad/s: q^(5) = (w / 2)^5 q, so RK4's error at
+    # h = 1 ms over 0.8 s, over the rate w / 2 at which q moves the instant (measured: 3.9e-12 s)
+    w = 10.0
+    assert times[0] == pytest.approx(times[1], abs=rk4_bound(1e-3, 0.8, (w / 2) ** 5) / (w / 2))
     assert (times[0] * 50) % 1 > 1e-3  # between control instants
     # the tension along the run before it stays positive and reaches zero there
     pre = r.t < times[1]
@@ -229,7 +292,8 @@ def test_a_drop_faster_than_g_is_flown_by_the_fallback_with_the_cable_taut():
     assert len(k) == 58 and r.t[k[0]] == pytest.approx(1.28) and r.t[k[-1]] == pytest.approx(1.565)
     for i in k:  # the fallback's thrust pulls the cable
         assert r.u[i, 0] == pytest.approx(0.5 * P.m_B * P.g)
-        assert plant.tension(r.x[i], r.u[i]) == pytest.approx(P.m_L * r.u[i, 0] / P.m_total, rel=1e-9)
+        # tol: the vertical descent keeps p = -R e3, omega = 0 exactly: a few operations, FEW_OPS relative
+        assert plant.tension(r.x[i], r.u[i]) == pytest.approx(P.m_L * r.u[i, 0] / P.m_total, rel=FEW_OPS)
     err = r.load_error(ref)
     assert err.max() > 0.5  # it did lose the reference
     assert err[r.t >= 7.0].max() < 0.02
@@ -249,8 +313,9 @@ def test_a_zero_tension_free_fall_stays_taut():
         r = simulate_slack(plant, cut, x0, 1.0, control_rate=200, fallback=cut, max_error=float("inf"))
         assert r.status is hl.Status.COMPLETED and r.transitions == () and r.taut.all() and r.fallback.all()
         z = v * r.t - 0.5 * P.g * r.t ** 2
-        np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(r.y[:, 9], z + P.l, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=_substep_roundoff(r))  # RK4 exact on the fall
+        np.testing.assert_allclose(r.y[:, 9], z + P.l, rtol=0, atol=_substep_roundoff(r))
+        # tol: not a bound: 1e-9 is TENSION_RTOL's value; approx's default rel 1e-6 over its two products
         assert r.settings["tension_tol"] == pytest.approx(1e-9 * P.m_L * P.g)
     # a swinging load in the same free fall keeps the cable taut by its centripetal pull (T > 0)
     x0 = hl.paper_initial_state()
@@ -268,7 +333,8 @@ def test_the_rounding_band_keeps_a_zero_tension_taut_and_a_push_goes_slack_once(
     x0 = hl.paper_initial_state()
     for f, slack in ((-3e-12, False), (-3e-8, True)):
         u = Constant([f, 0, 0, 0])
-        assert plant.tension(x0, u.u) == pytest.approx(P.m_L * f / P.m_total, rel=1e-9)
+        # tol: at eq. (18) p = -R e3 and omega = 0 exactly: T = m_L f / m_total in a few operations, FEW_OPS relative
+        assert plant.tension(x0, u.u) == pytest.approx(P.m_L * f / P.m_total, rel=FEW_OPS)
         r = simulate_slack(plant, u, x0, 0.5, control_rate=100, fallback=u, max_error=float("inf"))
         assert r.status is hl.Status.COMPLETED
         assert [tr.kind for tr in r.transitions] == (["slack"] if slack else [])
@@ -291,6 +357,9 @@ def test_a_tension_leaving_the_band_inside_a_substep_is_located():
         assert r.status is hl.Status.COMPLETED, r.message
         assert [tr.kind for tr in r.transitions] == ["slack"]
         times.append(r.transitions[0].t)
+    # tol: RK4 is exact on the free fall before the gust and its error over the 1.6e-5 s of gust before the
+    # crossing is ~(1.6e-5)^5 |x^(5)|: the tension's rounding, roundoff(50, scale=m_L g) = 1.5e-14 N, over its
+    # rate there (the force grows as 12.3 (t - t0)^2 N, m_L / m_total of it: 1.3e-4 N/s) is 1.2e-10 s; 1e-9 looser
     assert times[0] == pytest.approx(times[1], abs=1e-9)
     assert 0.0123 < times[0] < 0.014 and (times[0] * 1e3) % 1 > 1e-3  # after the gust begins, inside a substep
     assert not r.taut[r.t > times[0]].any()
@@ -320,10 +389,11 @@ def test_a_fast_climb_and_a_sudden_stop_goes_slack_once_and_snaps_taut():
     assert isinstance(r, hl.SlackResult) and r.status is hl.Status.COMPLETED, r.message
     assert [tr.kind for tr in r.transitions] == ["slack", "taut"]
     slack, snap = r.transitions
-    assert slack.t == pytest.approx(1.015, abs=1e-9)  # at a control instant, with the fallback's input
+    assert slack.t == pytest.approx(1.015, abs=FEW_OPS)  # at a control instant (k / rate), the fallback's input
     assert snap.t == pytest.approx(1.9058, abs=1e-3) and snap.v_along == pytest.approx(1.185, abs=0.01)
-    assert snap.momentum_error() <= 1e-12
-    assert abs(snap.energy_lost - snap.energy_predicted) <= 1e-12 * max(snap.energy_predicted, 1.0)
+    tol_P, tol_E, _ = _run_impulse_tols(r, snap)
+    assert snap.momentum_error() <= tol_P / np.linalg.norm(snap.momentum_before)
+    assert abs(snap.energy_lost - snap.energy_predicted) <= tol_E
     i = int(np.flatnonzero(np.isclose(r.t, slack.t))[0])
     assert r.fallback[i] and r.u[i, 0] > 1.0  # a positive thrust, applied
     x, u = r.x[i], r.u[i]
@@ -380,7 +450,7 @@ def test_bounces_decay_until_the_cable_is_captured():
     elastic = SlackCableQuadLoad(restitution=1.0)
     r1 = simulate_slack(elastic, hl.HierarchicalController(elastic, ref), y0, 3.0, control_rate=200, free_start=True)
     assert {tr.kind for tr in r1.transitions} == {"bounce"} and r1.fallback.all()
-    assert all(abs(tr.energy_lost) <= 1e-12 for tr in r1.transitions)
+    assert all(abs(tr.energy_lost) <= _run_impulse_tols(r1, tr)[1] for tr in r1.transitions)
 
 
 # ---------------------------------------------------------------- refusals
@@ -434,7 +504,10 @@ def test_against_a_mujoco_tendon_cable():
         assert err.max() <= w * tau
         # the same momentum: the tendon's pull is equal and opposite too
         dP = P.m_B * (Y[-1, 10:13] - r.y[-1, 10:13]) + P.m_L * (Y[-1, 16:19] - r.y[-1, 16:19])
-        assert np.linalg.norm(dP) < 1e-10
+        # the momentum's change is the weight's, exactly, in both (thrust m_B g on the drone); the rounding of
+        # MuJoCo's 10 steps a sample (~10 operations on each velocity) and of ours, on momenta up to m_total |v|
+        n_ops = 10 * (10 * (len(r.t) - 1) + 4 * _substeps(r))
+        assert np.linalg.norm(dP) < roundoff(n_ops, scale=P.m_total * np.abs(Y[:, 10:19]).max())
     assert errs[2e-3] / errs[5e-4] > 3  # linear in tau: the difference is the constraint's softness
 
 
@@ -482,7 +555,7 @@ def test_the_figure_shows_the_run():
     z_L = axes[0].get_lines()[0]
     np.testing.assert_array_equal(z_L.get_ydata(), r.y[:, 15])
     d = axes[1].get_lines()[0].get_ydata()
-    assert d[0] == pytest.approx(0.7) and d.max() <= P.l * (1 + 1e-12)
+    assert d[0] == pytest.approx(0.7) and d.max() <= P.l * (1 + roundoff(10 * _substeps(r)))  # l |p|, as above
     snap_marks = [ln for ln in axes[1].get_lines() if ln.get_label() == "snap"]
     assert len(snap_marks) == 1 and snap_marks[0].get_xdata()[0] == pytest.approx(r.transitions[0].t)
     assert len(axes[0].patches) == int(r.fallback[:-1].sum())  # the fallback's periods shaded
@@ -522,10 +595,13 @@ def test_the_plant_satisfies_the_plant_contract_and_is_quadload_when_taut():
     y = plant.to_free(x)
     f0 = float(P.m_B * P.l * (np.cross(x[16:19], x[13:16]) ** 2).sum() / (x[13:16] @ np.array(hl.quat_to_rot(*x[0:4]))[:, 2]))
     u0 = np.array([f0, 0.01, -0.02, 0.003])
-    assert abs(plant.tension(x, u0)) < 1e-15
+    # tol: the two terms m_L m_B l |p'|^2 / m_total that cancel, a few operations each: FEW_OPS of them
+    assert abs(plant.tension(x, u0)) <= FEW_OPS * P.m_L * P.m_B * P.l * abs(f0) / P.m_total
     xd, yd = plant.dynamics(x, u0), plant.free_dynamics(y, u0)
-    np.testing.assert_allclose(yd[16:19], xd[10:13], atol=1e-13)  # the load's acceleration: -g e3 both
-    np.testing.assert_allclose(yd[0:7], xd[0:7], atol=1e-15)
+    # tol: the load's acceleration: -g e3 both, the taut one after ~20 operations: roundoff(20, scale=g)
+    np.testing.assert_allclose(yd[16:19], xd[10:13], atol=roundoff(20, scale=P.g))
+    # tol: the same rigid body's ~20 operations, rates up to max|x'|: roundoff(20, scale=max|x'|)
+    np.testing.assert_allclose(yd[0:7], xd[0:7], atol=roundoff(20, scale=np.abs(xd[0:7]).max()))
 
 
 # ---------------------------------------------------------------- the flight conditions (issue 17 item 3)
@@ -561,7 +637,7 @@ def test_a_taut_run_under_every_condition_is_the_held_loops_bit_for_bit(aero):
     np.testing.assert_array_equal(r.x, X)
     np.testing.assert_array_equal(r.u, U)
     s = hl.simulate(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100, **c)  # whichever loop simulate picks
-    np.testing.assert_allclose(r.x, s.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r.x, s.x, rtol=0, atol=run_roundoff(s))  # the C flight's operations, rounded otherwise
     # hl.simulate routes the same conditions to simulate_slack (sampling= or the shorthand)
     for routed in (hl.simulate(SlackCableQuadLoad(), ctrl, x0, 2.0, control_rate=100, **c),
                    hl.simulate(SlackCableQuadLoad(), ctrl, x0, 2.0, sampling=SampleAndHold(control_rate=100, **c))):
@@ -580,13 +656,13 @@ def test_the_conditions_change_the_run_and_the_seed_reproduces_it():
             for name, v in _conditions(limits=ActuatorLimits(M_max=(1e-4, 1e-4, 1e-4))).items()}
     for name, r in runs.items():
         assert r.status is hl.Status.COMPLETED
-        assert np.abs(r.x[-1] - base.x[-1]).max() > 1e-9, name  # each condition acts on its own
+        assert np.abs(r.x[-1] - base.x[-1]).max() > _slack_roundoff(base), name  # each acts, above rounding
     again = simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100, noise=_conditions()["noise"])
     np.testing.assert_array_equal(again.x, runs["noise"].x)
     other = simulate_slack(SlackCableQuadLoad(), ctrl, x0, 1.0, control_rate=100,
                            noise=MeasurementNoise(position=1e-3, velocity=1e-3, attitude=1e-4, rate=1e-3, cable=1e-4,
                                                   cable_rate=1e-3, seed=4))
-    assert np.abs(other.x[-1] - runs["noise"].x[-1]).max() > 1e-9
+    assert np.abs(other.x[-1] - runs["noise"].x[-1]).max() > _slack_roundoff(base)
 
 
 class Recording(Constant):
@@ -624,12 +700,13 @@ def test_the_fallback_sees_the_delayed_noisy_measurement():
     for k, (t, y) in enumerate(rec.seen_y):
         truth = r.y[max(0, k - 3)]
         xm = plant.project(plant.to_taut(truth) + noise.std() * rng.normal(size=19))
-        np.testing.assert_allclose(y[13:16], xm[7:10], rtol=0, atol=1e-15)  # the load's position: noisy
+        tol = FEW_OPS * max(1.0, float(np.abs(y).max()))  # tol: a few operations on entries up to max|y|
+        np.testing.assert_allclose(y[13:16], xm[7:10], rtol=0, atol=tol)  # the load's position: noisy
         assert 1e-4 < np.linalg.norm(y[13:16] - truth[13:16]) < 0.1
         d, dt_ = y[13:16] - y[7:10], truth[13:16] - truth[7:10]
-        assert np.linalg.norm(d) == pytest.approx(np.linalg.norm(dt_), abs=1e-12)  # the distance exact
-        assert plant.separation_rate(y) == pytest.approx(plant.separation_rate(truth), abs=1e-12)  # its rate exact
-        np.testing.assert_allclose(d / np.linalg.norm(d), xm[13:16], rtol=0, atol=1e-12)  # the noisy direction
+        assert np.linalg.norm(d) == pytest.approx(np.linalg.norm(dt_), abs=tol)  # the distance exact
+        assert plant.separation_rate(y) == pytest.approx(plant.separation_rate(truth), abs=tol)  # its rate exact
+        np.testing.assert_allclose(d / np.linalg.norm(d), xm[13:16], rtol=0, atol=tol)  # the noisy direction
 
 
 def test_the_limits_bound_the_law_and_the_fallback():
@@ -668,8 +745,9 @@ def test_forces_act_on_both_bodies_while_slack():
     t = r.t[:, None]
     aB = (f * np.array([0, 0, 1.0]) + F_B) / P.m_B - np.array([0, 0, P.g])
     aL = F_L / P.m_L - np.array([0, 0, P.g])
-    np.testing.assert_allclose(r.y[:, 7:10], y0[7:10] + y0[10:13] * t + 0.5 * aB * t * t, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(r.y[:, 13:16], y0[13:16] + y0[16:19] * t + 0.5 * aL * t * t, rtol=0, atol=1e-13)
+    tol = _substep_roundoff(r)
+    np.testing.assert_allclose(r.y[:, 7:10], y0[7:10] + y0[10:13] * t + 0.5 * aB * t * t, rtol=0, atol=tol)
+    np.testing.assert_allclose(r.y[:, 13:16], y0[13:16] + y0[16:19] * t + 0.5 * aL * t * t, rtol=0, atol=tol)
 
 
 def test_drag_slows_the_falling_slack_load_as_the_closed_form_says():
@@ -684,10 +762,14 @@ def test_drag_slows_the_falling_slack_load_as_the_closed_form_says():
     assert r.status is hl.Status.COMPLETED and not r.taut.any()
     vt = math.sqrt(2 * P.m_L * P.g / (aero.rho * aero.load_cda))
     z = 0.8 - vt ** 2 / P.g * np.log(np.cosh(P.g * r.t / vt))
-    np.testing.assert_allclose(r.y[:, 18], -vt * np.tanh(P.g * r.t / vt), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=1e-9)
+    # RK4 at 1 ms over 0.5 s; v^(5) = -vt (g / vt)^5 tanh^(5), |tanh^(5)| <= 16; z's error is at most 0.5 s times v's
+    tol = rk4_bound(1e-3, 0.5, 16 * vt * (P.g / vt) ** 5)
+    np.testing.assert_allclose(r.y[:, 18], -vt * np.tanh(P.g * r.t / vt), rtol=0, atol=tol)
+    np.testing.assert_allclose(r.y[:, 15], z, rtol=0, atol=tol)
     assert r.y[-1, 18] > -P.g * 0.5 + 0.5  # slower than the vacuum's fall by more than 0.5 m/s
-    np.testing.assert_allclose(r.y[:, 7:13], np.broadcast_to(y0[7:13], (len(r.t), 6)), rtol=0, atol=1e-15)
+    # the drone at rest: its acceleration m_B g / m_B - g is 0 to one rounding, RK4 exact on it
+    np.testing.assert_allclose(r.y[:, 7:13], np.broadcast_to(y0[7:13], (len(r.t), 6)), rtol=0,
+                               atol=_substep_roundoff(r))
 
 
 def test_hl_simulate_passes_aero_to_the_slack_loop():

@@ -77,3 +77,40 @@ def rk4_bound(h: float, horizon: float, constant: float) -> float:
     """The global error of fixed-step RK4 with step ``h`` over ``horizon``: constant·horizon·h⁴,
     ``constant`` a bound on the fifth derivative's scale of the flown solution."""
     return constant * horizon * h**4
+
+
+# --- closed loops: two runs that differ by rounding only ---
+
+#: Operations of one right-hand side of the quad-load plant with its forces: the generated
+#: ``hl_quadload_forced`` has 248 by count, the drag and wind of ``codegen/plant.c`` some 60,
+#: an RK4 stage's combination 2 per state entry; rounded up.
+PLANT_OPERATIONS = 500
+
+
+def law_roundoff(u) -> float:
+    """:data:`LAW_ROUNDOFF` as an absolute bound on the entries of ``u`` (a law's inputs, or
+    any output of the law's evaluation): LAW_ROUNDOFF·max(1, max|u|)."""
+    return LAW_ROUNDOFF * max(1.0, float(np.max(np.abs(u))))
+
+
+def loop_roundoff(n_law: int, n_rhs: int, *, scale: float = 1.0) -> float:
+    """The bound on the difference of two closed-loop runs that perform the same operations and
+    differ by rounding only (the compiled DOP853 loop and SciPy's taking the same steps; the C
+    flight and the Python RK4 loop of a sample-and-hold run; a batch's flight and the single
+    one): ``n_law`` evaluations of the law (:data:`LAW_OPERATIONS` each) and ``n_rhs`` of the
+    plant (:data:`PLANT_OPERATIONS`), at :data:`LAW_CONDITION` (the law amplifies a state's
+    rounding into the input that the plant carries into the state), for states of size
+    ``scale``. The roundings of the steps add like independent ones: a contractive closed loop
+    does not amplify an earlier step's (module docstring). The ODE loop evaluates the law in
+    every right-hand side (n_law = n_rhs), the held loop once a period (n_law = n_steps)."""
+    return roundoff(n_law * LAW_OPERATIONS + n_rhs * PLANT_OPERATIONS, condition=LAW_CONDITION, scale=scale)
+
+
+def run_roundoff(res) -> float:
+    """:func:`loop_roundoff` of a :class:`hierlin.SimulationResult`, from its own counts (a
+    held loop's law once per period, the ODE loop's in every right-hand side) and
+    max(1, max|x|)."""
+    held = "sample-and-hold" in str(res.settings.get("integrator", ""))
+    n_rhs = max(int(res.n_rhs), 1)
+    return loop_roundoff(max(int(res.n_steps), 1) if held else n_rhs, n_rhs,
+                         scale=max(1.0, float(np.abs(res.x).max())))
