@@ -16,6 +16,7 @@ from hierlin.quadload.analytic import analytic_solution
 from hierlin.codegen.build import cache_dir, compiler
 from hierlin.codegen.c_kernel import export_c99
 from conftest import random_states, tilted
+from tolerances import LAW_ROUNDOFF, law_roundoff, run_ode_bound
 
 
 @pytest.fixture(scope="module")
@@ -43,15 +44,16 @@ def test_backend_is_compiled(pair):
 
 
 def test_compiled_equals_symbolic_path(pair):
-    """1e-12 relative (in the norm of u) at 1000 states near the trajectory."""
+    """The law two ways (the C kernel and the generated Python): LAW_ROUNDOFF relative to
+    max(1, ‖u‖) at 1000 states near the trajectory (measured: 4e-15)."""
     c, p = pair
     t, X = states_near_trajectory(p, 1000, 21)
     Up = np.array([p(ti, xi) for ti, xi in zip(t, X)])
     Uc = np.array([c(ti, xi) for ti, xi in zip(t, X)])
     Ub = c(t, X)
-    scale = np.linalg.norm(Up, axis=1)
-    assert np.max(np.linalg.norm(Uc - Up, axis=1) / scale) <= 1e-12
-    assert np.max(np.linalg.norm(Ub - Up, axis=1) / scale) <= 1e-12
+    scale = np.maximum(1.0, np.linalg.norm(Up, axis=1))
+    assert np.max(np.linalg.norm(Uc - Up, axis=1) / scale) <= LAW_ROUNDOFF
+    assert np.max(np.linalg.norm(Ub - Up, axis=1) / scale) <= LAW_ROUNDOFF
     np.testing.assert_array_equal(Ub, Uc)  # batched equals looped, bit for bit
     u_fast = np.array([c.control_unchecked(float(ti), xi) for ti, xi in zip(t, X)])
     np.testing.assert_array_equal(u_fast, Uc)
@@ -117,8 +119,9 @@ def test_user_reference_through_compiled_path(model):
     c = hl.HierarchicalController(model, Shifted(), backend="compiled")
     p = hl.HierarchicalController(model, Shifted(), backend="python")
     t, X = states_near_trajectory(p, 50, 3)
-    np.testing.assert_allclose(c(t, X), p(t, X), rtol=1e-11, atol=1e-12)
-    np.testing.assert_allclose(c(1.0, X[0]), p(1.0, X[0]), rtol=1e-11, atol=1e-12)
+    # the law two ways (C kernel, generated Python): LAW_ROUNDOFF of max(1, |u|), entry by entry
+    np.testing.assert_allclose(c(t, X), p(t, X), rtol=LAW_ROUNDOFF, atol=LAW_ROUNDOFF)
+    np.testing.assert_allclose(c(1.0, X[0]), p(1.0, X[0]), rtol=LAW_ROUNDOFF, atol=LAW_ROUNDOFF)
 
 
 def _run(code, env):
@@ -136,7 +139,9 @@ def test_cache_hit_in_a_new_process_needs_no_compiler(pair, tmp_path):
     assert out.returncode == 0, out.stderr
     backend, u = out.stdout.split(" ", 1)
     assert backend == "compiled"
-    np.testing.assert_allclose(json.loads(u), pair[1](0.0, hl.paper_initial_state()), rtol=1e-13)
+    # the cached C kernel against the generated Python: LAW_ROUNDOFF of max(1, |u|), entry by entry
+    np.testing.assert_allclose(json.loads(u), pair[1](0.0, hl.paper_initial_state()), rtol=LAW_ROUNDOFF,
+                               atol=LAW_ROUNDOFF)
 
 
 def test_corrupt_cache_entry_is_rebuilt(tmp_path):
@@ -157,7 +162,9 @@ def test_corrupt_cache_entry_is_rebuilt(tmp_path):
     second = _run(code, env)
     assert second.returncode == 0, second.stderr
     assert second.stdout.split()[:2] == ["compiled", "True"]
-    assert float(second.stdout.split()[2]) == pytest.approx(float(first.stdout.split()[2]), rel=1e-15)
+    # the rebuilt kernel is the same C compiled by the same compiler with the same flags on the same
+    # machine, and print() writes the float's shortest round-trip digits: equal bit for bit
+    assert float(second.stdout.split()[2]) == float(first.stdout.split()[2])
 
 
 def test_concurrent_builds(tmp_path):
@@ -178,7 +185,9 @@ def test_concurrent_builds(tmp_path):
 
 def test_c99_export_matches_python(pair, tmp_path):
     """hierlin codegen: compile the exported C with the system compiler (strict C99, warnings as
-    errors) and compare with Python at 1000 random states near the trajectory, 1e-12."""
+    errors) and compare with Python at 1000 random states near the trajectory: the law two ways,
+    LAW_ROUNDOFF relative (u to max(1, ‖u‖); beta1 and det(beta2), products and quotients of the
+    state's terms, each to its own size)."""
     from hierlin.cli import main
 
     assert main(["codegen", "--out", str(tmp_path)]) == 0
@@ -200,9 +209,9 @@ def test_c99_export_matches_python(pair, tmp_path):
         rc = f(ti, xi.ctypes.data_as(dp), u.ctypes.data_as(dp), diag.ctypes.data_as(dp))
         assert rc == 0
         d = p.diagnostics(ti, xi)
-        assert np.linalg.norm(u - d.u) <= 1e-12 * np.linalg.norm(d.u)
-        assert diag[0] == pytest.approx(d.beta1, rel=1e-12)
-        assert diag[1] == pytest.approx(d.det_beta2, rel=1e-10)
+        assert np.linalg.norm(u - d.u) <= LAW_ROUNDOFF * max(1.0, np.linalg.norm(d.u))
+        assert diag[0] == pytest.approx(d.beta1, rel=LAW_ROUNDOFF)
+        assert diag[1] == pytest.approx(d.det_beta2, rel=LAW_ROUNDOFF)
     sing = hl.paper_initial_state()
     sing[13:16] = [1.0, 0.0, 0.0]
     assert f(0.0, sing.ctypes.data_as(dp), u.ctypes.data_as(dp), diag.ctypes.data_as(dp)) != 0
@@ -214,11 +223,15 @@ def test_compiled_closed_loop(model, pair, paper_run):
     c, _ = pair
     res = hl.simulate(model, c, hl.paper_initial_state(), t_end=21.0, integrator="compiled")
     assert res.status is hl.Status.COMPLETED and res.settings["integrator"] == "compiled"
-    assert np.all(res.max_deviation <= 1e-9)
+    # |h - L| against the closed form: the run's own integration bound (456 steps of DOP853 at rtol 1e-10,
+    # atol 1e-12, max|x| 4.4: 2e-7; measured 1.7e-10)
+    assert np.all(res.max_deviation <= run_ode_bound(res))
     # the same DOP853 as SciPy's: the same number of accepted steps
     assert res.n_steps == paper_run.n_steps
     a = analytic_solution(c, hl.paper_initial_state(), res.t)
-    assert np.abs(a.x - res.x).max() <= 1e-7
+    # the integration's bound, and the flatness map's rounding of the closed form (the law's operations
+    # on the jets, law_roundoff of the states; measured: 2.8e-10)
+    assert np.abs(a.x - res.x).max() <= run_ode_bound(res) + law_roundoff(res.x)
 
 
 def test_compiled_closed_loop_names_R33(model):
@@ -232,8 +245,8 @@ def test_compiled_closed_loop_names_R33(model):
 
 def test_taylor_kernel_equals_symbolic_kernel(pair, monkeypatch):
     """Two compiled kernels, one from Taylor-mode chains (the default) and one from the engine's
-    symbolic chains (HIERLIN_TAYLOR=0, a different cache entry): 1e-12 relative in u, and the
-    Taylor kernel has a fraction of the operations."""
+    symbolic chains (HIERLIN_TAYLOR=0, a different cache entry): the law two ways, LAW_ROUNDOFF
+    relative to max(1, ‖u‖), and the Taylor kernel has a fraction of the operations."""
     c = pair[0]
     monkeypatch.setenv("HIERLIN_TAYLOR", "0")
     s = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
@@ -241,19 +254,20 @@ def test_taylor_kernel_equals_symbolic_kernel(pair, monkeypatch):
     assert c.kernel_operations < 0.25 * s.kernel_operations
     t, X = states_near_trajectory(c, 300, 77)
     Uc, Us = c(t, X), s(t, X)
-    assert np.max(np.linalg.norm(Uc - Us, axis=1) / np.linalg.norm(Us, axis=1)) <= 1e-12
+    assert np.max(np.linalg.norm(Uc - Us, axis=1) / np.maximum(1.0, np.linalg.norm(Us, axis=1))) <= LAW_ROUNDOFF
 
 
 def test_trajectory_values_from_the_batch_kernel(pair):
     """u, xi and the determinants along a trajectory (what simulate() stores) from the compiled
-    batch kernel equal the generated Python's to 1e-12 relative."""
+    batch kernel equal the generated Python's: the law's outputs two ways, law_roundoff (LAW_ROUNDOFF
+    of max(1, max|value|), each quantity to its own scale)."""
     c, p = pair
     t, X = states_near_trajectory(c, 200, 9)
     uc, xic, dc = c.trajectory_values(t, X)
     up, xip, dp = p.trajectory_values(t, X)
     assert [a.shape for a in xic] == [(200, 2), (200, 6), (200, 6), (200, 2)]
     for a, b in zip((uc, *xic, *dc), (up, *xip, *dp)):
-        assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max())
+        assert np.max(np.abs(a - b)) <= law_roundoff(b)
 
 
 def test_batches_in_a_forked_child(tmp_path):
@@ -298,7 +312,9 @@ def test_batch_kernel_checks_u_for_a_one_input_last_layer():
     cc = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
     assert cc.backend == "compiled"
     X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
-    np.testing.assert_allclose(cc(np.zeros(3), X), np.array([c(0.0, x) for x in X]), rtol=1e-12)
+    # the law two ways (C, generated Python): LAW_ROUNDOFF of max(1, |u|)
+    np.testing.assert_allclose(cc(np.zeros(3), X), np.array([c(0.0, x) for x in X]), rtol=LAW_ROUNDOFF,
+                               atol=LAW_ROUNDOFF)
     np.testing.assert_array_equal(cc(np.zeros(3), X), np.array([cc(0.0, x) for x in X]))
     # a row whose u is not finite while its layer outputs are: the u check is what refuses it
     bad = np.ascontiguousarray(np.repeat(X, 4, axis=0))  # 12 rows: two blocks of lanes
@@ -310,6 +326,7 @@ def test_batch_kernel_checks_u_for_a_one_input_last_layer():
         D = np.full((12, 1), np.nan)
         rc, row = module.control_batch(np.zeros(12), bad, U, D, ctx, check, 1, None)
         assert (rc, row) == (u_code, 9)
+        # tol: not a bound: beta = exp(-710) = 4.5e-309 is subnormal, finite and nonzero, below 1e-300
         assert 0.0 < D[9, 0] < 1e-300  # beta itself was finite and nonzero
         ok = [i for i in range(12) if i != 9]
         np.testing.assert_array_equal(U[ok], cc(np.zeros(11), bad[ok]))
@@ -384,7 +401,8 @@ def _call(f, t, x, m=4, L=2):
 @pytest.mark.parametrize("cc_name", ["gcc", "clang"])
 def test_c99_export_compiles_warning_free_with_gcc_and_clang(pair, tmp_path, cc_name):
     """Strict C99 (-pedantic -Wall -Wextra -Werror, no output on stderr) with both compilers,
-    and the same u as the Python backend (1e-12 relative) from both entry points."""
+    and the same u as the Python backend (the law two ways: LAW_ROUNDOFF relative to max(1, ‖u‖))
+    from both entry points."""
     cc = _c_compiler(cc_name)
     _, p = pair
     export_c99(p, tmp_path)
@@ -395,7 +413,7 @@ def test_c99_export_compiles_warning_free_with_gcc_and_clang(pair, tmp_path, cc_
         for f in (control, checked):
             rc, uc, _ = _call(f, ti, xi)
             assert rc == 0
-            assert np.linalg.norm(uc - u) <= 1e-12 * np.linalg.norm(u)
+            assert np.linalg.norm(uc - u) <= LAW_ROUNDOFF * max(1.0, np.linalg.norm(u))
 
 
 def test_c99_export_return_codes_leave_u_untouched(pair, tmp_path):
@@ -465,7 +483,7 @@ def test_c99_export_checks_the_systems_own_constraints(tmp_path):
     control, checked = _load_export(tmp_path, "heading")
     x = np.array([np.cos(0.3), np.sin(0.3), 0.2])
     rc, u, _ = _call(checked, 1.0, x, m=1, L=1)
-    assert rc == 0 and u[0] == pytest.approx(ctrl(1.0, x)[0], rel=1e-12)
+    assert rc == 0 and u[0] == pytest.approx(ctrl(1.0, x)[0], rel=LAW_ROUNDOFF, abs=LAW_ROUNDOFF)  # the law two ways
     off = x * [1.001, 1.001, 1.0]
     assert _call(checked, 1.0, off, m=1, L=1)[:2][0] == -10
     assert _call(control, 1.0, off, m=1, L=1)[0] == 0  # unchecked: documented, no manifold test

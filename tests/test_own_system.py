@@ -27,15 +27,19 @@ from hierlin.constraints import UnitNorm
 from hierlin.control.protocols import Controller, Plant, satisfies
 from hierlin.engine.symbolic import is_structurally_zero
 from hierlin.vehicles.system import SystemPlant
+from tolerances import FEW_OPS, LAW_ROUNDOFF, law_roundoff, run_ode_bound, two_runs_ode_bound
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# DOP853 with rtol 1e-10, atol 1e-12 keeps each step's local error below ~1e-10 |x| + 1e-12,
-# i.e. ~6e-10 for states up to |f| = 6 N; the closed loop is linear and exponentially stable in
-# xi, so local errors are not amplified: the global error stays of their order (measured:
-# 9e-10 m). 1e-8 leaves a factor ~10 and still fails for any modelling error (those show as
-# 1e-3 and more).
-LINEAR_TOL = 1e-8
+# The SciPy and compiled loops' |h - L| and the drift of a declared norm are bounded by the run's
+# own integration error, tolerances.run_ode_bound: DOP853 with rtol 1e-10, atol 1e-12 keeps each
+# accepted step's local error below 1e-10 |x| + 1e-12, and the closed loop, linear and
+# exponentially stable in xi, does not amplify them: at most their sum, 106 steps x 6e-10 for
+# states up to |f| = 6 N = 6.4e-8 m (measured: 1.4e-9 m). Any modelling error shows as 1e-3 and
+# more. Two such runs that differ by rounding only (the C kernel against the generated Python,
+# the compiled loop against SciPy's) are bounded by the sum of their integration bounds, not by
+# the rounding alone: a rounding-level change moves the error-controlled steps, and with them
+# the local errors (x0 changed by one ulp moves this run by 2.8e-10): tolerances.two_runs_ode_bound.
 
 
 def _load_example():
@@ -120,8 +124,12 @@ def test_decoupling_matrix_of_the_numeric_system(ctrls):
         th, f = x[2], x[6]
         hand = np.array([[-np.sin(th) / p.m, -f * np.cos(th) / (p.m * p.J)],
                          [np.cos(th) / p.m, -f * np.sin(th) / (p.m * p.J)]])
+        # tol: sin or cos (<= 4 ulp in any libm or SIMD path), a product and a quotient: <= 7 eps = 1.6e-15
+        # relative each way, no cancellation; 1e-14 kept, looser
         np.testing.assert_allclose(d.betas[0], hand, rtol=1e-14, atol=0)
-        assert d.dets[0] == pytest.approx(f / (p.m ** 2 * p.J), rel=1e-13)
+        # det = (s / m)(f s / (m J)) + (f c / (m J))(c / m) = f (s^2 + c^2) / (m^2 J): two positive terms,
+        # ~12 roundings and the ulps of sin and cos: FEW_OPS relative
+        assert d.dets[0] == pytest.approx(f / (p.m ** 2 * p.J), rel=FEW_OPS)
 
 
 def test_without_the_extension_the_engine_refuses():
@@ -152,21 +160,25 @@ def test_scipy_loop_is_the_linear_closed_loop(scipy_runs, backend):
     res = scipy_runs[backend]
     assert res.status is hl.Status.COMPLETED and res.t_final == ex.T_END
     assert np.max(np.abs(res.h)) > 0.2  # the outputs do move: the comparison is not 0 = 0
-    assert np.all(res.max_deviation <= LINEAR_TOL), res.max_deviation
+    assert np.all(res.max_deviation <= run_ode_bound(res)), res.max_deviation
+    # tol: not a bound: the defaults of Solver() (DOP853, rtol 1e-10, atol 1e-12), as the run records them
     assert res.settings["rtol"] == 1e-10 and res.settings["atol"] == 1e-12
 
 
 def test_backends_agree(scipy_runs):
-    np.testing.assert_allclose(scipy_runs["compiled"].x, scipy_runs["python"].x, rtol=0, atol=1e-9)
+    # the same loop with the law in C and in Python (measured: 3.5e-10, where x0 moved by one ulp gives 2.8e-10)
+    a, b = scipy_runs["compiled"], scipy_runs["python"]
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=two_runs_ode_bound(a, b))
 
 
 # ---------------------------------------------------------------- 2. the compiled loop
 def test_compiled_loop(system, ctrls, scipy_runs):
     res = hl.simulate(system, ctrls["compiled"], np.array(ex.X0), ex.T_END, integrator="compiled")
     assert res.status is hl.Status.COMPLETED and res.t_final == ex.T_END
-    assert np.all(res.max_deviation <= LINEAR_TOL), res.max_deviation
-    # same method, tolerances and step control as SciPy's DOP853 (measured gap: 6e-13)
-    np.testing.assert_allclose(res.x_final, scipy_runs["compiled"].x_final, rtol=0, atol=1e-8)
+    assert np.all(res.max_deviation <= run_ode_bound(res)), res.max_deviation
+    # same method, tolerances and step control as SciPy's DOP853 (measured gap: 1.4e-12)
+    np.testing.assert_allclose(res.x_final, scipy_runs["compiled"].x_final, rtol=0,
+                               atol=two_runs_ode_bound(res, scipy_runs["compiled"]))
 
 
 # ---------------------------------------------------------------- 3. sample-and-hold
@@ -193,7 +205,9 @@ def test_sample_and_hold_never_passes_t_end(system, ctrls):
     t_end = 1.2345  # not a multiple of the 5 ms period
     res = hl.simulate(system, ctrls["compiled"], np.array(ex.X0), t_end, control_rate=200)
     assert res.status is hl.Status.COMPLETED
-    assert res.t_final <= t_end and res.t[-1] == pytest.approx(t_end, abs=1e-12)
+    # tol: the last instant is min(n dt, t_end), n = ceil(t_end / dt (1 - 1e-12)) (sim.sampled.run_held): t_end
+    # itself here (246.9 periods), short of it by at most 1e-12 t_end where t_end / dt is within 1e-12 of an integer
+    assert res.t_final <= t_end and res.t[-1] == pytest.approx(t_end, abs=1e-12 * t_end)
 
 
 # ---------------------------------------------------------------- 4. no constraint is invented
@@ -203,10 +217,11 @@ def test_no_constraints_any_state_is_accepted(system, ctrls):
     wild = np.array([1.0, 2.0, 2.0, 30.0, -40.0, 50.0, 3.0, -7.0])  # theta = 2 rad, large rates
     np.testing.assert_array_equal(plant.validate_state(wild), wild)
     np.testing.assert_array_equal(plant.project(wild), wild)
-    # the tightest norm_tol there is: with nothing declared, NORM_DRIFT cannot happen
+    # tol: not a bound: norm_tol, a setting, the tightest there is: with nothing declared, NORM_DRIFT cannot happen
     res = hl.simulate(system, ctrls["compiled"], wild, ex.T_END, norm_tol=1e-300)
     assert res.status is hl.Status.COMPLETED, res.message
-    assert np.all(res.max_deviation <= 1e-7)  # larger states than X0: 1.2e-9 measured
+    # larger states than X0 (|omega| up to 196 rad/s, 276 steps): run_ode_bound 5.4e-6; measured 5.4e-10
+    assert np.all(res.max_deviation <= run_ode_bound(res))
 
 
 def _unit_pitch_system():
@@ -241,12 +256,16 @@ def test_declared_constraint_is_checked(unit_pitch):
     off[2] *= 1.001
     with pytest.raises(hl.InvalidInputError, match="pitch"):
         hl.simulate(system, ctrl, off, 1.0)
-    np.testing.assert_allclose(np.linalg.norm(SystemPlant(system).project(off)[2:4]), 1.0, rtol=0, atol=1e-15)
+    # a projection and a norm: FEW_OPS
+    np.testing.assert_allclose(np.linalg.norm(SystemPlant(system).project(off)[2:4]), 1.0, rtol=0, atol=FEW_OPS)
     res = hl.simulate(system, ctrl, x0, 3.0)
     assert res.status is hl.Status.COMPLETED, res.message
-    assert np.all(res.max_deviation <= LINEAR_TOL)
-    assert np.max(np.abs(np.hypot(res.x[:, 2], res.x[:, 3]) - 1)) < 1e-9
+    assert np.all(res.max_deviation <= run_ode_bound(res))
+    # |(c, s)| drifts by the integration error of c and s (and their hypot's rounding): run_ode_bound 3.6e-8
+    # (59 steps, |x| <= 6); measured 8.7e-12
+    assert np.max(np.abs(np.hypot(res.x[:, 2], res.x[:, 3]) - 1)) < run_ode_bound(res) + FEW_OPS
     # the check is live: a tolerance below the solver's drift ends the run with NORM_DRIFT
+    # tol: not a bound: norm_tol, a setting below the solver's drift
     tight = hl.simulate(system, ctrl, x0, 3.0, norm_tol=1e-15)
     assert tight.status is hl.Status.NORM_DRIFT and "pitch" in tight.message
     assert 0 < tight.t_final < 3.0
@@ -315,8 +334,10 @@ def test_c99_matches_the_controller(ctrls, scipy_runs, exported):
         rc, u_c, diag = ex.run_exported_c(folder, t, x)
         assert rc == 0
         u = ctrl(t, x)
-        np.testing.assert_allclose(u_c, u, rtol=1e-12, atol=1e-12 * np.max(np.abs(u)))
-        assert diag[0] == pytest.approx(ctrl.diagnostics(t, x).dets[0], rel=1e-12)
+        # the law two ways (the exported C, the generated Python): LAW_ROUNDOFF of max(1, |u|); det beta, a
+        # product of the state's terms, to its own size
+        np.testing.assert_allclose(u_c, u, rtol=LAW_ROUNDOFF, atol=law_roundoff(u))
+        assert diag[0] == pytest.approx(ctrl.diagnostics(t, x).dets[0], rel=LAW_ROUNDOFF)
     rc, _, diag = ex.run_exported_c(folder, 0.0, _x_singular())
     assert rc == 1 and diag[0] == 0.0  # singular: refused, with det beta = 0
 
@@ -335,13 +356,18 @@ def test_c99_header_describes_this_system(exported):
 
 
 # ---------------------------------------------------------------- the example and its doc
-def test_example_runs(tmp_path, capsys):
+def test_example_runs(tmp_path, capsys, scipy_runs):
     numbers = ex.main(["--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert "dimension 8 of 8 states" in out
-    assert numbers["scipy_python"][0] <= LINEAR_TOL and numbers["compiled_loop"][1] <= 1e-8
+    # the example flies the fixtures' runs (the same system, x0, t_end and settings): their integration
+    # bounds; the compiled loop's gap to the SciPy loop as in test_compiled_loop (the same 106 steps)
+    scipy = scipy_runs["compiled"]
+    assert numbers["scipy_python"][0] <= run_ode_bound(scipy_runs["python"])
+    assert numbers["compiled_loop"][1] <= run_ode_bound(scipy, factor=2)
     assert numbers["singular sample-and-hold"] == ("SINGULAR_DECOUPLING", 0.0)
-    assert numbers["c99"][0] == 0 and numbers["c99"][1] <= 1e-12
+    # the law two ways, relative to max|u| = 12 (>= 1: LAW_ROUNDOFF's max(1, |u|))
+    assert numbers["c99"][0] == 0 and numbers["c99"][1] <= LAW_ROUNDOFF
     assert (tmp_path / "planar.c").exists() and (tmp_path / "planar.h").exists()
 
 

@@ -29,6 +29,7 @@ from hierlin.codegen.build import compiler
 from hierlin.codegen.c_kernel import export_c99, reference_c_source
 from hierlin.references.c_form import ReferenceKind
 from conftest import random_states
+from tolerances import LAW_ROUNDOFF, two_runs_ode_bound
 
 WP = np.array([[0.0, 0.0, 0.0, 0.0], [2.0, 1.0, 1.0, 0.5], [4.0, 0.0, 0.5, 1.0], [5.0, -1.0, 0.0, 0.2],
                [3.0, -2.0, 1.0, -0.4]])
@@ -143,6 +144,10 @@ def test_c_jet_equals_derivatives(jet_lib, name):
     C = jet_lib(ref, ts, K)
     scale = _tolerance_scale(ref, ts, K)
     err = np.abs(C - P)
+    # tol: the module docstring: the sinusoids' argument rounded two ways, 2 eps |w t + phi + k pi / 2| <=
+    # 2 eps (1.93 x 40 + 4.5 pi) = 4e-14 of A w^k (the Saddle's 2 w at t = 40 s, orders k <= 8), and w^k by
+    # k ulps: 4.2e-14 of the column's scale; the polynomials, a few eps of A_k (measured <= 7e-16 A_k); 1e-12
+    # kept, looser. 1e-300: 0 <= 0 where the scale is 0 (a constant column's derivatives, past the degree)
     assert np.all(err <= 1e-12 * scale + 1e-300), (name, np.max(err / np.maximum(scale, 1e-300)))
     if name in KNOTS:
         lo, hi = KNOTS[name][0], KNOTS[name][-1]
@@ -160,7 +165,8 @@ def states():
 @pytest.mark.parametrize("name", REFS)
 def test_compiled_controller_evaluates_the_jet_in_c(model, states, name):
     """kernel.control with no jet (C evaluates the reference) against the same kernel given the
-    jet from Python: the same status and u to 1e-12 relative; the batch kernel likewise."""
+    jet from Python: the same status and u to LAW_ROUNDOFF relative to max(1, ‖u‖) (the law's
+    evaluation from two roundings of its jet); the batch kernel likewise."""
     ref = REFS[name]
     c = hl.HierarchicalController(model, ref, backend="compiled")
     assert c.backend == "compiled" and int(c.reference.c_form()[0]) == KINDS[name]
@@ -173,7 +179,7 @@ def test_compiled_controller_evaluates_the_jet_in_c(model, states, name):
         assert rc1 == rc2
         if rc1 == KernelStatus.OK:
             regular += 1
-            assert np.linalg.norm(u1 - u2) <= 1e-12 * np.linalg.norm(u2), (t, u1, u2)
+            assert np.linalg.norm(u1 - u2) <= LAW_ROUNDOFF * max(1.0, np.linalg.norm(u2)), (t, u1, u2)
     assert regular >= 150
     U1, U2 = np.empty((200, 4)), np.empty((200, 4))
     D = np.empty((200, 2))
@@ -181,13 +187,14 @@ def test_compiled_controller_evaluates_the_jet_in_c(model, states, name):
     rc2 = c.kernel_handle()[0].control_batch(T, X, U2, D, c.kernel_handle()[1], 0, 1, np.ascontiguousarray(c.reference.derivatives(T, c.reference_order)))
     assert rc1 == rc2
     ok = np.array([c.kernel_handle()[0].control(float(t), x, u1, d, c.kernel_handle()[1], 0, None) == 0 for t, x in zip(T, X)])
-    assert np.all(np.linalg.norm(U1[ok] - U2[ok], axis=1) <= 1e-12 * np.linalg.norm(U2[ok], axis=1))
+    assert np.all(np.linalg.norm(U1[ok] - U2[ok], axis=1) <= LAW_ROUNDOFF * np.maximum(1.0, np.linalg.norm(U2[ok], axis=1)))
 
 
 @pytest.mark.parametrize("name", REFS)
 def test_c99_export_of_every_reference(model, states, tmp_path, name):
     """The export bakes the reference's parameter vector in; compiled as strict C99 (warnings as
-    errors) it gives the Python backend's u to 1e-12 relative."""
+    errors) it gives the Python backend's u to LAW_ROUNDOFF relative to max(1, ‖u‖) (the law two
+    ways)."""
     ref = REFS[name]
     p = hl.HierarchicalController(model, ref, backend="python")
     export_c99(p, tmp_path)
@@ -210,7 +217,7 @@ def test_c99_export_of_every_reference(model, states, tmp_path, name):
             continue
         assert rc == 0
         regular += 1
-        assert np.linalg.norm(u - d.u) <= 1e-12 * np.linalg.norm(d.u), (t, u, d.u)
+        assert np.linalg.norm(u - d.u) <= LAW_ROUNDOFF * max(1.0, np.linalg.norm(d.u)), (t, u, d.u)
     assert regular >= 150
     assert f"Reference: {name} (C form of kind {int(KINDS[name])}" in (tmp_path / "hierlin.c").read_text()
 
@@ -227,7 +234,9 @@ def test_c99_export_refuses_a_reference_without_c_form(model, tmp_path):
 
 def test_compiled_closed_loop_tracks_a_circle(model):
     """The compiled DOP853 loop evaluates the Circle in C (it tracked the origin before): the
-    trajectory of SciPy's DOP853 around the Python backend (its jet from Circle.derivatives)."""
+    trajectory of SciPy's DOP853 around the Python backend (its jet from Circle.derivatives), to
+    the two runs' integration bounds (tolerances.two_runs_ode_bound); tracking the origin instead
+    is off by the circle's radius, 1 m."""
     ref = hl.Circle(8.0, 1.0, (0.5, -0.5), 1.0, 0.2)
     c = hl.HierarchicalController(model, ref, backend="compiled")
     p = hl.HierarchicalController(model, ref, backend="python")
@@ -238,7 +247,7 @@ def test_compiled_closed_loop_tracks_a_circle(model):
     assert res_c.status is hl.Status.COMPLETED and res_p.status is hl.Status.COMPLETED
     assert res_c.n_steps == res_p.n_steps
     assert res_c.t[-1] == res_p.t[-1] == 4.0
-    assert np.abs(res_c.x[-1] - res_p.x[-1]).max() <= 1e-10   # measured: 5e-15
+    assert np.abs(res_c.x[-1] - res_p.x[-1]).max() <= two_runs_ode_bound(res_c, res_p)   # measured: 5e-15
 
 
 def test_compiled_closed_loop_refuses_kind_0(model):
@@ -258,5 +267,6 @@ def test_compiled_closed_loop_refuses_kind_0(model):
                                       1e-6, np.empty(0), np.empty((0, 19)))
     u, d = np.empty(4), np.empty(2)
     assert c.kernel_handle()[0].control(0.0, x0, u, d, c.kernel_handle()[1], 0, None) == KernelStatus.NO_REFERENCE
+    # the law two ways (the kernel given Python's jet, the generated Python): LAW_ROUNDOFF of max(1, |u|)
     np.testing.assert_allclose(c(0.3, x0), hl.HierarchicalController(model, hl.Circle(), backend="python")(0.3, x0),
-                               rtol=1e-12)
+                               rtol=LAW_ROUNDOFF, atol=LAW_ROUNDOFF)

@@ -13,22 +13,53 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import flat_reference, reference_state
 from hierlin.sim.conditions import MeasurementNoise
 from hierlin.vehicles.rotors import HOVER_TABLE2, allocation, motor_rates, rotor_thrusts, saturate, wrench
+from tolerances import law_roundoff, roundoff
 
 LAYOUT = hl.RotorLayout()
 LIMITS = hl.RotorLimits()
 F_HOVER = 4 * HOVER_TABLE2  # 2.943 N
 HEADROOM = LIMITS.t_max - HOVER_TABLE2  # 0.367875 N per rotor above hover
 
+#: The slack that ``rotors._interval`` grants an empty interval of the yaw moment (N m): it
+#: accepts a > b by up to this much (its ``a <= b + 1e-15``), then clips M3 to b.
+INTERVAL_SLACK = 1e-15
+
+
+def allocation_tol(layout, scale=1.0):
+    """The rounding of thrusts and wrenches computed through the allocation of ``layout``, for
+    values of size ``scale`` (N, N m): A^-1 by LU with partial pivoting (a 4x4: ~n^3 = 64
+    operations) and the 4-term products (8), at the condition kappa_inf(A) = |A|_inf |A^-1|_inf
+    (92 for the default X layout, 84 for +, 101 at arm 0.12 m and kappa 0.013 m):
+    roundoff(72, condition=kappa_inf, scale=scale), 1.7e-12 at scale 1 for the X layout."""
+    A, _ = allocation(layout)
+    return roundoff(72, condition=float(np.linalg.cond(A, np.inf)), scale=scale)
+
+
+def saturation_tol(layout, u):
+    """The rounding of :func:`saturate`'s result for the command ``u``, on its rotor thrusts (N)
+    and on [f, M]: the allocation's (72 operations), the fraction's and the interval's (~30, on
+    thrusts of the command's size), at kappa_inf(A): roundoff(102, condition=kappa_inf,
+    scale=max(1, max|u|)) (6e-12 at hover thrust, 1.2e-11 at |u| = 6 for the X layout); plus
+    the interval's own slack, :data:`INTERVAL_SLACK` of the yaw moment carried into a thrust by
+    |A^-1[:, 3]| = 1 / (4 kappa) = 15.6 /m (1.6e-14 N)."""
+    A, Ai = allocation(layout)
+    scale = max(1.0, float(np.max(np.abs(u))))
+    return (roundoff(102, condition=float(np.linalg.cond(A, np.inf)), scale=scale)
+            + INTERVAL_SLACK * float(np.abs(Ai[:, 3]).max()))
+
 
 @pytest.mark.parametrize("config", ["x", "+"])
 def test_allocation_round_trip(config):
     layout = hl.RotorLayout(config=config, arm=0.12, kappa=0.013)
     A, Ai = allocation(layout)
-    np.testing.assert_allclose(A @ Ai, np.eye(4), atol=1e-14)
+    np.testing.assert_allclose(A @ Ai, np.eye(4), atol=allocation_tol(layout))
     u = np.random.default_rng(3).normal(size=(50, 4))
-    np.testing.assert_allclose(wrench(rotor_thrusts(u, layout), layout), u, atol=1e-13)
+    np.testing.assert_allclose(wrench(rotor_thrusts(u, layout), layout), u,
+                               atol=allocation_tol(layout, float(np.abs(u).max())))
     # each rotor's moment is r_i x (t_i e3), its yaw -spin_i kappa t_i
     for i, r in enumerate(layout.positions):
+        # tol: exact: both sides are arm * sin(theta) and -(arm * cos(theta)) of the same angles (the cross
+        # product with e3 multiplies by exact 1s and 0s); 1e-15 (70 ulp of 0.085) allows no rounding
         np.testing.assert_allclose(A[1:3, i], np.cross(r, [0, 0, 1])[0:2], atol=1e-15)
         assert A[3, i] == -layout.spins[i] * layout.kappa
 
@@ -36,12 +67,15 @@ def test_allocation_round_trip(config):
 def test_plus_layout_rolls_with_the_side_rotors_only():
     t = rotor_thrusts([F_HOVER, 0.02, 0.0, 0.0], hl.RotorLayout(config="+"))
     # rotors at 0, 90, 180, 270 deg: roll about x uses the rotors at +-90 deg (on the y axis)
-    np.testing.assert_allclose(t[[0, 2]], F_HOVER / 4, atol=1e-15)
-    np.testing.assert_allclose(t[1] - t[3], 0.02 / 0.1, atol=1e-14)
+    # sin(pi) = 1.2e-16, cos(pi / 2) = 6e-17: A is not exactly the + pattern, and A^-1 rounds
+    tol = allocation_tol(hl.RotorLayout(config="+"), F_HOVER)
+    np.testing.assert_allclose(t[[0, 2]], F_HOVER / 4, atol=tol)
+    np.testing.assert_allclose(t[1] - t[3], 0.02 / 0.1, atol=tol)
 
 
 def test_coefficients_give_the_ratio():
-    assert hl.RotorLayout.from_coefficients(2.3e-8, 7.8e-11).kappa == pytest.approx(7.8e-11 / 2.3e-8)
+    k_f, k_m = 2.3e-8, 7.8e-11  # the Crazyflie 2.0's (module docstring of hierlin.vehicles.rotors)
+    assert hl.RotorLayout.from_coefficients(k_f, k_m).kappa == k_m / k_f  # the same one division: exact
 
 
 def test_saturate_leaves_a_feasible_command_alone():
@@ -53,7 +87,7 @@ def test_yaw_yields_first():
     # pure yaw: t_i = f/4 -+ M3 / (4 kappa); the rotors that rise reach t_max at
     # M3 = 4 kappa (t_max - f/4)
     out = saturate([F_HOVER, 0.0, 0.0, 0.05], LAYOUT, LIMITS)
-    np.testing.assert_allclose(out, [F_HOVER, 0.0, 0.0, 4 * 0.016 * HEADROOM], atol=1e-12)
+    np.testing.assert_allclose(out, [F_HOVER, 0.0, 0.0, 4 * 0.016 * HEADROOM], atol=saturation_tol(LAYOUT, out))
 
 
 def test_yaw_gets_what_roll_leaves():
@@ -61,24 +95,30 @@ def test_yaw_gets_what_roll_leaves():
     # rotor 2 reaches t_max at d_y = headroom - d_r, M3 = 4 kappa d_y
     d_r = 0.05 / (4 * 0.1 / math.sqrt(2))
     out = saturate([F_HOVER, 0.05, 0.0, 0.05], LAYOUT, LIMITS)
-    np.testing.assert_allclose(out, [F_HOVER, 0.05, 0.0, 4 * 0.016 * (HEADROOM - d_r)], atol=1e-12)
-    assert rotor_thrusts(out, LAYOUT)[1] == pytest.approx(LIMITS.t_max, abs=1e-12)
+    tol = saturation_tol(LAYOUT, out)
+    np.testing.assert_allclose(out, [F_HOVER, 0.05, 0.0, 4 * 0.016 * (HEADROOM - d_r)], atol=tol)
+    assert rotor_thrusts(out, LAYOUT)[1] == pytest.approx(LIMITS.t_max, abs=tol)
 
 
 def test_roll_pitch_scaled_along_their_direction_after_yaw():
     # the largest roll with f kept: two rotors at t_max, M1 = 4 (d / sqrt 2) headroom; no yaw left
     out = saturate([F_HOVER, 0.2, 0.0, 0.01], LAYOUT, LIMITS)
-    np.testing.assert_allclose(out, [F_HOVER, 4 * 0.1 / math.sqrt(2) * HEADROOM, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out, [F_HOVER, 4 * 0.1 / math.sqrt(2) * HEADROOM, 0.0, 0.0],
+                               atol=saturation_tol(LAYOUT, out))
     out = saturate([F_HOVER, 0.2, 0.1, 0.0], LAYOUT, LIMITS)
-    assert out[1] / out[2] == pytest.approx(2.0, rel=1e-12)  # the tilt direction is kept
+    # the tilt direction is kept: out = [f, s 0.2, s 0.1, M3], and 0.2 is 2 x 0.1 in binary, so
+    # s 0.2 = 2 (s 0.1) bit for bit and the quotient is exactly 2
+    assert out[1] / out[2] == 2.0
     assert out[0] == F_HOVER
 
 
 def test_thrust_yields_last():
     out = saturate([5.0, 0.01, 0.0, 0.0], LAYOUT, LIMITS)
-    np.testing.assert_allclose(out, [4 * LIMITS.t_max, 0.0, 0.0, 0.0], atol=1e-12)  # every rotor at t_max
+    np.testing.assert_allclose(out, [4 * LIMITS.t_max, 0.0, 0.0, 0.0],
+                               atol=saturation_tol(LAYOUT, [5.0, 0.01, 0.0, 0.0]))  # every rotor at t_max
     out = saturate([-1.0, 0.0, 0.0, 0.0], LAYOUT, LIMITS)
-    np.testing.assert_allclose(out, 0.0, atol=1e-15)
+    # exact: f clips to 4 t_min = 0, and every thrust, fraction and interval end is a product of an exact 0
+    np.testing.assert_array_equal(out, 0.0)
 
 
 def test_saturated_commands_are_within_the_limits():
@@ -86,7 +126,8 @@ def test_saturated_commands_are_within_the_limits():
     for _ in range(200):
         u = np.array([rng.uniform(-1, 6), *rng.normal(scale=0.1, size=2), rng.normal(scale=0.03)])
         t = rotor_thrusts(saturate(u, LAYOUT, LIMITS), LAYOUT)
-        assert np.all(t >= LIMITS.t_min - 1e-12) and np.all(t <= LIMITS.t_max + 1e-12)
+        tol = saturation_tol(LAYOUT, u)
+        assert np.all(t >= LIMITS.t_min - tol) and np.all(t <= LIMITS.t_max + tol)
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
@@ -97,13 +138,19 @@ def test_saturation_is_feasible_idempotent_and_keeps_priorities(f, m1, m2, m3, c
     u = np.array([f, m1, m2, m3])
     out = saturate(u, layout, LIMITS)
     t = rotor_thrusts(out, layout)
+    # tol: saturation_tol(layout, u) is at most 1.2e-11 N here (|u| <= 6, kappa_inf <= 92); 1e-9 kept, looser
     assert np.all(t >= LIMITS.t_min - 1e-9) and np.all(t <= LIMITS.t_max + 1e-9)
-    np.testing.assert_allclose(saturate(out, layout, LIMITS), out, atol=1e-9)  # feasible: left alone
+    # feasible: left alone, or, where out's thrusts overshoot a limit by their rounding (<= 1.2e-11 N),
+    # moved by at most |A|_inf = 4 times that in [f, M] (5e-11). tol: 1e-9 kept, looser
+    np.testing.assert_allclose(saturate(out, layout, LIMITS), out, atol=1e-9)
     assert out[0] == min(max(f, 0.0), 4 * LIMITS.t_max)  # the thrust yields only to its own bounds
     # roll/pitch only shrink, along their direction (the yaw yields to them: it may even be moved
     # off a zero command when that buys roll/pitch, e.g. f = 1 N, M1 = M2 = 0.25 N m)
     s = np.hypot(out[1], out[2]) / max(np.hypot(m1, m2), 1e-300)
+    # tol: the fraction is <= 1 exactly (min(s, 1)); out[1:3] = s m rounded, two hypot, a quotient: 5
+    # roundings, 1.1e-15 relative; 1e-12 kept, looser
     assert s <= 1 + 1e-12
+    # tol: s m against out[1:3] = s' m, s = s' to the 5 roundings above: 1.1e-15 x |m| <= 0.3; 1e-12 kept, looser
     np.testing.assert_allclose(out[1:3], s * np.array([m1, m2]), atol=1e-12)
 
 
@@ -131,6 +178,9 @@ def test_motor_lag_step_response_is_the_closed_form():
     ts = np.linspace(0, 0.1, 21)
     cmd = rotor_thrusts(u, LAYOUT)
     expect = cmd + (x0[19:23] - cmd) * np.exp(-ts / 0.02)[:, None]
+    # tol: the sum of the accepted local errors, ode_bound(1e-11, 1e-12, 13 steps, thrusts <= 1.2 N) = 1.3e-10
+    # (measured 1.2e-11), but SciPy's error norm is the RMS over the 23 entries, so one entry may carry
+    # sqrt(23) = 4.8 times its share: 6.2e-10; 1e-9 kept, looser
     np.testing.assert_allclose(sol.sol(ts)[19:23].T, expect, atol=1e-9)
     np.testing.assert_allclose(motor_rates(x0[19:23], cmd, 0.02), (cmd - x0[19:23]) / 0.02)
 
@@ -165,11 +215,19 @@ def test_result_carries_the_rotor_thrusts_within_the_limits():
     res = hl.simulate(plant, ctrl, plant.extend_state(x0), 2.0, control_rate=100)
     assert res.x.shape[1] == 23 and res.settings["controller"] == "RobustController"
     thrusts = res.x[:, 19:23]
+    # The commanded thrusts are clipped into [0, t_max] exactly (RotorQuadLoad.commanded_thrusts);
+    # over a substep h RK4 maps a motor's t to cmd + (t - cmd) R(h / tau), R(0.05) = 0.951 in (0, 1):
+    # a convex combination, inside the limits but for its rounding, ~15 operations on values <= t_max
+    # per substep over n_rhs / 4 substeps: roundoff(15 * 2000, scale=t_max) = 4e-13.
+    # tol: 1e-9 kept, looser than that
     assert thrusts.max() <= LIMITS.t_max + 1e-9 and thrusts.min() >= -1e-9
     assert thrusts.max() > LIMITS.t_max - 1e-3  # it did saturate
     assert np.max(rotor_thrusts(res.u, LAYOUT)) > LIMITS.t_max  # the command asked for more
-    np.testing.assert_allclose(res.tension, plant.monitor_values(res.t, res.x, res.u)[:, 0][
-        np.arange(len(res.t))], rtol=1e-12)
+    # the tension from the rotor states, as the run's own: its ~50 operations (R e3, p', the wrench A t), at
+    # condition 10 (m_B l |p'|^2 - f (p, R e3) cancels), of the tensions' scale
+    tension = plant.monitor_values(res.t, res.x, res.u)[:, 0][np.arange(len(res.t))]
+    np.testing.assert_allclose(res.tension, tension, rtol=0,
+                               atol=roundoff(50, condition=10, scale=max(1.0, float(np.abs(tension).max()))))
 
 
 def _controllers(model, ref):
@@ -242,7 +300,11 @@ def test_certificate_within_rotor_limits(period, flyable):
     assert value < limit == LIMITS.t_min
     # the flat map's [f, M] at that time gives that rotor thrust
     u = flat_reference(hl.Saddle(period), t).u[0]
-    assert rotor_thrusts(u, LAYOUT)[1] == pytest.approx(value, rel=1e-9)
+    # the certificate's flat map is batched over its samples, this one scalar: the law's evaluation at
+    # xi = 0 two ways, law_roundoff(u) on each input, carried into rotor 2 by sum_j |A^-1[1, j]| = 23;
+    # absolute: the thrust is a difference that cancels to ~0 there (-5e-4 N of terms up to 0.76 N)
+    _, Ai = allocation(LAYOUT)
+    assert rotor_thrusts(u, LAYOUT)[1] == pytest.approx(value, abs=law_roundoff(u) * float(np.abs(Ai[1]).sum()))
     assert "NOT FLYABLE" in cert.describe()
 
 

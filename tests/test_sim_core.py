@@ -8,6 +8,7 @@ import pytest
 import hierlin as hl
 from conftest import SHIPPED_REFERENCES
 from hierlin.quadload.flatness import reference_state
+from tolerances import run_ode_bound, two_runs_ode_bound
 
 MODEL = hl.QuadLoad()
 P = MODEL.params
@@ -16,18 +17,22 @@ REFERENCES = SHIPPED_REFERENCES
 
 
 def test_compiled_loop_tracks_every_reference_kind_like_the_scipy_loop(flight):
-    """The C reference is the reference (never zeros): same status, final states equal to 1e-8
-    (both DOP853 at rtol 1e-10, atol 1e-12 over a few seconds: ~1e-10 differences)."""
+    """The C reference is the reference (never zeros): same status, final states equal to the
+    two runs' integration bounds (both DOP853 at rtol 1e-10, atol 1e-12: each within its
+    run_ode_bound of the exact closed loop, 5e-9..1e-7 here; they need not take the same steps:
+    the Step flight's compiled loop takes 133 where SciPy's takes 135, 4.5e-10 apart)."""
     name, ref, ctrl, x0 = flight
     t_end = 6.0
     a = hl.simulate(MODEL, ctrl, x0, t_end, integrator="python")
     b = hl.simulate(MODEL, ctrl, x0, t_end, integrator="compiled")
     assert a.status is b.status is hl.Status.COMPLETED, (a.message, b.message)
     assert b.t_final == t_end and b.t[-1] == t_end
-    np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=1e-8)
-    assert np.max(b.max_deviation) < 1e-8
+    np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=two_runs_ode_bound(a, b))
+    assert np.max(b.max_deviation) < run_ode_bound(b)  # |h - L| against the closed form
     # the kernel's reference is the Python one: h2 = x_L1 - x_d, h3 = x_L2 - y_d, h1 = x_L3 - z_d
     r = ref(b.t)
+    # tol: h from the kernel's C jet, x_L - x_d from Python's: the law's outputs two ways, law_roundoff(x_L)
+    # <= 4.1e-10 here (measured: 9e-16); 1e-9 kept, looser
     np.testing.assert_allclose(b.h[:, [1, 2, 0]], b.x[:, 7:10] - r[:, :3], rtol=0, atol=1e-9)
 
 
@@ -59,7 +64,7 @@ def test_equal_statuses_on_forty_fuzzed_states_in_both_loops():
         if a.status is not hl.Status.COMPLETED:
             assert np.all(np.isfinite(b.x_final))
         else:
-            np.testing.assert_allclose(b.x_final, a.x_final, atol=1e-7)
+            np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=two_runs_ode_bound(a, b))
         statuses.append(a.status)
     # the fuzz reaches both branches
     assert hl.Status.COMPLETED in statuses and len(set(statuses)) >= 2
@@ -82,7 +87,7 @@ def test_a_singular_trial_step_does_not_end_the_run():
     x0 = reference_state(ref, 0.0, P)
     res = hl.simulate(MODEL, ctrl, x0, 6.0)
     assert res.status is hl.Status.COMPLETED, res.message
-    assert np.max(res.max_deviation) < 1e-8
+    assert np.max(res.max_deviation) < run_ode_bound(res)  # 136 steps: 4.1e-8; measured 1.0e-9
 
 
 @pytest.mark.parametrize("kw", [
@@ -116,7 +121,11 @@ def test_sample_and_hold_final_period_is_cut_at_t_end():
     x1 = res.x[1]
     u1 = ctrl(1.0, x1)
     sol = solve_ivp(lambda t, x: MODEL.dynamics_unchecked(x, u1), (1.0, 1.5), x1, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(res.x_final, sol.y[:, -1], atol=1e-9)
+    # tol: at hover with a vertical thrust and no moments the motion is a uniform acceleration along z,
+    # quadratic in t: RK4 and DOP853 are exact on it (rk4_bound's constant is 0). Left: the rounding of
+    # 500 RK4 substeps, roundoff(10 * 500, scale=1) = 1.6e-13, and solve_ivp's ode_bound(1e-12, 1e-12,
+    # 4 steps, 1) = 8e-12 (measured: 1.4e-15); 1e-9 kept, looser
+    np.testing.assert_allclose(res.x_final, sol.y[:, -1], rtol=0, atol=1e-9)
 
 
 BASELINES = {
@@ -166,7 +175,13 @@ def test_a_slack_cable_is_found_by_every_loop():
     c = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=500.0)
     assert a.status is b.status is c.status, (a.message, b.message, c.message)
     assert a.status is not hl.Status.COMPLETED
+    # tol: both ODE loops locate a stop by brentq on a step's dense output, xtol 1e-12 and rtol 1e-15
+    # (events.Watch._located; the compiled loop hands that step to the SciPy loop): 2 (1e-12 + 1e-15 t) apart,
+    # plus the shift of the monitor's zero by the runs' state difference (two_runs_ode_bound) over its rate.
+    # Here all three refuse the initial state (t_final = 0.0 in each, exactly): 1e-9 kept
     assert abs(a.t_final - b.t_final) < 1e-9
+    # tol: the held loop stops at the first control instant k / 500 at or after it: within one period, plus
+    # the instant's rounding (ulp(2) = 4.4e-16) and the located stop's 1e-12 xtol; 1e-12 kept
     assert abs(c.t_final - a.t_final) <= 1 / 500 + 1e-12
 
 
@@ -218,8 +233,10 @@ def test_two_systems_with_one_law_get_two_kernels():
                                      hl.Hover((1, 0, 0)), backend="compiled")
         a = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0, integrator="python")
         b = hl.simulate(S, c, [0.0, 0.0, 0.0], 2.0, integrator="compiled")
-        np.testing.assert_allclose(b.x_final, a.x_final, atol=1e-9)
+        np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=two_runs_ode_bound(a, b))
         finals.append(b.x_final[2])
+    # tol: b = rate t is linear in t, exact for DOP853; the rounding of its update (~15 operations a step)
+    # over 11 steps: roundoff(165) = 2.9e-14 relative; 1e-12 kept, looser
     np.testing.assert_allclose(finals, [2.0, 6.0], rtol=1e-12)
 
 
@@ -259,7 +276,10 @@ def test_a_failing_controller_ends_every_loop_with_one_status(how, status):
         c = _Failing(how)
         res = hl.simulate(MODEL, c, x0, 1.0, **kw)
         assert res.status is status, (kw, res.message)
-        assert 0.3 - 1e-9 <= res.t_final <= 0.32 + 1e-12, (kw, res.t_final)  # the SciPy loop crawls up to 0.3
+        # tol: the SciPy loop crawls up to 0.3: every step past it is rejected until the step is below
+        # SciPy's floor of 10 ulp of t, so it stops within 50 ulp(0.3) = 2.8e-15 of it (measured: 0.3); the
+        # held loops at the instant 16 x 0.02 rounded once, ulp(0.32) = 5.6e-17; 1e-9 and 1e-12 kept, looser
+        assert 0.3 - 1e-9 <= res.t_final <= 0.32 + 1e-12, (kw, res.t_final)
         assert c.resets == 1 and np.all(np.isfinite(res.x)) and res.t[-1] == res.t_final
     with pytest.raises(hl.SimulationError) as err:
         hl.simulate(MODEL, _Failing(how), x0, 1.0, throw=True)
@@ -297,7 +317,9 @@ def test_a_control_period_longer_than_the_run_is_one_cut_period():
     a = hl.simulate(MODEL, ctrl, x0, 1.0, control_rate=1e-9)
     b = hl.simulate(MODEL, ctrl, x0, 1.0, control_rate=0.5)
     assert a.t.tolist() == [0.0, 1.0] and np.any(a.x_final != x0)
-    np.testing.assert_allclose(a.x_final, b.x_final, atol=1e-12)
+    # both fly one period cut at t_end: the same span 1.0, the same n_sub = ceil(span / max_substep) substeps
+    # of the same held u(0) (sim.sampled.run_sampled's advance): the same operations, equal bit for bit
+    np.testing.assert_array_equal(a.x_final, b.x_final)
 
 
 def test_mujoco_never_passes_t_end():

@@ -114,3 +114,17 @@ def run_roundoff(res) -> float:
     n_rhs = max(int(res.n_rhs), 1)
     return loop_roundoff(max(int(res.n_steps), 1) if held else n_rhs, n_rhs,
                          scale=max(1.0, float(np.abs(res.x).max())))
+
+
+# --- set A ---
+
+def two_runs_ode_bound(a, b) -> float:
+    """The bound on the difference of two error-controlled ODE runs of the same closed loop that
+    differ by rounding only (the law in C and in Python; the compiled DOP853 loop and SciPy's):
+    each is within its :func:`run_ode_bound` of the exact solution, so their sum. Not
+    :func:`run_roundoff`: a rounding-level change moves the error-controlled steps, and with them
+    the local errors, by far more than the rounding (the planar system of
+    tests/test_own_system.py: x0 moved by one ulp moves its SciPy run by 2.8e-10, 7 % of its
+    run_roundoff; the Step flight of tests/test_sim_core.py: the compiled loop takes 133 steps
+    where SciPy's takes 135, 4.5e-10 apart, 19 % of its run_roundoff)."""
+    return run_ode_bound(a) + run_ode_bound(b)
