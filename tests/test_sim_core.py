@@ -166,22 +166,28 @@ def test_each_baseline_in_mujoco(kind):
 
 
 def test_a_slack_cable_is_found_by_every_loop():
-    """A push up on the load at hover: every loop ends with SLACK_CABLE from the same monitor."""
-    ctrl = hl.HierarchicalController(MODEL, hl.Hover())
+    """A 2 m drop in 0.8 s asks the load to fall faster than g (the reference's acceleration peaks
+    at 41 m/s², Step's degree-13 blend): the cable goes slack mid-flight. Both ODE loops locate the
+    tension's zero at the same instant (SLACK_CABLE); the held loop stops within one control
+    period of it, at the plant's monitor or at the law's own refusal of the same event (N1, the
+    thrust direction's normal acceleration, vanishes with the tension: SINGULAR_DECOUPLING)."""
+    ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=0.3, duration=0.8)
+    ctrl = hl.HierarchicalController(MODEL, ref)
     x0 = hl.hover_state([0, 0, 0])
-    x0[10:13] = [0, 0, 6.0]  # thrown up: the load outruns the cable's pull
     a = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="python")
     b = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="compiled")
     c = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=500.0)
-    assert a.status is b.status is c.status, (a.message, b.message, c.message)
-    assert a.status is not hl.Status.COMPLETED
+    assert a.status is b.status is hl.Status.SLACK_CABLE, (a.message, b.message)
+    assert 0.3 < a.t_final < 1.1  # mid-flight, during the drop
+    assert c.status in (hl.Status.SLACK_CABLE, hl.Status.SINGULAR_DECOUPLING), c.message
     # tol: both ODE loops locate a stop by brentq on a step's dense output, xtol 1e-12 and rtol 1e-15
     # (events.Watch._located; the compiled loop hands that step to the SciPy loop): 2 (1e-12 + 1e-15 t) apart,
-    # plus the shift of the monitor's zero by the runs' state difference (two_runs_ode_bound) over its rate.
-    # Here all three refuse the initial state (t_final = 0.0 in each, exactly): 1e-9 kept
+    # plus the shift of the monitor's zero by the two runs' state difference (two_runs_ode_bound, ~1e-8) over
+    # the tension's rate (~50 N/s against 1 N of tension): 1e-9
     assert abs(a.t_final - b.t_final) < 1e-9
-    # tol: the held loop stops at the first control instant k / 500 at or after it: within one period, plus
-    # the instant's rounding (ulp(2) = 4.4e-16) and the located stop's 1e-12 xtol; 1e-12 kept
+    # tol: the held loop stops at the first control instant k / 500 at or after the event it sees (within one
+    # period of the ODE loops' located zero, the held input shifting it by less than a period), plus the instant's
+    # rounding (ulp(2) = 4.4e-16) and the located stop's 1e-12 xtol
     assert abs(c.t_final - a.t_final) <= 1 / 500 + 1e-12
 
 
