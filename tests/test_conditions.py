@@ -10,6 +10,7 @@ from hierlin.control.baselines import HoverLQR, SampledDataController
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.quadload.flatness import flat_to_state
 from conftest import random_states
+from tolerances import FEW_OPS, law_roundoff, roundoff
 
 
 def on_reference(ref, offset=(0.0, 0.0, 0.0)):
@@ -40,8 +41,11 @@ def test_force_terms_against_newton_euler(model):
         A[6, 3:6] = p
         sol = np.linalg.solve(A, b)
         xd = model.dynamics(x, u) + model.force_terms(x, F_L, F_B)
-        np.testing.assert_allclose(xd[10:13], sol[0:3], atol=1e-12)
-        np.testing.assert_allclose(xd[16:19], sol[3:6], atol=1e-12)
+        # as test_model's Newton-Euler check: a 7x7 solve (cond 21) and ~60 operations against the
+        # model's ~150 and the force terms' ~30, of the accelerations' size
+        tol = roundoff(480, condition=21) * max(1.0, np.abs(sol).max())
+        np.testing.assert_allclose(xd[10:13], sol[0:3], atol=tol)
+        np.testing.assert_allclose(xd[16:19], sol[3:6], atol=tol)
 
 
 def test_held_law_error_grows_with_the_period(model, ctrl7):
@@ -80,9 +84,11 @@ def test_sampled_data_variant_at_100_hz(model, ctrl7):
 def test_hover_lqr_linearization_and_stability(model):
     lq = HoverLQR(model, hl.Hover(position=(0, 0, 1.0)))
     assert np.linalg.eigvals(lq.A - lq.B @ lq.K).real.max() < 0
-    # hover is an equilibrium: A maps 0 to 0 and the control at hover is m g
-    np.testing.assert_allclose(lq.control_unchecked(0.0, hl.hover_state([0, 0, 1.0])),
-                               [model.params.m_total * model.params.g, 0, 0, 0], atol=1e-12)
+    # hover is an equilibrium: A maps 0 to 0 and the control at hover is m g (the coordinates of the
+    # hover state on the reference are exact zeros: u_hover up to a few operations of size m g)
+    mg = model.params.m_total * model.params.g
+    np.testing.assert_allclose(lq.control_unchecked(0.0, hl.hover_state([0, 0, 1.0])), [mg, 0, 0, 0],
+                               atol=FEW_OPS * mg)
     res = hl.simulate(model, lq, hl.paper_initial_state(), t_end=15.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(10.0).max() < 1e-3
 
@@ -111,7 +117,8 @@ def test_limits_noise_and_delay(model, ctrl7):
     # the applied input is the law at the sampled state, clipped: the same numbers recomputed
     k = np.arange(len(res.t) - 1)  # the last sample repeats the last held input
     law = np.array([ctrl7.control_unchecked(res.t[i], res.x[i]) for i in k])
-    np.testing.assert_allclose(res.u[k], np.array([lim.apply(u) for u in law]), rtol=0, atol=1e-12)
+    # the flight's law (C) and control_unchecked at the same stored state: the law two ways; clipping exact
+    np.testing.assert_allclose(res.u[k], np.array([lim.apply(u) for u in law]), rtol=0, atol=law_roundoff(law))
     assert np.abs(law - res.u[k]).max() > 1e-3  # and the clipping changed it
     noisy = dict(control_rate=200, noise=MeasurementNoise(position=0.01, attitude=1e-3, seed=3))
     a = hl.simulate(model, ctrl7, x0, t_end=2.0, **noisy)
@@ -125,7 +132,7 @@ def test_limits_noise_and_delay(model, ctrl7):
     assert e.settings["delay"] == 0.01 and e.status is hl.Status.COMPLETED
     k = np.arange(len(e.t) - 1)
     delayed = np.array([ctrl7.control_unchecked(e.t[i], e.x[max(0, i - 2)]) for i in k])
-    np.testing.assert_allclose(e.u[k], delayed, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(e.u[k], delayed, rtol=0, atol=law_roundoff(delayed))  # the law two ways
     undelayed = np.array([ctrl7.control_unchecked(e.t[i], e.x[i]) for i in k])
     assert np.abs(undelayed - e.u[k]).max() > 1e-3  # a no-op delay would fail the line above
 
@@ -166,7 +173,10 @@ def test_constant_force_offset_equals_the_linear_closed_loop(model):
     assert d.status is hl.Status.COMPLETED
     assert abs(d.h[-1, 1] - d.h[-100, 1]) < 1e-5  # settled: moved < 10 um in the last second
     assert d.h[-1, 1] == pytest.approx(steady[2] * force, rel=2e-3)
-    assert abs(d.h[-1, 2]) < 1e-9 and abs(d.h[-1, 0]) < 2e-3  # no y offset; z of second order (6.8e-4)
+    # no y offset: from hover at the origin with a force along x every y entry (x_L2, v_L2, p2, omega1, q1,
+    # Omega_B1) is a sum of products with a factor that is an exact zero, in any order or rounding: 0 exactly;
+    # z of second order (6.8e-4)
+    assert d.h[-1, 2] == 0.0 and abs(d.h[-1, 0]) < 2e-3
 
 
 def test_heavier_load_than_modelled_sags_by_the_predicted_amount(model):
@@ -182,7 +192,9 @@ def test_heavier_load_than_modelled_sags_by_the_predicted_amount(model):
     predicted = 0.2 * P.m_L * P.g / ((P.m_B + P.m_L) * hover.gains[0][0])
     assert predicted == pytest.approx(-0.654)
     assert res.h[-1, 0] == pytest.approx(predicted, abs=1e-6)
-    np.testing.assert_allclose(res.h[-1, 1:], 0.0, atol=1e-9)
+    # a vertical flight from hover at the origin: x, y and the yaw (q3) are sums of products with an exact
+    # zero factor, in any order or rounding: 0 exactly
+    np.testing.assert_array_equal(res.h[-1, 1:], 0.0)
 
 
 def test_compare_quick(compare_quick):
@@ -267,7 +279,9 @@ def test_geometric_controller(model):
     D = ref.derivatives(t, 6)
     fs = flat_to_state(D[:, :, 0:3], D[:, 0:3, 3])
     for ti, xi, ui in zip(t, fs.x, fs.u):
-        np.testing.assert_allclose(g(ti, xi), ui, atol=1e-10)
+        # the same input by two formulas of the law's size (LAW_OPERATIONS each): roundoff(8000,
+        # condition=LAW_CONDITION) = 2e-11, within LAW_ROUNDOFF (law_roundoff)
+        np.testing.assert_allclose(g(ti, xi), ui, atol=law_roundoff(ui))
     res = hl.simulate(model, g, hl.paper_initial_state(), t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 5e-3
 

@@ -3,12 +3,17 @@ with the SciPy loop's outputs: the same sample times, states from the dense outp
 u, xi, the linear responses and the deviations, the same statuses and stop times. The SciPy loop
 (integrator="python") is the reference.
 
-Tolerances: both loops are DOP853 with SciPy's step-size control at rtol 1e-10, atol 1e-12; the
-compiled loop takes the same steps up to rounding (a step h computed as (t + h) - t in SciPy, as
-h in C), so the samples differ by accumulated rounding, measured ~1e-12..1e-10 over these runs:
-1e-8 on states, 1e-7 on inputs (f ~ 3 N, M ~ 1e-3 N m, and u is a rational function of the
-state with gains up to ~1e2) leaves two orders of margin and still fails on any wrong sample
-(a sample from the wrong step, or interpolated at the wrong time, is off by ~h |x'| ~ 1e-3).
+Tolerances (:func:`_bounds`): both loops are DOP853 with SciPy's step-size control at rtol
+1e-10, atol 1e-12. Where they take the same steps (the same count of accepted steps) the
+compiled loop differs from SciPy's by rounding only (a step h computed as (t + h) - t in SciPy,
+as h in C, the C kernel's law against NumPy's): tolerances.run_roundoff of the run, 3e-10..6e-9
+here (measured 1e-15..2e-12). Where a rounding flips an accept/reject decision (the Step's jet
+has kinks at t0 and t0 + duration; measured 133 against 130 steps, 6e-10 apart) or the event's
+step, the two are each within their error control of the exact closed loop:
+2 run_ode_bound + run_roundoff. The law's values (u, xi, the tension) carry a state's difference
+amplified by LAW_CONDITION plus their own rounding (law_roundoff). Any of these still fails on a
+wrong sample (one from the wrong step, or interpolated at the wrong time, is off by
+~h |x'| ~ 1e-3).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import pytest
 import hierlin as hl
 from conftest import SHIPPED_REFERENCES
 from hierlin.quadload.flatness import reference_state
+from tolerances import LAW_CONDITION, law_roundoff, run_ode_bound, run_roundoff
 
 MODEL = hl.QuadLoad()
 P = MODEL.params
@@ -28,23 +34,59 @@ REFERENCES = SHIPPED_REFERENCES
 pytestmark = pytest.mark.skipif(not hl.codegen.build.compiler_available(), reason="needs a C compiler")
 
 
-def _same_outputs(a, b, *, atol_x=1e-8, atol_u=1e-7, upto=None):
+#: The stops' root search (hierlin.sim.events: brentq with xtol=1e-12, rtol=1e-15): each run's
+#: stop is within XTOL + RTOL t of the root of its own dense output.
+XTOL, RTOL = 1e-12, 1e-15  # tol: the settings of the root search, each run's location error
+
+#: A difference dx of the two dense outputs moves a monitor g's crossing by |grad g|_1 dx / |g'|:
+#: at these runs' stops |grad g|_1 / |g'| is 0.38 s (R(3,3) at 7.4 /s), 0.01..0.04 s (the
+#: tension at 7..28 N/s) and 0.26 s (det beta2); 1 s (a property of the flown trajectories, not
+#: of the rounding).
+STOP_SECONDS = 1.0
+
+
+def _bounds(a, b):
+    """(states, stop time) bounds of the SciPy run a and the compiled run b (module docstring):
+    rounding where they take the same steps, else the two error controls'; the stop instants
+    each to the root search's tolerance, moved by the states' difference over the monitor's
+    rate."""
+    bound_x = run_roundoff(a)
+    if a.n_steps != b.n_steps:
+        bound_x += run_ode_bound(a, factor=2)
+    return bound_x, 2 * (XTOL + RTOL * a.t_final) + STOP_SECONDS * bound_x
+
+
+def _law_bound(bound_x, values):
+    """A law's output (u, xi, the tension) of states that differ by bound_x: the law's
+    sensitivity LAW_CONDITION times it plus its own rounding (law_roundoff)."""
+    return LAW_CONDITION * bound_x + law_roundoff(values)
+
+
+def _same_outputs(a, b, *, upto=None):
     """``upto``: compare the law's values on the samples before it only (at a located stop next
     to a singular condition the input grows like 1 / margin: compared relative there)."""
     assert a.status is b.status, (a.message, b.message)
+    bound_x, bound_t = _bounds(a, b)
     n = upto if upto is not None else len(a.t)
     np.testing.assert_array_equal(a.t[:n], b.t[:n])
-    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=atol_x)
-    np.testing.assert_allclose(b.u[:n], a.u[:n], rtol=0, atol=atol_u)
+    stopped = a.status is not hl.Status.COMPLETED  # then the stop is the last sample
+    np.testing.assert_allclose(b.x[:len(a.t) - stopped], a.x[:len(a.t) - stopped], rtol=0, atol=bound_x)
+    if stopped:  # the stop, moved along x' by the difference of the instants
+        speed = np.abs(MODEL.dynamics(a.x_final, a.u[-1])).max()
+        np.testing.assert_allclose(b.x[-1], a.x[-1], rtol=0, atol=bound_x + speed * bound_t)
+    np.testing.assert_allclose(b.u[:n], a.u[:n], rtol=0, atol=_law_bound(bound_x, a.u[:n]))
     assert len(a.xi) == len(b.xi)
     for xa, xb in zip(a.xi, b.xi):
-        np.testing.assert_allclose(xb[:n], xa[:n], rtol=0, atol=atol_u)
+        np.testing.assert_allclose(xb[:n], xa[:n], rtol=0, atol=_law_bound(bound_x, xa[:n]))
+    # the linear responses: exp((A + BF) t) xi(0), the same NumPy operations on xi(0), which the
+    # C kernel or the generated Python evaluated from the same x0 (LAW_ROUNDOFF)
+    linear_bound = max([law_roundoff(la) for la in a.linear], default=0.0)
     for la, lb in zip(a.linear, b.linear):
-        np.testing.assert_allclose(lb[:n], la[:n], rtol=0, atol=atol_u)
-    if a.deviation is not None:
-        np.testing.assert_allclose(b.deviation[:n], a.deviation[:n], rtol=0, atol=atol_u)
-    np.testing.assert_allclose(b.tension[:n], a.tension[:n], rtol=0, atol=atol_u)
-    assert abs(a.t_final - b.t_final) <= 1e-9
+        np.testing.assert_allclose(lb[:n], la[:n], rtol=0, atol=linear_bound)
+    if a.deviation is not None:  # h - L: h the load's position, a state, L the linear response
+        np.testing.assert_allclose(b.deviation[:n], a.deviation[:n], rtol=0, atol=bound_x + linear_bound)
+    np.testing.assert_allclose(b.tension[:n], a.tension[:n], rtol=0, atol=_law_bound(bound_x, a.tension[:n]))
+    assert abs(a.t_final - b.t_final) <= bound_t
 
 
 def test_the_default_is_the_compiled_loop_with_the_scipy_loops_samples(flight):
@@ -62,7 +104,8 @@ def test_paper_run_by_default_equals_the_scipy_loop(paper_run, ctrl7, model):
     assert b.settings["integrator"] == "compiled"
     assert b.n_steps == paper_run.n_steps  # the same step-size control
     _same_outputs(paper_run, b)
-    assert np.all(b.max_deviation <= 1e-9)
+    # h - L is the integration's error (the exact closed loop has h = L): its error control's bound
+    assert np.all(b.max_deviation <= run_ode_bound(b))
 
 
 @pytest.mark.parametrize("t_eval", [
@@ -89,9 +132,14 @@ def test_an_event_is_located_as_the_scipy_loop_locates_it(model):
     assert a.status is hl.Status.SINGULAR_DECOUPLING and "R(3,3)" in b.message
     assert b.settings["handoff_t"] is not None and 0 < b.settings["handoff_t"] < b.t_final
     _same_outputs(a, b, upto=len(a.t) - 1)
-    # the stop itself (located to ~1e-12 s in two different step grids): relative
-    np.testing.assert_allclose(b.u[-1], a.u[-1], rtol=1e-4, atol=1e-9)
-    np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=1e-8)
+    # the stop itself: each run puts R(3,3) at its level 1e-6 to the root search's XTOL at
+    # |R(3,3)'| = 7.4 /s, so R(3,3) differs by <= 2 XTOL 7.4 = 1.5e-11, 1.5e-5 of the level: the
+    # entries that grow like 1 / R(3,3) differ by that relative (measured 7.9e-6; rtol 1e-4 kept),
+    # and by the law's bound of the states' difference (atol) through their regular factor
+    bound_x, bound_t = _bounds(a, b)
+    np.testing.assert_allclose(b.u[-1], a.u[-1], rtol=1e-4, atol=_law_bound(bound_x, a.u[-1]))
+    speed = np.abs(model.dynamics(a.x_final, a.u[-1])).max()
+    np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=bound_x + speed * bound_t)
     assert b.t[-1] == b.t_final and not np.any(np.diff(b.t) <= 0)
 
 
@@ -122,8 +170,9 @@ def test_fuzzed_starts_end_alike():
         a = hl.simulate(MODEL, ctrl, x, 1.0, integrator="python")
         b = hl.simulate(MODEL, ctrl, x, 1.0)
         assert a.status is b.status, (a.message, b.message)
-        assert len(a.t) == len(b.t) and abs(a.t_final - b.t_final) <= 1e-9
-        np.testing.assert_allclose(b.x[:-1], a.x[:-1], rtol=0, atol=1e-8)
+        bound_x, bound_t = _bounds(a, b)
+        assert len(a.t) == len(b.t) and abs(a.t_final - b.t_final) <= bound_t
+        np.testing.assert_allclose(b.x[:-1], a.x[:-1], rtol=0, atol=bound_x)
 
 
 def test_the_default_falls_back_to_the_scipy_loop_where_the_compiled_one_cannot_fly():
@@ -149,8 +198,9 @@ def test_the_default_falls_back_to_the_scipy_loop_where_the_compiled_one_cannot_
 
 def test_sample_and_hold_defaults_to_the_compiled_flight():
     """control_rate with noise, limits, forces and a 20 % heavier load: flown in C by default,
-    the Python RK4 loop's samples to rounding (the same operations in another order: 1e-12 of
-    the state's scale over 2 s at 100 Hz, measured ~1e-14), the same status; a baseline falls
+    the Python RK4 loop's samples to rounding (the same operations in another order:
+    tolerances.run_roundoff, 1.9e-9 for its 200 periods and 8,000 right-hand sides, measured
+    0), the same status; a baseline falls
     back to the Python loop, and integrator='compiled' refuses it with the reason."""
     from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold
 
@@ -167,9 +217,9 @@ def test_sample_and_hold_defaults_to_the_compiled_flight():
     assert a.settings["integrator"] == "sample-and-hold RK4"
     assert a.status is b.status and a.t_final == b.t_final
     np.testing.assert_array_equal(a.t, b.t)
-    scale = 1.0 + np.abs(a.x).max(axis=0)
-    assert np.max(np.abs(b.x - a.x) / scale) <= 1e-12
-    np.testing.assert_allclose(b.u, a.u, rtol=1e-12, atol=1e-12)
+    bound_x = run_roundoff(a)
+    assert np.max(np.abs(b.x - a.x)) <= bound_x
+    np.testing.assert_allclose(b.u, a.u, rtol=0, atol=_law_bound(bound_x, a.u))
     geo = hl.GeometricController(MODEL, ref)
     c = hl.simulate(MODEL, geo, x0, 0.2, control_rate=100.0)
     assert c.settings["integrator"] == "sample-and-hold RK4"

@@ -18,6 +18,7 @@ from hierlin.errors import InvalidInputError, SingularStateError  # noqa: E402
 from hierlin.quadload.state import rot_to_quat  # noqa: E402
 from hierlin.status import Status  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
+from tolerances import FEW_OPS, loop_roundoff, roundoff  # noqa: E402
 
 needs_cc = pytest.mark.skipif(not compiler_available(), reason="the compiled holds need a C compiler")
 
@@ -75,8 +76,10 @@ def test_same_seed_same_episode_bytes_other_seed_other_start():
     x0 = s7[:19]
     ref0 = hl.Saddle(7.0).derivatives(0.0, 1)
     assert np.all(np.abs(x0[7:10] - ref0[0, :3]) <= 0.1) and np.all(np.abs(x0[10:13] - ref0[1, :3]) <= 0.1)
-    assert abs(np.linalg.norm(x0[0:4]) - 1) < 1e-15 and abs(np.linalg.norm(x0[13:16]) - 1) < 1e-15
-    assert abs(x0[13:16] @ x0[16:19]) < 1e-15
+    # normalize_state: a division by the norm, omega's projection: a few operations of order 1 (FEW_OPS), of
+    # omega's size for (p, omega)
+    assert abs(np.linalg.norm(x0[0:4]) - 1) < FEW_OPS and abs(np.linalg.norm(x0[13:16]) - 1) < FEW_OPS
+    assert abs(x0[13:16] @ x0[16:19]) < FEW_OPS * max(1.0, np.abs(x0[16:19]).max())
 
 
 def test_observation_layout_and_reward_formula():
@@ -91,15 +94,23 @@ def test_observation_layout_and_reward_formula():
     x = env.state
     assert np.array_equal(obs[:19], x)
     jet = hl.Saddle(7.0).derivatives(0.01, 1)
-    assert np.allclose(obs[19:22], jet[0, :3], rtol=0, atol=1e-15)
-    assert np.allclose(obs[22:25], jet[1, :3], rtol=0, atol=1e-15)
+    # the environment's jet is the same formulas over its whole time grid (NumPy's SIMD sin, cos) and this
+    # one at one time (scalar): a few operations each, of the jet's size (FEW_OPS)
+    jet_tol = FEW_OPS * max(1.0, np.abs(jet[:2, :3]).max())
+    assert np.allclose(obs[19:22], jet[0, :3], rtol=0, atol=jet_tol)
+    assert np.allclose(obs[22:25], jet[1, :3], rtol=0, atol=jet_tol)
     assert np.array_equal(obs[25:28], x[7:10] - obs[19:22]) and np.array_equal(obs[28:31], x[10:13] - obs[22:25])
     T = float(env.plant.tension(x, u))
-    assert info["tension"] == pytest.approx(T, rel=1e-13)
+    # the batched tension (the environment's) and the one-state formula: ~50 operations, condition 10
+    # (m_B l |p'|^2 - f (p, R e3) cancels), of the terms' size
+    tension_tol = roundoff(50, condition=10, scale=max(1.0, abs(T)))
+    assert info["tension"] == pytest.approx(T, abs=tension_tol)
     scale = np.array([3 * HOVER[0], 0.1, 0.1, 0.05])
     expected = -(2.0 * np.sum(obs[25:28] ** 2) + 0.5 * np.sum(obs[28:31] ** 2)
                  + 0.3 * np.sum(((u - HOVER) / scale) ** 2) + 4.0 * (max(0.0, 0.8 - T) / 0.8) ** 2)
-    assert r == pytest.approx(expected, rel=1e-12)
+    # the formula's ~30 operations (FEW_OPS of the reward), and the tension's rounding through the tension
+    # term's slope 2 * 4.0 / 0.8 (the shortfall <= 1)
+    assert r == pytest.approx(expected, abs=FEW_OPS * max(1.0, abs(expected)) + 2 * 4.0 / 0.8 * tension_tol)
     assert T < 0.8  # the tension term took part
 
 
@@ -128,11 +139,24 @@ def test_python_hold_gives_the_c_hold_numbers():
     assert c_env._core.hold_kind == "C" and py_env._core.hold_kind == "Python"
     c_env.reset(seed=4)
     py_env.reset(seed=4)
-    for a in A:
+    # the two holds perform the same RK4 substeps (4 right-hand sides each) of the plant with the same
+    # (clipped) actions, in C and in NumPy: rounding only, tolerances.loop_roundoff of the substeps so far,
+    # with no law (n_law = 0; LAW_CONDITION covers the open-loop plant's growth over 0.3 s: an attitude's
+    # rounding reaches the position as g t^2 / 2 = 0.44 of it). The reward, -(sum of weighted squares
+    # of the errors and of the tension's shortfall), moves by 2 w |e| per unit of an error (3 + 3
+    # entries, weights 1 and 0.1) and by 2 w_T / T_floor per unit of the tension, whose slope in the
+    # state is below 10 (m_L (2 m_B l |p'| + 2 f) / m); FEW_OPS of the reward its own rounding.
+    W, t_floor = RewardWeights(), 0.5 * c_env.plant.params.m_L * c_env.plant.params.g
+    n_rhs = 0
+    for k, a in enumerate(A):
         oc, rc, *_ = c_env.step(a)
         op, rp, *_ = py_env.step(a)
-        np.testing.assert_allclose(op, oc, rtol=0, atol=1e-12)
-        assert rp == pytest.approx(rc, rel=1e-12)
+        n_rhs += 4 * int(c_env._core.n_sub[k])
+        bound = loop_roundoff(0, n_rhs, scale=max(1.0, np.abs(oc).max()))
+        np.testing.assert_allclose(op, oc, rtol=0, atol=bound)
+        reward_tol = (FEW_OPS * max(1.0, abs(rc)) + 6 * (W.position + W.velocity) * np.abs(oc[25:31]).max() * bound
+                      + 2 * W.tension / t_floor * 10 * bound)
+        assert rp == pytest.approx(rc, abs=reward_tol)
 
 
 def test_truncation_at_t_end_cuts_the_last_period():

@@ -9,6 +9,13 @@ from hierlin.quadload.flatness import reference_state
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.sim.mujoco import MujocoPlant
 from conftest import random_states
+from tolerances import roundoff
+
+#: The round trip state -> (qpos, qvel) -> state: to_mujoco's rotations (quat_to_rot, the cable's
+#: frame, R^T R_load, rot_to_quat, ~175 operations) and from_mujoco's (two norms, two rotations,
+#: the projection of omega, ~190), at condition 10 (_rot_from_to divides by 1 + (-e3, p), >= 0.2
+#: for these states): roundoff(400, condition=10) = 4.4e-13 of the entries' size.
+ROUND_TRIP = roundoff(400, condition=10)
 
 
 @pytest.fixture(scope="module")
@@ -22,11 +29,11 @@ def test_conversions_round_trip(plant):
         y = plant.from_mujoco(*plant.to_mujoco(x))
         if y[0] * x[0] < 0:
             y[0:4] *= -1
-        np.testing.assert_allclose(y, x, atol=1e-12)
+        np.testing.assert_allclose(y, x, atol=ROUND_TRIP * max(1.0, np.abs(x).max()))
         qpos, qvel = plant.to_mujoco(y)
         q2, v2 = plant.to_mujoco(plant.from_mujoco(qpos, qvel))
-        np.testing.assert_allclose(q2[0:3], qpos[0:3], atol=1e-12)
-        np.testing.assert_allclose(v2[0:6], qvel[0:6], atol=1e-12)
+        np.testing.assert_allclose(q2[0:3], qpos[0:3], atol=ROUND_TRIP * max(1.0, np.abs(qpos).max()))
+        np.testing.assert_allclose(v2[0:6], qvel[0:6], atol=ROUND_TRIP * max(1.0, np.abs(qvel).max()))
 
 
 def test_open_loop_agrees_with_the_ode(plant, model):
@@ -41,6 +48,10 @@ def test_open_loop_agrees_with_the_ode(plant, model):
     assert plant.step(u, 2000)
     sol = scipy.integrate.solve_ivp(lambda t, x: model.dynamics_unchecked(x, u), (0, 2.0), x0,
                                     method="DOP853", rtol=1e-12, atol=1e-13)
+    # tol: the two formulations differ by MuJoCo's load inertia (1e-9 kg m^2, mjcf): eps = I / (m_L l^2) = 1e-8
+    # of the swing's angular acceleration, eps (1 + l) int|omega'| dt = 1e-8 * 2 * 1.53 = 3.1e-8 in omega and v_L;
+    # RK4's truncation at 1 ms on this solution (3e-12, the same ODE by RK4) and DOP853's error control
+    # (ode_bound(1e-12, 1e-13, 39 steps, 2.6) = 1e-10) below it: 1e-7 kept
     assert np.abs(plant.state() - sol.y[:, -1]).max() < 1e-7
 
 
@@ -57,6 +68,8 @@ def test_saddle_flight_in_mujoco(model, ctrl7):
     ode = hl.simulate(model, sd, hl.paper_initial_state(), t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.settings["plant"] == "mujoco"
     assert ode.status is hl.Status.COMPLETED and ode.settings.get("plant") != "mujoco"
+    # tol: each instant k dt + n timestep (MuJoCo) against (k + 1) dt: three roundings of t <= 21 s, at most
+    # 3 ulp(21) / 2 = 5e-15; 1e-12 kept
     np.testing.assert_allclose(res.t, ode.t, rtol=0, atol=1e-12)
     x_mj, x_ode = res.x.copy(), ode.x.copy()
     x_mj[:, 0:4] *= np.sign(np.sum(x_mj[:, 0:4] * x_ode[:, 0:4], axis=1))[:, None]  # q and -q: one attitude
@@ -106,6 +119,9 @@ def test_rotors_open_loop_agree_with_the_ode(model):
     sol = scipy.integrate.solve_ivp(lambda t, x: rotors.dynamics_unchecked(x, u), (0, 2.0), x0,
                                     method="DOP853", rtol=1e-12, atol=1e-13)
     d = np.abs(mj.state() - sol.y[:, -1])
+    # tol: as the bare vehicle's: MuJoCo's load inertia, eps (1 + l) int|omega'| dt = 1e-8 * 2 * 2.41 = 4.8e-8, RK4
+    # and DOP853 below 1e-9: 1e-7 kept; the thrusts' filter transient has decayed by e^(-2 s / tau) = e^(-100) in
+    # both, leaving each thrust at its command's allocation to a few roundings (FEW_OPS): 1e-12 kept
     assert d.max() < 1e-7 and d[19:23].max() < 1e-12
 
 

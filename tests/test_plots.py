@@ -18,6 +18,7 @@ import hierlin as hl  # noqa: E402
 import hierlin.plots as hp  # noqa: E402
 from hierlin.sim.conditions import ActuatorLimits  # noqa: E402
 from conftest import run_cli  # noqa: E402
+from tolerances import FEW_OPS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 WAYPOINTS = [[0, 0, 0], [2, 1, 1], [4, 0, 0.5], [5, -1, 0]]
@@ -63,7 +64,9 @@ def test_load_run_reads_the_reference_and_its_waypoints(run_dir):
     np.testing.assert_array_equal(run.waypoints, WAYPOINTS)
     ref = hl.Waypoints(WAYPOINTS, total_time=8.0)
     np.testing.assert_array_equal(run.waypoint_times, ref.times)
-    np.testing.assert_allclose(run.reference, ref(run.t), atol=1e-12)
+    # the scenario's reference rebuilt from result.json: the same constructor on the same points and
+    # total_time, evaluated by the same call at the same times: equal bits
+    np.testing.assert_array_equal(run.reference, ref(run.t))
     assert run.params.m_L == pytest.approx(0.11) and "waypoints_100hz.toml: completed" in run.title
 
 
@@ -97,10 +100,13 @@ def test_load_run_reads_old_and_named_csv_columns(run_dir, tmp_path):
         else:
             _old_csv(d / "result.csv", e / "result.csv")             # t, x0..x18, f, M1..M3, h1..h4, tension
         got = hp.load_run(e)                                           # no result.npz: the CSV is read
-        np.testing.assert_allclose(got.x, want.x, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(got.u, want.u, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(got.tension, want.tension, rtol=1e-12)
-        np.testing.assert_allclose(got.reference[:, :3], want.reference[:, :3], atol=1e-9)
+        # the CSV holds each double's shortest round-trip text (_old_csv writes repr of the parsed floats)
+        # and float() parses it correctly rounded: the same doubles; the reference rebuilt from the same
+        # result.json and evaluated at those times by the same call: equal bits
+        np.testing.assert_array_equal(got.x, want.x)
+        np.testing.assert_array_equal(got.u, want.u)
+        np.testing.assert_array_equal(got.tension, want.tension)
+        np.testing.assert_array_equal(got.reference[:, :3], want.reference[:, :3])
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "result.csv").write_text("t,x_L,y_L\n0,0,0\n")
@@ -184,7 +190,11 @@ def test_plots_of_a_simulation_result_in_process(model):
     res = hl.simulate(model, ctrl, x0, t_end=9.0, t_eval=np.linspace(0, 9, 451))
     a = hp.as_run(res)
     b = hp.as_run(res, reference=ref)
-    np.testing.assert_allclose(a.reference[:, :3], b.reference[:, :3], atol=1e-9)
+    # x_L - h with h = x_L - x_d (the controller's reference evaluation, the C form or NumPy) against
+    # x_d from Reference.derivatives: the spline's evaluation two ways and two subtractions, a few
+    # operations on positions up to max|x_L| (FEW_OPS of it)
+    tol = FEW_OPS * max(1.0, np.abs(res.x[:, 7:10]).max())
+    np.testing.assert_allclose(a.reference[:, :3], b.reference[:, :3], atol=tol)
     assert a.waypoints is None and b.waypoints is not None
     fig = hp.plot_run(res, reference=ref)
     assert len(fig.axes) == 8 and fig.axes[0].name == "3d"
@@ -268,6 +278,7 @@ def test_plot_comparison_zooms_on_the_reference_and_floors_the_error(caplog):
     assert top.get_xlim()[1] < 20 and "far leaves the view" in top.get_title()
     assert "leave" not in alt.get_title()                  # the altitudes agree with the reference
     exact = [ln for ln in err.get_lines() if ln.get_label() == "exact"][0]
+    # tol: not a bound: the error axis' floor (1 nm), where a zero error is drawn
     np.testing.assert_array_equal(exact.get_ydata(), 1e-9)
     assert "below 1 nm drawn at 1 nm" in err.get_title()
     far = [ln for ln in err.get_lines() if ln.get_label() == "far"][0]

@@ -13,6 +13,7 @@ from hierlin.quadload.model import INPUT_NAMES, STATE_NAMES
 from hierlin.sim import result as result_mod
 from hierlin.sim.result import ERROR_COLUMNS, REFERENCE_COLUMNS, result_columns, result_metrics
 from conftest import run_cli
+from tolerances import FEW_OPS, roundoff
 
 SCENARIO = """
 [reference]
@@ -55,13 +56,16 @@ def test_scenario_run_prints_metrics_and_writes_named_columns(tmp_path):
     assert list(d.columns[:24]) == ["t", *STATE_NAMES, *INPUT_NAMES]
     assert set(REFERENCE_COLUMNS + ERROR_COLUMNS + ("psi", "x_B1", "tension", "beta1", "det_beta2")) <= set(d.columns)
     assert all(dtype == np.float64 for dtype in d.dtypes) and len(d) == 1401
-    # the reference and the errors are what they say
+    # the reference and the errors are what they say: the columns round-trip exactly (shortest round-trip
+    # text, checked below for the states), the reference is the same call (Reference.derivatives(t, 0))
+    # on the same times, and e_x, e_z, x_B3 are one subtraction (and a product by l = 1.0, exact) of the
+    # same doubles, correctly rounded on every machine: equal bits
     ref = hl.Saddle(7.0)
     r = ref(d["t"].to_numpy())
-    np.testing.assert_allclose(d[["x_d", "y_d", "z_d", "psi_d"]].to_numpy(), r, atol=1e-15)
-    np.testing.assert_allclose(d["e_x"], d["x_L1"] - d["x_d"], atol=1e-15)
-    np.testing.assert_allclose(d["e_z"], d["x_L3"] - d["z_d"], atol=1e-15)
-    np.testing.assert_allclose(d["x_B3"], d["x_L3"] - 1.0 * d["p3"], atol=1e-15)
+    np.testing.assert_array_equal(d[["x_d", "y_d", "z_d", "psi_d"]].to_numpy(), r)
+    np.testing.assert_array_equal(d["e_x"], d["x_L1"] - d["x_d"])
+    np.testing.assert_array_equal(d["e_z"], d["x_L3"] - d["z_d"])
+    np.testing.assert_array_equal(d["x_B3"], d["x_L3"] - 1.0 * d["p3"])
     with np.load(tmp_path / "o" / "result.npz") as z:
         np.testing.assert_array_equal(d[list(STATE_NAMES)].to_numpy(), z["x"])  # shortest round-trip text
         np.testing.assert_array_equal(d["tension"].to_numpy(), z["tension"])
@@ -71,11 +75,14 @@ def test_scenario_run_prints_metrics_and_writes_named_columns(tmp_path):
     last = d[d["t"] >= 7.0]
     err = np.sqrt(last["e_x"] ** 2 + last["e_y"] ** 2 + last["e_z"] ** 2)
     assert m["error_window_kind"] == "last period" and m["error_window"] == [7.0, 14.0]
-    assert m["max_error_m"] == pytest.approx(err.max(), rel=1e-12)
-    assert m["rms_error_m"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-12)
-    assert m["min_tension_N"] == pytest.approx(d["tension"].min(), rel=1e-12)
-    assert m["max_thrust_N"] == pytest.approx(d["f"].max(), rel=1e-12)
-    assert m["min_abs_det_beta2"] == pytest.approx(d["det_beta2"].abs().min(), rel=1e-12)
+    # the error's few operations a sample, by pandas here and NumPy there: FEW_OPS relative; the mean of
+    # its squares summed in another order (pandas may use bottleneck) over the window: roundoff(n) more;
+    # a min or max picks one of the same exact floats (the JSON's repr round-trips): equal
+    assert m["max_error_m"] == pytest.approx(err.max(), rel=FEW_OPS)
+    assert m["rms_error_m"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=FEW_OPS + roundoff(len(err)))
+    assert m["min_tension_N"] == d["tension"].min()
+    assert m["max_thrust_N"] == d["f"].max()
+    assert m["min_abs_det_beta2"] == d["det_beta2"].abs().min()
     assert meta["columns"] == list(d.columns) and meta["settings"]["state_names"] == list(STATE_NAMES)
     assert f"{m['max_error_m']:.4g} m" in p.stdout
 
@@ -88,7 +95,8 @@ def test_paper_simulate_prints_metrics_and_csv(tmp_path):
     d = pd.read_csv(tmp_path / "result.csv")
     assert d["t"].iloc[-1] == 7.0 and d["e_x"].iloc[0] == pytest.approx(-3.0)  # eq. 18: x_L = 0, x_d = 3
     s = json.loads((tmp_path / "simulate.json").read_text())
-    assert s["metrics"]["max_error_m"] == pytest.approx(np.sqrt(d.e_x**2 + d.e_y**2 + d.e_z**2).max(), rel=1e-12)
+    # the error's few operations a sample, by pandas here and NumPy there: FEW_OPS relative
+    assert s["metrics"]["max_error_m"] == pytest.approx(np.sqrt(d.e_x**2 + d.e_y**2 + d.e_z**2).max(), rel=FEW_OPS)
 
 
 def test_a_baseline_and_a_short_run_have_the_columns_they_can_have():

@@ -18,6 +18,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.references.base import reference_jet
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.studies.factories import make_controller
+from tolerances import FEW_OPS, LAW_CONDITION, law_roundoff, ode_bound, roundoff, run_roundoff
 
 MODEL = hl.QuadLoad()
 SADDLE = hl.Saddle(period=7.0)
@@ -35,7 +36,14 @@ def test_integral_gains_closed_form():
     K = hl.integral_gains(F)  # the added pole: INTEGRAL_POLE_FACTOR times the slowest real part
     # the augmented poles: those of the chain (s^2 + sqrt(3) s + 1) and the added one
     want = np.polymul([1.0, math.sqrt(3), 1.0], [1.0, INTEGRAL_POLE_FACTOR * math.sqrt(3) / 2])
-    np.testing.assert_allclose(np.real(np.poly(np.linalg.eigvals(augmented_matrix(K)))), want, atol=1e-12)
+    # the 3x3 eigenproblem (27 operations, backward stable) moves the roots by roundoff(27) |A| cond(V)
+    # (Bauer-Fike; cond(V) = 18); a coefficient e_k of the roots moves by at most sum_i e_(k-1) of the
+    # others, <= 3 max(1, 2 rho, rho^2) per unit of a root (rho the largest |root|): 1.2e-11 here
+    A = augmented_matrix(K)
+    lam, V = np.linalg.eig(A)
+    rho = np.abs(lam).max()
+    tol = roundoff(27, condition=np.linalg.cond(V)) * np.linalg.norm(A, 2) * 3 * max(1.0, 2 * rho, rho ** 2)
+    np.testing.assert_allclose(np.real(np.poly(np.linalg.eigvals(A))), want, atol=tol)
     with pytest.raises(InvalidInputError, match="does not stabilize"):
         hl.integral_gains([1.0, -1.0])
     with pytest.raises(InvalidInputError, match="pole must be a negative"):
@@ -91,7 +99,9 @@ def test_shifted_reference_is_the_law_with_other_virtual_inputs(robust):
             vi = d.gains[i][0] * z[i] + d.gains[i][1:] @ xt if on[i] else d.base[i] @ xt
             v.append(vi - dhat[i])
         want = _law_with_virtual_inputs(base, t, x, np.array(v), jet)
-        np.testing.assert_allclose(u, want, rtol=1e-9, atol=1e-9)
+        # the law two ways (the robust law's kernel, the generated Python with these virtual inputs, their
+        # jets by matrix powers here): LAW_ROUNDOFF of the inputs' scale
+        np.testing.assert_allclose(u, want, rtol=0, atol=law_roundoff(want))
 
 
 def test_continuous_law_is_the_augmented_linear_system():
@@ -110,15 +120,21 @@ def test_continuous_law_is_the_augmented_linear_system():
     assert sol.status == 0
     ts = np.linspace(0.0, 3.0, 31)
     Y = sol.sol(ts)
-    assert np.max(np.abs(Y[19 + 8:])) <= 1e-9  # the estimates stay at zero without mismatch
+    # the estimates stay at zero: without observer_bandwidth (None: no estimate) continuous() sets their
+    # derivatives to 0.0, and DOP853's steps and dense output add h times zeros to zero: 0 exactly
+    assert np.all(Y[19 + 8:] == 0.0)
     on = np.ones(4, dtype=bool)
     _, XI = robust._evaluate(0.0, x0[None], reference_jet(SADDLE, 0.0, 6)[None], np.zeros(4), on, np.zeros(4),
                              np.zeros(16), want_xi=True)
+    # h - L is the integration's error (the exact closed loop is the augmented linear system)
+    # tol: DOP853's error control at its rtol = atol = 1e-12 over its steps, entries up to max|y| (the
+    # integrals too); expm's and the outputs' rounding, FEW_OPS of the outputs' scale
+    tol = ode_bound(1e-12, 1e-12, len(sol.t) - 1, np.abs(sol.y).max()) + FEW_OPS * max(1.0, np.abs(Y[:19]).max())
     for i, (K, o, r) in enumerate(zip(robust.design.gains, _OFFSET, _DEGREE)):
         zeta0 = np.concatenate([[0.0], XI[0, o:o + r]])
         L = np.array([(scipy.linalg.expm(augmented_matrix(K) * t) @ zeta0)[1] for t in ts])
         h = np.array([robust._outputs(reference_jet(SADDLE, t, 6), Y[:19, k])[i] for k, t in enumerate(ts)])
-        assert np.max(np.abs(h - L)) <= 1e-9, i
+        assert np.max(np.abs(h - L)) <= tol, i
 
 
 def test_sampled_law_estimates_stay_zero_and_track_the_saddle(robust):
@@ -132,9 +148,12 @@ def test_sampled_law_estimates_stay_zero_and_track_the_saddle(robust):
     t, x, z = res.t[-2], res.x[-2], st["z"]
     R = reference_jet(SADDLE, t, 6)[None]
     on = st["integrating"]
-    du = (robust._evaluate(t, x[None], R, z, on, st["d_hat"], st["c_hat"])
-          - robust._evaluate(t, x[None], R, z, on, np.zeros(4), np.zeros(16)))
-    assert np.max(np.abs(du)) <= 1e-9
+    u0 = robust._evaluate(t, x[None], R, z, on, np.zeros(4), np.zeros(16))
+    du = robust._evaluate(t, x[None], R, z, on, st["d_hat"], st["c_hat"]) - u0
+    # the estimates' effect through the law (the gains, sum|F| ~ 40, and the beta solve: LAW_CONDITION per
+    # unit of an estimate) and each evaluation's own rounding (law_roundoff)
+    estimate = max(np.abs(st["d_hat"]).max(), np.abs(st["c_hat"]).max())
+    assert np.max(np.abs(du)) <= LAW_CONDITION * estimate + law_roundoff(u0)
     assert res.tracking_error(14.0).max() <= 2e-3  # the issue's target: 2 mm over the last period
 
 
@@ -316,7 +335,9 @@ def test_first_level_defect_is_kinematic():
     delta = rng.normal(size=16)
     delta[list(_OFFSET)] = 0.0
     e = np.concatenate([_phi(r, T) @ delta[o:o + r] for o, r in zip(_OFFSET, _DEGREE)])
-    np.testing.assert_allclose(_defects(e, T), delta, rtol=1e-9, atol=1e-9)
+    # Phi's product and its triangular inverse's (2 x 25 operations) at the componentwise condition
+    # | |Phi^-1| |Phi| | = 1.01 (T = 0.01, r = 6): roundoff(50, condition=1.01) of |delta|, within FEW_OPS
+    np.testing.assert_allclose(_defects(e, T), delta, rtol=0, atol=FEW_OPS * np.abs(delta).max())
 
 
 def test_filtered_corrections_survive_a_stepping_gust():
@@ -356,7 +377,7 @@ def test_corrections_match_the_true_model():
     exact = hl.robust_controller(true, SADDLE, 100.0, backend="python")
     hold = compiled_hold(true, None, math.inf)
     x, T = hl.paper_initial_state(), 0.01
-    got, want = [], []
+    got, want, true_xi = [], [], []
     for k in range(2101):
         t = k * T
         u = law(t, x)
@@ -369,14 +390,17 @@ def test_corrections_match_the_true_model():
             _, xi_true = exact._kernel(t, xf[None], refs.copy(), want_xi=True)
             got.append(st["c_hat"])
             want.append((xi_true - xi_model)[0])
+            true_xi.append(xi_true[0])
         if hold is not None:
             x, ok = hold(x, u, t, T, 10)
         else:
             x, ok = hold_interval(held_rhs(true, None), x, u, t, T / 10, 10)
         assert ok
-    got, want = np.array(got), np.array(want)
+    got, want, true_xi = np.array(got), np.array(want), np.array(true_xi)
     for o in (2, 8):   # the x and y chains: entries h .. h^(5) at o .. o + 5
-        np.testing.assert_allclose(want[:, o + 2:o + 4], 0.0, atol=1e-12)
+        # zero but for the two kernels' rounding: each computes the entry (the law's arithmetic) with its own
+        # masses, law_roundoff of the entries' scale
+        np.testing.assert_allclose(want[:, o + 2:o + 4], 0.0, atol=law_roundoff(true_xi[:, o + 2:o + 4]))
         assert np.abs(got[:, o + 2]).max() < 0.01 and np.abs(got[:, o + 3]).max() < 0.05
         for j, tol in ((4, 0.15), (5, 0.25)):
             scale = np.abs(want[:, o + j]).max()
@@ -391,7 +415,10 @@ def test_measurement_filter_leaves_a_clean_flight_as_it_is():
         rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, measurement_filter=wf)
         out.append(hl.simulate(MODEL, rc, hl.paper_initial_state(), 3.0, control_rate=100))
     assert out[0].ok and out[1].ok
-    np.testing.assert_allclose(out[0].u, out[1].u, rtol=0, atol=1e-8 * np.abs(out[1].u).max())
+    # two held runs that differ by rounding only (the filter's prior is the loop's own hold): the states
+    # by tolerances.run_roundoff, the inputs by the law's sensitivity LAW_CONDITION to them and its rounding
+    u_tol = LAW_CONDITION * run_roundoff(out[1]) + law_roundoff(out[1].u)
+    np.testing.assert_allclose(out[0].u, out[1].u, rtol=0, atol=u_tol)
 
 
 def test_measurement_filter_reduces_position_and_attitude_noise():
@@ -442,7 +469,10 @@ def test_delay_is_predicted_through():
     rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
     delayed = hl.simulate(MODEL, rc, hl.paper_initial_state(), 4.0, control_rate=100, delay=0.02)
     assert plain.ok and delayed.ok and rc.design.delay_periods == 2
-    np.testing.assert_allclose(delayed.u, plain.u, rtol=0, atol=1e-7 * np.abs(plain.u).max())
+    # the prediction takes the loop's own RK4 substeps: two held runs that differ by rounding only (the
+    # states by tolerances.run_roundoff, the inputs by LAW_CONDITION times it and the law's rounding)
+    u_tol = LAW_CONDITION * run_roundoff(plain) + law_roundoff(plain.u)
+    np.testing.assert_allclose(delayed.u, plain.u, rtol=0, atol=u_tol)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         blind = hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
