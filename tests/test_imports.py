@@ -1,6 +1,8 @@
-"""The package's import graph goes one way: no cycles (deferred imports included), no module
-takes another module's private names, and the package's own modules are imported at the top of
-a module (only heavy optional dependencies are imported late)."""
+"""The package's import graph goes one way: its rooms (subpackages and top-level modules) are
+layers, each importing only from the rooms below it (:data:`LAYERS`, so no two rooms import each
+other); no cycles (deferred imports included), no module takes another module's private names,
+and the package's own modules are imported at the top of a module (only heavy optional
+dependencies are imported late)."""
 
 import ast
 from pathlib import Path
@@ -62,6 +64,62 @@ def _graph():
     for mod in MODULES:
         g[mod] = {t for t, _, _, _ in _imports(mod) if t in MODULES and t != mod}
     return g
+
+
+#: The rooms from the bottom up: a module imports from its own room or from one below it. Data
+#: and the model at the bottom (the input box ``quadload.actuation``, the flight envelope
+#: ``quadload.envelope``), numerics and code generation above them, then the laws, the vehicles
+#: (which carry their laws), the loops, the plots, the studies, the environments, the command
+#: line. The package root re-exports from every room.
+LAYERS = ("_version", "errors", "status", "_util", "constraints", "engine", "references", "quadload", "codegen",
+          "control", "vehicles", "sim", "plots", "studies", "envs", "cli", "__main__")
+
+
+def _room(mod: str) -> str:
+    parts = mod.split(".")
+    return "hierlin" if len(parts) == 1 else parts[1]
+
+
+def test_rooms_are_layers():
+    rank = {r: i for i, r in enumerate(LAYERS)}
+    unranked = sorted({_room(m) for m in MODULES} - set(rank) - {"hierlin"})
+    assert not unranked, f"rooms without a place in LAYERS: {unranked}"
+    up = []
+    for mod in MODULES:
+        room = _room(mod)
+        if room == "hierlin":
+            continue
+        for target, _, line, _ in _imports(mod):
+            there = _room(target)
+            if there != room and (there == "hierlin" or rank[there] > rank[room]):
+                up.append(f"{MODULES[mod].relative_to(PKG)}:{line} ({room}) imports {target} ({there}), a room above")
+    assert not up, "\n".join(up)
+
+
+#: Reads of another object's private attribute that are allowed, each with its reason: argparse's
+#: documented way to adapt its help is a HelpFormatter subclass overriding its private hooks.
+PRIVATE_READS_ALLOWED = {("cli.py", "_SubParsersAction"), ("cli.py", "_get_help_string")}
+
+
+def _private_reads(tree, rel):
+    """``obj._name`` where obj is neither self nor cls (another object's private attribute)."""
+    out = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Attribute) and n.attr.startswith("_") and not n.attr.startswith("__") \
+                and not (isinstance(n.value, ast.Name) and n.value.id in ("self", "cls")):
+            if (rel, n.attr) not in PRIVATE_READS_ALLOWED:
+                out.append(f"{rel}:{n.lineno} reads .{n.attr}")
+    return out
+
+
+def test_no_module_reads_another_objects_private_attributes():
+    """What another object needs is its public API (a plan, a property, a method): no
+    ``other._name`` anywhere in the package (super()'s hooks of argparse excepted)."""
+    bad = []
+    for path in MODULES.values():
+        rel = str(path.relative_to(PKG))
+        bad += _private_reads(ast.parse(path.read_text()), rel)
+    assert not bad, "\n".join(bad)
 
 
 def test_no_import_cycles():
@@ -126,3 +184,29 @@ def test_the_checker_sees_a_cycle_and_a_private_import(tmp_path, monkeypatch):
         test_no_private_names_across_modules()
     with pytest.raises(AssertionError, match="inside a function"):
         test_own_modules_are_imported_at_the_top()
+
+
+def test_the_checker_sees_a_private_read():
+    tree = ast.parse("def f(law, self):\n    return law._P1 + self._mine + np.pi\n")
+    assert _private_reads(tree, "codegen/x.py") == ["codegen/x.py:2 reads ._P1"]
+
+
+def test_the_checker_sees_an_import_from_a_room_above(tmp_path, monkeypatch):
+    """A planted import of sim from control (a room above it) is found; one of control from sim
+    is not."""
+    pkg = tmp_path / "hierlin"
+    for room in ("control", "sim"):
+        (pkg / room).mkdir(parents=True)
+        (pkg / room / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "control" / "law.py").write_text("from hierlin.sim.loop import run\n")
+    (pkg / "sim" / "loop.py").write_text("from hierlin.control.law import f\n")
+    mods = {"hierlin": pkg / "__init__.py", "hierlin.control": pkg / "control" / "__init__.py",
+            "hierlin.sim": pkg / "sim" / "__init__.py", "hierlin.control.law": pkg / "control" / "law.py",
+            "hierlin.sim.loop": pkg / "sim" / "loop.py"}
+    monkeypatch.setattr(__import__(__name__), "MODULES", mods)
+    monkeypatch.setattr(__import__(__name__), "PKG", pkg)
+    with pytest.raises(AssertionError) as info:
+        test_rooms_are_layers()
+    assert "control/law.py:1 (control) imports hierlin.sim.loop (sim), a room above" in str(info.value)
+    assert "loop.py" not in str(info.value)

@@ -42,7 +42,7 @@ from hierlin.errors import InvalidInputError
 __all__ = ["progress_bar", "progress_line", "progress_ticker", "on_terminal", "atomic_write", "write_text_atomic", "write_json_atomic",
            "write_csv_atomic", "save_npz_atomic", "save_figure_atomic", "check_output_dir",
            "check_output_file", "remove_stale_temporaries", "AppendLog", "read_log_lines",
-           "staged_dir"]
+           "staged_dir", "positive_number"]
 
 
 def on_terminal() -> bool:
@@ -723,3 +723,14 @@ def staged_dir(target):
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+def positive_number(name, v, *, allow_inf=False):
+    """``v`` as a float when it is a positive finite number (or inf, with ``allow_inf``), else an
+    :class:`~hierlin.errors.InvalidInputError` naming the argument ``name`` and its value."""
+    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.floating, np.integer)) \
+        and (np.isfinite(v) or (allow_inf and v == np.inf)) and v > 0
+    if not ok:
+        raise InvalidInputError(f"{name} must be a positive {'number' if allow_inf else 'finite number'}; "
+                                f"got {name} = {v!r}")
+    return float(v)

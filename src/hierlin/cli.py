@@ -39,7 +39,7 @@ from hierlin.references.trajectories import load_waypoints
 from hierlin.sim.api import simulate
 from hierlin.sim.result import format_metrics, parquet_available, result_metrics, write_result_tables
 from hierlin.studies.animate import animate_result_dir
-from hierlin.sim.conditions import ActuatorLimits
+from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.studies.certify import certify
 from hierlin.studies.tune import SPEEDS, tune
 from hierlin.studies.compare import compare

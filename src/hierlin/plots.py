@@ -40,8 +40,8 @@ from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.singularity import physical_conditions
 from hierlin.quadload.state import yaw_of_quat
-from hierlin.sim.conditions import ActuatorLimits
-from hierlin.studies.factories import make_reference
+from hierlin.quadload.actuation import ActuatorLimits
+from hierlin.references.kinds import make_reference
 
 __all__ = ["Run", "as_run", "load_run", "plot_tracking", "plot_tracking_3d", "plot_errors", "plot_inputs",
            "plot_monitors", "plot_tension", "plot_run", "plot_comparison", "write_plots", "PLOT_FILES"]

@@ -608,6 +608,16 @@ def _straight_line(signature: str, inputs, exprs, out: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _c_operand(v) -> str:
+    """The C text of an operand of a traced operation: a traced value's name, or a Python number
+    as a parenthesized double literal."""
+    if isinstance(v, _Traced):
+        return v.name
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise TypeError(f"cannot trace {type(v).__name__}")
+    return f"({float(v)!r})"
+
+
 class _Traced:
     """A float64 of generated C: each arithmetic operation on it (with another one, or with a
     Python int or float) appends one C statement, in the order Python evaluates the
@@ -619,17 +629,9 @@ class _Traced:
     def __init__(self, name: str, lines: list):
         self.name, self.lines = name, lines
 
-    @staticmethod
-    def _text(v) -> str:
-        if isinstance(v, _Traced):
-            return v.name
-        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise TypeError(f"cannot trace {type(v).__name__}")
-        return f"({float(v)!r})"
-
     def _emit(self, a, op, b):
         name = f"t{len(self.lines)}"
-        self.lines.append(f"    const double {name} = {self._text(a)} {op} {self._text(b)};")
+        self.lines.append(f"    const double {name} = {_c_operand(a)} {op} {_c_operand(b)};")
         return _Traced(name, self.lines)
 
     def __add__(self, o): return self._emit(self, "+", o)
@@ -653,7 +655,7 @@ def _traced_function(signature: str, build) -> str:
     lines: list = []
     var = lambda text: _Traced(text, lines)
     out = build(var, lines)
-    body = [f"    xdot[{i}] = {_Traced._text(v)};" for i, v in enumerate(out)]
+    body = [f"    xdot[{i}] = {_c_operand(v)};" for i, v in enumerate(out)]
     return "\n".join([signature, "{", *lines, *body, "}"]) + "\n"
 
 
@@ -856,10 +858,9 @@ def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
             "C form (Reference.c_form() returns None; the shipped references Saddle, Hover, Circle, "
             "FigureEight, Step and Waypoints have one)")
     kind, rp = form
-    spec = kernel_spec(controller.linearization, controller._law, controller._periodic,
-                       tuple(int(v.shape[0]) - 1 for v in controller._vjet), controller.reference_order)
+    spec = controller.kernel_spec()
     folder = export_folder(folder)
-    P, F = controller._packed_gains()
+    P, F = controller.packed_gains()
     n, m, L = spec.n_states, spec.n_inputs, len(spec.layers)
     NAME = name.upper()
     ref_name = type(controller.reference).__name__
@@ -868,7 +869,7 @@ def export_c99(controller, folder, *, name: str = "hierlin") -> tuple:
     input_doc = ", ".join(f"{s} [{i}]" for i, s in enumerate(system.inputs))
     monitors = controller.monitor_names()[:L]
     diag_doc = ", ".join(f"diag[{i}] = {mname}" for i, mname in enumerate(monitors))
-    checks = controller._state_checks
+    checks = controller.state_checks
     check_lines, check_doc = _manifold_checks(checks, system.states, NAME)
     if not check_doc:
         check_doc = [" *          (this system declares no manifold constraints: the checked entry point adds\n"

@@ -21,12 +21,11 @@ import numpy as np
 
 from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
-from hierlin.codegen.c_kernel import (export_folder, kernel_spec, kernel_source, quadload_plant_c_source,
+from hierlin.codegen.c_kernel import (export_folder, kernel_source, quadload_plant_c_source,
                                        reference_c_source, write_export)
-from hierlin.control.baselines import simpson_weights
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
-from hierlin.sim.plant_hold import packed_params
+from hierlin.codegen.flight_context import packed_params
 
 __all__ = ["export_robust_c99", "robust_c_sources", "NOT_INCREASING"]
 
@@ -99,7 +98,7 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
     """
     # by its parts (the kernel's export does the same): robust.py builds its own step from this
     # module (hierlin.codegen.robust_kernel), so this module cannot import it
-    if not all(hasattr(law, a) for a in ("design", "controller", "observer_window", "_P1")):
+    if not all(hasattr(law, a) for a in ("design", "controller", "observer_window", "plan")):
         raise InvalidInputError(f"law must be a RobustController (hl.robust_controller(...)); got {type(law).__name__} "
                                 "(the static paper law: hierlin.codegen.c_kernel.export_c99)")
     if not isinstance(name, str) or not _C_NAME.fullmatch(name):
@@ -116,19 +115,19 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
             "(Reference.c_form() returns None; the shipped references Saddle, Hover, Circle, FigureEight, "
             "Step and Waypoints have one)")
     kind, rp = form
-    spec = kernel_spec(ctrl.linearization, ctrl._law, ctrl._periodic,
-                       tuple(int(v.shape[0]) - 1 for v in ctrl._vjet), ctrl.reference_order)
+    spec = ctrl.kernel_spec()
     if spec.n_states != 19 or spec.n_inputs != 4 or spec.n_xi != 16 or len(spec.layers) != 2:
         raise InvalidInputError("the robust law's export expects the quad-load's kernel (19 states, 4 inputs, "
                                 f"16 chain entries, 2 layers); got {spec.n_states}, {spec.n_inputs}, {spec.n_xi}, "
                                 f"{len(spec.layers)}")
     K = int(spec.ref_order)
-    n_jet = int(law._P1.shape[0])
+    plan = law.plan
+    n_jet = int(plan.P1.shape[0])
     if K < 6 or n_jet + 2 > K + 1:
         raise InvalidInputError(f"the reference jet of order {K} cannot hold layer 1's shifts ({n_jet} rows from "
                                 "the 2nd derivative) and layer 2's (the 6th)")
     d = law.design
-    P, F = ctrl._packed_gains()
+    P, F = ctrl.packed_gains()
     bound = ctrl.input_bound
     umax = [math.inf] * 4 if bound is None else [min(float(b), 1e300) for b in bound]
     W, M = law.observer_window, d.delay_periods
@@ -138,10 +137,10 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
     cb = float(d.correction_bandwidth)
     NAME = name.upper()
     flags = {
-        "RB_INTEGRAL": int(d.integral), "RB_ESTIMATE": int(law._alpha > 0.0), "RB_CORRECT": int(d.correct),
-        "RB_FILTER": int(law._kappa != 0.0), "RB_AVERAGE": int(d.average), "RB_HAS_LIMITS": int(lim is not None),
-        "RB_NEEDS_XI": int(law._needs_xi), "RB_CORRECTION_INF": int(math.isinf(cb)),
-        "RB_OFFSETS": int(law._use_offsets),
+        "RB_INTEGRAL": int(d.integral), "RB_ESTIMATE": int(plan.alpha > 0.0), "RB_CORRECT": int(d.correct),
+        "RB_FILTER": int(plan.kappa != 0.0), "RB_AVERAGE": int(d.average), "RB_HAS_LIMITS": int(lim is not None),
+        "RB_NEEDS_XI": int(plan.needs_xi), "RB_CORRECTION_INF": int(math.isinf(cb)),
+        "RB_OFFSETS": int(plan.use_offsets),
     }
     consts = [
         f"#define RB_W {W}", f"#define RB_HIST {hist}", f"#define RB_DELAY {M}", f"#define RB_K {K}",
@@ -150,9 +149,9 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
         f"#define RB_INPUT_BOUND {int(KernelStatus.INPUT_BOUND)}",
         *(f"#define {k} {v}" for k, v in flags.items()),
         f"#define RB_T ({law.period!r})               /* the period 1 / rate, s */",
-        f"#define RB_MAX_SUBSTEP ({law._max_substep!r})  /* the hold's RK4 step, s */",
-        f"#define RB_ALPHA ({law._alpha!r})  /* 1 - exp(-observer_bandwidth T) */",
-        f"#define RB_KAPPA ({law._kappa!r})  /* 1 - exp(-measurement_filter T) */",
+        f"#define RB_MAX_SUBSTEP ({plan.max_substep!r})  /* the hold's RK4 step, s */",
+        f"#define RB_ALPHA ({plan.alpha!r})  /* 1 - exp(-observer_bandwidth T) */",
+        f"#define RB_KAPPA ({plan.kappa!r})  /* 1 - exp(-measurement_filter T) */",
         f"#define RB_CORRECTION_BANDWIDTH ({_num(cb if math.isfinite(cb) else 0.0)})",
         f"#define RB_TWO_PI ({2.0 * math.pi!r})",
         f"#define RB_F_MIN ({_num(lim.f_min if lim else 0.0)})",
@@ -160,10 +159,10 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
         *([_array("RB_M_MAX", lim.M_max)] if lim is not None else []),
         _array("RB_RP", rp), _array("RB_P", P), _array("RB_F", F), _array("RB_UMAX", umax),
         _array("RB_PP", packed_params(law.model.params)),
-        _array("RB_P1", law._P1), _array("RB_G1", law._G1), _array("RB_KZ", law._kz),
-        _array("RB_KC", law._Kc), _array("RB_FC", law._Fc), _array("RB_DK", law._dK),
-        *([_array("RB_WINDOW", law._window)] if d.integral else []),
-        *([_array("RB_SIMPSON", simpson_weights(law.substeps))] if d.average else []),
+        _array("RB_P1", plan.P1), _array("RB_G1", plan.G1), _array("RB_KZ", plan.kz),
+        _array("RB_KC", plan.Kc), _array("RB_FC", plan.Fc), _array("RB_DK", plan.dK),
+        *([_array("RB_WINDOW", plan.window)] if d.integral else []),
+        *([_array("RB_SIMPSON", plan.simpson)] if d.average else []),
     ]
     if len(packed_params(law.model.params)) != FLIGHT_N_PARAMS:
         raise HierlinError("the quad-load's packed parameters do not match the flight ABI")
@@ -178,7 +177,7 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
  *   observer_bandwidth {d.observer_bandwidth}, observer_window {W}, correct {d.correct},
  *   correction_bandwidth {cb:g}, measurement_filter {d.measurement_filter}, delay {M} periods,
  *   average {d.average} ({law.substeps} substeps, {law.passes} passes), limits {lim!r},
- *   max_substep {law._max_substep:g} s.
+ *   max_substep {plan.max_substep:g} s.
  *
  * Protocol: {name}_robust_reset(&s) before a run, then {name}_robust_step(&s, t, x, u) once per
  * control instant in increasing time, every 1/{d.rate:g} s; x is the measurement the loop has at t

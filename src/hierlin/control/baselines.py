@@ -35,6 +35,7 @@ from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.references.base import Reference, reference_jet
 from hierlin.quadload.state import MANIFOLD_TOL, quat_to_rot, validate_state
+from hierlin.engine.hold import simpson_weights
 from hierlin.quadload.flatness import flat_reference
 
 __all__ = ["HoverLQR", "SampledDataController", "GeometricController", "simpson_weights"]
@@ -145,54 +146,59 @@ def _finite(u, t, x, who: str):
     return u
 
 
-def _evaluate(ctrl, t, x, who: str):
-    """ctrl(t, x) validated in Python, one state or a batch: the compiled law where it
-    answers, else the Python formulas (which name a refusal)."""
-    x = np.ascontiguousarray(validate_state(x))
-    tt = check_times(t, x)
-    ev = ctrl._ev
-    if ev is not None:
-        got = ev.call(float(tt), x, 0) if x.ndim == 1 else ev.batch(tt, x, 0)
-        if got is not None:
-            return got
-    with np.errstate(all="ignore"):  # a non-finite input is refused by name below
-        if x.ndim == 1:
-            return _finite(ctrl._python_control(float(tt), x), tt, x, who)
-        tt = np.broadcast_to(tt, (x.shape[0],))
-        U = np.empty((x.shape[0], 4))
-        for i in range(x.shape[0]):
-            U[i] = _finite(ctrl._python_control(float(tt[i]), x[i]), tt[i], x[i], who)
-    return U
+class _CompiledBaseline:
+    """The call paths a baseline with a compiled law (``self._ev``, a :class:`_CompiledLaw` or
+    None) and Python formulas (``self._python_control(t, x)``) shares; ``_WHO`` names it in a
+    refusal."""
 
+    _WHO = "baseline"
 
-def _dispatch(ctrl, t, x, who: str):
-    """ctrl(t, x): a plain float64 state or batch goes straight to the compiled law (which
-    checks it), anything else (or a refusal) through :func:`_evaluate`."""
-    ev = ctrl._ev
-    if ev is not None:
-        if _plain_state(t, x):
-            u = ev.call(float(t), x, 1)
+    def _evaluate(self, t, x):
+        """ctrl(t, x) validated in Python, one state or a batch: the compiled law where it
+        answers, else the Python formulas (which name a refusal)."""
+        x = np.ascontiguousarray(validate_state(x))
+        tt = check_times(t, x)
+        ev = self._ev
+        if ev is not None:
+            got = ev.call(float(tt), x, 0) if x.ndim == 1 else ev.batch(tt, x, 0)
+            if got is not None:
+                return got
+        with np.errstate(all="ignore"):  # a non-finite input is refused by name below
+            if x.ndim == 1:
+                return _finite(self._python_control(float(tt), x), tt, x, self._WHO)
+            tt = np.broadcast_to(tt, (x.shape[0],))
+            U = np.empty((x.shape[0], 4))
+            for i in range(x.shape[0]):
+                U[i] = _finite(self._python_control(float(tt[i]), x[i]), tt[i], x[i], self._WHO)
+        return U
+
+    def _dispatch(self, t, x):
+        """ctrl(t, x): a plain float64 state or batch goes straight to the compiled law (which
+        checks it), anything else (or a refusal) through :meth:`_evaluate`."""
+        ev = self._ev
+        if ev is not None:
+            if _plain_state(t, x):
+                u = ev.call(float(t), x, 1)
+                if u is not None:
+                    return u
+            elif _plain_batch(x):
+                U = ev.batch(t, x, 1)
+                if U is not None:
+                    return U
+        return self._evaluate(t, x)
+
+    def _unchecked(self, t, x):
+        """ctrl.control_unchecked(t, x): no state validation on the compiled law."""
+        ev = self._ev
+        if ev is not None and _plain_state(t, x):
+            u = ev.call(float(t), x, 0)
             if u is not None:
                 return u
-        elif _plain_batch(x):
-            U = ev.batch(t, x, 1)
-            if U is not None:
-                return U
-    return _evaluate(ctrl, t, x, who)
+        with np.errstate(all="ignore"):  # a non-finite input is refused by name
+            return _finite(self._python_control(float(t), x), t, x, self._WHO)
 
 
-def _unchecked(ctrl, t, x, who: str):
-    """ctrl.control_unchecked(t, x): no state validation on the compiled law."""
-    ev = ctrl._ev
-    if ev is not None and _plain_state(t, x):
-        u = ev.call(float(t), x, 0)
-        if u is not None:
-            return u
-    with np.errstate(all="ignore"):  # a non-finite input is refused by name
-        return _finite(ctrl._python_control(float(t), x), t, x, who)
-
-
-class HoverLQR:
+class HoverLQR(_CompiledBaseline):
     """LQR on the linearization at hover, tracking a reference's position and velocity.
 
     Coordinates (16): attitude error theta (rotation vector, body), Omega_B, x_L - x_d,
@@ -217,6 +223,8 @@ class HoverLQR:
         "auto" (default) compiles where a C compiler is available and the reference has a C
         form (see the module docstring).
     """
+
+    _WHO = "hover LQR"
 
     def __init__(self, model: QuadLoad, reference: Reference, Q=None, R=None, *,
                  feedforward: bool = False, backend: str = "auto"):
@@ -289,7 +297,7 @@ class HoverLQR:
     def control_unchecked(self, t, x):
         """u at (t, x) without validating x: for a loop that validated its state (x a
         C-contiguous float64 array of shape (19,), t a float)."""
-        return _unchecked(self, t, x, "hover LQR")
+        return self._unchecked(t, x)
 
     def _python_control(self, t, x):
         if self.feedforward:
@@ -312,28 +320,11 @@ class HoverLQR:
     def __call__(self, t, x):
         """u = u_hover - K delta(x - x_d(t)) (+ m z_d'' on the thrust); t and x as for
         :meth:`GeometricController.__call__` (one state or a batch, the same errors)."""
-        return _dispatch(self, t, x, "hover LQR")
+        return self._dispatch(t, x)
 
     def __repr__(self):
         return f"HoverLQR(model={self.model!r}, reference={self.reference!r})"
 
-
-def simpson_weights(n: int) -> np.ndarray:
-    """The weights of Simpson's rule averaging n + 1 equally spaced samples over a period
-    (n even): (1, 4, 2, 4, ..., 4, 1) / (3 n); they sum to 1.
-
-    Parameters
-    ----------
-    n : int
-        Even number of intervals.
-
-    Returns
-    -------
-    numpy.ndarray, shape (n + 1,)
-    """
-    w = np.ones(n + 1)
-    w[1:-1:2], w[2:-1:2] = 4.0, 2.0
-    return w / (3.0 * n)
 
 
 class SampledDataController:
@@ -402,7 +393,7 @@ def _hat(w):
     return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
 
 
-class GeometricController:
+class GeometricController(_CompiledBaseline):
     """The geometric controller of Sreenath, Lee and Kumar ("Geometric control and
     differential flatness of a quadrotor UAV with a cable-suspended load", CDC 2013; the
     paper's refs. [6, 7]): load position on R^3 -> cable attitude on S^2 -> quadrotor attitude
@@ -435,6 +426,8 @@ class GeometricController:
         form (see the module docstring).
     """
 
+    _WHO = "geometric controller"
+
     def __init__(self, model: QuadLoad, reference: Reference, *, k_x=None, k_v=None, k_q=None,
                  k_w=None, k_R=None, k_W=None, backend: str = "auto"):
         require_quadload(model)
@@ -464,7 +457,7 @@ class GeometricController:
     def control_unchecked(self, t, x):
         """u at (t, x) without validating x: for a loop that validated its state (x a
         C-contiguous float64 array of shape (19,), t a float)."""
-        return _unchecked(self, t, x, "geometric controller")
+        return self._unchecked(t, x)
 
     def _python_control(self, t, x):
         P = self.model.params
@@ -525,7 +518,7 @@ class GeometricController:
             The reference's flatness map is singular at t, or u is not finite (the commanded
             cable direction or thrust direction is undefined at x).
         """
-        return _dispatch(self, t, x, "geometric controller")
+        return self._dispatch(t, x)
 
     def __repr__(self):
         return f"GeometricController(model={self.model!r}, reference={self.reference!r})"

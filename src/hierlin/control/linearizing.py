@@ -119,6 +119,13 @@ def _check_out(out, m: int) -> None:
     raise InvalidInputError(f"out must be a writable, C-contiguous float64 numpy array of shape ({m},); "
                             f"got {got}; pass numpy.empty({m}) (or omit out for a new array)")
 
+def _readonly(a) -> np.ndarray:
+    """A read-only copy of an array (a public view of a law's constant)."""
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
 class LinearizingController:
     """The static state feedback realized by a :class:`~hierlin.engine.linearization.Linearization`.
 
@@ -258,22 +265,41 @@ class LinearizingController:
         key = self._kernel_cache_key(key)
 
         def make_source(modname):
-            lin = self.linearization
-            spec = kernel_spec(lin, self._law, self._periodic,
-                               tuple(int(v.shape[0]) - 1 for v in self._vjet), self._ref_order)
-            return extension_source(spec, lin.system, modname)
+            return extension_source(self.kernel_spec(), self.linearization.system, modname)
 
         module, _ = build_extension(key, make_source, extra_meta={"law": self._law})
         return module
 
-    def _packed_gains(self):
-        """(P, F) flattened: eq. (13) matrices of every output and the gain rows."""
+    def kernel_spec(self):
+        """The compiled law's description (:func:`hierlin.codegen.c_kernel.kernel_spec`): the
+        law's expressions, its periodic outputs, the orders of the v jets and of the reference;
+        what the kernel and the C99 exports are generated from."""
+        return kernel_spec(self.linearization, self._law, self._periodic,
+                           tuple(int(v.shape[0]) - 1 for v in self._vjet), self._ref_order)
+
+    @property
+    def v_jet(self) -> tuple:
+        """Eq. (13) per output: ``v_jet[i][k]`` is the row with v_i^(k) = v_jet[i][k] @ xi_i of the
+        closed chain (k = 0 the gain row F_i); read-only arrays."""
+        return tuple(_readonly(v) for v in self._vjet)
+
+    @property
+    def state_checks(self) -> dict:
+        """The manifold checks the compiled law performs on a state (unit-norm blocks
+        ``"unit"``: (start, length), orthogonal pairs ``"ortho"``: (a, b), the tolerance
+        ``"tol"``), from the constraints the system declares; a new dict."""
+        c = self._state_checks
+        return {"unit": list(c["unit"]), "ortho": list(c["ortho"]), "tol": c["tol"]}
+
+    def packed_gains(self):
+        """(P, F) flattened, as the compiled law's context holds them: eq. (13) matrices of every
+        output (:attr:`v_jet`) and the gain rows (new arrays)."""
         P = np.concatenate([v.ravel() for v in self._vjet]) if self._vjet else np.zeros(0)
         F = np.concatenate(self._F)
         return P, F
 
     def _attach_kernel(self, module):
-        self._set_evaluator(KernelEvaluator(module, self.reference, self._state_checks, *self._packed_gains(),
+        self._set_evaluator(KernelEvaluator(module, self.reference, self._state_checks, *self.packed_gains(),
                                             n_inputs=self._n_inputs, n_layers=len(self._plans),
                                             n_outputs=len(self._F), dimension=self.dimension,
                                             ref_order=self._ref_order, u_max=self._input_bound))

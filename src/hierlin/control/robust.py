@@ -54,19 +54,20 @@ import numpy as np
 import scipy.linalg
 
 from hierlin.codegen.build import KernelBuildError
+from hierlin.codegen.flight_context import bind_hold
 from hierlin.codegen.robust_kernel import build_robust_step
-from hierlin.control.baselines import simpson_weights
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.kernel import FastDiagnostics
 from hierlin.engine.gains import Poles, closed_loop_matrix
-from hierlin.sim.conditions import ActuatorLimits, positive_number
+from hierlin.engine.hold import hold_interval, simpson_weights
+from hierlin._util import positive_number
+from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.errors import InvalidInputError, SingularStateError
+from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.state import validate_state, yaw_of_quat
 from hierlin.references.base import reference_jet
-from hierlin.sim.plant_hold import compiled_hold
-from hierlin.sim.sampled import held_rhs, hold_interval
 
-__all__ = ["RobustDesign", "RobustController", "augmented_matrix", "integral_gains", "robust_controller"]
+__all__ = ["RobustDesign", "RobustPlan", "RobustController", "augmented_matrix", "integral_gains", "robust_controller"]
 
 #: The chains' relative degrees: h1 (z), h2 (x), h3 (y), h4 (psi).
 _DEGREE = (2, 6, 6, 2)
@@ -138,6 +139,59 @@ def augmented_matrix(K) -> np.ndarray:
     M[np.arange(n - 1), np.arange(1, n)] = 1.0
     M[-1] = K
     return M
+
+
+@dataclass(frozen=True)
+class RobustPlan:
+    """Every constant the robust law's step reads beyond its design (:class:`RobustDesign`) and
+    the base law's kernel, frozen and public: what the Python step and the C export
+    (:mod:`hierlin.codegen.robust_c`) are built from. Arrays are read-only.
+
+    Attributes
+    ----------
+    P1 : numpy.ndarray, (n_jet, 3)
+        Eq. (13) of layer 1 for the kernel's chain: v1^(k) = P1[k] @ xi1.
+    G1 : numpy.ndarray, (n_jet, 3)
+        The same with the integral: v1^(k) = G1[k] @ (z1, xi1).
+    kz : numpy.ndarray, (4,)
+        The integral gain of each output.
+    dK, Kc, Fc : numpy.ndarray, (4, 16)
+        Per chain (at its offset in the 16 chain entries): K_xi - F, K_xi and F.
+    window : numpy.ndarray, (4,)
+        The integrals' windows, m (or rad).
+    alpha : float
+        1 - exp(-observer_bandwidth T) (0: no estimate).
+    kappa : float
+        1 - exp(-measurement_filter T) (0: no filter).
+    max_substep : float
+        The prediction's RK4 step, s.
+    needs_xi : bool
+        Layer 2's integrals shift the chain (K_xi differs from F there).
+    use_offsets : bool
+        The predictions hold the estimates (a short observer window).
+    simpson : numpy.ndarray, (substeps + 1,)
+        Simpson's weights of the period's average.
+    """
+
+    P1: np.ndarray
+    G1: np.ndarray
+    kz: np.ndarray
+    dK: np.ndarray
+    Kc: np.ndarray
+    Fc: np.ndarray
+    window: np.ndarray
+    alpha: float
+    kappa: float
+    max_substep: float
+    needs_xi: bool
+    use_offsets: bool
+    simpson: np.ndarray
+
+    def __post_init__(self):
+        for name in ("P1", "G1", "kz", "dK", "Kc", "Fc", "window", "simpson"):
+            a = np.array(getattr(self, name), dtype=float)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
 
 
 @dataclass(frozen=True)
@@ -222,6 +276,10 @@ class RobustController:
         The estimate compares the state now with its prediction from the state measured this
         many periods ago (default 1; none is made before the window is full): a longer
         horizon divides the measurement noise by a higher power of it.
+    backend : {"python", "auto", "compiled"}
+        "python" (default): the step in Python; "auto": the law's exported C where it can be
+        had (else Python, with a ``RuntimeWarning`` where the build fails); "compiled": the C
+        or an error (:func:`robust_controller` passes its own, default "auto").
 
     Attributes
     ----------
@@ -229,10 +287,13 @@ class RobustController:
         The control rate in Hz.
     state : dict
         The controller's state (integrals, modes, estimates).
+    plan : RobustPlan
+        Every constant the step reads (frozen, public; the C export's source).
     """
 
     def __init__(self, controller: HierarchicalController, design: RobustDesign, *, limits=None,
-                 max_substep: float = 1e-3, substeps: int = 4, passes: int = 2, observer_window: int = 1):
+                 max_substep: float = 1e-3, substeps: int = 4, passes: int = 2, observer_window: int = 1,
+                 backend: str = "python"):
         self.controller = controller
         self.model = controller.model
         self.reference = controller.reference
@@ -255,35 +316,38 @@ class RobustController:
             if not np.array_equal(Fi, F[i]):
                 raise InvalidInputError(f"design.base[{i}] must be the controller's gain row F{i + 1}")
         # eq. (13) of layer 1, integrating (G1: v1^(k) = G1[k] (z1, xi1)) and not (P1 xi1, the kernel's)
-        self._P1 = controller._vjet[0].copy()
-        n_jet = self._P1.shape[0]
+        P1 = controller.v_jet[0]
+        n_jet = P1.shape[0]
         M1, rows, Pk = augmented_matrix(K[0]), [], np.eye(3)
         for _ in range(n_jet):
             rows.append(K[0] @ Pk)
             Pk = M1 @ Pk
-        self._G1 = np.array(rows)
         # layer 2: the shift of v_i over the kernel's F_i xi_i, integrating: k_z z + (K_xi - F) xi + K_xi c
-        self._kz = np.array([k[0] for k in K])
-        self._dK = np.zeros((4, 16))   # (K_xi - F) per chain
-        self._Kc = np.zeros((4, 16))   # K_xi per chain (integrating)
-        self._Fc = np.zeros((4, 16))   # F per chain (not integrating)
+        dK = np.zeros((4, 16))   # (K_xi - F) per chain
+        Kc = np.zeros((4, 16))   # K_xi per chain (integrating)
+        Fc = np.zeros((4, 16))   # F per chain (not integrating)
         for i, (o, r) in enumerate(zip(_OFFSET, _DEGREE)):
-            self._dK[i, o:o + r] = K[i][1:] - F[i]
-            self._Kc[i, o:o + r] = K[i][1:]
-            self._Fc[i, o:o + r] = F[i]
-        self._needs_xi = design.integral and bool(np.any(self._dK[1:]))
-        self._window = np.asarray(design.integral_window, dtype=float)
+            dK[i, o:o + r] = K[i][1:] - F[i]
+            Kc[i, o:o + r] = K[i][1:]
+            Fc[i, o:o + r] = F[i]
+        omega, wf = design.observer_bandwidth, design.measurement_filter
+        self.plan = plan = RobustPlan(
+            P1=P1, G1=np.array(rows), kz=np.array([k[0] for k in K]), dK=dK, Kc=Kc, Fc=Fc,
+            window=design.integral_window, alpha=0.0 if omega is None else 1.0 - math.exp(-omega * self.period),
+            kappa=0.0 if wf is None else 1.0 - math.exp(-wf * self.period), max_substep=float(max_substep),
+            needs_xi=design.integral and bool(np.any(dK[1:])), use_offsets=self._use_offsets,
+            simpson=simpson_weights(self.substeps))
+        self._P1, self._G1, self._kz, self._dK, self._Kc, self._Fc = plan.P1, plan.G1, plan.kz, plan.dK, plan.Kc, plan.Fc
+        self._needs_xi, self._window, self._w = plan.needs_xi, plan.window, plan.simpson
+        self._alpha, self._kappa, self._max_substep = plan.alpha, plan.kappa, plan.max_substep
         self._zero4, self._zero16 = np.zeros(4), np.zeros(16)
         self._xi_top = np.cumsum(_DEGREE) - 1  # index of h_i^(r_i - 1) in the kernel's xi
-        omega = design.observer_bandwidth
-        self._alpha = 0.0 if omega is None else 1.0 - math.exp(-omega * self.period)
-        wf = design.measurement_filter
-        self._kappa = 0.0 if wf is None else 1.0 - math.exp(-wf * self.period)
-        self._max_substep = float(max_substep)
-        self._hold = compiled_hold(self.model, None, math.inf)
-        self._w = simpson_weights(self.substeps)
+        # the model's C hold (a QuadLoad's; a subclass or a user's model holds in Python)
+        self._hold = bind_hold(self.model.params, None, math.inf) if type(self.model) is QuadLoad else None
         self._backend = None   # the compiled step (:meth:`_attach_step`), which then owns the state
         self.reset()
+        if backend != "python":
+            self._attach_step(backend)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -334,7 +398,7 @@ class RobustController:
             if backend == "compiled":
                 raise
             warnings.warn(f"hierlin: the robust law's compiled step is unavailable ({exc}); it steps in Python",
-                          RuntimeWarning, stacklevel=3)
+                          RuntimeWarning, stacklevel=4)
 
     def _full_state(self) -> dict:
         """Everything the law remembers, as plain data (new arrays; the keys of
@@ -494,7 +558,8 @@ class RobustController:
         n_sub = max(1, math.ceil(span / self._max_substep - 1e-9))
         if self._hold is not None:
             return self._hold(x, u, t, span, n_sub)
-        return hold_interval(held_rhs(self.model, None), x, u, t, span / n_sub, n_sub)
+        model = self.model
+        return hold_interval(lambda _t, y, v: model.dynamics_unchecked(y, v), x, u, t, span / n_sub, n_sub)
 
     def _update_modes(self, h):
         """Start integrating within the window (z = 0), stop beyond twice it (z dropped)."""
@@ -992,8 +1057,5 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
                           observer_bandwidth=observer_bandwidth, correct=bool(correct), rate=float(rate),
                           average=bool(average), correction_bandwidth=correction_bandwidth,
                           measurement_filter=measurement_filter, delay_periods=delay_periods)
-    law = RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
-                           observer_window=observer_window)
-    if backend != "python":
-        law._attach_step(backend)
-    return law
+    return RobustController(base, design, limits=limits, max_substep=max_substep, substeps=substeps,
+                            observer_window=observer_window, backend=backend)

@@ -82,8 +82,9 @@ from hierlin.quadload.analytic import analytic_solution
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.singularity import physical_conditions
 from hierlin.quadload.state import validate_state
-from hierlin.sim.conditions import ActuatorLimits, positive_number
-from hierlin.sim.envelope import trajectory_metrics
+from hierlin._util import positive_number
+from hierlin.quadload.actuation import ActuatorLimits
+from hierlin.quadload.envelope import trajectory_metrics
 
 __all__ = ["SupervisedController", "ModeSwitch", "Capture", "supervised_controller", "PRIMARY", "RECOVERY"]
 

@@ -178,9 +178,9 @@ class SlackCableQuadLoad(QuadLoad):
         x = self.validate_state(x)
         if x.ndim != 1:
             raise InvalidInputError(f"x must be one state of shape (19,); got shape {x.shape}")
-        return self._to_free(x)
+        return self.to_free_unchecked(x)
 
-    def _to_free(self, x: np.ndarray, distance: float | None = None, rate: float = 0.0) -> np.ndarray:
+    def to_free_unchecked(self, x: np.ndarray, distance: float | None = None, rate: float = 0.0) -> np.ndarray:
         """The free state of taut coordinates x; with ``distance`` (r = |x_L - x_B| in m) and
         ``rate`` (r' = (v_L - v_B, p) in m/s) that of a slack cable's coordinates:
         x_B = x_L - r p, v_B = v_L - r omega x p - r' p (the inverse of :meth:`to_taut` with the
@@ -214,10 +214,12 @@ class SlackCableQuadLoad(QuadLoad):
         numpy.ndarray, shape (19,)
             [q, Omega_B, x_L, v_L, p, omega], q normalized.
         """
-        y = self._check_free(y)
-        return self._to_taut(y)
+        y = self.validate_free_state(y)
+        return self.to_taut_unchecked(y)
 
-    def _to_taut(self, y: np.ndarray) -> np.ndarray:
+    def to_taut_unchecked(self, y: np.ndarray) -> np.ndarray:
+        """:meth:`to_taut` of a free state already checked (the loops' hot path); refuses only
+        a free state with the drone and the load at one point."""
         d = y[13:16] - y[7:10]
         r = math.sqrt(float(d @ d))
         if not r > 0:
@@ -229,7 +231,9 @@ class SlackCableQuadLoad(QuadLoad):
         x = np.concatenate([y[0:7], y[13:16], y[16:19], p, w])
         return normalize_state(x)
 
-    def _check_free(self, y, name: str = "y") -> np.ndarray:
+    def validate_free_state(self, y, name: str = "y") -> np.ndarray:
+        """A float64 copy of a free state [q, Omega_B, x_B, v_B, x_L, v_L] (19,), finite with a
+        unit quaternion; else an :class:`~hierlin.errors.InvalidInputError` naming ``name``."""
         y = np.array(y, dtype=float)
         if y.shape != (FREE_DIM,) or not np.all(np.isfinite(y)):
             raise InvalidInputError(f"{name} must be a finite free state [q, Omega_B, x_B, v_B, x_L, v_L] of "
@@ -255,7 +259,7 @@ class SlackCableQuadLoad(QuadLoad):
         -------
         numpy.ndarray, shape (19,)
         """
-        y = self._check_free(y)
+        y = self.validate_free_state(y)
         u = np.array(u, dtype=float)
         if u.shape != (4,) or not np.all(np.isfinite(u)):
             raise InvalidInputError(f"u must be 4 finite numbers [f, M1, M2, M3]; got {u!r}")
@@ -349,15 +353,15 @@ class SlackCableQuadLoad(QuadLoad):
             ``"bounce"`` for e > 0; impulse, energy lost and its prediction, momentum before and
             after.
         """
-        y = self._check_free(y)
+        y = self.validate_free_state(y)
         d = y[13:16] - y[7:10]
         w = float((y[16:19] - y[10:13]) @ d) / math.sqrt(float(d @ d))
         if w < 0:
             raise InvalidInputError(f"snap: the bodies approach each other along the cable "
                                     f"((v_L - v_B, n) = {w:.3e} m/s < 0); the impulse acts only when they separate")
-        return self._snap(y, t, self.capture_speed or 0.0)
+        return self.snap_unchecked(y, t, self.capture_speed or 0.0)
 
-    def _snap(self, y: np.ndarray, t: float, capture_speed: float):
+    def snap_unchecked(self, y: np.ndarray, t: float, capture_speed: float):
         """:meth:`snap` without validation; a relative velocity along the cable below zero (a
         located touch at rounding level) is taken as zero (no impulse)."""
         P = self.params

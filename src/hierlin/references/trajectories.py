@@ -900,6 +900,12 @@ class Waypoints(Reference):
         """Order up to which the reference is continuous everywhere (C^k): min(2r - 2, r - 1)."""
         return min(2 * self.r - 2, self.r - 1)
 
+    @property
+    def coefficients(self) -> tuple:
+        """Each output column's polynomial coefficients, segment by segment (the pieces
+        :meth:`derivatives` and :meth:`c_form` evaluate)."""
+        return self._coeffs
+
     def c_form(self) -> tuple[int, np.ndarray]:
         """Piecewise polynomial (:func:`~hierlin.references.c_form.piecewise_polynomial_c_form`):
         the knot times and each column's coefficients, as :meth:`derivatives` evaluates them."""
@@ -983,7 +989,7 @@ class Step(Reference):
     def c_form(self) -> tuple[int, np.ndarray]:
         """The one-segment :class:`Waypoints` polynomial shifted by t0
         (:func:`~hierlin.references.c_form.piecewise_polynomial_c_form`)."""
-        return piecewise_polynomial_c_form(self._path.times, self._path._coeffs, shift=self.t0)
+        return piecewise_polynomial_c_form(self._path.times, self._path.coefficients, shift=self.t0)
 
     def derivatives(self, t, order: int) -> np.ndarray:
         t = validate_time(t)

@@ -23,7 +23,8 @@ from hierlin.control.baselines import SampledDataController
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work, positive_number
+from hierlin._util import positive_number
+from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work
 from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
 from hierlin.sim.sampled import total_forces
 from hierlin.status import Status

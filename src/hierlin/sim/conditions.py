@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hierlin._util import positive_number
 from hierlin.errors import InvalidInputError
+from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.model import STATE_NAMES
 from hierlin.vehicles.wind import Aerodynamics
 
@@ -26,38 +28,6 @@ def _seed(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
         raise InvalidInputError(f"{name} must be a nonnegative integer (NumPy's SeedSequence entropy); "
                                 f"got {name} = {v!r}")
-
-
-def positive_number(name, v, *, allow_inf=False):
-    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.floating, np.integer)) \
-        and (np.isfinite(v) or (allow_inf and v == np.inf)) and v > 0
-    if not ok:
-        raise InvalidInputError(f"{name} must be a positive {'number' if allow_inf else 'finite number'}; "
-                                f"got {name} = {v!r}")
-    return float(v)
-
-
-@dataclass(frozen=True)
-class ActuatorLimits:
-    """Saturation of the input: f in [f_min, f_max] (N), |M_i| <= M_max[i] (N m)."""
-
-    f_max: float = np.inf
-    f_min: float = 0.0
-    M_max: tuple = (np.inf, np.inf, np.inf)
-
-    def __post_init__(self):
-        M = np.broadcast_to(np.asarray(self.M_max, dtype=float), (3,))
-        if np.isnan(self.f_max) or np.isnan(self.f_min) or np.any(np.isnan(M)):
-            raise InvalidInputError(f"limits must not be NaN (use inf for no limit); got {self!r}")
-        if not (self.f_max > self.f_min >= 0) or np.any(M <= 0):
-            raise InvalidInputError(f"limits need f_max > f_min >= 0 and M_max > 0; got {self!r}")
-        object.__setattr__(self, "M_max", tuple(M.tolist()))
-
-    def apply(self, u: np.ndarray) -> np.ndarray:
-        out = np.array(u, dtype=float)
-        out[0] = min(max(out[0], self.f_min), self.f_max)
-        out[1:4] = np.clip(out[1:4], -np.asarray(self.M_max), np.asarray(self.M_max))
-        return out
 
 
 @dataclass(frozen=True)

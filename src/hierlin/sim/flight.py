@@ -42,7 +42,7 @@ from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
 from hierlin.sim.measured import MeasuredController, measured_controller
 from hierlin.references.c_form import missing_c_form
-from hierlin.sim.plant_hold import MAX_TABLE_ROWS, packed_params, plant_context, table_rows
+from hierlin.codegen.flight_context import MAX_TABLE_ROWS, packed_params, plant_context, table_rows
 from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
 from hierlin.vehicles.rotorcraft import RotorQuadLoad

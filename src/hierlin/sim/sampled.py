@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from hierlin.engine.hold import hold_interval
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.sim.events import Stop, Watch, refusal_status
 from hierlin.sim.measured import measured_controller
@@ -48,22 +49,6 @@ def held_inputs(us, n_samples: int, m: int) -> np.ndarray:
     if not us:
         return np.zeros((n_samples, m))
     return np.array(us + [us[-1]])[:n_samples]
-
-
-def hold_interval(rhs, x, u, t, h, n_sub):
-    """``n_sub`` classical RK4 substeps of length ``h`` from ``t`` of ``rhs(t, x, u)`` with the
-    input ``u`` held (the plant over one control period); (x, finite?), stopped after the first
-    non-finite substep."""
-    for j in range(n_sub):
-        tj = t + j * h
-        k1 = rhs(tj, x, u)
-        k2 = rhs(tj + h / 2, x + h / 2 * k1, u)
-        k3 = rhs(tj + h / 2, x + h / 2 * k2, u)
-        k4 = rhs(tj + h, x + h * k3, u)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        if not np.all(np.isfinite(x)):
-            return x, False
-    return x, True
 
 
 def held_rhs(plant, disturbance, aero=None):

@@ -466,17 +466,17 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                         f"chatters between taut and slack (raise max_transitions or lower max_substep)")
 
     def go_slack(t, x):
-        y = plant._to_free(x)
+        y = plant.to_free_unchecked(x)
         Pm = tuple(plant.momentum(y).tolist())
         record(Transition(t=t, kind="slack", momentum_before=Pm, momentum_after=Pm))
         return y
 
     def snap(t, y, u):
         """The impulse, then the mode: (taut?, x or y)."""
-        y_after, tr = plant._snap(y, t, capture)
+        y_after, tr = plant.snap_unchecked(y, t, capture)
         record(tr)
         if tr.kind == "taut":
-            x = plant._to_taut(y_after)
+            x = plant.to_taut_unchecked(y_after)
             if tension(t, x, u) >= -tension_tol:
                 return True, x
             # the held input pulls the bodies together: slack again at once
@@ -492,7 +492,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     # ------------------------------------------------------------------ the start
     x0 = np.array(x0, dtype=float)
     if free_start:
-        y = plant._check_free(x0, "x0")
+        y = plant.validate_free_state(x0, "x0")
         sep = plant.separation(y)
         if not sep < 0:
             raise InvalidInputError(f"x0 (free_start=True) must have the cable slack, |x_L - x_B| < l = {P.l:g} m; "
@@ -503,7 +503,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         if x.ndim != 1:
             raise InvalidInputError(f"x0 must be one state of shape (19,); got shape {x.shape}")
         taut, y = True, None
-    e_L, e_B = errors(0.0, y if y is not None else plant._to_free(x))
+    e_L, e_B = errors(0.0, y if y is not None else plant.to_free_unchecked(x))
     rate0 = float(np.linalg.norm(x0[4:7]))
     if not rate0 <= max_rate:
         raise InvalidInputError(f"x0's angular rate |Omega_B| = {rate0:.4g} rad/s is more than max_rate = "
@@ -522,10 +522,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         ts.append(t)
         if taut:
             X.append(x.copy())
-            Y.append(plant._to_free(x))
+            Y.append(plant.to_free_unchecked(x))
         else:
             Y.append(y.copy())
-            X.append(plant._to_taut(y))
+            X.append(plant.to_taut_unchecked(y))
         modes.append(taut)
 
     def measure(k):
@@ -536,9 +536,9 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             return X[j], Y[j]
         xm = plant.project(X[j] + std * rng.normal(size=std.size))
         if modes[j]:
-            return xm, plant._to_free(xm)
+            return xm, plant.to_free_unchecked(xm)
         d = Y[j][13:16] - Y[j][7:10]
-        return xm, plant._to_free(xm, math.sqrt(float(d @ d)), plant.separation_rate(Y[j]))
+        return xm, plant.to_free_unchecked(xm, math.sqrt(float(d @ d)), plant.separation_rate(Y[j]))
 
     sample(0.0)
     grace = False

@@ -37,10 +37,10 @@ from hierlin.quadload.flatness import flat_to_state
 from hierlin.quadload.analytic import analytic_solution
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.quadload.model import QuadLoad
-from hierlin.sim.conditions import ActuatorLimits
+from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.studies.factories import describe_start
 from hierlin.vehicles.rotors import RotorLayout, RotorLimits
-from hierlin.sim.envelope import limit_violations, trajectory_metrics
+from hierlin.quadload.envelope import limit_violations, trajectory_metrics
 
 __all__ = ["Certificate", "certify", "trajectory_metrics", "limit_violations", "check_limits", "fastest_regular"]
 

@@ -1,4 +1,5 @@
-"""The one table from names to controllers and references.
+"""The one table from names to controllers (and, re-exported, the references' of
+:mod:`hierlin.references.kinds`).
 
 The command line (:mod:`hierlin.cli`), scenario files (:mod:`hierlin.studies.scenario`), the
 comparison (:mod:`hierlin.studies.compare`) and the Monte Carlo study
@@ -54,8 +55,7 @@ from hierlin.control.supervised import SupervisedController, supervised_controll
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.state import hover_state, paper_initial_state, validate_state
-from hierlin.references.base import Hover, Saddle
-from hierlin.references.trajectories import Circle, FigureEight, Step, Waypoints
+from hierlin.references.kinds import REFERENCE_KINDS, make_reference, reference_parameters
 
 __all__ = ["ControllerKind", "CONTROLLER_KINDS", "REFERENCE_KINDS", "START_KINDS", "DEFAULT_START",
            "controller_kind", "make_controller", "make_reference", "reference_parameters", "initial_state",
@@ -158,13 +158,6 @@ _CONTROLLERS = {k.name: k for k in (
 #: The controller names, in the order the comparison tables list them.
 CONTROLLER_KINDS = tuple(_CONTROLLERS)
 
-_REFERENCES = {"saddle": Saddle, "circle": Circle, "figure8": FigureEight, "hover": Hover,
-               "step": Step, "waypoints": Waypoints}
-
-#: The reference names.
-REFERENCE_KINDS = tuple(_REFERENCES)
-
-
 def controller_kind(kind) -> ControllerKind:
     """The table entry of a controller name.
 
@@ -244,78 +237,6 @@ def make_controller(kind, model, reference, *, rate=None, **options):
         raise InvalidInputError(f"controller kind {kind!r} takes the options {list(spec.options)}; "
                                 f"got also {unknown}")
     return spec.build(model, reference, rate, dict(options))
-
-
-def reference_parameters(kind) -> tuple:
-    """The parameter names of a reference kind (the keyword arguments of its class).
-
-    Parameters
-    ----------
-    kind : str
-        One of :data:`REFERENCE_KINDS`.
-
-    Returns
-    -------
-    tuple of str
-    """
-    return tuple(name for name, _ in _reference_signature(kind))
-
-
-def _reference_signature(kind):
-    if not isinstance(kind, str) or kind not in _REFERENCES:
-        raise InvalidInputError(f"reference kind must be one of {list(REFERENCE_KINDS)}; got kind = {kind!r}")
-    return [(name, p) for name, p in inspect.signature(_REFERENCES[kind]).parameters.items()
-            if not name.startswith("_")]
-
-
-def _as_tuples(value):
-    """Lists (from TOML or JSON) as tuples, nested lists as tuples of tuples."""
-    if isinstance(value, (list, tuple)):
-        return tuple(_as_tuples(v) for v in value)
-    return value
-
-
-def make_reference(kind, **params):
-    """Build the reference called ``kind``.
-
-    Parameters
-    ----------
-    kind : str
-        One of :data:`REFERENCE_KINDS`.
-    **params
-        Keyword arguments of its class (:func:`reference_parameters`); lists are passed as
-        tuples (``center=[0, 1]``, ``points=[[0, 0, 0], [1, 0, 0]]``).
-
-    Returns
-    -------
-    Reference
-
-    Raises
-    ------
-    InvalidInputError
-        An unknown kind, a parameter the kind does not take, a missing required one, or a
-        value its class refuses.
-
-    Examples
-    --------
-    >>> from hierlin.studies.factories import make_reference
-    >>> make_reference("circle", period=8.0, radius=1.5).radius
-    1.5
-    """
-    sig = _reference_signature(kind)
-    names = [name for name, _ in sig]
-    unknown = sorted(set(params) - set(names))
-    if unknown:
-        raise InvalidInputError(f"reference kind {kind!r} takes {names}; got also {unknown}")
-    missing = [name for name, p in sig if p.default is inspect.Parameter.empty and name not in params]
-    if missing:
-        raise InvalidInputError(f"reference kind {kind!r} needs {missing}")
-    try:
-        return _REFERENCES[kind](**{k: _as_tuples(v) for k, v in params.items()})
-    except InvalidInputError:
-        raise
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"reference kind {kind!r}: {exc}") from None
 
 
 #: The named starts of :func:`initial_state`.

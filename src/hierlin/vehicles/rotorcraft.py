@@ -81,6 +81,15 @@ class RotorQuadLoad:
         refused."""
         return 2.5 * self.tau
 
+    @property
+    def allocation(self) -> tuple:
+        """(A, A^-1): u = A t from the rotor thrusts t and back
+        (:func:`hierlin.vehicles.rotors.allocation` of :attr:`layout`; read-only arrays)."""
+        A, Ai = self._A.view(), self._Ai.view()
+        A.setflags(write=False)
+        Ai.setflags(write=False)
+        return A, Ai
+
     def __repr__(self):
         return f"RotorQuadLoad({self.layout!r}, {self.limits!r}, tau={self.tau:g})"
 

@@ -48,7 +48,7 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.sim.conditions import positive_number
+from hierlin._util import positive_number
 
 __all__ = ["RotorLayout", "RotorLimits", "allocation", "rotor_thrusts", "wrench", "saturate",
            "motor_rates", "HOVER_TABLE2"]
@@ -98,6 +98,11 @@ class RotorLayout:
         """A layout from the thrust coefficient k_f (N / (rad/s)^2) and the drag-torque
         coefficient k_m (N m / (rad/s)^2): kappa = k_m / k_f."""
         return cls(kappa=_positive("k_m", k_m) / _positive("k_f", k_f), **kwargs)
+
+    def thrusts(self, u) -> np.ndarray:
+        """The rotor thrusts t = A^-1 u of inputs u (4,) or (N, 4) (:func:`rotor_thrusts`; a new
+        array). The flight envelope (:mod:`hierlin.quadload.envelope`) reads a layout by it."""
+        return rotor_thrusts(u, self)
 
     @property
     def angles(self) -> np.ndarray:
