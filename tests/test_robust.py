@@ -178,8 +178,8 @@ def test_bad_input():
     with pytest.raises(InvalidInputError, match="integral_poles"):
         hl.robust_controller(MODEL, SADDLE, 100, integral_poles=(-1.0,))
     rc = hl.robust_controller(MODEL, SADDLE, 100)
-    with pytest.raises(InvalidInputError, match="pass control_rate=100"):
-        hl.simulate(MODEL, rc, hl.paper_initial_state(), 1.0)
+    with pytest.raises(InvalidInputError, match="sample-and-hold runs integrate by RK4 substeps.*drop them"):
+        hl.simulate(MODEL, rc, hl.paper_initial_state(), 1.0, rtol=1e-8)
     with pytest.raises(InvalidInputError, match="its own period"):
         hl.simulate(MODEL, rc, hl.paper_initial_state(), 1.0, control_rate=50)
 
@@ -281,6 +281,28 @@ def test_continuous_refuses_a_bad_controller_state():
         rc.continuous(0.0, x, np.zeros(13))
     with pytest.raises(InvalidInputError, match="non-finite"):
         rc.continuous(0.0, x, np.full(12, np.nan))
+
+
+def test_the_loop_reads_the_rate_delay_and_limits_from_the_law():
+    """simulate(plant, law, x0, t_end) flies the robust law held at the rate, with the delay and
+    the limits it declares (law.sampling): the same run as with them passed again, and no
+    warning; a loop option given wins over the declaration (and is warned of where it differs)."""
+    import warnings
+    from hierlin.sim.conditions import ActuatorLimits
+    lim = ActuatorLimits(f_max=6.0)
+    rc = hl.robust_controller(MODEL, SADDLE, 100.0, delay=0.02, limits=lim)
+    assert rc.sampling.rate == 100.0 and rc.sampling.delay_periods == 2 and rc.sampling.limits == lim
+    x0 = hl.paper_initial_state()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        a = hl.simulate(MODEL, rc, x0, 0.2)
+        b = hl.simulate(MODEL, rc, x0, 0.2, control_rate=100, delay=0.02, limits=lim)
+    assert a.settings["control_rate_hz"] == 100.0 and a.settings["delay"] == 0.02
+    assert a.settings["limits"] == repr(lim)
+    np.testing.assert_array_equal(a.x, b.x)
+    with pytest.warns(RuntimeWarning, match="built for 2"):
+        c = hl.simulate(MODEL, rc, x0, 0.2, delay=0.0)
+    assert c.settings["delay"] == 0.0 and c.settings["control_rate_hz"] == 100.0
 
 
 def test_limits_the_law_does_not_know_warn():
@@ -463,10 +485,12 @@ def test_loop_checks_hold_for_every_held_loop():
     does, and the Gymnasium env refuses a law built for a delay it does not have."""
     import warnings
     from hierlin.envs import QuadLoadEnv
+    from hierlin.sim.conditions import SampleAndHold
     law = hl.robust_controller(MODEL, SADDLE, 100.0, limits=ActuatorLimits(f_max=8.0))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        hl.simulate(MODEL, law, hl.paper_initial_state(), 0.05, control_rate=100)
+        # the loop's conditions stated whole (no limits), not taken from the law's declaration
+        hl.simulate(MODEL, law, hl.paper_initial_state(), 0.05, sampling=SampleAndHold(100.0))
         hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0), hl.paper_initial_state(), 0.05,
                     control_rate=100, delay=0.003)
     text = " ".join(str(w.message) for w in caught)

@@ -209,9 +209,12 @@ def test_the_closed_form_at_the_handover_is_the_primarys_flight(model):
         analytic_solution(law._base, xk, res.t[k:], t0=float(res.t[k]), augmented=aug, integral_window=(0.25, 0.25))
 
 
-def test_simulate_needs_the_control_rate(law, model):
-    with pytest.raises(InvalidInputError, match="SupervisedController is a sampled-data law.*control_rate=100"):
-        hl.simulate(model, law, hl.paper_initial_state(), 1.0)
+def test_simulate_reads_the_control_rate_from_the_law(law, model):
+    assert law.sampling.rate == 100.0 and law.sampling.stateful
+    a = hl.simulate(model, law, hl.paper_initial_state(), 0.1)
+    b = hl.simulate(model, law, hl.paper_initial_state(), 0.1, control_rate=100)
+    assert a.settings["control_rate_hz"] == 100.0
+    np.testing.assert_array_equal(a.x, b.x)
     with pytest.raises(InvalidInputError, match="control_rate = 200 Hz: pass control_rate=100"):
         hl.simulate(model, law, hl.paper_initial_state(), 1.0, control_rate=200)
 

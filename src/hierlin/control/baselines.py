@@ -35,6 +35,7 @@ from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.references.base import Reference, reference_jet
 from hierlin.quadload.state import MANIFOLD_TOL, quat_to_rot, validate_state
+from hierlin.control.protocols import Sampling
 from hierlin.engine.hold import simpson_weights
 from hierlin.quadload.flatness import flat_reference
 
@@ -352,6 +353,12 @@ class SampledDataController:
         self.substeps = int(substeps)
         self.gains = controller.gains
         self._w = simpson_weights(self.substeps)
+
+    @property
+    def sampling(self) -> Sampling:
+        """Its sampling (:class:`~hierlin.control.protocols.Sampling`): ``rate``, no state (it
+        may fly in continuous time, averaging over a predicted period at every call)."""
+        return Sampling(rate=self.rate, rebuild="SampledDataController(ctrl, rate=")
 
     @property
     def weights(self) -> np.ndarray:

@@ -21,7 +21,9 @@ Controller
     ``monitor_specs()`` / ``monitor_values(t, x, d)`` / ``monitor_values_batch(t, X)`` (its
     singularity monitors), ``evaluate_fast(t, x)`` (an object with ``.u`` that
     ``monitor_values`` reuses), ``control_batch(t, X)``, ``reset()`` (a stateful controller is
-    reset before every run and then called at nondecreasing times).
+    reset before every run and then called at nondecreasing times), ``sampling`` (a
+    :class:`Sampling`: a sampled-data law's rate, the delay and limits it is built for, and
+    whether it keeps a state; the loops read the rate from here, so it is never passed twice).
 
 Reference
     ``output_names`` (the signal columns, ``("x_d", "y_d", "z_d", "psi_d")`` for every shipped
@@ -32,11 +34,16 @@ Reference
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Plant", "Controller", "Reference", "satisfies"]
+from hierlin.errors import InvalidInputError
+from hierlin.quadload.actuation import ActuatorLimits
+
+__all__ = ["Plant", "Controller", "Reference", "Sampling", "declared_sampling", "satisfies"]
 
 
 @runtime_checkable
@@ -69,6 +76,87 @@ class Controller(Protocol):
     def __call__(self, t, x) -> np.ndarray: ...
 
     def control_unchecked(self, t: float, x: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Sampling:
+    """What a sampled-data law declares about its sampling: the one owner of its rate, the
+    measurement delay and the actuator limits it is built for. A loop reads it from the law's
+    ``sampling`` attribute: ``simulate(plant, law, x0, t_end)`` flies a stateful law held at its
+    rate with its delay and limits (no ``control_rate`` to pass again), a loop at another rate is
+    refused, and a loop that applies another delay or other limits than a predicting law is built
+    for is warned (an unknown delay is a legitimate experiment). A continuous-time law has no
+    ``sampling`` (or None).
+
+    Parameters
+    ----------
+    rate : float
+        The control rate in Hz the law is built for (it acts once a period 1 / rate).
+    delay_periods : int
+        Whole control periods of measurement delay the law is built for (default 0).
+    limits : ActuatorLimits or None
+        The limits the law predicts with (None: none).
+    stateful : bool
+        The law keeps a state updated at its control instants (integrals, estimates, modes), so
+        it cannot be called at a continuous-time solver's trial points; without loop options
+        ``simulate`` flies it held at ``rate``.
+    predicts : bool
+        The law's predictions use ``delay_periods`` and ``limits`` (a loop with others is warned).
+    rebuild : str
+        How to build the law for another rate, for the refusal's text (e.g.
+        ``"robust_controller(model, reference, rate="``).
+
+    Examples
+    --------
+    >>> from hierlin.control.protocols import Sampling
+    >>> s = Sampling(rate=100.0, delay_periods=1, stateful=True)
+    >>> s.period, s.delay
+    (0.01, 0.01)
+    """
+
+    rate: float
+    delay_periods: int = 0
+    limits: ActuatorLimits | None = None
+    stateful: bool = False
+    predicts: bool = False
+    rebuild: str = ""
+
+    def __post_init__(self):
+        r = self.rate
+        if isinstance(r, bool) or not isinstance(r, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(r) and r > 0):
+            raise InvalidInputError(f"Sampling.rate must be a positive finite number of Hz; got rate = {r!r}")
+        object.__setattr__(self, "rate", float(r))
+        d = self.delay_periods
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+            raise InvalidInputError(f"Sampling.delay_periods must be a nonnegative integer (whole periods); "
+                                    f"got delay_periods = {d!r}")
+        object.__setattr__(self, "delay_periods", int(d))
+        if self.limits is not None and not isinstance(self.limits, ActuatorLimits):
+            raise InvalidInputError(f"Sampling.limits must be an ActuatorLimits or None; got {self.limits!r}")
+        for name in ("stateful", "predicts"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidInputError(f"Sampling.{name} must be True or False; got {getattr(self, name)!r}")
+
+    @property
+    def period(self) -> float:
+        """1 / rate, s."""
+        return 1.0 / self.rate
+
+    @property
+    def delay(self) -> float:
+        """The delay in s: delay_periods / rate."""
+        return self.delay_periods / self.rate
+
+
+def declared_sampling(controller) -> Sampling | None:
+    """A controller's :class:`Sampling` (None for a continuous-time law); an
+    :class:`~hierlin.errors.InvalidInputError` where its ``sampling`` is something else."""
+    s = getattr(controller, "sampling", None)
+    if s is not None and not isinstance(s, Sampling):
+        raise InvalidInputError(f"controller.sampling must be a hierlin.control.protocols.Sampling or None; "
+                                f"{type(controller).__name__} has sampling = {s!r}")
+    return s
 
 
 @runtime_checkable

@@ -58,6 +58,7 @@ from hierlin.codegen.flight_context import bind_hold
 from hierlin.codegen.robust_kernel import build_robust_step
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.kernel import FastDiagnostics
+from hierlin.control.protocols import Sampling
 from hierlin.engine.gains import Poles, closed_loop_matrix
 from hierlin.engine.hold import hold_interval, simpson_weights
 from hierlin._util import positive_number
@@ -379,6 +380,13 @@ class RobustController:
         st = self._full_state()
         return {"z": st["z"], "integrating": st["on"], "d_hat": st["dhat"], "c_hat": st["c"], "t": st["t_prev"],
                 "x_filtered": st["x_used"]}
+
+    @property
+    def sampling(self) -> Sampling:
+        """Its sampling (:class:`~hierlin.control.protocols.Sampling`): the rate, the delay and
+        the limits it is built for and predicts with; stateful."""
+        return Sampling(rate=self.rate, delay_periods=self.design.delay_periods, limits=self.limits, stateful=True,
+                        predicts=True, rebuild="robust_controller(model, reference, rate=")
 
     @property
     def backend(self) -> str:

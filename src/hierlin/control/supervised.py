@@ -83,6 +83,7 @@ from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.singularity import physical_conditions
 from hierlin.quadload.state import validate_state
 from hierlin._util import positive_number
+from hierlin.control.protocols import Sampling, declared_sampling
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.envelope import trajectory_metrics
 
@@ -269,6 +270,18 @@ class SupervisedController:
         self._checks = 0
         self._last = None  # the last capture test's outcome
         self._t_prev = None
+
+    @property
+    def sampling(self) -> Sampling | None:
+        """Its sampling (:class:`~hierlin.control.protocols.Sampling`): the primary's rate, delay
+        and limits (None where the primary is a continuous-time law); stateful (the law flying,
+        its switches, a stateful primary)."""
+        if self.rate is None:
+            return None
+        primary = declared_sampling(self.primary)
+        return Sampling(rate=self.rate, delay_periods=primary.delay_periods if primary else 0,
+                        limits=primary.limits if primary else None, stateful=True,
+                        rebuild="the primary law for rate=")
 
     @property
     def floors(self) -> dict:

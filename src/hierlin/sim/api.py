@@ -15,10 +15,7 @@ import warnings
 import numpy as np
 
 from hierlin._util import progress_bar as _progress_bar  # noqa: F401  (kept for callers being moved)
-from hierlin.control.baselines import SampledDataController
-from hierlin.control.robust import RobustController
-from hierlin.control.supervised import SupervisedController
-from hierlin.control.protocols import Controller, Plant, satisfies
+from hierlin.control.protocols import Controller, Plant, declared_sampling, satisfies
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import compiled_unavailable, run_compiled
@@ -173,9 +170,11 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
     dt = positive_number("dt", dt) if dt_given else 0.01
     norm_tol = positive_number("norm_tol", norm_tol)
     solver = _group("solver", solver, Solver, method=method, rtol=rtol, atol=atol, max_step=max_step)
+    declared = declared_sampling(controller)
     sampling = _group("sampling", sampling, SampleAndHold, control_rate=control_rate, delay=delay,
                       limits=limits, noise=noise, disturbance=disturbance, max_substep=max_substep,
-                      aero=aero, required="control_rate")
+                      aero=aero, required="control_rate",
+                      defaults=_declared_defaults(declared, always=plant == "mujoco"))
     mujoco = _group("mujoco", mujoco, MujocoOptions, timestep=timestep)
     if mujoco is not None and plant != "mujoco":
         raise InvalidInputError("timestep / mujoco= apply to plant='mujoco' only; got plant='ode'")
@@ -189,18 +188,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
     if sampling is not None:
         check_held_work(sampling, t_end)
     law_rate = _check_law_for_loop(controller, sampling)
-    if isinstance(controller, RobustController) and sampling is None and plant == "ode":
-        raise InvalidInputError(
-            f"the RobustController is a sampled-data law with a state (integrals, estimates) updated at its control "
-            f"instants; a continuous-time run would call it at the solver's trial points: pass "
-            f"control_rate={law_rate:g} (its continuous-time form is RobustController.continuous)")
-    if isinstance(controller, SupervisedController) and sampling is None and plant == "ode":
-        raise InvalidInputError(
-            "the SupervisedController is a sampled-data law with a state (the law flying, its switches, a stateful "
-            "primary) decided at its control instants; a continuous-time run would call it at the solver's trial "
-            "points: pass control_rate=" + (f"{law_rate:g}" if law_rate is not None else "HZ"))
     if law_rate is not None and sampling is None and plant == "ode":
-        warnings.warn(f"a SampledDataController (rate = {law_rate:g} Hz) under continuous control averages its "
+        warnings.warn(f"a {type(controller).__name__} (rate = {law_rate:g} Hz) under continuous control averages its "
                       f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "
                       f"control_rate={law_rate:g}", RuntimeWarning, stacklevel=2)
     if hasattr(model, "controller_state"):  # the plant holds more than the controller reads
@@ -302,12 +291,11 @@ def _check_law_for_loop(controller, sampling):
     built for other limits or another delay than the loop applies, or where the loop's delay
     is not a whole number of periods (every held loop: the rigid plant's and the slack
     cable's); the law's rate (or None)."""
-    law_rate = (getattr(controller, "rate", None)
-                if isinstance(controller, (SampledDataController, RobustController, SupervisedController)) else None)
+    declared = declared_sampling(controller)
+    law_rate = None if declared is None else declared.rate
     if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
         name = type(controller).__name__
-        fix = {"SampledDataController": "SampledDataController(ctrl, rate=",
-               "RobustController": "robust_controller(model, reference, rate="}.get(name, "the primary law for rate=")
+        fix = declared.rebuild or "the law for rate="
         raise InvalidInputError(
             f"the {name} predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
             f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} or build the law "
@@ -318,22 +306,25 @@ def _check_law_for_loop(controller, sampling):
             warnings.warn(f"delay = {sampling.delay:g} s is {periods:g} control periods at {sampling.control_rate:g} "
                           f"Hz; the loop delays the measurement by whole periods: {sampling.delay_periods} "
                           f"({sampling.delay_periods / sampling.control_rate:g} s)", RuntimeWarning, stacklevel=3)
-    if isinstance(controller, RobustController) and sampling is not None:
-        loop_limits, law_limits = sampling.limits, controller.limits
+    if declared is not None and declared.predicts and sampling is not None:
+        loop_limits, law_limits = sampling.limits, declared.limits
+        name = type(controller).__name__
         if loop_limits != law_limits:
-            why = ("its estimate then reads the saturation as a disturbance" if controller.design.observer_bandwidth
-                   else "its averaging prediction then holds another input than the loop")
+            design = getattr(controller, "design", None)
+            why = ("its estimate then reads the saturation as a disturbance"
+                   if getattr(design, "observer_bandwidth", None) else
+                   "its averaging prediction then holds another input than the loop")
             if loop_limits is None:
-                text = (f"the RobustController predicts with limits ({law_limits!r}) the loop does not apply "
+                text = (f"the {name} predicts with limits ({law_limits!r}) the loop does not apply "
                         f"(limits=None): {why}; pass the same limits= to simulate, or build the law without them")
             else:
-                text = (f"the loop limits the input (limits=) but the RobustController predicts with other limits "
+                text = (f"the loop limits the input (limits=) but the {name} predicts with other limits "
                         f"({law_limits!r}): {why}; build it with robust_controller(..., limits=the same "
                         f"ActuatorLimits)")
             warnings.warn(text, RuntimeWarning, stacklevel=3)
-        if sampling.delay_periods != controller.design.delay_periods:
+        if sampling.delay_periods != declared.delay_periods:
             warnings.warn(f"the loop delays the measurement by {sampling.delay_periods} control period(s) but the "
-                          f"RobustController is built for {controller.design.delay_periods}: its predictions compare "
+                          f"{name} is built for {declared.delay_periods}: its predictions compare "
                           f"states of different instants; build it with robust_controller(..., delay=the loop's "
                           f"delay)", RuntimeWarning, stacklevel=3)
     return law_rate
@@ -352,7 +343,7 @@ def _simulate_slack(model, controller, x0, t_end, given):
     sampling = _group("sampling", given["sampling"], SampleAndHold, control_rate=given["control_rate"],
                       delay=given["delay"], limits=given["limits"], noise=given["noise"],
                       disturbance=given["disturbance"], max_substep=given["max_substep"], aero=given["aero"],
-                      required="control_rate")
+                      required="control_rate", defaults=_declared_defaults(declared_sampling(controller), always=True))
     if sampling is None:
         raise InvalidInputError("a SlackCableQuadLoad is flown under sample-and-hold by "
                                 "hierlin.sim.slack.simulate_slack: pass control_rate in Hz; got control_rate=None")
@@ -363,20 +354,36 @@ def _simulate_slack(model, controller, x0, t_end, given):
                           throw=given["throw"], progress=given["progress"])
 
 
-def _group(name, given, cls, required=None, **shorthand):
-    """The options object from ``given`` or from its shorthand keywords (not both)."""
+def _declared_defaults(declared, *, always: bool) -> dict:
+    """The loop's sampling a law declares (:class:`~hierlin.control.protocols.Sampling`): its
+    rate, delay and limits, for the keywords not given. A stateful law's always; a stateless
+    one's (the SampledDataController, which may fly in continuous time, with a warning) where
+    the loop is held anyway: a shorthand keyword given, or ``always`` (MuJoCo, the slack cable).
+    An option given wins (a loop with another delay or other limits than the law's is warned of;
+    ``sampling=SampleAndHold(...)`` states every condition, e.g. no limits under a law built with
+    them)."""
+    if declared is None:
+        return {}
+    return {"control_rate": declared.rate, "delay": declared.delay, "limits": declared.limits,
+            "_whole": declared.stateful or always}
+
+
+def _group(name, given, cls, required=None, defaults=None, **shorthand):
+    """The options object from ``given`` or from its shorthand keywords (not both), the keywords
+    not given taken from ``defaults`` (a law's declared sampling, :func:`_declared_defaults`)."""
     used = {k: v for k, v in shorthand.items() if v is not None}
-    if used.get("delay") == 0 and len(used) == 1:  # delay=0 alone is continuous control
+    if used.get("delay") == 0 and len(used) == 1 and not defaults:  # delay=0 alone is continuous control
         used = {}
-    if type(shorthand.get("limits")).__name__ == "RotorLimits":
-        raise InvalidInputError("limits= of simulate are ActuatorLimits on [f, M]; per-rotor limits belong to the "
-                                "plant: RotorQuadLoad(limits=RotorLimits(...)) (None there: unlimited rotors)")
     if given is not None:
         if used:
             raise InvalidInputError(f"pass {name}= or its shorthand keywords ({', '.join(used)}), not both")
         if not isinstance(given, cls):
             raise InvalidInputError(f"{name} must be of type {cls.__name__}; got {given!r}")
         return given
+    defaults = dict(defaults or {})
+    whole = defaults.pop("_whole", False)
+    if defaults and (used or whole):
+        used = {**{k: v for k, v in defaults.items() if v is not None}, **used}
     if not used:
         return None
     if required is not None and required not in used:

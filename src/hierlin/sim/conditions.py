@@ -225,7 +225,9 @@ class SampleAndHold:
                           ("disturbance", Disturbance)):
             v = getattr(self, name)
             if v is not None and not isinstance(v, cls):
-                raise InvalidInputError(f"{name} must be of type {cls.__name__} or None; got {v!r}")
+                hint = (" (on [f, M]; per-rotor limits belong to the plant: RotorQuadLoad(limits=RotorLimits(...)), "
+                        "None there: unlimited rotors)" if name == "limits" else "")
+                raise InvalidInputError(f"{name} must be of type {cls.__name__} or None{hint}; got {v!r}")
         if self.aero is not None:
             if not isinstance(self.aero, Aerodynamics):
                 raise InvalidInputError(f"aero must be of type Aerodynamics (hierlin.vehicles.wind) or None; "
