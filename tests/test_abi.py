@@ -18,12 +18,13 @@ def test_ctx_round_trip():
     n_rp = form[1].size
     assert ctx[0] == ReferenceKind.SINUSOIDS and ctx[1] == n_rp
     np.testing.assert_array_equal(ctx[2:2 + n_rp], form[1])
+    # tol: not a bound: 1e-9 is the checks' tol value packed into ctx, compared for equality
     np.testing.assert_array_equal(ctx[2 + n_rp:2 + n_rp + 15],
                                   [1e-9, 2, 0, 4, 13, 3, 1, 13, 16, 4, 10.0, 1e300, 2.0, 3.0, 2 + n_rp + 16])
     back = unpack_ctx(ctx)
     np.testing.assert_array_equal(back["u_max"], [10.0, 1e300, 2.0, 3.0])
     assert back["kind"] == ReferenceKind.SINUSOIDS and back["unit"] == [(0, 4), (13, 3)]
-    assert back["ortho"] == [(13, 16)] and back["tol"] == 1e-9
+    assert back["ortho"] == [(13, 16)] and back["tol"] == 1e-9  # tol: not a bound: the packed tol value, read back equal
     np.testing.assert_array_equal(back["rp"], form[1])
     np.testing.assert_array_equal(back["P"], P)
     np.testing.assert_array_equal(back["F"], F)

@@ -1,11 +1,12 @@
 """The compiled baselines (hierlin.codegen.baseline_kernel) against the Python formulas of
 hierlin.control.baselines, which stay the reference implementation.
 
-Tolerance: |u_compiled - u_python| <= 1e-12 (1 + |u_python|) component by component (N, N m).
-Both sides evaluate the same formulas in float64, in another order (CSE, the flatness map on
-symbols against numpy's jets): rounding alone, over chains of a few hundred operations with
-benign conditioning, measured at most ~1e-14 on these states; a wrong term, sign or index
-gives errors of 1e-4 and more. States near the reference and far from it (random attitude,
+Tolerance: |u_compiled - u_python| <= LAW_ROUNDOFF (1 + |u_python|) component by component (N,
+N m). Both sides evaluate the same formulas in float64, in another order (CSE, the flatness map
+on symbols against numpy's jets): rounding alone, the law's rounding (tests/tolerances.py:
+LAW_OPERATIONS at LAW_CONDITION; the baselines' chains of a few hundred operations are within
+it), measured at most ~1e-14 on these states (the bound was 1e-12 before); a wrong term, sign
+or index gives errors of 1e-4 and more. States near the reference and far from it (random attitude,
 swing, 10 m and 5 m/s off), at many times, single and batched.
 """
 
@@ -23,10 +24,11 @@ from hierlin.quadload.params import QuadLoadParams
 from hierlin.references.base import Reference
 from hierlin.references.c_form import piecewise_polynomial_c_form
 from hierlin.studies.factories import make_reference
+from tolerances import LAW_ROUNDOFF, law_roundoff
 
 pytestmark = pytest.mark.skipif(not compiler_available(), reason="no C compiler: the compiled backend cannot be built")
 
-RTOL = 1e-12
+RTOL = LAW_ROUNDOFF
 REFERENCES = {"saddle": {"period": 6.5}, "hover": {"position": [0.5, -1.0, 1.0]},
               "circle": {"center": [1.0, 0.0]}, "figure8": {"size": 1.0}, "step": {"end": [2.0, 0.0, 0.0]},
               "waypoints": {"points": [[0, 0, 0], [1, 0, 0], [1, 1, 0]], "total_time": 6.0}}
@@ -120,7 +122,8 @@ def test_feedforward_lqr_is_the_flatness_input_on_the_reference():
     c = hl.HoverLQR(model, ref, feedforward=True, backend="compiled")
     for t in (0.0, 1.3, 4.9):
         fs = flat_reference(ref, t, model.params)
-        np.testing.assert_allclose(c(t, fs.x[0]), fs.u[0], rtol=1e-12, atol=1e-12)
+        # the flatness input in C and in NumPy, and delta = 0 up to their states' rounding: the law's rounding
+        np.testing.assert_allclose(c(t, fs.x[0]), fs.u[0], rtol=0, atol=law_roundoff(fs.u[0]))
 
 
 def test_expressions_take_the_flatness_map_from_its_owner():
@@ -137,7 +140,8 @@ def test_expressions_take_the_flatness_map_from_its_owner():
     subs.update({syms_ps[k]: PS[k] for k in range(3)})
     got = [float(se.sympify(np.asarray(fj.f.value()).item()).subs(subs))]
     got += [float(se.sympify(np.asarray(m).item()).subs(subs)) for m in fj.M]
-    np.testing.assert_allclose(got, flat_to_state(XL, PS, P).u, rtol=1e-11)
+    # the same map in SymEngine's doubles and in NumPy (another order): the law's relative rounding of each entry
+    np.testing.assert_allclose(got, flat_to_state(XL, PS, P).u, rtol=LAW_ROUNDOFF)
 
 
 class _NoCForm(Reference):

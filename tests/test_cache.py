@@ -23,6 +23,7 @@ from hierlin.codegen import build
 from hierlin.codegen.build import KernelBuildError
 from hierlin.control import linearizing
 from hierlin.engine.symbolic import ControlAffineSystem, signal as sig
+from tolerances import law_roundoff
 
 FALLBACK = "hierlin: using the Python backend"
 
@@ -282,7 +283,8 @@ def test_edited_generated_python_in_the_cache_is_rebuilt(tmp_path):
         p = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="python")
         diff = max(np.max(np.abs(c.diagnostics(t, x).u - c(t, x))) for t in (0.0, 0.7, 2.1))
         ref = max(np.max(np.abs(c.diagnostics(t, x).u - p(t, x))) for t in (0.0, 0.7, 2.1))
-        print(c.backend, any("corrupt" in str(m.message) for m in w), diff, ref)
+        scale = max(np.max(np.abs(p(t, x))) for t in (0.0, 0.7, 2.1))
+        print(c.backend, any("corrupt" in str(m.message) for m in w), diff, ref, scale)
     """
     first = _run(code, env)
     assert first.returncode == 0, first.stderr
@@ -293,6 +295,9 @@ def test_edited_generated_python_in_the_cache_is_rebuilt(tmp_path):
     meta_path.write_text(json.dumps(meta))
     second = _run(code, env)
     assert second.returncode == 0, second.stderr
-    backend, warned, diff, ref = second.stdout.split()
+    backend, warned, diff, ref, scale = second.stdout.split()
     assert (backend, warned) == ("compiled", "True")
-    assert float(diff) <= 1e-12 and float(ref) <= 1e-12
+    # the law evaluated two ways (the rebuilt kernel's two calls; it and the generated Python): its rounding,
+    # where the tampered output was 1 % off
+    tol = law_roundoff(float(scale))
+    assert float(diff) <= tol and float(ref) <= tol

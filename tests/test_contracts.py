@@ -9,6 +9,7 @@ from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, constraint_dr
 from hierlin.control.protocols import Controller, Plant, Reference, satisfies
 from hierlin.vehicles.quadrotor import Quadrotor, quadrotor_controller
 from hierlin.vehicles.system import SystemPlant
+from tolerances import FEW_OPS, LAW_ROUNDOFF, law_roundoff
 
 REFERENCES = [hl.Saddle(7.0), hl.Hover((1, 2, 3), 0.5), hl.Circle(center=(1, 0), height=2),
               hl.FigureEight(climb=0.5), hl.Step(t0=0.5), hl.Waypoints([[0, 0, 0], [1, 2, 1], [2, 0, 0]])]
@@ -44,8 +45,9 @@ def test_plants_satisfy_the_plant_contract(name):
     before = off.copy()
     on = plant.project(off)
     np.testing.assert_array_equal(off, before)
-    assert constraint_drift(cons, on)[0] < 1e-12
-    np.testing.assert_allclose(plant.project(on), on, atol=1e-15)
+    # a norm and a projection on entries of order 1: FEW_OPS (and projecting again moves by their rounding only)
+    assert constraint_drift(cons, on)[0] < FEW_OPS
+    np.testing.assert_allclose(plant.project(on), on, atol=FEW_OPS)
     if cons:  # the validator refuses what the constraints refuse
         with pytest.raises(hl.InvalidInputError):
             plant.validate_state(off, "x")
@@ -79,7 +81,7 @@ def test_controllers_satisfy_the_controller_contract(name):
     x = plant.validate_state(PLANTS["quad-load" if plant.state_dim == 19 else "quadrotor"][1])
     u = ctrl(0.0, x)
     assert u.shape == (plant.input_dim,) and np.all(np.isfinite(u))
-    np.testing.assert_allclose(ctrl.control_unchecked(0.0, x), u, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ctrl.control_unchecked(0.0, x), u, rtol=0, atol=law_roundoff(u))  # two calls of the law
     with pytest.raises(hl.InvalidInputError):
         ctrl(0.0, np.full(plant.state_dim, np.nan))
     if hasattr(ctrl, "monitor_specs"):
@@ -88,7 +90,7 @@ def test_controllers_satisfy_the_controller_contract(name):
         vals = ctrl.monitor_values(0.0, x, d)
         batch = ctrl.monitor_values_batch(np.zeros(2), np.tile(x, (2, 1)))
         assert len(vals) == len(specs) and batch.shape == (2, len(specs))
-        np.testing.assert_allclose(batch[0], vals, rtol=1e-12)
+        np.testing.assert_allclose(batch[0], vals, rtol=LAW_ROUNDOFF)  # the law's outputs, batched and one state
         for s, v in zip(specs, vals):  # regular at hover, with the declared sign
             assert v != 0 and (s.sign == 0 or np.sign(v) == s.sign)
     if hasattr(ctrl, "reset"):

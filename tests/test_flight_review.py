@@ -11,6 +11,7 @@ import hierlin as hl
 from hierlin.sim.conditions import ActuatorLimits, Disturbance
 from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold
 from hierlin.sim.flight import held_compiled_unavailable
+from tolerances import law_roundoff, run_roundoff
 
 MODEL = hl.QuadLoad()
 X0 = hl.paper_initial_state()
@@ -41,7 +42,8 @@ def test_a_new_seed_is_a_new_table_and_the_callers_disturbance_is_untouched(ctrl
     assert dist._table.keys() <= set(range(0, 501)) and dist == mk(0)
     fresh = hl.simulate(MODEL, ctrl, X0, 0.3, sampling=SampleAndHold(100.0, disturbance=mk(0)), integrator="python")
     again = hl.simulate(MODEL, ctrl, X0, 0.3, sampling=SampleAndHold(100.0, disturbance=dist))
-    np.testing.assert_allclose(again.x, fresh.x, rtol=0, atol=1e-12)
+    # the C flight and the Python loop: the same operations, rounded otherwise (tolerances.run_roundoff)
+    np.testing.assert_allclose(again.x, fresh.x, rtol=0, atol=run_roundoff(fresh))
 
 
 def test_a_very_short_random_hold_is_left_to_the_python_loop(ctrl):
@@ -76,7 +78,7 @@ def test_control_unchecked_of_a_batch_is_the_batch_on_both_backends(ctrl):
     X = np.stack([X0, X0 + np.eye(19)[7] * 0.1, X0 + np.eye(19)[8] * 0.1])
     a, b = ctrl.control_unchecked(0.3, X), py.control_unchecked(0.3, X)
     assert a.shape == b.shape == (3, 4)
-    np.testing.assert_allclose(a, b, rtol=1e-12)
+    np.testing.assert_allclose(a, b, rtol=0, atol=law_roundoff(b))  # the law's C and Python
     with pytest.raises(Exception):  # noqa: B017 - the general path's own error, never row 0 of a longer vector
         ctrl.control_unchecked(0.3, np.append(X0, 123.0))
 

@@ -9,6 +9,7 @@ import hierlin as hl
 pytestmark = pytest.mark.filterwarnings("ignore::hierlin.errors.PlausibilityWarning")
 from hierlin.quadload.analytic import output_jets
 from hierlin.quadload.flatness import flat_to_state
+from tolerances import LAW_ROUNDOFF, roundoff
 
 FUZZ = dict(deadline=None, derandomize=True, database=None,
             suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
@@ -48,9 +49,13 @@ def test_dynamics_preserve_the_manifold_to_first_order(x, u, P):
     xd = hl.QuadLoad(P).dynamics(x, u)
     scale = 1 + np.abs(xd).max()
     assert np.all(np.isfinite(xd))
-    assert abs(x[0:4] @ xd[0:4]) <= 1e-12 * scale
-    assert abs(x[13:16] @ xd[13:16]) <= 1e-12 * scale
-    assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) <= 1e-12 * scale
+    # ~20 operations cancelling terms up to 10 times the scale (as tests/test_model.py), and p . omega' =
+    # -f p . (p x R e3) / (m_B l) cancels terms of f / (m_B l) where the scale holds v_L' ~ f / m: condition
+    # m / (m_B l) when that is larger (up to 1e3 for the drawn vehicles)
+    tol = roundoff(20, condition=max(10.0, P.m_total / (P.m_B * P.l))) * scale
+    assert abs(x[0:4] @ xd[0:4]) <= tol
+    assert abs(x[13:16] @ xd[13:16]) <= tol
+    assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) <= tol
 
 
 @settings(max_examples=3000, **FUZZ)
@@ -76,22 +81,25 @@ def horizontal_cable(draw, x):
     return x
 
 
-#: ‖u_compiled - u_python‖ / ‖u_python‖ (batched compiled against looped Python), measured on
-#: this strategy's states in three runs of 3,000 random examples (about 24,000 regular rows):
-#: median 4e-16, 99th percentile 2e-14 to 5e-14, maximum 2.6e-13, 4.6e-12 and 8.7e-12 (a heavy
-#: tail: the Taylor-mode and the symbolic chains round differently, and u amplifies xi's
-#: rounding at fast-turning states). The vectorized generated Python against the looped one:
-#: maximum 1.2e-14 to 4.8e-14.
-BATCH_RTOL = 2e-11
-VECTOR_RTOL = 2e-13
+#: ‖u_compiled - u_python‖ / max(1, ‖u_python‖) (batched compiled against looped Python) and
+#: the vectorized generated Python against the looped one: the law evaluated two ways, so its
+#: rounding, tolerances.LAW_ROUNDOFF (roundoff(LAW_OPERATIONS, condition=LAW_CONDITION) = 1.4e-11,
+#: rounded up). Measured on this strategy's states in three runs of 3,000 random examples (about
+#: 24,000 regular rows): median 4e-16, 99th percentile 2e-14 to 5e-14, maximum 2.6e-13, 4.6e-12
+#: and 8.7e-12 (a heavy tail: the Taylor-mode and the symbolic chains round differently, and u
+#: amplifies xi's rounding at fast-turning states); vectorized against looped: maximum 1.2e-14
+#: to 4.8e-14. (The bounds were 2e-11 and 2e-13 before: 2.3 and 4 times the largest measured.)
+BATCH_RTOL = LAW_ROUNDOFF
+VECTOR_RTOL = LAW_ROUNDOFF
 
 
 def test_batched_equals_looped_compiled_and_python():
     """Batches of 1 to 8 valid states, some with a singular row (the cable horizontal, beta1 = 0)
     at a drawn place: a batch with a singular row is refused by both backends, naming its first
     singular row; a regular batch gives, on the compiled backend, the same bits as the compiled
-    backend state by state and the looped Python backend's u to BATCH_RTOL (in the norm of u;
-    was 1e-9 elementwise), and the vectorized Python backend that u to VECTOR_RTOL.
+    backend state by state and the looped Python backend's u to BATCH_RTOL (in the norm of u,
+    relative to max(1, ‖u‖); was 1e-9 elementwise), and the vectorized Python backend that u to
+    VECTOR_RTOL.
     Both branches must run often (they are counted)."""
     seen = {"singular": 0, "regular": 0}
 
@@ -120,9 +128,9 @@ def test_batched_equals_looped_compiled_and_python():
         Uc = _CTRL(t, X)
         np.testing.assert_array_equal(Uc, np.array([_CTRL(t, x) for x in X]))
         Up = np.array(looped)
-        assert np.all(np.linalg.norm(Uc - Up, axis=1) <= BATCH_RTOL * np.linalg.norm(Up, axis=1))
+        assert np.all(np.linalg.norm(Uc - Up, axis=1) <= BATCH_RTOL * np.maximum(1.0, np.linalg.norm(Up, axis=1)))
         Ub = _CTRL_PY(t, X)  # the vectorized generated Python, too
-        assert np.all(np.linalg.norm(Ub - Up, axis=1) <= VECTOR_RTOL * np.linalg.norm(Up, axis=1))
+        assert np.all(np.linalg.norm(Ub - Up, axis=1) <= VECTOR_RTOL * np.maximum(1.0, np.linalg.norm(Up, axis=1)))
 
     assert _CTRL.backend == "compiled"
     check()
@@ -154,7 +162,13 @@ def test_flatness_round_trip(x, t):
     if y[0] * x[0] < 0:
         y[0:4] *= -1
     scale = 1 + np.abs(x)
-    assert np.max(np.abs(y - x) / scale) <= 1e-7
+    # xi is the law's (LAW_ROUNDOFF), the jets exact polynomials in it; flat_to_state divides them by the
+    # tension (p from a_L + g e3 = -T p / m_L) and by the thrust (R e3 from f R e3), and Omega takes their
+    # derivatives up to the 5th jet: three such levels, condition max(1, m g / f, m_L g / T)^3 (measured:
+    # at most 1e-13 times it over 8,000 random states, 1.5e-15 typically)
+    P = _MODEL.params
+    kappa = max(1.0, P.m_total * P.g / d.u[0], P.m_L * P.g / abs(float(_MODEL.tension(x, d.u)))) ** 3
+    assert np.max(np.abs(y - x) / scale) <= LAW_ROUNDOFF * kappa
     assert np.max(np.abs(fs.u - d.u) / (1 + np.abs(d.u))) <= 1e-6
 
 

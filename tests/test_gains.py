@@ -4,11 +4,28 @@ import scipy.linalg
 
 import hierlin as hl
 from hierlin.engine.gains import LQR_RATIO_RANGE, closed_loop_matrix, resolve_gains
+from tolerances import roundoff
+
+
+def _riccati_tol(F):
+    """The rounding of a gain F of a chain of length r from one Schur-method solve (SciPy's
+    Riccati solve that made it, or the Lyapunov solve of :func:`_policy_cost`): ~25 n^3
+    operations on the Hamiltonian of size n = 2 r, amplified by the condition of the closed
+    loop's Lyapunov operator L = I (x) Acl^T + Acl^T (x) I (the sensitivity of both equations:
+    Byers, "Numerical condition of the algebraic Riccati equation", 1985), for entries up to
+    max|F|: roundoff(25 (2 r)^3, condition=cond(L), scale=max|F|) (r = 6, Q = diag(1..6), R = 2:
+    cond 3.3e3, 1.7e-8; r = 2, Q = I: cond 6, 9e-13)."""
+    F = np.asarray(F, dtype=float)
+    r = len(F)
+    Acl = closed_loop_matrix(F)
+    L = np.kron(np.eye(r), Acl.T) + np.kron(Acl.T, np.eye(r))
+    return roundoff(25 * (2 * r) ** 3, condition=float(np.linalg.cond(L)), scale=float(np.abs(F).max()))
 
 
 def test_double_integrator_lqr_closed_form():
     # Q = I, R = 1: P solves the Riccati equation in closed form and F = -[1, sqrt(3)].
-    np.testing.assert_allclose(hl.lqr_gain(2), [-1.0, -np.sqrt(3.0)], rtol=1e-12)
+    F = hl.lqr_gain(2)
+    np.testing.assert_allclose(F, [-1.0, -np.sqrt(3.0)], rtol=0, atol=_riccati_tol(F))
 
 
 def test_table2_gains():
@@ -36,7 +53,8 @@ def test_lqr_gain_is_optimal(r, Q, R):
     A, B = hl.brunovsky(r)
     F = hl.lqr_gain(r, Q=Q, R=R)
     P = _policy_cost(F, Q, R)
-    np.testing.assert_allclose(F, -(B.T @ P).ravel() / R, rtol=1e-10, atol=1e-12)
+    # F's own Riccati rounding and P_F's Lyapunov rounding (F is first-order exact: P_F is stationary there)
+    np.testing.assert_allclose(F, -(B.T @ P).ravel() / R, rtol=0, atol=2 * _riccati_tol(F))
     J = np.trace(P)
     rng = np.random.default_rng(r)
     for eps in (1e-3, 1e-2, 1e-1):
@@ -53,7 +71,13 @@ def test_pole_placement_places_poles():
     poles = [-1.0, -2.0, -3.0 + 1j, -3.0 - 1j]
     F = hl.pole_gain(poles)
     eig = np.sort_complex(np.linalg.eigvals(closed_loop_matrix(F)))
-    np.testing.assert_allclose(eig, np.sort_complex(np.array(poles)), atol=1e-9)
+    # a backward-stable eigensolve (~25 n^3 operations) moves each eigenvalue by its condition
+    # 1 / |(y, x)| (left and right eigenvectors) times the backward error eps ||A||: 4.6e-10 here
+    M = closed_loop_matrix(F)
+    _, left, right = scipy.linalg.eig(M, left=True, right=True)
+    kappa = float(np.max(1.0 / np.abs(np.sum(left.conj() * right, axis=0))))
+    eig_tol = roundoff(25 * len(F) ** 3, condition=kappa, scale=float(np.linalg.norm(M, 2)))
+    np.testing.assert_allclose(eig, np.sort_complex(np.array(poles)), atol=eig_tol)
     # repeated poles: (s + 2)^2 = s^2 + 4 s + 4
     np.testing.assert_allclose(hl.pole_gain([-2, -2]), [-4, -4])
 
@@ -122,7 +146,9 @@ def test_lqr_ratio_range_is_where_the_riccati_solve_is_accurate():
             P = _policy_cost(F, np.eye(r), R)
             np.testing.assert_allclose(F, -(B.T @ P).ravel() / R, rtol=1e-6)
     # the ratio, not R alone, is what counts: Q scaled with R gives the same gain
-    np.testing.assert_allclose(hl.lqr_gain(6, Q=1e6 * np.eye(6), R=1e6), hl.lqr_gain(6), rtol=1e-12)
+    # (the same Qn = I, Rn = 1 once lambda_max(1e6 I) = 1e6 exactly: measured equal; else two solves' rounding)
+    F6 = hl.lqr_gain(6)
+    np.testing.assert_allclose(hl.lqr_gain(6, Q=1e6 * np.eye(6), R=1e6), F6, rtol=0, atol=2 * _riccati_tol(F6))
 
 
 def test_lqr_and_poles_are_validated_and_hashable():

@@ -24,6 +24,7 @@ from hierlin.codegen.build import compiler
 from hierlin.codegen.c_kernel import atan2_source, reference_c_source
 from hierlin.sim.events import Watch
 from conftest import random_states
+from tolerances import EPS, LAW_ROUNDOFF
 
 WP = np.array([[0.0, 0.0, 0.0, 0.0], [2.0, 1.0, 1.0, 0.5], [4.0, 0.0, 0.5, 1.0]])
 REFS = {
@@ -66,13 +67,13 @@ def test_out_receives_the_same_bits_and_is_returned(pair, states, backend):
 
 
 def test_out_backends_agree(pair, states):
-    """The compiled and the Python backend through out= (1e-12 relative in ‖u‖, the tolerance
-    tests/test_compiled.py uses for the two backends)."""
+    """The compiled and the Python backend through out=: the law's two evaluations, LAW_ROUNDOFF of
+    max(1, ‖u‖)."""
     c, p = pair
     t, X = states
     for ti, xi in zip(t, X):
         uc, up = c.control_unchecked(float(ti), xi, out=np.empty(4)), p.control_unchecked(float(ti), xi, out=np.empty(4))
-        assert np.linalg.norm(uc - up) <= 1e-12 * np.linalg.norm(up)
+        assert np.linalg.norm(uc - up) <= LAW_ROUNDOFF * max(1.0, np.linalg.norm(up))
 
 
 @pytest.mark.parametrize("backend", [0, 1])
@@ -225,7 +226,9 @@ def test_sincos_against_libm(cmath):
     for x in xs:
         s, c = sincos(float(x))
         worst = max(worst, abs(s - math.sin(x)), abs(c - math.cos(x)))
-    assert worst <= 2 * 2.220446049250313e-16, worst
+    # Cephes' peak error about 2 ulp (module docstring) and libm's under 1: 3 ulp of a value in [-1, 1), where an
+    # ulp is at most eps / 2: 1.5 eps, within 2 eps absolute (the 3-part reduction adds far less up to 1e8)
+    assert worst <= 2 * EPS, worst
     for x in (1.5e8, -3e12, 1e300, math.inf, -math.inf, math.nan):   # libm's own
         s, c = sincos(x)
         if math.isinf(x):
@@ -277,4 +280,6 @@ def test_a_step_past_a_zero_reports_the_margin_met_first(model, pair, refuses_ne
     stop = watch.check_step(t_old, t_new, g(t_old), g(t_new), np.zeros(19), locate=lambda s: (np.full(19, s), g(s)))
     t_margin = t_old + (1e-3 - 1e-6) / 2e-3 * (t_new - t_old)   # where g_0 = 1e-6 = margin * |g_start|
     assert stop is not None and stop.status is watch.specs[0].status
+    # tol: brentq's bracket, xtol 1e-12 + rtol 1e-15 |t| (g is linear here); 1e-9 is the Watch's own window of
+    # simultaneous events (sim/events.py), kept: an event found elsewhere is off by far more
     assert abs(stop.t - t_margin) <= 1e-9 and "below singular_margin" in stop.message

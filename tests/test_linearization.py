@@ -10,6 +10,7 @@ from hierlin.control.hierarchical import quad_load_layers
 from hierlin.quadload.model import model_constants
 from hierlin.vehicles.quadrotor import Quadrotor, quadrotor_controller
 from hierlin.engine.symbolic import lie_derivative, lie_derivative_bar
+from tolerances import LAW_ROUNDOFF, run_ode_bound
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +119,9 @@ def test_lower_lie_derivatives_are_exactly_zero(lin, monkeypatch):
             for a, b in zip(ours, theirs):
                 theirs_at = se.sympify(b).xreplace(pt_se)
                 if a.has(sp.atan2):                       # psi itself: not rational, compare floats
+                    # tol: SymEngine's double atan2 of the two rationals, each rounded once (eps / 2, at most eps / 2 in
+                    # psi by atan2's condition |x dy - y dx| / (x^2 + y^2)) and libm's 1 ulp, against SymPy's correctly
+                    # rounded value: under 2 ulp of max(1, |psi|) = 4.4e-16 relative, 4.5 eps below 1e-15
                     assert float(theirs_at) == pytest.approx(float(a.xreplace(pt)), rel=1e-15, abs=1e-15)
                 else:
                     assert sp.Rational(str(theirs_at)) == a.xreplace(pt)
@@ -174,13 +178,14 @@ def test_bare_quadrotor_by_the_same_engine():
     x0[0] = 1.0
     res = hl.simulate(model, ctrl, x0, t_end=14.0)
     assert res.status is hl.Status.COMPLETED
-    assert np.all(res.max_deviation <= 1e-8), res.max_deviation
+    # the linear response is exact, so h - L is the integration's error: the run's own bound (8e-8: 182 steps)
+    assert np.all(res.max_deviation <= run_ode_bound(res)), res.max_deviation
     assert np.abs(res.h[-1]).max() < 0.05  # converged to the saddle
 
 
 def test_bare_quadrotor_compiled_equals_python():
     """The general engine's compiled kernel (Taylor-mode chains, constant drift terms such as
-    gravity folded) for a second system: 1e-12 relative in u against the generated Python of
+    gravity folded) for a second system: LAW_ROUNDOFF of max(1, |u|) against the generated Python of
     the symbolic chains, one state and batched."""
     model = Quadrotor()
     c = quadrotor_controller(model, hl.Saddle(7.0), backend="compiled")
@@ -195,5 +200,6 @@ def test_bare_quadrotor_compiled_equals_python():
     Up = np.array([p(ti, xi) for ti, xi in zip(t, X)])
     Uc = np.array([c(ti, xi) for ti, xi in zip(t, X)])
     scale = np.linalg.norm(Up, axis=1)
-    assert np.max(np.linalg.norm(Uc - Up, axis=1) / scale) < 1e-12
+    # the law's two evaluations: LAW_ROUNDOFF of max(1, |u|) (measured 5e-15 relative)
+    assert np.max(np.linalg.norm(Uc - Up, axis=1) / np.maximum(1.0, scale)) < LAW_ROUNDOFF
     np.testing.assert_array_equal(c(t, X), Uc)

@@ -1,9 +1,12 @@
+import math
+
 import numpy as np
 import pytest
 
 from hierlin.errors import InvalidInputError
 
 from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
+from tolerances import FEW_OPS, run_roundoff
 
 SPEC = MonteCarloSpec(controller="sampled-data", t_end=2.0, rate=100.0, settle=1.0,
                       noise_position=0.002, force=0.005)
@@ -112,7 +115,7 @@ def test_a_sample_that_always_kills_its_worker_is_given_up_after_the_retries(tmp
 def test_a_row_does_not_depend_on_its_batch_nor_on_the_loop():
     """The samples flown in one batch, in batches of other sizes, one at a time, and one at a
     time through simulate() on the Python RK4 loop: the same rows (the batch bit for bit; the
-    Python loop to rounding, 1e-12 of the errors' scale)."""
+    Python loop to rounding: tolerances.run_roundoff of the run in the load's 3 coordinates)."""
     import dataclasses
 
     import hierlin.studies.montecarlo as mc
@@ -129,8 +132,11 @@ def test_a_row_does_not_depend_on_its_batch_nor_on_the_loop():
         res = simulate(mc.QuadLoad(params), ctrl, x0, spec.t_end, sampling=cond, integrator="python")
         row = mc._row(spec, k, s, mc.Saddle(spec.period), res.status, res.t_final, res.t, res.x)
         assert row["status"] == whole[k]["status"] == "completed"
-        assert row["max_error_m"] == pytest.approx(whole[k]["max_error_m"], rel=1e-12, abs=1e-14)
-        assert row["rms_error_m"] == pytest.approx(whole[k]["rms_error_m"], rel=1e-12, abs=1e-14)
+        # the two loops' states differ by rounding only (run_roundoff), the error is a norm of 3 of them,
+        # and the norm, the mean and the root round at FEW_OPS of the error's size
+        tol = math.sqrt(3) * run_roundoff(res) + FEW_OPS * whole[k]["max_error_m"]
+        assert row["max_error_m"] == pytest.approx(whole[k]["max_error_m"], rel=0, abs=tol)
+        assert row["rms_error_m"] == pytest.approx(whole[k]["rms_error_m"], rel=0, abs=tol)
     # the seeds: SeedSequence(seed, spawn_key=(i,)) is the i-th child the old spawn gave
     assert mc._child(9, 3).generate_state(4).tolist() == \
         np.random.SeedSequence(9).spawn(4)[3].generate_state(4).tolist()

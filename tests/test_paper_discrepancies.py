@@ -10,6 +10,7 @@ import hierlin as hl
 from hierlin.engine.symbolic import is_structurally_zero, lie_derivative, lie_derivative_bar, signal
 from hierlin.quadload.singularity import free_fall_period
 from hierlin.studies.certify import certify
+from tolerances import run_ode_bound
 
 T_STAR = free_fall_period()  # 5.674 s
 
@@ -104,7 +105,10 @@ def test_row18_omega_constraint_is_orthogonality_not_a_norm(paper_run):
     dots = np.abs(np.sum(x[:, 13:16] * x[:, 16:19], axis=1))
     norms = np.linalg.norm(x[:, 16:19], axis=1)
     print("max |(p, omega)|", dots.max(), "|omega| from", norms.min(), "to", norms.max())
-    assert dots.max() < 1e-10 and norms.min() == 0.0 and norms.max() == pytest.approx(0.742, abs=1e-3)
+    # (p, omega) = 0 exactly on the flow; the run's p and omega carry its integration error b (run_ode_bound,
+    # per entry): |(p + dp, omega + domega)| <= |dp| |omega| + |domega| <= sqrt(3) b (max|omega| + 1)
+    assert dots.max() < 2 * (1 + norms.max()) * run_ode_bound(paper_run)
+    assert norms.min() == 0.0 and norms.max() == pytest.approx(0.742, abs=1e-3)
 
 
 def test_row21_no_drone_under_the_load_for_T_between_Tstar_and_6():

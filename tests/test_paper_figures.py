@@ -14,6 +14,7 @@ from hierlin.quadload.params import QuadLoadParams  # noqa: E402
 from hierlin.quadload.singularity import free_fall_period  # noqa: E402
 from hierlin.references.base import Saddle  # noqa: E402
 from hierlin.studies import plots  # noqa: E402
+from tolerances import FEW_OPS, roundoff  # noqa: E402
 
 
 def _legends(fig):
@@ -112,12 +113,15 @@ def test_fig5_shows_the_drone_under_the_load_only_below_T_star():
     low = {T: float(np.min(lines[f"T = {T:.4g} s"].get_ydata())) for T in periods}
     # z_B - z_L = -l p3 exactly, the drone under the load (< 0) for T = 5 and 5.5 only
     np.testing.assert_allclose(lines["T = 5 s"].get_ydata(), trajs[0][2][:, 2] - trajs[0][1][:, 2])   # z_B - z_L
-    np.testing.assert_allclose(lines["T = 5 s"].get_ydata(), -_saddle_flat(5.0)[1].x[:, 15], atol=1e-12)
+    # z_B - z_L from x_B = x_L - l p: a subtraction and back, a few roundings of |x_L| (<= 4 m): FEW_OPS of it
+    np.testing.assert_allclose(lines["T = 5 s"].get_ydata(), -_saddle_flat(5.0)[1].x[:, 15],
+                               atol=FEW_OPS * max(1.0, float(np.abs(trajs[0][1]).max())))
     assert low[5.0] < -0.4 and low[5.5] < -0.1
     assert abs(low[T_star]) < 1e-3 and low[5.7] > 0.02 and low[6.0] > 0.2        # not under it at 5.7 < T < 6
     ax = fig.axes[1]
     T_line = [ln for ln in ax.get_lines() if ln.get_label() == r"$\max p_3$ over a cycle"][0]
     np.testing.assert_allclose(T_line.get_ydata(), [r["margins"]["max_p3"] for r in sweep])
+    # tol: exact: the line is drawn at the float T* passed in (matplotlib keeps it); 1e-9 tells it from the sweep's 0.25 s grid
     assert any(abs(ln.get_xdata()[0] - T_star) < 1e-9 for ln in ax.get_lines() if "T*" in ln.get_label())
     assert fig.axes[2].name == "3d"
     assert_no_legend_on_axes(fig)
@@ -142,7 +146,10 @@ def test_fig6_puts_rad_per_s_and_rad_on_their_own_axes():
     pw = np.sum(x[:, 13:16] * x[:, 16:19], axis=1)
     np.testing.assert_allclose(left[0].get_lines()[0].get_ydata(), pw)
     ang = right[0].get_lines()[0].get_ydata()
-    np.testing.assert_allclose(ang[-1], np.trapezoid(pw, t), rtol=1e-12)
+    # the same 299 trapezoids (3 operations each) summed in another order (cumsum, NumPy's pairwise sum): their
+    # rounding relative to the sum of their sizes, the condition sum |terms| / |sum| of the cancelling random pw
+    cond = float(np.trapezoid(np.abs(pw), t) / abs(np.trapezoid(pw, t)))
+    np.testing.assert_allclose(ang[-1], np.trapezoid(pw, t), rtol=roundoff(3 * len(t), condition=cond))
     assert_no_legend_on_axes(fig)
     plt.close(fig)
 

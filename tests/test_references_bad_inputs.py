@@ -12,6 +12,7 @@ import hierlin as hl
 import hierlin.references.trajectories as traj
 from hierlin.references.trajectories import (Circle, FigureEight, Step, Waypoints, _eval_pieces,
                                              load_waypoints, min_derivative_spline)
+from tolerances import roundoff
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,6 +238,21 @@ def _jet_error(coeffs, times, exact, t_eval):
     return max(np.abs(J[:, k] - exact[:, k]).max() / np.abs(exact[:, k]).max() for k in range(7))
 
 
+def _jet_rounding(coeffs, times, exact):
+    """The bound on :func:`_jet_error` of a spline whose coefficients are at their own rounding
+    (each within a few eps of the exact one's): the k-th derivative of a piece sums the terms
+    j!/(j-k)! c_j tau^(j-k) / h^k by Horner (2 operations per coefficient, a third for the
+    coefficient's own rounding), so roundoff(3 nc) of the sum of their sizes, relative to that
+    derivative's largest value; the worst derivative."""
+    c = np.asarray(coeffs, dtype=float)
+    nc, h = c.shape[1], np.diff(np.asarray(times, dtype=float))
+    worst = 0.0
+    for k in range(7):
+        perm = np.array([math.perm(j, k) if j >= k else 0 for j in range(nc)], dtype=float)
+        worst = max(worst, float(((np.abs(c) * perm).sum(axis=1) / h ** k).max() / np.abs(exact[:, k]).max()))
+    return roundoff(3 * nc) * worst
+
+
 @pytest.mark.parametrize("r, h, dps", [
     (4, [1.0, 1.3, 0.7, 1.1], 50),
     (7, [1.0, 1.3, 0.7, 1.1], 50),
@@ -247,13 +263,15 @@ def _jet_error(coeffs, times, exact, t_eval):
 def test_banded_solve_matches_the_exact_spline(r, h, dps):
     """Against an mpmath solve of the same equations (50 digits): the banded solve with
     extended-precision refinement is at the rounding of the coefficients themselves (measured
-    4e-13 at worst; the float coefficients of the exact spline err by about as much)."""
+    7.6e-13 at worst; the float coefficients of the exact spline err by about as much): the
+    bound of that rounding, :func:`_jet_rounding` (1e-12 to 2e-10 on these cases)."""
     times = np.concatenate([[0.0], np.cumsum(h)])
     values = np.sin(np.arange(times.size) * 1.0)
     t_eval = np.sort(np.concatenate([np.linspace(0, times[-1], 80),
                                      np.linspace(times[2], times[3], 20)]))   # the short one, too
     exact = _exact_jets(times, values, r, t_eval, dps=dps)
-    assert _jet_error(min_derivative_spline(times, values, r), times, exact, t_eval) < 2e-12
+    coeffs = min_derivative_spline(times, values, r)
+    assert _jet_error(coeffs, times, exact, t_eval) < _jet_rounding(coeffs, times, exact)
 
 
 @pytest.mark.parametrize("r, tol", [(1, 1e-14), (2, 1e-14), (3, 1e-13), (4, 5e-12), (7, 1e-8)])
@@ -292,7 +310,10 @@ def test_two_thousand_waypoints_no_longer_crash():
     w = Waypoints(P)
     assert time.perf_counter() - t0 < 20.0          # generous: 2 shared cores; measured 0.05-0.2 s
     D = w.derivatives(np.array(w.times), 6)
-    np.testing.assert_allclose(D[:, 0, :3], P, rtol=0, atol=1e-9 * np.abs(P).max())
+    # at a knot the piece's first coefficient (the last knot: the last piece's sum at tau = 1), at the
+    # coefficients' rounding: roundoff(3 nc) of the largest sum of a piece's coefficients (measured: equal)
+    c = np.asarray(w._stack)[:3]
+    np.testing.assert_allclose(D[:, 0, :3], P, rtol=0, atol=roundoff(3 * c.shape[-1], scale=float(np.abs(c).sum(axis=-1).max())))
     knots = np.array(w.times)[1:-1]
     a, b = w.derivatives(knots - 1e-9, 6), w.derivatives(knots + 1e-9, 6)
     assert np.abs(a - b).max() < 1e-5 * (1 + np.abs(a).max())

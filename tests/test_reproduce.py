@@ -6,6 +6,7 @@ import pytest
 import hierlin as hl
 from hierlin.cli import main
 from hierlin.studies.reproduce import OUTPUT_FILES
+from tolerances import LAW_CONDITION, LAW_ROUNDOFF, ode_bound
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +30,31 @@ def test_summary_holds_the_papers_values(reproduced):
     np.testing.assert_allclose(s["xi0"]["xi1"], [-4, 0], atol=0.05)
     np.testing.assert_allclose(s["xi0"]["xi2"], [-3, 0, 2.4, 0, -1.9, 0], atol=0.05)
     np.testing.assert_allclose(s["xi0"]["xi3"], [0, -2.7, 0, 2.2, 0, -1.7], atol=0.05)
-    assert max(s["max_abs_h_minus_L"].values()) <= 1e-8
-    assert max(s["norm_drift"].values()) <= 1e-9
+    # The run's own integration bound (tolerances.ode_bound): its rtol, atol and accepted steps from the
+    # summary, its largest state entry from the same run flown again (the files keep the last period
+    # only; max|x| = 4.4, v_L3 in the first period): 456 steps (1e-12 + 1e-10 4.4) = 2e-7. The linear
+    # responses L and the analytic state are exact up to their own evaluation (LAW_ROUNDOFF).
+    model = hl.QuadLoad()
+    again = hl.simulate(model, hl.HierarchicalController(model, hl.Saddle(7.0)), hl.paper_initial_state(), t_end=21.0)
+    assert again.n_steps == s["run"]["n_steps"] and again.settings["rtol"] == s["run"]["settings"]["rtol"]
+    x_scale = float(np.abs(again.x).max())
+    settings = s["run"]["settings"]
+    bound = ode_bound(settings["rtol"], settings["atol"], s["run"]["n_steps"], x_scale) + LAW_ROUNDOFF * max(1.0, x_scale)
+    # h = (x_L, psi): x_L's error itself; psi's at most 2 |dq| with |q| <= 1, within rtol max|x| (4.4 rtol)
+    assert max(s["max_abs_h_minus_L"].values()) <= bound
+    # | |q| - 1 | <= |dq| <= 2 max|dq_i|; | |p| - 1 | <= sqrt(3) max|dp_i|; |(p, omega)| <= sqrt(3) (1 + max|omega|) bound
+    omega = float(np.abs(again.x[:, 16:19]).max())
+    assert max(s["norm_drift"].values()) <= 2 * (1 + omega) * bound
     assert s["min_beta1"] > 0 and s["min_det_beta2"] > 0
-    assert s["max_abs_x_sim_minus_x_analytic"] <= 1e-7
-    assert s["max_abs_u_sim_minus_u_analytic"] <= 1e-7
+    assert s["max_abs_x_sim_minus_x_analytic"] <= bound
+    # the law carries a state's error into u at up to LAW_CONDITION (conftest.assert_same_run), plus its own rounding
+    assert s["max_abs_u_sim_minus_u_analytic"] <= LAW_CONDITION * bound + LAW_ROUNDOFF * max(1.0, float(np.abs(again.u).max()))
     sweep = {r["T"]: r for r in s["sweep"]}
     assert not sweep[5.0]["regular"] and all(sweep[T]["regular"] for T in (6.0, 6.5, 7.0))
     assert s["free_fall_bound_T_star_s"] == pytest.approx(5.674, abs=1e-3)
     assert s["free_fall_bound_T_star_s"] < s["critical_period_s"] < 6.0
     assert s["critical_condition"] == "R33"
-    assert s["run"]["settings"]["rtol"] == 1e-10
+    assert s["run"]["settings"]["rtol"] == 1e-10  # tol: not a bound: the run's rtol setting (DOP853, 1e-10) read back
     assert s["hierlin_version"] == hl.__version__
 
 

@@ -25,6 +25,7 @@ from hierlin.codegen.build import KernelBuildError, compiler
 from hierlin.errors import InvalidInputError
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from conftest import tilted
+from tolerances import LAW_ROUNDOFF
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
 
@@ -245,7 +246,8 @@ def test_monitors_read_the_present_state():
     _same_u(dp.u, dc.u)
     _same_u(dp.v, dc.v)
     np.testing.assert_allclose(dc.dets, dp.dets, rtol=RTOL_U)
-    np.testing.assert_allclose(c.monitor_values(t, x, dc), py.monitor_values(t, x, dp), rtol=RTOL_U, atol=1e-12)
+    # each monitor to RTOL_U of its size, and one near zero to the law's rounding at the unit scale
+    np.testing.assert_allclose(c.monitor_values(t, x, dc), py.monitor_values(t, x, dp), rtol=RTOL_U, atol=LAW_ROUNDOFF)
     after = c._full_state()
     assert after["t_prev"] == before["t_prev"] and np.array_equal(after["z"], before["z"])
 
@@ -316,7 +318,9 @@ def test_monte_carlo_picks_the_c_backed_law():
         assert a.keys() == b.keys()
         for k in a:
             if isinstance(a[k], float):
-                assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), k
+                # the sample's draws (equal), t_final (equal) and the load's position error, a norm of 3
+                # state entries of two flights that agree to ATOL_X each: sqrt(3) ATOL_X
+                assert a[k] == pytest.approx(b[k], rel=RTOL_U, abs=math.sqrt(3) * ATOL_X), k
             else:
                 assert a[k] == b[k], k
 
@@ -334,15 +338,38 @@ def test_gym_residual_mode_flies_the_c_backed_law():
     runs = []
     for env in envs:
         env.reset(seed=5)
-        obs, rewards, us = [], [], []
+        obs, rewards, us, tensions = [], [], [], []
         for _ in range(100):
             o, r, term, trunc, info = env.step(np.zeros(4))
             obs.append(o)
             rewards.append(r)
             us.append(info["u"])
+            tensions.append(info["tension"])
         assert trunc and not term
-        runs.append((np.array(obs), np.array(rewards), np.array(us)))
-    (oc, rc, uc), (op, rp, up) = runs
+        runs.append((np.array(obs), np.array(rewards), np.array(us), np.array(tensions)))
+    (oc, rc, uc, Tc), (op, rp, up, Tp) = runs
     _same_u(up, uc)
-    np.testing.assert_allclose(oc, op, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(rc, rp, rtol=1e-9)
+    # the observation: the states, the reference (the same) and state - reference: the flights' ATOL_X
+    np.testing.assert_allclose(oc, op, rtol=0, atol=ATOL_X)
+    # the tension T = (m_L / m) (-f (p, R e3) + m_B l |omega|^2): f moves by RTOL_U |u|, (p, R e3) by at most
+    # |dp| + |d(R e3)| <= sqrt(3) ATOL_X + 4 |dq| <= 10 ATOL_X, |omega|^2 by 2 |omega| sqrt(3) ATOL_X
+    P = MODEL.params
+    omega = np.linalg.norm(op[:, 16:19], axis=1)
+    tension_tol = P.m_L / P.m_total * (RTOL_U * np.linalg.norm(up, axis=1) + 10 * ATOL_X * np.abs(up[:, 0])
+                                       + P.m_B * P.l * 2 * omega * math.sqrt(3) * ATOL_X)
+    assert np.all(np.abs(Tc - Tp) <= tension_tol)
+    # the reward -(w_p |e_p|^2 + w_v |e_v|^2 + w_e |du|^2 + w_T s^2), s the shortfall max(0, floor - T) / floor:
+    # with a zero residual the input is the law's inside the limits (du = 0 exactly in both); a square a^2
+    # with a moved by at most da moves by at most (2 |a| + da) da: |de| <= sqrt(3) ATOL_X for e_p and e_v
+    # (3 entries each), ds <= tension_tol / floor
+    core = envs[1]._core
+    for U in (up, uc):
+        assert np.all((U > core.u_low) & (U < core.u_high))
+    W = core.reward
+    de = math.sqrt(3) * ATOL_X
+    ds = tension_tol / core.t_floor
+    short = np.maximum(0.0, core.t_floor - Tp) / core.t_floor
+    reward_tol = (W.position * (2 * np.linalg.norm(op[:, 25:28], axis=1) + de) * de
+                  + W.velocity * (2 * np.linalg.norm(op[:, 28:31], axis=1) + de) * de
+                  + W.tension * (2 * short + ds) * ds)
+    assert np.all(np.abs(rc - rp) <= reward_tol)

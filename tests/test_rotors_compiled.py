@@ -30,6 +30,7 @@ from hierlin.sim.plant_hold import compiled_hold
 from hierlin.sim.sampled import hold_interval, held_rhs, run_sampled, total_forces
 from hierlin.vehicles.rotors import rotor_thrusts, saturate
 from conftest import assert_same_run as same_run
+from tolerances import LAW_ROUNDOFF, PLANT_OPERATIONS, roundoff
 
 MODEL = hl.QuadLoad()
 KW = dict(norm_tol=1e-6, singular_margin=1e-6)
@@ -98,6 +99,9 @@ def test_a_saturating_flight_takes_every_branch_as_the_python_loop(saddle):
         branches["roll/pitch"] += bool(np.any(out[1:3] != u[1:3]))
         branches["yaw"] += out[3] != u[3]
     assert min(branches.values()) > 50, branches
+    # tol: not rounding: a first-order motor (tau = 0.02 s) commanded at the limit is within e^(-s / tau) of t_max
+    # after s seconds there, 1e-9 = e^(-20.7) after 0.41 s (the saturated stretches last longer: measured
+    # 1.1e-15, RK4's rounding at the fixed point, a few eps t_max)
     assert X[:, 19:23].max() == pytest.approx(limits.t_max, abs=1e-9)  # the motors reach the limit
 
 
@@ -146,7 +150,9 @@ def test_the_monitors_computed_in_c_for_rotors_are_the_watchs(saddle):
     assert G.shape[1] == len(watch.specs) == 7
     for k in range(n + 1):
         want = watch.values(T[k], X[k], U[max(k - 1, 0)], ctrl.evaluate_fast(T[k], X[k]))
-        np.testing.assert_allclose(G[k], want, rtol=1e-12, atol=1e-15)
+        # the monitors are the law's and the plant's products and quotients (none near 0 here): the C's and
+        # NumPy's rounding, LAW_ROUNDOFF of each one's size
+        np.testing.assert_allclose(G[k], want, rtol=LAW_ROUNDOFF, atol=0)
 
 
 # ---------------------------------------------------------------- drag and wind
@@ -204,7 +210,8 @@ def test_batched_flights_with_wind_are_the_single_flights(saddle):
         F_L, F_B = total_forces(s.disturbance.__class__(random_load=0.05, seed=seed), AERO, MODEL, one[0], one[1])
         tension = MODEL.monitor_values(one[0], one[1], one[2][np.maximum(np.arange(len(one[0])) - 1, 0)],
                                        forces=(F_L, F_B))
-        assert abs(res.min_tension[i] - tension.min()) <= 1e-12
+        # the tension's ~50 operations (R e3, p', the forces), condition 10 (m_B l |p'|^2 - f (p, R e3) cancels)
+        assert abs(res.min_tension[i] - tension.min()) <= roundoff(50, condition=10, scale=max(1.0, np.abs(tension).max()))
 
 
 # ---------------------------------------------------------------- the Python loop's hold in C
@@ -216,7 +223,8 @@ def test_the_c_hold_of_rotors_and_drag_is_the_python_hold(plant, forces):
     """The Python loop's hold (compiled_hold, for any controller) of a rotor plant and with drag
     and wind: 60 random periods (states off the manifold's neighbourhood, thrusts, commands that
     saturate, start times in and around the gust, spans, substeps) against hold_interval on the
-    Python right-hand side: equal to 1e-14 relative (measured 2e-16: the BLAS products)."""
+    Python right-hand side: equal to rounding, roundoff(4 n PLANT_OPERATIONS) of max(1, max|x|)
+    for n substeps (measured 2e-16 relative: the BLAS products)."""
     rng = np.random.default_rng(zlib.crc32(f"{plant!r} {forces}".encode()))  # seeded per case
     aero = AERO if forces in ("aero", "both") else None
     dist = Disturbance(load=(0.1, 0, 0), random_load=0.1, random_hold=0.05, seed=3) \
@@ -232,7 +240,9 @@ def test_the_c_hold_of_rotors_and_drag_is_the_python_hold(plant, forces):
         xc, ok = hold(x, u, t, span, n)
         xp, ok_p = hold_interval(rhs, x, u, t, span / n, n)
         assert ok and ok_p
-        assert np.abs(xc - xp).max() <= 1e-14 * max(1.0, np.abs(xp).max())
+        # the same operations but BLAS's products (A t, A^-1 u, the wind axes): n RK4 substeps of 4 right-hand
+        # sides each, PLANT_OPERATIONS apiece, for entries up to max(1, max|x|) (measured 2e-16 relative)
+        assert np.abs(xc - xp).max() <= roundoff(4 * n * PLANT_OPERATIONS, scale=max(1.0, np.abs(xp).max()))
 
 
 def test_the_robust_law_on_rotors_in_wind_takes_the_c_hold():

@@ -7,6 +7,7 @@ import pytest
 import hierlin as hl
 from hierlin.cli import main
 from hierlin.studies.scenario import ScenarioError, load_scenario, run_scenario
+from tolerances import run_roundoff
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.toml"))
 
@@ -23,7 +24,8 @@ def test_examples_run(path, tmp_path):
 
 def test_paper_scenario_matches_the_api(tmp_path, paper_run):
     res = run_scenario(EXAMPLES[[p.stem for p in EXAMPLES].index("paper")], tmp_path)
-    np.testing.assert_allclose(res.x, paper_run.x, atol=1e-12)
+    # the scenario's loop (compiled DOP853) and paper_run's (SciPy's) take the same steps: rounding only
+    np.testing.assert_allclose(res.x, paper_run.x, rtol=0, atol=run_roundoff(paper_run))
 
 
 def test_csv_output(tmp_path):

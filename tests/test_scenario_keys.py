@@ -14,6 +14,7 @@ from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.studies.factories import CONTROLLER_KINDS
 from hierlin.studies.scenario import ScenarioError, load_scenario, run_scenario
 from conftest import run_cli
+from tolerances import roundoff
 
 SADDLE = '[reference]\nkind = "saddle"\nperiod = 7.0\n[initial]\nstate = "reference"\n'
 
@@ -115,6 +116,8 @@ def test_limits_noise_and_disturbance_reach_the_run(tmp_path):
     assert runs["push"][1]["disturbance"] == Disturbance(load=(0.02, 0.0, 0.0), gust_drone=(0.0, 0.03, 0.0),
                                                          gust_start=1.0)
     d = pd.read_csv(tmp_path / "limits" / "result.csv")
+    # tol: exact: the limits clip (min/max, np.clip), the CSV holds repr's round-trip digits, and pandas parses
+    # them to within an ulp (4.4e-16 of 3.0); 1e-12 = 2000 ulp of 3 leaves the parser room
     assert d["f"].max() <= 3.0 + 1e-12 and d["M1"].abs().max() <= 0.01 + 1e-12
     assert pd.read_csv(tmp_path / "plain" / "result.csv")["f"].max() > 3.0  # the limit is active
     x = {k: r.x for k, (r, _) in runs.items()}
@@ -132,7 +135,12 @@ def test_csv_waypoints_by_file(tmp_path):
                         '[initial]\nstate = "reference"\n[run]\nt_end = 7.0\n')
     sc = load_scenario(f)
     ref = sc.reference()
-    np.testing.assert_allclose(ref(np.array([0.0, 6.0]))[:, 0:3], [[0, 0, 0], [2, 0, 0.5]], atol=1e-12)
+    # at t = 0 the first coefficient (the waypoint, exact); at t = 6 the last piece's coefficients summed by
+    # Horner at tau = 1: their rounding from the solve and Horner's 2 per coefficient, on the sum of their
+    # sizes (degree 13 for r = 7: sum |c| = 1e3 for values of 2 m, 1.5e-11)
+    last = np.asarray(ref._stack)[:3, -1, :]
+    knot_tol = roundoff(3 * last.shape[-1], scale=float(np.abs(last).sum(axis=-1).max()))
+    np.testing.assert_allclose(ref(np.array([0.0, 6.0]))[:, 0:3], [[0, 0, 0], [2, 0, 0.5]], atol=knot_tol)
     assert sc.data["reference"]["file"] == str((tmp_path / "paths" / "wp.csv").resolve())
     p = _cli("simulate", f, "--out", tmp_path / "o", cwd=tmp_path / "paths")  # relative to the file, not the cwd
     assert p.returncode == 0, p.stderr

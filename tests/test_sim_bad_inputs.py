@@ -74,6 +74,9 @@ def test_a_reference_that_fails_mid_run_ends_it_with_its_partial_result(ref_cls)
     for kw in ({}, {"control_rate": 50.0}):
         res = hl.simulate(MODEL, c, hl.hover_state([0, 0, 0]), 2.0, **kw)
         assert res.status is hl.Status.CONTROLLER_ERROR, res.message
+        # tol: the ODE loop gives up below SciPy's least step 10 ulp(t), each rejection cutting the step 5 times at
+        # least: its last accepted t is within 5 x 2.2e-15 of the first failing t > 1; the held loop stops at the
+        # instant 51 / 50 s, one rounding of 1.02 (2.2e-16). 1e-9 and 1e-12 kept: far inside one period, 0.02 s
         assert 1.0 - 1e-9 <= res.t_final <= 1.02 + 1e-12 and len(res.t) > 50
         assert type(ref_cls()).__name__ in res.message or "RuntimeError" in res.message
         for a in (res.t, res.x, res.u, res.h, res.dets):

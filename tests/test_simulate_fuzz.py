@@ -85,6 +85,9 @@ def _run_case(i):
     except hl.HierlinError:
         return "error"
     assert isinstance(res.status, hl.Status)
+    # tol: SciPy's last step ends on t_bound exactly; a held loop's instants k / rate are one rounding each,
+    # eps t_end <= 1.1e-16 for the finite t_end <= 0.5 that run (0, -1, inf and 1e13 are refused or trivially
+    # below); 1e-12 kept, far below any period or step
     assert res.t_final <= t_end + 1e-12 and res.t[-1] <= t_end + 1e-12, (i, res.message)
     for a in (res.t, res.x, res.u, res.h, res.x_final, res.dets):
         assert np.all(np.isfinite(a)), (i, kw, res.message)

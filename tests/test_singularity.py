@@ -4,6 +4,7 @@ import pytest
 import hierlin as hl
 from hierlin.quadload import singularity as S
 from conftest import random_states
+from tolerances import LAW_ROUNDOFF, law_roundoff, roundoff
 
 
 def test_beta1_closed_form_numerically(ctrl7, model):
@@ -11,7 +12,8 @@ def test_beta1_closed_form_numerically(ctrl7, model):
     X = random_states(rng, 100)
     d = ctrl7.diagnostics(rng.uniform(0, 7, 100), X)
     c = S.physical_conditions(X, np.zeros(100))
-    np.testing.assert_allclose(d.beta1, c["p3"] * c["pRe3"] / model.params.m_total, rtol=1e-12)
+    # the law's beta1 (its kernel's jets) against the same product in NumPy: the law's rounding
+    np.testing.assert_allclose(d.beta1, c["p3"] * c["pRe3"] / model.params.m_total, rtol=0, atol=law_roundoff(d.beta1))
 
 
 def test_appendix_identity_N2(ctrl7, model):
@@ -28,10 +30,16 @@ def test_appendix_identity_N2(ctrl7, model):
     w2 = np.sum(X[:, 16:19] ** 2, axis=1)
     N2 = P.m_total * N1 + P.l * P.m_B * w2 * X[:, 15]
     c = S.physical_conditions(X, N1)
-    np.testing.assert_allclose(N2, d.u[:, 0] * c["p3"] * c["pRe3"], rtol=1e-10, atol=1e-12)
-    # and N1 is the load's vertical acceleration plus g on the closed loop
+    # each row: the law's f and v1 rounded (LAW_ROUNDOFF of their own size), f carried by |p3 (p, R e3)| <= 1,
+    # N1 by m; NumPy's few products here round at FEW_OPS, 1e-3 of that
+    f_tol = LAW_ROUNDOFF * np.maximum(1.0, np.abs(d.u[:, 0]))
+    N1_tol = LAW_ROUNDOFF * np.maximum(1.0, np.abs(N1))
+    assert np.all(np.abs(N2 - d.u[:, 0] * c["p3"] * c["pRe3"]) <= f_tol + P.m_total * N1_tol)
+    # and N1 is the load's vertical acceleration plus g on the closed loop: f's rounding carried into a_Lz by
+    # |p3 (p, R e3)| / m <= 1 / m, N1's own, and the model's evaluation (test_model: roundoff(450, condition=21))
     a_Lz = model.dynamics(X, d.u)[:, 12]
-    np.testing.assert_allclose(N1, a_Lz + P.g, rtol=1e-10, atol=1e-10)
+    model_tol = roundoff(450, condition=21) * np.maximum(1.0, np.abs(a_Lz))
+    assert np.all(np.abs(N1 - (a_Lz + P.g)) <= f_tol / P.m_total + N1_tol + model_tol)
 
 
 def _base_state():
@@ -102,6 +110,7 @@ def test_det_beta2_has_R33(model):
 
 def test_paper_sweep_statements():
     """T = 5 singular, T >= 6 regular; the free-fall bound T* = sqrt(32 pi^2 / g)."""
+    # tol: 16 pi^2 a (a = 2) and 32 pi^2 differ by powers of two (exact), then the same / g and sqrt: equal bits
     assert S.free_fall_period() == pytest.approx(np.sqrt(32 * np.pi**2 / 9.81), rel=1e-14)
     assert S.free_fall_period() == pytest.approx(5.674, abs=5e-4)
     sweep = {r["T"]: r for r in S.period_sweep([5.0, 5.5, 6.0, 6.5, 7.0])}

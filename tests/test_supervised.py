@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 import hierlin as hl
 from hierlin.control.supervised import PRIMARY, RECOVERY
@@ -17,6 +18,7 @@ from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.state import rot_to_quat
 from hierlin.studies.compare import _robust_run
 from hierlin.studies.factories import make_controller
+from tolerances import LAW_ROUNDOFF
 
 REF = hl.Saddle(7.0)
 
@@ -41,8 +43,17 @@ def test_closed_form_from_a_later_instant_is_the_closed_form_from_the_start(ctrl
     a = analytic_solution(ctrl7, hl.paper_initial_state(), t)
     k = 200  # t = 2 s
     b = analytic_solution(ctrl7, a.x[k], t[k:], t0=float(t[k]))
-    np.testing.assert_allclose(b.x, a.x[k:], atol=1e-7)
-    np.testing.assert_allclose(b.u, a.u[k:], rtol=1e-6, atol=1e-7)
+    # b's start a.x[k] goes back to xi through the law and forward through the flatness map: test_fuzz's
+    # round trip, LAW_ROUNDOFF times its condition max(1, m g / f, m_L g / T)^3 (32 on this run), carried
+    # over the 4 s by the chains' transient growth max ||exp((A + B F) s)|| (5.4, the 6-chains)
+    P = ctrl7.model.params
+    T = ctrl7.model.tension(a.x, a.u)
+    kappa = float(np.max(np.maximum(1.0, np.maximum(P.m_total * P.g / a.u[:, 0], P.m_L * P.g / np.abs(T))) ** 3))
+    growth = max(np.linalg.norm(scipy.linalg.expm(np.asarray(A, dtype=float) * s), 2)
+                 for A in ctrl7.closed_loop for s in np.linspace(0.0, t[-1] - t[k], 81))
+    tol = LAW_ROUNDOFF * kappa * growth
+    np.testing.assert_allclose(b.x, a.x[k:], rtol=0, atol=tol * max(1.0, float(np.abs(a.x).max())))
+    np.testing.assert_allclose(b.u, a.u[k:], rtol=0, atol=tol * max(1.0, float(np.abs(a.u).max())))
     with pytest.raises(InvalidInputError, match=r"t must be a 1-D array of finite times >= t0 = 2 s"):
         analytic_solution(ctrl7, a.x[k], t, t0=2.0)
     with pytest.raises(InvalidInputError, match="t0 must be a finite time"):

@@ -70,8 +70,13 @@ def test_rotor_figure_shows_the_saturation():
         lines = ax.get_lines()
         assert len(lines) == 6  # four rotors, the reference's largest, t_max
         t_max = lines[5].get_ydata()[0]
+        # tol: ratio (m_B + m_L) g / 4 against ratio 0.3 g / 4: m_B + m_L = 0.30000000000000004 and 3 products,
+        # 4 roundings: 4 eps / 2 = 4.4e-16 relative
         assert t_max == pytest.approx(ratio * 0.3 * 9.81 / 4, rel=1e-12)
         rotors = np.concatenate([ln.get_ydata() for ln in lines[:4]])
+        # tol: RK4 of the first-order motor (tau = 0.02 s, substeps of 1 ms: R(h / tau) in (0, 1)) toward a command
+        # clipped at t_max does not overshoot; its ~10 operations round at 10 eps t_max = 1.6e-15. 1e-9 kept: far
+        # inside the 1e-3 band below
         assert rotors.max() <= t_max + 1e-9
         if ratio == 1.5:  # the reference asks for more than t_max; the rotors sit at it
             assert lines[4].get_ydata().max() > 1.2 and rotors.max() > t_max - 1e-3

@@ -13,6 +13,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import reference_state
 from hierlin.sim.sampled import held_rhs
 from hierlin.vehicles.wind import SEVERITY_W20, dryden_autocorrelation, dryden_parameters, dryden_psd
+from tolerances import roundoff
 
 LONG = dict(duration=20000.0, dt=0.05)
 
@@ -76,6 +77,8 @@ def test_gust_and_constant_wind():
     w = hl.Wind(mean=(2.0, 0.0, 0.0), gust=(0.0, 1.0, 0.0), gust_start=1.0, gust_duration=2.0)
     np.testing.assert_allclose(w.velocity(0.5), [2.0, 0.0, 0.0])
     np.testing.assert_allclose(w.velocity(2.0), [2.0, 1.0, 0.0])  # the gust's peak, mid-way
+    # tol: (1 - cos(fl(pi/2))) / 2: cos there = 6.1e-17 (pi/2's rounding), libm's cos within an ulp, 3 roundings
+    # of 1: 4 eps / 2 = 4.4e-16 (measured 5.6e-17)
     np.testing.assert_allclose(w.velocity(1.5), [2.0, 0.5, 0.0], atol=1e-15)
 
 
@@ -83,12 +86,17 @@ def test_drag_in_still_air_and_in_wind_at_rest():
     aero = hl.Aerodynamics(wind=hl.Wind(mean=(3.0, 0.0, 0.0)), rotor_drag=0.0)
     x = hl.paper_initial_state()
     F_L, F_B = aero.forces(0.0, x, 1.0)
+    # tol: at rest in a 3 m/s wind: -(1/2) rho C_d A sqrt(9) (-3), sqrt(9) = 3 exactly, against the same 5
+    # factors in another order: 5 roundings, 5 eps / 2 = 5.6e-16 relative (measured 2.2e-16); the zeros exact
     np.testing.assert_allclose(F_L, [0.5 * 1.225 * aero.load_cda * 9.0, 0, 0], rtol=1e-14)
+    # tol: as F_L: 5 roundings, 5.6e-16 relative
     np.testing.assert_allclose(F_B, [0.5 * 1.225 * aero.drone_cda * 9.0, 0, 0], rtol=1e-14)
     # rotor drag acts in the rotor plane only: a vertical airspeed gives none
     aero = hl.Aerodynamics(wind=hl.Wind(mean=(0.0, 0.0, -2.0)), drone_cda=0.0, load_cda=0.0)
+    # tol: exact: q = (1, 0, 0, 0) gives the rotor axis e = (0, 0, 1) exactly, so b - (b, e) e = 0 exactly
     np.testing.assert_allclose(aero.forces(0.0, x, 1.0)[1], 0.0, atol=1e-15)
     aero = hl.Aerodynamics(wind=hl.Wind(mean=(0.0, 2.0, 0.0)), drone_cda=0.0, load_cda=0.0)
+    # tol: exact: e = (0, 0, 1), b = (0, -2, 0): (b, e) = 0 and -k b_y = 2 k, one exact product
     np.testing.assert_allclose(aero.forces(0.0, x, 1.0)[1], [0.0, 2.0 * aero.rotor_drag, 0.0], atol=1e-15)
 
 
@@ -143,7 +151,10 @@ def test_wind_on_the_rotor_plant():
     F = [aero.forces(t, x, 1.0) for t, x in zip(res.t, res.x)]
     held = res.u[np.maximum(np.arange(len(res.u)) - 1, 0)]
     expect = plant.monitor_values(res.t, res.x, held, forces=(np.array([f[0] for f in F]), np.array([f[1] for f in F])))
-    np.testing.assert_allclose(res.tension, expect[:, 0], rtol=1e-12)
+    # the tension's ~50 operations (R e3, p', the forces), condition 10 (m_B l |p'|^2 - f (p, R e3) cancels),
+    # evaluated in the loop and here (measured: equal)
+    tension_tol = roundoff(50, condition=10, scale=max(1.0, float(np.abs(expect[:, 0]).max())))
+    np.testing.assert_allclose(res.tension, expect[:, 0], rtol=0, atol=tension_tol)
 
 
 def test_bad_wind_arguments_are_refused():
