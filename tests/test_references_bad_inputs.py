@@ -12,7 +12,7 @@ import hierlin as hl
 import hierlin.references.trajectories as traj
 from hierlin.references.trajectories import (Circle, FigureEight, Step, Waypoints, _eval_pieces,
                                              load_waypoints, min_derivative_spline)
-from tolerances import roundoff
+from tolerances import EPS, roundoff
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,9 +169,10 @@ def test_extreme_accepted_waypoints_have_finite_derivatives():
         assert np.all(np.isfinite(w.derivatives(t, 13)))
 
 
-def _dense_min_derivative_spline(times, values, r):
+def _dense_min_derivative_spline(times, values, r, *, condition=False):
     """The dense collocation solve that min_derivative_spline used before (numpy.linalg.solve on
-    the full (n 2r)^2 matrix, rows D[k] / h^k), kept here as a reference."""
+    the full (n 2r)^2 matrix, rows D[k] / h^k), kept here as a reference; with ``condition``,
+    also the matrix's 2-norm condition number."""
     times, values = np.asarray(times, float), np.asarray(values, float)
     n, nc = times.size - 1, 2 * r
     D = np.array([[math.perm(j, k) for j in range(nc)] for k in range(nc)], dtype=float)
@@ -192,7 +193,8 @@ def _dense_min_derivative_spline(times, values, r):
         A[row, k] = 1.0
         A[row + 1, (n - 1) * nc:n * nc] = D[k]
         row += 2
-    return np.linalg.solve(A, b).reshape(n, nc)
+    coeffs = np.linalg.solve(A, b).reshape(n, nc)
+    return (coeffs, float(np.linalg.cond(A))) if condition else coeffs
 
 
 def _exact_jets(times, values, r, t_eval, order=6, dps=50):
@@ -274,22 +276,25 @@ def test_banded_solve_matches_the_exact_spline(r, h, dps):
     assert _jet_error(coeffs, times, exact, t_eval) < _jet_rounding(coeffs, times, exact)
 
 
-@pytest.mark.parametrize("r, tol", [(1, 1e-14), (2, 1e-14), (3, 1e-13), (4, 5e-12), (7, 1e-8)])
-def test_banded_solve_equals_the_dense_solve_on_small_even_cases(r, tol):
+@pytest.mark.parametrize("r", [1, 2, 3, 4, 7])
+def test_banded_solve_equals_the_dense_solve_on_small_even_cases(r):
     """Where the dense solve is accurate itself (a few even knots), the two give the same
-    spline: derivatives 0..6 on a grid, each relative to its largest value, agree to tol.
-    Measured: 0, 1e-15, 5e-15, 1.2e-12 for r = 1..4 and 1.9e-9 for r = 7, the dense solve's
-    own error (its rest-to-rest coefficients come out as 7e-13 where they are exactly 0; for
-    r = 7 it errs by up to 5e-9 against mpmath, the banded solve by 1e-13)."""
+    spline: derivatives 0..6 on a grid, each relative to its largest value, agree within the
+    dense solve's own error. LU with partial pivoting is backward stable, so its solution's
+    relative error is at most about kappa(A)·eps (kappa the collocation matrix's condition,
+    computed per case); the banded solve is accurate to its jets' rounding (the test above
+    against mpmath), far below. Measured: 0, 1e-15, 5e-15, 1.2e-12 for r = 1..4 and 1.9e-9 for
+    r = 7 (the dense solve errs by up to 5e-9 against mpmath there, the banded by 1e-13)."""
     rng = np.random.default_rng(r)
     for n in (1, 2, 3, 5, 10):
         times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.3, 2.0, n))])
         values = rng.normal(size=n + 1)
         t_eval = np.linspace(0, times[-1], 400)
-        J = [_eval_pieces(c[None], times, t_eval, 6)[..., 0] for c in
-             (_dense_min_derivative_spline(times, values, r), min_derivative_spline(times, values, r))]
+        dense, kappa = _dense_min_derivative_spline(times, values, r, condition=True)
+        J = [_eval_pieces(c[None], times, t_eval, 6)[..., 0] for c in (dense, min_derivative_spline(times, values, r))]
+        bound = 10.0 * kappa * EPS  # the backward-stable solve's forward error, with the probabilistic model's 10
         for k in range(min(7, 2 * r)):                # derivatives beyond 2r - 1 vanish in both
-            assert np.abs(J[1][:, k] - J[0][:, k]).max() <= tol * np.abs(J[0][:, k]).max(), (r, n, k)
+            assert np.abs(J[1][:, k] - J[0][:, k]).max() <= bound * np.abs(J[0][:, k]).max(), (r, n, k, kappa)
 
 
 def test_too_uneven_times_are_refused_not_solved_wrong():

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 import hierlin as hl
+from tolerances import robust_step_roundoff
 from hierlin.codegen.build import compiler
 from hierlin.codegen.c_kernel import export_c99
 from hierlin.codegen.robust_c import NOT_INCREASING, export_robust_c99
@@ -44,7 +45,10 @@ MODEL = hl.QuadLoad()
 SADDLE = hl.Saddle(period=7.0)
 HEAVY = hl.QuadLoad(hl.QuadLoadParams(m_L=0.13))
 NOISE = MeasurementNoise(position=5e-4, attitude=2e-4, seed=3)
-RTOL = 1e-9
+#: The exported C99 law against the Python law, relative to the input's size: the longest run here
+#: (15 s at 200 Hz) in tolerances.robust_step_roundoff (the export performs the compiled step's
+#: operations; it evaluates the kernel's C, the Python law the kernel's extension).
+RTOL = robust_step_roundoff(3000)
 
 HARNESS = """#include <stddef.h>
 #include "{name}.h"

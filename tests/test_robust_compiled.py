@@ -25,12 +25,16 @@ from hierlin.codegen.build import KernelBuildError, compiler
 from hierlin.errors import InvalidInputError
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from conftest import tilted
-from tolerances import LAW_ROUNDOFF
+from tolerances import LAW_ROUNDOFF, robust_step_roundoff
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler (the robust law's kernel too)")
 
-RTOL_U = 1e-9
-ATOL_X = 1e-9
+#: The C step's inputs against the Python step's, relative to max(1, |u|): the longest flight here
+#: (15 s at 200 Hz) in tolerances.robust_step_roundoff.
+RTOL_U = robust_step_roundoff(3000)
+#: The flights' states: the inputs' difference carried by the held plant (at most T / m of it a
+#: period, which the closed loop contracts), at the largest input (10 N): RTOL_U at scale 10.
+ATOL_X = robust_step_roundoff(3000, scale=10.0)
 MODEL = hl.QuadLoad()
 SADDLE = hl.Saddle(7.0)
 _P0 = MODEL.params

@@ -30,11 +30,10 @@ from hierlin.sim.plant_hold import compiled_hold
 from hierlin.sim.sampled import hold_interval, held_rhs, run_sampled, total_forces
 from hierlin.vehicles.rotors import rotor_thrusts, saturate
 from conftest import assert_same_run as same_run
-from tolerances import LAW_ROUNDOFF, PLANT_OPERATIONS, roundoff
+from tolerances import LAW_ROUNDOFF, PLANT_OPERATIONS, roundoff, run_roundoff
 
 MODEL = hl.QuadLoad()
 KW = dict(norm_tol=1e-6, singular_margin=1e-6)
-TOL = 1e-9
 NOISE = MeasurementNoise(position=1e-3, velocity=1e-3, attitude=1e-4, rate=1e-3, cable=1e-4, cable_rate=1e-3, seed=3)
 WIND = hl.Wind(mean=(1.0, 0.5, 0.0), gust=(0.5, -0.3, 0.2), gust_start=0.3, gust_duration=0.5,
                turbulence=hl.Dryden(severity="moderate", seed=3, duration=2.0))
@@ -55,8 +54,10 @@ def double_integrator():
     return system, hl.LinearizingController(lin, hl.Hover(position=(1.0, 0.0, 0.0)), backend="compiled")
 
 
-def assert_same_run(a, b, tol=TOL):
-    """:func:`conftest.assert_same_run` at this file's tolerance."""
+def assert_same_run(a, b, tol=None):
+    """:func:`conftest.assert_same_run`: by default the bound of two runs that perform the same
+    operations (tolerances.loop_roundoff from the run's own law evaluations and right-hand
+    sides: the C flight performs the Python hold's operations in their order)."""
     same_run(a, b, tol)
 
 
@@ -129,8 +130,10 @@ def test_simulate_picks_the_compiled_flight_for_rotors(saddle):
     python = hl.simulate(plant, saddle, x0, 1.0, control_rate=100, integrator="python")
     assert auto.settings["integrator"] == "sample-and-hold RK4, compiled"
     assert python.settings["integrator"] == "sample-and-hold RK4"
-    assert np.abs(auto.x - python.x).max() <= TOL
-    np.testing.assert_allclose(auto.tension, python.tension, rtol=0, atol=TOL)
+    bound = run_roundoff(python)  # the same operations in C and in NumPy (tolerances.loop_roundoff)
+    assert np.abs(auto.x - python.x).max() <= bound
+    # the tension is a few operations of the state (m_L / m (-f (p, R e3) + m_B l |omega|^2)), condition ~10
+    np.testing.assert_allclose(auto.tension, python.tension, rtol=0, atol=10 * bound * max(1.0, float(np.abs(python.tension).max())))
 
 
 def test_the_monitors_computed_in_c_for_rotors_are_the_watchs(saddle):

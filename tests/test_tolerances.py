@@ -1,7 +1,8 @@
 """Every bound below 1e-6 in tests/ says where it comes from (tests/tolerances.py).
 
 A number below 1e-6 in an assertion (``assert``, ``approx``, ``allclose``, ``isclose``, an
-``assert_*`` helper, a ``*tol*`` / ``rel`` / ``abs`` keyword or default) is a bound. It is either
+``assert_*`` helper, a ``*tol*`` / ``rel`` / ``abs`` keyword or default), in an assignment to a
+name with TOL or BOUND in it, or in a ``parametrize`` with a ``tol`` column is a bound. It is either
 a name of tests/tolerances.py (whose docstrings derive it from the float type, the operation
 count, the integrator's settings and the horizon) or carries its derivation in a comment that
 starts with ``tol:`` on its statement or on the line above. Solver settings (``rtol=`` /
@@ -23,6 +24,11 @@ SOLVER_CALLS = {"simulate", "Solver", "solve_ivp", "run_ode", "simulate_batch", 
                 "analytic_solution", "certify", "reference_state", "odeint", "simulate_many"}
 
 BOUND_WORDS = re.compile(r"\bassert|approx\(|allclose\(|isclose\(|tol\w*\s*=|\brel\s*=|\babs\s*=")
+
+#: A statement that keeps a bound in a name (``RTOL = 1e-9``, ``BATCH_BOUND = ...``) or a
+#: parametrized case's tolerance column (``@pytest.mark.parametrize("r, tol", [...])``).
+NAMED_BOUND = re.compile(r"^\s*\w*(?:TOL|BOUND)\w*\s*=[^=]|^\s*@pytest\.mark\.parametrize\(\s*[\"'][^\"']*\b\w*tol\b",
+                         re.IGNORECASE)
 
 LIMIT = 1e-6
 
@@ -55,7 +61,7 @@ def bare_bounds(path: Path) -> list:
     found = []
     for first, last, toks in _statements(text):
         code = " ".join(t.string for t in toks if t.type != tokenize.COMMENT)
-        if not BOUND_WORDS.search(code):
+        if not (BOUND_WORDS.search(code) or NAMED_BOUND.search(lines[first - 1])):
             continue
         comments = " ".join(t.string for t in toks if t.type == tokenize.COMMENT)
         above = lines[first - 2].strip() if first >= 2 else ""
@@ -90,9 +96,14 @@ def test_the_scanner_finds_a_bare_bound_and_accepts_a_derived_one(tmp_path):
                  "    assert abs(0.0) <= 1e-13  # tol: FEW_OPS\n"            # derived on its line
                  "    r = simulate(m, c, x, 1.0, rtol=1e-12, atol=1e-14)\n"  # a setting
                  "    assert r.status == simulate(m, c, x, 1.0, rtol=1e-12).status\n"  # a setting
-                 "    x = 1e-9 * np.ones(3)\n")                             # not a bound
+                 "    x = 1e-9 * np.ones(3)\n"                              # not a bound
+                 "RTOL_U = 1e-9\n"                                          # bare: a bound in a name
+                 "@pytest.mark.parametrize('r, tol', [(1, 1e-14), (7, 1e-8)])\n"  # bare: cases' bounds
+                 "def test_b(r, tol):\n"
+                 "    pass\n"
+                 "STEP = 1e-9\n")                                           # not a bound
     got = bare_bounds(f)
-    assert [g.split(":")[1] for g in got] == ["3", "4"], got
+    assert [g.split(":")[1] for g in got] == ["3", "4", "11", "12", "12"], got
 
 
 @pytest.mark.parametrize("path", sorted(p.name for p in HERE.glob("*.py") if p.name not in ("tolerances.py",)))

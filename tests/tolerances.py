@@ -95,9 +95,9 @@ def law_roundoff(u) -> float:
 
 def loop_roundoff(n_law: int, n_rhs: int, *, scale: float = 1.0) -> float:
     """The bound on the difference of two closed-loop runs that perform the same operations and
-    differ by rounding only (the compiled DOP853 loop and SciPy's taking the same steps; the C
-    flight and the Python RK4 loop of a sample-and-hold run; a batch's flight and the single
-    one): ``n_law`` evaluations of the law (:data:`LAW_OPERATIONS` each) and ``n_rhs`` of the
+    differ by rounding only and take the same steps (the C flight and the Python RK4 loop of a
+    sample-and-hold run; a batch's flight and the single one; not two error-controlled runs,
+    whose steps move with the rounding: :func:`two_runs_ode_bound`): ``n_law`` evaluations of the law (:data:`LAW_OPERATIONS` each) and ``n_rhs`` of the
     plant (:data:`PLANT_OPERATIONS`), at :data:`LAW_CONDITION` (the law amplifies a state's
     rounding into the input that the plant carries into the state), for states of size
     ``scale``. The roundings of the steps add like independent ones: a contractive closed loop
@@ -116,7 +116,7 @@ def run_roundoff(res) -> float:
                          scale=max(1.0, float(np.abs(res.x).max())))
 
 
-# --- set A ---
+# --- two error-controlled runs ---
 
 def two_runs_ode_bound(a, b) -> float:
     """The bound on the difference of two error-controlled ODE runs of the same closed loop that
@@ -128,3 +128,21 @@ def two_runs_ode_bound(a, b) -> float:
     run_roundoff; the Step flight of tests/test_sim_core.py: the compiled loop takes 133 steps
     where SciPy's takes 135, 4.5e-10 apart, 19 % of its run_roundoff)."""
     return run_ode_bound(a) + run_ode_bound(b)
+
+
+# --- the stateful laws: their C step and their Python step ---
+
+#: Operations of the robust law's own step beyond the compiled kernel its C and its Python share
+#: (the measurement filter, the estimate's differences over the window and its 4 x 16 products,
+#: the prediction's bookkeeping and Simpson average, the integrals, the limits), rounded up.
+ROBUST_STEP_OPERATIONS = 2000
+
+
+def robust_step_roundoff(n_steps: int, *, scale: float = 1.0) -> float:
+    """The robust law stepped by its exported C and by its Python over ``n_steps`` instants (a
+    relative bound on its inputs, or on what the inputs move, at ``scale``): both evaluate the
+    same compiled kernel and the same C hold, so they differ in the step's own arithmetic only,
+    roundoff(ROBUST_STEP_OPERATIONS, condition=LAW_CONDITION) a step; the law's state (integrals,
+    estimates) carries each step's rounding on, and a stable filter adds them like independent
+    roundings: sqrt(n_steps) of them. 3,000 steps (15 s at 200 Hz): 5.4e-10."""
+    return math.sqrt(max(int(n_steps), 1)) * roundoff(ROBUST_STEP_OPERATIONS, condition=LAW_CONDITION, scale=scale)
