@@ -149,8 +149,9 @@ def test_reproduce_killed_at_random_moments(tmp_path):
             _same_except_timing(_files(target), ref)
         else:
             assert not finished
-        assert _visible(parent) == (["out"] if target.exists() else [])
-        for hidden in (p for p in parent.iterdir() if p.name.startswith(".")):
+        # (a kill before the run created --out's parent leaves no parent at all)
+        assert (_visible(parent) if parent.exists() else []) == (["out"] if target.exists() else [])
+        for hidden in (p for p in (parent.iterdir() if parent.exists() else ()) if p.name.startswith(".")):
             # a staging folder (or the probe of the writability check) of the killed run only
             assert re.match(r"^\.(out\.stage|hierlin-probe)\.\d+\.", hidden.name), hidden.name
     _run(["reproduce", "--out", target] + (["--force"] if target.exists() else []))
