@@ -152,6 +152,16 @@ def run_cli(*argv, env=None, cwd=None, columns=None, tty=False):
 
 
 @pytest.fixture(scope="session")
+def reproduced(tmp_path_factory):
+    """The suite's one piped ``hierlin reproduce`` (in process, stdout and stderr captured, not
+    a terminal). Returns (folder, the CompletedProcess)."""
+    out = tmp_path_factory.mktemp("reproduce") / "rep"
+    proc = run_cli("reproduce", "--out", out, tty=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc
+
+
+@pytest.fixture(scope="session")
 def compare_quick(tmp_path_factory):
     """The suite's one ``hierlin compare --quick`` (the longest command the tests fly): in process,
     stderr on a (fake) terminal, each figure kept as it is saved. Returns (folder, the

@@ -107,14 +107,40 @@ def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir):
     assert status == 0, err
     assert mark in err, err[-2000:]
     assert BAR in err or name == "reproduce", err[-2000:]
+    if name == "reproduce":  # quiet and piped: test_reproduce_draws_nothing_quiet_or_piped
+        return
     runs = [("quiet", ["--quiet"], True)]
-    if name in ("reproduce", "tune", "montecarlo"):  # a bar, stage lines: each way of drawing, piped
+    if name in ("tune", "montecarlo"):  # a bar, each way of drawing, piped
         runs.append(("pipe", ["-q"] if name == "tune" else [], False))
     for tag, extra, tty in runs:
         status, out2, err = _run(args(tag) + extra, tty=tty)
         assert status == 0, err
         assert mark not in err and BAR not in err and "\r" not in err.replace("\r\n", ""), (tag, err[-2000:])
         assert out2.strip(), f"{tag}: the results are printed with --quiet and when piped too"
+
+
+def test_reproduce_draws_nothing_quiet_or_piped(reproduced, monkeypatch, tmp_path):
+    """Piped (the suite's one piped run, conftest.reproduced), reproduce prints its results and
+    draws no stage line; with --quiet on a terminal its first stage line is asked for disabled
+    (then the run is stopped: every stage draws through the same switch)."""
+    from hierlin.studies import reproduce as rep
+
+    _, proc = reproduced
+    assert "[1/8" not in proc.stderr and "\r" not in proc.stderr, proc.stderr[-2000:]
+    assert proc.stdout.strip(), "the results are printed when piped"
+    asked = []
+
+    class Stop(Exception):
+        pass
+
+    def first_line(enabled, text):
+        asked.append(enabled)
+        raise Stop
+
+    monkeypatch.setattr(rep, "progress_line", first_line)
+    with pytest.raises(Stop):
+        run_cli("reproduce", "--quiet", "--out", tmp_path / "rep", tty=True)
+    assert asked == [False]
 
 
 def test_every_command_takes_quiet():

@@ -10,10 +10,9 @@ from tolerances import LAW_CONDITION, LAW_ROUNDOFF, ode_bound
 
 
 @pytest.fixture(scope="module")
-def reproduced(tmp_path_factory):
-    out = tmp_path_factory.mktemp("reproduce")
-    assert main(["reproduce", "--out", str(out)]) == 0
-    return out
+def reproduced(reproduced):
+    """The suite's one reproduce run (conftest.reproduced): its folder."""
+    return reproduced[0]
 
 
 def test_every_file_is_written(reproduced):
