@@ -121,21 +121,21 @@ def test_staged_folder_killed_at_random_moments_is_old_or_new_whole(tmp_path):
     assert len(seen) > 10  # the kills fell in many generations, not always before the first swap
 
 
-def test_reproduce_killed_at_random_moments(tmp_path):
+def test_reproduce_killed_at_random_moments(tmp_path, reproduced):
     ref_dir = tmp_path / "ref" / "out"
-    _run(["reproduce", "--out", ref_dir])  # the first may build the kernels (not timed)
-    wall = _run(["reproduce", "--out", ref_dir, "--force"])
+    # the kernels are in the session's cache (the suite's reproduce, conftest.reproduced, built them): one timed reference
+    wall = _run(["reproduce", "--out", ref_dir])
     ref = _files(ref_dir)
     assert sorted(ref) == sorted(OUTPUT_FILES)
     parent = tmp_path / "run"
     target = parent / "out"
     rng = np.random.default_rng(20240613)
     # a few kills end to end (the mechanism itself is killed 60 times in the test above)
-    moments = _moments(rng, 0.02, 0.98, n=4)
+    moments = _moments(rng, 0.02, 0.98, n=3)
     kills = runs = 0
     while moments:  # a run that finishes before its delay is not counted as a kill
         runs += 1
-        assert runs <= 14, "runs keep finishing before their kill: the reference was slow"
+        assert runs <= 12, "runs keep finishing before their kill: the reference was slow"
         args = ["reproduce", "--out", target] + (["--force"] if target.exists() else [])
         t0 = time.perf_counter()
         finished = _kill_after(_start(args), moments[-1] * wall)

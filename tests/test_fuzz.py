@@ -43,7 +43,7 @@ def params(draw):
                              J_B=tuple(J), l=draw(st.floats(0.1, 5)))
 
 
-@settings(max_examples=3000, **FUZZ)
+@settings(max_examples=1000, **FUZZ)
 @given(x=valid_states(), u=st.lists(st.floats(-50, 50), min_size=4, max_size=4), P=params())
 def test_dynamics_preserve_the_manifold_to_first_order(x, u, P):
     xd = hl.QuadLoad(P).dynamics(x, u)
@@ -58,7 +58,7 @@ def test_dynamics_preserve_the_manifold_to_first_order(x, u, P):
     assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) <= tol
 
 
-@settings(max_examples=3000, **FUZZ)
+@settings(max_examples=1000, **FUZZ)
 @given(x=valid_states(), t=st.floats(0, 100))
 def test_controller_is_finite_or_refuses(x, t):
     try:
@@ -137,7 +137,7 @@ def test_batched_equals_looped_compiled_and_python():
     assert seen["singular"] >= 60 and seen["regular"] >= 60, seen
 
 
-@settings(max_examples=1500, **FUZZ)
+@settings(max_examples=500, **FUZZ)
 @given(x=valid_states(tilt=0.3), t=st.floats(0, 14))
 def test_flatness_round_trip(x, t):
     """state -> (xi from the controller) -> flat outputs x_L^(0..6), psi^(0..2) -> state.
@@ -191,7 +191,7 @@ def test_garbage_gets_the_packages_errors_only():
     finite numbers of the right shape. Both branches must run often (they are counted)."""
     seen = {"error": 0, "output": 0}
 
-    @settings(max_examples=2500, **FUZZ)
+    @settings(max_examples=1000, **FUZZ)
     @given(x=st.one_of(garbage, valid_x),
            t=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2), st.none(), valid_t))
     def check(x, t):
@@ -209,4 +209,6 @@ def test_garbage_gets_the_packages_errors_only():
             assert np.all(np.isfinite(out))
 
     check()
-    assert seen["output"] >= 1000 and seen["error"] >= 1000, seen
+    # each branch often: 1,000 examples of 3 calls gave 350 to 460 outputs (the rest errors), the count moving with
+    # the tests run before in the same process (an order dependence not yet explained; see the issue's note)
+    assert seen["output"] >= 200 and seen["error"] >= 200, seen

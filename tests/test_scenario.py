@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,15 @@ EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.tom
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_run(path, tmp_path):
-    """Every shipped example runs headless to completion and writes its files."""
-    assert main(["simulate", str(path), "--out", str(tmp_path)]) == 0
+    """Every shipped example runs headless to completion and writes its files: the file as
+    shipped, its [run] t_end cut to 3 s (what each loop flies after that is the same code; the
+    paper's 21 s run is flown whole by test_paper_scenario_matches_the_api)."""
+    text = path.read_text()
+    short = re.sub(r"(?m)^t_end\s*=\s*([0-9.eE+-]+)", lambda m: f"t_end = {min(float(m.group(1)), 3.0)!r}", text)
+    copy = tmp_path / path.name
+    copy.write_text(short)
+    assert main(["simulate", str(copy), "--out", str(tmp_path / "out")]) == 0
+    tmp_path = tmp_path / "out"
     meta = json.loads((tmp_path / "result.json").read_text())
     assert meta["status"] == "completed"
     with np.load(tmp_path / "result.npz") as d:

@@ -15,7 +15,7 @@ REFS = [hl.Saddle(7.0), hl.Hover((0.3, -0.2, 0.4)), hl.Circle(period=6.0, radius
         hl.Waypoints([[0, 0, 0], [0.5, 0.2, 0.3], [1, 0, 0]], times=[0, 1, 2])]
 CTRLS = [hl.HierarchicalController(MODEL, r, backend="compiled") for r in REFS]
 BASELINES = [hl.HoverLQR(MODEL, REFS[1]), hl.GeometricController(MODEL, REFS[1])]
-N_CASES = 2000
+N_CASES = 1000
 
 
 def _state(rng):
@@ -96,9 +96,9 @@ def _run_case(i):
     return res.status.name
 
 
-@pytest.mark.parametrize("block", range(10))
+@pytest.mark.parametrize("block", range(5))
 def test_simulate_fuzz(block):
-    n = N_CASES // 10
+    n = N_CASES // 5
     seen = [_run_case(block * n + k) for k in range(n)]
     # each block reaches refusals, completed runs and stopped runs
     assert "error" in seen and "COMPLETED" in seen

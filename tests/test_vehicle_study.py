@@ -1,5 +1,7 @@
 """examples/vehicle_study.py (the numbers of docs/vehicle.md) runs headless and prints its tables
 (short flights here)."""
+import contextlib
+import functools
 import io
 import os
 import subprocess
@@ -14,11 +16,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(*args):
+    """The example's command line (its main(argv)) in process; what it prints."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        _module().main(list(args))
+    return buf.getvalue()
+
+
+def test_the_example_runs_as_a_script():
+    """The one run as a user starts it (python examples/vehicle_study.py ...), in a subprocess."""
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_study.py"), *args], capture_output=True,
-                         text=True, timeout=600, env=env)
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_study.py"), "rotors", "--t-end", "0.2"],
+                         capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr
-    return out.stdout
+    assert len(_table(out.stdout)) == 6
 
 
 def _table(text):
@@ -53,6 +64,7 @@ def test_rotor_study_table():
     assert "FLYABLE within 1.5 x hover rotor thrust: 8.5," in text
 
 
+@functools.lru_cache(maxsize=1)
 def _module():
     import importlib.util
     spec = importlib.util.spec_from_file_location("vehicle_study", ROOT / "examples" / "vehicle_study.py")
