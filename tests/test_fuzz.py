@@ -209,6 +209,7 @@ def test_garbage_gets_the_packages_errors_only():
             assert np.all(np.isfinite(out))
 
     check()
-    # each branch often: 1,000 examples of 3 calls gave 350 to 460 outputs (the rest errors), the count moving with
-    # the tests run before in the same process (an order dependence not yet explained; see the note)
+    # each branch often: 1,000 examples of 3 calls gave 458 outputs with this file alone and 350 with any other test
+    # file collected beside it (test_conditions, test_scenario), the rest errors: a dependence on what else is
+    # imported, not yet explained
     assert seen["output"] >= 200 and seen["error"] >= 200, seen
