@@ -29,7 +29,8 @@ from hierlin.sim.measured import measured_controller
 from hierlin.sim.plant_hold import compiled_hold
 from hierlin.sim.sampled import hold_interval, held_rhs, run_sampled, total_forces
 from hierlin.vehicles.rotors import rotor_thrusts, saturate
-from conftest import assert_same_run as same_run
+# two runs that perform the same operations (the C flight the Python hold's, in their order): conftest's bound
+from conftest import assert_same_run
 from tolerances import LAW_ROUNDOFF, PLANT_OPERATIONS, roundoff, run_roundoff
 
 MODEL = hl.QuadLoad()
@@ -52,13 +53,6 @@ def double_integrator():
                                                 lambda s: ([s[1], 0], [[0, 1]]))
     lin = hl.linearize(system, [hl.Layer((system.states[0] - hl.signal("x_d"),), ("a",), name="position")])
     return system, hl.LinearizingController(lin, hl.Hover(position=(1.0, 0.0, 0.0)), backend="compiled")
-
-
-def assert_same_run(a, b, tol=None):
-    """:func:`conftest.assert_same_run`: by default the bound of two runs that perform the same
-    operations (tolerances.loop_roundoff from the run's own law evaluations and right-hand
-    sides: the C flight performs the Python hold's operations in their order)."""
-    same_run(a, b, tol)
 
 
 def both(plant, ctrl, x0, t_end, sampling):

@@ -173,8 +173,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
     declared = declared_sampling(controller)
     sampling = _group("sampling", sampling, SampleAndHold, control_rate=control_rate, delay=delay,
                       limits=limits, noise=noise, disturbance=disturbance, max_substep=max_substep,
-                      aero=aero, required="control_rate",
-                      defaults=_declared_defaults(declared, always=plant == "mujoco"))
+                      aero=aero, required="control_rate", declared=declared, always=plant == "mujoco")
     mujoco = _group("mujoco", mujoco, MujocoOptions, timestep=timestep)
     if mujoco is not None and plant != "mujoco":
         raise InvalidInputError("timestep / mujoco= apply to plant='mujoco' only; got plant='ode'")
@@ -187,7 +186,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                                 f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
     if sampling is not None:
         check_held_work(sampling, t_end)
-    law_rate = _check_law_for_loop(controller, sampling)
+    law_rate = _check_law_for_loop(controller, declared, sampling)
     if law_rate is not None and sampling is None and plant == "ode":
         warnings.warn(f"a {type(controller).__name__} (rate = {law_rate:g} Hz) under continuous control averages its "
                       f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "
@@ -286,12 +285,12 @@ def _result_forces(model, sampling):
     return lambda ts, X: total_forces(dist, aero, model, ts, X)
 
 
-def _check_law_for_loop(controller, sampling):
+def _check_law_for_loop(controller, declared, sampling):
     """Refuse a sampled-data law at another rate than the loop's and warn where a robust law is
     built for other limits or another delay than the loop applies, or where the loop's delay
     is not a whole number of periods (every held loop: the rigid plant's and the slack
-    cable's); the law's rate (or None)."""
-    declared = declared_sampling(controller)
+    cable's); ``declared`` is the law's :class:`~hierlin.control.protocols.Sampling` (or None);
+    the law's rate (or None)."""
     law_rate = None if declared is None else declared.rate
     if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
         name = type(controller).__name__
@@ -340,39 +339,33 @@ def _simulate_slack(model, controller, x0, t_end, given):
             f"a SlackCableQuadLoad is flown by hierlin.sim.slack.simulate_slack (sample-and-hold through the "
             f"cable's transitions), which does not take {', '.join(sorted(set(used)))}: drop "
             f"{'it' if len(set(used)) == 1 else 'them'}, or fly a QuadLoad")
+    declared = declared_sampling(controller)
     sampling = _group("sampling", given["sampling"], SampleAndHold, control_rate=given["control_rate"],
                       delay=given["delay"], limits=given["limits"], noise=given["noise"],
                       disturbance=given["disturbance"], max_substep=given["max_substep"], aero=given["aero"],
-                      required="control_rate", defaults=_declared_defaults(declared_sampling(controller), always=True))
+                      required="control_rate", declared=declared, always=True)
     if sampling is None:
         raise InvalidInputError("a SlackCableQuadLoad is flown under sample-and-hold by "
                                 "hierlin.sim.slack.simulate_slack: pass control_rate in Hz; got control_rate=None")
-    _check_law_for_loop(controller, sampling)
+    _check_law_for_loop(controller, declared, sampling)
     return simulate_slack(model, controller, x0, t_end, control_rate=sampling.control_rate, delay=sampling.delay,
                           limits=sampling.limits, noise=sampling.noise, disturbance=sampling.disturbance,
                           aero=sampling.aero, max_substep=sampling.max_substep, norm_tol=given["norm_tol"],
                           throw=given["throw"], progress=given["progress"])
 
 
-def _declared_defaults(declared, *, always: bool) -> dict:
-    """The loop's sampling a law declares (:class:`~hierlin.control.protocols.Sampling`): its
-    rate, delay and limits, for the keywords not given. A stateful law's always; a stateless
-    one's (the SampledDataController, which may fly in continuous time, with a warning) where
-    the loop is held anyway: a shorthand keyword given, or ``always`` (MuJoCo, the slack cable).
-    An option given wins (a loop with another delay or other limits than the law's is warned of;
+def _group(name, given, cls, required=None, declared=None, always=False, **shorthand):
+    """The options object from ``given`` or from its shorthand keywords (not both).
+
+    With ``declared`` (a law's :class:`~hierlin.control.protocols.Sampling`) the keywords not
+    given are the law's rate, delay and limits: always for a stateful law, and for a stateless
+    one (the SampledDataController, which may fly in continuous time, with a warning) where the
+    loop is held anyway: a shorthand keyword given, or ``always`` (MuJoCo, the slack cable). An
+    option given wins (a loop with another delay or other limits than the law's is warned of;
     ``sampling=SampleAndHold(...)`` states every condition, e.g. no limits under a law built with
     them)."""
-    if declared is None:
-        return {}
-    return {"control_rate": declared.rate, "delay": declared.delay, "limits": declared.limits,
-            "_whole": declared.stateful or always}
-
-
-def _group(name, given, cls, required=None, defaults=None, **shorthand):
-    """The options object from ``given`` or from its shorthand keywords (not both), the keywords
-    not given taken from ``defaults`` (a law's declared sampling, :func:`_declared_defaults`)."""
     used = {k: v for k, v in shorthand.items() if v is not None}
-    if used.get("delay") == 0 and len(used) == 1 and not defaults:  # delay=0 alone is continuous control
+    if used.get("delay") == 0 and len(used) == 1 and declared is None:  # delay=0 alone is continuous control
         used = {}
     if given is not None:
         if used:
@@ -380,10 +373,9 @@ def _group(name, given, cls, required=None, defaults=None, **shorthand):
         if not isinstance(given, cls):
             raise InvalidInputError(f"{name} must be of type {cls.__name__}; got {given!r}")
         return given
-    defaults = dict(defaults or {})
-    whole = defaults.pop("_whole", False)
-    if defaults and (used or whole):
-        used = {**{k: v for k, v in defaults.items() if v is not None}, **used}
+    if declared is not None and (used or declared.stateful or always):
+        law = {"control_rate": declared.rate, "delay": declared.delay, "limits": declared.limits}
+        used = {**{k: v for k, v in law.items() if v is not None}, **used}
     if not used:
         return None
     if required is not None and required not in used:
