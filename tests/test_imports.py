@@ -2,9 +2,12 @@
 layers, each importing only from the rooms below it (:data:`LAYERS`, so no two rooms import each
 other); no cycles (deferred imports included), no module takes another module's private names,
 and the package's own modules are imported at the top of a module (only heavy optional
-dependencies are imported late)."""
+dependencies are imported late). The laws and the loops (control/, sim/) name the parts of the
+state they slice (``x[X_L]``, not ``x[7:10]``)."""
 
 import ast
+import io
+import tokenize
 from pathlib import Path
 
 import pytest
@@ -210,3 +213,57 @@ def test_the_checker_sees_an_import_from_a_room_above(tmp_path, monkeypatch):
         test_rooms_are_layers()
     assert "control/law.py:1 (control) imports hierlin.sim.loop (sim), a room above" in str(info.value)
     assert "loop.py" not in str(info.value)
+
+
+#: The most bare integer slices (x[13:16], X[:, 7:9] ...) control/ and sim/ may keep, each with a
+#: comment on its line saying why it is not a named one (the state's QUAT ... OMEGA, CABLE_XY,
+#: MOMENTS, F_LOAD in hierlin.quadload.state, the free state's in hierlin.quadload.slack, the
+#: flat outputs' FLAT_POSITION, MuJoCo's QPOS_... in hierlin.sim.mujoco). Counted as
+#: shared/tools/structure.py counts them: a subscript with a slice of integer constants whose
+#: upper bound is at most 19 and whose width is 1 to 4.
+BARE_SLICES_ALLOWED = 20
+
+
+def _is_bare_slice(node) -> bool:
+    return isinstance(node, ast.Slice) and isinstance(node.lower, ast.Constant) \
+        and isinstance(node.upper, ast.Constant) and isinstance(node.lower.value, int) \
+        and isinstance(node.upper.value, int) and node.upper.value <= 19 \
+        and node.upper.value - node.lower.value in (1, 2, 3, 4)
+
+
+def _bare_slices(source: str, rel: str) -> list:
+    """(``rel:line``, has a comment on the slice's line?) of each subscript with a bare slice."""
+    comments = {tok.start[0] for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+                if tok.type == tokenize.COMMENT}
+    out = []
+    for n in ast.walk(ast.parse(source)):
+        if isinstance(n, ast.Subscript):
+            items = n.slice.elts if isinstance(n.slice, ast.Tuple) else [n.slice]
+            bare = next((it for it in items if _is_bare_slice(it)), None)
+            if bare is not None:
+                out.append((bare.lineno, bare.lineno in comments))
+    return [(f"{rel}:{line}", commented) for line, commented in sorted(out)]
+
+
+def test_state_slices_are_named():
+    """control/ and sim/ slice the state with its named slices; at most
+    :data:`BARE_SLICES_ALLOWED` bare ones remain, each with a comment saying why."""
+    found = []
+    for path in MODULES.values():
+        rel = path.relative_to(PKG)
+        if rel.parts[0] in ("control", "sim"):
+            found += _bare_slices(path.read_text(), str(rel))
+    uncommented = [where for where, commented in found if not commented]
+    assert not uncommented, ("bare slices without a comment saying why (name them: hierlin.quadload.state's "
+                             "QUAT, X_L, CABLE ...): " + ", ".join(uncommented))
+    assert len(found) <= BARE_SLICES_ALLOWED, (f"{len(found)} bare slices in control/ and sim/, more than "
+                                               f"{BARE_SLICES_ALLOWED}: " + ", ".join(w for w, _ in found))
+
+
+def test_the_checker_sees_a_bare_slice():
+    """A planted x[13:16] is found (and seen uncommented); a named slice, x[:19] and x[0:19] are
+    not bare slices; a commented one is found as commented."""
+    source = ("def f(x, X, u):\n    p = x[13:16]\n    w = x[OMEGA] + x[:19] + x[0:19]\n"
+              "    m = u[1:4]  # why\n    return X[:, 7:9]\n")
+    assert _bare_slices(source, "sim/x.py") == [("sim/x.py:2", False), ("sim/x.py:4", True),
+                                                ("sim/x.py:5", False)]

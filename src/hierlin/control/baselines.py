@@ -33,8 +33,9 @@ from hierlin.codegen.baseline_kernel import build_baseline, model_vector
 from hierlin.constraints import Orthogonal, UnitNorm, check_times
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad, require_quadload
-from hierlin.references.base import Reference, reference_jet
-from hierlin.quadload.state import MANIFOLD_TOL, quat_to_rot, validate_state
+from hierlin.references.base import FLAT_POSITION, Reference, reference_jet
+from hierlin.quadload.state import (CABLE, CABLE_XY, MANIFOLD_TOL, OMEGA, OMEGA_B, OMEGA_XY, QUAT, V_L, X_L,
+                                    quat_to_rot, validate_state)
 from hierlin.control.protocols import Sampling
 from hierlin.engine.hold import simpson_weights
 from hierlin.quadload.flatness import flat_reference
@@ -65,6 +66,11 @@ def _quat_log(q):
 
 
 _BACKENDS = ("auto", "compiled", "python")
+
+#: Where :class:`HoverLQR`'s 16 coordinates live: theta (3), Omega_B (3), x_L (3), v_L (3),
+#: (p1, p2) and (omega1, omega2).
+_H_THETA, _H_OMEGA_B, _H_X_L, _H_V_L = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+_H_CABLE_XY, _H_OMEGA_XY = slice(12, 14), slice(14, 16)
 
 
 class _CompiledLaw:
@@ -239,7 +245,7 @@ class HoverLQR(_CompiledBaseline):
         self.u_hover = np.array([P.m_total * P.g, 0.0, 0.0, 0.0])
         if Q is None:
             Q = np.ones(16)
-            Q[6:9] = 10.0
+            Q[_H_X_L] = 10.0
         Q = np.diag(Q) if np.ndim(Q) == 1 else np.asarray(Q, dtype=float)
         if R is None:
             R = np.array([1.0, 100.0, 100.0, 100.0])
@@ -259,18 +265,18 @@ class HoverLQR(_CompiledBaseline):
 
     @staticmethod
     def _chart(delta, psi=0.0):
-        q = _quat_mul(np.array([np.cos(psi / 2), 0, 0, np.sin(psi / 2)]), _quat_exp(delta[0:3]))
-        p12 = delta[12:14]
+        q = _quat_mul(np.array([np.cos(psi / 2), 0, 0, np.sin(psi / 2)]), _quat_exp(delta[_H_THETA]))
+        p12 = delta[_H_CABLE_XY]
         p = np.array([p12[0], p12[1], -np.sqrt(max(1e-12, 1 - p12 @ p12))])
-        w12 = delta[14:16]
+        w12 = delta[_H_OMEGA_XY]
         w3 = -(p[0] * w12[0] + p[1] * w12[1]) / p[2]
-        return np.concatenate([q, delta[3:6], delta[6:9], delta[9:12], p, [w12[0], w12[1], w3]])
+        return np.concatenate([q, delta[_H_OMEGA_B], delta[_H_X_L], delta[_H_V_L], p, [w12[0], w12[1], w3]])
 
     @staticmethod
     def _coords(x, psi=0.0):
         qy = np.array([np.cos(psi / 2), 0, 0, -np.sin(psi / 2)])
-        return np.concatenate([_quat_log(_quat_mul(qy, x[0:4])), x[4:7], x[7:10], x[10:13],
-                               x[13:15], x[16:18]])
+        return np.concatenate([_quat_log(_quat_mul(qy, x[QUAT])), x[OMEGA_B], x[X_L], x[V_L],
+                               x[CABLE_XY], x[OMEGA_XY]])
 
     def linearization(self):
         """(A, B) of the 16 hover coordinates, by central differences (step 1e-6)."""
@@ -305,15 +311,15 @@ class HoverLQR(_CompiledBaseline):
             fs = flat_reference(self.reference, float(t), self.model.params)
             xr, ur = fs.x[0], fs.u[0]
             qr_inv = np.array([xr[0], -xr[1], -xr[2], -xr[3]])
-            delta = np.concatenate([_quat_log(_quat_mul(qr_inv, x[0:4])), x[4:7] - xr[4:7],
-                                    x[7:10] - xr[7:10], x[10:13] - xr[10:13],
-                                    x[13:15] - xr[13:15], x[16:18] - xr[16:18]])
+            delta = np.concatenate([_quat_log(_quat_mul(qr_inv, x[QUAT])), x[OMEGA_B] - xr[OMEGA_B],
+                                    x[X_L] - xr[X_L], x[V_L] - xr[V_L],
+                                    x[CABLE_XY] - xr[CABLE_XY], x[OMEGA_XY] - xr[OMEGA_XY]])
             return ur - self.K @ delta
         r = reference_jet(self.reference, float(t), 2)
         psi = r[0, 3]
         delta = self._coords(x, psi)
-        delta[6:9] -= r[0, 0:3]
-        delta[9:12] -= r[1, 0:3]
+        delta[_H_X_L] -= r[0, FLAT_POSITION]
+        delta[_H_V_L] -= r[1, FLAT_POSITION]
         u = self.u_hover - self.K @ delta
         u[0] += self.model.params.m_total * r[2, 2]  # vertical feed-forward
         return u
@@ -471,13 +477,13 @@ class GeometricController(_CompiledBaseline):
         D = reference_jet(self.reference, np.array([float(t)]), 6)
         fs = flat_reference(self.reference, float(t), P)
         xr = fs.x[0]
-        R = np.array(quat_to_rot(*x[0:4]))
-        W, xL, vL, p, w = x[4:7], x[7:10], x[10:13], x[13:16], x[16:19]
+        R = np.array(quat_to_rot(*x[QUAT]))
+        W, xL, vL, p, w = x[OMEGA_B], x[X_L], x[V_L], x[CABLE], x[OMEGA]
         pdot = np.cross(w, p)
         e3 = np.array([0, 0, 1.0])
         # load position on R^3
-        A = (-self.k_x * (xL - D[0, 0, 0:3]) - self.k_v * (vL - D[0, 1, 0:3])
-             + P.m_total * (D[0, 2, 0:3] + P.g * e3) + P.m_B * P.l * (pdot @ pdot) * p)
+        A = (-self.k_x * (xL - D[0, 0, FLAT_POSITION]) - self.k_v * (vL - D[0, 1, FLAT_POSITION])
+             + P.m_total * (D[0, 2, FLAT_POSITION] + P.g * e3) + P.m_B * P.l * (pdot @ pdot) * p)
         p_c = -A / np.linalg.norm(A)
         pc_d, pc_dd = fs.p_derivs[0, 1], fs.p_derivs[0, 2]  # feed-forward from the flatness map
         # cable attitude on S^2
@@ -495,7 +501,7 @@ class GeometricController(_CompiledBaseline):
         b1 = np.cross(n, b3)
         b1 /= np.linalg.norm(b1)
         R_c = np.column_stack([b1, np.cross(b3, b1), b3])
-        W_c, Wd_c = xr[4:7], fs.Omega_dot[0]
+        W_c, Wd_c = xr[OMEGA_B], fs.Omega_dot[0]
         J = P.J
         e_R = 0.5 * _vee(R_c.T @ R - R.T @ R_c)
         RtRc = R.T @ R_c

@@ -25,7 +25,7 @@ from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.singularity import CONDITION_TEXT, physical_conditions
-from hierlin.quadload.state import MANIFOLD_TOL, validate_state, yaw_of_quat
+from hierlin.quadload.state import MANIFOLD_TOL, QUAT, validate_state, yaw_of_quat
 from hierlin.references.base import Reference, reference_jet
 from hierlin.status import Status
 from hierlin.control.linearizing import Diagnostics, LinearizingController
@@ -41,7 +41,7 @@ def quad_load_layers(states) -> tuple:
     Layer 1: h1 = x_Lz - z_d with the thrust f. Layer 2: h2 = x_Lx - x_d, h3 = x_Ly - y_d,
     h4 = psi - psi_d with M1, M2, M3.
     """
-    q = states[0:4]
+    q = states[QUAT]
     psi = yaw_of_quat(q, atan2=se.atan2)
     layer1 = Layer(outputs=(states[9] - signal("z_d"),), inputs=("f",), name="layer 1",
                    output_names=("h1",), virtual_inputs=("v1",))

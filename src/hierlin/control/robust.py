@@ -65,7 +65,7 @@ from hierlin._util import positive_number
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.errors import InvalidInputError, SingularStateError
 from hierlin.quadload.model import QuadLoad
-from hierlin.quadload.state import validate_state, yaw_of_quat
+from hierlin.quadload.state import CABLE, OMEGA, OMEGA_B, QUAT, V_L, X_L, validate_state, yaw_of_quat
 from hierlin.references.base import reference_jet
 
 __all__ = ["RobustDesign", "RobustPlan", "RobustController", "augmented_matrix", "integral_gains", "robust_controller"]
@@ -73,6 +73,9 @@ __all__ = ["RobustDesign", "RobustPlan", "RobustController", "augmented_matrix",
 #: The chains' relative degrees: h1 (z), h2 (x), h3 (y), h4 (psi).
 _DEGREE = (2, 6, 6, 2)
 _OFFSET = (0, 2, 8, 14)  # where each chain starts in the kernel's xi (16,)
+_XI1 = slice(_OFFSET[0], _OFFSET[0] + _DEGREE[0])  # layer 1's chain (z) in xi
+#: The continuous law's controller state s = [z (4), w^ (4), d^ (4)], one entry a chain each.
+_S_Z, _S_W_HAT, _S_DHAT = slice(0, 4), slice(4, 8), slice(8, 12)
 _TWO_PI = 2.0 * math.pi
 #: The longest estimate window (periods) whose predictions hold the estimates
 #: (:meth:`RobustController._offset`); a longer one predicts with the plain held input, as the
@@ -437,7 +440,7 @@ class RobustController:
     # ------------------------------------------------------------------ the law
     def _outputs(self, R, x):
         """h (4,) from the state and the reference jet (yaw wrapped into (-pi, pi])."""
-        e = yaw_of_quat(x[0:4], atan2=math.atan2) - R[0, 3]
+        e = yaw_of_quat(x[QUAT], atan2=math.atan2) - R[0, 3]
         e -= _TWO_PI * math.floor(e / _TWO_PI + 0.5)
         return np.array([x[9] - R[0, 2], x[7] - R[0, 0], x[8] - R[0, 1], e])
 
@@ -448,7 +451,7 @@ class RobustController:
         kernel)."""
         Rs = np.array(R, dtype=float)
         xi1 = np.stack([X[:, 9] - R[:, 0, 2], X[:, 12] - R[:, 1, 2]], axis=1)
-        xt = xi1 + c[0:2]
+        xt = xi1 + c[_XI1]
         if on[0]:
             jet = z[0] * self._G1[:, 0] + xt @ self._G1[:, 1:].T
         else:
@@ -747,20 +750,20 @@ class RobustController:
             return y, xp
         k, hT = self._kappa, 0.5 * (tau - tp)
         x = y.copy()
-        pos = xp[7:10] + hT * (y[10:13] - xp[10:13])
-        x[7:10] = pos + k * (y[7:10] - pos)
-        a, b = xp[0:4], 0.5 * hT * (y[4:7] - xp[4:7])  # q (x) [1, theta / 2], theta in the body frame
+        pos = xp[X_L] + hT * (y[V_L] - xp[V_L])
+        x[X_L] = pos + k * (y[X_L] - pos)
+        a, b = xp[QUAT], 0.5 * hT * (y[OMEGA_B] - xp[OMEGA_B])  # q (x) [1, theta / 2], theta in the body frame
         v = a[1:]
         q = np.array([a[0] - v @ b, a[0] * b[0] + v[0] + v[1] * b[2] - v[2] * b[1],
                       a[0] * b[1] + v[1] + v[2] * b[0] - v[0] * b[2], a[0] * b[2] + v[2] + v[0] * b[1] - v[1] * b[0]])
-        q = (1.0 - k) * q + k * math.copysign(1.0, q @ y[0:4]) * y[0:4]
-        x[0:4] = q / np.linalg.norm(q)
-        w, pq = y[16:19] - xp[16:19], xp[13:16]
+        q = (1.0 - k) * q + k * math.copysign(1.0, q @ y[QUAT]) * y[QUAT]
+        x[QUAT] = q / np.linalg.norm(q)
+        w, pq = y[OMEGA] - xp[OMEGA], xp[CABLE]
         pp = pq + hT * np.array([w[1] * pq[2] - w[2] * pq[1], w[2] * pq[0] - w[0] * pq[2], w[0] * pq[1] - w[1] * pq[0]])
-        pp = (1.0 - k) * pp + k * y[13:16]
+        pp = (1.0 - k) * pp + k * y[CABLE]
         pp /= np.linalg.norm(pp)
-        x[13:16] = pp
-        x[16:19] = y[16:19] - (y[16:19] @ pp) * pp
+        x[CABLE] = pp
+        x[OMEGA] = y[OMEGA] - (y[OMEGA] @ pp) * pp
         return x, xp
 
     # ------------------------------------------------------------------ monitors
@@ -827,7 +830,7 @@ class RobustController:
         if s.shape != (12,) or not np.all(np.isfinite(s)):
             raise InvalidInputError(f"s must be 12 finite numbers [z (4), w^ (4), d^ (4)] (initial_state(t, x)); "
                                     f"got shape {s.shape}" + ("" if s.shape != (12,) else " with non-finite entries"))
-        z, w_hat, dhat = s[0:4], s[4:8], s[8:12]
+        z, w_hat, dhat = s[_S_Z], s[_S_W_HAT], s[_S_DHAT]
         R = reference_jet(self.reference, float(t), self._ref_order)
         h = self._outputs(R, x)
         on = (np.abs(h) <= self._window) & self.design.integral

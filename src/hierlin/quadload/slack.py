@@ -42,19 +42,20 @@ import numpy as np
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad, rigid_body_drift
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.state import normalize_state, quat_to_rot
+from hierlin.quadload.state import OMEGA_B, QUAT, normalize_state, quat_to_rot
 
-__all__ = ["SlackCableQuadLoad", "Transition", "FREE_SLICES", "FREE_DIM", "FREE_STATE_NAMES"]
+__all__ = ["SlackCableQuadLoad", "Transition", "FREE_SLICES", "FREE_DIM", "FREE_STATE_NAMES", "FREE_QUAT",
+           "FREE_OMEGA_B", "FREE_X_B", "FREE_V_B", "FREE_X_L", "FREE_V_L"]
 
-#: Where each part of the free state y lives (both modes; world frame except Omega_B).
-FREE_SLICES = {
-    "q": slice(0, 4),
-    "Omega_B": slice(4, 7),
-    "x_B": slice(7, 10),
-    "v_B": slice(10, 13),
-    "x_L": slice(13, 16),
-    "v_L": slice(16, 19),
-}
+#: Where each part of the free state y lives (both modes; world frame except Omega_B): q and
+#: Omega_B where the taut state has them, then the two bodies' positions and velocities.
+FREE_QUAT, FREE_OMEGA_B = QUAT, OMEGA_B
+FREE_X_B = slice(7, 10)
+FREE_V_B = slice(10, 13)
+FREE_X_L = slice(13, 16)
+FREE_V_L = slice(16, 19)
+FREE_SLICES = {"q": FREE_QUAT, "Omega_B": FREE_OMEGA_B, "x_B": FREE_X_B, "v_B": FREE_V_B, "x_L": FREE_X_L,
+               "v_L": FREE_V_L}
 FREE_DIM = 19
 FREE_STATE_NAMES = ("q0", "q1", "q2", "q3", "Omega_B1", "Omega_B2", "Omega_B3",
                     "x_B1", "x_B2", "x_B3", "v_B1", "v_B2", "v_B3",

@@ -9,6 +9,13 @@ State layout (paper Table 1, ``CONVENTIONS.md``), float64::
     x[13:16] p                     unit vector drone -> load, world frame (p = -e3 at rest)
     x[16:19] omega                 cable angular velocity, world frame, (p, omega) = 0 [rad/s]
 
+Each part has a named slice, written once here (:data:`SLICES` maps the names to the same
+objects): ``x[QUAT]``, ``x[OMEGA_B]``, ``x[X_L]``, ``x[V_L]``, ``x[CABLE]`` (p), ``x[OMEGA]``, and
+the horizontal parts ``x[CABLE_XY]`` (p1, p2) and ``x[OMEGA_XY]`` (omega1, omega2). (q and p are ``QUAT`` and ``CABLE``, not ``Q`` and ``P``: those names are the
+LQR weights and the vehicle's parameters in the laws and loops.) The input u = [f, M1, M2, M3]
+has ``u[MOMENTS]`` (M1, M2, M3), and the external forces F = [F_L, F_B] (6,), N, world frame (the
+compiled flight's force record, one row a sample) ``F[F_LOAD]`` and ``F[F_DRONE]``.
+
 Batches put the sample axis first: ``(N, 19)``.  The drone position is ``x_B = x_L - l p``
 (eq. 7).  Yaw is the Z angle of the Z-Y-X Euler sequence,
 ``psi = atan2(2 (q0 q3 + q1 q2), 1 - 2 (q2^2 + q3^2))``.
@@ -30,6 +37,17 @@ __all__ = [
     "STATE_DIM",
     "INPUT_DIM",
     "SLICES",
+    "QUAT",
+    "OMEGA_B",
+    "X_L",
+    "V_L",
+    "CABLE",
+    "OMEGA",
+    "CABLE_XY",
+    "OMEGA_XY",
+    "MOMENTS",
+    "F_LOAD",
+    "F_DRONE",
     "StateView",
     "paper_initial_state",
     "hover_state",
@@ -45,15 +63,26 @@ __all__ = [
 STATE_DIM = 19
 INPUT_DIM = 4
 
-#: Where each named part of the state lives; the only place the slices are written.
-SLICES = {
-    "q": slice(0, 4),
-    "Omega_B": slice(4, 7),
-    "x_L": slice(7, 10),
-    "v_L": slice(10, 13),
-    "p": slice(13, 16),
-    "omega": slice(16, 19),
-}
+#: Where each part of the state lives (the layout above); the only place the positions are written.
+QUAT = slice(0, 4)
+OMEGA_B = slice(4, 7)
+X_L = slice(7, 10)
+V_L = slice(10, 13)
+CABLE = slice(13, 16)
+OMEGA = slice(16, 19)
+#: The horizontal (first two, world x and y) components of p and omega.
+CABLE_XY = slice(CABLE.start, CABLE.start + 2)
+OMEGA_XY = slice(OMEGA.start, OMEGA.start + 2)
+
+#: The moments (M1, M2, M3) of an input u = [f, M1, M2, M3].
+MOMENTS = slice(1, INPUT_DIM)
+
+#: The load's and the drone's force in the external forces F = [F_L, F_B] (6,).
+F_LOAD = slice(0, 3)
+F_DRONE = slice(3, 6)
+
+#: The parts of the state by name (:class:`StateView`'s attributes): the slices above.
+SLICES = {"q": QUAT, "Omega_B": OMEGA_B, "x_L": X_L, "v_L": V_L, "p": CABLE, "omega": OMEGA}
 
 #: Default tolerance of the manifold checks (|‖q‖ - 1|, |‖p‖ - 1|, |(p, omega)| / (1 + ‖omega‖)).
 MANIFOLD_TOL = 1e-9
@@ -124,8 +153,8 @@ def hover_state(x_L, yaw: float = 0.0) -> np.ndarray:
     x = np.zeros(STATE_DIM)
     x[0] = np.cos(yaw / 2)
     x[3] = np.sin(yaw / 2)
-    x[SLICES["x_L"]] = x_L
-    x[SLICES["p"]] = (0.0, 0.0, -1.0)
+    x[X_L] = x_L
+    x[CABLE] = (0.0, 0.0, -1.0)
     return x
 
 
@@ -237,10 +266,10 @@ NORMALIZE_TOL = 0.1
 def normalize_state(x) -> np.ndarray:
     """A new state with q and p scaled to unit norm and omega's component along p removed."""
     x = np.array(x, dtype=float)
-    x[..., 0:4] /= np.linalg.norm(x[..., 0:4], axis=-1, keepdims=True)
-    x[..., 13:16] /= np.linalg.norm(x[..., 13:16], axis=-1, keepdims=True)
-    p, w = x[..., 13:16], x[..., 16:19]
-    x[..., 16:19] = w - np.sum(p * w, axis=-1, keepdims=True) * p
+    x[..., QUAT] /= np.linalg.norm(x[..., QUAT], axis=-1, keepdims=True)
+    x[..., CABLE] /= np.linalg.norm(x[..., CABLE], axis=-1, keepdims=True)
+    p, w = x[..., CABLE], x[..., OMEGA]
+    x[..., OMEGA] = w - np.sum(p * w, axis=-1, keepdims=True) * p
     return x
 
 
@@ -299,12 +328,12 @@ def validate_state(x, name: str = "x", *, tol: float = MANIFOLD_TOL,
 
 def _check_manifold(arr, batch, name, tol):
     checks = (
-        ("q", np.abs(np.linalg.norm(batch[:, 0:4], axis=1) - 1.0),
+        ("q", np.abs(np.linalg.norm(batch[:, QUAT], axis=1) - 1.0),
          "the quaternion q = x[0:4] must have unit norm; normalize it (or pass normalize=True)"),
-        ("p", np.abs(np.linalg.norm(batch[:, 13:16], axis=1) - 1.0),
+        ("p", np.abs(np.linalg.norm(batch[:, CABLE], axis=1) - 1.0),
          "the cable direction p = x[13:16] must have unit norm; normalize it (or pass normalize=True)"),
-        ("(p, omega)", np.abs(np.einsum("ij,ij->i", batch[:, 13:16], batch[:, 16:19]))
-         / (1.0 + np.linalg.norm(batch[:, 16:19], axis=1)),
+        ("(p, omega)", np.abs(np.einsum("ij,ij->i", batch[:, CABLE], batch[:, OMEGA]))
+         / (1.0 + np.linalg.norm(batch[:, OMEGA], axis=1)),
          "the cable angular velocity omega = x[16:19] must be orthogonal to p; "
          "remove its component along p"),
     )
@@ -340,6 +369,6 @@ def position_yaw_outputs(t, x, reference, position: int) -> np.ndarray:
     r = reference.derivatives(np.asarray(t, dtype=float), 0)[:, 0, :]
     p = x[:, position:position + 3]
     h = np.stack([p[:, 2] - r[:, 2], p[:, 0] - r[:, 0], p[:, 1] - r[:, 1],
-                  yaw_of_quat(x[:, 0:4]) - r[:, 3]], axis=-1)
+                  yaw_of_quat(x[:, QUAT]) - r[:, 3]], axis=-1)
     h[:, 3] -= 2 * np.pi * np.floor(h[:, 3] / (2 * np.pi) + 0.5)
     return h

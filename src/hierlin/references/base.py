@@ -23,7 +23,7 @@ import numpy as np
 from hierlin.errors import InvalidInputError
 from hierlin.references.c_form import ReferenceKind
 
-__all__ = ["Reference", "Saddle", "Hover", "FLAT_OUTPUT_NAMES", "validate_time", "validate_order",
+__all__ = ["Reference", "Saddle", "Hover", "FLAT_OUTPUT_NAMES", "FLAT_POSITION", "validate_time", "validate_order",
            "validate_yaw", "cos_derivatives", "MAX_ABS_YAW"]
 
 #: The shortest period of a periodic reference, in s: below it (w = 2 pi / T beyond 6e3 rad/s)
@@ -42,6 +42,8 @@ def check_period(period) -> float:
 
 #: Column order of a reference's flat outputs.
 FLAT_OUTPUT_NAMES = ("x_d", "y_d", "z_d", "psi_d")
+#: The position (x_d, y_d, z_d) in a row of flat outputs (a jet's ``[..., k, FLAT_POSITION]``).
+FLAT_POSITION = slice(0, 3)
 
 #: The largest |yaw| a reference accepts as a constant, in rad: one full turn. Yaw is in rad;
 #: a value like 90 or 180 is almost certainly in degrees.

@@ -23,6 +23,8 @@ from hierlin.control.baselines import SampledDataController
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.state import F_DRONE, F_LOAD, X_L
+from hierlin.references.base import FLAT_POSITION
 from hierlin._util import positive_number
 from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work
 from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
@@ -118,8 +120,8 @@ def flight_metrics(plant, reference, T, X, U, forces=None, *, tension=None, ref_
     -------
     tuple of 4 floats
     """
-    r = np.asarray(reference(T))[:, 0:3] if ref_position is None else ref_position
-    e = np.linalg.norm(X[:, 7:10] - r, axis=1)
+    r = np.asarray(reference(T))[:, FLAT_POSITION] if ref_position is None else ref_position
+    e = np.linalg.norm(X[:, X_L] - r, axis=1)
     if tension is None:
         held = U[np.maximum(np.arange(len(T)) - 1, 0)]  # the input held over the period ending at each sample
         tension = plant.monitor_values(T, X, held, forces=forces)[:, 0]
@@ -351,13 +353,13 @@ def _finish_chunk(base, c: dict, offset, out, trajs, *, norm_tol, singular_margi
         forces = None
         if fr is not None:
             if len(Ti) <= n_saved:
-                forces = (fr[:len(Ti), 0:3], fr[:len(Ti), 3:6])
+                forces = (fr[:len(Ti), F_LOAD], fr[:len(Ti), F_DRONE])
             else:  # the Python loop flew on past the C loop's stop: its forces, from the conditions
                 forces = total_forces(p.sampling.disturbance, p.sampling.aero, p.plant, Ti, Xi)
         known = len(Ti) <= n_saved and G is not None and p.fc[FLIGHT_LAYOUT["tension"]]
         tension = G[i, :len(Ti), -1] if known else None  # the C loop's (equal to the Python one to 1e-12)
         if len(Ti) > len(ref_T) or not np.array_equal(ref_T[:len(Ti)], Ti):  # flights share their instants
-            ref_T, ref_R = Ti, np.asarray(ref(Ti))[:, 0:3]
+            ref_T, ref_R = Ti, np.asarray(ref(Ti))[:, FLAT_POSITION]
         (out["max_error"][j], out["rms_error"][j], out["peak_thrust"][j],
          out["min_tension"][j]) = flight_metrics(p.plant, ref, Ti, Xi, Ui, forces, tension=tension,
                                                  ref_position=ref_R[:len(Ti)])

@@ -18,6 +18,7 @@ from hierlin._util import positive_number
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.model import STATE_NAMES
+from hierlin.quadload.state import CABLE, F_DRONE, F_LOAD, OMEGA, OMEGA_B, QUAT, STATE_DIM, V_L, X_L
 from hierlin.vehicles.wind import Aerodynamics
 
 __all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
@@ -77,9 +78,9 @@ class MeasurementNoise:
         return self.std()
 
     def std(self) -> np.ndarray:
-        s = np.zeros(19)
-        s[0:4], s[4:7], s[7:10], s[10:13] = self.attitude, self.rate, self.position, self.velocity
-        s[13:16], s[16:19] = self.cable, self.cable_rate
+        s = np.zeros(STATE_DIM)
+        s[QUAT], s[OMEGA_B], s[X_L], s[V_L] = self.attitude, self.rate, self.position, self.velocity
+        s[CABLE], s[OMEGA] = self.cable, self.cable_rate
         if np.any(s < 0) or not np.all(np.isfinite(s)):
             raise InvalidInputError(f"noise standard deviations must be finite and nonnegative; got {self!r}")
         return s
@@ -149,8 +150,8 @@ class Disturbance:
                 rng = np.random.default_rng(np.random.SeedSequence([self.seed, k]))
                 self._table[k] = rng.normal(size=6)
             r = self._table[k]
-            F_L = F_L + self.random_load * r[0:3]
-            F_B = F_B + self.random_drone * r[3:6]
+            F_L = F_L + self.random_load * r[F_LOAD]
+            F_B = F_B + self.random_drone * r[F_DRONE]
         return F_L, F_B
 
 

@@ -38,6 +38,7 @@ from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.linearizing import LinearizingController
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
+from hierlin.quadload.state import F_DRONE, F_LOAD
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
 from hierlin.sim.measured import MeasuredController, measured_controller
@@ -323,7 +324,7 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G
     dist = sampling.disturbance
     plant_monitor = None
     if (dist is not None or sampling.aero is not None) and hasattr(plant, "monitor_specs") and plant.monitor_specs():
-        forces = (FR[:n, 0:3], FR[:n, 3:6])
+        forces = (FR[:n, F_LOAD], FR[:n, F_DRONE])
         plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=forces)
     watch = Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol,
                   plant_monitor=plant_monitor)

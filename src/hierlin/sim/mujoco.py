@@ -35,10 +35,22 @@ from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.measured import measured_controller
 from hierlin.sim.sampled import held_measure, held_watch, run_held, total_forces
 from hierlin.quadload.params import QuadLoadParams
-from hierlin.quadload.state import quat_to_rot, rot_to_quat, validate_state
+from hierlin.quadload.state import (CABLE, F_DRONE, F_LOAD, OMEGA, OMEGA_B, QUAT, V_L, X_L, quat_to_rot, rot_to_quat,
+                                    validate_state)
 from hierlin.vehicles.rotorcraft import RotorQuadLoad
 
 __all__ = ["MujocoPlant", "mjcf"]
+
+#: MuJoCo's qpos and qvel here: the drone's free joint first, qpos = [x_B (3), q (4), ...] and
+#: qvel = [v_B (3, world), Omega_B (3, body), ...], then the second joint (the cable's ball joint:
+#: its quaternion relative to the drone, qpos[7:11], and its angular velocity, qvel[6:9]; the
+#: load's free joint in :mod:`hierlin.sim.mujoco_tendon`).
+QPOS_X_B, QPOS_Q = slice(0, 3), slice(3, 7)
+QVEL_V_B, QVEL_OMEGA_B = slice(0, 3), slice(3, 6)
+QPOS_BALL = slice(QPOS_Q.stop, QPOS_Q.stop + 4)
+QVEL_BALL = slice(QVEL_OMEGA_B.stop, QVEL_OMEGA_B.stop + 3)
+#: The force in a body's row (force, torque) of MuJoCo's ``xfrc_applied``.
+XFRC_FORCE = slice(0, 3)
 
 
 def _actuators(rotors) -> tuple[str, str]:
@@ -143,7 +155,7 @@ class MujocoPlant:
         relative to the drone in the load frame, chosen without spin about the cable)."""
         x = validate_state(x)
         P = self.params
-        q, W, xL, vL, p, w = x[0:4], x[4:7], x[7:10], x[10:13], x[13:16], x[16:19]
+        q, W, xL, vL, p, w = x[QUAT], x[OMEGA_B], x[X_L], x[V_L], x[CABLE], x[OMEGA]
         R = np.array(quat_to_rot(*q))
         R_load = _rot_from_to(np.array([0, 0, -1.0]), p)       # world frame of the load body
         R_ball = R.T @ R_load
@@ -157,8 +169,9 @@ class MujocoPlant:
     def from_mujoco(self, qpos, qvel) -> np.ndarray:
         """The 19-dim state of (qpos, qvel); the load's spin about the cable is discarded."""
         P = self.params
-        xB, q, q_ball = qpos[0:3], qpos[3:7] / np.linalg.norm(qpos[3:7]), qpos[7:11] / np.linalg.norm(qpos[7:11])
-        vB, W, w_rel_local = qvel[0:3], qvel[3:6], qvel[6:9]
+        xB = qpos[QPOS_X_B]
+        q, q_ball = qpos[QPOS_Q] / np.linalg.norm(qpos[QPOS_Q]), qpos[QPOS_BALL] / np.linalg.norm(qpos[QPOS_BALL])
+        vB, W, w_rel_local = qvel[QVEL_V_B], qvel[QVEL_OMEGA_B], qvel[QVEL_BALL]
         R = np.array(quat_to_rot(*q))
         R_load = R @ np.array(quat_to_rot(*q_ball))
         p = R_load @ np.array([0, 0, -1.0])
@@ -207,8 +220,8 @@ class MujocoPlant:
                 # of 5 cm over 5 s of the saddle at 1 ms)
                 F_mid = F if self._F_prev is None else 1.5 * F - 0.5 * self._F_prev
                 self._F_prev = F
-                self.data.xfrc_applied[self._load_id, 0:3] = F_mid[0:3]
-                self.data.xfrc_applied[self._drone_id, 0:3] = F_mid[3:6]
+                self.data.xfrc_applied[self._load_id, XFRC_FORCE] = F_mid[F_LOAD]
+                self.data.xfrc_applied[self._drone_id, XFRC_FORCE] = F_mid[F_DRONE]
             self.mujoco.mj_step(self.model, self.data)
         bad = int(self.data.warning[self.mujoco.mjtWarning.mjWARN_BADQACC].number) > warn_before
         return not bad and bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))

@@ -23,8 +23,15 @@ import numpy as np
 
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.params import QuadLoadParams
+from hierlin.quadload.slack import FREE_OMEGA_B, FREE_QUAT, FREE_V_B, FREE_V_L, FREE_X_B, FREE_X_L
+from hierlin.sim.mujoco import QPOS_Q, QPOS_X_B, QVEL_OMEGA_B, QVEL_V_B
 
 __all__ = ["tendon_mjcf", "MujocoTendonPlant"]
+
+#: The load's free joint, after the drone's (:data:`hierlin.sim.mujoco.QPOS_X_B` ...): its
+#: position in qpos and its velocity in qvel (its orientation and spin are not used).
+QPOS_X_L = slice(QPOS_Q.stop, QPOS_Q.stop + 3)
+QVEL_V_L = slice(QVEL_OMEGA_B.stop, QVEL_OMEGA_B.stop + 3)
 
 
 def tendon_mjcf(params: QuadLoadParams, timestep: float = 1e-4, timeconst: float = 2e-3,
@@ -114,15 +121,15 @@ class MujocoTendonPlant:
         if y.shape != (19,) or not np.all(np.isfinite(y)):
             raise InvalidInputError(f"y must be a finite free state of shape (19,); got shape {y.shape}")
         self.mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = np.concatenate([y[7:10], y[0:4], y[13:16], [1.0, 0, 0, 0]])
-        self.data.qvel[:] = np.concatenate([y[10:13], y[4:7], y[16:19], [0.0, 0, 0]])
+        self.data.qpos[:] = np.concatenate([y[FREE_X_B], y[FREE_QUAT], y[FREE_X_L], [1.0, 0, 0, 0]])
+        self.data.qvel[:] = np.concatenate([y[FREE_V_B], y[FREE_OMEGA_B], y[FREE_V_L], [0.0, 0, 0]])
         self.mujoco.mj_forward(self.model, self.data)
 
     def state(self) -> np.ndarray:
         """The free state now."""
         qp, qv = self.data.qpos, self.data.qvel
-        q = qp[3:7] / np.linalg.norm(qp[3:7])
-        return np.concatenate([q, qv[3:6], qp[0:3], qv[0:3], qp[7:10], qv[6:9]])
+        q = qp[QPOS_Q] / np.linalg.norm(qp[QPOS_Q])
+        return np.concatenate([q, qv[QVEL_OMEGA_B], qp[QPOS_X_B], qv[QVEL_V_B], qp[QPOS_X_L], qv[QVEL_V_L]])
 
     def step(self, u, n: int) -> None:
         """Hold u = [f, M1, M2, M3] for n steps."""

@@ -17,7 +17,8 @@ from hierlin._version import __version__
 from hierlin.engine.gains import linear_response
 from hierlin.errors import InvalidInputError, SimulationError
 from hierlin.quadload.model import STATE_NAMES
-from hierlin.quadload.state import yaw_of_quat
+from hierlin.quadload.state import CABLE, MOMENTS, QUAT, X_L, yaw_of_quat
+from hierlin.references.base import FLAT_POSITION
 from hierlin.status import Status
 
 __all__ = ["Status", "SimulationResult", "linear_response", "make_result", "result_columns", "result_metrics",
@@ -107,7 +108,7 @@ class SimulationResult:
         position error ‖x_L - x_d‖ in m."""
         sel = self.t >= t_from
         h = self.h[sel]
-        return np.linalg.norm(h[:, 0:3], axis=1)
+        return np.linalg.norm(h[:, 0:3], axis=1)  # h1, h2, h3: outputs (any controller), not the state
 
     @property
     def ok(self) -> bool:
@@ -243,15 +244,15 @@ def result_columns(res: SimulationResult, reference=None) -> dict:
     cols.update({name: res.u[:, i] for i, name in enumerate(inputs)})
     if reference is not None and _quadload_layout(res) and len(res.t):
         r = np.asarray(reference.derivatives(np.asarray(res.t, dtype=float), 0)[:, 0, :], dtype=float)
-        psi = yaw_of_quat(res.x[:, 0:4])
-        e = np.column_stack([res.x[:, 7:10] - r[:, 0:3], psi - r[:, 3]])
+        psi = yaw_of_quat(res.x[:, QUAT])
+        e = np.column_stack([res.x[:, X_L] - r[:, FLAT_POSITION], psi - r[:, 3]])
         e[:, 3] -= 2 * np.pi * np.floor(e[:, 3] / (2 * np.pi) + 0.5)
         cols.update({name: r[:, i] for i, name in enumerate(REFERENCE_COLUMNS)})
         cols.update({name: e[:, i] for i, name in enumerate(ERROR_COLUMNS)})
         cols["psi"] = psi
         l = (res.settings.get("params") or {}).get("l")
         if l is not None:
-            x_B = res.x[:, 7:10] - float(l) * res.x[:, 13:16]
+            x_B = res.x[:, X_L] - float(l) * res.x[:, CABLE]
             cols.update({f"x_B{i + 1}": x_B[:, i] for i in range(3)})
     if res.tension is not None:
         cols["tension"] = np.asarray(res.tension, dtype=float)
@@ -306,7 +307,7 @@ def result_metrics(res: SimulationResult, reference=None) -> dict:
         out["min_tension_N"] = float(np.min(cols["tension"]))
     if _quadload_layout(res) and res.u.ndim == 2 and res.u.shape[1] == 4:
         out["max_thrust_N"] = float(res.u[:, 0].max())
-        out["max_abs_moment_Nm"] = np.abs(res.u[:, 1:4]).max(axis=0).tolist()
+        out["max_abs_moment_Nm"] = np.abs(res.u[:, MOMENTS]).max(axis=0).tolist()
     if "beta1" in cols:
         out["min_beta1"] = float(np.min(cols["beta1"]))
         out["min_abs_det_beta2"] = float(np.min(np.abs(cols["det_beta2"])))

@@ -37,8 +37,10 @@ import numpy as np
 from scipy.optimize import brentq
 
 from hierlin.errors import HierlinError, InvalidInputError, SimulationError
-from hierlin.quadload.slack import SlackCableQuadLoad, Transition
-from hierlin.quadload.state import quat_to_rot
+from hierlin.quadload.slack import (FREE_OMEGA_B, FREE_QUAT, FREE_V_B, FREE_V_L, FREE_X_B, FREE_X_L, SlackCableQuadLoad,
+                                    Transition)
+from hierlin.quadload.state import CABLE, OMEGA, OMEGA_B, QUAT, X_L, quat_to_rot
+from hierlin.references.base import FLAT_POSITION
 from hierlin.sim.conditions import (ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold, check_held_work,
                                     positive_number)
 from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_noise_std, held_rhs, hold_interval,
@@ -123,8 +125,8 @@ class SlackFallback:
         """
         P = plant.params
         jet = reference.derivatives(float(t), 2)
-        q, W = y[0:4], y[4:7]
-        xB, vB, xL, vL = y[7:10], y[10:13], y[13:16], y[16:19]
+        q, W = y[FREE_QUAT], y[FREE_OMEGA_B]
+        xB, vB, xL, vL = y[FREE_X_B], y[FREE_V_B], y[FREE_X_L], y[FREE_V_L]
         target = np.array([xL[0], xL[1], jet[0, 2] + P.l])
         target_v = np.array([vL[0], vL[1], jet[1, 2]])
         a = -self.k_p * (xB - target) - self.k_d * (vB - target_v)
@@ -133,7 +135,7 @@ class SlackFallback:
         h = math.hypot(a[0], a[1])
         lim = self.tilt_acc * P.g
         if h > lim:
-            a[0:2] *= lim / h
+            a[0:2] *= lim / h  # the horizontal (x, y) acceleration
         F = P.m_B * (a + np.array([0.0, 0.0, P.g]))
         R = np.array(quat_to_rot(*q))
         b3 = F / np.linalg.norm(F)
@@ -199,7 +201,7 @@ class SlackResult:
     def load_error(self, reference) -> np.ndarray:
         """|x_L - (x_d, y_d, z_d)| at each sample in m, shape (K,)."""
         jet = reference.derivatives(self.t, 0)[:, 0, :]
-        return np.linalg.norm(self.x[:, 7:10] - jet[:, 0:3], axis=1)
+        return np.linalg.norm(self.x[:, X_L] - jet[:, FLAT_POSITION], axis=1)
 
     def slack_time(self) -> float:
         """Total time spent slack in s, from the transitions (from the start when it starts
@@ -244,7 +246,7 @@ class SlackResult:
         if reference is not None:
             ax.plot(t, reference.derivatives(t, 0)[:, 0, 2], "k--", lw=1, label="z_d")
         ax.set_ylabel("altitude (m)")
-        dist = np.linalg.norm(self.y[:, 13:16] - self.y[:, 7:10], axis=1)
+        dist = np.linalg.norm(self.y[:, FREE_X_L] - self.y[:, FREE_X_B], axis=1)
         l = float(self.settings["params"]["l"])
         axes[1].plot(t, dist, label="|x_L - x_B|")
         axes[1].axhline(l, color="k", lw=0.8, ls=":", label="l")
@@ -429,7 +431,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     def free_forces(t, y):
         F_L, F_B = forces_at(dist, t) if dist is not None else (np.zeros(3), np.zeros(3))
         if aero is not None:
-            A_L, A_B = aero.forces_at_velocities(t, y[0:4], y[16:19], y[10:13])
+            A_L, A_B = aero.forces_at_velocities(t, y[FREE_QUAT], y[FREE_V_L], y[FREE_V_B])
             F_L, F_B = F_L + A_L, F_B + A_B
         return F_L, F_B
 
@@ -486,8 +488,8 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
 
     def errors(t, y):
         """(load error, drone error) in m from the reference's position at t."""
-        r_d = np.asarray(reference.derivatives(float(t), 0), dtype=float).reshape(-1)[0:3]
-        return float(np.linalg.norm(y[13:16] - r_d)), float(np.linalg.norm(y[7:10] - r_d))
+        r_d = np.asarray(reference.derivatives(float(t), 0), dtype=float).reshape(-1)[FLAT_POSITION]
+        return float(np.linalg.norm(y[FREE_X_L] - r_d)), float(np.linalg.norm(y[FREE_X_B] - r_d))
 
     # ------------------------------------------------------------------ the start
     x0 = np.array(x0, dtype=float)
@@ -504,7 +506,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             raise InvalidInputError(f"x0 must be one state of shape (19,); got shape {x.shape}")
         taut, y = True, None
     e_L, e_B = errors(0.0, y if y is not None else plant.to_free_unchecked(x))
-    rate0 = float(np.linalg.norm(x0[4:7]))
+    rate0 = float(np.linalg.norm(x0[OMEGA_B]))  # (FREE_OMEGA_B is OMEGA_B: either state)
     if not rate0 <= max_rate:
         raise InvalidInputError(f"x0's angular rate |Omega_B| = {rate0:.4g} rad/s is more than max_rate = "
                                 f"{max_rate:g} rad/s: pass a larger max_rate (inf disables the check)")
@@ -537,7 +539,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         xm = plant.project(X[j] + std * rng.normal(size=std.size))
         if modes[j]:
             return xm, plant.to_free_unchecked(xm)
-        d = Y[j][13:16] - Y[j][7:10]
+        d = Y[j][FREE_X_L] - Y[j][FREE_X_B]
         return xm, plant.to_free_unchecked(xm, math.sqrt(float(d @ d)), plant.separation_rate(Y[j]))
 
     sample(0.0)
@@ -633,10 +635,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                     if left <= 0:
                         break
             state = x if taut else y
-            drift = abs(float(np.linalg.norm(state[0:4])) - 1.0)
+            drift = abs(float(np.linalg.norm(state[QUAT])) - 1.0)  # (FREE_QUAT is QUAT: either state)
             if taut:
-                drift = max(drift, abs(float(np.linalg.norm(x[13:16])) - 1.0),
-                            abs(float(x[13:16] @ x[16:19])) / (1.0 + float(np.linalg.norm(x[16:19]))))
+                drift = max(drift, abs(float(np.linalg.norm(x[CABLE])) - 1.0),
+                            abs(float(x[CABLE] @ x[OMEGA])) / (1.0 + float(np.linalg.norm(x[OMEGA]))))
             sample(t_next)
             if max_error < np.inf:
                 try:
@@ -651,7 +653,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                 f"{who} at t = {t_next:.4f} s, more than max_error = {max_error:g} m"
                                 f"{'' if e_L > max_error else f' + l = {max_error + P.l:g} m'} (raise max_error, "
                                 f"inf disables the check)")
-            rate = float(np.linalg.norm(state[4:7]))
+            rate = float(np.linalg.norm(state[OMEGA_B]))
             if rate > max_rate:
                 raise _Stop(Status.DIVERGED, t_next, f"the drone turns at |Omega_B| = {rate:.4g} rad/s at t = "
                                                      f"{t_next:.4f} s, more than max_rate = {max_rate:g} rad/s: it "
