@@ -6,6 +6,7 @@ import scipy.integrate
 import hierlin as hl
 from hierlin.control.baselines import SampledDataController
 from hierlin.quadload.flatness import reference_state
+from hierlin.quadload.state import QUAT
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.sim.mujoco import MujocoPlant
 from conftest import random_states
@@ -56,29 +57,30 @@ def test_open_loop_agrees_with_the_ode(plant, model):
 
 
 def test_saddle_flight_in_mujoco(model, ctrl7):
-    """The sampled-data law flies the T = 7 saddle in MuJoCo at 500 Hz and converges, and the
+    """The sampled-data law flies one period of the T = 7 saddle in MuJoCo at 500 Hz, and the
     flight equals the ODE plant's sample-and-hold run with the same law, instant by instant:
     both integrate eqs. (1)-(7) by RK4 at 1 ms with the same held inputs, so they differ by
     the two formulations' integration and rounding errors only (the open loop agrees to 1.4e-8
-    over 2 s; measured here 3.5e-7 in the state over 21 s, 5e-8 in u). Bounded at 1e-5, five
-    orders below the 1.84 cm last-period error (the ideal law's own transient), which the two
-    runs share to 1e-6 m."""
+    over 2 s; 3.5e-7 in the state over 21 s, 5e-8 in u were measured over three periods).
+    Bounded at 1e-5, three orders below the tracking error the two runs share to 1e-6 m. One
+    period (not the paper's three) because the equality is what this test adds: that the
+    held law converges over three periods is the ODE plant's test
+    (test_conditions.py::test_sampled_data_variant_at_100_hz)."""
     sd = SampledDataController(ctrl7, 500)
-    res = hl.simulate(model, sd, hl.paper_initial_state(), t_end=21.0, plant="mujoco", control_rate=500)
-    ode = hl.simulate(model, sd, hl.paper_initial_state(), t_end=21.0, control_rate=500)
+    res = hl.simulate(model, sd, hl.paper_initial_state(), t_end=7.0, plant="mujoco", control_rate=500)
+    ode = hl.simulate(model, sd, hl.paper_initial_state(), t_end=7.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.settings["plant"] == "mujoco"
     assert ode.status is hl.Status.COMPLETED and ode.settings.get("plant") != "mujoco"
-    # tol: each instant k dt + n timestep (MuJoCo) against (k + 1) dt: three roundings of t <= 21 s, at most
-    # 3 ulp(21) / 2 = 5e-15; 1e-12 kept
+    # tol: each instant k dt + n timestep (MuJoCo) against (k + 1) dt: three roundings of t <= 7 s, at most
+    # 3 ulp(7) / 2 = 1.3e-15; 1e-12 kept
     np.testing.assert_allclose(res.t, ode.t, rtol=0, atol=1e-12)
     x_mj, x_ode = res.x.copy(), ode.x.copy()
-    x_mj[:, 0:4] *= np.sign(np.sum(x_mj[:, 0:4] * x_ode[:, 0:4], axis=1))[:, None]  # q and -q: one attitude
+    x_mj[:, QUAT] *= np.sign(np.sum(x_mj[:, QUAT] * x_ode[:, QUAT], axis=1))[:, None]  # q and -q: one attitude
     assert np.abs(x_mj - x_ode).max() < 1e-5
     assert np.abs(res.u - ode.u).max() < 1e-5
-    err = res.tracking_error(14.0).max()
-    assert err < 0.025
-    assert err == pytest.approx(ode.tracking_error(14.0).max(), abs=1e-6)
-    assert res.tracking_error(20.0).max() < res.tracking_error(14.0)[:10].max()  # still converging
+    err = res.tracking_error(6.0).max()
+    assert err == pytest.approx(ode.tracking_error(6.0).max(), abs=1e-6)
+    assert err < res.tracking_error(0.0)[:10].max()  # converging
     assert np.all(res.tension > 0)
 
 

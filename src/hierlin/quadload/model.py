@@ -210,6 +210,15 @@ class QuadLoad:
         if not isinstance(params, QuadLoadParams):
             raise InvalidInputError(f"params must be a QuadLoadParams; got {type(params).__name__}")
         self.params = params
+        self._constants_of, self._constants = None, None
+
+    def _float_constants(self):
+        """:func:`model_constants` of ``self.params`` (floats), computed once per parameter set:
+        J^-1 is the same bits at every call, and inverting it per right-hand side was a third
+        of a Python-loop flight's time."""
+        if self._constants_of is not self.params:
+            self._constants, self._constants_of = model_constants(self.params), self.params
+        return self._constants
 
     def __repr__(self):
         return f"QuadLoad({self.params!r})"
@@ -252,11 +261,11 @@ class QuadLoad:
         """:meth:`dynamics` without validation, for integrators (float64 arrays only)."""
         if x.ndim == 1:
             comps = x.tolist()
-            f0, g = control_affine_fields(comps, self.params)
+            f0, g = control_affine_fields(comps, constants=self._float_constants())
             uu = u.tolist()
             return np.array([f0[i] + g[0][i] * uu[0] + g[1][i] * uu[1] + g[2][i] * uu[2]
                              + g[3][i] * uu[3] for i in range(STATE_DIM)], dtype=float)
-        f0, g = control_affine_fields(list(x.T), self.params)
+        f0, g = control_affine_fields(list(x.T), constants=self._float_constants())
         uT = u.T
         out = [f0[i] + g[0][i] * uT[0] + g[1][i] * uT[1] + g[2][i] * uT[2] + g[3][i] * uT[3]
                for i in range(STATE_DIM)]
