@@ -267,3 +267,66 @@ def test_the_checker_sees_a_bare_slice():
               "    m = u[1:4]  # why\n    return X[:, 7:9]\n")
     assert _bare_slices(source, "sim/x.py") == [("sim/x.py:2", False), ("sim/x.py:4", True),
                                                 ("sim/x.py:5", False)]
+
+
+def _concrete_classes() -> set:
+    """The classes defined in the rooms of the laws and the vehicles (control/, quadload/,
+    vehicles/): the loops must not switch on any of them."""
+    out = set()
+    for path in MODULES.values():
+        if path.relative_to(PKG).parts[0] in ("control", "quadload", "vehicles"):
+            out |= {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef)}
+    return out
+
+
+def _names(node) -> set:
+    if isinstance(node, ast.Tuple):
+        return set().union(*(_names(e) for e in node.elts)) if node.elts else set()
+    if isinstance(node, ast.BinOp):  # A | B
+        return _names(node.left) | _names(node.right)
+    if isinstance(node, ast.Name):
+        return {node.id}
+    if isinstance(node, ast.Attribute):
+        return {node.attr}
+    return set()
+
+
+def _class_switches(source: str, rel: str, concrete: set) -> list:
+    """isinstance / issubclass / ``type(x) is C`` naming a class of ``concrete``, and any
+    comparison of a class name (``__name__``, ``__qualname__``) or read of ``__class__``."""
+    out = []
+    for n in ast.walk(ast.parse(source)):
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id in ("isinstance", "issubclass") \
+                and len(n.args) == 2 and _names(n.args[1]) & concrete:
+            out.append(f"{rel}:{n.lineno} {n.func.id}(..., {'/'.join(sorted(_names(n.args[1]) & concrete))})")
+        elif isinstance(n, ast.Compare) and isinstance(n.left, ast.Call) and isinstance(n.left.func, ast.Name) \
+                and n.left.func.id == "type" and any(_names(c) & concrete for c in n.comparators):
+            out.append(f"{rel}:{n.lineno} type(...) is a concrete class")
+        elif isinstance(n, ast.Compare) and any(isinstance(x, ast.Attribute) and x.attr in ("__name__", "__qualname__")
+                                                 for x in ast.walk(n)):
+            out.append(f"{rel}:{n.lineno} compares a class name")
+        elif isinstance(n, ast.Attribute) and n.attr == "__class__":
+            out.append(f"{rel}:{n.lineno} reads __class__")
+    return out
+
+
+def test_the_loops_switch_on_no_law_or_vehicle_class():
+    """sim/ reads a law and a plant through their declarations (Sampling, FlightKernel,
+    PlantCForm, ``hybrid``: hierlin.control.protocols, docs/contracts.md), never through
+    their classes: no isinstance, issubclass or ``type(x) is`` naming a class of control/,
+    quadload/ or vehicles/, no class-name comparison, no ``__class__``."""
+    concrete = _concrete_classes()
+    bad = []
+    for path in MODULES.values():
+        rel = path.relative_to(PKG)
+        if rel.parts[0] == "sim":
+            bad += _class_switches(path.read_text(), str(rel), concrete)
+    assert not bad, "\n".join(bad)
+
+
+def test_the_checker_sees_a_class_switch():
+    source = ("def f(c, p):\n    if isinstance(c, (Foo, Bar)):\n        return 1\n    if type(p) is Baz:\n"
+              "        return 2\n    if isinstance(c, A | Foo):\n        return 3\n"
+              "    if type(c).__name__ == 'X':\n        return 4\n    return isinstance(c, int)\n")
+    found = _class_switches(source, "sim/x.py", {"Foo", "Baz"})
+    assert [f.split()[0] for f in found] == ["sim/x.py:2", "sim/x.py:4", "sim/x.py:6", "sim/x.py:8"]

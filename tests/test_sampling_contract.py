@@ -114,3 +114,46 @@ def test_the_sampling_docstring_example_runs():
     for t in tests:
         runner.run(t)
     assert runner.failures == 0 and runner.tries >= 2
+
+
+def test_compiled_forms_are_read_from_declarations():
+    """The compiled loops read a plant's c_form() and a law's flight_kernel(), checked: a
+    subclass has none until it declares one, a declared one is flown in C, a malformed one
+    is refused naming the method."""
+    from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel
+    from hierlin.quadload.model import PlantCForm
+    from hierlin.sim.plant_hold import compiled_hold
+
+    class Sub(hl.QuadLoad):
+        pass
+
+    class Declared(hl.QuadLoad):
+        def c_form(self):
+            return PlantCForm(self.params)
+
+    assert hl.QuadLoad().c_form() == PlantCForm(hl.QuadLoad().params) and Sub().c_form() is None
+    assert compiled_hold(Sub(), None, 1.0) is None and compiled_hold(Declared(), None, 1.0) is not None
+    rotors = hl.RotorQuadLoad()
+    assert rotors.c_form().rotors is rotors
+
+    class BadPlant:
+        def c_form(self):
+            return "quadload"
+
+    with pytest.raises(hl.InvalidInputError, match=r"plant\.c_form\(\) must return .*PlantCForm.*'quadload'"):
+        declared_c_form(BadPlant())
+    with pytest.raises(hl.InvalidInputError, match="params must be a QuadLoadParams"):
+        PlantCForm("heavy")
+
+    ctrl = hl.HierarchicalController(hl.QuadLoad(), hl.Hover())
+    fk = declared_flight_kernel(ctrl)
+    assert isinstance(fk, FlightKernel) and fk.law is ctrl and fk.substeps == 0
+    sd = declared_flight_kernel(hl.SampledDataController(ctrl, 50.0))
+    assert sd.law is ctrl and sd.substeps == 4 and len(sd.weights) == 5 and sd.prediction_step == 1 / 200
+
+    class BadLaw:
+        def flight_kernel(self):
+            return (ctrl, 0)
+
+    with pytest.raises(hl.InvalidInputError, match=r"controller\.flight_kernel\(\) must return"):
+        declared_flight_kernel(BadLaw())

@@ -327,6 +327,11 @@ static int parse_ctx(const double *c, Py_ssize_t n, ctx_t *s)
 
 
 # ---------------------------------------------------------------------- the flight context
+#: The flight context's ``monitors`` codes (flight.c's fl_monitors): which of the law's monitors
+#: the C loop computes. NONE: the law has none of its own (a SampledDataController);
+#: LINEARIZING: a LinearizingController's layer determinants; HIERARCHICAL: those and the
+#: HierarchicalController's physical monitors.
+FLIGHT_MONITORS_NONE, FLIGHT_MONITORS_LINEARIZING, FLIGHT_MONITORS_HIERARCHICAL = 0, 1, 2
 #: Most RK4 steps of a SampledDataController's prediction the compiled flight takes.
 FLIGHT_MAX_SUBSTEPS = 64
 #: Entries of the vehicle's parameters in the flight context: m_B, m_L, l, g, J (row-major),

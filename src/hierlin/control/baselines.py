@@ -28,7 +28,7 @@ import warnings
 import numpy as np
 import scipy.linalg
 
-from hierlin.codegen.abi import pack_ctx
+from hierlin.codegen.abi import FLIGHT_MONITORS_NONE, pack_ctx
 from hierlin.codegen.baseline_kernel import build_baseline, model_vector
 from hierlin.constraints import Orthogonal, UnitNorm, check_times
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
@@ -36,7 +36,7 @@ from hierlin.quadload.model import QuadLoad, require_quadload
 from hierlin.references.base import FLAT_POSITION, Reference, reference_jet
 from hierlin.quadload.state import (CABLE, CABLE_XY, MANIFOLD_TOL, OMEGA, OMEGA_B, OMEGA_XY, QUAT, V_L, X_L,
                                     quat_to_rot, validate_state)
-from hierlin.control.protocols import Sampling
+from hierlin.control.protocols import FlightKernel, Sampling, declared_flight_kernel
 from hierlin.engine.hold import simpson_weights
 from hierlin.quadload.flatness import flat_reference
 
@@ -375,6 +375,16 @@ class SampledDataController:
     def prediction_step(self) -> float:
         """The RK4 step of the prediction in s: 1 / rate / substeps."""
         return 1.0 / self.rate / self.substeps
+
+    def flight_kernel(self) -> FlightKernel | None:
+        """Its :class:`~hierlin.control.protocols.FlightKernel`: its controller's compiled
+        kernel, averaged over the period's predicted ``substeps`` (no monitors of its own); None
+        for a subclass, or where its controller declares none."""
+        inner = declared_flight_kernel(self.controller)
+        if type(self) is not SampledDataController or inner is None or inner.substeps:
+            return None
+        return FlightKernel(inner.law, self.substeps, FLIGHT_MONITORS_NONE, model_params=inner.model_params,
+                            prediction_step=self.prediction_step, weights=tuple(self._w.tolist()))
 
     def control_unchecked(self, t, x):
         c, m = self.controller, self.model

@@ -9,6 +9,7 @@ omega (3, (p, omega) = 0)]; input u = [f, M1, M2, M3].
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Sequence
@@ -17,6 +18,7 @@ import numpy as np
 import symengine as se
 
 from hierlin._version import __version__
+from hierlin.codegen.abi import FLIGHT_MONITORS_HIERARCHICAL
 from hierlin.codegen.build import cache_key, lookup
 from hierlin.constraints import MonitorSpec
 from hierlin.engine.linearization import Layer, Linearization, linearize
@@ -29,6 +31,7 @@ from hierlin.quadload.state import MANIFOLD_TOL, QUAT, validate_state, yaw_of_qu
 from hierlin.references.base import Reference, reference_jet
 from hierlin.status import Status
 from hierlin.control.linearizing import Diagnostics, LinearizingController
+from hierlin.control.protocols import FlightKernel
 
 __all__ = ["HierarchicalController", "quad_load_layers"]
 
@@ -177,6 +180,14 @@ class HierarchicalController(LinearizingController):
         MonitorSpec("yaw", Status.SINGULAR_DECOUPLING,
                     "pitch at +-90 deg: the yaw angle is undefined", sign=1, symbol="sqrt(R11^2 + R21^2)"),
     )
+
+    def flight_kernel(self) -> FlightKernel | None:
+        """:meth:`LinearizingController.flight_kernel`, the C loop computing this class's
+        physical monitors too (not a subclass's, which may change them)."""
+        fk = super().flight_kernel()
+        if fk is None or type(self) is not HierarchicalController:
+            return fk
+        return dataclasses.replace(fk, monitors=FLIGHT_MONITORS_HIERARCHICAL)
 
     def monitor_specs(self) -> tuple:
         """("beta1", "det_beta2", "R33", "N1", "thrust", "yaw"), all positive at hover and on

@@ -24,15 +24,18 @@ import numpy as np
 import symengine as se
 
 from hierlin._version import __version__
+from hierlin.codegen.abi import FLIGHT_MONITORS_LINEARIZING
 from hierlin.codegen.build import build_extension, cache_key, extension_source
 from hierlin.codegen.c_kernel import kernel_spec
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
 from hierlin.control.kernel import KernelEvaluator, PythonEvaluator
+from hierlin.control.protocols import FlightKernel
 from hierlin.constraints import MonitorSpec, Orthogonal, UnitNorm, check_constraints, check_times
 from hierlin.engine.gains import closed_loop_matrix, resolve_gains
 from hierlin.engine.linearization import Linearization
 from hierlin.engine.symbolic import parse_signal
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
+from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.state import MANIFOLD_TOL, validate_state
 from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference, reference_jet
 from hierlin.status import Status
@@ -537,6 +540,17 @@ class LinearizingController:
     def kernel_handle(self):
         """(compiled module, ctx) for the compiled closed loop, or None on the Python backend."""
         return self._ev.handle()
+
+    def flight_kernel(self) -> FlightKernel | None:
+        """Its :class:`~hierlin.control.protocols.FlightKernel`: this law's compiled kernel, held
+        at each instant; the C loop computes the layer determinants of exactly this class.
+        None for a subclass that replaces :meth:`control_unchecked` (the kernel is then not
+        what it computes)."""
+        if type(self).control_unchecked is not LinearizingController.control_unchecked:
+            return None
+        model = getattr(self, "model", None)
+        return FlightKernel(self, 0, FLIGHT_MONITORS_LINEARIZING if type(self) is LinearizingController else None,
+                            model_params=model.params if isinstance(model, QuadLoad) else None)
 
     def evaluate_fast(self, t: float, x: np.ndarray):
         """u, dets and v at (t, x), for a simulation loop (no validation; the compiled kernel

@@ -12,7 +12,10 @@ Plant
     ``constraints()`` (:class:`~hierlin.constraints.UnitNorm` / ``Orthogonal`` it keeps: the
     loops report ``NORM_DRIFT`` past ``norm_tol``); ``monitor_specs()`` and
     ``monitor_values(t, x, u)`` (its own conditions, e.g. the cable tension; (n_mon,) for a
-    state, (K, n_mon) for a batch).
+    state, (K, n_mon) for a batch). Optional: ``c_form()`` (a
+    :class:`~hierlin.quadload.model.PlantCForm`: the quad-load physics the compiled loops
+    integrate in C, or None); ``hybrid`` (True: the plant switches modes, e.g. a cable that
+    goes slack, and ``hl.simulate`` hands it to the hybrid loop).
 
 Controller
     ``reference``; ``__call__(t, x)`` (validated: raises on bad input and at singular states);
@@ -23,7 +26,9 @@ Controller
     ``monitor_values`` reuses), ``control_batch(t, X)``, ``reset()`` (a stateful controller is
     reset before every run and then called at nondecreasing times), ``sampling`` (a
     :class:`Sampling`: a sampled-data law's rate, the delay and limits it is built for, and
-    whether it keeps a state; the loops read the rate from here, so it is never passed twice).
+    whether it keeps a state; the loops read the rate from here, so it is never passed twice),
+    ``flight_kernel()`` (a :class:`FlightKernel`: the compiled law the C flight evaluates for
+    it, or None).
 
 Reference
     ``output_names`` (the signal columns, ``("x_d", "y_d", "z_d", "psi_d")`` for every shipped
@@ -35,15 +40,17 @@ Reference
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.actuation import ActuatorLimits
+from hierlin.quadload.model import PlantCForm
 
-__all__ = ["Plant", "Controller", "Reference", "Sampling", "declared_sampling", "satisfies"]
+__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling",
+           "declared_flight_kernel", "declared_c_form", "satisfies"]
 
 
 @runtime_checkable
@@ -157,6 +164,64 @@ def declared_sampling(controller) -> Sampling | None:
         raise InvalidInputError(f"controller.sampling must be a hierlin.control.protocols.Sampling or None; "
                                 f"{type(controller).__name__} has sampling = {s!r}")
     return s
+
+
+@dataclass(frozen=True)
+class FlightKernel:
+    """What a law declares to the compiled sample-and-hold flight (its ``flight_kernel()``;
+    without one, or None, the Python loops fly it): the compiled law the C loop evaluates and
+    how.
+
+    Parameters
+    ----------
+    law : LinearizingController
+        The law whose compiled kernel (``law.kernel_handle()``) the C loop evaluates.
+    substeps : int
+        RK4 steps of the prediction over each period whose Simpson average is the held input
+        (a :class:`~hierlin.control.baselines.SampledDataController`); 0: the law's value at
+        the instant is held.
+    monitors : int or None
+        Which of the law's monitors the C loop computes
+        (:data:`hierlin.codegen.abi.FLIGHT_MONITORS_NONE` / ``_LINEARIZING`` /
+        ``_HIERARCHICAL``); None: the shared Watch computes them from the samples.
+    model_params : QuadLoadParams or None
+        The quad-load parameters of the law's model (its prediction and monitors read them),
+        None where the law's model is not the quad-load.
+    prediction_step : float
+        The prediction's RK4 step in s (with ``substeps``).
+    weights : tuple of float
+        The average's weights over the ``substeps + 1`` predicted points (with ``substeps``).
+    """
+
+    law: Any = field(repr=False)
+    substeps: int = 0
+    monitors: int | None = None
+    model_params: Any = None
+    prediction_step: float = 0.0
+    weights: tuple = ()
+
+
+def _declared(obj, method: str, cls, role: str):
+    """``obj.method()`` where obj has the method (None where it has not); an InvalidInputError
+    naming it where it returns something else than a ``cls`` or None."""
+    fn = getattr(obj, method, None)
+    value = fn() if callable(fn) else None
+    if value is not None and not isinstance(value, cls):
+        raise InvalidInputError(f"{role}.{method}() must return a {cls.__module__}.{cls.__name__} or None; "
+                                f"{type(obj).__name__} returned {value!r}")
+    return value
+
+
+def declared_flight_kernel(controller) -> FlightKernel | None:
+    """A controller's :class:`FlightKernel` (None where it declares none); an
+    :class:`~hierlin.errors.InvalidInputError` where its ``flight_kernel()`` returns something else."""
+    return _declared(controller, "flight_kernel", FlightKernel, "controller")
+
+
+def declared_c_form(plant) -> PlantCForm | None:
+    """A plant's :class:`~hierlin.quadload.model.PlantCForm` (None where it declares none); an
+    :class:`~hierlin.errors.InvalidInputError` where its ``c_form()`` returns something else."""
+    return _declared(plant, "c_form", PlantCForm, "plant")
 
 
 @runtime_checkable

@@ -22,6 +22,8 @@ SymEngine symbols (the engine's input) alike.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from hierlin.quadload.params import QuadLoadParams
@@ -32,7 +34,7 @@ from hierlin.quadload.state import (INPUT_DIM, STATE_DIM, normalize_state, posit
 from hierlin.status import Status
 from hierlin.engine.symbolic import ControlAffineSystem
 
-__all__ = ["QuadLoad", "require_quadload", "control_affine_fields", "force_fields", "model_constants", "STATE_NAMES", "INPUT_NAMES"]
+__all__ = ["QuadLoad", "PlantCForm", "require_quadload", "control_affine_fields", "force_fields", "model_constants", "STATE_NAMES", "INPUT_NAMES"]
 
 STATE_NAMES = (
     "q0", "q1", "q2", "q3",
@@ -181,6 +183,29 @@ def _p_dot_re3(x) -> float:
             + p2 * (1 - 2 * (q1 * q1 + q2 * q2)))
 
 
+@dataclass(frozen=True)
+class PlantCForm:
+    """A plant as the compiled loops integrate it in C (the plant's ``c_form()``; the
+    counterpart of a reference's ``c_form``): eqs. (1)-(7) with ``params``, driven through
+    ``rotors`` (the rotor allocation, limits and motor lag of a
+    :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad`, the state then 23 entries) or by u
+    itself (None).
+
+    Examples
+    --------
+    >>> import hierlin as hl
+    >>> hl.QuadLoad().c_form().rotors is None
+    True
+    """
+
+    params: QuadLoadParams
+    rotors: object = None
+
+    def __post_init__(self):
+        if not isinstance(self.params, QuadLoadParams):
+            raise InvalidInputError(f"PlantCForm.params must be a QuadLoadParams; got {self.params!r}")
+
+
 class QuadLoad:
     """The quadrotor + suspended-load plant (paper §2).
 
@@ -222,6 +247,12 @@ class QuadLoad:
 
     def __repr__(self):
         return f"QuadLoad({self.params!r})"
+
+    def c_form(self) -> PlantCForm | None:
+        """Its C form (:class:`PlantCForm`, the compiled loops integrate it): eqs. (1)-(7) with
+        its parameters; None for a subclass, whose physics the C does not know (it flies in the
+        Python loops unless it declares its own)."""
+        return PlantCForm(self.params) if type(self) is QuadLoad else None
 
     def validate_state(self, x, name: str = "x", *, tol: float | None = None) -> np.ndarray:
         """Check a state of shape (19,) or (N, 19); see :func:`hierlin.quadload.state.validate_state`."""

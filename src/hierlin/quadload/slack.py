@@ -139,6 +139,10 @@ class SlackCableQuadLoad(QuadLoad):
     0.0
     """
 
+    #: It switches between modes (the cable taut or slack): ``hl.simulate`` hands it to the
+    #: hybrid loop, :func:`~hierlin.sim.slack.simulate_slack` (the Plant contract's ``hybrid``).
+    hybrid = True
+
     def __init__(self, params: QuadLoadParams | None = None, *, restitution: float = 0.0,
                  capture_speed: float | None = None):
         super().__init__(params)

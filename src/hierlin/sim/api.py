@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 
 from hierlin._util import progress_bar as _progress_bar  # noqa: F401  (kept for callers being moved)
-from hierlin.control.protocols import Controller, Plant, declared_sampling, satisfies
+from hierlin.control.protocols import Controller, Plant, declared_c_form, declared_sampling, satisfies
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import compiled_unavailable, run_compiled
@@ -28,9 +28,7 @@ from hierlin.sim.result import SimulationResult, linear_response, make_result
 from hierlin.sim.measured import measured_controller
 from hierlin.sim.sampled import run_sampled, total_forces
 from hierlin.sim.slack import simulate_slack
-from hierlin.quadload.slack import SlackCableQuadLoad
 from hierlin.status import Status
-from hierlin.vehicles.rotorcraft import RotorQuadLoad
 from hierlin.vehicles.system import SystemPlant
 
 __all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
@@ -146,7 +144,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
     ``Status.DIVERGED`` where the load leaves the reference by more than 20 m
     (``simulate_slack``'s ``max_error``).
     """
-    if isinstance(model, SlackCableQuadLoad):
+    if getattr(model, "hybrid", False) is True:  # the Plant contract: it switches modes (a cable that goes slack)
         return _simulate_slack(model, controller, x0, t_end, locals())
     model = _as_plant(model)
     missing = satisfies(controller, Controller)
@@ -197,7 +195,7 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
                 f"integrator='compiled' without control_rate flies the 19-state quad-load only; "
                 f"{type(model).__name__} has {model.state_dim} states (its controller reads controller_state(x)): "
                 "pass control_rate= (the compiled sample-and-hold flight flies it) or integrator='python'")
-        if plant == "mujoco" and type(model) is not RotorQuadLoad:
+        if plant == "mujoco" and getattr(declared_c_form(model), "rotors", None) is None:
             raise InvalidInputError(f"plant='mujoco' flies the quad-load and the RotorQuadLoad; {type(model).__name__} "
                                     f"has {model.state_dim} states: use plant='ode'")
         controller = measured_controller(model, controller)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT
-from hierlin.control.baselines import SampledDataController
+from hierlin.control.protocols import declared_flight_kernel, declared_sampling
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
@@ -194,11 +194,15 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
         A bad argument (named, with its value), or a controller or plant the compiled flight
         cannot fly (:func:`hierlin.sim.flight.held_compiled_unavailable`).
     """
-    base = controller.controller if type(controller) is SampledDataController else controller
-    model = getattr(base, "model", None)
-    if not isinstance(model, QuadLoad):
-        raise InvalidInputError(f"simulate_batch flies quad-load controllers (a HierarchicalController or a "
-                                f"SampledDataController of one); got {type(controller).__name__}")
+    fk = declared_flight_kernel(controller)
+    if fk is None or fk.model_params is None:
+        raise InvalidInputError(f"simulate_batch flies quad-load controllers with a compiled flight (a "
+                                f"HierarchicalController or a SampledDataController of one: flight_kernel()); got "
+                                f"{type(controller).__name__}")
+    base = fk.law
+    model = base.model
+    declared = declared_sampling(controller)
+    law_rate = declared.rate if declared is not None else None
     t_end = positive_number("t_end", t_end)
     norm_tol = positive_number("norm_tol", norm_tol)
     if isinstance(singular_margin, bool) or not isinstance(singular_margin, (int, float, np.floating)) \
@@ -215,8 +219,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     except (TypeError, ValueError):
         raise InvalidInputError(f"x0 must be states of shape (N, 19) or (19,); got {type(x0).__name__}") from None
     lengths = {len(v) for v in (params, sampling, noise_seeds, disturbance_seeds)
-               if v is not None and not isinstance(v, (QuadLoadParams, SampleAndHold))
-               and hasattr(v, "__len__")}
+               if v is not None and hasattr(v, "__len__")}  # one QuadLoadParams or SampleAndHold has no length
     if X0.ndim == 2:
         lengths.add(X0.shape[0])
     if len(lengths) > 1:
@@ -248,11 +251,11 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
             c = dataclasses.replace(c, disturbance=dataclasses.replace(c.disturbance, seed=dseeds[i]))
         plant = model if vehicles[i] == model.params else QuadLoad(vehicles[i])
         check_held_work(c, t_end, what=f"flight {i}" if n > 1 else "the flight")
-        if type(controller) is SampledDataController and c.control_rate != controller.rate:
-            raise InvalidInputError(f"{'flight ' + str(i) + ': ' if n > 1 else ''}the SampledDataController predicts "
-                                    f"over its own period (rate = {controller.rate:g} Hz); the flight holds its "
+        if law_rate is not None and c.control_rate != law_rate:
+            raise InvalidInputError(f"{'flight ' + str(i) + ': ' if n > 1 else ''}the {type(controller).__name__} predicts "
+                                    f"over its own period (rate = {law_rate:g} Hz); the flight holds its "
                                     f"input at control_rate = {c.control_rate:g} Hz: pass "
-                                    f"SampleAndHold({controller.rate:g}, ...)")
+                                    f"SampleAndHold({law_rate:g}, ...)")
         why = held_compiled_unavailable(plant, controller, c, t_end)
         if why:
             raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")

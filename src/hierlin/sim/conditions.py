@@ -222,17 +222,14 @@ class SampleAndHold:
         object.__setattr__(self, "max_substep", positive_number("max_substep", self.max_substep))
         if isinstance(self.noise, MeasurementNoise):
             self.noise.std()  # its values are checked here, not in the middle of a run
+        hints = {"limits": " (on [f, M]; per-rotor limits belong to the plant: RotorQuadLoad(limits=RotorLimits(...)), "
+                           "None there: unlimited rotors)", "aero": " (hierlin.vehicles.wind)"}
         for name, cls in (("limits", ActuatorLimits), ("noise", MeasurementNoise),
-                          ("disturbance", Disturbance)):
+                          ("disturbance", Disturbance), ("aero", Aerodynamics)):
             v = getattr(self, name)
             if v is not None and not isinstance(v, cls):
-                hint = (" (on [f, M]; per-rotor limits belong to the plant: RotorQuadLoad(limits=RotorLimits(...)), "
-                        "None there: unlimited rotors)" if name == "limits" else "")
-                raise InvalidInputError(f"{name} must be of type {cls.__name__} or None{hint}; got {v!r}")
-        if self.aero is not None:
-            if not isinstance(self.aero, Aerodynamics):
-                raise InvalidInputError(f"aero must be of type Aerodynamics (hierlin.vehicles.wind) or None; "
-                                        f"got {self.aero!r}")
+                raise InvalidInputError(f"{name} must be of type {cls.__name__}{hints.get(name, '')} or None; "
+                                        f"got {v!r}")
 
 
     @property

@@ -33,11 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
-from hierlin.control.baselines import SampledDataController
-from hierlin.control.hierarchical import HierarchicalController
-from hierlin.control.linearizing import LinearizingController
+from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel
 from hierlin.errors import HierlinError, InvalidInputError
-from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.state import F_DRONE, F_LOAD
 from hierlin.sim.conditions import SampleAndHold
 from hierlin.sim.events import Watch
@@ -46,7 +43,6 @@ from hierlin.references.c_form import missing_c_form
 from hierlin.codegen.flight_context import MAX_TABLE_ROWS, packed_params, plant_context, table_rows
 from hierlin.sim.sampled import held_noise_std, run_sampled
 from hierlin.status import Status
-from hierlin.vehicles.rotorcraft import RotorQuadLoad
 from hierlin._util import progress_bar
 
 __all__ = ["run_held_compiled", "held_compiled_unavailable", "FlightPlan", "plan_flight", "finish_flight"]
@@ -62,21 +58,21 @@ def _unwrapped(controller):
     return controller.wrapped if isinstance(controller, MeasuredController) else controller
 
 
-def _law(controller):
-    """(the linearizing controller whose kernel flies, the prediction's substeps or 0)."""
-    controller = _unwrapped(controller)
-    if type(controller) is SampledDataController:
-        return controller.controller, controller.substeps
-    return controller, 0
+def _flight_kernel(controller) -> FlightKernel | None:
+    """The law's :class:`~hierlin.control.protocols.FlightKernel` (the compiled law the C loop
+    evaluates), or None."""
+    return declared_flight_kernel(_unwrapped(controller))
 
 
-def _plant_kind(plant, base):
-    """The flight context's plant kind for (plant, the law's controller), or None."""
+def _plant_kind(plant, fk: FlightKernel):
+    """The flight context's plant kind for (plant, the law's declaration), or None."""
+    form = declared_c_form(plant)
+    if form is not None:  # the quad-load physics in C, under a law whose kernel reads the quad-load state
+        if fk.model_params is None:
+            return None
+        return _QUADLOAD if form.rotors is None else _ROTORS
+    base = fk.law
     model = getattr(base, "model", None)
-    if type(plant) is QuadLoad and isinstance(model, QuadLoad):
-        return _QUADLOAD
-    if type(plant) is RotorQuadLoad:
-        return _ROTORS if isinstance(model, QuadLoad) else None  # its model is a QuadLoad (it checks)
     if model is not None:
         same = type(plant) is type(model) and getattr(plant, "params", None) == getattr(model, "params", None)
         return _OWN_SYSTEM if same else None
@@ -116,11 +112,11 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     """
     if not isinstance(sampling, SampleAndHold):
         return f"the compiled flight needs a SampleAndHold; got {type(sampling).__name__}"
-    base, substeps = _law(controller)
-    if not isinstance(base, LinearizingController) or \
-            type(base).control_unchecked is not LinearizingController.control_unchecked:
+    fk = _flight_kernel(controller)
+    if fk is None:
         return (f"the compiled flight evaluates a linearizing controller's compiled kernel in C; "
-                f"{type(_unwrapped(controller)).__name__} has none: {_PYTHON_LOOP}")
+                f"{type(_unwrapped(controller)).__name__} has none (it declares no flight_kernel()): {_PYTHON_LOOP}")
+    base, substeps = fk.law, fk.substeps
     if base.kernel_handle() is None:
         return (f"the compiled flight needs a controller with a compiled kernel (backend='compiled' and a C "
                 f"compiler); this {type(base).__name__} has the Python backend: {_PYTHON_LOOP}")
@@ -130,9 +126,9 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     if substeps > FLIGHT_MAX_SUBSTEPS:
         return (f"the compiled flight predicts with at most {FLIGHT_MAX_SUBSTEPS} RK4 substeps; this "
                 f"SampledDataController takes {substeps}: {_PYTHON_LOOP}")
-    kind = _plant_kind(plant, base)
+    kind = _plant_kind(plant, fk)
     if kind is None:
-        if type(plant) is RotorQuadLoad:
+        if getattr(declared_c_form(plant), "rotors", None) is not None:
             return (f"the compiled flight integrates a RotorQuadLoad under a controller whose model is a QuadLoad "
                     f"(the kernel reads the quad-load part of its state); {_PYTHON_LOOP}")
         return (f"the compiled flight integrates a QuadLoad (any parameters), a RotorQuadLoad of one or the "
@@ -200,24 +196,18 @@ def _period_rhs(n, dt, t_end, max_substep):
     return int(4 * n_sub.sum())
 
 
-def _c_monitors(plant, controller, kind):
+def _c_monitors(plant, fk: FlightKernel):
     """(controller monitors, tension) of the flight context when C can compute every monitor
-    of the run's Watch (the shipped controllers on the quad-load or their own system), else
-    None: the Watch then computes them from the samples."""
-    ctl = type(_unwrapped(controller))
-    if ctl is SampledDataController:
-        mode = 0  # no monitors of its own
-    elif ctl is HierarchicalController:
-        mode = 2
-    elif ctl is LinearizingController:
-        mode = 1
-    else:
+    of the run's Watch (the law declares which of its monitors C computes, and the plant is
+    the quad-load in C or has no monitors), else None: the Watch then computes them from the
+    samples."""
+    if fk.monitors is None:
         return None
-    if (kind == _QUADLOAD and type(plant) is QuadLoad) or kind == _ROTORS:
-        return mode, 1
+    if declared_c_form(plant) is not None:
+        return fk.monitors, 1
     if hasattr(plant, "monitor_specs") and tuple(plant.monitor_specs()):
         return None
-    return mode, 0
+    return fk.monitors, 0
 
 
 def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) -> FlightPlan:
@@ -240,24 +230,25 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
         raise InvalidInputError(why)
     controller = measured_controller(plant, controller)  # what the Watch and the Python loop see
     std = held_noise_std(plant, sampling)
-    base, substeps = _law(controller)
-    module, ctx = base.kernel_handle()
+    fk = _flight_kernel(controller)
+    module, ctx = fk.law.kernel_handle()
     x0 = np.array(x0, dtype=float)
     n_x = x0.size
     L = FLIGHT_LAYOUT
-    kind = _plant_kind(plant, base)
-    fc, table = plant_context(plant.params if kind != _OWN_SYSTEM else None, sampling.disturbance, t_end, n_x,
-                              aero=sampling.aero, rotors=plant if kind == _ROTORS else None)
+    kind = _plant_kind(plant, fk)
+    form = declared_c_form(plant)
+    fc, table = plant_context(None if form is None else form.params, sampling.disturbance, t_end, n_x,
+                              aero=sampling.aero, rotors=None if form is None else form.rotors)
     dt = 1.0 / sampling.control_rate
     n_int = _n_periods(t_end, dt)
     fc[L["n_int"]], fc[L["dt"]], fc[L["t_end"]] = n_int, dt, t_end
     fc[L["max_substep"]], fc[L["delay"]] = sampling.max_substep, sampling.delay_periods
     fc[L["plant"]] = kind
-    if isinstance(base.model if hasattr(base, "model") else None, QuadLoad):  # the prediction's model, N1, thrust
+    if fk.model_params is not None:  # the prediction's model, N1, thrust
         fc[L["model"]] = 1.0
-        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = packed_params(base.model.params)
+        fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = packed_params(fk.model_params)
     n_monitors = 0
-    monitors = _c_monitors(plant, controller, kind)
+    monitors = _c_monitors(plant, fk)
     if monitors is not None:
         n_monitors = len(Watch(plant, controller).specs)
         fc[L["monitors"]], fc[L["tension"]] = monitors
@@ -271,9 +262,9 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     if lim is not None:
         fc[L["limits"]], fc[L["f_min"]], fc[L["f_max"]] = 1.0, lim.f_min, lim.f_max
         fc[L["M_max"]:L["M_max"] + 3] = lim.M_max
-    if substeps:
-        fc[L["substeps"]], fc[L["h_pred"]] = substeps, controller.prediction_step
-        fc[L["weights"]:L["weights"] + substeps + 1] = controller.weights
+    if fk.substeps:
+        fc[L["substeps"]], fc[L["h_pred"]] = fk.substeps, fk.prediction_step
+        fc[L["weights"]:L["weights"] + fk.substeps + 1] = fk.weights
     return FlightPlan(plant=plant, controller=controller, x0=x0, t_end=float(t_end), sampling=sampling, fc=fc,
                       noise=noise, table=table, n_int=n_int, module=module, ctx=ctx, n_monitors=n_monitors)
 

@@ -37,7 +37,7 @@ from hierlin.sim.sampled import held_measure, held_watch, run_held, total_forces
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import (CABLE, F_DRONE, F_LOAD, OMEGA, OMEGA_B, QUAT, V_L, X_L, quat_to_rot, rot_to_quat,
                                     validate_state)
-from hierlin.vehicles.rotorcraft import RotorQuadLoad
+from hierlin.control.protocols import declared_c_form
 
 __all__ = ["MujocoPlant", "mjcf"]
 
@@ -136,8 +136,9 @@ class MujocoPlant:
         self.params = params or QuadLoadParams()
         if not (np.isfinite(timestep) and timestep > 0):
             raise InvalidInputError(f"timestep must be a positive number of s; got {timestep!r}")
-        if rotors is not None and not isinstance(rotors, RotorQuadLoad):
-            raise InvalidInputError(f"rotors must be a RotorQuadLoad or None; got {rotors!r}")
+        if rotors is not None and getattr(declared_c_form(rotors), "rotors", None) is not rotors:
+            raise InvalidInputError(f"rotors must be a RotorQuadLoad (a plant whose c_form() has these rotors) or "
+                                    f"None; got {rotors!r}")
         if rotors is not None and timestep > rotors.max_substep:
             raise InvalidInputError(f"timestep = {timestep:g} s is longer than the motors' stable RK4 step "
                                     f"{rotors.max_substep:g} s (2.5 tau): pass timestep={rotors.max_substep:g} or less")
@@ -242,9 +243,11 @@ def run_mujoco(plant, controller, x0, t_end, *, control_rate, timestep, norm_tol
     """
     if control_rate is None or not (np.isfinite(control_rate) and control_rate > 0):
         raise InvalidInputError(f"plant='mujoco' needs control_rate in Hz; got {control_rate!r}")
-    if not hasattr(plant, "params") or not isinstance(plant.params, QuadLoadParams):
-        raise InvalidInputError(f"plant='mujoco' flies the quad-load; got a {type(plant).__name__}")
-    mj = MujocoPlant(plant.params, timestep, rotors=plant if type(plant) is RotorQuadLoad else None)
+    form = declared_c_form(plant)
+    if form is None:
+        raise InvalidInputError(f"plant='mujoco' flies the quad-load's physics (a plant that declares it: c_form(), "
+                                f"as QuadLoad and RotorQuadLoad do); got a {type(plant).__name__}")
+    mj = MujocoPlant(form.params, timestep, rotors=form.rotors)
     dt = 1.0 / control_rate
     n = max(1, int(round(dt / timestep)))
     if abs(n * timestep - dt) > 1e-9 * dt:

@@ -9,17 +9,17 @@ from __future__ import annotations
 
 from hierlin.codegen.flight_context import (MAX_TABLE_ROWS, bind_hold, packed_params, plant_context,
                                             table_rows)
-from hierlin.quadload.model import QuadLoad
-from hierlin.vehicles.rotorcraft import RotorQuadLoad
+from hierlin.control.protocols import declared_c_form
 
 __all__ = ["packed_params", "plant_context", "compiled_hold", "table_rows", "MAX_TABLE_ROWS"]
 
 
 def compiled_hold(plant, disturbance, t_end, aero=None):
-    """The C hold of one run, or None where the Python hold must integrate: a plant that is
-    neither a :class:`~hierlin.quadload.model.QuadLoad` nor a
-    :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad` of one (a subclass or a user's plant),
-    or no hold extension (no C compiler: :func:`hierlin.codegen.hold_kernel.hold_module`).
+    """The C hold of one run, or None where the Python hold must integrate: a plant without a C
+    form (``c_form()``: a :class:`~hierlin.quadload.model.QuadLoad` and a
+    :class:`~hierlin.vehicles.rotorcraft.RotorQuadLoad` of one have one, a subclass or a
+    user's plant none), or no hold extension (no C compiler:
+    :func:`hierlin.codegen.hold_kernel.hold_module`).
 
     Parameters
     ----------
@@ -38,7 +38,7 @@ def compiled_hold(plant, disturbance, t_end, aero=None):
         The hold of :func:`~hierlin.codegen.flight_context.bind_hold` for the plant's
         parameters (and rotors).
     """
-    rotors = type(plant) is RotorQuadLoad
-    if not (type(plant) is QuadLoad or rotors):
+    form = declared_c_form(plant)
+    if form is None:
         return None
-    return bind_hold(plant.params, disturbance, t_end, aero=aero, rotors=plant if rotors else None)
+    return bind_hold(form.params, disturbance, t_end, aero=aero, rotors=form.rotors)

@@ -395,7 +395,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     -------
     SlackResult
     """
-    if not isinstance(plant, SlackCableQuadLoad):
+    if getattr(plant, "hybrid", False) is not True:
         raise InvalidInputError(f"simulate_slack flies a SlackCableQuadLoad; got plant={type(plant).__name__} "
                                 f"(use hierlin.simulate for a QuadLoad)")
     if not callable(getattr(controller, "control_unchecked", None)) or not hasattr(controller, "reference"):

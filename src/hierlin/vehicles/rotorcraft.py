@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from hierlin.errors import InvalidInputError
-from hierlin.quadload.model import STATE_NAMES, QuadLoad
+from hierlin.quadload.model import STATE_NAMES, PlantCForm, QuadLoad
 from hierlin.vehicles.rotors import RotorLayout, RotorLimits, allocation, saturate
 
 __all__ = ["RotorQuadLoad", "ROTOR_STATE_NAMES"]
@@ -151,6 +151,11 @@ class RotorQuadLoad:
         applied = self._A @ t
         xd = self.model.dynamics_unchecked(x[:19], applied)
         return np.concatenate([xd, (self.commanded_thrusts(u) - t) / self.tau])
+
+    def c_form(self) -> PlantCForm | None:
+        """Its C form (:class:`~hierlin.quadload.model.PlantCForm`): the quad-load's
+        parameters driven through these rotors; None for a subclass."""
+        return PlantCForm(self.params, rotors=self) if type(self) is RotorQuadLoad else None
 
     def project(self, x) -> np.ndarray:
         """The quad-load part put back on its manifold; the thrusts unchanged (a new array)."""
