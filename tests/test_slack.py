@@ -365,11 +365,11 @@ def test_a_tension_leaving_the_band_inside_a_substep_is_located():
     assert not r.taut[r.t > times[0]].any()
 
 
-def _climb_and_stop(aero):
+def _climb_and_stop(aero, t_end=10.0):
     """Climb 4 m in 1 s (up to 11.7 m/s), then stop (the reference asks for 5.4 g downward)."""
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, 4.0), t0=0.5, duration=1.0)
     plant = SlackCableQuadLoad()
-    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 10.0, control_rate=200,
+    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), t_end, control_rate=200,
                     aero=aero)
     return plant, ref, r
 
@@ -411,7 +411,7 @@ def test_a_fast_climb_and_a_sudden_stop_goes_slack_once_and_snaps_taut():
     assert fig.axes[1].get_ylim()[0] < d.min() and fig.axes[1].get_ylim()[1] > P.l
     import matplotlib.pyplot as plt
     plt.close(fig)
-    _, _, still = _climb_and_stop(None)
+    _, _, still = _climb_and_stop(None, t_end=3.0)  # past the stop (1.5 s) and the drag run's snap (1.9 s)
     assert still.status is hl.Status.COMPLETED and still.transitions == () and still.fallback.any()
 
 
@@ -638,11 +638,12 @@ def test_a_taut_run_under_every_condition_is_the_held_loops_bit_for_bit(aero):
     np.testing.assert_array_equal(r.u, U)
     s = hl.simulate(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100, **c)  # whichever loop simulate picks
     np.testing.assert_allclose(r.x, s.x, rtol=0, atol=run_roundoff(s))  # the C flight's operations, rounded otherwise
-    # hl.simulate routes the same conditions to simulate_slack (sampling= or the shorthand)
-    for routed in (hl.simulate(SlackCableQuadLoad(), ctrl, x0, 2.0, control_rate=100, **c),
-                   hl.simulate(SlackCableQuadLoad(), ctrl, x0, 2.0, sampling=SampleAndHold(control_rate=100, **c))):
-        assert isinstance(routed, hl.SlackResult)
-        np.testing.assert_array_equal(routed.x, r.x)
+    # hl.simulate routes the same conditions to simulate_slack (sampling= or the shorthand): the
+    # same steps, so a shorter run is the first instants of r bit for bit
+    for routed in (hl.simulate(SlackCableQuadLoad(), ctrl, x0, 0.5, control_rate=100, **c),
+                   hl.simulate(SlackCableQuadLoad(), ctrl, x0, 0.5, sampling=SampleAndHold(control_rate=100, **c))):
+        assert isinstance(routed, hl.SlackResult) and routed.t.size == 51
+        np.testing.assert_array_equal(routed.x, r.x[:51])
     assert r.settings["delay"] == 0.02 and r.settings["noise"] == repr(c["noise"])
 
 
