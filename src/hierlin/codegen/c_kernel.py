@@ -222,7 +222,10 @@ def _layer_functions(li: int, layer: dict, vector: bool = False) -> tuple:
     fix = _vector_calls if vector else (lambda text: _ATAN2.sub("hl_atan2(", text))
     names = [SYMBOL_PREFIX + a for a in args]
     unpack = [f"    const {T} {n} = a[{i}];" for i, n in enumerate(names)]
-    used = lambda text: [line for n, line in zip(names, unpack) if re.search(rf"\b{n}\b", text)]
+    # the unpacking of the arguments a text reads (a name is read where it is one of the text's
+    # identifiers, what a search for it between word boundaries finds; one scan of the text)
+    used = lambda text: (lambda idents: [line for n, line in zip(names, unpack) if n in idents])(
+        set(_IDENT.findall(text)))
     chunks = []
     for k in range(0, len(replacements), CHUNK):
         stmts = "\n".join(f"    w[{str(s)[1:]}] = {fix(c_expression(e))};" for s, e in replacements[k:k + CHUNK])

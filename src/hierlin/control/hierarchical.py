@@ -196,13 +196,29 @@ class HierarchicalController(LinearizingController):
         diagnostics d of the same point."""
         vals = super().monitor_values(t, x, d)
         q0, q1, q2, q3 = float(x[0]), float(x[1]), float(x[2]), float(x[3])
-        zdd = float(reference_jet(self.reference, float(t), 2)[2, 2])
+        zdd = self._zdd(float(t))
         P = self.model.params
         R11, R21 = 1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 + q0 * q3)
         return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + P.g + zdd,
                        float(d.u[0]) / (P.m_total * P.g), math.sqrt(R11 * R11 + R21 * R21)]
 
     monitors = monitor_values
+
+    #: (t, sign of t, reference, z_d''(t)) of the last :meth:`_zdd`.
+    _zdd_last = None
+
+    def _zdd(self, t: float) -> float:
+        """z_d'' at the instant t, from the reference's jet (:func:`reference_jet`). Under a
+        supervised law a held loop asks twice at every control instant (its watch at the end of a
+        period, then the hand-back at the start of the next), so the last instant's value is kept
+        (one tuple, replaced whole: safe for threads sharing the law)."""
+        last = self._zdd_last
+        sign = math.copysign(1.0, t)
+        if last is not None and last[0] == t and last[1] == sign and last[2] is self.reference:
+            return last[3]
+        zdd = float(reference_jet(self.reference, t, 2)[2, 2])
+        self._zdd_last = (t, sign, self.reference, zdd)
+        return zdd
 
     def monitor_values_batch(self, t, X, traj=None) -> np.ndarray:
         """[beta1, det beta2, R(3,3), N1, f / (m g), sqrt(R11^2 + R21^2)] along samples, (K, 6)."""

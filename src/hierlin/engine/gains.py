@@ -7,6 +7,7 @@ B = e_r (eqs. 8, 15-17); the law is ``v = F xi`` with F a row of length r.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,13 +222,22 @@ class Poles:
         object.__setattr__(self, "poles", tuple(complex(p) for p in _poles_array(self.poles)))
 
 
+@functools.lru_cache(maxsize=None)
+def _default_lqr_gain(r: int) -> np.ndarray:
+    """lqr_gain(r) with the default weights (Q = I, R = 1), solved once per chain length: every
+    controller built with the default gains asks for the same few (read-only; callers copy)."""
+    F = lqr_gain(r)
+    F.flags.writeable = False
+    return F
+
+
 _GAIN_FORMS = "None (LQR with Q = I, R = 1), hl.LQR(Q, R), hl.Poles([...]) or a row of numbers"
 
 
 def resolve_gain(spec, r: int, name: str) -> np.ndarray:
     """Turn a gain spec (None, LQR, Poles or an explicit row) into a Hurwitz row of length r."""
     if spec is None:
-        F = lqr_gain(r)
+        F = _default_lqr_gain(int(r)).copy()
     elif isinstance(spec, LQR):
         F = lqr_gain(r, spec.Q, spec.R)
     elif isinstance(spec, Poles):

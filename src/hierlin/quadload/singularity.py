@@ -57,6 +57,8 @@ def physical_conditions(x, N1, params: QuadLoadParams | None = None) -> dict:
     """
     P = params or QuadLoadParams()
     x = np.asarray(x, dtype=float)
+    if x.ndim == 1 and np.ndim(N1) == 0:
+        return _physical_conditions_one(x, N1, P)
     R = quat_to_rot(*np.moveaxis(x[..., 0:4], -1, 0))
     Re3 = np.stack([np.asarray(R[i][2], dtype=float) for i in range(3)], axis=-1)
     p = x[..., 13:16]
@@ -68,6 +70,24 @@ def physical_conditions(x, N1, params: QuadLoadParams | None = None) -> dict:
     yaw = np.sqrt(np.asarray(R[0][0], dtype=float) ** 2 + np.asarray(R[1][0], dtype=float) ** 2)
     return {"N1": N1, "p3": p[..., 2].copy(), "R33": Re3[..., 2].copy(), "pRe3": pRe3,
             "thrust": f / (P.m_total * P.g), "yaw": yaw}
+
+
+def _physical_conditions_one(x, N1, P) -> dict:
+    """:func:`physical_conditions` at one state (a loop's monitors, at every control instant):
+    the same operations in the same order on the state's floats, so the same floats (NumPy sums
+    three entries left to right, squares by a product, and divides in IEEE arithmetic, as the
+    np.float64 divisions here do), without the arrays' overhead."""
+    q0, q1, q2, q3 = x[0:4].tolist()
+    p0, p1, p2, w0, w1, w2 = x[13:19].tolist()
+    R00, R10 = 1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 + q0 * q3)
+    R02, R12, R22 = 2 * (q1 * q3 + q0 * q2), 2 * (q2 * q3 - q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2)
+    pRe3 = np.float64(p0 * R02 + p1 * R12 + p2 * R22)
+    d0, d1, d2 = w1 * p2 - w2 * p1, w2 * p0 - w0 * p2, w0 * p1 - w1 * p0   # omega x p
+    N1 = np.asarray(N1, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = (P.m_total * N1 / np.float64(p2) + P.m_B * P.l * (d0 * d0 + d1 * d1 + d2 * d2)) / pRe3
+    return {"N1": N1, "p3": np.array(p2), "R33": np.array(R22), "pRe3": pRe3,
+            "thrust": f / (P.m_total * P.g), "yaw": np.sqrt(np.float64(R00 * R00 + R10 * R10))}
 
 
 @dataclass(frozen=True)

@@ -207,25 +207,31 @@ def rot_to_quat(R) -> np.ndarray:
     if R.shape[-2:] != (3, 3):
         raise InvalidInputError(f"R must have shape (..., 3, 3); got shape {R.shape}")
     flat = R.reshape(-1, 3, 3)
+    # all matrices at once (the same operations, element by element, as one matrix at a time:
+    # the same bits): each row takes the branch of its largest of (trace, R11, R22, R33)
+    M = {(i, j): flat[:, i, j] for i in range(3) for j in range(3)}
+    tr = M[0, 0] + M[1, 1] + M[2, 2]
+    branch = np.argmax(np.stack([tr, M[0, 0], M[1, 1], M[2, 2]], axis=-1), axis=-1)
     out = np.empty((flat.shape[0], 4))
-    for k, M in enumerate(flat):
-        tr = M[0, 0] + M[1, 1] + M[2, 2]
-        cands = np.array([tr, M[0, 0], M[1, 1], M[2, 2]])
-        i = int(np.argmax(cands))
+    for i in range(4):
+        rows = np.nonzero(branch == i)[0]
+        if rows.size == 0:
+            continue
+        m = {ij: v[rows] for ij, v in M.items()}
         if i == 0:
-            s = 2.0 * np.sqrt(1.0 + tr)
-            q = [0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s]
+            s = 2.0 * np.sqrt(1.0 + tr[rows])
+            q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
         elif i == 1:
-            s = 2.0 * np.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2])
-            q = [(M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s]
+            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+            q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
         elif i == 2:
-            s = 2.0 * np.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2])
-            q = [(M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s]
+            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+            q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
         else:
-            s = 2.0 * np.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1])
-            q = [(M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s]
-        q = np.asarray(q)
-        out[k] = q if q[0] >= 0 else -q
+            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+            q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+        q = np.stack(q, axis=-1)
+        out[rows] = np.where((q[:, 0] >= 0)[:, None], q, -q)
     return out.reshape(R.shape[:-2] + (4,))
 
 
