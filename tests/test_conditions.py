@@ -197,6 +197,7 @@ def test_heavier_load_than_modelled_sags_by_the_predicted_amount(model):
     np.testing.assert_array_equal(res.h[-1, 1:], 0.0)
 
 
+@pytest.mark.xdist_group("compare")
 def test_compare_quick(compare_quick):
     """compare --quick (the suite's one run, conftest.compare_quick): the tables, and per scenario
     a trajectory figure (issue 16 item 4) drawn from the runs of the table (each controller's

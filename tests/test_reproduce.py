@@ -15,6 +15,7 @@ def reproduced(reproduced):
     return reproduced[0]
 
 
+@pytest.mark.xdist_group("reproduce")
 def test_every_file_is_written(reproduced):
     for name in OUTPUT_FILES:
         assert (reproduced / name).stat().st_size > 0, name
@@ -22,6 +23,7 @@ def test_every_file_is_written(reproduced):
         assert data["h"].shape == (2101, 4)
 
 
+@pytest.mark.xdist_group("reproduce")
 def test_summary_holds_the_papers_values(reproduced):
     s = json.loads((reproduced / "summary.json").read_text())
     np.testing.assert_allclose(s["gains"]["F1"], [-1, -1.7], atol=0.05)
@@ -57,6 +59,7 @@ def test_summary_holds_the_papers_values(reproduced):
     assert s["hierlin_version"] == hl.__version__
 
 
+@pytest.mark.xdist_group("reproduce")
 def test_existing_files_need_force(reproduced, capsys):
     assert main(["reproduce", "--out", str(reproduced)]) == 2
     assert "--force" in capsys.readouterr().err
@@ -70,6 +73,7 @@ def test_cli_simulate(tmp_path, capsys):
     assert s["status"] == "completed" and s["t_end"] == 2.0
 
 
+@pytest.mark.xdist_group("reproduce")
 def test_a_failing_rerun_leaves_the_old_folder_whole(reproduced, tmp_path, monkeypatch):
     """``reproduce --force`` writes into a hidden folder beside the output and swaps it in at
     the end: a run that fails after writing figures 2 and 3 changes nothing (before, the new
