@@ -1,10 +1,12 @@
-"""Crash safety: ``hierlin reproduce`` and ``hierlin montecarlo`` killed with SIGKILL at seeded
-random moments leave no final file that is partial or foreign and no temporary under a final
+"""Crash safety: ``hierlin reproduce`` and ``hierlin montecarlo`` killed with SIGKILL at each
+stage of a run leave no final file that is partial or foreign and no temporary under a final
 name, and a rerun (reproduce) or ``--resume`` (montecarlo) ends with the bytes of an
 uninterrupted run. A killed local Monte Carlo worker costs nothing but its sample's retry.
 
-The delays are drawn from the measured length of an uninterrupted run (the reference), so the
-kills fall everywhere in a run, the writing phase included, whatever the machine's speed.
+The kills are aimed at the stages of a run by what the run has written so far (polled every
+millisecond: the staging folder, the files and temporaries in it, the rows of the stream), not
+at a delay: each stage is hit whatever the machine's speed or load. The mechanism itself (the
+staged folder) is killed at 60 seeded random moments in the first test.
 """
 import csv
 import io
@@ -21,16 +23,8 @@ import numpy as np
 import pytest
 
 from hierlin.studies.reproduce import OUTPUT_FILES
+from conftest import run_cli
 
-#: Kills per test. The moments are stratified (one drawn in each of TRIALS equal slices of the
-#: run, in a seeded random order), so a few kills cover the whole run, the writing phase included.
-TRIALS = 8
-
-
-def _moments(rng, lo: float, hi: float, n: int = TRIALS):
-    """n fractions of a run, one uniform in each of n equal slices of [lo, hi], shuffled."""
-    edges = np.linspace(lo, hi, n + 1)
-    return list(rng.permutation(rng.uniform(edges[:-1], edges[1:])))
 MC_ARGS = ["montecarlo", "--n", "6", "--t-end", "0.4", "--rate", "100", "--executor", "local"]
 
 
@@ -42,24 +36,37 @@ def _start(args):
 
 
 def _run(args, timeout=300):
-    t0 = time.perf_counter()
     proc = _start(args)
     _, err = proc.communicate(timeout=timeout)
     assert proc.returncode == 0, err.decode()[-3000:]
-    return time.perf_counter() - t0
 
 
-def _kill_after(proc, delay):
-    """SIGKILL the process group after ``delay`` s; True when the run had finished by then."""
+def _kill_when(proc, ready, timeout=300) -> bool:
+    """SIGKILL the process group as soon as ``ready()`` holds (polled every millisecond); True
+    when it was killed, False when the run had finished (status 0) first."""
+    deadline = time.monotonic() + timeout
     try:
-        proc.wait(timeout=delay)
-        proc.stderr.close()
-        return True
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
+        while proc.poll() is None:
+            if ready():
+                os.killpg(proc.pid, signal.SIGKILL)
+                break
+            assert time.monotonic() < deadline, "the run reached neither the stage nor its end"
+            time.sleep(0.001)
         proc.wait()
+        err = proc.stderr.read().decode()
+    finally:
         proc.stderr.close()
-        return False
+    if proc.returncode == -signal.SIGKILL:
+        return True
+    assert proc.returncode == 0, err[-3000:]
+    return False
+
+
+def _names(folder: Path) -> list:
+    try:
+        return os.listdir(folder)
+    except FileNotFoundError:
+        return []
 
 
 def _files(folder: Path) -> dict:
@@ -121,40 +128,74 @@ def test_staged_folder_killed_at_random_moments_is_old_or_new_whole(tmp_path):
     assert len(seen) > 10  # the kills fell in many generations, not always before the first swap
 
 
-def test_reproduce_killed_at_random_moments(tmp_path, reproduced):
-    ref_dir = tmp_path / "ref" / "out"
-    # the kernels are in the session's cache (the suite's reproduce, conftest.reproduced, built them): one timed reference
-    wall = _run(["reproduce", "--out", ref_dir])
-    ref = _files(ref_dir)
+#: An old folder whose every file says it is old: after a kill the folder must be this one
+#: byte for byte, or the new run's whole (a mix of the two, or a partial file, fails either way).
+OLD = {name: f"old {name}\n".encode() for name in OUTPUT_FILES}
+
+
+def _write_old(target: Path):
+    target.mkdir(parents=True, exist_ok=True)
+    for name, data in OLD.items():
+        (target / name).write_bytes(data)
+
+
+def _stage_of(parent: Path, pid: int):
+    """The staging folder of the run ``pid`` beside ``parent / "out"``, or None."""
+    return next((parent / n for n in _names(parent) if n.startswith(f".out.stage.{pid}.")), None)
+
+
+def _stage_holds(parent: Path, pid: int, pattern: str):
+    """ready(): the run's staging folder exists and (pattern not empty) holds a name matching it."""
+    def ready():
+        stage = _stage_of(parent, pid)
+        return stage is not None and (not pattern or any(re.match(pattern, n) for n in _names(stage)))
+    return ready
+
+
+#: The stages of a reproduce run a kill is aimed at, each by what the run has written:
+#: before its first write (its staging folder just made, empty: the controller, the simulation
+#: and the analysis still ahead); in the middle of its writing (fig4.png being written, or just
+#: written: figures 2 and 3 and their data are in, figures 5 to 7 not yet); and at the rename
+#: (summary.json written: only timing.json and the swap of the folder are left, so the kill
+#: lands during the last write, just before the swap, or after it).
+REPRODUCE_STAGES = {"before the first write": "", "mid-write": r"^\.?fig4\.png", "at the rename": r"^summary\.json$"}
+
+
+@pytest.mark.xdist_group("reproduce")
+def test_reproduce_killed_at_each_stage_leaves_the_old_folder_or_the_new_whole(tmp_path, reproduced):
+    # the reference: the suite's uninterrupted reproduce (conftest.reproduced, which also put
+    # the kernels in the session's cache)
+    ref = _files(reproduced[0])
     assert sorted(ref) == sorted(OUTPUT_FILES)
     parent = tmp_path / "run"
     target = parent / "out"
-    rng = np.random.default_rng(20240613)
-    # a few kills end to end (the mechanism itself is killed 60 times in the test above)
-    moments = _moments(rng, 0.02, 0.98, n=3)
-    kills = runs = 0
-    while moments:  # a run that finishes before its delay is not counted as a kill
-        runs += 1
-        assert runs <= 12, "runs keep finishing before their kill: the reference was slow"
-        args = ["reproduce", "--out", target] + (["--force"] if target.exists() else [])
-        t0 = time.perf_counter()
-        finished = _kill_after(_start(args), moments[-1] * wall)
-        if not finished:
-            kills += 1
-            moments.pop()
-        else:  # the machine got faster (other load went away): aim at the new length
-            wall = min(wall, time.perf_counter() - t0)
-        # the folder is the old one or the new one, whole; nothing else is visible beside it
-        if target.exists():
-            _same_except_timing(_files(target), ref)
+    for k, (stage, pattern) in enumerate(REPRODUCE_STAGES.items()):
+        if k == 1:  # from the second kill on, an old folder that the killed runs must leave whole
+            _write_old(target)
+        for attempt in range(3):  # a run that finishes before its stage is not a kill: again
+            old = target.exists()
+            proc = _start(["reproduce", "--out", target] + (["--force"] if old else []))
+            killed = _kill_when(proc, _stage_holds(parent, proc.pid, pattern))
+            # the folder is the old one or the new one, whole; nothing else is visible beside it
+            if target.exists():
+                got = _files(target)
+                if got != OLD:
+                    _same_except_timing(got, ref)
+            else:
+                assert killed and not old
+            # (a kill before the run created --out's parent leaves no parent at all)
+            assert (_visible(parent) if parent.exists() else []) == (["out"] if target.exists() else [])
+            for hidden in (p for p in (parent.iterdir() if parent.exists() else ()) if p.name.startswith(".")):
+                # a staging folder (or the probe of the writability check) of a killed run only
+                assert re.match(r"^\.(out\.stage|hierlin-probe)\.\d+\.", hidden.name), hidden.name
+            if killed:
+                break
+            _write_old(target)  # it finished: the next try is killed over an old folder again
         else:
-            assert not finished
-        # (a kill before the run created --out's parent leaves no parent at all)
-        assert (_visible(parent) if parent.exists() else []) == (["out"] if target.exists() else [])
-        for hidden in (p for p in (parent.iterdir() if parent.exists() else ()) if p.name.startswith(".")):
-            # a staging folder (or the probe of the writability check) of the killed run only
-            assert re.match(r"^\.(out\.stage|hierlin-probe)\.\d+\.", hidden.name), hidden.name
-    _run(["reproduce", "--out", target] + (["--force"] if target.exists() else []))
+            pytest.fail(f"reproduce finished three times before the kill aimed {stage}")
+    # the old folder survived the kills (or a kill after the swap left the new one, whole)
+    assert target.exists()
+    _run(["reproduce", "--out", target, "--force"])
     _same_except_timing(_files(target), ref)
     assert [p.name for p in parent.iterdir()] == ["out"]  # the killed runs' staging folders are gone
 
@@ -178,6 +219,9 @@ def _check_interrupted_mc(folder: Path, ref_lines: list):
     if not folder.exists():
         return
     assert set(_visible(folder)) <= {"montecarlo.csv", "montecarlo.parquet", "montecarlo.partial.jsonl"}
+    for hidden in (p.name for p in folder.iterdir() if p.name.startswith(".")):
+        # a temporary of the killed run's CSV (or Parquet, or the writability probe) only
+        assert re.match(r"^\.(montecarlo\.(csv|parquet)\.\d+\..*\.tmp|hierlin-probe\.\d+\.)", hidden), hidden
     if (folder / "montecarlo.csv").exists():
         assert _csv_lines(folder / "montecarlo.csv") == ref_lines
     stream = folder / "montecarlo.partial.jsonl"
@@ -193,37 +237,56 @@ def _check_interrupted_mc(folder: Path, ref_lines: list):
 
 @pytest.fixture(scope="module")
 def mc_reference(tmp_path_factory):
-    """An uninterrupted run: (its wall time, its CSV). The first run may build the kernels; the
-    wall time is the second's."""
+    """The CSV of an uninterrupted run (which also puts its kernels in the session's cache)."""
     out = tmp_path_factory.mktemp("mc-ref")
-    _run(MC_ARGS + ["--out", out / "warm"])
-    wall = _run(MC_ARGS + ["--out", out / "ref"])
-    return wall, out / "ref" / "montecarlo.csv"
+    _run(MC_ARGS + ["--out", out / "ref"])
+    return out / "ref" / "montecarlo.csv"
 
 
-def test_montecarlo_killed_at_random_moments_resumes_to_the_same_bytes(tmp_path, mc_reference):
-    wall, ref_csv = mc_reference
+def _stream_rows(folder: Path) -> int:
+    """The complete rows in the stream (its header aside), 0 when there is none."""
+    try:
+        data = (folder / "montecarlo.partial.jsonl").read_bytes()
+    except FileNotFoundError:
+        return 0
+    return max(0, data.count(b"\n") - 1)
+
+
+#: The stages of a Monte Carlo run a kill is aimed at, each by what the run has written: before
+#: its first row (the stream just made: its header only, or not even that, the pool starting);
+#: in the middle of the stream (3 of the 6 rows in, the other samples running or being
+#: appended); and at the final write (the CSV's temporary or the CSV there, the stream not yet
+#: removed). The first kill's folder is resumed and killed again mid-stream (a resumed run
+#: killed resumes too); each folder is then resumed to the end.
+MC_STAGES = {
+    "before the first row": lambda d: (d / "montecarlo.partial.jsonl").exists(),
+    "mid-stream": lambda d: _stream_rows(d) >= 3,
+    "at the final write": lambda d: any(n.startswith((".montecarlo.csv.", "montecarlo.csv")) for n in _names(d)),
+}
+MC_PLAN = ((("before the first row", False), ("mid-stream", True)), (("at the final write", False),))
+
+
+def _mc_kills(folder: Path, kills, ref_lines: list) -> bool:
+    """The kills of ``kills`` in ``folder``, each checked; False when a run finished before its
+    stage (then the folder holds the whole CSV)."""
+    for stage, resume in kills:
+        proc = _start(MC_ARGS + ["--out", folder] + (["--resume"] if resume else []))
+        if not _kill_when(proc, lambda: MC_STAGES[stage](folder)):
+            assert _csv_lines(folder / "montecarlo.csv") == ref_lines
+            return False
+        _check_interrupted_mc(folder, ref_lines)
+    return True
+
+
+def test_montecarlo_killed_at_each_stage_resumes_to_the_same_bytes(tmp_path, mc_reference):
+    ref_csv = mc_reference
     ref_lines = _csv_lines(ref_csv)
     assert len(ref_lines) == 7
-    rng = np.random.default_rng(7)
-    moments = _moments(rng, 0.0, 0.95)
-    kills = runs = pair = 0
-    while moments:
-        folder = tmp_path / f"run{pair}"
-        pair += 1
-        for attempt in range(2):  # killed, resumed and killed again, then resumed to the end
-            if not moments:
-                break
-            runs += 1
-            assert runs <= 3 * TRIALS, "runs keep finishing before their kill: the reference was slow"
-            extra = ["--resume"] if attempt else []
-            t0 = time.perf_counter()
-            if _kill_after(_start(MC_ARGS + ["--out", folder] + extra), moments[-1] * wall):
-                wall = min(wall, time.perf_counter() - t0)  # faster than the reference: aim anew
-                break
-            kills += 1
-            moments.pop()
-            _check_interrupted_mc(folder, ref_lines)
+    for pair, kills in enumerate(MC_PLAN):
+        # a run that finishes before its stage is not a kill: the plan again, in a new folder
+        folder = next((f for f in (tmp_path / f"run{pair}-{k}" for k in range(3)) if _mc_kills(f, kills, ref_lines)),
+                      None)
+        assert folder is not None, f"montecarlo finished three times before the kills {kills}"
         _run(MC_ARGS + ["--out", folder, "--resume"])
         assert _csv_lines(folder / "montecarlo.csv") == ref_lines
         assert (folder / "montecarlo.csv").read_bytes() == ref_csv.read_bytes()
@@ -241,16 +304,18 @@ def _children(pid: int) -> list:
     return kids
 
 
-#: Long enough that the pool's workers live for seconds (the flights are compiled: MC_ARGS's
-#: whole run takes well under a second).
-MC_LONG = ["montecarlo", "--n", "64", "--t-end", "30", "--rate", "100", "--executor", "local"]
+#: Long enough that the pool's workers live for a second or more (24 samples of 10 s, in chunks
+#: of 3 on two cores; the flights are compiled: MC_ARGS's whole run takes well under a second),
+#: so the poll below (every 5 ms) sees them while the chunks are still ahead or in flight.
+MC_LONG = ["montecarlo", "--n", "24", "--t-end", "10", "--rate", "100", "--executor", "local"]
 
 
 def test_a_killed_local_worker_is_retried(tmp_path):
     """Killing one worker of the local pool broke the whole run (BrokenProcessPool, no CSV);
     now the samples it was running run again in a fresh pool, and the CSV is the same."""
     ref = tmp_path / "ref"
-    _run(MC_LONG + ["--out", ref])
+    done = run_cli(*MC_LONG, "--out", ref)  # the uninterrupted run, in process
+    assert done.returncode == 0, done.stderr[-3000:]
     proc = _start(MC_LONG + ["--out", tmp_path / "run"])
     deadline = time.monotonic() + 60
     while not _children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
