@@ -1,6 +1,9 @@
 """Progress of long commands (issue #16 item 2): on a terminal every long sub-command shows
-progress on stderr; piped, or with --quiet, it shows none. The commands run through
-subprocess with stderr on a pseudo-terminal (the ``pty`` module, 100 columns) or on a pipe."""
+progress on stderr; piped, or with --quiet, it shows none. Each command's run on a terminal goes
+through subprocess with stderr on a pseudo-terminal (the ``pty`` module, 100 columns), end to
+end; its quiet and piped runs, and reproduce and compare (the longest), run in process
+(``conftest.run_cli``, stderr a (fake) terminal or a pipe, where the program asks
+``sys.stderr.isatty()`` as it does in a subprocess)."""
 import fcntl
 import io
 import os
@@ -51,22 +54,23 @@ def _run(argv, *, tty: bool, timeout=300):
 
 @pytest.fixture(scope="module")
 def scenario_dir(tmp_path_factory):
-    """A result folder of ``hierlin simulate examples/paper.toml`` (for animate)."""
+    """A result folder of ``hierlin simulate examples/paper.toml`` (for animate; in process)."""
     d = tmp_path_factory.mktemp("scen") / "run"
-    status, _, err = _run(["simulate", os.path.join(EXAMPLES, "paper.toml"), "--out", d], tty=False)
-    assert status == 0, err
+    proc = run_cli("simulate", os.path.join(EXAMPLES, "paper.toml"), "--out", d)
+    assert proc.returncode == 0, proc.stderr
     return d
 
 
 COMMANDS = {
     # name: (argv with {d} a fresh folder, what its progress shows on a terminal)
     "tune": (["tune", "saddle", "--speeds", "0.75", "1", "1.5", "--no-confirm"], "candidate"),
-    "montecarlo": (["montecarlo", "--n", "6", "--t-end", "4", "--out", "{d}/mc"], "sample"),
+    "montecarlo": (["montecarlo", "--n", "6", "--t-end", "1", "--out", "{d}/mc"], "sample"),
     "reproduce": (["reproduce", "--out", "{d}/rep"], "[1/8"),
-    "animate": (["animate", "{s}", "--out", "{d}/a.gif", "--frames", "12"], "frame"),
+    "animate": (["animate", "{s}", "--out", "{d}/a.gif", "--frames", "4"], "frame"),
 }
 
 
+@pytest.mark.xdist_group("compare")
 def test_compare_progress_on_a_terminal_only(compare_quick, monkeypatch, tmp_path):
     """compare (the suite's one run, in process on a terminal, conftest.compare_quick) draws
     its bars and ends with what it wrote, the trajectory figures too; with --quiet every bar and
@@ -103,7 +107,11 @@ def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir):
         d.mkdir()
         return [a.replace("{d}", str(d)).replace("{s}", str(scenario_dir)) for a in argv]
 
-    status, out, err = _run(args("tty"), tty=True)
+    if name == "reproduce":  # the longest: in process, on a (fake) terminal
+        proc = run_cli(*args("tty"), tty=True)
+        status, err = proc.returncode, proc.stderr
+    else:  # on a pseudo-terminal, end to end
+        status, out, err = _run(args("tty"), tty=True)
     assert status == 0, err
     assert mark in err, err[-2000:]
     assert BAR in err or name == "reproduce", err[-2000:]
@@ -112,13 +120,15 @@ def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir):
     runs = [("quiet", ["--quiet"], True)]
     if name in ("tune", "montecarlo"):  # a bar, each way of drawing, piped
         runs.append(("pipe", ["-q"] if name == "tune" else [], False))
-    for tag, extra, tty in runs:
-        status, out2, err = _run(args(tag) + extra, tty=tty)
+    for tag, extra, tty in runs:  # in process: stderr a fake terminal (quiet) or a pipe
+        proc = run_cli(*(args(tag) + extra), tty=tty)
+        status, out2, err = proc.returncode, proc.stdout, proc.stderr
         assert status == 0, err
         assert mark not in err and BAR not in err and "\r" not in err.replace("\r\n", ""), (tag, err[-2000:])
         assert out2.strip(), f"{tag}: the results are printed with --quiet and when piped too"
 
 
+@pytest.mark.xdist_group("reproduce")
 def test_reproduce_draws_nothing_quiet_or_piped(reproduced, monkeypatch, tmp_path):
     """Piped (the suite's one piped run, conftest.reproduced), reproduce prints its results and
     draws no stage line; with --quiet on a terminal its first stage line is asked for disabled
@@ -152,8 +162,8 @@ def test_every_command_takes_quiet():
     assert set(sub.choices) >= set(cli.COMMANDS)
     for name, p in sub.choices.items():
         assert any("--quiet" in a.option_strings for a in p._actions), name
-    status, out, err = _run(["certify", "saddle", "--no-search", "--quiet"], tty=False)
-    assert status == 0 and "REGULAR" in out.upper() and err == "", err
+    proc = run_cli("certify", "saddle", "--no-search", "--quiet")
+    assert proc.returncode == 0 and "REGULAR" in proc.stdout.upper() and proc.stderr == "", proc.stderr
 
 
 class _FakeTerminal(io.StringIO):
