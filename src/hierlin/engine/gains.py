@@ -309,6 +309,18 @@ def resolve_gains(gains, degrees, names) -> tuple:
                  for i, (g, r) in enumerate(zip(gains, degrees)))
 
 
+@functools.lru_cache(maxsize=1024)
+def _expm_of_step(h: str, M_bytes: bytes, shape: tuple) -> np.ndarray:
+    """scipy.linalg.expm(h * M) of the step h (``float.hex``: -0.0 is its own key) and the matrix
+    M (float64, C order, given by its bytes), kept: the closed forms of the supervised law's
+    capture tests step the same few chains over the same grid of spacings at every test
+    (read-only; callers only multiply by it)."""
+    M = np.frombuffer(M_bytes, dtype=np.float64).reshape(shape)
+    E = scipy.linalg.expm(float.fromhex(h) * M)
+    E.flags.writeable = False
+    return E
+
+
 def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> np.ndarray:
     """exp(M t) xi0 for each time in t; returns (len(t), r).
 
@@ -328,9 +340,10 @@ def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> 
     if t.size > 1:
         steps, which = np.unique(np.diff(t), return_inverse=True)
         if steps.size <= 64:
-            E = [scipy.linalg.expm(h * M) for h in steps]
+            key = (M.tobytes(), M.shape)
+            E = [_expm_of_step(float(h).hex(), *key) for h in steps]
             out = np.empty((t.size, xi0.size))
-            out[0] = scipy.linalg.expm(t[0] * M) @ xi0
+            out[0] = _expm_of_step(float(t[0]).hex(), *key) @ xi0
             for k, j in enumerate(which):
                 out[k + 1] = E[j] @ out[k]
             return out
