@@ -23,13 +23,26 @@ def _run(*args):
     return buf.getvalue()
 
 
-def test_the_example_runs_as_a_script():
-    """The one run as a user starts it (python examples/vehicle_study.py ...), in a subprocess."""
+@pytest.fixture(scope="module")
+def wind_csvs(tmp_path_factory):
+    """Per-flight CSVs of the wind study (in process): seeds 0 and 1 in one run, seed 1 alone in
+    another; (the first's path, the second's, the first run's printed table)."""
+    d = tmp_path_factory.mktemp("wind")
+    a, b = d / "a.csv", d / "b.csv"
+    text = _run("wind", "--severity", "light", "--flights", "2", "--t-end", "0.5", "--csv", str(a))
+    _run("wind", "--severity", "light", "--flights", "1", "--first-seed", "1", "--t-end", "0.5", "--csv", str(b))
+    return a, b, text
+
+
+def test_the_example_runs_as_a_script(wind_csvs):
+    """The one run as a user starts it (python examples/vehicle_study.py ...), in a subprocess:
+    its summary of the wind study's CSVs (the flights themselves are flown in process below)."""
+    a, b, _ = wind_csvs
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_study.py"), "rotors", "--t-end", "0.2"],
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_study.py"), "summarize", str(a), str(b)],
                          capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr
-    assert len(_table(out.stdout)) == 6
+    assert list(_table(out.stdout)["flights"]) == [3, 3, 3]
 
 
 def _table(text):
@@ -39,16 +52,15 @@ def _table(text):
     return df
 
 
-def test_wind_study_table(tmp_path):
-    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
-    df = _table(_run("wind", "--severity", "light", "--flights", "2", "--t-end", "0.5", "--csv", str(a)))
+def test_wind_study_table(wind_csvs):
+    a, b, text = wind_csvs
+    df = _table(text)
     assert list(df["controller"].str.strip()) == ["robust", "robust + estimate", "geometric"]
     assert list(df["completed"].str.strip()) == ["2/2", "2/2", "2/2"]
     assert (df["mean max [m]"] >= df["mean RMS [m]"]).all() and (df["mean RMS [m]"] > 0).all()
     flights = pd.read_csv(a)
     assert list(flights["seed"]) == [0, 1] * 3 and (flights["status"] == "COMPLETED").all()
     # split by seeds and summarized: the same flights as one run of both
-    _run("wind", "--severity", "light", "--flights", "1", "--first-seed", "1", "--t-end", "0.5", "--csv", str(b))
     again = pd.read_csv(b)
     np.testing.assert_array_equal(again["max_error_m"], flights[flights["seed"] == 1]["max_error_m"])
     both = _table(_run("summarize", str(a), str(b)))
