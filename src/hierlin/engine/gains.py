@@ -7,6 +7,7 @@ B = e_r (eqs. 8, 15-17); the law is ``v = F xi`` with F a row of length r.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,13 +222,22 @@ class Poles:
         object.__setattr__(self, "poles", tuple(complex(p) for p in _poles_array(self.poles)))
 
 
+@functools.lru_cache(maxsize=None)
+def _default_lqr_gain(r: int) -> np.ndarray:
+    """lqr_gain(r) with the default weights (Q = I, R = 1), solved once per chain length: every
+    controller built with the default gains asks for the same few (read-only; callers copy)."""
+    F = lqr_gain(r)
+    F.flags.writeable = False
+    return F
+
+
 _GAIN_FORMS = "None (LQR with Q = I, R = 1), hl.LQR(Q, R), hl.Poles([...]) or a row of numbers"
 
 
 def resolve_gain(spec, r: int, name: str) -> np.ndarray:
     """Turn a gain spec (None, LQR, Poles or an explicit row) into a Hurwitz row of length r."""
     if spec is None:
-        F = lqr_gain(r)
+        F = _default_lqr_gain(int(r)).copy()
     elif isinstance(spec, LQR):
         F = lqr_gain(r, spec.Q, spec.R)
     elif isinstance(spec, Poles):
@@ -299,6 +309,18 @@ def resolve_gains(gains, degrees, names) -> tuple:
                  for i, (g, r) in enumerate(zip(gains, degrees)))
 
 
+@functools.lru_cache(maxsize=1024)
+def _expm_of_step(h: str, M_bytes: bytes, shape: tuple) -> np.ndarray:
+    """scipy.linalg.expm(h * M) of the step h (``float.hex``: -0.0 is its own key) and the matrix
+    M (float64, C order, given by its bytes), kept: the closed forms of the supervised law's
+    capture tests step the same few chains over the same grid of spacings at every test
+    (read-only; callers only multiply by it)."""
+    M = np.frombuffer(M_bytes, dtype=np.float64).reshape(shape)
+    E = scipy.linalg.expm(float.fromhex(h) * M)
+    E.flags.writeable = False
+    return E
+
+
 def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> np.ndarray:
     """exp(M t) xi0 for each time in t; returns (len(t), r).
 
@@ -318,9 +340,10 @@ def linear_response(closed_loop: np.ndarray, xi0: np.ndarray, t: np.ndarray) -> 
     if t.size > 1:
         steps, which = np.unique(np.diff(t), return_inverse=True)
         if steps.size <= 64:
-            E = [scipy.linalg.expm(h * M) for h in steps]
+            key = (M.tobytes(), M.shape)
+            E = [_expm_of_step(float(h).hex(), *key) for h in steps]
             out = np.empty((t.size, xi0.size))
-            out[0] = scipy.linalg.expm(t[0] * M) @ xi0
+            out[0] = _expm_of_step(float(t[0]).hex(), *key) @ xi0
             for k, j in enumerate(which):
                 out[k + 1] = E[j] @ out[k]
             return out
