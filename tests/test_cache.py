@@ -6,10 +6,8 @@ import contextlib
 import errno
 import json
 import os
+import shutil
 import signal
-import subprocess
-import sys
-import textwrap
 import time
 import warnings
 from pathlib import Path
@@ -21,7 +19,7 @@ import hierlin as hl
 import hierlin._util
 from hierlin.codegen import build
 from hierlin.codegen.build import KernelBuildError
-from hierlin.control import linearizing
+from hierlin.control import hierarchical, linearizing
 from hierlin.engine.symbolic import ControlAffineSystem, signal as sig
 from tolerances import law_roundoff
 
@@ -41,6 +39,28 @@ def fresh(monkeypatch):
     remembered per process: a real process meets each of them the first time)."""
     monkeypatch.setattr(build, "_LOADED", {})
     monkeypatch.setattr(linearizing, "_WARNED", set())
+
+
+@pytest.fixture(scope="module")
+def built(lin, tmp_path_factory):
+    """The entry folder of ``lin``'s kernel, built once by LinearizingController into a cache
+    folder of its own: the tests that tamper with an entry start from a copy of it (the files
+    a build writes: extension, C source, meta.json; nothing in them names the folder), so that
+    each test pays for the one build it checks, the rebuild."""
+    cache = tmp_path_factory.mktemp("built") / "cache"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HIERLIN_CACHE_DIR", str(cache))
+        mp.setattr(build, "_LOADED", {})
+        ctrl = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
+    assert ctrl.backend == "compiled"
+    (entry,) = [p for p in cache.iterdir() if not p.name.startswith(".")]
+    return entry
+
+
+def _copy_entry(entry: Path, cache: Path) -> Path:
+    """A copy of the cache entry ``entry`` in the cache folder ``cache``; its path."""
+    cache.mkdir(parents=True, exist_ok=True)
+    return Path(shutil.copytree(entry, cache / entry.name))
 
 
 X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
@@ -182,29 +202,30 @@ def test_paper_controller_with_a_too_long_cache_path(fresh, tmp_path, monkeypatc
 
 def test_stale_staging_folders_are_removed_by_the_next_build(lin, fresh, tmp_path, monkeypatch):
     """A build killed with SIGKILL leaves its staging folder; the next build removes it (its
-    process is gone), and anyone's staging folder older than an hour; a live one is kept."""
+    process is gone), and anyone's staging folder older than an hour; a live one is kept.
+    The killed build is a forked child of this process (hierlin already imported), building
+    ``lin``'s kernel with a compiler that hangs."""
     cache = tmp_path / "cache"
     monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
     hang = _script(tmp_path / "slowcc", f"sleep 60 & echo $! > {tmp_path}/sleep.pid\nwait")
-    code = textwrap.dedent("""
-        import hierlin as hl
-        from hierlin.engine.symbolic import ControlAffineSystem, signal
-        system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
-        lin = hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])
-        hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
-    """)
-    proc = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ, CC=str(hang)),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        try:
+            os.environ["CC"] = str(hang)
+            hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
+        finally:
+            os._exit(1)
     try:
         deadline = time.monotonic() + 60
         while not (tmp_path / "sleep.pid").exists():
-            assert time.monotonic() < deadline and proc.poll() is None, "the build never started"
+            assert time.monotonic() < deadline and os.waitpid(pid, os.WNOHANG) == (0, 0), "the build never started"
             time.sleep(0.05)
-        proc.kill()
-        proc.wait()
     finally:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
         if (tmp_path / "sleep.pid").exists():  # the compiler runs in its own session: stop it
-            with contextlib.suppress(OSError):
+            with contextlib.suppress(OSError, ValueError):
                 os.kill(int((tmp_path / "sleep.pid").read_text()), signal.SIGKILL)
     killed = [p.name for p in cache.iterdir()]
     assert len(killed) == 1 and killed[0].startswith("."), killed  # what a killed build leaves
@@ -243,13 +264,15 @@ def _other_key(meta: dict) -> None:
 
 
 @pytest.mark.parametrize("tamper", [_tamper_law, _tamper_digest, _drop_digest, _other_key])
-def test_every_part_of_meta_is_verified(lin, fresh, tmp_path, monkeypatch, tamper):
+def test_every_part_of_meta_is_verified(lin, built, fresh, tmp_path, monkeypatch, tamper):
     """An entry whose meta.json was edited in any part is not loaded: lookup() warns, removes
-    it and the next construction rebuilds it."""
+    it and the next construction rebuilds it. (The entry is a copy of one the same
+    construction built: :func:`built`.)"""
     cache = tmp_path / "cache"
     monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
-    hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
-    (entry,) = [p for p in cache.iterdir() if not p.name.startswith(".")]
+    entry = _copy_entry(built, cache)
+    assert build.lookup(entry.name) is not None  # as built, the entry is valid
+    monkeypatch.setattr(build, "_LOADED", {})
     meta_path = entry / "meta.json"
     meta = json.loads(meta_path.read_text())
     tamper(meta)
@@ -264,39 +287,43 @@ def test_every_part_of_meta_is_verified(lin, fresh, tmp_path, monkeypatch, tampe
     assert c.backend == "compiled" and entry.exists()
 
 
-def _run(code, env):
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env,
-                          capture_output=True, text=True, timeout=300)
-
-
-def test_edited_generated_python_in_the_cache_is_rebuilt(tmp_path):
+def test_edited_generated_python_in_the_cache_is_rebuilt(fresh, tmp_path, monkeypatch):
     """The issue's case: the quad-load controller executes the generated Python stored in
     meta.json. Scaling one output there by 1.01 must not be accepted (it was, and
-    ctrl.diagnostics(t, x).u then differed from ctrl(t, x))."""
-    env = dict(os.environ, HIERLIN_CACHE_DIR=str(tmp_path / "cache"))
-    code = """
-        import warnings, numpy as np, hierlin as hl
+    ctrl.diagnostics(t, x).u then differed from ctrl(t, x)).
+
+    The entry is a copy of the paper controller's own (built in the session's cache, as the
+    rest of the suite uses it), in a cache folder of its own; each construction below starts
+    as a new process does: no extension loaded, no law remembered (``build._LOADED``,
+    ``hierarchical._QL_LAW``; the rebuilt extension lies in another folder than the copy that
+    was loaded, so it is the rebuilt binary that answers)."""
+    session = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
+    module = session.kernel_handle()[0]
+    (source,) = [Path(p) for p, (m, _) in build._LOADED.items() if m is module]
+
+    def construct(cache):
+        monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
+        monkeypatch.setattr(build, "_LOADED", {})
+        monkeypatch.setattr(hierarchical, "_QL_LAW", {})
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
             c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0))
-        x = hl.paper_initial_state()
-        p = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="python")
-        diff = max(np.max(np.abs(c.diagnostics(t, x).u - c(t, x))) for t in (0.0, 0.7, 2.1))
-        ref = max(np.max(np.abs(c.diagnostics(t, x).u - p(t, x))) for t in (0.0, 0.7, 2.1))
-        scale = max(np.max(np.abs(p(t, x))) for t in (0.0, 0.7, 2.1))
-        print(c.backend, any("corrupt" in str(m.message) for m in w), diff, ref, scale)
-    """
-    first = _run(code, env)
-    assert first.returncode == 0, first.stderr
-    assert first.stdout.split()[:2] == ["compiled", "False"]
-    (meta_path,) = (tmp_path / "cache").glob("*/meta.json")
-    meta = json.loads(meta_path.read_text())
+        return c, any("corrupt" in str(m.message) for m in w)
+
+    first, warned = construct(_copy_entry(source, tmp_path / "first").parent)
+    assert (first.backend, warned) == ("compiled", False)  # the copy is a valid entry
+    entry = _copy_entry(source, tmp_path / "cache")
+    meta = json.loads((entry / "meta.json").read_text())
     _tamper_law(meta)
-    meta_path.write_text(json.dumps(meta))
-    second = _run(code, env)
-    assert second.returncode == 0, second.stderr
-    backend, warned, diff, ref, scale = second.stdout.split()
-    assert (backend, warned) == ("compiled", "True")
+    (entry / "meta.json").write_text(json.dumps(meta))
+    c, warned = construct(entry.parent)
+    assert (c.backend, warned) == ("compiled", True)
+    assert Path(c.kernel_handle()[0].__file__).parent == entry  # rebuilt in place of the edited entry
+    x = hl.paper_initial_state()
+    p = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="python")
+    diff = max(np.max(np.abs(c.diagnostics(t, x).u - c(t, x))) for t in (0.0, 0.7, 2.1))
+    ref = max(np.max(np.abs(c.diagnostics(t, x).u - p(t, x))) for t in (0.0, 0.7, 2.1))
+    scale = max(np.max(np.abs(p(t, x))) for t in (0.0, 0.7, 2.1))
     # the law evaluated two ways (the rebuilt kernel's two calls; it and the generated Python): its rounding,
     # where the tampered output was 1 % off
     tol = law_roundoff(float(scale))

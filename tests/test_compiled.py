@@ -7,6 +7,8 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,35 +146,67 @@ def test_cache_hit_in_a_new_process_needs_no_compiler(pair, tmp_path):
                                atol=LAW_ROUNDOFF)
 
 
-def test_corrupt_cache_entry_is_rebuilt(tmp_path):
-    env = dict(os.environ, HIERLIN_CACHE_DIR=str(tmp_path / "cache"))
-    code = """
-        import warnings, hierlin as hl
+#: The cache's mechanics (a corrupt entry rebuilt, concurrent builds) are the same code for every
+#: controller (hierlin.codegen.build.build_extension, which LinearizingController calls for its
+#: kernel, the paper's controller included): they are checked on a two-state system, x'' = u,
+#: whose extension compiles in a fraction of the paper law's time.
+TINY = """
+    import hierlin as hl
+    from hierlin.engine.symbolic import ControlAffineSystem, signal
+    system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
+    lin = hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])
+"""
+TINY_X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
+
+
+def _tiny():
+    namespace = {}
+    exec(textwrap.dedent(TINY), namespace)
+    return namespace["lin"]
+
+
+def test_corrupt_cache_entry_is_rebuilt(tmp_path, monkeypatch):
+    """An extension overwritten in the cache (its checksum no longer matches) is not loaded: a
+    warning names it, and the controller rebuilds it and is compiled again, with the same
+    numbers. Each construction starts as a new process does (no extension loaded:
+    ``build._LOADED``); the corrupted entry is a copy of the first one in another folder (the
+    first stays loaded, and a loaded extension must not be overwritten under this process)."""
+    from hierlin.codegen import build
+
+    lin = _tiny()
+
+    def construct(cache):
+        monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
+        monkeypatch.setattr(build, "_LOADED", {})
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
-            c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0))
-        print(c.backend, any("corrupt" in str(x.message) for x in w), c(0.0, hl.paper_initial_state())[0])
-    """
-    first = _run(code, env)
-    assert first.returncode == 0, first.stderr
-    assert first.stdout.split()[:2] == ["compiled", "False"]
-    sos = list((tmp_path / "cache").rglob("*.so"))
+            c = hl.LinearizingController(lin, hl.Saddle(7.0))
+        return c, any("corrupt" in str(x.message) for x in w)
+
+    first, warned = construct(tmp_path / "first")
+    assert (first.backend, warned) == ("compiled", False)
+    (entry,) = [p for p in (tmp_path / "first").iterdir() if not p.name.startswith(".")]
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    shutil.copytree(entry, cache / entry.name)
+    sos = list(cache.rglob("*.so"))
     assert len(sos) == 1
     sos[0].write_bytes(b"not an ELF file")
-    second = _run(code, env)
-    assert second.returncode == 0, second.stderr
-    assert second.stdout.split()[:2] == ["compiled", "True"]
+    second, warned = construct(cache)
+    assert (second.backend, warned) == ("compiled", True)
+    assert Path(second.kernel_handle()[0].__file__) == sos[0]  # the rebuilt extension answers
     # the rebuilt kernel is the same C compiled by the same compiler with the same flags on the same
-    # machine, and print() writes the float's shortest round-trip digits: equal bit for bit
-    assert float(second.stdout.split()[2]) == float(first.stdout.split()[2])
+    # machine: equal bit for bit
+    np.testing.assert_array_equal(second(0.0, TINY_X), first(0.0, TINY_X))
 
 
 def test_concurrent_builds(tmp_path):
+    """Two processes building the same kernel into an empty cache at once: both get the
+    compiled backend and the same numbers, and the cache holds one entry."""
     env = dict(os.environ, HIERLIN_CACHE_DIR=str(tmp_path / "cache"))
-    code = """
-        import hierlin as hl
-        c = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0))
-        print(c.backend, repr(float(c(0.3, hl.paper_initial_state())[1])))
+    code = TINY + """
+    c = hl.LinearizingController(lin, hl.Saddle(7.0))
+    print(c.backend, repr(c(0.3, [0.3, -0.2]).tolist()))
     """
     procs = [subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
