@@ -67,18 +67,28 @@ OPTIONS = {
 }
 
 
+#: The compiled exports of this module, by (compiler, name, the export's .c and .h text): a test
+#: whose law exports the very text an earlier one compiled steps that library (with a state of
+#: its own: the law's state is the caller's struct, so nothing is shared but the code).
+_LIBS: dict = {}
+
+
 class CLaw:
-    """The exported law, compiled and loaded: ``reset()``, ``step(t, x) -> (rc, u)``."""
+    """The exported law, compiled and loaded: ``reset()``, ``step(t, x) -> (rc, u)``; each
+    instance has its own state struct."""
 
     def __init__(self, folder, name="hierlin", cc=None):
         cc = cc or compiler()
         (folder / "harness.c").write_text(HARNESS.format(name=name))
-        so = folder / f"lib{name}_{os.path.basename(cc)}.so"
-        out = subprocess.run([cc, *STRICT, "-O2", "-fPIC", "-shared", str(folder / f"{name}.c"),
-                              str(folder / "harness.c"), f"-I{folder}", "-o", str(so), "-lm"],
-                             capture_output=True, text=True)
-        assert out.returncode == 0 and out.stderr == "", out.stderr
-        self.lib = ctypes.CDLL(str(so))
+        key = (cc, name, (folder / f"{name}.c").read_text(), (folder / f"{name}.h").read_text())
+        if key not in _LIBS:
+            so = folder / f"lib{name}_{os.path.basename(cc)}.so"
+            out = subprocess.run([cc, *STRICT, "-O2", "-fPIC", "-shared", str(folder / f"{name}.c"),
+                                  str(folder / "harness.c"), f"-I{folder}", "-o", str(so), "-lm"],
+                                 capture_output=True, text=True)
+            assert out.returncode == 0 and out.stderr == "", out.stderr
+            _LIBS[key] = ctypes.CDLL(str(so))
+        self.lib = _LIBS[key]
         size = getattr(self.lib, f"{name}_state_size")
         size.restype = ctypes.c_size_t
         self.state = ctypes.create_string_buffer(size())
@@ -184,7 +194,9 @@ def test_c99_clean_with_gcc_and_clang(tmp_path, cc_name, key):
         if cc_name == "clang" and os.environ.get("HIERLIN_REQUIRE_CLANG") != "1":
             pytest.skip("clang is not installed (set HIERLIN_REQUIRE_CLANG=1 to make this a failure)")
         pytest.fail(f"{cc_name} is not installed")
-    law = hl.robust_controller(MODEL, SADDLE, 100.0, **OPTIONS[key])
+    # backend="python": the export is the design's, the same text on every backend (the compiled step
+    # of these designs is built and tested in tests/test_robust_compiled.py)
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, backend="python", **OPTIONS[key])
     export_robust_c99(law, tmp_path, name="robust_law")
     out = subprocess.run([cc, *STRICT, "-c", str(tmp_path / "robust_law.c"), "-o", str(tmp_path / "robust_law.o")],
                          capture_output=True, text=True)
