@@ -22,6 +22,8 @@ SymEngine symbols (the engine's input) alike.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from hierlin.quadload.params import QuadLoadParams
@@ -69,13 +71,34 @@ def rigid_body_drift(q0, q1, q2, q3, W, J, Jinv):
     return qdot, Wdot
 
 
+@functools.lru_cache(maxsize=64)
+def _float_constants(params: QuadLoadParams) -> tuple:
+    """(m_B, m_L, l, g, J, J^-1) of ``params`` as floats and read-only arrays, computed once
+    per vehicle: the plant's right-hand side asks for them at every evaluation, and inverting
+    J there cost a third of it (the same inverse each time: the same numbers)."""
+    J = params.J
+    Jinv = np.linalg.inv(J)
+    J.setflags(write=False)
+    Jinv.setflags(write=False)
+    return params.m_B, params.m_L, params.l, params.g, J, Jinv
+
+
+@functools.lru_cache(maxsize=64)
+def _scalar_constants(params: QuadLoadParams) -> tuple:
+    """:func:`_float_constants` with J and J^-1 as ``{(i, j): float}``: indexable as ``J[i, j]``
+    (:func:`control_affine_fields`' ``constants``), Python floats for one state's fields (the
+    same IEEE operations as on NumPy's float64 scalars, without their overhead)."""
+    m_B, m_L, l, g, J, Jinv = _float_constants(params)
+    entries = lambda A: {(i, j): float(A[i, j]) for i in range(3) for j in range(3)}
+    return m_B, m_L, l, g, entries(J), entries(Jinv)
+
+
 def model_constants(params: QuadLoadParams, exact: bool = False):
-    """(m_B, m_L, l, g, J, J^-1) as floats and arrays, or, with ``exact``, as SymEngine
-    rationals equal to the float parameters bit for bit (so that symbolic cancellations in the
-    engine are exact, not subject to rounding)."""
+    """(m_B, m_L, l, g, J, J^-1) as floats and (read-only) arrays, or, with ``exact``, as
+    SymEngine rationals equal to the float parameters bit for bit (so that symbolic
+    cancellations in the engine are exact, not subject to rounding)."""
     if not exact:
-        J = params.J
-        return params.m_B, params.m_L, params.l, params.g, J, np.linalg.inv(J)
+        return _float_constants(params)
     import symengine as se
     from fractions import Fraction
 
@@ -252,7 +275,7 @@ class QuadLoad:
         """:meth:`dynamics` without validation, for integrators (float64 arrays only)."""
         if x.ndim == 1:
             comps = x.tolist()
-            f0, g = control_affine_fields(comps, self.params)
+            f0, g = control_affine_fields(comps, constants=_scalar_constants(self.params))
             uu = u.tolist()
             return np.array([f0[i] + g[0][i] * uu[0] + g[1][i] * uu[1] + g[2][i] * uu[2]
                              + g[3][i] * uu[3] for i in range(STATE_DIM)], dtype=float)

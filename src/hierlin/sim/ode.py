@@ -60,7 +60,7 @@ class _Evaluator:
             return self.value
         if u is None:
             self.bad = ("refused", t)
-        elif not np.all(np.isfinite(u)):
+        elif not np.isfinite(u).all():
             self.bad = ("non-finite", t)
         self.key, self.value = key, (u, d)
         return self.value
@@ -106,7 +106,7 @@ def run_ode(plant, controller, x0, t0: float, t_end: float, *, method="DOP853", 
     def rhs(t, x):
         n_rhs[0] += 1
         u, _ = ev(t, x)
-        if u is None or not np.all(np.isfinite(u)):
+        if u is None or not np.isfinite(u).all():
             return np.full(x.shape, np.nan)  # rejected by the error control: a smaller step
         return plant.dynamics_unchecked(x, u)
 
