@@ -45,6 +45,10 @@ from hierlin.quadload.state import validate_state, yaw_of_quat
 
 __all__ = ["Jet", "FlatJets", "FlatState", "flat_map", "flat_to_state", "flat_reference", "reference_state", "state_to_flat"]
 
+#: np.sum without its wrapper (np.sum(a, axis) is np.add.reduce(a, axis) for arrays): the jets'
+#: products call it per coefficient.
+_sum = np.add.reduce
+
 #: Relative size below which a norm is treated as zero by the flatness map.
 SINGULAR_EPS = 1e-9
 
@@ -121,7 +125,7 @@ class Jet:
         K = a.shape[-1] - 1
         out = np.zeros(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
         for k in range(K + 1):
-            out[..., k] = np.sum(a[..., : k + 1] * b[..., k::-1], axis=-1)
+            out[..., k] = _sum(a[..., : k + 1] * b[..., k::-1], axis=-1)
         return Jet(out)
 
     __rmul__ = __mul__
@@ -133,7 +137,7 @@ class Jet:
         K = a.shape[-1] - 1
         out = np.zeros(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
         for k in range(K + 1):
-            acc = a[..., k] - np.sum(b[..., 1:k + 1] * out[..., k - 1::-1][..., :k], axis=-1) if k else a[..., 0]
+            acc = a[..., k] - _sum(b[..., 1:k + 1] * out[..., k - 1::-1][..., :k], axis=-1) if k else a[..., 0]
             out[..., k] = acc / b[..., 0]
         return Jet(out)
 
@@ -148,7 +152,7 @@ class Jet:
         out = np.zeros_like(a)
         out[..., 0] = _elementwise(np.sqrt, se.sqrt, a[..., 0])
         for k in range(1, K + 1):
-            acc = a[..., k] - np.sum(out[..., 1:k] * out[..., k - 1:0:-1], axis=-1)
+            acc = a[..., k] - _sum(out[..., 1:k] * out[..., k - 1:0:-1], axis=-1)
             out[..., k] = acc / (2 * out[..., 0])
         return Jet(out)
 
@@ -162,8 +166,8 @@ class Jet:
         s[..., 0] = _elementwise(np.sin, se.sin, a[..., 0])
         for k in range(1, K + 1):
             j = np.arange(1, k + 1)
-            c[..., k] = -np.sum(j * a[..., 1:k + 1] * s[..., k - 1::-1][..., :k], axis=-1) / k
-            s[..., k] = np.sum(j * a[..., 1:k + 1] * c[..., k - 1::-1][..., :k], axis=-1) / k
+            c[..., k] = -_sum(j * a[..., 1:k + 1] * s[..., k - 1::-1][..., :k], axis=-1) / k
+            s[..., k] = _sum(j * a[..., 1:k + 1] * c[..., k - 1::-1][..., :k], axis=-1) / k
         return Jet(c), Jet(s)
 
 
