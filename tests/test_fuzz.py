@@ -116,7 +116,8 @@ def test_batched_equals_looped_compiled_and_python():
             try:
                 looped.append(_CTRL_PY(t, x))
             except hl.SingularStateError:
-                first_bad = k if first_bad is None else first_bad
+                first_bad = k  # the first singular row: the rows after it are not compared
+                break
         if first_bad is not None:
             seen["singular"] += 1
             for ctrl in (_CTRL, _CTRL_PY):
