@@ -150,19 +150,14 @@ def test_cache_hit_in_a_new_process_needs_no_compiler(pair, tmp_path):
 #: controller (hierlin.codegen.build.build_extension, which LinearizingController calls for its
 #: kernel, the paper's controller included): they are checked on a two-state system, x'' = u,
 #: whose extension compiles in a fraction of the paper law's time.
-TINY = """
-    import hierlin as hl
-    from hierlin.engine.symbolic import ControlAffineSystem, signal
-    system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
-    lin = hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])
-"""
 TINY_X = np.array([[0.3, -0.2], [1.0, 2.0], [-1.0, 0.5]])
 
 
 def _tiny():
-    namespace = {}
-    exec(textwrap.dedent(TINY), namespace)
-    return namespace["lin"]
+    from hierlin.engine.symbolic import ControlAffineSystem, signal
+
+    system = ControlAffineSystem.from_fields("dbl", ["x", "xd"], ["u"], lambda xs: ([xs[1], 0], [[0, 1]]))
+    return hl.linearize(system, [hl.Layer((system.states[0] - signal("x_d"),), ("u",))])
 
 
 def test_corrupt_cache_entry_is_rebuilt(tmp_path, monkeypatch):
@@ -200,19 +195,37 @@ def test_corrupt_cache_entry_is_rebuilt(tmp_path, monkeypatch):
     np.testing.assert_array_equal(second(0.0, TINY_X), first(0.0, TINY_X))
 
 
-def test_concurrent_builds(tmp_path):
-    """Two processes building the same kernel into an empty cache at once: both get the
-    compiled backend and the same numbers, and the cache holds one entry."""
-    env = dict(os.environ, HIERLIN_CACHE_DIR=str(tmp_path / "cache"))
-    code = TINY + """
-    c = hl.LinearizingController(lin, hl.Saddle(7.0))
-    print(c.backend, repr(c(0.3, [0.3, -0.2]).tolist()))
-    """
-    procs = [subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
-    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
-    assert outs[0][0] == outs[1][0] and outs[0][0].startswith("compiled")
+def test_concurrent_builds(tmp_path, monkeypatch):
+    """Two processes building the same kernel into an empty cache at once (forked children of
+    this one, nothing loaded yet): both get the compiled backend and the same numbers, and the
+    cache holds one entry."""
+    from hierlin.codegen import build
+
+    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(build, "_LOADED", {})
+    lin = _tiny()
+    children = []
+    for _ in range(2):
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns into pytest
+            code = 1
+            try:
+                os.close(r)
+                c = hl.LinearizingController(lin, hl.Saddle(7.0))
+                os.write(w, f"{c.backend} {c(0.3, TINY_X[0]).tolist()!r}".encode())
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(w)
+        children.append((pid, r))
+    outs, codes = [], []
+    for pid, r in children:
+        with os.fdopen(r, "rb") as f:
+            outs.append(f.read().decode())
+        codes.append(os.waitpid(pid, 0)[1])
+    assert codes == [0, 0], outs
+    assert outs[0] == outs[1] and outs[0].startswith("compiled")
     entries = [p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]
     assert len(entries) == 1
 
