@@ -22,6 +22,7 @@ SymEngine symbols (the engine's input) alike.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,13 +72,34 @@ def rigid_body_drift(q0, q1, q2, q3, W, J, Jinv):
     return qdot, Wdot
 
 
+@functools.lru_cache(maxsize=64)
+def _float_constants(params: QuadLoadParams) -> tuple:
+    """(m_B, m_L, l, g, J, J^-1) of ``params`` as floats and read-only arrays, computed once
+    per vehicle: the plant's right-hand side asks for them at every evaluation, and inverting
+    J there cost a third of it (the same inverse each time: the same numbers)."""
+    J = params.J
+    Jinv = np.linalg.inv(J)
+    J.setflags(write=False)
+    Jinv.setflags(write=False)
+    return params.m_B, params.m_L, params.l, params.g, J, Jinv
+
+
+@functools.lru_cache(maxsize=64)
+def _scalar_constants(params: QuadLoadParams) -> tuple:
+    """:func:`_float_constants` with J and J^-1 as ``{(i, j): float}``: indexable as ``J[i, j]``
+    (:func:`control_affine_fields`' ``constants``), Python floats for one state's fields (the
+    same IEEE operations as on NumPy's float64 scalars, without their overhead)."""
+    m_B, m_L, l, g, J, Jinv = _float_constants(params)
+    entries = lambda A: {(i, j): float(A[i, j]) for i in range(3) for j in range(3)}
+    return m_B, m_L, l, g, entries(J), entries(Jinv)
+
+
 def model_constants(params: QuadLoadParams, exact: bool = False):
-    """(m_B, m_L, l, g, J, J^-1) as floats and arrays, or, with ``exact``, as SymEngine
-    rationals equal to the float parameters bit for bit (so that symbolic cancellations in the
-    engine are exact, not subject to rounding)."""
+    """(m_B, m_L, l, g, J, J^-1) as floats and (read-only) arrays, or, with ``exact``, as
+    SymEngine rationals equal to the float parameters bit for bit (so that symbolic
+    cancellations in the engine are exact, not subject to rounding)."""
     if not exact:
-        J = params.J
-        return params.m_B, params.m_L, params.l, params.g, J, np.linalg.inv(J)
+        return _float_constants(params)
     import symengine as se
     from fractions import Fraction
 
@@ -235,15 +257,6 @@ class QuadLoad:
         if not isinstance(params, QuadLoadParams):
             raise InvalidInputError(f"params must be a QuadLoadParams; got {type(params).__name__}")
         self.params = params
-        self._constants_of, self._constants = None, None
-
-    def _float_constants(self):
-        """:func:`model_constants` of ``self.params`` (floats), computed once per parameter set:
-        J^-1 is the same bits at every call, and inverting it per right-hand side was a third
-        of a Python-loop flight's time."""
-        if self._constants_of is not self.params:
-            self._constants, self._constants_of = model_constants(self.params), self.params
-        return self._constants
 
     def __repr__(self):
         return f"QuadLoad({self.params!r})"
@@ -292,11 +305,11 @@ class QuadLoad:
         """:meth:`dynamics` without validation, for integrators (float64 arrays only)."""
         if x.ndim == 1:
             comps = x.tolist()
-            f0, g = control_affine_fields(comps, constants=self._float_constants())
+            f0, g = control_affine_fields(comps, constants=_scalar_constants(self.params))
             uu = u.tolist()
             return np.array([f0[i] + g[0][i] * uu[0] + g[1][i] * uu[1] + g[2][i] * uu[2]
                              + g[3][i] * uu[3] for i in range(STATE_DIM)], dtype=float)
-        f0, g = control_affine_fields(list(x.T), constants=self._float_constants())
+        f0, g = control_affine_fields(list(x.T), constants=model_constants(self.params))
         uT = u.T
         out = [f0[i] + g[0][i] * uT[0] + g[1][i] * uT[1] + g[2][i] * uT[2] + g[3][i] * uT[3]
                for i in range(STATE_DIM)]
