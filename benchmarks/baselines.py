@@ -68,7 +68,7 @@ def main():
         rows += [(name, "ctrl(t, x)", call_py, call_cc), (name, "control_unchecked(t, x)", unc_py, unc_cc),
                  (name, f"ctrl(T, X), per state (N = {len(T)} compiled, {len(Tb)} Python)", batch_py, batch_cc)]
         # a closed loop paced by the controller: 7 s at 500 Hz (sample-and-hold), once each
-        loop = [timeit.timeit(lambda: hl.simulate(model, c, x0, t_end=7.0, control_rate=500.0), number=1)
+        loop = [timeit.timeit(lambda: hl.fly(model, c, x0, t_end=7.0, control_rate=500.0), number=1)
                 for c in (py, cc)]
         loops.append((name, *loop))
     hier = hl.HierarchicalController(model, ref, backend="compiled")

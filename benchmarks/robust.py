@@ -62,15 +62,15 @@ def targets(names):
     for name in names:
         law = _controller(name, SADDLE, 100.0)   # built (and its C compiled, on a cache miss) before the clock
         t0 = time.perf_counter()
-        nominal = hl.simulate(MODEL, law, hl.paper_initial_state(), 21.0, control_rate=100)
+        nominal = hl.fly(MODEL, law, hl.paper_initial_state(), 21.0, control_rate=100)
         wall = time.perf_counter() - t0
-        mis = hl.simulate(mismatched, _controller(name, SADDLE, 100.0), hl.paper_initial_state(), 21.0,
+        mis = hl.fly(mismatched, _controller(name, SADDLE, 100.0), hl.paper_initial_state(), 21.0,
                           control_rate=100, disturbance=forces)
-        hover = hl.simulate(MODEL, _controller(name, hl.Hover(), 100.0), hl.hover_state([0.0, 0.0, 0.0]), 30.0,
+        hover = hl.fly(MODEL, _controller(name, hl.Hover(), 100.0), hl.hover_state([0.0, 0.0, 0.0]), 30.0,
                             control_rate=100, disturbance=Disturbance(load=(0.05, 0.0, 0.0)))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the robust law is built for the delay; the others cannot be
-            late = hl.simulate(MODEL, _controller(name, SADDLE, 100.0, delay=0.02), hl.paper_initial_state(), 21.0,
+            late = hl.fly(MODEL, _controller(name, SADDLE, 100.0, delay=0.02), hl.paper_initial_state(), 21.0,
                                control_rate=100, delay=0.02)
         rows.append((name, _err(nominal, 14.0), _err(mis, 14.0), _err(hover, 25.0), _err(late, 14.0),
                      f"{wall:.2f} s"))

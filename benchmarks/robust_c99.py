@@ -60,7 +60,7 @@ def _flight(law):
 
     law.control_unchecked = recording
     try:
-        hl.simulate(hl.QuadLoad(hl.QuadLoadParams(m_L=0.13)), law, hl.paper_initial_state(), 7.0, control_rate=100,
+        hl.fly(hl.QuadLoad(hl.QuadLoadParams(m_L=0.13)), law, hl.paper_initial_state(), 7.0, control_rate=100,
                     delay=law.design.delay_periods / law.rate,
                     noise=MeasurementNoise(position=5e-4, attitude=2e-4, seed=3))
     finally:

@@ -48,7 +48,7 @@ class _Recorder:
 def d_hat_std(options, noise):
     model, ref = hl.QuadLoad(), hl.Saddle(7.0)
     rec = _Recorder(hl.robust_controller(model, ref, 100.0, observer_bandwidth=20.0, **options))
-    res = hl.simulate(model, rec, hl.paper_initial_state(), 3.0, control_rate=100, noise=noise)
+    res = hl.fly(model, rec, hl.paper_initial_state(), 3.0, control_rate=100, noise=noise)
     assert res.ok, res.message
     return np.std(np.array(rec.d), axis=0)
 

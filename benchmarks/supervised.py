@@ -55,7 +55,7 @@ def nominal():
     for name in ("robust", "supervised"):
         law = make_controller(name, MODEL, SADDLE, rate=100.0)
         t0 = time.perf_counter()
-        res = hl.simulate(MODEL, law, hl.paper_initial_state(), 21.0, control_rate=100)
+        res = hl.fly(MODEL, law, hl.paper_initial_state(), 21.0, control_rate=100)
         wall = time.perf_counter() - t0
         err = float(res.tracking_error(14.0).max()) if res.ok else None
         out[name] = {"status": res.status.value, "last_period_max_error_m": err, "wall_s": round(wall, 2)}
@@ -76,7 +76,7 @@ def swing(out_dir: Path, angle=1.2):
     runs, laws = {}, {}
     for name in ("supervised", "robust", "hover-lqr-ff"):
         law = make_controller(name, MODEL, SADDLE, rate=200.0)
-        res = hl.simulate(MODEL, law, x0, 14.0, control_rate=200)
+        res = hl.fly(MODEL, law, x0, 14.0, control_rate=200)
         runs[name], laws[name] = res, law
         err = float(res.tracking_error(7.0).max()) if res.ok else None
         print(f"swing {angle} rad, {name}: {res.status.value} at t = {res.t_final:.3g} s, max error after 7 s {err}")

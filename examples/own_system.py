@@ -180,7 +180,7 @@ def main(argv=None) -> dict:
 
     # 4. sample-and-hold at 200 Hz
     t1 = time.perf_counter()
-    held = hl.simulate(system, ctrls["compiled"], x0, T_END, control_rate=200)
+    held = hl.fly(system, ctrls["compiled"], x0, T_END, control_rate=200)
     wall = time.perf_counter() - t1
     numbers["sampled_200hz"] = (held.max_deviation.max(), final_error(held), wall)
     print(f"sample-and-hold 200 Hz: {held.status.name} at t = {held.t_final:g} s, max |h - L| = "
@@ -190,7 +190,7 @@ def main(argv=None) -> dict:
     x_s = x0.copy()
     x_s[6] = 0.0
     for loop, options in (("SciPy loop", {}), ("sample-and-hold", {"control_rate": 200})):
-        sing = hl.simulate(system, ctrls["compiled"], x_s, T_END, **options)
+        sing = hl.fly(system, ctrls["compiled"], x_s, T_END, **options)
         numbers[f"singular {loop}"] = (sing.status.name, sing.t_final)
         print(f"f = 0 at t = 0, {loop}: {sing.status.name} at t = {sing.t_final:g} s")
 

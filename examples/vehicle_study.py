@@ -52,7 +52,7 @@ def rotors(t_end: float = 7.0, observer_bandwidth: float | None = None) -> list[
         plant = hl.RotorQuadLoad(model, layout, limits, tau=tau)
         ctrl = hl.robust_controller(model, ref, 100.0, observer_bandwidth=observer_bandwidth)
         x0r = plant.extend_state(x0, u_ref if start == "reference" else None)
-        res = hl.simulate(plant, ctrl, x0r, t_end, control_rate=100)
+        res = hl.fly(plant, ctrl, x0r, t_end, control_rate=100)
         if limits is None:
             verdict = "-"
         else:
@@ -87,7 +87,7 @@ def wind_flights(severity: str, flights: int, t_end: float, first_seed: int = 0)
             ctrl = build()
             aero = hl.Aerodynamics(wind=hl.Wind(turbulence=hl.Dryden(severity=severity, seed=seed,
                                                                      duration=t_end + 1.0)))
-            res = hl.simulate(model, ctrl, x0, t_end, control_rate=100, aero=aero)
+            res = hl.fly(model, ctrl, x0, t_end, control_rate=100, aero=aero)
             mx, rms = _errors(res)
             rows.append({"severity": severity, "controller": name, "seed": seed, "status": res.status.name,
                          "message": res.message, "max_error_m": mx, "rms_error_m": rms,
@@ -129,7 +129,7 @@ def rotor_figure(t_end: float = 7.0):
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for ax, ratio in zip(axes, (1.5, 2.0)):
         plant = hl.RotorQuadLoad(model, limits=hl.RotorLimits.from_hover(ratio=ratio), tau=0.02)
-        res = hl.simulate(plant, hl.robust_controller(model, ref, 100.0), plant.extend_state(x0, u_ref), t_end,
+        res = hl.fly(plant, hl.robust_controller(model, ref, 100.0), plant.extend_state(x0, u_ref), t_end,
                           control_rate=100)
         for i in range(4):
             ax.plot(res.t, res.x[:, 19 + i], label=f"rotor {i + 1}")

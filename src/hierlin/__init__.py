@@ -23,7 +23,9 @@ from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
 from hierlin.control.robust import RobustController, RobustDesign, integral_gains, robust_controller
 from hierlin.control.supervised import SupervisedController, supervised_controller
-from hierlin.sim.api import SimulationResult, Status, simulate
+from hierlin.sim.api import SimulationResult, Status, fly, simulate
+from hierlin.sim.conditions import (ActuatorLimits, Checks, Disturbance, MeasurementNoise, MujocoOptions,
+                                    SampleAndHold, Solver)
 from hierlin.sim.batch import BatchResult, simulate_batch
 from hierlin.quadload.slack import SlackCableQuadLoad
 from hierlin.sim.slack import SlackFallback, SlackResult, simulate_slack
@@ -50,7 +52,8 @@ __all__ = [
     "SampledDataController", "GeometricController", "HoverLQR",
     "RobustController", "RobustDesign", "integral_gains", "robust_controller",
     "SupervisedController", "supervised_controller",
-    "SimulationResult", "Status", "simulate", "BatchResult", "simulate_batch",
+    "SimulationResult", "Status", "simulate", "fly", "BatchResult", "simulate_batch",
+    "SampleAndHold", "Solver", "MujocoOptions", "Checks", "ActuatorLimits", "MeasurementNoise", "Disturbance",
     "SlackCableQuadLoad", "SlackFallback", "SlackResult", "simulate_slack",
     "Circle", "FigureEight", "Step", "Waypoints", "load_waypoints", "Certificate", "certify", "TuneResult", "tune",
     "plots", "__version__",

@@ -56,7 +56,7 @@ def flight(name, law=None):
     _, _, delay, limits = CONFIGS[name]
     law = build(name) if law is None else law
     law.reset()
-    return hl.simulate(hl.QuadLoad(), law, hl.paper_initial_state(), T_END, control_rate=RATE, delay=delay,
+    return hl.fly(hl.QuadLoad(), law, hl.paper_initial_state(), T_END, control_rate=RATE, delay=delay,
                        limits=limits, noise=NOISE)
 
 

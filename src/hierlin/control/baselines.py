@@ -342,7 +342,7 @@ class SampledDataController:
     ----------
     controller : HierarchicalController
     rate : float
-        Control rate in Hz (use the same in ``simulate(..., control_rate=rate)``).
+        Control rate in Hz (use the same in ``fly(..., control_rate=rate)`` (``simulate(..., sampling=SampleAndHold(rate))``)).
     substeps : int
         RK4 steps of the prediction over one period (even; default 4).
     """

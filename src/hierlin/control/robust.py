@@ -923,7 +923,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         The model the law linearizes and predicts with.
     reference : Reference
     rate : float
-        Control rate in Hz; run it with ``simulate(..., control_rate=rate)``.
+        Control rate in Hz; run it with ``fly(..., control_rate=rate)`` (``simulate(..., sampling=SampleAndHold(rate))``).
     gains : sequence of 4, "paper" or None
         Base chain gains as for :class:`HierarchicalController`; "paper": the paper's (LQR,
         Q = I); None (default): the paper's poles times :data:`DEFAULT_POLE_SCALE`. With
@@ -969,7 +969,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         0.452 and 1.47 under 2 mm of position noise, from 171 and 194 to 4.68 and 8.26 under 1e-3
         of quaternion noise (``benchmarks/robust_noise.py``).
     delay : float
-        The loop's measurement delay in s (``simulate(..., delay=)``; rounded to whole periods
+        The loop's measurement delay in s (``fly(..., delay=)``; rounded to whole periods
         as the loop rounds it; default 0): the law predicts each measurement on to the instant it
         acts at with the inputs it held since (a Smith-predictor-like compensation with the
         model), and the estimate compares each measurement with the prediction of its own
@@ -1014,7 +1014,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         measurement_filter = positive_number("measurement_filter", measurement_filter)
     if isinstance(delay, bool) or not isinstance(delay, (int, float, np.integer, np.floating)) \
             or not (math.isfinite(delay) and 0 <= delay <= 10.0):
-        raise InvalidInputError(f"delay must be the loop's measurement delay in s, in [0, 10] (simulate(..., delay=)); "
+        raise InvalidInputError(f"delay must be the loop's measurement delay in s, in [0, 10] (fly(..., delay=)); "
                                 f"got delay = {delay!r}")
     delay_periods = int(math.floor(float(delay) * rate + 0.5))
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 2 or substeps % 2:
@@ -1027,7 +1027,7 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
     if isinstance(max_substep, bool) or not isinstance(max_substep, (int, float)) \
             or not (math.isfinite(max_substep) and 0 < max_substep <= 1.0 / rate):
         raise InvalidInputError(f"max_substep must be a positive number of s, at most the period 1 / rate = "
-                                f"{1.0 / rate:g} s, and the loop's own (simulate(..., max_substep=)); "
+                                f"{1.0 / rate:g} s, and the loop's own (fly(..., max_substep=)); "
                                 f"got {max_substep!r}")
     if isinstance(integral_window, bool):
         raise InvalidInputError(f"integral_window must be a positive number or 4 (m, m, m, rad); got {integral_window!r}")

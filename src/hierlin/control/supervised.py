@@ -497,7 +497,7 @@ def supervised_controller(primary, recovery, *, limits=None, max_tilt: float | N
     limits : ActuatorLimits, optional
         The vehicle's thrust and moments, which the primary's predicted transient must stay
         within (default none: only regularity and the margins). With the loop's limits
-        (``simulate(..., limits=)``) the primary takes over only where it will not saturate.
+        (``fly(..., limits=)``) the primary takes over only where it will not saturate.
     max_tilt : float, optional
         The largest tilt of the predicted transient, degrees in (0, 180] (default none).
     margin : float

@@ -19,7 +19,7 @@ from hierlin.control.protocols import Controller, Plant, declared_c_form, declar
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import compiled_unavailable, run_compiled
-from hierlin.sim.conditions import (MAX_SAMPLES, MAX_SUBSTEPS, MujocoOptions, SampleAndHold, Solver,  # noqa: F401
+from hierlin.sim.conditions import (MAX_SAMPLES, MAX_SUBSTEPS, Checks, MujocoOptions, SampleAndHold, Solver,  # noqa: F401
                                     check_held_work, positive_number)
 from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
 from hierlin.sim.mujoco import run_mujoco
@@ -31,7 +31,7 @@ from hierlin.sim.slack import simulate_slack
 from hierlin.status import Status
 from hierlin.vehicles.system import SystemPlant
 
-__all__ = ["Status", "SimulationResult", "simulate", "linear_response"]
+__all__ = ["Status", "SimulationResult", "simulate", "fly", "linear_response"]
 
 
 
@@ -46,15 +46,10 @@ def _as_plant(model):
     return model
 
 
-def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | None = None,
-             solver: Solver | None = None, sampling: SampleAndHold | None = None,
-             mujoco: MujocoOptions | None = None, integrator: str = "auto", plant: str = "ode",
-             norm_tol: float = 1e-6, singular_margin: float = 1e-6,
-             throw: bool = False, progress: bool = False,
-             method: str | None = None, rtol: float | None = None, atol: float | None = None,
-             max_step: float | None = None, control_rate: float | None = None, delay: float | None = None,
-             limits=None, noise=None, disturbance=None, max_substep: float | None = None,
-             aero=None, timestep: float | None = None) -> SimulationResult:
+def simulate(model, controller, x0, t_end: float, *, sampling: SampleAndHold | None = None,
+             solver: Solver | None = None, mujoco: MujocoOptions | None = None, t_eval=None,
+             integrator: str = "auto", checks: Checks | None = None, throw: bool = False,
+             progress: bool = False) -> SimulationResult:
     """Simulate the closed loop of ``model`` with ``controller`` from ``x0`` on [0, t_end].
 
     Parameters
@@ -73,20 +68,20 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         Initial state (validated by the plant).
     t_end : float
         Final time in s; no loop goes past it.
-    t_eval : array_like, optional
-        Sample times of the SciPy loop (default: 0, dt, 2 dt, ..., t_end).
-    dt : float, optional
-        Sample spacing of the ODE loops when t_eval is not given (default 0.01 s); a
-        sample-and-hold run samples at its control instants and refuses dt.
-    solver : Solver, optional
-        Method and tolerances of the ODE loops (default ``Solver()``: DOP853, rtol 1e-10,
-        atol 1e-12). Shorthand: ``method``, ``rtol``, ``atol``, ``max_step``.
     sampling : SampleAndHold, optional
-        Sample-and-hold control at a rate with delay, limits, noise and forces
-        (:mod:`hierlin.sim.sampled`). Shorthand: ``control_rate``, ``delay``, ``limits``,
-        ``noise``, ``disturbance``, ``max_substep``.
+        Sample-and-hold control at a rate with delay, limits, noise, forces, drag and wind
+        (:mod:`hierlin.sim.sampled`), every condition stated. Without it a law that declares
+        its sampling (``controller.sampling``, stateful) is held at its rate with its delay and
+        limits; any other law flies in continuous time.
+    solver : Solver, optional
+        Method, tolerances and sample spacing of the ODE loops (default ``Solver()``: DOP853,
+        rtol 1e-10, atol 1e-12, samples every 0.01 s); a sample-and-hold run samples at its
+        control instants and refuses it.
     mujoco : MujocoOptions, optional
-        With ``plant="mujoco"`` (shorthand: ``timestep``).
+        Fly the quad-load in MuJoCo (optional extra) under sample-and-hold, with MuJoCo's
+        step (a RotorQuadLoad with its rotors as MuJoCo actuators, :mod:`hierlin.sim.mujoco`).
+    t_eval : array_like, optional
+        Sample times of the ODE loops (default: 0, dt, 2 dt, ..., t_end).
     integrator : {"auto", "python", "compiled"}
         Sample-and-hold (``sampling``): "auto" flies it in C (:mod:`hierlin.sim.flight`: the
         same statuses and samples as the Python RK4 loop, to rounding) wherever
@@ -104,29 +99,17 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
         the reason when it cannot fly the case; the same samples (``t_eval``/``dt``, from the
         dense output of its steps) and statuses, an event handed to the SciPy loop from the
         step before it, which locates it as precisely as a SciPy run does.
-    plant : {"ode", "mujoco"}
-        "mujoco" flies the quad-load in MuJoCo (optional extra) under sample-and-hold (a
-        RotorQuadLoad with its rotors as MuJoCo actuators, :mod:`hierlin.sim.mujoco`).
-    norm_tol : float
-        The run ends with ``Status.NORM_DRIFT`` when a constraint the plant declares (unit
-        norms, orthogonality) is violated by more than this.
-    singular_margin : float
-        The run also ends, with the status of that monitor, when a monitor (beta1, det beta2,
-        R(3,3), N1, the tension) falls below ``singular_margin`` times its initial magnitude
-        without changing sign: some conditions are approached asymptotically. 0 disables it.
+    checks : Checks, optional
+        When the run ends early (default ``Checks()``: ``norm_tol`` 1e-6 on the plant's
+        constraints, ``singular_margin`` 1e-6 on the monitors).
     throw : bool
         Raise :class:`~hierlin.errors.SimulationError` (carrying the partial result) when the
         run does not complete, instead of returning it with its status.
     progress : bool
         Show a progress bar (tqdm, when installed and on a terminal).
-    method, rtol, atol, max_step : optional
-        Shorthand for ``solver=Solver(method, rtol, atol, max_step)``.
-    control_rate, delay, limits, noise, disturbance, max_substep, aero : optional
-        Shorthand for ``sampling=SampleAndHold(control_rate, delay, limits, noise,
-        disturbance, max_substep, aero)``; ``aero`` is drag and wind
-        (:class:`hierlin.vehicles.wind.Aerodynamics`, state-dependent forces on both bodies).
-    timestep : float, optional
-        Shorthand for ``mujoco=MujocoOptions(timestep)``.
+
+    See also :func:`fly`: the same run from shorthand keywords (``control_rate=100``,
+    ``rtol=``, ``timestep=`` ...).
 
     Returns
     -------
@@ -137,13 +120,76 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
     Notes
     -----
     A :class:`~hierlin.quadload.slack.SlackCableQuadLoad` (a cable that may go slack) is flown by
-    :func:`hierlin.sim.slack.simulate_slack`, under sample-and-hold only: ``sampling`` or its
-    shorthand (``control_rate``, ``delay``, ``limits``, ``noise``, ``disturbance``, ``aero``,
-    ``max_substep``) and ``norm_tol``, ``throw``, ``progress`` apply, with the same meaning; the
-    ODE and MuJoCo options are refused, naming that function. The run ends with
+    :func:`hierlin.sim.slack.simulate_slack`, under sample-and-hold only: ``sampling``,
+    ``checks.norm_tol``, ``throw`` and ``progress`` apply, with the same meaning; the ODE and
+    MuJoCo options are refused, naming that function. The run ends with
     ``Status.DIVERGED`` where the load leaves the reference by more than 20 m
     (``simulate_slack``'s ``max_error``).
     """
+    for name, v, cls in (("solver", solver, Solver), ("checks", checks, Checks)):
+        if v is not None and not isinstance(v, cls):
+            raise InvalidInputError(f"{name} must be of type {cls.__name__} or None; got {v!r}")
+    checks = Checks() if checks is None else checks
+    return _simulate(model, controller, x0, t_end, t_eval=t_eval, dt=None if solver is None else solver.dt,
+                     solver=solver, sampling=sampling, mujoco=mujoco, integrator=integrator,
+                     plant="ode" if mujoco is None else "mujoco", norm_tol=checks.norm_tol,
+                     singular_margin=checks.singular_margin, throw=throw, progress=progress)
+
+
+def fly(model, controller, x0, t_end: float, *, control_rate: float | None = None, delay: float | None = None,
+        limits=None, noise=None, disturbance=None, aero=None, max_substep: float | None = None,
+        method: str | None = None, rtol: float | None = None, atol: float | None = None,
+        max_step: float | None = None, dt: float | None = None, t_eval=None, plant: str = "ode",
+        timestep: float | None = None, integrator: str = "auto", norm_tol: float = 1e-6,
+        singular_margin: float = 1e-6, throw: bool = False, progress: bool = False) -> SimulationResult:
+    """:func:`simulate` from shorthand keywords: the convenience of one call for a quick run,
+    each keyword a field of one of simulate's option objects (the same run, the same checks).
+
+    Parameters
+    ----------
+    model, controller, x0, t_end, t_eval, integrator, throw, progress
+        As for :func:`simulate`.
+    control_rate, delay, limits, noise, disturbance, aero, max_substep : optional
+        ``sampling=SampleAndHold(control_rate, delay, limits, noise, disturbance, max_substep,
+        aero)``; the fields not given are the law's declared ones (its rate, delay and
+        limits: ``controller.sampling``), where it declares them.
+    method, rtol, atol, max_step, dt : optional
+        ``solver=Solver(method, rtol, atol, max_step, dt)``.
+    plant : {"ode", "mujoco"}
+        "mujoco": ``mujoco=MujocoOptions(timestep)`` (``timestep`` alone needs it).
+    norm_tol, singular_margin : float
+        ``checks=Checks(norm_tol, singular_margin)``.
+
+    Returns
+    -------
+    SimulationResult
+
+    Examples
+    --------
+    >>> import hierlin as hl
+    >>> model = hl.QuadLoad()
+    >>> law = hl.HierarchicalController(model, hl.Hover(position=(0, 0, 0)))
+    >>> res = hl.fly(model, law, hl.paper_initial_state(), 0.1, control_rate=100)
+    >>> res.settings["control_rate_hz"]
+    100.0
+    """
+    return _simulate(model, controller, x0, t_end, t_eval=t_eval, dt=dt, integrator=integrator, plant=plant,
+                     norm_tol=norm_tol, singular_margin=singular_margin, throw=throw, progress=progress,
+                     method=method, rtol=rtol, atol=atol, max_step=max_step, control_rate=control_rate,
+                     delay=delay, limits=limits, noise=noise, disturbance=disturbance, max_substep=max_substep,
+                     aero=aero, timestep=timestep)
+
+
+def _simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | None = None,
+             solver: Solver | None = None, sampling: SampleAndHold | None = None,
+             mujoco: MujocoOptions | None = None, integrator: str = "auto", plant: str = "ode",
+             norm_tol: float = 1e-6, singular_margin: float = 1e-6,
+             throw: bool = False, progress: bool = False,
+             method: str | None = None, rtol: float | None = None, atol: float | None = None,
+             max_step: float | None = None, control_rate: float | None = None, delay: float | None = None,
+             limits=None, noise=None, disturbance=None, max_substep: float | None = None,
+             aero=None, timestep: float | None = None) -> SimulationResult:
+    """:func:`simulate` and :func:`fly` with every keyword (the one implementation both call)."""
     if getattr(model, "hybrid", False) is True:  # the Plant contract: it switches modes (a cable that goes slack)
         return _simulate_slack(model, controller, x0, t_end, locals())
     model = _as_plant(model)
@@ -194,7 +240,8 @@ def simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | No
             raise InvalidInputError(
                 f"integrator='compiled' without control_rate flies the 19-state quad-load only; "
                 f"{type(model).__name__} has {model.state_dim} states (its controller reads controller_state(x)): "
-                "pass control_rate= (the compiled sample-and-hold flight flies it) or integrator='python'")
+                "pass sampling=SampleAndHold(rate) (hl.fly: control_rate=; the compiled sample-and-hold flight flies it) "
+                "or integrator='python'")
         if plant == "mujoco" and getattr(declared_c_form(model), "rotors", None) is None:
             raise InvalidInputError(f"plant='mujoco' flies the quad-load and the RotorQuadLoad; {type(model).__name__} "
                                     f"has {model.state_dim} states: use plant='ode'")
@@ -295,7 +342,8 @@ def _check_law_for_loop(controller, declared, sampling):
         fix = declared.rebuild or "the law for rate="
         raise InvalidInputError(
             f"the {name} predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
-            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} or build the law "
+            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} (hl.fly) or "
+            f"sampling=SampleAndHold({law_rate:g}) (hl.simulate), or build the law "
             f"for the loop's rate ({fix}{sampling.control_rate:g}))")
     if sampling is not None and sampling.delay > 0:
         periods = sampling.delay * sampling.control_rate
@@ -344,7 +392,8 @@ def _simulate_slack(model, controller, x0, t_end, given):
                       required="control_rate", declared=declared, always=True)
     if sampling is None:
         raise InvalidInputError("a SlackCableQuadLoad is flown under sample-and-hold by "
-                                "hierlin.sim.slack.simulate_slack: pass control_rate in Hz; got control_rate=None")
+                                "hierlin.sim.slack.simulate_slack: pass control_rate in Hz (or sampling=SampleAndHold(...)); "
+                                "got control_rate=None")
     _check_law_for_loop(controller, declared, sampling)
     return simulate_slack(model, controller, x0, t_end, control_rate=sampling.control_rate, delay=sampling.delay,
                           limits=sampling.limits, noise=sampling.noise, disturbance=sampling.disturbance,

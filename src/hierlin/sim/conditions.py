@@ -22,7 +22,7 @@ from hierlin.quadload.state import CABLE, F_DRONE, F_LOAD, OMEGA, OMEGA_B, QUAT,
 from hierlin.vehicles.wind import Aerodynamics
 
 __all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
-           "MujocoOptions", "MAX_SAMPLES", "MAX_SUBSTEPS", "check_held_work"]
+           "MujocoOptions", "Checks", "MAX_SAMPLES", "MAX_SUBSTEPS", "check_held_work"]
 
 
 def _seed(name, v):
@@ -167,12 +167,15 @@ class Solver:
         Tolerances (defaults 1e-10, 1e-12).
     max_step : float
         Largest step in s (default inf).
+    dt : float or None
+        Spacing of the samples a run returns where ``t_eval`` is not given (None: 0.01 s).
     """
 
     method: str = "DOP853"
     rtol: float = 1e-10
     atol: float = 1e-12
     max_step: float = np.inf
+    dt: float | None = None
 
     def __post_init__(self):
         methods = ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA")
@@ -181,6 +184,8 @@ class Solver:
         object.__setattr__(self, "rtol", positive_number("rtol", self.rtol))
         object.__setattr__(self, "atol", positive_number("atol", self.atol))
         object.__setattr__(self, "max_step", positive_number("max_step", self.max_step, allow_inf=True))
+        if self.dt is not None:
+            object.__setattr__(self, "dt", positive_number("dt", self.dt))
 
 
 @dataclass(frozen=True)
@@ -273,6 +278,33 @@ def check_held_work(sampling: SampleAndHold, t_end: float, what: str = "sample-a
     turbulence = getattr(getattr(sampling.aero, "wind", None), "turbulence", None)
     if turbulence is not None:
         turbulence.velocity(np.array([t_end]))  # refused past its duration, by name
+
+
+@dataclass(frozen=True)
+class Checks:
+    """When every loop ends a run early (the shared :class:`~hierlin.sim.events.Watch`).
+
+    Parameters
+    ----------
+    norm_tol : float
+        The run ends with ``Status.NORM_DRIFT`` when a constraint the plant declares (unit
+        norms, orthogonality) is violated by more than this (default 1e-6).
+    singular_margin : float
+        The run also ends, with the status of that monitor, when a monitor (beta1, det beta2,
+        R(3,3), N1, the tension) falls below ``singular_margin`` times its initial magnitude
+        without changing sign: some conditions are approached asymptotically (default 1e-6;
+        0 disables it).
+    """
+
+    norm_tol: float = 1e-6
+    singular_margin: float = 1e-6
+
+    def __post_init__(self):
+        object.__setattr__(self, "norm_tol", positive_number("norm_tol", self.norm_tol))
+        m = self.singular_margin
+        if isinstance(m, bool) or not isinstance(m, (int, float, np.floating)) or not 0 <= m < 1:
+            raise InvalidInputError(f"singular_margin must be in [0, 1); got singular_margin = {m!r}")
+        object.__setattr__(self, "singular_margin", float(m))
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import paper_initial_state
 from hierlin.references.base import Saddle
 from hierlin.references.trajectories import Step
-from hierlin.sim.api import simulate
+from hierlin.sim.api import fly, simulate
 from hierlin.studies.factories import CONTROLLER_KINDS, make_controller
 
 __all__ = ["compare", "robustness_row", "SCENARIOS", "FILES"]
@@ -136,7 +136,7 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
     for scen in scenarios:
         for kind in CONTROLLER_KINDS:
             ctrl = make_controller(kind, model, scen.reference, rate=rate)
-            res = simulate(model, ctrl, scen.x0, t_end=scen.t_end, control_rate=rate)
+            res = fly(model, ctrl, scen.x0, t_end=scen.t_end, control_rate=rate)
             rows.append({"scenario": scen.name, "controller": LABELS.get(kind, kind),
                          **_metrics(res, scen, model)})
             runs.setdefault(scen.name, {})[LABELS.get(kind, kind)] = res
@@ -152,7 +152,7 @@ def compare(out: Path, *, rate: float = 500.0, quick: bool = False, force: bool 
         # ..., rate=r_hz), without building the hierarchical law once per rate)
         ideal = None
         for label, ctrl in (("held", base), ("sampled_data", SampledDataController(base, r_hz))):
-            res = simulate(model, ctrl, x0, t_end=t_end, control_rate=r_hz)
+            res = fly(model, ctrl, x0, t_end=t_end, control_rate=r_hz)
             if ideal is None or not np.array_equal(ideal.t, res.t):  # both runs' instants, as a rule: once
                 ideal = analytic_solution(base, x0, res.t)
             sel = res.t >= settle
@@ -297,7 +297,7 @@ def _robust_run(args):
         x0[10:13] += np.array([0.0, value, 0.0])
     try:
         ctrl = make_controller(ctrl_kind, model, ref, rate=rate, **options)
-        res = simulate(QuadLoad(plant_params), ctrl, x0, t_end=t_end, control_rate=rate)
+        res = fly(QuadLoad(plant_params), ctrl, x0, t_end=t_end, control_rate=rate)
     except HierlinError as exc:
         return ctrl_kind, what, value, False, str(exc)[:80]
     ok = res.ok and res.tracking_error(settle).max() < ROBUST_TOL

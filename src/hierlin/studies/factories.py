@@ -81,7 +81,7 @@ class ControllerKind:
         The class :func:`make_controller` returns.
     needs_rate : bool
         The law is built for a control rate: :func:`make_controller` needs ``rate`` (Hz), and a
-        run should hold its input at that rate (``simulate(..., control_rate=rate)``). The
+        run should hold its input at that rate (``fly(..., control_rate=rate)`` (``simulate(..., sampling=SampleAndHold(rate))``)). The
         other kinds run in continuous time or at any rate.
     options : tuple of str
         Keyword options :func:`make_controller` passes on to the class.

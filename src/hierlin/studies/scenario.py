@@ -72,7 +72,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.references.trajectories import load_waypoints
-from hierlin.sim.api import MAX_SAMPLES, simulate
+from hierlin.sim.api import MAX_SAMPLES, fly
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
 from hierlin.sim.result import parquet_available, result_columns, result_metrics, write_result_tables
 from hierlin.studies.factories import (CONTROLLER_KINDS, DEFAULT_START, REFERENCE_KINDS, SUPERVISED_PRIMARIES,
@@ -665,7 +665,7 @@ def scenario_run(path, out, *, csv: bool | None = None, force: bool = False) -> 
     out = check_output_dir(out, names=_output_names(write_csv), force=force)
     model, ctrl, x0, kw = sc.build()
     try:
-        res = simulate(model, ctrl, x0, **kw)
+        res = fly(model, ctrl, x0, **kw)
     except InvalidInputError as exc:
         raise ScenarioError(f"{sc.path}: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Aerodynamics and wind: drag on the drone and on the load through their airspeeds, and a wind
 field (constant, a (1 - cos) gust, Dryden turbulence), as forces the sample-and-hold loop adds
-through the plant's ``force_terms`` (``simulate(..., control_rate=..., aero=Aerodynamics(...))``).
+through the plant's ``force_terms`` (``fly(..., control_rate=..., aero=Aerodynamics(...))``).
 
 Drag (world frame; v_rel = v - w the body's velocity relative to the air, w the wind)::
 
