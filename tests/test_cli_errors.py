@@ -40,7 +40,7 @@ def no_work(monkeypatch):
         monkeypatch.setattr(cli, name, reached)
     import hierlin.studies.scenario as scenario
 
-    monkeypatch.setattr(scenario, "simulate", reached)
+    monkeypatch.setattr(scenario, "fly", reached)
 
 
 @pytest.fixture

@@ -54,7 +54,7 @@ def test_held_law_error_grows_with_the_period(model, ctrl7):
     x0 = hl.paper_initial_state()
     devs = []
     for rate in (100, 500):
-        res = hl.simulate(model, ctrl7, x0, t_end=21.0, control_rate=rate)
+        res = hl.fly(model, ctrl7, x0, t_end=21.0, control_rate=rate)
         ideal = analytic_solution(ctrl7, x0, res.t)
         sel = res.t >= 14
         devs.append(np.linalg.norm(res.x[sel, 7:10] - ideal.x[sel, 7:10], axis=1).max())
@@ -70,7 +70,7 @@ def test_sampled_data_variant_at_100_hz(model, ctrl7):
     x0 = hl.paper_initial_state()
     devs = {}
     for rate in (50, 100):
-        res = hl.simulate(model, SampledDataController(ctrl7, rate), x0, t_end=21.0, control_rate=rate)
+        res = hl.fly(model, SampledDataController(ctrl7, rate), x0, t_end=21.0, control_rate=rate)
         assert res.status is hl.Status.COMPLETED
         ideal = analytic_solution(ctrl7, x0, res.t)
         sel = res.t >= 14
@@ -89,7 +89,7 @@ def test_hover_lqr_linearization_and_stability(model):
     mg = model.params.m_total * model.params.g
     np.testing.assert_allclose(lq.control_unchecked(0.0, hl.hover_state([0, 0, 1.0])), [mg, 0, 0, 0],
                                atol=FEW_OPS * mg)
-    res = hl.simulate(model, lq, hl.paper_initial_state(), t_end=15.0, control_rate=500)
+    res = hl.fly(model, lq, hl.paper_initial_state(), t_end=15.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(10.0).max() < 1e-3
 
 
@@ -99,9 +99,9 @@ def test_hover_lqr_tracks_the_saddle_with_feedforward(model):
     measured), bounded below 3 m."""
     ref = hl.Saddle(7.0)
     x0 = on_reference(ref, (0.2, -0.1, 0.1))
-    res = hl.simulate(model, HoverLQR(model, ref, feedforward=True), x0, t_end=21.0, control_rate=500)
+    res = hl.fly(model, HoverLQR(model, ref, feedforward=True), x0, t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 1e-2
-    res = hl.simulate(model, HoverLQR(model, ref), x0, t_end=21.0, control_rate=500)
+    res = hl.fly(model, HoverLQR(model, ref), x0, t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 3.0
 
 
@@ -111,7 +111,7 @@ def test_limits_noise_and_delay(model, ctrl7):
     x0 = hl.paper_initial_state()
     # limits that bind: unlimited, the first 3 s ask for up to 4.70 N and |M1| 0.0048 N m
     lim = ActuatorLimits(f_max=4.0, M_max=0.002)
-    res = hl.simulate(model, ctrl7, x0, t_end=3.0, control_rate=500, limits=lim)
+    res = hl.fly(model, ctrl7, x0, t_end=3.0, control_rate=500, limits=lim)
     assert res.u[:, 0].max() <= 4.0 and np.abs(res.u[:, 1:]).max() <= 0.002
     assert np.any(res.u[:, 0] == 4.0) and np.any(np.abs(res.u[:, 1]) == 0.002)  # both bind
     # the applied input is the law at the sampled state, clipped: the same numbers recomputed
@@ -121,14 +121,14 @@ def test_limits_noise_and_delay(model, ctrl7):
     np.testing.assert_allclose(res.u[k], np.array([lim.apply(u) for u in law]), rtol=0, atol=law_roundoff(law))
     assert np.abs(law - res.u[k]).max() > 1e-3  # and the clipping changed it
     noisy = dict(control_rate=200, noise=MeasurementNoise(position=0.01, attitude=1e-3, seed=3))
-    a = hl.simulate(model, ctrl7, x0, t_end=2.0, **noisy)
-    b = hl.simulate(model, ctrl7, x0, t_end=2.0, **noisy)
+    a = hl.fly(model, ctrl7, x0, t_end=2.0, **noisy)
+    b = hl.fly(model, ctrl7, x0, t_end=2.0, **noisy)
     np.testing.assert_array_equal(a.x, b.x)  # seeded
-    c = hl.simulate(model, ctrl7, x0, t_end=2.0, control_rate=200,
+    c = hl.fly(model, ctrl7, x0, t_end=2.0, control_rate=200,
                     noise=MeasurementNoise(position=0.01, attitude=1e-3, seed=4))
     assert np.abs(c.x - a.x).max() > 0
     # delay: the input applied at t_k is the law at the state of t_k - delay (2 periods at 200 Hz)
-    e = hl.simulate(model, ctrl7, x0, t_end=2.0, control_rate=200, delay=0.01)
+    e = hl.fly(model, ctrl7, x0, t_end=2.0, control_rate=200, delay=0.01)
     assert e.settings["delay"] == 0.01 and e.status is hl.Status.COMPLETED
     k = np.arange(len(e.t) - 1)
     delayed = np.array([ctrl7.control_unchecked(e.t[i], e.x[max(0, i - 2)]) for i in k])
@@ -168,7 +168,7 @@ def test_constant_force_offset_equals_the_linear_closed_loop(model):
     force = 0.01
     # sample-and-hold at 100 Hz with one RK4 step per period: at rest the held input is the
     # continuous one, so the equilibrium is the continuous law's
-    d = hl.simulate(model, hover, hl.paper_initial_state(), t_end=40.0, control_rate=100,
+    d = hl.fly(model, hover, hl.paper_initial_state(), t_end=40.0, control_rate=100,
                     max_substep=0.01, disturbance=Disturbance(load=(force, 0.0, 0.0)))
     assert d.status is hl.Status.COMPLETED
     assert abs(d.h[-1, 1] - d.h[-100, 1]) < 1e-5  # settled: moved < 10 um in the last second
@@ -283,7 +283,7 @@ def test_geometric_controller(model):
         # the same input by two formulas of the law's size (LAW_OPERATIONS each): roundoff(8000,
         # condition=LAW_CONDITION) = 2e-11, within LAW_ROUNDOFF (law_roundoff)
         np.testing.assert_allclose(g(ti, xi), ui, atol=law_roundoff(ui))
-    res = hl.simulate(model, g, hl.paper_initial_state(), t_end=21.0, control_rate=500)
+    res = hl.fly(model, g, hl.paper_initial_state(), t_end=21.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.tracking_error(14.0).max() < 5e-3
 
 

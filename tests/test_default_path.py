@@ -190,8 +190,8 @@ def test_the_default_falls_back_to_the_scipy_loop_where_the_compiled_one_cannot_
         (MODEL, hl.HierarchicalController(MODEL, ref, backend="compiled"), {"method": "RK45"}),
     ]
     for plant, ctrl, kw in cases:
-        a = hl.simulate(plant, ctrl, x0, 0.5, **kw)
-        b = hl.simulate(plant, ctrl, x0, 0.5, integrator="python", **kw)
+        a = hl.fly(plant, ctrl, x0, 0.5, **kw)
+        b = hl.fly(plant, ctrl, x0, 0.5, integrator="python", **kw)
         assert a.settings["integrator"] == "python", (ctrl, kw)
         np.testing.assert_array_equal(a.x, b.x)
         assert a.status is b.status
@@ -224,7 +224,7 @@ def test_sample_and_hold_defaults_to_the_compiled_flight():
     assert np.max(np.abs(b.x - a.x)) <= bound_x
     np.testing.assert_allclose(b.u, a.u, rtol=0, atol=_law_bound(bound_x, a.u))
     geo = hl.GeometricController(MODEL, ref)
-    c = hl.simulate(MODEL, geo, x0, 0.2, control_rate=100.0)
+    c = hl.fly(MODEL, geo, x0, 0.2, control_rate=100.0)
     assert c.settings["integrator"] == "sample-and-hold RK4"
     with pytest.raises(hl.InvalidInputError, match="integrator='compiled'.*GeometricController"):
-        hl.simulate(MODEL, geo, x0, 0.2, control_rate=100.0, integrator="compiled")
+        hl.fly(MODEL, geo, x0, 0.2, control_rate=100.0, integrator="compiled")

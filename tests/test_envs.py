@@ -127,7 +127,7 @@ def test_residual_zero_is_the_sample_and_hold_loop_of_simulate():
         xs.append(env.state)
         us.append(info["u"])
     assert trunc and not term and info["status"] is Status.COMPLETED
-    res = hl.simulate(env.plant, env.controller, x0, 2.0, control_rate=100.0)
+    res = hl.fly(env.plant, env.controller, x0, 2.0, control_rate=100.0)
     assert res.status is Status.COMPLETED
     assert np.array_equal(res.x, np.array(xs)) and np.array_equal(res.u[:-1], np.array(us))
 

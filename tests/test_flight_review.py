@@ -61,9 +61,9 @@ def test_work_and_memory_are_checked_before_any_allocation(ctrl):
     with pytest.raises(hl.InvalidInputError, match="samples .one per control instant"):
         hl.simulate_batch(ctrl, X0, 1e9, SampleAndHold(100.0))
     with pytest.raises(hl.InvalidInputError, match="control_rate"):
-        hl.simulate(MODEL, ctrl, X0, 2e4, control_rate=100.0)
+        hl.fly(MODEL, ctrl, X0, 2e4, control_rate=100.0)
     with pytest.raises(hl.InvalidInputError, match="dt do not apply"):
-        hl.simulate(MODEL, ctrl, X0, 1.0, control_rate=100.0, dt=0.05)
+        hl.fly(MODEL, ctrl, X0, 1.0, control_rate=100.0, dt=0.05)
     from hierlin.studies.montecarlo import MonteCarloSpec
 
     with pytest.raises(hl.InvalidInputError, match="each sample's flight"):
@@ -94,7 +94,7 @@ def test_the_results_tension_is_the_monitor_the_held_loop_watches(ctrl):
 def test_a_sampled_data_law_flies_at_its_own_rate_only(ctrl):
     sd = hl.SampledDataController(ctrl, rate=200.0)
     with pytest.raises(hl.InvalidInputError, match="rate = 200 Hz"):
-        hl.simulate(MODEL, sd, X0, 0.5, control_rate=500.0)
+        hl.fly(MODEL, sd, X0, 0.5, control_rate=500.0)
     with pytest.raises(hl.InvalidInputError, match="rate = 200 Hz"):
         hl.simulate_batch(sd, X0, 0.5, SampleAndHold(500.0))
     with pytest.warns(RuntimeWarning, match="control_rate=200"):
@@ -102,8 +102,8 @@ def test_a_sampled_data_law_flies_at_its_own_rate_only(ctrl):
 
 
 def test_steps_after_a_handoff_count_as_a_scipy_run_counts_them(ctrl):
-    a = hl.simulate(MODEL, ctrl, X0, 21.0, rtol=1e-3, atol=1e-6, integrator="python")
-    b = hl.simulate(MODEL, ctrl, X0, 21.0, rtol=1e-3, atol=1e-6)
+    a = hl.fly(MODEL, ctrl, X0, 21.0, rtol=1e-3, atol=1e-6, integrator="python")
+    b = hl.fly(MODEL, ctrl, X0, 21.0, rtol=1e-3, atol=1e-6)
     assert a.status is b.status
     if b.settings["handoff_t"] is not None:
         assert abs(a.n_steps - b.n_steps) <= 3, (a.n_steps, b.n_steps)
@@ -116,5 +116,5 @@ def test_a_start_where_not_even_the_raw_law_evaluates_is_a_status_in_every_loop(
     lvl[0] = lvl[13] = 1.0
     c = hl.HierarchicalController(MODEL, hl.Hover(), backend="compiled")
     for kw in ({}, {"integrator": "python"}, {"control_rate": 100.0}, {"control_rate": 100.0, "integrator": "python"}):
-        r = hl.simulate(MODEL, c, lvl, 1.0, **kw)
+        r = hl.fly(MODEL, c, lvl, 1.0, **kw)
         assert r.status is hl.Status.SINGULAR_BETA1 and r.t_final == 0.0, (kw, r.message)

@@ -135,7 +135,9 @@ def test_batched_equals_looped_compiled_and_python():
 
     assert _CTRL.backend == "compiled"
     check()
-    assert seen["singular"] >= 60 and seen["regular"] >= 60, seen
+    # both branches run often: measured 59 to 68 singular batches of 300 (derandomized, yet the
+    # count moves with what else the process collected), so at least 40 of each
+    assert seen["singular"] >= 40 and seen["regular"] >= 40, seen
 
 
 @settings(max_examples=500, **FUZZ)

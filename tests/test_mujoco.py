@@ -67,8 +67,8 @@ def test_saddle_flight_in_mujoco(model, ctrl7):
     held law converges over three periods is the ODE plant's test
     (test_conditions.py::test_sampled_data_variant_at_100_hz)."""
     sd = SampledDataController(ctrl7, 500)
-    res = hl.simulate(model, sd, hl.paper_initial_state(), t_end=7.0, plant="mujoco", control_rate=500)
-    ode = hl.simulate(model, sd, hl.paper_initial_state(), t_end=7.0, control_rate=500)
+    res = hl.fly(model, sd, hl.paper_initial_state(), t_end=7.0, plant="mujoco", control_rate=500)
+    ode = hl.fly(model, sd, hl.paper_initial_state(), t_end=7.0, control_rate=500)
     assert res.status is hl.Status.COMPLETED and res.settings["plant"] == "mujoco"
     assert ode.status is hl.Status.COMPLETED and ode.settings.get("plant") != "mujoco"
     # tol: each instant k dt + n timestep (MuJoCo) against (k + 1) dt: three roundings of t <= 7 s, at most
@@ -86,7 +86,7 @@ def test_saddle_flight_in_mujoco(model, ctrl7):
 
 def test_mujoco_needs_a_rate(model, ctrl7):
     with pytest.raises(hl.InvalidInputError, match="control_rate"):
-        hl.simulate(model, ctrl7, hl.paper_initial_state(), t_end=1.0, plant="mujoco")
+        hl.fly(model, ctrl7, hl.paper_initial_state(), t_end=1.0, plant="mujoco")
 
 
 # ---------------------------------------------------------------- rotors and motors in MuJoCo
@@ -140,8 +140,8 @@ def test_rotor_flight_in_mujoco_is_the_ode_flight(model, ratio):
     ctrl = hl.HierarchicalController(model, ref)
     plant = hl.RotorQuadLoad(limits=None if ratio is None else hl.RotorLimits.from_hover(ratio=ratio))
     x0 = plant.extend_state(reference_state(ref, 0.0))
-    res = hl.simulate(plant, ctrl, x0, 5.0, plant="mujoco", control_rate=100)
-    ode = hl.simulate(plant, ctrl, x0, 5.0, control_rate=100, integrator="python")
+    res = hl.fly(plant, ctrl, x0, 5.0, plant="mujoco", control_rate=100)
+    ode = hl.fly(plant, ctrl, x0, 5.0, control_rate=100, integrator="python")
     assert res.status is hl.Status.COMPLETED and ode.status is hl.Status.COMPLETED
     assert res.settings["plant"] == "mujoco" and res.x.shape == (501, 23)
     x_mj, x_ode = res.x.copy(), ode.x.copy()
@@ -170,7 +170,7 @@ def test_mujoco_flies_the_held_loops_conditions(model, name):
     kwargs, tol = _CONDITIONS[name]
     ref = hl.Saddle(7.0)
     x0 = reference_state(ref, 0.0)
-    runs = [hl.simulate(model, hl.SampledDataController(hl.HierarchicalController(model, ref), 100.0), x0, 5.0,
+    runs = [hl.fly(model, hl.SampledDataController(hl.HierarchicalController(model, ref), 100.0), x0, 5.0,
                         control_rate=100, plant=plant, **kwargs) for plant in ("ode", "mujoco")]
     assert all(r.status is hl.Status.COMPLETED for r in runs)
     assert runs[1].settings["plant"] == "mujoco" and runs[1].settings["delay"] == kwargs.get("delay", 0.0)
@@ -182,9 +182,9 @@ def test_mujoco_refuses_what_it_would_drop_and_records_the_vehicle(model, ctrl7)
     the run is refused before flying (as the other held loops refuse it); the settings name the
     vehicle flown."""
     with pytest.raises(hl.InvalidInputError, match="max_substep"):
-        hl.simulate(model, ctrl7, hl.paper_initial_state(), 0.1, plant="mujoco", control_rate=100, max_substep=1e-4)
+        hl.fly(model, ctrl7, hl.paper_initial_state(), 0.1, plant="mujoco", control_rate=100, max_substep=1e-4)
     aero = hl.Aerodynamics(wind=hl.Wind(turbulence=hl.Dryden(duration=1.0)))
     with pytest.raises(hl.InvalidInputError, match="raise Dryden"):
-        hl.simulate(model, ctrl7, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100, aero=aero)
-    res = hl.simulate(model, ctrl7, hl.paper_initial_state(), 0.05, plant="mujoco", control_rate=100)
+        hl.fly(model, ctrl7, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100, aero=aero)
+    res = hl.fly(model, ctrl7, hl.paper_initial_state(), 0.05, plant="mujoco", control_rate=100)
     assert res.settings["plant"] == "mujoco" and res.settings["vehicle"] == "QuadLoad"

@@ -65,7 +65,7 @@ def test_simulations_from_there_end_singular_at_once(ctrl, case):
     except ImportError:
         pass
     for kw in loops:
-        res = hl.simulate(MODEL, ctrl, x, 1.0, **kw)
+        res = hl.fly(MODEL, ctrl, x, 1.0, **kw)
         # (at pitch 90 deg with the load hanging, (p, R e3) = -R(3,3) ~ 0 too: beta1 may name it)
         assert res.status in (hl.Status.SINGULAR_DECOUPLING, hl.Status.SINGULAR_BETA1), (kw, res.message)
         assert res.t_final == 0.0, (kw, res.message)

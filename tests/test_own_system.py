@@ -184,7 +184,7 @@ def test_compiled_loop(system, ctrls, scipy_runs):
 # ---------------------------------------------------------------- 3. sample-and-hold
 def test_sample_and_hold(system, ctrls, scipy_runs):
     x0 = np.array(ex.X0)
-    runs = {rate: hl.simulate(system, ctrls["compiled"], x0, ex.T_END, control_rate=rate)
+    runs = {rate: hl.fly(system, ctrls["compiled"], x0, ex.T_END, control_rate=rate)
             for rate in (100, 200)}
     held = runs[200]
     assert held.status is hl.Status.COMPLETED and held.t_final <= ex.T_END
@@ -203,7 +203,7 @@ def test_sample_and_hold(system, ctrls, scipy_runs):
 
 def test_sample_and_hold_never_passes_t_end(system, ctrls):
     t_end = 1.2345  # not a multiple of the 5 ms period
-    res = hl.simulate(system, ctrls["compiled"], np.array(ex.X0), t_end, control_rate=200)
+    res = hl.fly(system, ctrls["compiled"], np.array(ex.X0), t_end, control_rate=200)
     assert res.status is hl.Status.COMPLETED
     # tol: the last instant is min(n dt, t_end), n = ceil(t_end / dt (1 - 1e-12)) (sim.sampled.run_held): t_end
     # itself here (246.9 periods), short of it by at most 1e-12 t_end where t_end / dt is within 1e-12 of an integer
@@ -218,7 +218,7 @@ def test_no_constraints_any_state_is_accepted(system, ctrls):
     np.testing.assert_array_equal(plant.validate_state(wild), wild)
     np.testing.assert_array_equal(plant.project(wild), wild)
     # tol: not a bound: norm_tol, a setting, the tightest there is: with nothing declared, NORM_DRIFT cannot happen
-    res = hl.simulate(system, ctrls["compiled"], wild, ex.T_END, norm_tol=1e-300)
+    res = hl.fly(system, ctrls["compiled"], wild, ex.T_END, norm_tol=1e-300)
     assert res.status is hl.Status.COMPLETED, res.message
     # larger states than X0 (|omega| up to 196 rad/s, 276 steps): run_ode_bound 5.4e-6; measured 5.4e-10
     assert np.all(res.max_deviation <= run_ode_bound(res))
@@ -266,7 +266,7 @@ def test_declared_constraint_is_checked(unit_pitch):
     assert np.max(np.abs(np.hypot(res.x[:, 2], res.x[:, 3]) - 1)) < run_ode_bound(res) + FEW_OPS
     # the check is live: a tolerance below the solver's drift ends the run with NORM_DRIFT
     # tol: not a bound: norm_tol, a setting below the solver's drift
-    tight = hl.simulate(system, ctrl, x0, 3.0, norm_tol=1e-15)
+    tight = hl.fly(system, ctrl, x0, 3.0, norm_tol=1e-15)
     assert tight.status is hl.Status.NORM_DRIFT and "pitch" in tight.message
     assert 0 < tight.t_final < 3.0
 
@@ -289,7 +289,7 @@ LOOPS = {"scipy/python": ("python", {}), "scipy/compiled": ("compiled", {}),
 def test_singular_start_stops_at_t0(system, ctrls, loop):
     backend, options = LOOPS[loop]
     x_s = _x_singular()
-    res = hl.simulate(system, ctrls[backend], x_s, ex.T_END, **options)  # no exception
+    res = hl.fly(system, ctrls[backend], x_s, ex.T_END, **options)  # no exception
     assert res.status is not hl.Status.COMPLETED
     assert res.status in (hl.Status.SINGULAR_BETA1, hl.Status.SINGULAR_DECOUPLING,
                           hl.Status.NONFINITE_CONTROL), res.status
@@ -304,7 +304,7 @@ def test_singular_start_stops_at_t0(system, ctrls, loop):
 @pytest.mark.parametrize("loop", list(LOOPS))
 def test_singular_start_status_names_the_singularity(system, ctrls, loop):
     backend, options = LOOPS[loop]
-    res = hl.simulate(system, ctrls[backend], _x_singular(), ex.T_END, **options)
+    res = hl.fly(system, ctrls[backend], _x_singular(), ex.T_END, **options)
     assert res.status in (hl.Status.SINGULAR_BETA1, hl.Status.SINGULAR_DECOUPLING), res.message
     assert "det_beta1" in res.message
 

@@ -70,7 +70,7 @@ def test_slack_cable_scenario(model):
 
 def test_norm_drift_status(model, ctrl7):
     # tol: not a bound: norm_tol, a setting below what rtol = atol = 1e-3 lets |q| and |p| drift, so that the run ends with NORM_DRIFT
-    res = hl.simulate(model, ctrl7, hl.paper_initial_state(), t_end=21.0, rtol=1e-3, atol=1e-3,
+    res = hl.fly(model, ctrl7, hl.paper_initial_state(), t_end=21.0, rtol=1e-3, atol=1e-3,
                       norm_tol=1e-9)
     assert res.status is hl.Status.NORM_DRIFT and "drifted" in res.message
 

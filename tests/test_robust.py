@@ -138,7 +138,7 @@ def test_continuous_law_is_the_augmented_linear_system():
 
 
 def test_sampled_law_estimates_stay_zero_and_track_the_saddle(robust):
-    res = hl.simulate(MODEL, robust, hl.paper_initial_state(), 21.0, control_rate=100)
+    res = hl.fly(MODEL, robust, hl.paper_initial_state(), 21.0, control_rate=100)
     assert res.ok, res.message
     st = robust.state
     # the prediction is the loop's own hold: the one-step mismatch is rounding only (the top
@@ -161,12 +161,12 @@ def test_constant_push_at_hover_leaves_no_offset():
     href = hl.Hover()
     push = Disturbance(load=(0.05, 0.0, 0.0))
     rc = hl.robust_controller(MODEL, href, 100.0)
-    res = hl.simulate(MODEL, rc, hl.hover_state([0.0, 0.0, 0.0]), 30.0, control_rate=100, disturbance=push)
+    res = hl.fly(MODEL, rc, hl.hover_state([0.0, 0.0, 0.0]), 30.0, control_rate=100, disturbance=push)
     assert res.ok
     assert res.tracking_error(25.0).max() <= 1e-3
     # without integral action or estimate the same gains leave an offset: the test can fail
     plain = hl.robust_controller(MODEL, href, 100.0, integral=False, observer_bandwidth=None)
-    res = hl.simulate(MODEL, plain, hl.hover_state([0.0, 0.0, 0.0]), 30.0, control_rate=100, disturbance=push)
+    res = hl.fly(MODEL, plain, hl.hover_state([0.0, 0.0, 0.0]), 30.0, control_rate=100, disturbance=push)
     assert res.tracking_error(25.0).max() > 1e-2
 
 
@@ -198,9 +198,9 @@ def test_bad_input():
         hl.robust_controller(MODEL, SADDLE, 100, integral_poles=(-1.0,))
     rc = hl.robust_controller(MODEL, SADDLE, 100)
     with pytest.raises(InvalidInputError, match="sample-and-hold runs integrate by RK4 substeps.*drop them"):
-        hl.simulate(MODEL, rc, hl.paper_initial_state(), 1.0, rtol=1e-8)
+        hl.fly(MODEL, rc, hl.paper_initial_state(), 1.0, rtol=1e-8)
     with pytest.raises(InvalidInputError, match="its own period"):
-        hl.simulate(MODEL, rc, hl.paper_initial_state(), 1.0, control_rate=50)
+        hl.fly(MODEL, rc, hl.paper_initial_state(), 1.0, control_rate=50)
 
 
 def test_mismatch_beats_the_paper_law():
@@ -214,11 +214,11 @@ def test_mismatch_beats_the_paper_law():
     dist = Disturbance(load=(0.03, 0.0, -0.04), drone=(0.06, 0.08, 0.0))
     x0 = hl.paper_initial_state()
     rc = hl.robust_controller(MODEL, SADDLE, 100.0)
-    res = hl.simulate(true, rc, x0, 21.0, control_rate=100, disturbance=dist)
+    res = hl.fly(true, rc, x0, 21.0, control_rate=100, disturbance=dist)
     assert res.ok, res.message
     err = res.tracking_error(14.0).max()
     sd = hl.SampledDataController(rc.controller, 100.0)
-    ref = hl.simulate(true, sd, x0, 21.0, control_rate=100, disturbance=dist)
+    ref = hl.fly(true, sd, x0, 21.0, control_rate=100, disturbance=dist)
     assert (not ref.ok) or ref.tracking_error(14.0).max() > err
 
 
@@ -239,7 +239,7 @@ def test_estimate_helps_a_heavier_load():
     errs = {}
     for name, bw in (("estimate", 20.0), ("integral only", None)):
         rc = hl.robust_controller(MODEL, SADDLE, 200.0, observer_bandwidth=bw)
-        res = hl.simulate(plant, rc, x0, 14.0, control_rate=200)
+        res = hl.fly(plant, rc, x0, 14.0, control_rate=200)
         assert res.ok, (name, res.message)
         errs[name] = res.tracking_error(7.0).max()
     assert errs["estimate"] < 0.1 < errs["integral only"], errs
@@ -250,10 +250,10 @@ def test_the_paper_laws_monitors_stop_the_robust_law():
     by the same monitors and ends there with the same status, instead of flying on through the
     sign change (it used to end as NORM_DRIFT asking for M3 = -3055 N m)."""
     ref = hl.Saddle(5.0)
-    paper = hl.simulate(MODEL, hl.SampledDataController(hl.HierarchicalController(MODEL, ref), 200.0),
+    paper = hl.fly(MODEL, hl.SampledDataController(hl.HierarchicalController(MODEL, ref), 200.0),
                         hl.paper_initial_state(), 15.0, control_rate=200)
     rc = hl.robust_controller(MODEL, ref, 200.0, gains="paper", integral=False, average=False)
-    res = hl.simulate(MODEL, rc, hl.paper_initial_state(), 15.0, control_rate=200)
+    res = hl.fly(MODEL, rc, hl.paper_initial_state(), 15.0, control_rate=200)
     assert paper.status is hl.Status.SINGULAR_DECOUPLING and res.status is hl.Status.SINGULAR_DECOUPLING
     assert "det beta2" in res.message and abs(res.t_final - 2.01) < 0.02
     assert rc.monitor_specs() == rc.controller.monitor_specs()
@@ -315,12 +315,12 @@ def test_the_loop_reads_the_rate_delay_and_limits_from_the_law():
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         a = hl.simulate(MODEL, rc, x0, 0.2)
-        b = hl.simulate(MODEL, rc, x0, 0.2, control_rate=100, delay=0.02, limits=lim)
+        b = hl.fly(MODEL, rc, x0, 0.2, control_rate=100, delay=0.02, limits=lim)
     assert a.settings["control_rate_hz"] == 100.0 and a.settings["delay"] == 0.02
     assert a.settings["limits"] == repr(lim)
     np.testing.assert_array_equal(a.x, b.x)
     with pytest.warns(RuntimeWarning, match="built for 2"):
-        c = hl.simulate(MODEL, rc, x0, 0.2, delay=0.0)
+        c = hl.fly(MODEL, rc, x0, 0.2, delay=0.0)
     assert c.settings["delay"] == 0.0 and c.settings["control_rate_hz"] == 100.0
 
 
@@ -328,12 +328,12 @@ def test_limits_the_law_does_not_know_warn():
     from hierlin.sim.conditions import ActuatorLimits
     lim = ActuatorLimits(f_max=6.0)
     with pytest.warns(RuntimeWarning, match="predicts with other limits"):
-        hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0), hl.paper_initial_state(), 0.05,
+        hl.fly(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0), hl.paper_initial_state(), 0.05,
                     control_rate=100, limits=lim)
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, limits=lim), hl.paper_initial_state(), 0.05,
+        hl.fly(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, limits=lim), hl.paper_initial_state(), 0.05,
                     control_rate=100, limits=lim)
 
 
@@ -376,7 +376,7 @@ def test_filtered_corrections_survive_a_stepping_gust():
     out = {}
     for cb in (math.inf, 10.0):
         rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, correction_bandwidth=cb)
-        out[cb] = hl.simulate(MODEL, rc, x0, 21.0, control_rate=100, disturbance=cond.disturbance)
+        out[cb] = hl.fly(MODEL, rc, x0, 21.0, control_rate=100, disturbance=cond.disturbance)
     assert not out[math.inf].ok and out[math.inf].t[-1] < 21.0
     assert out[10.0].ok and out[10.0].tracking_error(14.0).max() < 0.1
 
@@ -435,7 +435,7 @@ def test_measurement_filter_leaves_a_clean_flight_as_it_is():
     out = []
     for wf in (5.0, None):
         rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, measurement_filter=wf)
-        out.append(hl.simulate(MODEL, rc, hl.paper_initial_state(), 3.0, control_rate=100))
+        out.append(hl.fly(MODEL, rc, hl.paper_initial_state(), 3.0, control_rate=100))
     assert out[0].ok and out[1].ok
     # two held runs that differ by rounding only (the filter's prior is the loop's own hold): the states
     # by tolerances.run_roundoff, the inputs by the law's sensitivity LAW_CONDITION to them and its rounding
@@ -486,10 +486,10 @@ def test_delay_is_predicted_through():
     plant it holds the inputs of the undelayed flight (to rounding), the estimate included; the
     law built for no delay, in the same loop, does not (and simulate warns)."""
     import warnings
-    plain = hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
+    plain = hl.fly(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
                         hl.paper_initial_state(), 4.0, control_rate=100)
     rc = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0, delay=0.02)
-    delayed = hl.simulate(MODEL, rc, hl.paper_initial_state(), 4.0, control_rate=100, delay=0.02)
+    delayed = hl.fly(MODEL, rc, hl.paper_initial_state(), 4.0, control_rate=100, delay=0.02)
     assert plain.ok and delayed.ok and rc.design.delay_periods == 2
     # the prediction takes the loop's own RK4 substeps: two held runs that differ by rounding only (the
     # states by tolerances.run_roundoff, the inputs by LAW_CONDITION times it and the law's rounding)
@@ -497,7 +497,7 @@ def test_delay_is_predicted_through():
     np.testing.assert_allclose(delayed.u, plain.u, rtol=0, atol=u_tol)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        blind = hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
+        blind = hl.fly(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0),
                             hl.paper_initial_state(), 4.0, control_rate=100, delay=0.02)
     assert any("delays the measurement by 2" in str(w.message) for w in caught)
     assert np.abs(blind.u[: len(plain.u)] - plain.u[: len(blind.u)]).max() > 1e-3
@@ -521,13 +521,13 @@ def test_loop_checks_hold_for_every_held_loop():
         warnings.simplefilter("always")
         # the loop's conditions stated whole (no limits), not taken from the law's declaration
         hl.simulate(MODEL, law, hl.paper_initial_state(), 0.05, sampling=SampleAndHold(100.0))
-        hl.simulate(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0), hl.paper_initial_state(), 0.05,
+        hl.fly(MODEL, hl.robust_controller(MODEL, SADDLE, 100.0), hl.paper_initial_state(), 0.05,
                     control_rate=100, delay=0.003)
     text = " ".join(str(w.message) for w in caught)
     assert "the loop does not apply (limits=None)" in text and "0.3 control periods" in text
     slack = hl.SlackCableQuadLoad()
     with pytest.raises(InvalidInputError, match="rate = 100 Hz"):
-        hl.simulate(slack, hl.robust_controller(slack, SADDLE, 100.0), hl.paper_initial_state(), 0.1, control_rate=200)
+        hl.fly(slack, hl.robust_controller(slack, SADDLE, 100.0), hl.paper_initial_state(), 0.1, control_rate=200)
     with pytest.raises(InvalidInputError, match="measurement delay of 2"):
         QuadLoadEnv(controller=hl.robust_controller(MODEL, SADDLE, 100.0, delay=0.02), mode="residual",
                     control_rate=100)
@@ -552,7 +552,7 @@ def test_a_refused_instant_leaves_the_law_as_it_was_and_the_measurement_is_copie
     assert after["t"] == before["t"] and len(rc._meas) == 1 and len(rc._inputs) == rc._inputs.maxlen == 3
     # one buffer, rewritten every instant, against fresh copies
     plant = hl.QuadLoad(dataclasses.replace(MODEL.params, m_L=1.3 * MODEL.params.m_L))
-    fresh = hl.simulate(plant, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0), x, 0.5,
+    fresh = hl.fly(plant, hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0), x, 0.5,
                         control_rate=100)
     law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=20.0)
     buf = np.empty(19)
@@ -570,7 +570,7 @@ def test_a_refused_instant_leaves_the_law_as_it_was_and_the_measurement_is_copie
         def __getattr__(self, name):
             return getattr(law, name)
 
-    reused = hl.simulate(plant, Reuse(), x, 0.5, control_rate=100)
+    reused = hl.fly(plant, Reuse(), x, 0.5, control_rate=100)
     np.testing.assert_array_equal(reused.u, fresh.u)
 
 
@@ -582,7 +582,7 @@ def test_a_long_window_predicts_with_the_plain_input():
     noise = MeasurementNoise(position=5e-4, attitude=2e-4, seed=0)
     for window, offsets in ((2, True), (3, False)):
         law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=120.0, observer_window=window)
-        res = hl.simulate(MODEL, law, hl.paper_initial_state(), 7.0, control_rate=100, noise=noise)
+        res = hl.fly(MODEL, law, hl.paper_initial_state(), 7.0, control_rate=100, noise=noise)
         assert res.ok, (window, res.message)
         held = np.array([d for _, _, d in law._full_state()["inputs"]])
         assert np.any(held != 0.0) == offsets

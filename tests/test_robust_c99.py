@@ -122,7 +122,7 @@ def _recorded_flight(law, t_end=7.0, **kw):
 
     law.control_unchecked = recording
     try:
-        res = hl.simulate(HEAVY, law, hl.paper_initial_state(), t_end, control_rate=law.rate,
+        res = hl.fly(HEAVY, law, hl.paper_initial_state(), t_end, control_rate=law.rate,
                           delay=law.design.delay_periods / law.rate, noise=NOISE, limits=law.limits, **kw)
     finally:
         del law.control_unchecked

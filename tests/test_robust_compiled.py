@@ -111,8 +111,8 @@ def test_c_backed_law_flies_as_the_python_law(key):
     same state at its end, for every option set, plant mismatch and condition of the loop."""
     plant, ref, opts, x0, t_end, cond = RUNS[key]
     py, c = _laws(ref, **opts)
-    rp = hl.simulate(plant, py, x0, t_end, control_rate=100, **cond)
-    rc = hl.simulate(plant, c, x0, t_end, control_rate=100, **cond)
+    rp = hl.fly(plant, py, x0, t_end, control_rate=100, **cond)
+    rc = hl.fly(plant, c, x0, t_end, control_rate=100, **cond)
     assert rp.ok, rp.message
     _same_result(rp, rc)
     _same_state(py.state, c.state)
@@ -132,7 +132,7 @@ def _measurements(n=60):
         return plain(t, x)
 
     law.control_unchecked = recording
-    hl.simulate(HEAVY, law, hl.paper_initial_state(), n / 100.0, control_rate=100, noise=NOISE, delay=0.02)
+    hl.fly(HEAVY, law, hl.paper_initial_state(), n / 100.0, control_rate=100, noise=NOISE, delay=0.02)
     return rec[:n]
 
 
@@ -227,8 +227,8 @@ def test_a_flight_into_a_singular_condition_ends_the_same():
     ref = hl.Saddle(5.0)
     py = hl.robust_controller(MODEL, ref, 200.0, gains="paper", integral=False, average=False, backend="python")
     c = hl.robust_controller(MODEL, ref, 200.0, gains="paper", integral=False, average=False)
-    rp = hl.simulate(MODEL, py, hl.paper_initial_state(), 15.0, control_rate=200)
-    rc = hl.simulate(MODEL, c, hl.paper_initial_state(), 15.0, control_rate=200)
+    rp = hl.fly(MODEL, py, hl.paper_initial_state(), 15.0, control_rate=200)
+    rc = hl.fly(MODEL, c, hl.paper_initial_state(), 15.0, control_rate=200)
     assert rp.status is hl.Status.SINGULAR_DECOUPLING and "det beta2" in rp.message
     _same_result(rp, rc)
 
@@ -290,7 +290,7 @@ def test_backend_choice_and_fallbacks(tmp_path, monkeypatch):
     with pytest.warns(RuntimeWarning, match="(?s)robust law.s compiled step is unavailable.*fake compiler: no"):
         law = hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345)
     assert law.backend == "python"
-    res = hl.simulate(MODEL, law, hl.paper_initial_state(), 0.5, control_rate=100)
+    res = hl.fly(MODEL, law, hl.paper_initial_state(), 0.5, control_rate=100)
     assert res.ok
     with pytest.raises(KernelBuildError, match="fake compiler: no"):
         hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345, backend="compiled")
@@ -300,8 +300,8 @@ def test_mujoco_flies_the_c_backed_law():
     """plant="mujoco" with the robust law: the C-backed flight is the Python-backed one."""
     pytest.importorskip("mujoco")
     py, c = _laws()
-    rp = hl.simulate(MODEL, py, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100)
-    rc = hl.simulate(MODEL, c, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100)
+    rp = hl.fly(MODEL, py, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100)
+    rc = hl.fly(MODEL, c, hl.paper_initial_state(), 2.0, plant="mujoco", control_rate=100)
     assert rp.ok and rp.settings["plant"] == "mujoco"
     _same_result(rp, rc)
 

@@ -189,9 +189,9 @@ def _hierarchical_runs(tau):
     model = hl.QuadLoad()
     ctrl = hl.HierarchicalController(model, hl.Saddle(7.0))
     x0 = hl.paper_initial_state()
-    plain = hl.simulate(model, ctrl, x0, 2.0, control_rate=200, max_substep=2e-4, integrator="python")
+    plain = hl.fly(model, ctrl, x0, 2.0, control_rate=200, max_substep=2e-4, integrator="python")
     plant = hl.RotorQuadLoad(limits=None, tau=tau)
-    rotor = hl.simulate(plant, ctrl, plant.extend_state(x0, ctrl(0.0, x0)), 2.0, control_rate=200, max_substep=2e-4)
+    rotor = hl.fly(plant, ctrl, plant.extend_state(x0, ctrl(0.0, x0)), 2.0, control_rate=200, max_substep=2e-4)
     assert plain.ok and rotor.ok
     np.testing.assert_array_equal(rotor.t, plain.t)
     return float(np.max(np.abs(rotor.x[:, 7:10] - plain.x[:, 7:10])))
@@ -212,7 +212,7 @@ def test_result_carries_the_rotor_thrusts_within_the_limits():
     ctrl = hl.robust_controller(model, ref, 100.0)
     x0 = reference_state(ref, 0.0)
     plant = hl.RotorQuadLoad()
-    res = hl.simulate(plant, ctrl, plant.extend_state(x0), 2.0, control_rate=100)
+    res = hl.fly(plant, ctrl, plant.extend_state(x0), 2.0, control_rate=100)
     assert res.x.shape[1] == 23 and res.settings["controller"] == "RobustController"
     thrusts = res.x[:, 19:23]
     # The commanded thrusts are clipped into [0, t_max] exactly (RotorQuadLoad.commanded_thrusts);
@@ -247,7 +247,7 @@ def test_every_shipped_controller_flies_the_rotor_plant(name):
     ctrl = _controllers(model, ref)[name]
     plant = hl.RotorQuadLoad()
     x0 = plant.extend_state(reference_state(ref, 0.0))
-    res = hl.simulate(plant, ctrl, x0, 1.0, control_rate=100)
+    res = hl.fly(plant, ctrl, x0, 1.0, control_rate=100)
     assert res.ok, res.message
     # the compiled flight flies the compiled linearizing laws (tests/test_rotors_compiled.py)
     law = {"hierarchical": ctrl, "sampled": getattr(ctrl, "controller", None)}.get(name)
@@ -262,8 +262,8 @@ def test_noise_and_delay_reach_the_measured_state_only():
     plant = hl.RotorQuadLoad()
     x0 = plant.extend_state(reference_state(hl.Saddle(12.0), 0.0))
     noise = MeasurementNoise(position=1e-3, seed=4)
-    a = hl.simulate(plant, ctrl, x0, 0.5, control_rate=100, noise=noise, delay=0.01)
-    b = hl.simulate(plant, ctrl, x0, 0.5, control_rate=100, noise=noise, delay=0.01)
+    a = hl.fly(plant, ctrl, x0, 0.5, control_rate=100, noise=noise, delay=0.01)
+    b = hl.fly(plant, ctrl, x0, 0.5, control_rate=100, noise=noise, delay=0.01)
     assert a.ok and np.array_equal(a.x, b.x)
     assert np.std(noise.std_for(plant)[19:]) == 0.0
 
@@ -276,11 +276,11 @@ def test_loops_that_cannot_fly_it_refuse_with_the_reason():
     with pytest.raises(InvalidInputError, match="integrator='compiled' without control_rate"):
         hl.simulate(plant, ctrl, x0, 0.1, integrator="compiled")
     with pytest.raises(InvalidInputError, match="extend_state"):
-        hl.simulate(plant, ctrl, hl.paper_initial_state(), 0.1, control_rate=100)
+        hl.fly(plant, ctrl, hl.paper_initial_state(), 0.1, control_rate=100)
     fast = hl.RotorQuadLoad(tau=2e-4)  # RK4 at the default 1 ms substep would blow up on the motors
     with pytest.raises(InvalidInputError, match=r"max_substep = 0.001 s is longer than RotorQuadLoad's stable RK4 "
                                                 r"substep 0.0005 s"):
-        hl.simulate(fast, ctrl, fast.extend_state(hl.paper_initial_state()), 0.1, control_rate=100)
+        hl.fly(fast, ctrl, fast.extend_state(hl.paper_initial_state()), 0.1, control_rate=100)
     # the continuous SciPy loop flies it (the default picks it)
     res = hl.simulate(plant, ctrl, x0, 0.2)
     assert res.ok and res.settings["integrator"] == "python"

@@ -120,8 +120,8 @@ def test_rotors_under_every_condition(saddle, sampled):
 def test_simulate_picks_the_compiled_flight_for_rotors(saddle):
     plant = hl.RotorQuadLoad()
     x0 = _start(plant)
-    auto = hl.simulate(plant, saddle, x0, 1.0, control_rate=100)
-    python = hl.simulate(plant, saddle, x0, 1.0, control_rate=100, integrator="python")
+    auto = hl.fly(plant, saddle, x0, 1.0, control_rate=100)
+    python = hl.fly(plant, saddle, x0, 1.0, control_rate=100, integrator="python")
     assert auto.settings["integrator"] == "sample-and-hold RK4, compiled"
     assert python.settings["integrator"] == "sample-and-hold RK4"
     bound = run_roundoff(python)  # the same operations in C and in NumPy (tolerances.loop_roundoff)
@@ -191,7 +191,7 @@ def test_a_turbulence_shorter_than_the_run_is_refused_by_both_loops(saddle):
     x0 = reference_state(hl.Saddle(7.0), 0.0)
     for integrator in ("python", "compiled"):
         with pytest.raises(hl.InvalidInputError, match=r"raise Dryden\(duration=...\)"):
-            hl.simulate(MODEL, saddle, x0, 1.0, control_rate=100, aero=aero, integrator=integrator)
+            hl.fly(MODEL, saddle, x0, 1.0, control_rate=100, aero=aero, integrator=integrator)
 
 
 def test_batched_flights_with_wind_are_the_single_flights(saddle):
@@ -269,6 +269,6 @@ def test_what_the_compiled_flight_cannot_fly_says_why(saddle, double_integrator)
     _, own = double_integrator
     assert "RotorQuadLoad" in held_compiled_unavailable(plant, own, s)
     with pytest.raises(hl.InvalidInputError, match="integrator='compiled': .*GeometricController has none"):
-        hl.simulate(plant, geo, _start(plant), 0.1, control_rate=100, integrator="compiled")
+        hl.fly(plant, geo, _start(plant), 0.1, control_rate=100, integrator="compiled")
     with pytest.raises(hl.InvalidInputError, match="without control_rate"):
         hl.simulate(plant, saddle, _start(plant), 0.1, integrator="compiled")

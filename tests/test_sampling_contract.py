@@ -60,7 +60,7 @@ def test_a_declared_law_satisfies_the_contract_and_flies_at_its_own_rate():
     k = np.arange(len(law.instants))
     np.testing.assert_allclose(law.instants, k / 50.0, rtol=0, atol=1e-12)  # tol: k·T summed in double, k <= 50
     assert len(law.instants) == 50
-    again = hl.simulate(MODEL, law, _start(), 1.0, control_rate=50.0)
+    again = hl.fly(MODEL, law, _start(), 1.0, control_rate=50.0)
     np.testing.assert_array_equal(res.x, again.x)
 
 
@@ -85,14 +85,14 @@ def test_the_slack_cable_loop_flies_it():
 def test_mujoco_flies_it():
     pytest.importorskip("mujoco")
     law = IntegralHover(MODEL, HOVER, rate=50.0)
-    res = hl.simulate(MODEL, law, _start(), 0.5, plant="mujoco")
+    res = hl.fly(MODEL, law, _start(), 0.5, plant="mujoco")
     assert res.status is hl.Status.COMPLETED and res.settings["control_rate_hz"] == 50.0
 
 
 def test_a_loop_at_another_rate_and_a_bad_declaration_are_refused():
     law = IntegralHover(MODEL, HOVER, rate=50.0)
     with pytest.raises(InvalidInputError, match=r"IntegralHover\(model, reference, rate=100\)"):
-        hl.simulate(MODEL, law, _start(), 0.5, control_rate=100.0)
+        hl.fly(MODEL, law, _start(), 0.5, control_rate=100.0)
     law.sampling = {"rate": 50}
     with pytest.raises(InvalidInputError, match="controller.sampling must be a hierlin.control.protocols.Sampling"):
         hl.simulate(MODEL, law, _start(), 0.5)

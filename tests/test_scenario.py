@@ -127,7 +127,7 @@ def test_unreadable_files(tmp_path, name, content, match):
 def test_out_is_checked_before_the_run(tmp_path, monkeypatch):
     import hierlin.studies.scenario as scenario
 
-    monkeypatch.setattr(scenario, "simulate", lambda *a, **k: pytest.fail("simulated before checking --out"))
+    monkeypatch.setattr(scenario, "fly", lambda *a, **k: pytest.fail("simulated before checking --out"))
     path = tmp_path / "s.toml"
     path.write_text('[reference]\nkind = "hover"\n[run]\nt_end = 0.1\n')
     (tmp_path / "file").write_text("x")

@@ -58,7 +58,7 @@ def test_controller_kind_and_options(kind, options, cls, check, tmp_path):
                                  '[run]\nt_end = 0.5\n')
     _, ctrl, _, kw = load_scenario(f).build()
     assert type(ctrl) is cls and check(ctrl)
-    res = hl.simulate(hl.QuadLoad(), ctrl, load_scenario(f).build()[2], **kw)
+    res = hl.fly(hl.QuadLoad(), ctrl, load_scenario(f).build()[2], **kw)
     assert res.ok, res.message
 
 

@@ -72,7 +72,7 @@ def test_a_reference_that_fails_mid_run_ends_it_with_its_partial_result(ref_cls)
     simulate with nothing kept."""
     c = hl.HierarchicalController(MODEL, ref_cls())
     for kw in ({}, {"control_rate": 50.0}):
-        res = hl.simulate(MODEL, c, hl.hover_state([0, 0, 0]), 2.0, **kw)
+        res = hl.fly(MODEL, c, hl.hover_state([0, 0, 0]), 2.0, **kw)
         assert res.status is hl.Status.CONTROLLER_ERROR, res.message
         # tol: the ODE loop gives up below SciPy's least step 10 ulp(t), each rejection cutting the step 5 times at
         # least: its last accepted t is within 5 x 2.2e-15 of the first failing t > 1; the held loop stops at the

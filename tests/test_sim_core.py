@@ -102,7 +102,7 @@ def test_a_singular_trial_step_does_not_end_the_run():
 def test_no_loop_goes_past_t_end(kw):
     ctrl = hl.HierarchicalController(MODEL, hl.Hover((0, 0, 0.1)), backend="compiled")
     t_end = 1.5
-    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), t_end, **kw)
+    res = hl.fly(MODEL, ctrl, hl.hover_state([0, 0, 0]), t_end, **kw)
     assert res.ok, res.message
     assert res.t_final == t_end and res.t[-1] == t_end
     assert np.all(res.t <= t_end)
@@ -114,7 +114,7 @@ def test_sample_and_hold_final_period_is_cut_at_t_end():
     instants they share is not expected, but the state at 1.5 s equals integrating the held
     input of t = 1 for 0.5 s (checked against the SciPy loop with that input held)."""
     ctrl = hl.HierarchicalController(MODEL, hl.Hover((0, 0, 0.1)))
-    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.5, control_rate=1.0)
+    res = hl.fly(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.5, control_rate=1.0)
     assert res.t.tolist() == [0.0, 1.0, 1.5]
     from scipy.integrate import solve_ivp
 
@@ -141,10 +141,10 @@ def test_each_baseline_in_every_loop(kind):
     ref = hl.Hover((0.3, 0.0, 0.2))
     ctrl = BASELINES[kind](ref)
     x0 = hl.hover_state([0, 0, 0])
-    cont = hl.simulate(MODEL, ctrl, x0, 2.0, max_step=0.01)
+    cont = hl.fly(MODEL, ctrl, x0, 2.0, max_step=0.01)
     assert cont.ok, cont.message
     assert cont.h.shape == (len(cont.t), 4) and np.all(np.isfinite(cont.h))
-    held = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=100.0)
+    held = hl.fly(MODEL, ctrl, x0, 2.0, control_rate=100.0)
     assert held.ok, held.message
     e0 = np.linalg.norm(x0[7:10] - [0.3, 0, 0.2])
     for res in (cont, held):  # each moves the load toward the target (the laws differ in speed)
@@ -160,7 +160,7 @@ def test_each_baseline_in_mujoco(kind):
     pytest.importorskip("mujoco")
     ref = hl.Hover((0.3, 0.0, 0.2))
     ctrl = BASELINES[kind](ref)
-    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.0, control_rate=100.0, plant="mujoco")
+    res = hl.fly(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.0, control_rate=100.0, plant="mujoco")
     assert res.ok, res.message
     assert res.t_final == 1.0
 
@@ -176,7 +176,7 @@ def test_a_slack_cable_is_found_by_every_loop():
     x0 = hl.hover_state([0, 0, 0])
     a = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="python")
     b = hl.simulate(MODEL, ctrl, x0, 2.0, integrator="compiled")
-    c = hl.simulate(MODEL, ctrl, x0, 2.0, control_rate=500.0)
+    c = hl.fly(MODEL, ctrl, x0, 2.0, control_rate=500.0)
     assert a.status is b.status is hl.Status.SLACK_CABLE, (a.message, b.message)
     assert 0.3 < a.t_final < 1.1  # mid-flight, during the drop
     assert c.status in (hl.Status.SLACK_CABLE, hl.Status.SINGULAR_DECOUPLING), c.message
@@ -197,19 +197,22 @@ def test_options_objects_and_shorthand_are_one_thing():
     ctrl = hl.HierarchicalController(MODEL, hl.Hover((0, 0, 0.1)))
     x0 = hl.hover_state([0, 0, 0])
     a = hl.simulate(MODEL, ctrl, x0, 0.5, solver=Solver(rtol=1e-8, atol=1e-10))
-    b = hl.simulate(MODEL, ctrl, x0, 0.5, rtol=1e-8, atol=1e-10)
+    b = hl.fly(MODEL, ctrl, x0, 0.5, rtol=1e-8, atol=1e-10)
     np.testing.assert_array_equal(a.x, b.x)
     c = hl.simulate(MODEL, ctrl, x0, 0.5, sampling=SampleAndHold(50.0))
-    d = hl.simulate(MODEL, ctrl, x0, 0.5, control_rate=50.0)
+    d = hl.fly(MODEL, ctrl, x0, 0.5, control_rate=50.0)
     np.testing.assert_array_equal(c.x, d.x)
-    with pytest.raises(hl.InvalidInputError, match="not both"):
+    # an option is given once: simulate takes the object, fly its fields, neither both
+    with pytest.raises(TypeError, match="rtol"):
         hl.simulate(MODEL, ctrl, x0, 0.5, solver=Solver(), rtol=1e-8)
+    with pytest.raises(TypeError, match="solver"):
+        hl.fly(MODEL, ctrl, x0, 0.5, solver=Solver(), rtol=1e-8)
     with pytest.raises(hl.InvalidInputError, match="needs control_rate"):
-        hl.simulate(MODEL, ctrl, x0, 0.5, max_substep=1e-3)
+        hl.fly(MODEL, ctrl, x0, 0.5, max_substep=1e-3)
     with pytest.raises(hl.InvalidInputError, match="max_substep"):
-        hl.simulate(MODEL, ctrl, x0, 0.5, control_rate=10, max_substep=0)
+        hl.fly(MODEL, ctrl, x0, 0.5, control_rate=10, max_substep=0)
     with pytest.raises(hl.InvalidInputError, match="max_step"):
-        hl.simulate(MODEL, ctrl, x0, 0.5, max_step=float("nan"))
+        hl.fly(MODEL, ctrl, x0, 0.5, max_step=float("nan"))
     with pytest.raises(hl.InvalidInputError, match="samples"):
         hl.simulate(MODEL, ctrl, x0, 1e12)
 
@@ -280,7 +283,7 @@ def test_a_failing_controller_ends_every_loop_with_one_status(how, status):
     loops = [{}, {"control_rate": 50.0}, {"control_rate": 50.0, "plant": "mujoco"}]
     for kw in loops:
         c = _Failing(how)
-        res = hl.simulate(MODEL, c, x0, 1.0, **kw)
+        res = hl.fly(MODEL, c, x0, 1.0, **kw)
         assert res.status is status, (kw, res.message)
         # tol: the SciPy loop crawls up to 0.3: every step past it is rejected until the step is below
         # SciPy's floor of 10 ulp of t, so it stops within 50 ulp(0.3) = 2.8e-15 of it (measured: 0.3); the
@@ -294,9 +297,9 @@ def test_a_failing_controller_ends_every_loop_with_one_status(how, status):
 
 def test_a_controller_cannot_change_the_loops_states():
     x0 = hl.hover_state([0, 0, 0])
-    ref = hl.simulate(MODEL, hl.HierarchicalController(MODEL, hl.Hover()), x0, 0.25, control_rate=100.0,
+    ref = hl.fly(MODEL, hl.HierarchicalController(MODEL, hl.Hover()), x0, 0.25, control_rate=100.0,
                       delay=0.02)
-    res = hl.simulate(MODEL, _Failing("mutate"), x0, 0.25, control_rate=100.0, delay=0.02)
+    res = hl.fly(MODEL, _Failing("mutate"), x0, 0.25, control_rate=100.0, delay=0.02)
     np.testing.assert_array_equal(res.x, ref.x)
 
 
@@ -307,21 +310,21 @@ def test_an_input_of_the_wrong_size_is_refused_before_the_run():
 
     for kw in ({}, {"control_rate": 50.0}):
         with pytest.raises(hl.InvalidInputError, match="shape"):
-            hl.simulate(MODEL, Wrong("x"), hl.hover_state([0, 0, 0]), 1.0, **kw)
+            hl.fly(MODEL, Wrong("x"), hl.hover_state([0, 0, 0]), 1.0, **kw)
 
 
 def test_implicit_solvers_with_the_compiled_backend():
     ctrl = hl.HierarchicalController(MODEL, hl.Hover((0.1, 0, 0)), backend="compiled")
     for method in ("Radau", "BDF"):
-        res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 0.5, method=method, rtol=1e-6, atol=1e-9)
+        res = hl.fly(MODEL, ctrl, hl.hover_state([0, 0, 0]), 0.5, method=method, rtol=1e-6, atol=1e-9)
         assert res.ok, res.message
 
 
 def test_a_control_period_longer_than_the_run_is_one_cut_period():
     ctrl = hl.HierarchicalController(MODEL, hl.Hover((0.1, 0, 0)))
     x0 = hl.hover_state([0, 0, 0])
-    a = hl.simulate(MODEL, ctrl, x0, 1.0, control_rate=1e-9)
-    b = hl.simulate(MODEL, ctrl, x0, 1.0, control_rate=0.5)
+    a = hl.fly(MODEL, ctrl, x0, 1.0, control_rate=1e-9)
+    b = hl.fly(MODEL, ctrl, x0, 1.0, control_rate=0.5)
     assert a.t.tolist() == [0.0, 1.0] and np.any(a.x_final != x0)
     # both fly one period cut at t_end: the same span 1.0, the same n_sub = ceil(span / max_substep) substeps
     # of the same held u(0) (sim.sampled.run_sampled's advance): the same operations, equal bit for bit
@@ -332,6 +335,6 @@ def test_mujoco_never_passes_t_end():
     pytest.importorskip("mujoco")
     ctrl = hl.HierarchicalController(MODEL, hl.Hover())
     with pytest.raises(hl.InvalidInputError, match="multiple"):
-        hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.2345, control_rate=100.0, plant="mujoco")
-    res = hl.simulate(MODEL, ctrl, hl.hover_state([0, 0, 0]), 0.015, control_rate=100.0, plant="mujoco")
+        hl.fly(MODEL, ctrl, hl.hover_state([0, 0, 0]), 1.2345, control_rate=100.0, plant="mujoco")
+    res = hl.fly(MODEL, ctrl, hl.hover_state([0, 0, 0]), 0.015, control_rate=100.0, plant="mujoco")
     assert res.t.tolist() == [0.0, 0.01, 0.015] and res.t_final == 0.015

@@ -104,7 +104,7 @@ def test_bad_simulation_arguments(model, ctrl7):
     with pytest.raises(hl.InvalidInputError, match="t_end"):
         hl.simulate(model, ctrl7, x0, t_end=-1.0)
     with pytest.raises(hl.InvalidInputError, match="method"):
-        hl.simulate(model, ctrl7, x0, t_end=1.0, method="Euler")
+        hl.fly(model, ctrl7, x0, t_end=1.0, method="Euler")
     with pytest.raises(hl.InvalidInputError, match="x0"):
         hl.simulate(model, ctrl7, np.tile(x0, (2, 1)), t_end=1.0)
     with pytest.raises(hl.InvalidInputError, match="t_eval"):

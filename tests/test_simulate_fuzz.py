@@ -81,7 +81,7 @@ def _run_case(i):
     t_end = float(rng.choice([0.05, 0.2, 0.5]) if rng.random() < 0.85 else rng.choice([0.0, -1.0, np.inf, 1e13]))
     ctrl = BASELINES[i % 2] if rng.random() < 0.1 else CTRLS[int(rng.integers(0, len(CTRLS)))]
     try:
-        res = hl.simulate(MODEL, ctrl, x0, t_end, **kw)
+        res = hl.fly(MODEL, ctrl, x0, t_end, **kw)
     except hl.HierlinError:
         return "error"
     assert isinstance(res.status, hl.Status)

@@ -32,8 +32,8 @@ SHORTHAND = {
              ("control_rate", 100.0)),
     "max_substep": (5e-4, lambda v: {"sampling": hl.SampleAndHold(100.0, max_substep=v)}, ("control_rate", 100.0)),
     "method": ("RK45", lambda v: {"solver": hl.Solver(method=v)}, None),
-    "rtol": (1e-8, lambda v: {"solver": hl.Solver(rtol=v)}, None),
-    "atol": (1e-10, lambda v: {"solver": hl.Solver(atol=v)}, None),
+    "rtol": (1e-8, lambda v: {"solver": hl.Solver(rtol=v)}, None),  # tol: a solver setting flown, not a bound
+    "atol": (1e-10, lambda v: {"solver": hl.Solver(atol=v)}, None),  # tol: a solver setting flown, not a bound
     "max_step": (0.01, lambda v: {"solver": hl.Solver(max_step=v)}, None),
     "dt": (0.02, lambda v: {"solver": hl.Solver(dt=v)}, None),
     "norm_tol": (1e-5, lambda v: {"checks": hl.Checks(norm_tol=v)}, None),

@@ -270,7 +270,7 @@ def test_a_taut_run_is_quadloads_exactly():
     np.testing.assert_array_equal(r.t, T)
     np.testing.assert_array_equal(r.x, X)
     np.testing.assert_array_equal(r.u, U)
-    s = hl.simulate(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100)  # the default (compiled) path
+    s = hl.fly(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100)  # the default (compiled) path
     np.testing.assert_array_equal(r.x, s.x)
 
 
@@ -285,7 +285,7 @@ def test_a_drop_faster_than_g_is_flown_by_the_fallback_with_the_cable_taut():
     assert ref.derivatives(np.linspace(1, 2.2, 1201), 2)[:, 2, 2].min() < -1.8 * P.g
     plant = SlackCableQuadLoad()
     ctrl = hl.HierarchicalController(plant, ref)
-    r = hl.simulate(plant, ctrl, hl.paper_initial_state(), 8.0, control_rate=200)
+    r = hl.fly(plant, ctrl, hl.paper_initial_state(), 8.0, control_rate=200)
     assert isinstance(r, hl.SlackResult) and r.status is hl.Status.COMPLETED, r.message
     assert r.transitions == () and r.taut.all() and r.slack_time() == 0
     k = np.flatnonzero(r.fallback)
@@ -369,7 +369,7 @@ def _climb_and_stop(aero, t_end=10.0):
     """Climb 4 m in 1 s (up to 11.7 m/s), then stop (the reference asks for 5.4 g downward)."""
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, 4.0), t0=0.5, duration=1.0)
     plant = SlackCableQuadLoad()
-    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), t_end, control_rate=200,
+    r = hl.fly(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), t_end, control_rate=200,
                     aero=aero)
     return plant, ref, r
 
@@ -464,7 +464,7 @@ def test_bad_inputs_are_refused_naming_the_fix():
     plant = SlackCableQuadLoad()
     ctrl = hl.HierarchicalController(plant, hl.Hover())
     with pytest.raises(hl.InvalidInputError, match="simulate_slack.*t_eval"):
-        hl.simulate(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100, t_eval=[0, 0.5])
+        hl.fly(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100, t_eval=[0, 0.5])
     with pytest.raises(hl.InvalidInputError, match="control_rate"):
         hl.simulate(plant, ctrl, hl.paper_initial_state(), 1.0)
     with pytest.raises(hl.InvalidInputError, match="fallback"):
@@ -636,11 +636,11 @@ def test_a_taut_run_under_every_condition_is_the_held_loops_bit_for_bit(aero):
     np.testing.assert_array_equal(r.t, T)
     np.testing.assert_array_equal(r.x, X)
     np.testing.assert_array_equal(r.u, U)
-    s = hl.simulate(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100, **c)  # whichever loop simulate picks
+    s = hl.fly(hl.QuadLoad(), ctrl, x0, 2.0, control_rate=100, **c)  # whichever loop simulate picks
     np.testing.assert_allclose(r.x, s.x, rtol=0, atol=run_roundoff(s))  # the C flight's operations, rounded otherwise
     # hl.simulate routes the same conditions to simulate_slack (sampling= or the shorthand): the
     # same steps, so a shorter run is the first instants of r bit for bit
-    for routed in (hl.simulate(SlackCableQuadLoad(), ctrl, x0, 0.5, control_rate=100, **c),
+    for routed in (hl.fly(SlackCableQuadLoad(), ctrl, x0, 0.5, control_rate=100, **c),
                    hl.simulate(SlackCableQuadLoad(), ctrl, x0, 0.5, sampling=SampleAndHold(control_rate=100, **c))):
         assert isinstance(routed, hl.SlackResult) and routed.t.size == 51
         np.testing.assert_array_equal(routed.x, r.x[:51])
@@ -779,8 +779,8 @@ def test_hl_simulate_passes_aero_to_the_slack_loop():
     plant = SlackCableQuadLoad()
     ctrl = hl.HierarchicalController(plant, ref)
     aero = hl.Aerodynamics(wind=hl.Wind(mean=(3.0, 0.0, 0.0)))
-    r = hl.simulate(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100, aero=aero)
-    still = hl.simulate(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100)
+    r = hl.fly(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100, aero=aero)
+    still = hl.fly(plant, ctrl, hl.paper_initial_state(), 1.0, control_rate=100)
     assert r.settings["aero"] == repr(aero) and r.x[-1, 7] > still.x[-1, 7] + 1e-4  # blown downwind
 
 
@@ -794,13 +794,13 @@ def test_bad_conditions_get_simulates_errors(bad):
     with pytest.raises(hl.InvalidInputError) as ours:
         simulate_slack(SlackCableQuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
     with pytest.raises(hl.InvalidInputError) as theirs:
-        hl.simulate(hl.QuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
+        hl.fly(hl.QuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
     key = next(iter(bad))
     assert key in str(ours.value)
     if key != "control_rate" or bad[key] == 0:  # (the work check names the loop it refuses)
         assert str(ours.value) == str(theirs.value)
     with pytest.raises(hl.InvalidInputError) as routed:
-        hl.simulate(SlackCableQuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
+        hl.fly(SlackCableQuadLoad(), ctrl, hl.paper_initial_state(), 10.0, **kw)
     assert key in str(routed.value)
 
 
@@ -819,7 +819,7 @@ def test_bad_divergence_bounds_and_a_start_beyond_them_are_refused():
     spin[6] = 150.0
     with pytest.raises(hl.InvalidInputError, match="max_rate = 100"):
         simulate_slack(SlackCableQuadLoad(), ctrl, spin, 1.0, control_rate=100)
-    with pytest.raises(hl.InvalidInputError, match="not both"):
+    with pytest.raises(TypeError, match="delay"):  # an option is given once (simulate: the object; fly: fields)
         hl.simulate(SlackCableQuadLoad(), ctrl, x0, 1.0, sampling=SampleAndHold(control_rate=100), delay=0.01)
 
 
@@ -899,7 +899,7 @@ def test_the_measured_noisy_drop_of_the_docs():
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
     plant = SlackCableQuadLoad()
     hover = P.m_total * P.g
-    r = hl.simulate(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
+    r = hl.fly(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
                     noise=MeasurementNoise(position=2e-3, seed=0), delay=0.01, limits=ActuatorLimits(f_max=2 * hover))
     assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
     assert r.transitions == () and r.fallback.sum() == 58

@@ -166,8 +166,8 @@ def test_accepted_start_is_the_primary_exactly(model):
     x0 = hl.paper_initial_state()
     robust = hl.robust_controller(model, REF, rate=100.0)
     sup = hl.supervised_controller(hl.robust_controller(model, REF, rate=100.0), hl.HoverLQR(model, REF, feedforward=True))
-    a = hl.simulate(model, robust, x0, 3.0, control_rate=100)
-    b = hl.simulate(model, sup, x0, 3.0, control_rate=100)
+    a = hl.fly(model, robust, x0, 3.0, control_rate=100)
+    b = hl.fly(model, sup, x0, 3.0, control_rate=100)
     assert a.status == b.status == hl.Status.COMPLETED
     np.testing.assert_array_equal(a.x, b.x)
     np.testing.assert_array_equal(a.u, b.u)
@@ -182,7 +182,7 @@ def test_a_1_2_rad_swing_is_captured():
 
 def test_the_capture_run_flies_recovery_then_primary(model):
     law = make_controller("supervised", model, REF, rate=200.0)
-    res = hl.simulate(model, law, _swung(1.2), 4.0, control_rate=200)
+    res = hl.fly(model, law, _swung(1.2), 4.0, control_rate=200)
     assert res.status == hl.Status.COMPLETED
     modes = law.modes
     assert [m.mode for m in modes] == [RECOVERY, PRIMARY]
@@ -199,7 +199,7 @@ def test_the_closed_form_at_the_handover_is_the_primarys_flight(model):
     conditional integration (augmented chains from z = 0, switched at the window) and its own
     chain state (layer 2's entries read layer 1's law) in the closed form."""
     law = make_controller("supervised", model, REF, rate=200.0)
-    res = hl.simulate(model, law, _swung(1.2), 3.0, control_rate=200)
+    res = hl.fly(model, law, _swung(1.2), 3.0, control_rate=200)
     t_h = law.modes[1].t
     k = int(np.searchsorted(res.t, t_h - 1e-9))
     xk = model.project(res.x[k])
@@ -223,11 +223,11 @@ def test_the_closed_form_at_the_handover_is_the_primarys_flight(model):
 def test_simulate_reads_the_control_rate_from_the_law(law, model):
     assert law.sampling.rate == 100.0 and law.sampling.stateful
     a = hl.simulate(model, law, hl.paper_initial_state(), 0.1)
-    b = hl.simulate(model, law, hl.paper_initial_state(), 0.1, control_rate=100)
+    b = hl.fly(model, law, hl.paper_initial_state(), 0.1, control_rate=100)
     assert a.settings["control_rate_hz"] == 100.0
     np.testing.assert_array_equal(a.x, b.x)
     with pytest.raises(InvalidInputError, match="control_rate = 200 Hz: pass control_rate=100"):
-        hl.simulate(model, law, hl.paper_initial_state(), 1.0, control_rate=200)
+        hl.fly(model, law, hl.paper_initial_state(), 1.0, control_rate=200)
 
 
 def test_bad_inputs(model):

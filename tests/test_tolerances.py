@@ -20,7 +20,7 @@ import pytest
 HERE = Path(__file__).parent
 
 #: Calls whose rtol/atol keywords set an integrator, not a bound.
-SOLVER_CALLS = {"simulate", "Solver", "solve_ivp", "run_ode", "simulate_batch", "simulate_slack", "run_slack",
+SOLVER_CALLS = {"simulate", "fly", "Solver", "solve_ivp", "run_ode", "simulate_batch", "simulate_slack", "run_slack",
                 "analytic_solution", "certify", "reference_state", "odeint", "simulate_many"}
 
 BOUND_WORDS = re.compile(r"\bassert|approx\(|allclose\(|isclose\(|tol\w*\s*=|\brel\s*=|\babs\s*=")

@@ -120,7 +120,7 @@ def _saddle(aero, integrator="auto"):
     model = hl.QuadLoad()
     ref = hl.Saddle(7.0)
     ctrl = hl.robust_controller(model, ref, 100.0)
-    return hl.simulate(model, ctrl, reference_state(ref, 0.0), 1.0, control_rate=100, aero=aero,
+    return hl.fly(model, ctrl, reference_state(ref, 0.0), 1.0, control_rate=100, aero=aero,
                        integrator=integrator)
 
 
@@ -145,7 +145,7 @@ def test_wind_on_the_rotor_plant():
     aero = hl.Aerodynamics(wind=hl.Wind(mean=(1.0, 0.0, 0.0), gust=(0.0, 2.0, 0.0), gust_start=0.2,
                                         gust_duration=0.5))
     x0 = plant.extend_state(reference_state(ref, 0.0))
-    res = hl.simulate(plant, ctrl, x0, 1.0, control_rate=100, aero=aero)
+    res = hl.fly(plant, ctrl, x0, 1.0, control_rate=100, aero=aero)
     assert res.ok and res.x.shape == (101, 23)
     # the reported tension includes the drag: as the plant's monitor with those forces
     F = [aero.forces(t, x, 1.0) for t, x in zip(res.t, res.x)]
@@ -165,5 +165,5 @@ def test_bad_wind_arguments_are_refused():
     with pytest.raises(InvalidInputError, match="duration"):
         hl.Dryden(duration=1.0).velocity(2.0)
     with pytest.raises(InvalidInputError, match="aero must be"):
-        hl.simulate(hl.QuadLoad(), hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0)),
+        hl.fly(hl.QuadLoad(), hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0)),
                     hl.paper_initial_state(), 0.1, control_rate=100, aero=hl.Wind())

@@ -17,7 +17,17 @@ __all__ = ["ActuatorLimits"]
 
 @dataclass(frozen=True)
 class ActuatorLimits:
-    """Saturation of the input: f in [f_min, f_max] (N), |M_i| <= M_max[i] (N m)."""
+    """Saturation of the input: f in [f_min, f_max] (N), |M_i| <= M_max[i] (N m).
+
+    Parameters
+    ----------
+    f_max : float
+        Largest thrust in N (default inf).
+    f_min : float
+        Smallest thrust in N (default 0: rotors do not push down).
+    M_max : tuple of 3 floats
+        Largest |M_i| in N m (default inf).
+    """
 
     f_max: float = np.inf
     f_min: float = 0.0

@@ -108,9 +108,6 @@ def simulate(model, controller, x0, t_end: float, *, sampling: SampleAndHold | N
     progress : bool
         Show a progress bar (tqdm, when installed and on a terminal).
 
-    See also :func:`fly`: the same run from shorthand keywords (``control_rate=100``,
-    ``rtol=``, ``timestep=`` ...).
-
     Returns
     -------
     SimulationResult
@@ -119,6 +116,9 @@ def simulate(model, controller, x0, t_end: float, *, sampling: SampleAndHold | N
 
     Notes
     -----
+    :func:`fly` is the same run from shorthand keywords (``control_rate=100``, ``rtol=``,
+    ``timestep=`` ...), each a field of one of these objects.
+
     A :class:`~hierlin.quadload.slack.SlackCableQuadLoad` (a cable that may go slack) is flown by
     :func:`hierlin.sim.slack.simulate_slack`, under sample-and-hold only: ``sampling``,
     ``checks.norm_tol``, ``throw`` and ``progress`` apply, with the same meaning; the ODE and
@@ -156,7 +156,9 @@ def fly(model, controller, x0, t_end: float, *, control_rate: float | None = Non
     method, rtol, atol, max_step, dt : optional
         ``solver=Solver(method, rtol, atol, max_step, dt)``.
     plant : {"ode", "mujoco"}
-        "mujoco": ``mujoco=MujocoOptions(timestep)`` (``timestep`` alone needs it).
+        "mujoco": ``mujoco=MujocoOptions(timestep)``.
+    timestep : float, optional
+        MuJoCo's step (with ``plant="mujoco"``).
     norm_tol, singular_margin : float
         ``checks=Checks(norm_tol, singular_margin)``.
 
