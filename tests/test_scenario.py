@@ -182,12 +182,13 @@ def test_html_page_in_a_headless_browser(tmp_path):
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
              f"--user-data-dir={tmp_path / 'profile'}", "--enable-unsafe-swiftshader",
              "--window-size=1000,800", "--virtual-time-budget=8000", "--enable-logging=stderr", "--v=0"]
-    dom = subprocess.run(flags + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    shot = tmp_path / "shot.png"
+    # one start of the browser: the DOM on stdout and the screenshot, of the same page load
+    dom = subprocess.run(flags + ["--dump-dom", f"--screenshot={shot}", page.as_uri()], capture_output=True, text=True,
+                         timeout=120)
     assert dom.returncode == 0, dom.stderr[-2000:]
     assert "js-plotly-plot" in dom.stdout and "gl-container" in dom.stdout
     assert "Uncaught" not in dom.stderr
-    shot = tmp_path / "shot.png"
-    subprocess.run(flags + [f"--screenshot={shot}", page.as_uri()], capture_output=True, timeout=120, check=True)
     with Image.open(shot) as im:
         colors = im.convert("RGB").getcolors(maxcolors=1 << 20)
     assert colors is not None and len(colors) > 50
