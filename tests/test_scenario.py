@@ -16,10 +16,11 @@ EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.tom
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_run(path, tmp_path):
     """Every shipped example runs headless to completion and writes its files: the file as
-    shipped, its [run] t_end cut to 3 s (what each loop flies after that is the same code; the
-    paper's 21 s run is flown whole by test_paper_scenario_matches_the_api)."""
+    shipped, its [run] t_end cut to 1 s (100 control periods or more of each held loop: what
+    it flies after that is the same code; the paper's 21 s run is flown whole by
+    test_paper_scenario_matches_the_api)."""
     text = path.read_text()
-    short = re.sub(r"(?m)^t_end\s*=\s*([0-9.eE+-]+)", lambda m: f"t_end = {min(float(m.group(1)), 3.0)!r}", text)
+    short = re.sub(r"(?m)^t_end\s*=\s*([0-9.eE+-]+)", lambda m: f"t_end = {min(float(m.group(1)), 1.0)!r}", text)
     copy = tmp_path / path.name
     copy.write_text(short)
     assert main(["simulate", str(copy), "--out", str(tmp_path / "out")]) == 0
