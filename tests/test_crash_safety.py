@@ -235,11 +235,18 @@ def _check_interrupted_mc(folder: Path, ref_lines: list):
             assert _row_line(row) == ref_lines[1 + row["i"]]
 
 
+def _run_in_process(args):
+    """The command line in this process (conftest.run_cli): the runs that are not killed."""
+    proc = run_cli(*args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
 @pytest.fixture(scope="module")
 def mc_reference(tmp_path_factory):
-    """The CSV of an uninterrupted run (which also puts its kernels in the session's cache)."""
+    """The CSV of an uninterrupted run, in process (which also puts its kernels in the session's
+    cache)."""
     out = tmp_path_factory.mktemp("mc-ref")
-    _run(MC_ARGS + ["--out", out / "ref"])
+    _run_in_process(MC_ARGS + ["--out", out / "ref"])
     return out / "ref" / "montecarlo.csv"
 
 
@@ -287,7 +294,7 @@ def test_montecarlo_killed_at_each_stage_resumes_to_the_same_bytes(tmp_path, mc_
         folder = next((f for f in (tmp_path / f"run{pair}-{k}" for k in range(3)) if _mc_kills(f, kills, ref_lines)),
                       None)
         assert folder is not None, f"montecarlo finished three times before the kills {kills}"
-        _run(MC_ARGS + ["--out", folder, "--resume"])
+        _run_in_process(MC_ARGS + ["--out", folder, "--resume"])  # (the killed runs are subprocesses)
         assert _csv_lines(folder / "montecarlo.csv") == ref_lines
         assert (folder / "montecarlo.csv").read_bytes() == ref_csv.read_bytes()
         # no stream, no stale temporary (the Parquet copy where pyarrow is installed)
@@ -314,8 +321,7 @@ def test_a_killed_local_worker_is_retried(tmp_path):
     """Killing one worker of the local pool broke the whole run (BrokenProcessPool, no CSV);
     now the samples it was running run again in a fresh pool, and the CSV is the same."""
     ref = tmp_path / "ref"
-    done = run_cli(*MC_LONG, "--out", ref)  # the uninterrupted run, in process
-    assert done.returncode == 0, done.stderr[-3000:]
+    _run_in_process(MC_LONG + ["--out", ref])  # the uninterrupted run
     proc = _start(MC_LONG + ["--out", tmp_path / "run"])
     deadline = time.monotonic() + 60
     while not _children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
