@@ -220,8 +220,9 @@ def _check_interrupted_mc(folder: Path, ref_lines: list):
         return
     assert set(_visible(folder)) <= {"montecarlo.csv", "montecarlo.parquet", "montecarlo.partial.jsonl"}
     for hidden in (p.name for p in folder.iterdir() if p.name.startswith(".")):
-        # a temporary of the killed run's CSV (or Parquet, or the writability probe) only
-        assert re.match(r"^\.(montecarlo\.(csv|parquet)\.\d+\..*\.tmp|hierlin-probe\.\d+\.)", hidden), hidden
+        # a temporary of the killed run's CSV, Parquet or stream (or the writability probe) only
+        assert re.match(r"^\.(montecarlo\.(csv|parquet|partial\.jsonl)\.\d+\..*\.tmp|hierlin-probe\.\d+\.)",
+                        hidden), hidden
     if (folder / "montecarlo.csv").exists():
         assert _csv_lines(folder / "montecarlo.csv") == ref_lines
     stream = folder / "montecarlo.partial.jsonl"
