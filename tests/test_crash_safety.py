@@ -44,18 +44,19 @@ def _run(args, timeout=300):
 def _kill_when(proc, ready, timeout=300) -> bool:
     """SIGKILL the process group as soon as ``ready()`` holds (polled every millisecond); True
     when it was killed, False when the run had finished (status 0) first."""
-    deadline = time.monotonic() + timeout
+    deadline, late = time.monotonic() + timeout, False
     try:
         while proc.poll() is None:
-            if ready():
+            late = time.monotonic() > deadline
+            if late or ready():
                 os.killpg(proc.pid, signal.SIGKILL)
                 break
-            assert time.monotonic() < deadline, "the run reached neither the stage nor its end"
             time.sleep(0.001)
         proc.wait()
         err = proc.stderr.read().decode()
     finally:
         proc.stderr.close()
+    assert not late, f"the run reached neither the stage nor its end in {timeout} s"
     if proc.returncode == -signal.SIGKILL:
         return True
     assert proc.returncode == 0, err[-3000:]
