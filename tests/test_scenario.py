@@ -16,10 +16,11 @@ EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.tom
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_run(path, tmp_path):
     """Every shipped example runs headless to completion and writes its files: the file as
-    shipped, its [run] t_end cut to 3 s (what each loop flies after that is the same code; the
-    paper's 21 s run is flown whole by test_paper_scenario_matches_the_api)."""
+    shipped, its [run] t_end cut to 1 s (100 control periods or more of each held loop: what
+    it flies after that is the same code; the paper's 21 s run is flown whole by
+    test_paper_scenario_matches_the_api)."""
     text = path.read_text()
-    short = re.sub(r"(?m)^t_end\s*=\s*([0-9.eE+-]+)", lambda m: f"t_end = {min(float(m.group(1)), 3.0)!r}", text)
+    short = re.sub(r"(?m)^t_end\s*=\s*([0-9.eE+-]+)", lambda m: f"t_end = {min(float(m.group(1)), 1.0)!r}", text)
     copy = tmp_path / path.name
     copy.write_text(short)
     assert main(["simulate", str(copy), "--out", str(tmp_path / "out")]) == 0
@@ -182,12 +183,13 @@ def test_html_page_in_a_headless_browser(tmp_path):
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
              f"--user-data-dir={tmp_path / 'profile'}", "--enable-unsafe-swiftshader",
              "--window-size=1000,800", "--virtual-time-budget=8000", "--enable-logging=stderr", "--v=0"]
-    dom = subprocess.run(flags + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    shot = tmp_path / "shot.png"
+    # one start of the browser: the DOM on stdout and the screenshot, of the same page load
+    dom = subprocess.run(flags + ["--dump-dom", f"--screenshot={shot}", page.as_uri()], capture_output=True, text=True,
+                         timeout=120)
     assert dom.returncode == 0, dom.stderr[-2000:]
     assert "js-plotly-plot" in dom.stdout and "gl-container" in dom.stdout
     assert "Uncaught" not in dom.stderr
-    shot = tmp_path / "shot.png"
-    subprocess.run(flags + [f"--screenshot={shot}", page.as_uri()], capture_output=True, timeout=120, check=True)
     with Image.open(shot) as im:
         colors = im.convert("RGB").getcolors(maxcolors=1 << 20)
     assert colors is not None and len(colors) > 50
