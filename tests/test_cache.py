@@ -267,12 +267,13 @@ def _other_key(meta: dict) -> None:
 def test_every_part_of_meta_is_verified(lin, built, fresh, tmp_path, monkeypatch, tamper):
     """An entry whose meta.json was edited in any part is not loaded: lookup() warns, removes
     it and the next construction rebuilds it. (The entry is a copy of one the same
-    construction built: :func:`built`.)"""
+    construction built: :func:`built`; a copy as it is, in another folder, is a valid entry.)"""
+    valid = _copy_entry(built, tmp_path / "valid")
+    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(valid.parent))
+    assert build.lookup(valid.name) is not None
     cache = tmp_path / "cache"
     monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
     entry = _copy_entry(built, cache)
-    assert build.lookup(entry.name) is not None  # as built, the entry is valid
-    monkeypatch.setattr(build, "_LOADED", {})
     meta_path = entry / "meta.json"
     meta = json.loads(meta_path.read_text())
     tamper(meta)
@@ -285,6 +286,7 @@ def test_every_part_of_meta_is_verified(lin, built, fresh, tmp_path, monkeypatch
         warnings.simplefilter("error")
         c = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
     assert c.backend == "compiled" and entry.exists()
+    assert Path(c.kernel_handle()[0].__file__).parent == entry  # the rebuilt extension answers
 
 
 def test_edited_generated_python_in_the_cache_is_rebuilt(fresh, tmp_path, monkeypatch):
