@@ -155,11 +155,11 @@ def _stage_holds(parent: Path, pid: int, pattern: str):
 
 #: The stages of a reproduce run a kill is aimed at, each by what the run has written:
 #: before its first write (its staging folder just made, empty: the controller, the simulation
-#: and the analysis still ahead); in the middle of its writing (fig4.png being written, or just
-#: written: figures 2 and 3 and their data are in, figures 5 to 7 not yet); and at the rename
-#: (summary.json written: only timing.json and the swap of the folder are left, so the kill
-#: lands during the last write, just before the swap, or after it).
-REPRODUCE_STAGES = {"before the first write": "", "mid-write": r"^\.?fig4\.png", "at the rename": r"^summary\.json$"}
+#: and the analysis still ahead); in the middle of its writing (fig3.png being written, or just
+#: written: figure 2 and its data are in, figure 3's data and figures 4 to 7 not yet); and at
+#: the rename (summary.json written: only timing.json and the swap of the folder are left, so
+#: the kill lands during the last write, just before the swap, or after it).
+REPRODUCE_STAGES = {"before the first write": "", "mid-write": r"^\.?fig3\.png", "at the rename": r"^summary\.json$"}
 
 
 @pytest.mark.xdist_group("reproduce")
