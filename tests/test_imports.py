@@ -74,7 +74,7 @@ def _graph():
 #: ``quadload.envelope``), numerics and code generation above them, then the laws, the vehicles
 #: (which carry their laws), the loops, the plots, the studies, the environments, the command
 #: line. The package root re-exports from every room.
-LAYERS = ("_version", "errors", "status", "_util", "constraints", "engine", "references", "quadload", "codegen",
+LAYERS = ("_version", "_moved", "errors", "status", "_util", "constraints", "engine", "references", "quadload", "codegen",
           "control", "vehicles", "sim", "plots", "studies", "envs", "cli", "__main__")
 
 
@@ -330,3 +330,27 @@ def test_the_checker_sees_a_class_switch():
               "    if type(c).__name__ == 'X':\n        return 4\n    return isinstance(c, int)\n")
     found = _class_switches(source, "sim/x.py", {"Foo", "Baz"})
     assert [f.split()[0] for f in found] == ["sim/x.py:2", "sim/x.py:4", "sim/x.py:6", "sim/x.py:8"]
+
+
+def test_old_import_paths_are_deprecated_aliases():
+    """The modules that moved into subpackages import from their old paths for one minor
+    release, with a DeprecationWarning naming the new home, and give the same objects."""
+    import importlib
+    import sys
+    import warnings
+
+    from hierlin._moved import MOVED
+
+    for old, new in MOVED.items():
+        sys.modules.pop(old, None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            alias = importlib.import_module(old)
+        assert [str(w.message).split(":")[0] for w in caught if w.category is DeprecationWarning] == \
+            [f"{old} moved to {new}"], old
+        target = importlib.import_module(new)
+        for name in getattr(target, "__all__", ())[:3]:
+            assert getattr(alias, name) is getattr(target, name)
+    import hierlin as hl
+    from hierlin.state import StateView  # noqa: F401  (the old spelling works)
+    assert callable(hl.simulate) and callable(hl.certify)  # not shadowed by a module

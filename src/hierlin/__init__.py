@@ -7,6 +7,7 @@ v_L (3, world), p (3, unit, drone -> load), omega (3, world, (p, omega) = 0)]``;
 input u = [f, M1, M2, M3].
 """
 
+from hierlin import _moved
 from hierlin.errors import (HierlinError, InvalidInputError, LinearizationError, PlausibilityWarning,
                             SimulationError, SingularStateError)
 from hierlin.codegen.build import KernelBuildError
@@ -38,6 +39,8 @@ from hierlin.studies.tune import TuneResult, tune
 from hierlin import plots  # plots of your own run: hl.plots.plot_run(result, reference=ref), ...
 
 from hierlin._version import __version__
+
+_moved.install()  # the old import paths (hierlin.state ...) as deprecated aliases
 
 __all__ = [
     "HierlinError", "InvalidInputError", "LinearizationError", "SimulationError",
