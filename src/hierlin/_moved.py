@@ -54,7 +54,7 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def create_module(self, spec):
         new = MOVED[spec.name]
         warnings.warn(f"{spec.name} moved to {new}: import it from there ({spec.name} is a deprecated alias, "
-                      "kept one minor release)", DeprecationWarning, stacklevel=3)
+                      "kept one minor release)", DeprecationWarning, stacklevel=2)  # the importing line: warnings skips importlib's frames
         target = importlib.import_module(new)
         module = types.ModuleType(spec.name, f"Deprecated alias of {new}.")
         module.__getattr__ = lambda name: getattr(target, name)
