@@ -64,9 +64,8 @@ def _flight_kernel(controller) -> FlightKernel | None:
     return declared_flight_kernel(_unwrapped(controller))
 
 
-def _plant_kind(plant, fk: FlightKernel):
-    """The flight context's plant kind for (plant, the law's declaration), or None."""
-    form = declared_c_form(plant)
+def _plant_kind(plant, form, fk: FlightKernel):
+    """The flight context's plant kind for (plant, its C form, the law's declaration), or None."""
     if form is not None:  # the quad-load physics in C, under a law whose kernel reads the quad-load state
         if fk.model_params is None:
             return None
@@ -126,9 +125,10 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     if substeps > FLIGHT_MAX_SUBSTEPS:
         return (f"the compiled flight predicts with at most {FLIGHT_MAX_SUBSTEPS} RK4 substeps; this "
                 f"SampledDataController takes {substeps}: {_PYTHON_LOOP}")
-    kind = _plant_kind(plant, fk)
+    form = declared_c_form(plant)
+    kind = _plant_kind(plant, form, fk)
     if kind is None:
-        if getattr(declared_c_form(plant), "rotors", None) is not None:
+        if getattr(form, "rotors", None) is not None:
             return (f"the compiled flight integrates a RotorQuadLoad under a controller whose model is a QuadLoad "
                     f"(the kernel reads the quad-load part of its state); {_PYTHON_LOOP}")
         return (f"the compiled flight integrates a QuadLoad (any parameters), a RotorQuadLoad of one or the "
@@ -196,14 +196,14 @@ def _period_rhs(n, dt, t_end, max_substep):
     return int(4 * n_sub.sum())
 
 
-def _c_monitors(plant, fk: FlightKernel):
+def _c_monitors(plant, form, fk: FlightKernel):
     """(controller monitors, tension) of the flight context when C can compute every monitor
     of the run's Watch (the law declares which of its monitors C computes, and the plant is
     the quad-load in C or has no monitors), else None: the Watch then computes them from the
     samples."""
     if fk.monitors is None:
         return None
-    if declared_c_form(plant) is not None:
+    if form is not None:
         return fk.monitors, 1
     if hasattr(plant, "monitor_specs") and tuple(plant.monitor_specs()):
         return None
@@ -235,8 +235,8 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     x0 = np.array(x0, dtype=float)
     n_x = x0.size
     L = FLIGHT_LAYOUT
-    kind = _plant_kind(plant, fk)
     form = declared_c_form(plant)
+    kind = _plant_kind(plant, form, fk)
     fc, table = plant_context(None if form is None else form.params, sampling.disturbance, t_end, n_x,
                               aero=sampling.aero, rotors=None if form is None else form.rotors)
     dt = 1.0 / sampling.control_rate
@@ -248,7 +248,7 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
         fc[L["model"]] = 1.0
         fc[L["model_params"]:L["model_params"] + FLIGHT_N_PARAMS] = packed_params(fk.model_params)
     n_monitors = 0
-    monitors = _c_monitors(plant, fk)
+    monitors = _c_monitors(plant, form, fk)
     if monitors is not None:
         n_monitors = len(Watch(plant, controller).specs)
         fc[L["monitors"]], fc[L["tension"]] = monitors
