@@ -291,16 +291,20 @@ def test_compiled_closed_loop_names_R33(model):
 
 
 def test_taylor_kernel_equals_symbolic_kernel(pair, monkeypatch):
-    """Two compiled kernels, one from Taylor-mode chains (the default) and one from the engine's
-    symbolic chains (HIERLIN_TAYLOR=0, a different cache entry): the law two ways, LAW_ROUNDOFF
-    relative to max(1, ‖u‖), and the Taylor kernel has a fraction of the operations."""
-    c = pair[0]
+    """The compiled kernel's Taylor-mode chains (the default) against the engine's symbolic
+    chains, which the generated Python evaluates (``pair[1]``; HIERLIN_TAYLOR=0 compiles the same
+    expressions, its C generated as for the layers Taylor mode does not take,
+    tests/test_taylor.py): the law two ways to LAW_ROUNDOFF relative to max(1, ‖u‖), and the
+    Taylor kernel has a fraction of the symbolic kernel's operations (counted on its spec;
+    building it costs ~20 s of the compiler and checks nothing more)."""
+    c, p = pair
     monkeypatch.setenv("HIERLIN_TAYLOR", "0")
-    s = hl.HierarchicalController(hl.QuadLoad(), hl.Saddle(7.0), backend="compiled")
-    assert s.backend == "compiled"
-    assert c.kernel_operations < 0.25 * s.kernel_operations
+    symbolic = c.kernel_spec().n_operations
+    monkeypatch.delenv("HIERLIN_TAYLOR")
+    assert c.kernel_spec().n_operations == c.kernel_operations
+    assert c.kernel_operations < 0.25 * symbolic
     t, X = states_near_trajectory(c, 300, 77)
-    Uc, Us = c(t, X), s(t, X)
+    Uc, Us = c(t, X), p(t, X)
     assert np.max(np.linalg.norm(Uc - Us, axis=1) / np.maximum(1.0, np.linalg.norm(Us, axis=1))) <= LAW_ROUNDOFF
 
 

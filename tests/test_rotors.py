@@ -9,6 +9,7 @@ import scipy.integrate
 from hypothesis import given, settings, strategies as st
 
 import hierlin as hl
+from hierlin.control.protocols import declared_flight_kernel
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.flatness import flat_reference, reference_state
 from hierlin.sim.conditions import MeasurementNoise
@@ -249,9 +250,11 @@ def test_every_shipped_controller_flies_the_rotor_plant(name):
     x0 = plant.extend_state(reference_state(ref, 0.0))
     res = hl.fly(plant, ctrl, x0, 1.0, control_rate=100)
     assert res.ok, res.message
-    # the compiled flight flies the compiled linearizing laws (tests/test_rotors_compiled.py)
-    law = {"hierarchical": ctrl, "sampled": getattr(ctrl, "controller", None)}.get(name)
-    compiled = law is not None and law.kernel_handle() is not None
+    # the compiled flight flies the laws that declare it (the compiled linearizing laws,
+    # tests/test_rotors_compiled.py, and the robust law, tests/test_robust_flight.py)
+    fk = declared_flight_kernel(ctrl)
+    compiled = fk is not None and fk.law.kernel_handle() is not None
+    assert compiled == (name in ("hierarchical", "sampled", "robust"))
     assert res.settings["integrator"] == "sample-and-hold RK4" + (", compiled" if compiled else "")
     assert np.max(res.tracking_error()) < 0.5
 

@@ -126,15 +126,17 @@ def _saddle(aero, integrator="auto"):
 
 def test_wind_in_the_sample_and_hold_loop():
     aero = hl.Aerodynamics(wind=hl.Wind(turbulence=hl.Dryden(severity="light", seed=1, duration=2.0)))
-    a, b = _saddle(aero), _saddle(aero)
+    a, b = _saddle(aero), _saddle(aero, integrator="python")   # the robust law's C flight, the Python loop
     assert a.ok and np.array_equal(a.x, b.x)
-    assert a.settings["integrator"] == "sample-and-hold RK4" and "Dryden" in a.settings["aero"]
+    assert a.settings["integrator"] == "sample-and-hold RK4, compiled" and "Dryden" in a.settings["aero"]
     still = _saddle(None)
     assert np.max(np.abs(a.x - still.x)) > 1e-4  # the wind moved it
-    # the robust law flies in Python only; the compiled flight's drag and wind are checked against
-    # this loop in tests/test_rotors_compiled.py
+    # the compiled flight's drag and wind are checked against this loop in tests/test_rotors_compiled.py;
+    # a law that declares no compiled flight (the robust law on its Python backend) is refused by it
+    model, ref = hl.QuadLoad(), hl.Saddle(7.0)
     with pytest.raises(InvalidInputError, match="RobustController has none"):
-        _saddle(aero, integrator="compiled")
+        hl.fly(model, hl.robust_controller(model, ref, 100.0, backend="python"), reference_state(ref, 0.0), 1.0,
+               control_rate=100, aero=aero, integrator="compiled")
 
 
 def test_wind_on_the_rotor_plant():

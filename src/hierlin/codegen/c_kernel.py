@@ -39,7 +39,7 @@ from hierlin.references.c_form import ReferenceKind
 from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES, control_affine_fields, force_fields
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source", "atan2_source",
-           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "plant_template",
+           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "flight_loop_template", "plant_template",
            "c_expression", "export_c99", "export_folder", "write_export", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
@@ -727,8 +727,16 @@ def quadload_plant_c_source() -> str:
 
 
 def flight_template() -> str:
-    """The compiled sample-and-hold flight, ``flight.c`` (package data)."""
-    return resources.files("hierlin.codegen").joinpath("flight.c").read_text(encoding="utf-8")
+    """The compiled sample-and-hold flight of a linearizing law: ``flight.c`` (its hooks) and the
+    loop every law shares, :func:`flight_loop_template` (package data)."""
+    return resources.files("hierlin.codegen").joinpath("flight.c").read_text(encoding="utf-8") + flight_loop_template()
+
+
+def flight_loop_template() -> str:
+    """The sample-and-hold flight's loop, ``flight_loop.c`` (package data): one loop for every
+    law, whose hooks the including extension defines before it (flight.c for the linearizing
+    laws, robust_glue.c for the robust law)."""
+    return resources.files("hierlin.codegen").joinpath("flight_loop.c").read_text(encoding="utf-8")
 
 
 def plant_template() -> str:

@@ -75,7 +75,7 @@ def _plant_source() -> str:
         lines = [ln for i, ln in enumerate(lines) if i not in set(dead)]
 
 
-def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
+def robust_c_sources(law, *, name: str = "hierlin", forced_plant: bool = False) -> tuple:
     """The text of the robust law's ``{name}.h`` and ``{name}.c`` (:func:`export_robust_c99`
     writes them; :mod:`hierlin.codegen.robust_kernel` compiles them into the law's own step).
 
@@ -85,6 +85,10 @@ def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
         As for :func:`export_robust_c99`.
     name : str
         Prefix of the C names: a C identifier.
+    forced_plant : bool
+        Put in the plant with its external forces too (``hl_quadload_forced``: the compiled
+        flight's plant, :mod:`hierlin.codegen.robust_kernel`); the export has only the nominal
+        model its prediction integrates.
 
     Returns
     -------
@@ -239,7 +243,7 @@ int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[1
         f'#include "{name}.h"',
         reference_c_source(name),
         kernel_source(spec, prefix=name),
-        _plant_source(),
+        quadload_plant_c_source() if forced_plant else _plant_source(),
         *consts,
         robust_template().replace("@NAME@", NAME).replace("@N@", name),
     ])

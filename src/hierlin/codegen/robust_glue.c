@@ -13,6 +13,10 @@
      fast(s, t, x, u, dets, v) -> rc   the law at (t, x) with the present state, not advancing
                                it (RobustController.evaluate_fast): u, beta1 and det beta2, v
      dump(s, out), load(s, a)  the state as flat float64 (the layout below), and back
+     fly(...), fly_batch(...)  the compiled sample-and-hold flight (flight_loop.c, the loop every
+                               law shares; hierlin/sim/flight.py) with this law at each instant:
+                               fly steps the struct given as its ctx (s), fly_batch one state per
+                               flight; each is reset at the flight's start
 
    The flat layout (ints as doubles): z 4, integrating 4, d_hat 4, c_hat 16, dc 16, h_prev 4,
    x_filtered 19, dets 2, t_prev, t0, n_updates, n, gaps, started, n_meas, meas_first, n_inputs,
@@ -69,6 +73,67 @@ static int rg_fast(const rg_state *s, double t, const double *x, double *u, doub
     }
     return 0;
 }
+
+/* ------------------------------------------------------------------ the compiled flight */
+#define NX 19
+#define NU 4
+#define NL 2
+#define NOUT 4
+#define getbuf rg_buf
+#include <unistd.h>
+static long omp_owner = 0;   /* the process whose OpenMP runtime flies batches (glue.c's rule) */
+
+@FLIGHT_PLANT@
+
+/* the robust law's hooks of the shared flight loop (flight_loop.c): its constants are compiled
+   in; a single flight steps the law's own struct when the ctx argument is it (the law's state is
+   then the flight's last, as after the Python loop), else a state of the flight's own (the
+   flights of a batch: one each) */
+typedef rg_state *fl_law;
+typedef rg_state fl_law_state;
+#define FL_OWN_RHS(x, u, xd) (-1)   /* the law predicts with the quad-load: no plant of its own */
+
+static int fl_law_parse(const double *buf, Py_ssize_t n, int batch, fl_law *law)
+{
+    *law = (!batch && n >= RG_STATE_DOUBLES) ? (rg_state *)(void *)buf : NULL;  /* the caller's writable struct */
+    return 0;
+}
+
+static PyObject *fl_law_bad(void)
+{
+    PyErr_SetString(PyExc_ValueError, "fly: bad ctx");
+    return NULL;
+}
+
+static fl_law_state *fl_law_start(const fl_law *law, fl_law_state *own)
+{
+    fl_law_state *st = *law ? *law : own;
+    @N@_robust_reset(st);
+    return st;
+}
+
+/* the law's step at a control instant; a refusal (any nonzero code) stops the C loop, and the
+   Python loop flies the run from its start (a stateful law is not resumed mid-run) */
+static int fl_control(const double *fc, const fl_law *law, fl_law_state *st, double t, const double *x, double *u)
+{
+    (void)fc; (void)law;
+    return @N@_robust_step(st, t, x, u);
+}
+
+/* the monitors' part (RobustController.evaluate_fast): rg_fast, and z_d''(t) from the jet */
+static int fl_law_diagnostics(const fl_law *law, const fl_law_state *st, double t, const double *x, int want_zdd,
+                              double *u, double *dets, double *v, double *zdd)
+{
+    (void)law;
+    if (want_zdd) {
+        double R[RB_NREF];
+        rb_jet(t, R);
+        *zdd = R[4 * 2 + 2];
+    }
+    return rg_fast(st, t, x, u, dets, v);
+}
+
+@FLIGHT_LOOP@
 
 static PyObject *py_state_size(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -203,6 +268,8 @@ static PyMethodDef methods[] = {
     {"fast", (PyCFunction)(void (*)(void))py_fast, METH_FASTCALL, "fast(s, t, x, u, dets, v) -> rc"},
     {"dump", (PyCFunction)(void (*)(void))py_dump, METH_FASTCALL, "dump(s, out)"},
     {"load", (PyCFunction)(void (*)(void))py_load, METH_FASTCALL, "load(s, a)"},
+    {"fly", (PyCFunction)(void (*)(void))py_fly, METH_FASTCALL, "sample-and-hold flight"},
+    {"fly_batch", (PyCFunction)(void (*)(void))py_fly_batch, METH_FASTCALL, "sample-and-hold flights, OpenMP"},
     {NULL, NULL, 0, NULL}
 };
 

@@ -21,13 +21,15 @@ from importlib import resources
 
 import numpy as np
 
+from hierlin.codegen.abi import flight_c_source
 from hierlin.codegen.build import build_extension, cache_key
+from hierlin.codegen.c_kernel import flight_loop_template, plant_template
 from hierlin.codegen.robust_c import robust_c_sources
 
 __all__ = ["ROBUST_STEP_REVISION", "CompiledRobustStep", "build_robust_step", "extension_source"]
 
 #: Bump when the extension changes for the same sources (part of the cache key).
-ROBUST_STEP_REVISION = 1
+ROBUST_STEP_REVISION = 2
 
 #: The prefix of the C names inside the extension.
 _PREFIX = "hlr"
@@ -55,7 +57,9 @@ def extension_source(header: str, source: str, modname: str) -> str:
     """
     source = source.replace(f'#include "{_PREFIX}.h"\n', "", 1)
     text = _glue()
-    for key, val in (("@HEADER@", header), ("@SOURCE@", source), ("@N@", _PREFIX), ("@MODNAME@", modname)):
+    for key, val in (("@HEADER@", header), ("@SOURCE@", source),
+                     ("@FLIGHT_PLANT@", flight_c_source() + plant_template()), ("@FLIGHT_LOOP@", flight_loop_template()),
+                     ("@N@", _PREFIX), ("@MODNAME@", modname)):
         text = text.replace(key, val)
     return text
 
@@ -79,8 +83,8 @@ def build_robust_step(law) -> CompiledRobustStep:
     KernelBuildError
         No C compiler, an unusable cache folder or a failed build (the message says which).
     """
-    header, source = robust_c_sources(law, name=_PREFIX)
-    digest = hashlib.sha256((_glue() + header + source).encode()).hexdigest()[:16]
+    header, source = robust_c_sources(law, name=_PREFIX, forced_plant=True)
+    digest = hashlib.sha256(extension_source(header, source, "").encode()).hexdigest()[:16]
     key = cache_key({"robust_step": ROBUST_STEP_REVISION, "source": digest})
     module, _ = build_extension(key, lambda modname: extension_source(header, source, modname),
                                 extra_meta={"robust_step": ROBUST_STEP_REVISION})
@@ -119,6 +123,13 @@ class CompiledRobustStep:
     def reset(self) -> None:
         """A fresh run (``{name}_robust_reset``)."""
         self._m.reset(self._s)
+
+    def flight_handle(self) -> tuple:
+        """(the extension, this struct) for the compiled flight (``fly``, ``fly_batch``: the
+        loop every law shares). A single flight steps this struct from a reset, so the law's
+        state after it is the flight's last, as after the Python loop; the flights of a batch
+        step one state each and leave this struct alone."""
+        return self._m, self._s
 
     def step(self, t: float, x: np.ndarray):
         """u (4,) at the control instant t from the measurement x (C-contiguous float64, (19,)),

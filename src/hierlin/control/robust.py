@@ -58,7 +58,8 @@ from hierlin.codegen.flight_context import bind_hold
 from hierlin.codegen.robust_kernel import build_robust_step
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.kernel import FastDiagnostics
-from hierlin.control.protocols import Sampling
+from hierlin.codegen.abi import FLIGHT_MONITORS_HIERARCHICAL
+from hierlin.control.protocols import FlightKernel, Sampling
 from hierlin.engine.gains import Poles, closed_loop_matrix
 from hierlin.engine.hold import hold_interval, simpson_weights
 from hierlin._util import positive_number
@@ -390,6 +391,29 @@ class RobustController:
         the limits it is built for and predicts with; stateful."""
         return Sampling(rate=self.rate, delay_periods=self.design.delay_periods, limits=self.limits, stateful=True,
                         predicts=True, rebuild="robust_controller(model, reference, rate=")
+
+    @property
+    def nthreads(self):
+        """The OpenMP threads of the paper law's kernel (the batched flights' default)."""
+        return self.controller.nthreads
+
+    def kernel_handle(self):
+        """(the law's own extension, its ctx) for the compiled flight, which steps the law's C
+        at each control instant (:meth:`CompiledRobustStep.flight_handle`), or None on the
+        Python backend."""
+        return None if self._backend is None else self._backend.flight_handle()
+
+    def flight_kernel(self) -> FlightKernel | None:
+        """Its :class:`~hierlin.control.protocols.FlightKernel`: the compiled flight steps this
+        law's C (each flight with a state of its own, reset at its start; the law's own state
+        is not touched) and computes the paper law's monitors from it (the law's
+        :meth:`evaluate_fast`). None on the Python backend, or for a subclass that replaces
+        :meth:`control_unchecked` (the C is then not what it computes)."""
+        if self._backend is None or type(self).control_unchecked is not RobustController.control_unchecked:
+            return None
+        same = type(self).monitor_specs is RobustController.monitor_specs and \
+            type(self.controller) is HierarchicalController
+        return FlightKernel(self, 0, FLIGHT_MONITORS_HIERARCHICAL if same else None, model_params=self.model.params)
 
     @property
     def backend(self) -> str:

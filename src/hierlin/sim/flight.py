@@ -2,8 +2,9 @@
 delay, actuator limits, seeded measurement noise, external forces, RK4 substeps) in the
 controller's C extension (``fly`` in ``hierlin/codegen/flight.c``), with the same results.
 
-What is in C: the law (the controller's kernel, or :class:`SampledDataController`'s RK4
-prediction with the controller's model and its Simpson average), the projection of the noisy
+What is in C: the law (the controller's kernel, :class:`SampledDataController`'s RK4
+prediction with the controller's model and its Simpson average, or the robust law's own step,
+:mod:`hierlin.codegen.robust_kernel`), the projection of the noisy
 state (``plant.project``), the limits, the forces (constant, gust; the seeded random table is
 drawn here, from the same ``SeedSequence([seed, k])`` as :meth:`Disturbance.forces`), drag
 and wind (:class:`~hierlin.vehicles.wind.Aerodynamics`: constant wind, gust, and the Dryden
@@ -22,8 +23,9 @@ and every control period in one batch; where a period meets an event, or where t
 stopped (the kernel refused the measured state, the input or the state became non-finite), the
 run is handed to the Python loop (:func:`hierlin.sim.sampled.run_sampled` with ``resume=``) at
 the instant before it, which ends it exactly as a run from the start does (status, message,
-stop time, final state). :func:`held_compiled_unavailable` says why a case cannot be flown
-here.
+stop time, final state); a stateful law (the robust law: the C loop steps its C with a state of
+each flight's own) is flown again from the start by the Python loop there.
+:func:`held_compiled_unavailable` says why a case cannot be flown here.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
-from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel
+from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel, declared_sampling
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.state import F_DRONE, F_LOAD
 from hierlin.sim.conditions import SampleAndHold
@@ -79,6 +81,13 @@ def _plant_kind(plant, form, fk: FlightKernel):
     if system is None and hasattr(plant, "symbolic"):
         system = plant.symbolic()
     return _OWN_SYSTEM if system is not None and system == base.linearization.system else None
+
+
+def _stateful(controller) -> bool:
+    """Whether the law declares a state of its own (:class:`~hierlin.control.protocols.Sampling`):
+    the C loop flies it with a state of its own, which the Python loop cannot take over mid-run."""
+    declared = declared_sampling(_unwrapped(controller))
+    return declared is not None and declared.stateful
 
 
 #: What every reason of :func:`held_compiled_unavailable` ends with: the way that flies it.
@@ -337,7 +346,7 @@ def finish_flight(plan: FlightPlan, code, k_stop, n_saved, n_rhs, T, X, U, FR, G
             bar.close()
         return (T.copy(), X.copy(), np.concatenate([U, U[-1:]]), Status.COMPLETED,
                 f"completed the run to t = {t_end:g} s", float(t_end), n - 1, int(n_rhs), h)
-    if j == 0:
+    if j == 0 or _stateful(controller):  # a stateful law's state mid-run is the C's: flown again from the start
         return run_sampled(plant, controller, plan.x0, t_end, sampling, **python)
     resume = (T[:j + 1], X[:j + 1], U[:j], _period_rhs(j, dt, t_end, sampling.max_substep))
     return run_sampled(plant, controller, plan.x0, t_end, sampling, resume=resume, **python)

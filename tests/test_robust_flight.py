@@ -1,0 +1,88 @@
+"""The robust law in the compiled flight (codegen/flight_loop.c with robust_glue.c's hooks): the
+Python loop's flight, bit for bit — the same law's C steps in both, the plant's hold is the same
+C (plant.c), the monitors are the same arithmetic — for single flights (the law's own state
+stepped, so ``law.state`` after the flight is the Python loop's), for the flights of a batch
+(each its own state) and for a flight that stops (the Python loop flies it again from the start
+and says why)."""
+
+import numpy as np
+import pytest
+
+import hierlin as hl
+from hierlin import QuadLoad, QuadLoadParams, Saddle, paper_initial_state
+from hierlin.sim.batch import simulate_batch
+
+MODEL = QuadLoad()
+HEAVY = QuadLoad(QuadLoadParams(m_L=0.3))
+
+#: (plant, reference, law options, loop keywords, t_end): the conditions of the held loop that
+#: the C flight takes over (mismatch, noise, delay, limits, forces), and a flight that stops
+#: (T = 5 s is below the saddle's critical period: det beta2 changes sign at 1.97 s).
+RUNS = {
+    "nominal": (MODEL, Saddle(7.0), {}, {}, 2.0),
+    "mismatch, noise, delay, limits, push": (
+        HEAVY, Saddle(7.0), dict(delay=0.02, observer_bandwidth=20.0, limits=hl.ActuatorLimits(f_max=40.0)),
+        dict(delay=0.02, limits=hl.ActuatorLimits(f_max=40.0),
+             noise=hl.MeasurementNoise(position=5e-4, attitude=2e-4, seed=3),
+             disturbance=hl.Disturbance(load=(0.3, 0.0, 0.0), random_load=0.2, seed=5)), 2.0),
+    "stops singular": (MODEL, Saddle(5.0), {}, {}, 3.0),
+}
+
+
+def _law(ref, **opts):
+    law = hl.robust_controller(MODEL, ref, 100.0, **opts)
+    assert law.backend == "compiled" and law.flight_kernel() is not None
+    return law
+
+
+def _same_state(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        if a[k] is None:
+            assert b[k] is None, k
+        else:
+            np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)
+
+
+@pytest.mark.parametrize("key", list(RUNS))
+def test_the_c_flight_is_the_python_loop_bit_for_bit(key):
+    plant, ref, opts, cond, t_end = RUNS[key]
+    law = _law(ref, **opts)
+    rc = hl.fly(plant, law, paper_initial_state(), t_end, control_rate=100, **cond)
+    after_c = law.state
+    rp = hl.fly(plant, law, paper_initial_state(), t_end, control_rate=100, integrator="python", **cond)
+    assert rc.settings["integrator"].endswith("compiled") and not rp.settings["integrator"].endswith("compiled")
+    assert (rc.status, rc.message, rc.t_final) == (rp.status, rp.message, rp.t_final)
+    np.testing.assert_array_equal(rc.t, rp.t)
+    np.testing.assert_array_equal(rc.x, rp.x)
+    np.testing.assert_array_equal(rc.u, rp.u)
+    _same_state(after_c, law.state)
+    if key == "stops singular":
+        assert rc.status is hl.Status.SINGULAR_DECOUPLING and rc.t_final < t_end
+    else:
+        assert rc.ok, rc.message
+        assert after_c["t"] == pytest.approx(t_end - 0.01)
+
+
+def test_a_batch_of_robust_flights_is_each_single_flight_and_leaves_the_law_alone():
+    law = _law(Saddle(7.0), observer_bandwidth=20.0)
+    x0 = paper_initial_state()
+    X0 = np.array([x0, x0, x0])
+    X0[1, 7] += 0.05
+    X0[2, 8] -= 0.05
+    noise = hl.MeasurementNoise(position=5e-4, attitude=2e-4, seed=0)
+    cond = hl.SampleAndHold(100.0, noise=noise)
+    params = [MODEL.params, HEAVY.params, MODEL.params]
+    hl.fly(MODEL, law, x0, 0.5, control_rate=100)
+    before = law.state
+    batch = simulate_batch(law, X0, 1.5, cond, params=params, noise_seeds=[0, 1, 2], trajectories=True, nthreads=2)
+    _same_state(before, law.state)
+    for i in range(3):
+        single = hl.simulate(QuadLoad(params[i]), law, X0[i], 1.5,
+                             sampling=hl.SampleAndHold(100.0, noise=hl.MeasurementNoise(
+                                 position=5e-4, attitude=2e-4, seed=i)))
+        assert batch.status[i] is single.status
+        T, X, U = batch.trajectories[i]
+        np.testing.assert_array_equal(T, single.t)
+        np.testing.assert_array_equal(X, single.x)
+        np.testing.assert_array_equal(U, single.u)
