@@ -10,8 +10,9 @@
                                it was before the call (the Python law then says why, from it),
                                through b (a second buffer of state_size(), the caller's: the
                                struct may be too large for the stack)
-     fast(s, t, x, u, dets, v) -> rc   the law at (t, x) with the present state, not advancing
-                               it (RobustController.evaluate_fast): u, beta1 and det beta2, v
+     fast(s, t, x, u, dets, v, zdd) -> rc   the law at (t, x) with the present state, not
+                               advancing it (RobustController.evaluate_fast): u, beta1 and
+                               det beta2, v, and zdd[0] = z_d''(t) of the reference (for N1)
      dump(s, out), load(s, a)  the state as flat float64 (the layout below), and back
      fly(...), fly_batch(...)  the compiled sample-and-hold flight (flight_loop.c, the loop every
                                law shares; hierlin/sim/flight.py) with this law at each instant:
@@ -74,6 +75,14 @@ static int rg_fast(const rg_state *s, double t, const double *x, double *u, doub
     return 0;
 }
 
+/* z_d''(t), the reference's (N1 = v1 + g + z_d'' of the paper law's monitors) */
+static double rg_zdd(double t)
+{
+    double R[RB_NREF];
+    rb_jet(t, R);
+    return R[4 * 2 + 2];
+}
+
 /* ------------------------------------------------------------------ the compiled flight */
 #define NX 19
 #define NU 4
@@ -125,11 +134,7 @@ static int fl_law_diagnostics(const fl_law *law, const fl_law_state *st, double 
                               double *u, double *dets, double *v, double *zdd)
 {
     (void)law;
-    if (want_zdd) {
-        double R[RB_NREF];
-        rb_jet(t, R);
-        *zdd = R[4 * 2 + 2];
-    }
+    if (want_zdd) *zdd = rg_zdd(t);
     return rg_fast(st, t, x, u, dets, v);
 }
 
@@ -186,11 +191,11 @@ static PyObject *py_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs
 
 static PyObject *py_fast(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer bs, bx, bu, bd, bv;
+    Py_buffer bs, bx, bu, bd, bv, bz;
     double t;
     int rc;
     (void)self;
-    if (nargs != 6) { PyErr_SetString(PyExc_TypeError, "fast: 6 arguments"); return NULL; }
+    if (nargs != 7) { PyErr_SetString(PyExc_TypeError, "fast: 7 arguments"); return NULL; }
     t = PyFloat_AsDouble(args[1]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
     if (rg_buf(args[0], &bs, 0, RG_STATE_DOUBLES, "s")) return NULL;
@@ -202,10 +207,15 @@ static PyObject *py_fast(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     if (rg_buf(args[5], &bv, 1, 4, "v")) {
         PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL;
     }
+    if (rg_buf(args[6], &bz, 1, 1, "zdd")) {
+        PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd);
+        PyBuffer_Release(&bv); return NULL;
+    }
     rc = rg_fast((const rg_state *)bs.buf, t, (const double *)bx.buf, (double *)bu.buf, (double *)bd.buf,
                  (double *)bv.buf);
+    ((double *)bz.buf)[0] = rg_zdd(t);
     PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd);
-    PyBuffer_Release(&bv);
+    PyBuffer_Release(&bv); PyBuffer_Release(&bz);
     return PyLong_FromLong(rc);
 }
 

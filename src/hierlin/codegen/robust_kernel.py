@@ -140,12 +140,12 @@ class CompiledRobustStep:
         return u
 
     def evaluate(self, t: float, x: np.ndarray):
-        """(u, dets, v) of the law at (t, x) with the present state (new arrays), or None where
-        the kernel refuses."""
-        u, d, v = np.empty(4), np.empty(2), np.empty(4)
-        if self._m.fast(self._s, t, x, u, d, v) != 0:
+        """(u, dets, v, z_d''(t)) of the law at (t, x) with the present state (new arrays and a
+        float), or None where the kernel refuses."""
+        u, d, v, zdd = np.empty(4), np.empty(2), np.empty(4), np.empty(1)
+        if self._m.fast(self._s, t, x, u, d, v, zdd) != 0:
             return None
-        return u, d, v
+        return u, d, v, float(zdd[0])
 
     def read(self) -> dict:
         """The whole state as plain data: ``z``, ``on``, ``dhat``, ``c``, ``dc``, ``n_updates``,

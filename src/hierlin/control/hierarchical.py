@@ -207,7 +207,9 @@ class HierarchicalController(LinearizingController):
         diagnostics d of the same point."""
         vals = super().monitor_values(t, x, d)
         q0, q1, q2, q3 = float(x[0]), float(x[1]), float(x[2]), float(x[3])
-        zdd = self._zdd(float(t))
+        zdd = getattr(d, "zdd", None)   # the robust law's C has it at hand
+        if zdd is None:
+            zdd = self._zdd(float(t))
         P = self.model.params
         R11, R21 = 1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 + q0 * q3)
         return vals + [1.0 - 2.0 * (q1 * q1 + q2 * q2), float(d.v[0]) + P.g + zdd,

@@ -25,12 +25,15 @@ __all__ = ["FastDiagnostics", "PythonEvaluator", "KernelEvaluator"]
 
 @dataclass(frozen=True)
 class FastDiagnostics:
-    """What the compiled kernel returns for a loop: t, u, the determinants and v."""
+    """What the compiled kernel returns for a loop: t, u, the determinants and v; ``zdd``, the
+    reference's z_d''(t) where the law has it at hand (the robust law's C; None: the monitors
+    evaluate the reference)."""
 
     t: float
     u: np.ndarray
     dets: tuple
     v: np.ndarray
+    zdd: float | None = None
 
 
 class PythonEvaluator:

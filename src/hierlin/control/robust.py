@@ -816,8 +816,8 @@ class RobustController:
         if self._backend is not None:
             out = self._backend.evaluate(t, np.ascontiguousarray(x))
             if out is not None:
-                u, dets, v = out
-                return FastDiagnostics(t=t, u=u, dets=(float(dets[0]), float(dets[1])), v=v)
+                u, dets, v, zdd = out
+                return FastDiagnostics(t=t, u=u, dets=(float(dets[0]), float(dets[1])), v=v, zdd=zdd)
             self._set_full_state(self._backend.read())   # the kernel refuses: the Python law says why
         R = reference_jet(self.reference, t, self._ref_order)
         z, on, c = self._z, self._on, self._c
