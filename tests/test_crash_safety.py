@@ -163,7 +163,7 @@ REPRODUCE_STAGES = {"before the first write": "", "mid-write": r"^\.?fig3\.png",
 
 
 @pytest.mark.xdist_group("reproduce")
-def test_reproduce_killed_at_each_stage_leaves_the_old_folder_or_the_new_whole(tmp_path, reproduced):
+def test_reproduce_killed_at_each_stage_leaves_the_old_folder_or_the_new_whole(tmp_path, reproduced, monkeypatch):
     # the reference: the suite's uninterrupted reproduce (conftest.reproduced, which also put
     # the kernels in the session's cache)
     ref = _files(reproduced[0])
@@ -196,8 +196,19 @@ def test_reproduce_killed_at_each_stage_leaves_the_old_folder_or_the_new_whole(t
             pytest.fail(f"reproduce finished three times before the kill aimed {stage}")
     # the old folder survived the kills (or a kill after the swap left the new one, whole)
     assert target.exists()
-    _run(["reproduce", "--out", target, "--force"])
-    _same_except_timing(_files(target), ref)
+    # the next run takes its place whole and removes the killed runs' staging folders; its
+    # computation is the reference's files copied in (the folder's mechanics are what is tested
+    # here, and the uninterrupted run is conftest.reproduced: a second one costs ~18 s)
+    from hierlin.studies import reproduce as rp
+
+    def copy_reference(out, period, progress):
+        for name, data in ref.items():
+            (out / name).write_bytes(data)
+        return {}, 0.0
+
+    monkeypatch.setattr(rp, "_reproduce_into", copy_reference)
+    rp.reproduce(target, force=True)
+    assert _files(target) == ref
     assert [p.name for p in parent.iterdir()] == ["out"]  # the killed runs' staging folders are gone
 
 
