@@ -282,18 +282,21 @@ def test_backend_choice_and_fallbacks(tmp_path, monkeypatch):
     with pytest.raises(InvalidInputError, match="has no C form"):
         hl.robust_controller(MODEL, NoCSaddle(7.0), 100.0, backend="compiled")
 
-    hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345, backend="python")  # the kernel is cached
+    # a shape of the law no other test builds (13 periods of delay: its rings), so that its step
+    # is compiled here (the laws of one shape share a build; numbers alone would not do)
+    unique = dict(delay=0.13)
+    hl.robust_controller(MODEL, SADDLE, 100.0, backend="python", **unique)  # the paper law's kernel is cached
     fake = tmp_path / "failing-cc"
     fake.write_text("#!/bin/sh\necho 'fake compiler: no' >&2\nexit 1\n")
     fake.chmod(0o755)
     monkeypatch.setenv("CC", str(fake))
     with pytest.warns(RuntimeWarning, match="(?s)robust law.s compiled step is unavailable.*fake compiler: no"):
-        law = hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345)
+        law = hl.robust_controller(MODEL, SADDLE, 100.0, **unique)
     assert law.backend == "python"
     res = hl.fly(MODEL, law, hl.paper_initial_state(), 0.5, control_rate=100)
     assert res.ok
     with pytest.raises(KernelBuildError, match="fake compiler: no"):
-        hl.robust_controller(MODEL, SADDLE, 100.0, integral_window=0.2345, backend="compiled")
+        hl.robust_controller(MODEL, SADDLE, 100.0, backend="compiled", **unique)
 
 
 def test_mujoco_flies_the_c_backed_law():

@@ -75,7 +75,7 @@ def _plant_source() -> str:
         lines = [ln for i, ln in enumerate(lines) if i not in set(dead)]
 
 
-def robust_c_sources(law, *, name: str = "hierlin", forced_plant: bool = False) -> tuple:
+def robust_c_sources(law, *, name: str = "hierlin", plan_numbers: bool = False) -> tuple:
     """The text of the robust law's ``{name}.h`` and ``{name}.c`` (:func:`export_robust_c99`
     writes them; :mod:`hierlin.codegen.robust_kernel` compiles them into the law's own step).
 
@@ -85,15 +85,19 @@ def robust_c_sources(law, *, name: str = "hierlin", forced_plant: bool = False) 
         As for :func:`export_robust_c99`.
     name : str
         Prefix of the C names: a C identifier.
-    forced_plant : bool
-        Put in the plant with its external forces too (``hl_quadload_forced``: the compiled
-        flight's plant, :mod:`hierlin.codegen.robust_kernel`); the export has only the nominal
-        model its prediction integrates.
+    plan_numbers : bool
+        The law's own extension (:mod:`hierlin.codegen.robust_kernel`) instead of the export:
+        the law's numbers (gains, reference, model, rate, limits: :func:`plan_layout`) are read
+        from a plan vector at run time instead of baked in, so that the laws of one shape (the
+        model, the options' flags, the rings' sizes) share one build; the header names no
+        design; and the plant has its external forces too (``hl_quadload_forced``: the
+        compiled flight's plant).
 
     Returns
     -------
-    (str, str)
-        The header and the C source (which includes ``"{name}.h"``).
+    (str, str) or (str, str, numpy.ndarray)
+        The header and the C source (which includes ``"{name}.h"``); with ``plan_numbers``, the
+        plan vector as well.
 
     Raises
     ------
@@ -146,48 +150,62 @@ def robust_c_sources(law, *, name: str = "hierlin", forced_plant: bool = False) 
         "RB_NEEDS_XI": int(plan.needs_xi), "RB_CORRECTION_INF": int(math.isinf(cb)),
         "RB_OFFSETS": int(plan.use_offsets),
     }
-    consts = [
+    shape = [
         f"#define RB_W {W}", f"#define RB_HIST {hist}", f"#define RB_DELAY {M}", f"#define RB_K {K}",
         f"#define RB_NREF {4 * (K + 1)}", f"#define RB_NJET {n_jet}", f"#define RB_SUBSTEPS {law.substeps}",
-        f"#define RB_NPOINTS {n_points}", f"#define RB_PASSES {law.passes}", f"#define RB_REF_KIND {int(kind)}",
+        f"#define RB_NPOINTS {n_points}", f"#define RB_PASSES {law.passes}",
         f"#define RB_INPUT_BOUND {int(KernelStatus.INPUT_BOUND)}",
         *(f"#define {k} {v}" for k, v in flags.items()),
-        f"#define RB_T ({law.period!r})               /* the period 1 / rate, s */",
-        f"#define RB_MAX_SUBSTEP ({plan.max_substep!r})  /* the hold's RK4 step, s */",
-        f"#define RB_ALPHA ({plan.alpha!r})  /* 1 - exp(-observer_bandwidth T) */",
-        f"#define RB_KAPPA ({plan.kappa!r})  /* 1 - exp(-measurement_filter T) */",
-        f"#define RB_CORRECTION_BANDWIDTH ({_num(cb if math.isfinite(cb) else 0.0)})",
         f"#define RB_TWO_PI ({2.0 * math.pi!r})",
-        f"#define RB_F_MIN ({_num(lim.f_min if lim else 0.0)})",
-        f"#define RB_F_MAX ({_num(lim.f_max if lim else 0.0)})",
-        *([_array("RB_M_MAX", lim.M_max)] if lim is not None else []),
-        _array("RB_RP", rp), _array("RB_P", P), _array("RB_F", F), _array("RB_UMAX", umax),
-        _array("RB_PP", packed_params(law.model.params)),
-        _array("RB_P1", plan.P1), _array("RB_G1", plan.G1), _array("RB_KZ", plan.kz),
-        _array("RB_KC", plan.Kc), _array("RB_FC", plan.Fc), _array("RB_DK", plan.dK),
-        *([_array("RB_WINDOW", plan.window)] if d.integral else []),
-        *([_array("RB_SIMPSON", plan.simpson)] if d.average else []),
     ]
+    numbers = [  # (name, value, comment): what plan_numbers reads from the plan
+        ("RB_REF_KIND", int(kind), "the reference's kind (hierlin.codegen.abi.ReferenceKind)"),
+        ("RB_T", law.period, "the period 1 / rate, s"),
+        ("RB_MAX_SUBSTEP", plan.max_substep, "the hold's RK4 step, s"),
+        ("RB_ALPHA", plan.alpha, "1 - exp(-observer_bandwidth T)"),
+        ("RB_KAPPA", plan.kappa, "1 - exp(-measurement_filter T)"),
+        ("RB_CORRECTION_BANDWIDTH", cb if math.isfinite(cb) else 0.0, ""),
+        ("RB_F_MIN", lim.f_min if lim else 0.0, ""), ("RB_F_MAX", lim.f_max if lim else 0.0, ""),
+        *([("RB_M_MAX", lim.M_max, "")] if lim is not None else []),
+        ("RB_P", P, ""), ("RB_F", F, ""), ("RB_UMAX", umax, ""), ("RB_PP", packed_params(law.model.params), ""),
+        ("RB_P1", plan.P1, ""), ("RB_G1", plan.G1, ""), ("RB_KZ", plan.kz, ""), ("RB_KC", plan.Kc, ""),
+        ("RB_FC", plan.Fc, ""), ("RB_DK", plan.dK, ""),
+        *([("RB_WINDOW", plan.window, "")] if d.integral else []),
+        *([("RB_SIMPSON", plan.simpson, "")] if d.average else []),
+        ("RB_RP", rp, ""),   # last: its length is the reference's
+    ]
+    if plan_numbers:
+        consts, plan_vector = _planned(numbers)
+    else:
+        consts, plan_vector = [_baked(*entry) for entry in numbers], None
+    consts = shape + consts
     if len(packed_params(law.model.params)) != FLIGHT_N_PARAMS:
         raise HierlinError("the quad-load's packed parameters do not match the flight ABI")
-    header = f"""/* {name}.h — generated by hierlin {__version__}: the robust hierarchical law
- * (hl.robust_controller) of the quad-load, reference {type(ctrl.reference).__name__}, at {d.rate:g} Hz;
- * gains, reference, model and options baked in. SI units.
- *
- * State x[19]: q (4, scalar first, body->world), Omega_B (3, body), x_L (3), v_L (3),
- *   p (3, unit, drone->load), omega (3, (p, omega) = 0); u[4] = f [N], M1, M2, M3 [N m] (body).
- *
+    about = (f"""(hl.robust_controller) of the quad-load, reference {type(ctrl.reference).__name__}, at {d.rate:g} Hz;
+ * gains, reference, model and options baked in. SI units.""" if not plan_numbers else
+             """(hl.robust_controller) of the quad-load, its numbers read from the plan
+ * (hierlin.codegen.robust_kernel); the options' flags and the rings' sizes built in. SI units.""")
+    options = (f"""
  * Options: integral {d.integral} (window {', '.join(f'{w:g}' for w in d.integral_window)}),
  *   observer_bandwidth {d.observer_bandwidth}, observer_window {W}, correct {d.correct},
  *   correction_bandwidth {cb:g}, measurement_filter {d.measurement_filter}, delay {M} periods,
  *   average {d.average} ({law.substeps} substeps, {law.passes} passes), limits {lim!r},
  *   max_substep {plan.max_substep:g} s.
+ *""" if not plan_numbers else "")
+    rate = f"every 1/{d.rate:g} s" if not plan_numbers else "every period"
+    reentrant = ("No allocation, no globals, reentrant: one struct per law." if not plan_numbers else
+                 "No allocation; the plan is read through the calling thread's rb_plan.")
+    header = f"""/* {name}.h — generated by hierlin {__version__}: the robust hierarchical law
+ * {about}
  *
+ * State x[19]: q (4, scalar first, body->world), Omega_B (3, body), x_L (3), v_L (3),
+ *   p (3, unit, drone->load), omega (3, (p, omega) = 0); u[4] = f [N], M1, M2, M3 [N m] (body).
+ *{options}
  * Protocol: {name}_robust_reset(&s) before a run, then {name}_robust_step(&s, t, x, u) once per
- * control instant in increasing time, every 1/{d.rate:g} s; x is the measurement the loop has at t
+ * control instant in increasing time, {rate}; x is the measurement the loop has at t
  * (with the delay, the state {M} periods before). An instant not one period after the last one
  * restarts the filter, the estimate's window and the delay's history (the integral takes the
- * gap whole), as the Python law does. No allocation, no globals, reentrant: one struct per law.
+ * gap whole), as the Python law does. {reentrant}
  *
  * Return codes of {name}_robust_step (u is written only when 0 is returned):
  *       0  success
@@ -243,11 +261,48 @@ int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[1
         f'#include "{name}.h"',
         reference_c_source(name),
         kernel_source(spec, prefix=name),
-        quadload_plant_c_source() if forced_plant else _plant_source(),
+        quadload_plant_c_source() if plan_numbers else _plant_source(),
         *consts,
         robust_template().replace("@NAME@", NAME).replace("@N@", name),
     ])
-    return header, body
+    return (header, body) if not plan_numbers else (header, body, plan_vector)
+
+
+def _baked(name: str, value, comment: str) -> str:
+    """One of the law's numbers as the export has it: a macro or a static array."""
+    a = np.asarray(value, dtype=float)
+    if name == "RB_REF_KIND":
+        return f"#define {name} {int(value)}"
+    if a.ndim == 0:
+        return f"#define {name} ({_num(a)})" + (f"  /* {comment} */" if comment else "")
+    return _array(name, a)
+
+
+def _planned(numbers) -> tuple:
+    """The law's numbers read from the plan (the extension's): a macro per number into the
+    thread's plan pointer (the entry points set it: one build serves every law of its shape),
+    and the plan vector, [its length, the numbers in order, row-major]."""
+    lines = ["/* the law's numbers: read from its plan (hierlin.codegen.robust_kernel), whose pointer each entry",
+             "   point sets for the calling thread */",
+             "static __thread const double *rb_plan;"]
+    chunks, off = [], 1
+    for name, value, comment in numbers:
+        a = np.asarray(value, dtype=float)
+        note = f"  /* {comment} */" if comment else ""
+        if name == "RB_REF_KIND":
+            lines.append(f"#define {name} ((int)rb_plan[{off}]){note}")
+        elif a.ndim == 0:
+            lines.append(f"#define {name} (rb_plan[{off}]){note}")
+        elif a.ndim == 1:
+            lines.append(f"#define {name} (rb_plan + {off})")
+        else:
+            lines.append(f"#define {name} ((const double (*)[{a.shape[1]}])(rb_plan + {off}))")
+        if np.isnan(a).any():
+            raise InvalidInputError(f"a constant of the robust law is NaN ({name}); the law cannot be built")
+        chunks.append(a.ravel())
+        off += a.size
+    vector = np.concatenate([[float(off)], *chunks])
+    return lines, vector
 
 
 def export_robust_c99(law, folder, *, name: str = "hierlin") -> tuple:

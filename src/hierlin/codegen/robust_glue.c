@@ -6,18 +6,22 @@
      state_size()              float64 entries of the state buffer (sizeof the struct)
      flat_size()               entries of the state written out (dump/load)
      reset(s)                  @N@_robust_reset
-     step(s, b, t, x, u) -> rc @N@_robust_step; on a code other than 0 the state is put back as
+     The law's numbers are its plan p (a float64 vector, p[0] its length: robust_c.py's
+     _planned), read through the calling thread's rb_plan, which every entry point sets.
+
+     step(p, s, b, t, x, u) -> rc   @N@_robust_step; on a code other than 0 the state is put back as
                                it was before the call (the Python law then says why, from it),
                                through b (a second buffer of state_size(), the caller's: the
                                struct may be too large for the stack)
-     fast(s, t, x, u, dets, v, zdd) -> rc   the law at (t, x) with the present state, not
+     fast(p, s, t, x, u, dets, v, zdd) -> rc   the law at (t, x) with the present state, not
                                advancing it (RobustController.evaluate_fast): u, beta1 and
                                det beta2, v, and zdd[0] = z_d''(t) of the reference (for N1)
      dump(s, out), load(s, a)  the state as flat float64 (the layout below), and back
      fly(...), fly_batch(...)  the compiled sample-and-hold flight (flight_loop.c, the loop every
                                law shares; hierlin/sim/flight.py) with this law at each instant:
-                               fly steps the struct given as its ctx (s), fly_batch one state per
-                               flight; each is reset at the flight's start
+                               its ctx is the plan, followed by the struct a single flight steps
+                               (fly; a ctx of the plan alone: a state of the flight's own),
+                               fly_batch one state per flight; each is reset at the flight's start
 
    The flat layout (ints as doubles): z 4, integrating 4, d_hat 4, c_hat 16, dc 16, h_prev 4,
    x_filtered 19, dets 2, t_prev, t0, n_updates, n, gaps, started, n_meas, meas_first, n_inputs,
@@ -94,29 +98,34 @@ static long omp_owner = 0;   /* the process whose OpenMP runtime flies batches (
 
 @FLIGHT_PLANT@
 
-/* the robust law's hooks of the shared flight loop (flight_loop.c): its constants are compiled
-   in; a single flight steps the law's own struct when the ctx argument is it (the law's state is
-   then the flight's last, as after the Python loop), else a state of the flight's own (the
-   flights of a batch: one each) */
-typedef rg_state *fl_law;
+/* the robust law's hooks of the shared flight loop (flight_loop.c): its ctx is its plan (p[0]
+   doubles), then, for a single flight, the law's own struct, which the flight steps (the law's
+   state is then the flight's last, as after the Python loop); without it, and for the flights of
+   a batch, each flight steps a state of its own */
+typedef struct { const double *plan; rg_state *state; } fl_law;
 typedef rg_state fl_law_state;
 #define FL_OWN_RHS(x, u, xd) (-1)   /* the law predicts with the quad-load: no plant of its own */
 
 static int fl_law_parse(const double *buf, Py_ssize_t n, int batch, fl_law *law)
 {
-    *law = (!batch && n >= RG_STATE_DOUBLES) ? (rg_state *)(void *)buf : NULL;  /* the caller's writable struct */
+    Py_ssize_t np_ = n >= 1 ? (Py_ssize_t)buf[0] : 0;
+    if (np_ < 1 || np_ > n) return -1;
+    law->plan = buf;
+    law->state = (!batch && n >= np_ + RG_STATE_DOUBLES) ? (rg_state *)(void *)(buf + np_) : NULL;  /* the caller's, writable */
     return 0;
 }
 
 static PyObject *fl_law_bad(void)
 {
-    PyErr_SetString(PyExc_ValueError, "fly: bad ctx");
+    PyErr_SetString(PyExc_ValueError, "fly: ctx must be the robust law's plan (its first entry its length), "
+                    "optionally followed by its state");
     return NULL;
 }
 
 static fl_law_state *fl_law_start(const fl_law *law, fl_law_state *own)
 {
-    fl_law_state *st = *law ? *law : own;
+    fl_law_state *st = law->state ? law->state : own;
+    rb_plan = law->plan;   /* this thread's: a batch's flights run on OpenMP's threads */
     @N@_robust_reset(st);
     return st;
 }
@@ -125,7 +134,8 @@ static fl_law_state *fl_law_start(const fl_law *law, fl_law_state *own)
    Python loop flies the run from its start (a stateful law is not resumed mid-run) */
 static int fl_control(const double *fc, const fl_law *law, fl_law_state *st, double t, const double *x, double *u)
 {
-    (void)fc; (void)law;
+    (void)fc;
+    rb_plan = law->plan;
     return @N@_robust_step(st, t, x, u);
 }
 
@@ -133,7 +143,7 @@ static int fl_control(const double *fc, const fl_law *law, fl_law_state *st, dou
 static int fl_law_diagnostics(const fl_law *law, const fl_law_state *st, double t, const double *x, int want_zdd,
                               double *u, double *dets, double *v, double *zdd)
 {
-    (void)law;
+    rb_plan = law->plan;
     if (want_zdd) *zdd = rg_zdd(t);
     return rg_fast(st, t, x, u, dets, v);
 }
@@ -163,59 +173,75 @@ static PyObject *py_reset(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_RETURN_NONE;
 }
 
+/* the plan p (a float64 vector whose first entry is its length) as this thread's rb_plan, for
+   the duration of the call (the caller releases b) */
+static int rg_plan(PyObject *o, Py_buffer *b)
+{
+    if (rg_buf(o, b, 0, 1, "p")) return -1;
+    {
+        const double *p = (const double *)b->buf;
+        if (!(p[0] >= 1.0) || (Py_ssize_t)p[0] > b->len / 8) {
+            PyErr_SetString(PyExc_ValueError, "p must be the robust law's plan (its first entry its length)");
+            PyBuffer_Release(b);
+            return -1;
+        }
+        rb_plan = p;
+    }
+    return 0;
+}
+
 static PyObject *py_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer bs, bb, bx, bu;
+    Py_buffer bp, bs, bb, bx, bu;
     double t;
     int rc;
     (void)self;
-    if (nargs != 5) { PyErr_SetString(PyExc_TypeError, "step: 5 arguments"); return NULL; }
-    t = PyFloat_AsDouble(args[2]);
+    if (nargs != 6) { PyErr_SetString(PyExc_TypeError, "step: 6 arguments"); return NULL; }
+    t = PyFloat_AsDouble(args[3]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
-    if (rg_buf(args[0], &bs, 1, RG_STATE_DOUBLES, "s")) return NULL;
-    if (rg_buf(args[1], &bb, 1, RG_STATE_DOUBLES, "b")) { PyBuffer_Release(&bs); return NULL; }
+    if (rg_plan(args[0], &bp)) return NULL;
+    if (rg_buf(args[1], &bs, 1, RG_STATE_DOUBLES, "s")) { PyBuffer_Release(&bp); return NULL; }
+    if (rg_buf(args[2], &bb, 1, RG_STATE_DOUBLES, "b")) { PyBuffer_Release(&bp); PyBuffer_Release(&bs); return NULL; }
     if (bb.buf == bs.buf) {
         PyErr_SetString(PyExc_ValueError, "step: b must be another buffer than s");
-        PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL;
+        PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL;
     }
-    if (rg_buf(args[3], &bx, 0, 19, "x")) { PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL; }
-    if (rg_buf(args[4], &bu, 1, 4, "u")) {
-        PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); return NULL;
+    if (rg_buf(args[4], &bx, 0, 19, "x")) {
+        PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL;
+    }
+    if (rg_buf(args[5], &bu, 1, 4, "u")) {
+        PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); return NULL;
     }
     memcpy(bb.buf, bs.buf, sizeof(rg_state));
     rc = @N@_robust_step((rg_state *)bs.buf, t, (const double *)bx.buf, (double *)bu.buf);
     if (rc != 0) memcpy(bs.buf, bb.buf, sizeof(rg_state));
-    PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); PyBuffer_Release(&bu);
+    PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); PyBuffer_Release(&bu);
     return PyLong_FromLong(rc);
 }
 
 static PyObject *py_fast(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer bs, bx, bu, bd, bv, bz;
+    /* args: p, s, t, x, u, dets, v, zdd; the buffers of every one but t, in that order */
+    static const int arg[7] = {0, 1, 3, 4, 5, 6, 7};
+    static const char *names[7] = {"p", "s", "x", "u", "dets", "v", "zdd"};
+    const Py_ssize_t need[7] = {1, RG_STATE_DOUBLES, 19, 4, 2, 4, 1};
+    Py_buffer b[7];
     double t;
-    int rc;
+    int rc, i, k;
     (void)self;
-    if (nargs != 7) { PyErr_SetString(PyExc_TypeError, "fast: 7 arguments"); return NULL; }
-    t = PyFloat_AsDouble(args[1]);
+    if (nargs != 8) { PyErr_SetString(PyExc_TypeError, "fast: 8 arguments"); return NULL; }
+    t = PyFloat_AsDouble(args[2]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
-    if (rg_buf(args[0], &bs, 0, RG_STATE_DOUBLES, "s")) return NULL;
-    if (rg_buf(args[2], &bx, 0, 19, "x")) { PyBuffer_Release(&bs); return NULL; }
-    if (rg_buf(args[3], &bu, 1, 4, "u")) { PyBuffer_Release(&bs); PyBuffer_Release(&bx); return NULL; }
-    if (rg_buf(args[4], &bd, 1, 2, "dets")) {
-        PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); return NULL;
-    }
-    if (rg_buf(args[5], &bv, 1, 4, "v")) {
-        PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd); return NULL;
-    }
-    if (rg_buf(args[6], &bz, 1, 1, "zdd")) {
-        PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd);
-        PyBuffer_Release(&bv); return NULL;
-    }
-    rc = rg_fast((const rg_state *)bs.buf, t, (const double *)bx.buf, (double *)bu.buf, (double *)bd.buf,
-                 (double *)bv.buf);
-    ((double *)bz.buf)[0] = rg_zdd(t);
-    PyBuffer_Release(&bs); PyBuffer_Release(&bx); PyBuffer_Release(&bu); PyBuffer_Release(&bd);
-    PyBuffer_Release(&bv); PyBuffer_Release(&bz);
+    if (rg_plan(args[0], &b[0])) return NULL;
+    for (k = 1; k < 7; k++)
+        if (rg_buf(args[arg[k]], &b[k], k >= 3, need[k], names[k])) {
+            for (i = 0; i < k; i++) PyBuffer_Release(&b[i]);
+            return NULL;
+        }
+    rc = rg_fast((const rg_state *)b[1].buf, t, (const double *)b[2].buf, (double *)b[3].buf, (double *)b[4].buf,
+                 (double *)b[5].buf);
+    ((double *)b[6].buf)[0] = rg_zdd(t);
+    for (i = 0; i < 7; i++) PyBuffer_Release(&b[i]);
     return PyLong_FromLong(rc);
 }
 
@@ -274,8 +300,8 @@ static PyMethodDef methods[] = {
     {"state_size", (PyCFunction)(void (*)(void))py_state_size, METH_FASTCALL, "float64 entries of the state"},
     {"flat_size", (PyCFunction)(void (*)(void))py_flat_size, METH_FASTCALL, "entries of the dumped state"},
     {"reset", (PyCFunction)(void (*)(void))py_reset, METH_FASTCALL, "reset(s)"},
-    {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL, "step(s, b, t, x, u) -> rc"},
-    {"fast", (PyCFunction)(void (*)(void))py_fast, METH_FASTCALL, "fast(s, t, x, u, dets, v) -> rc"},
+    {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL, "step(p, s, b, t, x, u) -> rc"},
+    {"fast", (PyCFunction)(void (*)(void))py_fast, METH_FASTCALL, "fast(p, s, t, x, u, dets, v, zdd) -> rc"},
     {"dump", (PyCFunction)(void (*)(void))py_dump, METH_FASTCALL, "dump(s, out)"},
     {"load", (PyCFunction)(void (*)(void))py_load, METH_FASTCALL, "load(s, a)"},
     {"fly", (PyCFunction)(void (*)(void))py_fly, METH_FASTCALL, "sample-and-hold flight"},

@@ -3,10 +3,13 @@
 into a small cached CPython extension that :class:`~hierlin.control.robust.RobustController`
 steps at every control instant (``robust_controller(..., backend="auto")``).
 
-The extension is ``robust_glue.c`` (package data) around the exported header and source; it
-is keyed by that text (:func:`hierlin.codegen.build.cache_key`: the design's constants are in
-the source, so each law's design has its own entry), built once (about a second) and loaded once
-per process (:func:`hierlin.codegen.build.build_extension`). :class:`CompiledRobustStep` owns
+The extension is ``robust_glue.c`` (package data) around the law's header and source with its
+numbers read from a plan vector (:func:`~hierlin.codegen.robust_c.robust_c_sources` with
+``plan_numbers``: gains, reference, model parameters, rate, limits, filter constants); it is keyed
+by that text (:func:`hierlin.codegen.build.cache_key`), so every law of one shape — the model's
+kernel, the options' flags, the rings' sizes — shares one entry, built once (a few seconds) and
+loaded once per process (:func:`hierlin.codegen.build.build_extension`); the export a user flies
+has the same numbers baked in. :class:`CompiledRobustStep` owns
 the C struct of one law (a float64 buffer) and reads it back as plain data
 (:meth:`CompiledRobustStep.read`, the keys of ``RobustController``'s full state) or writes it
 (:meth:`CompiledRobustStep.write`), so that the Python step can take over from the C's state
@@ -29,7 +32,7 @@ from hierlin.codegen.robust_c import robust_c_sources
 __all__ = ["ROBUST_STEP_REVISION", "CompiledRobustStep", "build_robust_step", "extension_source"]
 
 #: Bump when the extension changes for the same sources (part of the cache key).
-ROBUST_STEP_REVISION = 2
+ROBUST_STEP_REVISION = 3
 
 #: The prefix of the C names inside the extension.
 _PREFIX = "hlr"
@@ -83,14 +86,15 @@ def build_robust_step(law) -> CompiledRobustStep:
     KernelBuildError
         No C compiler, an unusable cache folder or a failed build (the message says which).
     """
-    header, source = robust_c_sources(law, name=_PREFIX, forced_plant=True)
+    header, source, plan = robust_c_sources(law, name=_PREFIX, plan_numbers=True)
+    # the law's numbers are its plan: the laws of one shape (model, flags, rings) share this build
     digest = hashlib.sha256(extension_source(header, source, "").encode()).hexdigest()[:16]
     key = cache_key({"robust_step": ROBUST_STEP_REVISION, "source": digest})
     module, _ = build_extension(key, lambda modname: extension_source(header, source, modname),
                                 extra_meta={"robust_step": ROBUST_STEP_REVISION})
     window = int(law.observer_window)
     history = window + int(law.design.delay_periods) + 2
-    return CompiledRobustStep(module, window, history)
+    return CompiledRobustStep(module, window, history, plan)
 
 
 class CompiledRobustStep:
@@ -103,15 +107,24 @@ class CompiledRobustStep:
     window, history : int
         The struct's rings: the estimate's measurements (``observer_window``) and the held
         inputs (``observer_window + delay_periods + 2``).
+    plan : numpy.ndarray
+        The law's numbers (:func:`hierlin.codegen.robust_c.robust_c_sources` with
+        ``plan_numbers``), which every call hands the C.
     """
 
     backend = "compiled"
 
-    def __init__(self, module, window: int, history: int):
+    def __init__(self, module, window: int, history: int, plan):
         self._m = module
         self._W, self._H = int(window), int(history)
         n = module.state_size()
-        self._s = np.zeros(n)
+        plan = np.asarray(plan, dtype=float)
+        # one buffer, the flight's ctx: the plan, then the struct (a view, what the calls step)
+        self._ctx = np.zeros(plan.size + n)
+        self._ctx[:plan.size] = plan
+        self._p = self._ctx[:plan.size]
+        self._p.setflags(write=False)
+        self._s = self._ctx[plan.size:]
         self._before = np.zeros(n)
         self._flat = np.zeros(module.flat_size())
         if self._flat.size != _FIXED + 36 * self._W + 9 * self._H:
@@ -125,17 +138,17 @@ class CompiledRobustStep:
         self._m.reset(self._s)
 
     def flight_handle(self) -> tuple:
-        """(the extension, this struct) for the compiled flight (``fly``, ``fly_batch``: the
-        loop every law shares). A single flight steps this struct from a reset, so the law's
-        state after it is the flight's last, as after the Python loop; the flights of a batch
-        step one state each and leave this struct alone."""
-        return self._m, self._s
+        """(the extension, the plan followed by this struct) for the compiled flight (``fly``,
+        ``fly_batch``: the loop every law shares). A single flight steps this struct from a
+        reset, so the law's state after it is the flight's last, as after the Python loop; the
+        flights of a batch step one state each and leave this struct alone."""
+        return self._m, self._ctx
 
     def step(self, t: float, x: np.ndarray):
         """u (4,) at the control instant t from the measurement x (C-contiguous float64, (19,)),
         or None where the C refuses (the state is then as it was before the call)."""
         u = np.empty(4)
-        if self._m.step(self._s, self._before, t, x, u) != 0:
+        if self._m.step(self._p, self._s, self._before, t, x, u) != 0:
             return None
         return u
 
@@ -143,7 +156,7 @@ class CompiledRobustStep:
         """(u, dets, v, z_d''(t)) of the law at (t, x) with the present state (new arrays and a
         float), or None where the kernel refuses."""
         u, d, v, zdd = np.empty(4), np.empty(2), np.empty(4), np.empty(1)
-        if self._m.fast(self._s, t, x, u, d, v, zdd) != 0:
+        if self._m.fast(self._p, self._s, t, x, u, d, v, zdd) != 0:
             return None
         return u, d, v, float(zdd[0])
 
