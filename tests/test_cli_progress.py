@@ -99,7 +99,7 @@ def test_compare_progress_on_a_terminal_only(compare_quick, monkeypatch, tmp_pat
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
-def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir):
+def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir, monkeypatch):
     argv, mark = COMMANDS[name]
 
     def args(tag):
@@ -107,16 +107,28 @@ def test_progress_on_a_terminal_only(name, tmp_path, scenario_dir):
         d.mkdir()
         return [a.replace("{d}", str(d)).replace("{s}", str(scenario_dir)) for a in argv]
 
-    if name == "reproduce":  # the longest: in process, on a (fake) terminal
-        proc = run_cli(*args("tty"), tty=True)
-        status, err = proc.returncode, proc.stderr
+    if name == "reproduce":  # the longest (~15 s): in process on a (fake) terminal, up to its first stage line
+        from hierlin.studies import reproduce as rep
+
+        asked, real = [], rep.progress_line
+
+        class Stop(Exception):
+            pass
+
+        def first_line(enabled, text):   # drawn, then the run stopped: every stage draws through this switch
+            asked.append((enabled, text.startswith(mark), real(enabled, text)))
+            raise Stop
+
+        monkeypatch.setattr(rep, "progress_line", first_line)
+        with pytest.raises(Stop):
+            run_cli(*args("tty"), tty=True)
+        assert asked == [(True, True, True)]   # asked for, the first of 8, and printed on the terminal
+        return   # quiet and piped: test_reproduce_draws_nothing_quiet_or_piped (the piped run is the whole)
     else:  # on a pseudo-terminal, end to end
         status, out, err = _run(args("tty"), tty=True)
     assert status == 0, err
     assert mark in err, err[-2000:]
-    assert BAR in err or name == "reproduce", err[-2000:]
-    if name == "reproduce":  # quiet and piped: test_reproduce_draws_nothing_quiet_or_piped
-        return
+    assert BAR in err, err[-2000:]
     runs = [("quiet", ["--quiet"], True)]
     if name in ("tune", "montecarlo"):  # a bar, each way of drawing, piped
         runs.append(("pipe", ["-q"] if name == "tune" else [], False))
