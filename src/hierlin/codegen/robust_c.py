@@ -87,7 +87,7 @@ def robust_c_sources(law, *, name: str = "hierlin", plan_numbers: bool = False) 
         Prefix of the C names: a C identifier.
     plan_numbers : bool
         The law's own extension (:mod:`hierlin.codegen.robust_kernel`) instead of the export:
-        the law's numbers (gains, reference, model, rate, limits: :func:`plan_layout`) are read
+        the law's numbers (gains, reference, model, rate, limits: ``_planned``) are read
         from a plan vector at run time instead of baked in, so that the laws of one shape (the
         model, the options' flags, the rings' sizes) share one build; the header names no
         design; and the plant has its external forces too (``hl_quadload_forced``: the
