@@ -27,7 +27,7 @@ from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.codegen.flight_context import packed_params
 
-__all__ = ["export_robust_c99", "robust_c_sources", "NOT_INCREASING"]
+__all__ = ["export_robust_c99", "robust_c_sources", "robust_extension_sources", "NOT_INCREASING"]
 
 _C_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _TEMP_DEF = re.compile(r"^\s*const double (t\d+) = ")
@@ -75,9 +75,9 @@ def _plant_source() -> str:
         lines = [ln for i, ln in enumerate(lines) if i not in set(dead)]
 
 
-def robust_c_sources(law, *, name: str = "hierlin", plan_numbers: bool = False) -> tuple:
-    """The text of the robust law's ``{name}.h`` and ``{name}.c`` (:func:`export_robust_c99`
-    writes them; :mod:`hierlin.codegen.robust_kernel` compiles them into the law's own step).
+def robust_c_sources(law, *, name: str = "hierlin") -> tuple:
+    """The text of the robust law's ``{name}.h`` and ``{name}.c``, its numbers baked in
+    (:func:`export_robust_c99` writes them).
 
     Parameters
     ----------
@@ -85,25 +85,52 @@ def robust_c_sources(law, *, name: str = "hierlin", plan_numbers: bool = False) 
         As for :func:`export_robust_c99`.
     name : str
         Prefix of the C names: a C identifier.
-    plan_numbers : bool
-        The law's own extension (:mod:`hierlin.codegen.robust_kernel`) instead of the export:
-        the law's numbers (gains, reference, model, rate, limits: ``_planned``) are read
-        from a plan vector at run time instead of baked in, so that the laws of one shape (the
-        model, the options' flags, the rings' sizes) share one build; the header names no
-        design; and the plant has its external forces too (``hl_quadload_forced``: the
-        compiled flight's plant).
 
     Returns
     -------
-    (str, str) or (str, str, numpy.ndarray)
-        The header and the C source (which includes ``"{name}.h"``); with ``plan_numbers``, the
-        plan vector as well.
+    (str, str)
+        The header and the C source (which includes ``"{name}.h"``).
 
     Raises
     ------
     InvalidInputError
         The law cannot be written (:func:`export_robust_c99`).
     """
+    header, body, _ = _robust_sources(law, name, plan_numbers=False)
+    return header, body
+
+
+def robust_extension_sources(law, *, name: str = "hierlin") -> tuple:
+    """The robust law's header and source for its own extension
+    (:mod:`hierlin.codegen.robust_kernel`), and its plan: the law's numbers (gains, reference,
+    model parameters, rate, limits, filter constants) are read from the plan vector at run time
+    instead of baked in, so that the laws of one shape (the model's kernel, the options' flags,
+    the rings' sizes) share one build; the header names no design; the plant has its external
+    forces too (``hl_quadload_forced``: the compiled flight's plant).
+
+    Parameters
+    ----------
+    law : RobustController
+    name : str
+        Prefix of the C names: a C identifier.
+
+    Returns
+    -------
+    (str, str, numpy.ndarray)
+        The header, the C source and the plan vector (``[its length, the numbers in order,
+        row-major]``).
+
+    Raises
+    ------
+    InvalidInputError
+        The law cannot be written (:func:`export_robust_c99`).
+    """
+    return _robust_sources(law, name, plan_numbers=True)
+
+
+def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
+    """(header, source, plan vector or None): the export's text (``plan_numbers`` False) or the
+    extension's (True)."""
     # by its parts (the kernel's export does the same): robust.py builds its own step from this
     # module (hierlin.codegen.robust_kernel), so this module cannot import it
     if not all(hasattr(law, a) for a in ("design", "controller", "observer_window", "plan")):
@@ -265,7 +292,7 @@ int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[1
         *consts,
         robust_template().replace("@NAME@", NAME).replace("@N@", name),
     ])
-    return (header, body) if not plan_numbers else (header, body, plan_vector)
+    return header, body, plan_vector
 
 
 def _baked(name: str, value, comment: str) -> str:

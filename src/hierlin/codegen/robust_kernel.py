@@ -1,22 +1,21 @@
-"""The robust law's own compiled step: the C99 export of the law
-(:func:`hierlin.codegen.robust_c.robust_c_sources`, the code a user puts on a vehicle) built
-into a small cached CPython extension that :class:`~hierlin.control.robust.RobustController`
-steps at every control instant (``robust_controller(..., backend="auto")``).
+"""The robust law's own compiled step: the law's C (the step a user puts on a vehicle,
+:func:`hierlin.codegen.robust_c.robust_c_sources`, with its numbers read from a plan vector
+instead of baked in: :func:`~hierlin.codegen.robust_c.robust_extension_sources` — gains,
+reference, model parameters, rate, limits, filter constants) built into a small cached CPython
+extension that :class:`~hierlin.control.robust.RobustController` steps at every control instant
+(``robust_controller(..., backend="auto")``) and that the compiled flight steps too (``fly``,
+``fly_batch``: :mod:`hierlin.sim.flight`).
 
-The extension is ``robust_glue.c`` (package data) around the law's header and source with its
-numbers read from a plan vector (:func:`~hierlin.codegen.robust_c.robust_c_sources` with
-``plan_numbers``: gains, reference, model parameters, rate, limits, filter constants); it is keyed
-by that text (:func:`hierlin.codegen.build.cache_key`), so every law of one shape — the model's
+The extension is ``robust_glue.c`` (package data) around that header and source; it is keyed by
+their text (:func:`hierlin.codegen.build.cache_key`), so every law of one shape — the model's
 kernel, the options' flags, the rings' sizes — shares one entry, built once (a few seconds) and
-loaded once per process (:func:`hierlin.codegen.build.build_extension`); the export a user flies
-has the same numbers baked in. :class:`CompiledRobustStep` owns
-the C struct of one law (a float64 buffer) and reads it back as plain data
-(:meth:`CompiledRobustStep.read`, the keys of ``RobustController``'s full state) or writes it
-(:meth:`CompiledRobustStep.write`), so that the Python step can take over from the C's state
-exactly where the C refuses (a singular state, an instant out of order) and say why in its own
-words.
+loaded once per process (:func:`hierlin.codegen.build.build_extension`).
+:class:`CompiledRobustStep` owns the plan and the C struct of one law (float64 buffers) and
+reads the struct back as plain data (:meth:`CompiledRobustStep.read`, the keys of
+``RobustController``'s full state) or writes it (:meth:`CompiledRobustStep.write`), so that the
+Python step can take over from the C's state exactly where the C refuses (a singular state, an
+instant out of order) and say why in its own words.
 """
-
 from __future__ import annotations
 
 import hashlib
@@ -27,7 +26,7 @@ import numpy as np
 from hierlin.codegen.abi import flight_c_source
 from hierlin.codegen.build import build_extension, cache_key
 from hierlin.codegen.c_kernel import flight_loop_template, plant_template
-from hierlin.codegen.robust_c import robust_c_sources
+from hierlin.codegen.robust_c import robust_extension_sources
 
 __all__ = ["ROBUST_STEP_REVISION", "CompiledRobustStep", "build_robust_step", "extension_source"]
 
@@ -50,7 +49,7 @@ def extension_source(header: str, source: str, modname: str) -> str:
     Parameters
     ----------
     header, source : str
-        :func:`hierlin.codegen.robust_c.robust_c_sources` with the name ``"hlr"``.
+        :func:`hierlin.codegen.robust_c.robust_extension_sources` with the name ``"hlr"``.
     modname : str
         The extension module's name.
 
@@ -86,7 +85,7 @@ def build_robust_step(law) -> CompiledRobustStep:
     KernelBuildError
         No C compiler, an unusable cache folder or a failed build (the message says which).
     """
-    header, source, plan = robust_c_sources(law, name=_PREFIX, plan_numbers=True)
+    header, source, plan = robust_extension_sources(law, name=_PREFIX)
     # the law's numbers are its plan: the laws of one shape (model, flags, rings) share this build
     digest = hashlib.sha256(extension_source(header, source, "").encode()).hexdigest()[:16]
     key = cache_key({"robust_step": ROBUST_STEP_REVISION, "source": digest})
@@ -108,8 +107,8 @@ class CompiledRobustStep:
         The struct's rings: the estimate's measurements (``observer_window``) and the held
         inputs (``observer_window + delay_periods + 2``).
     plan : numpy.ndarray
-        The law's numbers (:func:`hierlin.codegen.robust_c.robust_c_sources` with
-        ``plan_numbers``), which every call hands the C.
+        The law's numbers (:func:`hierlin.codegen.robust_c.robust_extension_sources`), which
+        every call hands the C.
     """
 
     backend = "compiled"
