@@ -86,3 +86,36 @@ def test_a_batch_of_robust_flights_is_each_single_flight_and_leaves_the_law_alon
         np.testing.assert_array_equal(T, single.t)
         np.testing.assert_array_equal(X, single.x)
         np.testing.assert_array_equal(U, single.u)
+
+
+def test_the_c_entry_points_refuse_what_is_not_a_flight_of_this_law():
+    """A plan too short for this build, a read-only ctx that a single flight would step, monitors
+    that do not fit G, a negative delay: ValueErrors from the C, not reads or writes past a
+    buffer (each crashed the interpreter or wrote into an immutable buffer before)."""
+    from hierlin.codegen.abi import FLIGHT_LAYOUT as L
+    from hierlin.sim.flight import plan_flight
+
+    law = _law(Saddle(7.0))
+    module, ctx = law.kernel_handle()
+    plan = plan_flight(MODEL, law, paper_initial_state(), 0.5, hl.SampleAndHold(100.0))
+    n, nm = plan.n_int, plan.n_monitors
+
+    def fly(fc=plan.fc, ctx=ctx):
+        T, X, U, G = np.empty(n + 1), np.empty((n + 1, 19)), np.empty((n, 4)), np.empty((n + 1, nm))
+        return module.fly(plan.x0, fc, ctx, None, None, T, X, U, None, G)
+
+    assert fly()[0] == 0
+    with pytest.raises(ValueError, match="plan"):
+        fly(ctx=np.array([1.0]))
+    with pytest.raises(ValueError, match="plan"):
+        module.step(np.array([1.0]), np.zeros(module.state_size()), np.zeros(module.state_size()), 0.0,
+                    paper_initial_state(), np.empty(4))
+    frozen = ctx.copy()
+    frozen.setflags(write=False)
+    with pytest.raises(ValueError, match="read-only"):
+        fly(ctx=frozen)
+    for field, value, why in (("n_monitors", nm - 1, "n_monitors"), ("delay", -1.0, "delay"), ("dt", 0.0, "dt")):
+        fc = plan.fc.copy()
+        fc[L[field]] = value
+        with pytest.raises(ValueError, match=why):
+            fly(fc=fc)

@@ -8,6 +8,7 @@ typedef int fl_law_state;   /* a static law has no state */
 #define fl_law_parse(buf, n, batch, law) parse_ctx((buf), (n), (law))
 #define fl_law_bad bad_ctx
 #define FL_OWN_RHS(x, u, xd) (hl_dynamics((x), (u), (xd)), 0)
+#define FL_CTX_WRITABLE 0   /* the kernel's ctx is read only */
 
 static fl_law_state *fl_law_start(const fl_law *s, fl_law_state *own)
 {

@@ -22,6 +22,7 @@
      fl_law_diagnostics(&law, &st, t, x, want_zdd, u, dets, v, &zdd)   the monitors' part of
                                  the law at (t, x), not advancing the state (nonzero: refused)
      FL_OWN_RHS(x, u, xd)        the controller's own system (plant kind 0), or -1 where none
+     FL_CTX_WRITABLE             1 where a single flight may write into its ctx (the law's state)
    and NX, NU, NL, NOUT, getbuf and omp_owner. */
 
 /* the plant's xdot: 0 the controller's own system (the kernel's dynamics), 1 the quad-load with
@@ -189,6 +190,29 @@ static int fly_one(const double *x0, const double *fc, const fl_law *s, const do
     return status;
 }
 
+/* the monitors a context asks fl_monitors for: the law's (1: its NL determinants; 2: those and
+   four more) and the tension */
+static Py_ssize_t fl_monitor_count(const double *fc)
+{
+    int mk = (int)fc[FL_MONITORS];
+    return (mk == 1 ? NL : mk == 2 ? NL + 4 : 0) + (fc[FL_TENSION] != 0.0 ? 1 : 0);
+}
+
+/* NULL where the flight context is one fly_one can fly, else what is wrong with it: the instants
+   (n_int >= 1, dt, max_substep > 0), the delay (whole periods, >= 0), the monitors (n_monitors the
+   count that monitors and tension ask for, so that G is as long as what is written into it) */
+static const char *fl_bad_context(const double *fc)
+{
+    double d = fc[FL_DELAY], mk = fc[FL_MONITORS];
+    if (!(fc[FL_N_INT] >= 1.0) || !(fc[FL_DT] > 0.0) || !(fc[FL_MAX_SUBSTEP] > 0.0) || !(fc[FL_T_END] > 0.0))
+        return "the context's n_int, dt, max_substep and t_end must be positive";
+    if (!(d >= 0.0) || d != floor(d) || d > 1e15)
+        return "the context's delay must be a whole number of periods, 0 or more";
+    if (!(mk == 0.0 || mk == 1.0 || mk == 2.0) || fc[FL_N_MONITORS] != (double)fl_monitor_count(fc))
+        return "the context's n_monitors must be the count its monitors and tension ask for";
+    return NULL;
+}
+
 /* fly(x0, fctx, ctx, noise, rtab, T, X, U, FR, G) -> (status, k_stop, n_saved, n_rhs);
    noise (n_int x nxp), rtab (n_table x 6, then the turbulence's series), FR and G ((n_int + 1) x n_monitors) may be None where
    the flight has none. */
@@ -210,6 +234,11 @@ static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             PyErr_SetString(PyExc_TypeError, "fly: fctx must hold a standard deviation for every state entry");
             goto fail;
         }
+        const char *why = fl_bad_context(fc);
+        if (why) {
+            PyErr_Format(PyExc_ValueError, "fly: %s", why);
+            goto fail;
+        }
         nxp = fl_nxp(fc);
         n_int = (Py_ssize_t)fc[FL_N_INT];
         need[4] = fc[FL_TURBULENCE] != 0.0 ? 6 * (Py_ssize_t)fc[FL_TURB_ROW] + 3 * (Py_ssize_t)fc[FL_TURB_N]
@@ -221,7 +250,8 @@ static PyObject *py_fly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     need[9] = (n_int + 1) * (Py_ssize_t)((const double *)b[1].buf)[FL_N_MONITORS];
     for (i = 0; i < 10; i++) {
         if (i == 1 || args[i] == Py_None) continue;
-        if (getbuf(args[i], &b[i], i >= 5, need[i] > 0 ? need[i] : 1, names[i])) goto fail;
+        if (getbuf(args[i], &b[i], i >= 5 || (i == 2 && FL_CTX_WRITABLE), need[i] > 0 ? need[i] : 1, names[i]))
+            goto fail;
         have[i] = 1;
     }
     if (!have[0] || !have[2] || !have[5] || !have[6] || !have[7]
@@ -293,6 +323,11 @@ static PyObject *py_fly_batch(PyObject *self, PyObject *const *args, Py_ssize_t 
     if (have[4]) ntab = b[4].len / (8 * 6 * N);
     for (f = 0; f < N; f++) {
         const double *fc = (const double *)b[1].buf + f * nf;
+        const char *why = fl_bad_context(fc);
+        if (why) {
+            PyErr_Format(PyExc_ValueError, "fly_batch: flight %zd: %s", f, why);
+            goto fail;
+        }
         if (fc[FL_PLANT] == 2.0) {
             PyErr_SetString(PyExc_ValueError, "fly_batch: a flight with rotors is flown by fly (one at a time)");
             goto fail;

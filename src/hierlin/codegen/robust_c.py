@@ -328,6 +328,8 @@ def _planned(numbers) -> tuple:
             raise InvalidInputError(f"a constant of the robust law is NaN ({name}); the law cannot be built")
         chunks.append(a.ravel())
         off += a.size
+    fixed = off - np.asarray(numbers[-1][1]).size   # RB_RP comes last: its length is the reference's
+    lines.append(f"#define RB_PLAN_FIXED {fixed}  /* the plan's entries before RB_RP: this shape's */")
     vector = np.concatenate([[float(off)], *chunks])
     return lines, vector
 

@@ -79,6 +79,13 @@ static int rg_fast(const rg_state *s, double t, const double *x, double *u, doub
     return 0;
 }
 
+/* whether p[0] = v can be the length of a plan of this build: its fixed part (RB_PLAN_FIXED
+   entries, this shape's) and the reference's parameters after it (at least one) */
+static int rg_plan_length_ok(double v)
+{
+    return v >= (double)(RB_PLAN_FIXED + 1) && v < 1e9 && v == floor(v);
+}
+
 /* z_d''(t), the reference's (N1 = v1 + g + z_d'' of the paper law's monitors) */
 static double rg_zdd(double t)
 {
@@ -105,10 +112,11 @@ static long omp_owner = 0;   /* the process whose OpenMP runtime flies batches (
 typedef struct { const double *plan; rg_state *state; } fl_law;
 typedef rg_state fl_law_state;
 #define FL_OWN_RHS(x, u, xd) (-1)   /* the law predicts with the quad-load: no plant of its own */
+#define FL_CTX_WRITABLE 1   /* a single flight steps the law's struct in its ctx */
 
 static int fl_law_parse(const double *buf, Py_ssize_t n, int batch, fl_law *law)
 {
-    Py_ssize_t np_ = n >= 1 ? (Py_ssize_t)buf[0] : 0;
+    Py_ssize_t np_ = n >= 1 && rg_plan_length_ok(buf[0]) ? (Py_ssize_t)buf[0] : 0;
     if (np_ < 1 || np_ > n) return -1;
     law->plan = buf;
     law->state = (!batch && n >= np_ + RG_STATE_DOUBLES) ? (rg_state *)(void *)(buf + np_) : NULL;  /* the caller's, writable */
@@ -180,7 +188,7 @@ static int rg_plan(PyObject *o, Py_buffer *b)
     if (rg_buf(o, b, 0, 1, "p")) return -1;
     {
         const double *p = (const double *)b->buf;
-        if (!(p[0] >= 1.0) || (Py_ssize_t)p[0] > b->len / 8) {
+        if (!rg_plan_length_ok(p[0]) || (Py_ssize_t)p[0] > b->len / 8) {
             PyErr_SetString(PyExc_ValueError, "p must be the robust law's plan (its first entry its length)");
             PyBuffer_Release(b);
             return -1;

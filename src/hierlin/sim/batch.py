@@ -161,8 +161,9 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
 
     Parameters
     ----------
-    controller : HierarchicalController or SampledDataController
-        With a compiled kernel (backend="compiled"); its model is the nominal vehicle.
+    controller : HierarchicalController, SampledDataController or RobustController
+        A law that declares a compiled flight (``flight_kernel()``: a compiled kernel, or the
+        robust law's C); its model is the nominal vehicle.
     x0 : array_like, shape (N, 19) or (19,)
         Initial states (one for all flights when 1-D; N then comes from the other arguments).
     t_end : float
@@ -193,6 +194,13 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     InvalidInputError
         A bad argument (named, with its value), or a controller or plant the compiled flight
         cannot fly (:func:`hierlin.sim.flight.held_compiled_unavailable`).
+
+    Notes
+    -----
+    A stateful law (the robust law) flies each flight with a state of its own and leaves its
+    own state alone, but for a flight that stops early: the Python loop flies that one again
+    from its start with the law itself (so that its status and message are the Python loop's),
+    and the law's state is then that flight's.
     """
     fk = declared_flight_kernel(controller)
     if fk is None or fk.model_params is None:
