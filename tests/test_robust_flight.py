@@ -119,3 +119,30 @@ def test_the_c_entry_points_refuse_what_is_not_a_flight_of_this_law():
         fc[L[field]] = value
         with pytest.raises(ValueError, match=why):
             fly(fc=fc)
+
+
+def test_a_batch_with_an_early_stop_leaves_the_law_as_it_found_it():
+    """A flight of the batch that stops early (T = 5 s: det beta2 at 1.97 s) is flown again by the
+    Python loop with the law itself; the law's state after the batch is the one before it (the
+    law's snapshot and restore), and the stopped flight is the single flight."""
+    law = _law(Saddle(5.0))
+    x0 = paper_initial_state()
+    hl.fly(MODEL, law, x0, 0.37, control_rate=100)
+    before = law.snapshot()
+    batch = simulate_batch(law, np.array([x0, x0]), 3.0, hl.SampleAndHold(100.0), trajectories=True, nthreads=2)
+    assert batch.status[0] is hl.Status.SINGULAR_DECOUPLING
+    after = law.snapshot()
+    assert after.keys() == before.keys()
+    for k in before:
+        if k in ("meas", "inputs"):
+            assert len(after[k]) == len(before[k])
+            for a, b in zip(after[k], before[k]):
+                for ai, bi in zip(a, b):
+                    np.testing.assert_array_equal(ai, bi, err_msg=k)
+        else:
+            np.testing.assert_array_equal(np.asarray(after[k], dtype=object), np.asarray(before[k], dtype=object),
+                                          err_msg=k)
+    single = hl.simulate(MODEL, law, x0, 3.0, sampling=hl.SampleAndHold(100.0))
+    T, X, U = batch.trajectories[0]
+    assert single.status is batch.status[0]
+    np.testing.assert_array_equal(X, single.x)

@@ -218,6 +218,13 @@ def declared_flight_kernel(controller) -> FlightKernel | None:
     return _declared(controller, "flight_kernel", FlightKernel, "controller")
 
 
+def state_snapshot(controller):
+    """``(controller.restore, controller.snapshot())`` for a stateful law that declares them (its
+    whole state, to put back after a run that must leave it alone), else None."""
+    take, put = getattr(controller, "snapshot", None), getattr(controller, "restore", None)
+    return (put, take()) if callable(take) and callable(put) else None
+
+
 def declared_c_form(plant) -> PlantCForm | None:
     """A plant's :class:`~hierlin.quadload.model.PlantCForm` (None where it declares none); an
     :class:`~hierlin.errors.InvalidInputError` where its ``c_form()`` returns something else."""

@@ -435,6 +435,20 @@ class RobustController:
             warnings.warn(f"hierlin: the robust law's compiled step is unavailable ({exc}); it steps in Python",
                           RuntimeWarning, stacklevel=4)
 
+    def snapshot(self) -> dict:
+        """Everything the law remembers, as plain data (new arrays): :meth:`restore` puts it
+        back. A loop that must leave the law's state as it found it (``simulate_batch``, whose
+        flights that stop early are flown again by the Python loop with the law itself) takes one
+        before and restores it after."""
+        return self._full_state()
+
+    def restore(self, snapshot: dict) -> None:
+        """Put back a :meth:`snapshot` of this law (the same options: the same rings)."""
+        if self._backend is None:
+            self._set_full_state(snapshot)
+        else:
+            self._backend.write(snapshot)
+
     def _full_state(self) -> dict:
         """Everything the law remembers, as plain data (new arrays; the keys of
         :meth:`CompiledRobustStep.read <hierlin.codegen.robust_kernel.CompiledRobustStep.read>`),

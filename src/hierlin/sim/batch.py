@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT
-from hierlin.control.protocols import declared_flight_kernel, declared_sampling
+from hierlin.control.protocols import declared_flight_kernel, declared_sampling, state_snapshot
 from hierlin.errors import InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.quadload.params import QuadLoadParams
@@ -197,10 +197,10 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
 
     Notes
     -----
-    A stateful law (the robust law) flies each flight with a state of its own and leaves its
-    own state alone, but for a flight that stops early: the Python loop flies that one again
-    from its start with the law itself (so that its status and message are the Python loop's),
-    and the law's state is then that flight's.
+    A stateful law (the robust law) flies each flight with a state of its own; a flight that
+    stops early is flown again from its start by the Python loop with the law itself (so that
+    its status and message are the Python loop's), and the law's state is put back afterwards
+    where the law declares ``snapshot()`` and ``restore(snapshot)`` (the robust law does).
     """
     fk = declared_flight_kernel(controller)
     if fk is None or fk.model_params is None:
@@ -282,6 +282,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     finish = dict(norm_tol=norm_tol, singular_margin=float(singular_margin))
     # a pipeline: while the C loop flies chunk i (in a worker thread, without the GIL), Python
     # packs chunk i + 1 and finishes chunk i - 1 (a core would idle otherwise)
+    kept = state_snapshot(controller)  # a re-flown early stop steps the law itself: put its state back after
     try:
         with ThreadPoolExecutor(max_workers=1) as pool:
             prev = None
@@ -302,6 +303,9 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     finally:
         if bar is not None:
             bar.close()
+        if kept is not None:
+            restore, snapshot = kept
+            restore(snapshot)
     arrays = {k: v for k, v in out.items() if isinstance(v, np.ndarray)}
     for v in arrays.values():
         v.setflags(write=False)
