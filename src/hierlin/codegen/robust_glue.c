@@ -54,12 +54,15 @@ static int rg_buf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const c
 
 /* the law at (t, x) with the present state (RobustController.evaluate_fast): the jet with
    layer 1's and layer 2's shifts, the kernel, the thrust's cancellation of d1^, and each
-   chain's input as the chain is expected to see it, v = K (z, xi + c) or F (xi + c) */
-static int rg_fast(const rg_state *s, double t, const double *x, double *u, double *dets, double *v)
+   chain's input as the chain is expected to see it, v = K (z, xi + c) or F (xi + c); zdd (NULL:
+   not wanted) z_d''(t) of the reference's jet, for N1 = v1 + g + z_d'' of the paper law's
+   monitors (written also where the kernel refuses) */
+static int rg_fast(const rg_state *s, double t, const double *x, double *u, double *dets, double *v, double *zdd)
 {
     double R[RB_NREF], refs[RB_NREF], xi[16], xs[16];
     int i, j, rc, with_xi = RB_NEEDS_XI && (s->integrating[1] || s->integrating[2] || s->integrating[3]);
     rb_jet(t, R);
+    if (zdd) *zdd = R[4 * 2 + 2];
     rb_layer1(R, x, s, refs);
     if (with_xi && (rc = rb_kernel(x, refs, u, dets, xi)) != 0) return rc;
     rb_layer2(refs, with_xi ? xi : 0, s);
@@ -84,14 +87,6 @@ static int rg_fast(const rg_state *s, double t, const double *x, double *u, doub
 static int rg_plan_length_ok(double v)
 {
     return v >= (double)(RB_PLAN_FIXED + 1) && v < 1e9 && v == floor(v);
-}
-
-/* z_d''(t), the reference's (N1 = v1 + g + z_d'' of the paper law's monitors) */
-static double rg_zdd(double t)
-{
-    double R[RB_NREF];
-    rb_jet(t, R);
-    return R[4 * 2 + 2];
 }
 
 /* ------------------------------------------------------------------ the compiled flight */
@@ -147,13 +142,12 @@ static int fl_control(const double *fc, const fl_law *law, fl_law_state *st, dou
     return @N@_robust_step(st, t, x, u);
 }
 
-/* the monitors' part (RobustController.evaluate_fast): rg_fast, and z_d''(t) from the jet */
+/* the monitors' part (RobustController.evaluate_fast): rg_fast, z_d''(t) with it */
 static int fl_law_diagnostics(const fl_law *law, const fl_law_state *st, double t, const double *x, int want_zdd,
                               double *u, double *dets, double *v, double *zdd)
 {
     rb_plan = law->plan;
-    if (want_zdd) *zdd = rg_zdd(t);
-    return rg_fast(st, t, x, u, dets, v);
+    return rg_fast(st, t, x, u, dets, v, want_zdd ? zdd : NULL);
 }
 
 @FLIGHT_LOOP@
@@ -247,8 +241,7 @@ static PyObject *py_fast(PyObject *self, PyObject *const *args, Py_ssize_t nargs
             return NULL;
         }
     rc = rg_fast((const rg_state *)b[1].buf, t, (const double *)b[2].buf, (double *)b[3].buf, (double *)b[4].buf,
-                 (double *)b[5].buf);
-    ((double *)b[6].buf)[0] = rg_zdd(t);
+                 (double *)b[5].buf, (double *)b[6].buf);
     for (i = 0; i < 7; i++) PyBuffer_Release(&b[i]);
     return PyLong_FromLong(rc);
 }

@@ -129,7 +129,6 @@ class CompiledRobustStep:
         if self._flat.size != _FIXED + 36 * self._W + 9 * self._H:
             raise ValueError(f"the robust step's state has {self._flat.size} entries; expected "
                              f"{_FIXED + 36 * self._W + 9 * self._H} (window {self._W}, history {self._H})")
-        self._u, self._dets, self._v = np.empty(4), np.empty(2), np.empty(4)
         module.reset(self._s)
 
     def reset(self) -> None:

@@ -405,9 +405,9 @@ class RobustController:
 
     def flight_kernel(self) -> FlightKernel | None:
         """Its :class:`~hierlin.control.protocols.FlightKernel`: the compiled flight steps this
-        law's C (each flight with a state of its own, reset at its start; the law's own state
-        is not touched) and computes the paper law's monitors from it (the law's
-        :meth:`evaluate_fast`). None on the Python backend, or for a subclass that replaces
+        law's C (a single flight the law's own state, from a reset, as the Python loop does;
+        each flight of a batch a state of its own) and computes the paper law's monitors from it
+        (the law's :meth:`evaluate_fast`). None on the Python backend, or for a subclass that replaces
         :meth:`control_unchecked` (the C is then not what it computes)."""
         if self._backend is None or type(self).control_unchecked is not RobustController.control_unchecked:
             return None
