@@ -26,6 +26,10 @@ from tolerances import law_roundoff
 FALLBACK = "hierlin: using the Python backend"
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_cache")
+
+
 @pytest.fixture(scope="module")
 def lin():
     """A small system (x'' = u, one layer), quick to compile."""
@@ -227,8 +231,9 @@ def test_stale_staging_folders_are_removed_by_the_next_build(lin, fresh, tmp_pat
         if (tmp_path / "sleep.pid").exists():  # the compiler runs in its own session: stop it
             with contextlib.suppress(OSError, ValueError):
                 os.kill(int((tmp_path / "sleep.pid").read_text()), signal.SIGKILL)
-    killed = [p.name for p in cache.iterdir()]
-    assert len(killed) == 1 and killed[0].startswith("."), killed  # what a killed build leaves
+    # what a killed build leaves: its staging folder, and its lock's file (the lock itself the system released)
+    killed = sorted(p.name for p in cache.iterdir())
+    assert len(killed) == 2 and killed[1] == f".{killed[0].split('.')[1]}.lock", killed
     key = killed[0].split(".")[1]
     old = cache / f".{key}.abcdef01-1.xyz"   # another host's, two hours old
     old.mkdir()
@@ -240,7 +245,7 @@ def test_stale_staging_folders_are_removed_by_the_next_build(lin, fresh, tmp_pat
     live.mkdir()
     ctrl = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
     assert ctrl.backend == "compiled"
-    assert sorted(p.name for p in cache.iterdir()) == sorted([key, live.name])
+    assert sorted(p.name for p in cache.iterdir()) == sorted([key, live.name])  # the lock's file removed too
 
 
 # ------------------------------------------------------------------ what is loaded is verified

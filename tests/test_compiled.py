@@ -197,12 +197,18 @@ def test_corrupt_cache_entry_is_rebuilt(tmp_path, monkeypatch):
 
 def test_concurrent_builds(tmp_path, monkeypatch):
     """Two processes building the same kernel into an empty cache at once (forked children of
-    this one, nothing loaded yet): both get the compiled backend and the same numbers, and the
-    cache holds one entry."""
+    this one, nothing loaded yet): both get the compiled backend and the same numbers, the
+    cache holds one entry, and the compiler ran once (the second waited for the first's lock,
+    build._build_lock, and loaded what it built)."""
     from hierlin.codegen import build
 
     monkeypatch.setenv("HIERLIN_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(build, "_LOADED", {})
+    log = tmp_path / "cc.log"
+    cc = tmp_path / "logging-cc"
+    cc.write_text(f'#!/bin/sh\necho run >> "{log}"\nexec {build.compiler()} "$@"\n')
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
     lin = _tiny()
     children = []
     for _ in range(2):
@@ -228,6 +234,8 @@ def test_concurrent_builds(tmp_path, monkeypatch):
     assert outs[0] == outs[1] and outs[0].startswith("compiled")
     entries = [p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]
     assert len(entries) == 1
+    assert log.read_text().split() == ["run"]
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == [entries[0].name]  # no lock file left
 
 
 def test_c99_export_matches_python(pair, tmp_path):

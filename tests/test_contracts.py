@@ -58,25 +58,22 @@ def test_plants_satisfy_the_plant_contract(name):
     assert one.shape == (len(specs),) and many.shape == (3, len(specs))
 
 
-def _controllers():
-    model, ref = hl.QuadLoad(), hl.Hover((0.2, 0, 0.1))
-    out = {
-        "hierarchical-compiled": (hl.HierarchicalController(model, ref, backend="compiled"), model),
-        "hierarchical-python": (hl.HierarchicalController(model, ref, backend="python"), model),
-        "hover-lqr": (hl.HoverLQR(model, ref), model),
-        "geometric": (hl.GeometricController(model, ref), model),
-        "sampled-data": (hl.SampledDataController(hl.HierarchicalController(model, ref), 100.0), model),
-        "quadrotor": (quadrotor_controller(Quadrotor(), ref), Quadrotor()),
-    }
-    return out
-
-
-CONTROLLERS = _controllers()
+_MODEL, _REF = hl.QuadLoad(), hl.Hover((0.2, 0, 0.1))
+#: (controller, plant) of each shipped controller, built when its test runs (not at collection:
+#: every worker of the parallel suite collects this module)
+CONTROLLERS = {
+    "hierarchical-compiled": lambda: (hl.HierarchicalController(_MODEL, _REF, backend="compiled"), _MODEL),
+    "hierarchical-python": lambda: (hl.HierarchicalController(_MODEL, _REF, backend="python"), _MODEL),
+    "hover-lqr": lambda: (hl.HoverLQR(_MODEL, _REF), _MODEL),
+    "geometric": lambda: (hl.GeometricController(_MODEL, _REF), _MODEL),
+    "sampled-data": lambda: (hl.SampledDataController(hl.HierarchicalController(_MODEL, _REF), 100.0), _MODEL),
+    "quadrotor": lambda: (quadrotor_controller(Quadrotor(), _REF), Quadrotor()),
+}
 
 
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
 def test_controllers_satisfy_the_controller_contract(name):
-    ctrl, plant = CONTROLLERS[name]
+    ctrl, plant = CONTROLLERS[name]()
     assert satisfies(ctrl, Controller) == [] and isinstance(ctrl, Controller)
     x = plant.validate_state(PLANTS["quad-load" if plant.state_dim == 19 else "quadrotor"][1])
     u = ctrl(0.0, x)

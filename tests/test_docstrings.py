@@ -114,3 +114,44 @@ def test_public_callable_documents_its_parameters(obj):
         sig = inspect.signature(obj).parameters
         stale = [n for n in parameters if n not in sig]
         assert not stale, f"{obj.__name__}: documented parameters it does not take: {stale}"
+
+
+#: What a measurement looks like in prose: a time per call, a speed-up, a share of Monte Carlo
+#: flights, a "(measured: ...)" aside. Measurements belong in docs/ and benchmarks/ (with the
+#: machine and the command that reproduces them), not in the code's docstrings and comments,
+#: where they go stale unseen (issue 25).
+MEASUREMENT = re.compile(r"\d\s?(µs|ns)\b|\d+\s?x faster|\d\s?% of [\d,]+ (Monte Carlo )?flights"
+                         r"|\((measured|tracemalloc measured)[,:]|\bmeasured: \d")
+
+
+def _code_text(path):
+    """The docstrings and comments of a module, with their line numbers."""
+    import ast
+    import io
+    import tokenize
+
+    src = path.read_text(encoding="utf-8")
+    out = []
+    for node in ast.walk(ast.parse(src)):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            doc = ast.get_docstring(node, clean=False)
+            if doc:
+                first = node.body[0].lineno
+                out += [(first + i, line) for i, line in enumerate(doc.splitlines())]
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.COMMENT:
+            out.append((tok.start[0], tok.string))
+    return out
+
+
+def test_no_measurements_in_the_code():
+    """No docstring or comment of the package states a measurement (MEASUREMENT): the numbers
+    live in docs/ and benchmarks/, which say how they were measured."""
+    from pathlib import Path
+
+    root = Path(hl.__file__).parent
+    found = [f"{p.relative_to(root)}:{n}: {line.strip()}" for p in sorted(root.rglob("*.py"))
+             for n, line in _code_text(p) if MEASUREMENT.search(line)]
+    assert not found, "\n".join(found)
+    assert MEASUREMENT.search("the call takes 0.57 µs") and MEASUREMENT.search("(measured: 0.05 s for 3)")
+    assert not MEASUREMENT.search("the measured state x (19,)")

@@ -35,6 +35,10 @@ with warnings.catch_warnings():
                          l=0.95, g=9.80)
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_flight_engine")
+
+
 @pytest.fixture(scope="module")
 def saddle():
     return hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="compiled")

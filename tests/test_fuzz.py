@@ -1,7 +1,9 @@
-"""Property tests (Hypothesis), seeded and bounded: about 10,500 generated cases in all."""
+"""Property tests (Hypothesis), seeded and bounded: 3,800 generated cases in all under
+``HIERLIN_FUZZ=thorough``, 760 in the default budget (tests/fuzzing.py)."""
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
+from fuzzing import examples
 
 import hierlin as hl
 
@@ -13,6 +15,9 @@ from tolerances import LAW_ROUNDOFF, roundoff
 
 FUZZ = dict(deadline=None, derandomize=True, database=None,
             suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+
+#: the cases of the two tests that count their branches (fuzzing.examples: the budget)
+N_BATCHES, N_GARBAGE = examples(300), examples(1000)
 
 _MODEL = hl.QuadLoad()
 _CTRL = hl.HierarchicalController(_MODEL, hl.Saddle(7.0))
@@ -43,7 +48,7 @@ def params(draw):
                              J_B=tuple(J), l=draw(st.floats(0.1, 5)))
 
 
-@settings(max_examples=1000, **FUZZ)
+@settings(max_examples=examples(1000), **FUZZ)
 @given(x=valid_states(), u=st.lists(st.floats(-50, 50), min_size=4, max_size=4), P=params())
 def test_dynamics_preserve_the_manifold_to_first_order(x, u, P):
     xd = hl.QuadLoad(P).dynamics(x, u)
@@ -58,7 +63,7 @@ def test_dynamics_preserve_the_manifold_to_first_order(x, u, P):
     assert abs(xd[13:16] @ x[16:19] + x[13:16] @ xd[16:19]) <= tol
 
 
-@settings(max_examples=1000, **FUZZ)
+@settings(max_examples=examples(1000), **FUZZ)
 @given(x=valid_states(), t=st.floats(0, 100))
 def test_controller_is_finite_or_refuses(x, t):
     try:
@@ -103,7 +108,7 @@ def test_batched_equals_looped_compiled_and_python():
     Both branches must run often (they are counted)."""
     seen = {"singular": 0, "regular": 0}
 
-    @settings(max_examples=300, **FUZZ)
+    @settings(max_examples=examples(300), **FUZZ)
     @given(xs=st.lists(valid_states(tilt=0.4), min_size=1, max_size=8),
            singular=st.lists(st.integers(0, 7), max_size=2), data=st.data(), t=st.floats(0, 20))
     def check(xs, singular, data, t):
@@ -135,12 +140,12 @@ def test_batched_equals_looped_compiled_and_python():
 
     assert _CTRL.backend == "compiled"
     check()
-    # both branches run often: measured 59 to 68 singular batches of 300 (derandomized, yet the
-    # count moves with what else the process collected), so at least 40 of each
-    assert seen["singular"] >= 40 and seen["regular"] >= 40, seen
+    # both branches run often: measured 59 to 68 singular batches of 300 and 21 of 60 (derandomized,
+    # yet the count moves with what else the process collected), so at least 2 in 15 of each
+    assert seen["singular"] >= 2 * N_BATCHES // 15 and seen["regular"] >= 2 * N_BATCHES // 15, seen
 
 
-@settings(max_examples=500, **FUZZ)
+@settings(max_examples=examples(500), **FUZZ)
 @given(x=valid_states(tilt=0.3), t=st.floats(0, 14))
 def test_flatness_round_trip(x, t):
     """state -> (xi from the controller) -> flat outputs x_L^(0..6), psi^(0..2) -> state.
@@ -194,7 +199,7 @@ def test_garbage_gets_the_packages_errors_only():
     finite numbers of the right shape. Both branches must run often (they are counted)."""
     seen = {"error": 0, "output": 0}
 
-    @settings(max_examples=1000, **FUZZ)
+    @settings(max_examples=N_GARBAGE, **FUZZ)
     @given(x=st.one_of(garbage, valid_x),
            t=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2), st.none(), valid_t))
     def check(x, t):
@@ -215,4 +220,4 @@ def test_garbage_gets_the_packages_errors_only():
     # each branch often: 1,000 examples of 3 calls gave 458 outputs with this file alone and 350 with any other test
     # file collected beside it (test_conditions, test_scenario), the rest errors: a dependence on what else is
     # imported, not yet explained
-    assert seen["output"] >= 200 and seen["error"] >= 200, seen
+    assert seen["output"] >= N_GARBAGE // 5 and seen["error"] >= N_GARBAGE // 5, seen

@@ -32,10 +32,18 @@ import record_laws  # noqa: E402  (the recorder's own configurations, so the rep
 FIXTURE = np.load(DATA / "laws_fixture.npz")
 
 
+class _Laws(dict):
+    """One law per configuration, built the first time a test of the module asks for it (each use
+    resets it): a worker of the parallel suite builds only the laws its tests read."""
+
+    def __missing__(self, name):
+        self[name] = record_laws.build(name)
+        return self[name]
+
+
 @pytest.fixture(scope="module")
 def laws():
-    """One law per configuration, built once for the module (each use resets it)."""
-    return {name: record_laws.build(name) for name in record_laws.CONFIGS}
+    return _Laws()
 
 
 @pytest.mark.parametrize("name", sorted(record_laws.CONFIGS))

@@ -13,6 +13,10 @@ from hierlin.engine.symbolic import lie_derivative, lie_derivative_bar
 from tolerances import LAW_ROUNDOFF, run_ode_bound
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_linearization")
+
+
 @pytest.fixture(scope="module")
 def lin():
     system = hl.QuadLoad().symbolic()

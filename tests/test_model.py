@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
+from fuzzing import examples
 
 import hierlin as hl
 from conftest import random_states
@@ -88,7 +89,7 @@ def test_batched_equals_looped(model):
     np.testing.assert_allclose(batched, looped, rtol=1e-14, atol=1e-14)
 
 
-@settings(max_examples=200, deadline=None, derandomize=True)
+@settings(max_examples=examples(200), deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**32 - 1), f=st.floats(0, 20), M=st.lists(st.floats(-1, 1), min_size=3, max_size=3))
 def test_constraints_preserved_to_first_order(seed, f, M):
     model = hl.QuadLoad()

@@ -53,6 +53,10 @@ def _load_example():
 ex = _load_example()
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_own_system")
+
+
 @pytest.fixture(scope="module")
 def system():
     return ex.planar_system()

@@ -83,7 +83,9 @@ def test_the_command_line_shows_each_warning_once_as_one_line(tmp_path):
 
     text = (Path(__file__).parent.parent / "examples" / "paper.toml").read_text()
     text = text.replace("m_L = 0.1", "m_L = 100.0").replace("l = 1.0", "l = 1000.0").replace("t_end = 21.0", "t_end = 1.0")
-    assert "m_L = 100.0" in text and "l = 1000.0" in text
+    # the law on the Python backend: this vehicle's kernel would be compiled for this test alone
+    text = text.replace('gains = "lqr"', 'gains = "lqr"\nbackend = "python"')
+    assert "m_L = 100.0" in text and "l = 1000.0" in text and 'backend = "python"' in text
     (tmp_path / "grams.toml").write_text(text)
     proc = _cli("simulate", "grams.toml", "--out", "run", "--quiet", cwd=tmp_path)
     lines = proc.stderr.splitlines()

@@ -28,6 +28,10 @@ def _hierlin(*args):
     return run_cli(*args)
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_plots")
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     """examples/waypoints_100hz.toml run with --plot (it writes result.csv too)."""

@@ -129,14 +129,20 @@ def _recorded_flight(law, t_end=7.0, **kw):
     return rec, res
 
 
+class _Flights(dict):
+    """(law, record, result) per option set, flown the first time a test asks for it: a worker
+    of the parallel suite flies only the sets its tests read."""
+
+    def __missing__(self, key):
+        law = hl.robust_controller(MODEL, SADDLE, 100.0, backend="python", **OPTIONS[key])
+        rec, res = _recorded_flight(law)
+        self[key] = (law, rec, res)
+        return self[key]
+
+
 @pytest.fixture(scope="module")
 def flights():
-    out = {}
-    for key, opts in OPTIONS.items():
-        law = hl.robust_controller(MODEL, SADDLE, 100.0, backend="python", **opts)
-        rec, res = _recorded_flight(law)
-        out[key] = (law, rec, res)
-    return out
+    return _Flights()
 
 
 @pytest.mark.parametrize("key", list(OPTIONS))

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 from hypothesis import given, settings, strategies as st
+from fuzzing import examples
 
 import hierlin as hl
 from hierlin.control.protocols import declared_flight_kernel
@@ -131,7 +132,7 @@ def test_saturated_commands_are_within_the_limits():
         assert np.all(t >= LIMITS.t_min - tol) and np.all(t <= LIMITS.t_max + tol)
 
 
-@settings(max_examples=200, deadline=None, derandomize=True)
+@settings(max_examples=examples(200), deadline=None, derandomize=True)
 @given(st.floats(-1.0, 6.0), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.1, 0.1),
        st.sampled_from(["x", "+"]))
 def test_saturation_is_feasible_idempotent_and_keeps_priorities(f, m1, m2, m3, config):

@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
+from fuzzing import examples
 
 import hierlin as hl
 from hierlin.quadload.slack import SlackCableQuadLoad
@@ -123,7 +124,7 @@ def test_impulse_conserves_momentum_and_loses_the_predicted_energy(e):
         assert tr.kind == ("taut" if e == 0 else "bounce")
 
 
-@settings(max_examples=300, deadline=None, derandomize=True)
+@settings(max_examples=examples(300), deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**32 - 1), e=st.floats(0, 1), m_L=st.floats(0.01, 1.0))
 def test_impulse_invariants_hold_for_any_state_mass_and_restitution(seed, e, m_L):
     plant = SlackCableQuadLoad(hl.QuadLoadParams(m_L=m_L), restitution=e, capture_speed=0.0)
@@ -374,6 +375,21 @@ def _climb_and_stop(aero, t_end=10.0):
     return plant, ref, r
 
 
+def _shaded_periods(ax, r):
+    """The instants k whose control period [t_k, t_k + dt] the figure's axes ``ax`` shades: each
+    span (one per stretch of fallback periods) cut into the periods it covers."""
+    dt = 1.0 / float(r.settings["control_rate_hz"])
+    inv = ax.transData.inverted()
+    ks = []
+    for patch in ax.patches:
+        ext = patch.get_window_extent(ax.figure.canvas.get_renderer())
+        (x0, _), (x1, _) = inv.transform([[ext.x0, ext.y0], [ext.x1, ext.y1]])
+        k0 = int(np.argmin(np.abs(r.t - x0)))
+        assert abs(r.t[k0] - x0) <= 1e-3 * dt  # a span starts at a control instant (to display rounding)
+        ks.extend(range(k0, k0 + round((x1 - x0) / dt)))
+    return ks
+
+
 def test_a_fast_climb_and_a_sudden_stop_goes_slack_once_and_snaps_taut():
     """A physically unambiguous slack episode, through hl.simulate: at the stop the law asks for a
     negative thrust and the fallback flies; its thrust is positive, but the drone's drag at
@@ -405,7 +421,7 @@ def test_a_fast_climb_and_a_sudden_stop_goes_slack_once_and_snaps_taut():
     assert err.max() > 3.0 and err[r.t >= 8.0].max() < 0.02
     fig = r.plot(ref)
     assert "went slack once, snapped taut once" in fig._suptitle.get_text()
-    assert len(fig.axes[0].patches) == int(r.fallback[:-1].sum())
+    assert _shaded_periods(fig.axes[0], r) == list(np.flatnonzero(r.fallback[:-1]))
     marks = [ln for ln in fig.axes[1].get_lines() if ln.get_label() == "snap"]
     assert len(marks) == 1 and marks[0].get_xdata()[0] == pytest.approx(snap.t)
     assert fig.axes[1].get_ylim()[0] < d.min() and fig.axes[1].get_ylim()[1] > P.l
@@ -558,7 +574,7 @@ def test_the_figure_shows_the_run():
     assert d[0] == pytest.approx(0.7) and d.max() <= P.l * (1 + roundoff(10 * _substeps(r)))  # l |p|, as above
     snap_marks = [ln for ln in axes[1].get_lines() if ln.get_label() == "snap"]
     assert len(snap_marks) == 1 and snap_marks[0].get_xdata()[0] == pytest.approx(r.transitions[0].t)
-    assert len(axes[0].patches) == int(r.fallback[:-1].sum())  # the fallback's periods shaded
+    assert _shaded_periods(axes[0], r) == list(np.flatnonzero(r.fallback[:-1]))  # the fallback's periods shaded
     assert "went slack 0 times, snapped taut once" in fig._suptitle.get_text()
     import matplotlib.pyplot as plt
     plt.close(fig)

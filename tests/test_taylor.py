@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import symengine as se
 from hypothesis import given, settings, strategies as st
+from fuzzing import examples
 
 import hierlin as hl
 from hierlin.control.hierarchical import _quad_load_linearization
@@ -134,7 +135,7 @@ _output = st.tuples(_expr, st.sampled_from([x, y]), _expr).map(lambda t: t[0] * 
     _depends_on_the_state)
 
 
-@settings(max_examples=150, deadline=None, derandomize=True, database=None)
+@settings(max_examples=examples(150), deadline=None, derandomize=True, database=None)
 @given(h=_output, fx=_expr, fy=_expr, order=st.integers(1, 4),
        point=st.tuples(*[st.floats(-1.5, 1.5) for _ in range(2 + 6)]))
 def test_matches_nested_lie_derivatives(h, fx, fy, order, point):

@@ -16,6 +16,10 @@ LIMITS = dict(limits=ActuatorLimits(f_max=8.0, M_max=(0.1, 0.1, 0.05)), max_tilt
 SPEEDS = (0.5, 1.0, 3.0)
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_tune")
+
+
 @pytest.fixture(scope="module")
 def tuned():
     return hl.tune(MODEL, REF, X0, speeds=SPEEDS, n_samples=1001, **LIMITS)

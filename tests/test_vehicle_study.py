@@ -23,6 +23,10 @@ def _run(*args):
     return buf.getvalue()
 
 
+#: the module-scoped fixtures are built once: the parallel suite runs this module on one worker
+pytestmark = pytest.mark.xdist_group("test_vehicle_study")
+
+
 @pytest.fixture(scope="module")
 def wind_csvs(tmp_path_factory):
     """Per-flight CSVs of the wind study (in process): seeds 0 and 1 in one run, seed 1 alone in

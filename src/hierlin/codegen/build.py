@@ -19,7 +19,9 @@ folder private, as the default under the home directory is.)
 
 Entries are built in a staging folder ``.KEY.HOST-PID.xxxx`` beside them, renamed into place
 (concurrent processes race harmlessly); staging folders left by a killed build (their process
-gone, or older than an hour) are removed by the next build.
+gone, or older than an hour) are removed by the next build. Processes that miss the same entry
+at once build it once: the first holds a lock (``.KEY.lock``), the others wait for it and load
+what it built.
 
 Failures: an unusable cache folder (a file, under a file, read-only, a full disk, a name too
 long), no C compiler, a compiler that fails, exits 0 without writing the extension, or runs
@@ -505,11 +507,68 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
     except RuntimeError as exc:  # Path.home() without a home folder
         raise KernelBuildError(f"no cache folder: {exc}; set HIERLIN_CACHE_DIR to a writable folder "
                                "(or pass backend='python')") from None
-    modname, entry, so, meta_path = _paths(key)
+    modname, entry, so, _ = _paths(key)
     try:
         root.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise _unusable(root, exc, "creating it") from None
+    with _build_lock(root, key, timeout):
+        # another process may have built it while this one waited for the lock
+        hit = lookup(key)
+        if hit is not None:
+            return hit
+        return _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry, so)
+
+
+def _build_lock(root: Path, key: str, timeout: float):
+    """One process at a time builds ``key`` in ``root``: an exclusive lock (``flock``) on
+    ``.KEY.lock`` beside the entries, so that the processes of a pool, a Dask cluster or a test
+    run that meet the same missing kernel at once compile it once (the others wait, then load
+    it). The lock file is removed by the process that built; a killed build's lock is released
+    by the system (its file stays, hidden, and the next build of the key removes it). Where
+    locks are not available (no ``fcntl``, a file system without them) or the lock is not had
+    within the compile timeout and a minute (a builder stopped, not killed), the build goes on
+    without it: concurrent builds race harmlessly (see the module docstring)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        return contextlib.nullcontext()
+
+    @contextlib.contextmanager
+    def held():
+        path = root / f".{key}.lock"
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        except OSError:
+            yield
+            return
+        locked = False
+        try:
+            deadline = time.monotonic() + timeout + 60.0
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    locked = True
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        break
+                    time.sleep(0.05)
+                except OSError:  # no locks on this file system
+                    break
+            yield
+        finally:
+            if locked:
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+            os.close(fd)
+
+    return held()
+
+
+def _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry, so):
+    """Compile ``key``'s extension in a staging folder and rename it into place (under
+    :func:`_build_lock`); the loaded, verified entry."""
     _remove_stale_staging(root)
     try:
         tmpdir = Path(tempfile.mkdtemp(prefix=f".{key}.{_host_tag()}-{os.getpid()}.", dir=root))

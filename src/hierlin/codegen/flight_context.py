@@ -139,8 +139,8 @@ def _pack_aero(fc, aero, t_end, table):
     return series if table is None else np.concatenate([table, series])
 
 
-#: Most rows of random forces drawn up front for a compiled hold or flight (about 12 µs a row:
-#: 1.2 s); a shorter random_hold is left to the Python loop, which draws the rows it meets.
+#: Most rows of random forces drawn up front for a compiled hold or flight (drawing them all takes
+#: about a second); a shorter random_hold is left to the Python loop, which draws the rows it meets.
 MAX_TABLE_ROWS = 100_000
 
 

@@ -4,7 +4,12 @@
    chains' defects and corrections, the integral action with its window, the Simpson average
    over the predicted period. Package data of hierlin.codegen.robust_c, which puts before it
    the reference (@N@_reference), the kernel (@N@_kernel), the plant (hl_quadload) and the
-   design's constants (RB_*); @N@ is the export's name, @NAME@ its upper case. */
+   design's constants (RB_*); @N@ is the export's name, @NAME@ its upper case.
+
+   Each option's code is under #if RB_MAY(RB_flag) and, inside, if (RB_flag): the export defines
+   RB_MAY(f) as f and the flags as 0 or 1, so an option that is off is not in its C at all; the
+   extension defines RB_MAY(f) as 1 and reads the flags from the plan, so laws that differ only
+   in their options share one build. */
 
 /* ------------------------------------------------------------------ ring buffers */
 static int rb_meas_slot(const struct @N@_robust_state *s, int k) { return (s->meas_first + k) % RB_W; }
@@ -49,12 +54,14 @@ static void rb_held(const double *u, double *out)
 {
     int i;
     rb_copy(out, u, 4);
-#if RB_HAS_LIMITS
-    out[0] = out[0] < RB_F_MIN ? RB_F_MIN : out[0];
-    out[0] = out[0] > RB_F_MAX ? RB_F_MAX : out[0];
-    for (i = 1; i < 4; i++) {
-        out[i] = out[i] < -RB_M_MAX[i - 1] ? -RB_M_MAX[i - 1] : out[i];
-        out[i] = out[i] > RB_M_MAX[i - 1] ? RB_M_MAX[i - 1] : out[i];
+#if RB_MAY(RB_HAS_LIMITS)
+    if (RB_HAS_LIMITS) {
+        out[0] = out[0] < RB_F_MIN ? RB_F_MIN : out[0];
+        out[0] = out[0] > RB_F_MAX ? RB_F_MAX : out[0];
+        for (i = 1; i < 4; i++) {
+            out[i] = out[i] < -RB_M_MAX[i - 1] ? -RB_M_MAX[i - 1] : out[i];
+            out[i] = out[i] > RB_M_MAX[i - 1] ? RB_M_MAX[i - 1] : out[i];
+        }
     }
 #else
     (void)i;
@@ -189,8 +196,8 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
         if (rc != 0) return rc;
         for (i = 1; i < 4; i++) off[i] = U[0][i] - u[i];
     }
-#if RB_AVERAGE
-    {
+#if RB_MAY(RB_AVERAGE)
+    if (RB_AVERAGE) {
         const double h = RB_T / RB_SUBSTEPS;
         for (j = 0; j <= RB_SUBSTEPS; j++) rb_jet(t + h * j, R[j]);
         for (pass = 0; pass < RB_PASSES; pass++) {
@@ -226,8 +233,8 @@ static int rb_filtered(const struct @N@_robust_state *s, double tau, const doubl
     j = rb_meas_slot(s, s->n_meas - 1);
     tp = s->meas_t[j];
     if (!rb_propagate(s, s->meas_y[j], tp, tau, prior)) return 0;
-#if RB_FILTER
-    {
+#if RB_MAY(RB_FILTER)
+    if (RB_FILTER) {
         const double k = RB_KAPPA, hT = 0.5 * (tau - tp), *xp = prior;
         double pos, a[4], b[3], q[4], pp[3], dw[3], nq, np_, sg, d;
         for (i = 0; i < 3; i++) {
@@ -260,7 +267,7 @@ static int rb_filtered(const struct @N@_robust_state *s, double tau, const doubl
     return 1;
 }
 
-#if RB_ESTIMATE
+#if RB_MAY(RB_ESTIMATE)
 /* the chains' defects from the difference e of measured and predicted chain entries over H:
    e = Phi delta, Phi_{j, j+k} = H^(k+1) / (k+1)!, the rows 1..r-1 (robust.py's _defects) */
 static void rb_defects(const double *e, double H, double *out)
@@ -289,23 +296,25 @@ static void rb_update_estimates(struct @N@_robust_state *s, const double *m, dou
     int i, j;
     rb_copy(new_c, s->c_hat, 16);
     for (i = 0; i < 4; i++) top[i] = m[TOP[i]];
-#if RB_CORRECT
-    for (i = 0; i < 4; i++) {
-        int o = O[i], r = D[i];
-        for (j = 1; j <= r; j++) {
-            double deriv, target;
-            if (j == 1 || s->n_updates == 0) deriv = 0.0;
-            else {
-                double raw = (new_c[o + j - 1] - c_then[o + j - 1]) / H;
-                s->dc[o + j - 1] += b * (raw - s->dc[o + j - 1]);
-                deriv = s->dc[o + j - 1];
+#if RB_MAY(RB_CORRECT)
+    if (RB_CORRECT) {
+        for (i = 0; i < 4; i++) {
+            int o = O[i], r = D[i];
+            for (j = 1; j <= r; j++) {
+                double deriv, target;
+                if (j == 1 || s->n_updates == 0) deriv = 0.0;
+                else {
+                    double raw = (new_c[o + j - 1] - c_then[o + j - 1]) / H;
+                    s->dc[o + j - 1] += b * (raw - s->dc[o + j - 1]);
+                    deriv = s->dc[o + j - 1];
+                }
+                target = m[o + j - 1] + deriv;
+                if (j < r) new_c[o + j] = s->c_hat[o + j] + a * (target - s->c_hat[o + j]);
+                else top[i] = target;
             }
-            target = m[o + j - 1] + deriv;
-            if (j < r) new_c[o + j] = s->c_hat[o + j] + a * (target - s->c_hat[o + j]);
-            else top[i] = target;
         }
+        rb_copy(s->c_hat, new_c, 16);
     }
-    rb_copy(s->c_hat, new_c, 16);
 #else
     (void)c_then; (void)b; (void)j; (void)O; (void)D;
 #endif
@@ -382,16 +391,16 @@ int @N@_robust_step(struct @N@_robust_state *s, double t, const double x[19], do
     }
     tau = s->n >= RB_DELAY ? t - RB_DELAY * RB_T : s->t0;   /* when the measurement was taken */
     have_prior = rb_filtered(s, tau, x, yf, prior);
-#if RB_ESTIMATE
-    if ((rc = rb_estimate(s, tau, yf, have_prior ? prior : 0)) != 0) return rc;
+#if RB_MAY(RB_ESTIMATE)
+    if (RB_ESTIMATE && (rc = rb_estimate(s, tau, yf, have_prior ? prior : 0)) != 0) return rc;
 #else
     (void)have_prior;
 #endif
     if (!rb_propagate(s, yf, tau, t, xa)) rb_copy(xa, yf, 19);
     rb_jet(t, R);
     rb_outputs(R, xa, h);
-#if RB_INTEGRAL
-    for (i = 0; i < 4; i++) {
+#if RB_MAY(RB_INTEGRAL)
+    for (i = 0; i < 4 && RB_INTEGRAL; i++) {
         double ab = fabs(h[i]);
         int start = !s->integrating[i] && ab <= RB_WINDOW[i];
         int stop = s->integrating[i] && ab > 2.0 * RB_WINDOW[i];

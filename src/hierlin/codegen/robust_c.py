@@ -182,9 +182,16 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
         f"#define RB_NREF {4 * (K + 1)}", f"#define RB_NJET {n_jet}", f"#define RB_SUBSTEPS {law.substeps}",
         f"#define RB_NPOINTS {n_points}", f"#define RB_PASSES {law.passes}",
         f"#define RB_INPUT_BOUND {int(KernelStatus.INPUT_BOUND)}",
-        *(f"#define {k} {v}" for k, v in flags.items()),
         f"#define RB_TWO_PI ({2.0 * math.pi!r})",
     ]
+    # the options' flags (robust.c's RB_MAY): built in as 0 or 1 in the export, so that an option that is
+    # off is not in its C; read from the plan in the extension, so that laws of other options share a build
+    if plan_numbers:
+        shape.append("#define RB_MAY(flag) 1")
+        flag_numbers = [(k, v, "") for k, v in flags.items()]
+    else:
+        shape += ["#define RB_MAY(flag) (flag)", *(f"#define {k} {v}" for k, v in flags.items())]
+        flag_numbers = []
     numbers = [  # (name, value, comment): what plan_numbers reads from the plan
         ("RB_REF_KIND", int(kind), "the reference's kind (hierlin.codegen.abi.ReferenceKind)"),
         ("RB_T", law.period, "the period 1 / rate, s"),
@@ -193,12 +200,15 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
         ("RB_KAPPA", plan.kappa, "1 - exp(-measurement_filter T)"),
         ("RB_CORRECTION_BANDWIDTH", cb if math.isfinite(cb) else 0.0, ""),
         ("RB_F_MIN", lim.f_min if lim else 0.0, ""), ("RB_F_MAX", lim.f_max if lim else 0.0, ""),
-        *([("RB_M_MAX", lim.M_max, "")] if lim is not None else []),
+        # an option's numbers where it is on; in the extension always (zeros where it is off: one layout)
+        *([("RB_M_MAX", lim.M_max if lim is not None else np.zeros(3), "")] if lim is not None or plan_numbers
+          else []),
         ("RB_P", P, ""), ("RB_F", F, ""), ("RB_UMAX", umax, ""), ("RB_PP", packed_params(law.model.params), ""),
         ("RB_P1", plan.P1, ""), ("RB_G1", plan.G1, ""), ("RB_KZ", plan.kz, ""), ("RB_KC", plan.Kc, ""),
         ("RB_FC", plan.Fc, ""), ("RB_DK", plan.dK, ""),
-        *([("RB_WINDOW", plan.window, "")] if d.integral else []),
-        *([("RB_SIMPSON", plan.simpson, "")] if d.average else []),
+        *([("RB_WINDOW", plan.window, "")] if d.integral or plan_numbers else []),
+        *([("RB_SIMPSON", plan.simpson, "")] if d.average or plan_numbers else []),
+        *flag_numbers,
         ("RB_RP", rp, ""),   # last: its length is the reference's
     ]
     if plan_numbers:
@@ -210,8 +220,8 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
         raise HierlinError("the quad-load's packed parameters do not match the flight ABI")
     about = (f"""(hl.robust_controller) of the quad-load, reference {type(ctrl.reference).__name__}, at {d.rate:g} Hz;
  * gains, reference, model and options baked in. SI units.""" if not plan_numbers else
-             """(hl.robust_controller) of the quad-load, its numbers read from the plan
- * (hierlin.codegen.robust_kernel); the options' flags and the rings' sizes built in. SI units.""")
+             """(hl.robust_controller) of the quad-load, its numbers and its options' flags read
+ * from the plan (hierlin.codegen.robust_kernel); the rings' sizes built in. SI units.""")
     options = (f"""
  * Options: integral {d.integral} (window {', '.join(f'{w:g}' for w in d.integral_window)}),
  *   observer_bandwidth {d.observer_bandwidth}, observer_window {W}, correct {d.correct},

@@ -95,14 +95,14 @@ class KernelEvaluator(PythonEvaluator):
         self._control = module.control          # the hot paths look these up once
         self._in_c = self.ref_kind != 0
         # the same memory as memoryviews: a memoryview hands out its buffer without numpy's
-        # export (about 40 ns per array and call, a tenth of an unchecked call)
+        # export, per array and call (a share of the unchecked call benchmarks/run.py times)
         self._ctx_view, self._scratch_view = memoryview(self.ctx), memoryview(self.scratch)
         if self._in_c:
             self.unchecked = self._unchecked_bound()
 
     def _unchecked_bound(self):
         """:meth:`unchecked` for a reference with a C form, its attribute lookups done once
-        (locals of a closure: about 20 ns of a 0.6 µs call)."""
+        (locals of a closure: fewer lookups in the unchecked call benchmarks/run.py times)."""
         control, scratch, ctx = self._control, self._scratch_view, self._ctx_view
 
         def unchecked(t, x, out=None):

@@ -424,8 +424,8 @@ class LinearizingController:
             or another dtype give meaningless numbers or a TypeError).
         out : numpy.ndarray, shape (m,), optional
             Where u is written (and returned): a writable, C-contiguous float64 array. It saves
-            the allocation of the result (about 0.04 µs of the 0.57 µs call on the compiled
-            backend). It may share memory with x: u is computed before it is written. A refusal
+            the allocation of the result (its share of a call: benchmarks/run.py). It may share
+            memory with x: u is computed before it is written. A refusal
             leaves it untouched.
 
         Returns

@@ -15,7 +15,9 @@ Plant
     state, (K, n_mon) for a batch). Optional: ``c_form()`` (a
     :class:`~hierlin.quadload.model.PlantCForm`: the quad-load physics the compiled loops
     integrate in C, or None); ``hybrid`` (True: the plant switches modes, e.g. a cable that
-    goes slack, and ``hl.simulate`` hands it to the hybrid loop).
+    goes slack, and ``hl.simulate`` hands it to the hybrid loop) and, for a hybrid plant,
+    ``taut_c_form()`` (the PlantCForm of its taut mode: the hybrid loop holds taut stretches in
+    C with it, or None).
 
 Controller
     ``reference``; ``__call__(t, x)`` (validated: raises on bad input and at singular states);
@@ -210,6 +212,12 @@ def _declared(obj, method: str, cls, role: str):
         raise InvalidInputError(f"{role}.{method}() must return a {cls.__module__}.{cls.__name__} or None; "
                                 f"{type(obj).__name__} returned {value!r}")
     return value
+
+
+def declared_taut_c_form(plant) -> PlantCForm | None:
+    """A hybrid plant's C form of its taut mode (``taut_c_form()``; None where it declares
+    none): the hybrid loop holds its taut stretches in C with it."""
+    return _declared(plant, "taut_c_form", PlantCForm, "plant")
 
 
 def declared_flight_kernel(controller) -> FlightKernel | None:

@@ -588,12 +588,9 @@ class RobustController:
         (:meth:`_estimate`). Predicted without the thrust, the model fell short of the z
         acceleration the law expects by d1^, and its x, y chain entries, which the kernel
         computes for the law's z acceleration ((z_L'' + g) p_x / p_z), differed from the
-        measured ones by that shortfall: the estimate took it for corrections of those chains
-        (a 30 % heavier load: c_2 of 0.25 m/s^2 where the exact value is 0, 5.8 cm over the
-        last period of the saddle; 1.1 cm with the thrust and the moments, at 20 rad/s with the
-        corrections at 50). Without the moments, the predictions drifted by the estimate over
-        each period (the mismatched saddle of docs/robust.md: 2.6 cm -> 2.2 cm, 3.8 -> 2.7 cm
-        with 20 ms of delay)."""
+        measured ones by that shortfall: the estimate took it for corrections of those chains.
+        Without the moments, the predictions drifted by the estimate over each period (both
+        measured on the mismatched saddle: docs/robust.md)."""
         off = np.zeros(4)
         if self._dhat[0]:
             off[0] = self._dhat[0] / beta1
@@ -978,14 +975,10 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         system from any start).
     observer_bandwidth : float or None
         omega_o of the disturbance estimate in rad/s, e.g. 120; None (default): no estimate. The
-        estimate tracks wind and a mismatched vehicle (the saddle with a 30 % heavier load, a
-        10 % longer cable, 20 % more inertia and two steady forces: 0.92 cm over the last period
-        at 120 rad/s, 68 cm without it; light Dryden turbulence with measurement noise: 100 % of
-        1,000 Monte Carlo flights, median 1.88 cm, against 71 cm without it), but with its
-        corrections at the default 20 rad/s a force that steps drives it out of the regular set
-        (995 of 1,000 flights under a random force new every 0.1 s; with
-        ``correction_bandwidth=7`` 16 of 1,000, median 5.0 cm, and the rest tracked less
-        closely: docs/robust.md). Off unless asked for: in wind, turn it on.
+        estimate tracks wind and a mismatched vehicle, but with its corrections at the default
+        20 rad/s a force that steps drives it out of the regular set (docs/robust.md, "Targets"
+        and "The corrections' rates are filtered", has the measured flights). Off unless asked
+        for: in wind, turn it on.
     observer_window : int
         Periods of the prediction the estimate compares with (default 1, the best on clean
         measurements; a longer window divides the noise by a higher power of it, and lags).
@@ -1016,12 +1009,9 @@ def robust_controller(model, reference, rate: float, *, gains=None, integral: bo
         With the corrections: the bandwidth in rad/s of the filter on each correction's rate of
         change, which the level above takes (default 20; ``math.inf``: the raw difference over
         the window). A step of the force on the load makes the raw differences impulses of
-        order step / T^k at level k, and a fast filter passes them: with the estimate at 120
-        rad/s, 60 Monte Carlo flights under a random force stepping every 0.1 s complete 100 %
-        at 5 and 7 (98.4 % of 1,000 at 7), 87 % at 10, none at 20; a slow filter lags the mismatch that varies along
-        the reference (the mismatched saddle: 3.4 cm at 5, 2.5 at 7, 0.92 at 20, 0.58 at 50)
-        and light Dryden turbulence (5.7, 4.0, 1.9 cm median; at 50, 52 % complete:
-        docs/robust.md).
+        order step / T^k at level k, and a fast filter passes them; a slow filter lags the
+        mismatch that varies along the reference and turbulence (the trade-off, measured over
+        Monte Carlo flights: docs/robust.md, "The corrections' rates are filtered").
     average : bool
         Simpson average of the law over the predicted period (default True).
     limits : ActuatorLimits, optional

@@ -18,9 +18,9 @@ from hierlin.errors import InvalidInputError
 __all__ = ["brunovsky", "linear_response", "lqr_gain", "pole_gain", "LQR", "Poles", "resolve_gain", "resolve_gains",
            "closed_loop_matrix", "LQR_RATIO_RANGE", "MAX_POLE"]
 
-#: The range of R / lambda_max(Q) in which the Riccati solve is accurate (measured: relative
-#: residual <= 2e-9 for chains of length 2 and 6; SciPy fails outright below 1e-16 and above
-#: 1e16, and its residual grows to 1e-5 at 1e-12).
+#: The range of R / lambda_max(Q) in which the Riccati solve is accurate: at both ends the gain
+#: is still the optimum to 1e-6 (tests/test_gains.py); far beyond it SciPy's solve loses its
+#: accuracy and then fails outright (docs/bad-inputs.md has the measured residuals).
 LQR_RATIO_RANGE = (1e-8, 1e8)
 #: The largest |pole| accepted, in rad/s (a chain's gain grows like |pole|^r).
 MAX_POLE = 1e6

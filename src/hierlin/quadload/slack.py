@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.errors import InvalidInputError
-from hierlin.quadload.model import QuadLoad, rigid_body_drift
+from hierlin.quadload.model import PlantCForm, QuadLoad, rigid_body_drift
 from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import OMEGA_B, QUAT, normalize_state, quat_to_rot
 
@@ -165,6 +165,13 @@ class SlackCableQuadLoad(QuadLoad):
     def __repr__(self):
         return (f"SlackCableQuadLoad({self.params!r}, restitution={self.restitution!r}, "
                 f"capture_speed={self.capture_speed!r})")
+
+    def taut_c_form(self) -> PlantCForm | None:
+        """The C form of the taut mode (:class:`~hierlin.quadload.model.PlantCForm`): taut, this
+        plant *is* the quad-load of its parameters, so the hybrid loop holds its taut stretches
+        in C (the held loops' hold, the same numbers); None for a subclass, whose taut physics the
+        C does not know. (:meth:`c_form` stays None: the hybrid plant as a whole has no C form.)"""
+        return PlantCForm(self.params) if type(self) is SlackCableQuadLoad else None
 
     # ------------------------------------------------------------------ conversions
     def to_free(self, x) -> np.ndarray:

@@ -202,8 +202,8 @@ def _available_memory() -> int | None:
 
 def spline_memory_estimate(n_points: int, r: int = 7, n_columns: int = 4) -> int:
     """Bytes that building a spline through ``n_points`` waypoints needs at its peak, an upper
-    estimate (tracemalloc measured 5.4 kB per waypoint for r = 7 and 4 columns, 9.1 kB for
-    r = 10; this gives 6.1 kB and 10.2 kB).
+    estimate (6.1 kB per waypoint for r = 7 and 4 columns, 10.2 kB for r = 10; checked against
+    tracemalloc in tests/test_references_bad_inputs.py and docs/trajectories.md).
 
     Per segment: the LU band, (3r + 1) x 2r doubles; the right-hand side, solution,
     correction, residual and coefficients, 5 x 2r x n_columns doubles; three rows of 2r - 1
@@ -538,7 +538,8 @@ def _eval_pieces(coeffs, times, t, order):
 #: The ways Waypoints may choose its knot times when none are given.
 ALLOCATIONS = ("optimal", "distance")
 #: Without ``allocation``, paths of at most this many segments get optimized knot times
-#: (measured: 0.05 s for 3 segments, 1.6 s for 20); longer ones get times proportional to distance.
+#: (the optimization's time grows with the segments: docs/trajectories.md); longer ones get times
+#: proportional to distance.
 OPTIMAL_MAX_SEGMENTS = 20
 #: Each optimized duration stays within exp(+-ALLOCATION_LOG_RANGE) of its distance share.
 ALLOCATION_LOG_RANGE = 3.0

@@ -1,5 +1,5 @@
 """The compiled loop: model, controller and DOP853 (SciPy's coefficients, step-size control and
-dense output) in the controller's C extension, about 100x faster than the SciPy loop; the
+dense output) in the controller's C extension (its speed against the SciPy loop: README, "Speed"); the
 default of :func:`hierlin.simulate` wherever it can fly the case (:func:`compiled_unavailable`).
 The samples at ``t_eval`` come from the dense output of the accepted step that holds each time,
 as the SciPy loop samples its own steps.

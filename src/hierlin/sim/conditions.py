@@ -102,10 +102,9 @@ class Disturbance:
         Standard deviation of a seeded random force, piecewise constant over ``random_hold`` s.
     random_hold : float
         In s: each random value holds this long. The held loops do not end a substep at its
-        jumps, so a run with a random force is first-order accurate in the substep (measured,
-        sigma 0.2 N on the load and 0.5 N on the drone, a 3.7 ms hold, 2 s of the saddle: 0.12 m at 1 ms substeps, 7.4e-3 m at 0.1 ms, against 1 µs
-        substeps; 4.9e-3 m at 1 ms with the hold equal to a 10 ms period): compare loops on smooth
-        forces, or shorten ``max_substep``.
+        jumps, so a run with a random force is first-order accurate in the substep (measured in
+        docs/vehicle.md, "Random forces and the substep"): compare loops on smooth forces, or
+        shorten ``max_substep``.
     seed : int
     """
 

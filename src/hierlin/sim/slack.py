@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
+from hierlin.codegen.flight_context import bind_hold
+from hierlin.control.protocols import declared_taut_c_form
 from hierlin.errors import HierlinError, InvalidInputError, SimulationError
 from hierlin.quadload.slack import (FREE_OMEGA_B, FREE_QUAT, FREE_V_B, FREE_V_L, FREE_X_B, FREE_X_L, SlackCableQuadLoad,
                                     Transition)
@@ -265,9 +267,13 @@ class SlackResult:
         if snaps:
             axes[1].plot(snaps, np.full(len(snaps), float(self.settings["params"]["l"])), "v", color="tab:red",
                          ms=4, label="snap")
+        # one shaded span per stretch of consecutive fallback periods (from its first instant to one
+        # period after its last): the same area as a span per period, a few artists instead of hundreds
+        flown = np.r_[0, self.fallback[:-1].astype(np.int8), 0]
+        firsts, lasts = np.flatnonzero(np.diff(flown) == 1), np.flatnonzero(np.diff(flown) == -1) - 1
         for a in axes:
-            for k in np.flatnonzero(self.fallback[:-1]):
-                a.axvspan(t[k], t[k] + dt, color="tab:orange", alpha=0.3, lw=0)
+            for k0, k1 in zip(firsts, lasts):
+                a.axvspan(t[k0], t[k1] + dt, color="tab:orange", alpha=0.3, lw=0)
             a.legend(loc="best", fontsize="small")
         axes[-1].set_xlabel("t (s)")
         n_slack = sum(tr.kind == "slack" for tr in self.transitions)
@@ -427,6 +433,14 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     rng = np.random.default_rng(sampling.noise.seed) if std is not None else None
 
     taut_rhs = held_rhs(plant, dist, aero)  # the held loop's own right-hand side
+    # ... held in C where the plant declares its taut mode's C form: the held loops' C hold, whose
+    # substeps are hold_interval's operations in the same order (the same numbers: test_hold_c)
+    form = declared_taut_c_form(plant)
+    c_hold = None if form is None else bind_hold(form.params, dist, t_end, aero=aero)
+
+    def taut_step(x, u, t, h):
+        """One RK4 substep of length h from t of the taut plant with u held."""
+        return c_hold(x, u, t, h, 1)[0] if c_hold is not None else _rk4(taut_rhs, x, u, t, h)
 
     def free_forces(t, y):
         F_L, F_B = forces_at(dist, t) if dist is not None else (np.zeros(3), np.zeros(3))
@@ -602,16 +616,16 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 left = h
                 while True:
                     if taut:
-                        x1 = _rk4(taut_rhs, x, u, s0, left)
+                        x1 = taut_step(x, u, s0, left)
                         finite_or_stop(x1, s0)
                         if tension(s0 + left, x1, u) >= -tension_tol:
                             x = x1
                             break
                         # the tension's zero (its crossing of -tension_tol where it starts in the band)
                         xs, off = x, (0.0 if tension(s0, x, u) > 0 else tension_tol)
-                        s = locate(lambda s: tension(s0 + s, _rk4(taut_rhs, xs, u, s0, s), u) + off, left, s0,
+                        s = locate(lambda s: tension(s0 + s, taut_step(xs, u, s0, s), u) + off, left, s0,
                                    "tension")
-                        x_e = _rk4(taut_rhs, x, u, s0, s)
+                        x_e = taut_step(x, u, s0, s)
                         y = go_slack(s0 + s, x_e)
                         taut, x, grace = False, None, True
                     else:
