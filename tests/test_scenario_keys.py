@@ -159,13 +159,14 @@ def test_csv_waypoints_by_file(tmp_path):
 
 
 def test_certify_tune_and_codegen_take_a_scenario(tmp_path):
-    f = _file(tmp_path, '[vehicle]\nm_L = 0.12\n' + SADDLE + '[plant]\ncontrol_rate = 200.0\n'
+    # (m_L = 0.13: the heavier vehicle of test_robust's true model, whose kernel the suite builds once)
+    f = _file(tmp_path, '[vehicle]\nm_L = 0.13\n' + SADDLE + '[plant]\ncontrol_rate = 200.0\n'
                         '[limits]\nf_max = 4.0\n[run]\nt_end = 7.0\n')
     p = _cli("certify", f, "--no-search")
     assert p.returncode == 0, p.stderr
     assert "from this start (on the reference), NOT FLYABLE within the limits" in p.stdout
     assert "thrust f [N] above f_max" in p.stdout
-    cert = hl.certify(hl.Saddle(7.0), params=hl.QuadLoadParams(m_L=0.12), search=False)
+    cert = hl.certify(hl.Saddle(7.0), params=hl.QuadLoadParams(m_L=0.13), search=False)
     assert f"peak thrust {cert.reference['max_thrust']:.4g} N" in p.stdout  # the file's vehicle is certified
     assert f"peak thrust {hl.certify(hl.Saddle(7.0), search=False).reference['max_thrust']:.4g} N" not in p.stdout
     p = _cli("certify", f, "--period", "6")

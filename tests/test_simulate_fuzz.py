@@ -8,6 +8,7 @@ import pytest
 
 import hierlin as hl
 from hierlin.sim.conditions import ActuatorLimits, Disturbance, MeasurementNoise
+from fuzzing import examples
 
 MODEL = hl.QuadLoad()
 REFS = [hl.Saddle(7.0), hl.Hover((0.3, -0.2, 0.4)), hl.Circle(period=6.0, radius=1.0),
@@ -15,7 +16,8 @@ REFS = [hl.Saddle(7.0), hl.Hover((0.3, -0.2, 0.4)), hl.Circle(period=6.0, radius
         hl.Waypoints([[0, 0, 0], [0.5, 0.2, 0.3], [1, 0, 0]], times=[0, 1, 2])]
 CTRLS = [hl.HierarchicalController(MODEL, r, backend="compiled") for r in REFS]
 BASELINES = [hl.HoverLQR(MODEL, REFS[1]), hl.GeometricController(MODEL, REFS[1])]
-N_CASES = 1000
+#: the cases, in 5 blocks (tests/fuzzing.py: a fifth of them by default, all with HIERLIN_FUZZ=thorough)
+N_CASES = examples(1000)
 
 
 def _state(rng):

@@ -39,7 +39,7 @@ from hierlin.references.c_form import ReferenceKind
 from hierlin.quadload.model import STATE_NAMES as QUADLOAD_STATE_NAMES, control_affine_fields, force_fields
 
 __all__ = ["KernelSpec", "kernel_spec", "kernel_source", "batch_kernel_source", "reference_c_source", "atan2_source",
-           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "flight_loop_template", "plant_template",
+           "reference_template", "dynamics_c_source", "quadload_plant_c_source", "flight_template", "flight_loop_template", "plant_template", "rk4_source",
            "c_expression", "export_c99", "export_folder", "write_export", "taylor_enabled",
            "KERNEL_REVISION", "LANES", "SYMBOL_PREFIX"]
 
@@ -739,10 +739,17 @@ def flight_loop_template() -> str:
     return resources.files("hierlin.codegen").joinpath("flight_loop.c").read_text(encoding="utf-8")
 
 
+def rk4_source() -> str:
+    """``rk4.c`` (package data): the RK4 substep every C hold performs (``HL_RK4_SUBSTEP``), the
+    operations of :func:`hierlin.engine.hold.hold_interval` in its order."""
+    return resources.files("hierlin.codegen").joinpath("rk4.c").read_text(encoding="utf-8")
+
+
 def plant_template() -> str:
     """The quad-load plant held over a control period (forces, xdot, RK4 substeps), ``plant.c``
-    (package data): shared by the compiled flight and the plant's hold extension."""
-    return resources.files("hierlin.codegen").joinpath("plant.c").read_text(encoding="utf-8")
+    (package data) after :func:`rk4_source`: shared by the compiled flight and the plant's hold
+    extension."""
+    return rk4_source() + resources.files("hierlin.codegen").joinpath("plant.c").read_text(encoding="utf-8")
 
 
 def _c_array(name: str, values) -> str:

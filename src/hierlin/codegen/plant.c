@@ -242,18 +242,13 @@ static int fl_hold_n(fl_rhs_fn rhs, int n, const double *fc, const double *rtab,
     double tmp[FL_NXP], k1[FL_NXP], k2[FL_NXP], k3[FL_NXP], k4[FL_NXP];
     long j;
     int i;
+#define FL_EVAL(tt, xx, dd) rhs(fc, rtab, (tt), (xx), u, (dd))
     for (j = 0; j < n_sub; j++) {
         double tj = t + j * h;
-        if (rhs(fc, rtab, tj, x, u, k1)) return FL_STATUS_NO_TABLE_ROW;
-        for (i = 0; i < n; i++) tmp[i] = x[i] + h / 2 * k1[i];
-        if (rhs(fc, rtab, tj + h / 2, tmp, u, k2)) return FL_STATUS_NO_TABLE_ROW;
-        for (i = 0; i < n; i++) tmp[i] = x[i] + h / 2 * k2[i];
-        if (rhs(fc, rtab, tj + h / 2, tmp, u, k3)) return FL_STATUS_NO_TABLE_ROW;
-        for (i = 0; i < n; i++) tmp[i] = x[i] + h * k3[i];
-        if (rhs(fc, rtab, tj + h, tmp, u, k4)) return FL_STATUS_NO_TABLE_ROW;
-        for (i = 0; i < n; i++) x[i] = x[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
+        HL_RK4_SUBSTEP(n, x, tj, h, tmp, k1, k2, k3, k4, FL_EVAL, return FL_STATUS_NO_TABLE_ROW);  /* rk4.c */
         for (i = 0; i < n; i++) if (!isfinite(x[i])) return FL_STATUS_NONFINITE_STATE;
     }
+#undef FL_EVAL
     return FL_STATUS_COMPLETED;
 }
 

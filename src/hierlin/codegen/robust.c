@@ -33,19 +33,13 @@ static int rb_advance(const double *x, const double *u, double t, double span, d
     n = (long)n_sub;
     h = span / n;
     rb_copy(out, x, 19);
+    /* the nominal model has no forces of time: the substep's instants are not read */
+#define RB_EVAL(tt, xx, dd) ((void)(tt), hl_quadload(RB_PP, (xx), u, (dd)), 0)
     for (j = 0; j < n; j++) {
-        double tj = t + j * h;
-        (void)tj;  /* the nominal model has no forces of time */
-        hl_quadload(RB_PP, out, u, k1);
-        for (i = 0; i < 19; i++) tmp[i] = out[i] + h / 2 * k1[i];
-        hl_quadload(RB_PP, tmp, u, k2);
-        for (i = 0; i < 19; i++) tmp[i] = out[i] + h / 2 * k2[i];
-        hl_quadload(RB_PP, tmp, u, k3);
-        for (i = 0; i < 19; i++) tmp[i] = out[i] + h * k3[i];
-        hl_quadload(RB_PP, tmp, u, k4);
-        for (i = 0; i < 19; i++) out[i] = out[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
+        HL_RK4_SUBSTEP(19, out, t + j * h, h, tmp, k1, k2, k3, k4, RB_EVAL, return 0);  /* rk4.c */
         for (i = 0; i < 19; i++) if (!isfinite(out[i])) return 0;
     }
+#undef RB_EVAL
     return 1;
 }
 

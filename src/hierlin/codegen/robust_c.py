@@ -21,8 +21,9 @@ import numpy as np
 
 from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
+from hierlin.codegen.robust_state import STATE_VERSION, c_struct
 from hierlin.codegen.c_kernel import (export_folder, kernel_source, quadload_plant_c_source,
-                                       reference_c_source, write_export)
+                                       reference_c_source, rk4_source, write_export)
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.model import QuadLoad
 from hierlin.codegen.flight_context import packed_params
@@ -267,24 +268,8 @@ extern "C" {{
 #define {NAME}_ROBUST_WINDOW {W}      /* observer_window: the measurements the estimate keeps */
 #define {NAME}_ROBUST_HISTORY {hist}     /* the held inputs the predictions need */
 /* The law's state (RobustController.state): read it, never write it; reset with {name}_robust_reset. */
-struct {name}_robust_state {{
-    double z[4];            /* the integrals of h1..h4 (m s, rad s) */
-    int integrating[4];     /* which chains integrate (window and hysteresis) */
-    double d_hat[4];        /* the estimates of the chains' inputs */
-    double c_hat[16];       /* the corrections of the chain entries (the kernel's xi layout) */
-    double dc[16];          /* the filtered rates of change of the corrections */
-    double h_prev[4];       /* h at the last instant */
-    double x_filtered[19];  /* the measurement the law used at the last instant (filtered) */
-    double dets[2];         /* beta1 and det beta2 of the law at the last instant's state */
-    double t_prev, t0;      /* the last instant; the first of the present run of periods */
-    long n_updates, n, gaps;
-    int started;
-    int n_meas, meas_first;  /* the measurements: a ring of {W} */
-    double meas_t[{W}], meas_y[{W}][19], meas_c[{W}][16];
-    int n_inputs, inputs_first;  /* the held inputs: a ring of {hist} */
-    double input_t[{hist}], input_u[{hist}][4];  /* the instants and the inputs the predictions hold */
-    double input_dhat[{hist}][4];  /* the estimates each input held (input_u: with their cancellation taken out) */
-}};
+/* (generated from hierlin/codegen/robust_state.py, version {STATE_VERSION}; W = {W}, H = {hist}) */
+{c_struct(name, W, hist)}
 void {name}_robust_reset(struct {name}_robust_state *s);
 int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[19], double u[4]);
 #ifdef __cplusplus
@@ -300,6 +285,7 @@ int {name}_robust_step(struct {name}_robust_state *s, double t, const double x[1
         kernel_source(spec, prefix=name),
         quadload_plant_c_source() if plan_numbers else _plant_source(),
         *consts,
+        rk4_source(),
         robust_template().replace("@NAME@", NAME).replace("@N@", name),
     ])
     return header, body, plan_vector

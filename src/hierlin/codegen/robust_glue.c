@@ -23,10 +23,9 @@
                                (fly; a ctx of the plan alone: a state of the flight's own),
                                fly_batch one state per flight; each is reset at the flight's start
 
-   The flat layout (ints as doubles): z 4, integrating 4, d_hat 4, c_hat 16, dc 16, h_prev 4,
-   x_filtered 19, dets 2, t_prev, t0, n_updates, n, gaps, started, n_meas, meas_first, n_inputs,
-   inputs_first, meas_t W, meas_y W x 19, meas_c W x 16, input_t H, input_u H x 4, input_dhat H x 4 (W, H: the
-   struct's rings, in their slots). */
+   The flat layout: the state's fields in the order of hierlin/codegen/robust_state.py (which
+   generates the struct, rg_flat's statements and RG_FLAT below), each row-major, ints as
+   doubles; the rings in their slots. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <string.h>
@@ -36,7 +35,7 @@
 @SOURCE@
 
 typedef struct @N@_robust_state rg_state;
-#define RG_FLAT (79 + 36 * RB_W + 9 * RB_HIST)
+#define RG_FLAT @FLAT_SIZE@
 #define RG_STATE_DOUBLES ((Py_ssize_t)((sizeof(rg_state) + sizeof(double) - 1) / sizeof(double)))
 
 /* a C-contiguous float64 buffer of at least n items */
@@ -253,22 +252,7 @@ static void rg_flat(rg_state *s, double *a, int to)
 #define RG_D(field) do { if (to) a[k] = (field); else (field) = a[k]; k++; } while (0)
 #define RG_I(field) do { if (to) a[k] = (double)(field); else (field) = (int)a[k]; k++; } while (0)
 #define RG_L(field) do { if (to) a[k] = (double)(field); else (field) = (long)a[k]; k++; } while (0)
-    for (i = 0; i < 4; i++) RG_D(s->z[i]);
-    for (i = 0; i < 4; i++) RG_I(s->integrating[i]);
-    for (i = 0; i < 4; i++) RG_D(s->d_hat[i]);
-    for (i = 0; i < 16; i++) RG_D(s->c_hat[i]);
-    for (i = 0; i < 16; i++) RG_D(s->dc[i]);
-    for (i = 0; i < 4; i++) RG_D(s->h_prev[i]);
-    for (i = 0; i < 19; i++) RG_D(s->x_filtered[i]);
-    for (i = 0; i < 2; i++) RG_D(s->dets[i]);
-    RG_D(s->t_prev); RG_D(s->t0); RG_L(s->n_updates); RG_L(s->n); RG_L(s->gaps); RG_I(s->started);
-    RG_I(s->n_meas); RG_I(s->meas_first); RG_I(s->n_inputs); RG_I(s->inputs_first);
-    for (i = 0; i < RB_W; i++) RG_D(s->meas_t[i]);
-    for (i = 0; i < 19 * RB_W; i++) RG_D(s->meas_y[i / 19][i % 19]);
-    for (i = 0; i < 16 * RB_W; i++) RG_D(s->meas_c[i / 16][i % 16]);
-    for (i = 0; i < RB_HIST; i++) RG_D(s->input_t[i]);
-    for (i = 0; i < 4 * RB_HIST; i++) RG_D(s->input_u[i / 4][i % 4]);
-    for (i = 0; i < 4 * RB_HIST; i++) RG_D(s->input_dhat[i / 4][i % 4]);
+@FLAT_BODY@
 #undef RG_D
 #undef RG_I
 #undef RG_L

@@ -27,6 +27,7 @@ from hierlin.codegen.abi import flight_c_source
 from hierlin.codegen.build import build_extension, cache_key
 from hierlin.codegen.c_kernel import flight_loop_template, plant_template
 from hierlin.codegen.robust_c import robust_extension_sources
+from hierlin.codegen import robust_state
 
 __all__ = ["ROBUST_STEP_REVISION", "CompiledRobustStep", "build_robust_step", "extension_source"]
 
@@ -35,7 +36,6 @@ ROBUST_STEP_REVISION = 3
 
 #: The prefix of the C names inside the extension.
 _PREFIX = "hlr"
-_FIXED = 79   # the flat state's entries before the rings (robust_glue.c)
 
 
 def _glue() -> str:
@@ -61,6 +61,7 @@ def extension_source(header: str, source: str, modname: str) -> str:
     text = _glue()
     for key, val in (("@HEADER@", header), ("@SOURCE@", source),
                      ("@FLIGHT_PLANT@", flight_c_source() + plant_template()), ("@FLIGHT_LOOP@", flight_loop_template()),
+                     ("@FLAT_SIZE@", robust_state.c_flat_size()), ("@FLAT_BODY@", robust_state.c_flat_body()),
                      ("@N@", _PREFIX), ("@MODNAME@", modname)):
         text = text.replace(key, val)
     return text
@@ -88,7 +89,7 @@ def build_robust_step(law) -> CompiledRobustStep:
     header, source, plan = robust_extension_sources(law, name=_PREFIX)
     # the law's numbers are its plan: the laws of one shape (model, flags, rings) share this build
     digest = hashlib.sha256(extension_source(header, source, "").encode()).hexdigest()[:16]
-    key = cache_key({"robust_step": ROBUST_STEP_REVISION, "source": digest})
+    key = cache_key({"robust_step": ROBUST_STEP_REVISION, "state": robust_state.STATE_VERSION, "source": digest})
     module, _ = build_extension(key, lambda modname: extension_source(header, source, modname),
                                 extra_meta={"robust_step": ROBUST_STEP_REVISION})
     window = int(law.observer_window)
@@ -126,9 +127,9 @@ class CompiledRobustStep:
         self._s = self._ctx[plan.size:]
         self._before = np.zeros(n)
         self._flat = np.zeros(module.flat_size())
-        if self._flat.size != _FIXED + 36 * self._W + 9 * self._H:
+        if self._flat.size != robust_state.flat_size(self._W, self._H):
             raise ValueError(f"the robust step's state has {self._flat.size} entries; expected "
-                             f"{_FIXED + 36 * self._W + 9 * self._H} (window {self._W}, history {self._H})")
+                             f"{robust_state.flat_size(self._W, self._H)} (window {self._W}, history {self._H})")
         module.reset(self._s)
 
     def reset(self) -> None:
@@ -162,56 +163,41 @@ class CompiledRobustStep:
         """The whole state as plain data: ``z``, ``on``, ``dhat``, ``c``, ``dc``, ``n_updates``,
         ``h_prev``, ``t_prev``, ``t0`` (None before the first instant), ``n``, ``gaps``,
         ``x_used`` (None before the first instant), ``meas`` (the estimate's measurements,
-        oldest first: (tau, y (19,), c (16,))), ``inputs`` (the held inputs: (t, u (4,), d^ (4,)), u with what the predictions add, d^ the estimates then)."""
-        a = self._flat
-        self._m.dump(self._s, a)
+        oldest first: (tau, y (19,), c (16,))), ``inputs`` (the held inputs: (t, u (4,), d^ (4,)),
+        u with what the predictions add, d^ the estimates then). Read by name through the
+        state's schema (:mod:`hierlin.codegen.robust_state`)."""
+        self._m.dump(self._s, self._flat)
         W, H = self._W, self._H
-        started = bool(a[74])
-        n_meas, meas_first, n_inputs, inputs_first = (int(v) for v in a[75:79])
-        k = _FIXED
-        meas_t, k = a[k:k + W], k + W
-        meas_y, k = a[k:k + 19 * W].reshape(W, 19), k + 19 * W
-        meas_c, k = a[k:k + 16 * W].reshape(W, 16), k + 16 * W
-        input_t, k = a[k:k + H], k + H
-        input_u, k = a[k:k + 4 * H].reshape(H, 4), k + 4 * H
-        input_dhat = a[k:k + 4 * H].reshape(H, 4)
-        meas = []
-        for j in range(n_meas):
-            s = (meas_first + j) % W
-            meas.append((float(meas_t[s]), meas_y[s].copy(), meas_c[s].copy()))
-        inputs = []
-        for j in range(n_inputs):
-            s = (inputs_first + j) % H
-            inputs.append((float(input_t[s]), input_u[s].copy(), input_dhat[s].copy()))
-        return {"z": a[0:4].copy(), "on": a[4:8] != 0.0, "dhat": a[8:12].copy(), "c": a[12:28].copy(),
-                "dc": a[28:44].copy(), "h_prev": a[44:48].copy() if started else None,
-                "x_used": a[48:67].copy() if started else None,
-                "t_prev": float(a[69]) if started else None, "t0": float(a[70]) if started else None,
-                "n_updates": int(a[71]), "n": int(a[72]), "gaps": int(a[73]), "meas": meas, "inputs": inputs}
+        f = robust_state.unflatten(self._flat, W, H)
+        started = bool(f["started"])
+        meas = [(float(f["meas_t"][s]), f["meas_y"][s].copy(), f["meas_c"][s].copy())
+                for s in ((f["meas_first"] + j) % W for j in range(f["n_meas"]))]
+        inputs = [(float(f["input_t"][s]), f["input_u"][s].copy(), f["input_dhat"][s].copy())
+                  for s in ((f["inputs_first"] + j) % H for j in range(f["n_inputs"]))]
+        return {"z": f["z"], "on": f["integrating"] != 0, "dhat": f["d_hat"], "c": f["c_hat"], "dc": f["dc"],
+                "h_prev": f["h_prev"] if started else None,
+                "x_used": f["x_filtered"] if started else None,
+                "t_prev": f["t_prev"] if started else None, "t0": f["t0"] if started else None,
+                "n_updates": f["n_updates"], "n": f["n"], "gaps": f["gaps"], "meas": meas, "inputs": inputs}
 
     def write(self, st: dict) -> None:
-        """Set the whole state from plain data with :meth:`read`'s keys."""
+        """Set the whole state from plain data with :meth:`read`'s keys (the rings from their
+        first slot)."""
         W, H = self._W, self._H
         if len(st["meas"]) > W or len(st["inputs"]) > H:
             raise ValueError(f"the state holds {len(st['meas'])} measurements and {len(st['inputs'])} inputs; "
                              f"the struct has room for {W} and {H}")
-        a = np.zeros(self._flat.size)
         started = st["t_prev"] is not None
-        a[0:4], a[4:8], a[8:12] = st["z"], np.asarray(st["on"], dtype=float), st["dhat"]
-        a[12:28], a[28:44] = st["c"], st["dc"]
+        f = {"z": st["z"], "integrating": np.asarray(st["on"], dtype=float), "d_hat": st["dhat"],
+             "c_hat": st["c"], "dc": st["dc"], "n_updates": st["n_updates"], "n": st["n"], "gaps": st["gaps"],
+             "started": float(started), "n_meas": len(st["meas"]), "n_inputs": len(st["inputs"])}
         if started:
-            a[44:48], a[48:67] = st["h_prev"], st["x_used"]
-            a[69], a[70] = st["t_prev"], st["t0"]
-        a[71], a[72], a[73], a[74] = st["n_updates"], st["n"], st["gaps"], float(started)
-        a[75], a[76], a[77], a[78] = len(st["meas"]), 0, len(st["inputs"]), 0
-        k = _FIXED
+            f.update(h_prev=st["h_prev"], x_filtered=st["x_used"], t_prev=st["t_prev"], t0=st["t0"])
+        rings = {name: np.zeros(shape) for name, shape in (("meas_t", W), ("meas_y", (W, 19)), ("meas_c", (W, 16)),
+                                                           ("input_t", H), ("input_u", (H, 4)),
+                                                           ("input_dhat", (H, 4)))}
         for j, (tau, y, c) in enumerate(st["meas"]):
-            a[k + j] = tau
-            a[k + W + 19 * j:k + W + 19 * (j + 1)] = y
-            a[k + 20 * W + 16 * j:k + 20 * W + 16 * (j + 1)] = c
-        k += 36 * W
+            rings["meas_t"][j], rings["meas_y"][j], rings["meas_c"][j] = tau, y, c
         for j, (ti, u, d) in enumerate(st["inputs"]):
-            a[k + j] = ti
-            a[k + H + 4 * j:k + H + 4 * (j + 1)] = u
-            a[k + 5 * H + 4 * j:k + 5 * H + 4 * (j + 1)] = d
-        self._m.load(self._s, a)
+            rings["input_t"][j], rings["input_u"][j], rings["input_dhat"][j] = ti, u, d
+        self._m.load(self._s, robust_state.flatten({**f, **rings}, W, H))
