@@ -290,6 +290,22 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     determinant), or NONFINITE_LAYER + l (100 + l) when layer l produced a non-finite value
     (l = number of layers: u).
     """
+    hit = _KERNEL_SOURCES.get((id(spec), prefix))
+    if hit is not None and hit[0] is spec:   # (the spec kept alive: its id is not reused)
+        return hit[1]
+    text = _kernel_source(spec, prefix)
+    if len(_KERNEL_SOURCES) >= 32:
+        _KERNEL_SOURCES.pop(next(iter(_KERNEL_SOURCES)))
+    _KERNEL_SOURCES[(id(spec), prefix)] = (spec, text)
+    return text
+
+
+#: kernel_source's texts per (spec, prefix): a spec is shared by the laws of one vehicle
+#: (LinearizingController.kernel_spec), and every robust law's build key is its source's digest
+_KERNEL_SOURCES: dict = {}
+
+
+def _kernel_source(spec: KernelSpec, prefix: str) -> str:
     parts = [_layer_functions(li, layer) for li, layer in enumerate(spec.layers)]
     if any("hl_atan2(" in part for part in parts):
         parts.insert(0, atan2_source())

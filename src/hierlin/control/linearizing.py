@@ -26,7 +26,7 @@ import symengine as se
 from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_MONITORS_LINEARIZING
 from hierlin.codegen.build import build_extension, cache_key, extension_source
-from hierlin.codegen.c_kernel import kernel_spec
+from hierlin.codegen.c_kernel import kernel_spec, taylor_enabled
 from hierlin.codegen.python import GeneratedFunction, compile_python, generate_python
 from hierlin.control.kernel import KernelEvaluator, PythonEvaluator
 from hierlin.control.protocols import FlightKernel
@@ -41,6 +41,10 @@ from hierlin.references.base import FLAT_OUTPUT_NAMES, Reference, reference_jet
 from hierlin.status import Status
 
 __all__ = ["Diagnostics", "LinearizingController"]
+
+#: LinearizingController.kernel_spec's results: (linearization, spec) by (id of the linearization, law, ...)
+_SPECS: dict = {}
+
 
 @dataclass(frozen=True)
 class Diagnostics:
@@ -276,9 +280,21 @@ class LinearizingController:
     def kernel_spec(self):
         """The compiled law's description (:func:`hierlin.codegen.c_kernel.kernel_spec`): the
         law's expressions, its periodic outputs, the orders of the v jets and of the reference;
-        what the kernel and the C99 exports are generated from."""
-        return kernel_spec(self.linearization, self._law, self._periodic,
-                           tuple(int(v.shape[0]) - 1 for v in self._vjet), self._ref_order)
+        what the kernel and the C99 exports are generated from. Remembered per process for the
+        same linearization and law (every robust law and export of one vehicle asks for it; its
+        Taylor programs take a tenth of a second to derive); treat it as read-only."""
+        lin = self.linearization
+        vjet = tuple(int(v.shape[0]) - 1 for v in self._vjet)
+        key = (id(lin), hashlib.sha256(json.dumps(self._law, sort_keys=True).encode()).hexdigest(),
+               repr(sorted(self._periodic.items())), vjet, self._ref_order, taylor_enabled())
+        hit = _SPECS.get(key)
+        if hit is not None and hit[0] is lin:   # (the linearization kept alive: its id is not reused)
+            return hit[1]
+        spec = kernel_spec(lin, self._law, self._periodic, vjet, self._ref_order)
+        if len(_SPECS) >= 32:
+            _SPECS.pop(next(iter(_SPECS)))
+        _SPECS[key] = (lin, spec)
+        return spec
 
     @property
     def v_jet(self) -> tuple:
