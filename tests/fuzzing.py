@@ -10,7 +10,7 @@ the model, the law or the generated kernels, run the thorough budget::
     HIERLIN_FUZZ=thorough python -m pytest -q tests/test_fuzz.py tests/test_model.py \\
         tests/test_taylor.py tests/test_rotors.py tests/test_slack.py tests/test_simulate_fuzz.py
 
-(CONTRIBUTING.md). The quick cases are the first ones of the thorough sequence's kind, not a
+(README.md, "Two commands"). The quick cases are the first ones of the thorough sequence's kind, not a
 subset of its failures: a bug the thorough run finds may pass the quick one, which is why
 both exist.
 """
