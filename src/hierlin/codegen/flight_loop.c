@@ -152,7 +152,7 @@ static int fly_one(const double *x0, const double *fc, const fl_law *s, const do
             double lo = fc[FL_F_MIN], hi = fc[FL_F_MAX];
             if (lo > u[0]) u[0] = lo;      /* min(max(f, f_min), f_max), as Python's min and max */
             if (hi < u[0]) u[0] = hi;
-            for (i = 0; i < 3; i++) {
+            for (i = 0; i < 3 && 1 + i < NU; i++) {   /* [f, M]: a law of 4 inputs (fl_bad_context) */
                 double m = fc[FL_M_MAX + i];
                 if (u[1 + i] < -m) u[1 + i] = -m;
                 if (u[1 + i] > m) u[1 + i] = m;
@@ -170,7 +170,9 @@ static int fly_one(const double *x0, const double *fc, const fl_law *s, const do
         nsub = nsub_d < 1.0 ? 1 : (long)nsub_d;
         h = span / nsub;
         memcpy(xn, x, nb);
+#if NU == 4
         if (rotors) fl_rotor_command(fc, u, tc);  /* plant.c: allocation, saturation */
+#endif
         status = fl_hold_n(fl_rhs, nxp, fc, rtab, t, h, nsub, rotors ? tc : u, xn);  /* plant.c */
         *nrhs += 4 * nsub;
         if (status) { *kstop = k; break; }
@@ -210,6 +212,8 @@ static const char *fl_bad_context(const double *fc)
         return "the context's delay must be a whole number of periods, 0 or more";
     if (!(mk == 0.0 || mk == 1.0 || mk == 2.0) || fc[FL_N_MONITORS] != (double)fl_monitor_count(fc))
         return "the context's n_monitors must be the count its monitors and tension ask for";
+    if (NU != 4 && (fc[FL_PLANT] != 0.0 || fc[FL_LIMITS] != 0.0))
+        return "the quad-load plants and the actuator limits take u = [f, M1, M2, M3]: a law of 4 inputs";
     return NULL;
 }
 
