@@ -67,3 +67,32 @@ def test_the_extensions_dump_is_the_schemas_and_write_read_is_the_identity():
     for (ta, ya, ca), (tb, yb, cb) in zip(again["meas"], st["meas"]):
         assert ta == tb and np.array_equal(ya, yb) and np.array_equal(ca, cb)
     np.testing.assert_array_equal(law.control_unchecked(0.05, x), u_next)
+
+
+@pytest.mark.parametrize("backend", ["python", "compiled"] if compiler() is not None else ["python"])
+def test_restore_refuses_a_snapshot_of_another_shape_naming_the_field(backend):
+    """A snapshot of a law with a longer window, a field of the wrong size, a non-finite or
+    non-integer entry, a missing key or ``law.state`` is refused on either backend, naming what
+    is wrong, and the law is left as it was."""
+    law = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=40.0, backend=backend)
+    wide = hl.robust_controller(MODEL, SADDLE, 100.0, observer_bandwidth=40.0, observer_window=3, backend=backend)
+    x = hl.paper_initial_state()
+    for k in range(20):
+        law.control_unchecked(k / 100.0, x)
+        wide.control_unchecked(k / 100.0, x)
+    before = law.snapshot()
+    good = law.snapshot()
+    bad = {"a wider law's": (wide.snapshot(), "at most 1 entries"),
+           "z of 3": ({**good, "z": good["z"][:3]}, r"snapshot\['z'\] must be 4"),
+           "x_used of 13": ({**good, "x_used": good["x_used"][:13]}, r"snapshot\['x_used'\] must be 19"),
+           "n of 2.5": ({**good, "n": 2.5}, r"snapshot\['n'\] must be a whole number"),
+           "on of 2": ({**good, "on": np.array([2, 0, 0, 0])}, "4 booleans"),
+           "a NaN": ({**good, "c": np.full(16, np.nan)}, r"snapshot\['c'\] must be 16 finite"),
+           "meas y of 10": ({**good, "meas": [(good["meas"][0][0], np.zeros(10), np.zeros(16))]}, r"meas\[0\]\[1\]"),
+           "law.state": (law.state, "a summary, not a snapshot")}
+    for what, (snap, match) in bad.items():
+        with pytest.raises(hl.InvalidInputError, match=match):
+            law.restore(snap)
+    after = law.snapshot()
+    assert all(np.array_equal(after[k], before[k]) for k in ("z", "c", "dc", "x_used"))
+    assert after["n"] == before["n"] == 20

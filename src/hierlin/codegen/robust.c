@@ -7,7 +7,7 @@
    design's constants (RB_*); @N@ is the export's name, @NAME@ its upper case.
 
    Each option's code is under #if RB_MAY(RB_flag) and, inside, if (RB_flag): the export defines
-   RB_MAY(f) as f and the flags as 0 or 1, so an option that is off is not in its C at all; the
+   RB_MAY(f) as f and the flags as 0 or 1, so the preprocessor drops an option that is off; the
    extension defines RB_MAY(f) as 1 and reads the flags from the plan, so laws that differ only
    in their options share one build. */
 

@@ -186,7 +186,7 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
         f"#define RB_TWO_PI ({2.0 * math.pi!r})",
     ]
     # the options' flags (robust.c's RB_MAY): built in as 0 or 1 in the export, so that an option that is
-    # off is not in its C; read from the plan in the extension, so that laws of other options share a build
+    # off is dropped by the preprocessor; read from the plan in the extension, so that laws of other options share a build
     if plan_numbers:
         shape.append("#define RB_MAY(flag) 1")
         flag_numbers = [(k, v, "") for k, v in flags.items()]

@@ -443,11 +443,73 @@ class RobustController:
         return self._full_state()
 
     def restore(self, snapshot: dict) -> None:
-        """Put back a :meth:`snapshot` of this law (the same options: the same rings)."""
+        """Put back a :meth:`snapshot` of this law (the same options: the same rings). A
+        snapshot of another shape (a law with a longer window or delay, a field of the wrong
+        size or type, a missing key, ``law.state`` instead of a snapshot) is refused with an
+        :class:`~hierlin.errors.InvalidInputError` naming the field, and the law is left as it was."""
+        snapshot = self._checked_snapshot(snapshot)
         if self._backend is None:
             self._set_full_state(snapshot)
         else:
             self._backend.write(snapshot)
+
+    def _checked_snapshot(self, st) -> dict:
+        """A :meth:`snapshot`'s data validated against this law's rings (new arrays)."""
+        keys = ("z", "on", "dhat", "c", "dc", "n_updates", "h_prev", "t_prev", "t0", "n", "gaps", "x_used",
+                "meas", "inputs")
+        if not isinstance(st, dict) or set(st) != set(keys):
+            got = sorted(st) if isinstance(st, dict) else type(st).__name__
+            raise InvalidInputError(f"snapshot must be what law.snapshot() returned (a dict with the keys {list(keys)}); "
+                                    f"got {got} (law.state is a summary, not a snapshot)")
+
+        def vec(name, v, n, allow_none=False):
+            if v is None and allow_none:
+                return None
+            a = np.array(v, dtype=float) if not isinstance(v, (str, bytes)) else None
+            if a is None or a.shape != (n,) or not np.all(np.isfinite(a)):
+                raise InvalidInputError(f"snapshot[{name!r}] must be {n} finite numbers; got {v!r}")
+            return a
+
+        def count(name, v):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise InvalidInputError(f"snapshot[{name!r}] must be a whole number >= 0; got {v!r}")
+            return int(v)
+
+        def instant(name, v, allow_none=False):
+            if v is None and allow_none:
+                return None
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+                raise InvalidInputError(f"snapshot[{name!r}] must be a finite time in s; got {v!r}")
+            return float(v)
+
+        on = np.asarray(st["on"])
+        if on.shape != (4,) or not np.isin(on, (0, 1)).all():
+            raise InvalidInputError(f"snapshot['on'] must be 4 booleans; got {st['on']!r}")
+        started = st["t_prev"] is not None
+        out = {"z": vec("z", st["z"], 4), "on": on.astype(bool), "dhat": vec("dhat", st["dhat"], 4),
+               "c": vec("c", st["c"], 16), "dc": vec("dc", st["dc"], 16),
+               "n_updates": count("n_updates", st["n_updates"]), "n": count("n", st["n"]),
+               "gaps": count("gaps", st["gaps"]), "t_prev": instant("t_prev", st["t_prev"], allow_none=True),
+               "t0": instant("t0", st["t0"], allow_none=not started),
+               "h_prev": vec("h_prev", st["h_prev"], 4, allow_none=not started),
+               "x_used": vec("x_used", st["x_used"], 19, allow_none=not started)}
+        W, H = self.observer_window, self.observer_window + self.design.delay_periods + 2
+        for name, room, sizes in (("meas", W, (19, 16)), ("inputs", H, (4, 4))):
+            ring = st[name]
+            if not isinstance(ring, (list, tuple)) or len(ring) > room:
+                raise InvalidInputError(
+                    f"snapshot[{name!r}] must be a list of at most {room} entries for this law (observer_window "
+                    f"{W}, delay {self.design.delay_periods} periods); got "
+                    f"{len(ring) if isinstance(ring, (list, tuple)) else type(ring).__name__}: a snapshot of a law "
+                    "with other options")
+            entries = []
+            for j, e in enumerate(ring):
+                if not isinstance(e, (list, tuple)) or len(e) != 3:
+                    raise InvalidInputError(f"snapshot[{name!r}][{j}] must be (t, array, array); got {e!r}")
+                entries.append((instant(f"{name}[{j}] t", e[0]), vec(f"{name}[{j}][1]", e[1], sizes[0]),
+                                vec(f"{name}[{j}][2]", e[2], sizes[1])))
+            out[name] = entries
+        return out
 
     def _full_state(self) -> dict:
         """Everything the law remembers, as plain data (new arrays; the keys of

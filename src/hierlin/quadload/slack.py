@@ -169,7 +169,7 @@ class SlackCableQuadLoad(QuadLoad):
     def taut_c_form(self) -> PlantCForm | None:
         """The C form of the taut mode (:class:`~hierlin.quadload.model.PlantCForm`): taut, this
         plant *is* the quad-load of its parameters, so the hybrid loop holds its taut stretches
-        in C (the held loops' hold, the same numbers); None for a subclass, whose taut physics the
+        in C (the held loops' own hold); None for a subclass, whose taut physics the
         C does not know. (:meth:`c_form` stays None: the hybrid plant as a whole has no C form.)"""
         return PlantCForm(self.params) if type(self) is SlackCableQuadLoad else None
 

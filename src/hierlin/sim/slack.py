@@ -434,7 +434,8 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
 
     taut_rhs = held_rhs(plant, dist, aero)  # the held loop's own right-hand side
     # ... held in C where the plant declares its taut mode's C form: the held loops' C hold, whose
-    # substeps are hold_interval's operations in the same order (the same numbers: test_hold_c)
+    # substeps are hold_interval's operations in the same order: a taut run is the held loop's, which holds
+    # in C too, bit for bit; the C and the Python hold agree to rounding (bit for bit in test_hold_c's cases)
     form = declared_taut_c_form(plant)
     c_hold = None if form is None else bind_hold(form.params, dist, t_end, aero=aero)
 
