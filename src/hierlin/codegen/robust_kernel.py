@@ -193,9 +193,7 @@ class CompiledRobustStep:
              "started": float(started), "n_meas": len(st["meas"]), "n_inputs": len(st["inputs"])}
         if started:
             f.update(h_prev=st["h_prev"], x_filtered=st["x_used"], t_prev=st["t_prev"], t0=st["t0"])
-        rings = {name: np.zeros(shape) for name, shape in (("meas_t", W), ("meas_y", (W, 19)), ("meas_c", (W, 16)),
-                                                           ("input_t", H), ("input_u", (H, 4)),
-                                                           ("input_dhat", (H, 4)))}
+        rings = {fl.name: np.zeros(fl.dims(W, H)) for fl in robust_state.FIELDS if fl.shape and fl.shape[0] in ("W", "H")}
         for j, (tau, y, c) in enumerate(st["meas"]):
             rings["meas_t"][j], rings["meas_y"][j], rings["meas_c"][j] = tau, y, c
         for j, (ti, u, d) in enumerate(st["inputs"]):

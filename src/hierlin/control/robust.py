@@ -56,6 +56,7 @@ import scipy.linalg
 from hierlin.codegen.build import KernelBuildError
 from hierlin.codegen.flight_context import bind_hold
 from hierlin.codegen.robust_kernel import build_robust_step
+from hierlin.codegen.robust_state import FIELDS as STATE_FIELDS
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.kernel import FastDiagnostics
 from hierlin.codegen.abi import FLIGHT_MONITORS_HIERARCHICAL
@@ -494,7 +495,10 @@ class RobustController:
                "h_prev": vec("h_prev", st["h_prev"], 4, allow_none=not started),
                "x_used": vec("x_used", st["x_used"], 19, allow_none=not started)}
         W, H = self.observer_window, self.observer_window + self.design.delay_periods + 2
-        for name, room, sizes in (("meas", W, (19, 16)), ("inputs", H, (4, 4))):
+        # the rings' entries' sizes: the state's schema (hierlin.codegen.robust_state), one owner
+        row = {f.name: f.dims(W, H)[-1] for f in STATE_FIELDS if len(f.shape) == 2}
+        for name, room, sizes in (("meas", W, (row["meas_y"], row["meas_c"])),
+                                  ("inputs", H, (row["input_u"], row["input_dhat"]))):
             ring = st[name]
             if not isinstance(ring, (list, tuple)) or len(ring) > room:
                 raise InvalidInputError(
