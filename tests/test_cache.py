@@ -335,3 +335,30 @@ def test_edited_generated_python_in_the_cache_is_rebuilt(fresh, tmp_path, monkey
     # where the tampered output was 1 % off
     tol = law_roundoff(float(scale))
     assert float(diff) <= tol and float(ref) <= tol
+
+
+def test_a_build_past_its_timeout_takes_the_entry_another_process_built(lin, built, fresh, tmp_path, monkeypatch):
+    """A builder that runs past HIERLIN_CC_TIMEOUT (e.g. stopped with SIGSTOP while another
+    process, done waiting for the lock, built the entry) uses that entry instead of failing
+    (found by an adversarial run: the resumed builder fell back to Python with a warning)."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
+
+    def the_other_process_built_it(cmd, timeout):
+        _copy_entry(built, cache)   # what the waiter built meanwhile
+        raise build.KernelBuildError(f"the C compiler {cmd[0]} did not finish within {timeout:g} s")
+
+    monkeypatch.setattr(build, "_run_compiler", the_other_process_built_it)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        c = hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")
+    assert c.backend == "compiled" and Path(c.kernel_handle()[0].__file__).parent == cache / built.name
+
+    def nobody_built_it(cmd, timeout):
+        raise build.KernelBuildError(f"the C compiler {cmd[0]} did not finish within {timeout:g} s")
+
+    monkeypatch.setattr(build, "_run_compiler", nobody_built_it)
+    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(tmp_path / "other"))
+    monkeypatch.setattr(build, "_LOADED", {})
+    with pytest.raises(KernelBuildError, match="did not finish"):
+        hl.LinearizingController(lin, hl.Saddle(7.0), backend="compiled")

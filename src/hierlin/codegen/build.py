@@ -584,7 +584,15 @@ def _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
         cmd = [cc, *cflags(), f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
-        rc, err = _run_compiler(cmd, timeout)
+        try:
+            rc, err = _run_compiler(cmd, timeout)
+        except KernelBuildError:
+            # past the timeout (e.g. this process was stopped meanwhile): another process that
+            # waited for the lock as long may have built the entry; use it rather than fail
+            hit = lookup(key)
+            if hit is not None:
+                return hit
+            raise
         if rc != 0:
             raise KernelBuildError(f"compiling the controller kernel failed ({' '.join(cmd)}):\n{err[-2000:]}")
         try:
