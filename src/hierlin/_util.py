@@ -39,7 +39,7 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError
 
-__all__ = ["progress_bar", "progress_line", "progress_ticker", "on_terminal", "atomic_write", "write_text_atomic", "write_json_atomic",
+__all__ = ["ObjectMemo", "progress_bar", "progress_line", "progress_ticker", "on_terminal", "atomic_write", "write_text_atomic", "write_json_atomic",
            "write_csv_atomic", "save_npz_atomic", "save_figure_atomic", "check_output_dir",
            "check_output_file", "remove_stale_temporaries", "AppendLog", "read_log_lines",
            "staged_dir", "positive_number"]
@@ -723,6 +723,28 @@ def staged_dir(target):
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+class ObjectMemo:
+    """Values computed from an object that stays in memory, remembered per process by the
+    object's identity and a key (the ``maxsize`` latest; the oldest is dropped first). The
+    entry holds the object, so its ``id`` is not reused while the entry lives, and a lookup
+    checks it is the same object. For derived data the object does not carry (a controller's
+    kernel description of a shared linearization); treat the values as read-only."""
+
+    def __init__(self, maxsize: int = 32):
+        self._maxsize, self._entries = int(maxsize), {}
+
+    def get(self, obj, key, make):
+        """The value for (``obj``, ``key``), made by ``make()`` the first time."""
+        hit = self._entries.get((id(obj), key))
+        if hit is not None and hit[0] is obj:
+            return hit[1]
+        value = make()
+        if len(self._entries) >= self._maxsize:
+            self._entries.pop(next(iter(self._entries)))
+        self._entries[(id(obj), key)] = (obj, value)
+        return value
 
 
 def positive_number(name, v, *, allow_inf=False):

@@ -520,6 +520,7 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
         return _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry, so)
 
 
+@contextlib.contextmanager
 def _build_lock(root: Path, key: str, timeout: float):
     """One process at a time builds ``key`` in ``root``: an exclusive lock (``flock``) on
     ``.KEY.lock`` beside the entries, so that the processes of a pool, a Dask cluster or a test
@@ -532,38 +533,31 @@ def _build_lock(root: Path, key: str, timeout: float):
     try:
         import fcntl
     except ImportError:  # not POSIX
-        return contextlib.nullcontext()
-
-    @contextlib.contextmanager
-    def held():
-        path = root / f".{key}.lock"
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-        except OSError:
-            yield
-            return
-        locked = False
-        try:
-            deadline = time.monotonic() + timeout + 60.0
-            while True:
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    locked = True
-                    break
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        break
-                    time.sleep(0.05)
-                except OSError:  # no locks on this file system
-                    break
-            yield
-        finally:
-            if locked:
-                with contextlib.suppress(OSError):
-                    os.unlink(path)
-            os.close(fd)
-
-    return held()
+        yield
+        return
+    path = root / f".{key}.lock"
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        yield
+        return
+    locked = False
+    try:
+        deadline = time.monotonic() + timeout + 60.0
+        while not locked and time.monotonic() <= deadline:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                locked = True
+            except BlockingIOError:
+                time.sleep(0.05)
+            except OSError:  # no locks on this file system
+                break
+        yield
+    finally:
+        if locked:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        os.close(fd)
 
 
 def _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry, so):

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import symengine as se
 
-from hierlin._util import write_text_atomic
+from hierlin._util import ObjectMemo, write_text_atomic
 from hierlin._version import __version__
 from hierlin.codegen.abi import MAX_LAYERS, KernelStatus
 from hierlin.codegen.taylor import TaylorUnsupported, taylor_program
@@ -290,19 +290,12 @@ def kernel_source(spec: KernelSpec, *, prefix: str = "hl") -> str:
     determinant), or NONFINITE_LAYER + l (100 + l) when layer l produced a non-finite value
     (l = number of layers: u).
     """
-    hit = _KERNEL_SOURCES.get((id(spec), prefix))
-    if hit is not None and hit[0] is spec:   # (the spec kept alive: its id is not reused)
-        return hit[1]
-    text = _kernel_source(spec, prefix)
-    if len(_KERNEL_SOURCES) >= 32:
-        _KERNEL_SOURCES.pop(next(iter(_KERNEL_SOURCES)))
-    _KERNEL_SOURCES[(id(spec), prefix)] = (spec, text)
-    return text
+    return _KERNEL_SOURCES.get(spec, prefix, lambda: _kernel_source(spec, prefix))
 
 
 #: kernel_source's texts per (spec, prefix): a spec is shared by the laws of one vehicle
 #: (LinearizingController.kernel_spec), and every robust law's build key is its source's digest
-_KERNEL_SOURCES: dict = {}
+_KERNEL_SOURCES = ObjectMemo()
 
 
 def _kernel_source(spec: KernelSpec, prefix: str) -> str:

@@ -21,7 +21,7 @@ import numpy as np
 
 from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_N_PARAMS, KernelStatus
-from hierlin.codegen.robust_state import STATE_VERSION, c_struct
+from hierlin.codegen.robust_state import STATE_VERSION, c_struct, ring_lengths
 from hierlin.codegen.c_kernel import (export_folder, kernel_source, quadload_plant_c_source,
                                        reference_c_source, rk4_source, write_export)
 from hierlin.errors import HierlinError, InvalidInputError
@@ -166,8 +166,8 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
     P, F = ctrl.packed_gains()
     bound = ctrl.input_bound
     umax = [math.inf] * 4 if bound is None else [min(float(b), 1e300) for b in bound]
-    W, M = law.observer_window, d.delay_periods
-    hist = W + M + 2
+    M = d.delay_periods
+    W, hist = ring_lengths(law.observer_window, M)
     n_points = law.substeps + 1
     lim = law.limits
     cb = float(d.correction_bandwidth)
@@ -193,6 +193,10 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
     else:
         shape += ["#define RB_MAY(flag) (flag)", *(f"#define {k} {v}" for k, v in flags.items())]
         flag_numbers = []
+    def option(name, on, value):
+        """An option's numbers where it is on; in the extension always (one layout for every option set)."""
+        return [(name, value, "")] if on or plan_numbers else []
+
     numbers = [  # (name, value, comment): what plan_numbers reads from the plan
         ("RB_REF_KIND", int(kind), "the reference's kind (hierlin.codegen.abi.ReferenceKind)"),
         ("RB_T", law.period, "the period 1 / rate, s"),
@@ -201,14 +205,11 @@ def _robust_sources(law, name: str, plan_numbers: bool) -> tuple:
         ("RB_KAPPA", plan.kappa, "1 - exp(-measurement_filter T)"),
         ("RB_CORRECTION_BANDWIDTH", cb if math.isfinite(cb) else 0.0, ""),
         ("RB_F_MIN", lim.f_min if lim else 0.0, ""), ("RB_F_MAX", lim.f_max if lim else 0.0, ""),
-        # an option's numbers where it is on; in the extension always (zeros where it is off: one layout)
-        *([("RB_M_MAX", lim.M_max if lim is not None else np.zeros(3), "")] if lim is not None or plan_numbers
-          else []),
+        *option("RB_M_MAX", lim is not None, lim.M_max if lim is not None else np.zeros(3)),
         ("RB_P", P, ""), ("RB_F", F, ""), ("RB_UMAX", umax, ""), ("RB_PP", packed_params(law.model.params), ""),
         ("RB_P1", plan.P1, ""), ("RB_G1", plan.G1, ""), ("RB_KZ", plan.kz, ""), ("RB_KC", plan.Kc, ""),
         ("RB_FC", plan.Fc, ""), ("RB_DK", plan.dK, ""),
-        *([("RB_WINDOW", plan.window, "")] if d.integral or plan_numbers else []),
-        *([("RB_SIMPSON", plan.simpson, "")] if d.average or plan_numbers else []),
+        *option("RB_WINDOW", d.integral, plan.window), *option("RB_SIMPSON", d.average, plan.simpson),
         *flag_numbers,
         ("RB_RP", rp, ""),   # last: its length is the reference's
     ]

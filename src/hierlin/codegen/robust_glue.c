@@ -191,54 +191,62 @@ static int rg_plan(PyObject *o, Py_buffer *b)
     return 0;
 }
 
+/* the buffers b[0..n) of the arguments args[arg[k]]: b[0] the plan (rg_plan), then each a
+   C-contiguous float64 buffer of at least need[k] items, writable where writable[k]; on failure
+   those had are released and -1 returned (the error set) */
+static int rg_args(PyObject *const *args, int n, const int *arg, const char *const *names, const Py_ssize_t *need,
+                   const int *writable, Py_buffer *b)
+{
+    int i, k;
+    if (rg_plan(args[arg[0]], &b[0])) return -1;
+    for (k = 1; k < n; k++)
+        if (rg_buf(args[arg[k]], &b[k], writable[k], need[k], names[k])) {
+            for (i = 0; i < k; i++) PyBuffer_Release(&b[i]);
+            return -1;
+        }
+    return 0;
+}
+
 static PyObject *py_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer bp, bs, bb, bx, bu;
+    /* args: p, s, b, t, x, u; the buffers of every one but t, in that order */
+    static const int arg[5] = {0, 1, 2, 4, 5}, writable[5] = {0, 1, 1, 0, 1};
+    static const char *const names[5] = {"p", "s", "b", "x", "u"};
+    const Py_ssize_t need[5] = {1, RG_STATE_DOUBLES, RG_STATE_DOUBLES, 19, 4};
+    Py_buffer b[5];
     double t;
-    int rc;
+    int rc, i;
     (void)self;
     if (nargs != 6) { PyErr_SetString(PyExc_TypeError, "step: 6 arguments"); return NULL; }
     t = PyFloat_AsDouble(args[3]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
-    if (rg_plan(args[0], &bp)) return NULL;
-    if (rg_buf(args[1], &bs, 1, RG_STATE_DOUBLES, "s")) { PyBuffer_Release(&bp); return NULL; }
-    if (rg_buf(args[2], &bb, 1, RG_STATE_DOUBLES, "b")) { PyBuffer_Release(&bp); PyBuffer_Release(&bs); return NULL; }
-    if (bb.buf == bs.buf) {
+    if (rg_args(args, 5, arg, names, need, writable, b)) return NULL;
+    if (b[2].buf == b[1].buf) {
         PyErr_SetString(PyExc_ValueError, "step: b must be another buffer than s");
-        PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL;
+        for (i = 0; i < 5; i++) PyBuffer_Release(&b[i]);
+        return NULL;
     }
-    if (rg_buf(args[4], &bx, 0, 19, "x")) {
-        PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); return NULL;
-    }
-    if (rg_buf(args[5], &bu, 1, 4, "u")) {
-        PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); return NULL;
-    }
-    memcpy(bb.buf, bs.buf, sizeof(rg_state));
-    rc = @N@_robust_step((rg_state *)bs.buf, t, (const double *)bx.buf, (double *)bu.buf);
-    if (rc != 0) memcpy(bs.buf, bb.buf, sizeof(rg_state));
-    PyBuffer_Release(&bp); PyBuffer_Release(&bs); PyBuffer_Release(&bb); PyBuffer_Release(&bx); PyBuffer_Release(&bu);
+    memcpy(b[2].buf, b[1].buf, sizeof(rg_state));
+    rc = @N@_robust_step((rg_state *)b[1].buf, t, (const double *)b[3].buf, (double *)b[4].buf);
+    if (rc != 0) memcpy(b[1].buf, b[2].buf, sizeof(rg_state));
+    for (i = 0; i < 5; i++) PyBuffer_Release(&b[i]);
     return PyLong_FromLong(rc);
 }
 
 static PyObject *py_fast(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     /* args: p, s, t, x, u, dets, v, zdd; the buffers of every one but t, in that order */
-    static const int arg[7] = {0, 1, 3, 4, 5, 6, 7};
-    static const char *names[7] = {"p", "s", "x", "u", "dets", "v", "zdd"};
+    static const int arg[7] = {0, 1, 3, 4, 5, 6, 7}, writable[7] = {0, 0, 0, 1, 1, 1, 1};
+    static const char *const names[7] = {"p", "s", "x", "u", "dets", "v", "zdd"};
     const Py_ssize_t need[7] = {1, RG_STATE_DOUBLES, 19, 4, 2, 4, 1};
     Py_buffer b[7];
     double t;
-    int rc, i, k;
+    int rc, i;
     (void)self;
     if (nargs != 8) { PyErr_SetString(PyExc_TypeError, "fast: 8 arguments"); return NULL; }
     t = PyFloat_AsDouble(args[2]);
     if (t == -1.0 && PyErr_Occurred()) return NULL;
-    if (rg_plan(args[0], &b[0])) return NULL;
-    for (k = 1; k < 7; k++)
-        if (rg_buf(args[arg[k]], &b[k], k >= 3, need[k], names[k])) {
-            for (i = 0; i < k; i++) PyBuffer_Release(&b[i]);
-            return NULL;
-        }
+    if (rg_args(args, 7, arg, names, need, writable, b)) return NULL;
     rc = rg_fast((const rg_state *)b[1].buf, t, (const double *)b[2].buf, (double *)b[3].buf, (double *)b[4].buf,
                  (double *)b[5].buf, (double *)b[6].buf);
     for (i = 0; i < 7; i++) PyBuffer_Release(&b[i]);

@@ -92,8 +92,7 @@ def build_robust_step(law) -> CompiledRobustStep:
     key = cache_key({"robust_step": ROBUST_STEP_REVISION, "state": robust_state.STATE_VERSION, "source": digest})
     module, _ = build_extension(key, lambda modname: extension_source(header, source, modname),
                                 extra_meta={"robust_step": ROBUST_STEP_REVISION})
-    window = int(law.observer_window)
-    history = window + int(law.design.delay_periods) + 2
+    window, history = robust_state.ring_lengths(law.observer_window, law.design.delay_periods)
     return CompiledRobustStep(module, window, history, plan)
 
 
@@ -174,10 +173,11 @@ class CompiledRobustStep:
                 for s in ((f["meas_first"] + j) % W for j in range(f["n_meas"]))]
         inputs = [(float(f["input_t"][s]), f["input_u"][s].copy(), f["input_dhat"][s].copy())
                   for s in ((f["inputs_first"] + j) % H for j in range(f["n_inputs"]))]
-        return {"z": f["z"], "on": f["integrating"] != 0, "dhat": f["d_hat"], "c": f["c_hat"], "dc": f["dc"],
-                "h_prev": f["h_prev"] if started else None,
-                "x_used": f["x_filtered"] if started else None,
-                "t_prev": f["t_prev"] if started else None, "t0": f["t0"] if started else None,
+        st = {key: f[name] for key, name in robust_state.SNAPSHOT_VECTORS.items()}
+        st["on"] = st["on"] != 0
+        if not started:   # what the last instant left: nothing yet
+            st["h_prev"] = st["x_used"] = None
+        return {**st, "t_prev": f["t_prev"] if started else None, "t0": f["t0"] if started else None,
                 "n_updates": f["n_updates"], "n": f["n"], "gaps": f["gaps"], "meas": meas, "inputs": inputs}
 
     def write(self, st: dict) -> None:
@@ -188,11 +188,11 @@ class CompiledRobustStep:
             raise ValueError(f"the state holds {len(st['meas'])} measurements and {len(st['inputs'])} inputs; "
                              f"the struct has room for {W} and {H}")
         started = st["t_prev"] is not None
-        f = {"z": st["z"], "integrating": np.asarray(st["on"], dtype=float), "d_hat": st["dhat"],
-             "c_hat": st["c"], "dc": st["dc"], "n_updates": st["n_updates"], "n": st["n"], "gaps": st["gaps"],
-             "started": float(started), "n_meas": len(st["meas"]), "n_inputs": len(st["inputs"])}
+        f = {name: st[key] for key, name in robust_state.SNAPSHOT_VECTORS.items() if st[key] is not None}
+        f.update(integrating=np.asarray(st["on"], dtype=float), n_updates=st["n_updates"], n=st["n"],
+                 gaps=st["gaps"], started=float(started), n_meas=len(st["meas"]), n_inputs=len(st["inputs"]))
         if started:
-            f.update(h_prev=st["h_prev"], x_filtered=st["x_used"], t_prev=st["t_prev"], t0=st["t0"])
+            f.update(t_prev=st["t_prev"], t0=st["t0"])
         rings = {fl.name: np.zeros(fl.dims(W, H)) for fl in robust_state.FIELDS if fl.shape and fl.shape[0] in ("W", "H")}
         for j, (tau, y, c) in enumerate(st["meas"]):
             rings["meas_t"][j], rings["meas_y"][j], rings["meas_c"][j] = tau, y, c

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["STATE_VERSION", "Field", "FIELDS", "c_struct", "c_flat_body", "flat_size", "unflatten", "flatten"]
+__all__ = ["STATE_VERSION", "Field", "FIELDS", "SNAPSHOT_VECTORS", "ring_lengths", "field", "c_struct", "c_flat_body",
+           "flat_size", "unflatten", "flatten"]
 
 #: Bump when a field is added, removed, reordered or retyped (the extension's cache key has it).
 STATE_VERSION = 1
@@ -74,6 +75,27 @@ FIELDS = (
 )
 
 _C_TYPES = {"int": "int", "long": "long"}
+
+#: The law's snapshot (``RobustController.snapshot()``, ``CompiledRobustStep.read()``) names the
+#: schema's vector fields so (snapshot key -> field); its other keys are the scalar fields'
+#: names (``t_prev``, ``t0``, ``n_updates``, ``n``, ``gaps``) and the two rings, ``meas`` and
+#: ``inputs``, as lists oldest first.
+SNAPSHOT_VECTORS = {"z": "z", "on": "integrating", "dhat": "d_hat", "c": "c_hat", "dc": "dc",
+                    "h_prev": "h_prev", "x_used": "x_filtered"}
+
+
+def ring_lengths(observer_window: int, delay_periods: int) -> tuple:
+    """(W, H): the measurements the estimate keeps and the held inputs the predictions need
+    (the window, the delay's periods and two more)."""
+    return int(observer_window), int(observer_window) + int(delay_periods) + 2
+
+
+def field(name: str) -> Field:
+    """The schema's field ``name``."""
+    for f in FIELDS:
+        if f.name == name:
+            return f
+    raise KeyError(name)
 
 
 def c_struct(name: str, W: int, H: int, real: str = "double") -> str:

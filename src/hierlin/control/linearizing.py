@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import symengine as se
 
+from hierlin._util import ObjectMemo
 from hierlin._version import __version__
 from hierlin.codegen.abi import FLIGHT_MONITORS_LINEARIZING
 from hierlin.codegen.build import build_extension, cache_key, extension_source
@@ -42,8 +43,8 @@ from hierlin.status import Status
 
 __all__ = ["Diagnostics", "LinearizingController"]
 
-#: LinearizingController.kernel_spec's results: (linearization, spec) by (id of the linearization, law, ...)
-_SPECS: dict = {}
+#: LinearizingController.kernel_spec's results, per linearization and law
+_SPECS = ObjectMemo()
 
 
 @dataclass(frozen=True)
@@ -285,16 +286,9 @@ class LinearizingController:
         Taylor programs take a tenth of a second to derive); treat it as read-only."""
         lin = self.linearization
         vjet = tuple(int(v.shape[0]) - 1 for v in self._vjet)
-        key = (id(lin), hashlib.sha256(json.dumps(self._law, sort_keys=True).encode()).hexdigest(),
+        key = (hashlib.sha256(json.dumps(self._law, sort_keys=True).encode()).hexdigest(),
                repr(sorted(self._periodic.items())), vjet, self._ref_order, taylor_enabled())
-        hit = _SPECS.get(key)
-        if hit is not None and hit[0] is lin:   # (the linearization kept alive: its id is not reused)
-            return hit[1]
-        spec = kernel_spec(lin, self._law, self._periodic, vjet, self._ref_order)
-        if len(_SPECS) >= 32:
-            _SPECS.pop(next(iter(_SPECS)))
-        _SPECS[key] = (lin, spec)
-        return spec
+        return _SPECS.get(lin, key, lambda: kernel_spec(lin, self._law, self._periodic, vjet, self._ref_order))
 
     @property
     def v_jet(self) -> tuple:

@@ -56,7 +56,7 @@ import scipy.linalg
 from hierlin.codegen.build import KernelBuildError
 from hierlin.codegen.flight_context import bind_hold
 from hierlin.codegen.robust_kernel import build_robust_step
-from hierlin.codegen.robust_state import FIELDS as STATE_FIELDS
+from hierlin.codegen.robust_state import SNAPSHOT_VECTORS, field as state_field, ring_lengths
 from hierlin.control.hierarchical import HierarchicalController
 from hierlin.control.kernel import FastDiagnostics
 from hierlin.codegen.abi import FLIGHT_MONITORS_HIERARCHICAL
@@ -367,8 +367,9 @@ class RobustController:
         self._n_updates = 0
         self._h_prev = None
         self._t_prev = None
-        self._meas = collections.deque(maxlen=self.observer_window)   # (tau, filtered y, c then)
-        self._inputs = collections.deque(maxlen=self.observer_window + self.design.delay_periods + 2)
+        W, H = ring_lengths(self.observer_window, self.design.delay_periods)
+        self._meas = collections.deque(maxlen=W)   # (tau, filtered y, c then)
+        self._inputs = collections.deque(maxlen=H)
         self._t0, self._n = None, 0
         self._x_used = None
         self._gaps = 0
@@ -483,22 +484,21 @@ class RobustController:
                 raise InvalidInputError(f"snapshot[{name!r}] must be a finite time in s; got {v!r}")
             return float(v)
 
-        on = np.asarray(st["on"])
-        if on.shape != (4,) or not np.isin(on, (0, 1)).all():
-            raise InvalidInputError(f"snapshot['on'] must be 4 booleans; got {st['on']!r}")
         started = st["t_prev"] is not None
-        out = {"z": vec("z", st["z"], 4), "on": on.astype(bool), "dhat": vec("dhat", st["dhat"], 4),
-               "c": vec("c", st["c"], 16), "dc": vec("dc", st["dc"], 16),
-               "n_updates": count("n_updates", st["n_updates"]), "n": count("n", st["n"]),
-               "gaps": count("gaps", st["gaps"]), "t_prev": instant("t_prev", st["t_prev"], allow_none=True),
-               "t0": instant("t0", st["t0"], allow_none=not started),
-               "h_prev": vec("h_prev", st["h_prev"], 4, allow_none=not started),
-               "x_used": vec("x_used", st["x_used"], 19, allow_none=not started)}
-        W, H = self.observer_window, self.observer_window + self.design.delay_periods + 2
-        # the rings' entries' sizes: the state's schema (hierlin.codegen.robust_state), one owner
-        row = {f.name: f.dims(W, H)[-1] for f in STATE_FIELDS if len(f.shape) == 2}
-        for name, room, sizes in (("meas", W, (row["meas_y"], row["meas_c"])),
-                                  ("inputs", H, (row["input_u"], row["input_dhat"]))):
+        W, H = ring_lengths(self.observer_window, self.design.delay_periods)
+        # every size from the state's schema (hierlin.codegen.robust_state), its one owner
+        size = lambda name: state_field(name).size(W, H)  # noqa: E731
+        out = {key: vec(key, st[key], size(name), allow_none=key in ("h_prev", "x_used") and not started)
+               for key, name in SNAPSHOT_VECTORS.items() if key != "on"}
+        on = np.asarray(st["on"])
+        if on.shape != (size("integrating"),) or not np.isin(on, (0, 1)).all():
+            raise InvalidInputError(f"snapshot['on'] must be {size('integrating')} booleans; got {st['on']!r}")
+        out.update(on=on.astype(bool), n_updates=count("n_updates", st["n_updates"]), n=count("n", st["n"]),
+                   gaps=count("gaps", st["gaps"]), t_prev=instant("t_prev", st["t_prev"], allow_none=True),
+                   t0=instant("t0", st["t0"], allow_none=not started))
+        row = lambda name: state_field(name).dims(W, H)[-1]  # noqa: E731
+        for name, room, sizes in (("meas", W, (row("meas_y"), row("meas_c"))),
+                                  ("inputs", H, (row("input_u"), row("input_dhat")))):
             ring = st[name]
             if not isinstance(ring, (list, tuple)) or len(ring) > room:
                 raise InvalidInputError(

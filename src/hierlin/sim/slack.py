@@ -36,8 +36,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from hierlin.codegen.flight_context import bind_hold
-from hierlin.control.protocols import declared_taut_c_form
 from hierlin.errors import HierlinError, InvalidInputError, SimulationError
 from hierlin.quadload.slack import (FREE_OMEGA_B, FREE_QUAT, FREE_V_B, FREE_V_L, FREE_X_B, FREE_X_L, SlackCableQuadLoad,
                                     Transition)
@@ -45,6 +43,7 @@ from hierlin.quadload.state import CABLE, OMEGA, OMEGA_B, QUAT, X_L, quat_to_rot
 from hierlin.references.base import FLAT_POSITION
 from hierlin.sim.conditions import (ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold, check_held_work,
                                     positive_number)
+from hierlin.sim.plant_hold import compiled_hold
 from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_noise_std, held_rhs, hold_interval,
                                  total_forces)
 from hierlin.status import Status
@@ -436,8 +435,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     # ... held in C where the plant declares its taut mode's C form: the held loops' C hold, whose
     # substeps are hold_interval's operations in the same order: a taut run is the held loop's, which holds
     # in C too, bit for bit; the C and the Python hold agree to rounding (bit for bit in test_hold_c's cases)
-    form = declared_taut_c_form(plant)
-    c_hold = None if form is None else bind_hold(form.params, dist, t_end, aero=aero)
+    c_hold = compiled_hold(plant, dist, t_end, aero, taut=True)
 
     def taut_step(x, u, t, h):
         """One RK4 substep of length h from t of the taut plant with u held."""
