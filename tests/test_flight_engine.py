@@ -312,13 +312,17 @@ def test_batch_bad_inputs(saddle, kwargs, match):
         simulate_batch(saddle, args.pop("x0"), args.pop("t_end"), args.pop("sampling"), **args)
 
 
-def test_batch_refuses_what_the_flight_cannot_fly():
-    geo = GeometricController(MODEL, hl.Saddle(7.0))
-    with pytest.raises(hl.InvalidInputError, match="GeometricController"):
-        simulate_batch(geo, hl.paper_initial_state(), 0.1, SampleAndHold(100.0))
-    py = hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="python")
-    with pytest.raises(hl.InvalidInputError, match="Python backend"):
-        simulate_batch(py, hl.paper_initial_state(), 0.1, SampleAndHold(100.0))
+def test_a_law_without_a_compiled_flight_flies_its_batch_in_the_python_loop():
+    """The geometric law and the paper's law on the Python backend have no compiled flight:
+    their batches fly in the sample-and-hold loop, each flight the single flight of simulate."""
+    x0 = hl.paper_initial_state()
+    for law in (GeometricController(MODEL, hl.Saddle(7.0)),
+                hl.HierarchicalController(MODEL, hl.Saddle(7.0), backend="python")):
+        batch = simulate_batch(law, np.stack([x0, x0]), 0.1, SampleAndHold(100.0), trajectories=True)
+        one = hl.simulate(MODEL, law, x0, 0.1, sampling=SampleAndHold(100.0))
+        assert batch.settings["engine"] == "python" and batch.status == (one.status,) * 2
+        np.testing.assert_array_equal(batch.trajectories[1][1], one.x)
+    assert simulate_batch(law, x0, 0.05, SampleAndHold(100.0)).settings["nthreads"] == 1
 
 
 @pytest.mark.parametrize("sampled", [False, True], ids=["hierarchical", "sampled-data"])

@@ -12,32 +12,7 @@ import pytest
 import hierlin as hl
 from hierlin.control.protocols import Controller, Sampling, satisfies
 from hierlin.errors import InvalidInputError
-
-
-class IntegralHover:
-    """The hover LQR (with the reference's feed-forward) plus an integral of the load's altitude
-    error on the thrust, updated once a period at ``rate`` Hz: a user's stateful law."""
-
-    def __init__(self, model, reference, rate=50.0, ki=0.5):
-        self._lqr = hl.HoverLQR(model, reference, feedforward=True)
-        self.reference = reference
-        self.sampling = Sampling(rate=rate, stateful=True, rebuild="IntegralHover(model, reference, rate=")
-        self.ki = ki
-        self.reset()
-
-    def reset(self):
-        self.integral, self.instants = 0.0, []
-
-    def control_unchecked(self, t, x):
-        self.instants.append(float(t))
-        z_d = float(np.asarray(self.reference.derivatives(float(t), 0)).reshape(-1)[2])
-        self.integral += (z_d - float(x[9])) / self.sampling.rate
-        u = np.array(self._lqr.control_unchecked(t, x), dtype=float)
-        u[0] += self.ki * self.integral
-        return u
-
-    def __call__(self, t, x):
-        return self.control_unchecked(t, x)
+from user_laws import IntegralHover
 
 
 MODEL = hl.QuadLoad()
@@ -157,3 +132,74 @@ def test_compiled_forms_are_read_from_declarations():
 
     with pytest.raises(hl.InvalidInputError, match=r"controller\.flight_kernel\(\) must return"):
         declared_flight_kernel(BadLaw())
+
+
+def test_simulate_batch_flies_it_each_flight_the_single_flight():
+    """A law without a compiled flight flies a batch in the Python loop, one flight after the
+    other, each the single flight of hl.simulate (the law reset at each start) bit for bit;
+    its state after the batch is the last flight's (it declares no snapshot)."""
+    law = IntegralHover(MODEL, HOVER, rate=50.0)
+    X0 = np.stack([_start(), _start() + 0.02 * np.eye(19)[7], _start() - 0.03 * np.eye(19)[9]])
+    heavy = hl.QuadLoadParams(m_L=0.3)
+    params = [MODEL.params, heavy, MODEL.params]
+    s = hl.SampleAndHold(50.0, noise=hl.MeasurementNoise(position=1e-3, seed=3))
+    batch = hl.simulate_batch(law, X0, 0.6, s, params=params, noise_seeds=[1, 2, 3], trajectories=True)
+    assert batch.settings["engine"] == "python" and all(batch.completed)
+    for i in range(3):
+        si = hl.SampleAndHold(50.0, noise=hl.MeasurementNoise(position=1e-3, seed=i + 1))
+        one = hl.simulate(hl.QuadLoad(params[i]), law, X0[i], 0.6, sampling=si)
+        T, X, U = batch.trajectories[i]
+        np.testing.assert_array_equal(T, one.t)
+        np.testing.assert_array_equal(X, one.x)
+        np.testing.assert_array_equal(batch.x_final[i], one.x[-1])
+        assert batch.min_tension[i] == one.tension.min() and batch.peak_thrust[i] == one.u[:, 0].max()
+    assert len(law.instants) == 30  # the last flight's
+    # the heavier load sags further below the hover point before the integral lifts it
+    assert batch.max_error[1] > batch.max_error[0]
+
+
+def test_monte_carlo_flies_it_by_its_import_path_locally_and_on_dask():
+    """``controller="user_laws:IntegralHover"``: plain data every worker imports (nothing
+    registered); serial, the local pool and a Dask cluster give the same rows."""
+    from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo
+
+    spec = MonteCarloSpec(controller="user_laws:IntegralHover", controller_options={"ki": 0.8}, t_end=0.6,
+                          rate=50.0, settle=0.2, reference={"kind": "hover"}, noise_position=1e-3)
+    serial = monte_carlo(spec, 4, seed=3, executor="serial")
+    assert all(r["status"] == "completed" for r in serial) and all(r["max_error_m"] < 0.5 for r in serial)
+    assert monte_carlo(spec, 4, seed=3, executor="local", workers=2) == serial
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        assert monte_carlo(spec, 4, seed=3, executor="dask", scheduler=client) == serial
+    for bad, match in (("user_laws:NoSuchLaw", "no callable 'NoSuchLaw'"), ("no_such_module:f", "cannot import"),
+                       ("user_laws:", "no callable")):
+        with pytest.raises(InvalidInputError, match=match):
+            MonteCarloSpec(controller=bad)
+    with pytest.raises(InvalidInputError, match=r"\['ki'\]"):
+        MonteCarloSpec(controller="user_laws:IntegralHover", controller_options={"kp": 1.0})
+
+
+def test_the_gym_env_flies_it_in_residual_mode():
+    """The residual mode reads the law's declaration: its rate (another is refused), its state
+    (reset at every episode; a vector of environments, which shares one law, refuses it); a
+    zero residual flies the sample-and-hold loop of simulate."""
+    pytest.importorskip("gymnasium")
+    from hierlin.envs import QuadLoadEnv, QuadLoadVectorEnv
+
+    law = IntegralHover(MODEL, HOVER, rate=50.0)
+    env = QuadLoadEnv(mode="residual", controller=law, control_rate=50.0, t_end=0.4)
+    env.reset(options={"state": _start()})
+    xs = [env.state]
+    for _ in range(20):
+        env.step(np.zeros(4))
+        xs.append(env.state)
+    np.testing.assert_allclose(law.instants, np.arange(20) / 50.0, rtol=0, atol=1e-12)  # tol: k·T in double
+    res = hl.simulate(MODEL, law, _start(), 0.4)
+    np.testing.assert_array_equal(res.x, np.array(xs))
+    env.reset(options={"state": _start()})
+    assert law.instants == [] and law.integral == 0.0
+    with pytest.raises(InvalidInputError, match="built for 50 Hz"):
+        QuadLoadEnv(mode="residual", controller=law, control_rate=100.0)
+    with pytest.raises(InvalidInputError, match="declares a state"):
+        QuadLoadVectorEnv(2, mode="residual", controller=law, control_rate=50.0)

@@ -43,8 +43,8 @@ from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.studies.certify import certify
 from hierlin.studies.tune import SPEEDS, tune
 from hierlin.studies.compare import compare
-from hierlin.studies.factories import (CONTROLLER_KINDS, DEFAULT_START, REFERENCE_KINDS, initial_state,
-                                       make_reference, reference_parameters)
+from hierlin.studies.factories import (CONTROLLER_KINDS, DEFAULT_START, REFERENCE_KINDS, controller_kind,
+                                       initial_state, make_reference, reference_parameters)
 from hierlin.studies.montecarlo import MonteCarloSpec, monte_carlo, rows_to_csv, rows_to_parquet
 from hierlin.studies.reproduce import check_reproduce_out, reproduce
 from hierlin.studies.scenario import is_scenario_file, load_scenario, scenario_run
@@ -521,6 +521,15 @@ _POSITIVE_INT = _number(int, low=0, low_ok=False, what="a positive integer")
 _POSITIVE = _number(float, low=0.0, low_ok=False, what="a positive number")
 
 
+def _controller_name(text):
+    """An argparse type: a controller kind, or a user's factory 'package.module:callable'."""
+    try:
+        controller_kind(text)
+    except InvalidInputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _preflight(args) -> None:
     """Checks of the output of commands whose functions do not check it first themselves."""
     if args.command == "codegen":
@@ -664,8 +673,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="a scenario file: its [reference], [controller] (kind and options), [plant] control_rate "
                          "and [run] t_end (default: the saddle and the options below)")
     mc.add_argument("--n", type=_POSITIVE_INT, default=32, metavar="N", help="number of samples")
-    mc.add_argument("--controller", default=None, choices=CONTROLLER_KINDS,
-                    help="the controller flown in every sample (default: sampled-data)")
+    mc.add_argument("--controller", default=None, type=_controller_name, metavar="KIND",
+                    help=f"the controller flown in every sample: one of {', '.join(CONTROLLER_KINDS)}, or a "
+                         "user's law 'package.module:factory' (docs/contracts.md) (default: sampled-data)")
     mc.add_argument("--period", type=_POSITIVE, default=None, metavar="T", help="saddle period in s (default: 7)")
     mc.add_argument("--t-end", type=_POSITIVE, default=None, metavar="S",
                     help="duration of each run in s (errors are taken over its second half) (default: 14)")

@@ -77,8 +77,7 @@ except ImportError as exc:  # pragma: no cover - the extra is missing
 
 from hierlin.codegen.abi import FlightStatus
 from hierlin.codegen.hold_batch_kernel import hold_batch_module
-from hierlin.control.baselines import GeometricController, HoverLQR, SampledDataController
-from hierlin.control.linearizing import LinearizingController
+from hierlin.control.protocols import declared_sampling, declares_state
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.model import QuadLoad
@@ -107,11 +106,6 @@ OBSERVATION_NAMES = (QuadLoad.state_names + ("x_d", "y_d", "z_d", "vx_d", "vy_d"
 OBS_DIM = len(OBSERVATION_NAMES)
 #: The largest cost of one step (a diverging state's reward stays finite).
 COST_MAX = 1e12
-
-#: Controller classes whose law is a static state feedback: one object serves every
-#: environment of a vector (a stateful one, e.g. RobustController, needs one per environment).
-_STATIC_LAWS = (LinearizingController, GeometricController, HoverLQR, SampledDataController)
-
 
 def _weight(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
@@ -238,27 +232,26 @@ class _Episodes:
             elif not callable(getattr(controller, "control_unchecked", None)):
                 raise InvalidInputError(f"controller must be a controller name or an object with "
                                         f"control_unchecked(t, x); got controller = {controller!r}")
-            law_rate = getattr(controller, "rate", None)
-            if law_rate is not None and float(law_rate) != float(self.rate):
+            declared = declared_sampling(controller)  # the law's own declaration (docs/contracts.md)
+            if declared is not None and declared.rate != float(self.rate):
                 raise InvalidInputError(
-                    f"the {type(controller).__name__} is built for {law_rate:g} Hz and predicts over its own period; "
-                    f"the environment steps at control_rate = {self.rate:g} Hz: build the law for "
-                    f"rate={self.rate:g} or pass control_rate={law_rate:g}")
-            design = getattr(controller, "design", None)
-            if getattr(design, "delay_periods", 0):
+                    f"the {type(controller).__name__} is built for {declared.rate:g} Hz and predicts over its own "
+                    f"period; the environment steps at control_rate = {self.rate:g} Hz: build the law for "
+                    f"rate={self.rate:g} or pass control_rate={declared.rate:g}")
+            if declared is not None and declared.delay_periods:
                 raise InvalidInputError(
-                    f"the {type(controller).__name__} is built for a measurement delay of {design.delay_periods} "
+                    f"the {type(controller).__name__} is built for a measurement delay of {declared.delay_periods} "
                     f"period(s); the environment measures without delay: build it with delay=0")
             if reference is None:
                 reference = controller.reference
             elif getattr(controller, "reference", reference) is not reference:
                 raise InvalidInputError("reference is not the controller's reference; pass the controller "
                                         "alone (the environment tracks controller.reference)")
-            if vector and not isinstance(controller, _STATIC_LAWS):
+            if vector and declares_state(controller):
                 raise InvalidInputError(
                     f"QuadLoadVectorEnv shares one controller between its environments, which needs a static "
-                    f"law; {type(controller).__name__} keeps a state (use gymnasium.vector.SyncVectorEnv of "
-                    "QuadLoadEnv, one controller each)")
+                    f"law; {type(controller).__name__} declares a state (use "
+                    "gymnasium.vector.SyncVectorEnv of QuadLoadEnv, one controller each)")
             self.controller = controller
         elif controller is not None:
             raise InvalidInputError(f"controller is used in mode = 'residual' only; got controller = {controller!r} "

@@ -51,7 +51,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.model import PlantCForm
 
-__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling",
+__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling", "declares_state",
            "declared_flight_kernel", "declared_c_form", "satisfies"]
 
 
@@ -166,6 +166,15 @@ def declared_sampling(controller) -> Sampling | None:
         raise InvalidInputError(f"controller.sampling must be a hierlin.control.protocols.Sampling or None; "
                                 f"{type(controller).__name__} has sampling = {s!r}")
     return s
+
+
+def declares_state(controller) -> bool:
+    """Whether a law keeps a state between its calls (one object cannot serve two loops at
+    once): its :class:`Sampling` says ``stateful``, or a continuous-time law that keeps one
+    says so with a ``stateful = True`` attribute (the supervised law over a continuous-time
+    primary)."""
+    s = declared_sampling(controller)
+    return bool(s is not None and s.stateful) or getattr(controller, "stateful", False) is True
 
 
 @dataclass(frozen=True)

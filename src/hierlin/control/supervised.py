@@ -180,6 +180,10 @@ class SupervisedController:
         The primary's control rate (Hz), where it has one.
     """
 
+    #: It keeps a state (the law flying, its switches, a stateful primary) whatever the primary
+    #: (:func:`hierlin.control.protocols.declares_state`).
+    stateful = True
+
     def __init__(self, primary, recovery, *, limits, max_tilt, margin, exit_margin, capture_swing, horizon,
                  n_samples, check_interval, dwell):
         self._metrics = trajectory_metrics

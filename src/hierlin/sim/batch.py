@@ -2,12 +2,13 @@
 
 Each flight has its own initial state, vehicle (the plant's :class:`QuadLoadParams`: model
 mismatch), conditions (:class:`SampleAndHold`: rate, delay, limits, noise, forces) and seeds;
-the controller is one, compiled (a HierarchicalController with backend="compiled", or a
-:class:`SampledDataController` of one). The flights run in C across OpenMP threads, one flight
-per task (``fly_batch`` in ``hierlin/codegen/flight.c``), in chunks; each is then finished
-exactly as a single flight (:func:`hierlin.sim.flight.run_held_compiled`) is: so a flight of a
-batch is the single flight, bit for bit, whatever the others do (tested, with flights that end
-at different times).
+the controller is one. A law with a compiled flight (a compiled HierarchicalController, a
+:class:`SampledDataController` of one, the robust law) flies in C across OpenMP threads, one
+flight per task (``fly_batch`` in ``hierlin/codegen/flight_loop.c``), in chunks; each is then
+finished exactly as a single flight (:func:`hierlin.sim.flight.run_held_compiled`) is: so a
+flight of a batch is the single flight, bit for bit, whatever the others do (tested, with
+flights that end at different times). Any other law (a user's, written to docs/contracts.md)
+flies its flights one after the other in the sample-and-hold loop, each the single flight.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from hierlin.references.base import FLAT_POSITION
 from hierlin._util import positive_number
 from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work
 from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
-from hierlin.sim.sampled import total_forces
+from hierlin.sim.sampled import run_sampled, total_forces
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
@@ -161,9 +162,14 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
 
     Parameters
     ----------
-    controller : HierarchicalController, SampledDataController or RobustController
-        A law that declares a compiled flight (``flight_kernel()``: a compiled kernel, or the
-        robust law's C); its model is the nominal vehicle.
+    controller : Controller
+        The law (docs/contracts.md). One that declares a compiled flight (``flight_kernel()``:
+        a compiled kernel, or the robust law's C) flies in C; any other (a user's declared law,
+        a law on the Python backend, the supervised law) flies each flight in turn through the
+        sample-and-hold loop of :func:`hierlin.simulate`, more slowly, with the single flights'
+        results (``settings["engine"]`` says which). Its ``reference`` is what the errors are
+        measured from; its ``model``'s parameters are the nominal vehicle (``QuadLoadParams()``
+        for a law without a model).
     x0 : array_like, shape (N, 19) or (19,)
         Initial states (one for all flights when 1-D; N then comes from the other arguments).
     t_end : float
@@ -179,7 +185,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     trajectories : bool
         Keep each flight's (T, X, U).
     nthreads : int, optional
-        OpenMP threads (default: the controller's).
+        OpenMP threads of the compiled flights (default: the controller's).
     chunk : int
         Flights per call of the C loop (memory: chunk x samples x 19 doubles).
     progress : bool
@@ -203,12 +209,15 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     where the law declares ``snapshot()`` and ``restore(snapshot)`` (the robust law does).
     """
     fk = declared_flight_kernel(controller)
-    if fk is None or fk.model_params is None:
-        raise InvalidInputError(f"simulate_batch flies quad-load controllers with a compiled flight (a "
-                                f"HierarchicalController or a SampledDataController of one: flight_kernel()); got "
-                                f"{type(controller).__name__}")
-    base = fk.law
-    model = base.model
+    # a compiled law of the quad-load (else, a user's law or one on the Python backend: the Python loop)
+    compiled = fk is not None and fk.model_params is not None and fk.law.kernel_handle() is not None
+    base = fk.law if compiled else controller
+    model = base.model if compiled else None
+    nominal = model.params if compiled else getattr(getattr(controller, "model", None), "params", None)
+    nominal = QuadLoadParams() if nominal is None else nominal
+    if not compiled and not callable(getattr(controller, "reference", None)):
+        raise InvalidInputError(f"simulate_batch measures each flight's error from the law's reference: "
+                                f"{type(controller).__name__} has no callable reference attribute")
     declared = declared_sampling(controller)
     law_rate = declared.rate if declared is not None else None
     t_end = positive_number("t_end", t_end)
@@ -240,7 +249,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
         X0 = np.broadcast_to(X0, (n, X0.size))
     if X0.ndim != 2 or X0.shape[1] != 19:
         raise InvalidInputError(f"x0 must be states of shape (N, 19) or (19,); got shape {np.shape(x0)}")
-    vehicles = [model.params if p is None else p for p in _per_flight("params", params, n, QuadLoadParams)]
+    vehicles = [nominal if p is None else p for p in _per_flight("params", params, n, QuadLoadParams)]
     conds = _per_flight("sampling", sampling, n, SampleAndHold)
     if any(c is None for c in conds):
         raise InvalidInputError("sampling must be a SampleAndHold (or one per flight); got None")
@@ -257,20 +266,20 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
                 raise InvalidInputError(f"disturbance_seeds[{i}] = {dseeds[i]} but flight {i}'s sampling has no "
                                         "disturbance")
             c = dataclasses.replace(c, disturbance=dataclasses.replace(c.disturbance, seed=dseeds[i]))
-        plant = model if vehicles[i] == model.params else QuadLoad(vehicles[i])
+        plant = model if model is not None and vehicles[i] == model.params else QuadLoad(vehicles[i])
         check_held_work(c, t_end, what=f"flight {i}" if n > 1 else "the flight")
         if law_rate is not None and c.control_rate != law_rate:
             raise InvalidInputError(f"{'flight ' + str(i) + ': ' if n > 1 else ''}the {type(controller).__name__} predicts "
                                     f"over its own period (rate = {law_rate:g} Hz); the flight holds its "
                                     f"input at control_rate = {c.control_rate:g} Hz: pass "
                                     f"SampleAndHold({law_rate:g}, ...)")
-        why = held_compiled_unavailable(plant, controller, c, t_end)
+        why = held_compiled_unavailable(plant, controller, c, t_end) if compiled else None
         if why:
             raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")
         x = plant.validate_state(X0[i], f"x0[{i}]")
         conds[i] = c
         plans.append((plant, x, c))
-    threads = int(nthreads) if nthreads is not None else int(base.nthreads or 1)
+    threads = int(nthreads) if nthreads is not None else int(getattr(base, "nthreads", None) or 1)
     out = dict(status=[], message=[], t_stop=np.empty(n), x_final=np.empty((n, 19)), n_steps=np.empty(n, dtype=np.int64),
                max_error=np.empty(n), rms_error=np.empty(n), peak_thrust=np.empty(n), min_tension=np.empty(n))
     trajs = [] if trajectories else None
@@ -284,22 +293,10 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     # packs chunk i + 1 and finishes chunk i - 1 (a core would idle otherwise)
     kept = state_snapshot(controller)  # a re-flown early stop steps the law itself: put its state back after
     try:
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            prev = None
-            for lo in range(0, n, int(chunk)):
-                packed = _pack_chunk(controller, plans[lo:min(n, lo + int(chunk))], t_end, float(singular_margin))
-                if prev is not None:
-                    prev[2].result()
-                flying = pool.submit(_run_chunk, packed, threads)
-                if prev is not None:
-                    _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
-                    if bar is not None:
-                        bar.update(len(prev[1]["plans"]))
-                prev = (lo, packed, flying)
-            prev[2].result()
-            _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
-            if bar is not None:
-                bar.update(len(prev[1]["plans"]))
+        if not compiled:
+            _fly_in_python(controller, plans, t_end, out, trajs, bar, finish)
+        else:
+            _fly_compiled(controller, base, plans, t_end, threads, int(chunk), out, trajs, bar, finish)
     finally:
         if bar is not None:
             bar.close()
@@ -311,10 +308,60 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
         v.setflags(write=False)
     return BatchResult(status=tuple(out["status"]), message=tuple(out["message"]), trajectories=
                        None if trajs is None else tuple(trajs),
-                       settings=dict(t_end=t_end, n_flights=n, nthreads=threads, chunk=int(chunk),
-                                     norm_tol=norm_tol, singular_margin=float(singular_margin),
-                                     controller=repr(controller)),
+                       settings=dict(t_end=t_end, n_flights=n, nthreads=threads if compiled else 1,
+                                     chunk=int(chunk), norm_tol=norm_tol, singular_margin=float(singular_margin),
+                                     engine="compiled" if compiled else "python", controller=repr(controller)),
                        **arrays)
+
+
+def _fly_compiled(controller, base, plans, t_end, threads, chunk, out, trajs, bar, finish) -> None:
+    """The flights in C, chunk by chunk, each finished as a single flight is: a pipeline, while
+    the C loop flies chunk i (in a worker thread, without the GIL), Python packs chunk i + 1 and
+    finishes chunk i - 1 (a core would idle otherwise)."""
+    n, singular_margin = len(plans), finish["singular_margin"]
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        prev = None
+        for lo in range(0, n, chunk):
+            packed = _pack_chunk(controller, plans[lo:min(n, lo + chunk)], t_end, singular_margin)
+            if prev is not None:
+                prev[2].result()
+            flying = pool.submit(_run_chunk, packed, threads)
+            if prev is not None:
+                _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
+                if bar is not None:
+                    bar.update(len(prev[1]["plans"]))
+            prev = (lo, packed, flying)
+        prev[2].result()
+        _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
+        if bar is not None:
+            bar.update(len(prev[1]["plans"]))
+
+
+def _fly_in_python(controller, plans, t_end, out, trajs, bar, finish) -> None:
+    """The flights of a law without a compiled flight (a user's law, a law on the Python
+    backend): one after the other by the sample-and-hold loop of :func:`hierlin.simulate`
+    (which resets the law at each start), each finished as a compiled flight is."""
+    ref = controller.reference
+    for j, (plant, x, c) in enumerate(plans):
+        Ti, Xi, Ui, status, message, t_stop, n_steps, _, _ = run_sampled(plant, controller, x, t_end, c, **finish)
+        _record(out, trajs, j, plant, ref, c, Ti, Xi, Ui, status, message, t_stop, n_steps, None, None)
+        if bar is not None:
+            bar.update(1)
+
+
+def _record(out, trajs, j, plant, ref, c, Ti, Xi, Ui, status, message, t_stop, n_steps, forces_known, tension,
+            ref_position=None) -> None:
+    """Write flight j's entries of ``out`` (and its trajectory) from its samples."""
+    out["status"].append(status)
+    out["message"].append(message)
+    out["t_stop"][j], out["x_final"][j], out["n_steps"][j] = t_stop, Xi[-1], n_steps
+    forces = forces_known
+    if forces is None and (c.disturbance is not None or c.aero is not None):
+        forces = total_forces(c.disturbance, c.aero, plant, Ti, Xi)
+    (out["max_error"][j], out["rms_error"][j], out["peak_thrust"][j],
+     out["min_tension"][j]) = flight_metrics(plant, ref, Ti, Xi, Ui, forces, tension=tension, ref_position=ref_position)
+    if trajs is not None:
+        trajs.append((Ti, Xi, Ui))
 
 
 def _pack_chunk(controller, flights, t_end, singular_margin) -> dict:
@@ -362,21 +409,13 @@ def _finish_chunk(base, c: dict, offset, out, trajs, *, norm_tol, singular_margi
             p, code, k_stop, n_saved, n_rhs, T[i], X[i], U[i], fr, None if G is None else G[i], norm_tol=norm_tol,
             singular_margin=singular_margin)
         j = offset + i
-        out["status"].append(status)
-        out["message"].append(message)
-        out["t_stop"][j], out["x_final"][j], out["n_steps"][j] = t_stop, Xi[-1], n_steps
         forces = None
-        if fr is not None:
-            if len(Ti) <= n_saved:
-                forces = (fr[:len(Ti), F_LOAD], fr[:len(Ti), F_DRONE])
-            else:  # the Python loop flew on past the C loop's stop: its forces, from the conditions
-                forces = total_forces(p.sampling.disturbance, p.sampling.aero, p.plant, Ti, Xi)
+        if fr is not None and len(Ti) <= n_saved:
+            forces = (fr[:len(Ti), F_LOAD], fr[:len(Ti), F_DRONE])
+        # else, where the Python loop flew on past the C loop's stop: its forces, from the conditions
         known = len(Ti) <= n_saved and G is not None and p.fc[FLIGHT_LAYOUT["tension"]]
         tension = G[i, :len(Ti), -1] if known else None  # the C loop's (equal to the Python one to 1e-12)
         if len(Ti) > len(ref_T) or not np.array_equal(ref_T[:len(Ti)], Ti):  # flights share their instants
             ref_T, ref_R = Ti, np.asarray(ref(Ti))[:, FLAT_POSITION]
-        (out["max_error"][j], out["rms_error"][j], out["peak_thrust"][j],
-         out["min_tension"][j]) = flight_metrics(p.plant, ref, Ti, Xi, Ui, forces, tension=tension,
-                                                 ref_position=ref_R[:len(Ti)])
-        if trajs is not None:
-            trajs.append((Ti, Xi, Ui))
+        _record(out, trajs, j, p.plant, ref, p.sampling, Ti, Xi, Ui, status, message, t_stop, n_steps, forces, tension,
+                ref_position=ref_R[:len(Ti)])

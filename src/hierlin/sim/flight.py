@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
-from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel, declared_sampling
+from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel, declared_sampling, declares_state
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.state import F_DRONE, F_LOAD
 from hierlin.sim.conditions import SampleAndHold
@@ -86,8 +86,7 @@ def _plant_kind(plant, form, fk: FlightKernel):
 def _stateful(controller) -> bool:
     """Whether the law declares a state of its own (:class:`~hierlin.control.protocols.Sampling`):
     the C loop flies it with a state of its own, which the Python loop cannot take over mid-run."""
-    declared = declared_sampling(_unwrapped(controller))
-    return declared is not None and declared.stateful
+    return declares_state(_unwrapped(controller))
 
 
 #: What every reason of :func:`held_compiled_unavailable` ends with: the way that flies it.

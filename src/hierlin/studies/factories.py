@@ -40,6 +40,8 @@ valid choices.
 
 from __future__ import annotations
 
+import functools
+import importlib
 import inspect
 import math
 import numbers
@@ -78,7 +80,8 @@ class ControllerKind:
     name : str
         The name used by the command line, scenario files, the comparison and Monte Carlo.
     cls : type
-        The class :func:`make_controller` returns.
+        The class :func:`make_controller` returns (``object`` for a user's factory: whatever it
+        returns).
     needs_rate : bool
         The law is built for a control rate: :func:`make_controller` needs ``rate`` (Hz), and a
         run should hold its input at that rate (``fly(..., control_rate=rate)`` (``simulate(..., sampling=SampleAndHold(rate))``)). The
@@ -159,12 +162,16 @@ _CONTROLLERS = {k.name: k for k in (
 CONTROLLER_KINDS = tuple(_CONTROLLERS)
 
 def controller_kind(kind) -> ControllerKind:
-    """The table entry of a controller name.
+    """The table entry of a controller name, or of a user's law by its import path.
 
     Parameters
     ----------
     kind : str
-        One of :data:`CONTROLLER_KINDS`.
+        One of :data:`CONTROLLER_KINDS`, or ``"package.module:factory"``: a callable of the
+        user's (a class or a function) called ``factory(model, reference, rate=rate,
+        **options)`` (``rate`` only where it takes one; required where it has no default) that
+        returns a law written to docs/contracts.md. Nothing is registered: the path is plain
+        data, so a Monte Carlo's workers (local or Dask) import it themselves.
 
     Returns
     -------
@@ -173,11 +180,48 @@ def controller_kind(kind) -> ControllerKind:
     Raises
     ------
     InvalidInputError
-        For any other value (the message lists the valid names).
+        For any other value (the message lists the valid names), or an import path that does
+        not name a callable.
     """
+    if isinstance(kind, str) and ":" in kind:
+        return _user_kind(kind)
     if not isinstance(kind, str) or kind not in _CONTROLLERS:
-        raise InvalidInputError(f"controller kind must be one of {list(CONTROLLER_KINDS)}; got kind = {kind!r}")
+        raise InvalidInputError(f"controller kind must be one of {list(CONTROLLER_KINDS)} or a user's factory "
+                                f"'package.module:callable'; got kind = {kind!r}")
     return _CONTROLLERS[kind]
+
+
+@functools.lru_cache(maxsize=32)
+def _user_kind(path: str) -> ControllerKind:
+    """The kind of a user's factory ``"package.module:callable"`` (imported once per process)."""
+    module_name, _, attr = path.partition(":")
+    try:
+        obj = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - any failure to import is the user's path's
+        raise InvalidInputError(f"controller kind {path!r}: cannot import module {module_name!r} "
+                                f"({type(exc).__name__}: {exc}); give 'package.module:callable' of an "
+                                f"importable module") from None
+    for part in attr.split("."):
+        obj = getattr(obj, part, None)
+    if not attr or not callable(obj):
+        raise InvalidInputError(f"controller kind {path!r}: {module_name!r} has no callable {attr!r}; give "
+                                f"'package.module:callable', the callable building the law from "
+                                f"(model, reference, rate=..., **options)")
+    try:
+        params = inspect.signature(obj).parameters
+    except (TypeError, ValueError):
+        params = {}
+    takes_rate = "rate" in params
+    needs_rate = takes_rate and params["rate"].default is inspect.Parameter.empty
+
+    def build(model, reference, rate, options):
+        return obj(model, reference, **({"rate": rate} if takes_rate and rate is not None else {}), **options)
+
+    return ControllerKind(path, object, needs_rate=needs_rate,
+                          options=tuple(n for n in list(params)[2:] if n != "rate" and not n.startswith("_")
+                                        and params[n].kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                                               inspect.Parameter.KEYWORD_ONLY)),
+                          build=build)
 
 
 def _check_rate(rate):
@@ -210,7 +254,8 @@ def make_controller(kind, model, reference, *, rate=None, **options):
     Returns
     -------
     object
-        An instance of :attr:`ControllerKind.cls`.
+        An instance of :attr:`ControllerKind.cls` (what the factory returns, for a user's
+        import path).
 
     Raises
     ------

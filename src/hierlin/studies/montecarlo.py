@@ -153,9 +153,8 @@ class MonteCarloSpec:
             spec_reference(self)  # builds it: a bad kind or parameter is refused here, by name
         try:
             controller_kind(self.controller)
-        except InvalidInputError:
-            raise InvalidInputError(f"controller must be one of {list(CONTROLLER_KINDS)}; "
-                                    f"got controller = {self.controller!r}") from None
+        except InvalidInputError as exc:
+            raise InvalidInputError(f"controller: {exc}") from None
         for name in ("period", "t_end", "rate"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
