@@ -148,44 +148,59 @@ static void rb_layer2(double *Rs, const double *xi, const struct @N@_robust_stat
     Rs[4 * 2 + 3] += w[3];
 }
 
-/* u (n, 4) of the law at the states X with the jets R (RobustController._evaluate); dets of
-   the first point when not NULL; the first failing point's code */
-static int rb_evaluate(const struct @N@_robust_state *s, int n, const double (*X)[19], const double (*R)[RB_NREF],
-                       double (*U)[4], double *dets0)
+/* the kernel and the input bound at n points (xi (n, 16) written where not NULL; dets (n, 2)):
+   the first failing point's code */
+static int rb_kernel_points(int n, const double (*X)[19], const double (*refs)[RB_NREF], double (*U)[4],
+                            double (*D)[2], double (*xi)[16])
 {
-    double refs[RB_NPOINTS][RB_NREF], xi[RB_NPOINTS][16], d[2];
+    int p, rc;
+    for (p = 0; p < n; p++) if ((rc = rb_kernel(X[p], refs[p], U[p], D[p], xi ? xi[p] : 0)) != 0) return rc;
+    return 0;
+}
+
+/* u (n, 4) of the law at the states X with the jets R (RobustController._evaluate); dets of
+   the first point when not NULL; the first failing point's code. xi (n, 16): the points' chain
+   states, computed here where layer 2 reads them (xi_given 0), or given (1: from an evaluation
+   at the same points with the same layer-1 state: layer 2's shifts and the estimates leave xi
+   as it is) */
+static int rb_evaluate(const struct @N@_robust_state *s, int n, const double (*X)[19], const double (*R)[RB_NREF],
+                       double (*U)[4], double *dets0, double (*xi)[16], int xi_given)
+{
+    double refs[RB_NPOINTS][RB_NREF], D[RB_NPOINTS][2];
     int p, rc, with_xi = RB_NEEDS_XI && (s->integrating[1] || s->integrating[2] || s->integrating[3]);
     for (p = 0; p < n; p++) rb_layer1(R[p], X[p], s, refs[p]);
-    if (with_xi)
-        for (p = 0; p < n; p++) if ((rc = rb_kernel(X[p], refs[p], U[p], d, xi[p])) != 0) return rc;
-    for (p = 0; p < n; p++) {
-        rb_layer2(refs[p], with_xi ? xi[p] : 0, s);
-        if ((rc = rb_kernel(X[p], refs[p], U[p], d, 0)) != 0) return rc;
-        if (s->d_hat[0] != 0.0) U[p][0] -= s->d_hat[0] / d[0];  /* layer 1's estimate cancelled in the thrust */
-        if (p == 0 && dets0) { dets0[0] = d[0]; dets0[1] = d[1]; }
-    }
+    if (with_xi && !xi_given
+        && (rc = rb_kernel_points(n, X, (const double (*)[RB_NREF])refs, U, D, xi)) != 0) return rc;
+    for (p = 0; p < n; p++) rb_layer2(refs[p], with_xi ? xi[p] : 0, s);
+    if ((rc = rb_kernel_points(n, X, (const double (*)[RB_NREF])refs, U, D, 0)) != 0) return rc;
+    for (p = 0; p < n; p++)
+        if (s->d_hat[0] != 0.0) U[p][0] -= s->d_hat[0] / D[p][0];  /* layer 1's estimate cancelled in the thrust */
+    if (dets0) { dets0[0] = D[0][0]; dets0[1] = D[0][1]; }
     return 0;
 }
 
 /* the Simpson average u of the law over the next period along the prediction with the input
    held, PASSES times, and what the predictions add to the held input, off: the part of u that
    cancels the estimates (d1^ / beta1 in the thrust; u with the layer-2 estimates zero, minus
-   u, in the moments) taken out again (RobustController._average, _offset) */
+   u, in the moments) taken out again (RobustController._average, _offset). The law at the
+   prediction's first point is the law at (t, x), evaluated once */
 static int rb_average(struct @N@_robust_state *s, double t, const double *x, const double *R0, double *u,
                       double *off)
 {
-    double X[RB_NPOINTS][19], R[RB_NPOINTS][RB_NREF], U[RB_NPOINTS][4], ua[4];
+    double X[RB_NPOINTS][19], R[RB_NPOINTS][RB_NREF], U[RB_NPOINTS][4], XI[RB_NPOINTS][16], u0[4], ua[4];
     int rc, j, i, pass;
     rb_copy(X[0], x, 19);
     rb_copy(R[0], R0, RB_NREF);
-    if ((rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, s->dets)) != 0) return rc;
-    rb_copy(u, U[0], 4);
+    if ((rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, s->dets, XI, 0)) != 0)
+        return rc;
+    rb_copy(u0, U[0], 4);
+    rb_copy(u, u0, 4);
     for (i = 0; i < 4; i++) off[i] = 0.0;
     if (RB_OFFSETS && s->d_hat[0] != 0.0) off[0] = s->d_hat[0] / s->dets[0];
     if (RB_OFFSETS && (s->d_hat[1] != 0.0 || s->d_hat[2] != 0.0 || s->d_hat[3] != 0.0)) {
         double saved[3];
         for (i = 0; i < 3; i++) { saved[i] = s->d_hat[i + 1]; s->d_hat[i + 1] = 0.0; }
-        rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0);
+        rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0, XI, 1);
         for (i = 0; i < 3; i++) s->d_hat[i + 1] = saved[i];
         if (rc != 0) return rc;
         for (i = 1; i < 4; i++) off[i] = U[0][i] - u[i];
@@ -193,15 +208,17 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
 #if RB_MAY(RB_AVERAGE)
     if (RB_AVERAGE) {
         const double h = RB_T / RB_SUBSTEPS;
-        for (j = 0; j <= RB_SUBSTEPS; j++) rb_jet(t + h * j, R[j]);
+        for (j = 1; j <= RB_SUBSTEPS; j++) rb_jet(t + h * j, R[j]);
         for (pass = 0; pass < RB_PASSES; pass++) {
             rb_copy(X[0], x, 19);
             rb_held(u, ua);
             for (i = 0; i < 4; i++) ua[i] += off[i];
             for (j = 0; j < RB_SUBSTEPS; j++)
                 if (!rb_advance(X[j], ua, t + h * j, h, X[j + 1])) return 0;
-            if ((rc = rb_evaluate(s, RB_SUBSTEPS + 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0)) != 0)
+            if ((rc = rb_evaluate(s, RB_SUBSTEPS, (const double (*)[19])(X + 1), (const double (*)[RB_NREF])(R + 1),
+                                  U + 1, 0, XI + 1, 0)) != 0)
                 return rc;
+            rb_copy(U[0], u0, 4);
             for (i = 0; i < 4; i++) {
                 double a = 0.0;
                 for (j = 0; j <= RB_SUBSTEPS; j++) a += RB_SIMPSON[j] * U[j][i];

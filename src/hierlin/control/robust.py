@@ -622,11 +622,11 @@ class RobustController:
         prediction with the input held (the controller's state held), and the offset of the
         input the prediction holds (:meth:`_offset`). The law at the start, the prediction with
         it held (RK4 substeps, in C where available), the law at the prediction's substep points
-        in one batched evaluation, their average; the average is predicted and averaged again
+        past the start in one batched evaluation, their average with the law at the start; the average is predicted and averaged again
         (``passes`` times in all)."""
         st = (self._z, self._on, self._dhat, self._c)
         U, _, D = self._evaluate(t, x[None], R0[None], *st, want_dets=True)
-        u = U[0]
+        u = u0 = U[0]   # the law at the prediction's first point too
         off = self._offset(t, x, R0, u, D[0, 0]) if self._use_offsets else np.zeros(4)
         if not self.design.average:
             return u, off
@@ -641,7 +641,7 @@ class RobustController:
                 X[j + 1], ok = self._advance(X[j], ua, ts[j], h)
                 if not ok:
                     return u, off
-            u = self._w @ self._evaluate(ts, X, R, *st)
+            u = self._w @ np.concatenate([u0[None], self._evaluate(ts[1:], X[1:], R[1:], *st)])
         return u, off
 
     def _offset(self, t, x, R0, u, beta1):
