@@ -39,7 +39,7 @@ import numpy as np
 
 from hierlin.errors import InvalidInputError
 
-__all__ = ["ObjectMemo", "progress_bar", "progress_line", "progress_ticker", "on_terminal", "atomic_write", "write_text_atomic", "write_json_atomic",
+__all__ = ["ObjectMemo", "pid_alive", "progress_bar", "progress_line", "progress_ticker", "on_terminal", "atomic_write", "write_text_atomic", "write_json_atomic",
            "write_csv_atomic", "save_npz_atomic", "save_figure_atomic", "check_output_dir",
            "check_output_file", "remove_stale_temporaries", "AppendLog", "read_log_lines",
            "staged_dir", "positive_number"]
@@ -341,14 +341,17 @@ def _invalid(message: str) -> InvalidInputError:
     return InvalidInputError(message)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` of this host may still be running (signal 0): False only where
+    the system says there is no such process; another user's process, or one not ours to
+    judge, counts as alive."""
     if pid == os.getpid():
         return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except (PermissionError, OverflowError, ValueError):
+    except (PermissionError, OverflowError, ValueError, OSError):
         return True
     return True
 
@@ -513,7 +516,7 @@ def remove_stale_temporaries(folder, names=None) -> list:
         return removed
     for entry in folder.iterdir():
         m = _TEMP_RE.match(entry.name)
-        if not m or (names is not None and m["name"] not in names) or _pid_alive(int(m["pid"])):
+        if not m or (names is not None and m["name"] not in names) or pid_alive(int(m["pid"])):
             continue
         if entry.is_symlink() or entry.is_file():
             with contextlib.suppress(FileNotFoundError):
@@ -645,7 +648,7 @@ def _remove_stale_stages(parent: Path, name: str) -> None:
     pattern = re.compile(_STAGE_RE.format(name=re.escape(name)))
     for entry in parent.iterdir():
         m = pattern.match(entry.name)
-        if m and entry.is_dir() and not entry.is_symlink() and not _pid_alive(int(m["pid"])):
+        if m and entry.is_dir() and not entry.is_symlink() and not pid_alive(int(m["pid"])):
             shutil.rmtree(entry, ignore_errors=True)
 
 

@@ -407,16 +407,6 @@ def _host_tag() -> str:
 _STAGING = re.compile(r"\.[0-9a-f]{24}\.(?:(?P<host>[0-9a-f]{8})-(?P<pid>\d+)\.)?")
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, OSError):
-        return True  # another user's process (or not ours to judge): alive
-    return True
-
-
 def _remove_stale_staging(root: Path) -> list:
     """Remove the staging folders of builds that cannot finish: this host's whose process is
     gone, and anyone's older than :data:`STALE_AFTER`. Returns the names removed."""
@@ -437,7 +427,7 @@ def _remove_stale_staging(root: Path) -> list:
             continue
         if not stat.S_ISDIR(st.st_mode):
             continue
-        dead = m.group("host") == host and not _pid_alive(int(m.group("pid")))
+        dead = m.group("host") == host and not _util.pid_alive(int(m.group("pid")))
         if dead or now - st.st_mtime > STALE_AFTER:
             shutil.rmtree(path, ignore_errors=True)
             removed.append(name)
