@@ -289,9 +289,8 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     chunk = max(1, min(int(chunk), MAX_SAMPLES // longest))
     bar = progress_bar(progress, n, unit="flight")
     finish = dict(norm_tol=norm_tol, singular_margin=float(singular_margin))
-    # a pipeline: while the C loop flies chunk i (in a worker thread, without the GIL), Python
-    # packs chunk i + 1 and finishes chunk i - 1 (a core would idle otherwise)
-    kept = state_snapshot(controller)  # a re-flown early stop steps the law itself: put its state back after
+    # a re-flown early stop (or every flight, in the Python loop) steps the law itself: put its state back after
+    kept = state_snapshot(controller)
     try:
         if not compiled:
             _fly_in_python(controller, plans, t_end, out, trajs, bar, finish)
