@@ -106,12 +106,23 @@ static void rb_outputs(const double *R, const double *x, double *h)
     h[0] = x[9] - R[2]; h[1] = x[7] - R[0]; h[2] = x[8] - R[1]; h[3] = e;
 }
 
-/* the kernel and the input bound (control_batch's control_one without the state checks) */
-static int rb_kernel(const double *x, const double *ref, double *u, double *dets, double *xi)
+/* the kernel with the gain rows F and the input bound (control_batch's control_one without the
+   state checks) */
+static int rb_kernel(const double *x, const double *ref, const double *F, double *u, double *dets, double *xi)
 {
-    int i, rc = @N@_kernel(x, ref, RB_P, RB_F, u, dets, xi, 0);
+    int i, rc = @N@_kernel(x, ref, RB_P, F, u, dets, xi, 0);
     if (rc == 0) for (i = 0; i < 4; i++) if (!(fabs(u[i]) <= RB_UMAX[i])) rc = RB_INPUT_BOUND;
     return rc;
+}
+
+/* the gain rows of layer 2's integrating chains (RobustController._gains): F + (K_xi - F) = K_xi
+   on the chains that integrate, so that the kernel's v = F xi is the integral law's K_xi xi */
+static void rb_gains(const struct @N@_robust_state *s, double *F)
+{
+    int i, j;
+    rb_copy(F, RB_F, 16);
+    if (RB_NEEDS_XI)
+        for (i = 1; i < 4; i++) if (s->integrating[i]) for (j = 0; j < 16; j++) F[j] += RB_DK[i][j];
 }
 
 /* the jet of a state with layer 1's shifts (RobustController._layer1):
@@ -128,54 +139,43 @@ static void rb_layer1(const double *R, const double *x, const struct @N@_robust_
     }
 }
 
-/* layer 2's shifts on the top reference derivatives (RobustController._layer2_shift), in place */
-static void rb_layer2(double *Rs, const double *xi, const struct @N@_robust_state *s)
+/* layer 2's shifts of the top reference derivatives (RobustController._layer2_shift), w (4):
+   the parts that do not depend on xi (K_xi xi is the kernel's own v, rb_gains), one for every
+   point of an evaluation */
+static void rb_layer2(const struct @N@_robust_state *s, double *w)
 {
-    double w[4];
     int i, j;
     for (i = 0; i < 4; i++) {
         double kc = 0.0, fc = 0.0;
         for (j = 0; j < 16; j++) { kc += RB_KC[i][j] * s->c_hat[j]; fc += RB_FC[i][j] * s->c_hat[j]; }
         w[i] = (s->integrating[i] ? RB_KZ[i] * s->z[i] + kc : fc) - s->d_hat[i];
-        if (xi) {
-            double d = 0.0;
-            for (j = 0; j < 16; j++) d += xi[j] * RB_DK[i][j];
-            w[i] = w[i] + d * (s->integrating[i] ? 1.0 : 0.0);
-        }
     }
+}
+
+/* the shifts w on a jet, in place */
+static void rb_shift(double *Rs, const double *w)
+{
     Rs[4 * 6 + 0] += w[1];
     Rs[4 * 6 + 1] += w[2];
     Rs[4 * 2 + 3] += w[3];
 }
 
-/* the kernel and the input bound at n points (xi (n, 16) written where not NULL; dets (n, 2)):
-   the first failing point's code */
-static int rb_kernel_points(int n, const double (*X)[19], const double (*refs)[RB_NREF], double (*U)[4],
-                            double (*D)[2], double (*xi)[16])
-{
-    int p, rc;
-    for (p = 0; p < n; p++) if ((rc = rb_kernel(X[p], refs[p], U[p], D[p], xi ? xi[p] : 0)) != 0) return rc;
-    return 0;
-}
-
 /* u (n, 4) of the law at the states X with the jets R (RobustController._evaluate); dets of
-   the first point when not NULL; the first failing point's code. xi (n, 16): the points' chain
-   states, computed here where layer 2 reads them (xi_given 0), or given (1: from an evaluation
-   at the same points with the same layer-1 state: layer 2's shifts and the estimates leave xi
-   as it is) */
+   the first point when not NULL; the first failing point's code */
 static int rb_evaluate(const struct @N@_robust_state *s, int n, const double (*X)[19], const double (*R)[RB_NREF],
-                       double (*U)[4], double *dets0, double (*xi)[16], int xi_given)
+                       double (*U)[4], double *dets0)
 {
-    double refs[RB_NPOINTS][RB_NREF], D[RB_NPOINTS][2];
-    int p, rc, with_xi = RB_NEEDS_XI && (s->integrating[1] || s->integrating[2] || s->integrating[3]);
-    for (p = 0; p < n; p++) rb_layer1(R[p], X[p], s, refs[p]);
-    if (with_xi && !xi_given
-        && (rc = rb_kernel_points(n, X, (const double (*)[RB_NREF])refs, U, D, xi)) != 0) return rc;
-    for (p = 0; p < n; p++) rb_layer2(refs[p], with_xi ? xi[p] : 0, s);
-    if ((rc = rb_kernel_points(n, X, (const double (*)[RB_NREF])refs, U, D, 0)) != 0) return rc;
-    for (p = 0; p < n; p++)
-        if (s->d_hat[0] != 0.0) U[p][0] -= s->d_hat[0] / D[p][0];  /* layer 1's estimate cancelled in the thrust */
-    if (dets0) { dets0[0] = D[0][0]; dets0[1] = D[0][1]; }
+    double refs[RB_NREF], F[16], w[4], d[2];
+    int p, rc;
+    rb_gains(s, F);
+    rb_layer2(s, w);
+    for (p = 0; p < n; p++) {
+        rb_layer1(R[p], X[p], s, refs);
+        rb_shift(refs, w);
+        if ((rc = rb_kernel(X[p], refs, F, U[p], d, 0)) != 0) return rc;
+        if (s->d_hat[0] != 0.0) U[p][0] -= s->d_hat[0] / d[0];  /* layer 1's estimate cancelled in the thrust */
+        if (p == 0 && dets0) { dets0[0] = d[0]; dets0[1] = d[1]; }
+    }
     return 0;
 }
 
@@ -187,12 +187,11 @@ static int rb_evaluate(const struct @N@_robust_state *s, int n, const double (*X
 static int rb_average(struct @N@_robust_state *s, double t, const double *x, const double *R0, double *u,
                       double *off)
 {
-    double X[RB_NPOINTS][19], R[RB_NPOINTS][RB_NREF], U[RB_NPOINTS][4], XI[RB_NPOINTS][16], u0[4], ua[4];
+    double X[RB_NPOINTS][19], R[RB_NPOINTS][RB_NREF], U[RB_NPOINTS][4], u0[4], ua[4];
     int rc, j, i, pass;
     rb_copy(X[0], x, 19);
     rb_copy(R[0], R0, RB_NREF);
-    if ((rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, s->dets, XI, 0)) != 0)
-        return rc;
+    if ((rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, s->dets)) != 0) return rc;
     rb_copy(u0, U[0], 4);
     rb_copy(u, u0, 4);
     for (i = 0; i < 4; i++) off[i] = 0.0;
@@ -200,7 +199,7 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
     if (RB_OFFSETS && (s->d_hat[1] != 0.0 || s->d_hat[2] != 0.0 || s->d_hat[3] != 0.0)) {
         double saved[3];
         for (i = 0; i < 3; i++) { saved[i] = s->d_hat[i + 1]; s->d_hat[i + 1] = 0.0; }
-        rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0, XI, 1);
+        rc = rb_evaluate(s, 1, (const double (*)[19])X, (const double (*)[RB_NREF])R, U, 0);
         for (i = 0; i < 3; i++) s->d_hat[i + 1] = saved[i];
         if (rc != 0) return rc;
         for (i = 1; i < 4; i++) off[i] = U[0][i] - u[i];
@@ -216,7 +215,7 @@ static int rb_average(struct @N@_robust_state *s, double t, const double *x, con
             for (j = 0; j < RB_SUBSTEPS; j++)
                 if (!rb_advance(X[j], ua, t + h * j, h, X[j + 1])) return 0;
             if ((rc = rb_evaluate(s, RB_SUBSTEPS, (const double (*)[19])(X + 1), (const double (*)[RB_NREF])(R + 1),
-                                  U + 1, 0, XI + 1, 0)) != 0)
+                                  U + 1, 0)) != 0)
                 return rc;
             rb_copy(U[0], u0, 4);
             for (i = 0; i < 4; i++) {
@@ -348,9 +347,9 @@ static int rb_estimate(struct @N@_robust_state *s, double tau, const double *yf,
     else if (!rb_propagate(s, s->meas_y[j], s->meas_t[j], tau, xp)) return 0;
     rb_jet(tau, R);
     rb_layer1(R, yf, s, refs);
-    if ((rc = rb_kernel(yf, refs, u, d, xi0)) != 0) return rc;
+    if ((rc = rb_kernel(yf, refs, RB_F, u, d, xi0)) != 0) return rc;
     rb_layer1(R, xp, s, refs);
-    if ((rc = rb_kernel(xp, refs, u, d, xi1)) != 0) return rc;
+    if ((rc = rb_kernel(xp, refs, RB_F, u, d, xi1)) != 0) return rc;
     for (i = 0; i < 16; i++) e[i] = xi0[i] - xi1[i];
     rb_defects(e, H, m);
     {   /* the predictions held the estimates: add back the mean the horizon's inputs held */

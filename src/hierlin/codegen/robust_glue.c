@@ -58,14 +58,15 @@ static int rg_buf(PyObject *o, Py_buffer *b, int writable, Py_ssize_t n, const c
    monitors (written also where the kernel refuses) */
 static int rg_fast(const rg_state *s, double t, const double *x, double *u, double *dets, double *v, double *zdd)
 {
-    double R[RB_NREF], refs[RB_NREF], xi[16], xs[16];
-    int i, j, rc, with_xi = RB_NEEDS_XI && (s->integrating[1] || s->integrating[2] || s->integrating[3]);
+    double R[RB_NREF], refs[RB_NREF], F[16], w[4], xs[16];
+    int i, j, rc;
     rb_jet(t, R);
     if (zdd) *zdd = R[4 * 2 + 2];
     rb_layer1(R, x, s, refs);
-    if (with_xi && (rc = rb_kernel(x, refs, u, dets, xi)) != 0) return rc;
-    rb_layer2(refs, with_xi ? xi : 0, s);
-    if ((rc = rb_kernel(x, refs, u, dets, xs)) != 0) return rc;
+    rb_layer2(s, w);
+    rb_shift(refs, w);
+    rb_gains(s, F);
+    if ((rc = rb_kernel(x, refs, F, u, dets, xs)) != 0) return rc;
     if (s->d_hat[0] != 0.0) u[0] -= s->d_hat[0] / dets[0];
     for (j = 0; j < 16; j++) xs[j] += s->c_hat[j];
     for (i = 0; i < 4; i++) {

@@ -316,6 +316,11 @@ class RobustController:
             raise InvalidInputError("the robust law evaluates the compiled kernel; the controller has the Python "
                                     "backend (install a C compiler, or build it with backend='auto')")
         self._module, self._ctx = handle
+        # the gain rows F are the ctx's last 16 entries (hierlin.codegen.abi.pack_ctx's layout)
+        self._f_at, self._ctxs = self._ctx.size - 16, {}
+        if not np.array_equal(self._ctx[self._f_at:], np.concatenate(controller.gains)):
+            raise KernelBuildError("the kernel's ctx does not end with the law's gain rows (hierlin.codegen.abi "
+                                   "changed its layout?)")
         self._ref_order = controller.reference_order
         F, K = design.base, design.gains
         for i, Fi in enumerate(controller.gains):
@@ -563,39 +568,50 @@ class RobustController:
         Rs[:, 2:2 + jet.shape[1], 2] += jet - xi1 @ self._P1.T
         return Rs
 
-    def _layer2_shift(self, Rs, xi, z, on, dhat, c):
+    def _layer2_shift(self, Rs, z, on, dhat, c):
         """Add layer 2's shifts to the jets Rs (N, K+1, 4), in place: v_i = [k_z z + K_xi
-        (xi + c)] or F (xi + c), minus d_i^, over the kernel's F xi, on the top reference
-        derivative (xi (N, 16) or None where no chain needs it)."""
-        base = np.where(on, self._kz * z + self._Kc @ c, self._Fc @ c) - dhat
-        w = np.broadcast_to(base, (Rs.shape[0], 4))
-        if xi is not None:
-            w = w + (xi @ self._dK.T) * on
-        Rs[:, 6, 0] += w[:, 1]
-        Rs[:, 6, 1] += w[:, 2]
-        Rs[:, 2, 3] += w[:, 3]
+        (xi + c)] or F (xi + c), minus d_i^, over the kernel's own v_i, on the top reference
+        derivative — the parts that do not depend on xi (K_xi xi of an integrating chain is the
+        kernel's v_i with its gains, :meth:`_gains`)."""
+        w = np.where(on, self._kz * z + self._Kc @ c, self._Fc @ c) - dhat
+        Rs[:, 6, 0] += w[1]
+        Rs[:, 6, 1] += w[2]
+        Rs[:, 2, 3] += w[3]
         return Rs
+
+    def _gains(self, on):
+        """The kernel's ctx with layer 2's integrating chains' gain rows K_xi in place of F
+        (F + (K_xi - F)), so that its v = F xi is the integral law's K_xi xi; the base ctx
+        where no chain integrates or the gains agree (one ctx per set of integrating chains)."""
+        if not (self._needs_xi and np.any(on[1:])):
+            return self._ctx
+        key = tuple(bool(b) for b in on[1:])
+        ctx = self._ctxs.get(key)
+        if ctx is None:
+            ctx = self._ctx.copy()
+            F = ctx[self._f_at:self._f_at + 16]
+            for i in range(1, 4):
+                if key[i - 1]:
+                    F += self._dK[i]
+            self._ctxs[key] = ctx
+        return ctx
 
     def _evaluate(self, ts, X, R, z, on, dhat, c, want_xi=False, want_dets=False):
         """u (N, 4) [and xi] [and the determinants] of the law at states X (N, 19) with
         reference jets R (N, K+1, 4) (the returns of :meth:`_kernel`)."""
-        refs = self._layer1(R, X, z, on, c)
-        xi = None
-        if self._needs_xi and np.any(on[1:]):
-            _, xi = self._kernel(ts, X, refs, want_xi=True)
-        self._layer2_shift(refs, xi, z, on, dhat, c)
-        return self._kernel(ts, X, refs, want_xi=want_xi, dhat1=dhat[0], want_dets=want_dets)
+        refs = self._layer2_shift(self._layer1(R, X, z, on, c), z, on, dhat, c)
+        return self._kernel(ts, X, refs, want_xi=want_xi, dhat1=dhat[0], want_dets=want_dets, ctx=self._gains(on))
 
-    def _kernel(self, t, X, refs, want_xi=False, dhat1=0.0, want_dets=False):
+    def _kernel(self, t, X, refs, want_xi=False, dhat1=0.0, want_dets=False, ctx=None):
         """u (N, 4) [and xi (N, 16)] [and the determinants (N, 2)] from the compiled kernel for
         states X with their jets; ``dhat1``: the layer-1 estimate, cancelled in the thrust after
-        the kernel (f -= d1^ / beta1)."""
+        the kernel (f -= d1^ / beta1); ``ctx``: the kernel's ctx (default: the base law's)."""
         N = X.shape[0]
         U = np.empty((N, 4))
         D = np.empty((N, 2))
         XI = np.empty((N, 16)) if want_xi else None
         rc, row = self._module.control_batch(np.ascontiguousarray(np.broadcast_to(np.asarray(t, dtype=float), (N,))),
-                                             np.ascontiguousarray(X), U, D, self._ctx, 0, 1,
+                                             np.ascontiguousarray(X), U, D, self._ctx if ctx is None else ctx, 0, 1,
                                              np.ascontiguousarray(refs), XI)
         if rc != 0:
             tt = float(np.ravel(t)[min(row, np.size(t) - 1)])
@@ -823,7 +839,7 @@ class RobustController:
                 return
         X = np.stack([yf, x_pred])
         refs = self._layer1(np.broadcast_to(R, (2,) + R.shape), X, self._z, self._on, self._c)
-        _, XI = self._kernel(tau, X, refs, want_xi=True)   # layer 2's shifts leave xi as it is
+        _, XI = self._kernel(tau, X, refs, want_xi=True)   # layer 2's shifts and gains leave xi as it is
         m = _defects(XI[0] - XI[1], H)
         # the prediction held the estimates (:meth:`_offset`): the chains' top defects are what
         # is left beyond the estimates the inputs of the horizon held
