@@ -69,7 +69,7 @@ def test_stream_resume_and_foreign_streams(tmp_path):
     with pytest.raises(InvalidInputError, match="started with seed = 5"):
         monte_carlo(QUICK, 3, seed=6, executor="serial", stream=stream, resume=True)
     with pytest.raises(InvalidInputError, match="started with spec"):
-        monte_carlo(MonteCarloSpec(t_end=0.2), 3, seed=5, executor="serial", stream=stream, resume=True)
+        monte_carlo(MonteCarloSpec(t_end=0.2, settle=0.1), 3, seed=5, executor="serial", stream=stream, resume=True)
     stream.write_text(lines[0] + "\n" + '{"i": 7}\n')
     with pytest.raises(InvalidInputError, match="line 2 is not a sample of this run"):
         monte_carlo(QUICK, 3, seed=5, executor="serial", stream=stream, resume=True)

@@ -203,3 +203,52 @@ def test_the_gym_env_flies_it_in_residual_mode():
         QuadLoadEnv(mode="residual", controller=law, control_rate=100.0)
     with pytest.raises(InvalidInputError, match="declares a state"):
         QuadLoadVectorEnv(2, mode="residual", controller=law, control_rate=50.0)
+
+
+def test_a_factory_by_path_is_checked_before_anything_flies(tmp_path, monkeypatch):
+    """A path is refused, naming it and the fix, where its callable cannot be called as
+    factory(model, reference, rate=...): a builtin, a positional-only rate, a module that exits
+    on import; a factory with **options takes any option."""
+    from hierlin.studies.factories import controller_kind, make_controller
+
+    for bad, match in (("os:system", r"cannot be called as system\(model, reference\)"),
+                       ("user_laws:rate_only_positionally", "cannot be called as"),
+                       ("builtins:dict", "signature .* cannot be read|cannot be called")):
+        with pytest.raises(InvalidInputError, match=match):
+            controller_kind(bad)
+    (tmp_path / "exits_on_import.py").write_text("import sys\nsys.exit(3)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(InvalidInputError, match="cannot import module 'exits_on_import' .SystemExit"):
+        controller_kind("exits_on_import:f")
+    kind = controller_kind("user_laws:integral_hover")
+    assert kind.any_options and not kind.needs_rate
+    law = make_controller("user_laws:integral_hover", MODEL, HOVER, rate=25.0, ki=0.3)
+    assert law.sampling.rate == 25.0 and law.ki == 0.3
+
+
+def test_a_law_that_says_nothing_of_its_state_is_not_shared_by_a_vector_env():
+    pytest.importorskip("gymnasium")
+    from hierlin.envs import QuadLoadVectorEnv
+    from user_laws import Undeclared
+
+    with pytest.raises(InvalidInputError, match="declares nothing of its state"):
+        QuadLoadVectorEnv(2, mode="residual", controller=Undeclared(MODEL, HOVER))
+    law = Undeclared(MODEL, HOVER)
+    law.stateful = False
+    QuadLoadVectorEnv(2, mode="residual", controller=law)   # declared static: shared
+    law.stateful = 1
+    with pytest.raises(InvalidInputError, match="stateful must be True or False"):
+        QuadLoadVectorEnv(2, mode="residual", controller=law)
+
+
+def test_batch_and_monte_carlo_refuse_what_would_measure_nothing():
+    from hierlin.studies.montecarlo import MonteCarloSpec
+
+    law = IntegralHover(MODEL, HOVER, rate=50.0)
+    law.reference = lambda t: 0.0
+    with pytest.raises(InvalidInputError, match="not a hierlin reference"):
+        hl.simulate_batch(law, _start(), 0.1, hl.SampleAndHold(50.0))
+    with pytest.raises(InvalidInputError, match=r"settle must be in \[0, t_end\)"):
+        MonteCarloSpec(t_end=2.0)
+    with pytest.raises(InvalidInputError, match=r"built for rate = 50 Hz \(it acts once a period\).*rate=100\)$"):
+        hl.simulate_batch(IntegralHover(MODEL, HOVER, rate=50.0), _start(), 0.1, hl.SampleAndHold(100.0))

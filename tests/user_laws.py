@@ -33,3 +33,26 @@ class IntegralHover:
 
     def __call__(self, t, x):
         return self.control_unchecked(t, x)
+
+
+def integral_hover(model, reference, rate=50.0, **options):
+    """A factory taking any keyword options (passed on to :class:`IntegralHover`)."""
+    return IntegralHover(model, reference, rate=rate, **options)
+
+
+def rate_only_positionally(model, reference, rate, /):
+    """A factory that cannot be called as factory(model, reference, rate=...): refused by path."""
+    return IntegralHover(model, reference, rate=rate)
+
+
+class Undeclared:
+    """A law that says nothing of its state (no ``sampling``, no ``stateful``)."""
+
+    def __init__(self, model, reference):
+        self._lqr = hl.HoverLQR(model, reference, feedforward=True)
+        self.reference = reference
+
+    def control_unchecked(self, t, x):
+        return self._lqr.control_unchecked(t, x)
+
+    __call__ = control_unchecked

@@ -77,7 +77,7 @@ except ImportError as exc:  # pragma: no cover - the extra is missing
 
 from hierlin.codegen.abi import FlightStatus
 from hierlin.codegen.hold_batch_kernel import hold_batch_module
-from hierlin.control.protocols import declared_sampling, declares_state
+from hierlin.control.protocols import declared_sampling, state_declaration
 from hierlin.errors import HierlinError, InvalidInputError, SingularStateError
 from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.model import QuadLoad
@@ -235,8 +235,8 @@ class _Episodes:
             declared = declared_sampling(controller)  # the law's own declaration (docs/contracts.md)
             if declared is not None and declared.rate != float(self.rate):
                 raise InvalidInputError(
-                    f"the {type(controller).__name__} is built for {declared.rate:g} Hz and predicts over its own "
-                    f"period; the environment steps at control_rate = {self.rate:g} Hz: build the law for "
+                    f"the {type(controller).__name__} is built for {declared.rate:g} Hz (it acts once a period); "
+                    f"the environment steps at control_rate = {self.rate:g} Hz: build the law for "
                     f"rate={self.rate:g} or pass control_rate={declared.rate:g}")
             if declared is not None and declared.delay_periods:
                 raise InvalidInputError(
@@ -247,11 +247,14 @@ class _Episodes:
             elif getattr(controller, "reference", reference) is not reference:
                 raise InvalidInputError("reference is not the controller's reference; pass the controller "
                                         "alone (the environment tracks controller.reference)")
-            if vector and declares_state(controller):
+            state = state_declaration(controller) if vector else False
+            if state is not False:
                 raise InvalidInputError(
                     f"QuadLoadVectorEnv shares one controller between its environments, which needs a static "
-                    f"law; {type(controller).__name__} declares a state (use "
-                    "gymnasium.vector.SyncVectorEnv of QuadLoadEnv, one controller each)")
+                    f"law; {type(controller).__name__} "
+                    + ("declares a state" if state else "declares nothing of its state (a static law says "
+                                                        "stateful = False, docs/contracts.md)")
+                    + " (use gymnasium.vector.SyncVectorEnv of QuadLoadEnv, one controller each)")
             self.controller = controller
         elif controller is not None:
             raise InvalidInputError(f"controller is used in mode = 'residual' only; got controller = {controller!r} "

@@ -231,6 +231,9 @@ class HoverLQR(_CompiledBaseline):
         form (see the module docstring).
     """
 
+    #: A static state feedback: it keeps no state between calls (docs/contracts.md).
+    stateful = False
+
     _WHO = "hover LQR"
 
     def __init__(self, model: QuadLoad, reference: Reference, Q=None, R=None, *,
@@ -448,6 +451,9 @@ class GeometricController(_CompiledBaseline):
         "auto" (default) compiles where a C compiler is available and the reference has a C
         form (see the module docstring).
     """
+
+    #: A static state feedback: it keeps no state between calls (docs/contracts.md).
+    stateful = False
 
     _WHO = "geometric controller"
 

@@ -168,6 +168,9 @@ class LinearizingController:
         bound; the paper's controller bounds f by 1e4 m g and |M_i| by 1e4 m g l.
     """
 
+    #: A static state feedback: it keeps no state between calls (docs/contracts.md).
+    stateful = False
+
     def __init__(self, linearization: Linearization | None, reference: Reference, gains=None, *,
                  state_validator=None, periodic_outputs=None, singular_tol: float = 1e-12,
                  backend: str = "auto", state_checks: dict | None = None, input_bound=None,

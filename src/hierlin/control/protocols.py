@@ -51,7 +51,7 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.model import PlantCForm
 
-__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling", "declares_state",
+__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling", "declares_state", "state_declaration",
            "declared_flight_kernel", "declared_c_form", "satisfies"]
 
 
@@ -161,20 +161,39 @@ class Sampling:
 def declared_sampling(controller) -> Sampling | None:
     """A controller's :class:`Sampling` (None for a continuous-time law); an
     :class:`~hierlin.errors.InvalidInputError` where its ``sampling`` is something else."""
-    s = getattr(controller, "sampling", None)
+    try:
+        s = getattr(controller, "sampling", None)
+    except Exception as exc:  # noqa: BLE001 - a user's property that raises
+        raise InvalidInputError(f"reading {type(controller).__name__}.sampling raised {type(exc).__name__}: {exc}; "
+                                "it must be a hierlin.control.protocols.Sampling or None") from None
     if s is not None and not isinstance(s, Sampling):
         raise InvalidInputError(f"controller.sampling must be a hierlin.control.protocols.Sampling or None; "
                                 f"{type(controller).__name__} has sampling = {s!r}")
     return s
 
 
-def declares_state(controller) -> bool:
-    """Whether a law keeps a state between its calls (one object cannot serve two loops at
-    once): its :class:`Sampling` says ``stateful``, or a continuous-time law that keeps one
-    says so with a ``stateful = True`` attribute (the supervised law over a continuous-time
-    primary)."""
+def state_declaration(controller) -> bool | None:
+    """What a law declares of its state between calls: True (it keeps one: one object cannot
+    serve two loops at once), False (it declares none) or None (it says nothing). Its
+    :class:`Sampling` says ``stateful``; a law without one says it with a ``stateful`` attribute
+    of True or False (the supervised law over a continuous-time primary: True; the shipped
+    static laws: False). An :class:`~hierlin.errors.InvalidInputError` for another value."""
     s = declared_sampling(controller)
-    return bool(s is not None and s.stateful) or getattr(controller, "stateful", False) is True
+    if s is not None and s.stateful:
+        return True
+    flag = getattr(controller, "stateful", None)
+    if flag is not None and not isinstance(flag, (bool, np.bool_)):
+        raise InvalidInputError(f"{type(controller).__name__}.stateful must be True or False (whether the law keeps "
+                                f"a state between its calls); got {flag!r}")
+    if flag is not None:
+        return bool(flag)
+    return False if s is not None else None
+
+
+def declares_state(controller) -> bool:
+    """Whether a law declares that it keeps a state between its calls
+    (:func:`state_declaration` is True)."""
+    return state_declaration(controller) is True
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from hierlin.control.protocols import Controller, Plant, declared_c_form, declar
 from hierlin.engine.symbolic import ControlAffineSystem
 from hierlin.errors import InvalidInputError
 from hierlin.sim.compiled import compiled_unavailable, run_compiled
-from hierlin.sim.conditions import (MAX_SAMPLES, MAX_SUBSTEPS, Checks, MujocoOptions, SampleAndHold, Solver,  # noqa: F401
+from hierlin.sim.conditions import (MAX_SAMPLES, check_law_for_loop, MAX_SUBSTEPS, Checks, MujocoOptions, SampleAndHold, Solver,  # noqa: F401
                                     check_held_work, positive_number)
 from hierlin.sim.flight import held_compiled_unavailable, run_held_compiled
 from hierlin.sim.mujoco import run_mujoco
@@ -232,7 +232,7 @@ def _simulate(model, controller, x0, t_end: float, *, t_eval=None, dt: float | N
                                 f"pass a larger dt (t_end = {t_end:g} s, dt = {dt:g} s) or a shorter t_end")
     if sampling is not None:
         check_held_work(sampling, t_end)
-    law_rate = _check_law_for_loop(controller, declared, sampling)
+    law_rate = check_law_for_loop(controller, declared, sampling)
     if law_rate is not None and sampling is None and plant == "ode":
         warnings.warn(f"a {type(controller).__name__} (rate = {law_rate:g} Hz) under continuous control averages its "
                       f"law over a {1 / law_rate:g} s prediction at every instant; it is meant for "
@@ -332,50 +332,6 @@ def _result_forces(model, sampling):
     return lambda ts, X: total_forces(dist, aero, model, ts, X)
 
 
-def _check_law_for_loop(controller, declared, sampling):
-    """Refuse a sampled-data law at another rate than the loop's and warn where a robust law is
-    built for other limits or another delay than the loop applies, or where the loop's delay
-    is not a whole number of periods (every held loop: the rigid plant's and the slack
-    cable's); ``declared`` is the law's :class:`~hierlin.control.protocols.Sampling` (or None);
-    the law's rate (or None)."""
-    law_rate = None if declared is None else declared.rate
-    if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
-        name = type(controller).__name__
-        fix = declared.rebuild or "the law for rate="
-        raise InvalidInputError(
-            f"the {name} predicts over its own period (rate = {law_rate:g} Hz); the loop holds its "
-            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} (hl.fly) or "
-            f"sampling=SampleAndHold({law_rate:g}) (hl.simulate), or build the law "
-            f"for the loop's rate ({fix}{sampling.control_rate:g}))")
-    if sampling is not None and sampling.delay > 0:
-        periods = sampling.delay * sampling.control_rate
-        if abs(periods - sampling.delay_periods) > 1e-6:
-            warnings.warn(f"delay = {sampling.delay:g} s is {periods:g} control periods at {sampling.control_rate:g} "
-                          f"Hz; the loop delays the measurement by whole periods: {sampling.delay_periods} "
-                          f"({sampling.delay_periods / sampling.control_rate:g} s)", RuntimeWarning, stacklevel=3)
-    if declared is not None and declared.predicts and sampling is not None:
-        loop_limits, law_limits = sampling.limits, declared.limits
-        name = type(controller).__name__
-        if loop_limits != law_limits:
-            design = getattr(controller, "design", None)
-            why = ("its estimate then reads the saturation as a disturbance"
-                   if getattr(design, "observer_bandwidth", None) else
-                   "its averaging prediction then holds another input than the loop")
-            if loop_limits is None:
-                text = (f"the {name} predicts with limits ({law_limits!r}) the loop does not apply "
-                        f"(limits=None): {why}; pass the same limits= to simulate, or build the law without them")
-            else:
-                text = (f"the loop limits the input (limits=) but the {name} predicts with other limits "
-                        f"({law_limits!r}): {why}; build it with robust_controller(..., limits=the same "
-                        f"ActuatorLimits)")
-            warnings.warn(text, RuntimeWarning, stacklevel=3)
-        if sampling.delay_periods != declared.delay_periods:
-            warnings.warn(f"the loop delays the measurement by {sampling.delay_periods} control period(s) but the "
-                          f"{name} is built for {declared.delay_periods}: its predictions compare "
-                          f"states of different instants; build it with robust_controller(..., delay=the loop's "
-                          f"delay)", RuntimeWarning, stacklevel=3)
-    return law_rate
-
 def _simulate_slack(model, controller, x0, t_end, given):
     """Route a SlackCableQuadLoad to :func:`hierlin.sim.slack.simulate_slack` with the
     sample-and-hold conditions (``sampling=`` or its shorthand, validated as for any plant),
@@ -396,7 +352,7 @@ def _simulate_slack(model, controller, x0, t_end, given):
         raise InvalidInputError("a SlackCableQuadLoad is flown under sample-and-hold by "
                                 "hierlin.sim.slack.simulate_slack: pass control_rate in Hz (or sampling=SampleAndHold(...)); "
                                 "got control_rate=None")
-    _check_law_for_loop(controller, declared, sampling)
+    check_law_for_loop(controller, declared, sampling)
     return simulate_slack(model, controller, x0, t_end, control_rate=sampling.control_rate, delay=sampling.delay,
                           limits=sampling.limits, noise=sampling.noise, disturbance=sampling.disturbance,
                           aero=sampling.aero, max_substep=sampling.max_substep, norm_tol=given["norm_tol"],

@@ -27,7 +27,7 @@ from hierlin.quadload.params import QuadLoadParams
 from hierlin.quadload.state import F_DRONE, F_LOAD, X_L
 from hierlin.references.base import FLAT_POSITION
 from hierlin._util import positive_number
-from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work
+from hierlin.sim.conditions import MAX_SAMPLES, SampleAndHold, check_held_work, check_law_for_loop
 from hierlin.sim.flight import finish_flight, held_compiled_unavailable, plan_flight
 from hierlin.sim.sampled import run_sampled, total_forces
 from hierlin.status import Status
@@ -158,7 +158,8 @@ def _seeds(name, seeds, n):
 def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=None, disturbance_seeds=None,
                    norm_tol=1e-6, singular_margin=1e-6, trajectories=False, nthreads=None, chunk=128,
                    progress=False) -> BatchResult:
-    """Fly N sample-and-hold flights of one compiled controller (see the module docstring).
+    """Fly N sample-and-hold flights of one controller (see the module docstring): in C where
+    the law declares a compiled flight, else one after another in the Python loop.
 
     Parameters
     ----------
@@ -198,8 +199,9 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     Raises
     ------
     InvalidInputError
-        A bad argument (named, with its value), or a controller or plant the compiled flight
-        cannot fly (:func:`hierlin.sim.flight.held_compiled_unavailable`).
+        A bad argument (named, with its value); a law built for another rate than a flight's;
+        for a law with a compiled flight, conditions the compiled flight cannot fly
+        (:func:`hierlin.sim.flight.held_compiled_unavailable`).
 
     Notes
     -----
@@ -215,11 +217,11 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     model = base.model if compiled else None
     nominal = model.params if compiled else getattr(getattr(controller, "model", None), "params", None)
     nominal = QuadLoadParams() if nominal is None else nominal
-    if not compiled and not callable(getattr(controller, "reference", None)):
+    if not compiled and not callable(getattr(getattr(controller, "reference", None), "derivatives", None)):
         raise InvalidInputError(f"simulate_batch measures each flight's error from the law's reference: "
-                                f"{type(controller).__name__} has no callable reference attribute")
+                                f"{type(controller).__name__}.reference is not a hierlin reference (with "
+                                f"derivatives(t, order)); got {getattr(controller, 'reference', None)!r}")
     declared = declared_sampling(controller)
-    law_rate = declared.rate if declared is not None else None
     t_end = positive_number("t_end", t_end)
     norm_tol = positive_number("norm_tol", norm_tol)
     if isinstance(singular_margin, bool) or not isinstance(singular_margin, (int, float, np.floating)) \
@@ -268,11 +270,12 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
             c = dataclasses.replace(c, disturbance=dataclasses.replace(c.disturbance, seed=dseeds[i]))
         plant = model if model is not None and vehicles[i] == model.params else QuadLoad(vehicles[i])
         check_held_work(c, t_end, what=f"flight {i}" if n > 1 else "the flight")
-        if law_rate is not None and c.control_rate != law_rate:
-            raise InvalidInputError(f"{'flight ' + str(i) + ': ' if n > 1 else ''}the {type(controller).__name__} predicts "
-                                    f"over its own period (rate = {law_rate:g} Hz); the flight holds its "
-                                    f"input at control_rate = {c.control_rate:g} Hz: pass "
-                                    f"SampleAndHold({law_rate:g}, ...)")
+        if i == 0 or c is not conds[i - 1]:   # the rate refused, other delays and limits warned of, as simulate does
+            try:
+                check_law_for_loop(controller, declared, c)
+            except InvalidInputError as exc:
+                raise InvalidInputError(f"flight {i}: {exc}" if n > 1 and len({id(v) for v in conds}) > 1
+                                        else str(exc)) from None
         why = held_compiled_unavailable(plant, controller, c, t_end) if compiled else None
         if why:
             raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")

@@ -10,6 +10,7 @@ instants with classical RK4 substeps (:mod:`hierlin.sim.sampled`).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +22,7 @@ from hierlin.quadload.model import STATE_NAMES
 from hierlin.quadload.state import CABLE, F_DRONE, F_LOAD, OMEGA, OMEGA_B, QUAT, STATE_DIM, V_L, X_L
 from hierlin.vehicles.wind import Aerodynamics
 
-__all__ = ["ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
+__all__ = ["check_law_for_loop", "ActuatorLimits", "MeasurementNoise", "Disturbance", "Solver", "SampleAndHold",
            "MujocoOptions", "Checks", "MAX_SAMPLES", "MAX_SUBSTEPS", "check_held_work"]
 
 
@@ -320,3 +321,50 @@ class MujocoOptions:
 
     def __post_init__(self):
         object.__setattr__(self, "timestep", positive_number("timestep", self.timestep))
+
+
+def check_law_for_loop(controller, declared, sampling):
+    """Refuse a sampled-data law at another rate than the loop's and warn where a robust law is
+    built for other limits or another delay than the loop applies, or where the loop's delay
+    is not a whole number of periods (every held loop: the rigid plant's and the slack
+    cable's); ``declared`` is the law's :class:`~hierlin.control.protocols.Sampling` (or None);
+    the law's rate (or None)."""
+    law_rate = None if declared is None else declared.rate
+    if law_rate is not None and sampling is not None and sampling.control_rate != law_rate:
+        name = type(controller).__name__
+        fix = declared.rebuild or "the law for rate="
+        rebuilt = f"{fix}{sampling.control_rate:g}" + ")" * max(0, fix.count("(") - fix.count(")"))
+        how = "predicts over its own period" if declared.predicts else "acts once a period"
+        raise InvalidInputError(
+            f"the {name} is built for rate = {law_rate:g} Hz (it {how}); the loop holds its "
+            f"input at control_rate = {sampling.control_rate:g} Hz: pass control_rate={law_rate:g} (hl.fly) or "
+            f"sampling=SampleAndHold({law_rate:g}) (hl.simulate, simulate_batch), or build the law "
+            f"for the loop's rate: {rebuilt}")
+    if sampling is not None and sampling.delay > 0:
+        periods = sampling.delay * sampling.control_rate
+        if abs(periods - sampling.delay_periods) > 1e-6:
+            warnings.warn(f"delay = {sampling.delay:g} s is {periods:g} control periods at {sampling.control_rate:g} "
+                          f"Hz; the loop delays the measurement by whole periods: {sampling.delay_periods} "
+                          f"({sampling.delay_periods / sampling.control_rate:g} s)", RuntimeWarning, stacklevel=3)
+    if declared is not None and declared.predicts and sampling is not None:
+        loop_limits, law_limits = sampling.limits, declared.limits
+        name = type(controller).__name__
+        if loop_limits != law_limits:
+            design = getattr(controller, "design", None)
+            why = ("its estimate then reads the saturation as a disturbance"
+                   if getattr(design, "observer_bandwidth", None) else
+                   "its averaging prediction then holds another input than the loop")
+            if loop_limits is None:
+                text = (f"the {name} predicts with limits ({law_limits!r}) the loop does not apply "
+                        f"(limits=None): {why}; pass the same limits= to simulate, or build the law without them")
+            else:
+                text = (f"the loop limits the input (limits=) but the {name} predicts with other limits "
+                        f"({law_limits!r}): {why}; build it with robust_controller(..., limits=the same "
+                        f"ActuatorLimits)")
+            warnings.warn(text, RuntimeWarning, stacklevel=3)
+        if sampling.delay_periods != declared.delay_periods:
+            warnings.warn(f"the loop delays the measurement by {sampling.delay_periods} control period(s) but the "
+                          f"{name} is built for {declared.delay_periods}: its predictions compare "
+                          f"states of different instants; build it with robust_controller(..., delay=the loop's "
+                          f"delay)", RuntimeWarning, stacklevel=3)
+    return law_rate

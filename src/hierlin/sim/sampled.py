@@ -295,6 +295,9 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
                 raise stop
             if g_prev is None:
                 watch.check_input(u)
+            elif us and u.shape != us[-1].shape:
+                raise Stop(Status.CONTROLLER_ERROR, t, x, f"the controller's input changed shape from "
+                                                          f"{us[-1].shape} to {u.shape} at t = {t:.4f} s")
             if limits is not None:
                 u = limits.apply(u)
             if g_prev is None:

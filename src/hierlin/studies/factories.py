@@ -90,6 +90,8 @@ class ControllerKind:
         Keyword options :func:`make_controller` passes on to the class.
     build : callable
         ``build(model, reference, rate, options) -> controller``.
+    any_options : bool
+        It takes keyword options beyond ``options`` (a user's factory with ``**options``).
     """
 
     name: str
@@ -97,6 +99,7 @@ class ControllerKind:
     needs_rate: bool
     options: tuple
     build: Callable
+    any_options: bool = False
 
 
 def _build_sampled_data(model, reference, rate, options):
@@ -193,35 +196,47 @@ def controller_kind(kind) -> ControllerKind:
 
 @functools.lru_cache(maxsize=32)
 def _user_kind(path: str) -> ControllerKind:
-    """The kind of a user's factory ``"package.module:callable"`` (imported once per process)."""
+    """The kind of a user's factory ``"package.module:callable"`` (imported once per process),
+    checked before anything is built: it can be called as ``factory(model, reference[,
+    rate=...], **options)``."""
     module_name, _, attr = path.partition(":")
+    shape = "'package.module:callable', the callable building the law as callable(model, reference, rate=..., **options)"
     try:
         obj = importlib.import_module(module_name)
-    except Exception as exc:  # noqa: BLE001 - any failure to import is the user's path's
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - any failure to import is the user's path's
         raise InvalidInputError(f"controller kind {path!r}: cannot import module {module_name!r} "
-                                f"({type(exc).__name__}: {exc}); give 'package.module:callable' of an "
-                                f"importable module") from None
+                                f"({type(exc).__name__}: {exc}); give {shape}, its module importable (installed "
+                                f"or on PYTHONPATH)") from None
     for part in attr.split("."):
-        obj = getattr(obj, part, None)
-    if not attr or not callable(obj):
-        raise InvalidInputError(f"controller kind {path!r}: {module_name!r} has no callable {attr!r}; give "
-                                f"'package.module:callable', the callable building the law from "
-                                f"(model, reference, rate=..., **options)")
+        obj = getattr(obj, part, None) if part else None
+    if not callable(obj):
+        raise InvalidInputError(f"controller kind {path!r}: {module_name!r} has no callable {attr!r}; give {shape}")
     try:
-        params = inspect.signature(obj).parameters
+        sig = inspect.signature(obj)
     except (TypeError, ValueError):
-        params = {}
-    takes_rate = "rate" in params
+        raise InvalidInputError(f"controller kind {path!r}: the signature of {attr!r} cannot be read, so its "
+                                f"options cannot be checked; wrap it in a function(model, reference, rate=None, "
+                                f"**options)") from None
+    params = sig.parameters
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    takes_rate = "rate" in params and params["rate"].kind in named
+    try:
+        sig.bind(object(), object(), **({"rate": 1.0} if takes_rate else {}))
+    except TypeError as exc:
+        raise InvalidInputError(f"controller kind {path!r}: {attr}{sig} cannot be called as "
+                                f"{attr}(model, reference{', rate=...' if takes_rate else ''}) ({exc}); give "
+                                f"{shape}") from None
     needs_rate = takes_rate and params["rate"].default is inspect.Parameter.empty
+    given = set(list(params)[:2])  # model, reference (positional: bind checked it)
 
     def build(model, reference, rate, options):
         return obj(model, reference, **({"rate": rate} if takes_rate and rate is not None else {}), **options)
 
     return ControllerKind(path, object, needs_rate=needs_rate,
-                          options=tuple(n for n in list(params)[2:] if n != "rate" and not n.startswith("_")
-                                        and params[n].kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD,
-                                                               inspect.Parameter.KEYWORD_ONLY)),
-                          build=build)
+                          options=tuple(n for n, p in params.items() if n not in given and n != "rate"
+                                        and not n.startswith("_") and p.kind in named),
+                          build=build,
+                          any_options=any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()))
 
 
 def _check_rate(rate):
@@ -277,7 +292,7 @@ def make_controller(kind, model, reference, *, rate=None, **options):
         without = [k for k, s in _CONTROLLERS.items() if not s.needs_rate]
         raise InvalidInputError(f"controller kind {kind!r} needs rate (the control rate in Hz); got rate = None. "
                                 f"Kinds that need no rate: {without}")
-    unknown = sorted(set(options) - set(spec.options))
+    unknown = [] if spec.any_options else sorted(set(options) - set(spec.options))
     if unknown:
         raise InvalidInputError(f"controller kind {kind!r} takes the options {list(spec.options)}; "
                                 f"got also {unknown}")

@@ -116,7 +116,7 @@ class MonteCarloSpec:
         Its seed is drawn after every other quantity, so a spec without it draws the same
         samples as before.
     settle : float
-        Errors are measured for t >= settle (s).
+        Errors are measured for t >= settle (s), in [0, t_end) (the command line takes t_end / 2).
     controller_options : dict, optional
         Keyword options of the controller kind (:func:`~hierlin.studies.factories.make_controller`),
         plain data, e.g. ``{"observer_bandwidth": 120.0}`` for ``"robust"``.
@@ -158,6 +158,10 @@ class MonteCarloSpec:
         for name in ("period", "t_end", "rate"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
+        if not (isinstance(self.settle, (int, float)) and 0 <= self.settle < self.t_end):
+            raise InvalidInputError(f"settle must be in [0, t_end) (errors are measured for t >= settle); got "
+                                    f"settle = {self.settle!r} with t_end = {self.t_end!r}: no error would be "
+                                    f"measured. Pass settle=t_end / 2, as the command line does")
         if self.controller_options is not None:
             if not isinstance(self.controller_options, dict):
                 raise InvalidInputError(f"controller_options must be a dict of the controller's keyword options; "
@@ -169,7 +173,8 @@ class MonteCarloSpec:
                                         f"each worker rebuilds the controller from it; got "
                                         f"{self.controller_options!r}") from None
             object.__setattr__(self, "controller_options", plain)
-            unknown = sorted(set(plain) - set(controller_kind(self.controller).options))
+            kind = controller_kind(self.controller)
+            unknown = [] if kind.any_options else sorted(set(plain) - set(kind.options))
             if unknown:
                 raise InvalidInputError(f"controller_options {unknown} are not options of the {self.controller!r} "
                                         f"controller; it takes {list(controller_kind(self.controller).options)}")
