@@ -107,6 +107,7 @@ OBS_DIM = len(OBSERVATION_NAMES)
 #: The largest cost of one step (a diverging state's reward stays finite).
 COST_MAX = 1e12
 
+
 def _weight(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
             or not math.isfinite(v) or v < 0:

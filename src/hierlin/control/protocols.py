@@ -51,8 +51,8 @@ from hierlin.errors import InvalidInputError
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.model import PlantCForm
 
-__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling", "declares_state", "state_declaration",
-           "declared_flight_kernel", "declared_c_form", "satisfies"]
+__all__ = ["Plant", "Controller", "Reference", "Sampling", "FlightKernel", "declared_sampling", "declares_state",
+           "state_declaration", "declared_flight_kernel", "declared_c_form", "satisfies"]
 
 
 @runtime_checkable

@@ -638,8 +638,8 @@ class RobustController:
         prediction with the input held (the controller's state held), and the offset of the
         input the prediction holds (:meth:`_offset`). The law at the start, the prediction with
         it held (RK4 substeps, in C where available), the law at the prediction's substep points
-        past the start in one batched evaluation, their average with the law at the start; the average is predicted and averaged again
-        (``passes`` times in all)."""
+        past the start in one batched evaluation, their average with the law at the start; the
+        average is predicted and averaged again (``passes`` times in all)."""
         st = (self._z, self._on, self._dhat, self._c)
         U, _, D = self._evaluate(t, x[None], R0[None], *st, want_dets=True)
         u = u0 = U[0]   # the law at the prediction's first point too

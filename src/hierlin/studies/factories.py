@@ -200,7 +200,8 @@ def _user_kind(path: str) -> ControllerKind:
     checked before anything is built: it can be called as ``factory(model, reference[,
     rate=...], **options)``."""
     module_name, _, attr = path.partition(":")
-    shape = "'package.module:callable', the callable building the law as callable(model, reference, rate=..., **options)"
+    shape = ("'package.module:callable', the callable building the law as callable(model, reference, rate=..., "
+             "**options)")
     try:
         obj = importlib.import_module(module_name)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - any failure to import is the user's path's
