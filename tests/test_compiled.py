@@ -206,7 +206,7 @@ def test_concurrent_builds(tmp_path, monkeypatch):
     monkeypatch.setattr(build, "_LOADED", {})
     log = tmp_path / "cc.log"
     cc = tmp_path / "logging-cc"
-    cc.write_text(f'#!/bin/sh\necho run >> "{log}"\nexec {build.compiler()} "$@"\n')
+    cc.write_text(f'#!/bin/sh\necho "$@" >> "{log}"\nexec {build.compiler()} "$@"\n')
     cc.chmod(0o755)
     monkeypatch.setenv("CC", str(cc))
     lin = _tiny()
@@ -234,8 +234,37 @@ def test_concurrent_builds(tmp_path, monkeypatch):
     assert outs[0] == outs[1] and outs[0].startswith("compiled")
     entries = [p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]
     assert len(entries) == 1
-    assert log.read_text().split() == ["run"]
+    builds = [line for line in log.read_text().splitlines() if "probe.c" not in line]  # (the OpenMP probe's aside)
+    assert len(builds) == 1, builds
     assert [p.name for p in (tmp_path / "cache").iterdir()] == [entries[0].name]  # no lock file left
+
+
+def test_a_compiler_without_openmp_builds_the_kernels_for_one_thread(tmp_path, monkeypatch):
+    """A compiler that rejects -fopenmp (Apple's clang without libomp, say) still builds the
+    kernels: without it, with one warning naming the compiler; a batch then runs on one
+    thread, with the numbers of the kernel built with OpenMP, bit for bit."""
+    from hierlin.codegen import build
+
+    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(build, "_LOADED", {})
+    monkeypatch.setattr(build, "_WARNED_NO_OPENMP", set())
+    log = tmp_path / "cc.log"
+    cc = tmp_path / "cc-without-openmp"
+    cc.write_text('#!/bin/sh\nfor a in "$@"; do [ "$a" = "-fopenmp" ] && { echo "unsupported: -fopenmp" >&2; exit 1; }; '
+                  f'done\necho "$@" >> "{log}"\nexec {build.compiler()} "$@"\n')
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    with pytest.warns(RuntimeWarning, match="cc-without-openmp does not build OpenMP"):
+        c = hl.LinearizingController(_tiny(), hl.Saddle(7.0))
+    assert c.backend == "compiled"
+    assert "-fopenmp" not in log.read_text() and len(log.read_text().splitlines()) == 2  # the plain probe, the build
+    X = np.random.default_rng(4).normal(size=(5000, 2))   # past the size from which a batch spreads over threads
+    U = c.control_unchecked(0.3, X)
+    monkeypatch.delenv("CC")   # the same kernel from the compiler with OpenMP, in a cache of its own
+    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(tmp_path / "cache-openmp"))
+    monkeypatch.setattr(build, "_LOADED", {})
+    threaded = hl.LinearizingController(_tiny(), hl.Saddle(7.0))
+    np.testing.assert_array_equal(U, threaded.control_unchecked(0.3, X))
 
 
 def test_c99_export_matches_python(pair, tmp_path):

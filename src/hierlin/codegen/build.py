@@ -64,8 +64,8 @@ from hierlin.codegen.c_kernel import (KERNEL_REVISION, LANES, atan2_source, batc
                                       reference_c_source, reference_template, taylor_enabled)
 from hierlin.errors import HierlinError
 
-__all__ = ["cache_dir", "cache_key", "cflags", "march", "build_extension", "compiler", "compiler_available", "compile_timeout",
-           "extension_source", "flight_source", "plant_source", "lookup", "KernelBuildError"]
+__all__ = ["cache_dir", "cache_key", "cflags", "build_flags", "openmp_available", "march", "build_extension",
+           "compiler", "compiler_available", "compile_timeout", "extension_source", "flight_source", "plant_source", "lookup", "KernelBuildError"]
 
 #: Layout of a cache entry (meta.json's digest since 2); part of every key, so an entry of
 #: another layout is never read, and no upgrade reports one as corrupt.
@@ -104,6 +104,66 @@ def cflags() -> list[str]:
     """The flags the kernels are compiled with: :data:`CFLAGS` and ``-march=`` :func:`march`."""
     target = march()
     return [*CFLAGS, *([] if target == "none" else [f"-march={target}"])]
+
+
+_OPENMP_PROBE = """#include <omp.h>
+int hl_openmp_probe(void)
+{
+    int n = 0;
+    #pragma omp parallel reduction(+:n)
+    n += 1;
+    return n + omp_get_max_threads();
+}
+"""
+#: Whether a compiler lacks OpenMP, per (path, modification time), this process.
+_NO_OPENMP: dict = {}
+
+
+def _compiles(cc: str, flags: list, source: str, timeout: float) -> bool:
+    with tempfile.TemporaryDirectory(prefix="hierlin-probe-") as tmp:
+        src, out = Path(tmp) / "probe.c", Path(tmp) / "probe.so"
+        src.write_text(source)
+        try:
+            rc, _ = _run_compiler([cc, *flags, "-fPIC", "-shared", str(src), "-o", str(out)], timeout)
+        except KernelBuildError:
+            return False
+        return rc == 0 and out.is_file()
+
+
+def openmp_available(cc: str) -> bool:
+    """Whether the C compiler ``cc`` builds OpenMP: False only where it compiles a plain
+    shared library but not one with ``-fopenmp`` (e.g. Apple's clang without libomp); a
+    compiler that builds neither is left to the build to report. Probed once a process, when a
+    kernel is built."""
+    try:
+        stamp = (cc, os.stat(cc).st_mtime_ns)
+    except OSError:
+        stamp = (cc, None)
+    if stamp not in _NO_OPENMP:
+        timeout = min(60.0, compile_timeout())
+        _NO_OPENMP[stamp] = (not _compiles(cc, ["-fopenmp"], _OPENMP_PROBE, timeout)
+                             and _compiles(cc, [], "int hl_probe(void) { return 1; }\n", timeout))
+    return not _NO_OPENMP[stamp]
+
+
+def build_flags(cc: str) -> list[str]:
+    """The flags a kernel is built with by ``cc``: :func:`cflags`, without ``-fopenmp`` where the
+    compiler has no OpenMP (:func:`openmp_available`; warned of once): the kernels are the same
+    and their batches fly on one thread, with the same numbers (OpenMP only spreads the flights
+    or states over threads; the ``#pragma`` lines are then ignored)."""
+    flags = cflags()
+    if "-fopenmp" in flags and not openmp_available(cc):
+        flags.remove("-fopenmp")
+        if cc not in _WARNED_NO_OPENMP:
+            _WARNED_NO_OPENMP.add(cc)
+            warnings.warn(f"hierlin: the C compiler {cc} does not build OpenMP (-fopenmp failed): the kernels are "
+                          "built without it, and batches (simulate_batch, control_batch, the vector env) fly on "
+                          "one thread, with the same numbers; install the compiler's OpenMP runtime (libgomp, "
+                          "libomp) for threads", RuntimeWarning, stacklevel=4)
+    return flags
+
+
+_WARNED_NO_OPENMP: set = set()
 
 
 def cache_dir() -> Path:
@@ -567,7 +627,7 @@ def _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry
             raise _unusable(root, exc, "writing the kernel's C source") from None
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
-        cmd = [cc, *cflags(), f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
+        cmd = [cc, *build_flags(cc), f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
         try:
             rc, err = _run_compiler(cmd, timeout)
         except KernelBuildError:

@@ -10,7 +10,9 @@
 #include <math.h>
 #include <string.h>
 #include <unistd.h>
+#ifdef _OPENMP
 #include <omp.h>
+#endif
 
 #define NX 19
 #define NU 4
