@@ -910,16 +910,23 @@ def test_a_thrust_clipped_at_zero_still_hands_the_drop_to_the_fallback():
 def test_the_measured_noisy_drop_of_the_docs():
     """docs/slack.md: the 2 m drop with 2 mm position noise (seed 0), 10 ms delay and f <= 2 hover
     is flown by the fallback with the cable taut as without noise, then the law, taking over near
-    free fall, tumbles the drone: DIVERGED, not a completed run with its error in the metrics."""
+    free fall, flips the drone: the shared Watch stops the run where R(3,3) crosses zero (the
+    thrust horizontal), as every held loop does — not a completed run with its error in the
+    metrics (15 ms before the angular rate's check would call it DIVERGED)."""
     from hierlin.sim.conditions import ActuatorLimits, MeasurementNoise
     ref = hl.Step(start=(0, 0, 0), end=(0, 0, -2.0), t0=1.0, duration=1.2)
     plant = SlackCableQuadLoad()
     hover = P.m_total * P.g
     r = hl.fly(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0, control_rate=200,
                     noise=MeasurementNoise(position=2e-3, seed=0), delay=0.01, limits=ActuatorLimits(f_max=2 * hover))
-    assert r.status is hl.Status.DIVERGED and "tumbles" in r.message
+    assert r.status is hl.Status.SINGULAR_DECOUPLING and "R(3,3)" in r.message
     assert r.transitions == () and r.fallback.sum() == 58
-    assert r.t_stop == pytest.approx(1.900) and 0.7 < r.load_error(ref)[-1] < 0.9
+    assert r.t_stop == pytest.approx(1.885) and 0.7 < r.load_error(ref)[-1] < 0.9
+    # a zero crossed, not the margin: with singular_margin=0 (crossings only) the same stop
+    again = hl.simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.paper_initial_state(), 8.0,
+                              control_rate=200, noise=MeasurementNoise(position=2e-3, seed=0), delay=0.01,
+                              limits=ActuatorLimits(f_max=2 * hover), singular_margin=0.0)
+    assert again.status is r.status and again.t_stop == r.t_stop
 
 
 def test_a_turbulence_shorter_than_the_run_is_refused_before_flying():

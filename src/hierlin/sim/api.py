@@ -356,7 +356,7 @@ def _simulate_slack(model, controller, x0, t_end, given):
     return simulate_slack(model, controller, x0, t_end, control_rate=sampling.control_rate, delay=sampling.delay,
                           limits=sampling.limits, noise=sampling.noise, disturbance=sampling.disturbance,
                           aero=sampling.aero, max_substep=sampling.max_substep, norm_tol=given["norm_tol"],
-                          throw=given["throw"], progress=given["progress"])
+                          singular_margin=given["singular_margin"], throw=given["throw"], progress=given["progress"])
 
 
 def _group(name, given, cls, required=None, declared=None, always=False, **shorthand):

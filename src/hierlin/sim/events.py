@@ -80,6 +80,10 @@ class Watch:
         Largest constraint violation (``plant.constraints()``).
     forces : callable, optional
         ``t -> extra`` passed to the plant's monitors (external forces change the tension).
+    ignore : tuple of str
+        Names of monitors this loop does not watch (the slack cable's loop: the law's ``N1``,
+        whose zero is the slack boundary its fallback flies, and the plant's ``tension``, whose
+        sign is its mode).
     """
 
     plant: object
@@ -87,14 +91,19 @@ class Watch:
     singular_margin: float = 1e-6
     norm_tol: float = 1e-6
     plant_monitor: object = None  # (t, x, u) -> values; default plant.monitor_values
+    ignore: tuple = ()
 
     def __post_init__(self):
-        self.controller_specs = _specs(self.controller)
-        self.plant_specs = _specs(self.plant)
+        c_all, p_all = _specs(self.controller), _specs(self.plant)
+        self._keep_c = [k for k, s in enumerate(c_all) if s.name not in self.ignore]
+        self._keep_p = [k for k, s in enumerate(p_all) if s.name not in self.ignore]
+        self._all_c, self._all_p = len(self._keep_c) == len(c_all), len(self._keep_p) == len(p_all)
+        self.controller_specs = tuple(c_all[k] for k in self._keep_c)
+        self.plant_specs = tuple(p_all[k] for k in self._keep_p)
         self.specs = self.controller_specs + self.plant_specs
         self.names = tuple(s.name for s in self.specs)
         self.constraints = tuple(self.plant.constraints()) if hasattr(self.plant, "constraints") else ()
-        if self.plant_monitor is None and self.plant_specs:
+        if self.plant_monitor is None and p_all:
             self.plant_monitor = self.plant.monitor_values
         self.g_start = None
         self._start_floats = (None, [])  # (g_start, its floats) for the margin's test
@@ -104,9 +113,11 @@ class Watch:
         """All monitors at one state (controller's first, then the plant's)."""
         out = []
         if self.controller_specs:
-            out.extend(self.controller.monitor_values(t, x, d))
+            vals = self.controller.monitor_values(t, x, d)
+            out.extend(vals if self._all_c else [vals[k] for k in self._keep_c])
         if self.plant_specs:
-            out.extend(np.ravel(self.plant_monitor(t, x, u)).tolist())
+            vals = np.ravel(self.plant_monitor(t, x, u)).tolist()
+            out.extend(vals if self._all_p else [vals[k] for k in self._keep_p])
         return np.array(out, dtype=float)
 
     def values_batch(self, T: np.ndarray, X: np.ndarray, U: np.ndarray, traj=None) -> np.ndarray:
@@ -117,9 +128,9 @@ class Watch:
             if self.controller_specs:
                 vals = (self.controller.monitor_values_batch(T, X) if traj is None
                         else self.controller.monitor_values_batch(T, X, traj=traj))
-                cols.append(np.asarray(vals, dtype=float))
+                cols.append(np.asarray(vals, dtype=float)[:, self._keep_c])
             if self.plant_specs:
-                cols.append(np.asarray(self.plant_monitor(T, X, U), dtype=float).reshape(len(T), -1))
+                cols.append(np.asarray(self.plant_monitor(T, X, U), dtype=float).reshape(len(T), -1)[:, self._keep_p])
         return np.concatenate(cols, axis=1) if cols else np.zeros((len(T), 0))
 
     def check_input(self, u) -> None:

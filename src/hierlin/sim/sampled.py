@@ -224,28 +224,22 @@ def held_measure(plant, sampling, flown: int = 0):
     return measure
 
 
-def held_watch(plant, controller, sampling, *, singular_margin, norm_tol):
+def held_watch(plant, controller, sampling, *, singular_margin, norm_tol, ignore=()):
     """The :class:`Watch` of a held loop, with the plant's own monitors under the forces of
-    ``sampling`` (disturbance, drag and wind) where it has them."""
+    ``sampling`` (disturbance, drag and wind) where it has them; ``ignore``: monitors the loop
+    does not watch (:class:`Watch`)."""
     dist, aero = sampling.disturbance, sampling.aero
     plant_monitor = None
     if (dist is not None or aero is not None) and hasattr(plant, "monitor_specs") and plant.monitor_specs():
         plant_monitor = lambda t, x, u: plant.monitor_values(t, x, u, forces=total_forces(dist, aero, plant, t, x))
-    return Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol, plant_monitor=plant_monitor)
+    return Watch(plant, controller, singular_margin=singular_margin, norm_tol=norm_tol, plant_monitor=plant_monitor,
+                 ignore=tuple(ignore))
 
 
-def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, limits=None,
-             progress=False, diverged="the integration diverged", completed="", resume=None):
-    """The held-input loop shared by sample-and-hold (RK4) and MuJoCo: at each control instant
-    the controller's input on the measured state (``measure(k, x, xs)``, default the state), the
-    limits, the hold over the period (``advance(t, x, u, t_next) -> (x, t_next, ok, n_rhs)``;
-    the last period is cut at t_end), and the :class:`Watch`'s decision. ``resume``: see
-    :func:`run_sampled` (the periods flown already; the start is checked as in a full run).
-
-    Returns
-    -------
-    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs)
-    """
+def watched_values(watch, controller):
+    """``monitors(t, x, u)``: the Watch's monitors at a sample of a held loop (the law's
+    diagnostics at the true state, without advancing its state); a refusal there, or a failure
+    of the law, ends the run (a :class:`Stop`)."""
     fast = getattr(controller, "evaluate_fast", None)
 
     def monitors(t, x, u):
@@ -260,6 +254,23 @@ def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, 
                 raise Stop(Status.CONTROLLER_ERROR, t, x,
                            f"the controller raised {type(exc).__name__} at t = {t:.4f} s: {exc}") from None
         return watch.values(t, x, u, d)
+
+    return monitors
+
+
+def run_held(plant, controller, x0, t_end, dt, advance, watch, *, measure=None, limits=None,
+             progress=False, diverged="the integration diverged", completed="", resume=None):
+    """The held-input loop shared by sample-and-hold (RK4) and MuJoCo: at each control instant
+    the controller's input on the measured state (``measure(k, x, xs)``, default the state), the
+    limits, the hold over the period (``advance(t, x, u, t_next) -> (x, t_next, ok, n_rhs)``;
+    the last period is cut at t_end), and the :class:`Watch`'s decision. ``resume``: see
+    :func:`run_sampled` (the periods flown already; the start is checked as in a full run).
+
+    Returns
+    -------
+    (T, X, U_applied, status, message, t_stop, n_steps, n_rhs)
+    """
+    monitors = watched_values(watch, controller)
 
     if hasattr(controller, "reset"):
         controller.reset()

@@ -24,7 +24,9 @@ the controller and the fallback read the delayed, noisy measurement, the limits 
 forces act in both modes. Every transition is recorded
 (:class:`~hierlin.quadload.slack.Transition`); a run without slack takes exactly the steps of
 :func:`hierlin.sim.sampled.run_sampled` (Python hold) under the same conditions, so its numbers
-are QuadLoad's. A run that leaves the reference (``max_error``) or tumbles (``max_rate``) ends
+are QuadLoad's. Over the periods the law flies taut, the held loops' shared
+:class:`~hierlin.sim.events.Watch` watches its monitors (but :data:`FREE_FALL_MONITORS`, the
+slack boundary's). A run that leaves the reference (``max_error``) or tumbles (``max_rate``) ends
 with ``Status.DIVERGED``.
 """
 
@@ -44,8 +46,9 @@ from hierlin.references.base import FLAT_POSITION
 from hierlin.sim.conditions import (ActuatorLimits, Disturbance, MeasurementNoise, SampleAndHold, check_held_work,
                                     positive_number)
 from hierlin.sim.plant_hold import compiled_hold
-from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_noise_std, held_rhs, hold_interval,
-                                 total_forces)
+from hierlin.sim.events import Stop
+from hierlin.sim.sampled import (forces_at, held_control, held_inputs, held_noise_std, held_rhs, held_watch,
+                                 hold_interval, total_forces, watched_values)
 from hierlin.status import Status
 from hierlin._util import progress_bar
 
@@ -278,7 +281,7 @@ class SlackResult:
         n_slack = sum(tr.kind == "slack" for tr in self.transitions)
         n_snap = len(self.transitions) - n_slack
         times = lambda n: "once" if n == 1 else f"{n} times"  # noqa: E731
-        fig.suptitle(f"{self.status.value}: the cable went slack {times(n_slack)}, snapped taut {times(n_snap)} "
+        fig.suptitle(f"{self.status.value}: the cable went slack {times(n_slack)}, snapped taut {times(n_snap)}\n"
                      f"(shaded: the periods flown by the fallback)", fontsize="medium")
         return fig
 
@@ -303,10 +306,12 @@ def _rk4(rhs, x, u, t, h):
     return hold_interval(rhs, x, u, t, h, 1)[0]
 
 
-class _Stop(Exception):
-    def __init__(self, status, t, message):
-        super().__init__(message)
-        self.status, self.t, self.message = status, float(t), message
+#: The monitors whose zeros are the slack boundary, not a stop of this loop: the law's N1 (the load
+#: in free fall), the thrust and det beta2 that vanish with it (N2 = f p3 (p, R e3)), and the
+#: tension, whose sign is the mode; the fallback flies there (module docstring).
+FREE_FALL_MONITORS = ("N1", "thrust", "det_beta2", "tension")
+#: The state a Stop of this loop carries where none is at hand (the result has the samples).
+_NO_STATE = np.zeros(0)
 
 
 #: The default ``max_error`` of :func:`simulate_slack` in m: a load this far from the reference
@@ -324,8 +329,8 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                    disturbance: Disturbance | None = None, aero=None, max_substep: float = 1e-3,
                    fallback: SlackFallback | None = None, free_start: bool = False, max_error: float = MAX_ERROR,
                    max_rate: float = MAX_RATE,
-                   norm_tol: float = 1e-6, max_transitions: int = 10_000, throw: bool = False,
-                   progress: bool = False) -> SlackResult:
+                   norm_tol: float = 1e-6, singular_margin: float = 1e-6, max_transitions: int = 10_000,
+                   throw: bool = False, progress: bool = False) -> SlackResult:
     """Fly ``controller`` on the hybrid plant from ``x0`` on [0, t_end] under sample-and-hold.
 
     ``control_rate``, ``delay``, ``limits``, ``noise``, ``disturbance``, ``aero`` and
@@ -389,6 +394,12 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
         disables it). Both are checked at the control instants, before the norm drift.
     norm_tol : float
         Largest |‖q‖ - 1| (and |‖p‖ - 1|, |(p, omega)| while taut) before ``NORM_DRIFT``.
+    singular_margin : float
+        As for :func:`hierlin.simulate`: over the periods the law flies taut, the shared
+        :class:`~hierlin.sim.events.Watch` checks its monitors as every held loop does (a zero
+        crossed, or one below this fraction of its value where the law first flew, ends the run
+        with the condition's status) — but for those whose zeros are the slack boundary the
+        fallback flies (:data:`FREE_FALL_MONITORS`: N1, the thrust, det beta2, the tension).
     max_transitions : int
         A run with more transitions ends with ``SOLVER_FAILURE`` (a chattering cable).
     throw : bool
@@ -414,6 +425,10 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
     control_rate, max_substep = sampling.control_rate, sampling.max_substep
     delay_steps = sampling.delay_periods
     norm_tol = positive_number("norm_tol", norm_tol)
+    if isinstance(singular_margin, bool) or not isinstance(singular_margin, (int, float)) \
+            or not 0 <= singular_margin < 1:
+        raise InvalidInputError(f"singular_margin must be a number in [0, 1); got singular_margin = "
+                                f"{singular_margin!r}")
     max_error = positive_number("max_error", max_error, allow_inf=True)
     max_rate = positive_number("max_rate", max_rate, allow_inf=True)
     fallback = SlackFallback() if fallback is None else fallback
@@ -463,20 +478,21 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
 
     def finite_or_stop(z, t):
         if not np.all(np.isfinite(z)):
-            raise _Stop(Status.SOLVER_FAILURE, t, f"the state became non-finite near t = {t:.4f} s")
+            raise Stop(Status.SOLVER_FAILURE, t, _NO_STATE, f"the state became non-finite near t = {t:.4f} s")
 
     def locate(fun, left, t, what):
         """The event's offset in [0, left] by Brent's method, to EVENT_XTOL of a substep."""
         try:
             return brentq(fun, 0.0, left, xtol=EVENT_XTOL * max_substep, rtol=4 * np.finfo(float).eps)
         except (ValueError, RuntimeError) as exc:  # no sign change (rounding) or no convergence
-            raise _Stop(Status.SOLVER_FAILURE, t, f"the {what} event near t = {t:.6f} s could not be located: "
+            raise Stop(Status.SOLVER_FAILURE, t, _NO_STATE, f"the {what} event near t = {t:.6f} s could not be "
+                                                            f"located: "
                                                   f"{exc}") from None
 
     def record(tr):
         transitions.append(tr)
         if len(transitions) > max_transitions:
-            raise _Stop(Status.SOLVER_FAILURE, tr.t,
+            raise Stop(Status.SOLVER_FAILURE, tr.t, _NO_STATE,
                         f"more than max_transitions = {max_transitions} transitions by t = {tr.t:.6f} s: the cable "
                         f"chatters between taut and slack (raise max_transitions or lower max_substep)")
 
@@ -528,6 +544,12 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                 f"{e_L:.4g} m, the drone {e_B:.4g} m), more than max_error = {max_error:g} m: pass a "
                                 f"larger max_error (inf disables the check)")
 
+    # the held loops' Watch over the periods the law flies taut (module docstring of events.py)
+    watch = held_watch(plant, controller, sampling, singular_margin=float(singular_margin), norm_tol=norm_tol,
+                       ignore=FREE_FALL_MONITORS)
+    monitors = watched_values(watch, controller)
+    g_prev = None   # the monitors at the instant, where the law flew the period before it taut
+
     if hasattr(controller, "reset"):
         controller.reset()
     n_int = max(1, int(np.ceil(t_end / dt * (1.0 - 1e-12))))
@@ -571,7 +593,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             if taut:
                 u, stop = held_control(controller, t, xm)
                 if stop is not None and stop.condition != "N1":
-                    raise _Stop(stop.status, stop.t, stop.message)
+                    raise stop
                 flown = stop is not None  # the law refused the load in free fall: the slack boundary
                 if not flown:
                     if k == 0 and np.shape(u) != (4,):
@@ -589,16 +611,25 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 try:
                     u = fallback.control(t, ym, plant, reference)
                 except Exception as exc:  # noqa: BLE001 - a reference failed inside the fallback
-                    raise _Stop(Status.CONTROLLER_ERROR, t,
+                    raise Stop(Status.CONTROLLER_ERROR, t, _NO_STATE,
                                 f"the slack fallback raised {type(exc).__name__} at t = {t:.4f} s: {exc}") from None
                 if np.shape(u) != (4,):
                     raise InvalidInputError(f"the fallback's input must be [f, M1, M2, M3] of shape (4,); got "
                                             f"shape {np.shape(u)} from {type(fallback).__name__}.control")
                 if not np.all(np.isfinite(u)):
-                    raise _Stop(Status.NONFINITE_CONTROL, t, f"the slack fallback's input became non-finite at "
+                    raise Stop(Status.NONFINITE_CONTROL, t, _NO_STATE, f"the slack fallback's input became "
+                                                                        f"non-finite at "
                                                              f"t = {t:.4f} s")
                 if limits is not None:
                     u = limits.apply(u)
+            watched = taut and not flown   # the law flies this period taut: its monitors are watched
+            if watched and g_prev is None:
+                g_prev = monitors(t, x, u)
+                if watch.g_start is None:   # the first instant the law flies: the margins' reference
+                    stop = watch.check_start(t, x, g_prev)
+                    if stop is not None:
+                        raise stop
+            n_transitions = len(transitions)
             # the mode from the input applied (the law's or the fallback's, limited): slack only where the
             # tension it gives is negative beyond rounding; at T = 0 the taut and the free motions are one
             if taut and tension(t, x, u) < -tension_tol:
@@ -647,6 +678,14 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                     s0, left = s0 + s, left - s
                     if left <= 0:
                         break
+            if watched and taut and len(transitions) == n_transitions:   # taut through the period
+                g_new = monitors(t_next, x, u)
+                stop = watch.check_step(t, t_next, g_prev, g_new, x, where="control period")
+                if stop is not None:
+                    raise stop
+                g_prev = g_new
+            else:
+                g_prev = None
             state = x if taut else y
             drift = abs(float(np.linalg.norm(state[QUAT])) - 1.0)  # (FREE_QUAT is QUAT: either state)
             if taut:
@@ -657,26 +696,28 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 try:
                     e_L, e_B = errors(t_next, Y[-1])
                 except Exception as exc:  # noqa: BLE001 - the user's reference failed
-                    raise _Stop(Status.CONTROLLER_ERROR, t_next, f"the reference raised {type(exc).__name__} at "
+                    raise Stop(Status.CONTROLLER_ERROR, t_next, _NO_STATE, f"the reference raised "
+                                                                           f"{type(exc).__name__} at "
                                                                  f"t = {t_next:.4f} s: {exc}") from None
                 if e_L > max_error or e_B > max_error + P.l:
                     who = (f"the load is {e_L:.4g} m from the reference" if e_L > max_error
                            else f"the drone is {e_B:.4g} m from the reference's position")
-                    raise _Stop(Status.DIVERGED, t_next,
+                    raise Stop(Status.DIVERGED, t_next, _NO_STATE,
                                 f"{who} at t = {t_next:.4f} s, more than max_error = {max_error:g} m"
                                 f"{'' if e_L > max_error else f' + l = {max_error + P.l:g} m'} (raise max_error, "
                                 f"inf disables the check)")
             rate = float(np.linalg.norm(state[OMEGA_B]))
             if rate > max_rate:
-                raise _Stop(Status.DIVERGED, t_next, f"the drone turns at |Omega_B| = {rate:.4g} rad/s at t = "
+                raise Stop(Status.DIVERGED, t_next, _NO_STATE, f"the drone turns at |Omega_B| = {rate:.4g} rad/s "
+                                                               f"at t = "
                                                      f"{t_next:.4f} s, more than max_rate = {max_rate:g} rad/s: it "
                                                      f"tumbles (raise max_rate, inf disables the check)")
             if drift > norm_tol:
-                raise _Stop(Status.NORM_DRIFT, t_next, f"a unit-norm or orthogonality constraint drifted by "
+                raise Stop(Status.NORM_DRIFT, t_next, _NO_STATE, f"a unit-norm or orthogonality constraint drifted by "
                                                        f"{drift:.3e} > norm_tol = {norm_tol:g} at t = {t_next:.4f} s")
             if bar is not None:
                 bar.update(t_next - t)
-    except _Stop as stop:
+    except Stop as stop:
         status, t_stop = stop.status, stop.t
         message = f"{stop.status.value}: {stop.message}"
     finally:
