@@ -18,7 +18,7 @@ import pytest
 import hierlin as hl
 import hierlin._util
 from hierlin.codegen import build
-from hierlin.codegen.build import KernelBuildError
+from hierlin.codegen.build import KernelBuildError, compiler
 from hierlin.control import hierarchical, linearizing
 from hierlin.engine.symbolic import ControlAffineSystem, signal as sig
 from tolerances import law_roundoff
@@ -211,7 +211,9 @@ def test_stale_staging_folders_are_removed_by_the_next_build(lin, fresh, tmp_pat
     ``lin``'s kernel with a compiler that hangs."""
     cache = tmp_path / "cache"
     monkeypatch.setenv("HIERLIN_CACHE_DIR", str(cache))
-    hang = _script(tmp_path / "slowcc", f"sleep 60 & echo $! > {tmp_path}/sleep.pid\nwait")
+    # (the build's OpenMP probe, before the staging folder, compiles; the build itself hangs)
+    hang = _script(tmp_path / "slowcc", f'case "$*" in *probe.c*) exec {compiler()} "$@";; esac\n'
+                                        f"sleep 60 & echo $! > {tmp_path}/sleep.pid\nwait")
     pid = os.fork()
     if pid == 0:  # the child: never returns into pytest
         try:

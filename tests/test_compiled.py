@@ -260,11 +260,12 @@ def test_a_compiler_without_openmp_builds_the_kernels_for_one_thread(tmp_path, m
     assert "-fopenmp" not in log.read_text() and len(log.read_text().splitlines()) == 2  # the plain probe, the build
     X = np.random.default_rng(4).normal(size=(5000, 2))   # past the size from which a batch spreads over threads
     U = c.control_unchecked(0.3, X)
-    monkeypatch.delenv("CC")   # the same kernel from the compiler with OpenMP, in a cache of its own
-    monkeypatch.setenv("HIERLIN_CACHE_DIR", str(tmp_path / "cache-openmp"))
+    monkeypatch.delenv("CC")   # the same kernel from the compiler with OpenMP, in the same cache: another entry
     monkeypatch.setattr(build, "_LOADED", {})
     threaded = hl.LinearizingController(_tiny(), hl.Saddle(7.0))
     np.testing.assert_array_equal(U, threaded.control_unchecked(0.3, X))
+    entries = [p.name for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]
+    assert len(entries) == 2, entries   # a serial build never stands for a threaded one
 
 
 def test_c99_export_matches_python(pair, tmp_path):

@@ -212,10 +212,11 @@ def test_a_factory_by_path_is_checked_before_anything_flies(tmp_path, monkeypatc
     from hierlin.studies.factories import controller_kind, make_controller
 
     for bad, match in (("os:system", r"cannot be called as system\(model, reference\)"),
-                       ("user_laws:rate_only_positionally", "cannot be called as"),
                        ("builtins:dict", "signature .* cannot be read|cannot be called")):
         with pytest.raises(InvalidInputError, match=match):
             controller_kind(bad)
+    with pytest.raises(InvalidInputError, match="cannot be called with the options"):   # its rate is positional
+        make_controller("user_laws:rate_only_positionally", MODEL, HOVER, rate=25.0)
     (tmp_path / "exits_on_import.py").write_text("import sys\nsys.exit(3)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.raises(InvalidInputError, match="cannot import module 'exits_on_import' .SystemExit"):
@@ -224,6 +225,10 @@ def test_a_factory_by_path_is_checked_before_anything_flies(tmp_path, monkeypatc
     assert kind.any_options and not kind.needs_rate
     law = make_controller("user_laws:integral_hover", MODEL, HOVER, rate=25.0, ki=0.3)
     assert law.sampling.rate == 25.0 and law.ki == 0.3
+    assert make_controller("user_laws:any_keywords", MODEL, HOVER, rate=25.0).sampling.rate == 25.0  # rate by **
+    assert make_controller("user_laws:with_required_gain", MODEL, HOVER, rate=25.0, ki=0.2).ki == 0.2
+    with pytest.raises(InvalidInputError, match=r"cannot be called with the options \[\].*missing a required"):
+        make_controller("user_laws:with_required_gain", MODEL, HOVER, rate=25.0)
 
 
 def test_a_law_that_says_nothing_of_its_state_is_not_shared_by_a_vector_env():
@@ -239,6 +244,14 @@ def test_a_law_that_says_nothing_of_its_state_is_not_shared_by_a_vector_env():
     law.stateful = 1
     with pytest.raises(InvalidInputError, match="stateful must be True or False"):
         QuadLoadVectorEnv(2, mode="residual", controller=law)
+
+    class Raising(Undeclared):
+        @property
+        def stateful(self):
+            raise RuntimeError("no")
+
+    with pytest.raises(InvalidInputError, match="reading Raising.stateful raised RuntimeError: no"):
+        QuadLoadVectorEnv(2, mode="residual", controller=Raising(MODEL, HOVER))
 
 
 def test_batch_and_monte_carlo_refuse_what_would_measure_nothing():

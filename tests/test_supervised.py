@@ -260,3 +260,26 @@ def test_bad_inputs(model):
         make_controller("supervised", model, REF, rate=100.0, primary="hierarchical", integral=False)
     with pytest.raises(InvalidInputError, match="'supervised' needs rate"):
         make_controller("supervised", model, REF)
+
+
+def test_a_batch_flies_in_c_where_the_primary_flies_throughout_and_is_the_single_flight(model):
+    """simulate_batch flies the supervised law's flights in C where its capture test accepts the
+    start (the primary's C with the hand-back test after each step) and in the Python loop where
+    it does not; a flight that hands back mid-flight is flown again from its start by the
+    Python loop. Each flight is the single flight (the Python loop's) bit for bit."""
+    law = make_controller("supervised", model, REF, rate=100.0)
+    assert law.flight_kernel().batch_only and law.flight_kernel().hand_back is not None
+    x_ref = reference_state(REF, 0.0)
+    X0 = np.stack([x_ref, _swung(0.8), _swung(1.2)])   # the last: the capture test refuses it
+    params = [model.params, hl.QuadLoadParams(m_L=0.2), model.params]   # the second hands back at 3.72 s
+    s = hl.SampleAndHold(100.0)
+    batch = hl.simulate_batch(law, X0, 4.0, s, params=params, trajectories=True)
+    assert batch.settings["engine"] == "mixed" and batch.settings["n_compiled"] == 2
+    switched = []
+    for i in range(3):
+        one = hl.simulate(hl.QuadLoad(params[i]), law, X0[i], 4.0, sampling=s)
+        assert batch.status[i] is one.status and batch.message[i] == one.message
+        np.testing.assert_array_equal(batch.trajectories[i][1], one.x)
+        np.testing.assert_array_equal(batch.trajectories[i][2], one.u)
+        switched.append([m.mode for m in law.modes])
+    assert switched == [[PRIMARY], [PRIMARY, RECOVERY, PRIMARY], [RECOVERY, PRIMARY]]

@@ -56,3 +56,13 @@ class Undeclared:
         return self._lqr.control_unchecked(t, x)
 
     __call__ = control_unchecked
+
+
+def with_required_gain(model, reference, rate=50.0, *, ki):
+    """A factory whose option is required: built where it is given."""
+    return IntegralHover(model, reference, rate=rate, ki=ki)
+
+
+def any_keywords(model, reference, **options):
+    """A factory taking every keyword (rate included) on to :class:`IntegralHover`."""
+    return IntegralHover(model, reference, **options)

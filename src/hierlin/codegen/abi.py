@@ -352,6 +352,8 @@ _FLIGHT_FIELDS = (("n_int", 1), ("dt", 1), ("t_end", 1), ("max_substep", 1), ("d
                   ("aero", 1), ("rho", 1), ("load_cda", 1), ("drone_cda", 1), ("rotor_drag", 1), ("wind", 1),
                   ("wind_mean", 3), ("wind_gust", 3), ("wind_gust_start", 1), ("wind_gust_duration", 1),
                   ("turbulence", 1), ("wind_axes", 9), ("turb_row", 1), ("turb_n", 1), ("turb_dt", 1),
+                  # a supervisor's hand-back test after each step of its primary (flag, the 7 exit floors)
+                  ("hand_back", 1), ("exit_floors", 7),
                   ("std", 0))
 
 

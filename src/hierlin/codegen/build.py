@@ -120,14 +120,21 @@ _NO_OPENMP: dict = {}
 
 
 def _compiles(cc: str, flags: list, source: str, timeout: float) -> bool:
+    """Whether ``cc`` builds ``source`` into a shared library this process loads (a
+    KernelBuildError where it runs past the timeout: the build would too)."""
+    import ctypes
+
     with tempfile.TemporaryDirectory(prefix="hierlin-probe-") as tmp:
         src, out = Path(tmp) / "probe.c", Path(tmp) / "probe.so"
         src.write_text(source)
-        try:
-            rc, _ = _run_compiler([cc, *flags, "-fPIC", "-shared", str(src), "-o", str(out)], timeout)
-        except KernelBuildError:
+        rc, _ = _run_compiler([cc, *flags, "-fPIC", "-shared", str(src), "-o", str(out)], timeout)
+        if rc != 0 or not out.is_file():
             return False
-        return rc == 0 and out.is_file()
+        try:   # linked but not loadable (an OpenMP runtime missing at load time)
+            ctypes.CDLL(str(out))
+        except OSError:
+            return False
+        return True
 
 
 def openmp_available(cc: str) -> bool:
@@ -552,6 +559,14 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
     if cc is None:
         raise KernelBuildError("no C compiler found; set CC to one (e.g. CC=gcc), or pass backend='python'")
     timeout = compile_timeout()
+    flags = build_flags(cc)
+    if "-fopenmp" in cflags() and "-fopenmp" not in flags:
+        # a build without OpenMP never stands for one with it: its own entry, which a process whose
+        # compiler lacks OpenMP finds (and one whose compiler has it builds the threaded one)
+        key = hashlib.sha256(f"{key}:no-openmp".encode()).hexdigest()[:24]
+        hit = lookup(key)
+        if hit is not None:
+            return hit
     try:
         root = cache_dir()
     except RuntimeError as exc:  # Path.home() without a home folder
@@ -567,7 +582,7 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
         hit = lookup(key)
         if hit is not None:
             return hit
-        return _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry, so)
+        return _build_entry(key, make_source, extra_meta, cc, flags, timeout, root, modname, entry, so)
 
 
 @contextlib.contextmanager
@@ -610,7 +625,7 @@ def _build_lock(root: Path, key: str, timeout: float):
         os.close(fd)
 
 
-def _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry, so):
+def _build_entry(key, make_source, extra_meta, cc, flags, timeout, root, modname, entry, so):
     """Compile ``key``'s extension in a staging folder and rename it into place (under
     :func:`_build_lock`); the loaded, verified entry."""
     _remove_stale_staging(root)
@@ -627,7 +642,7 @@ def _build_entry(key, make_source, extra_meta, cc, timeout, root, modname, entry
             raise _unusable(root, exc, "writing the kernel's C source") from None
         out = tmpdir / so.name
         inc = sysconfig.get_paths()["include"]
-        cmd = [cc, *build_flags(cc), f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
+        cmd = [cc, *flags, f"-I{inc}", f"-I{numpy.get_include()}", str(src), "-o", str(out), "-lm"]
         try:
             rc, err = _run_compiler(cmd, timeout)
         except KernelBuildError:

@@ -181,7 +181,11 @@ def state_declaration(controller) -> bool | None:
     s = declared_sampling(controller)
     if s is not None and s.stateful:
         return True
-    flag = getattr(controller, "stateful", None)
+    try:
+        flag = getattr(controller, "stateful", None)
+    except Exception as exc:  # noqa: BLE001 - a user's property that raises
+        raise InvalidInputError(f"reading {type(controller).__name__}.stateful raised {type(exc).__name__}: {exc}; "
+                                "it must be True or False (or absent)") from None
     if flag is not None and not isinstance(flag, (bool, np.bool_)):
         raise InvalidInputError(f"{type(controller).__name__}.stateful must be True or False (whether the law keeps "
                                 f"a state between its calls); got {flag!r}")
@@ -221,6 +225,18 @@ class FlightKernel:
         The prediction's RK4 step in s (with ``substeps``).
     weights : tuple of float
         The average's weights over the ``substeps + 1`` predicted points (with ``substeps``).
+    hand_back : tuple of float or None
+        A supervisor's exit floors (:data:`hierlin.control.supervised.CONDITIONS`' order): the
+        C loop flies ``law`` (a compiled robust law, the supervisor's primary) and stops where a
+        normalized condition comes within 1e-9 of its floor or below — the Python loop then
+        flies the run from its start with the supervisor itself, which decides.
+    admits : callable or None
+        ``admits(plant, x0, sampling) -> bool``: whether the C loop may fly this flight at all
+        (a supervisor: its capture test accepts the start, the primary flies from t = 0); a
+        flight it does not admit flies in the Python loop.
+    batch_only : bool
+        Only the flights of a batch fly in C (a single flight leaves the law's own state, its
+        modes, as the Python loop leaves it: the Python loop flies it).
     """
 
     law: Any = field(repr=False)
@@ -229,6 +245,9 @@ class FlightKernel:
     model_params: Any = None
     prediction_step: float = 0.0
     weights: tuple = ()
+    hand_back: tuple | None = None
+    admits: Any = field(default=None, repr=False)
+    batch_only: bool = False
 
 
 def _declared(obj, method: str, cls, role: str):

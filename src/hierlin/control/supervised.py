@@ -70,7 +70,7 @@ omega (3, (p, omega) = 0)]; input u = [f, M1, M2, M3] (N, N m).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -83,7 +83,7 @@ from hierlin.quadload.flatness import reference_state
 from hierlin.quadload.singularity import physical_conditions
 from hierlin.quadload.state import validate_state
 from hierlin._util import positive_number
-from hierlin.control.protocols import Sampling, declared_sampling
+from hierlin.control.protocols import FlightKernel, Sampling, declared_flight_kernel, declared_sampling
 from hierlin.quadload.actuation import ActuatorLimits
 from hierlin.quadload.envelope import trajectory_metrics
 
@@ -286,6 +286,35 @@ class SupervisedController:
         return Sampling(rate=self.rate, delay_periods=primary.delay_periods if primary else 0,
                         limits=primary.limits if primary else None, stateful=True,
                         rebuild="the primary law for rate=")
+
+    def flight_kernel(self) -> FlightKernel | None:
+        """Its :class:`~hierlin.control.protocols.FlightKernel` for the flights of a batch: where
+        the capture test accepts the start (``admits``), the primary flies from t = 0, and the C
+        loop flies the primary's C with the hand-back test after each step (``hand_back``, the
+        exit floors): a flight in which no condition comes near its floor is the primary's, as
+        the supervised law flies it (the same inputs, the same monitors); any other flight is
+        flown from its start by the Python loop with this law. A compiled robust primary (the
+        default) whose monitors give N1 and the thrust, and a recovery law without monitors;
+        None otherwise (the Python loop flies every flight). Single flights stay in the Python
+        loop (``batch_only``: the law's modes after a run are the Python loop's)."""
+        fk = declared_flight_kernel(self.primary)
+        if (fk is None or fk.law is not self.primary or not isinstance(self.primary, RobustController)
+                or self._i_N1 is None or self._i_f is None or self._specs_r or fk.model_params is None):
+            return None
+        return replace(fk, hand_back=tuple(float(self._exit_floor[k]) for k in CONDITIONS), admits=self._admits,
+                       batch_only=True)
+
+    def _admits(self, plant, x0, sampling) -> bool:
+        """Whether the C loop may fly a flight from x0 (:meth:`flight_kernel`): no measurement
+        noise (the first measurement is x0 itself), and the capture test accepts x0 at t = 0,
+        as the law's first instant decides (the law is reset before and after)."""
+        if sampling.noise is not None:
+            return False
+        self.reset()
+        try:
+            return bool(self.capture(0.0, np.array(x0, dtype=float)).accepted)
+        finally:
+            self.reset()
 
     @property
     def floors(self) -> dict:

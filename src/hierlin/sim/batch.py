@@ -256,7 +256,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     if any(c is None for c in conds):
         raise InvalidInputError("sampling must be a SampleAndHold (or one per flight); got None")
     nseeds, dseeds = _seeds("noise_seeds", noise_seeds, n), _seeds("disturbance_seeds", disturbance_seeds, n)
-    plans = []
+    plans, checked = [], set()
     for i in range(n):
         c = conds[i]
         if nseeds[i] is not None:
@@ -270,22 +270,24 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
             c = dataclasses.replace(c, disturbance=dataclasses.replace(c.disturbance, seed=dseeds[i]))
         plant = model if model is not None and vehicles[i] == model.params else QuadLoad(vehicles[i])
         check_held_work(c, t_end, what=f"flight {i}" if n > 1 else "the flight")
-        if i == 0 or c is not conds[i - 1]:   # the rate refused, other delays and limits warned of, as simulate does
+        judged = (c.control_rate, c.delay_periods, c.delay, c.limits)
+        if judged not in checked:   # the rate refused, other delays and limits warned of (once), as simulate does
+            checked.add(judged)
             try:
                 check_law_for_loop(controller, declared, c)
             except InvalidInputError as exc:
                 raise InvalidInputError(f"flight {i}: {exc}" if n > 1 and len({id(v) for v in conds}) > 1
                                         else str(exc)) from None
-        why = held_compiled_unavailable(plant, controller, c, t_end) if compiled else None
+        why = held_compiled_unavailable(plant, controller, c, t_end, batch=True) if compiled else None
         if why:
             raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")
         x = plant.validate_state(X0[i], f"x0[{i}]")
         conds[i] = c
         plans.append((plant, x, c))
     threads = int(nthreads) if nthreads is not None else int(getattr(base, "nthreads", None) or 1)
-    out = dict(status=[], message=[], t_stop=np.empty(n), x_final=np.empty((n, 19)), n_steps=np.empty(n, dtype=np.int64),
+    out = dict(status=[None] * n, message=[None] * n, t_stop=np.empty(n), x_final=np.empty((n, 19)), n_steps=np.empty(n, dtype=np.int64),
                max_error=np.empty(n), rms_error=np.empty(n), peak_thrust=np.empty(n), min_tension=np.empty(n))
-    trajs = [] if trajectories else None
+    trajs = [None] * n if trajectories else None
     # a chunk's buffers hold chunk x (instants + 1) x 19 doubles (and as many monitors): at most
     # MAX_SAMPLES instants of all its flights together, whatever chunk asks (~150 MB a buffer)
     longest = max(int(np.ceil(t_end * c.control_rate)) + 1 for c in conds)
@@ -294,11 +296,15 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     finish = dict(norm_tol=norm_tol, singular_margin=float(singular_margin))
     # a re-flown early stop (or every flight, in the Python loop) steps the law itself: put its state back after
     kept = state_snapshot(controller)
+    # the flights the C loop flies (all, for a compiled law, but those its declaration does not
+    # admit: a supervisor's whose capture test refuses the start), the rest in the Python loop
+    in_c = [i for i, (p, x, c) in enumerate(plans) if compiled and (fk.admits is None or fk.admits(p, x, c))]
+    in_python = sorted(set(range(n)) - set(in_c))
     try:
-        if not compiled:
-            _fly_in_python(controller, plans, t_end, out, trajs, bar, finish)
-        else:
-            _fly_compiled(controller, base, plans, t_end, threads, int(chunk), out, trajs, bar, finish)
+        if in_c:
+            _fly_compiled(controller, base, plans, in_c, t_end, threads, int(chunk), out, trajs, bar, finish)
+        if in_python:
+            _fly_in_python(controller, plans, in_python, t_end, out, trajs, bar, finish)
     finally:
         if bar is not None:
             bar.close()
@@ -312,39 +318,44 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
                        None if trajs is None else tuple(trajs),
                        settings=dict(t_end=t_end, n_flights=n, nthreads=threads if compiled else 1,
                                      chunk=int(chunk), norm_tol=norm_tol, singular_margin=float(singular_margin),
-                                     engine="compiled" if compiled else "python", controller=repr(controller)),
+                                     engine="compiled" if not in_python else "python" if not in_c else "mixed",
+                                     n_compiled=len(in_c), controller=repr(controller)),
                        **arrays)
 
 
-def _fly_compiled(controller, base, plans, t_end, threads, chunk, out, trajs, bar, finish) -> None:
-    """The flights in C, chunk by chunk, each finished as a single flight is: a pipeline, while
-    the C loop flies chunk i (in a worker thread, without the GIL), Python packs chunk i + 1 and
-    finishes chunk i - 1 (a core would idle otherwise)."""
-    n, singular_margin = len(plans), finish["singular_margin"]
+def _fly_compiled(controller, base, plans, index, t_end, threads, chunk, out, trajs, bar, finish) -> None:
+    """The flights ``index`` in C, chunk by chunk, each finished as a single flight is: a
+    pipeline, while the C loop flies chunk i (in a worker thread, without the GIL), Python packs
+    chunk i + 1 and finishes chunk i - 1 (a core would idle otherwise)."""
+    n, singular_margin = len(index), finish["singular_margin"]
     with ThreadPoolExecutor(max_workers=1) as pool:
         prev = None
         for lo in range(0, n, chunk):
-            packed = _pack_chunk(controller, plans[lo:min(n, lo + chunk)], t_end, singular_margin)
+            packed = _pack_chunk(controller, [plans[j] for j in index[lo:min(n, lo + chunk)]], t_end,
+                                 singular_margin)
+            packed["index"] = index[lo:min(n, lo + chunk)]
             if prev is not None:
                 prev[2].result()
             flying = pool.submit(_run_chunk, packed, threads)
             if prev is not None:
-                _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
+                _finish_chunk(base, prev[1], out, trajs, **finish)
                 if bar is not None:
                     bar.update(len(prev[1]["plans"]))
             prev = (lo, packed, flying)
         prev[2].result()
-        _finish_chunk(base, prev[1], prev[0], out, trajs, **finish)
+        _finish_chunk(base, prev[1], out, trajs, **finish)
         if bar is not None:
             bar.update(len(prev[1]["plans"]))
 
 
-def _fly_in_python(controller, plans, t_end, out, trajs, bar, finish) -> None:
-    """The flights of a law without a compiled flight (a user's law, a law on the Python
-    backend): one after the other by the sample-and-hold loop of :func:`hierlin.simulate`
-    (which resets the law at each start), each finished as a compiled flight is."""
+def _fly_in_python(controller, plans, index, t_end, out, trajs, bar, finish) -> None:
+    """The flights ``index`` of a law without a compiled flight (a user's law, a law on the
+    Python backend) or that its compiled flight does not admit: one after the other by the
+    sample-and-hold loop of :func:`hierlin.simulate` (which resets the law at each start), each
+    finished as a compiled flight is."""
     ref = controller.reference
-    for j, (plant, x, c) in enumerate(plans):
+    for j in index:
+        plant, x, c = plans[j]
         Ti, Xi, Ui, status, message, t_stop, n_steps, _, _ = run_sampled(plant, controller, x, t_end, c, **finish)
         _record(out, trajs, j, plant, ref, c, Ti, Xi, Ui, status, message, t_stop, n_steps, None, None)
         if bar is not None:
@@ -354,8 +365,7 @@ def _fly_in_python(controller, plans, t_end, out, trajs, bar, finish) -> None:
 def _record(out, trajs, j, plant, ref, c, Ti, Xi, Ui, status, message, t_stop, n_steps, forces_known, tension,
             ref_position=None) -> None:
     """Write flight j's entries of ``out`` (and its trajectory) from its samples."""
-    out["status"].append(status)
-    out["message"].append(message)
+    out["status"][j], out["message"][j] = status, message
     out["t_stop"][j], out["x_final"][j], out["n_steps"][j] = t_stop, Xi[-1], n_steps
     forces = forces_known
     if forces is None and (c.disturbance is not None or c.aero is not None):
@@ -363,12 +373,13 @@ def _record(out, trajs, j, plant, ref, c, Ti, Xi, Ui, status, message, t_stop, n
     (out["max_error"][j], out["rms_error"][j], out["peak_thrust"][j],
      out["min_tension"][j]) = flight_metrics(plant, ref, Ti, Xi, Ui, forces, tension=tension, ref_position=ref_position)
     if trajs is not None:
-        trajs.append((Ti, Xi, Ui))
+        trajs[j] = (Ti, Xi, Ui)
 
 
 def _pack_chunk(controller, flights, t_end, singular_margin) -> dict:
     """The plans of one chunk's flights and the buffers of its call of ``fly_batch``."""
-    plans = [plan_flight(plant, controller, x, t_end, c, singular_margin=singular_margin) for plant, x, c in flights]
+    plans = [plan_flight(plant, controller, x, t_end, c, singular_margin=singular_margin, batch=True)
+             for plant, x, c in flights]
     m = len(plans)
     cap = max(p.n_int for p in plans)
     noisy = any(p.noise is not None for p in plans)
@@ -398,7 +409,7 @@ def _run_chunk(c: dict, threads: int) -> None:
                         c["OUT"], c["cap"], p0.fc.size, threads)
 
 
-def _finish_chunk(base, c: dict, offset, out, trajs, *, norm_tol, singular_margin) -> None:
+def _finish_chunk(base, c: dict, out, trajs, *, norm_tol, singular_margin) -> None:
     """Finish the flights of one flown chunk as single flights are finished, writing their
     entries of ``out``."""
     T, X, U, FR, G, OUT = c["T"], c["X"], c["U"], c["FR"], c["G"], c["OUT"]
@@ -410,7 +421,7 @@ def _finish_chunk(base, c: dict, offset, out, trajs, *, norm_tol, singular_margi
         Ti, Xi, Ui, status, message, t_stop, n_steps, _, _ = finish_flight(
             p, code, k_stop, n_saved, n_rhs, T[i], X[i], U[i], fr, None if G is None else G[i], norm_tol=norm_tol,
             singular_margin=singular_margin)
-        j = offset + i
+        j = c["index"][i]
         forces = None
         if fr is not None and len(Ti) <= n_saved:
             forces = (fr[:len(Ti), F_LOAD], fr[:len(Ti), F_DRONE])

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hierlin.codegen.abi import FLIGHT_LAYOUT, FLIGHT_MAX_SUBSTEPS, FLIGHT_N_PARAMS, FlightStatus
-from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel, declared_sampling, declares_state
+from hierlin.control.protocols import FlightKernel, declared_c_form, declared_flight_kernel, declares_state
 from hierlin.errors import HierlinError, InvalidInputError
 from hierlin.quadload.state import F_DRONE, F_LOAD
 from hierlin.sim.conditions import SampleAndHold
@@ -93,7 +93,8 @@ def _stateful(controller) -> bool:
 _PYTHON_LOOP = "simulate(..., integrator='python') flies it in the Python loop"
 
 
-def held_compiled_unavailable(plant, controller, sampling, t_end: float | None = None) -> str | None:
+def held_compiled_unavailable(plant, controller, sampling, t_end: float | None = None, *,
+                              batch: bool = False) -> str | None:
     """Why the compiled flight cannot fly (plant, controller) under ``sampling``, or None when
     it can.
 
@@ -111,6 +112,9 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     t_end : float, optional
         The run's length (a random force with a very short ``random_hold`` over a long run
         is left to the Python loop, which draws only the rows of forces it meets).
+    batch : bool
+        A flight of a batch (``simulate_batch``): a law that flies in C in batches only
+        (``FlightKernel.batch_only``, the supervised law) is then flown in C.
 
     Returns
     -------
@@ -123,6 +127,10 @@ def held_compiled_unavailable(plant, controller, sampling, t_end: float | None =
     if fk is None:
         return (f"the compiled flight evaluates a linearizing controller's compiled kernel in C; "
                 f"{type(_unwrapped(controller)).__name__} has none (it declares no flight_kernel()): {_PYTHON_LOOP}")
+    if fk.batch_only and not batch:
+        return (f"the {type(_unwrapped(controller)).__name__} flies in C in batches only (simulate_batch, Monte "
+                f"Carlo): a single flight leaves its modes as the Python loop leaves them, so the Python loop "
+                f"flies it")
     base, substeps = fk.law, fk.substeps
     if base.kernel_handle() is None:
         return (f"the compiled flight needs a controller with a compiled kernel (backend='compiled' and a C "
@@ -218,7 +226,7 @@ def _c_monitors(plant, form, fk: FlightKernel):
     return fk.monitors, 0
 
 
-def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) -> FlightPlan:
+def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0, batch=False) -> FlightPlan:
     """Pack one flight (see :class:`FlightPlan`); raises InvalidInputError where
     :func:`held_compiled_unavailable` or the Python loop would refuse it.
 
@@ -233,7 +241,7 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     -------
     FlightPlan
     """
-    why = held_compiled_unavailable(plant, controller, sampling, t_end)
+    why = held_compiled_unavailable(plant, controller, sampling, t_end, batch=batch)
     if why:
         raise InvalidInputError(why)
     controller = measured_controller(plant, controller)  # what the Watch and the Python loop see
@@ -273,6 +281,9 @@ def plan_flight(plant, controller, x0, t_end, sampling, *, singular_margin=0.0) 
     if fk.substeps:
         fc[L["substeps"]], fc[L["h_pred"]] = fk.substeps, fk.prediction_step
         fc[L["weights"]:L["weights"] + fk.substeps + 1] = fk.weights
+    if fk.hand_back is not None:  # a supervisor's exit floors, tested after each step of its primary
+        fc[L["hand_back"]] = 1.0
+        fc[L["exit_floors"]:L["exit_floors"] + len(fk.hand_back)] = fk.hand_back
     return FlightPlan(plant=plant, controller=controller, x0=x0, t_end=float(t_end), sampling=sampling, fc=fc,
                       noise=noise, table=table, n_int=n_int, module=module, ctx=ctx, n_monitors=n_monitors)
 

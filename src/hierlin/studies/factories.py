@@ -220,24 +220,30 @@ def _user_kind(path: str) -> ControllerKind:
                                 f"**options)") from None
     params = sig.parameters
     named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-    takes_rate = "rate" in params and params["rate"].kind in named
-    try:
-        sig.bind(object(), object(), **({"rate": 1.0} if takes_rate else {}))
+    any_options = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    takes_rate = ("rate" in params and params["rate"].kind in named) or ("rate" not in params and any_options)
+    try:   # its options are checked with their values, when the law is built
+        sig.bind_partial(object(), object(), **({"rate": 1.0} if takes_rate else {}))
     except TypeError as exc:
         raise InvalidInputError(f"controller kind {path!r}: {attr}{sig} cannot be called as "
                                 f"{attr}(model, reference{', rate=...' if takes_rate else ''}) ({exc}); give "
                                 f"{shape}") from None
-    needs_rate = takes_rate and params["rate"].default is inspect.Parameter.empty
-    given = set(list(params)[:2])  # model, reference (positional: bind checked it)
+    needs_rate = "rate" in params and takes_rate and params["rate"].default is inspect.Parameter.empty
+    given = set(list(params)[:2])  # model, reference (positional: bind_partial checked it)
 
     def build(model, reference, rate, options):
-        return obj(model, reference, **({"rate": rate} if takes_rate and rate is not None else {}), **options)
+        kwargs = {**({"rate": rate} if takes_rate and rate is not None else {}), **options}
+        try:
+            sig.bind(model, reference, **kwargs)
+        except TypeError as exc:
+            raise InvalidInputError(f"controller kind {path!r}: {attr}{sig} cannot be called with the options "
+                                    f"{sorted(options)} ({exc}); pass the options it takes") from None
+        return obj(model, reference, **kwargs)
 
     return ControllerKind(path, object, needs_rate=needs_rate,
                           options=tuple(n for n, p in params.items() if n not in given and n != "rate"
                                         and not n.startswith("_") and p.kind in named),
-                          build=build,
-                          any_options=any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()))
+                          build=build, any_options=any_options)
 
 
 def _check_rate(rate):

@@ -158,7 +158,8 @@ class MonteCarloSpec:
         for name in ("period", "t_end", "rate"):
             if not getattr(self, name) > 0:
                 raise InvalidInputError(f"{name} must be positive; got {getattr(self, name)!r}")
-        if not (isinstance(self.settle, (int, float)) and 0 <= self.settle < self.t_end):
+        if isinstance(self.settle, bool) or not isinstance(self.settle, numbers.Real) \
+                or not 0 <= self.settle < self.t_end:
             raise InvalidInputError(f"settle must be in [0, t_end) (errors are measured for t >= settle); got "
                                     f"settle = {self.settle!r} with t_end = {self.t_end!r}: no error would be "
                                     f"measured. Pass settle=t_end / 2, as the command line does")
@@ -311,7 +312,7 @@ def run_samples(spec_dict: dict, indices, entropy: int, nthreads: int | None = N
     setups = [_setup(spec, int(i), entropy) for i in indices]
     if not setups:
         return []
-    if held_compiled_unavailable(model, ctrl, setups[0][3], spec.t_end) is None:
+    if held_compiled_unavailable(model, ctrl, setups[0][3], spec.t_end, batch=True) is None:
         batch = simulate_batch(ctrl, np.array([x0 for _, _, x0, _ in setups]), spec.t_end,
                                [c for *_, c in setups], params=[p for _, p, _, _ in setups],
                                trajectories=True, nthreads=nthreads)
