@@ -168,7 +168,9 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
         a compiled kernel, or the robust law's C) flies in C; any other (a user's declared law,
         a law on the Python backend, the supervised law) flies each flight in turn through the
         sample-and-hold loop of :func:`hierlin.simulate`, more slowly, with the single flights'
-        results (``settings["engine"]`` says which). Its ``reference`` is what the errors are
+        results; a law whose compiled flight admits only some flights (the supervised law:
+        those whose start its capture test accepts) flies the others in the Python loop
+        (``settings["engine"]``: ``"compiled"``, ``"python"`` or ``"mixed"``; ``n_compiled``). Its ``reference`` is what the errors are
         measured from; its ``model``'s parameters are the nominal vehicle (``QuadLoadParams()``
         for a law without a model).
     x0 : array_like, shape (N, 19) or (19,)
