@@ -333,9 +333,7 @@ def _fly_compiled(controller, base, plans, index, t_end, threads, chunk, out, tr
     with ThreadPoolExecutor(max_workers=1) as pool:
         prev = None
         for lo in range(0, n, chunk):
-            packed = _pack_chunk(controller, [plans[j] for j in index[lo:min(n, lo + chunk)]], t_end,
-                                 singular_margin)
-            packed["index"] = index[lo:min(n, lo + chunk)]
+            packed = _pack_chunk(controller, plans, index[lo:min(n, lo + chunk)], t_end, singular_margin)
             if prev is not None:
                 prev[2].result()
             flying = pool.submit(_run_chunk, packed, threads)
@@ -378,10 +376,11 @@ def _record(out, trajs, j, plant, ref, c, Ti, Xi, Ui, status, message, t_stop, n
         trajs[j] = (Ti, Xi, Ui)
 
 
-def _pack_chunk(controller, flights, t_end, singular_margin) -> dict:
-    """The plans of one chunk's flights and the buffers of its call of ``fly_batch``."""
-    plans = [plan_flight(plant, controller, x, t_end, c, singular_margin=singular_margin, batch=True)
-             for plant, x, c in flights]
+def _pack_chunk(controller, flights, index, t_end, singular_margin) -> dict:
+    """The plans of one chunk's flights (``flights[j]`` for j in ``index``, the batch's
+    numbering) and the buffers of its call of ``fly_batch``."""
+    plans = [plan_flight(flights[j][0], controller, flights[j][1], t_end, flights[j][2],
+                         singular_margin=singular_margin, batch=True) for j in index]
     m = len(plans)
     cap = max(p.n_int for p in plans)
     noisy = any(p.noise is not None for p in plans)
@@ -397,7 +396,7 @@ def _pack_chunk(controller, flights, t_end, singular_margin) -> dict:
     nm = plans[0].n_monitors
     if any(p.n_monitors != nm for p in plans):
         raise InvalidInputError("the flights of a batch must have the same monitors (the same kind of plant)")
-    return dict(plans=plans, forced=forced, cap=cap, X0=np.stack([p.x0 for p in plans]),
+    return dict(plans=plans, index=list(index), forced=forced, cap=cap, X0=np.stack([p.x0 for p in plans]),
                 FC=np.stack([p.fc for p in plans]), NOISE=NOISE, RTAB=RTAB, T=np.empty((m, cap + 1)),
                 X=np.empty((m, cap + 1, 19)), U=np.empty((m, cap, 4)),
                 FR=np.zeros((m, cap + 1, 6)) if any(forced) else None,
