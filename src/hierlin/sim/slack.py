@@ -486,15 +486,14 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
             return brentq(fun, 0.0, left, xtol=EVENT_XTOL * max_substep, rtol=4 * np.finfo(float).eps)
         except (ValueError, RuntimeError) as exc:  # no sign change (rounding) or no convergence
             raise Stop(Status.SOLVER_FAILURE, t, _NO_STATE, f"the {what} event near t = {t:.6f} s could not be "
-                                                            f"located: "
-                                                  f"{exc}") from None
+                                                            f"located: {exc}") from None
 
     def record(tr):
         transitions.append(tr)
         if len(transitions) > max_transitions:
             raise Stop(Status.SOLVER_FAILURE, tr.t, _NO_STATE,
-                        f"more than max_transitions = {max_transitions} transitions by t = {tr.t:.6f} s: the cable "
-                        f"chatters between taut and slack (raise max_transitions or lower max_substep)")
+                       f"more than max_transitions = {max_transitions} transitions by t = {tr.t:.6f} s: the cable "
+                       f"chatters between taut and slack (raise max_transitions or lower max_substep)")
 
     def go_slack(t, x):
         y = plant.to_free_unchecked(x)
@@ -544,7 +543,7 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                                 f"{e_L:.4g} m, the drone {e_B:.4g} m), more than max_error = {max_error:g} m: pass a "
                                 f"larger max_error (inf disables the check)")
 
-    # the held loops' Watch over the periods the law flies taut (module docstring of events.py)
+    # the held loops' Watch, over the periods the law flies taut
     watch = held_watch(plant, controller, sampling, singular_margin=float(singular_margin), norm_tol=norm_tol,
                        ignore=FREE_FALL_MONITORS)
     monitors = watched_values(watch, controller)
@@ -612,14 +611,13 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                     u = fallback.control(t, ym, plant, reference)
                 except Exception as exc:  # noqa: BLE001 - a reference failed inside the fallback
                     raise Stop(Status.CONTROLLER_ERROR, t, _NO_STATE,
-                                f"the slack fallback raised {type(exc).__name__} at t = {t:.4f} s: {exc}") from None
+                               f"the slack fallback raised {type(exc).__name__} at t = {t:.4f} s: {exc}") from None
                 if np.shape(u) != (4,):
                     raise InvalidInputError(f"the fallback's input must be [f, M1, M2, M3] of shape (4,); got "
                                             f"shape {np.shape(u)} from {type(fallback).__name__}.control")
                 if not np.all(np.isfinite(u)):
-                    raise Stop(Status.NONFINITE_CONTROL, t, _NO_STATE, f"the slack fallback's input became "
-                                                                        f"non-finite at "
-                                                             f"t = {t:.4f} s")
+                    raise Stop(Status.NONFINITE_CONTROL, t, _NO_STATE,
+                               f"the slack fallback's input became non-finite at t = {t:.4f} s")
                 if limits is not None:
                     u = limits.apply(u)
             watched = taut and not flown   # the law flies this period taut: its monitors are watched
@@ -696,25 +694,24 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                 try:
                     e_L, e_B = errors(t_next, Y[-1])
                 except Exception as exc:  # noqa: BLE001 - the user's reference failed
-                    raise Stop(Status.CONTROLLER_ERROR, t_next, _NO_STATE, f"the reference raised "
-                                                                           f"{type(exc).__name__} at "
-                                                                 f"t = {t_next:.4f} s: {exc}") from None
+                    raise Stop(Status.CONTROLLER_ERROR, t_next, _NO_STATE,
+                               f"the reference raised {type(exc).__name__} at t = {t_next:.4f} s: {exc}") from None
                 if e_L > max_error or e_B > max_error + P.l:
                     who = (f"the load is {e_L:.4g} m from the reference" if e_L > max_error
                            else f"the drone is {e_B:.4g} m from the reference's position")
                     raise Stop(Status.DIVERGED, t_next, _NO_STATE,
-                                f"{who} at t = {t_next:.4f} s, more than max_error = {max_error:g} m"
-                                f"{'' if e_L > max_error else f' + l = {max_error + P.l:g} m'} (raise max_error, "
-                                f"inf disables the check)")
+                               f"{who} at t = {t_next:.4f} s, more than max_error = {max_error:g} m"
+                               f"{'' if e_L > max_error else f' + l = {max_error + P.l:g} m'} (raise max_error, "
+                               f"inf disables the check)")
             rate = float(np.linalg.norm(state[OMEGA_B]))
             if rate > max_rate:
-                raise Stop(Status.DIVERGED, t_next, _NO_STATE, f"the drone turns at |Omega_B| = {rate:.4g} rad/s "
-                                                               f"at t = "
-                                                     f"{t_next:.4f} s, more than max_rate = {max_rate:g} rad/s: it "
-                                                     f"tumbles (raise max_rate, inf disables the check)")
+                raise Stop(Status.DIVERGED, t_next, _NO_STATE,
+                           f"the drone turns at |Omega_B| = {rate:.4g} rad/s at t = {t_next:.4f} s, more than "
+                           f"max_rate = {max_rate:g} rad/s: it tumbles (raise max_rate, inf disables the check)")
             if drift > norm_tol:
-                raise Stop(Status.NORM_DRIFT, t_next, _NO_STATE, f"a unit-norm or orthogonality constraint drifted by "
-                                                       f"{drift:.3e} > norm_tol = {norm_tol:g} at t = {t_next:.4f} s")
+                raise Stop(Status.NORM_DRIFT, t_next, _NO_STATE, f"a unit-norm or orthogonality constraint drifted "
+                                                                 f"by {drift:.3e} > norm_tol = {norm_tol:g} at t = "
+                                                                 f"{t_next:.4f} s")
             if bar is not None:
                 bar.update(t_next - t)
     except Stop as stop:
