@@ -937,3 +937,23 @@ def test_a_turbulence_shorter_than_the_run_is_refused_before_flying():
     with pytest.raises(hl.InvalidInputError, match="raise Dryden"):
         hl.simulate_slack(plant, hl.HierarchicalController(plant, ref), hl.hover_state([0.0, 0.0, 0.0]), 2.0,
                           control_rate=100, aero=aero)
+
+
+def test_a_stop_of_the_watch_is_the_held_loops_sample_for_sample():
+    """A taut run the shared Watch stops (the drone pitched 0.5 rad: beta1 crosses zero) is the
+    held loop's run: the same samples, the last one where the condition was met included, the
+    same status and message."""
+    from hierlin.quadload.flatness import reference_state
+    from hierlin.quadload.state import rot_to_quat
+    ref = hl.Saddle(7.0)
+    x0 = reference_state(ref, 0.0)
+    a = 0.5
+    x0[0:4] = rot_to_quat(np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]))
+    law = hl.HierarchicalController(hl.QuadLoad(), ref)
+    held = hl.simulate(hl.QuadLoad(), law, x0, 3.0, sampling=hl.SampleAndHold(100.0))
+    slack = hl.simulate_slack(SlackCableQuadLoad(), law, x0, 3.0, control_rate=100.0)
+    assert held.status is slack.status is hl.Status.SINGULAR_BETA1
+    assert slack.message == held.message and slack.t_stop == held.t_final == slack.t[-1]
+    np.testing.assert_array_equal(slack.t, held.t)
+    np.testing.assert_array_equal(slack.x, held.x)
+

@@ -283,3 +283,21 @@ def test_a_batch_flies_in_c_where_the_primary_flies_throughout_and_is_the_single
         np.testing.assert_array_equal(batch.trajectories[i][2], one.u)
         switched.append([m.mode for m in law.modes])
     assert switched == [[PRIMARY], [PRIMARY, RECOVERY, PRIMARY], [RECOVERY, PRIMARY]]
+
+
+def test_a_batch_leaves_the_law_as_it_found_it_and_flies_what_c_cannot_in_python(model):
+    """The supervised law declares snapshot()/restore(): a batch puts its state back, whichever
+    engine flew which flight; a condition the compiled flight cannot fly (a random force held
+    for 10 µs over 2 s) sends the flight to the Python loop instead of refusing the batch."""
+    law = make_controller("supervised", model, REF, rate=100.0)
+    hl.simulate(model, law, _swung(1.2), 1.0, sampling=hl.SampleAndHold(100.0))
+    before = [m.mode for m in law.modes]
+    assert before == [RECOVERY, PRIMARY]
+    x_ref = reference_state(REF, 0.0)
+    batch = hl.simulate_batch(law, np.stack([_swung(1.2), x_ref]), 1.0, hl.SampleAndHold(100.0))
+    assert batch.settings["n_compiled"] == 1 and [m.mode for m in law.modes] == before
+    s = hl.SampleAndHold(100.0, disturbance=hl.Disturbance(random_load=0.1, random_hold=1e-5, seed=3))
+    batch = hl.simulate_batch(law, x_ref, 2.0, s, trajectories=True)   # 2e5 rows of forces: beyond the C's table
+    one = hl.simulate(model, law, x_ref, 2.0, sampling=s)
+    assert batch.settings["engine"] == "python" and batch.status == (one.status,)
+    np.testing.assert_array_equal(batch.trajectories[0][1], one.x)

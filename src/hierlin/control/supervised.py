@@ -275,6 +275,28 @@ class SupervisedController:
         self._last = None  # the last capture test's outcome
         self._t_prev = None
 
+    _FIELDS = ("_mode", "_since", "_last_check", "_log", "_checks", "_last", "_t_prev")
+
+    def snapshot(self) -> dict:
+        """Its whole state (the law flying, its switches, the capture tests, its laws' own
+        snapshots where they declare them), for :meth:`restore`: a batch
+        (:func:`hierlin.simulate_batch`) leaves the law as it found it."""
+        take = lambda law: law.snapshot() if callable(getattr(law, "snapshot", None)) else None  # noqa: E731
+        own = {k: (list(v) if k == "_log" else v) for k, v in ((k, getattr(self, k)) for k in self._FIELDS)}
+        return {"own": own, "primary": take(self.primary), "recovery": take(self.recovery)}
+
+    def restore(self, snapshot: dict) -> None:
+        """Put back a :meth:`snapshot` of this law."""
+        if not isinstance(snapshot, dict) or set(snapshot) != {"own", "primary", "recovery"} \
+                or not isinstance(snapshot["own"], dict) or set(snapshot["own"]) != set(self._FIELDS):
+            raise InvalidInputError("snapshot must be a SupervisedController.snapshot() of this law; got "
+                                    f"{type(snapshot).__name__}")
+        for law, key in ((self.primary, "primary"), (self.recovery, "recovery")):
+            if snapshot[key] is not None:
+                law.restore(snapshot[key])
+        for k, v in snapshot["own"].items():
+            setattr(self, k, list(v) if k == "_log" else v)
+
     @property
     def sampling(self) -> Sampling | None:
         """Its sampling (:class:`~hierlin.control.protocols.Sampling`): the primary's rate, delay

@@ -258,7 +258,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     if any(c is None for c in conds):
         raise InvalidInputError("sampling must be a SampleAndHold (or one per flight); got None")
     nseeds, dseeds = _seeds("noise_seeds", noise_seeds, n), _seeds("disturbance_seeds", disturbance_seeds, n)
-    plans, checked = [], set()
+    plans, checked, python_only = [], set(), set()
     for i in range(n):
         c = conds[i]
         if nseeds[i] is not None:
@@ -281,7 +281,9 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
                 raise InvalidInputError(f"flight {i}: {exc}" if n > 1 and len({id(v) for v in conds}) > 1
                                         else str(exc)) from None
         why = held_compiled_unavailable(plant, controller, c, t_end, batch=True) if compiled else None
-        if why:
+        if why and fk.admits is not None:   # a law that flies such a flight in the Python loop (the supervised law)
+            python_only.add(i)
+        elif why:
             raise InvalidInputError(why if n == 1 else f"flight {i}: {why}")
         x = plant.validate_state(X0[i], f"x0[{i}]")
         conds[i] = c
@@ -300,7 +302,8 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
     kept = state_snapshot(controller)
     # the flights the C loop flies (all, for a compiled law, but those its declaration does not
     # admit: a supervisor's whose capture test refuses the start), the rest in the Python loop
-    in_c = [i for i, (p, x, c) in enumerate(plans) if compiled and (fk.admits is None or fk.admits(p, x, c))]
+    in_c = [i for i, (p, x, c) in enumerate(plans)
+            if compiled and i not in python_only and (fk.admits is None or fk.admits(p, x, c))]
     in_python = sorted(set(range(n)) - set(in_c))
     try:
         if in_c:

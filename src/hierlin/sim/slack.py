@@ -676,20 +676,20 @@ def simulate_slack(plant: SlackCableQuadLoad, controller, x0, t_end: float, *, c
                     s0, left = s0 + s, left - s
                     if left <= 0:
                         break
-            if watched and taut and len(transitions) == n_transitions:   # taut through the period
-                g_new = monitors(t_next, x, u)
-                stop = watch.check_step(t, t_next, g_prev, g_new, x, where="control period")
-                if stop is not None:
-                    raise stop
-                g_prev = g_new
-            else:
-                g_prev = None
             state = x if taut else y
             drift = abs(float(np.linalg.norm(state[QUAT])) - 1.0)  # (FREE_QUAT is QUAT: either state)
             if taut:
                 drift = max(drift, abs(float(np.linalg.norm(x[CABLE])) - 1.0),
                             abs(float(x[CABLE] @ x[OMEGA])) / (1.0 + float(np.linalg.norm(x[OMEGA]))))
             sample(t_next)
+            if watched and taut and len(transitions) == n_transitions:   # taut through the period
+                g_new = monitors(t_next, x, u)   # (after the sample: a stop keeps it, as the held loop's)
+                stop = watch.check_step(t, t_next, g_prev, g_new, x, where="control period")
+                if stop is not None:
+                    raise stop
+                g_prev = g_new
+            else:
+                g_prev = None
             if max_error < np.inf:
                 try:
                     e_L, e_B = errors(t_next, Y[-1])
