@@ -115,8 +115,10 @@ int hl_openmp_probe(void)
     return n + omp_get_max_threads();
 }
 """
-#: Whether a compiler lacks OpenMP, per (path, modification time), this process.
+#: Whether a compiler lacks OpenMP, per (path, modification time), this process; the compilers
+#: warned of.
 _NO_OPENMP: dict = {}
+_WARNED_NO_OPENMP: set = set()
 
 
 def _compiles(cc: str, flags: list, source: str, timeout: float) -> bool:
@@ -168,9 +170,6 @@ def build_flags(cc: str) -> list[str]:
                           "one thread, with the same numbers; install the compiler's OpenMP runtime (libgomp, "
                           "libomp) for threads", RuntimeWarning, stacklevel=4)
     return flags
-
-
-_WARNED_NO_OPENMP: set = set()
 
 
 def cache_dir() -> Path:
@@ -560,7 +559,7 @@ def build_extension(key: str, make_source, *, extra_meta: dict | None = None):
         raise KernelBuildError("no C compiler found; set CC to one (e.g. CC=gcc), or pass backend='python'")
     timeout = compile_timeout()
     flags = build_flags(cc)
-    if "-fopenmp" in cflags() and "-fopenmp" not in flags:
+    if "-fopenmp" not in flags:
         # a build without OpenMP never stands for one with it: its own entry, which a process whose
         # compiler lacks OpenMP finds (and one whose compiler has it builds the threaded one)
         key = hashlib.sha256(f"{key}:no-openmp".encode()).hexdigest()[:24]

@@ -63,6 +63,27 @@ static void fl_project(double *x)
    The law's part comes from its fl_law_diagnostics (u, the determinants, v and, for 2, z_d''(t)).
    A state the law refuses gets NaN for the controller's monitors (the Watch hands it to the
    Python loop, which names the refusal). */
+/* the cable tension of the quad-load with parameters pp at x under the thrust f, without
+   external forces (QuadLoad.tension_unchecked), and (p, R e3) (its factor of f) */
+static double fl_tension(const double *pp, const double *x, double f, double *pRe3)
+{
+    const double *p = x + 13, *w = x + 16;
+    double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3], m = pp[0] + pp[1];
+    double re0 = 2 * (q1 * q3 + q0 * q2), re1 = 2 * (q2 * q3 - q0 * q1), re2 = 1 - 2 * (q1 * q1 + q2 * q2);  /* R e3 */
+    double pd0 = w[1] * p[2] - w[2] * p[1], pd1 = w[2] * p[0] - w[0] * p[2], pd2 = w[0] * p[1] - w[1] * p[0];
+    *pRe3 = p[0] * re0 + p[1] * re1 + p[2] * re2;
+    return pp[1] * (pp[0] * pp[2] * (pd0 * pd0 + pd1 * pd1 + pd2 * pd2) - f * *pRe3) / m;
+}
+
+/* R(3,3) and sqrt(R11^2 + R21^2) (|cos pitch|) of x's attitude */
+static void fl_tilt(const double *x, double *R33, double *cos_pitch)
+{
+    double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3];
+    double R11 = 1.0 - 2.0 * (q2 * q2 + q3 * q3), R21 = 2.0 * (q1 * q2 + q0 * q3);
+    *R33 = 1.0 - 2.0 * (q1 * q1 + q2 * q2);
+    *cos_pitch = sqrt(R11 * R11 + R21 * R21);
+}
+
 static void fl_monitors(const double *fc, const fl_law *s, const fl_law_state *st, double t, const double *x,
                         const double *uh, const double *F, double *g)
 {
@@ -73,29 +94,52 @@ static void fl_monitors(const double *fc, const fl_law *s, const fl_law_state *s
         for (i = 0; i < NL; i++) g[n++] = rc ? NAN : dets[i];
         if (mk == 2) {
             const double *mp = fc + FL_MODEL_PARAMS;
-            double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3], R11, R21;
-            R11 = 1.0 - 2.0 * (q2 * q2 + q3 * q3);
-            R21 = 2.0 * (q1 * q2 + q0 * q3);
-            g[n++] = 1.0 - 2.0 * (q1 * q1 + q2 * q2);
+            double R33, cos_pitch;
+            fl_tilt(x, &R33, &cos_pitch);
+            g[n++] = R33;
             g[n++] = rc ? NAN : v[0] + mp[3] + zdd;
             g[n++] = rc ? NAN : u[0] / ((mp[0] + mp[1]) * mp[3]);
-            g[n++] = sqrt(R11 * R11 + R21 * R21);
+            g[n++] = cos_pitch;
         }
     }
     if (fc[FL_TENSION] != 0.0) {
-        const double *pp = fc + FL_PARAMS, *p = x + 13, *w = x + 16;
-        double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3], m = pp[0] + pp[1], T;
-        double re0 = 2 * (q1 * q3 + q0 * q2), re1 = 2 * (q2 * q3 - q0 * q1), re2 = 1 - 2 * (q1 * q1 + q2 * q2);  /* R e3 */
-        double pd0 = w[1] * p[2] - w[2] * p[1], pd1 = w[2] * p[0] - w[0] * p[2], pd2 = w[0] * p[1] - w[1] * p[0];
-        double f = uh[0];
+        const double *pp = fc + FL_PARAMS, *p = x + 13;
+        double m = pp[0] + pp[1], T, pRe3, f = uh[0];
         if (fc[FL_PLANT] == 2.0) {
             const double *A = fc + FL_ALLOC;
             f = A[0] * x[19] + A[1] * x[20] + A[2] * x[21] + A[3] * x[22];
         }
-        T = pp[1] * (pp[0] * pp[2] * (pd0 * pd0 + pd1 * pd1 + pd2 * pd2) - f * (p[0] * re0 + p[1] * re1 + p[2] * re2)) / m;
+        T = fl_tension(pp, x, f, &pRe3);
         if (F) T = T + (-pp[1] * (p[0] * F[3] + p[1] * F[4] + p[2] * F[5]) + pp[0] * (p[0] * F[0] + p[1] * F[1] + p[2] * F[2])) / m;
         g[n++] = T;
     }
+}
+
+/* A supervisor's hand-back test at an instant its primary (the law) flew
+   (SupervisedController._hand_back): the seven normalized conditions of
+   hierlin.control.supervised.CONDITIONS at the measured state x with the law's input u — R(3,3),
+   N1 / g and f / (m g) from the law's monitors (its state after the step, the model's
+   parameters), -p3, -(p, R e3), |cos pitch|, the model's tension / (m_L g) with u — each at least
+   its exit floor (the context's exit_floors) by 1e-9 relative, else 1: the C loop stops, and the
+   Python loop flies the run from its start with the supervisor, which decides (C and Python
+   agree to rounding). */
+static int fl_hand_back(const double *fc, const fl_law *s, const fl_law_state *st, double t, const double *x,
+                        const double *u)
+{
+    const double *mp = fc + FL_MODEL_PARAMS, *floor_ = fc + FL_EXIT_FLOORS;
+    double uf[NU], dets[NL], v[NOUT], zdd = 0.0, c[7], pRe3, T;
+    int i;
+    if (fl_law_diagnostics(s, st, t, x, 1, uf, dets, v, &zdd) != 0) return 1;  /* the law refuses x */
+    T = fl_tension(mp, x, u[0], &pRe3);
+    fl_tilt(x, &c[0], &c[5]);
+    c[1] = (v[0] + mp[3] + zdd) / mp[3];
+    c[2] = -x[15];
+    c[3] = -pRe3;
+    c[4] = uf[0] / ((mp[0] + mp[1]) * mp[3]);
+    c[6] = T / (mp[1] * mp[3]);
+    for (i = 0; i < 7; i++)
+        if (!(c[i] >= floor_[i] + 1e-9 * fmax(1.0, fabs(floor_[i])))) return 1;
+    return 0;
 }
 
 /* the Watch's tests of one step (Watch.first_event): a monitor non-finite, zero or of another
@@ -148,6 +192,7 @@ static int fly_one(const double *x0, const double *fc, const fl_law *s, const do
         if (fl_control(fc, s, st, t, xm, u)) { status = FL_STATUS_REFUSED; *kstop = k; break; }
         for (i = 0; i < NU; i++) if (!isfinite(u[i])) break;
         if (i < NU) { status = FL_STATUS_REFUSED; *kstop = k; break; }
+        if (fc[FL_HAND_BACK] != 0.0 && fl_hand_back(fc, s, st, t, xm, u)) { status = FL_STATUS_REFUSED; *kstop = k; break; }
         if (fc[FL_LIMITS] != 0.0) {
             double lo = fc[FL_F_MIN], hi = fc[FL_F_MAX];
             if (lo > u[0]) u[0] = lo;      /* min(max(f, f_min), f_max), as Python's min and max */

@@ -141,48 +141,13 @@ static int fl_law_diagnostics(const fl_law *law, const fl_law_state *st, double 
     return rg_fast(st, t, x, u, dets, v, want_zdd ? zdd : NULL);
 }
 
-/* A supervisor's hand-back test at an instant this law, its primary, flew
-   (SupervisedController._hand_back): the seven normalized conditions of
-   hierlin.control.supervised.CONDITIONS at the measured state x with the law's input u — R(3,3),
-   N1 / g and f / (m g) from the law's monitors with its state after the step, -p3, -(p, R e3),
-   |cos pitch|, the model's tension / (m_L g) with u — each at least its exit floor (the context's
-   exit_floors) by 1e-9 relative, else RG_HAND_BACK: the C loop stops, and the Python loop flies
-   the run from its start with the supervisor, which decides (C and Python agree to rounding). */
-#define RG_HAND_BACK 9001
-static int rg_hand_back(const double *fc, const fl_law *law, const fl_law_state *st, double t, const double *x,
-                        const double *u)
-{
-    const double *mp = fc + FL_MODEL_PARAMS, *floor_ = fc + FL_EXIT_FLOORS, *p = x + 13, *w = x + 16;
-    double uf[NU], dets[NL], v[NOUT], zdd = 0.0, c[7], m = mp[0] + mp[1];
-    double q0 = x[0], q1 = x[1], q2 = x[2], q3 = x[3];
-    double R00 = 1 - 2 * (q2 * q2 + q3 * q3), R10 = 2 * (q1 * q2 + q0 * q3);
-    double R02 = 2 * (q1 * q3 + q0 * q2), R12 = 2 * (q2 * q3 - q0 * q1), R22 = 1 - 2 * (q1 * q1 + q2 * q2);
-    double pRe3 = p[0] * R02 + p[1] * R12 + p[2] * R22;
-    double d0 = w[1] * p[2] - w[2] * p[1], d1 = w[2] * p[0] - w[0] * p[2], d2 = w[0] * p[1] - w[1] * p[0];
-    int i;
-    if (fl_law_diagnostics(law, st, t, x, 1, uf, dets, v, &zdd) != 0) return RG_HAND_BACK;  /* it refuses x */
-    c[0] = R22;
-    c[1] = (v[0] + mp[3] + zdd) / mp[3];
-    c[2] = -p[2];
-    c[3] = -pRe3;
-    c[4] = uf[0] / (m * mp[3]);
-    c[5] = sqrt(R00 * R00 + R10 * R10);
-    c[6] = mp[1] * (mp[0] * mp[2] * (d0 * d0 + d1 * d1 + d2 * d2) - u[0] * pRe3) / m / (mp[1] * mp[3]);
-    for (i = 0; i < 7; i++)
-        if (!(c[i] >= floor_[i] + 1e-9 * fmax(1.0, fabs(floor_[i])))) return RG_HAND_BACK;
-    return 0;
-}
-
-/* the law's step at a control instant (and a supervisor's hand-back test where the context asks
-   for it); a refusal (any nonzero code) stops the C loop, and the Python loop flies the run from
-   its start (a stateful law is not resumed mid-run) */
+/* the law's step at a control instant; a refusal (any nonzero code) stops the C loop, and the
+   Python loop flies the run from its start (a stateful law is not resumed mid-run) */
 static int fl_control(const double *fc, const fl_law *law, fl_law_state *st, double t, const double *x, double *u)
 {
-    int rc;
+    (void)fc;
     rb_plan = law->plan;
-    rc = @N@_robust_step(st, t, x, u);
-    if (rc == 0 && fc[FL_HAND_BACK] != 0.0) rc = rg_hand_back(fc, law, st, t, x, u);
-    return rc;
+    return @N@_robust_step(st, t, x, u);
 }
 
 @FLIGHT_LOOP@
