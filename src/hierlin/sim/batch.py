@@ -259,6 +259,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
         raise InvalidInputError("sampling must be a SampleAndHold (or one per flight); got None")
     nseeds, dseeds = _seeds("noise_seeds", noise_seeds, n), _seeds("disturbance_seeds", disturbance_seeds, n)
     plans, checked, python_only = [], set(), set()
+    shared = all(c is conds[0] for c in conds)   # one SampleAndHold for every flight: its refusal names none
     for i in range(n):
         c = conds[i]
         if nseeds[i] is not None:
@@ -278,8 +279,7 @@ def simulate_batch(controller, x0, t_end, sampling, *, params=None, noise_seeds=
             try:
                 check_law_for_loop(controller, declared, c)
             except InvalidInputError as exc:
-                raise InvalidInputError(f"flight {i}: {exc}" if n > 1 and len({id(v) for v in conds}) > 1
-                                        else str(exc)) from None
+                raise InvalidInputError(f"flight {i}: {exc}" if not shared else str(exc)) from None
         why = held_compiled_unavailable(plant, controller, c, t_end, batch=True) if compiled else None
         if why and fk.admits is not None:   # a law that flies such a flight in the Python loop (the supervised law)
             python_only.add(i)
@@ -338,17 +338,17 @@ def _fly_compiled(controller, base, plans, index, t_end, threads, chunk, out, tr
         for lo in range(0, n, chunk):
             packed = _pack_chunk(controller, plans, index[lo:min(n, lo + chunk)], t_end, singular_margin)
             if prev is not None:
-                prev[2].result()
+                prev[1].result()
             flying = pool.submit(_run_chunk, packed, threads)
             if prev is not None:
-                _finish_chunk(base, prev[1], out, trajs, **finish)
+                _finish_chunk(base, prev[0], out, trajs, **finish)
                 if bar is not None:
-                    bar.update(len(prev[1]["plans"]))
-            prev = (lo, packed, flying)
-        prev[2].result()
-        _finish_chunk(base, prev[1], out, trajs, **finish)
+                    bar.update(len(prev[0]["plans"]))
+            prev = (packed, flying)
+        prev[1].result()
+        _finish_chunk(base, prev[0], out, trajs, **finish)
         if bar is not None:
-            bar.update(len(prev[1]["plans"]))
+            bar.update(len(prev[0]["plans"]))
 
 
 def _fly_in_python(controller, plans, index, t_end, out, trajs, bar, finish) -> None:
